@@ -1,0 +1,159 @@
+"""Clamped uniform B-splines: knots, basis matrices and derivative maps.
+
+Everything here is computed once per planner and then reused: the basis at fixed sample
+times never changes, and the derivative control points are a fixed linear map of the
+position control points.
+
+Shapes: a spline in R^3 with ``n`` control points has control points ``P`` of shape (n, 3);
+a basis matrix ``B`` of shape (k, n) evaluates it at k times as ``B @ P`` (k, 3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+
+def clamped_uniform_knots(degree: int, n_ctrl: int, horizon_s: float) -> np.ndarray:
+    """Knot vector [s] of a clamped uniform spline on [0, horizon_s]: ``degree + 1``
+    repeated knots at each end and ``n_ctrl - degree - 1`` equally spaced interior knots.
+    Shape (n_ctrl + degree + 1,)."""
+    if degree < 1:
+        raise ValueError(f"degree must be >= 1, got {degree}")
+    if n_ctrl < degree + 1:
+        raise ValueError(f"n_ctrl must be >= degree + 1 = {degree + 1}, got {n_ctrl}")
+    if not horizon_s > 0:
+        raise ValueError(f"horizon_s must be > 0, got {horizon_s}")
+    n_seg = n_ctrl - degree
+    inner = np.linspace(0.0, horizon_s, n_seg + 1)
+    return np.concatenate([np.zeros(degree), inner, np.full(degree, horizon_s)])
+
+
+def basis_matrix(knots: np.ndarray, degree: int, ts: np.ndarray) -> np.ndarray:
+    """Cox-de Boor basis values B[k, m] = B_{m,degree}(ts[k]), shape (len(ts), n_ctrl).
+
+    Times are clamped to the knot span; the right end evaluates to the last control point.
+    """
+    knots = np.asarray(knots, dtype=float)
+    ts = np.clip(np.atleast_1d(np.asarray(ts, dtype=float)), knots[0], knots[-1])
+    n_ctrl = len(knots) - degree - 1
+    # degree-0 basis: indicator of [t_m, t_{m+1}); the last non-empty span is closed.
+    n0 = len(knots) - 1
+    b = np.zeros((len(ts), n0))
+    last = int(np.nonzero(knots[:-1] < knots[1:])[0][-1])
+    for m in range(n0):
+        lo, hi = knots[m], knots[m + 1]
+        if lo < hi:
+            inside = (ts >= lo) & ((ts < hi) | ((m == last) & (ts <= hi)))
+            b[inside, m] = 1.0
+    for p in range(1, degree + 1):
+        nb = np.zeros((len(ts), n0 - p))
+        for m in range(n0 - p):
+            d1 = knots[m + p] - knots[m]
+            d2 = knots[m + p + 1] - knots[m + 1]
+            if d1 > 0:
+                nb[:, m] += (ts - knots[m]) / d1 * b[:, m]
+            if d2 > 0:
+                nb[:, m] += (knots[m + p + 1] - ts) / d2 * b[:, m + 1]
+        b = nb
+    return b[:, :n_ctrl]
+
+
+def derivative_map(knots: np.ndarray, degree: int) -> np.ndarray:
+    """Matrix M, shape (n_ctrl - 1, n_ctrl), with Q = M @ P the control points of the
+    derivative spline (degree - 1, knots ``knots[1:-1]``)."""
+    n_ctrl = len(knots) - degree - 1
+    m = np.zeros((n_ctrl - 1, n_ctrl))
+    for i in range(n_ctrl - 1):
+        c = degree / (knots[i + degree + 1] - knots[i + 1])
+        m[i, i] = -c
+        m[i, i + 1] = c
+    return m
+
+
+@dataclass(frozen=True)
+class SplineBasis:
+    """A clamped uniform spline layout with its derivative maps.
+
+    ``degree`` p, ``n_ctrl`` control points, defined on [0, ``horizon_s``] seconds.
+    """
+
+    degree: int = 3
+    n_ctrl: int = 6
+    horizon_s: float = 3.0
+
+    @cached_property
+    def knots(self) -> np.ndarray:
+        return clamped_uniform_knots(self.degree, self.n_ctrl, self.horizon_s)
+
+    @cached_property
+    def vel_map(self) -> np.ndarray:
+        """(n_ctrl - 1, n_ctrl): velocity control points [m/s] from position ones [m]."""
+        return derivative_map(self.knots, self.degree)
+
+    @cached_property
+    def acc_map(self) -> np.ndarray:
+        """(n_ctrl - 2, n_ctrl): acceleration control points [m/s^2] from position ones."""
+        if self.degree < 2:
+            return np.zeros((0, self.n_ctrl))
+        inner = derivative_map(self.knots[1:-1], self.degree - 1)
+        return inner @ self.vel_map
+
+    @property
+    def segment_s(self) -> float:
+        """Length [s] of one polynomial piece."""
+        return self.horizon_s / (self.n_ctrl - self.degree)
+
+    @cached_property
+    def _poly(self) -> np.ndarray:
+        """Per-segment polynomial coefficients of every basis function and its first two
+        derivatives: shape (3, n_seg, degree + 1, n_ctrl); row k multiplies u**k, u the time
+        since the segment's start. Fitted once from Cox-de Boor at interior points."""
+        p, n_seg, dt = self.degree, self.n_ctrl - self.degree, self.segment_s
+        u = (np.arange(p + 1) + 0.5) / (p + 1) * dt
+        vander = np.vander(u, p + 1, increasing=True)  # (p+1, p+1)
+        out = np.zeros((3, n_seg, p + 1, self.n_ctrl))
+        for s in range(n_seg):
+            vals = basis_matrix(self.knots, p, s * dt + u)  # (p+1, n_ctrl)
+            c = np.linalg.solve(vander, vals)
+            out[0, s] = c
+            for d in (1, 2):
+                prev = out[d - 1, s]
+                der = np.zeros_like(prev)
+                der[:-1] = prev[1:] * np.arange(1, p + 1)[:, None]
+                out[d, s] = der
+        return out
+
+    def basis(self, ts: np.ndarray, deriv: int = 0) -> np.ndarray:
+        """Basis of the ``deriv``-th derivative (0, 1 or 2) at times ``ts`` [s], shape
+        (len(ts), n_ctrl), so that ``basis(ts, d) @ P`` is the d-th derivative of the spline
+        at ``ts``. Times are clamped to [0, horizon_s]."""
+        if deriv not in (0, 1, 2):
+            raise ValueError(f"deriv must be 0, 1 or 2, got {deriv}")
+        ts = np.clip(np.atleast_1d(np.asarray(ts, dtype=float)), 0.0, self.horizon_s)
+        n_seg = self.n_ctrl - self.degree
+        seg = np.minimum((ts / self.segment_s).astype(int), n_seg - 1)
+        u = ts - seg * self.segment_s
+        powers = u[:, None] ** np.arange(self.degree + 1)
+        return np.einsum("kp,kpn->kn", powers, self._poly[deriv][seg])
+
+    def evaluate(self, ctrl: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position [m], velocity [m/s], acceleration [m/s^2] at time ``t`` [s] from the
+        spline start; t is clamped to [0, horizon_s] (beyond the end: the end point, at rest
+        only if the plan ends at rest). Each shape (3,)."""
+        tt = np.array([min(max(t, 0.0), self.horizon_s)])
+        p = (self.basis(tt) @ ctrl)[0]
+        v = (self.basis(tt, 1) @ ctrl)[0]
+        a = (self.basis(tt, 2) @ ctrl)[0]
+        if t > self.horizon_s:
+            # past the horizon the plan holds its end point
+            v = np.zeros(3)
+            a = np.zeros(3)
+        return p, v, a
+
+    def segment_of(self, t: float) -> int:
+        """Index of the polynomial piece that contains time ``t`` [s]."""
+        n_seg = self.n_ctrl - self.degree
+        return min(max(int(t / self.segment_s), 0), n_seg - 1)

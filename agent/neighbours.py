@@ -1,0 +1,132 @@
+"""What an agent knows of its neighbours: the newest plan of each, its age, its liveliness.
+
+Thread-safe: transport callbacks call :meth:`NeighbourTable.offer` on their own threads
+(latest value wins); the control loop calls :meth:`NeighbourTable.predictions`.
+
+Latency and loss policy (see docs/architecture.md, "Delay and loss envelope"):
+- plans are ordered by sequence number; an older or repeated one is dropped;
+- a late plan is still a trajectory in time: it is evaluated at the absolute sample times;
+- a plan older than ``stale_after_s`` becomes uncertain: the neighbour's safety radius
+  grows by its speed bound times the excess age;
+- a neighbour whose liveliness vanished (or that says it is lost or landed) becomes a fixed
+  obstacle at its last predicted position (held, not extrapolated) until it reappears.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.bspline import SplineBasis
+from agent.planner import NeighbourPrediction
+
+
+@dataclass(frozen=True)
+class NeighbourPlan:
+    """A neighbour's plan as received. ctrl [m] (n_ctrl, 3); t0 [s] plan start on the
+    receiver's clock; horizon_s, degree: its spline layout; v_max_mps: its speed bound."""
+
+    sender: str
+    seq: int
+    t0: float
+    ctrl: np.ndarray
+    horizon_s: float = 3.0
+    degree: int = 3
+    v_max_mps: float = 1.7320508075688772
+    status: str = "ok"
+
+
+@dataclass
+class _Entry:
+    plan: NeighbourPlan
+    basis: SplineBasis
+    lost_at: float | None = None
+    hold: np.ndarray | None = None
+
+
+class NeighbourTable:
+    """Newest plan per neighbour and the predictions the planner needs."""
+
+    def __init__(self, own_id: str, stale_after_s: float = 0.5) -> None:
+        self.own_id = own_id
+        self.stale_after_s = stale_after_s
+        self._lock = threading.Lock()
+        self._entries: dict[str, _Entry] = {}
+        self._bases: dict[tuple[int, int, float], SplineBasis] = {}
+        self.accepted = 0
+        self.dropped_old = 0
+
+    def offer(self, plan: NeighbourPlan) -> bool:
+        """Keep ``plan`` if it is newer than what we have; True if kept."""
+        if plan.sender == self.own_id:
+            return False
+        key = (plan.degree, len(plan.ctrl), plan.horizon_s)
+        with self._lock:
+            basis = self._bases.get(key)
+            if basis is None:
+                basis = self._bases[key] = SplineBasis(plan.degree, len(plan.ctrl), plan.horizon_s)
+            cur = self._entries.get(plan.sender)
+            if cur is not None and plan.seq <= cur.plan.seq:
+                self.dropped_old += 1
+                return False
+            lost_at = cur.lost_at if cur is not None else None
+            hold = cur.hold if cur is not None else None
+            if plan.status in ("ok", "fallback"):
+                lost_at, hold = None, None
+            self._entries[plan.sender] = _Entry(plan, basis, lost_at, hold)
+            self.accepted += 1
+            return True
+
+    def mark_lost(self, sender: str, now: float) -> None:
+        """``sender``'s liveliness vanished at ``now`` [s]: hold it where it was predicted."""
+        with self._lock:
+            e = self._entries.get(sender)
+            if e is None or e.lost_at is not None:
+                return
+            e.lost_at = now
+            e.hold = self._positions(e, np.array([now]))[0]
+
+    def mark_alive(self, sender: str) -> None:
+        with self._lock:
+            e = self._entries.get(sender)
+            if e is not None:
+                e.lost_at, e.hold = None, None
+
+    def forget(self, sender: str) -> None:
+        """The coordinator says ``sender`` landed and is out of the way."""
+        with self._lock:
+            self._entries.pop(sender, None)
+
+    @staticmethod
+    def _positions(e: _Entry, times: np.ndarray) -> np.ndarray:
+        return e.basis.basis(times - e.plan.t0) @ e.plan.ctrl
+
+    def ids(self) -> list[str]:
+        with self._lock:
+            return sorted(self._entries)
+
+    def ages(self, now: float) -> dict[str, float]:
+        """Age [s] of each neighbour's newest plan at ``now``."""
+        with self._lock:
+            return {k: now - e.plan.t0 for k, e in self._entries.items()}
+
+    def predictions(self, now: float, sample_offsets: np.ndarray) -> list[NeighbourPrediction]:
+        """Every neighbour's predicted positions at ``now + sample_offsets`` [s]."""
+        times = now + sample_offsets
+        out = []
+        with self._lock:
+            entries = list(self._entries.items())
+        for sender, e in entries:
+            if e.lost_at is not None or e.plan.status in ("lost", "landed"):
+                hold = e.hold
+                if hold is None:
+                    hold = self._positions(e, np.array([now]))[0]
+                pos = np.repeat(hold[None, :], len(times), 0)
+                out.append(NeighbourPrediction(sender, pos, 0.0, cooperative=False))
+                continue
+            age = now - e.plan.t0
+            extra = max(0.0, age - self.stale_after_s) * e.plan.v_max_mps
+            out.append(NeighbourPrediction(sender, self._positions(e, times), extra))
+        return out

@@ -1,0 +1,524 @@
+"""The paper's distributed MPC planner as a pure object (no I/O, no clock, no globals).
+
+Each period the agent calls :meth:`Planner.plan` with its measured state, its goal, the
+predictions of its neighbours at the planner's sample times, and the current time. The
+planner solves one small QP with Clarabel over the free control points of a clamped cubic
+B-spline and returns the new plan (control points and start time) with diagnostics.
+
+Decision variables: the free control points per axis (the first ``n_fixed`` points are
+pinned by continuity with the measured position and velocity) and one slack per
+neighbour in conflict. The sparsity structure is built once per number of conflicts and
+reused; each period only ``q``, ``A``'s data and ``b`` are refilled in place.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import clarabel
+import numpy as np
+from scipy import sparse
+
+from agent.bspline import SplineBasis
+from agent.bvc import buffered_half_plane, first_conflict, scaled_distances
+
+
+class PlannerError(Exception):
+    """Bad planner configuration or input."""
+
+
+class SolverError(PlannerError):
+    """Clarabel did not solve the QP; ``status`` is Clarabel's status name."""
+
+    def __init__(self, status: str, message: str = "") -> None:
+        super().__init__(message or f"QP not solved: {status}")
+        self.status = status
+
+
+class PlanStatus(enum.StrEnum):
+    OK = "ok"  # the QP was solved
+    FALLBACK = "fallback"  # the QP failed: brake along the previous plan to a stop
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Planner parameters. Units: m, s, m/s, m/s^2. Per-axis tuples are (x, y, z)."""
+
+    degree: int = 3
+    n_ctrl: int = 6
+    h: float = 0.2  # control period and sample spacing [s]
+    n_samples: int = 15  # Np: samples over the horizon, horizon T = n_samples * h
+    q: tuple[float, float, float] = (100.0, 100.0, 100.0)  # tracking weight Q
+    terminal_weight: float = 5.0  # extra weight on the last sample, as a multiple of Q
+    r: tuple[float, float, float] = (50.0, 50.0, 200.0)  # acceleration weight R
+    eta: float = 100.0  # quadratic slack weight (paper eq. 19)
+    eta_linear: float = 1.0e4  # linear slack weight: an exact penalty, so the soft
+    # constraints give way only when no plan satisfies them (see docs/architecture.md)
+    v_max: tuple[float, float, float] = (1.0, 1.0, 1.0)  # per-axis speed limit [m/s]
+    a_max: tuple[float, float, float] = (2.0, 2.0, 2.0)  # per-axis acceleration [m/s^2]
+    bounds_min: tuple[float, float, float] = (-1.8, -1.8, 0.0)
+    bounds_max: tuple[float, float, float] = (1.8, 1.8, 2.0)
+    r_min: float = 0.3  # the distance no pair may come closer than [m]
+    margin: float = 0.1  # planning radius is r_min + margin (tracking error, delay, noise)
+    theta: tuple[float, float, float] = (1.0, 1.0, 1.0)  # ellipsoidal scaling (diagonal)
+    detect_factor: float = 1.0  # a conflict is a predicted distance < detect_factor * r_plan
+    guard_radius: float = 1.0  # also constrain neighbours predicted to pass within this [m]
+    tilt_deg: float = 20.0  # right-hand rule: every agent rotates every Voronoi normal by
+    # this about +z; the same angle everywhere keeps each pair's half-planes parallel
+    deadlock_window_s: float = 2.0  # no progress over this long, in conflict: deadlock
+    deadlock_progress_m: float = 0.05  # "progress" is getting this much closer to the goal
+    deadlock_offset_m: float = 0.6  # while resolving, aim this far to the right of the goal
+    deadlock_hold_s: float = 2.0  # keep aiming to the right this long after detection
+    max_conflicts: int = 64  # neighbours constrained at most (nearest conflicts first)
+    fast_settings: bool = True  # equilibration and iterative refinement off (re-solve if needed)
+
+    @property
+    def horizon_s(self) -> float:
+        return self.n_samples * self.h
+
+    @property
+    def r_plan(self) -> float:
+        """Radius [m] the planner keeps between agents: r_min plus the margin."""
+        return self.r_min + self.margin
+
+    def validate(self) -> None:
+        if self.degree != 3 and self.n_ctrl < self.degree + 1:
+            raise PlannerError("n_ctrl must be at least degree + 1")
+        checks = {
+            "h": self.h > 0,
+            "n_samples": self.n_samples >= 2,
+            "eta": self.eta > 0,
+            "r_min": self.r_min > 0,
+            "margin": self.margin >= 0,
+            "v_max": all(v > 0 for v in self.v_max),
+            "a_max": all(a > 0 for a in self.a_max),
+            "theta": all(t > 0 for t in self.theta),
+            "bounds": all(lo < hi for lo, hi in zip(self.bounds_min, self.bounds_max, strict=True)),
+            "max_conflicts": self.max_conflicts >= 0,
+        }
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise PlannerError(f"invalid planner settings: {', '.join(bad)}")
+        if self.degree < 2 or self.n_ctrl < self.degree + 1:
+            raise PlannerError(f"degree {self.degree} with n_ctrl {self.n_ctrl} is not supported")
+
+
+@dataclass(frozen=True)
+class NeighbourPrediction:
+    """What agent i knows of neighbour j, at the planner's sample times.
+
+    positions: predicted positions [m], shape (n_samples + 1, 3), at now + s*h, s = 0..Np.
+    extra_m: uncertainty of that prediction (stale plan) [m], taken wholly by i.
+    cooperative: False for a neighbour that no longer plans (lost, landed): a fixed obstacle.
+    """
+
+    id: str
+    positions: np.ndarray
+    extra_m: float = 0.0
+    cooperative: bool = True
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A planned trajectory: clamped B-spline control points [m] shape (n_ctrl, 3) starting
+    at ``t0`` [s] on the caller's clock."""
+
+    ctrl: np.ndarray
+    t0: float
+    basis: SplineBasis
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position, velocity, acceleration at absolute time ``t`` [s]."""
+        return self.basis.evaluate(self.ctrl, t - self.t0)
+
+    def positions_at(self, times: np.ndarray) -> np.ndarray:
+        """Positions [m] at absolute times (k,), shape (k, 3); held at the end point."""
+        return self.basis.basis(np.asarray(times) - self.t0) @ self.ctrl
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    plan: Plan
+    status: PlanStatus
+    solver_status: str
+    qp_ms: float  # Clarabel data update + solve, wall time [ms]
+    solve_ms: float  # Clarabel's own solve time [ms]
+    step_ms: float  # assembly + solve + unpacking
+    slack_max: float
+    conflicts: int
+    deadlock: bool
+    conflict_ids: tuple[str, ...] = ()
+
+
+@dataclass
+class _QpStructure:
+    """One Clarabel solver with a fixed sparsity pattern for ``k`` conflicts."""
+
+    k: int
+    solver: clarabel.DefaultSolver
+    a_data: np.ndarray  # A's nonzeros in CSC order, refilled each period
+    b: np.ndarray  # constraint right-hand side, refilled each period
+    q: np.ndarray  # linear cost, refilled each period
+    nb_pos: np.ndarray  # (k, n_free, 3): index into a_data of w's coefficients
+    a_matrix: sparse.csc_matrix  # pattern holder for re-solves with default settings
+    p: sparse.csc_matrix  # constant Hessian, upper triangle
+    cones: list
+    n_box_pos_end: int  # rows before the velocity/acceleration block
+
+
+class Planner:
+    """Build once with a config, then call :meth:`plan` every period."""
+
+    def __init__(self, config: PlannerConfig | None = None) -> None:
+        self.config = cfg = config or PlannerConfig()
+        cfg.validate()
+        self.basis = SplineBasis(cfg.degree, cfg.n_ctrl, cfg.horizon_s)
+        n = cfg.n_ctrl
+        self.n_fixed = 2  # position and velocity continuity (C1); see docs/architecture.md
+        self.n_free = nf = n - self.n_fixed
+        self.sample_times = np.arange(cfg.n_samples + 1) * cfg.h  # s = 0..Np
+        self._theta = np.asarray(cfg.theta, dtype=float)
+        self._lb = np.asarray(cfg.bounds_min, dtype=float)
+        self._ub = np.asarray(cfg.bounds_max, dtype=float)
+        self._vmax = np.asarray(cfg.v_max, dtype=float)
+        self._amax = np.asarray(cfg.a_max, dtype=float)
+
+        ts = self.sample_times[1:]
+        bpos = self.basis.basis(ts)  # (Np, n)
+        bacc = self.basis.basis(self.sample_times, 2)  # (Np + 1, n)
+        weights = np.ones(cfg.n_samples)
+        weights[-1] += cfg.terminal_weight
+        bf, bx = bpos[:, self.n_fixed :], bpos[:, : self.n_fixed]
+        af, ax = bacc[:, self.n_fixed :], bacc[:, : self.n_fixed]
+        # Cost per axis a: 0.5 x'H_a x + (G_a @ Pfix_a + hvec_a * g_a)' x
+        self._hess = []
+        self._g_fix = []
+        self._g_goal = []
+        for a in range(3):
+            qa, ra = cfg.q[a], cfg.r[a]
+            self._hess.append(2.0 * (qa * bf.T @ (weights[:, None] * bf) + ra * af.T @ af))
+            self._g_fix.append(2.0 * (qa * bf.T @ (weights[:, None] * bx) + ra * af.T @ ax))
+            self._g_goal.append(-2.0 * qa * bf.T @ weights)
+        self._g_fix_all = np.stack(self._g_fix)  # (3, nf, n_fixed)
+        self._g_goal_all = np.stack(self._g_goal)  # (3, nf)
+        # Dynamic limits on control points (convex hull): rows on the free points.
+        vm, am = self.basis.vel_map, self.basis.acc_map
+        self._vel_rows = [i for i in range(vm.shape[0]) if np.any(vm[i, self.n_fixed :])]
+        self._acc_rows = [i for i in range(am.shape[0]) if np.any(am[i, self.n_fixed :])]
+        self._vf, self._vx = vm[self._vel_rows, self.n_fixed :], vm[self._vel_rows, : self.n_fixed]
+        self._af, self._ax = am[self._acc_rows, self.n_fixed :], am[self._acc_rows, : self.n_fixed]
+        # Braking fallback: the free points minimizing acceleration and sampled speed,
+        # with position and velocity pinned; a fixed linear map of the pinned points.
+        bvel = self.basis.basis(self.sample_times, 1)
+        vf, vx = bvel[:, self.n_fixed :], bvel[:, : self.n_fixed]
+        hb = af.T @ af + 4.0 * vf.T @ vf + 1e-9 * np.eye(nf)
+        self._brake = -np.linalg.solve(hb, af.T @ ax + 4.0 * vf.T @ vx)  # (nf, n_fixed)
+        self._structs: dict[int, _QpStructure] = {}
+        self._settings = self._make_settings(cfg.fast_settings)
+        self._robust_settings = self._make_settings(False)
+        # deadlock detection state
+        self._progress: deque[tuple[float, float]] = deque()
+        self._deadlock_until = -math.inf
+        self.prev_plan: Plan | None = None
+        self._last: tuple[_QpStructure, np.ndarray] | None = None
+
+    # ------------------------------------------------------------------ structure
+    @staticmethod
+    def _make_settings(fast: bool) -> clarabel.DefaultSettings:
+        s = clarabel.DefaultSettings()
+        s.verbose = False
+        s.presolve_enable = False
+        s.input_sparse_dropzeros = False
+        s.max_iter = 100
+        if fast:
+            s.equilibrate_enable = False
+            s.iterative_refinement_enable = False
+        return s
+
+    def _n_box_rows(self) -> int:
+        nf = self.n_free
+        return 3 * 2 * (nf + len(self._vel_rows) + len(self._acc_rows))
+
+    def _structure(self, k: int) -> _QpStructure:
+        st = self._structs.get(k)
+        if st is not None:
+            return st
+        nf = self.n_free
+        nx = 3 * nf + k
+        rows: list[int] = []
+        cols: list[int] = []
+        vals: list[float] = []
+        r = 0
+
+        def var(axis: int, f: int) -> int:
+            return axis * nf + f
+
+        # the plan ends at rest: P[n-1] - P[n-2] = 0 (zero cone, 3 rows)
+        for a in range(3):
+            for f, sign in ((nf - 1, 1.0), (nf - 2, -1.0)):
+                rows.append(r)
+                cols.append(var(a, f))
+                vals.append(sign)
+            r += 1
+
+        # position box: x <= ub, -x <= -lb
+        for a in range(3):
+            for f in range(nf):
+                for sign in (1.0, -1.0):
+                    rows.append(r)
+                    cols.append(var(a, f))
+                    vals.append(sign)
+                    r += 1
+        # velocity and acceleration control points: +-(M_free x) <= limit -+ M_fix p
+        for mat in (self._vf, self._af):
+            for a in range(3):
+                for i in range(mat.shape[0]):
+                    for sign in (1.0, -1.0):
+                        for f in range(nf):
+                            if mat[i, f] != 0.0:
+                                rows.append(r)
+                                cols.append(var(a, f))
+                                vals.append(sign * mat[i, f])
+                        r += 1
+
+        # neighbours: w . P_f - eps_j <= beta_j, then -eps_j <= 0
+        nb_entries = np.zeros((k, nf, 3), dtype=int)
+        nb_marks = []
+        for j in range(k):
+            for f in range(nf):
+                for a in range(3):
+                    rows.append(r)
+                    cols.append(var(a, f))
+                    vals.append(1.0)  # structural: refilled each period
+                    nb_marks.append((j, f, a, len(vals) - 1))
+                rows.append(r)
+                cols.append(3 * nf + j)
+                vals.append(-1.0)
+                r += 1
+        for j in range(k):
+            rows.append(r)
+            cols.append(3 * nf + j)
+            vals.append(-1.0)
+            r += 1
+        m = r
+        # Map each (row, col) entry to its place in CSC data, using markers.
+        markers = np.arange(1, len(vals) + 1, dtype=float)
+        coo = sparse.coo_matrix((markers, (rows, cols)), shape=(m, nx))
+        a_csc = coo.tocsc()
+        a_csc.sort_indices()
+        order = np.empty(len(vals), dtype=int)
+        order[a_csc.data.astype(int) - 1] = np.arange(len(vals))
+        a_data = np.empty(len(vals))
+        a_data[order] = np.asarray(vals, dtype=float)
+        for j, f, a, e in nb_marks:
+            nb_entries[j, f, a] = order[e]
+        a_csc = sparse.csc_matrix((a_data.copy(), a_csc.indices, a_csc.indptr), shape=(m, nx))
+        # Hessian (constant): block diagonal per axis + 2*eta on slacks; upper triangle.
+        blocks = [sparse.csc_matrix(h) for h in self._hess]
+        blocks.append(sparse.identity(k, format="csc") * (2.0 * self.config.eta))
+        p = sparse.triu(sparse.block_diag(blocks, format="csc")).tocsc()
+        b = np.zeros(m)
+        b[3 : 3 + 6 * nf] = np.stack([np.repeat(self._ub, nf), -np.repeat(self._lb, nf)],
+                                     axis=-1).ravel()
+        q = np.zeros(nx)
+        cones = [clarabel.ZeroConeT(3), clarabel.NonnegativeConeT(m - 3)]
+        solver = clarabel.DefaultSolver(p, q, a_csc, b, cones, self._settings)
+        st = _QpStructure(k, solver, a_data, b, q, nb_entries, a_csc, p, cones, 3 + 6 * nf)
+        self._structs[k] = st
+        return st
+
+    # ------------------------------------------------------------------ planning
+    def fixed_points(self, position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+        """Control points pinned by the measured state, shape (n_fixed, 3)."""
+        c = self.basis.vel_map[0, 1]  # start velocity = c * (P1 - P0)
+        return np.array([position, position + velocity / c])
+
+    def own_prediction(self, now: float, position: np.ndarray) -> np.ndarray:
+        """The agent's own predicted positions at now + s*h (its previous plan), (Np+1, 3)."""
+        if self.prev_plan is None:
+            return np.repeat(np.asarray(position, float)[None, :], len(self.sample_times), 0)
+        return self.prev_plan.positions_at(now + self.sample_times)
+
+    def plan(
+        self,
+        position: np.ndarray,
+        velocity: np.ndarray,
+        goal: np.ndarray,
+        neighbours: list[NeighbourPrediction],
+        now: float,
+    ) -> PlanResult:
+        """Plan from the measured state at time ``now`` [s].
+
+        position [m], velocity [m/s], goal [m]: shape (3,), world frame.
+        """
+        t_start = time.perf_counter()
+        cfg = self.config
+        position = np.asarray(position, dtype=float)
+        velocity = np.asarray(velocity, dtype=float)
+        goal = np.asarray(goal, dtype=float)
+        if not (np.all(np.isfinite(position)) and np.all(np.isfinite(velocity))
+                and np.all(np.isfinite(goal))):
+            raise PlannerError("non-finite state or goal")
+        own = self.own_prediction(now, position)
+        own[0] = position
+        deadlock = self._update_deadlock(now, float(np.linalg.norm(goal - position)))
+        tilt = math.radians(cfg.tilt_deg)
+        target = self._deadlock_target(position, goal) if deadlock else goal
+        r_plan = cfg.r_plan
+        # Which neighbours to constrain: a predicted conflict (first sample closer than the
+        # detection radius), or, not on a collision course but passing within the guard
+        # radius: keep the whole new plan on our side of the face at the closest predicted
+        # approach, so that no new plan can cut in between two replans.
+        found: list[tuple[tuple[int, np.ndarray, np.ndarray], NeighbourPrediction]] = []
+        if neighbours:
+            preds = np.stack([nb.positions for nb in neighbours])  # (K, S, 3)
+            extra = np.array([nb.extra_m for nb in neighbours])
+            diff = (preds - own[None]) / self._theta
+            dist = np.sqrt(np.einsum("ksd,ksd->ks", diff, diff))  # (K, S)
+            radius = cfg.detect_factor * r_plan + extra
+            close = dist < radius[:, None]
+            n_s = len(self.sample_times)
+            for j in np.nonzero(close.any(axis=1) | (dist.min(axis=1) < cfg.guard_radius + extra))[0]:
+                nb = neighbours[j]
+                hit = first_conflict(own, nb.positions, float(radius[j]), self._theta)
+                if hit is None:
+                    s_min = int(np.argmin(dist[j]))
+                    hit = (s_min + n_s, own[s_min], nb.positions[s_min])
+                found.append((hit, nb))
+            found.sort(key=lambda e: e[0][0])
+            found = found[: cfg.max_conflicts]
+        k = len(found)
+        st = self._structure(k)
+        fixed = self.fixed_points(position, velocity)
+        nf = self.n_free
+        # linear cost
+        q = st.q
+        q[3 * nf :] = cfg.eta_linear
+        q[: 3 * nf] = (np.einsum("afx,xa->af", self._g_fix_all, fixed)
+                       + self._g_goal_all * target[:, None]).ravel()
+        # b: equality rows, position box, then velocity and acceleration control points
+        b = st.b
+        r = st.n_box_pos_end
+        for mat_fix, lim in ((self._vx, self._vmax), (self._ax, self._amax)):
+            const = (mat_fix @ fixed).T  # (3, rows)
+            block = np.stack([lim[:, None] - const, lim[:, None] + const], axis=-1).ravel()
+            b[r : r + block.size] = block
+            r += block.size
+        # neighbour rows: the free points that shape the trajectory from the conflict on
+        # (for 6 control points, degree 3 and two pinned points: all free points)
+        if k:
+            n_s = len(self.sample_times)
+            w = np.empty((k, 3))
+            beta = np.empty(k)
+            first_pt = np.empty(k, dtype=int)
+            for j, ((ell, x_i, x_j), nb) in enumerate(found):
+                pl = buffered_half_plane(x_i, x_j, r_plan, self._theta, cooperative=nb.cooperative,
+                                         extra=nb.extra_m, tilt_rad=tilt, sample=ell)
+                w[j], beta[j] = pl.w, pl.beta
+                first_pt[j] = self.basis.segment_of(self.sample_times[ell % n_s])
+            mask = (np.arange(nf)[None, :] + self.n_fixed) >= first_pt[:, None]  # (k, nf)
+            st.a_data[st.nb_pos] = w[:, None, :] * mask[:, :, None]
+            b[r : r + k * nf] = np.where(mask, beta[:, None], 1e6).ravel()
+            r += k * nf
+            b[r : r + k] = 0.0
+        self._last = (st, q)
+        t_qp = time.perf_counter()
+        st.solver.update(q=q, A=st.a_data, b=b)
+        sol = st.solver.solve()
+        status = str(sol.status)
+        if status not in ("Solved", "AlmostSolved") and self.config.fast_settings:
+            a_csc = sparse.csc_matrix((st.a_data.copy(), st.a_matrix.indices, st.a_matrix.indptr),
+                                      shape=st.a_matrix.shape)
+            robust = clarabel.DefaultSolver(st.p, q, a_csc, b.copy(), st.cones,
+                                            self._robust_settings)
+            sol = robust.solve()
+            status = str(sol.status)
+        qp_ms = (time.perf_counter() - t_qp) * 1e3
+        solve_ms = float(sol.solve_time) * 1e3
+        if status in ("Solved", "AlmostSolved"):
+            x = np.asarray(sol.x)
+            free = x[: 3 * nf].reshape(3, nf).T
+            slack = x[3 * nf :]
+            ctrl = np.vstack([fixed, free])
+            result_status = PlanStatus.OK
+            slack_max = float(np.max(slack)) if k else 0.0
+        else:
+            ctrl = self.braking_ctrl(fixed)
+            result_status = PlanStatus.FALLBACK
+            slack_max = 0.0
+        plan = Plan(ctrl=ctrl, t0=now, basis=self.basis)
+        self.prev_plan = plan
+        return PlanResult(
+            plan=plan,
+            status=result_status,
+            solver_status=status,
+            qp_ms=qp_ms,
+            solve_ms=solve_ms,
+            step_ms=(time.perf_counter() - t_start) * 1e3,
+            slack_max=max(slack_max, 0.0),
+            conflicts=k,
+            deadlock=deadlock,
+            conflict_ids=tuple(nb.id for _, nb in found),
+        )
+
+    def export_qp(self) -> dict[str, object]:
+        """The last QP as solved: P (upper triangle, CSC), q, A (CSC), b and the number of
+        leading equality rows; ``A x + s = b``, s in {0}^n_eq x R+^(m - n_eq). For
+        benchmarks against other solvers."""
+        st, q = self._last
+        a = sparse.csc_matrix((st.a_data.copy(), st.a_matrix.indices, st.a_matrix.indptr),
+                              shape=st.a_matrix.shape)
+        return {"P": st.p.copy(), "q": q.copy(), "A": a, "b": st.b.copy(), "n_eq": 3}
+
+    def braking_ctrl(self, fixed: np.ndarray) -> np.ndarray:
+        """The fallback: keep the measured position and velocity, brake smoothly to a stop."""
+        return np.vstack([fixed, self._brake @ fixed])
+
+    def hover_plan(self, position: np.ndarray, now: float) -> Plan:
+        """A plan that holds ``position`` [m] (before the first period, or when landed)."""
+        ctrl = np.repeat(np.asarray(position, float)[None, :], self.config.n_ctrl, 0)
+        return Plan(ctrl=ctrl, t0=now, basis=self.basis)
+
+    def _deadlock_target(self, position: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Right-hand rule for a stalled agent: aim to the right of the goal direction (seen
+        from above). Only the target moves; the half-planes stay the same, so safety does not
+        depend on the neighbours doing the same at the same time."""
+        d = goal - position
+        horiz = np.array([d[1], -d[0], 0.0])  # d rotated by -90 degrees about +z
+        norm = float(np.linalg.norm(horiz))
+        if norm < 1e-6:
+            return goal
+        target = goal + self.config.deadlock_offset_m * horiz / norm
+        return np.clip(target, self._lb, self._ub)
+
+    def _update_deadlock(self, now: float, dist: float) -> bool:
+        cfg = self.config
+        self._progress.append((now, dist))
+        while self._progress and self._progress[0][0] < now - cfg.deadlock_window_s:
+            self._progress.popleft()
+        if now < self._deadlock_until:
+            return True
+        t0, d0 = self._progress[0]
+        stalled = (
+            now - t0 >= cfg.deadlock_window_s - 1e-9
+            and d0 - dist < cfg.deadlock_progress_m
+            and dist > cfg.r_plan
+        )
+        if stalled:
+            self._deadlock_until = now + cfg.deadlock_hold_s
+            self._progress.clear()
+        return stalled
+
+
+@dataclass
+class PlannerStats:
+    """Per-agent running figures for reports."""
+
+    qp_ms: list[float] = field(default_factory=list)
+    step_ms: list[float] = field(default_factory=list)
+    fallbacks: int = 0
+    slack_max: float = 0.0

@@ -1,0 +1,54 @@
+"""The vehicle interface the agent core flies through.
+
+Two implementations: :mod:`agent.vehicles.zenoh_sim` (the sim process over Zenoh) and
+:mod:`agent.vehicles.mavsdk_vehicle` (PX4 through MAVSDK). The agent core imports only this
+module, never zenoh or mavsdk.
+
+Frame: local ENU world frame [m], time in seconds on the agent's clock.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+# A trajectory the vehicle should track: t [s, agent clock] -> (p, v, a), each shape (3,).
+TrajectoryFn = Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """Measured state. position [m] and velocity [m/s], ENU world frame, shape (3,);
+    stamp [s] on the agent's clock."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    stamp: float
+
+
+class VehicleError(Exception):
+    """The vehicle refused or lost something; the message says what and why."""
+
+
+class Vehicle(Protocol):
+    """What the agent needs of a vehicle."""
+
+    async def start(self) -> None:
+        """Connect, wait until healthy, arm, take off or hold, enter offboard. Raises
+        :class:`VehicleError` with the reason when the vehicle refuses."""
+
+    def latest_state(self) -> VehicleState | None:
+        """Newest measured state, or None before the first one arrived."""
+
+    def follow(self, trajectory: TrajectoryFn) -> None:
+        """Track this trajectory from now on; the vehicle streams setpoints sampled from it at
+        its own rate (>= 20 Hz)."""
+
+    def healthy(self) -> bool:
+        """False once the link to the vehicle is lost."""
+
+    async def stop(self) -> None:
+        """Leave offboard and land or hold, as configured; release every resource."""

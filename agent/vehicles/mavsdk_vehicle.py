@@ -1,0 +1,491 @@
+"""PX4 through MAVSDK 4.x: a :class:`~agent.vehicles.base.Vehicle` over MAVLink.
+
+MAVSDK 4 is a ctypes wrapper of the C library (no ``mavsdk_server`` process): a
+``Mavsdk(Configuration)`` instance owns the MAVLink connections and their threads, and its
+asyncio facade (``mavsdk.asyncio``) runs each blocking C call in the loop's default executor
+and turns subscriptions into async generators. This is the only module that imports mavsdk;
+the agent core reaches it through a factory.
+
+Frames: the agent works in the world ENU frame [m]; PX4 in its local NED frame, whose origin
+lies at ``origin_enu`` [m; world ENU]. All conversions go through :mod:`agent.vehicles.frames`.
+Time: trajectories are sampled and states stamped on the injected ``clock`` [s].
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Literal
+
+import numpy as np
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError, System
+from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
+from mavsdk.asyncio.plugins.offboard import (
+    AccelerationNed,
+    OffboardAsync,
+    OffboardError,
+    PositionNedYaw,
+    VelocityNedYaw,
+)
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+from agent.vehicles.base import TrajectoryFn, VehicleError, VehicleState
+from agent.vehicles.frames import (
+    Vec3,
+    as_vec3,
+    position_local_ned_to_world_enu,
+    setpoint_world_enu_to_local_ned,
+    vector_ned_to_enu,
+)
+
+EndAction = Literal["land", "hold"]
+
+
+class MavsdkVehicle:
+    """One PX4 vehicle at MAVSDK connection ``url`` (e.g. ``"udpin://0.0.0.0:14540"``).
+
+    ``origin_enu`` [m]: world ENU position of the vehicle's local NED origin.
+    ``takeoff_alt_m`` [m]: climb this much with PX4's takeoff before offboard; None keeps the
+    vehicle where it is (Hold). ``end_action``: what :meth:`stop` leaves the vehicle doing.
+    ``setpoint_hz``: rate of the position+velocity+acceleration setpoint stream.
+    ``clock`` [s]: the agent's clock, for trajectory sampling, state stamps and link health.
+
+    ``setpoints_sent`` counts setpoints handed to MAVSDK, so tests can measure the rate.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        origin_enu: Vec3 = (0.0, 0.0, 0.0),
+        takeoff_alt_m: float | None = 2.0,
+        end_action: EndAction = "land",
+        setpoint_hz: float = 30.0,
+        clock: Callable[[], float] = time.monotonic,
+        connect_timeout_s: float = 20.0,
+        log: logging.Logger | None = None,
+        *,
+        health_timeout_s: float = 20.0,
+        takeoff_timeout_s: float = 30.0,
+        command_timeout_s: float = 10.0,
+        telemetry_timeout_s: float = 1.0,
+        offboard_retries: int = 3,
+        offboard_backoff_s: float = 0.25,
+        yaw_deg: float | None = None,
+    ) -> None:
+        if end_action not in ("land", "hold"):
+            raise ValueError(f"end_action must be 'land' or 'hold', got {end_action!r}")
+        if setpoint_hz < 2.0:
+            raise ValueError(f"setpoint_hz must be >= 2 (PX4 offboard minimum), got {setpoint_hz}")
+        if takeoff_alt_m is not None and not takeoff_alt_m > 0:
+            raise ValueError(f"takeoff_alt_m must be > 0 or None, got {takeoff_alt_m}")
+        self.url = url
+        self.origin_enu = as_vec3(origin_enu, "origin_enu")
+        self.takeoff_alt_m = takeoff_alt_m
+        self.end_action: EndAction = end_action
+        self.setpoint_hz = setpoint_hz
+        self.connect_timeout_s = connect_timeout_s
+        self.health_timeout_s = health_timeout_s
+        self.takeoff_timeout_s = takeoff_timeout_s
+        self.command_timeout_s = command_timeout_s
+        self.telemetry_timeout_s = telemetry_timeout_s
+        self.offboard_retries = offboard_retries
+        self.offboard_backoff_s = offboard_backoff_s
+        self.yaw_deg = yaw_deg
+        self._clock = clock
+        self._log = log or logging.getLogger(__name__)
+
+        self.setpoints_sent = 0
+        self._mavsdk: Mavsdk | None = None
+        self._system: System | None = None
+        self._telemetry: TelemetryAsync | None = None
+        self._action: ActionAsync | None = None
+        self._offboard: OffboardAsync | None = None
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._setpoint_task: asyncio.Task[None] | None = None
+        self._streaming = False
+        self._offboard_active = False
+        self._started = False
+        self._connected = False
+        self._state: VehicleState | None = None
+        self._last_telemetry = -math.inf
+        self._trajectory: TrajectoryFn | None = None
+        self._hold_setpoint: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._status_texts: deque[tuple[float, str]] = deque(maxlen=20)
+        self._updated: asyncio.Condition | None = None  # notified on telemetry and STATUSTEXT
+
+    # ----------------------------------------------------------------- Vehicle protocol
+
+    async def start(self) -> None:
+        """Connect, wait for health, arm, take off or hold, enter offboard, stream setpoints.
+
+        Raises :class:`VehicleError` naming the reason when any step is refused or times out;
+        everything acquired so far is released first."""
+        if self._started:
+            return
+        try:
+            await self._connect()
+            await self._wait_healthy()
+            await self._arm()
+            if self.takeoff_alt_m is not None:
+                await self._take_off(self.takeoff_alt_m)
+            else:
+                await self._hold()
+            await self._enter_offboard()
+        except BaseException:
+            await self._release()
+            raise
+        self._started = True
+        self._log.info(
+            "%s: in offboard, streaming setpoints at %.0f Hz", self.url, self.setpoint_hz
+        )
+
+    def latest_state(self) -> VehicleState | None:
+        return self._state
+
+    def follow(self, trajectory: TrajectoryFn) -> None:
+        """Track ``trajectory`` (t [s, agent clock] -> ENU p, v, a) from now on; latest wins."""
+        self._trajectory = trajectory
+
+    def healthy(self) -> bool:
+        """False once MAVSDK reports the system disconnected or telemetry is older than
+        ``telemetry_timeout_s``."""
+        return (
+            self._started
+            and self._connected
+            and self._clock() - self._last_telemetry <= self.telemetry_timeout_s
+        )
+
+    async def stop(self) -> None:
+        """Stop streaming, leave offboard, land or hold, and release MAVSDK. Idempotent; never
+        raises for a vehicle that no longer answers (the failures are logged)."""
+        await self._stop_streaming()
+        link_ok = (
+            self._connected and self._clock() - self._last_telemetry <= self.telemetry_timeout_s
+        )
+        if self._started and link_ok:
+            if self._offboard_active and self._offboard is not None:
+                await self._try("offboard stop", self._offboard.stop())
+            if self._action is not None:
+                if self.end_action == "land":
+                    await self._try("land", self._action.land())
+                elif not self._offboard_active:
+                    await self._try("hold", self._action.hold())
+        elif self._started:
+            self._log.warning("%s: link lost, leaving the vehicle to its failsafe", self.url)
+        self._offboard_active = False
+        self._started = False
+        await self._release()
+
+    # ----------------------------------------------------------------- start steps
+
+    async def _connect(self) -> None:
+        self._updated = asyncio.Condition()
+        config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        self._mavsdk = Mavsdk(config)
+        try:
+            await self._mavsdk.add_any_connection(self.url)
+        except MavsdkConnectionError as e:
+            raise VehicleError(f"cannot open MAVLink connection {self.url}: {e}") from e
+        system = await self._mavsdk.first_autopilot(timeout_s=self.connect_timeout_s)
+        if system is None:
+            raise VehicleError(
+                f"no autopilot heard on {self.url} within {self.connect_timeout_s:g} s"
+            )
+        self._system = system
+        self._connected = True
+        self._telemetry = TelemetryAsync(system)
+        self._action = ActionAsync(system)
+        self._offboard = OffboardAsync(system)
+        self._spawn(self._watch_connection(system), "connection")
+        self._spawn(self._collect_status_texts(self._telemetry), "statustext")
+        self._spawn(self._track_telemetry(self._telemetry), "telemetry")
+        self._log.info("%s: autopilot %d connected", self.url, await system.get_system_id())
+
+    async def _wait_healthy(self) -> None:
+        assert self._telemetry is not None
+        last = None
+        try:
+            async with asyncio.timeout(self.health_timeout_s):
+                async for health in self._telemetry.subscribe_health():
+                    last = health
+                    if health.is_local_position_ok and health.is_armable:
+                        break
+                # Position telemetry must flow too: takeoff and hold start from it.
+                await self._wait_for(lambda: self._state is not None)
+        except TimeoutError:
+            detail = (
+                "no health report"
+                if last is None
+                else f"local position ok={last.is_local_position_ok}, armable={last.is_armable}"
+            )
+            if self._state is None:
+                detail += ", no position telemetry"
+            raise VehicleError(
+                f"{self.url}: not ready within {self.health_timeout_s:g} s ({detail})"
+            ) from None
+
+    async def _arm(self) -> None:
+        assert self._action is not None
+        asked = self._clock()
+        try:
+            await self._command("arm", self._action.arm())
+        except ActionError as e:
+            reason = await self._status_text_since(asked)
+            raise VehicleError(
+                f"{self.url}: arming refused: {e.result.name}" + (f" ({reason})" if reason else "")
+            ) from e
+
+    async def _take_off(self, alt_m: float) -> None:
+        assert self._action is not None
+        state = self._state
+        assert state is not None
+        try:
+            await self._command("set takeoff altitude", self._action.set_takeoff_altitude(alt_m))
+        except ActionError as e:
+            self._log.warning(
+                "%s: takeoff altitude not set (%s); PX4's default applies", self.url, e
+            )
+        asked = self._clock()
+        try:
+            await self._command("takeoff", self._action.takeoff())
+        except ActionError as e:
+            reason = await self._status_text_since(asked)
+            raise VehicleError(
+                f"{self.url}: takeoff refused: {e.result.name}" + (f" ({reason})" if reason else "")
+            ) from e
+        target_z = float(state.position[2]) + 0.9 * alt_m
+        try:
+            async with asyncio.timeout(self.takeoff_timeout_s):
+                await self._wait_for(
+                    lambda: self._state is not None and self._state.position[2] >= target_z
+                )
+        except TimeoutError:
+            z = None if self._state is None else float(self._state.position[2])
+            raise VehicleError(
+                f"{self.url}: takeoff to {alt_m:g} m not reached within "
+                f"{self.takeoff_timeout_s:g} s (z={z})"
+            ) from None
+
+    async def _hold(self) -> None:
+        assert self._action is not None
+        try:
+            await self._command("hold", self._action.hold())
+        except ActionError as e:
+            self._log.warning("%s: hold refused (%s); entering offboard from here", self.url, e)
+
+    async def _enter_offboard(self) -> None:
+        assert self._offboard is not None and self._state is not None
+        if self.yaw_deg is None:
+            self.yaw_deg = await self._current_yaw_deg()
+        here = np.array(self._state.position, dtype=float)
+        self._hold_setpoint = (here, np.zeros(3), np.zeros(3))
+        # PX4 only accepts OFFBOARD once setpoints are flowing: prime one, then stream.
+        await self._send_setpoint(*self._sample())
+        self._streaming = True
+        self._setpoint_task = self._spawn(self._stream_setpoints(), "setpoints")
+        attempts = 1 + self.offboard_retries
+        last: OffboardError | None = None
+        for k in range(attempts):
+            asked = self._clock()
+            try:
+                await self._command("offboard start", self._offboard.start())
+            except OffboardError as e:
+                last = e
+                reason = await self._status_text_since(asked)
+                self._log.warning(
+                    "%s: offboard rejected (%s%s), attempt %d/%d",
+                    self.url,
+                    e.result.name,
+                    f": {reason}" if reason else "",
+                    k + 1,
+                    attempts,
+                )
+                if k + 1 < attempts:
+                    await asyncio.sleep(self.offboard_backoff_s * 2**k)
+                continue
+            self._offboard_active = True
+            return
+        assert last is not None
+        reason = self._latest_status_text()
+        raise VehicleError(
+            f"{self.url}: offboard rejected: {last.result.name}"
+            + (f" ({reason})" if reason else "")
+        ) from last
+
+    async def _current_yaw_deg(self) -> float:
+        """Heading [deg, NED yaw] to keep in offboard, so entering it does not turn the drone."""
+        assert self._telemetry is not None
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(1.0):
+                async for euler in self._telemetry.subscribe_attitude_euler():
+                    return float(euler.yaw_deg)
+        return 0.0
+
+    # ----------------------------------------------------------------- background tasks
+
+    def _spawn(self, coro: object, name: str) -> asyncio.Task[None]:
+        task: asyncio.Task[None] = asyncio.create_task(coro, name=f"{self.url} {name}")  # type: ignore[arg-type]
+        self._tasks.add(task)
+        task.add_done_callback(self._task_done)
+        return task
+
+    def _task_done(self, task: asyncio.Task[None]) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            self._log.error(
+                "%s: task %s failed", self.url, task.get_name(), exc_info=task.exception()
+            )
+
+    async def _watch_connection(self, system: System) -> None:
+        async for connected in system.is_connected_state():
+            if connected != self._connected:
+                self._log.warning(
+                    "%s: %s", self.url, "reconnected" if connected else "disconnected"
+                )
+            self._connected = connected
+
+    async def _collect_status_texts(self, telemetry: TelemetryAsync) -> None:
+        async for st in telemetry.subscribe_status_text():
+            self._status_texts.append((self._clock(), st.text))
+            self._log.info("%s: autopilot says: %s", self.url, st.text)
+            await self._notify()
+
+    async def _track_telemetry(self, telemetry: TelemetryAsync) -> None:
+        async for pv in telemetry.subscribe_position_velocity_ned():
+            p_ned = (pv.position.north_m, pv.position.east_m, pv.position.down_m)
+            if not all(math.isfinite(x) for x in p_ned):
+                continue
+            v_ned = (pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s)
+            now = self._clock()
+            self._state = VehicleState(
+                position=position_local_ned_to_world_enu(p_ned, self.origin_enu),
+                velocity=vector_ned_to_enu(v_ned),
+                stamp=now,
+            )
+            self._last_telemetry = now
+            await self._notify()
+
+    def _sample(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The setpoint for now [world ENU]: the trajectory's, or the hold point before one."""
+        traj = self._trajectory
+        if traj is not None:
+            p, v, a = traj(self._clock())
+            return as_vec3(p, "p"), as_vec3(v, "v"), as_vec3(a, "a")
+        assert self._hold_setpoint is not None
+        return self._hold_setpoint
+
+    async def _send_setpoint(self, p: np.ndarray, v: np.ndarray, a: np.ndarray) -> None:
+        assert self._offboard is not None
+        p_ned, v_ned, a_ned = setpoint_world_enu_to_local_ned(p, v, a, self.origin_enu)
+        yaw = float(self.yaw_deg or 0.0)
+        await self._offboard.set_position_velocity_acceleration_ned(
+            PositionNedYaw(float(p_ned[0]), float(p_ned[1]), float(p_ned[2]), yaw),
+            VelocityNedYaw(float(v_ned[0]), float(v_ned[1]), float(v_ned[2]), yaw),
+            AccelerationNed(float(a_ned[0]), float(a_ned[1]), float(a_ned[2])),
+        )
+        self.setpoints_sent += 1
+
+    async def _stream_setpoints(self) -> None:
+        loop = asyncio.get_running_loop()
+        period = 1.0 / self.setpoint_hz
+        next_t = loop.time()
+        failures = 0
+        while self._streaming:
+            next_t += period
+            try:
+                sp = self._sample()
+            except Exception:
+                self._log.exception(
+                    "%s: trajectory failed; keeping the previous setpoint", self.url
+                )
+            else:
+                try:
+                    await self._send_setpoint(*sp)
+                    failures = 0
+                except OffboardError as e:
+                    failures += 1
+                    if failures in (1, 30) or failures % 300 == 0:
+                        self._log.warning(
+                            "%s: setpoint not sent (%s), %d in a row",
+                            self.url,
+                            e.result.name,
+                            failures,
+                        )
+            delay = next_t - loop.time()
+            if delay < -period:  # fell behind (a stall): restart the schedule, no burst
+                next_t = loop.time()
+                delay = 0.0
+            await asyncio.sleep(max(0.0, delay))
+
+    # ----------------------------------------------------------------- helpers
+
+    async def _command(self, what: str, call: object) -> None:
+        """Await a MAVSDK call with a bound; a timeout becomes a VehicleError."""
+        try:
+            await asyncio.wait_for(call, self.command_timeout_s)  # type: ignore[arg-type]
+        except TimeoutError:
+            raise VehicleError(
+                f"{self.url}: {what}: no answer within {self.command_timeout_s:g} s"
+            ) from None
+
+    async def _try(self, what: str, call: object) -> None:
+        try:
+            await self._command(what, call)
+        except (ActionError, OffboardError, VehicleError) as e:
+            self._log.warning("%s: %s failed: %s", self.url, what, e)
+
+    def _latest_status_text(self, since: float = -math.inf) -> str | None:
+        texts = [text for t, text in self._status_texts if t >= since]
+        return texts[-1] if texts else None
+
+    async def _status_text_since(self, since: float, wait_s: float = 0.3) -> str | None:
+        """The autopilot's newest STATUSTEXT since ``since`` [s, clock]; PX4 sends the reason
+        for a refusal next to the COMMAND_ACK, so give it ``wait_s`` to arrive."""
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(wait_s):
+                await self._wait_for(lambda: self._latest_status_text(since) is not None)
+        return self._latest_status_text(since)
+
+    async def _notify(self) -> None:
+        if self._updated is not None:
+            async with self._updated:
+                self._updated.notify_all()
+
+    async def _wait_for(self, predicate: Callable[[], bool]) -> None:
+        """Until ``predicate()`` holds, re-checked on each telemetry or STATUSTEXT arrival."""
+        assert self._updated is not None
+        async with self._updated:
+            await self._updated.wait_for(predicate)
+
+    async def _stop_streaming(self) -> None:
+        self._streaming = False
+        task, self._setpoint_task = self._setpoint_task, None
+        if task is not None and not task.done():
+            # Let the loop finish its current send, so no C call is running at release.
+            done, _ = await asyncio.wait({task}, timeout=1.0)
+            if not done:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+
+    async def _release(self) -> None:
+        """Cancel every task and destroy the MAVSDK instance (its connections and threads)."""
+        self._streaming = False
+        tasks = list(self._tasks)
+        for task in tasks:
+            task.cancel()
+        if tasks:
+            await asyncio.gather(*tasks, return_exceptions=True)
+        self._tasks.clear()
+        self._setpoint_task = None
+        self._telemetry = self._action = self._offboard = None
+        self._system = None
+        self._connected = False
+        mavsdk, self._mavsdk = self._mavsdk, None
+        if mavsdk is not None:
+            await asyncio.get_running_loop().run_in_executor(None, mavsdk.destroy)

@@ -1,0 +1,55 @@
+"""`swarm simulate`: the fast in-process simulator from the command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+
+from coordinator.summary import summary_table
+from protocol.files import write_json_atomic
+from protocol.scenario import ScenarioError, resolve_scenario
+from sim.fast import simulate
+from sim.plant import PlantConfig
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    scenario = resolve_scenario(args.scenario)
+    net = {}
+    for key, val in (("delay_s", args.delay), ("jitter_s", args.jitter), ("loss", args.loss)):
+        if val is not None:
+            if val < 0 or (key == "loss" and val > 0.99):
+                raise ScenarioError(f"--{key.split('_')[0]} = {val!r}: out of range")
+            net[key] = val
+    if net:
+        scenario = scenario.with_network(**net)
+    plant = PlantConfig(seed=args.seed)
+    if args.noise is not None:
+        if args.noise < 0:
+            raise ScenarioError(f"--noise = {args.noise!r}: must be >= 0")
+        plant = replace(plant, noise_accel_std=args.noise)
+
+    def progress(t: float, arrived: int, dmin: float) -> None:
+        print(f"  t={t:5.1f} s  arrived {arrived}/{scenario.n}  min distance {dmin:.3f} m",
+              file=sys.stderr, flush=True)
+
+    print(f"simulating {scenario.name}: {scenario.n} agents, r_min {scenario.r_min} m, "
+          f"up to {scenario.duration:.0f} s", file=sys.stderr, flush=True)
+    result = simulate(scenario, plant_config=plant, progress=None if args.quiet else progress)
+    report = result.report()
+    report["network"] = scenario.to_dict()["network"]
+    print(summary_table(report))
+    print(f"(simulated {result.sim_time_s:.1f} s in {result.wall_time_s:.2f} s wall, "
+          f"{result.sim_time_s / max(result.wall_time_s, 1e-9):.0f}x real time)")
+    if args.json:
+        report["trajectory_10hz"] = result.trajectories.round(4).tolist()
+        write_json_atomic(args.json, report)
+        print(f"report written to {args.json}")
+    if args.plot:
+        from sim.plot import plot_run
+
+        plot_run(result.trajectories, result.goals, result.r_min, args.plot,
+                 title=f"{scenario.name}: T = {report['termination_time_s'] or float('nan'):.2f} s,"
+                 f" min distance {result.min_distance_m:.3f} m", ids=result.ids)
+        print(f"figure written to {args.plot}")
+    return 0 if result.success else 1

@@ -1,0 +1,47 @@
+"""The run summary in the paper's shape (Table 2), shared by `swarm simulate` and `swarm up`."""
+
+from __future__ import annotations
+
+from typing import Any
+
+# The paper's Table 2 (Matlab + CasADi), for comparison in the summary.
+PAPER_TABLE2 = {
+    "paper-4": {"termination_time_s": 7.0, "min_distance_m": 0.459, "qp_ms_mean": 13.9},
+    "paper-8": {"termination_time_s": 10.8, "min_distance_m": 0.287, "qp_ms_mean": 18.4},
+}
+
+
+def _f(v: Any, fmt: str) -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def summary_table(report: dict[str, Any]) -> str:
+    """A small fixed-width table of one run report (keys of `swarm simulate --json`)."""
+    rows = [("", "this run")]
+    paper = PAPER_TABLE2.get(report["scenario"])
+    if paper:
+        rows[0] = ("", "this run", "paper (Table 2)")
+    r_min = report.get("r_min_m", 0.3)
+
+    def add(label: str, ours: str, theirs: str | None = None) -> None:
+        rows.append((label, ours, theirs) if paper else (label, ours))
+
+    add("scenario", str(report["scenario"]), str(report["scenario"]))
+    add("agents arrived", f"{report['arrived']}/{report['agents']}", "")
+    add("termination time [s]", _f(report.get("termination_time_s"), ".2f"),
+        _f(paper and paper["termination_time_s"], ".1f"))
+    add(f"min distance [m] (r_min {r_min})", _f(report.get("min_distance_m"), ".3f"),
+        _f(paper and paper["min_distance_m"], ".3f"))
+    add("violations of r_min", str(report["violations"]), "")
+    add("QP solve mean [ms]", _f(report.get("qp_ms_mean"), ".3f"),
+        _f(paper and paper["qp_ms_mean"], ".1f"))
+    add("QP solve p99 [ms]", _f(report.get("qp_ms_p99"), ".3f"), "")
+    add("max slack [m]", _f(report.get("max_slack"), ".3f"), "")
+    add("result", "SUCCESS" if report["success"] else "FAILED", "")
+    widths = [max(len(str(r[c])) for r in rows) for c in range(len(rows[0]))]
+    lines = []
+    for k, r in enumerate(rows):
+        lines.append("  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
+        if k == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    return "\n".join(lines)

@@ -1,0 +1,322 @@
+"""msgpack codec for :mod:`protocol.messages`, plus drop accounting.
+
+Wire form of a message: a msgpack map with string keys::
+
+    {"v": 1, "type": "Plan", "sender": "a1", "seq": 7, "stamp_ns": ...,
+     "ctrl_pts_m": {"shape": [8, 3], "data": [x0, y0, z0, x1, ...]}, ...}
+
+- ``"v"`` is the schema version (:data:`~protocol.messages.SCHEMA_VERSION`), ``"type"``
+  the class name. Every field of the class is present, nothing else is.
+- Arrays travel as ``{"shape": [...], "data": [...]}`` with ``data`` the row-major flat
+  list of float64 numbers.
+- Payloads are at most :data:`MAX_PAYLOAD_BYTES` (64 KiB); larger ones are refused
+  before unpacking.
+
+:func:`decode` raises :class:`~protocol.errors.ProtocolError` for anything wrong and
+never anything else; receivers drop such messages and count them in a
+:class:`DropCounter`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import msgpack
+import numpy as np
+
+from protocol.errors import ProtocolError
+from protocol.keys import parse_key
+from protocol.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message
+
+__all__ = [
+    "MAX_PAYLOAD_BYTES",
+    "DropCounter",
+    "check_sender",
+    "decode",
+    "decode_from_key",
+    "encode",
+]
+
+MAX_PAYLOAD_BYTES = 64 * 1024
+"""Largest payload :func:`encode` produces and :func:`decode` accepts [bytes]."""
+
+_MAX_ARRAY_ITEMS = 4096
+_UNPACK_LIMITS: dict[str, Any] = {
+    "raw": False,
+    "strict_map_key": True,
+    "use_list": True,
+    "max_bin_len": 0,
+    "max_ext_len": 0,
+    "max_str_len": 4096,
+    "max_array_len": _MAX_ARRAY_ITEMS,
+    "max_map_len": 64,
+}
+
+M = TypeVar("M", bound=Message)
+
+log = logging.getLogger(__name__)
+
+
+# --------------------------------------------------------------------------- encode
+
+
+def encode(msg: Message) -> bytes:
+    """Serialise a message to msgpack bytes.
+
+    :raises ProtocolError: ``msg`` is not a protocol message, or the result is larger
+        than :data:`MAX_PAYLOAD_BYTES`.
+    """
+    cls = type(msg)
+    if MESSAGE_TYPES.get(cls.__name__) is not cls:
+        raise ProtocolError(f"cannot encode {cls.__name__}: not a protocol message")
+    out: dict[str, Any] = {"v": SCHEMA_VERSION, "type": cls.__name__}
+    arrays = cls.ARRAY_FIELDS
+    for name in cls.FIELD_NAMES:
+        value = getattr(msg, name)
+        if name in arrays:
+            out[name] = {"shape": list(value.shape), "data": value.ravel().tolist()}
+        elif isinstance(value, tuple):
+            out[name] = [str(v) if isinstance(v, str) else v for v in value]
+        elif isinstance(value, str):
+            out[name] = str(value)
+        else:
+            out[name] = value
+    payload: bytes = msgpack.packb(out, use_bin_type=True)
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError(
+            f"encoded {cls.__name__} is {len(payload)} bytes, over the "
+            f"{MAX_PAYLOAD_BYTES}-byte limit"
+        )
+    return payload
+
+
+# --------------------------------------------------------------------------- decode
+
+
+def _array_from_wire(value: Any, name: str) -> np.ndarray:
+    if type(value) is not dict or len(value) != 2 or "shape" not in value or "data" not in value:
+        raise ProtocolError(f"{name}: array must be a map with exactly 'shape' and 'data'")
+    shape, data = value["shape"], value["data"]
+    if type(shape) is not list or not 1 <= len(shape) <= 2:
+        raise ProtocolError(f"{name}: shape must be a list of 1 or 2 ints")
+    count = 1
+    for dim in shape:
+        if type(dim) is not int or not 0 <= dim <= _MAX_ARRAY_ITEMS:
+            raise ProtocolError(f"{name}: bad shape {shape!r}")
+        count *= dim
+    if type(data) is not list or len(data) != count:
+        raise ProtocolError(f"{name}: data must be a list of {count} numbers for shape {shape}")
+    for x in data:
+        tp = type(x)
+        if tp is not float and tp is not int:
+            raise ProtocolError(f"{name}: array entries must be numbers, got {tp.__name__}")
+    try:
+        return np.array(data, dtype=np.float64).reshape(shape)
+    except OverflowError:
+        raise ProtocolError(f"{name}: number out of float64 range") from None
+
+
+def _as_bytes(payload: Any) -> bytes:
+    if isinstance(payload, bytes | bytearray | memoryview):
+        return payload  # type: ignore[return-value]
+    to_bytes = getattr(payload, "to_bytes", None)  # zenoh.ZBytes
+    if callable(to_bytes):
+        data = to_bytes()
+        if isinstance(data, bytes | bytearray):
+            return bytes(data)
+    raise ProtocolError(f"payload must be bytes, got {type(payload).__name__}")
+
+
+def decode(payload: Any, expected_type: type[M] | None = None) -> M | Message:
+    """Parse and validate one wire message.
+
+    :param payload: ``bytes``-like, or a ``zenoh.ZBytes``.
+    :param expected_type: if given, the message must be of exactly this class.
+    :returns: a validated, immutable message.
+    :raises ProtocolError: oversized payload, not msgpack, missing or unsupported schema
+        version, unknown or unexpected type, missing or extra fields, wrong field types,
+        non-finite numbers, wrong array shapes, invalid ids.
+    """
+    data = _as_bytes(payload)
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError(
+            f"payload of {len(data)} bytes exceeds the {MAX_PAYLOAD_BYTES}-byte limit"
+        )
+    try:
+        obj = msgpack.unpackb(data, **_UNPACK_LIMITS)
+    except Exception as exc:  # msgpack raises a zoo of types: ValueError, ExtraData, ...
+        raise ProtocolError(f"not a valid msgpack payload ({type(exc).__name__}: {exc})") from None
+    if type(obj) is not dict:
+        raise ProtocolError(f"message must be a msgpack map, got {type(obj).__name__}")
+    version = obj.get("v")
+    if version is None:
+        raise ProtocolError("missing schema version 'v'")
+    if version != SCHEMA_VERSION or type(version) is not int:
+        raise ProtocolError(f"unsupported schema version {version!r} (only {SCHEMA_VERSION})")
+    tag = obj.get("type")
+    cls = MESSAGE_TYPES.get(tag) if type(tag) is str else None
+    if cls is None:
+        raise ProtocolError(f"unknown message type {tag!r}")
+    if expected_type is not None and cls is not expected_type:
+        raise ProtocolError(f"expected {expected_type.__name__}, got {tag}")
+    names = cls.FIELD_NAMES
+    try:
+        if len(obj) != len(names) + 2:
+            raise KeyError
+        kwargs = {n: obj[n] for n in names}
+    except KeyError:
+        present = set(obj) - {"v", "type"}
+        missing = sorted(set(names) - present)
+        extra = sorted(present - set(names))
+        parts = []
+        if missing:
+            parts.append(f"missing fields {missing}")
+        if extra:
+            parts.append(f"unexpected fields {extra}")
+        raise ProtocolError(f"{tag}: {'; '.join(parts)}") from None
+    for name in cls.ARRAY_FIELDS:
+        kwargs[name] = _array_from_wire(kwargs[name], f"{tag}.{name}")
+    try:
+        return cls(**kwargs)
+    except ProtocolError:
+        raise
+    except (TypeError, ValueError, OverflowError) as exc:  # defensive: coercers should catch all
+        raise ProtocolError(f"{tag}: invalid field ({exc})") from None
+
+
+# --------------------------------------------------------------------------- key checks
+
+
+def check_sender(key: object, msg: Message) -> None:
+    """Reject spoofed per-agent messages.
+
+    :param key: received key, of the form ``swarm/<s>/agent/<id>/<topic>``.
+    :param msg: the decoded message.
+    :raises ProtocolError: the key is not a per-agent key, or ``msg.sender`` differs from
+        the agent id in the key.
+    """
+    parsed = parse_key(key)
+    if parsed.kind != "agent" or parsed.agent_id is None:
+        raise ProtocolError(f"key {str(key)!r} is not a per-agent key")
+    if msg.sender != parsed.agent_id:
+        raise ProtocolError(
+            f"sender {msg.sender!r} does not match agent id {parsed.agent_id!r} of key "
+            f"{str(key)!r} (spoofed?)"
+        )
+
+
+_TOPIC_TYPES: dict[str, str] = {
+    "plan": "Plan",
+    "state": "State",
+    "setpoint": "Setpoint",
+    "telemetry": "Telemetry",
+    "mission": "Mission",
+    "control": "Control",
+    "truth": "Truth",
+    "status": "RunStatus",
+}
+
+
+def decode_from_key(
+    key: object,
+    payload: Any,
+    expected_type: type[M] | None = None,
+    swarm: str | None = None,
+) -> M | Message:
+    """Decode a received sample and check it against the key it arrived on.
+
+    - the key must be a known swarm key (of ``swarm`` if given);
+    - the message type must be the one the key carries (``agent/<id>/plan`` -> ``Plan``,
+      ``status`` -> ``RunStatus``...), and ``expected_type`` if given;
+    - on per-agent keys the sender must be the agent in the key (:func:`check_sender`).
+
+    :raises ProtocolError: any of the above fails, or :func:`decode` fails.
+    """
+    parsed = parse_key(key)
+    if swarm is not None and parsed.swarm != swarm:
+        raise ProtocolError(f"key {str(key)!r} is not in swarm {swarm!r}")
+    topic = parsed.topic if parsed.kind == "agent" else parsed.kind
+    type_name = _TOPIC_TYPES.get(topic or "")
+    if type_name is None:
+        raise ProtocolError(f"key {str(key)!r} carries no protocol message")
+    key_type = MESSAGE_TYPES[type_name]
+    if expected_type is not None and expected_type is not key_type:
+        raise ProtocolError(f"key {str(key)!r} carries {type_name}, not {expected_type.__name__}")
+    msg = decode(payload, key_type)
+    if parsed.kind == "agent":
+        check_sender(key, msg)
+    return msg
+
+
+# --------------------------------------------------------------------------- drops
+
+
+class DropCounter:
+    """Thread-safe count of dropped messages by reason, with rate-limited logging.
+
+    Zenoh calls subscriber callbacks on its own threads; every callback that rejects a
+    message calls :meth:`drop`. At most one log line per reason is written every
+    ``log_interval_s`` seconds; it reports how many drops happened since the last line.
+
+    :param name: prefix of the log lines (e.g. the agent id).
+    :param log_interval_s: minimum time between two log lines for one reason [s].
+    :param logger: where to log (warning level).
+    :param clock: monotonic clock [s]; injectable for tests.
+    """
+
+    def __init__(
+        self,
+        name: str = "",
+        log_interval_s: float = 5.0,
+        logger: logging.Logger | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._name = name
+        self._interval_s = float(log_interval_s)
+        self._log = logger if logger is not None else log
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._counts: dict[str, int] = {}
+        self._unlogged: dict[str, int] = {}
+        self._last_log_s: dict[str, float] = {}
+
+    def drop(self, reason: str, detail: str = "") -> None:
+        """Count one dropped message; maybe log it.
+
+        :param reason: short, stable category (``"invalid"``, ``"spoofed"``, ``"stale"``).
+        :param detail: free text for the log line, e.g. ``str(exc)``.
+        """
+        now = self._clock()
+        with self._lock:
+            self._counts[reason] = self._counts.get(reason, 0) + 1
+            self._unlogged[reason] = self._unlogged.get(reason, 0) + 1
+            last = self._last_log_s.get(reason)
+            if last is not None and now - last < self._interval_s:
+                return
+            self._last_log_s[reason] = now
+            n = self._unlogged.pop(reason)
+            total = self._counts[reason]
+        prefix = f"{self._name}: " if self._name else ""
+        self._log.warning(
+            "%sdropped %d message(s) (%s, %d total): %s", prefix, n, reason, total, detail
+        )
+
+    def count(self, reason: str) -> int:
+        """Drops counted for ``reason`` so far."""
+        with self._lock:
+            return self._counts.get(reason, 0)
+
+    @property
+    def total(self) -> int:
+        """Drops counted for all reasons so far."""
+        with self._lock:
+            return sum(self._counts.values())
+
+    def as_dict(self) -> dict[str, int]:
+        """A copy of the counts by reason."""
+        with self._lock:
+            return dict(self._counts)

@@ -1,0 +1,104 @@
+"""A standalone Zenoh router for the swarm (will become ``swarm router``).
+
+Run ``python -m protocol.router --listen tcp/127.0.0.1:7447``; services then use
+``--mode client --connect tcp/127.0.0.1:7447``. The router has multicast scouting off and
+listens only on the given endpoints. It prints one ready line
+``router listening on <endpoints>`` on stdout once the session is open, and exits with 0
+after SIGINT or SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from types import FrameType
+
+import zenoh
+
+from protocol.errors import ConfigError, SwarmError
+from protocol.session import ZenohConfig, open_session, parse_endpoints
+
+__all__ = ["DEFAULT_LISTEN", "main", "run"]
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+
+def run(listen: list[str], config_file: str | None = None) -> int:
+    """Run a router until SIGINT/SIGTERM.
+
+    Must be called from the main thread (it installs signal handlers).
+
+    :param listen: endpoints to listen on; empty: :data:`DEFAULT_LISTEN`.
+    :param config_file: optional zenoh JSON5 config file; mode, listen endpoints and
+        multicast scouting given here override it.
+    :returns: process exit code: 0 after a clean shutdown.
+    :raises ConfigError: bad endpoints or config file, or the session cannot be opened.
+    """
+    cfg = ZenohConfig(mode="router", listen=list(listen) or [DEFAULT_LISTEN])
+    if config_file is not None:
+        try:
+            base = zenoh.Config.from_file(config_file)
+        except (zenoh.ZError, OSError) as exc:
+            raise ConfigError(f"{config_file}: cannot load zenoh config: {exc}") from None
+        conf: ZenohConfig | zenoh.Config = cfg.apply(base)
+    else:
+        conf = cfg
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with open_session(conf):
+            print(f"router listening on {','.join(cfg.listen)}", flush=True)
+            while not stop.wait(0.2):
+                pass
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry: parse ``argv`` and call :func:`run`."""
+    parser = argparse.ArgumentParser(
+        prog="swarm router",
+        description=(
+            "Run a Zenoh router for the swarm. Agents, the simulator, the coordinator and "
+            "the dashboard connect to it in client mode (--mode client --connect <endpoint>). "
+            "Multicast scouting is off; the router listens only on the given endpoints. "
+            "Prints 'router listening on <endpoints>' when ready; stops cleanly (exit 0) "
+            "on Ctrl-C or SIGTERM."
+        ),
+    )
+    parser.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINTS",
+        help=(
+            "endpoint(s) to listen on, comma-separated or repeated, "
+            f"e.g. tcp/0.0.0.0:7447 (default: {DEFAULT_LISTEN})"
+        ),
+    )
+    parser.add_argument(
+        "--config",
+        default=None,
+        metavar="FILE",
+        help="optional zenoh JSON5 config file for advanced settings (TLS, ACLs...)",
+    )
+    args = parser.parse_args(argv)
+    try:
+        return run(parse_endpoints(args.listen, "--listen"), args.config)
+    except SwarmError as exc:
+        print(f"swarm router: error: {exc}", file=sys.stderr, flush=True)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,342 @@
+"""Scenario files (TOML, version 1), built-in presets and generators.
+
+A scenario says who starts where, who goes where, the safety radius, the bounds, how long
+the run may take, planner overrides and, for the fast simulator, network conditions.
+Every malformed input raises :class:`ScenarioError` naming the file, the key and the value.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol.errors import ConfigError
+
+ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+
+
+class ScenarioError(ConfigError, ValueError):
+    """A scenario is malformed; the message names the source, the key and the value."""
+
+
+@dataclass(frozen=True)
+class NetworkSpec:
+    """Simulated network for the fast simulator: one-way delay [s], uniform jitter [s] added
+    on top, per-message loss probability, RNG seed."""
+
+    delay_s: float = 0.0
+    jitter_s: float = 0.0
+    loss: float = 0.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    id: str
+    start: tuple[float, float, float]
+    goal: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    agents: tuple[AgentSpec, ...]
+    r_min: float = 0.3
+    duration: float = 30.0
+    goal_tolerance: float = 0.1
+    bounds_min: tuple[float, float, float] = (-1.8, -1.8, 0.0)
+    bounds_max: tuple[float, float, float] = (1.8, 1.8, 2.0)
+    planner: dict[str, Any] = field(default_factory=dict)
+    network: NetworkSpec = field(default_factory=NetworkSpec)
+    source: str = "<preset>"
+
+    @property
+    def n(self) -> int:
+        return len(self.agents)
+
+    def starts(self) -> np.ndarray:
+        return np.array([a.start for a in self.agents], dtype=float)
+
+    def goals(self) -> np.ndarray:
+        return np.array([a.goal for a in self.agents], dtype=float)
+
+    def agent(self, agent_id: str) -> AgentSpec:
+        for a in self.agents:
+            if a.id == agent_id:
+                return a
+        raise ScenarioError(f"{self.source}: no agent with id {agent_id!r} "
+                            f"(ids: {', '.join(a.id for a in self.agents)})")
+
+    def with_network(self, **kw: Any) -> Scenario:
+        return replace(self, network=replace(self.network, **kw))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "version": 1, "name": self.name, "r_min": self.r_min, "duration": self.duration,
+            "goal_tolerance": self.goal_tolerance,
+            "bounds": {"min": list(self.bounds_min), "max": list(self.bounds_max)},
+            "agents": [{"id": a.id, "start": list(a.start), "goal": list(a.goal)}
+                       for a in self.agents],
+            "planner": dict(self.planner),
+            "network": {f.name: getattr(self.network, f.name) for f in fields(NetworkSpec)},
+        }
+
+
+# --------------------------------------------------------------------------- validation
+_TOP_KEYS = {"version", "name", "r_min", "duration", "goal_tolerance", "bounds", "agents",
+             "planner", "network"}
+
+
+def _err(src: str, key: str, value: Any, why: str) -> ScenarioError:
+    return ScenarioError(f"{src}: {key} = {value!r}: {why}")
+
+
+def _number(src: str, key: str, v: Any, *, lo: float | None = None, hi: float | None = None,
+            lo_open: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise _err(src, key, v, "expected a finite number")
+    v = float(v)
+    if lo is not None and (v < lo or (lo_open and v == lo)):
+        raise _err(src, key, v, f"must be {'>' if lo_open else '>='} {lo}")
+    if hi is not None and v > hi:
+        raise _err(src, key, v, f"must be <= {hi}")
+    return v
+
+
+def _vec3(src: str, key: str, v: Any) -> tuple[float, float, float]:
+    if not isinstance(v, list) or len(v) != 3:
+        raise _err(src, key, v, "expected a list of 3 numbers [x, y, z] in metres")
+    x, y, z = (_number(src, f"{key}[{i}]", e) for i, e in enumerate(v))
+    return (x, y, z)
+
+
+def _planner_overrides(src: str, raw: Any) -> dict[str, Any]:
+    from agent.planner import PlannerConfig  # the planner's own field list is the schema
+
+    if not isinstance(raw, dict):
+        raise _err(src, "planner", raw, "expected a table")
+    known = {f.name: f for f in fields(PlannerConfig)}
+    out: dict[str, Any] = {}
+    for k, v in raw.items():
+        if k not in known:
+            raise _err(src, f"planner.{k}", v, f"unknown key (known: {', '.join(sorted(known))})")
+        default = getattr(PlannerConfig(), k)
+        if isinstance(default, tuple):
+            out[k] = _vec3(src, f"planner.{k}", v)
+        elif isinstance(default, bool):
+            if not isinstance(v, bool):
+                raise _err(src, f"planner.{k}", v, "expected true or false")
+            out[k] = v
+        elif isinstance(default, int):
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise _err(src, f"planner.{k}", v, "expected an integer")
+            out[k] = v
+        else:
+            out[k] = _number(src, f"planner.{k}", v)
+    try:
+        PlannerConfig(**out).validate()
+    except Exception as exc:  # re-raised with the file named
+        raise _err(src, "planner", raw, str(exc)) from exc
+    return out
+
+
+def parse_scenario(data: dict[str, Any], src: str = "<scenario>") -> Scenario:
+    """Validate a scenario mapping (as read from TOML) and build a :class:`Scenario`."""
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{src}: expected a table at the top level")
+    for k in data:
+        if k not in _TOP_KEYS:
+            raise _err(src, k, data[k], f"unknown key (known: {', '.join(sorted(_TOP_KEYS))})")
+    if "version" not in data:
+        raise ScenarioError(f"{src}: version: missing (write version = 1)")
+    if data["version"] != 1 or isinstance(data["version"], bool):
+        raise _err(src, "version", data["version"], "only version 1 scenarios are supported")
+    name = data.get("name", Path(src).stem)
+    if not isinstance(name, str) or not name:
+        raise _err(src, "name", name, "expected a non-empty string")
+    r_min = _number(src, "r_min", data.get("r_min", 0.3), lo=0.0, lo_open=True, hi=10.0)
+    duration = _number(src, "duration", data.get("duration", 30.0), lo=0.0, lo_open=True,
+                       hi=3600.0)
+    tol = _number(src, "goal_tolerance", data.get("goal_tolerance", 0.1), lo=0.0, lo_open=True)
+    bounds = data.get("bounds", {"min": [-1.8, -1.8, 0.0], "max": [1.8, 1.8, 2.0]})
+    if not isinstance(bounds, dict) or set(bounds) != {"min", "max"}:
+        raise _err(src, "bounds", bounds, "expected a table with keys min and max")
+    bmin = _vec3(src, "bounds.min", bounds["min"])
+    bmax = _vec3(src, "bounds.max", bounds["max"])
+    for i in range(3):
+        if not bmin[i] < bmax[i]:
+            raise _err(src, f"bounds.max[{i}]", bmax[i], f"must be > bounds.min[{i}] = {bmin[i]}")
+    raw_agents = data.get("agents")
+    if not isinstance(raw_agents, list) or not raw_agents:
+        raise _err(src, "agents", raw_agents, "expected at least one [[agents]] table")
+    agents = []
+    for i, a in enumerate(raw_agents):
+        key = f"agents[{i}]"
+        if not isinstance(a, dict):
+            raise _err(src, key, a, "expected a table with start and goal")
+        for k in a:
+            if k not in ("id", "start", "goal"):
+                raise _err(src, f"{key}.{k}", a[k], "unknown key (known: id, start, goal)")
+        for k in ("start", "goal"):
+            if k not in a:
+                raise ScenarioError(f"{src}: {key}.{k}: missing")
+        aid = a.get("id", f"a{i}")
+        if not isinstance(aid, str) or not ID_RE.match(aid):
+            raise _err(src, f"{key}.id", aid, "expected 1-32 characters of A-Z a-z 0-9 _ -")
+        start, goal = _vec3(src, f"{key}.start", a["start"]), _vec3(src, f"{key}.goal", a["goal"])
+        for k, p in (("start", start), ("goal", goal)):
+            for d in range(3):
+                if not bmin[d] <= p[d] <= bmax[d]:
+                    raise _err(src, f"{key}.{k}", list(p),
+                               f"outside the bounds {list(bmin)}..{list(bmax)}")
+        agents.append(AgentSpec(aid, start, goal))
+    ids = [a.id for a in agents]
+    dup = {x for x in ids if ids.count(x) > 1}
+    if dup:
+        raise _err(src, "agents.id", sorted(dup)[0], "ids must be unique")
+    for k in ("start", "goal"):
+        pts = np.array([getattr(a, k) for a in agents])
+        for i in range(len(agents)):
+            for j in range(i + 1, len(agents)):
+                d = float(np.linalg.norm(pts[i] - pts[j]))
+                if d < r_min:
+                    raise _err(src, f"agents[{j}].{k}", list(pts[j]),
+                               f"only {d:.3f} m from agents[{i}].{k}; must be >= r_min = {r_min}")
+    planner = _planner_overrides(src, data.get("planner", {}))
+    net_raw = data.get("network", {})
+    if not isinstance(net_raw, dict):
+        raise _err(src, "network", net_raw, "expected a table")
+    for k in net_raw:
+        if k not in ("delay_s", "jitter_s", "loss", "seed"):
+            raise _err(src, f"network.{k}", net_raw[k],
+                       "unknown key (known: delay_s, jitter_s, loss, seed)")
+    seed = net_raw.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise _err(src, "network.seed", seed, "expected an integer")
+    network = NetworkSpec(
+        delay_s=_number(src, "network.delay_s", net_raw.get("delay_s", 0.0), lo=0.0, hi=10.0),
+        jitter_s=_number(src, "network.jitter_s", net_raw.get("jitter_s", 0.0), lo=0.0, hi=10.0),
+        loss=_number(src, "network.loss", net_raw.get("loss", 0.0), lo=0.0, hi=0.99),
+        seed=seed,
+    )
+    return Scenario(name=name, agents=tuple(agents), r_min=r_min, duration=duration,
+                    goal_tolerance=tol, bounds_min=bmin, bounds_max=bmax, planner=planner,
+                    network=network, source=src)
+
+
+def load_scenario_file(path: str | Path) -> Scenario:
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"{p}: cannot read: {exc.strerror}") from exc
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{p}: not valid TOML: {exc}") from exc
+    return parse_scenario(data, str(p))
+
+
+# --------------------------------------------------------------------------- presets
+def _circle(n: int, radius: float, z: float, phase: float = 0.0) -> list[tuple[float, ...]]:
+    return [(radius * math.cos(phase + 2 * math.pi * k / n),
+             radius * math.sin(phase + 2 * math.pi * k / n), z) for k in range(n)]
+
+
+def _build(name: str, starts: list, goals: list, bmin=(-1.8, -1.8, 0.0), bmax=(1.8, 1.8, 2.0),
+           duration: float = 30.0) -> Scenario:
+    data = {
+        "version": 1, "name": name, "r_min": 0.3, "duration": duration, "goal_tolerance": 0.1,
+        "bounds": {"min": list(bmin), "max": list(bmax)},
+        "agents": [{"id": f"a{i}", "start": [round(c, 6) for c in s],
+                    "goal": [round(c, 6) for c in g]}
+                   for i, (s, g) in enumerate(zip(starts, goals, strict=True))],
+    }
+    return parse_scenario(data, f"<preset {name}>")
+
+
+def paper_4() -> Scenario:
+    corners = [(-1.2, -1.2, 1.0), (1.2, -1.2, 1.0), (1.2, 1.2, 1.0), (-1.2, 1.2, 1.0)]
+    goals = [corners[(i + 2) % 4] for i in range(4)]
+    return _build("paper-4", corners, goals)
+
+
+def paper_8() -> Scenario:
+    pts = _circle(8, 1.5, 1.0)
+    return _build("paper-8", pts, [pts[(i + 4) % 8] for i in range(8)])
+
+
+MIN_SPACING = 0.5  # m between neighbouring starts on a generated circle
+
+
+def antipodal(n: int) -> Scenario:
+    """n agents on a circle (two altitude layers when one circle would be too crowded),
+    each flying to the antipodal point; the box grows with n."""
+    if n < 2:
+        raise ScenarioError(f"antipodal:{n}: need at least 2 agents")
+    layers = 1 if 2 * 1.5 * math.sin(math.pi / n) >= MIN_SPACING else 2
+    per = math.ceil(n / layers)
+    radius = max(1.5, MIN_SPACING / (2 * math.sin(math.pi / per)) if per > 1 else 1.5)
+    zs = [1.0] if layers == 1 else [0.7, 1.3]
+    starts: list = []
+    for li, z in enumerate(zs):
+        count = per if li < layers - 1 else n - per * (layers - 1)
+        starts += _circle(count, radius, z, phase=(math.pi / per) * li)
+    goals = [(-x, -y, z) for x, y, z in starts]
+    half = radius + 0.3
+    return _build(f"antipodal:{n}", starts, goals, (-half, -half, 0.0), (half, half, 2.0),
+                  duration=30.0 + n)
+
+
+def random_scenario(n: int, seed: int) -> Scenario:
+    """n agents with random starts and goals in a box (grown for large n), all starts and all
+    goals at least 2 * (r_min + 0.1) m apart, on two altitude bands."""
+    if n < 1:
+        raise ScenarioError(f"random:{n}:{seed}: need at least 1 agent")
+    rng = np.random.default_rng(seed)
+    spacing = 0.8
+    half = max(1.8, 0.5 * math.sqrt(n) * spacing * 1.6)
+    lo, hi = np.array([-half + 0.3, -half + 0.3, 0.5]), np.array([half - 0.3, half - 0.3, 1.5])
+
+    def draw() -> list[np.ndarray]:
+        pts: list[np.ndarray] = []
+        for _ in range(20000):
+            if len(pts) == n:
+                break
+            p = rng.uniform(lo, hi)
+            if all(np.linalg.norm(p - q) >= spacing for q in pts):
+                pts.append(p)
+        if len(pts) < n:
+            raise ScenarioError(f"random:{n}:{seed}: could not place {n} agents")
+        return pts
+
+    starts, goals = draw(), draw()
+    return _build(f"random:{n}:{seed}", [tuple(p) for p in starts], [tuple(g) for g in goals],
+                  (-half, -half, 0.0), (half, half, 2.0), duration=30.0 + n)
+
+
+PRESETS = {"paper-4": paper_4, "paper-8": paper_8}
+
+
+def resolve_scenario(spec: str) -> Scenario:
+    """A preset name, a generator (``antipodal:N``, ``random:N:SEED``) or a TOML file path."""
+    if spec in PRESETS:
+        return PRESETS[spec]()
+    m = re.fullmatch(r"antipodal:(\d+)", spec)
+    if m:
+        return antipodal(int(m.group(1)))
+    m = re.fullmatch(r"random:(\d+):(\d+)", spec)
+    if m:
+        return random_scenario(int(m.group(1)), int(m.group(2)))
+    p = Path(spec)
+    if p.suffix == ".toml" or p.exists():
+        return load_scenario_file(p)
+    raise ScenarioError(
+        f"unknown scenario {spec!r}: use a preset ({', '.join(PRESETS)}), antipodal:N, "
+        "random:N:SEED or a path to a .toml file")

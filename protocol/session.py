@@ -1,0 +1,199 @@
+"""Zenoh session configuration and helpers shared by every service.
+
+Choices (see docs/protocol.md):
+
+- endpoints are explicit: ``listen`` and ``connect`` are exactly what is configured
+  (an empty ``listen`` means the process listens nowhere, it does not fall back to zenoh's
+  ``tcp/[::]:0`` default), and multicast scouting is off unless asked for;
+- streams (plans, states, setpoints, telemetry, truth) use
+  :data:`zenoh.CongestionControl.DROP`: a slow or dead subscriber can never block a
+  control loop, a newer sample replaces a dropped one anyway;
+- the link lease (how long a silent peer stays connected, hence how long its liveliness
+  tokens survive a network partition) is configurable; a killed process closes its TCP
+  link, so its tokens vanish at once regardless of the lease.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import zenoh
+
+from protocol.errors import ConfigError
+
+__all__ = [
+    "MODES",
+    "ZenohConfig",
+    "declare_stream_publisher",
+    "open_session",
+    "parse_endpoints",
+]
+
+MODES = ("peer", "client", "router")
+_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+
+
+def parse_endpoints(text: str | Sequence[str] | None, what: str = "endpoint") -> list[str]:
+    """Split comma-separated endpoints (``"tcp/127.0.0.1:7447,tcp/10.0.0.2:7447"``).
+
+    :param text: a comma-separated string, a list of such strings, or ``None``.
+    :param what: name used in error messages (``"--connect"``...).
+    :raises ConfigError: an endpoint is not ``<protocol>/<address>``.
+    """
+    if text is None:
+        return []
+    items = [text] if isinstance(text, str) else list(text)
+    out: list[str] = []
+    for item in items:
+        if not isinstance(item, str):
+            raise ConfigError(f"{what}: expected str, got {type(item).__name__}")
+        for part in item.split(","):
+            part = part.strip()
+            if part:
+                _check_endpoint(part, what)
+                out.append(part)
+    return out
+
+
+def _check_endpoint(endpoint: str, what: str) -> None:
+    proto, sep, addr = endpoint.partition("/")
+    if not sep or not addr or proto not in _PROTOCOLS:
+        raise ConfigError(
+            f"{what}: invalid endpoint {endpoint!r}, expected <protocol>/<address> with "
+            f"protocol one of {', '.join(_PROTOCOLS)} (e.g. tcp/127.0.0.1:7447)"
+        )
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    """How a process joins the Zenoh network.
+
+    :ivar mode: ``"peer"``, ``"client"`` (talks only through a router) or ``"router"``.
+    :ivar listen: endpoints to listen on, e.g. ``["tcp/127.0.0.1:7447"]``; empty: none.
+    :ivar connect: endpoints to connect to.
+    :ivar multicast_scouting: discover peers by UDP multicast (off by default: explicit
+        endpoints only, so tests and multi-swarm hosts never cross-talk).
+    :ivar lease_s: link lease [s]: a link that stays silent this long is closed, and with
+        it the remote's liveliness tokens. ``None``: zenoh's default (10 s).
+    """
+
+    mode: str = "peer"
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    multicast_scouting: bool = False
+    lease_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"ZenohConfig.mode: {self.mode!r} is not one of {', '.join(MODES)}")
+        object.__setattr__(self, "listen", parse_endpoints(self.listen, "ZenohConfig.listen"))
+        object.__setattr__(self, "connect", parse_endpoints(self.connect, "ZenohConfig.connect"))
+        if type(self.multicast_scouting) is not bool:
+            raise ConfigError("ZenohConfig.multicast_scouting: expected bool")
+        if self.mode == "client" and not self.connect and not self.multicast_scouting:
+            raise ConfigError(
+                "ZenohConfig.connect: client mode without multicast scouting needs at least "
+                "one router endpoint"
+            )
+        if self.lease_s is not None and (
+            isinstance(self.lease_s, bool)
+            or not isinstance(self.lease_s, int | float)
+            or not 0.1 <= self.lease_s <= 3600.0
+        ):
+            raise ConfigError(f"ZenohConfig.lease_s: {self.lease_s!r} outside [0.1, 3600] s")
+
+    @classmethod
+    def from_cli(
+        cls,
+        mode: str = "peer",
+        listen: str | Sequence[str] | None = None,
+        connect: str | Sequence[str] | None = None,
+        *,
+        multicast_scouting: bool = False,
+        lease_s: float | None = None,
+    ) -> ZenohConfig:
+        """Build from command-line values; ``listen``/``connect`` are comma-separated.
+
+        :raises ConfigError: bad mode or endpoint.
+        """
+        return cls(
+            mode=mode,
+            listen=parse_endpoints(listen, "--listen"),
+            connect=parse_endpoints(connect, "--connect"),
+            multicast_scouting=multicast_scouting,
+            lease_s=lease_s,
+        )
+
+    def apply(self, conf: zenoh.Config) -> zenoh.Config:
+        """Write these settings into an existing ``zenoh.Config`` (e.g. one from a file)."""
+        try:
+            conf.insert_json5("mode", json.dumps(self.mode))
+            conf.insert_json5("listen/endpoints", json.dumps(self.listen))
+            conf.insert_json5("connect/endpoints", json.dumps(self.connect))
+            conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+            if self.lease_s is not None:
+                conf.insert_json5("transport/link/tx/lease", str(round(self.lease_s * 1000)))
+        except zenoh.ZError as exc:
+            raise ConfigError(f"zenoh rejected the configuration: {exc}") from None
+        return conf
+
+    def to_zenoh(self) -> zenoh.Config:
+        """A fresh ``zenoh.Config`` holding these settings (zenoh defaults for the rest)."""
+        return self.apply(zenoh.Config())
+
+
+@contextmanager
+def open_session(cfg: ZenohConfig | zenoh.Config) -> Iterator[zenoh.Session]:
+    """Open a zenoh session and always close it, even if the body raises.
+
+    A session with callback subscribers that is never closed keeps zenoh's threads alive
+    and hangs interpreter exit, hence this context manager.
+
+    :raises ConfigError: the session could not be opened (bad config, port in use,
+        client mode with no reachable router...).
+    """
+    conf = cfg.to_zenoh() if isinstance(cfg, ZenohConfig) else cfg
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise ConfigError(f"cannot open zenoh session ({_describe(cfg)}): {exc}") from None
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def _describe(cfg: ZenohConfig | zenoh.Config) -> str:
+    if isinstance(cfg, ZenohConfig):
+        return f"mode={cfg.mode}, listen={cfg.listen}, connect={cfg.connect}"
+    return "config given as zenoh.Config"
+
+
+def declare_stream_publisher(
+    session: zenoh.Session,
+    key: str,
+    *,
+    express: bool = True,
+    priority: zenoh.Priority | None = None,
+) -> zenoh.Publisher:
+    """Declare a publisher for a high-rate stream whose latest sample is all that matters.
+
+    Uses :data:`zenoh.CongestionControl.DROP`, so ``put`` never blocks the caller when a
+    link or subscriber is congested, and ``express`` (no batching delay) by default.
+    The publisher is undeclared when the session closes, or with ``with``/``undeclare()``.
+
+    :param session: an open session.
+    :param key: a concrete key from :mod:`protocol.keys` (no wildcards).
+    :param express: send each sample immediately instead of batching.
+    :param priority: zenoh priority; ``None``: zenoh's default (``DATA``).
+    """
+    kwargs: dict[str, object] = {
+        "congestion_control": zenoh.CongestionControl.DROP,
+        "express": express,
+    }
+    if priority is not None:
+        kwargs["priority"] = priority
+    return session.declare_publisher(key, **kwargs)  # type: ignore[arg-type]

@@ -1,0 +1,235 @@
+"""The fast in-process simulator: every agent's real planner, a simulated network, the
+plant, in virtual time.
+
+Agents see each other only through plan messages passed through :class:`SimNetwork`
+(delay, jitter, loss, hence reordering; seeded) into each agent's
+:class:`agent.neighbours.NeighbourTable`, the same neighbour handling the Zenoh agent uses.
+Ground truth (minimum pair distance, violations, arrival) comes from the plant at every
+plant step.
+"""
+
+from __future__ import annotations
+
+import heapq
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from agent.neighbours import NeighbourPlan, NeighbourTable
+from agent.planner import Planner, PlannerConfig, PlanResult
+from protocol.scenario import NetworkSpec, Scenario
+from sim.plant import Plant, PlantConfig, min_pair_distance
+
+
+def planner_config_for(scenario: Scenario, **overrides: Any) -> PlannerConfig:
+    """The planner settings a scenario asks for: its bounds, r_min and [planner] table."""
+    base = PlannerConfig(r_min=scenario.r_min, bounds_min=scenario.bounds_min,
+                         bounds_max=scenario.bounds_max)
+    return replace(base, **{**scenario.planner, **overrides})
+
+
+class SimNetwork:
+    """Per-link message delivery with delay, uniform jitter and independent loss."""
+
+    def __init__(self, spec: NetworkSpec) -> None:
+        self.spec = spec
+        self._rng = np.random.default_rng(spec.seed)
+        self._queue: list[tuple[float, int, int, NeighbourPlan]] = []
+        self._n = 0
+        self.sent = 0
+        self.lost = 0
+
+    def send(self, now: float, receivers: list[int], msg: NeighbourPlan) -> None:
+        s = self.spec
+        for r in receivers:
+            self.sent += 1
+            if s.loss > 0 and self._rng.random() < s.loss:
+                self.lost += 1
+                continue
+            delay = s.delay_s + (self._rng.uniform(0.0, s.jitter_s) if s.jitter_s > 0 else 0.0)
+            self._n += 1
+            heapq.heappush(self._queue, (now + delay, self._n, r, msg))
+
+    def deliver(self, now: float) -> list[tuple[int, NeighbourPlan]]:
+        """Messages due by ``now`` (receiver index, message), in delivery order."""
+        out = []
+        while self._queue and self._queue[0][0] <= now + 1e-12:
+            _, _, r, msg = heapq.heappop(self._queue)
+            out.append((r, msg))
+        return out
+
+
+@dataclass
+class SimResult:
+    scenario: str
+    agents: int
+    success: bool
+    arrived: int
+    termination_time_s: float | None
+    min_distance_m: float
+    min_pair: tuple[str, str]
+    violations: int
+    qp_ms_mean: float
+    qp_ms_p99: float
+    step_ms_mean: float
+    step_ms_p99: float
+    max_slack: float
+    fallbacks: int
+    deadlocks: int
+    sim_time_s: float
+    wall_time_s: float
+    messages_sent: int
+    messages_lost: int
+    trajectories: np.ndarray = field(repr=False)  # (steps, n, 3) sampled at 10 Hz
+    goals: np.ndarray = field(repr=False)
+    r_min: float = 0.3
+    ids: tuple[str, ...] = ()
+    per_agent: list[dict[str, Any]] = field(default_factory=list)
+
+    def report(self) -> dict[str, Any]:
+        """The JSON run report (keys shared with the coordinator's report)."""
+        return {
+            "scenario": self.scenario,
+            "success": self.success,
+            "arrived": self.arrived,
+            "agents": self.agents,
+            "termination_time_s": self.termination_time_s,
+            "min_distance_m": self.min_distance_m,
+            "min_pair": list(self.min_pair),
+            "r_min_m": self.r_min,
+            "violations": self.violations,
+            "qp_ms_mean": self.qp_ms_mean,
+            "qp_ms_p99": self.qp_ms_p99,
+            "step_ms_mean": self.step_ms_mean,
+            "step_ms_p99": self.step_ms_p99,
+            "max_slack": self.max_slack,
+            "fallbacks": self.fallbacks,
+            "deadlocks_resolved": self.deadlocks,
+            "sim_time_s": self.sim_time_s,
+            "wall_time_s": self.wall_time_s,
+            "messages_sent": self.messages_sent,
+            "messages_lost": self.messages_lost,
+            "per_agent": self.per_agent,
+        }
+
+
+def simulate(
+    scenario: Scenario,
+    *,
+    plant_dt: float = 0.01,
+    plant_config: PlantConfig | None = None,
+    planner_overrides: dict[str, Any] | None = None,
+    stale_after_s: float = 0.5,
+    settle_s: float = 0.0,
+    progress: Callable[[float, int, float], None] | None = None,
+) -> SimResult:
+    """Fly ``scenario`` in virtual time and return the ground-truth outcome."""
+    wall0 = time.perf_counter()
+    cfg = planner_config_for(scenario, **(planner_overrides or {}))
+    n = scenario.n
+    ids = [a.id for a in scenario.agents]
+    goals = scenario.goals()
+    plant = Plant(scenario.starts(), plant_config or PlantConfig())
+    planners = [Planner(cfg) for _ in range(n)]
+    tables = [NeighbourTable(ids[i], stale_after_s) for i in range(n)]
+    net = SimNetwork(scenario.network)
+    h = cfg.h
+    sub = int(round(h / plant_dt))
+    if sub < 1 or abs(sub * plant_dt - h) > 1e-9:
+        raise ValueError(f"plant_dt {plant_dt} must divide the control period {h}")
+    offsets = np.arange(sub) * plant_dt
+    basis = planners[0].basis
+    b_p, b_v, b_a = basis.basis(offsets), basis.basis(offsets, 1), basis.basis(offsets, 2)
+    sample_offsets = planners[0].sample_times
+    ctrl = np.zeros((n, cfg.n_ctrl, 3))
+    for i in range(n):
+        ctrl[i] = planners[i].hover_plan(plant.positions[i], 0.0).ctrl
+    qp_ms: list[list[float]] = [[] for _ in range(n)]
+    step_ms: list[list[float]] = [[] for _ in range(n)]
+    max_slack = 0.0
+    fallbacks = [0] * n
+    deadlocks = [0] * n
+    min_d, min_pair = float("inf"), (-1, -1)
+    violations = 0
+    arrived_at: list[float | None] = [None] * n
+    termination = None
+    traj = []
+    seqs = [0] * n
+    t = 0.0
+    n_periods = int(np.ceil(scenario.duration / h))
+    k_end = None
+    for k in range(n_periods):
+        t = k * h
+        for r, msg in net.deliver(t):
+            tables[r].offer(msg)
+        results: list[PlanResult] = []
+        for i in range(n):
+            preds = tables[i].predictions(t, sample_offsets)
+            res = planners[i].plan(plant.positions[i], plant.velocities[i], goals[i], preds, t)
+            results.append(res)
+            qp_ms[i].append(res.qp_ms)
+            step_ms[i].append(res.step_ms)
+            max_slack = max(max_slack, res.slack_max)
+            fallbacks[i] += res.status != "ok"
+            deadlocks[i] += res.deadlock and not planners[i]._progress
+        for i, res in enumerate(results):
+            ctrl[i] = res.plan.ctrl
+            seqs[i] += 1
+            msg = NeighbourPlan(ids[i], seqs[i], t, res.plan.ctrl.copy(), cfg.horizon_s,
+                                cfg.degree, float(np.linalg.norm(cfg.v_max)))
+            net.send(t, [j for j in range(n) if j != i], msg)
+        # the vehicle tracks the plan, sampled at every plant step
+        sp_p = np.einsum("sk,nkd->snd", b_p, ctrl)
+        sp_v = np.einsum("sk,nkd->snd", b_v, ctrl)
+        sp_a = np.einsum("sk,nkd->snd", b_a, ctrl)
+        for s in range(sub):
+            ts = t + offsets[s]
+            for i in range(n):
+                plant.set_setpoint(i, sp_p[s, i], sp_v[s, i], sp_a[s, i], ts)
+            plant.step(plant_dt, ts)
+            d, a, b = min_pair_distance(plant.positions)
+            if d < min_d:
+                min_d, min_pair = d, (a, b)
+            if d < scenario.r_min:
+                violations += 1
+            dist_goal = np.linalg.norm(plant.positions - goals, axis=1)
+            inside = dist_goal <= scenario.goal_tolerance
+            for i in np.nonzero(inside)[0]:
+                if arrived_at[i] is None:
+                    arrived_at[i] = ts + plant_dt
+            if termination is None and inside.all():
+                termination = ts + plant_dt
+        traj.append(plant.positions.copy())
+        if progress is not None and k % 25 == 0:
+            progress(t + h, sum(a is not None for a in arrived_at), min_d)
+        if termination is not None and k_end is None:
+            k_end = k + int(np.ceil(settle_s / h))
+        if k_end is not None and k >= k_end:
+            break
+    sim_time = t + h
+    all_qp = np.concatenate([np.asarray(q) for q in qp_ms])
+    all_step = np.concatenate([np.asarray(q) for q in step_ms])
+    arrived = sum(a is not None for a in arrived_at)
+    per_agent = [
+        {"id": ids[i], "arrived": arrived_at[i] is not None, "arrival_time_s": arrived_at[i],
+         "qp_ms_mean": float(np.mean(qp_ms[i])), "qp_ms_p99": float(np.percentile(qp_ms[i], 99)),
+         "fallbacks": fallbacks[i]}
+        for i in range(n)
+    ]
+    return SimResult(
+        scenario=scenario.name, agents=n,
+        success=termination is not None and violations == 0,
+        arrived=arrived, termination_time_s=termination, min_distance_m=min_d,
+        min_pair=(ids[min_pair[0]], ids[min_pair[1]]) if min_pair[0] >= 0 else ("", ""),
+        violations=violations,
+        qp_ms_mean=float(all_qp.mean()), qp_ms_p99=float(np.percentile(all_qp, 99)),
+        step_ms_mean=float(all_step.mean()), step_ms_p99=float(np.percentile(all_step, 99)),
+        max_slack=max_slack, fallbacks=sum(fallbacks), deadlocks=sum(deadlocks),
+        sim_time_s=sim_time, wall_time_s=time.perf_counter() - wall0,
+        messages_sent=net.sent, messages_lost=net.lost,
+        trajectories=np.array(traj), goals=goals, r_min=scenario.r_min, ids=tuple(ids),
+        per_agent=per_agent,
+    )

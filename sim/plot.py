@@ -1,0 +1,57 @@
+"""The paper's kind of figure: top and side views of the trajectories, r_min circles at the
+closest approach, goals as diamonds, one colour per agent."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def plot_run(trajectories: np.ndarray, goals: np.ndarray, r_min: float, path: str | Path,
+             title: str = "", ids: tuple[str, ...] = ()) -> Path:
+    """Write a PNG. trajectories: (steps, n, 3) [m]; goals: (n, 3) [m]."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    n = trajectories.shape[1]
+    cmap = plt.get_cmap("tab10" if n <= 10 else "tab20" if n <= 20 else "hsv")
+    fig, (ax_top, ax_side) = plt.subplots(1, 2, figsize=(12, 5.5))
+    # closest approach of the run
+    d = trajectories[:, :, None, :] - trajectories[:, None, :, :]
+    dist = np.linalg.norm(d, axis=-1)
+    dist[:, np.arange(n), np.arange(n)] = np.inf
+    k, i, j = np.unravel_index(int(np.argmin(dist)), dist.shape) if n > 1 else (0, 0, 0)
+    for a in range(n):
+        c = cmap(a / max(n - 1, 1)) if n > 20 else cmap(a % cmap.N)
+        xs, ys, zs = trajectories[:, a, 0], trajectories[:, a, 1], trajectories[:, a, 2]
+        label = ids[a] if ids else f"a{a}"
+        ax_top.plot(xs, ys, color=c, lw=1.5, label=label)
+        ax_top.plot(xs[0], ys[0], "o", color=c, ms=5)
+        ax_top.plot(goals[a, 0], goals[a, 1], "D", color=c, ms=7, mfc="none", mew=1.5)
+        ax_side.plot(xs, zs, color=c, lw=1.5)
+        ax_side.plot(goals[a, 0], goals[a, 2], "D", color=c, ms=7, mfc="none", mew=1.5)
+        # r_min circle at the run's closest approach
+        if n > 1 and a in (i, j):
+            ax_top.add_patch(plt.Circle((xs[k], ys[k]), r_min / 2, color=c, fill=False, ls="--"))
+    ax_top.set_title("top view (x-y) [m]" + (f"; closest approach {dist[k, i, j]:.3f} m" if n > 1 else ""))
+    ax_side.set_title("side view (x-z) [m]")
+    for ax in (ax_top, ax_side):
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+    ax_top.set_xlabel("x [m]")
+    ax_top.set_ylabel("y [m]")
+    ax_side.set_xlabel("x [m]")
+    ax_side.set_ylabel("z [m]")
+    if n <= 16:
+        ax_top.legend(fontsize=7, loc="upper right", ncol=2)
+    fig.suptitle(title + f"  (dashed: r_min/2 = {r_min / 2:.2f} m around the closest pair)")
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+    return path

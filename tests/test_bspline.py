@@ -1,0 +1,81 @@
+"""The B-spline mathematics: partition of unity, derivative maps, endpoints, convex hull."""
+
+import numpy as np
+import pytest
+
+from agent.bspline import SplineBasis, basis_matrix, clamped_uniform_knots
+
+LAYOUTS = [(3, 6, 3.0), (3, 8, 4.0), (2, 5, 2.0), (4, 9, 3.0)]
+
+
+@pytest.mark.parametrize(("p", "n", "T"), LAYOUTS)
+def test_partition_of_unity_and_nonnegative(p, n, T):
+    b = SplineBasis(p, n, T)
+    ts = np.linspace(0, T, 301)
+    m = b.basis(ts)
+    assert m.shape == (301, n)
+    assert np.allclose(m.sum(axis=1), 1.0, atol=1e-12)
+    assert m.min() >= -1e-12
+
+
+def test_knots_clamped_uniform():
+    k = clamped_uniform_knots(3, 6, 3.0)
+    assert k.tolist() == [0, 0, 0, 0, 1, 2, 3, 3, 3, 3]
+    with pytest.raises(ValueError):
+        clamped_uniform_knots(3, 3, 3.0)
+
+
+@pytest.mark.parametrize(("p", "n", "T"), LAYOUTS)
+def test_derivatives_match_finite_differences(p, n, T):
+    rng = np.random.default_rng(1)
+    b = SplineBasis(p, n, T)
+    ctrl = rng.normal(size=(n, 3))
+    ts = np.linspace(0.01, T - 0.01, 97)
+    eps = 1e-6
+    pos = lambda t: b.basis(t) @ ctrl  # noqa: E731
+    fd_v = (pos(ts + eps) - pos(ts - eps)) / (2 * eps)
+    assert np.allclose(b.basis(ts, 1) @ ctrl, fd_v, atol=1e-5)
+    vel = lambda t: b.basis(t, 1) @ ctrl  # noqa: E731
+    fd_a = (vel(ts + eps) - vel(ts - eps)) / (2 * eps)
+    # the acceleration of a cubic is piecewise linear: away from the knots FD is exact
+    knots = np.unique(b.knots)
+    away = np.min(np.abs(ts[:, None] - knots[None, :]), axis=1) > 1e-4
+    assert np.allclose((b.basis(ts, 2) @ ctrl)[away], fd_a[away], atol=1e-4)
+
+
+def test_polynomial_form_matches_cox_de_boor():
+    b = SplineBasis()
+    ts = np.linspace(0, 3, 1001)
+    assert np.allclose(b.basis(ts), basis_matrix(b.knots, 3, ts), atol=1e-12)
+
+
+def test_endpoint_interpolation_and_derivatives_at_start():
+    rng = np.random.default_rng(2)
+    b = SplineBasis()
+    ctrl = rng.normal(size=(6, 3))
+    p0, v0, _ = b.evaluate(ctrl, 0.0)
+    p1, _, _ = b.evaluate(ctrl, 3.0)
+    assert np.allclose(p0, ctrl[0]) and np.allclose(p1, ctrl[-1])
+    # start velocity = 3 / (T/3) * (P1 - P0)
+    assert np.allclose(v0, 3.0 * (ctrl[1] - ctrl[0]))
+    # past the horizon the plan holds its end point
+    p_late, v_late, a_late = b.evaluate(ctrl, 5.0)
+    assert np.allclose(p_late, ctrl[-1]) and not v_late.any() and not a_late.any()
+
+
+def test_convex_hull_containment_per_segment():
+    rng = np.random.default_rng(3)
+    b = SplineBasis()
+    for _ in range(20):
+        ctrl = rng.uniform(-1, 1, size=(6, 3))
+        for seg in range(3):
+            ts = np.linspace(seg, seg + 1, 50)
+            pts = b.basis(ts) @ ctrl
+            hull = ctrl[seg : seg + 4]
+            # componentwise bounds of the segment's 4 control points bound the curve
+            assert np.all(pts >= hull.min(axis=0) - 1e-12)
+            assert np.all(pts <= hull.max(axis=0) + 1e-12)
+        # and the derivative control points bound the velocity everywhere
+        vel = b.basis(np.linspace(0, 3, 200), 1) @ ctrl
+        vc = b.vel_map @ ctrl
+        assert np.all(np.abs(vel) <= np.abs(vc).max(axis=0) + 1e-12)

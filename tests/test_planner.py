@@ -1,0 +1,154 @@
+"""The planner: constraint satisfaction, half-plane geometry, fallback, deadlock."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from agent.bvc import buffered_half_plane, first_conflict
+from agent.planner import NeighbourPrediction, Planner, PlannerConfig, PlannerError, PlanStatus
+
+
+def check_limits(plan, cfg, tol=1e-5):
+    ctrl = plan.ctrl
+    b = plan.basis
+    ts = np.linspace(0, b.horizon_s, 301)
+    pos, vel, acc = b.basis(ts) @ ctrl, b.basis(ts, 1) @ ctrl, b.basis(ts, 2) @ ctrl
+    # position box holds on the free control points (the pinned start is the state)
+    assert np.all(ctrl[2:] >= np.array(cfg.bounds_min) - tol)
+    assert np.all(ctrl[2:] <= np.array(cfg.bounds_max) + tol)
+    assert np.all(pos >= np.array(cfg.bounds_min) - tol)
+    assert np.all(np.abs(vel) <= np.array(cfg.v_max) + tol)
+    assert np.all(np.abs(acc) <= np.array(cfg.a_max) + tol)
+
+
+def test_free_flight_respects_limits_and_heads_to_goal():
+    cfg = PlannerConfig()
+    pl = Planner(cfg)
+    res = pl.plan(np.array([-1.2, -1.2, 1.0]), np.zeros(3), np.array([1.2, 1.2, 1.0]), [], 0.0)
+    assert res.status == PlanStatus.OK and res.solver_status == "Solved"
+    check_limits(res.plan, cfg)
+    p_end, v_end, _ = res.plan.basis.evaluate(res.plan.ctrl, cfg.horizon_s - 1e-9)
+    assert np.linalg.norm(p_end - [1.2, 1.2, 1.0]) < 0.5  # 3.4 m away: most of it in 3 s
+    assert np.linalg.norm(v_end) < 1e-6  # plans end at rest
+    # continuity with the measured state
+    p0, v0, _ = res.plan.sample(0.0)
+    assert np.allclose(p0, [-1.2, -1.2, 1.0]) and np.allclose(v0, 0.0)
+
+
+def test_continuity_with_moving_state():
+    pl = Planner()
+    v = np.array([0.5, -0.3, 0.1])
+    res = pl.plan(np.zeros(3) + [0, 0, 1], v, np.array([1.0, 1.0, 1.0]), [], 2.0)
+    p0, v0, _ = res.plan.sample(2.0)
+    assert np.allclose(p0, [0, 0, 1]) and np.allclose(v0, v)
+
+
+def test_half_plane_geometry():
+    xi, xj = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 1.0])
+    hp = buffered_half_plane(xi, xj, 0.4, np.ones(3))
+    assert np.allclose(hp.w, [1, 0, 0])
+    assert hp.beta == pytest.approx(0.5 - 0.2)
+    hj = buffered_half_plane(xj, xi, 0.4, np.ones(3))
+    # i's and j's sides are r apart
+    assert (-hj.beta) - hp.beta == pytest.approx(0.4)
+    # tilted planes stay parallel and r apart for the pair
+    ti = buffered_half_plane(xi, xj, 0.4, np.ones(3), tilt_rad=math.radians(20))
+    tj = buffered_half_plane(xj, xi, 0.4, np.ones(3), tilt_rad=math.radians(20))
+    assert np.allclose(ti.w, -tj.w)
+    assert (-tj.beta) - ti.beta == pytest.approx(0.4)
+    # an obstacle takes the whole radius
+    ho = buffered_half_plane(xi, xj, 0.4, np.ones(3), cooperative=False)
+    assert ho.beta == pytest.approx(1.0 - 0.4)
+    # ellipsoidal scaling: stretched z counts less
+    hz = buffered_half_plane(np.zeros(3), np.array([0, 0, 1.0]), 0.4, np.array([1, 1, 2.0]))
+    assert hz.w @ np.array([0, 0, 1.0]) - hz.beta == pytest.approx(0.3 / 2 + 0.2 * 2 - 0.2 * 2 + 0.05,
+                                                                    abs=0.3)
+
+
+def test_first_conflict_entry_keeps_approach_side():
+    # two agents jump from 0.54 m apart to crossed between two samples
+    t = np.linspace(0, 1, 6)[:, None]
+    pi = np.hstack([0.6 - 1.2 * t, np.zeros_like(t), np.ones_like(t)])
+    pj = np.hstack([-0.6 + 1.2 * t, np.zeros_like(t), np.ones_like(t)])
+    s, xi, xj = first_conflict(pi, pj, 0.4, np.ones(3))
+    assert np.linalg.norm(xi - xj) == pytest.approx(0.4)
+    assert xi[0] > xj[0]  # i still on its own side at the entry
+    assert first_conflict(pi + [0, 5, 0], pj, 0.4, np.ones(3)) is None
+
+
+def _head_on(pl, cfg, now=0.0):
+    # j flies straight at i's path
+    ts = now + pl.sample_times
+    pj = np.stack([1.0 - 0.8 * (ts - now), np.zeros_like(ts), np.ones_like(ts)], axis=1)
+    return NeighbourPrediction("j", pj)
+
+
+def test_conflict_adds_constraint_and_plan_stays_on_its_side():
+    cfg = PlannerConfig()
+    pl = Planner(cfg)
+    nb = _head_on(pl, cfg)
+    res = pl.plan(np.array([-1.0, 0.0, 1.0]), np.array([0.5, 0, 0]), np.array([1.5, 0.0, 1.0]),
+                  [nb], 0.0)
+    assert res.conflicts == 1 and res.conflict_ids == ("j",)
+    assert res.slack_max < 1e-6
+    check_limits(res.plan, cfg)
+    # the free control points lie on i's side of the buffered face
+    own = pl.hover_plan(np.array([-1.0, 0.0, 1.0]), 0.0).positions_at(pl.sample_times)
+    hit = first_conflict(own, nb.positions, cfg.r_plan, np.ones(3))
+    assert hit is not None
+    hp = buffered_half_plane(hit[1], hit[2], cfg.r_plan, np.ones(3),
+                             tilt_rad=math.radians(cfg.tilt_deg))
+    assert np.all(res.plan.ctrl[2:] @ hp.w <= hp.beta + 1e-6)
+
+
+def test_far_neighbour_adds_no_rows():
+    pl = Planner()
+    far = NeighbourPrediction("far", np.tile([5.0, 5.0, 1.0], (len(pl.sample_times), 1)))
+    res = pl.plan(np.zeros(3) + [0, 0, 1], np.zeros(3), np.array([1, 0, 1.0]), [far], 0.0)
+    assert res.conflicts == 0
+
+
+def test_infeasible_problem_falls_back_to_braking():
+    # a velocity beyond what the acceleration limit can absorb: the QP is infeasible
+    cfg = replace(PlannerConfig(), v_max=(0.2, 0.2, 0.2), a_max=(0.1, 0.1, 0.1))
+    pl = Planner(cfg)
+    v = np.array([1.0, 0.0, 0.0])
+    res = pl.plan(np.array([0.0, 0.0, 1.0]), v, np.array([1.0, 0.0, 1.0]), [], 0.0)
+    assert res.status == PlanStatus.FALLBACK
+    assert res.solver_status not in ("Solved", "AlmostSolved")
+    p0, v0, _ = res.plan.sample(0.0)
+    assert np.allclose(p0, [0, 0, 1]) and np.allclose(v0, v)  # continuous with the state
+    _, v_end, _ = res.plan.sample(cfg.horizon_s - 1e-9)
+    assert np.linalg.norm(v_end) < 0.05  # brakes to a stop
+
+
+def test_bad_input_raises_planner_error():
+    pl = Planner()
+    with pytest.raises(PlannerError):
+        pl.plan(np.array([np.nan, 0, 1]), np.zeros(3), np.zeros(3), [], 0.0)
+    with pytest.raises(PlannerError):
+        Planner(replace(PlannerConfig(), h=-1.0))
+
+
+def test_deadlock_detected_and_target_moves_right():
+    cfg = PlannerConfig()
+    pl = Planner(cfg)
+    # an agent held in place far from its goal: no progress for longer than the window
+    pos, goal = np.array([0.0, 0.0, 1.0]), np.array([1.5, 0.0, 1.0])
+    flags = []
+    for k in range(20):
+        res = pl.plan(pos, np.zeros(3), goal, [], k * cfg.h)
+        flags.append(res.deadlock)
+    assert any(flags)
+    target = pl._deadlock_target(pos, goal)
+    assert target[1] < goal[1]  # to the right of +x is -y
+
+
+def test_structure_reused_per_conflict_count():
+    pl = Planner()
+    nb = _head_on(pl, pl.config)
+    for k in range(5):
+        pl.plan(np.array([-1.0, 0.0, 1.0]), np.zeros(3), np.array([1.5, 0, 1.0]), [nb], k * 0.2)
+    assert set(pl._structs) <= {0, 1}

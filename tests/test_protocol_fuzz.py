@@ -1,0 +1,224 @@
+"""Property tests: ``decode`` only ever returns a valid message or raises ProtocolError."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import msgpack
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from protocol.codec import decode, encode
+from protocol.errors import ProtocolError
+from protocol.messages import MESSAGE_TYPES, Message, Mission, Plan, RunStatus, State, Truth
+
+FUZZ = settings(
+    max_examples=400,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
+
+HDR = {"sender": "a1", "seq": 0, "stamp_ns": 0}
+
+
+def _valid_samples() -> list[Message]:
+    rng = np.random.default_rng(3)
+    return [
+        Plan(
+            **HDR,
+            ctrl_pts_m=rng.normal(size=(6, 3)),
+            t0_ns=10,
+            horizon_s=3.0,
+            degree=3,
+            r_safe_m=0.3,
+            v_max_mps=1.5,
+            status="ok",
+        ),
+        State(**HDR, position_m=[0, 1, 2], velocity_m_s=[0, 0, 0], failsafe=True),
+        Mission(
+            **HDR,
+            goal_m=[1, 1, 1],
+            start_m=[0, 0, 0],
+            r_min_m=0.4,
+            bounds_min_m=[-1, -1, 0],
+            bounds_max_m=[2, 2, 2],
+        ),
+        Truth(
+            **HDR,
+            positions_m=rng.normal(size=(2, 3)),
+            velocities_m_s=rng.normal(size=(2, 3)),
+            ids=["a1", "a2"],
+            min_distance_m=1.0,
+            violations=0,
+            failsafe=[False, False],
+            sim_time_s=0.5,
+        ),
+        RunStatus(
+            **HDR,
+            phase="waiting",
+            alive=0,
+            expected=2,
+            arrived=0,
+            min_distance_m=0.0,
+            elapsed_s=0.0,
+            message="",
+        ),
+    ]
+
+
+SAMPLES = _valid_samples()
+SAMPLE_WIRE = [msgpack.unpackb(encode(m), raw=False) for m in SAMPLES]
+
+
+def assert_valid(msg: Message) -> None:
+    """What a successfully decoded message must satisfy."""
+    assert type(msg) in MESSAGE_TYPES.values()
+    for name in type(msg).ARRAY_FIELDS:
+        arr = getattr(msg, name)
+        assert isinstance(arr, np.ndarray)
+        assert arr.dtype == np.float64
+        assert np.isfinite(arr).all()
+        assert not arr.flags.writeable
+    for name in type(msg).FIELD_NAMES:
+        value = getattr(msg, name)
+        if isinstance(value, float):
+            assert math.isfinite(value)
+        if isinstance(value, int) and not isinstance(value, bool):
+            assert 0 <= value < 2**63
+    # Anything accepted must survive a round trip unchanged.
+    assert decode(encode(msg)) == msg
+
+
+def check(payload: bytes) -> None:
+    try:
+        msg = decode(payload)
+    except ProtocolError:
+        return
+    assert_valid(msg)
+
+
+# --------------------------------------------------------------------------- strategies
+
+scalars = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(min_value=-(2**63), max_value=2**64 - 1),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=40),
+    st.binary(max_size=20),
+    st.sampled_from(["ok", "Plan", "State", "a1", "shape", "data", "v", "type", ""]),
+)
+values = st.recursive(
+    scalars,
+    lambda children: st.one_of(
+        st.lists(children, max_size=8),
+        st.dictionaries(st.text(max_size=12), children, max_size=8),
+    ),
+    max_leaves=40,
+)
+field_names = st.sampled_from(
+    sorted({n for cls in MESSAGE_TYPES.values() for n in cls.FIELD_NAMES} | {"v", "type"})
+)
+
+
+# --------------------------------------------------------------------------- properties
+
+
+@FUZZ
+@given(st.binary(max_size=4096))
+def test_arbitrary_bytes(payload: bytes) -> None:
+    check(payload)
+
+
+@FUZZ
+@given(values)
+def test_arbitrary_msgpack_values(obj: Any) -> None:
+    check(msgpack.packb(obj, use_bin_type=True))
+
+
+@settings(FUZZ, max_examples=200)
+@given(
+    st.sampled_from(sorted(MESSAGE_TYPES)),
+    st.dictionaries(st.one_of(field_names, st.text(max_size=12)), values, max_size=10),
+)
+def test_random_maps_with_valid_header(tag: str, body: dict[str, Any]) -> None:
+    check(msgpack.packb({**body, "v": 1, "type": tag}, use_bin_type=True))
+
+
+@st.composite
+def mutated(draw: st.DrawFn) -> dict[str, Any]:
+    """A valid wire map with one to three random mutations."""
+    raw = dict(draw(st.sampled_from(SAMPLE_WIRE)))
+    for _ in range(draw(st.integers(1, 3))):
+        op = draw(st.sampled_from(["delete", "add", "replace", "array_item", "array_shape"]))
+        names = sorted(raw)
+        if op == "delete" and names:
+            raw.pop(draw(st.sampled_from(names)))
+        elif op == "add":
+            raw[draw(st.one_of(field_names, st.text(max_size=12)))] = draw(values)
+        elif op == "replace" and names:
+            raw[draw(st.sampled_from(names))] = draw(values)
+        else:
+            arrays = [k for k, v in raw.items() if isinstance(v, dict) and "data" in v]
+            if not arrays:
+                continue
+            name = draw(st.sampled_from(arrays))
+            arr = {"shape": list(raw[name]["shape"]), "data": list(raw[name]["data"])}
+            if op == "array_item" and arr["data"]:
+                i = draw(st.integers(0, len(arr["data"]) - 1))
+                arr["data"][i] = draw(
+                    st.one_of(st.floats(allow_nan=True, allow_infinity=True), scalars)
+                )
+            else:
+                arr["shape"] = draw(st.lists(st.integers(-2, 40), max_size=3))
+            raw[name] = arr
+    return raw
+
+
+@FUZZ
+@given(mutated())
+def test_mutated_valid_messages(raw: dict[str, Any]) -> None:
+    check(msgpack.packb(raw, use_bin_type=True))
+
+
+@FUZZ
+@given(st.sampled_from(SAMPLES), st.data())
+def test_truncated_or_flipped_valid_payloads(msg: Message, data: st.DataObject) -> None:
+    payload = bytearray(encode(msg))
+    cut = data.draw(st.integers(0, len(payload)))
+    check(bytes(payload[:cut]))
+    i = data.draw(st.integers(0, len(payload) - 1))
+    payload[i] ^= data.draw(st.integers(1, 255))
+    check(bytes(payload))
+
+
+@FUZZ
+@given(
+    st.lists(
+        st.lists(st.floats(min_value=-1e6, max_value=1e6), min_size=3, max_size=3),
+        min_size=4,
+        max_size=32,
+    ),
+    st.integers(1, 5),
+    st.floats(min_value=1e-3, max_value=60.0),
+)
+def test_valid_plans_round_trip(pts: list[list[float]], degree: int, horizon_s: float) -> None:
+    try:
+        plan = Plan(
+            **HDR,
+            ctrl_pts_m=pts,
+            t0_ns=0,
+            horizon_s=horizon_s,
+            degree=degree,
+            r_safe_m=0.2,
+            v_max_mps=1.0,
+            status="ok",
+        )
+    except ProtocolError as exc:
+        assert len(pts) <= degree, exc  # the only rule these inputs can break
+        return
+    out = decode(encode(plan), Plan)
+    assert out == plan
+    assert np.array_equal(out.ctrl_pts_m, np.asarray(pts, dtype=np.float64))
