@@ -10,7 +10,7 @@ PYTEST  := $(BIN)/python -m pytest
 $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -c constraints.txt -e '.[test,lint,bench]'
+	PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1 $(BIN)/pip install -q -c constraints.txt -e '.[test,lint,bench]'
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -22,7 +22,7 @@ test: $(STAMP)
 	$(PYTEST) -m "not slow" -q
 
 test-slow: $(STAMP)
-	$(PYTEST) -m "slow" -q
+	$(PYTEST) -m "slow" -q || [ $$? -eq 5 ]  # exit 5: no slow test selected
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -2,10 +2,15 @@
 
 A half-plane is ``w @ x <= beta`` on a position x [m] (world frame). With the ellipsoidal
 scaling Theta (diagonal, shape (3,)), distances are measured as ||(x_i - x_j) / theta||.
+
+The vectorized functions (:func:`conflict_entries`, :func:`half_planes`) serve the planner's
+hot path; :func:`first_conflict` and :func:`buffered_half_plane` are the same computations
+for one pair.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,8 +18,8 @@ import numpy as np
 
 @dataclass(frozen=True)
 class HalfPlane:
-    """``w @ x <= beta``; ``w`` shape (3,), ``beta`` [m-ish, scaled]; ``sample`` is the index
-    of the first predicted conflict that produced it."""
+    """``w @ x <= beta``; ``w`` shape (3,); ``sample`` is the index of the first predicted
+    conflict that produced it."""
 
     w: np.ndarray
     beta: float
@@ -27,81 +32,160 @@ def scaled_distances(p_i: np.ndarray, p_j: np.ndarray, theta: np.ndarray) -> np.
     return np.sqrt(np.einsum("ij,ij->i", d, d))
 
 
+def conflict_entries(
+    own: np.ndarray, preds: np.ndarray, first: np.ndarray, radius: np.ndarray,
+    theta: np.ndarray, in_conflict: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Positions of i and of each neighbour at the *entry* into the conflict radius.
+
+    own (S, 3): i's prediction; preds (K, S, 3): the neighbours'; first (K,): index of the
+    first sample inside ``radius`` (K,) for each. The entry is interpolated linearly between
+    samples first - 1 and first: the sampled positions alone would miss the approach
+    direction when two fast agents jump from well apart to already crossed between two
+    samples; the entry keeps the side each came from. Where ``in_conflict`` is False the
+    sample ``first`` itself is returned. Returns x_i (K, 3), x_j (K, 3).
+    """
+    kk = np.arange(len(first))
+    s0 = np.maximum(first - 1, 0)
+    pi0, pi1 = own[s0], own[first]
+    pj0, pj1 = preds[kk, s0], preds[kk, first]
+    d0 = (pj0 - pi0) / theta
+    e = (pj1 - pi1) / theta - d0
+    qa = np.einsum("kd,kd->k", e, e)
+    qb = 2.0 * np.einsum("kd,kd->k", d0, e)
+    qc = np.einsum("kd,kd->k", d0, d0) - radius * radius
+    disc = qb * qb - 4.0 * qa * qc
+    ok = (qa > 1e-12) & (disc >= 0.0) & (first > 0)
+    if in_conflict is not None:
+        ok &= in_conflict
+    root = (-qb - np.sqrt(np.maximum(disc, 0.0))) / np.where(ok, 2.0 * qa, 1.0)
+    a = np.where(ok, np.clip(root, 0.0, 1.0), 1.0)[:, None]
+    return pi0 + a * (pi1 - pi0), pj0 + a * (pj1 - pj0)
+
+
+def select_constraints(
+    own: np.ndarray, preds: np.ndarray, extra: np.ndarray, cooperative: np.ndarray, *,
+    detect_radius: float, guard_radius: float, r_plan: float, theta: np.ndarray,
+    tilt_rad: float, max_count: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Which neighbours to constrain and with which half-planes (the planner's hot path).
+
+    A neighbour is constrained when its prediction comes closer than ``detect_radius + extra``
+    (a conflict: the face at the entry into that radius), or, not on a collision course,
+    passes within ``guard_radius + extra`` (the face at the closest predicted approach, so
+    that no new plan can cut in between two replans). Conflicts come first, earliest first.
+    Returns the selected indices (k,), their first samples (k,), w (k, 3) and beta (k,).
+
+    The distance matrix is one numpy expression; the per-neighbour geometry (a handful of
+    3-vectors) runs on Python floats, which is several times faster than numpy at this size.
+    The result equals :func:`conflict_entries` followed by :func:`half_planes`.
+    """
+    n_s = own.shape[0]
+    d = (preds - own[None]) / theta
+    dist2 = np.einsum("ksd,ksd->ks", d, d)  # (K, S)
+    rad = detect_radius + extra
+    close = dist2 < (rad * rad)[:, None]
+    conflict = close.any(axis=1)
+    s_min = dist2.argmin(axis=1)
+    gr = guard_radius + extra
+    guard = ~conflict & (dist2[np.arange(len(extra)), s_min] < gr * gr)
+    picked = np.nonzero(conflict | guard)[0]
+    if not len(picked):
+        empty = np.zeros(0, dtype=int)
+        return empty, empty, np.zeros((0, 3)), np.zeros(0)
+    first_all = np.where(conflict, close.argmax(axis=1), s_min)
+    keys = sorted((int(first_all[j]) + (n_s if guard[j] else 0), int(j)) for j in picked)
+    keys = keys[:max_count]
+    th = theta.tolist()
+    ct, st = math.cos(tilt_rad), math.sin(tilt_rad)
+    own_l = own.tolist()
+    ws, betas, sel, firsts = [], [], [], []
+    for key, j in keys:
+        s1 = key % n_s
+        s0 = max(s1 - 1, 0)
+        pj = preds[j]
+        xi0, xi1 = own_l[s0], own_l[s1]
+        xj0, xj1 = pj[s0].tolist(), pj[s1].tolist()
+        a = 1.0
+        if key < n_s and s1 > 0:
+            r = float(rad[j])
+            d0 = [(xj0[c] - xi0[c]) / th[c] for c in range(3)]
+            e = [(xj1[c] - xi1[c]) / th[c] - d0[c] for c in range(3)]
+            qa = e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
+            qb = 2.0 * (d0[0] * e[0] + d0[1] * e[1] + d0[2] * e[2])
+            qc = d0[0] * d0[0] + d0[1] * d0[1] + d0[2] * d0[2] - r * r
+            disc = qb * qb - 4.0 * qa * qc
+            if qa > 1e-12 and disc >= 0.0:
+                a = min(max((-qb - math.sqrt(disc)) / (2.0 * qa), 0.0), 1.0)
+        xi = [xi0[c] + a * (xi1[c] - xi0[c]) for c in range(3)]
+        xj = [xj0[c] + a * (xj1[c] - xj0[c]) for c in range(3)]
+        n = [(xj[c] - xi[c]) / th[c] for c in range(3)]
+        norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+        n = [1.0, 0.0, 0.0] if norm < 1e-9 else [n[0] / norm, n[1] / norm, n[2] / norm]
+        n = [ct * n[0] - st * n[1], st * n[0] + ct * n[1], n[2]]
+        w = [n[c] / th[c] for c in range(3)]
+        if cooperative[j]:
+            beta = sum(w[c] * 0.5 * (xi[c] + xj[c]) for c in range(3)) - 0.5 * r_plan
+        else:
+            beta = sum(w[c] * xj[c] for c in range(3)) - r_plan
+        ws.append(w)
+        betas.append(beta - float(extra[j]))
+        sel.append(j)
+        firsts.append(s1)
+    return (np.array(sel, dtype=int), np.array(firsts, dtype=int), np.array(ws),
+            np.array(betas))
+
+
 def first_conflict(
     p_i: np.ndarray, p_j: np.ndarray, radius: float, theta: np.ndarray
 ) -> tuple[int, np.ndarray, np.ndarray] | None:
-    """Where two predictions, sampled at the same times (k, 3), first come closer than
-    ``radius`` [m, scaled]; None if they never do within the horizon.
-
-    Returns the first sample index ``s`` inside the radius and the two positions at the
-    *entry* into the radius, interpolated linearly between samples s - 1 and s. The
-    sampled positions alone would miss the approach direction when two fast agents jump
-    from well apart to already crossed between two samples; the entry point keeps the side
-    each came from.
-    """
-    dist = scaled_distances(p_i, p_j, theta)
-    close = np.nonzero(dist < radius)[0]
+    """Where two predictions, sampled at the same times (S, 3), first come closer than
+    ``radius`` [m, scaled]: (first sample inside, x_i, x_j at the entry), or None if they
+    never do within the horizon. See :func:`conflict_entries`."""
+    close = np.nonzero(scaled_distances(p_i, p_j, theta) < radius)[0]
     if not len(close):
         return None
-    s = int(close[0])
-    if s == 0:
-        return 0, p_i[0], p_j[0]
-    d0 = (p_j[s - 1] - p_i[s - 1]) / theta
-    d1 = (p_j[s] - p_i[s]) / theta
-    e = d1 - d0
-    # |d0 + a e| = radius, smallest a in [0, 1]
-    qa, qb, qc = float(e @ e), 2.0 * float(d0 @ e), float(d0 @ d0) - radius * radius
-    a = 1.0
-    if qa > 1e-12:
-        disc = qb * qb - 4 * qa * qc
-        if disc >= 0:
-            root = (-qb - np.sqrt(disc)) / (2 * qa)
-            a = min(max(root, 0.0), 1.0)
-    x_i = p_i[s - 1] + a * (p_i[s] - p_i[s - 1])
-    x_j = p_j[s - 1] + a * (p_j[s] - p_j[s - 1])
-    return s, x_i, x_j
+    s = np.array([int(close[0])])
+    x_i, x_j = conflict_entries(p_i, p_j[None], s, np.array([radius]), theta)
+    return int(s[0]), x_i[0], x_j[0]
 
 
-def _rotate_z(n: np.ndarray, angle_rad: float) -> np.ndarray:
-    c, s = np.cos(angle_rad), np.sin(angle_rad)
-    return np.array([c * n[0] - s * n[1], s * n[0] + c * n[1], n[2]])
+def half_planes(
+    x_i: np.ndarray, x_j: np.ndarray, radius: float, theta: np.ndarray, *,
+    cooperative: np.ndarray, extra: np.ndarray, tilt_rad: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Agent i's sides of the buffered Voronoi faces with K neighbours.
+
+    x_i, x_j (K, 3): the pairs of positions; cooperative (K,) bool: j also keeps clear, so
+    each keeps ``radius / 2`` from the bisector, else j is a fixed obstacle (lost, landed) and
+    i keeps the whole ``radius``; extra (K,): uncertainty [m] about j (a stale plan), taken
+    wholly by i. ``tilt_rad`` rotates every normal about world +z (counter-clockwise seen
+    from above), which makes every pair pass on the right; both agents rotating by the same
+    angle keeps the pair's half-planes parallel and ``radius`` apart, so the separation holds
+    along the tilted normal. Coincident points get the normal +x (a deterministic choice).
+    Returns w (K, 3) and beta (K,).
+    """
+    d = (x_j - x_i) / theta
+    norm = np.sqrt(np.einsum("kd,kd->k", d, d))
+    tiny = norm < 1e-9
+    d = np.where(tiny[:, None], np.array([1.0, 0.0, 0.0]), d)
+    n = d / np.where(tiny, 1.0, norm)[:, None]
+    if tilt_rad:
+        c, s = np.cos(tilt_rad), np.sin(tilt_rad)
+        n = np.stack([c * n[:, 0] - s * n[:, 1], s * n[:, 0] + c * n[:, 1], n[:, 2]], axis=1)
+    w = n / theta
+    mid = np.einsum("kd,kd->k", w, 0.5 * (x_i + x_j)) - 0.5 * radius
+    obstacle = np.einsum("kd,kd->k", w, x_j) - radius
+    beta = np.where(cooperative, mid, obstacle) - extra
+    return w, beta
 
 
 def buffered_half_plane(
-    x_i: np.ndarray,
-    x_j: np.ndarray,
-    radius: float,
-    theta: np.ndarray,
-    *,
-    cooperative: bool = True,
-    extra: float = 0.0,
-    tilt_rad: float = 0.0,
-    tie_break: np.ndarray | None = None,
-    sample: int = 0,
+    x_i: np.ndarray, x_j: np.ndarray, radius: float, theta: np.ndarray, *,
+    cooperative: bool = True, extra: float = 0.0, tilt_rad: float = 0.0, sample: int = 0,
 ) -> HalfPlane:
-    """Agent i's side of the buffered Voronoi face between positions ``x_i`` and ``x_j``.
-
-    cooperative: j also keeps clear, so each keeps ``radius / 2`` from the bisector; a
-    non-cooperative j (lost, landed) is a fixed obstacle and i keeps the whole ``radius``.
-    extra: uncertainty [m] about j's position (a stale plan), taken wholly by i.
-    tilt_rad: rotates the normal about the world z axis (counter-clockwise seen from above),
-    which makes every pair pass on the right; both agents rotating the same way keeps their
-    half-planes parallel and ``radius`` apart, so the separation still holds along the
-    tilted normal.
-    tie_break: normal to use when the two points coincide (a deterministic choice).
-    """
-    theta = np.asarray(theta, dtype=float)
-    d = (x_j - x_i) / theta
-    norm = float(np.linalg.norm(d))
-    if norm < 1e-9:
-        d = np.array([1.0, 0.0, 0.0]) if tie_break is None else np.asarray(tie_break, float)
-        norm = float(np.linalg.norm(d))
-    n = d / norm
-    if tilt_rad:
-        n = _rotate_z(n, tilt_rad)
-    w = n / theta
-    if cooperative:
-        beta = float(w @ (0.5 * (x_i + x_j))) - 0.5 * radius - extra
-    else:
-        beta = float(w @ x_j) - radius - extra
-    return HalfPlane(w=w, beta=beta, sample=sample)
+    """One pair's :func:`half_planes`."""
+    w, beta = half_planes(np.atleast_2d(x_i), np.atleast_2d(x_j), radius, np.asarray(theta, float),
+                          cooperative=np.array([cooperative]), extra=np.array([extra]),
+                          tilt_rad=tilt_rad)
+    return HalfPlane(w=w[0], beta=float(beta[0]), sample=sample)

@@ -24,7 +24,7 @@ import numpy as np
 from scipy import sparse
 
 from agent.bspline import SplineBasis
-from agent.bvc import buffered_half_plane, first_conflict, scaled_distances
+from agent.bvc import select_constraints
 
 
 class PlannerError(Exception):
@@ -179,7 +179,12 @@ class Planner:
         self.basis = SplineBasis(cfg.degree, cfg.n_ctrl, cfg.horizon_s)
         n = cfg.n_ctrl
         self.n_fixed = 2  # position and velocity continuity (C1); see docs/architecture.md
-        self.n_free = nf = n - self.n_fixed
+        # Plans end at rest: the last two control points coincide, so the decision variables
+        # are the free points but the last, y, with P_free = E @ y.
+        nf_full = n - self.n_fixed
+        self._E = np.eye(nf_full)[:, : nf_full - 1]
+        self._E[-1, -1] = 1.0
+        self.n_free = nf = nf_full - 1
         self.sample_times = np.arange(cfg.n_samples + 1) * cfg.h  # s = 0..Np
         self._theta = np.asarray(cfg.theta, dtype=float)
         self._lb = np.asarray(cfg.bounds_min, dtype=float)
@@ -192,8 +197,9 @@ class Planner:
         bacc = self.basis.basis(self.sample_times, 2)  # (Np + 1, n)
         weights = np.ones(cfg.n_samples)
         weights[-1] += cfg.terminal_weight
-        bf, bx = bpos[:, self.n_fixed :], bpos[:, : self.n_fixed]
-        af, ax = bacc[:, self.n_fixed :], bacc[:, : self.n_fixed]
+        E = self._E
+        bf, bx = bpos[:, self.n_fixed :] @ E, bpos[:, : self.n_fixed]
+        af, ax = bacc[:, self.n_fixed :] @ E, bacc[:, : self.n_fixed]
         # Cost per axis a: 0.5 x'H_a x + (G_a @ Pfix_a + hvec_a * g_a)' x
         self._hess = []
         self._g_fix = []
@@ -203,18 +209,22 @@ class Planner:
             self._hess.append(2.0 * (qa * bf.T @ (weights[:, None] * bf) + ra * af.T @ af))
             self._g_fix.append(2.0 * (qa * bf.T @ (weights[:, None] * bx) + ra * af.T @ ax))
             self._g_goal.append(-2.0 * qa * bf.T @ weights)
+        # first control point that shapes the trajectory from each sample on
+        self._segment_first_point = np.array(
+            [self.basis.segment_of(t) for t in self.sample_times], dtype=int)
         self._g_fix_all = np.stack(self._g_fix)  # (3, nf, n_fixed)
         self._g_goal_all = np.stack(self._g_goal)  # (3, nf)
         # Dynamic limits on control points (convex hull): rows on the free points.
         vm, am = self.basis.vel_map, self.basis.acc_map
-        self._vel_rows = [i for i in range(vm.shape[0]) if np.any(vm[i, self.n_fixed :])]
-        self._acc_rows = [i for i in range(am.shape[0]) if np.any(am[i, self.n_fixed :])]
-        self._vf, self._vx = vm[self._vel_rows, self.n_fixed :], vm[self._vel_rows, : self.n_fixed]
-        self._af, self._ax = am[self._acc_rows, self.n_fixed :], am[self._acc_rows, : self.n_fixed]
+        vm_y, am_y = vm[:, self.n_fixed :] @ E, am[:, self.n_fixed :] @ E
+        self._vel_rows = [i for i in range(vm.shape[0]) if np.any(np.abs(vm_y[i]) > 1e-12)]
+        self._acc_rows = [i for i in range(am.shape[0]) if np.any(np.abs(am_y[i]) > 1e-12)]
+        self._vf, self._vx = vm_y[self._vel_rows], vm[self._vel_rows, : self.n_fixed]
+        self._af, self._ax = am_y[self._acc_rows], am[self._acc_rows, : self.n_fixed]
         # Braking fallback: the free points minimizing acceleration and sampled speed,
         # with position and velocity pinned; a fixed linear map of the pinned points.
         bvel = self.basis.basis(self.sample_times, 1)
-        vf, vx = bvel[:, self.n_fixed :], bvel[:, : self.n_fixed]
+        vf, vx = bvel[:, self.n_fixed :] @ E, bvel[:, : self.n_fixed]
         hb = af.T @ af + 4.0 * vf.T @ vf + 1e-9 * np.eye(nf)
         self._brake = -np.linalg.solve(hb, af.T @ ax + 4.0 * vf.T @ vx)  # (nf, n_fixed)
         self._structs: dict[int, _QpStructure] = {}
@@ -225,6 +235,7 @@ class Planner:
         self._deadlock_until = -math.inf
         self.prev_plan: Plan | None = None
         self._last: tuple[_QpStructure, np.ndarray] | None = None
+        self._last_obj = float("nan")
 
     # ------------------------------------------------------------------ structure
     @staticmethod
@@ -257,13 +268,6 @@ class Planner:
         def var(axis: int, f: int) -> int:
             return axis * nf + f
 
-        # the plan ends at rest: P[n-1] - P[n-2] = 0 (zero cone, 3 rows)
-        for a in range(3):
-            for f, sign in ((nf - 1, 1.0), (nf - 2, -1.0)):
-                rows.append(r)
-                cols.append(var(a, f))
-                vals.append(sign)
-            r += 1
 
         # position box: x <= ub, -x <= -lb
         for a in range(3):
@@ -322,12 +326,12 @@ class Planner:
         blocks.append(sparse.identity(k, format="csc") * (2.0 * self.config.eta))
         p = sparse.triu(sparse.block_diag(blocks, format="csc")).tocsc()
         b = np.zeros(m)
-        b[3 : 3 + 6 * nf] = np.stack([np.repeat(self._ub, nf), -np.repeat(self._lb, nf)],
+        b[: 6 * nf] = np.stack([np.repeat(self._ub, nf), -np.repeat(self._lb, nf)],
                                      axis=-1).ravel()
         q = np.zeros(nx)
-        cones = [clarabel.ZeroConeT(3), clarabel.NonnegativeConeT(m - 3)]
+        cones = [clarabel.NonnegativeConeT(m)]
         solver = clarabel.DefaultSolver(p, q, a_csc, b, cones, self._settings)
-        st = _QpStructure(k, solver, a_data, b, q, nb_entries, a_csc, p, cones, 3 + 6 * nf)
+        st = _QpStructure(k, solver, a_data, b, q, nb_entries, a_csc, p, cones, 6 * nf)
         self._structs[k] = st
         return st
 
@@ -373,25 +377,17 @@ class Planner:
         # detection radius), or, not on a collision course but passing within the guard
         # radius: keep the whole new plan on our side of the face at the closest predicted
         # approach, so that no new plan can cut in between two replans.
-        found: list[tuple[tuple[int, np.ndarray, np.ndarray], NeighbourPrediction]] = []
+        k = 0
+        conflict_ids: tuple[str, ...] = ()
         if neighbours:
-            preds = np.stack([nb.positions for nb in neighbours])  # (K, S, 3)
-            extra = np.array([nb.extra_m for nb in neighbours])
-            diff = (preds - own[None]) / self._theta
-            dist = np.sqrt(np.einsum("ksd,ksd->ks", diff, diff))  # (K, S)
-            radius = cfg.detect_factor * r_plan + extra
-            close = dist < radius[:, None]
-            n_s = len(self.sample_times)
-            for j in np.nonzero(close.any(axis=1) | (dist.min(axis=1) < cfg.guard_radius + extra))[0]:
-                nb = neighbours[j]
-                hit = first_conflict(own, nb.positions, float(radius[j]), self._theta)
-                if hit is None:
-                    s_min = int(np.argmin(dist[j]))
-                    hit = (s_min + n_s, own[s_min], nb.positions[s_min])
-                found.append((hit, nb))
-            found.sort(key=lambda e: e[0][0])
-            found = found[: cfg.max_conflicts]
-        k = len(found)
+            sel, first, w, beta = select_constraints(
+                own, np.stack([nb.positions for nb in neighbours]),
+                np.array([nb.extra_m for nb in neighbours]),
+                np.array([nb.cooperative for nb in neighbours]),
+                detect_radius=cfg.detect_factor * r_plan, guard_radius=cfg.guard_radius,
+                r_plan=r_plan, theta=self._theta, tilt_rad=tilt, max_count=cfg.max_conflicts)
+            k = len(sel)
+            conflict_ids = tuple(neighbours[j].id for j in sel)
         st = self._structure(k)
         fixed = self.fixed_points(position, velocity)
         nf = self.n_free
@@ -411,15 +407,7 @@ class Planner:
         # neighbour rows: the free points that shape the trajectory from the conflict on
         # (for 6 control points, degree 3 and two pinned points: all free points)
         if k:
-            n_s = len(self.sample_times)
-            w = np.empty((k, 3))
-            beta = np.empty(k)
-            first_pt = np.empty(k, dtype=int)
-            for j, ((ell, x_i, x_j), nb) in enumerate(found):
-                pl = buffered_half_plane(x_i, x_j, r_plan, self._theta, cooperative=nb.cooperative,
-                                         extra=nb.extra_m, tilt_rad=tilt, sample=ell)
-                w[j], beta[j] = pl.w, pl.beta
-                first_pt[j] = self.basis.segment_of(self.sample_times[ell % n_s])
+            first_pt = self._segment_first_point[first]
             mask = (np.arange(nf)[None, :] + self.n_fixed) >= first_pt[:, None]  # (k, nf)
             st.a_data[st.nb_pos] = w[:, None, :] * mask[:, :, None]
             b[r : r + k * nf] = np.where(mask, beta[:, None], 1e6).ravel()
@@ -439,9 +427,10 @@ class Planner:
             status = str(sol.status)
         qp_ms = (time.perf_counter() - t_qp) * 1e3
         solve_ms = float(sol.solve_time) * 1e3
+        self._last_obj = float(sol.obj_val)
         if status in ("Solved", "AlmostSolved"):
             x = np.asarray(sol.x)
-            free = x[: 3 * nf].reshape(3, nf).T
+            free = self._E @ x[: 3 * nf].reshape(3, nf).T
             slack = x[3 * nf :]
             ctrl = np.vstack([fixed, free])
             result_status = PlanStatus.OK
@@ -462,21 +451,24 @@ class Planner:
             slack_max=max(slack_max, 0.0),
             conflicts=k,
             deadlock=deadlock,
-            conflict_ids=tuple(nb.id for _, nb in found),
+            conflict_ids=conflict_ids,
         )
 
     def export_qp(self) -> dict[str, object]:
         """The last QP as solved: P (upper triangle, CSC), q, A (CSC), b and the number of
-        leading equality rows; ``A x + s = b``, s in {0}^n_eq x R+^(m - n_eq). For
+        leading equality rows (none); ``A x + s = b``, s in R+^m. For
         benchmarks against other solvers."""
+        if self._last is None:
+            raise PlannerError("no QP solved yet")
         st, q = self._last
         a = sparse.csc_matrix((st.a_data.copy(), st.a_matrix.indices, st.a_matrix.indptr),
                               shape=st.a_matrix.shape)
-        return {"P": st.p.copy(), "q": q.copy(), "A": a, "b": st.b.copy(), "n_eq": 3}
+        return {"P": st.p.copy(), "q": q.copy(), "A": a, "b": st.b.copy(), "n_eq": 0,
+                "obj": self._last_obj}
 
     def braking_ctrl(self, fixed: np.ndarray) -> np.ndarray:
         """The fallback: keep the measured position and velocity, brake smoothly to a stop."""
-        return np.vstack([fixed, self._brake @ fixed])
+        return np.vstack([fixed, self._E @ (self._brake @ fixed)])
 
     def hover_plan(self, position: np.ndarray, now: float) -> Plan:
         """A plan that holds ``position`` [m] (before the first period, or when landed)."""

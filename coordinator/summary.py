@@ -17,13 +17,11 @@ def _f(v: Any, fmt: str) -> str:
 
 def summary_table(report: dict[str, Any]) -> str:
     """A small fixed-width table of one run report (keys of `swarm simulate --json`)."""
-    rows = [("", "this run")]
     paper = PAPER_TABLE2.get(report["scenario"])
-    if paper:
-        rows[0] = ("", "this run", "paper (Table 2)")
+    rows: list[tuple[str, ...]] = [("", "this run", "paper (Table 2)") if paper else ("", "this run")]
     r_min = report.get("r_min_m", 0.3)
 
-    def add(label: str, ours: str, theirs: str | None = None) -> None:
+    def add(label: str, ours: str, theirs: str = "") -> None:
         rows.append((label, ours, theirs) if paper else (label, ours))
 
     add("scenario", str(report["scenario"]), str(report["scenario"]))

@@ -204,10 +204,10 @@ def parse_scenario(data: dict[str, Any], src: str = "<scenario>") -> Scenario:
         pts = np.array([getattr(a, k) for a in agents])
         for i in range(len(agents)):
             for j in range(i + 1, len(agents)):
-                d = float(np.linalg.norm(pts[i] - pts[j]))
-                if d < r_min:
+                gap = float(np.linalg.norm(pts[i] - pts[j]))
+                if gap < r_min:
                     raise _err(src, f"agents[{j}].{k}", list(pts[j]),
-                               f"only {d:.3f} m from agents[{i}].{k}; must be >= r_min = {r_min}")
+                               f"only {gap:.3f} m from agents[{i}].{k}; must be >= r_min = {r_min}")
     planner = _planner_overrides(src, data.get("planner", {}))
     net_raw = data.get("network", {})
     if not isinstance(net_raw, dict):

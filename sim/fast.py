@@ -13,22 +13,16 @@ from __future__ import annotations
 import heapq
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from agent.config import planner_config_for
 from agent.neighbours import NeighbourPlan, NeighbourTable
-from agent.planner import Planner, PlannerConfig, PlanResult
+from agent.planner import Planner, PlanResult
 from protocol.scenario import NetworkSpec, Scenario
 from sim.plant import Plant, PlantConfig, min_pair_distance
-
-
-def planner_config_for(scenario: Scenario, **overrides: Any) -> PlannerConfig:
-    """The planner settings a scenario asks for: its bounds, r_min and [planner] table."""
-    base = PlannerConfig(r_min=scenario.r_min, bounds_min=scenario.bounds_min,
-                         bounds_max=scenario.bounds_max)
-    return replace(base, **{**scenario.planner, **overrides})
 
 
 class SimNetwork:
@@ -137,7 +131,7 @@ def simulate(
     tables = [NeighbourTable(ids[i], stale_after_s) for i in range(n)]
     net = SimNetwork(scenario.network)
     h = cfg.h
-    sub = int(round(h / plant_dt))
+    sub = round(h / plant_dt)
     if sub < 1 or abs(sub * plant_dt - h) > 1e-9:
         raise ValueError(f"plant_dt {plant_dt} must divide the control period {h}")
     offsets = np.arange(sub) * plant_dt
@@ -197,7 +191,7 @@ def simulate(
                 violations += 1
             dist_goal = np.linalg.norm(plant.positions - goals, axis=1)
             inside = dist_goal <= scenario.goal_tolerance
-            for i in np.nonzero(inside)[0]:
+            for i in np.nonzero(inside)[0].tolist():
                 if arrived_at[i] is None:
                     arrived_at[i] = ts + plant_dt
             if termination is None and inside.all():

@@ -72,7 +72,7 @@ def test_first_conflict_entry_keeps_approach_side():
     t = np.linspace(0, 1, 6)[:, None]
     pi = np.hstack([0.6 - 1.2 * t, np.zeros_like(t), np.ones_like(t)])
     pj = np.hstack([-0.6 + 1.2 * t, np.zeros_like(t), np.ones_like(t)])
-    s, xi, xj = first_conflict(pi, pj, 0.4, np.ones(3))
+    _s, xi, xj = first_conflict(pi, pj, 0.4, np.ones(3))
     assert np.linalg.norm(xi - xj) == pytest.approx(0.4)
     assert xi[0] > xj[0]  # i still on its own side at the entry
     assert first_conflict(pi + [0, 5, 0], pj, 0.4, np.ones(3)) is None

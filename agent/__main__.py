@@ -1,0 +1,68 @@
+"""`python -m agent` / `swarm agent`: parse the arguments, call :func:`agent.app.run`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from protocol.errors import SwarmError
+from protocol.session import ZenohConfig
+
+
+def _vec3(text: str) -> tuple[float, float, float]:
+    try:
+        x, y, z = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected x,y,z in metres, got {text!r}") from None
+    return (x, y, z)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="swarm agent",
+        description="Run one drone's agent: plan every 0.2 s against the neighbours' plans "
+        "(buffered Voronoi cells, Clarabel QP), publish the plan over Zenoh, fly the vehicle. "
+        "Without a goal (no --scenario/--goal and no mission from the coordinator) it holds "
+        "its position. Stops cleanly on Ctrl-C/SIGTERM.",
+    )
+    p.add_argument("--id", required=True, help="agent id ([A-Za-z0-9_-]{1,32})")
+    p.add_argument("--swarm-id", default="default", help="swarm id (key prefix swarm/<id>/)")
+    p.add_argument("--scenario", help="scenario to take the goal, bounds and planner from")
+    p.add_argument("--goal", type=_vec3, help="goal x,y,z [m] (overrides the scenario's)")
+    p.add_argument("--no-wait", action="store_true",
+                   help="fly at once instead of waiting for the coordinator's start")
+    p.add_argument("--vehicle", choices=["sim", "mavsdk"], default="sim")
+    p.add_argument("--mavlink", default="udpin://0.0.0.0:14540",
+                   help="MAVSDK connection URL (--vehicle mavsdk)")
+    p.add_argument("--origin", type=_vec3, default=(0.0, 0.0, 0.0),
+                   help="world ENU position x,y,z [m] of the vehicle's NED origin (mavsdk)")
+    p.add_argument("--setpoint-hz", type=float, default=50.0, help="setpoint rate (>= 50)")
+    p.add_argument("--zenoh-mode", choices=["client", "peer"], default="client")
+    p.add_argument("--zenoh-connect", default="tcp/127.0.0.1:7447",
+                   help="router endpoint(s), comma-separated")
+    p.add_argument("--zenoh-listen", default=None, help="endpoints to listen on (peer mode)")
+    p.add_argument("--lease", type=float, default=2.0,
+                   help="zenoh link lease [s]: a frozen agent is noticed after this long")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from agent.app import AgentConfig, run
+
+    try:
+        zc = ZenohConfig.from_cli(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect,
+                                  lease_s=args.lease)
+        cfg = AgentConfig(agent_id=args.id, swarm=args.swarm_id, scenario=args.scenario,
+                          goal=args.goal, vehicle=args.vehicle, mavlink=args.mavlink,
+                          origin=args.origin, zenoh=zc, wait_for_start=not args.no_wait,
+                          setpoint_hz=args.setpoint_hz)
+        return run(cfg)
+    except (SwarmError, ValueError) as exc:
+        print(f"swarm agent: error: {exc}", file=sys.stderr, flush=True)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

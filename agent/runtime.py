@@ -1,0 +1,268 @@
+"""The agent's control loop: read the state, take the neighbours' newest plans, plan,
+publish, send the setpoint, publish telemetry. Pure: the clock, the sleep, the vehicle and
+the transport are injected; this module never imports zenoh or mavsdk.
+
+Timing: periods start on absolute deadlines ``t_k = t_0 + k h`` of the injected clock (no
+drift). A period whose start is later than its deadline by more than ``h / 2`` is counted
+as missed and skipped; the loop moves on to the next deadline that can still be met.
+
+Modes: an agent without a goal, or with one but (``wait_for_start``) before the
+coordinator's ``start``, or after ``stop``/``hold``/``land``, *holds*: it keeps planning
+with its hold point as the goal (so it still gives way) and publishes those plans with
+status ``hold``, so that the others avoid it.
+
+Lost neighbours: the neighbour table holds a neighbour whose liveliness vanished at its
+predicted position. A vehicle that stops receiving setpoints keeps tracking its last one
+(position with velocity feed-forward) until its failsafe brakes it, so it can end up
+further along: up to about ``lost_drift_s`` times its speed at the loss. The runtime
+therefore adds fixed obstacles along that segment (see docs/architecture.md).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from agent.bspline import SplineBasis
+from agent.neighbours import NeighbourPlan, NeighbourTable
+from agent.planner import NeighbourPrediction, Planner, PlannerConfig, PlanResult
+from agent.transport import Transport
+from agent.vehicles.base import Vehicle
+from protocol.messages import Command, Mission, Plan, PlanStatus, Telemetry
+
+__all__ = ["AgentRuntime", "RuntimeConfig", "StepReport"]
+
+Clock = Callable[[], float]
+Sleep = Callable[[float], Awaitable[None]]
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """Settings of one agent's loop. Units: m, s."""
+
+    agent_id: str
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    goal: tuple[float, float, float] | None = None  # known goal (e.g. from --scenario)
+    goal_tolerance: float = 0.1  # arrived: within this of the goal [m]
+    wait_for_start: bool = True  # fly only after the coordinator's "start"
+    stale_after_s: float = 0.5  # neighbour plans older than this grow their radius
+    lost_drift_s: float = 0.6  # a lost vehicle may coast this long times its speed [s]
+    lost_extra_m: float = 0.1  # extra radius around a lost vehicle's obstacles [m]
+
+
+@dataclass(frozen=True)
+class StepReport:
+    """What one period did (for tests and logs)."""
+
+    result: PlanResult
+    plan: Plan
+    telemetry: Telemetry
+    neighbours: list[NeighbourPrediction]
+
+
+class _Sink:
+    """Forwards transport events to the neighbour table and remembers, per neighbour, the
+    newest plan and when its liveliness vanished (thread-safe through the table's lock and
+    the GIL: single assignments only)."""
+
+    def __init__(self, table: NeighbourTable) -> None:
+        self.table = table
+        self.last: dict[str, NeighbourPlan] = {}
+        self.lost_at: dict[str, float] = {}
+
+    def offer(self, plan: NeighbourPlan) -> bool:
+        kept = self.table.offer(plan)
+        if kept:
+            self.last[plan.sender] = plan
+        return kept
+
+    def mark_lost(self, sender: str, now: float) -> None:
+        self.table.mark_lost(sender, now)
+        self.lost_at.setdefault(sender, now)
+
+    def mark_alive(self, sender: str) -> None:
+        self.table.mark_alive(sender)
+        self.lost_at.pop(sender, None)
+
+
+class AgentRuntime:
+    """One agent: call :meth:`step` each period, or :meth:`run` to loop on deadlines."""
+
+    def __init__(
+        self,
+        config: RuntimeConfig,
+        vehicle: Vehicle,
+        transport: Transport,
+        clock: Clock,
+        sleep: Sleep = asyncio.sleep,
+    ) -> None:
+        self.config = config
+        self.vehicle = vehicle
+        self.transport = transport
+        self.clock = clock
+        self.sleep = sleep
+        self.planner = Planner(config.planner)
+        self.table = NeighbourTable(config.agent_id, config.stale_after_s)
+        self._sink = _Sink(self.table)
+        self.goal: np.ndarray | None = (
+            None if config.goal is None else np.asarray(config.goal, dtype=float)
+        )
+        self._mission: Mission | None = None
+        self._hold: np.ndarray | None = None
+        self.plan_seq = 0
+        self.telemetry_seq = 0
+        self.periods = 0  # periods run
+        self.missed_periods = 0  # periods started late by more than h/2, or skipped
+        self.no_state_periods = 0  # periods without a vehicle state yet
+        self.last: StepReport | None = None
+        self._started = False
+        self._bases: dict[tuple[int, int, float], SplineBasis] = {}
+
+    # ------------------------------------------------------------------ lifecycle
+    def start_transport(self) -> None:
+        """Let the transport deliver neighbour events into this agent's table."""
+        if not self._started:
+            self.transport.start(self._sink)
+            self._started = True
+
+    async def run(self, stop: asyncio.Event) -> None:
+        """Loop on absolute deadlines until ``stop`` is set."""
+        self.start_transport()
+        h = self.planner.config.h
+        deadline = self.clock()
+        while not stop.is_set():
+            now = self.clock()
+            if now - deadline > 0.5 * h:
+                self.missed_periods += 1  # late by more than h/2: skip this deadline
+                deadline += h
+                continue
+            if now < deadline:
+                await self.sleep(deadline - now)
+                continue
+            self.step(now)
+            self.periods += 1
+            deadline += h
+
+    # ------------------------------------------------------------------ one period
+    def flying(self) -> bool:
+        """True when the agent flies to its goal (else it holds)."""
+        if self.goal is None:
+            return False
+        cmd = self.transport.latest_command()
+        if cmd in (Command.STOP, Command.HOLD, Command.LAND):
+            return False
+        return cmd == Command.START or not self.config.wait_for_start
+
+    def _apply_mission(self) -> None:
+        mission = self.transport.latest_mission()
+        if mission is None or mission is self._mission:
+            return
+        self._mission = mission
+        self.goal = np.array(mission.goal_m, dtype=float)
+        cfg = self.planner.config
+        new = replace(cfg, r_min=mission.r_min_m,
+                      bounds_min=tuple(float(x) for x in mission.bounds_min_m),
+                      bounds_max=tuple(float(x) for x in mission.bounds_max_m))
+        if new != cfg:
+            self.planner = Planner(new)
+
+    def _lost_obstacles(self, now: float) -> list[NeighbourPrediction]:
+        """Fixed obstacles along the segment a lost neighbour may coast (see module doc)."""
+        out = []
+        n_s = len(self.planner.sample_times)
+        for sender, t_lost in list(self._sink.lost_at.items()):
+            plan = self._sink.last.get(sender)
+            if plan is None:
+                continue
+            key = (plan.degree, len(plan.ctrl), plan.horizon_s)
+            basis = self._bases.get(key)
+            if basis is None:
+                basis = self._bases[key] = SplineBasis(*key)
+            p, v, _ = basis.evaluate(plan.ctrl, t_lost - plan.t0)
+            drift = self.config.lost_drift_s * v
+            n_pts = max(1, math.ceil(float(np.linalg.norm(drift)) / 0.2))
+            for k in range(1, n_pts + 1):
+                q = p + drift * (k / n_pts)
+                out.append(NeighbourPrediction(sender, np.repeat(q[None, :], n_s, 0),
+                                               self.config.lost_extra_m, cooperative=False))
+        return out
+
+    def step(self, now: float) -> StepReport | None:
+        """One period at time ``now`` [s]; None while the vehicle has no state yet."""
+        state = self.vehicle.latest_state()
+        if state is None:
+            self.no_state_periods += 1
+            return None
+        self._apply_mission()
+        cfg = self.planner.config
+        pos = np.asarray(state.position, dtype=float)
+        vel = np.asarray(state.velocity, dtype=float)
+        flying = self.flying()
+        if flying:
+            self._hold = None
+            target = self.goal
+        else:
+            if self._hold is None:
+                self._hold = pos.copy()
+            target = self._hold
+        assert target is not None
+        preds = self.table.predictions(now, self.planner.sample_times)
+        lost_ids = set(self._sink.lost_at)
+        preds = [
+            replace(p, extra_m=p.extra_m + self.config.lost_extra_m)
+            if not p.cooperative and p.id in lost_ids else p
+            for p in preds
+        ]
+        obstacles = preds + self._lost_obstacles(now)
+        result = self.planner.plan(pos, vel, target, obstacles, now)
+        if result.status != "ok":
+            status = PlanStatus.FALLBACK
+        else:
+            status = PlanStatus.OK if flying else PlanStatus.HOLD
+        now_ns = max(0, round(now * 1e9))
+        plan_msg = Plan(
+            sender=self.config.agent_id, seq=self.plan_seq, stamp_ns=now_ns,
+            ctrl_pts_m=result.plan.ctrl, t0_ns=now_ns, horizon_s=cfg.horizon_s,
+            degree=cfg.degree, r_safe_m=cfg.r_plan,
+            v_max_mps=float(np.linalg.norm(cfg.v_max)), status=status,
+        )
+        self.plan_seq += 1
+        self.transport.publish_plan(plan_msg)
+        self.vehicle.follow(result.plan.sample)
+        ages = self.table.ages(now)
+        in_use = [max(0.0, ages[p.id]) for p in preds if p.cooperative and p.id in ages]
+        goal = self.goal if self.goal is not None else target
+        arrived = flying and float(np.linalg.norm(pos - goal)) <= self.config.goal_tolerance
+        blocked_by = "" if arrived or not flying else self._blocked_by(goal, obstacles)
+        tel = Telemetry(
+            sender=self.config.agent_id, seq=self.telemetry_seq, stamp_ns=now_ns,
+            qp_ms=max(0.0, result.qp_ms), step_ms=max(0.0, result.step_ms),
+            status=str(status), slack_max=max(0.0, result.slack_max),
+            conflicts=result.conflicts, neighbours=len(preds),
+            oldest_plan_age_s=max(in_use, default=0.0),
+            missed_periods=self.missed_periods,
+            invalid_dropped=self.transport.invalid_dropped(),
+            arrived=bool(arrived), goal_m=goal, blocked_by=blocked_by,
+        )
+        self.telemetry_seq += 1
+        self.transport.publish_telemetry(tel)
+        self.last = StepReport(result, plan_msg, tel, preds)
+        return self.last
+
+    def _blocked_by(self, goal: np.ndarray, obstacles: list[NeighbourPrediction]) -> str:
+        """The nearest fixed obstacle (lost or landed neighbour) that keeps this agent from
+        its goal: one closer to the goal than the planning radius plus its extra radius,
+        minus the arrival tolerance; ``""`` if none."""
+        cfg = self.planner.config
+        best, best_d = "", math.inf
+        for p in obstacles:
+            if p.cooperative:
+                continue
+            d = float(np.linalg.norm(p.positions[0] - goal))
+            if d < cfg.r_plan + p.extra_m - self.config.goal_tolerance and d < best_d:
+                best, best_d = p.id, d
+        return best

@@ -1,0 +1,74 @@
+"""What the agent runtime needs of the network, as a protocol (no zenoh here).
+
+The runtime publishes its plan and telemetry through a :class:`Transport` and reads the
+newest mission and swarm command from it. Neighbour plans and liveliness events go from the
+transport straight into a :class:`NeighbourSink` (the runtime's
+:class:`agent.neighbours.NeighbourTable`), on whatever thread the transport receives them.
+
+Implementations: :mod:`agent.zenoh_transport` (Eclipse Zenoh) and the fakes in
+``tests/test_runtime.py``.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from agent.neighbours import NeighbourPlan
+from protocol.messages import Command, Mission, Plan, Telemetry
+
+__all__ = ["NeighbourSink", "Transport", "neighbour_plan_from_wire"]
+
+
+class NeighbourSink(Protocol):
+    """Where a transport delivers what it hears of the neighbours (thread-safe)."""
+
+    def offer(self, plan: NeighbourPlan) -> bool:
+        """A neighbour's plan arrived; True if it was newer than the one held."""
+
+    def mark_lost(self, sender: str, now: float) -> None:
+        """``sender``'s liveliness vanished at ``now`` [s, shared clock]."""
+
+    def mark_alive(self, sender: str) -> None:
+        """``sender``'s liveliness (re)appeared."""
+
+
+class Transport(Protocol):
+    """The agent's link to the swarm."""
+
+    def start(self, sink: NeighbourSink) -> None:
+        """Declare everything and begin delivering neighbour events into ``sink``."""
+
+    def publish_plan(self, plan: Plan) -> None:
+        """Send this period's plan to every neighbour (never blocks)."""
+
+    def publish_telemetry(self, telemetry: Telemetry) -> None:
+        """Send this period's health figures (never blocks)."""
+
+    def latest_mission(self) -> Mission | None:
+        """The newest valid mission for this agent, or None before the first."""
+
+    def latest_command(self) -> Command | None:
+        """The newest swarm command (start, stop, land, hold), or None before the first."""
+
+    def invalid_dropped(self) -> int:
+        """Received messages dropped as invalid, spoofed or stale so far."""
+
+    def close(self) -> None:
+        """Undeclare everything (idempotent)."""
+
+
+def neighbour_plan_from_wire(msg: Plan) -> NeighbourPlan:
+    """A validated wire plan as the neighbour table holds it: ``t0`` [s] on the shared
+    (wall) clock, the spline layout, and the sender's speed bound [m/s]."""
+    return NeighbourPlan(
+        sender=msg.sender,
+        seq=msg.seq,
+        t0=msg.t0_ns / 1e9,
+        ctrl=np.array(msg.ctrl_pts_m, dtype=float),
+        horizon_s=msg.horizon_s,
+        degree=msg.degree,
+        v_max_mps=msg.v_max_mps,
+        status=str(msg.status),
+    )

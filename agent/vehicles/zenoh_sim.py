@@ -1,0 +1,147 @@
+"""The sim process over Zenoh as a :class:`~agent.vehicles.base.Vehicle`.
+
+State: the sim publishes ``agent/<id>/state`` at >= 50 Hz; the newest valid one wins.
+Setpoints: once :meth:`ZenohSimVehicle.follow` was called, a thread samples the followed
+trajectory on the injected clock at ``setpoint_hz`` (>= 50 Hz, absolute deadlines) and
+publishes position, velocity and acceleration on ``agent/<id>/setpoint`` (DROP congestion
+control: a slow router never blocks the stream). If the stream stops (the agent died or
+froze), the sim's failsafe brakes the drone to a hover after ~0.5 s.
+
+Frames: world ENU [m]; clock: the shared wall clock [s] (the sim stamps states on it).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+import zenoh
+
+from agent.vehicles.base import TrajectoryFn, VehicleError, VehicleState
+from protocol import keys
+from protocol.codec import DropCounter, decode_from_key, encode
+from protocol.errors import ProtocolError
+from protocol.messages import Setpoint, State
+from protocol.session import declare_stream_publisher
+
+__all__ = ["ZenohSimVehicle"]
+
+
+class ZenohSimVehicle:
+    """Drone ``agent_id`` of the sim process reachable through ``session``."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        swarm: str,
+        agent_id: str,
+        clock: Callable[[], float] = time.time,
+        setpoint_hz: float = 50.0,
+        state_timeout_s: float = 0.5,
+        start_timeout_s: float = 30.0,
+        drops: DropCounter | None = None,
+    ) -> None:
+        if setpoint_hz < 50.0:
+            raise ValueError(f"setpoint_hz must be >= 50, got {setpoint_hz}")
+        self.session = session
+        self.swarm = keys.validate_id(swarm, "swarm id")
+        self.agent_id = keys.validate_id(agent_id, "agent id")
+        self.clock = clock
+        self.setpoint_hz = setpoint_hz
+        self.state_timeout_s = state_timeout_s
+        self.start_timeout_s = start_timeout_s
+        self.drops = drops if drops is not None else DropCounter(f"{agent_id} vehicle")
+        self._state: VehicleState | None = None
+        self._state_seq = -1
+        self._traj: TrajectoryFn | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._sub: zenoh.Subscriber | None = None
+        self._pub: zenoh.Publisher | None = None
+        self.setpoints_sent = 0
+        self._sp_seq = 0
+
+    async def start(self) -> None:
+        """Subscribe to the state, wait for the first one (bounded), start the setpoint
+        stream. Raises :class:`VehicleError` if the sim never answers."""
+        if self._sub is None:
+            self._pub = declare_stream_publisher(
+                self.session, keys.setpoint_key(self.swarm, self.agent_id))
+            self._sub = self.session.declare_subscriber(
+                keys.state_key(self.swarm, self.agent_id), self._on_state)
+        deadline = time.monotonic() + self.start_timeout_s
+        while self._state is None:
+            if time.monotonic() > deadline:
+                raise VehicleError(
+                    f"no state for {self.agent_id!r} from the sim within "
+                    f"{self.start_timeout_s:.0f} s (is `swarm sim` running with this drone?)")
+            await asyncio.sleep(0.02)
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._stream, name=f"setpoints-{self.agent_id}",
+                                            daemon=True)
+            self._thread.start()
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode_from_key(str(sample.key_expr), sample.payload, State, self.swarm)
+        except ProtocolError as exc:
+            self.drops.drop("spoofed" if "spoofed" in str(exc) else "invalid", str(exc))
+            return
+        if msg.seq <= self._state_seq and msg.seq > self._state_seq - 1000:
+            return  # older or repeated (a restarted sim starts again from 0)
+        self._state_seq = msg.seq
+        self._state = VehicleState(np.array(msg.position_m), np.array(msg.velocity_m_s),
+                                   msg.stamp_ns / 1e9)
+
+    def latest_state(self) -> VehicleState | None:
+        return self._state
+
+    def follow(self, trajectory: TrajectoryFn) -> None:
+        self._traj = trajectory
+
+    def healthy(self) -> bool:
+        s = self._state
+        return s is not None and self.clock() - s.stamp < self.state_timeout_s
+
+    def _stream(self) -> None:
+        period = 1.0 / self.setpoint_hz
+        deadline = time.monotonic()
+        while not self._stop.is_set():
+            traj = self._traj
+            if traj is not None and self._pub is not None:
+                now = self.clock()
+                p, v, a = traj(now)
+                if all(math.isfinite(x) for x in (*p, *v, *a)):
+                    msg = Setpoint(sender=self.agent_id, seq=self._sp_seq,
+                                   stamp_ns=max(0, round(now * 1e9)), position_m=p,
+                                   velocity_m_s=v, accel_m_s2=a)
+                    self._sp_seq += 1
+                    try:
+                        self._pub.put(encode(msg))
+                        self.setpoints_sent += 1
+                    except zenoh.ZError:
+                        return  # session closed
+            deadline += period
+            delay = deadline - time.monotonic()
+            if delay < -period:  # fell behind: skip, do not burst
+                deadline = time.monotonic()
+                delay = 0.0
+            self._stop.wait(max(0.0, delay))
+
+    async def stop(self) -> None:
+        """Stop streaming (the sim then holds the drone where it is) and undeclare."""
+        self._stop.set()
+        if self._thread is not None:
+            await asyncio.to_thread(self._thread.join, 1.0)
+            self._thread = None
+        for d in (self._sub, self._pub):
+            if d is not None:
+                try:
+                    d.undeclare()
+                except zenoh.ZError:
+                    pass
+        self._sub = self._pub = None

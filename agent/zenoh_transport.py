@@ -1,0 +1,163 @@
+"""The agent's :class:`~agent.transport.Transport` over Eclipse Zenoh.
+
+Declares, on an open session:
+
+- publishers (``CongestionControl.DROP``) for ``agent/<id>/plan`` and ``agent/<id>/telemetry``;
+- a subscriber on ``agent/*/plan``: every sample is decoded and validated with
+  :func:`protocol.codec.decode_from_key` (type for the key, sender = id in the key), checked
+  for a plausible start time, converted and offered to the neighbour table;
+- the liveliness token ``alive/agent/<id>`` and a liveliness subscriber (with history) on
+  ``alive/agent/*``: PUT marks a neighbour alive, DELETE marks it lost (held obstacle);
+- subscribers on ``mission/<id>`` and ``control``: latest valid value wins.
+
+Every rejected sample is counted in a :class:`~protocol.codec.DropCounter` by reason
+(``invalid``, ``spoofed``, ``stale``, ``future``). Callbacks run on zenoh's threads and
+only decode and store (single assignments or the table's own lock).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from agent.transport import NeighbourSink, neighbour_plan_from_wire
+from protocol import keys
+from protocol.codec import DropCounter, decode_from_key, encode
+from protocol.errors import ProtocolError
+from protocol.messages import Command, Control, Mission, Plan, Telemetry
+from protocol.session import declare_stream_publisher
+
+__all__ = ["ZenohTransport", "drop_reason"]
+
+log = logging.getLogger(__name__)
+
+MAX_FUTURE_S = 1.0  # a plan may start at most this far in the receiver's future [s]
+MAX_PAST_S = 30.0  # a plan that started longer ago than this is dropped as stale [s]
+
+
+def drop_reason(exc: ProtocolError) -> str:
+    """``"spoofed"`` for a sender/key mismatch, else ``"invalid"``."""
+    return "spoofed" if "spoofed" in str(exc) else "invalid"
+
+
+class ZenohTransport:
+    """Plans, telemetry, missions, control and liveliness of agent ``agent_id``.
+
+    ``clock`` [s] is the shared wall clock (plans carry ``t0_ns`` on it).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        swarm: str,
+        agent_id: str,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.session = session
+        self.swarm = keys.validate_id(swarm, "swarm id")
+        self.agent_id = keys.validate_id(agent_id, "agent id")
+        self.clock = clock
+        self.drops = DropCounter(agent_id)
+        self._mission: Mission | None = None
+        self._command: Command | None = None
+        self._sink: NeighbourSink | None = None
+        self._decl: list[Any] = []
+        self._closed = False
+        self.received_plans = 0
+        self.peers: set[str] = set()
+
+    # ------------------------------------------------------------------ Transport
+    def start(self, sink: NeighbourSink) -> None:
+        if self._sink is not None:
+            return
+        self._sink = sink
+        s, sw, me = self.session, self.swarm, self.agent_id
+        self._plan_pub = declare_stream_publisher(s, keys.plan_key(sw, me))
+        self._tel_pub = declare_stream_publisher(s, keys.telemetry_key(sw, me))
+        self._decl += [self._plan_pub, self._tel_pub]
+        self._decl.append(s.declare_subscriber(keys.all_plans_key(sw), self._on_plan))
+        self._decl.append(s.declare_subscriber(keys.mission_key(sw, me), self._on_mission))
+        self._decl.append(s.declare_subscriber(keys.control_key(sw), self._on_control))
+        self._decl.append(s.liveliness().declare_subscriber(
+            keys.all_alive_key(sw, keys.Role.AGENT), self._on_alive, history=True))
+        self._decl.append(s.liveliness().declare_token(keys.alive_key(sw, keys.Role.AGENT, me)))
+
+    def publish_plan(self, plan: Plan) -> None:
+        self._plan_pub.put(encode(plan))
+
+    def publish_telemetry(self, telemetry: Telemetry) -> None:
+        self._tel_pub.put(encode(telemetry))
+
+    def latest_mission(self) -> Mission | None:
+        return self._mission
+
+    def latest_command(self) -> Command | None:
+        return self._command
+
+    def invalid_dropped(self) -> int:
+        return self.drops.total
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for d in reversed(self._decl):
+            try:
+                d.undeclare()
+            except zenoh.ZError:  # the session may already be closed
+                pass
+        self._decl.clear()
+
+    # ------------------------------------------------------------------ callbacks
+    def _decode(self, sample: zenoh.Sample, expected: type) -> Any:
+        try:
+            return decode_from_key(str(sample.key_expr), sample.payload, expected, self.swarm)
+        except ProtocolError as exc:
+            self.drops.drop(drop_reason(exc), str(exc))
+            return None
+
+    def _on_plan(self, sample: zenoh.Sample) -> None:
+        msg = self._decode(sample, Plan)
+        if msg is None or msg.sender == self.agent_id:
+            return
+        now = self.clock()
+        t0 = msg.t0_ns / 1e9
+        if t0 > now + MAX_FUTURE_S:
+            self.drops.drop("future", f"{msg.sender}: plan starts {t0 - now:.1f} s ahead")
+            return
+        if t0 < now - MAX_PAST_S:
+            self.drops.drop("stale", f"{msg.sender}: plan started {now - t0:.1f} s ago")
+            return
+        self.received_plans += 1
+        sink = self._sink
+        if sink is not None:
+            sink.offer(neighbour_plan_from_wire(msg))
+
+    def _on_mission(self, sample: zenoh.Sample) -> None:
+        msg = self._decode(sample, Mission)
+        if msg is not None:
+            self._mission = msg
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        msg = self._decode(sample, Control)
+        if msg is not None:
+            self._command = msg.command  # zenoh keeps one publisher's samples in order
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            peer = keys.agent_id_from_key(str(sample.key_expr), self.swarm)
+        except ProtocolError as exc:
+            self.drops.drop("invalid", str(exc))
+            return
+        if peer == self.agent_id or self._sink is None:
+            return
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self.peers.discard(peer)
+            self._sink.mark_lost(peer, self.clock())
+        else:
+            self.peers.add(peer)
+            self._sink.mark_alive(peer)

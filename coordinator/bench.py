@@ -1,0 +1,234 @@
+"""`swarm bench`: printed benchmark tables, each with a baseline measured in the same run.
+
+- planner: planner step (assembly + solve + unpacking) and Clarabel solve time for 1, 3, 7
+  and 15 neighbours in conflict; the same QPs solved through CasADi's qpOASES plugin (the
+  paper's toolchain) as the baseline, and the ratio.
+- sim: fast-simulator throughput (simulated seconds per wall second) on paper-8.
+- swarm: plan-message latency over Zenoh and the largest real-time swarm (when the
+  distributed swarm's bench module is present).
+- faults: the fault scorecard (when present).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from agent.planner import NeighbourPrediction, Plan, Planner, PlannerConfig
+from protocol.files import write_json_atomic
+
+CONFLICT_COUNTS = (1, 3, 7, 15)
+
+
+def _instances(k: int, count: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                            list[NeighbourPrediction]]]:
+    """QP inputs with exactly ``k`` neighbours on a collision course with the agent: the
+    agent flies along +x; each neighbour crosses its predicted path at a random time from a
+    random direction, within the planning radius."""
+    rng = np.random.default_rng(seed)
+    cfg = PlannerConfig(bounds_min=(-4, -4, 0), bounds_max=(4, 4, 3))
+    probe = Planner(cfg)
+    ts = probe.sample_times
+    out: list[tuple[np.ndarray, np.ndarray, np.ndarray, list[NeighbourPrediction]]] = []
+    while len(out) < count:
+        p0 = np.array([-1.0, 0.0, 1.2]) + rng.normal(0, 0.05, 3)
+        v0 = np.array([0.7, 0.0, 0.0]) + rng.normal(0, 0.05, 3)
+        goal = np.array([2.0, 0.0, 1.2])
+        own = p0[None, :] + ts[:, None] * v0[None, :]
+        nbs = []
+        for j in range(k):
+            t_cross = rng.uniform(0.6, 2.8)
+            s = round(t_cross / cfg.h)
+            ang = rng.uniform(0, 2 * np.pi)
+            vel = 0.8 * np.array([np.cos(ang), np.sin(ang), rng.uniform(-0.1, 0.1)])
+            miss = rng.normal(0, 0.08, 3)
+            pos = own[s] + miss + (ts - ts[s])[:, None] * vel[None, :]
+            nbs.append(NeighbourPrediction(f"n{j}", pos))
+        out.append((p0, v0, goal, nbs))
+    return out
+
+
+def _straight_plan(planner: Planner, p0: np.ndarray, v0: np.ndarray) -> Plan:
+    """The agent's previous plan: straight on at v0 (control points at the Greville
+    abscissae represent a constant-velocity line exactly)."""
+    b = planner.basis
+    greville = np.array([b.knots[m + 1 : m + 1 + b.degree].mean() for m in range(b.n_ctrl)])
+    return Plan(ctrl=p0[None, :] + greville[:, None] * v0[None, :], t0=0.0, basis=b)
+
+
+def _stats(xs: list[float]) -> tuple[float, float]:
+    a = np.asarray(xs)
+    return float(np.median(a)), float(np.percentile(a, 99))
+
+
+def bench_planner(instances: int = 300, seed: int = 7) -> list[dict[str, Any]]:
+    """Planner and Clarabel times per conflict count, with CasADi/qpOASES as the baseline."""
+    ca: Any
+    try:
+        import casadi as ca
+    except ImportError:  # the `bench` extra is not installed
+        ca = None
+    rows = []
+    cfg = PlannerConfig(bounds_min=(-4, -4, 0), bounds_max=(4, 4, 3))
+    for k in CONFLICT_COUNTS:
+        data = _instances(k, instances, seed + k)
+        planner = Planner(cfg)
+        # warm-up: structure for every conflict count that will occur
+        for p0, v0, goal, nbs in data[:20]:
+            planner.prev_plan = _straight_plan(planner, p0, v0)
+            planner.plan(p0, v0, goal, nbs, 0.0)
+        step, qp, solve, ks, qps = [], [], [], [], []
+        ok = 0
+        for p0, v0, goal, nbs in data:
+            planner.prev_plan = _straight_plan(planner, p0, v0)
+            planner._progress.clear()
+            res = planner.plan(p0, v0, goal, nbs, 0.0)
+            step.append(res.step_ms)
+            qp.append(res.qp_ms)
+            solve.append(res.solve_ms)
+            ks.append(res.conflicts)
+            ok += res.status == "ok"
+            qps.append(planner.export_qp())
+        row: dict[str, Any] = {
+            "neighbours_in_conflict": k,
+            "constrained_mean": float(np.mean(ks)),
+            "constrained_min": int(np.min(ks)),
+            "solved": ok,
+            "instances": len(data),
+        }
+        row["step_ms_median"], row["step_ms_p99"] = _stats(step)
+        row["clarabel_ms_median"], row["clarabel_ms_p99"] = _stats(qp)
+        row["clarabel_internal_ms_median"], _ = _stats(solve)
+        if ca is not None:
+            row.update(_casadi_baseline(ca, qps))
+        rows.append(row)
+    return rows
+
+
+def _casadi_baseline(ca: Any, qps: list[dict[str, Any]]) -> dict[str, Any]:
+    """Solve the same QPs with CasADi's qpOASES plugin; time only the solver call."""
+    times = []
+    solvers: dict[tuple[int, int], Any] = {}
+    agree = []
+    for qp in qps:
+        p = qp["P"]
+        pd = p.toarray()
+        h = pd + pd.T - np.diag(np.diag(pd))  # full symmetric Hessian from the upper triangle
+        a = qp["A"].toarray()
+        b, n_eq = qp["b"], qp["n_eq"]
+        key = a.shape
+        if key not in solvers:
+            pattern = {"h": ca.DM(h).sparsity(), "a": ca.DM(a).sparsity()}
+            opts = {"printLevel": "none", "error_on_fail": False}
+            solvers[key] = _quiet(lambda p=pattern, o=opts: ca.conic("bench", "qpoases", p, o))
+        lba = np.full(len(b), -np.inf)
+        lba[:n_eq] = b[:n_eq]
+        t0 = time.perf_counter()
+        sol = solvers[key](h=ca.DM(h), g=ca.DM(qp["q"]), a=ca.DM(a), lba=ca.DM(lba),
+                           uba=ca.DM(b))
+        times.append((time.perf_counter() - t0) * 1e3)
+        cost = float(sol["cost"])
+        if np.isfinite(qp["obj"]):
+            agree.append(abs(cost - qp["obj"]) / max(1.0, abs(qp["obj"])))
+    med, p99 = _stats(times)
+    return {"casadi_qpoases_ms_median": med, "casadi_qpoases_ms_p99": p99,
+            "objective_rel_diff_median": float(np.median(agree)) if agree else None}
+
+
+def _quiet(fn: Any) -> Any:
+    """Run ``fn`` with the C-level stdout silenced (qpOASES prints a licence banner)."""
+    import os
+
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        return fn()
+    finally:
+        os.dup2(saved, 1)
+        os.close(devnull)
+        os.close(saved)
+
+
+def bench_sim(repeats: int = 3) -> dict[str, Any]:
+    from protocol.scenario import resolve_scenario
+    from sim.fast import simulate
+
+    sc = resolve_scenario("paper-8")
+    speeds = []
+    res = None
+    for _ in range(repeats):
+        res = simulate(sc)
+        speeds.append(res.sim_time_s / res.wall_time_s)
+    assert res is not None
+    return {"scenario": "paper-8", "sim_time_s": res.sim_time_s,
+            "realtime_factor_median": float(np.median(speeds)),
+            "realtime_factor_min": float(np.min(speeds)), "success": res.success}
+
+
+def format_planner_table(rows: list[dict[str, Any]]) -> str:
+    head = ("conflicts", "step med [ms]", "step p99", "Clarabel med [ms]", "Clarabel p99",
+            "CasADi/qpOASES med [ms]", "qpOASES p99", "ratio (qpOASES/Clarabel)", "solved")
+    lines: list[tuple[str, ...]] = [head]
+    for r in rows:
+        cas = r.get("casadi_qpoases_ms_median")
+        lines.append((
+            str(r["neighbours_in_conflict"]), f"{r['step_ms_median']:.3f}", f"{r['step_ms_p99']:.3f}",
+            f"{r['clarabel_ms_median']:.3f}", f"{r['clarabel_ms_p99']:.3f}",
+            "-" if cas is None else f"{cas:.3f}",
+            "-" if cas is None else f"{r['casadi_qpoases_ms_p99']:.3f}",
+            "-" if cas is None else f"{cas / r['clarabel_ms_median']:.1f}x",
+            f"{r['solved']}/{r['instances']}",
+        ))
+    return _table(lines)
+
+
+def _table(lines: list[tuple[str, ...]]) -> str:
+    widths = [max(len(row[c]) for row in lines) for c in range(len(lines[0]))]
+    out = []
+    for i, row in enumerate(lines):
+        out.append("  ".join(c.rjust(w) for c, w in zip(row, widths, strict=True)))
+        if i == 0:
+            out.append("  ".join("-" * w for w in widths))
+    return "\n".join(out)
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    parts = args.only or ["planner", "sim", "swarm", "faults"]
+    n = 60 if args.quick else args.instances
+    results: dict[str, Any] = {}
+    if "planner" in parts:
+        print(f"planner and QP ({n} instances per row; targets at 7 conflicts: Clarabel median "
+              "<= 0.15 ms, p99 <= 0.3 ms, step median <= 0.3 ms; paper: 13.9 / 18.4 ms)",
+              flush=True)
+        rows = bench_planner(n)
+        results["planner"] = rows
+        print(format_planner_table(rows), flush=True)
+        print()
+    if "sim" in parts:
+        s = bench_sim(1 if args.quick else 3)
+        results["sim"] = s
+        print("fast simulator throughput (target >= 20x real time)")
+        print(_table([("scenario", "simulated [s]", "real-time factor (median)", "min"),
+                      (s["scenario"], f"{s['sim_time_s']:.1f}", f"{s['realtime_factor_median']:.1f}x",
+                       f"{s['realtime_factor_min']:.1f}x")]), flush=True)
+        print()
+    if "swarm" in parts and importlib.util.find_spec("coordinator.bench_swarm") is not None:
+        bench_swarm: Any = importlib.import_module("coordinator.bench_swarm")
+        results["swarm"] = bench_swarm.run(quick=args.quick)
+        print(bench_swarm.format_tables(results["swarm"]), flush=True)
+        print()
+    if "faults" in parts and importlib.util.find_spec("faults.scorecard") is not None:
+        scorecard: Any = importlib.import_module("faults.scorecard")
+        results["faults"] = scorecard.run_for_bench(quick=True)
+        print(scorecard.format_markdown(results["faults"]), flush=True)
+    if args.json:
+        write_json_atomic(args.json, results)
+        print(f"figures written to {args.json}", file=sys.stderr)
+    return 0

@@ -1,0 +1,375 @@
+"""`swarm coordinator`: runs one scenario over Zenoh and writes the run report.
+
+1. Loads the scenario; publishes each agent's :class:`Mission` (goal, start, r_min, bounds)
+   on ``mission/<id>`` about once a second for the whole run (late joiners pick it up; the
+   sim places a drone that has not flown yet at the mission's start).
+2. Waits on liveliness tokens (``alive/sim/*`` and ``alive/agent/<id>`` of every expected
+   agent; never on sleeps), then publishes :class:`Control` ``start``, again about once a
+   second while flying.
+3. Watches the sim's ground truth (:class:`Truth`: min distance, violations, failsafe,
+   positions, from which arrival is computed against the scenario's goals) and the agents'
+   telemetry; publishes :class:`RunStatus` at 2 Hz.
+4. Ends when every agent arrived, is lost (liveliness gone) or is blocked by a lost drone
+   on its goal, or when the scenario's duration runs out; publishes ``stop``, writes the
+   report (:mod:`coordinator.report`) atomically and exits 0 only on success.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from types import FrameType
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from coordinator.report import AgentStats, RunRecord, build_report, done
+from protocol import keys
+from protocol.codec import DropCounter, decode_from_key, encode
+from protocol.errors import ProtocolError, SwarmError
+from protocol.files import write_json_atomic
+from protocol.messages import Command, Control, Mission, Phase, RunStatus, Telemetry, Truth
+from protocol.scenario import Scenario, resolve_scenario
+from protocol.session import ZenohConfig, open_session
+
+__all__ = ["Coordinator", "CoordinatorConfig", "run"]
+
+log = logging.getLogger("coordinator")
+NAME = "coordinator"
+
+
+@dataclass(frozen=True)
+class CoordinatorConfig:
+    scenario: str = "paper-8"
+    swarm: str = "default"
+    zenoh: ZenohConfig = field(default_factory=lambda: ZenohConfig(
+        mode="client", connect=["tcp/127.0.0.1:7447"]))
+    json_path: str | None = None
+    start_with: tuple[str, ...] | None = None  # start when these are alive (default: all)
+    duration_s: float | None = None  # override the scenario's duration
+    wait_timeout_s: float = 120.0  # give up if the run cannot start within this
+    quiet: bool = False
+
+
+class Coordinator:
+    """The coordinator's state and Zenoh endpoints; :meth:`run` drives one run."""
+
+    def __init__(self, cfg: CoordinatorConfig, scenario: Scenario, session: zenoh.Session,
+                 clock: Callable[[], float] = time.time,
+                 out: Callable[[str], None] = print) -> None:
+        self.cfg = cfg
+        self.scenario = scenario
+        self.session = session
+        self.clock = clock
+        self.out = out
+        self.ids = [a.id for a in scenario.agents]
+        self.goals = scenario.goals()
+        self.lock = threading.Lock()
+        self.drops = DropCounter(NAME)
+        self.rec = RunRecord(
+            scenario=scenario.name, ids=self.ids, goals=self.goals, r_min=scenario.r_min,
+            agents={a: AgentStats(a) for a in self.ids},
+            duration_s=cfg.duration_s if cfg.duration_s is not None else scenario.duration)
+        self.sim_alive = False
+        self.phase = Phase.WAITING
+        self._truth: Truth | None = None
+        self._truth_n = 0
+        self._seq = {"mission": 0, "control": 0, "status": 0}
+        sw = cfg.swarm
+        lv = session.liveliness()
+        self._decl: list[Any] = [
+            session.declare_subscriber(keys.truth_key(sw), self._on_truth),
+            session.declare_subscriber(keys.all_telemetry_key(sw), self._on_telemetry),
+            lv.declare_subscriber(keys.all_alive_key(sw, keys.Role.AGENT), self._on_agent_alive,
+                                  history=True),
+            lv.declare_subscriber(keys.all_alive_key(sw, keys.Role.SIM), self._on_sim_alive,
+                                  history=True),
+        ]
+        self._missions = [
+            Mission(sender=NAME, seq=0, stamp_ns=0, goal_m=a.goal, start_m=a.start,
+                    r_min_m=scenario.r_min, bounds_min_m=scenario.bounds_min,
+                    bounds_max_m=scenario.bounds_max)
+            for a in scenario.agents
+        ]
+
+    # ------------------------------------------------------------------ callbacks
+    def _decode(self, sample: zenoh.Sample, expected: type) -> Any:
+        try:
+            return decode_from_key(str(sample.key_expr), sample.payload, expected,
+                                   self.cfg.swarm)
+        except ProtocolError as exc:
+            self.drops.drop("spoofed" if "spoofed" in str(exc) else "invalid", str(exc))
+            return None
+
+    def _on_truth(self, sample: zenoh.Sample) -> None:
+        msg = self._decode(sample, Truth)
+        if msg is not None:
+            self._truth = msg  # processed on the coordinator's own thread
+
+    def _on_telemetry(self, sample: zenoh.Sample) -> None:
+        msg: Telemetry | None = self._decode(sample, Telemetry)
+        if msg is None:
+            return
+        st = self.rec.agents.get(msg.sender)
+        if st is None:
+            self.drops.drop("unknown", f"telemetry from {msg.sender!r}, not in the scenario")
+            return
+        with self.lock:
+            if self.phase == Phase.FLYING:
+                st.add(msg)
+
+    def _on_agent_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            aid = keys.agent_id_from_key(str(sample.key_expr), self.cfg.swarm)
+        except ProtocolError as exc:
+            self.drops.drop("invalid", str(exc))
+            return
+        st = self.rec.agents.get(aid)
+        if st is None:
+            return
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                st.alive = False
+                if self.rec.started_at is not None:
+                    st.lost_at_s = self.clock() - self.rec.started_at
+            else:
+                st.alive = st.seen = True
+                st.lost_at_s = None
+
+    def _on_sim_alive(self, sample: zenoh.Sample) -> None:
+        self.sim_alive = sample.kind == zenoh.SampleKind.PUT
+
+    # ------------------------------------------------------------------ publishing
+    def _put(self, key: str, msg: Any) -> None:
+        self.session.put(key, encode(msg), congestion_control=zenoh.CongestionControl.DROP)
+
+    def _publish_missions(self, now: float) -> None:
+        self._seq["mission"] += 1
+        stamp = round(now * 1e9)
+        for aid, m in zip(self.ids, self._missions, strict=True):
+            msg = Mission(sender=NAME, seq=self._seq["mission"], stamp_ns=stamp, goal_m=m.goal_m,
+                          start_m=m.start_m, r_min_m=m.r_min_m, bounds_min_m=m.bounds_min_m,
+                          bounds_max_m=m.bounds_max_m)
+            self._put(keys.mission_key(self.cfg.swarm, aid), msg)
+
+    def _publish_control(self, now: float, command: Command) -> None:
+        self._seq["control"] += 1
+        self._put(keys.control_key(self.cfg.swarm),
+                  Control(sender=NAME, seq=self._seq["control"], stamp_ns=round(now * 1e9),
+                          command=command))
+
+    def _publish_status(self, now: float) -> None:
+        rec = self.rec
+        self._seq["status"] += 1
+        alive = sum(s.alive for s in rec.agents.values())
+        arrived = sum(s.arrival_time_s is not None for s in rec.agents.values())
+        dmin = rec.min_distance_m if np.isfinite(rec.min_distance_m) else 1e6
+        self._put(keys.status_key(self.cfg.swarm), RunStatus(
+            sender=NAME, seq=self._seq["status"], stamp_ns=round(now * 1e9), phase=self.phase,
+            alive=alive, expected=len(self.ids), arrived=arrived, min_distance_m=min(dmin, 1e6),
+            elapsed_s=max(0.0, rec.elapsed_s), message=rec.message[:1024]))
+
+    # ------------------------------------------------------------------ ground truth
+    def _process_truth(self) -> None:
+        msg = self._truth
+        if msg is None or msg.seq == self._truth_n:
+            return
+        self._truth_n = msg.seq
+        rec = self.rec
+        rec.truth_count += 1
+        rec.min_distance_m = msg.min_distance_m if msg.min_distance_m < 1e6 else np.inf
+        rec.violations = msg.violations
+        if rec.started_at is None:
+            return
+        t = msg.stamp_ns / 1e9 - rec.started_at
+        index = {a: i for i, a in enumerate(msg.ids)}
+        pos = np.asarray(msg.positions_m)
+        rows = [index.get(a) for a in self.ids]
+        if any(r is None for r in rows):
+            return
+        p = pos[rows]
+        if rec.truth_count % 2 == 0:
+            rec.trajectory.append(p.round(4).tolist())
+        d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+        d[np.diag_indices(len(p))] = np.inf
+        k = int(np.argmin(d))
+        i, j = divmod(k, len(p))
+        if rec.min_pair == ("", "") or d[i, j] <= rec.min_distance_m + 1e-3:
+            rec.min_pair = (self.ids[min(i, j)], self.ids[max(i, j)])
+        dist_goal = np.linalg.norm(p - self.goals, axis=1)
+        with self.lock:
+            for n, aid in enumerate(self.ids):
+                st = rec.agents[aid]
+                if st.arrival_time_s is None and dist_goal[n] <= self.scenario.goal_tolerance:
+                    st.arrival_time_s = max(0.0, t)
+                if msg.failsafe[rows[n]] and st.seen and st.periods > 0:
+                    rec.failsafe_seen.add(aid)
+
+    # ------------------------------------------------------------------ run
+    def expected(self) -> list[str]:
+        return list(self.cfg.start_with) if self.cfg.start_with else self.ids
+
+    def run(self, stop: threading.Event) -> dict[str, Any]:
+        """Wait for the swarm, fly, end; returns the report."""
+        cfg = self.cfg
+        token = self.session.liveliness().declare_token(
+            keys.alive_key(cfg.swarm, keys.Role.COORDINATOR, NAME))
+        self._decl.append(token)
+        self.out(f"coordinator ready: {self.scenario.name}, waiting for the sim and "
+                 f"{len(self.expected())} agents")
+        t_wait = self.clock()
+        next_mission = next_control = next_status = next_line = 0.0
+        rec = self.rec
+        while not stop.is_set():
+            now = self.clock()
+            if now >= next_mission:
+                self._publish_missions(now)
+                next_mission = now + 1.0
+            self._process_truth()
+            if self.phase == Phase.WAITING:
+                alive = [a for a in self.expected() if rec.agents[a].alive]
+                if self.sim_alive and len(alive) == len(self.expected()):
+                    self.phase = Phase.FLYING
+                    rec.started_at = now
+                    self._publish_missions(now)
+                    self.out(f"run started: {len(alive)} agents alive")
+                elif now - t_wait > cfg.wait_timeout_s:
+                    rec.message = (f"gave up after {cfg.wait_timeout_s:.0f} s: sim "
+                                   f"{'up' if self.sim_alive else 'missing'}, "
+                                   f"{len(alive)}/{len(self.expected())} agents alive")
+                    self.phase = Phase.FAILED
+                    break
+            if self.phase == Phase.FLYING:
+                assert rec.started_at is not None
+                rec.elapsed_s = now - rec.started_at
+                if now >= next_control:
+                    self._publish_control(now, Command.START)
+                    next_control = now + 1.0
+                with self.lock:
+                    finished = done(rec)
+                if finished:
+                    rec.termination_time_s = max(
+                        s.arrival_time_s or 0.0 for s in rec.agents.values())
+                    rec.message = "all live, unblocked agents arrived"
+                    self.phase = Phase.DONE
+                    break
+                if rec.elapsed_s > rec.duration_s:
+                    rec.message = f"duration of {rec.duration_s:.0f} s ran out"
+                    self.phase = Phase.FAILED
+                    break
+                if now >= next_line and not cfg.quiet:
+                    self._progress_line()
+                    next_line = now + 1.0
+            if now >= next_status:
+                self._publish_status(now)
+                next_status = now + 0.5
+            stop.wait(0.02)
+        if stop.is_set() and self.phase in (Phase.WAITING, Phase.FLYING):
+            rec.message = "interrupted"
+            self.phase = Phase.FAILED
+        now = self.clock()
+        self._process_truth()
+        for _ in range(3):
+            self._publish_control(now, Command.STOP)
+        report = build_report(rec)
+        if not report["success"] and self.phase == Phase.DONE:
+            self.phase = Phase.FAILED
+        self._publish_status(now)
+        self.session.put(keys.report_key(cfg.swarm), json.dumps(
+            {k: v for k, v in report.items() if k != "trajectory_10hz"}).encode())
+        return report
+
+    def _progress_line(self) -> None:
+        rec = self.rec
+        alive = sum(s.alive for s in rec.agents.values())
+        arrived = sum(s.arrival_time_s is not None for s in rec.agents.values())
+        self.out(f"  t={rec.elapsed_s:5.1f} s  alive {alive}/{len(self.ids)}  arrived "
+                 f"{arrived}/{len(self.ids)}  min distance {rec.min_distance_m:.3f} m  "
+                 f"violations {rec.violations}")
+
+    def close(self) -> None:
+        for d in reversed(self._decl):
+            try:
+                d.undeclare()
+            except zenoh.ZError:
+                pass
+        self._decl.clear()
+
+
+def run(cfg: CoordinatorConfig) -> int:
+    """Coordinate one run (main thread); exit code 0 only on success."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    scenario = resolve_scenario(cfg.scenario)
+    if cfg.start_with:
+        for a in cfg.start_with:
+            scenario.agent(a)
+    stop = threading.Event()
+
+    def on_signal(_signum: int, _frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with open_session(cfg.zenoh) as session:
+            coord = Coordinator(cfg, scenario, session, out=lambda s: print(s, flush=True))
+            try:
+                report = coord.run(stop)
+            finally:
+                coord.close()
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if cfg.json_path:
+        write_json_atomic(cfg.json_path, report)
+    print(f"run finished: {'SUCCESS' if report['success'] else 'FAILED'} "
+          f"({report['message']}), arrived {report['arrived']}/{report['agents']}, "
+          f"termination {report['termination_time_s']}, min distance "
+          f"{report['min_distance_m']}, violations {report['violations']}", flush=True)
+    return 0 if report["success"] else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(
+        prog="swarm coordinator",
+        description="Hand every agent of a scenario its mission, start the run once the sim "
+        "and every expected agent are alive (liveliness tokens), stop it when all arrived "
+        "or the duration ran out, and write the run report. Exit 0 only on success.")
+    p.add_argument("scenario", nargs="?", default="paper-8")
+    p.add_argument("--swarm-id", default="default")
+    p.add_argument("--json", metavar="FILE", help="write the run report here (atomically)")
+    p.add_argument("--start-with", metavar="IDS",
+                   help="start once these agents (comma-separated) are alive; the others "
+                   "join late (default: all of them)")
+    p.add_argument("--duration", type=float, help="override the scenario's duration [s]")
+    p.add_argument("--wait-timeout", type=float, default=120.0,
+                   help="fail if the run cannot start within this [s]")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--zenoh-mode", choices=["client", "peer"], default="client")
+    p.add_argument("--zenoh-connect", default="tcp/127.0.0.1:7447")
+    p.add_argument("--zenoh-listen", default=None)
+    args = p.parse_args(argv)
+    try:
+        zc = ZenohConfig.from_cli(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect)
+        start_with = tuple(a for a in args.start_with.split(",") if a) if args.start_with \
+            else None
+        cfg = CoordinatorConfig(scenario=args.scenario, swarm=args.swarm_id, zenoh=zc,
+                                json_path=args.json, start_with=start_with,
+                                duration_s=args.duration, wait_timeout_s=args.wait_timeout,
+                                quiet=args.quiet)
+        return run(cfg)
+    except SwarmError as exc:
+        print(f"swarm coordinator: error: {exc}", file=sys.stderr, flush=True)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

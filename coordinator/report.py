@@ -1,0 +1,157 @@
+"""The run report of a distributed run (same keys as `swarm simulate --json`, plus
+per-agent figures and trajectory samples), built from what the coordinator collected."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = ["AgentStats", "RunRecord", "build_report"]
+
+
+@dataclass
+class AgentStats:
+    """What the coordinator learned of one agent from its telemetry and liveliness."""
+
+    id: str
+    qp_ms: list[float] = field(default_factory=list)
+    slack_max: float = 0.0
+    missed_periods: int = 0
+    periods: int = 0  # telemetry messages seen = periods planned
+    last_seq: int = -1
+    max_plan_age_s: float = 0.0
+    invalid_dropped: int = 0
+    fallbacks: int = 0
+    blocked_by: str = ""
+    reported_arrived: bool = False
+    seen: bool = False  # liveliness token ever seen
+    alive: bool = False
+    lost_at_s: float | None = None  # liveliness vanished at [s since start]
+    arrival_time_s: float | None = None  # ground truth: first time within tolerance
+
+    def add(self, tel: Any) -> None:
+        """Account one :class:`protocol.messages.Telemetry`."""
+        if tel.seq <= self.last_seq:
+            return
+        self.periods += 1
+        self.last_seq = tel.seq
+        self.qp_ms.append(float(tel.qp_ms))
+        self.slack_max = max(self.slack_max, float(tel.slack_max))
+        self.missed_periods = int(tel.missed_periods)
+        self.max_plan_age_s = max(self.max_plan_age_s, float(tel.oldest_plan_age_s))
+        self.invalid_dropped = int(tel.invalid_dropped)
+        self.fallbacks += tel.status == "fallback"
+        self.blocked_by = str(tel.blocked_by)
+        self.reported_arrived = bool(tel.arrived)
+
+    @property
+    def lost(self) -> bool:
+        return self.seen and not self.alive
+
+    @property
+    def blocked(self) -> bool:
+        return self.alive and self.arrival_time_s is None and bool(self.blocked_by)
+
+
+@dataclass
+class RunRecord:
+    """The coordinator's view of a run, filled while it flies."""
+
+    scenario: str
+    ids: list[str]
+    goals: np.ndarray
+    r_min: float
+    agents: dict[str, AgentStats]
+    duration_s: float
+    started_at: float | None = None  # wall clock [s]
+    termination_time_s: float | None = None
+    min_distance_m: float = math.inf
+    min_pair: tuple[str, str] = ("", "")
+    violations: int = 0
+    truth_count: int = 0
+    trajectory: list[list[list[float]]] = field(default_factory=list)
+    failsafe_seen: set[str] = field(default_factory=set)
+    elapsed_s: float = 0.0
+    message: str = ""
+
+
+def _stats(xs: list[float]) -> tuple[float | None, float | None]:
+    if not xs:
+        return None, None
+    a = np.asarray(xs)
+    return float(a.mean()), float(np.percentile(a, 99))
+
+
+def build_report(rec: RunRecord) -> dict[str, Any]:
+    """The JSON run report. ``success``: the run ended before its duration with every live,
+    unblocked agent arrived (ground truth) and zero violations of r_min."""
+    per_agent = []
+    all_qp: list[float] = []
+    for aid in rec.ids:
+        st = rec.agents[aid]
+        all_qp += st.qp_ms
+        mean, p99 = _stats(st.qp_ms)
+        per_agent.append({
+            "id": aid,
+            "arrived": st.arrival_time_s is not None,
+            "arrival_time_s": st.arrival_time_s,
+            "lost": st.lost,
+            "lost_at_s": st.lost_at_s,
+            "blocked": st.blocked,
+            "blocked_by": st.blocked_by if st.blocked else "",
+            "qp_ms_mean": mean,
+            "qp_ms_p99": p99,
+            "periods": st.periods + st.missed_periods,
+            "missed_periods": st.missed_periods,
+            "max_neighbour_plan_age_s": st.max_plan_age_s,
+            "invalid_dropped": st.invalid_dropped,
+            "fallbacks": st.fallbacks,
+            "failsafe": aid in rec.failsafe_seen,
+        })
+    arrived = sum(p["arrived"] for p in per_agent)
+    lost = [p["id"] for p in per_agent if p["lost"]]
+    blocked = [p["id"] for p in per_agent if p["blocked"]]
+    qp_mean, qp_p99 = _stats(all_qp)
+    periods = sum(p["periods"] for p in per_agent)
+    missed = sum(p["missed_periods"] for p in per_agent)
+    success = (rec.termination_time_s is not None and rec.violations == 0
+               and rec.truth_count > 0 and arrived > 0)
+    return {
+        "scenario": rec.scenario,
+        "success": bool(success),
+        "arrived": arrived,
+        "agents": len(rec.ids),
+        "termination_time_s": rec.termination_time_s,
+        "min_distance_m": rec.min_distance_m if math.isfinite(rec.min_distance_m) else None,
+        "min_pair": list(rec.min_pair),
+        "r_min_m": rec.r_min,
+        "violations": rec.violations,
+        "qp_ms_mean": qp_mean,
+        "qp_ms_p99": qp_p99,
+        "max_slack": max((rec.agents[a].slack_max for a in rec.ids), default=0.0),
+        "fallbacks": sum(p["fallbacks"] for p in per_agent),
+        "lost": lost,
+        "blocked": blocked,
+        "periods": periods,
+        "missed_periods": missed,
+        "missed_periods_pct": 100.0 * missed / periods if periods else None,
+        "invalid_dropped": sum(p["invalid_dropped"] for p in per_agent),
+        "duration_s": rec.duration_s,
+        "elapsed_s": rec.elapsed_s,
+        "message": rec.message,
+        "per_agent": per_agent,
+        "ids": list(rec.ids),
+        "goals": np.asarray(rec.goals).round(6).tolist(),
+        "trajectory_10hz": rec.trajectory,
+    }
+
+
+def done(rec: RunRecord) -> bool:
+    """Every agent has arrived, or is lost, or is blocked by a lost one (and at least one
+    agent arrived)."""
+    sts = [rec.agents[a] for a in rec.ids]
+    return any(s.arrival_time_s is not None for s in sts) and all(
+        s.arrival_time_s is not None or s.lost or s.blocked for s in sts)

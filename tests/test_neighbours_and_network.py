@@ -1,0 +1,74 @@
+"""Neighbour handling (ordering, late plans, staleness, lost peers) and the simulated network."""
+
+import numpy as np
+import pytest
+
+from agent.bspline import SplineBasis
+from agent.neighbours import NeighbourPlan, NeighbourTable
+from protocol.scenario import NetworkSpec
+from sim.fast import SimNetwork
+
+SAMPLES = np.arange(16) * 0.2
+
+
+def line_plan(sender, seq, t0, start, vel):
+    b = SplineBasis()
+    greville = np.array([b.knots[m + 1 : m + 4].mean() for m in range(6)])
+    ctrl = np.asarray(start)[None, :] + greville[:, None] * np.asarray(vel)[None, :]
+    return NeighbourPlan(sender, seq, t0, ctrl, 3.0, 3, v_max_mps=1.5)
+
+
+def test_newer_sequence_wins_and_older_is_dropped():
+    t = NeighbourTable("me")
+    assert t.offer(line_plan("j", 2, 0.0, [0, 0, 1], [1, 0, 0]))
+    assert not t.offer(line_plan("j", 1, 0.2, [5, 0, 1], [1, 0, 0]))  # reordered, older
+    assert not t.offer(line_plan("j", 2, 0.0, [5, 0, 1], [1, 0, 0]))  # duplicate
+    assert not t.offer(line_plan("me", 9, 0.0, [5, 0, 1], [1, 0, 0]))  # our own echo
+    assert t.dropped_old == 2
+    pred = t.predictions(0.0, SAMPLES)[0]
+    assert np.allclose(pred.positions[0], [0, 0, 1])
+
+
+def test_late_plan_is_evaluated_at_absolute_time():
+    t = NeighbourTable("me")
+    t.offer(line_plan("j", 1, 10.0, [0, 0, 1], [0.5, 0, 0]))
+    pred = t.predictions(11.0, SAMPLES)[0]  # one second late
+    assert np.allclose(pred.positions[0], [0.5, 0, 1], atol=1e-9)
+    assert np.allclose(pred.positions[5], [1.0, 0, 1], atol=1e-9)
+
+
+def test_stale_plan_grows_the_safety_radius():
+    t = NeighbourTable("me", stale_after_s=0.5)
+    t.offer(line_plan("j", 1, 0.0, [0, 0, 1], [0, 0, 0]))
+    assert t.predictions(0.4, SAMPLES)[0].extra_m == 0.0
+    assert t.predictions(1.5, SAMPLES)[0].extra_m == pytest.approx(1.5 * 1.0)
+
+
+def test_lost_neighbour_is_held_where_it_was_predicted():
+    t = NeighbourTable("me")
+    t.offer(line_plan("j", 1, 0.0, [0, 0, 1], [0.5, 0, 0]))
+    t.mark_lost("j", 1.0)
+    pred = t.predictions(2.0, SAMPLES)[0]
+    assert not pred.cooperative
+    assert np.allclose(pred.positions, [0.5, 0, 1])  # held, not extrapolated
+    t.mark_alive("j")
+    assert t.predictions(2.0, SAMPLES)[0].cooperative
+
+
+def test_network_delay_loss_and_reordering_are_seeded():
+    msgs = [line_plan("j", k, 0.2 * k, [0, 0, 1], [0, 0, 0]) for k in range(1, 2001)]
+    net = SimNetwork(NetworkSpec(delay_s=0.1, jitter_s=0.3, loss=0.2, seed=4))
+    for m in msgs:
+        net.send(m.t0, [0], m)
+    got = net.deliver(1e9)
+    assert 0.17 < 1 - len(got) / len(msgs) < 0.23
+    seqs = [m.seq for _, m in got]
+    assert seqs != sorted(seqs)  # jitter reorders
+    net2 = SimNetwork(NetworkSpec(delay_s=0.1, jitter_s=0.3, loss=0.2, seed=4))
+    for m in msgs:
+        net2.send(m.t0, [0], m)
+    assert [m.seq for _, m in net2.deliver(1e9)] == seqs
+    # nothing arrives before the delay
+    net3 = SimNetwork(NetworkSpec(delay_s=0.1))
+    net3.send(0.0, [0], msgs[0])
+    assert net3.deliver(0.099) == [] and len(net3.deliver(0.1)) == 1

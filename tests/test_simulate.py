@@ -1,0 +1,82 @@
+"""The paper's scenarios and harder ones in the fast simulator, with ground truth from the
+plant: everyone arrives, no pair ever closer than r_min, termination time no worse than the
+paper's Table 2."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from protocol.scenario import resolve_scenario
+from sim.fast import simulate
+
+PAPER = {"paper-4": 7.0, "paper-8": 10.8}  # termination time [s], Table 2
+
+
+def assert_safe_and_arrived(r, r_min=0.3):
+    assert r.violations == 0, f"{r.scenario}: {r.violations} plant steps closer than r_min"
+    assert r.min_distance_m >= r_min, f"{r.scenario}: min distance {r.min_distance_m:.3f} m"
+    assert r.arrived == r.agents, f"{r.scenario}: {r.arrived}/{r.agents} arrived"
+    assert r.termination_time_s is not None and r.success
+    assert r.fallbacks == 0
+
+
+@pytest.mark.parametrize("name", ["paper-4", "paper-8"])
+def test_paper_scenarios_beat_table_2(name):
+    r = simulate(resolve_scenario(name))
+    assert_safe_and_arrived(r)
+    assert r.termination_time_s <= PAPER[name]
+    assert r.qp_ms_mean < 5.0  # the paper: 13.9 / 18.4 ms (the benchmark measures properly)
+
+
+@pytest.mark.parametrize("name", ["antipodal:12"] + [f"random:16:{s}" for s in range(1, 6)])
+def test_harder_scenarios_are_safe(name):
+    assert_safe_and_arrived(simulate(resolve_scenario(name)))
+
+
+def test_paper_8_with_delay_and_loss():
+    sc = resolve_scenario("paper-8").with_network(delay_s=0.1, loss=0.2, seed=1)
+    r = simulate(sc)
+    assert_safe_and_arrived(r)
+    assert 0.15 < r.messages_lost / r.messages_sent < 0.25  # the loss really happened
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_paper_8_safe_across_noise_seeds(seed):
+    from sim.plant import PlantConfig
+
+    r = simulate(resolve_scenario("paper-8"), plant_config=PlantConfig(seed=seed))
+    assert_safe_and_arrived(r)
+
+
+def test_simulate_command_writes_report_and_figure(tmp_path):
+    js, png = tmp_path / "r.json", tmp_path / "r.png"
+    proc = subprocess.run(
+        [sys.executable, "-m", "coordinator.cli", "simulate", "paper-4", "--json", str(js),
+         "--plot", str(png), "--quiet"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "termination time" in proc.stdout and "paper (Table 2)" in proc.stdout
+    report = json.loads(js.read_text())
+    for key in ("scenario", "success", "arrived", "agents", "termination_time_s",
+                "min_distance_m", "violations", "qp_ms_mean", "qp_ms_p99", "max_slack"):
+        assert key in report
+    assert report["success"] is True and report["violations"] == 0
+    assert report["min_distance_m"] >= 0.3
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_simulate_command_fails_clearly(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('version = 1\n[[agents]]\nstart = [0, 0, 1]\ngoal = [0, 0, "up"]\n')
+    proc = subprocess.run([sys.executable, "-m", "coordinator.cli", "simulate", str(bad)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert str(bad) in proc.stderr and "agents[0].goal[2]" in proc.stderr and "'up'" in proc.stderr
+    # an unreachable run (too short) exits non-zero
+    short = tmp_path / "short.toml"
+    short.write_text("version = 1\nduration = 1.0\n[[agents]]\nstart = [-1.5, 0, 1]\n"
+                     "goal = [1.5, 0, 1]\n")
+    proc = subprocess.run([sys.executable, "-m", "coordinator.cli", "simulate", str(short),
+                           "--quiet"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1 and "FAILED" in proc.stdout
