@@ -41,7 +41,7 @@ class SolverError(PlannerError):
 
 class PlanStatus(enum.StrEnum):
     OK = "ok"  # the QP was solved
-    FALLBACK = "fallback"  # the QP failed: brake along the previous plan to a stop
+    FALLBACK = "fallback"  # the QP failed: brake smoothly to a stop from the measured state
 
 
 @dataclass(frozen=True)
@@ -221,6 +221,12 @@ class Planner:
         self._acc_rows = [i for i in range(am.shape[0]) if np.any(np.abs(am_y[i]) > 1e-12)]
         self._vf, self._vx = vm_y[self._vel_rows], vm[self._vel_rows, : self.n_fixed]
         self._af, self._ax = am_y[self._acc_rows], am[self._acc_rows, : self.n_fixed]
+        # both blocks together: rows of (velocity points, acceleration points), per axis
+        self._dyn_f = np.vstack([self._vf, self._af])
+        self._dyn_x = np.vstack([self._vx, self._ax])
+        self._dyn_lim = np.concatenate([
+            np.repeat(self._vmax[:, None], len(self._vel_rows), axis=1),
+            np.repeat(self._amax[:, None], len(self._acc_rows), axis=1)], axis=1)  # (3, rows)
         # Braking fallback: the free points minimizing acceleration and sampled speed,
         # with position and velocity pinned; a fixed linear map of the pinned points.
         bvel = self.basis.basis(self.sample_times, 1)
@@ -278,17 +284,16 @@ class Planner:
                     vals.append(sign)
                     r += 1
         # velocity and acceleration control points: +-(M_free x) <= limit -+ M_fix p
-        for mat in (self._vf, self._af):
-            for a in range(3):
-                for i in range(mat.shape[0]):
-                    for sign in (1.0, -1.0):
-                        for f in range(nf):
-                            if mat[i, f] != 0.0:
-                                rows.append(r)
-                                cols.append(var(a, f))
-                                vals.append(sign * mat[i, f])
-                        r += 1
-
+        mat = self._dyn_f
+        for a in range(3):
+            for i in range(mat.shape[0]):
+                for sign in (1.0, -1.0):
+                    for f in range(nf):
+                        if mat[i, f] != 0.0:
+                            rows.append(r)
+                            cols.append(var(a, f))
+                            vals.append(sign * mat[i, f])
+                    r += 1
         # neighbours: w . P_f - eps_j <= beta_j, then -eps_j <= 0
         nb_entries = np.zeros((k, nf, 3), dtype=int)
         nb_marks = []
@@ -364,8 +369,7 @@ class Planner:
         position = np.asarray(position, dtype=float)
         velocity = np.asarray(velocity, dtype=float)
         goal = np.asarray(goal, dtype=float)
-        if not (np.all(np.isfinite(position)) and np.all(np.isfinite(velocity))
-                and np.all(np.isfinite(goal))):
+        if not math.isfinite(float(position.sum() + velocity.sum() + goal.sum())):
             raise PlannerError("non-finite state or goal")
         own = self.own_prediction(now, position)
         own[0] = position
@@ -399,11 +403,10 @@ class Planner:
         # b: equality rows, position box, then velocity and acceleration control points
         b = st.b
         r = st.n_box_pos_end
-        for mat_fix, lim in ((self._vx, self._vmax), (self._ax, self._amax)):
-            const = (mat_fix @ fixed).T  # (3, rows)
-            block = np.stack([lim[:, None] - const, lim[:, None] + const], axis=-1).ravel()
-            b[r : r + block.size] = block
-            r += block.size
+        const = (self._dyn_x @ fixed).T  # (3, rows): pinned points' share of V and A points
+        block = np.stack([self._dyn_lim - const, self._dyn_lim + const], axis=-1).ravel()
+        b[r : r + block.size] = block
+        r += block.size
         # neighbour rows: the free points that shape the trajectory from the conflict on
         # (for 6 control points, degree 3 and two pinned points: all free points)
         if k:
@@ -430,11 +433,10 @@ class Planner:
         self._last_obj = float(sol.obj_val)
         if status in ("Solved", "AlmostSolved"):
             x = np.asarray(sol.x)
+            slack_max = max(float(np.max(x[3 * nf :])), 0.0) if k else 0.0
             free = self._E @ x[: 3 * nf].reshape(3, nf).T
-            slack = x[3 * nf :]
             ctrl = np.vstack([fixed, free])
             result_status = PlanStatus.OK
-            slack_max = float(np.max(slack)) if k else 0.0
         else:
             ctrl = self.braking_ctrl(fixed)
             result_status = PlanStatus.FALLBACK
@@ -448,7 +450,7 @@ class Planner:
             qp_ms=qp_ms,
             solve_ms=solve_ms,
             step_ms=(time.perf_counter() - t_start) * 1e3,
-            slack_max=max(slack_max, 0.0),
+            slack_max=slack_max,
             conflicts=k,
             deadlock=deadlock,
             conflict_ids=conflict_ids,

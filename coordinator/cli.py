@@ -82,6 +82,11 @@ def _add_later_commands(sub: argparse._SubParsersAction) -> None:  # type: ignor
     """Service entry points, each its own module with its own parser."""
     services: list[tuple[str, str, str]] = [
         ("router", "protocol.router", "a Zenoh router (zenoh-python in router mode)"),
+        # distributed swarm (agent/, sim/, coordinator/ processes over Zenoh)
+        ("agent", "agent.__main__", "one drone's agent process (planner + vehicle over Zenoh)"),
+        ("sim", "sim.process", "the real-time plant for every drone, with ground truth"),
+        ("coordinator", "coordinator.process", "missions, start, termination, run report"),
+        ("up", "coordinator.launcher", "fly a scenario: router, sim, coordinator, N agents"),
     ]
     for name, module, text in services:
         sp = sub.add_parser(name, help=text, add_help=False)

@@ -140,6 +140,9 @@ class Coordinator:
                 if self.rec.started_at is not None:
                     st.lost_at_s = self.clock() - self.rec.started_at
             else:
+                if not st.seen:
+                    t0 = self.rec.started_at
+                    st.joined_at_s = 0.0 if t0 is None else self.clock() - t0
                 st.alive = st.seen = True
                 st.lost_at_s = None
 
@@ -279,6 +282,7 @@ class Coordinator:
         for _ in range(3):
             self._publish_control(now, Command.STOP)
         report = build_report(rec)
+        report["coordinator_dropped"] = self.drops.as_dict()
         if not report["success"] and self.phase == Phase.DONE:
             self.phase = Phase.FAILED
         self._publish_status(now)

@@ -30,6 +30,7 @@ class AgentStats:
     seen: bool = False  # liveliness token ever seen
     alive: bool = False
     lost_at_s: float | None = None  # liveliness vanished at [s since start]
+    joined_at_s: float | None = None  # liveliness first seen [s since start; 0: before]
     arrival_time_s: float | None = None  # ground truth: first time within tolerance
 
     def add(self, tel: Any) -> None:
@@ -100,6 +101,7 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
             "arrival_time_s": st.arrival_time_s,
             "lost": st.lost,
             "lost_at_s": st.lost_at_s,
+            "joined_at_s": st.joined_at_s,
             "blocked": st.blocked,
             "blocked_by": st.blocked_by if st.blocked else "",
             "qp_ms_mean": mean,

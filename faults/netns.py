@@ -199,16 +199,13 @@ class ManagedProcess:
         :param match: a substring, a compiled regex (``search``) or a predicate.
         :raises FaultsError: timeout, or the process ended first (message has its stderr).
         """
+        pred: Callable[[str], bool]
         if isinstance(match, str):
             text = match
-
-            def pred(s: str) -> bool:
-                return text in s
+            pred = lambda s: text in s  # noqa: E731
         elif isinstance(match, re.Pattern):
             pattern = match
-
-            def pred(s: str) -> bool:
-                return pattern.search(s) is not None
+            pred = lambda s: pattern.search(s) is not None  # noqa: E731
         else:
             pred = match
         deadline = time.monotonic() + timeout

@@ -190,13 +190,14 @@ class DelayProxy:
         t_writer: asyncio.StreamWriter | None = None
         try:
             try:
-                t_reader, t_writer = await asyncio.wait_for(
+                t_reader, tw = await asyncio.wait_for(
                     asyncio.open_connection(*self.target), 10.0
                 )
             except (OSError, TimeoutError):
                 return  # closing the client is what an unreachable target looks like
+            t_writer = tw
             async with asyncio.TaskGroup() as tg:
-                tg.create_task(self._direction(c_reader, t_writer, up=True))
+                tg.create_task(self._direction(c_reader, tw, up=True))
                 tg.create_task(self._direction(t_reader, c_writer, up=False))
         except* (ConnectionError, OSError):
             pass

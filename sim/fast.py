@@ -181,8 +181,7 @@ def simulate(
         sp_a = np.einsum("sk,nkd->snd", b_a, ctrl)
         for s in range(sub):
             ts = t + offsets[s]
-            for i in range(n):
-                plant.set_setpoint(i, sp_p[s, i], sp_v[s, i], sp_a[s, i], ts)
+            plant.set_setpoints(sp_p[s], sp_v[s], sp_a[s], ts)
             plant.step(plant_dt, ts)
             d, a, b = min_pair_distance(plant.positions)
             if d < min_d:

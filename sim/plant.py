@@ -63,6 +63,13 @@ class Plant:
         self._sp_a[i] = a
         self._sp_time[i] = now
 
+    def set_setpoints(self, p: np.ndarray, v: np.ndarray, a: np.ndarray, now: float) -> None:
+        """Every drone's setpoint at once; arrays shape (n, 3)."""
+        self._sp_p[:] = p
+        self._sp_v[:] = v
+        self._sp_a[:] = a
+        self._sp_time[:] = now
+
     def place(self, i: int, p: np.ndarray) -> None:
         """Teleport drone ``i`` to ``p`` at rest (scenario set-up only)."""
         self.positions[i] = p

@@ -13,13 +13,13 @@ The proxy unit tests at the top run anywhere.
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 import json
 import os
 import re
 import signal
 import statistics
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -254,12 +254,15 @@ def test_delay_proxy_on_loopback_delays_keeps_order_and_can_change_delay() -> No
 
     async def scenario() -> tuple[list[float], list[int], list[float]]:
         got: list[tuple[int, float]] = []
+        reached = {100: asyncio.Event(), 150: asyncio.Event()}
 
         async def sink(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
             loop = asyncio.get_running_loop()
             while line := await reader.readline():
                 seq, sent = line.split()
                 got.append((int(seq), (loop.time() - float(sent)) * 1000))
+                if len(got) in reached:
+                    reached[len(got)].set()
             writer.close()
 
         server = await asyncio.start_server(sink, "127.0.0.1", 0)
@@ -269,7 +272,7 @@ def test_delay_proxy_on_loopback_delays_keeps_order_and_can_change_delay() -> No
                                       delay_ms=60, jitter_ms=30, seed=3) as proxy:
 
             async def send(n: int, first: int) -> None:
-                reader, writer = await asyncio.open_connection("127.0.0.1", proxy.port)
+                _, writer = await asyncio.open_connection("127.0.0.1", proxy.port)
                 for i in range(first, first + n):
                     writer.write(f"{i} {loop.time()!r}\n".encode())
                     await writer.drain()
@@ -278,15 +281,11 @@ def test_delay_proxy_on_loopback_delays_keeps_order_and_can_change_delay() -> No
                 await writer.wait_closed()
 
             await send(100, 0)
-            async with asyncio.timeout(5):
-                while len(got) < 100:
-                    await asyncio.sleep(0.01)
+            await asyncio.wait_for(reached[100].wait(), 5)
             first = [ms for _, ms in got]
             proxy.set_delay(10, 0)
             await send(50, 100)
-            async with asyncio.timeout(5):
-                while len(got) < 150:
-                    await asyncio.sleep(0.01)
+            await asyncio.wait_for(reached[150].wait(), 5)
         return first, [s for s, _ in got], [ms for _, ms in got[100:]]
 
     first, order, second = asyncio.run(scenario())
@@ -300,7 +299,6 @@ def test_delay_proxy_on_loopback_delays_keeps_order_and_can_change_delay() -> No
 # --------------------------------------------------------------------------- net tests
 
 _why = missing_requirements()
-net = [pytest.mark.net, pytest.mark.skipif(_why is not None, reason=_why or "")]
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -358,14 +356,13 @@ def p90(xs: list[float]) -> float:
     return statistics.quantiles(xs, n=10)[-1]
 
 
-@pytest.mark.parametrize("_", [0], ids=["layout"])
 @pytest.mark.timeout(60)
 @pytest.mark.net
 @pytest.mark.skipif(_why is not None, reason=_why or "")
-def test_testbed_layout_and_safety_route(_: int) -> None:
+def test_testbed_layout_and_safety_route() -> None:
     with Testbed(["router", "a0", "a1"]) as tb:
-        assert tb.subnet is not None and tb.subnet.subnet_of(  # type: ignore[union-attr]
-            __import__("ipaddress").ip_network("10.213.0.0/16"))
+        assert tb.subnet is not None
+        assert tb.subnet.subnet_of(ipaddress.ip_network("10.213.0.0/16"))
         base = tb.subnet.network_address
         assert [tb.host(h).ip for h in ("router", "a0", "a1")] == [
             str(base + 10), str(base + 11), str(base + 12)]
@@ -378,7 +375,7 @@ def test_testbed_layout_and_safety_route(_: int) -> None:
         assert str(tb.subnet) in routes
         res = subprocess.run(["ip", "route", "get", tb.host("a0").ip],
                              capture_output=True, text=True, check=False)
-        assert res.returncode != 0 and "unreachable" in res.stderr.lower()
+        assert res.returncode != 0 and "no route to host" in res.stderr.lower()
         # host namespaces have no default route either
         res = tb.host("a0").run(["ip", "route", "get", "192.0.2.1"], check=False)
         assert res.returncode != 0
@@ -419,6 +416,7 @@ def test_zenoh_delivery_then_loss() -> None:
         received = int(sink.wait_for_line("received", timeout=15).split()[1])
         assert 120 <= received <= 280, f"{received}/400 datagrams arrived at 50 % loss"
         dropped_now = nft.dropped(tb, fault) - before
+        print(f"UDP probe at 50 % loss: {received}/400 received, nft dropped {dropped_now}")
         assert dropped_now >= 400 - received, (dropped_now, received)
 
         # zenoh (TCP): reliable, but late
@@ -641,7 +639,8 @@ def test_sigstop_and_sigkill_are_visible_through_liveliness() -> None:
         assert 0.5 <= stop_lag <= 2.5, f"token vanished {stop_lag:.2f} s after SIGSTOP"
         assert frozen.alive()
         t_back = event_after("put", "s1", mark, 10.0)
-        back = None if t_back is None else t_back - (t_stop[0] + 3.0)
+        assert t_back is not None, "token not back 10 s after SIGCONT (client reconnect)"
+        back = t_back - (t_stop[0] + 3.0)
 
         mark = watch.line_count()
         t_kill = time.monotonic()
@@ -665,4 +664,3 @@ def test_requirements_message_is_clear() -> None:
     if os.geteuid() != 0:
         with pytest.raises(FaultsError, match="root"), Testbed(["a0"]):
             pass
-    assert sys.executable  # children use the same interpreter (python_argv)

@@ -1,0 +1,432 @@
+"""`swarm up`: the whole swarm on this machine, one OS process per service.
+
+Starts a Zenoh router (``python -m protocol.router`` on ``tcp/127.0.0.1:<port>``), the sim,
+the coordinator and one ``python -m agent`` process per drone, all Zenoh clients of that
+router (a client/router star scales with N; a peer mesh would open N^2 links). Readiness is
+waited for on real signals: the router's ready line, then liveliness tokens (never fixed
+sleeps). The coordinator's progress lines are echoed; at the end the run report is read,
+extended with the agents' memory (RSS), rewritten atomically and summarised. Every child
+runs in its own process group and is stopped on exit, Ctrl-C or SIGTERM (SIGTERM, bounded
+wait, SIGKILL). Exit code 0 only when the run succeeded.
+
+:class:`Swarm` is the process manager, also used by the multi-process tests and benches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import queue
+import re
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from types import FrameType
+from typing import IO, Any
+
+import zenoh
+
+from protocol import keys
+from protocol.errors import SwarmError
+from protocol.session import ZenohConfig
+
+__all__ = ["Swarm", "free_port", "main", "rss_mb"]
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def rss_mb(pid: int) -> float | None:
+    """Resident set size [MB] of process ``pid`` (Linux /proc), None if gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+class Child:
+    """One child process; its output lines go to a log file and are matched for ready
+    lines."""
+
+    def __init__(self, name: str, argv: list[str], log_path: Path, env: dict[str, str],
+                 echo: Callable[[str], None] | None = None) -> None:
+        self.name = name
+        self.argv = argv
+        self.log_path = log_path
+        self._log: IO[str] = open(log_path, "w", encoding="utf-8")
+        self.proc = subprocess.Popen(
+            argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            text=True, env=env, start_new_session=True, cwd=str(ROOT))
+        self.lines: queue.Queue[str] = queue.Queue()
+        self._echo = echo
+        self._reader = threading.Thread(target=self._read, name=f"log-{name}", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self._log.write(line)
+            self._log.flush()
+            self.lines.put(line.rstrip("\n"))
+            if self._echo is not None:
+                self._echo(line.rstrip("\n"))
+        self._log.close()
+
+    def wait_line(self, prefix: str, timeout: float) -> str:
+        """The first output line starting with ``prefix``; raises SwarmError on timeout or
+        exit."""
+        return self.wait_match(re.compile(re.escape(prefix)), timeout)
+
+    def wait_match(self, pattern: re.Pattern[str], timeout: float) -> str:
+        """The first output line matching ``pattern`` (``re.match``); raises SwarmError on
+        timeout or exit."""
+        prefix = pattern.pattern
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise SwarmError(f"{self.name}: no {prefix!r} line within {timeout:.0f} s "
+                                 f"(log: {self.log_path})")
+            try:
+                line = self.lines.get(timeout=min(left, 0.2))
+            except queue.Empty:
+                if self.proc.poll() is not None:
+                    raise SwarmError(f"{self.name} exited with {self.proc.returncode} "
+                                     f"(log: {self.log_path})") from None
+                continue
+            if pattern.match(line):
+                return line
+
+    def signal(self, sig: int) -> None:
+        try:
+            os.killpg(self.proc.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+
+class Swarm:
+    """Starts and stops the swarm's processes; a context manager that always cleans up.
+
+    ``connect``: an existing router's endpoint; None starts one on ``port`` (default a
+    free port).
+    """
+
+    def __init__(self, swarm_id: str = "default", port: int | None = None,
+                 connect: str | None = None, log_dir: str | Path | None = None,
+                 echo: Callable[[str], None] | None = None) -> None:
+        self.swarm_id = keys.validate_id(swarm_id, "swarm id")
+        self.port = port
+        self.endpoint = connect or f"tcp/127.0.0.1:{port or free_port()}"
+        self._external_router = connect is not None
+        self.log_dir = Path(log_dir or tempfile.mkdtemp(prefix="swarm-up-"))
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.children: dict[str, Child] = {}
+        self.echo = echo
+        self.env = dict(os.environ)
+        self.env["PYTHONPATH"] = os.pathsep.join(
+            p for p in (str(ROOT), self.env.get("PYTHONPATH")) if p)
+        self.env["PYTHONUNBUFFERED"] = "1"
+        self._session: zenoh.Session | None = None
+        self._alive: dict[str, set[str]] = {}
+        self._alive_cv = threading.Condition()
+        self._decl: list[Any] = []
+
+    # ------------------------------------------------------------------ processes
+    def spawn(self, name: str, module_args: list[str],
+              echo: Callable[[str], None] | None = None) -> Child:
+        argv = [sys.executable, *module_args]
+        child = Child(name, argv, self.log_dir / f"{name}.log", self.env, echo)
+        self.children[name] = child
+        return child
+
+    def zenoh_args(self) -> list[str]:
+        return ["--swarm-id", self.swarm_id, "--zenoh-connect", self.endpoint]
+
+    def start_router(self, timeout: float = 20.0) -> None:
+        if self._external_router:
+            return
+        r = self.spawn("router", ["-m", "protocol.router", "--listen", self.endpoint])
+        r.wait_line("router listening", timeout)
+
+    def start_sim(self, scenario: str, extra: Sequence[str] = ()) -> Child:
+        return self.spawn("sim", ["-m", "sim", scenario, *self.zenoh_args(), *extra])
+
+    def start_coordinator(self, scenario: str, json_path: str | Path,
+                          extra: Sequence[str] = (),
+                          echo: Callable[[str], None] | None = None) -> Child:
+        return self.spawn("coordinator", ["-m", "coordinator", scenario, *self.zenoh_args(),
+                                          "--json", str(json_path), *extra], echo=echo)
+
+    def start_agent(self, agent_id: str, scenario: str, extra: Sequence[str] = ()) -> Child:
+        return self.spawn(f"agent-{agent_id}", ["-m", "agent", "--id", agent_id,
+                                                "--scenario", scenario, *self.zenoh_args(),
+                                                *extra])
+
+    def agent_pids(self) -> dict[str, int]:
+        return {n[len("agent-"):]: c.proc.pid for n, c in self.children.items()
+                if n.startswith("agent-") and c.alive()}
+
+    # ------------------------------------------------------------------ liveliness
+    def open_session(self) -> zenoh.Session:
+        """The launcher's own client session (liveliness watching)."""
+        if self._session is None:
+            cfg = ZenohConfig(mode="client", connect=[self.endpoint])
+            self._session = zenoh.open(cfg.to_zenoh())
+            self._decl.append(self._session.liveliness().declare_subscriber(
+                keys.all_alive_key(self.swarm_id), self._on_alive, history=True))
+        return self._session
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        parts = str(sample.key_expr).split("/")
+        if len(parts) != 5:
+            return
+        role, node = parts[3], parts[4]
+        with self._alive_cv:
+            s = self._alive.setdefault(role, set())
+            if sample.kind == zenoh.SampleKind.DELETE:
+                s.discard(node)
+            else:
+                s.add(node)
+            self._alive_cv.notify_all()
+
+    def alive(self, role: str) -> set[str]:
+        with self._alive_cv:
+            return set(self._alive.get(role, set()))
+
+    def wait_alive(self, role: str, ids: Sequence[str] | int, timeout: float,
+                   stop: threading.Event | None = None) -> None:
+        """Wait until the liveliness tokens of ``ids`` (or of any ``ids`` nodes, if an int)
+        of ``role`` are seen; raises SwarmError on timeout."""
+        self.open_session()
+        deadline = time.monotonic() + timeout
+
+        def ok() -> bool:
+            have = self._alive.get(role, set())
+            return len(have) >= ids if isinstance(ids, int) else set(ids) <= have
+
+        with self._alive_cv:
+            while not ok():
+                left = deadline - time.monotonic()
+                if left <= 0 or (stop is not None and stop.is_set()):
+                    raise SwarmError(f"waited {timeout:.0f} s for {role} liveliness "
+                                     f"{ids}: have {sorted(self._alive.get(role, set()))} "
+                                     f"(logs: {self.log_dir})")
+                self._alive_cv.wait(min(left, 0.2))
+
+    def wait_gone(self, role: str, node: str, timeout: float) -> float:
+        """Wait until ``role``/``node``'s token vanished; returns the time it took [s]."""
+        t0 = time.monotonic()
+        with self._alive_cv:
+            while node in self._alive.get(role, set()):
+                left = t0 + timeout - time.monotonic()
+                if left <= 0:
+                    raise SwarmError(f"{role}/{node} still alive after {timeout:.0f} s")
+                self._alive_cv.wait(min(left, 0.2))
+        return time.monotonic() - t0
+
+    # ------------------------------------------------------------------ shutdown
+    def stop(self, name: str, timeout: float = 5.0) -> int | None:
+        c = self.children.get(name)
+        if c is None:
+            return None
+        c.signal(signal.SIGTERM)
+        try:
+            return c.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            c.signal(signal.SIGKILL)
+            return c.proc.wait(5.0)
+
+    def close(self, timeout: float = 5.0) -> None:
+        """SIGTERM every child (agents first, router last), bounded waits, SIGKILL."""
+        for d in self._decl:
+            try:
+                d.undeclare()
+            except zenoh.ZError:
+                pass
+        self._decl.clear()
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+        order = sorted(self.children, key=lambda n: (n == "router", n == "sim", n))
+        for n in order:
+            if n != "router":
+                self.children[n].signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout
+        for n in order:
+            if n == "router":
+                continue
+            c = self.children[n]
+            try:
+                c.proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                c.signal(signal.SIGKILL)
+        for c in self.children.values():
+            if c.name != "router" and c.alive():
+                c.signal(signal.SIGKILL)
+                try:
+                    c.proc.wait(5.0)
+                except subprocess.TimeoutExpired:
+                    pass
+        if "router" in self.children:
+            self.stop("router", timeout)
+        for c in self.children.values():
+            if c.proc.stdout is not None:
+                c.proc.stdout.close()
+
+    def __enter__(self) -> Swarm:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------- swarm up
+def _scenario_spec(scenario: str | None, agents: int | None) -> str:
+    from protocol.scenario import ScenarioError, resolve_scenario
+
+    if scenario is None:
+        return "paper-8" if agents in (None, 8) else f"antipodal:{agents}"
+    if agents is not None and resolve_scenario(scenario).n != agents:
+        raise ScenarioError(f"--agents {agents}: scenario {scenario} has "
+                            f"{resolve_scenario(scenario).n} agents")
+    return scenario
+
+
+def up(args: argparse.Namespace, stop: threading.Event) -> int:
+    from coordinator.summary import summary_table
+    from protocol.files import write_json_atomic
+    from protocol.scenario import resolve_scenario
+
+    spec = _scenario_spec(args.scenario, args.agents)
+    scenario = resolve_scenario(spec)
+    out = print
+
+    def echo(line: str) -> None:
+        if line.startswith(("  t=", "run ", "coordinator ")):
+            out(line, flush=True)
+
+    with Swarm(args.swarm_id, args.port, args.router, args.logs) as swarm:
+        json_path = Path(args.json) if args.json else swarm.log_dir / "report.json"
+        out(f"swarm up: {scenario.name}, {scenario.n} agents, logs in {swarm.log_dir}",
+            flush=True)
+        swarm.start_router()
+        out(f"  router on {swarm.endpoint}", flush=True)
+        swarm.open_session()
+        swarm.start_sim(spec)
+        swarm.wait_alive("sim", ["sim"], 60.0, stop)
+        coord_extra = ["--quiet"] if args.quiet else []
+        if args.duration is not None:
+            coord_extra += ["--duration", str(args.duration)]
+        coord = swarm.start_coordinator(spec, json_path, coord_extra, echo=echo)
+        swarm.wait_alive("coordinator", ["coordinator"], 60.0, stop)
+        if args.dashboard:
+            if importlib.util.find_spec("dashboard") is not None and \
+                    importlib.util.find_spec("dashboard.__main__") is not None:
+                swarm.spawn("dashboard", ["-m", "dashboard", "--zenoh-connect", swarm.endpoint,
+                                          "--port", str(args.dashboard_port)])
+                out(f"  dashboard on http://127.0.0.1:{args.dashboard_port}/", flush=True)
+            else:
+                out("  (no dashboard module installed; --dashboard ignored)", flush=True)
+        ids = [a.id for a in scenario.agents]
+        for aid in ids:
+            swarm.start_agent(aid, spec)
+        swarm.wait_alive("agent", ids, 60.0 + 2.0 * len(ids), stop)
+        out(f"  {len(ids)} agents alive", flush=True)
+        limit = time.monotonic() + scenario.duration + 180.0
+        rss: dict[str, float] = {}
+        while coord.alive() and not stop.is_set() and time.monotonic() < limit:
+            for aid, pid in swarm.agent_pids().items():
+                m = rss_mb(pid)
+                if m is not None:
+                    rss[aid] = max(rss.get(aid, 0.0), m)
+            stop.wait(0.5)
+        if coord.alive():
+            swarm.stop("coordinator", 10.0)
+        try:
+            coord.proc.wait(10.0)
+        except subprocess.TimeoutExpired:
+            coord.signal(signal.SIGKILL)
+        if not json_path.exists():
+            out(f"swarm up: no run report (coordinator exited with {coord.proc.returncode}; "
+                f"logs in {swarm.log_dir})", flush=True)
+            return 1
+        import json
+
+        report = json.loads(json_path.read_text())
+        report["launcher"] = {
+            "agent_rss_mb": rss,
+            "agent_rss_mb_mean": sum(rss.values()) / len(rss) if rss else None,
+            "log_dir": str(swarm.log_dir),
+        }
+        write_json_atomic(json_path, report)
+    out(summary_table(report), flush=True)
+    if report.get("lost") or report.get("blocked"):
+        out(f"lost: {', '.join(report['lost']) or '-'}; blocked by a lost drone: "
+            f"{', '.join(report['blocked']) or '-'}", flush=True)
+    out(f"report written to {json_path}", flush=True)
+    return 0 if report["success"] else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="swarm up",
+        description="Fly a scenario with one OS process per agent over Zenoh on this machine: "
+        "a router, the sim, the coordinator and the agents (all Zenoh clients of the router, "
+        "loopback only). Prints progress and the summary; stops every process on exit. "
+        "Exit 0 only when every live, unblocked agent arrived with zero violations.")
+    p.add_argument("scenario", nargs="?", help="preset, antipodal:N, random:N:SEED or a "
+                   ".toml file (default: paper-8, or antipodal:N with --agents N)")
+    p.add_argument("--agents", type=int, help="number of agents (antipodal:N without SCENARIO)")
+    p.add_argument("--dashboard", action="store_true",
+                   help="also start the dashboard (if the dashboard package is installed)")
+    p.add_argument("--dashboard-port", type=int, default=8000)
+    p.add_argument("--router", metavar="ENDPOINT",
+                   help="use this running router instead of starting one")
+    p.add_argument("--port", type=int, help="port of the started router (default: a free one)")
+    p.add_argument("--json", metavar="FILE", help="write the run report here (atomically)")
+    p.add_argument("--swarm-id", default="default")
+    p.add_argument("--duration", type=float, help="override the scenario's duration [s]")
+    p.add_argument("--logs", metavar="DIR", help="folder for the processes' logs")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    stop = threading.Event()
+
+    def on_signal(_signum: int, _frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return up(args, stop)
+    except SwarmError as exc:
+        print(f"swarm up: error: {exc}", file=sys.stderr, flush=True)
+        return 130 if stop.is_set() else 2
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

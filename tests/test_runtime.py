@@ -1,0 +1,285 @@
+"""The agent runtime with a fake vehicle, a fake transport and a fake clock (no zenoh)."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from agent.neighbours import NeighbourPlan
+from agent.planner import Planner, PlannerConfig
+from agent.runtime import AgentRuntime, RuntimeConfig
+from agent.transport import neighbour_plan_from_wire
+from agent.vehicles.base import VehicleState
+from protocol.messages import Command, Mission, Plan, PlanStatus
+
+
+class FakeClock:
+    def __init__(self, t: float = 1000.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+    async def sleep(self, dt: float) -> None:
+        self.t += dt
+
+
+class FakeVehicle:
+    """Follows the trajectory perfectly: the state is the trajectory at the clock's time."""
+
+    def __init__(self, clock: FakeClock, position=(0.0, 0.0, 1.0)) -> None:
+        self.clock = clock
+        self.p = np.array(position, float)
+        self.v = np.zeros(3)
+        self.traj = None
+        self.step_cost: dict[int, float] = {}  # call index -> seconds the step "takes"
+        self.calls = 0
+
+    def latest_state(self) -> VehicleState:
+        cost = self.step_cost.get(self.calls, 0.0)
+        self.calls += 1
+        if self.traj is not None:
+            p, v, _ = self.traj(self.clock())
+            self.p, self.v = np.array(p), np.array(v)
+        state = VehicleState(self.p.copy(), self.v.copy(), self.clock())
+        self.clock.t += cost
+        return state
+
+    def follow(self, trajectory) -> None:
+        self.traj = trajectory
+
+    def healthy(self) -> bool:
+        return True
+
+    async def start(self) -> None:
+        pass
+
+    async def stop(self) -> None:
+        pass
+
+
+class FakeTransport:
+    def __init__(self) -> None:
+        self.plans: list[Plan] = []
+        self.telemetry = []
+        self.mission: Mission | None = None
+        self.command: Command | None = None
+        self.sink = None
+        self.dropped = 0
+
+    def start(self, sink) -> None:
+        self.sink = sink
+
+    def publish_plan(self, plan: Plan) -> None:
+        self.plans.append(plan)
+
+    def publish_telemetry(self, telemetry) -> None:
+        self.telemetry.append(telemetry)
+
+    def latest_mission(self):
+        return self.mission
+
+    def latest_command(self):
+        return self.command
+
+    def invalid_dropped(self) -> int:
+        return self.dropped
+
+    def close(self) -> None:
+        pass
+
+
+def make(goal=None, wait=True, position=(0.0, 0.0, 1.0), **kw):
+    clock = FakeClock()
+    veh = FakeVehicle(clock, position)
+    tr = FakeTransport()
+    cfg = RuntimeConfig(agent_id="a0", planner=PlannerConfig(), goal=goal, wait_for_start=wait,
+                        **kw)
+    rt = AgentRuntime(cfg, veh, tr, clock, sleep=clock.sleep)
+    rt.start_transport()
+    return rt, veh, tr, clock
+
+
+def run_for(rt: AgentRuntime, clock: FakeClock, seconds: float) -> None:
+    async def go() -> None:
+        stop = asyncio.Event()
+        t_end = clock() + seconds
+
+        async def sleep(dt: float) -> None:
+            await FakeClock.sleep(clock, dt)
+            if clock() >= t_end:
+                stop.set()
+
+        rt.sleep = sleep
+        await rt.run(stop)
+
+    asyncio.run(go())
+
+
+def neighbour(sender: str, seq: int, t0: float, points, status="ok") -> NeighbourPlan:
+    ctrl = np.array(points, float)
+    if ctrl.ndim == 1:
+        ctrl = np.repeat(ctrl[None], 6, 0)
+    return NeighbourPlan(sender, seq, t0, ctrl, 3.0, 3, float(np.sqrt(3.0)), status)
+
+
+def test_without_goal_it_holds_and_publishes_hold_plans() -> None:
+    rt, veh, tr, clock = make(goal=None)
+    run_for(rt, clock, 2.0)
+    assert rt.periods == 10 and rt.missed_periods == 0
+    assert [p.seq for p in tr.plans] == list(range(10))
+    assert all(p.status == PlanStatus.HOLD for p in tr.plans)
+    assert np.linalg.norm(veh.p - [0.0, 0.0, 1.0]) < 1e-6
+    assert tr.plans[-1].t0_ns == round(clock.t * 1e9 - 0.2e9)  # t0 on the injected clock
+    tel = tr.telemetry[-1]
+    assert not tel.arrived and tel.neighbours == 0 and tel.blocked_by == ""
+
+
+def test_waits_for_start_then_flies_to_the_goal_and_reports_arrival() -> None:
+    rt, veh, tr, clock = make(goal=(1.0, 0.0, 1.0))
+    run_for(rt, clock, 1.0)
+    assert np.linalg.norm(veh.p - [0.0, 0.0, 1.0]) < 1e-6  # no start yet: holds
+    tr.command = Command.START
+    run_for(rt, clock, 4.0)
+    assert np.linalg.norm(veh.p - [1.0, 0.0, 1.0]) < 0.1
+    assert tr.telemetry[-1].arrived and tr.plans[-1].status == PlanStatus.OK
+    tr.command = Command.STOP
+    run_for(rt, clock, 0.4)
+    assert tr.plans[-1].status == PlanStatus.HOLD
+
+
+def test_deadlines_are_absolute_and_late_periods_are_counted() -> None:
+    rt, veh, tr, clock = make(goal=None)
+    t0 = clock()
+    veh.step_cost = {3: 0.35}  # the 4th step takes 0.35 s: the 5th deadline is 0.15 s late
+    run_for(rt, clock, 2.0)
+    assert rt.missed_periods == 1
+    assert rt.periods == 9  # 10 deadlines in 2 s, one skipped
+    stamps = np.array([p.t0_ns / 1e9 for p in tr.plans]) - t0
+    k = np.round(stamps / 0.2)
+    assert np.allclose(stamps, k * 0.2, atol=1e-6)  # every step started on a deadline
+    assert 4 not in k  # the late one was skipped
+    assert tr.telemetry[-1].missed_periods == 1
+
+
+def test_a_step_late_by_less_than_half_a_period_is_not_missed() -> None:
+    rt, veh, tr, clock = make(goal=None)
+    veh.step_cost = {2: 0.25}  # next deadline late by 0.05 s < h/2
+    run_for(rt, clock, 2.0)
+    assert rt.missed_periods == 0 and rt.periods == 10
+
+
+def test_mission_sets_goal_and_rebuilds_planner_for_its_bounds() -> None:
+    rt, veh, tr, clock = make(goal=None, wait=False)
+    tr.mission = Mission(sender="coordinator", seq=1, stamp_ns=1, goal_m=(0.5, 0.5, 1.0),
+                         start_m=(0.0, 0.0, 1.0), r_min_m=0.25, bounds_min_m=(-3, -3, 0),
+                         bounds_max_m=(3, 3, 3))
+    run_for(rt, clock, 0.2)
+    assert rt.planner.config.r_min == 0.25 and rt.planner.config.bounds_max == (3, 3, 3)
+    assert np.allclose(rt.goal, [0.5, 0.5, 1.0])
+    assert tr.plans[-1].r_safe_m == pytest.approx(0.35)
+    assert tr.plans[-1].v_max_mps == pytest.approx(np.sqrt(3.0))
+
+
+def test_late_neighbour_plan_is_evaluated_at_its_age_and_stale_one_grows() -> None:
+    rt, veh, tr, clock = make(goal=None)
+    planner = Planner(PlannerConfig())
+    moving = planner.braking_ctrl(np.array([[1.0, 0.0, 1.0], [1.0 + 0.2 / 3.333, 0, 1]]))
+    now = clock()
+    rt._sink.offer(neighbour("a1", 5, now - 0.3, moving))
+    rt._sink.offer(neighbour("a1", 4, now, np.zeros((6, 3))))  # older seq: dropped
+    rep = rt.step(now)
+    assert rep is not None
+    (pred,) = rep.neighbours
+    expect = planner.basis.basis(0.3 + planner.sample_times) @ moving
+    assert np.allclose(pred.positions, expect)
+    assert pred.extra_m == 0.0
+    assert rep.telemetry.oldest_plan_age_s == pytest.approx(0.3)
+    assert rt.table.dropped_old == 1
+    later = now + 1.5  # age 1.8 s: 1.3 s past the 0.5 s staleness bound
+    (pred,) = rt.step(later).neighbours
+    assert pred.extra_m == pytest.approx(1.3 * np.sqrt(3.0))
+
+
+def test_lost_neighbour_is_a_fixed_obstacle_along_its_coasting_path_and_blocks() -> None:
+    rt, veh, tr, clock = make(goal=(1.0, 0.0, 1.0), wait=False, position=(-1.0, 0.0, 1.0))
+    now = clock()
+    # a1 hovers 0.15 m from our goal, then its liveliness vanishes
+    rt._sink.offer(neighbour("a1", 1, now - 0.1, [1.1, 0.1, 1.0]))
+    rep = rt.step(now)
+    assert rep.telemetry.blocked_by == ""  # alive neighbours are not blockers
+    rt._sink.mark_lost("a1", now + 0.05)
+    rep = rt.step(now + 0.2)
+    fixed = [p for p in rep.neighbours if not p.cooperative]
+    assert [p.id for p in fixed] == ["a1"]
+    assert np.allclose(fixed[0].positions, [1.1, 0.1, 1.0])
+    assert rep.telemetry.blocked_by == "a1"
+    rt._sink.mark_alive("a1")
+    rep = rt.step(now + 0.4)
+    assert all(p.cooperative for p in rep.neighbours) and rep.telemetry.blocked_by == ""
+
+
+def test_lost_moving_neighbour_gets_obstacles_up_to_its_coasting_distance() -> None:
+    rt, veh, tr, clock = make(goal=None)
+    planner = Planner(PlannerConfig())
+    c = planner.basis.vel_map[0, 1]
+    ctrl = planner.braking_ctrl(np.array([[1.0, 0.0, 1.0], [1.0 + 1.0 / c, 0.0, 1.0]]))
+    now = clock()
+    rt._sink.offer(neighbour("a2", 1, now, ctrl))
+    rt._sink.mark_lost("a2", now)
+    obstacles = rt._lost_obstacles(now)
+    ends = np.array([o.positions[0] for o in obstacles])
+    # speed 1 m/s along +x: obstacles every <= 0.2 m up to 0.6 m further
+    assert ends[-1][0] == pytest.approx(1.6, abs=1e-6)
+    assert np.all(np.diff(ends[:, 0]) <= 0.2 + 1e-9)
+    assert all(not o.cooperative for o in obstacles)
+
+
+def test_telemetry_carries_the_transport_drop_count() -> None:
+    rt, veh, tr, clock = make(goal=None)
+    tr.dropped = 17
+    rep = rt.step(clock())
+    assert rep.telemetry.invalid_dropped == 17
+
+
+def test_no_state_yet_publishes_nothing() -> None:
+    rt, veh, tr, clock = make(goal=None)
+    veh.latest_state = lambda: None
+    assert rt.step(clock()) is None
+    assert tr.plans == [] and rt.no_state_periods == 1
+
+
+def test_wire_plan_converts_to_neighbour_plan() -> None:
+    ctrl = np.arange(18, dtype=float).reshape(6, 3)
+    msg = Plan(sender="a3", seq=9, stamp_ns=5, ctrl_pts_m=ctrl, t0_ns=1_500_000_000,
+               horizon_s=3.0, degree=3, r_safe_m=0.4, v_max_mps=1.7, status=PlanStatus.LOST)
+    nb = neighbour_plan_from_wire(msg)
+    assert (nb.sender, nb.seq, nb.t0, nb.horizon_s, nb.degree, nb.v_max_mps, nb.status) == (
+        "a3", 9, 1.5, 3.0, 3, 1.7, "lost")
+    assert np.array_equal(nb.ctrl, ctrl)
+
+
+def test_two_runtimes_exchanging_plans_stay_apart() -> None:
+    """Two agents flying head-on through fake transports wired to each other."""
+    clock = FakeClock()
+    vs = [FakeVehicle(clock, (-1.0, 0.0, 1.0)), FakeVehicle(clock, (1.0, 0.0, 1.0))]
+    ts = [FakeTransport(), FakeTransport()]
+    rts = [AgentRuntime(RuntimeConfig(agent_id=f"a{i}", goal=g, wait_for_start=False),
+                        vs[i], ts[i], clock)
+           for i, g in enumerate([(1.0, 0.0, 1.0), (-1.0, 0.0, 1.0)])]
+    for rt in rts:
+        rt.start_transport()
+    dmin = np.inf
+    for _ in range(40):
+        for i, rt in enumerate(rts):
+            rt.step(clock())
+            ts[1 - i].sink.offer(neighbour_plan_from_wire(ts[i].plans[-1]))
+        for _ in range(20):
+            clock.t += 0.01
+            for v in vs:
+                v.latest_state()
+            dmin = min(dmin, float(np.linalg.norm(vs[0].p - vs[1].p)))
+    assert dmin >= 0.3
+    assert all(t.telemetry[-1].arrived for t in ts)

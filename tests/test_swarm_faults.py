@@ -1,0 +1,204 @@
+"""Faults in the distributed swarm, over real Zenoh on loopback, judged by the sim's ground
+truth: a late-joining agent, an agent killed with SIGKILL mid-flight, a hostile publisher
+spraying malformed and spoofed messages, and the launcher stopping every child on SIGTERM.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import zenoh
+
+from coordinator.launcher import ROOT, Swarm
+from protocol import keys
+from protocol.codec import encode
+from protocol.messages import Plan, PlanStatus, Setpoint, Telemetry
+from protocol.session import ZenohConfig
+
+SPEC = "paper-4"
+IDS = ["a0", "a1", "a2", "a3"]
+R_MIN = 0.3
+
+
+def new_id() -> str:
+    return f"t{uuid.uuid4().hex[:8]}"
+
+
+def start_base(swarm: Swarm, report: Path, extra: list[str] = ()):
+    swarm.start_router()
+    swarm.start_sim(SPEC)
+    swarm.wait_alive("sim", ["sim"], 60.0)
+    return swarm.start_coordinator(SPEC, report, ["--wait-timeout", "90", *extra])
+
+
+def test_late_joining_agent_is_picked_up(tmp_path: Path) -> None:
+    report_path = tmp_path / "r.json"
+    with Swarm(new_id(), log_dir=tmp_path / "logs") as swarm:
+        coord = start_base(swarm, report_path, ["--start-with", "a0,a1,a2"])
+        for aid in IDS[:3]:
+            swarm.start_agent(aid, SPEC)
+        coord.wait_line("run started: 3 agents alive", 90.0)
+        assert "a3" not in swarm.alive("agent")
+        swarm.start_agent("a3", SPEC)  # joins while the others already fly
+        swarm.wait_alive("agent", ["a3"], 30.0)
+        rc = coord.proc.wait(timeout=60.0)
+    report = json.loads(report_path.read_text())
+    assert rc == 0 and report["success"], report["message"]
+    assert report["arrived"] == 4 and report["violations"] == 0
+    assert report["min_distance_m"] >= R_MIN
+    late = next(a for a in report["per_agent"] if a["id"] == "a3")
+    others = [a for a in report["per_agent"] if a["id"] != "a3"]
+    assert late["arrived"] and late["periods"] >= 10
+    assert late["joined_at_s"] > 0.0  # it really joined after the start
+    assert all(a["joined_at_s"] == 0.0 for a in others)
+
+
+def test_sigkill_agent_midflight_leaves_others_safe_and_arriving(tmp_path: Path) -> None:
+    report_path = tmp_path / "r.json"
+    with Swarm(new_id(), log_dir=tmp_path / "logs") as swarm:
+        coord = start_base(swarm, report_path)
+        for aid in IDS:
+            swarm.start_agent(aid, SPEC)
+        swarm.wait_alive("agent", IDS, 90.0)
+        coord.wait_match(re.compile(r"\s*t=\s*1\.\d s"), 60.0)  # 1 s into the flight
+        swarm.children["agent-a0"].signal(signal.SIGKILL)
+        gone_s = swarm.wait_gone("agent", "a0", 5.0)
+        rc = coord.proc.wait(timeout=60.0)
+    report = json.loads(report_path.read_text())
+    assert gone_s < 2.0  # the token vanished at once (TCP link closed)
+    assert report["lost"] == ["a0"]
+    dead = next(a for a in report["per_agent"] if a["id"] == "a0")
+    assert dead["lost"] and not dead["arrived"] and dead["failsafe"]  # the sim's hover
+    assert report["violations"] == 0 and report["min_distance_m"] >= R_MIN
+    for a in report["per_agent"]:
+        if a["id"] != "a0":
+            assert a["arrived"] or a["blocked"], a
+    assert report["arrived"] + len(report["blocked"]) == 3
+    assert rc == 0 and report["success"], report["message"]
+
+
+def _raw(obj: dict) -> bytes:
+    return msgpack.packb(obj)
+
+
+def test_hostile_publisher_changes_nothing_but_drop_counters(tmp_path: Path) -> None:
+    swarm_id = new_id()
+    report_path = tmp_path / "r.json"
+    sent = {"plan": 0, "other": 0}
+    stop = threading.Event()
+    rng = np.random.default_rng(1)
+    good = Plan(sender="a2", seq=2**40, stamp_ns=time.time_ns(),
+                ctrl_pts_m=np.zeros((6, 3)), t0_ns=time.time_ns(), horizon_s=3.0, degree=3,
+                r_safe_m=0.4, v_max_mps=1.7, status=PlanStatus.OK)
+    spoofed_plan = encode(good)  # sender a2, sent on a1's key
+    spoofed_sp = encode(Setpoint(sender="a1", seq=1, stamp_ns=1, position_m=(1.7, 1.7, 1.9),
+                                 velocity_m_s=(0, 0, 0), accel_m_s2=(0, 0, 0)))
+    nan_plan = _raw({"v": 1, "type": "Plan", "sender": "a1", "seq": 1, "stamp_ns": 1,
+                     "ctrl_pts_m": {"shape": [6, 3], "data": [float("nan")] * 18},
+                     "t0_ns": 1, "horizon_s": 3.0, "degree": 3, "r_safe_m": 0.4,
+                     "v_max_mps": 1.7, "status": "ok"})
+    wrong_type = encode(Telemetry(sender="a1", seq=1, stamp_ns=1, qp_ms=0, step_ms=0,
+                                  status="ok", slack_max=0, conflicts=0, neighbours=0,
+                                  oldest_plan_age_s=0, missed_periods=0, invalid_dropped=0,
+                                  arrived=True, goal_m=(0, 0, 0), blocked_by=""))
+
+    def spray(endpoint: str) -> None:
+        conf = ZenohConfig(mode="client", connect=[endpoint]).to_zenoh()
+        with zenoh.open(conf) as s:
+            k = keys
+            while not stop.is_set():
+                for key, payload, kind in (
+                    (k.plan_key(swarm_id, "a1"), rng.bytes(40), "plan"),
+                    (k.plan_key(swarm_id, "a1"), spoofed_plan, "plan"),
+                    (k.plan_key(swarm_id, "a3"), nan_plan, "plan"),  # sender a1 on a3's key
+                    (k.plan_key(swarm_id, "a0"), wrong_type, "plan"),
+                    (k.setpoint_key(swarm_id, "a0"), spoofed_sp, "other"),
+                    (k.setpoint_key(swarm_id, "a2"), rng.bytes(30), "other"),
+                    (k.state_key(swarm_id, "a1"), rng.bytes(30), "other"),
+                    (k.mission_key(swarm_id, "a0"), rng.bytes(50), "other"),
+                    (k.control_key(swarm_id), b"\x81\xa1v\x07", "other"),
+                    (k.truth_key(swarm_id), rng.bytes(64), "other"),
+                    (k.telemetry_key(swarm_id, "a1"), spoofed_plan, "other"),
+                ):
+                    s.put(key, payload)
+                    sent[kind] += 1
+                stop.wait(0.02)
+
+    with Swarm(swarm_id, log_dir=tmp_path / "logs") as swarm:
+        coord = start_base(swarm, report_path)
+        for aid in IDS:
+            swarm.start_agent(aid, SPEC)
+        coord.wait_line("run started", 90.0)
+        sprayer = threading.Thread(target=spray, args=(swarm.endpoint,), daemon=True)
+        sprayer.start()
+        try:
+            rc = coord.proc.wait(timeout=60.0)
+        finally:
+            stop.set()
+            sprayer.join(10.0)
+        swarm.stop("sim")
+        sim_log = (swarm.log_dir / "sim.log").read_text()
+    report = json.loads(report_path.read_text())
+    assert rc == 0 and report["success"], report["message"]
+    assert report["arrived"] == 4 and report["violations"] == 0
+    assert report["min_distance_m"] >= R_MIN
+    assert 4.0 < report["termination_time_s"] < 12.0  # as without the attack
+    assert sent["plan"] > 100
+    for a in report["per_agent"]:
+        # every agent subscribes to agent/*/plan: it saw and dropped the sprayed plans
+        assert a["invalid_dropped"] >= 0.3 * sent["plan"], (a, sent)
+    assert sum(report["coordinator_dropped"].values()) > 0  # truth + telemetry garbage
+    m = re.search(r"(\d+) dropped", sim_log)
+    assert m and int(m.group(1)) > 0.3 * sent["other"] / 11 * 2  # setpoints + missions
+
+
+def _leftovers(swarm_id: str) -> list[int]:
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if f"--swarm-id\x00{swarm_id}".encode() in (d / "cmdline").read_bytes():
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids
+
+
+def test_swarm_up_stops_every_child_on_sigterm(tmp_path: Path) -> None:
+    swarm_id = new_id()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "coordinator.cli", "up", "paper-4", "--swarm-id", swarm_id,
+         "--logs", str(tmp_path / "logs")],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+        start_new_session=True)
+    try:
+        assert proc.stdout is not None
+        deadline = time.monotonic() + 90
+        for line in proc.stdout:
+            if "agents alive" in line or time.monotonic() > deadline:
+                break
+        assert len(_leftovers(swarm_id)) >= 6  # launcher + sim + coordinator + 4 agents
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)
+        assert proc.returncode != 0  # interrupted: no successful run
+        deadline = time.monotonic() + 10
+        while _leftovers(swarm_id) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert _leftovers(swarm_id) == []
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+        for pid in _leftovers(swarm_id):
+            os.kill(pid, signal.SIGKILL)
