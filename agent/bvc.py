@@ -66,14 +66,16 @@ def conflict_entries(
 def select_constraints(
     own: np.ndarray, preds: np.ndarray, extra: np.ndarray, cooperative: np.ndarray, *,
     detect_radius: float, guard_radius: float, r_plan: float, theta: np.ndarray,
-    tilt_rad: float, max_count: int,
+    tilt_rad: float, max_count: int, guard_at_current: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Which neighbours to constrain and with which half-planes (the planner's hot path).
 
     A neighbour is constrained when its prediction comes closer than ``detect_radius + extra``
     (a conflict: the face at the entry into that radius), or, not on a collision course,
     passes within ``guard_radius + extra`` (the face at the closest predicted approach, so
-    that no new plan can cut in between two replans). Conflicts come first, earliest first.
+    that no new plan can cut in between two replans; with ``guard_at_current``, the face
+    between the current positions instead: slower, but never infeasible at rest, which dense
+    swarms need). Conflicts come first, earliest first.
     Returns the selected indices (k,), their first samples (k,), w (k, 3) and beta (k,).
 
     The distance matrix is one numpy expression; the per-neighbour geometry (a handful of
@@ -93,7 +95,7 @@ def select_constraints(
     if not len(picked):
         empty = np.zeros(0, dtype=int)
         return empty, empty, np.zeros((0, 3)), np.zeros(0)
-    first_all = np.where(conflict, close.argmax(axis=1), s_min)
+    first_all = np.where(conflict, close.argmax(axis=1), 0 if guard_at_current else s_min)
     keys = sorted((int(first_all[j]) + (n_s if guard[j] else 0), int(j)) for j in picked)
     keys = keys[:max_count]
     th = theta.tolist()

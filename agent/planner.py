@@ -67,6 +67,8 @@ class PlannerConfig:
     theta: tuple[float, float, float] = (1.0, 1.0, 1.0)  # ellipsoidal scaling (diagonal)
     detect_factor: float = 1.0  # a conflict is a predicted distance < detect_factor * r_plan
     guard_radius: float = 1.0  # also constrain neighbours predicted to pass within this [m]
+    guard_face: str = "closest"  # guarded neighbours' face: at the "closest" predicted
+    # approach (fast), or between the "current" positions (slower, safe in dense swarms)
     tilt_deg: float = 20.0  # right-hand rule: every agent rotates every Voronoi normal by
     # this about +z; the same angle everywhere keeps each pair's half-planes parallel
     deadlock_window_s: float = 2.0  # no progress over this long, in conflict: deadlock
@@ -99,6 +101,7 @@ class PlannerConfig:
             "theta": all(t > 0 for t in self.theta),
             "bounds": all(lo < hi for lo, hi in zip(self.bounds_min, self.bounds_max, strict=True)),
             "max_conflicts": self.max_conflicts >= 0,
+            "guard_face": self.guard_face in ("closest", "current"),
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -240,6 +243,8 @@ class Planner:
         self._progress: deque[tuple[float, float]] = deque()
         self._deadlock_until = -math.inf
         self.prev_plan: Plan | None = None
+        self._own_offset = math.nan
+        self._own_basis = np.zeros((len(self.sample_times), n))
         self._last: tuple[_QpStructure, np.ndarray] | None = None
         self._last_obj = float("nan")
 
@@ -350,7 +355,11 @@ class Planner:
         """The agent's own predicted positions at now + s*h (its previous plan), (Np+1, 3)."""
         if self.prev_plan is None:
             return np.repeat(np.asarray(position, float)[None, :], len(self.sample_times), 0)
-        return self.prev_plan.positions_at(now + self.sample_times)
+        offset = now - self.prev_plan.t0
+        if offset != self._own_offset:  # periods usually repeat the same offset
+            self._own_offset = offset
+            self._own_basis = self.basis.basis(offset + self.sample_times)
+        return self._own_basis @ self.prev_plan.ctrl
 
     def plan(
         self,
@@ -389,7 +398,8 @@ class Planner:
                 np.array([nb.extra_m for nb in neighbours]),
                 np.array([nb.cooperative for nb in neighbours]),
                 detect_radius=cfg.detect_factor * r_plan, guard_radius=cfg.guard_radius,
-                r_plan=r_plan, theta=self._theta, tilt_rad=tilt, max_count=cfg.max_conflicts)
+                r_plan=r_plan, theta=self._theta, tilt_rad=tilt, max_count=cfg.max_conflicts,
+                guard_at_current=cfg.guard_face == "current")
             k = len(sel)
             conflict_ids = tuple(neighbours[j].id for j in sel)
         st = self._structure(k)

@@ -127,7 +127,11 @@ def _planner_overrides(src: str, raw: Any) -> dict[str, Any]:
         if k not in known:
             raise _err(src, f"planner.{k}", v, f"unknown key (known: {', '.join(sorted(known))})")
         default = getattr(PlannerConfig(), k)
-        if isinstance(default, tuple):
+        if isinstance(default, str):
+            if not isinstance(v, str):
+                raise _err(src, f"planner.{k}", v, "expected a string")
+            out[k] = v
+        elif isinstance(default, tuple):
             out[k] = _vec3(src, f"planner.{k}", v)
         elif isinstance(default, bool):
             if not isinstance(v, bool):
