@@ -22,7 +22,7 @@ from agent.config import planner_config_for
 from agent.planner import PlannerConfig
 from agent.runtime import AgentRuntime, RuntimeConfig
 from agent.vehicles.base import Vehicle, VehicleError
-from protocol.errors import SwarmError
+from protocol.errors import ConfigError, SwarmError
 from protocol.scenario import resolve_scenario
 from protocol.session import ZenohConfig, open_session
 
@@ -47,6 +47,7 @@ class AgentConfig:
     wait_for_start: bool = True
     setpoint_hz: float = 50.0
     planner_overrides: dict[str, Any] = field(default_factory=dict)
+    connect_timeout_s: float = 30.0  # keep trying to reach the router this long [s]
 
 
 def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> Vehicle:
@@ -120,5 +121,15 @@ def run(cfg: AgentConfig) -> int:
     """Run one agent until SIGINT/SIGTERM; returns the exit code."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     runtime_config(cfg)  # fail fast on a bad scenario or id, before touching the network
-    with open_session(cfg.zenoh) as session:
+    with contextlib.ExitStack() as stack:
+        deadline = time.monotonic() + cfg.connect_timeout_s
+        while True:
+            try:
+                session = stack.enter_context(open_session(cfg.zenoh))
+                break
+            except ConfigError as exc:  # no router yet, or a loaded host: retry, bounded
+                if time.monotonic() > deadline:
+                    raise
+                log.warning("%s: %s; retrying", cfg.agent_id, exc)
+                time.sleep(0.5)
         return asyncio.run(_main(cfg, session))

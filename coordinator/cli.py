@@ -87,6 +87,8 @@ def _add_later_commands(sub: argparse._SubParsersAction) -> None:  # type: ignor
         ("sim", "sim.process", "the real-time plant for every drone, with ground truth"),
         ("coordinator", "coordinator.process", "missions, start, termination, run report"),
         ("up", "coordinator.launcher", "fly a scenario: router, sim, coordinator, N agents"),
+        # web dashboard (dashboard/): watch and steer the live swarm in a browser
+        ("dashboard", "dashboard.__main__", "web dashboard: watch and steer the live swarm"),
     ]
     for name, module, text in services:
         sp = sub.add_parser(name, help=text, add_help=False)

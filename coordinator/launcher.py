@@ -225,12 +225,21 @@ class Swarm:
 
         with self._alive_cv:
             while not ok():
+                self._check_children(role)
                 left = deadline - time.monotonic()
                 if left <= 0 or (stop is not None and stop.is_set()):
                     raise SwarmError(f"waited {timeout:.0f} s for {role} liveliness "
                                      f"{ids}: have {sorted(self._alive.get(role, set()))} "
                                      f"(logs: {self.log_dir})")
                 self._alive_cv.wait(min(left, 0.2))
+
+    def _check_children(self, role: str) -> None:
+        """Raise SwarmError if a child of ``role`` exited while we wait for it."""
+        for c in self.children.values():
+            if (c.name == role or c.name.startswith(f"{role}-")) and not c.alive():
+                tail = "".join(c.log_path.read_text(errors="replace").splitlines(True)[-5:])
+                raise SwarmError(f"{c.name} exited with {c.proc.returncode} before its "
+                                 f"liveliness token appeared; log {c.log_path}:\n{tail}")
 
     def wait_gone(self, role: str, node: str, timeout: float) -> float:
         """Wait until ``role``/``node``'s token vanished; returns the time it took [s]."""

@@ -1,0 +1,195 @@
+"""Benchmarks of the distributed swarm, called by `swarm bench`:
+
+- :func:`bench_latency`: plan-message latency, publish -> decoded at a neighbour, over
+  loopback TCP through a router (the deployment layout), with a direct peer-to-peer link
+  measured in the same run as the baseline;
+- :func:`bench_scale`: `swarm up --agents N` for several N: missed control periods, whether
+  that is real time (< 1 % missed), memory per agent process, success, min distance;
+- :func:`format_tables`: both as fixed-width text tables.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from coordinator.launcher import ROOT, Swarm, free_port
+from protocol import keys
+from protocol.codec import decode_from_key, encode
+from protocol.messages import Plan, PlanStatus
+from protocol.session import ZenohConfig, declare_stream_publisher
+
+__all__ = ["bench_latency", "bench_scale", "format_tables"]
+
+
+def _measure(pub_cfg: ZenohConfig, sub_cfg: ZenohConfig, n_msgs: int, period_s: float,
+             swarm: str) -> list[float]:
+    key = keys.plan_key(swarm, "a1")
+    lat: list[float] = []
+    sent: dict[int, float] = {}
+    got = threading.Event()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        msg = decode_from_key(str(sample.key_expr), sample.payload, Plan, swarm)
+        t = sent.get(msg.seq)
+        if t is not None:
+            lat.append((time.perf_counter() - t) * 1e3)
+        if msg.seq == -1 or len(lat) >= n_msgs:
+            got.set()
+
+    ctrl = np.random.default_rng(0).uniform(-1, 1, (6, 3))
+    with zenoh.open(sub_cfg.to_zenoh()) as sub_s, zenoh.open(pub_cfg.to_zenoh()) as pub_s:
+        sub = sub_s.declare_subscriber(keys.all_plans_key(swarm), on_sample)
+        pub = declare_stream_publisher(pub_s, key)
+        deadline = time.monotonic() + 10.0
+        warm = 0
+        while not lat and time.monotonic() < deadline:  # wait until the route exists
+            sent[warm] = time.perf_counter()
+            pub.put(encode(_plan(warm, ctrl)))
+            warm += 1
+            time.sleep(0.01)
+        lat.clear()
+        base = warm + 10
+        for i in range(n_msgs):
+            seq = base + i
+            t = time.perf_counter()
+            sent[seq] = t  # before encoding: the latency includes encode + decode
+            pub.put(encode(_plan(seq, ctrl)))
+            time.sleep(max(0.0, t + period_s - time.perf_counter()))
+        got.wait(2.0)
+        sub.undeclare()
+        pub.undeclare()
+    return lat
+
+
+def _plan(seq: int, ctrl: np.ndarray) -> Plan:
+    now = time.time_ns()
+    return Plan(sender="a1", seq=seq, stamp_ns=now, ctrl_pts_m=ctrl, t0_ns=now, horizon_s=3.0,
+                degree=3, r_safe_m=0.4, v_max_mps=1.732, status=PlanStatus.OK)
+
+
+def _summary(name: str, lat: list[float], n_msgs: int) -> dict[str, Any]:
+    a = np.asarray(lat) if lat else np.array([np.nan])
+    return {"path": name, "sent": n_msgs, "received": len(lat),
+            "median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)),
+            "max_ms": float(np.max(a))}
+
+
+def bench_latency(n_msgs: int = 1000, period_s: float = 0.005) -> dict[str, Any]:
+    """Plan latency [ms] publish -> decoded at the subscriber: through a router process
+    (both ends Zenoh clients over tcp/127.0.0.1), and, as the baseline, peer to peer."""
+    rows = []
+    with Swarm("benchlat") as swarm:
+        swarm.start_router()
+        client = ZenohConfig(mode="client", connect=[swarm.endpoint])
+        rows.append(_summary("client -> router -> client",
+                             _measure(client, client, n_msgs, period_s, "benchlat"), n_msgs))
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    listener = ZenohConfig(mode="peer", listen=[ep])
+    dialer = ZenohConfig(mode="peer", connect=[ep])
+    rows.append(_summary("peer -> peer (baseline)",
+                         _measure(dialer, listener, n_msgs, period_s, "benchlat"), n_msgs))
+    out = dict(rows[0])
+    out["rows"] = rows
+    return out
+
+
+def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = None,
+                timeout_s: float = 600.0, log_dir: str | Path | None = None
+                ) -> list[dict[str, Any]]:
+    """`swarm up --agents N` for each N (antipodal:N, paper-8 for 8): missed periods,
+    real time (< 1 % missed), agent RSS, success, min distance, termination time.
+    ``log_dir``: keep each run's logs and report under ``log_dir/N`` (default: discarded)."""
+    rows = []
+    for n in ns:
+        with tempfile.TemporaryDirectory(prefix=f"bench-scale-{n}-") as tmp_dir:
+            tmp = Path(log_dir) / str(n) if log_dir is not None else Path(tmp_dir)
+            tmp.mkdir(parents=True, exist_ok=True)
+            path = Path(tmp) / "report.json"
+            argv = [sys.executable, "-m", "coordinator.cli", "up", "--agents", str(n),
+                    "--json", str(path), "--quiet", "--swarm-id", f"bench{n}",
+                    "--logs", str(Path(tmp) / "logs")]
+            if duration_s is not None:
+                argv += ["--duration", str(duration_s)]
+            t0 = time.monotonic()
+            try:
+                proc = subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s,
+                                      cwd=ROOT)
+                rc: int | None = proc.returncode
+            except subprocess.TimeoutExpired:
+                rc = None
+            wall = time.monotonic() - t0
+            row: dict[str, Any] = {"agents": n, "exit_code": rc, "wall_s": wall}
+            if rc == 2:
+                row["error"] = proc.stderr.strip()[-500:]
+            if path.exists():
+                r = json.loads(path.read_text())
+                missed = r.get("missed_periods_pct")
+                row.update({
+                    "scenario": r["scenario"], "success": r["success"], "arrived": r["arrived"],
+                    "missed_periods_pct": missed,
+                    "real_time_ok": missed is not None and missed < 1.0,
+                    "agent_rss_mb": r.get("launcher", {}).get("agent_rss_mb_mean"),
+                    "min_distance_m": r["min_distance_m"], "violations": r["violations"],
+                    "termination_time_s": r["termination_time_s"],
+                    "qp_ms_p99": r["qp_ms_p99"],
+                })
+            else:
+                row.update({"success": False, "real_time_ok": False})
+            rows.append(row)
+    return rows
+
+
+def _fmt(v: Any, spec: str) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    return format(v, spec)
+
+
+def format_tables(latency: dict[str, Any] | None = None,
+                  scale: list[dict[str, Any]] | None = None) -> str:
+    """Fixed-width text tables of :func:`bench_latency` and :func:`bench_scale` results."""
+    out = []
+    if latency is not None:
+        rows = latency.get("rows", [latency])
+        out.append("plan latency, publish -> decoded at a neighbour (loopback)")
+        out.append(f"{'path':<28}  {'received':>9}  {'median ms':>9}  {'p99 ms':>7}  "
+                   f"{'max ms':>7}")
+        for r in rows:
+            out.append(f"{r['path']:<28}  {r['received']:>4}/{r['sent']:<4}  "
+                       f"{r['median_ms']:>9.3f}  {r['p99_ms']:>7.3f}  {r['max_ms']:>7.3f}")
+    if scale is not None:
+        if out:
+            out.append("")
+        out.append("swarm up: one process per agent, real time (< 1 % missed periods)")
+        out.append(f"{'N':>3}  {'scenario':<14}  {'success':>7}  {'arrived':>7}  "
+                   f"{'missed %':>8}  {'real time':>9}  {'RSS MB/agent':>12}  "
+                   f"{'min dist m':>10}  {'T s':>6}")
+        for r in scale:
+            out.append(
+                f"{r['agents']:>3}  {r.get('scenario', '-'):<14}  "
+                f"{_fmt(r.get('success'), ''):>7}  {_fmt(r.get('arrived'), 'd'):>7}  "
+                f"{_fmt(r.get('missed_periods_pct'), '.2f'):>8}  "
+                f"{_fmt(r.get('real_time_ok'), ''):>9}  {_fmt(r.get('agent_rss_mb'), '.1f'):>12}  "
+                f"{_fmt(r.get('min_distance_m'), '.3f'):>10}  "
+                f"{_fmt(r.get('termination_time_s'), '.2f'):>6}")
+        ok = [r["agents"] for r in scale if r.get("real_time_ok") and r.get("success")]
+        out.append(f"largest real-time swarm that succeeded: {max(ok) if ok else 'none'}")
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    lat = bench_latency(500)
+    print(format_tables(lat, None))

@@ -1,0 +1,93 @@
+"""`python -m dashboard` / `swarm dashboard`: parse the arguments, call :func:`run`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from pydantic import ValidationError
+
+from protocol.errors import SwarmError
+
+__all__ = ["build_parser", "main", "run"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="swarm dashboard",
+        description="Serve the web dashboard: watch the live swarm (top and side views, "
+        "planned B-splines, agent table, minimum distance, alerts) and steer it (goals, "
+        "start/stop/land) from a browser. Options override the SWARM_DASHBOARD_* "
+        "environment variables. Control endpoints need the bearer token, which is printed "
+        "at start when none is configured.")
+    p.add_argument("--host", help="interface to serve on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="HTTP port (default 8000; 0: a free one)")
+    p.add_argument("--token", help="bearer token of the control API (default: generated)")
+    p.add_argument("--swarm-id", help="swarm to watch (default 'default')")
+    p.add_argument("--zenoh-mode", choices=["client", "peer"])
+    p.add_argument("--zenoh-connect", help="router endpoint(s), comma-separated "
+                   "(default tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-listen", help="endpoints to listen on (peer mode)")
+    p.add_argument("--scenario-dir", help="folder of *.toml scenarios for /api/scenarios")
+    p.add_argument("--report-dir", help="folder of *.json run reports for /api/reports")
+    p.add_argument("--snapshot-hz", type=float, help="WebSocket snapshot rate (default 10)")
+    return p
+
+
+def run(settings: object) -> int:
+    """Serve until SIGINT/SIGTERM (uvicorn handles the signals)."""
+    import logging
+    import socket
+
+    import uvicorn
+
+    from dashboard.app import create_app
+    from dashboard.settings import DashboardSettings, resolve_token
+
+    assert isinstance(settings, DashboardSettings)
+    settings.zenoh()  # fail fast on a bad endpoint
+    token, generated = resolve_token(settings)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    sock = socket.socket(socket.AF_INET6 if ":" in settings.host else socket.AF_INET)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((settings.host, settings.port))
+    except OSError as exc:
+        sock.close()
+        raise SwarmError(f"--port {settings.port}: cannot listen on {settings.host} "
+                         f"({exc})") from None
+    port = sock.getsockname()[1]
+    app = create_app(settings, token)
+    shown = "(generated) " if generated else ""
+    print(f"dashboard token {shown}{token}", flush=True)
+    print(f"dashboard listening on http://{settings.host}:{port}/ (swarm "
+          f"{settings.swarm_id!r} via zenoh {settings.zenoh_mode} "
+          f"{settings.zenoh_connect})", flush=True)
+    config = uvicorn.Config(app, log_level="warning", ws="websockets-sansio",
+                            lifespan="on", timeout_graceful_shutdown=3)
+    server = uvicorn.Server(config)
+    server.run(sockets=[sock])
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from dashboard.settings import DashboardSettings
+
+    overrides = {k: v for k, v in vars(args).items() if v is not None}
+    try:
+        settings = DashboardSettings(**overrides)
+        return run(settings)
+    except ValidationError as exc:
+        errors = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}"
+                           for e in exc.errors())
+        print(f"swarm dashboard: error: {errors}", file=sys.stderr, flush=True)
+        return 2
+    except SwarmError as exc:
+        print(f"swarm dashboard: error: {exc}", file=sys.stderr, flush=True)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,369 @@
+"""The dashboard's web app: the page, a WebSocket stream of snapshots, a JSON API and the
+control API (see docs/dashboard.md).
+
+:func:`create_app` takes the settings, the bearer token and optionally a ready bridge (tests
+inject one built on a plain :class:`~dashboard.bridge.SwarmStore`); without one, the app's
+lifespan starts a :class:`~dashboard.bridge.ZenohBridge` and closes it on shutdown.
+
+WebSocket back-pressure: one broadcaster task builds the snapshot at ``snapshot_hz`` while
+any client is connected and offers it to every client's single-slot mailbox; each client's
+sender coroutine sends the newest frame when its previous send has finished. A slow browser
+therefore gets fewer frames (the skipped ones are counted), and memory never grows.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import secrets
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from importlib.resources import files
+from pathlib import Path
+from typing import Any, Literal
+
+from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket
+from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, Field, field_validator
+from starlette.websockets import WebSocketDisconnect, WebSocketState
+
+from dashboard.bridge import (
+    Bridge,
+    GoalError,
+    SwarmStore,
+    ZenohBridge,
+    control_message,
+    goal_mission,
+)
+from dashboard.settings import DashboardSettings
+from protocol import keys
+from protocol.errors import ConfigError, ProtocolError
+from protocol.messages import Command
+
+__all__ = ["ControlBody", "GoalBody", "ScenarioBody", "SnapshotHub", "create_app"]
+
+STATIC = Path(str(files("dashboard") / "static"))
+
+
+# --------------------------------------------------------------------------- bodies
+class GoalBody(BaseModel):
+    goal: tuple[float, float, float] = Field(description="goal x, y, z [m; world frame]")
+
+    @field_validator("goal")
+    @classmethod
+    def _finite(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not all(math.isfinite(x) for x in v):
+            raise ValueError("goal coordinates must be finite numbers [m]")
+        return v
+
+
+class ControlBody(BaseModel):
+    command: Literal["start", "stop", "land", "hold"]
+
+
+class ScenarioBody(BaseModel):
+    scenario: str = Field(min_length=1, max_length=256,
+                          description="preset, antipodal:N, random:N:SEED or a .toml file name "
+                                      "in the scenario directory")
+
+
+# --------------------------------------------------------------------------- websocket hub
+class _Client:
+    """One WebSocket client's mailbox: the newest frame only."""
+
+    __slots__ = ("closed", "event", "frame", "sent", "skipped")
+
+    def __init__(self) -> None:
+        self.frame: str | None = None
+        self.event = asyncio.Event()
+        self.closed = False
+        self.sent = 0
+        self.skipped = 0
+
+    def offer(self, frame: str) -> None:
+        if self.frame is not None:
+            self.skipped += 1  # the previous frame was never sent: drop it
+        self.frame = frame
+        self.event.set()
+
+
+class SnapshotHub:
+    """Clients and the broadcaster; all methods run on the event loop."""
+
+    def __init__(self, store: SwarmStore, hz: float) -> None:
+        self.store = store
+        self.period_s = 1.0 / hz
+        self.clients: set[_Client] = set()
+        self.frames = 0
+        self._wake = asyncio.Event()
+
+    def register(self) -> _Client:
+        c = _Client()
+        self.clients.add(c)
+        self._wake.set()
+        return c
+
+    def unregister(self, c: _Client) -> None:
+        c.closed = True
+        c.event.set()
+        self.clients.discard(c)
+
+    @property
+    def skipped(self) -> int:
+        return sum(c.skipped for c in self.clients)
+
+    async def broadcast(self) -> None:
+        """Build and offer a snapshot every period while someone listens."""
+        loop = asyncio.get_running_loop()
+        while True:
+            if not self.clients:
+                self._wake.clear()
+                await self._wake.wait()
+            t0 = loop.time()
+            frame = json.dumps(self.store.snapshot(), separators=(",", ":"))
+            self.frames += 1
+            for c in list(self.clients):
+                c.offer(frame)
+            await asyncio.sleep(max(0.0, self.period_s - (loop.time() - t0)))
+
+    async def pump(self, ws: WebSocket, c: _Client) -> None:
+        """Send the newest frame whenever the previous send has completed."""
+        while not c.closed:
+            await c.event.wait()
+            c.event.clear()
+            frame, c.frame = c.frame, None
+            if frame is None or c.closed:
+                continue
+            await ws.send_text(frame)
+            c.sent += 1
+
+
+# --------------------------------------------------------------------------- app
+def create_app(settings: DashboardSettings, token: str, bridge: Bridge | None = None) -> FastAPI:
+    """The FastAPI app. ``bridge=None``: connect to the swarm over Zenoh in the lifespan."""
+    store = bridge.store if bridge is not None else SwarmStore(
+        settings.swarm_id, stale_after_s=settings.stale_after_s,
+        forget_after_s=settings.forget_after_s)
+    state: dict[str, Any] = {"bridge": bridge}
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        own: ZenohBridge | None = None
+        if state["bridge"] is None:
+            own = ZenohBridge(store, settings.zenoh())
+            own.start()
+            state["bridge"] = own
+        hub = SnapshotHub(store, settings.snapshot_hz)
+        app.state.hub = hub
+        task = asyncio.create_task(hub.broadcast(), name="snapshot-broadcast")
+        try:
+            yield
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+            if own is not None:
+                await asyncio.to_thread(own.close)
+
+    app = FastAPI(title="swarm dashboard", version="1", lifespan=lifespan,
+                  description="Watch and steer a live drone swarm (see docs/dashboard.md).")
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+
+    def require_token(request: Request) -> None:
+        header = request.headers.get("authorization", "")
+        scheme, _, given = header.partition(" ")
+        if scheme.lower() != "bearer" or not secrets.compare_digest(
+                given.strip().encode(), token.encode()):
+            raise HTTPException(401, "missing or wrong token: send 'Authorization: Bearer "
+                                     "<token>' (the token is printed when the dashboard "
+                                     "starts)", headers={"WWW-Authenticate": "Bearer"})
+
+    def the_bridge() -> Bridge:
+        b = state["bridge"]
+        if b is None:
+            raise HTTPException(503, "the dashboard is starting")
+        return b  # type: ignore[no-any-return]
+
+    def publish(key: str, msg: Any) -> None:
+        try:
+            the_bridge().publish(key, msg)
+        except ConfigError as exc:
+            raise HTTPException(503, str(exc)) from None
+
+    # ------------------------------------------------------------------ page, health
+    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+    def index() -> HTMLResponse:
+        return HTMLResponse((STATIC / "index.html").read_text(encoding="utf-8"))
+
+    @app.get("/healthz")
+    def healthz() -> dict[str, Any]:
+        return {"ok": True, "swarm": store.swarm, "connected": store.connected,
+                "agents": len(store.agent_ids())}
+
+    @app.get("/metrics", response_class=PlainTextResponse)
+    def metrics(request: Request) -> PlainTextResponse:
+        text = store.metrics()
+        hub: SnapshotHub | None = getattr(request.app.state, "hub", None)
+        if hub is not None:
+            text += (
+                "# HELP swarm_dashboard_ws_clients connected WebSocket clients\n"
+                "# TYPE swarm_dashboard_ws_clients gauge\n"
+                f"swarm_dashboard_ws_clients {len(hub.clients)}\n"
+                "# HELP swarm_dashboard_ws_frames_skipped frames not sent to a slow client "
+                "(connected clients)\n"
+                "# TYPE swarm_dashboard_ws_frames_skipped gauge\n"
+                f"swarm_dashboard_ws_frames_skipped {hub.skipped}\n")
+        return PlainTextResponse(text, media_type="text/plain; version=0.0.4")
+
+    # ------------------------------------------------------------------ read-only API
+    @app.get("/api/snapshot")
+    def snapshot() -> dict[str, Any]:
+        return store.snapshot()
+
+    @app.get("/api/agents/{agent_id}")
+    def agent(agent_id: str) -> dict[str, Any]:
+        for a in store.snapshot()["agents"]:
+            if a["id"] == agent_id:
+                return a  # type: ignore[no-any-return]
+        raise HTTPException(404, f"unknown agent {agent_id!r}")
+
+    @app.get("/api/reports")
+    def reports() -> dict[str, Any]:
+        live = [{"source": r["source"], "received_at": r["received_at"],
+                 "report": _strip(r["report"])} for r in store.reports()]
+        return {"live": live, "files": _report_files(settings.report_dir)}
+
+    @app.get("/api/scenarios")
+    def scenarios() -> dict[str, Any]:
+        return _scenarios(settings.scenario_dir)
+
+    # ------------------------------------------------------------------ control API
+    @app.post("/api/agents/{agent_id}/goal", dependencies=[Depends(require_token)])
+    def set_goal(agent_id: str, body: GoalBody) -> dict[str, Any]:
+        b = the_bridge()
+        try:
+            msg = goal_mission(store, agent_id, body.goal, b.next_seq(f"mission/{agent_id}"),
+                               time.time())
+        except GoalError as exc:
+            raise HTTPException(exc.status, str(exc)) from None
+        publish(keys.mission_key(store.swarm, agent_id), msg)
+        return {"ok": True, "agent": agent_id, "goal_m": [float(x) for x in msg.goal_m],
+                "key": keys.mission_key(store.swarm, agent_id)}
+
+    @app.post("/api/control", dependencies=[Depends(require_token)])
+    def control(body: ControlBody) -> dict[str, Any]:
+        b = the_bridge()
+        msg = control_message(Command(body.command), b.next_seq("control"), time.time())
+        publish(keys.control_key(store.swarm), msg)
+        return {"ok": True, "command": body.command, "key": keys.control_key(store.swarm)}
+
+    @app.post("/api/scenario", dependencies=[Depends(require_token)])
+    def start_scenario(body: ScenarioBody) -> JSONResponse:
+        spec = _scenario_spec(body.scenario, settings.scenario_dir)
+        return JSONResponse(status_code=501, content={"detail": (
+            f"scenario {spec!r} is valid, but the coordinator cannot start a scenario on "
+            "request yet (it runs the one it was started with); start it with "
+            f"`swarm up {spec} --dashboard`")})
+
+    # ------------------------------------------------------------------ websocket
+    @app.websocket("/ws")
+    async def ws(websocket: WebSocket) -> None:
+        await websocket.accept()
+        hub: SnapshotHub = websocket.app.state.hub
+        client = hub.register()
+        sender = asyncio.create_task(hub.pump(websocket, client))
+        try:
+            while True:  # read until the browser goes away (it sends nothing we need)
+                msg = await websocket.receive()
+                if msg["type"] == "websocket.disconnect":
+                    break
+        except WebSocketDisconnect:
+            pass
+        finally:
+            hub.unregister(client)
+            sender.cancel()
+            with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect,
+                                     RuntimeError, OSError):
+                await sender
+            if websocket.client_state == WebSocketState.CONNECTED:
+                with contextlib.suppress(RuntimeError, OSError):
+                    await websocket.close()
+
+    @app.get("/favicon.ico", include_in_schema=False)
+    def favicon() -> Response:
+        return Response(status_code=204)
+
+    return app
+
+
+# --------------------------------------------------------------------------- helpers
+def _strip(report: dict[str, Any]) -> dict[str, Any]:
+    """A report without its bulky trajectory samples."""
+    return {k: v for k, v in report.items() if k != "trajectory_10hz"}
+
+
+def _report_files(folder: Path | None) -> list[dict[str, Any]]:
+    if folder is None or not folder.is_dir():
+        return []
+    out: list[dict[str, Any]] = []
+    for p in sorted(folder.glob("*.json"), key=lambda q: q.stat().st_mtime, reverse=True)[:50]:
+        try:
+            data = json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            out.append({"name": p.name, "error": f"not a JSON report: {exc}"})
+            continue
+        if isinstance(data, dict):
+            out.append({"name": p.name, "modified": p.stat().st_mtime, "report": _strip(data)})
+        else:
+            out.append({"name": p.name, "error": "not a JSON object"})
+    return out
+
+
+def _scenarios(folder: Path | None) -> dict[str, Any]:
+    from protocol.scenario import PRESETS, ScenarioError, load_scenario_file
+
+    presets = []
+    for name, make in PRESETS.items():
+        sc = make()
+        presets.append({"name": name, "agents": sc.n, "r_min": sc.r_min,
+                        "duration": sc.duration})
+    generators = [
+        {"pattern": "antipodal:N", "text": "N agents on a circle fly to the antipodal point"},
+        {"pattern": "random:N:SEED", "text": "random starts and goals at least 0.8 m apart"},
+    ]
+    out: list[dict[str, Any]] = []
+    if folder is not None and folder.is_dir():
+        for p in sorted(folder.glob("*.toml")):
+            try:
+                sc = load_scenario_file(p)
+            except ScenarioError as exc:
+                out.append({"name": p.name, "error": str(exc)})
+                continue
+            out.append({"name": p.name, "scenario": sc.name, "agents": sc.n,
+                        "r_min": sc.r_min, "duration": sc.duration})
+    return {"presets": presets, "generators": generators, "files": out,
+            "dir": str(folder) if folder is not None else None}
+
+
+def _scenario_spec(text: str, folder: Path | None) -> str:
+    """Validate a scenario request; a bare ``*.toml`` name is looked up in ``folder``.
+
+    :raises HTTPException: 422 naming what is wrong.
+    """
+    from protocol.scenario import ScenarioError, resolve_scenario
+
+    spec = text.strip()
+    if spec.endswith(".toml"):
+        if folder is None or "/" in spec or "\\" in spec or spec.startswith("."):
+            raise HTTPException(422, f"scenario file {spec!r}: only file names from the "
+                                     "configured scenario directory are accepted")
+        spec = str(folder / spec)
+    try:
+        resolve_scenario(spec)
+    except (ScenarioError, ProtocolError, OSError) as exc:
+        raise HTTPException(422, f"scenario {text!r}: {exc}") from None
+    return text.strip()

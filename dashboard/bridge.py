@@ -1,0 +1,648 @@
+"""The dashboard's view of the swarm: a thread-safe store of the newest messages, and the
+Zenoh shell that fills it and publishes steering messages.
+
+- :class:`SwarmStore` is pure (no networking, injected clock): ``add_*`` methods take decoded
+  messages and keep the newest per agent ("latest value wins") under one lock;
+  :meth:`SwarmStore.snapshot` builds the JSON-able picture the page and the API serve.
+- :class:`ZenohBridge` opens the session (retrying with backoff while no router answers, so
+  the dashboard can start before the swarm), subscribes to plans, states, telemetry,
+  missions, truth, run status, reports and liveliness tokens, and hands every sample to the
+  store. Callbacks run on zenoh's threads and only decode and store; anything that fails
+  validation is dropped and counted in a :class:`~protocol.codec.DropCounter`.
+
+Times: ``stamp_ns`` fields are the senders' clocks; ages (plan age, telemetry age) are
+measured from the dashboard's own receipt time, so they stay right across hosts whose
+clocks differ.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from protocol import keys
+from protocol.codec import DropCounter, decode_from_key, encode
+from protocol.errors import ConfigError, ProtocolError
+from protocol.messages import (
+    Command,
+    Control,
+    Message,
+    Mission,
+    Plan,
+    RunStatus,
+    State,
+    Telemetry,
+    Truth,
+)
+from protocol.session import ZenohConfig
+
+__all__ = [
+    "QP_BUCKETS_MS",
+    "Bridge",
+    "GoalError",
+    "SwarmStore",
+    "ZenohBridge",
+    "goal_mission",
+]
+
+log = logging.getLogger("dashboard")
+
+SENDER = "dashboard"
+QP_BUCKETS_MS = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0)
+"""Upper bounds [ms] of the QP-time histogram buckets in `/metrics` (plus ``+Inf``)."""
+MAX_REPORTS = 20
+NO_PAIR_M = 1e6  # sentinel the sim and coordinator use while fewer than two drones exist
+
+
+def _vec(a: Any) -> list[float]:
+    return [round(float(x), 4) for x in np.asarray(a).reshape(-1)]
+
+
+@dataclass
+class _Agent:
+    """Newest messages of one agent, each with its local receipt time [s, store clock]."""
+
+    id: str
+    plan: Plan | None = None
+    plan_at: float | None = None
+    state: State | None = None
+    state_at: float | None = None
+    telemetry: Telemetry | None = None
+    telemetry_at: float | None = None
+    mission: Mission | None = None
+    mission_at: float | None = None
+    alive: bool = False
+    seen_alive: bool = False
+    lost_at: float | None = None
+    last_heard: float = 0.0
+    qp_counts: list[int] = field(default_factory=lambda: [0] * (len(QP_BUCKETS_MS) + 1))
+    qp_sum_ms: float = 0.0
+    qp_n: int = 0
+
+
+class SwarmStore:
+    """Newest swarm picture; every method is thread-safe.
+
+    :param swarm: swarm id.
+    :param clock: wall clock [s] (``time.time``); the page evaluates plans against it.
+    :param stale_after_s: a plan not renewed for this long is stale [s].
+    :param forget_after_s: an agent neither alive nor heard from for this long is dropped [s].
+    """
+
+    def __init__(self, swarm: str = "default", clock: Callable[[], float] = time.time,
+                 stale_after_s: float = 0.5, forget_after_s: float = 30.0) -> None:
+        self.swarm = keys.validate_id(swarm, "swarm id")
+        self.clock = clock
+        self.stale_after_s = float(stale_after_s)
+        self.forget_after_s = float(forget_after_s)
+        self.drops = DropCounter(SENDER)
+        self._lock = threading.Lock()
+        self._agents: dict[str, _Agent] = {}
+        self._truth: Truth | None = None
+        self._truth_at: float | None = None
+        self._status: RunStatus | None = None
+        self._status_at: float | None = None
+        self._reports: deque[dict[str, Any]] = deque(maxlen=MAX_REPORTS)
+        self._alive: dict[str, set[str]] = {}
+        self.connected = False
+        self.published = 0
+
+    # ------------------------------------------------------------------ ingest
+    def _agent(self, agent_id: str, now: float) -> _Agent:
+        a = self._agents.get(agent_id)
+        if a is None:
+            a = self._agents[agent_id] = _Agent(agent_id)
+        a.last_heard = now
+        return a
+
+    def add_plan(self, msg: Plan) -> None:
+        now = self.clock()
+        with self._lock:
+            a = self._agent(msg.sender, now)
+            a.plan, a.plan_at = msg, now
+
+    def add_state(self, msg: State) -> None:
+        now = self.clock()
+        with self._lock:
+            a = self._agent(msg.sender, now)
+            a.state, a.state_at = msg, now
+
+    def add_telemetry(self, msg: Telemetry) -> None:
+        now = self.clock()
+        with self._lock:
+            a = self._agent(msg.sender, now)
+            new = a.telemetry is None or msg.seq != a.telemetry.seq
+            a.telemetry, a.telemetry_at = msg, now
+            if new:
+                k = next((i for i, b in enumerate(QP_BUCKETS_MS) if msg.qp_ms <= b),
+                         len(QP_BUCKETS_MS))
+                a.qp_counts[k] += 1
+                a.qp_sum_ms += msg.qp_ms
+                a.qp_n += 1
+
+    def add_mission(self, agent_id: str, msg: Mission) -> None:
+        now = self.clock()
+        with self._lock:
+            a = self._agent(agent_id, now)
+            a.mission, a.mission_at = msg, now
+
+    def add_truth(self, msg: Truth) -> None:
+        now = self.clock()
+        with self._lock:
+            self._truth, self._truth_at = msg, now
+
+    def add_status(self, msg: RunStatus) -> None:
+        now = self.clock()
+        with self._lock:
+            self._status, self._status_at = msg, now
+
+    def add_report(self, report: dict[str, Any]) -> None:
+        now = self.clock()
+        with self._lock:
+            self._reports.append({"source": "zenoh", "received_at": now, "report": report})
+
+    def set_alive(self, role: str, node: str, alive: bool) -> None:
+        now = self.clock()
+        with self._lock:
+            nodes = self._alive.setdefault(role, set())
+            if alive:
+                nodes.add(node)
+            else:
+                nodes.discard(node)
+            if role != keys.Role.AGENT:
+                return
+            a = self._agent(node, now)
+            if alive:
+                a.alive = a.seen_alive = True
+                a.lost_at = None
+            elif a.alive:
+                a.alive = False
+                a.lost_at = now
+
+    # ------------------------------------------------------------------ queries
+    def agent_ids(self) -> list[str]:
+        with self._lock:
+            self._forget(self.clock())
+            return sorted(self._agents)
+
+    def mission(self, agent_id: str) -> Mission | None:
+        with self._lock:
+            a = self._agents.get(agent_id)
+            return None if a is None else a.mission
+
+    def reports(self) -> list[dict[str, Any]]:
+        with self._lock:
+            return list(self._reports)
+
+    def _forget(self, now: float) -> None:
+        gone = [k for k, a in self._agents.items()
+                if not a.alive and now - a.last_heard > self.forget_after_s]
+        for k in gone:
+            del self._agents[k]
+
+    def _position(self, a: _Agent, truth_rows: dict[str, int]) -> tuple[
+            list[float] | None, int | None, int | None, str]:
+        """Position [m], its stamp [ns], the message's seq, and its source."""
+        if a.state is not None:
+            return _vec(a.state.position_m), a.state.stamp_ns, a.state.seq, "state"
+        t = self._truth
+        if t is not None and a.id in truth_rows:
+            return _vec(t.positions_m[truth_rows[a.id]]), t.stamp_ns, t.seq, "truth"
+        return None, None, None, ""
+
+    def _agent_view(self, a: _Agent, now: float, truth_rows: dict[str, int]) -> dict[str, Any]:
+        pos, stamp, seq, source = self._position(a, truth_rows)
+        plan: dict[str, Any] | None = None
+        if a.plan is not None and a.plan_at is not None:
+            p = a.plan
+            plan = {"ctrl_pts_m": [_vec(r) for r in p.ctrl_pts_m], "degree": p.degree,
+                    "horizon_s": p.horizon_s, "t0_ns": p.t0_ns, "status": str(p.status),
+                    "r_safe_m": p.r_safe_m, "age_s": round(now - a.plan_at, 3),
+                    "seq": p.seq}
+        tel: dict[str, Any] | None = None
+        if a.telemetry is not None and a.telemetry_at is not None:
+            t = a.telemetry
+            tel = {"qp_ms": t.qp_ms, "step_ms": t.step_ms, "status": t.status,
+                   "slack_max": t.slack_max, "conflicts": t.conflicts,
+                   "neighbours": t.neighbours, "oldest_plan_age_s": t.oldest_plan_age_s,
+                   "missed_periods": t.missed_periods, "invalid_dropped": t.invalid_dropped,
+                   "arrived": t.arrived, "goal_m": _vec(t.goal_m), "blocked_by": t.blocked_by,
+                   "age_s": round(now - a.telemetry_at, 3)}
+        mission: dict[str, Any] | None = None
+        if a.mission is not None:
+            m = a.mission
+            mission = {"goal_m": _vec(m.goal_m), "start_m": _vec(m.start_m),
+                       "r_min_m": m.r_min_m, "bounds_min_m": _vec(m.bounds_min_m),
+                       "bounds_max_m": _vec(m.bounds_max_m), "sender": m.sender}
+        goal = tel["goal_m"] if tel is not None else (mission["goal_m"] if mission else None)
+        stale = plan is not None and plan["age_s"] > self.stale_after_s
+        if a.lost_at is not None:
+            status = "lost"
+        elif plan is None:
+            status = "waiting"
+        elif stale:
+            status = "stale"
+        else:
+            status = plan["status"]
+        return {
+            "id": a.id, "alive": a.alive, "status": status, "position_m": pos,
+            "position_stamp_ns": stamp, "position_seq": seq, "position_source": source,
+            "velocity_m_s": _vec(a.state.velocity_m_s) if a.state is not None else None,
+            "failsafe": bool(a.state.failsafe) if a.state is not None else False,
+            "goal_m": goal, "plan": plan, "telemetry": tel, "mission": mission,
+            "plan_age_s": plan["age_s"] if plan is not None else None,
+            "lost_for_s": round(now - a.lost_at, 3) if a.lost_at is not None else None,
+        }
+
+    def snapshot(self) -> dict[str, Any]:
+        """The whole swarm as plain JSON types (see docs/dashboard.md)."""
+        now = self.clock()
+        with self._lock:
+            self._forget(now)
+            t = self._truth
+            truth_rows = {} if t is None else {a: i for i, a in enumerate(t.ids)}
+            agents = [self._agent_view(self._agents[k], now, truth_rows)
+                      for k in sorted(self._agents)]
+            truth = None
+            if t is not None and self._truth_at is not None:
+                truth = {"sim_time_s": t.sim_time_s, "violations": t.violations,
+                         "min_distance_so_far_m": (t.min_distance_m
+                                                   if t.min_distance_m < NO_PAIR_M else None),
+                         "age_s": round(now - self._truth_at, 3), "stamp_ns": t.stamp_ns,
+                         "n": len(t.ids)}
+            status = None
+            if self._status is not None and self._status_at is not None:
+                s = self._status
+                status = {"phase": str(s.phase), "alive": s.alive, "expected": s.expected,
+                          "arrived": s.arrived, "elapsed_s": s.elapsed_s, "message": s.message,
+                          "min_distance_m": s.min_distance_m if s.min_distance_m < NO_PAIR_M
+                          else None, "age_s": round(now - self._status_at, 3)}
+            alive_roles = {r: sorted(n) for r, n in self._alive.items() if n}
+            connected = self.connected
+        missions = [a["mission"] for a in agents if a["mission"] is not None]
+        r_min = missions[0]["r_min_m"] if missions else None
+        bounds = None
+        if missions:
+            bounds = {"min_m": [min(m["bounds_min_m"][i] for m in missions) for i in range(3)],
+                      "max_m": [max(m["bounds_max_m"][i] for m in missions) for i in range(3)]}
+        dmin, pair = _closest_pair(agents)
+        alerts = _alerts(agents, dmin, pair, r_min, self.stale_after_s)
+        return {
+            "swarm": self.swarm, "now_ns": round(now * 1e9), "connected": connected,
+            "has_data": bool(agents), "agents": agents, "truth": truth, "status": status,
+            "alive": alive_roles, "r_min_m": r_min, "bounds": bounds,
+            "min_distance_m": dmin, "closest_pair": pair, "alerts": alerts,
+            "dropped": self.drops.as_dict(),
+        }
+
+    def metrics(self) -> str:
+        """Prometheus text exposition (format 0.0.4) of the swarm's health."""
+        snap = self.snapshot()
+        with self._lock:
+            hist = {k: (list(a.qp_counts), a.qp_sum_ms, a.qp_n) for k, a in self._agents.items()}
+        out: list[str] = []
+
+        def metric(name: str, kind: str, text: str, rows: list[tuple[str, float]]) -> None:
+            out.append(f"# HELP {name} {text}")
+            out.append(f"# TYPE {name} {kind}")
+            out.extend(f"{name}{labels} {_num(v)}" for labels, v in rows)
+
+        agents = snap["agents"]
+        metric("swarm_agents_alive", "gauge", "agents whose liveliness token is present",
+               [("", sum(a["alive"] for a in agents))])
+        metric("swarm_agents_known", "gauge", "agents the dashboard knows of",
+               [("", len(agents))])
+        metric("swarm_agents_lost", "gauge", "agents whose liveliness token vanished",
+               [("", sum(a["status"] == "lost" for a in agents))])
+        metric("swarm_plan_age_seconds", "gauge", "time since the agent's last plan arrived",
+               [(f'{{agent="{a["id"]}"}}', a["plan_age_s"]) for a in agents
+                if a["plan_age_s"] is not None])
+        metric("swarm_agent_qp_ms", "gauge", "last QP solve time of the agent [ms]",
+               [(f'{{agent="{a["id"]}"}}', a["telemetry"]["qp_ms"]) for a in agents
+                if a["telemetry"] is not None])
+        rows: list[tuple[str, float]] = []
+        for aid, (counts, total, n) in sorted(hist.items()):
+            if n == 0:
+                continue
+            acc = 0
+            for b, c in zip((*QP_BUCKETS_MS, math.inf), counts, strict=True):
+                acc += c
+                le = "+Inf" if math.isinf(b) else f"{b:g}"
+                rows.append((f'_bucket{{agent="{aid}",le="{le}"}}', acc))
+            rows.append((f'_sum{{agent="{aid}"}}', total))
+            rows.append((f'_count{{agent="{aid}"}}', n))
+        out.append("# HELP swarm_qp_ms QP solve times reported in telemetry [ms]")
+        out.append("# TYPE swarm_qp_ms histogram")
+        out.extend(f"swarm_qp_ms{labels} {_num(v)}" for labels, v in rows)
+        if snap["min_distance_m"] is not None:
+            metric("swarm_min_distance_meters", "gauge",
+                   "current smallest distance between two agents", [("", snap["min_distance_m"])])
+        truth = snap["truth"]
+        if truth is not None:
+            if truth["min_distance_so_far_m"] is not None:
+                metric("swarm_min_distance_so_far_meters", "gauge",
+                       "smallest distance seen by the sim this run",
+                       [("", truth["min_distance_so_far_m"])])
+            metric("swarm_violations", "gauge", "plant steps with a pair closer than r_min "
+                   "(sim ground truth, this run)", [("", truth["violations"])])
+        if snap["r_min_m"] is not None:
+            metric("swarm_r_min_meters", "gauge", "separation the mission asks for",
+                   [("", snap["r_min_m"])])
+        metric("swarm_agent_invalid_dropped", "gauge",
+               "messages the agent dropped as invalid (telemetry)",
+               [(f'{{agent="{a["id"]}"}}', a["telemetry"]["invalid_dropped"]) for a in agents
+                if a["telemetry"] is not None])
+        drops = snap["dropped"]
+        metric("swarm_dashboard_dropped_messages_total", "counter",
+               "messages the dashboard dropped, by reason",
+               [(f'{{reason="{r}"}}', n) for r, n in sorted(drops.items())] or
+               [('{reason="invalid"}', 0)])
+        metric("swarm_dashboard_connected", "gauge", "1 while the Zenoh session is open",
+               [("", int(snap["connected"]))])
+        metric("swarm_alerts", "gauge", "active alerts, by kind",
+               [(f'{{kind="{k}"}}', sum(al["kind"] == k for al in snap["alerts"]))
+                for k in ("too_close", "lost", "stale")])
+        return "\n".join(out) + "\n"
+
+
+def _num(v: float) -> str:
+    if isinstance(v, bool):
+        return str(int(v))
+    if isinstance(v, int):
+        return str(v)
+    return repr(float(v))
+
+
+def _closest_pair(agents: list[dict[str, Any]]) -> tuple[float | None, list[str] | None]:
+    pts = [(a["id"], a["position_m"]) for a in agents
+           if a["position_m"] is not None and a["status"] not in ("lost", "landed")]
+    if len(pts) < 2:
+        return None, None
+    p = np.array([q for _, q in pts])
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    d[np.diag_indices(len(p))] = np.inf
+    k = int(np.argmin(d))
+    i, j = divmod(k, len(p))
+    return round(float(d[i, j]), 4), sorted([pts[i][0], pts[j][0]])
+
+
+def _alerts(agents: list[dict[str, Any]], dmin: float | None, pair: list[str] | None,
+            r_min: float | None, stale_after_s: float) -> list[dict[str, Any]]:
+    out: list[dict[str, Any]] = []
+    if r_min is not None:
+        pts = [(a["id"], np.array(a["position_m"])) for a in agents
+               if a["position_m"] is not None and a["status"] != "lost"]
+        for n, (ia, pa) in enumerate(pts):
+            for ib, pb in pts[n + 1:]:
+                d = float(np.linalg.norm(pa - pb))
+                if d < r_min:
+                    out.append({"kind": "too_close", "agents": [ia, ib], "distance_m": round(d, 4),
+                                "text": f"{ia} and {ib} are {d:.3f} m apart "
+                                        f"(r_min {r_min:g} m)"})
+    for a in agents:
+        if a["status"] == "lost":
+            out.append({"kind": "lost", "agents": [a["id"]],
+                        "text": f"{a['id']} lost (liveliness gone {a['lost_for_s']:.1f} s ago)"})
+        elif a["alive"] and a["plan_age_s"] is not None and a["plan_age_s"] > stale_after_s:
+            out.append({"kind": "stale", "agents": [a["id"]],
+                        "text": f"{a['id']}: plan is {a['plan_age_s']:.1f} s old"})
+    return out
+
+
+# --------------------------------------------------------------------------- steering
+class GoalError(ValueError):
+    """A goal request the dashboard refuses; ``status`` is the HTTP status to answer."""
+
+    def __init__(self, status: int, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+def goal_mission(store: SwarmStore, agent_id: str, goal: tuple[float, float, float],
+                 seq: int, now: float) -> Mission:
+    """The Mission that moves ``agent_id`` to ``goal``, keeping start, r_min and bounds of
+    the last mission seen for it.
+
+    :raises GoalError: 404 unknown agent, 409 no mission seen yet, 422 goal outside bounds.
+    """
+    if not keys.is_valid_id(agent_id) or agent_id not in store.agent_ids():
+        raise GoalError(404, f"unknown agent {agent_id!r}")
+    last = store.mission(agent_id)
+    if last is None:
+        raise GoalError(409, f"no mission seen for agent {agent_id!r} yet: its start, r_min and "
+                             "bounds are unknown, so its goal cannot be changed")
+    g = np.asarray(goal, dtype=float)
+    lo, hi = np.asarray(last.bounds_min_m), np.asarray(last.bounds_max_m)
+    if not np.isfinite(g).all() or (g < lo).any() or (g > hi).any():
+        raise GoalError(422, f"goal {_vec(g)} is outside the swarm bounds: min {_vec(lo)}, "
+                             f"max {_vec(hi)} [m]")
+    return Mission(sender=SENDER, seq=seq, stamp_ns=max(0, round(now * 1e9)), goal_m=g,
+                   start_m=last.start_m, r_min_m=last.r_min_m, bounds_min_m=lo, bounds_max_m=hi)
+
+
+class Bridge(Protocol):
+    """What the web app needs: the store and a way to publish."""
+
+    store: SwarmStore
+
+    def publish(self, key: str, msg: Message) -> None: ...
+
+    def next_seq(self, topic: str) -> int: ...
+
+
+class _SeqMixin:
+    def __init__(self) -> None:
+        self._seq: dict[str, int] = {}
+        self._seq_lock = threading.Lock()
+
+    def next_seq(self, topic: str) -> int:
+        """Next sequence number of the dashboard's messages on ``topic``; starts from the
+        wall clock in ms so a restarted dashboard still counts upwards."""
+        with self._seq_lock:
+            n = self._seq.get(topic)
+            n = int(time.time() * 1000) if n is None else n + 1
+            self._seq[topic] = n
+            return n
+
+
+# --------------------------------------------------------------------------- zenoh shell
+class ZenohBridge(_SeqMixin):
+    """Fills a :class:`SwarmStore` from Zenoh and publishes steering messages.
+
+    :meth:`start` runs a thread that opens the session, retrying with backoff (0.5 s up to
+    5 s) while it cannot (client mode with no router yet); zenoh reconnects an open client
+    session to a restarted router by itself. :meth:`close` undeclares and closes.
+    """
+
+    def __init__(self, store: SwarmStore, zenoh_config: ZenohConfig) -> None:
+        super().__init__()
+        self.store = store
+        self.cfg = zenoh_config
+        self.swarm = store.swarm
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._session: Any = None
+        self._decl: list[Any] = []
+        self._pub_lock = threading.Lock()
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._supervise, name="dashboard-zenoh",
+                                            daemon=True)
+            self._thread.start()
+
+    def wait_connected(self, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while not self.store.connected and time.monotonic() < deadline:
+            self._stop.wait(0.05)
+        return self.store.connected
+
+    def _supervise(self) -> None:
+        import zenoh
+
+        delay = 0.5
+        while not self._stop.is_set():
+            try:
+                session = zenoh.open(self.cfg.to_zenoh())
+            except (zenoh.ZError, ConfigError) as exc:
+                log.log(logging.INFO if delay == 0.5 else logging.DEBUG,
+                        "no zenoh session yet (%s); retrying with backoff", exc)
+                self._stop.wait(delay)
+                delay = min(5.0, delay * 2)
+                continue
+            try:
+                self._declare(session)
+            except zenoh.ZError:
+                session.close()
+                raise
+            self._session = session
+            break
+        while not self._stop.is_set():  # watch the router link (client mode)
+            s = self._session
+            if s is None:
+                break
+            try:
+                linked = self.cfg.mode != "client" or bool(list(s.info.routers_zid()))
+            except Exception:  # the session is closing
+                linked = False
+            self.store.connected = linked
+            self._stop.wait(0.5)
+        self.store.connected = False
+
+    def _declare(self, s: Any) -> None:
+        sw = self.swarm
+        lv = s.liveliness()
+        self._decl = [
+            s.declare_subscriber(keys.all_plans_key(sw), self._on_agent_msg),
+            s.declare_subscriber(keys.all_states_key(sw), self._on_agent_msg),
+            s.declare_subscriber(keys.all_telemetry_key(sw), self._on_agent_msg),
+            s.declare_subscriber(keys.all_missions_key(sw), self._on_mission),
+            s.declare_subscriber(keys.truth_key(sw), self._on_truth),
+            s.declare_subscriber(keys.status_key(sw), self._on_status),
+            s.declare_subscriber(keys.report_key(sw), self._on_report),
+            lv.declare_subscriber(keys.all_alive_key(sw), self._on_alive, history=True),
+            lv.declare_token(keys.alive_key(sw, keys.Role.DASHBOARD, SENDER)),
+        ]
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None
+        s, self._session = self._session, None
+        for d in reversed(self._decl):
+            try:
+                d.undeclare()
+            except Exception:  # the session may be gone already
+                pass
+        self._decl.clear()
+        if s is not None:
+            s.close()
+        self.store.connected = False
+
+    # ------------------------------------------------------------------ callbacks
+    def _decode(self, sample: Any) -> Any:
+        try:
+            return decode_from_key(str(sample.key_expr), sample.payload.to_bytes(),
+                                   swarm=self.swarm)
+        except ProtocolError as exc:
+            self.store.drops.drop("spoofed" if "spoofed" in str(exc) else "invalid", str(exc))
+            return None
+
+    def _on_agent_msg(self, sample: Any) -> None:
+        msg = self._decode(sample)
+        if isinstance(msg, Plan):
+            self.store.add_plan(msg)
+        elif isinstance(msg, State):
+            self.store.add_state(msg)
+        elif isinstance(msg, Telemetry):
+            self.store.add_telemetry(msg)
+
+    def _on_mission(self, sample: Any) -> None:
+        msg = self._decode(sample)
+        if isinstance(msg, Mission):
+            self.store.add_mission(keys.agent_id_from_key(str(sample.key_expr)), msg)
+
+    def _on_truth(self, sample: Any) -> None:
+        msg = self._decode(sample)
+        if isinstance(msg, Truth):
+            self.store.add_truth(msg)
+
+    def _on_status(self, sample: Any) -> None:
+        msg = self._decode(sample)
+        if isinstance(msg, RunStatus):
+            self.store.add_status(msg)
+
+    def _on_report(self, sample: Any) -> None:
+        try:
+            report = json.loads(sample.payload.to_bytes())
+        except (ValueError, UnicodeDecodeError) as exc:
+            self.store.drops.drop("invalid", f"report: not JSON ({exc})")
+            return
+        if not isinstance(report, dict):
+            self.store.drops.drop("invalid", "report: not a JSON object")
+            return
+        self.store.add_report(report)
+
+    def _on_alive(self, sample: Any) -> None:
+        import zenoh
+
+        try:
+            parsed = keys.parse_key(str(sample.key_expr))
+        except ProtocolError as exc:
+            self.store.drops.drop("invalid", str(exc))
+            return
+        if parsed.kind != "alive" or parsed.topic is None or parsed.agent_id is None:
+            return
+        self.store.set_alive(parsed.topic, parsed.agent_id,
+                             sample.kind == zenoh.SampleKind.PUT)
+
+    # ------------------------------------------------------------------ publishing
+    def publish(self, key: str, msg: Message) -> None:
+        """Put one message (reliable, blocking congestion control: steering must arrive).
+
+        :raises ConfigError: no session yet.
+        """
+        import zenoh
+
+        s = self._session
+        if s is None:
+            raise ConfigError("not connected to the swarm yet (no zenoh session)")
+        with self._pub_lock:
+            s.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+        self.store.published += 1
+
+
+def control_message(command: Command, seq: int, now: float) -> Control:
+    """A :class:`Control` from the dashboard."""
+    return Control(sender=SENDER, seq=seq, stamp_ns=max(0, round(now * 1e9)), command=command)

@@ -1,0 +1,429 @@
+"""deploy/: the compose file validates, its commands are real (they fly paper-4 as local
+processes), the zenoh configs load, and the multi-host layout (ground router, edge router,
+companion computers as clients) flies in network namespaces.
+
+The compose file is read through ``docker-compose config`` (which interpolates
+``SWARM_SCENARIO`` and friends exactly as ``docker compose up`` would). No Docker engine is
+needed: each service's entrypoint + command + environment is run as a local process with the
+container host names mapped to loopback ports (``tcp/router:7447`` -> ``tcp/127.0.0.1:<free
+port>``); the upstream zenohd image is replaced by ``swarm router`` with the same config file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import threading
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from coordinator.launcher import free_port
+from faults.harness import child_env
+from faults.netns import ManagedProcess, Testbed, cleanup_stale, missing_requirements
+
+ROOT = Path(__file__).resolve().parents[1]
+DEPLOY = ROOT / "deploy"
+COMPOSE = DEPLOY / "docker-compose.yml"
+ZENOH_CONFIGS = sorted((DEPLOY / "zenoh").glob("*.json5"))
+COMPOSE_BIN = shutil.which("docker-compose")
+NO_COMPOSE = "docker-compose is not installed (apt-get install docker-compose; .ci/run does)"
+SWARM_SERVICES = ("sim", "coordinator", "dashboard", "agent")
+R_MIN = 0.3
+IDS = {"a0", "a1", "a2", "a3"}
+
+
+# --------------------------------------------------------------------------- compose file
+
+
+def _yaml_to_data(text: str) -> Any:
+    """Parse YAML: PyYAML if this interpreter has it, else the one docker-compose runs on
+    (docker-compose is a Python program that depends on PyYAML)."""
+    try:
+        import yaml  # type: ignore[import-untyped]
+
+        return yaml.safe_load(text)
+    except ImportError:
+        pass
+    assert COMPOSE_BIN is not None
+    first = Path(COMPOSE_BIN).read_text(errors="replace").splitlines()[0]
+    interp = first[2:].strip().split() if first.startswith("#!") else ["python3"]
+    res = subprocess.run(
+        [*interp, "-c", "import json, sys, yaml; json.dump(yaml.safe_load(sys.stdin), sys.stdout)"],
+        input=text, capture_output=True, text=True, timeout=30, check=True)
+    return json.loads(res.stdout)
+
+
+def compose_config(env: dict[str, str] | None = None) -> dict[str, Any]:
+    """``docker-compose config`` of deploy/docker-compose.yml, interpolated with ``env``."""
+    if COMPOSE_BIN is None:
+        pytest.skip(NO_COMPOSE)
+    full = {k: v for k, v in os.environ.items() if not k.startswith(("SWARM_", "COMPOSE_"))}
+    full.update(env or {})
+    res = subprocess.run([COMPOSE_BIN, "-f", str(COMPOSE), "config"], capture_output=True,
+                         text=True, timeout=60, env=full, cwd=ROOT)
+    assert res.returncode == 0, res.stderr
+    data = _yaml_to_data(res.stdout)
+    assert isinstance(data, dict)
+    return data
+
+
+def image_entrypoint() -> list[str]:
+    """The ENTRYPOINT of deploy/Dockerfile (exec form)."""
+    m = re.search(r"^ENTRYPOINT\s+(\[.*\])\s*$", (DEPLOY / "Dockerfile").read_text(), re.M)
+    assert m, "deploy/Dockerfile has no exec-form ENTRYPOINT"
+    return list(json.loads(m.group(1)))
+
+
+def _swarm_argv() -> list[str]:
+    exe = Path(sys.executable).with_name("swarm")
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "coordinator.cli"]
+
+
+class Localizer:
+    """Maps a compose service onto this machine: container host names and ports to loopback
+    ports (or to testbed addresses), volume targets to folders, ``swarm``/``python`` to this
+    venv."""
+
+    def __init__(self, router_endpoint: str, volumes: dict[str, Path],
+                 published: dict[str, int] | None = None) -> None:
+        self.router_endpoint = router_endpoint  # e.g. tcp/127.0.0.1:40123
+        self.volumes = volumes  # named volume -> host folder
+        self.published = published or {}  # container port -> local port
+
+    def _text(self, s: str, svc: dict[str, Any]) -> str:
+        hostport = self.router_endpoint.split("/", 1)[1]
+        s = s.replace("tcp/router:7447", self.router_endpoint).replace("router:7447", hostport)
+        s = s.replace("0.0.0.0", "127.0.0.1")
+        for cport, lport in self.published.items():
+            if s == cport:
+                s = str(lport)
+            s = s.replace(f"127.0.0.1:{cport}", f"127.0.0.1:{lport}")
+        for target, host in self.mounts(svc).items():
+            s = s.replace(target, str(host))
+        return s
+
+    def mounts(self, svc: dict[str, Any]) -> dict[str, Path]:
+        out: dict[str, Path] = {}
+        for v in svc.get("volumes") or []:
+            if isinstance(v, str):
+                src, target = v.split(":")[:2]
+                kind = "bind" if src.startswith(("/", ".")) else "volume"
+            else:
+                src, target, kind = v.get("source", ""), v["target"], v.get("type", "volume")
+            if kind == "volume":
+                out[target] = self.volumes[src]
+            else:
+                out[target] = (DEPLOY / src).resolve() if not src.startswith("/") else Path(src)
+        return out
+
+    def argv(self, svc: dict[str, Any]) -> list[str]:
+        entry = svc.get("entrypoint") or image_entrypoint()
+        argv = [self._text(a, svc) for a in [*entry, *(svc.get("command") or [])]]
+        if argv[0] == "swarm":
+            return [*_swarm_argv(), *argv[1:]]
+        if argv[0] == "python":
+            return [sys.executable, *argv[1:]]
+        return argv
+
+    def env(self, svc: dict[str, Any]) -> dict[str, str]:
+        environment = svc.get("environment") or {}
+        if isinstance(environment, list):
+            environment = dict(e.split("=", 1) for e in environment)
+        return child_env({k: self._text(str(v or ""), svc) for k, v in environment.items()})
+
+    def healthcheck(self, svc: dict[str, Any]) -> list[str]:
+        test = list(svc["healthcheck"]["test"])
+        assert test[0] in ("CMD", "CMD-SHELL"), test
+        argv = [self._text(a, svc) for a in test[1:]]
+        return [sys.executable, *argv[1:]] if argv[0] == "python" else argv
+
+
+def _router_listen_port(config_file: Path) -> int:
+    endpoints = json.loads(zenoh.Config.from_file(str(config_file)).get_json("listen/endpoints"))
+    (ep,) = endpoints
+    return int(ep.rsplit(":", 1)[1])
+
+
+def _report_ok(report: dict[str, Any]) -> None:
+    summary = {k: report.get(k) for k in ("success", "message", "arrived", "agents",
+                                          "violations", "min_distance_m",
+                                          "termination_time_s")}
+    print("report:", summary)
+    assert report["success"], summary
+    assert report["agents"] == 4 and report["arrived"] == 4, summary
+    assert report["violations"] == 0, summary
+    assert report["min_distance_m"] >= R_MIN, summary
+
+
+# --------------------------------------------------------------------------- (1) validation
+
+
+def test_compose_file_validates() -> None:
+    if COMPOSE_BIN is None:
+        pytest.skip(NO_COMPOSE)
+    for env in ({}, {"SWARM_SCENARIO": "paper-4", "SWARM_AGENTS": "4"}):
+        full = {**{k: v for k, v in os.environ.items() if not k.startswith("SWARM_")}, **env}
+        res = subprocess.run([COMPOSE_BIN, "-f", str(COMPOSE), "config", "-q"],
+                             capture_output=True, text=True, timeout=60, env=full, cwd=ROOT)
+        assert res.returncode == 0, res.stderr
+
+
+def test_compose_services_are_complete() -> None:
+    cfg = compose_config()
+    services = cfg["services"]
+    assert set(services) == {"router", *SWARM_SERVICES}
+    pin = re.search(r"^eclipse-zenoh==(\S+)$", (ROOT / "constraints.txt").read_text(), re.M)
+    assert pin and services["router"]["image"] == f"eclipse/zenoh:{pin.group(1)}"
+    for name, svc in services.items():
+        assert svc.get("restart"), f"{name}: no restart policy"
+        assert svc.get("healthcheck", {}).get("test"), f"{name}: no health check"
+        assert float(svc["cpus"]) > 0 and svc.get("mem_limit"), f"{name}: no resource limits"
+    for name in SWARM_SERVICES:
+        cmd = services[name]["command"]
+        i = cmd.index("--zenoh-mode")
+        assert cmd[i + 1] == "client", name
+        assert cmd[cmd.index("--zenoh-connect") + 1] == "tcp/router:7447", name
+        assert services[name]["depends_on"]["router"]["condition"] == "service_healthy"
+    ports = services["dashboard"]["ports"]
+    assert ports and all(str(p).startswith("127.0.0.1:") or
+                         (isinstance(p, dict) and p.get("host_ip") == "127.0.0.1")
+                         for p in ports), ports
+    assert services["agent"]["deploy"]["replicas"] == 8
+    # one variable picks the scenario for sim, coordinator and agents (default paper-8)
+    for scenario, env in (("paper-8", {}), ("paper-4", {"SWARM_SCENARIO": "paper-4"})):
+        svcs = compose_config(env)["services"]
+        for name in ("sim", "coordinator", "agent"):
+            assert scenario in svcs[name]["command"], (name, svcs[name]["command"])
+        assert not any("paper" in a for a in svcs["dashboard"]["command"])
+
+
+# --------------------------------------------------------------------------- (2) local run
+
+
+@pytest.fixture
+def procs() -> Iterator[list[ManagedProcess]]:
+    started: list[ManagedProcess] = []
+    yield started
+    for p in reversed(started):
+        p.close()
+
+
+@pytest.mark.timeout(240)
+def test_compose_commands_fly_paper4_locally(tmp_path: Path,
+                                            procs: list[ManagedProcess]) -> None:
+    swarm_id = f"d{uuid.uuid4().hex[:8]}"
+    cfg = compose_config({"SWARM_SCENARIO": "paper-4", "SWARM_ID": swarm_id})
+    services = cfg["services"]
+    rport, dport = free_port(), free_port()
+    volumes = {name: tmp_path / name for name in cfg.get("volumes") or {}}
+    for d in volumes.values():
+        d.mkdir()
+    loc = Localizer(f"tcp/127.0.0.1:{rport}", volumes, {"8000": dport})
+
+    def start(name: str, argv: list[str], env: dict[str, str]) -> ManagedProcess:
+        p = ManagedProcess(argv, name=name, env=env, cwd=tmp_path)
+        procs.append(p)
+        return p
+
+    # router: the zenohd image with its mounted config -> `swarm router` with that file
+    router = services["router"]
+    assert router["command"][:2] == ["-c", "/etc/zenoh/router.json5"]
+    conf = loc.mounts(router)["/etc/zenoh/router.json5"]
+    assert conf == DEPLOY / "zenoh" / "router.json5"
+    assert _router_listen_port(conf) == 7447  # the port every client's tcp/router:7447 uses
+    start("router", [*_swarm_argv(), "router", "--config", str(conf), "--listen",
+                     f"tcp/127.0.0.1:{rport}"], child_env()).wait_for_line(
+        "router listening", timeout=20)
+
+    sim = start("sim", loc.argv(services["sim"]), loc.env(services["sim"]))
+    dash = start("dashboard", loc.argv(services["dashboard"]), loc.env(services["dashboard"]))
+    coord = start("coordinator", loc.argv(services["coordinator"]),
+                  loc.env(services["coordinator"]))
+    agents = [start(f"agent{k}", loc.argv(services["agent"]), loc.env(services["agent"]))
+              for k in range(4)]  # --scale agent=4: four replicas of one definition
+    sim.wait_for_line("sim ready: paper-4", timeout=30)
+    dash.wait_for_line("dashboard listening on http://127.0.0.1:", timeout=30)
+    claimed = [a.wait_for_line("claimed agent id", timeout=60).split()[3] for a in agents]
+    assert set(claimed) == IDS, claimed  # distinct ids, no hand-editing
+    for a, aid in zip(agents, claimed, strict=True):
+        a.wait_for_line(f"agent {aid} ready", timeout=60)
+
+    # every health check passes against the running services
+    for name in ("router", *SWARM_SERVICES):
+        argv = loc.healthcheck(services[name])
+        if name == "router":
+            assert argv == ["nc", "-z", "127.0.0.1", "7447"], argv
+            if shutil.which("nc") is None:
+                continue
+            argv = ["nc", "-z", "127.0.0.1", str(rport)]
+        res = subprocess.run(argv, env=loc.env(services[name]), capture_output=True,
+                             text=True, timeout=15)
+        assert res.returncode == 0, (name, argv, res.stderr)
+
+    rc = coord.wait(timeout=150)
+    report_path = volumes["reports"] / "report.json"
+    assert report_path.exists(), coord.lines()[-10:]
+    report = json.loads(report_path.read_text())
+    _report_ok(report)
+    assert rc == 0
+
+
+# --------------------------------------------------------------------------- (3) configs
+
+
+@pytest.mark.parametrize("path", ZENOH_CONFIGS, ids=lambda p: p.name)
+def test_zenoh_config_loads(path: Path) -> None:
+    conf = zenoh.Config.from_file(str(path))
+    mode = json.loads(conf.get_json("mode"))
+    assert mode == ("client" if path.name.startswith("client") else "router")
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    connect = json.loads(conf.get_json("connect/endpoints"))
+    if path.name in ("router-edge.json5", "client-agent.json5"):
+        assert connect and all(e.startswith("tcp/") for e in connect)
+    if path.name == "acl-example.json5":
+        assert json.loads(conf.get_json("access_control/enabled")) is True
+        assert json.loads(conf.get_json("access_control/default_permission")) == "deny"
+
+
+def test_zenoh_configs_are_all_tested() -> None:
+    names = {p.name for p in ZENOH_CONFIGS}
+    assert names == {"router.json5", "router-ground.json5", "router-edge.json5",
+                     "client-agent.json5", "acl-example.json5"}
+
+
+def test_acl_example_stops_a_non_agent_publishing_plans(tmp_path: Path) -> None:
+    """acl-example.json5 as the router: user "agent" publishes a plan that a subscriber
+    receives; user "dashboard" publishes on the same key and nothing arrives."""
+    port = free_port()
+    creds = tmp_path / "credentials.txt"
+    conf = zenoh.Config.from_file(str(DEPLOY / "zenoh" / "acl-example.json5"))
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(creds)))
+
+    def client(user: str, password: str) -> zenoh.Config:
+        c = zenoh.Config()
+        c.insert_json5("mode", '"client"')
+        c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        c.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+        return c
+
+    key = "swarm/acl/agent/a1/plan"
+    got: list[bytes] = []
+    agent_seen = threading.Condition()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        with agent_seen:
+            got.append(sample.payload.to_bytes())
+            agent_seen.notify_all()
+
+    def wait_for(payload: bytes) -> bool:
+        with agent_seen:
+            return agent_seen.wait_for(lambda: payload in got, timeout=5.0)
+
+    creds.write_text("agent:agent-secret\ndashboard:dash-secret\nsim:sim-secret\n")
+    with zenoh.open(conf), zenoh.open(client("sim", "sim-secret")) as observer, \
+            zenoh.open(client("dashboard", "dash-secret")) as dash, \
+            zenoh.open(client("agent", "agent-secret")) as agent:
+        sub = observer.declare_subscriber(key, on_sample)
+        pub = agent.declare_publisher(key)
+        for _ in range(50):  # the subscription reached the agent (bounded wait)
+            if pub.matching_status.matching:
+                break
+            threading.Event().wait(0.1)
+        assert pub.matching_status.matching, "subscriber never matched the agent's publisher"
+        for k in range(3):
+            dash.put(key, f"dashboard-{k}".encode())  # dropped at the router's ingress
+            pub.put(f"agent-{k}".encode())
+            assert wait_for(f"agent-{k}".encode()), got
+        sub.undeclare()
+        pub.undeclare()
+    assert got == [b"agent-0", b"agent-1", b"agent-2"], got
+
+
+# --------------------------------------------------------------------------- (4) multi-host
+
+_net_why = missing_requirements()
+
+EDGE_SCRIPT = """
+import signal, sys, threading, zenoh
+stop = threading.Event()
+for s in (signal.SIGINT, signal.SIGTERM):
+    signal.signal(s, lambda *_: stop.set())
+with zenoh.open(zenoh.Config.from_file(sys.argv[1])) as session:
+    print("edge router open", flush=True)
+    while not stop.wait(0.1):
+        if list(session.info.routers_zid()):
+            print("edge router linked", flush=True)
+            break
+    stop.wait()
+"""
+
+
+@pytest.mark.net
+@pytest.mark.timeout(300)
+@pytest.mark.skipif(_net_why is not None, reason=_net_why or "")
+def test_multi_host_layout_flies_in_namespaces() -> None:
+    """Ground router (router-ground.json5) in one namespace, an edge router
+    (router-edge.json5) peering with it in another, sim + coordinator on the ground host,
+    a0/a1's companion computers clients of the ground router, a2/a3's of the edge router:
+    paper-4 completes with zero violations."""
+    cleanup_stale("swd")
+    names = ["groundrt", "edgert", "ground", "c0", "c1", "c2", "c3"]
+    with Testbed(names, prefix="swd") as tb:
+        ground_ip, edge_ip = tb.host("groundrt").ip, tb.host("edgert").ip
+        cfg = compose_config({"SWARM_SCENARIO": "paper-4",
+                              "SWARM_ID": f"m{uuid.uuid4().hex[:8]}"})
+        services = cfg["services"]
+        work = tb.tmpdir()
+        reports = work / "reports"
+        reports.mkdir()
+        ground_conf = work / "router-ground.json5"
+        ground_conf.write_text((DEPLOY / "zenoh" / "router-ground.json5").read_text()
+                               .replace("tcp/0.0.0.0:7447", f"tcp/{ground_ip}:7447"))
+        edge_conf = work / "router-edge.json5"
+        edge_conf.write_text((DEPLOY / "zenoh" / "router-edge.json5").read_text()
+                             .replace("tcp/0.0.0.0:7447", f"tcp/{edge_ip}:7447")
+                             .replace("GROUND_IP", ground_ip))
+        assert _router_listen_port(ground_conf) == 7447
+        tb.host("groundrt").popen(
+            [*_swarm_argv(), "router", "--config", str(ground_conf), "--listen",
+             f"tcp/{ground_ip}:7447"], env=child_env(), name="ground-router",
+        ).wait_for_line("router listening", timeout=20)
+        edge = tb.host("edgert").popen([sys.executable, "-c", EDGE_SCRIPT, str(edge_conf)],
+                                       env=child_env(), name="edge-router")
+        edge.wait_for_line("edge router linked", timeout=30)
+
+        on_ground = Localizer(f"tcp/{ground_ip}:7447", {"reports": reports})
+        on_edge = Localizer(f"tcp/{edge_ip}:7447", {"reports": reports})
+        g = tb.host("ground")
+        sim = g.popen(on_ground.argv(services["sim"]), env=on_ground.env(services["sim"]),
+                      name="sim", cwd=work)
+        coord = g.popen(on_ground.argv(services["coordinator"]),
+                        env=on_ground.env(services["coordinator"]), name="coordinator",
+                        cwd=work)
+        sim.wait_for_line("sim ready: paper-4", timeout=30)
+        agents = []
+        for k in range(4):
+            loc = on_ground if k < 2 else on_edge
+            agents.append(tb.host(f"c{k}").popen(
+                loc.argv(services["agent"]), env=loc.env(services["agent"]),
+                name=f"agent-c{k}", cwd=work))
+        claimed = [a.wait_for_line("claimed agent id", timeout=60).split()[3] for a in agents]
+        assert set(claimed) == IDS, claimed
+        coord.wait_for_line("run started: 4 agents alive", timeout=90)
+        rc = coord.wait(timeout=150)
+        report = json.loads((reports / "report.json").read_text())
+        print("multi-host: claimed", claimed)
+        _report_ok(report)
+        assert rc == 0
