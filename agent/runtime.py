@@ -52,6 +52,8 @@ class RuntimeConfig:
     stale_after_s: float = 0.5  # neighbour plans older than this grow their radius
     lost_drift_s: float = 0.6  # a lost vehicle may coast this long times its speed [s]
     lost_extra_m: float = 0.1  # extra radius around a lost vehicle's obstacles [m]
+    blocked_after_s: float = 2.0  # report blocked_by after this long stopped near it [s]
+    blocked_speed_mps: float = 0.1  # "stopped": slower than this [m/s]
 
 
 @dataclass(frozen=True)
@@ -121,6 +123,8 @@ class AgentRuntime:
         self.last: StepReport | None = None
         self._started = False
         self._bases: dict[tuple[int, int, float], SplineBasis] = {}
+        self._blocker_id = ""
+        self._blocked_since = -math.inf
 
     # ------------------------------------------------------------------ lifecycle
     def start_transport(self) -> None:
@@ -237,7 +241,12 @@ class AgentRuntime:
         in_use = [max(0.0, ages[p.id]) for p in preds if p.cooperative and p.id in ages]
         goal = self.goal if self.goal is not None else target
         arrived = flying and float(np.linalg.norm(pos - goal)) <= self.config.goal_tolerance
-        blocked_by = "" if arrived or not flying else self._blocked_by(goal, obstacles)
+        blocker = "" if arrived or not flying else self._blocker(goal, vel, obstacles)
+        if blocker and blocker == self._blocker_id:
+            blocked_by = blocker if now - self._blocked_since >= self.config.blocked_after_s else ""
+        else:
+            self._blocker_id, self._blocked_since = blocker, now
+            blocked_by = ""
         tel = Telemetry(
             sender=self.config.agent_id, seq=self.telemetry_seq, stamp_ns=now_ns,
             qp_ms=max(0.0, result.qp_ms), step_ms=max(0.0, result.step_ms),
@@ -253,16 +262,21 @@ class AgentRuntime:
         self.last = StepReport(result, plan_msg, tel, preds)
         return self.last
 
-    def _blocked_by(self, goal: np.ndarray, obstacles: list[NeighbourPrediction]) -> str:
-        """The nearest fixed obstacle (lost or landed neighbour) that keeps this agent from
-        its goal: one closer to the goal than the planning radius plus its extra radius,
-        minus the arrival tolerance; ``""`` if none."""
+    def _blocker(self, goal: np.ndarray, vel: np.ndarray,
+                 obstacles: list[NeighbourPrediction]) -> str:
+        """The nearest fixed obstacle (lost or landed neighbour) that may keep this agent
+        from its goal: the agent (nearly) stopped and the obstacle closer to the goal than
+        the radius the planner keeps from it (planning radius plus its extra radius, widened
+        by the tilt of the faces) plus the arrival tolerance; ``""`` if none."""
         cfg = self.planner.config
+        if float(np.linalg.norm(vel)) > self.config.blocked_speed_mps:
+            return ""
+        widen = 1.0 / math.cos(math.radians(cfg.tilt_deg))
         best, best_d = "", math.inf
         for p in obstacles:
             if p.cooperative:
                 continue
             d = float(np.linalg.norm(p.positions[0] - goal))
-            if d < cfg.r_plan + p.extra_m - self.config.goal_tolerance and d < best_d:
+            if d < (cfg.r_plan + p.extra_m) * widen + self.config.goal_tolerance and d < best_d:
                 best, best_d = p.id, d
         return best

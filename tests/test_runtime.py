@@ -165,14 +165,14 @@ def test_deadlines_are_absolute_and_late_periods_are_counted() -> None:
 
 
 def test_a_step_late_by_less_than_half_a_period_is_not_missed() -> None:
-    rt, veh, tr, clock = make(goal=None)
+    rt, veh, _tr, clock = make(goal=None)
     veh.step_cost = {2: 0.25}  # next deadline late by 0.05 s < h/2
     run_for(rt, clock, 2.0)
     assert rt.missed_periods == 0 and rt.periods == 10
 
 
 def test_mission_sets_goal_and_rebuilds_planner_for_its_bounds() -> None:
-    rt, veh, tr, clock = make(goal=None, wait=False)
+    rt, _veh, tr, clock = make(goal=None, wait=False)
     tr.mission = Mission(sender="coordinator", seq=1, stamp_ns=1, goal_m=(0.5, 0.5, 1.0),
                          start_m=(0.0, 0.0, 1.0), r_min_m=0.25, bounds_min_m=(-3, -3, 0),
                          bounds_max_m=(3, 3, 3))
@@ -184,7 +184,7 @@ def test_mission_sets_goal_and_rebuilds_planner_for_its_bounds() -> None:
 
 
 def test_late_neighbour_plan_is_evaluated_at_its_age_and_stale_one_grows() -> None:
-    rt, veh, tr, clock = make(goal=None)
+    rt, _veh, _tr, clock = make(goal=None)
     planner = Planner(PlannerConfig())
     moving = planner.braking_ctrl(np.array([[1.0, 0.0, 1.0], [1.0 + 0.2 / 3.333, 0, 1]]))
     now = clock()
@@ -203,8 +203,9 @@ def test_late_neighbour_plan_is_evaluated_at_its_age_and_stale_one_grows() -> No
     assert pred.extra_m == pytest.approx(1.3 * np.sqrt(3.0))
 
 
-def test_lost_neighbour_is_a_fixed_obstacle_along_its_coasting_path_and_blocks() -> None:
-    rt, veh, tr, clock = make(goal=(1.0, 0.0, 1.0), wait=False, position=(-1.0, 0.0, 1.0))
+def test_lost_neighbour_is_a_fixed_obstacle_and_blocks_a_goal_it_sits_on() -> None:
+    rt, veh, _tr, clock = make(goal=(1.0, 0.0, 1.0), wait=False, position=(0.4, 0.0, 1.0))
+    veh.follow = lambda _traj: None  # the vehicle stays where it is, at rest
     now = clock()
     # a1 hovers 0.15 m from our goal, then its liveliness vanishes
     rt._sink.offer(neighbour("a1", 1, now - 0.1, [1.1, 0.1, 1.0]))
@@ -215,14 +216,27 @@ def test_lost_neighbour_is_a_fixed_obstacle_along_its_coasting_path_and_blocks()
     fixed = [p for p in rep.neighbours if not p.cooperative]
     assert [p.id for p in fixed] == ["a1"]
     assert np.allclose(fixed[0].positions, [1.1, 0.1, 1.0])
-    assert rep.telemetry.blocked_by == "a1"
+    assert fixed[0].extra_m == pytest.approx(0.1)  # lost_extra_m
+    assert rt.step(now + 1.4).telemetry.blocked_by == ""  # not for 2 s yet
+    assert rt.step(now + 2.4).telemetry.blocked_by == "a1"
     rt._sink.mark_alive("a1")
-    rep = rt.step(now + 0.4)
+    rep = rt.step(now + 2.6)
     assert all(p.cooperative for p in rep.neighbours) and rep.telemetry.blocked_by == ""
 
 
+def test_a_lost_neighbour_far_from_the_goal_does_not_block() -> None:
+    rt, veh, _tr, clock = make(goal=(1.0, 0.0, 1.0), wait=False, position=(0.4, 0.0, 1.0))
+    veh.follow = lambda _traj: None
+    now = clock()
+    rt._sink.offer(neighbour("a1", 1, now, [1.0, 0.8, 1.0]))  # 0.8 m from the goal
+    rt._sink.mark_lost("a1", now)
+    for k in range(20):
+        rep = rt.step(now + 0.2 * k)
+    assert rep.telemetry.blocked_by == ""
+
+
 def test_lost_moving_neighbour_gets_obstacles_up_to_its_coasting_distance() -> None:
-    rt, veh, tr, clock = make(goal=None)
+    rt, _veh, _tr, clock = make(goal=None)
     planner = Planner(PlannerConfig())
     c = planner.basis.vel_map[0, 1]
     ctrl = planner.braking_ctrl(np.array([[1.0, 0.0, 1.0], [1.0 + 1.0 / c, 0.0, 1.0]]))
@@ -238,7 +252,7 @@ def test_lost_moving_neighbour_gets_obstacles_up_to_its_coasting_distance() -> N
 
 
 def test_telemetry_carries_the_transport_drop_count() -> None:
-    rt, veh, tr, clock = make(goal=None)
+    rt, _veh, tr, clock = make(goal=None)
     tr.dropped = 17
     rep = rt.step(clock())
     assert rep.telemetry.invalid_dropped == 17
