@@ -10,6 +10,7 @@ after SIGINT or SIGTERM.
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
@@ -32,21 +33,27 @@ def run(listen: list[str], config_file: str | None = None) -> int:
     Must be called from the main thread (it installs signal handlers).
 
     :param listen: endpoints to listen on; empty: :data:`DEFAULT_LISTEN`.
-    :param config_file: optional zenoh JSON5 config file; mode, listen endpoints and
-        multicast scouting given here override it.
+    :param config_file: optional zenoh JSON5 config file, used as it is but for the mode
+        (router) and, when ``listen`` is not empty, the listen endpoints.
     :returns: process exit code: 0 after a clean shutdown.
     :raises ConfigError: bad endpoints or config file, or the session cannot be opened.
     """
-    cfg = ZenohConfig(mode="router", listen=list(listen) or [DEFAULT_LISTEN])
+    conf: ZenohConfig | zenoh.Config
     if config_file is not None:
+        # The file is the configuration (listen and connect endpoints, TLS, ACLs); only the
+        # mode, and the listen endpoints when given on the command line, are set here.
         try:
             base = zenoh.Config.from_file(config_file)
-        except (zenoh.ZError, OSError) as exc:
+            base.insert_json5("mode", '"router"')
+            if listen:
+                base.insert_json5("listen/endpoints", json.dumps(list(listen)))
+            shown = json.loads(base.get_json("listen/endpoints") or "[]")
+        except (zenoh.ZError, OSError, ValueError) as exc:
             raise ConfigError(f"{config_file}: cannot load zenoh config: {exc}") from None
-        conf: ZenohConfig | zenoh.Config = cfg.apply(base)
+        conf = base
     else:
-        conf = cfg
-
+        conf = ZenohConfig(mode="router", listen=list(listen) or [DEFAULT_LISTEN])
+        shown = conf.listen
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
@@ -55,7 +62,7 @@ def run(listen: list[str], config_file: str | None = None) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         with open_session(conf):
-            print(f"router listening on {','.join(cfg.listen)}", flush=True)
+            print(f"router listening on {','.join(map(str, shown))}", flush=True)
             while not stop.wait(0.2):
                 pass
     finally:

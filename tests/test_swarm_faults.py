@@ -88,6 +88,27 @@ def test_sigkill_agent_midflight_leaves_others_safe_and_arriving(tmp_path: Path)
     assert rc == 0 and report["success"], report["message"]
 
 
+def test_dead_drone_on_a_goal_is_reported_as_blocking_not_as_a_failure(tmp_path: Path) -> None:
+    """a0 dies hovering at its start, which is a2's goal: a2 reports blocked_by a0, the
+    others arrive, and the run counts as a success with a2 blocked."""
+    report_path = tmp_path / "r.json"
+    with Swarm(new_id(), log_dir=tmp_path / "logs") as swarm:
+        coord = start_base(swarm, report_path, ["--start-with", "a1,a2,a3"])
+        for aid in IDS:
+            swarm.start_agent(aid, SPEC)
+        swarm.wait_alive("agent", IDS, 90.0)
+        swarm.children["agent-a0"].signal(signal.SIGKILL)
+        swarm.wait_gone("agent", "a0", 5.0)
+        rc = coord.proc.wait(timeout=60.0)
+    report = json.loads(report_path.read_text())
+    assert report["lost"] == ["a0"] and report["blocked"] == ["a2"]
+    blocked = next(a for a in report["per_agent"] if a["id"] == "a2")
+    assert blocked["blocked_by"] == "a0" and not blocked["arrived"]
+    assert report["arrived"] == 2  # a1 and a3
+    assert report["violations"] == 0 and report["min_distance_m"] >= R_MIN
+    assert rc == 0 and report["success"], report["message"]
+
+
 def _raw(obj: dict) -> bytes:
     return msgpack.packb(obj)
 
