@@ -168,9 +168,10 @@ class AgentRuntime:
         self._mission = mission
         self.goal = np.array(mission.goal_m, dtype=float)
         cfg = self.planner.config
+        lo, hi = mission.bounds_min_m, mission.bounds_max_m
         new = replace(cfg, r_min=mission.r_min_m,
-                      bounds_min=tuple(float(x) for x in mission.bounds_min_m),
-                      bounds_max=tuple(float(x) for x in mission.bounds_max_m))
+                      bounds_min=(float(lo[0]), float(lo[1]), float(lo[2])),
+                      bounds_max=(float(hi[0]), float(hi[1]), float(hi[2])))
         if new != cfg:
             self.planner = Planner(new)
 
@@ -264,19 +265,22 @@ class AgentRuntime:
 
     def _blocker(self, goal: np.ndarray, vel: np.ndarray,
                  obstacles: list[NeighbourPrediction]) -> str:
-        """The nearest fixed obstacle (lost or landed neighbour) that may keep this agent
-        from its goal: the agent (nearly) stopped and the obstacle closer to the goal than
-        the radius the planner keeps from it (planning radius plus its extra radius, widened
-        by the tilt of the faces) plus the arrival tolerance; ``""`` if none."""
+        """The nearest fixed obstacle (lost or landed neighbour) that keeps this agent from
+        its goal, or ``""``. Certainly blocking: closer to the goal than the radius the
+        planner keeps from it (planning radius plus its extra radius) minus the arrival
+        tolerance. Possibly blocking, if the agent has (nearly) stopped: closer than that
+        radius widened by the tilt of the faces, plus the tolerance."""
         cfg = self.planner.config
-        if float(np.linalg.norm(vel)) > self.config.blocked_speed_mps:
-            return ""
+        tol = self.config.goal_tolerance
+        stopped = float(np.linalg.norm(vel)) <= self.config.blocked_speed_mps
         widen = 1.0 / math.cos(math.radians(cfg.tilt_deg))
         best, best_d = "", math.inf
         for p in obstacles:
             if p.cooperative:
                 continue
             d = float(np.linalg.norm(p.positions[0] - goal))
-            if d < (cfg.r_plan + p.extra_m) * widen + self.config.goal_tolerance and d < best_d:
+            radius = cfg.r_plan + p.extra_m
+            blocking = d < radius - tol or (stopped and d < radius * widen + tol)
+            if blocking and d < best_d:
                 best, best_d = p.id, d
         return best

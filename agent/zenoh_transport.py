@@ -8,7 +8,10 @@ Declares, on an open session:
   for a plausible start time, converted and offered to the neighbour table;
 - the liveliness token ``alive/agent/<id>`` and a liveliness subscriber (with history) on
   ``alive/agent/*``: PUT marks a neighbour alive, DELETE marks it lost (held obstacle);
-- subscribers on ``mission/<id>`` and ``control``: latest valid value wins.
+- subscribers on ``mission/*`` and ``control``: latest valid value wins. Another agent's
+  mission also tells where its drone waits before its agent's first plan arrives: it is
+  offered to the table as a fixed obstacle at the mission's start (status ``lost``,
+  ``seq = -1``, so that the agent's first real plan replaces it).
 
 Every rejected sample is counted in a :class:`~protocol.codec.DropCounter` by reason
 (``invalid``, ``spoofed``, ``stale``, ``future``). Callbacks run on zenoh's threads and
@@ -22,8 +25,10 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 import zenoh
 
+from agent.neighbours import NeighbourPlan
 from agent.transport import NeighbourSink, neighbour_plan_from_wire
 from protocol import keys
 from protocol.codec import DropCounter, decode_from_key, encode
@@ -69,6 +74,7 @@ class ZenohTransport:
         self._closed = False
         self.received_plans = 0
         self.peers: set[str] = set()
+        self._planned: set[str] = set()  # neighbours whose real plans arrived
 
     # ------------------------------------------------------------------ Transport
     def start(self, sink: NeighbourSink) -> None:
@@ -80,7 +86,7 @@ class ZenohTransport:
         self._tel_pub = declare_stream_publisher(s, keys.telemetry_key(sw, me))
         self._decl += [self._plan_pub, self._tel_pub]
         self._decl.append(s.declare_subscriber(keys.all_plans_key(sw), self._on_plan))
-        self._decl.append(s.declare_subscriber(keys.mission_key(sw, me), self._on_mission))
+        self._decl.append(s.declare_subscriber(keys.all_missions_key(sw), self._on_mission))
         self._decl.append(s.declare_subscriber(keys.control_key(sw), self._on_control))
         self._decl.append(s.liveliness().declare_subscriber(
             keys.all_alive_key(sw, keys.Role.AGENT), self._on_alive, history=True))
@@ -133,14 +139,26 @@ class ZenohTransport:
             self.drops.drop("stale", f"{msg.sender}: plan started {now - t0:.1f} s ago")
             return
         self.received_plans += 1
+        self._planned.add(msg.sender)
         sink = self._sink
         if sink is not None:
             sink.offer(neighbour_plan_from_wire(msg))
 
     def _on_mission(self, sample: zenoh.Sample) -> None:
         msg = self._decode(sample, Mission)
-        if msg is not None:
+        if msg is None:
+            return
+        target = keys.agent_id_from_key(str(sample.key_expr), self.swarm)
+        if target == self.agent_id:
             self._mission = msg
+            return
+        # Another drone's mission: until its agent's first plan arrives, that drone sits at
+        # its start (the sim placed it there), so it is a fixed obstacle there.
+        sink = self._sink
+        if sink is not None and target not in self._planned:
+            ctrl = np.repeat(np.asarray(msg.start_m, dtype=float)[None, :], 6, 0)
+            sink.offer(NeighbourPlan(sender=target, seq=-1, t0=self.clock(), ctrl=ctrl,
+                                     status="lost"))
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         msg = self._decode(sample, Control)

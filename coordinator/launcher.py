@@ -350,9 +350,14 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
         if args.dashboard:
             if importlib.util.find_spec("dashboard") is not None and \
                     importlib.util.find_spec("dashboard.__main__") is not None:
-                swarm.spawn("dashboard", ["-m", "dashboard", "--zenoh-connect", swarm.endpoint,
-                                          "--port", str(args.dashboard_port)])
-                out(f"  dashboard on http://127.0.0.1:{args.dashboard_port}/", flush=True)
+                swarm.spawn("dashboard", ["-m", "dashboard", *swarm.zenoh_args(),
+                                          "--port", str(args.dashboard_port),
+                                          "--report-dir", str(json_path.parent)],
+                            echo=lambda line: out(f"  dashboard: {line}", flush=True))
+                try:  # let the page connect before the run starts (bounded)
+                    swarm.wait_alive("dashboard", 1, 30.0, stop)
+                except SwarmError as exc:
+                    out(f"  (dashboard not ready: {exc})", flush=True)
             else:
                 out("  (no dashboard module installed; --dashboard ignored)", flush=True)
         ids = [a.id for a in scenario.agents]

@@ -93,9 +93,10 @@ class Coordinator:
                                   history=True),
         ]
         self._missions = [
-            Mission(sender=NAME, seq=0, stamp_ns=0, goal_m=a.goal, start_m=a.start,
-                    r_min_m=scenario.r_min, bounds_min_m=scenario.bounds_min,
-                    bounds_max_m=scenario.bounds_max)
+            Mission(sender=NAME, seq=0, stamp_ns=0, goal_m=np.asarray(a.goal),
+                    start_m=np.asarray(a.start), r_min_m=scenario.r_min,
+                    bounds_min_m=np.asarray(scenario.bounds_min),
+                    bounds_max_m=np.asarray(scenario.bounds_max))
             for a in scenario.agents
         ]
 
@@ -137,6 +138,7 @@ class Coordinator:
         with self.lock:
             if sample.kind == zenoh.SampleKind.DELETE:
                 st.alive = False
+                st.seen = True  # a token that vanished existed, even if its PUT was missed
                 if self.rec.started_at is not None:
                     st.lost_at_s = self.clock() - self.rec.started_at
             else:
@@ -194,8 +196,9 @@ class Coordinator:
         t = msg.stamp_ns / 1e9 - rec.started_at
         index = {a: i for i, a in enumerate(msg.ids)}
         pos = np.asarray(msg.positions_m)
-        rows = [index.get(a) for a in self.ids]
-        if any(r is None for r in rows):
+        found = [index.get(a) for a in self.ids]
+        rows = [r for r in found if r is not None]
+        if len(rows) != len(found):
             return
         p = pos[rows]
         if rec.truth_count % 2 == 0:

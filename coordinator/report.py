@@ -89,7 +89,7 @@ def _stats(xs: list[float]) -> tuple[float | None, float | None]:
 def build_report(rec: RunRecord) -> dict[str, Any]:
     """The JSON run report. ``success``: the run ended before its duration with every live,
     unblocked agent arrived (ground truth) and zero violations of r_min."""
-    per_agent = []
+    per_agent: list[dict[str, Any]] = []
     all_qp: list[float] = []
     for aid in rec.ids:
         st = rec.agents[aid]

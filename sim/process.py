@@ -159,7 +159,6 @@ class SimProcess:
             ready()
         t_sim = self.clock()
         t0 = t_sim
-        k = 0
         try:
             while not stop.is_set():
                 now = self.clock()
@@ -184,7 +183,6 @@ class SimProcess:
                 if self._emulators is not None:
                     for em in self._emulators:
                         em.poll(now)
-                k += 1
                 stop.wait(max(0.0, t_sim + dt - self.clock()))
         finally:
             self.close()

@@ -297,3 +297,27 @@ def test_two_runtimes_exchanging_plans_stay_apart() -> None:
             dmin = min(dmin, float(np.linalg.norm(vs[0].p - vs[1].p)))
     assert dmin >= 0.3
     assert all(t.telemetry[-1].arrived for t in ts)
+
+
+def test_agent_core_never_imports_zenoh_or_mavsdk() -> None:
+    import subprocess
+    import sys
+
+    code = ("import sys, agent.runtime, agent.transport, agent.config; "
+            "print(sorted(m for m in ('zenoh', 'mavsdk') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True).stdout.strip()
+    assert out == "[]"
+
+
+def test_vehicle_factory_imports_mavsdk_only_when_asked() -> None:
+    import subprocess
+    import sys
+
+    code = ("import sys; from agent.app import AgentConfig, make_vehicle; "
+            "v = make_vehicle(AgentConfig(agent_id='a0', vehicle='mavsdk', "
+            "mavlink='udpin://127.0.0.1:14999', origin=(1.0, 2.0, 0.0)), None, lambda: 0.0); "
+            "print(type(v).__name__, v.url, v.origin_enu.tolist(), 'mavsdk' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True).stdout.strip()
+    assert out == "MavsdkVehicle udpin://127.0.0.1:14999 [1.0, 2.0, 0.0] True"

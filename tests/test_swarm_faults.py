@@ -39,7 +39,9 @@ def start_base(swarm: Swarm, report: Path, extra: list[str] = ()):
     swarm.start_router()
     swarm.start_sim(SPEC)
     swarm.wait_alive("sim", ["sim"], 60.0)
-    return swarm.start_coordinator(SPEC, report, ["--wait-timeout", "90", *extra])
+    coord = swarm.start_coordinator(SPEC, report, ["--wait-timeout", "90", *extra])
+    swarm.wait_alive("coordinator", ["coordinator"], 60.0)  # it watches liveliness from now
+    return coord
 
 
 def test_late_joining_agent_is_picked_up(tmp_path: Path) -> None:

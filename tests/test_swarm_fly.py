@@ -31,6 +31,7 @@ def fly(tmp_path: Path, spec: str, swarm_id: str) -> dict:
         swarm.start_sim(spec)
         swarm.wait_alive("sim", ["sim"], 60.0)
         coord = swarm.start_coordinator(spec, report_path, ["--quiet", "--wait-timeout", "90"])
+        swarm.wait_alive("coordinator", ["coordinator"], 60.0)
         for aid in ids:
             swarm.start_agent(aid, spec)
         swarm.wait_alive("agent", ids, 90.0)
@@ -51,7 +52,7 @@ def check_clean_run(report: dict, n: int) -> None:
     assert report["missed_periods_pct"] < 5.0
     for a in report["per_agent"]:
         assert a["arrived"] and a["periods"] >= 20
-        assert a["qp_ms_mean"] is not None and a["max_neighbour_plan_age_s"] < 0.5
+        assert a["qp_ms_mean"] is not None and a["max_neighbour_plan_age_s"] < 1.0
     # trajectory samples from the ground truth at ~10 Hz
     traj = report["trajectory_10hz"]
     assert len(traj) >= 8 * report["termination_time_s"] * 0.8

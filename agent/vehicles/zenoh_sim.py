@@ -56,7 +56,6 @@ class ZenohSimVehicle:
         self.start_timeout_s = start_timeout_s
         self.drops = drops if drops is not None else DropCounter(f"{agent_id} vehicle")
         self._state: VehicleState | None = None
-        self._state_seq = -1
         self._traj: TrajectoryFn | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -91,11 +90,13 @@ class ZenohSimVehicle:
         except ProtocolError as exc:
             self.drops.drop("spoofed" if "spoofed" in str(exc) else "invalid", str(exc))
             return
-        if msg.seq <= self._state_seq and msg.seq > self._state_seq - 1000:
-            return  # older or repeated (a restarted sim starts again from 0)
-        self._state_seq = msg.seq
-        self._state = VehicleState(np.array(msg.position_m), np.array(msg.velocity_m_s),
-                                   msg.stamp_ns / 1e9)
+        if not isinstance(msg, State):  # decode_from_key guarantees it; for the type checker
+            return
+        stamp = msg.stamp_ns / 1e9
+        cur = self._state
+        if cur is not None and stamp <= cur.stamp:
+            return  # older or repeated (the sim stamps states on the shared wall clock)
+        self._state = VehicleState(np.array(msg.position_m), np.array(msg.velocity_m_s), stamp)
 
     def latest_state(self) -> VehicleState | None:
         return self._state
