@@ -20,7 +20,7 @@ import numpy as np
 
 from agent.config import planner_config_for
 from agent.neighbours import NeighbourPlan, NeighbourTable
-from agent.planner import Planner, PlanResult
+from agent.planner import Planner
 from protocol.scenario import NetworkSpec, Scenario
 from sim.plant import Plant, PlantConfig, min_pair_distance
 
@@ -77,7 +77,7 @@ class SimResult:
     wall_time_s: float
     messages_sent: int
     messages_lost: int
-    trajectories: np.ndarray = field(repr=False)  # (steps, n, 3) sampled at 10 Hz
+    trajectories: np.ndarray = field(repr=False)  # (samples, n, 3) at 10 Hz
     goals: np.ndarray = field(repr=False)
     r_min: float = 0.3
     ids: tuple[str, ...] = ()
@@ -118,9 +118,14 @@ def simulate(
     planner_overrides: dict[str, Any] | None = None,
     stale_after_s: float = 0.5,
     settle_s: float = 0.0,
+    stagger: bool = True,
     progress: Callable[[float, int, float], None] | None = None,
 ) -> SimResult:
-    """Fly ``scenario`` in virtual time and return the ground-truth outcome."""
+    """Fly ``scenario`` in virtual time and return the ground-truth outcome.
+
+    ``stagger``: spread the agents' planning instants over the period (as independent
+    processes are); False plans all agents at the same instants (the paper's setting).
+    """
     wall0 = time.perf_counter()
     cfg = planner_config_for(scenario, **(planner_overrides or {}))
     n = scenario.n
@@ -141,6 +146,11 @@ def simulate(
     ctrl = np.zeros((n, cfg.n_ctrl, 3))
     for i in range(n):
         ctrl[i] = planners[i].hover_plan(plant.positions[i], 0.0).ctrl
+    # Agents are not synchronised: agent i plans at plant steps phase[i] + k * sub, spread
+    # over the period, so a delay shorter than a period still changes what each one sees.
+    phase = [(i * sub) // n if stagger else 0 for i in range(n)]
+    since = np.zeros(n, dtype=int)  # plant steps since each agent's plan started
+    v_norm = float(np.linalg.norm(cfg.v_max))
     qp_ms: list[list[float]] = [[] for _ in range(n)]
     step_ms: list[list[float]] = [[] for _ in range(n)]
     max_slack = 0.0
@@ -152,57 +162,59 @@ def simulate(
     termination = None
     traj = []
     seqs = [0] * n
-    t = 0.0
-    n_periods = int(np.ceil(scenario.duration / h))
-    k_end = None
-    for k in range(n_periods):
-        t = k * h
-        for r, msg in net.deliver(t):
+    traj_every = max(1, round(0.1 / plant_dt))  # trajectory samples at 10 Hz
+    n_steps = int(np.ceil(scenario.duration / plant_dt))
+    end_step = None
+    ts = 0.0
+    others = [[j for j in range(n) if j != i] for i in range(n)]
+    for m in range(n_steps):
+        ts = m * plant_dt
+        for r, msg in net.deliver(ts):
             tables[r].offer(msg)
-        results: list[PlanResult] = []
         for i in range(n):
-            preds = tables[i].predictions(t, sample_offsets)
-            res = planners[i].plan(plant.positions[i], plant.velocities[i], goals[i], preds, t)
-            results.append(res)
+            if (m - phase[i]) % sub:
+                continue
+            preds = tables[i].predictions(ts, sample_offsets)
+            res = planners[i].plan(plant.positions[i], plant.velocities[i], goals[i], preds, ts)
             qp_ms[i].append(res.qp_ms)
             step_ms[i].append(res.step_ms)
             max_slack = max(max_slack, res.slack_max)
             fallbacks[i] += res.status != "ok"
             deadlocks[i] += res.deadlock and not planners[i]._progress
-        for i, res in enumerate(results):
             ctrl[i] = res.plan.ctrl
+            since[i] = 0
             seqs[i] += 1
-            msg = NeighbourPlan(ids[i], seqs[i], t, res.plan.ctrl.copy(), cfg.horizon_s,
-                                cfg.degree, float(np.linalg.norm(cfg.v_max)))
-            net.send(t, [j for j in range(n) if j != i], msg)
-        # the vehicle tracks the plan, sampled at every plant step
-        sp_p = np.einsum("sk,nkd->snd", b_p, ctrl)
-        sp_v = np.einsum("sk,nkd->snd", b_v, ctrl)
-        sp_a = np.einsum("sk,nkd->snd", b_a, ctrl)
-        for s in range(sub):
-            ts = t + offsets[s]
-            plant.set_setpoints(sp_p[s], sp_v[s], sp_a[s], ts)
-            plant.step(plant_dt, ts)
-            d, a, b = min_pair_distance(plant.positions)
-            if d < min_d:
-                min_d, min_pair = d, (a, b)
-            if d < scenario.r_min:
-                violations += 1
-            dist_goal = np.linalg.norm(plant.positions - goals, axis=1)
-            inside = dist_goal <= scenario.goal_tolerance
+            msg = NeighbourPlan(ids[i], seqs[i], ts, res.plan.ctrl, cfg.horizon_s,
+                                cfg.degree, v_norm)
+            net.send(ts, others[i], msg)
+        # the vehicle tracks the plan, sampled at every plant step (clamped before the
+        # first plan, when the plan is a constant hover)
+        idx = np.minimum(since, sub - 1)
+        plant.set_setpoints(np.einsum("nk,nkd->nd", b_p[idx], ctrl),
+                            np.einsum("nk,nkd->nd", b_v[idx], ctrl),
+                            np.einsum("nk,nkd->nd", b_a[idx], ctrl), ts)
+        since += 1
+        plant.step(plant_dt, ts)
+        d, a, b = min_pair_distance(plant.positions)
+        if d < min_d:
+            min_d, min_pair = d, (a, b)
+        if d < scenario.r_min:
+            violations += 1
+        inside = np.linalg.norm(plant.positions - goals, axis=1) <= scenario.goal_tolerance
+        if inside.any():
             for i in np.nonzero(inside)[0].tolist():
                 if arrived_at[i] is None:
                     arrived_at[i] = ts + plant_dt
             if termination is None and inside.all():
                 termination = ts + plant_dt
-        traj.append(plant.positions.copy())
-        if progress is not None and k % 25 == 0:
-            progress(t + h, sum(a is not None for a in arrived_at), min_d)
-        if termination is not None and k_end is None:
-            k_end = k + int(np.ceil(settle_s / h))
-        if k_end is not None and k >= k_end:
+                end_step = m + int(np.ceil(settle_s / plant_dt))
+        if m % traj_every == traj_every - 1:
+            traj.append(plant.positions.copy())
+        if progress is not None and m % (25 * sub) == 0:
+            progress(ts, sum(a is not None for a in arrived_at), min_d)
+        if end_step is not None and m >= end_step:
             break
-    sim_time = t + h
+    sim_time = ts + plant_dt
     all_qp = np.concatenate([np.asarray(q) for q in qp_ms])
     all_step = np.concatenate([np.asarray(q) for q in step_ms])
     arrived = sum(a is not None for a in arrived_at)
