@@ -118,6 +118,7 @@ class NeighbourTable:
         out = []
         with self._lock:
             entries = list(self._entries.items())
+        live: dict[int, list[tuple[str, _Entry, float]]] = {}  # by spline layout
         for sender, e in entries:
             if e.lost_at is not None or e.plan.status in ("lost", "landed"):
                 hold = e.hold
@@ -128,5 +129,14 @@ class NeighbourTable:
                 continue
             age = now - e.plan.t0
             extra = max(0.0, age - self.stale_after_s) * e.plan.v_max_mps
-            out.append(NeighbourPrediction(sender, self._positions(e, times), extra))
+            live.setdefault(id(e.basis), []).append((sender, e, extra))
+        for group in live.values():
+            # one basis evaluation for every plan of this layout
+            basis = group[0][1].basis
+            t0 = np.array([e.plan.t0 for _, e, _ in group])
+            rel = (times[None, :] - t0[:, None]).ravel()
+            b = basis.basis(rel).reshape(len(group), len(times), -1)
+            pos = np.einsum("ksn,knd->ksd", b, np.stack([e.plan.ctrl for _, e, _ in group]))
+            out.extend(NeighbourPrediction(sender, pos[k], extra)
+                       for k, (sender, _, extra) in enumerate(group))
         return out

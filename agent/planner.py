@@ -157,6 +157,11 @@ class PlanResult:
     conflict_ids: tuple[str, ...] = ()
 
 
+# Structure templates shared by every planner of the same configuration in this process
+# (the fast simulator runs many); each planner still owns its Clarabel solver.
+_TEMPLATES: dict[tuple[PlannerConfig, int], tuple] = {}  # type: ignore[type-arg]
+
+
 @dataclass
 class _QpStructure:
     """One Clarabel solver with a fixed sparsity pattern for ``k`` conflicts."""
@@ -269,6 +274,26 @@ class Planner:
         st = self._structs.get(k)
         if st is not None:
             return st
+        key = (self.config, k)
+        tmpl = _TEMPLATES.get(key)
+        if tmpl is None:
+            tmpl = _TEMPLATES[key] = self._build_template(k)
+        a_data0, a_csc, p, cones, nb_entries, b0 = tmpl
+        a_data = a_data0.copy()
+        b = b0.copy()
+        q = np.zeros(a_csc.shape[1])
+        a_mat = sparse.csc_matrix((a_data.copy(), a_csc.indices, a_csc.indptr), shape=a_csc.shape)
+        solver = clarabel.DefaultSolver(p, q, a_mat, b, cones, self._settings)
+        st = _QpStructure(k, solver, a_data, b, q, nb_entries, a_csc, p, cones,
+                          6 * self.n_free)
+        self._structs[k] = st
+        return st
+
+    def _build_template(
+        self, k: int
+    ) -> tuple[np.ndarray, sparse.csc_matrix, sparse.csc_matrix, list, np.ndarray, np.ndarray]:
+        """The QP's fixed parts for ``k`` constrained neighbours: A's pattern and constant
+        data, P, the cones, where the neighbour coefficients go, b's constant part."""
         nf = self.n_free
         nx = 3 * nf + k
         rows: list[int] = []
@@ -338,12 +363,8 @@ class Planner:
         b = np.zeros(m)
         b[: 6 * nf] = np.stack([np.repeat(self._ub, nf), -np.repeat(self._lb, nf)],
                                      axis=-1).ravel()
-        q = np.zeros(nx)
         cones = [clarabel.NonnegativeConeT(m)]
-        solver = clarabel.DefaultSolver(p, q, a_csc, b, cones, self._settings)
-        st = _QpStructure(k, solver, a_data, b, q, nb_entries, a_csc, p, cones, 6 * nf)
-        self._structs[k] = st
-        return st
+        return a_data, a_csc, p, cones, nb_entries, b
 
     # ------------------------------------------------------------------ planning
     def fixed_points(self, position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
