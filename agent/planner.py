@@ -157,6 +157,8 @@ class PlanResult:
     conflict_ids: tuple[str, ...] = ()
 
 
+COST_SCALE = 1e-3  # objective scaling for the solver (see Planner.__init__)
+
 # Structure templates shared by every planner of the same configuration in this process
 # (the fast simulator runs many); each planner still owns its Clarabel solver.
 _TEMPLATES: dict[tuple[PlannerConfig, int], tuple] = {}  # type: ignore[type-arg]
@@ -220,8 +222,11 @@ class Planner:
         # first control point that shapes the trajectory from each sample on
         self._segment_first_point = np.array(
             [self.basis.segment_of(t) for t in self.sample_times], dtype=int)
-        self._g_fix_all = np.stack(self._g_fix)  # (3, nf, n_fixed)
-        self._g_goal_all = np.stack(self._g_goal)  # (3, nf)
+        # The whole objective is scaled by COST_SCALE before Clarabel sees it: with
+        # equilibration off, the raw weights (Q = 100 over 15 samples) cost ~5 extra
+        # interior-point iterations; scaling changes no minimizer.
+        self._g_fix_all = COST_SCALE * np.stack(self._g_fix)  # (3, nf, n_fixed)
+        self._g_goal_all = COST_SCALE * np.stack(self._g_goal)  # (3, nf)
         # Dynamic limits on control points (convex hull): rows on the free points.
         vm, am = self.basis.vel_map, self.basis.acc_map
         vm_y, am_y = vm[:, self.n_fixed :] @ E, am[:, self.n_fixed :] @ E
@@ -357,8 +362,8 @@ class Planner:
             nb_entries[j, f, a] = order[e]
         a_csc = sparse.csc_matrix((a_data.copy(), a_csc.indices, a_csc.indptr), shape=(m, nx))
         # Hessian (constant): block diagonal per axis + 2*eta on slacks; upper triangle.
-        blocks = [sparse.csc_matrix(h) for h in self._hess]
-        blocks.append(sparse.identity(k, format="csc") * (2.0 * self.config.eta))
+        blocks = [sparse.csc_matrix(COST_SCALE * h) for h in self._hess]
+        blocks.append(sparse.identity(k, format="csc") * (2.0 * self.config.eta * COST_SCALE))
         p = sparse.triu(sparse.block_diag(blocks, format="csc")).tocsc()
         b = np.zeros(m)
         b[: 6 * nf] = np.stack([np.repeat(self._ub, nf), -np.repeat(self._lb, nf)],
@@ -428,7 +433,7 @@ class Planner:
         nf = self.n_free
         # linear cost
         q = st.q
-        q[3 * nf :] = cfg.eta_linear
+        q[3 * nf :] = cfg.eta_linear * COST_SCALE
         q[: 3 * nf] = (np.einsum("afx,xa->af", self._g_fix_all, fixed)
                        + self._g_goal_all * target[:, None]).ravel()
         # b: equality rows, position box, then velocity and acceleration control points
