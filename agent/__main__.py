@@ -26,7 +26,11 @@ def build_parser() -> argparse.ArgumentParser:
         "Without a goal (no --scenario/--goal and no mission from the coordinator) it holds "
         "its position. Stops cleanly on Ctrl-C/SIGTERM.",
     )
-    p.add_argument("--id", required=True, help="agent id ([A-Za-z0-9_-]{1,32})")
+    p.add_argument("--id", required=True,
+                   help="agent id ([A-Za-z0-9_-]{1,32}), or 'auto': claim the lowest free id "
+                   "of --scenario (liveliness tokens; held while the agent runs)")
+    p.add_argument("--claim-timeout", type=float, default=None,
+                   help="--id auto: give up after this long [s] (default: wait for a free id)")
     p.add_argument("--swarm-id", default="default", help="swarm id (key prefix swarm/<id>/)")
     p.add_argument("--scenario", help="scenario to take the goal, bounds and planner from")
     p.add_argument("--goal", type=_vec3, help="goal x,y,z [m] (overrides the scenario's)")
@@ -37,11 +41,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="MAVSDK connection URL (--vehicle mavsdk)")
     p.add_argument("--origin", type=_vec3, default=(0.0, 0.0, 0.0),
                    help="world ENU position x,y,z [m] of the vehicle's NED origin (mavsdk)")
+    p.add_argument("--takeoff-alt", type=float, default=1.0, metavar="M",
+                   help="mavsdk: climb M metres with PX4's takeoff before offboard "
+                   "(0: no takeoff, enter offboard where the vehicle is; default 1.0)")
+    p.add_argument("--end-action", choices=["land", "hold"], default="land",
+                   help="mavsdk: what the vehicle does when the agent stops (default land)")
+    p.add_argument("--link-timeout", type=float, default=0.6, metavar="S",
+                   help="mavsdk: no telemetry for S seconds means the link is lost: the "
+                   "vehicle's failsafe holds it, the agent publishes status lost")
     p.add_argument("--setpoint-hz", type=float, default=50.0, help="setpoint rate (>= 50)")
     p.add_argument("--zenoh-mode", choices=["client", "peer"], default="client")
     p.add_argument("--zenoh-connect", default="tcp/127.0.0.1:7447",
                    help="router endpoint(s), comma-separated")
     p.add_argument("--zenoh-listen", default=None, help="endpoints to listen on (peer mode)")
+    p.add_argument("--zenoh-config", metavar="FILE", default=None,
+                   help="base zenoh config file (json5: TLS, user/password...); the flags "
+                   "above override it (default: $SWARM_ZENOH_CONFIG)")
     p.add_argument("--lease", type=float, default=2.0,
                    help="zenoh link lease [s]: a frozen agent is noticed after this long")
     return p
@@ -53,11 +68,18 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         zc = ZenohConfig.from_cli(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect,
-                                  lease_s=args.lease)
+                                  lease_s=args.lease, config_file=args.zenoh_config)
+        if args.takeoff_alt < 0:
+            raise SwarmError(f"--takeoff-alt: {args.takeoff_alt} < 0")
+        if not args.link_timeout > 0:
+            raise SwarmError(f"--link-timeout: {args.link_timeout} must be > 0")
         cfg = AgentConfig(agent_id=args.id, swarm=args.swarm_id, scenario=args.scenario,
                           goal=args.goal, vehicle=args.vehicle, mavlink=args.mavlink,
                           origin=args.origin, zenoh=zc, wait_for_start=not args.no_wait,
-                          setpoint_hz=args.setpoint_hz)
+                          setpoint_hz=args.setpoint_hz,
+                          takeoff_alt_m=args.takeoff_alt or None,
+                          end_action=args.end_action, link_timeout_s=args.link_timeout,
+                          claim_timeout_s=args.claim_timeout)
         return run(cfg)
     except (SwarmError, ValueError) as exc:
         print(f"swarm agent: error: {exc}", file=sys.stderr, flush=True)

@@ -1,9 +1,22 @@
 """`swarm agent`: one drone's agent process (the shell around :mod:`agent.runtime`).
 
-Opens a Zenoh session (client of the swarm's router by default), builds the vehicle
-(``sim``: the sim process over Zenoh; ``mavsdk``: PX4 through MAVSDK, imported only then)
-and the Zenoh transport, and runs the control loop until SIGINT/SIGTERM. Prints
-``agent <id> ready`` once its liveliness token is declared.
+Opens a Zenoh session (client of the swarm's router by default), claims an id if asked
+(``--id auto``: the lowest free id of the scenario, :mod:`protocol.claim`, held while the
+agent runs; prints ``claimed agent id <id> ...``), builds the vehicle (``sim``: the sim
+process over Zenoh; ``mavsdk``: PX4 through MAVSDK, imported only then) and the Zenoh
+transport, and runs the control loop until SIGINT/SIGTERM. Prints ``agent <id> ready`` once
+its liveliness token is declared and ``agent <id> flying`` once the vehicle started.
+
+MAVSDK vehicle: the agent publishes the vehicle's own ``State`` (from MAVSDK telemetry, at up
+to ``setpoint_hz``) on ``agent/<id>/state``, with ``failsafe`` set once the link is lost (the
+sim does not publish the state of a MAVLink drone). Failures are never silent:
+
+- the vehicle refuses to start (arming refused, offboard rejected after its retries, no
+  autopilot, takeoff timeout): the error with its reason goes to stderr, a ``lost`` plan at
+  the vehicle's last known position is published (so neighbours keep clear of it), exit 3;
+- the link drops in flight: the vehicle's failsafe holds it, the runtime stops planning and
+  publishes ``lost`` plans and telemetry (see :mod:`agent.runtime`), a log line says so; the
+  agent keeps running until stopped.
 """
 
 from __future__ import annotations
@@ -15,8 +28,10 @@ import signal
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
+
+import numpy as np
 
 from agent.config import planner_config_for
 from agent.planner import PlannerConfig
@@ -26,9 +41,12 @@ from protocol.errors import ConfigError, SwarmError
 from protocol.scenario import resolve_scenario
 from protocol.session import ZenohConfig, open_session
 
-__all__ = ["AgentConfig", "make_vehicle", "run"]
+__all__ = ["AUTO_ID", "AgentConfig", "make_vehicle", "run"]
 
 log = logging.getLogger("agent")
+
+AUTO_ID = "auto"  # --id auto: claim the lowest free id of the scenario
+EXIT_VEHICLE = 3  # the vehicle refused or failed to start
 
 
 @dataclass(frozen=True)
@@ -42,12 +60,16 @@ class AgentConfig:
     vehicle: str = "sim"  # "sim" or "mavsdk"
     mavlink: str = "udpin://0.0.0.0:14540"
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    takeoff_alt_m: float | None = 1.0  # mavsdk: climb this much before offboard; None: hold
+    end_action: str = "land"  # mavsdk: "land" or "hold" when the agent stops
+    link_timeout_s: float = 0.6  # mavsdk: telemetry older than this means the link is lost
     zenoh: ZenohConfig = field(default_factory=lambda: ZenohConfig(
         mode="client", connect=["tcp/127.0.0.1:7447"], lease_s=2.0))
     wait_for_start: bool = True
     setpoint_hz: float = 50.0
     planner_overrides: dict[str, Any] = field(default_factory=dict)
     connect_timeout_s: float = 30.0  # keep trying to reach the router this long [s]
+    claim_timeout_s: float | None = None  # --id auto: give up after this long (None: wait)
 
 
 def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> Vehicle:
@@ -59,7 +81,13 @@ def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> 
     if cfg.vehicle == "mavsdk":
         from agent.vehicles.mavsdk_vehicle import MavsdkVehicle
 
-        return MavsdkVehicle(cfg.mavlink, origin_enu=cfg.origin, clock=clock)
+        if cfg.end_action not in ("land", "hold"):
+            raise SwarmError(f"--end-action: {cfg.end_action!r} is not land or hold")
+        return MavsdkVehicle(cfg.mavlink, origin_enu=cfg.origin, takeoff_alt_m=cfg.takeoff_alt_m,
+                             end_action="land" if cfg.end_action == "land" else "hold",
+                             setpoint_hz=cfg.setpoint_hz, clock=clock,
+                             telemetry_timeout_s=cfg.link_timeout_s,
+                             log=logging.getLogger(f"agent.{cfg.agent_id}.mavsdk"))
     raise SwarmError(f"--vehicle: unknown vehicle {cfg.vehicle!r} (sim or mavsdk)")
 
 
@@ -76,7 +104,48 @@ def runtime_config(cfg: AgentConfig) -> RuntimeConfig:
     else:
         planner = PlannerConfig(**cfg.planner_overrides)
     return RuntimeConfig(agent_id=cfg.agent_id, planner=planner, goal=goal, goal_tolerance=tol,
-                         wait_for_start=cfg.wait_for_start)
+                         wait_for_start=cfg.wait_for_start,
+                         vehicle_loss_final=cfg.vehicle == "mavsdk")
+
+
+async def _relay_state(session: Any, cfg: AgentConfig, vehicle: Vehicle,
+                       runtime: AgentRuntime) -> None:
+    """Publish the vehicle's own state on ``agent/<id>/state`` whenever a newer one arrived
+    (polled at ``setpoint_hz``); ``failsafe`` once the vehicle is lost or unhealthy."""
+    from protocol import keys
+    from protocol.codec import encode
+    from protocol.messages import State
+    from protocol.session import declare_stream_publisher
+
+    pub = declare_stream_publisher(session, keys.state_key(cfg.swarm, cfg.agent_id))
+    seq, last = 0, -1.0
+    try:
+        while True:
+            st = vehicle.latest_state()
+            if st is not None and st.stamp > last:
+                last = st.stamp
+                lost = runtime.vehicle_lost_at is not None or not vehicle.healthy()
+                pub.put(encode(State(sender=cfg.agent_id, seq=seq,
+                                     stamp_ns=max(0, round(st.stamp * 1e9)),
+                                     position_m=st.position, velocity_m_s=st.velocity,
+                                     failsafe=lost)))
+                seq += 1
+            await asyncio.sleep(1.0 / cfg.setpoint_hz)
+    finally:
+        with contextlib.suppress(Exception):
+            pub.undeclare()
+
+
+async def _announce_lost(runtime: AgentRuntime, vehicle: Vehicle, clock: Callable[[], float],
+                         times: int = 3) -> None:
+    """A vehicle that could not start stays where it is: tell the neighbours (a ``lost``
+    plan at its last known position, a few times since streams may drop a sample)."""
+    st = vehicle.latest_state()
+    if st is None:
+        return
+    for _ in range(times):
+        runtime.publish_lost(clock(), np.asarray(st.position, dtype=float))
+        await asyncio.sleep(0.1)
 
 
 async def _main(cfg: AgentConfig, session: Any) -> int:
@@ -90,9 +159,12 @@ async def _main(cfg: AgentConfig, session: Any) -> int:
     transport = ZenohTransport(session, cfg.swarm, cfg.agent_id, clock)
     vehicle = make_vehicle(cfg, session, clock)
     runtime = AgentRuntime(runtime_config(cfg), vehicle, transport, clock)
+    relay: asyncio.Task[None] | None = None
     try:
         runtime.start_transport()
         print(f"agent {cfg.agent_id} ready", flush=True)
+        if cfg.vehicle == "mavsdk":
+            relay = asyncio.create_task(_relay_state(session, cfg, vehicle, runtime))
         start = asyncio.ensure_future(vehicle.start())
         stopper = asyncio.ensure_future(stop.wait())
         done, _ = await asyncio.wait({start, stopper}, return_when=asyncio.FIRST_COMPLETED)
@@ -105,22 +177,58 @@ async def _main(cfg: AgentConfig, session: Any) -> int:
         start.result()  # raises VehicleError
         print(f"agent {cfg.agent_id} flying", flush=True)
         await runtime.run(stop)
-        log.info("%s: stopping after %d periods (%d missed)", cfg.agent_id, runtime.periods,
-                 runtime.missed_periods)
+        log.info("%s: stopping after %d periods (%d missed)%s", cfg.agent_id, runtime.periods,
+                 runtime.missed_periods,
+                 "" if runtime.vehicle_lost_at is None else "; the vehicle was lost")
         return 0
     except VehicleError as exc:
         print(f"swarm agent {cfg.agent_id}: vehicle error: {exc}", file=sys.stderr, flush=True)
-        return 3
+        log.error("%s: vehicle error: %s", cfg.agent_id, exc)
+        with contextlib.suppress(Exception):
+            await _announce_lost(runtime, vehicle, clock)
+        return EXIT_VEHICLE
     finally:
+        if relay is not None:
+            relay.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await relay
         with contextlib.suppress(Exception):
             await vehicle.stop()
         transport.close()
 
 
+def _claim(cfg: AgentConfig, session: Any) -> tuple[AgentConfig, Any]:
+    """``--id auto``: claim the lowest free id of the scenario; SIGINT/SIGTERM interrupt."""
+    import threading
+
+    from protocol.claim import claim_agent_id
+
+    assert cfg.scenario is not None
+    ids = [a.id for a in resolve_scenario(cfg.scenario).agents]
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set())
+                for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        claim = claim_agent_id(session, cfg.swarm, ids, timeout_s=cfg.claim_timeout_s,
+                               stop=stop)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    print(f"claimed agent id {claim.agent_id} (swarm {cfg.swarm}, {len(ids)} ids in "
+          f"{cfg.scenario})", flush=True)
+    return replace(cfg, agent_id=claim.agent_id), claim
+
+
 def run(cfg: AgentConfig) -> int:
     """Run one agent until SIGINT/SIGTERM; returns the exit code."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    runtime_config(cfg)  # fail fast on a bad scenario or id, before touching the network
+    auto = cfg.agent_id == AUTO_ID
+    if auto:
+        if cfg.scenario is None:
+            raise ConfigError("--id auto needs --scenario (the ids to claim from)")
+        resolve_scenario(cfg.scenario)
+    else:
+        runtime_config(cfg)  # fail fast on a bad scenario or id, before touching the network
     with contextlib.ExitStack() as stack:
         deadline = time.monotonic() + cfg.connect_timeout_s
         while True:
@@ -132,4 +240,8 @@ def run(cfg: AgentConfig) -> int:
                     raise
                 log.warning("%s: %s; retrying", cfg.agent_id, exc)
                 time.sleep(0.5)
+        if auto:
+            cfg, claim = _claim(cfg, session)
+            stack.callback(claim.release)
+            runtime_config(cfg)
         return asyncio.run(_main(cfg, session))

@@ -83,55 +83,67 @@ def select_constraints(
     The result equals :func:`conflict_entries` followed by :func:`half_planes`.
     """
     n_s = own.shape[0]
-    d = (preds - own[None]) / theta
+    d = preds - own[None]
+    if theta[0] != 1.0 or theta[1] != 1.0 or theta[2] != 1.0:
+        d = d / theta
     dist2 = np.einsum("ksd,ksd->ks", d, d)  # (K, S)
     rad = detect_radius + extra
     close = dist2 < (rad * rad)[:, None]
-    conflict = close.any(axis=1)
+    first_in = close.argmax(axis=1)
+    kk = np.arange(len(extra))
+    conflict = close[kk, first_in]
     s_min = dist2.argmin(axis=1)
     gr = guard_radius + extra
-    guard = ~conflict & (dist2[np.arange(len(extra)), s_min] < gr * gr)
+    guard = ~conflict & (dist2[kk, s_min] < gr * gr)
     picked = np.nonzero(conflict | guard)[0]
     if not len(picked):
         empty = np.zeros(0, dtype=int)
         return empty, empty, np.zeros((0, 3)), np.zeros(0)
-    first_all = np.where(conflict, close.argmax(axis=1), 0 if guard_at_current else s_min)
-    keys = sorted((int(first_all[j]) + (n_s if guard[j] else 0), int(j)) for j in picked)
+    first_l = np.where(conflict, first_in, 0 if guard_at_current else s_min).tolist()
+    guard_l = guard.tolist()
+    keys = sorted((first_l[j] + (n_s if guard_l[j] else 0), j) for j in picked.tolist())
     keys = keys[:max_count]
-    th = theta.tolist()
+    tx, ty, tz = theta.tolist()
     ct, st = math.cos(tilt_rad), math.sin(tilt_rad)
     own_l = own.tolist()
+    rad_l, extra_l, coop_l = rad.tolist(), extra.tolist(), cooperative.tolist()
+    half = 0.5 * r_plan
     ws, betas, sel, firsts = [], [], [], []
     for key, j in keys:
         s1 = key % n_s
-        s0 = max(s1 - 1, 0)
-        pj = preds[j]
-        xi0, xi1 = own_l[s0], own_l[s1]
-        xj0, xj1 = pj[s0].tolist(), pj[s1].tolist()
+        s0 = s1 - 1 if s1 > 0 else 0
+        ax, ay, az = own_l[s0]
+        bx, by, bz = own_l[s1]
+        cx, cy, cz = preds[j, s0].tolist()
+        ex, ey, ez = preds[j, s1].tolist()
         a = 1.0
         if key < n_s and s1 > 0:
-            r = float(rad[j])
-            d0 = [(xj0[c] - xi0[c]) / th[c] for c in range(3)]
-            e = [(xj1[c] - xi1[c]) / th[c] - d0[c] for c in range(3)]
-            qa = e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
-            qb = 2.0 * (d0[0] * e[0] + d0[1] * e[1] + d0[2] * e[2])
-            qc = d0[0] * d0[0] + d0[1] * d0[1] + d0[2] * d0[2] - r * r
+            # entry into the radius between samples s0 and s1: |d0 + a e| = r
+            d0x, d0y, d0z = (cx - ax) / tx, (cy - ay) / ty, (cz - az) / tz
+            e1, e2, e3 = (ex - bx) / tx - d0x, (ey - by) / ty - d0y, (ez - bz) / tz - d0z
+            qa = e1 * e1 + e2 * e2 + e3 * e3
+            qb = 2.0 * (d0x * e1 + d0y * e2 + d0z * e3)
+            r = rad_l[j]
+            qc = d0x * d0x + d0y * d0y + d0z * d0z - r * r
             disc = qb * qb - 4.0 * qa * qc
             if qa > 1e-12 and disc >= 0.0:
                 a = min(max((-qb - math.sqrt(disc)) / (2.0 * qa), 0.0), 1.0)
-        xi = [xi0[c] + a * (xi1[c] - xi0[c]) for c in range(3)]
-        xj = [xj0[c] + a * (xj1[c] - xj0[c]) for c in range(3)]
-        n = [(xj[c] - xi[c]) / th[c] for c in range(3)]
-        norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
-        n = [1.0, 0.0, 0.0] if norm < 1e-9 else [n[0] / norm, n[1] / norm, n[2] / norm]
-        n = [ct * n[0] - st * n[1], st * n[0] + ct * n[1], n[2]]
-        w = [n[c] / th[c] for c in range(3)]
-        if cooperative[j]:
-            beta = sum(w[c] * 0.5 * (xi[c] + xj[c]) for c in range(3)) - 0.5 * r_plan
+        xix, xiy, xiz = ax + a * (bx - ax), ay + a * (by - ay), az + a * (bz - az)
+        xjx, xjy, xjz = cx + a * (ex - cx), cy + a * (ey - cy), cz + a * (ez - cz)
+        nx, ny, nz = (xjx - xix) / tx, (xjy - xiy) / ty, (xjz - xiz) / tz
+        norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+        if norm < 1e-9:
+            nx, ny, nz = 1.0, 0.0, 0.0
         else:
-            beta = sum(w[c] * xj[c] for c in range(3)) - r_plan
-        ws.append(w)
-        betas.append(beta - float(extra[j]))
+            nx, ny, nz = nx / norm, ny / norm, nz / norm
+        nx, ny = ct * nx - st * ny, st * nx + ct * ny
+        wx, wy, wz = nx / tx, ny / ty, nz / tz
+        if coop_l[j]:
+            beta = 0.5 * (wx * (xix + xjx) + wy * (xiy + xjy) + wz * (xiz + xjz)) - half
+        else:
+            beta = wx * xjx + wy * xjy + wz * xjz - r_plan
+        ws.append((wx, wy, wz))
+        betas.append(beta - extra_l[j])
         sel.append(j)
         firsts.append(s1)
     return (np.array(sel, dtype=int), np.array(firsts, dtype=int), np.array(ws),

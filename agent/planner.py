@@ -222,6 +222,7 @@ class Planner:
         # first control point that shapes the trajectory from each sample on
         self._segment_first_point = np.array(
             [self.basis.segment_of(t) for t in self.sample_times], dtype=int)
+        self._all_points_shape_all = bool(np.all(self._segment_first_point <= self.n_fixed))
         # The whole objective is scaled by COST_SCALE before Clarabel sees it: with
         # equilibration off, the raw weights (Q = 100 over 15 samples) cost ~5 extra
         # interior-point iterations; scaling changes no minimizer.
@@ -446,10 +447,14 @@ class Planner:
         # neighbour rows: the free points that shape the trajectory from the conflict on
         # (for 6 control points, degree 3 and two pinned points: all free points)
         if k:
-            first_pt = self._segment_first_point[first]
-            mask = (np.arange(nf)[None, :] + self.n_fixed) >= first_pt[:, None]  # (k, nf)
-            st.a_data[st.nb_pos] = w[:, None, :] * mask[:, :, None]
-            b[r : r + k * nf] = np.where(mask, beta[:, None], 1e6).ravel()
+            if self._all_points_shape_all:  # the usual layout: every row on every free point
+                st.a_data[st.nb_pos] = w[:, None, :]
+                b[r : r + k * nf] = np.repeat(beta, nf)
+            else:
+                first_pt = self._segment_first_point[first]
+                mask = (np.arange(nf)[None, :] + self.n_fixed) >= first_pt[:, None]  # (k, nf)
+                st.a_data[st.nb_pos] = w[:, None, :] * mask[:, :, None]
+                b[r : r + k * nf] = np.where(mask, beta[:, None], 1e6).ravel()
             r += k * nf
             b[r : r + k] = 0.0
         self._last = (st, q)

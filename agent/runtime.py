@@ -15,12 +15,21 @@ Lost neighbours: the neighbour table holds a neighbour whose liveliness vanished
 predicted position. A vehicle that stops receiving setpoints keeps tracking its last one
 (position with velocity feed-forward) until its failsafe brakes it, so it can end up
 further along: up to about ``lost_drift_s`` times its speed at the loss. The runtime
-therefore adds fixed obstacles along that segment (see docs/architecture.md).
+therefore adds fixed obstacles along that segment (see docs/architecture.md). A neighbour
+that says ``lost`` in its own plan gets the same extra radius.
+
+Own vehicle lost (``RuntimeConfig.vehicle_loss_final``, the MAVSDK vehicle): once the vehicle
+was healthy and then reports unhealthy (link or telemetry gone), the vehicle's own failsafe
+flies it; the runtime stops planning for good, points the vehicle at where it expects the
+drone to stop (last state plus ``lost_drift_s`` times its velocity), and each period publishes
+a constant plan there with status ``lost`` (neighbours hold it as a fixed obstacle) and
+telemetry with status ``lost``.
 """
 
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field, replace
@@ -35,6 +44,8 @@ from agent.vehicles.base import Vehicle
 from protocol.messages import Command, Mission, Plan, PlanStatus, Telemetry
 
 __all__ = ["AgentRuntime", "RuntimeConfig", "StepReport"]
+
+log = logging.getLogger("agent")
 
 Clock = Callable[[], float]
 Sleep = Callable[[float], Awaitable[None]]
@@ -54,6 +65,7 @@ class RuntimeConfig:
     lost_extra_m: float = 0.1  # extra radius around a lost vehicle's obstacles [m]
     blocked_after_s: float = 2.0  # report blocked_by after this long stopped near it [s]
     blocked_speed_mps: float = 0.1  # "stopped": slower than this [m/s]
+    vehicle_loss_final: bool = False  # an unhealthy vehicle (after a healthy one) is lost
 
 
 @dataclass(frozen=True)
@@ -125,6 +137,10 @@ class AgentRuntime:
         self._bases: dict[tuple[int, int, float], SplineBasis] = {}
         self._blocker_id = ""
         self._blocked_since = -math.inf
+        self._vehicle_was_healthy = False
+        self.vehicle_lost_at: float | None = None  # when the own vehicle was declared lost
+        self._lost_point: np.ndarray | None = None
+        self._state_stamp = 0.0
 
     # ------------------------------------------------------------------ lifecycle
     def start_transport(self) -> None:
@@ -196,11 +212,66 @@ class AgentRuntime:
                                                self.config.lost_extra_m, cooperative=False))
         return out
 
+    def _check_vehicle(self, now: float, pos: np.ndarray, vel: np.ndarray) -> bool:
+        """True once the own vehicle is lost (see the module doc)."""
+        if self.vehicle_lost_at is not None:
+            return True
+        if not self.config.vehicle_loss_final:
+            return False
+        if self.vehicle.healthy():
+            self._vehicle_was_healthy = True
+            return False
+        if not self._vehicle_was_healthy:
+            return False
+        self.vehicle_lost_at = now
+        self._lost_point = pos + self.config.lost_drift_s * vel
+        p = self._lost_point.copy()
+        zero = np.zeros(3)
+        self.vehicle.follow(lambda _t: (p, zero, zero))
+        log.error("%s: vehicle link lost (last state at %s m, %.1f s old): its failsafe holds "
+                  "it; stopped planning, publishing plan status lost at %s m",
+                  self.config.agent_id, np.round(pos, 2).tolist(), now - self._state_stamp,
+                  np.round(p, 2).tolist())
+        return True
+
+    def publish_lost(self, now: float, position: np.ndarray) -> Plan:
+        """Publish a constant plan at ``position`` [m] with status ``lost`` (neighbours keep
+        clear of it as a fixed obstacle): the vehicle cannot fly as planned."""
+        cfg = self.planner.config
+        now_ns = max(0, round(now * 1e9))
+        ctrl = np.repeat(np.asarray(position, dtype=float).reshape(1, 3), cfg.n_ctrl, 0)
+        plan = Plan(sender=self.config.agent_id, seq=self.plan_seq, stamp_ns=now_ns,
+                    ctrl_pts_m=ctrl, t0_ns=now_ns, horizon_s=cfg.horizon_s, degree=cfg.degree,
+                    r_safe_m=cfg.r_plan, v_max_mps=float(np.linalg.norm(cfg.v_max)),
+                    status=PlanStatus.LOST)
+        self.plan_seq += 1
+        self.transport.publish_plan(plan)
+        return plan
+
+    def _lost_step(self, now: float, goal: np.ndarray | None) -> None:
+        assert self._lost_point is not None
+        self.publish_lost(now, self._lost_point)
+        now_ns = max(0, round(now * 1e9))
+        tel = Telemetry(
+            sender=self.config.agent_id, seq=self.telemetry_seq, stamp_ns=now_ns, qp_ms=0.0,
+            step_ms=0.0, status=str(PlanStatus.LOST), slack_max=0.0, conflicts=0,
+            neighbours=0, oldest_plan_age_s=0.0, missed_periods=self.missed_periods,
+            invalid_dropped=self.transport.invalid_dropped(), arrived=False,
+            goal_m=goal if goal is not None else self._lost_point, blocked_by="")
+        self.telemetry_seq += 1
+        self.transport.publish_telemetry(tel)
+
     def step(self, now: float) -> StepReport | None:
-        """One period at time ``now`` [s]; None while the vehicle has no state yet."""
+        """One period at time ``now`` [s]; None while the vehicle has no state yet, or once
+        the vehicle is lost (then a ``lost`` plan and telemetry go out instead)."""
         state = self.vehicle.latest_state()
         if state is None:
             self.no_state_periods += 1
+            return None
+        self._state_stamp = state.stamp
+        if self._check_vehicle(now, np.asarray(state.position, dtype=float),
+                               np.asarray(state.velocity, dtype=float)):
+            self._lost_step(now, self.goal)
             return None
         self._apply_mission()
         cfg = self.planner.config
@@ -217,6 +288,8 @@ class AgentRuntime:
         assert target is not None
         preds = self.table.predictions(now, self.planner.sample_times)
         lost_ids = set(self._sink.lost_at)
+        lost_ids |= {k for k, v in list(self._sink.last.items()) if v.status == "lost"
+                     and v.seq >= 0}
         preds = [
             replace(p, extra_m=p.extra_m + self.config.lost_extra_m)
             if not p.cooperative and p.id in lost_ids else p
