@@ -89,6 +89,8 @@ def _add_later_commands(sub: argparse._SubParsersAction) -> None:  # type: ignor
         ("up", "coordinator.launcher", "fly a scenario: router, sim, coordinator, N agents"),
         # web dashboard (dashboard/): watch and steer the live swarm in a browser
         ("dashboard", "dashboard.__main__", "web dashboard: watch and steer the live swarm"),
+        # fault injection (faults/): the safety scorecard in network namespaces (root)
+        ("faults", "faults.scorecard", "safety scorecard: scenarios x network/process faults"),
     ]
     for name, module, text in services:
         sp = sub.add_parser(name, help=text, add_help=False)

@@ -2,7 +2,10 @@
 
 Starts a Zenoh router (``python -m protocol.router`` on ``tcp/127.0.0.1:<port>``), the sim,
 the coordinator and one ``python -m agent`` process per drone, all Zenoh clients of that
-router (a client/router star scales with N; a peer mesh would open N^2 links). Readiness is
+router (a client/router star scales with N; a peer mesh would open N^2 links). With
+``--vehicle mavsdk`` the sim also serves its drones as PX4-like MAVLink vehicles (UDP
+``base + i``) and those agents fly them through MAVSDK (``--mavsdk-ids`` for a mixed swarm).
+``--dashboard`` starts the dashboard and prints its token and URL. Readiness is
 waited for on real signals: the router's ready line, then liveliness tokens (never fixed
 sleeps). The coordinator's progress lines are echoed; at the end the run report is read,
 extended with the agents' memory (RSS), rewritten atomically and summarised. Every child
@@ -37,7 +40,7 @@ from protocol import keys
 from protocol.errors import SwarmError
 from protocol.session import ZenohConfig
 
-__all__ = ["Swarm", "free_port", "main", "rss_mb"]
+__all__ = ["Swarm", "free_port", "main", "mavsdk_agent_args", "rss_mb"]
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -58,6 +61,21 @@ def rss_mb(pid: int) -> float | None:
     except OSError:
         return None
     return None
+
+
+def mavsdk_agent_args(scenario: Any, agent_id: str, base_port: int = 14540,
+                      end_action: str = "land") -> list[str]:
+    """The agent flags that fly drone ``agent_id`` of ``scenario`` (a
+    :class:`protocol.scenario.Scenario`) through MAVSDK against ``swarm sim --mavlink``: its
+    endpoint (UDP ``base_port + i``), its NED origin (the sim's: under its start, on the
+    bounds' floor) and the takeoff that lifts it from there to its start's height."""
+    ids = [a.id for a in scenario.agents]
+    i = ids.index(agent_id)
+    x, y, z = (float(v) for v in scenario.agents[i].start)
+    floor = float(scenario.bounds_min[2])
+    return ["--vehicle", "mavsdk", "--mavlink", f"udpin://127.0.0.1:{base_port + i}",
+            f"--origin={x:g},{y:g},{floor:g}", "--takeoff-alt", f"{max(0.0, z - floor):g}",
+            "--end-action", end_action]
 
 
 class Child:
@@ -180,6 +198,19 @@ class Swarm:
         return self.spawn(f"agent-{agent_id}", ["-m", "agent", "--id", agent_id,
                                                 "--scenario", scenario, *self.zenoh_args(),
                                                 *extra])
+
+    def start_dashboard(self, port: int, report_dir: str | Path | None = None,
+                        timeout: float = 30.0) -> list[str]:
+        """Start ``python -m dashboard`` on ``port`` (0: a free one), wait for its
+        "dashboard listening" line; returns its token and URL lines, to show the user."""
+        argv = ["-m", "dashboard", "--swarm-id", self.swarm_id, "--zenoh-connect",
+                self.endpoint, "--port", str(port)]
+        if report_dir is not None:
+            argv += ["--report-dir", str(report_dir)]
+        child = self.spawn("dashboard", argv)
+        token = child.wait_line("dashboard token", timeout)
+        url = child.wait_line("dashboard listening", timeout)
+        return [token, url]
 
     def agent_pids(self) -> dict[str, int]:
         return {n[len("agent-"):]: c.proc.pid for n, c in self.children.items()
@@ -340,8 +371,23 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
         swarm.start_router()
         out(f"  router on {swarm.endpoint}", flush=True)
         swarm.open_session()
-        swarm.start_sim(spec)
+        ids = [a.id for a in scenario.agents]
+        mav_ids: list[str] = []
+        if args.vehicle == "mavsdk":
+            wanted = [a for a in (args.mavsdk_ids or "").split(",") if a] or ids
+            unknown = sorted(set(wanted) - set(ids))
+            if unknown:
+                raise SwarmError(f"--mavsdk-ids: {unknown} not in {scenario.name}")
+            mav_ids = [a for a in ids if a in wanted]
+        elif args.mavsdk_ids:
+            raise SwarmError("--mavsdk-ids needs --vehicle mavsdk")
+        sim_extra = (["--mavlink-ids", ",".join(mav_ids), "--mavlink-base-port",
+                      str(args.mavlink_base_port)] if mav_ids else [])
+        swarm.start_sim(spec, sim_extra)
         swarm.wait_alive("sim", ["sim"], 60.0, stop)
+        if mav_ids:
+            out(f"  MAVLink vehicles {', '.join(mav_ids)} on udp "
+                f"{args.mavlink_base_port}+i, flown through MAVSDK", flush=True)
         coord_extra = ["--quiet"] if args.quiet else []
         if args.duration is not None:
             coord_extra += ["--duration", str(args.duration)]
@@ -350,19 +396,18 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
         if args.dashboard:
             if importlib.util.find_spec("dashboard") is not None and \
                     importlib.util.find_spec("dashboard.__main__") is not None:
-                swarm.spawn("dashboard", ["-m", "dashboard", *swarm.zenoh_args(),
-                                          "--port", str(args.dashboard_port),
-                                          "--report-dir", str(json_path.parent)],
-                            echo=lambda line: out(f"  dashboard: {line}", flush=True))
+                for line in swarm.start_dashboard(args.dashboard_port, json_path.parent):
+                    out(f"  {line}", flush=True)
                 try:  # let the page connect before the run starts (bounded)
                     swarm.wait_alive("dashboard", 1, 30.0, stop)
                 except SwarmError as exc:
                     out(f"  (dashboard not ready: {exc})", flush=True)
             else:
                 out("  (no dashboard module installed; --dashboard ignored)", flush=True)
-        ids = [a.id for a in scenario.agents]
         for aid in ids:
-            swarm.start_agent(aid, spec)
+            extra = (mavsdk_agent_args(scenario, aid, args.mavlink_base_port)
+                     if aid in mav_ids else [])
+            swarm.start_agent(aid, spec, extra)
         swarm.wait_alive("agent", ids, 60.0 + 2.0 * len(ids), stop)
         out(f"  {len(ids)} agents alive", flush=True)
         limit = time.monotonic() + scenario.duration + 180.0
@@ -413,6 +458,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dashboard", action="store_true",
                    help="also start the dashboard (if the dashboard package is installed)")
     p.add_argument("--dashboard-port", type=int, default=8000)
+    p.add_argument("--vehicle", choices=["sim", "mavsdk"], default="sim",
+                   help="mavsdk: the sim serves its drones as PX4-like MAVLink vehicles and "
+                   "the agents fly them through MAVSDK (default sim: setpoints over Zenoh)")
+    p.add_argument("--mavsdk-ids", metavar="IDS",
+                   help="with --vehicle mavsdk: only these agents (comma-separated) fly "
+                   "through MAVSDK, the others over Zenoh (a mixed swarm)")
+    p.add_argument("--mavlink-base-port", type=int, default=14540, metavar="BASE",
+                   help="UDP port of drone 0's MAVLink endpoint (drone i: BASE+i)")
     p.add_argument("--router", metavar="ENDPOINT",
                    help="use this running router instead of starting one")
     p.add_argument("--port", type=int, help="port of the started router (default: a free one)")

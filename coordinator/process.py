@@ -6,10 +6,14 @@
 2. Waits on liveliness tokens (``alive/sim/*`` and ``alive/agent/<id>`` of every expected
    agent; never on sleeps), then publishes :class:`Control` ``start``, again about once a
    second while flying.
+   A ``Mission`` for an agent from the dashboard (sender ``dashboard``) is adopted: its
+   goal replaces the scenario's in what the coordinator republishes and in the arrival
+   check (an arrival at the old goal is forgotten, arrival at the new one is counted).
 3. Watches the sim's ground truth (:class:`Truth`: min distance, violations, failsafe,
    positions, from which arrival is computed against the scenario's goals) and the agents'
    telemetry; publishes :class:`RunStatus` at 2 Hz.
-4. Ends when every agent arrived, is lost (liveliness gone) or is blocked by a lost drone
+4. Ends when every agent arrived, is lost (liveliness gone, or its telemetry says its
+   vehicle is lost) or is blocked by a lost drone
    on its goal, or when the scenario's duration runs out; publishes ``stop``, writes the
    report (:mod:`coordinator.report`) atomically and exits 0 only on success.
 """
@@ -43,6 +47,7 @@ __all__ = ["Coordinator", "CoordinatorConfig", "run"]
 
 log = logging.getLogger("coordinator")
 NAME = "coordinator"
+STEERING_SENDERS = frozenset({"dashboard"})  # whose missions for an agent are adopted
 
 
 @dataclass(frozen=True)
@@ -70,7 +75,8 @@ class Coordinator:
         self.clock = clock
         self.out = out
         self.ids = [a.id for a in scenario.agents]
-        self.goals = scenario.goals()
+        self.goals = np.array(scenario.goals(), dtype=float)
+        self.goal_changes: list[tuple[str, list[float], str]] = []
         self.lock = threading.Lock()
         self.drops = DropCounter(NAME)
         self.rec = RunRecord(
@@ -87,6 +93,7 @@ class Coordinator:
         self._decl: list[Any] = [
             session.declare_subscriber(keys.truth_key(sw), self._on_truth),
             session.declare_subscriber(keys.all_telemetry_key(sw), self._on_telemetry),
+            session.declare_subscriber(keys.all_missions_key(sw), self._on_mission),
             lv.declare_subscriber(keys.all_alive_key(sw, keys.Role.AGENT), self._on_agent_alive,
                                   history=True),
             lv.declare_subscriber(keys.all_alive_key(sw, keys.Role.SIM), self._on_sim_alive,
@@ -126,6 +133,34 @@ class Coordinator:
             if self.phase == Phase.FLYING:
                 st.add(msg)
 
+    def _on_mission(self, sample: zenoh.Sample) -> None:
+        """Adopt a goal set from the dashboard (our own missions come back here too)."""
+        msg: Mission | None = self._decode(sample, Mission)
+        if msg is None or msg.sender not in STEERING_SENDERS:
+            return
+        try:
+            aid = keys.agent_id_from_key(str(sample.key_expr), self.cfg.swarm)
+        except ProtocolError:
+            return
+        if aid not in self.ids:
+            self.drops.drop("unknown", f"mission for {aid!r}, not in the scenario")
+            return
+        n = self.ids.index(aid)
+        goal = np.asarray(msg.goal_m, dtype=float)
+        with self.lock:
+            if np.allclose(self.goals[n], goal):
+                return
+            m = self._missions[n]
+            self._missions[n] = Mission(sender=NAME, seq=m.seq, stamp_ns=m.stamp_ns,
+                                        goal_m=goal, start_m=m.start_m, r_min_m=m.r_min_m,
+                                        bounds_min_m=m.bounds_min_m,
+                                        bounds_max_m=m.bounds_max_m)
+            self.goals[n] = goal
+            self.rec.goals[n] = goal
+            self.rec.agents[aid].arrival_time_s = None
+            self.goal_changes.append((aid, goal.round(3).tolist(), msg.sender))
+        self.out(f"goal of {aid} set to {goal.round(3).tolist()} by {msg.sender}")
+
     def _on_agent_alive(self, sample: zenoh.Sample) -> None:
         try:
             aid = keys.agent_id_from_key(str(sample.key_expr), self.cfg.swarm)
@@ -158,7 +193,9 @@ class Coordinator:
     def _publish_missions(self, now: float) -> None:
         self._seq["mission"] += 1
         stamp = round(now * 1e9)
-        for aid, m in zip(self.ids, self._missions, strict=True):
+        with self.lock:
+            missions = list(self._missions)
+        for aid, m in zip(self.ids, missions, strict=True):
             msg = Mission(sender=NAME, seq=self._seq["mission"], stamp_ns=stamp, goal_m=m.goal_m,
                           start_m=m.start_m, r_min_m=m.r_min_m, bounds_min_m=m.bounds_min_m,
                           bounds_max_m=m.bounds_max_m)
@@ -209,8 +246,8 @@ class Coordinator:
         i, j = divmod(k, len(p))
         if rec.min_pair == ("", "") or d[i, j] <= rec.min_distance_m + 1e-3:
             rec.min_pair = (self.ids[min(i, j)], self.ids[max(i, j)])
-        dist_goal = np.linalg.norm(p - self.goals, axis=1)
         with self.lock:
+            dist_goal = np.linalg.norm(p - self.goals, axis=1)
             for n, aid in enumerate(self.ids):
                 st = rec.agents[aid]
                 if st.arrival_time_s is None and dist_goal[n] <= self.scenario.goal_tolerance:
@@ -286,6 +323,8 @@ class Coordinator:
             self._publish_control(now, Command.STOP)
         report = build_report(rec)
         report["coordinator_dropped"] = self.drops.as_dict()
+        report["goal_changes"] = [{"id": a, "goal_m": g, "sender": s}
+                                  for a, g, s in self.goal_changes]
         if not report["success"] and self.phase == Phase.DONE:
             self.phase = Phase.FAILED
         self._publish_status(now)
@@ -363,9 +402,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--zenoh-mode", choices=["client", "peer"], default="client")
     p.add_argument("--zenoh-connect", default="tcp/127.0.0.1:7447")
     p.add_argument("--zenoh-listen", default=None)
+    p.add_argument("--zenoh-config", metavar="FILE", default=None,
+                   help="base zenoh config file (json5; TLS, auth...); the flags override it "
+                   "(default: $SWARM_ZENOH_CONFIG)")
     args = p.parse_args(argv)
     try:
-        zc = ZenohConfig.from_cli(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect)
+        zc = ZenohConfig.from_cli(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect,
+                                  config_file=args.zenoh_config)
         start_with = tuple(a for a in args.start_with.split(",") if a) if args.start_with \
             else None
         cfg = CoordinatorConfig(scenario=args.scenario, swarm=args.swarm_id, zenoh=zc,

@@ -32,6 +32,7 @@ class AgentStats:
     lost_at_s: float | None = None  # liveliness vanished at [s since start]
     joined_at_s: float | None = None  # liveliness first seen [s since start; 0: before]
     arrival_time_s: float | None = None  # ground truth: first time within tolerance
+    vehicle_lost: bool = False  # its telemetry said "lost": its vehicle link is gone
 
     def add(self, tel: Any) -> None:
         """Account one :class:`protocol.messages.Telemetry`."""
@@ -47,10 +48,14 @@ class AgentStats:
         self.fallbacks += tel.status == "fallback"
         self.blocked_by = str(tel.blocked_by)
         self.reported_arrived = bool(tel.arrived)
+        if tel.status == "lost":
+            self.vehicle_lost = True
 
     @property
     def lost(self) -> bool:
-        return self.seen and not self.alive
+        """Liveliness gone, or alive but its vehicle is lost (the vehicle's failsafe holds
+        it; its agent publishes status ``lost``)."""
+        return (self.seen and not self.alive) or self.vehicle_lost
 
     @property
     def blocked(self) -> bool:

@@ -8,9 +8,9 @@
 # `docker compose cp coordinator:/data/reports/report.json .`. See deploy/README.md.
 #
 # Every service is a zenoh client of `router` with an explicit endpoint (tcp/router:7447),
-# multicast scouting off. Agents are identical replicas: each claims the lowest free agent
-# id of the scenario through liveliness tokens (protocol/claim.py), so `--scale agent=N`
-# needs no per-agent configuration. tests/test_deploy.py runs these very commands as local
+# multicast scouting off. Agents are identical replicas: each runs `swarm agent --id auto`,
+# which claims the lowest free agent id of the scenario through liveliness tokens
+# (protocol/claim.py), so `--scale agent=N` needs no per-agent configuration. tests/test_deploy.py runs these very commands as local
 # processes and flies paper-4 with them.
 
 x-swarm: &swarm
@@ -90,9 +90,9 @@ services:
 
   agent:
     <<: *swarm
-    # claims a free id, then runs `swarm agent --id <claimed> <these arguments>`
-    entrypoint: ["python", "-m", "protocol.claim"]
-    command: ["--scenario", "${SWARM_SCENARIO:-paper-8}", "--swarm-id", "${SWARM_ID:-default}",
+    # --id auto: claims the lowest free id of the scenario and holds it while it runs
+    command: ["agent", "--id", "auto",
+              "--scenario", "${SWARM_SCENARIO:-paper-8}", "--swarm-id", "${SWARM_ID:-default}",
               "--zenoh-mode", "client", "--zenoh-connect", "tcp/router:7447", "--lease", "2"]
     deploy:
       replicas: ${SWARM_AGENTS:-8}

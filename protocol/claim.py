@@ -17,12 +17,12 @@ Protocol (liveliness tokens only; no coordinator needed):
 
 When every id is taken, the claimer waits (a hot spare) until an id becomes free.
 
-``python -m protocol.claim [agent arguments without --id]`` claims an id and runs
-``python -m agent --id <claimed> <agent arguments>`` as its child, holding the claim while the
-child runs, forwarding SIGINT/SIGTERM and returning the child's exit code. It reads
-``--scenario``, ``--swarm-id``, ``--zenoh-mode``, ``--zenoh-connect`` and ``--zenoh-listen``
-from those arguments (the agent's own flags). This is the agent service of
-deploy/docker-compose.yml.
+``swarm agent --id auto --scenario S ...`` claims its id this way inside its own session and
+holds the claim for its lifetime (the agent service of deploy/docker-compose.yml).
+``python -m protocol.claim [agent arguments without --id]`` does the same as a wrapper: it
+claims an id and runs ``python -m agent --id <claimed> <agent arguments>`` as its child,
+holding the claim while the child runs, forwarding SIGINT/SIGTERM and returning the child's
+exit code.
 """
 
 from __future__ import annotations
@@ -53,10 +53,7 @@ SETTLE_S = 0.5
 _QUERY_TIMEOUT_S = 3.0
 
 
-def claims_key(swarm: str, agent_id: str = "*", nonce: str = "*") -> str:
-    """``swarm/<s>/claims/<id>/<nonce>`` (``*`` wildcards by default)."""
-    aid = agent_id if agent_id == "*" else keys.validate_id(agent_id, "agent id")
-    return f"{keys.swarm_prefix(swarm)}/claims/{aid}/{nonce}"
+claims_key = keys.claims_key
 
 
 def _live(session: zenoh.Session, key: str) -> list[str]:

@@ -13,6 +13,7 @@ key                                              payload        published by
 ``swarm/<s>/status``                             ``RunStatus``  coordinator
 ``swarm/<s>/report``                             (JSON report)  coordinator
 ``swarm/<s>/claim``                              (queryable)    coordinator (id claiming)
+``swarm/<s>/claims/<id>/<nonce>``                liveliness     agent claiming ``<id>``
 ``swarm/<s>/alive/<role>/<id>``                  liveliness     every process
 ===============================================  =============  ===========================
 
@@ -43,6 +44,7 @@ __all__ = [
     "all_states_key",
     "all_telemetry_key",
     "claim_key",
+    "claims_key",
     "control_key",
     "is_valid_id",
     "mission_key",
@@ -159,6 +161,16 @@ def claim_key(swarm: str) -> str:
     return f"{swarm_prefix(swarm)}/claim"
 
 
+def claims_key(swarm: str, agent_id: str = "*", nonce: str = "*") -> str:
+    """``swarm/<s>/claims/<id>/<nonce>``: liveliness token of a process holding agent id
+    ``<id>`` (``--id auto``, :mod:`protocol.claim`); ``*`` wildcards by default. ``nonce``
+    is 16 hex digits."""
+    aid = agent_id if agent_id == "*" else validate_id(agent_id, "agent id")
+    if nonce != "*" and re.fullmatch(r"[0-9a-f]{16}", nonce) is None:
+        raise ProtocolError(f"invalid claim nonce {nonce!r}: must be 16 hex digits")
+    return f"{swarm_prefix(swarm)}/claims/{aid}/{nonce}"
+
+
 def all_plans_key(swarm: str) -> str:
     """``swarm/<s>/agent/*/plan``: subscribe to every agent's plan."""
     return f"{swarm_prefix(swarm)}/agent/*/{AgentTopic.PLAN}"
@@ -203,7 +215,7 @@ class ParsedKey:
     """A concrete swarm key split into its parts.
 
     :ivar swarm: swarm id.
-    :ivar kind: ``"agent"``, ``"mission"``, ``"alive"`` or a swarm-wide topic
+    :ivar kind: ``"agent"``, ``"mission"``, ``"alive"``, ``"claims"`` (topic: the nonce) or a swarm-wide topic
         (``"control"``, ``"truth"``, ``"status"``, ``"report"``, ``"claim"``).
     :ivar agent_id: the agent / node id in the key, or ``None`` for swarm-wide topics.
     :ivar topic: for ``kind == "agent"`` the :class:`AgentTopic`; for ``"alive"`` the role.
@@ -235,6 +247,8 @@ def parse_key(key: object) -> ParsedKey:
         return ParsedKey(swarm, kind, validate_id(rest[0], "agent id"), rest[1])
     if kind == "mission" and len(rest) == 1:
         return ParsedKey(swarm, kind, validate_id(rest[0], "agent id"))
+    if kind == "claims" and len(rest) == 2 and re.fullmatch(r"[0-9a-f]{16}", rest[1]):
+        return ParsedKey(swarm, kind, validate_id(rest[0], "agent id"), rest[1])
     if kind == "alive" and len(rest) == 2:
         role = validate_id(rest[0], "role")
         return ParsedKey(swarm, kind, validate_id(rest[1], "node id"), role)

@@ -10,12 +10,17 @@ Choices (see docs/protocol.md):
   control loop, a newer sample replaces a dropped one anyway;
 - the link lease (how long a silent peer stays connected, hence how long its liveliness
   tokens survive a network partition) is configurable; a killed process closes its TCP
-  link, so its tokens vanish at once regardless of the lease.
+  link, so its tokens vanish at once regardless of the lease;
+- a base config file (``config_file``, ``--zenoh-config FILE`` on every service, else the
+  environment variable ``SWARM_ZENOH_CONFIG``) carries what the flags do not: TLS,
+  user/password authentication, timeouts (deploy/zenoh/*.json5). The flags' settings (mode,
+  listen and connect endpoints, multicast scouting, lease) are written over it.
 """
 
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -25,6 +30,7 @@ import zenoh
 from protocol.errors import ConfigError
 
 __all__ = [
+    "CONFIG_ENV",
     "MODES",
     "ZenohConfig",
     "declare_stream_publisher",
@@ -33,6 +39,7 @@ __all__ = [
 ]
 
 MODES = ("peer", "client", "router")
+CONFIG_ENV = "SWARM_ZENOH_CONFIG"  # base config file when no --zenoh-config is given
 _PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
 
 
@@ -78,6 +85,8 @@ class ZenohConfig:
         endpoints only, so tests and multi-swarm hosts never cross-talk).
     :ivar lease_s: link lease [s]: a link that stays silent this long is closed, and with
         it the remote's liveliness tokens. ``None``: zenoh's default (10 s).
+    :ivar config_file: base zenoh config file (json5) the settings above are written over;
+        ``None``: ``$SWARM_ZENOH_CONFIG`` if set, else zenoh's defaults.
     """
 
     mode: str = "peer"
@@ -85,6 +94,7 @@ class ZenohConfig:
     connect: list[str] = field(default_factory=list)
     multicast_scouting: bool = False
     lease_s: float | None = None
+    config_file: str | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -114,6 +124,7 @@ class ZenohConfig:
         *,
         multicast_scouting: bool = False,
         lease_s: float | None = None,
+        config_file: str | None = None,
     ) -> ZenohConfig:
         """Build from command-line values; ``listen``/``connect`` are comma-separated.
 
@@ -125,6 +136,7 @@ class ZenohConfig:
             connect=parse_endpoints(connect, "--connect"),
             multicast_scouting=multicast_scouting,
             lease_s=lease_s,
+            config_file=config_file,
         )
 
     def apply(self, conf: zenoh.Config) -> zenoh.Config:
@@ -140,9 +152,26 @@ class ZenohConfig:
             raise ConfigError(f"zenoh rejected the configuration: {exc}") from None
         return conf
 
+    def base_file(self) -> str | None:
+        """The base config file in use: ``config_file``, else ``$SWARM_ZENOH_CONFIG``."""
+        return self.config_file or os.environ.get(CONFIG_ENV) or None
+
     def to_zenoh(self) -> zenoh.Config:
-        """A fresh ``zenoh.Config`` holding these settings (zenoh defaults for the rest)."""
-        return self.apply(zenoh.Config())
+        """A ``zenoh.Config`` holding these settings over the base config file (or zenoh's
+        defaults without one).
+
+        :raises ConfigError: the file is missing or zenoh rejects it.
+        """
+        path = self.base_file()
+        if path is None:
+            return self.apply(zenoh.Config())
+        if not os.path.isfile(path):
+            raise ConfigError(f"zenoh config file {path}: no such file")
+        try:
+            conf = zenoh.Config.from_file(path)
+        except (zenoh.ZError, ValueError) as exc:
+            raise ConfigError(f"zenoh config file {path}: {exc}") from None
+        return self.apply(conf)
 
 
 @contextmanager
@@ -168,7 +197,9 @@ def open_session(cfg: ZenohConfig | zenoh.Config) -> Iterator[zenoh.Session]:
 
 def _describe(cfg: ZenohConfig | zenoh.Config) -> str:
     if isinstance(cfg, ZenohConfig):
-        return f"mode={cfg.mode}, listen={cfg.listen}, connect={cfg.connect}"
+        base = cfg.base_file()
+        return (f"mode={cfg.mode}, listen={cfg.listen}, connect={cfg.connect}"
+                + (f", config file {base}" if base else ""))
     return "config given as zenoh.Config"
 
 

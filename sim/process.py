@@ -15,9 +15,18 @@
 - Liveliness token ``alive/sim/sim``; prints ``sim ready`` once it is declared; stops on
   SIGINT/SIGTERM.
 
-MAVLink: :class:`SimConfig.mavlink` is the hook for serving each drone as a PX4-like
-MAVLink vehicle (:mod:`sim.mavlink_emulator`, UDP port ``14540 + i``): the emulators are
-polled from the plant loop under the same lock.
+MAVLink (``--mavlink`` for every drone, ``--mavlink-ids a0,a1`` for some): drone ``i`` (scenario
+order) is also served as a PX4-like MAVLink vehicle (:mod:`sim.mavlink_emulator`, system id
+``1 + i``, sending from an ephemeral port to UDP ``127.0.0.1:<base + i>``, base 14540 by
+default), driven by the same plant and polled from the plant loop under the same lock. Such a
+drone is flown *only* through MAVLink (``SET_POSITION_TARGET_LOCAL_NED`` in OFFBOARD; Zenoh
+setpoints for it are dropped as ``mavlink``); it starts landed, on the floor of the scenario
+bounds under its start (its local NED origin, like PX4's home: ``(start x, start y,
+bounds_min z)``), and the sim does not publish its ``State`` (its agent publishes the state it
+gets from the vehicle, as on a real drone). Ground truth covers every drone. Test hooks:
+``refuse_arming`` (ids whose arming is denied) and ``drop_link`` ((id, s): the MAVLink link
+of that drone goes silent that long after it entered OFFBOARD; its offboard-loss failsafe
+then holds it).
 """
 
 from __future__ import annotations
@@ -60,8 +69,30 @@ class SimConfig:
     state_hz: float = 50.0
     truth_hz: float = 20.0
     plant: PlantConfig = field(default_factory=PlantConfig)
-    mavlink: bool = False  # serve MAVLink vehicles on UDP 14540 + i
+    mavlink: bool = False  # serve every drone as a MAVLink vehicle on UDP base + i
+    mavlink_ids: tuple[str, ...] = ()  # ... or only these drones
     mavlink_base_port: int = 14540
+    refuse_arming: tuple[str, ...] = ()  # MAVLink drones whose arming is denied (tests)
+    drop_link: tuple[tuple[str, float], ...] = ()  # (id, s after entering OFFBOARD)
+
+    def mavlink_set(self, ids: list[str]) -> list[str]:
+        """The drones served over MAVLink, in scenario order; raises ConfigError for an id
+        that is not in the scenario."""
+        from protocol.errors import ConfigError
+
+        named = set(self.mavlink_ids) | set(self.refuse_arming) | {a for a, _ in self.drop_link}
+        unknown = sorted(named - set(ids))
+        if unknown:
+            raise ConfigError(f"--mavlink-ids/--refuse-arming/--drop-link: {unknown} not in "
+                              f"the scenario ({', '.join(ids)})")
+        if self.mavlink:
+            return list(ids)
+        chosen = set(self.mavlink_ids)
+        missing = sorted((set(self.refuse_arming) | {a for a, _ in self.drop_link}) - chosen)
+        if missing:
+            raise ConfigError(f"--refuse-arming/--drop-link: {missing} not MAVLink drones "
+                              "(add them to --mavlink-ids or use --mavlink)")
+        return [a for a in ids if a in chosen]
 
 
 class SimProcess:
@@ -95,7 +126,22 @@ class SimProcess:
             session.declare_subscriber(keys.all_missions_key(sw), self._on_mission),
         ]
         self._seq = 0
-        self._emulators: Any = None
+        self._emulators: dict[int, Any] = {}
+        self.mavlink_ids = cfg.mavlink_set(self.ids)
+        self._mavlink = np.array([a in self.mavlink_ids for a in self.ids], dtype=bool)
+        self.floor_z = float(scenario.bounds_min[2])
+        for i in np.flatnonzero(self._mavlink):
+            self.plant.place(int(i), self.ground_position(int(i)))
+        self._offboard_at: dict[int, float] = {}  # MAVLink drone -> when it entered OFFBOARD
+        self._offboard_count: dict[int, int] = {}  # its setpoints_received then
+        self._dropped: set[int] = set()
+        self.final_mavlink_rates: dict[str, tuple[int, float]] = {}
+
+    def ground_position(self, i: int, start: Any = None) -> np.ndarray:
+        """Where MAVLink drone ``i`` sits landed: under its start, on the bounds' floor."""
+        p = np.array(self.scenario.agents[i].start if start is None else start, dtype=float)
+        p[2] = self.floor_z
+        return p
 
     # ------------------------------------------------------------------ callbacks
     def _decode(self, sample: zenoh.Sample, expected: type) -> Any:
@@ -113,6 +159,9 @@ class SimProcess:
         i = self.index.get(msg.sender)
         if i is None:
             self.drops.drop("unknown", f"no drone {msg.sender!r} in {self.scenario.name}")
+            return
+        if self._mavlink[i]:
+            self.drops.drop("mavlink", f"{msg.sender} is flown over MAVLink only")
             return
         now = self.clock()
         with self.lock:
@@ -132,19 +181,64 @@ class SimProcess:
         if i is None:
             return
         with self.lock:
+            if self._mavlink[i]:
+                em = self._emulators.get(i)
+                if em is not None and not em.armed and not self.flown[i]:
+                    p = self.ground_position(i, msg.start_m)
+                    if not np.allclose(self.plant.positions[i], p):
+                        self.plant.place(i, p)
+                return
             if not self.flown[i] and not np.allclose(self.plant.positions[i], msg.start_m):
                 self.plant.place(i, np.array(msg.start_m))
 
     # ------------------------------------------------------------------ loop
     def enable_mavlink(self) -> None:
-        """Serve every drone as a PX4-like MAVLink vehicle on UDP ``base_port + i``."""
+        """Serve the MAVLink drones as PX4-like vehicles: drone ``i`` as system ``1 + i``
+        towards UDP ``127.0.0.1:<base_port + i>``, its local NED origin at
+        :meth:`ground_position`."""
         from sim.mavlink_emulator import MavlinkEmulator
 
-        self._emulators = [
-            MavlinkEmulator(self.plant, i, self.cfg.mavlink_base_port + i, 1 + i, self.clock,
-                            lock=self.lock)
-            for i in range(self.plant.n)
-        ]
+        for aid in self.mavlink_ids:
+            i = self.index[aid]
+            port = self.cfg.mavlink_base_port + i
+            self._emulators[i] = MavlinkEmulator(
+                self.plant, i, port, 1 + i, self.clock, self.ground_position(i),
+                aid in self.cfg.refuse_arming, lock=self.lock)
+            log.info("%s: MAVLink system %d -> udp 127.0.0.1:%d", aid, 1 + i, port)
+
+    def _poll_emulators(self, now: float) -> None:
+        from sim.mavlink_emulator import Px4Mode
+
+        drops = dict(self.cfg.drop_link)
+        with self.lock:
+            for i, em in self._emulators.items():
+                em.poll(now)
+                if em.armed:
+                    self.flown[i] = True
+                aid = self.ids[i]
+                if em.mode is Px4Mode.OFFBOARD and i not in self._offboard_at:
+                    self._offboard_at[i] = now
+                    self._offboard_count[i] = em.setpoints_received
+                at = self._offboard_at.get(i)
+                if aid in drops and at is not None and i not in self._dropped \
+                        and now - at >= drops[aid]:
+                    em.drop_link()
+                    self._dropped.add(i)
+                    print(f"sim: MAVLink link of {aid} dropped {now - at:.1f} s after "
+                          "OFFBOARD (test hook)", flush=True)
+
+    def mavlink_rates(self, now: float) -> dict[str, tuple[int, float]]:
+        """Per MAVLink drone: (setpoints received since it entered OFFBOARD, their rate [Hz]
+        over that time, up to its link drop if any)."""
+        out = {}
+        for i, em in self._emulators.items():
+            at = self._offboard_at.get(i)
+            if at is None:
+                continue
+            end = em.last_setpoint_time if i in self._dropped else now
+            n = em.setpoints_received - self._offboard_count[i]
+            out[self.ids[i]] = (n, n / max(1e-9, end - at))
+        return out
 
     def run(self, stop: threading.Event, ready: Callable[[], None] | None = None) -> None:
         """Step in real time until ``stop`` is set."""
@@ -180,9 +274,8 @@ class SimProcess:
                 if n == 10:
                     self.late_steps += max(0, round((now - t_sim) / dt))
                     t_sim = now
-                if self._emulators is not None:
-                    for em in self._emulators:
-                        em.poll(now)
+                if self._emulators:
+                    self._poll_emulators(now)
                 stop.wait(max(0.0, t_sim + dt - self.clock()))
         finally:
             self.close()
@@ -195,6 +288,8 @@ class SimProcess:
         stamp = max(0, round(t * 1e9))
         self._seq += 1
         for i, pub in enumerate(self._state_pubs):
+            if self._mavlink[i]:
+                continue  # its agent publishes the vehicle's own state
             msg = State(sender=self.ids[i], seq=self._seq, stamp_ns=stamp, position_m=pos[i],
                         velocity_m_s=vel[i], failsafe=bool(fs[i]))
             pub.put(encode(msg))
@@ -214,10 +309,11 @@ class SimProcess:
         self._truth_pub.put(encode(self.truth(t, sim_time)))
 
     def close(self) -> None:
-        if self._emulators is not None:
-            for em in self._emulators:
-                em.close()
-            self._emulators = None
+        if self._emulators:
+            self.final_mavlink_rates = self.mavlink_rates(self.clock())
+        for em in self._emulators.values():
+            em.close()
+        self._emulators = {}
         for d in (*self._decl, *self._state_pubs, self._truth_pub):
             try:
                 d.undeclare()
@@ -240,7 +336,7 @@ def run(cfg: SimConfig) -> int:
     try:
         with open_session(cfg.zenoh) as session:
             sim = SimProcess(cfg, scenario, session)
-            if cfg.mavlink:
+            if sim.mavlink_ids:
                 sim.enable_mavlink()
 
             def ready() -> None:
@@ -248,13 +344,20 @@ def run(cfg: SimConfig) -> int:
                       f"{cfg.step_hz:.0f} Hz", flush=True)
 
             sim.run(stop, ready)
+            rates = sim.final_mavlink_rates
             print(f"sim stopped: {sim.steps} steps, {sim.late_steps} late, min distance "
                   f"{sim.min_distance:.3f} m, {sim.violations} violations, "
                   f"{sim.drops.total} dropped", flush=True)
+            for aid, (n, hz) in rates.items():
+                print(f"sim mavlink {aid}: {n} setpoints in offboard, {hz:.1f} Hz", flush=True)
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
     return 0
+
+
+def _ids(text: str) -> tuple[str, ...]:
+    return tuple(a.strip() for a in text.split(",") if a.strip())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -273,18 +376,45 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--truth-hz", type=float, default=20.0)
     p.add_argument("--seed", type=int, default=0, help="plant noise seed")
     p.add_argument("--mavlink", action="store_true",
-                   help="also serve each drone i as a MAVLink vehicle on UDP 14540+i")
+                   help="serve every drone i as a PX4-like MAVLink vehicle (system id 1+i, "
+                   "to UDP 127.0.0.1:BASE+i); it is then flown only over MAVLink")
+    p.add_argument("--mavlink-ids", metavar="IDS", default="",
+                   help="serve only these drones (comma-separated) over MAVLink; the others "
+                   "take Zenoh setpoints (a mixed swarm)")
+    p.add_argument("--mavlink-base-port", type=int, default=14540, metavar="BASE",
+                   help="UDP port of drone 0's MAVLink endpoint (default 14540)")
+    p.add_argument("--refuse-arming", metavar="IDS", default="",
+                   help="test hook: these MAVLink drones deny arming")
+    p.add_argument("--drop-link", metavar="ID@S", action="append", default=[],
+                   help="test hook: drone ID's MAVLink link goes silent S seconds after it "
+                   "entered OFFBOARD (repeatable)")
     p.add_argument("--zenoh-mode", choices=["client", "peer"], default="client")
     p.add_argument("--zenoh-connect", default="tcp/127.0.0.1:7447")
     p.add_argument("--zenoh-listen", default=None)
+    p.add_argument("--zenoh-config", metavar="FILE", default=None,
+                   help="base zenoh config file (json5; TLS, auth...); the flags override it "
+                   "(default: $SWARM_ZENOH_CONFIG)")
     args = p.parse_args(argv)
     from protocol.errors import SwarmError
 
     try:
-        zc = ZenohConfig.from_cli(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect)
+        zc = ZenohConfig.from_cli(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect,
+                                  config_file=args.zenoh_config)
+        drops = []
+        for item in args.drop_link:
+            aid, sep, secs = item.partition("@")
+            try:
+                drops.append((aid, float(secs)))
+            except ValueError:
+                raise SwarmError(f"--drop-link: expected ID@SECONDS, got {item!r}") from None
+            if not sep:
+                raise SwarmError(f"--drop-link: expected ID@SECONDS, got {item!r}")
         cfg = SimConfig(scenario=args.scenario, swarm=args.swarm_id, zenoh=zc,
                         step_hz=args.step_hz, state_hz=args.state_hz, truth_hz=args.truth_hz,
-                        plant=PlantConfig(seed=args.seed), mavlink=args.mavlink)
+                        plant=PlantConfig(seed=args.seed), mavlink=args.mavlink,
+                        mavlink_ids=_ids(args.mavlink_ids),
+                        mavlink_base_port=args.mavlink_base_port,
+                        refuse_arming=_ids(args.refuse_arming), drop_link=tuple(drops))
         return run(cfg)
     except (SwarmError, ValueError) as exc:
         print(f"swarm sim: error: {exc}", file=sys.stderr, flush=True)

@@ -1,0 +1,183 @@
+"""A rogue publisher: sprays a swarm's keys with invalid, forged and replayed messages.
+
+``python -m faults.rogue --connect tcp/IP:7447 --swarm-id S --ids a0,a1,... [--rate-hz 25]
+[--duration 60] [--seed 1]`` runs as a zenoh client (in its own testbed host, see
+:mod:`faults.scorecard`), prints ``rogue ready`` once connected and, on SIGTERM/SIGINT or
+after ``--duration``, ``rogue sent {json counts per kind}``.
+
+Every round (``--rate-hz`` rounds per second) it publishes one message of each kind below.
+None of them may change what a receiver does; each must be dropped (and counted) by the
+codec or the receiver's own checks (docs/protocol.md, "Validation and drop policy"):
+
+==============  =============================================================================
+kind            payload
+==============  =============================================================================
+random          random bytes on a plan key
+version         a valid plan re-packed with ``"v": 2``
+nan / inf       a plan whose control points hold NaN / +inf
+huge            70 000 random bytes (over the 64 KiB limit) on a plan key
+huge_array      a msgpack plan with 5000 control points (135 kB: over the limit, the array cap)
+shape           a plan with control points of shape (3, 3)
+spoofed         a valid plan with sender ``a<j>`` on ``a<i>``'s plan key
+wrong_type      a valid :class:`Telemetry` on a plan key
+replay          a plan recorded from the real agent, re-published unchanged later (old seq)
+replay_old      a recorded plan with its start moved 60 s back and a higher seq (``stale``)
+future          a recorded plan with its start moved 30 s ahead and a higher seq (``future``)
+other_keys      random bytes on setpoint, state, mission, control, truth and telemetry keys;
+                a spoofed setpoint (sender != key id)
+==============  =============================================================================
+
+What it deliberately does **not** send: well-formed messages with the correct sender on the
+correct key and a current timestamp. Zenoh authenticates nothing, so such a forgery would be
+accepted by design; protecting against it needs Zenoh access control / TLS (deploy/).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import replace
+from types import FrameType
+from typing import Any
+
+import msgpack
+import numpy as np
+import zenoh
+
+from protocol import keys
+from protocol.codec import decode_from_key, encode
+from protocol.errors import ProtocolError
+from protocol.messages import Plan, PlanStatus, Setpoint, Telemetry
+from protocol.session import ZenohConfig, open_session
+
+__all__ = ["PlanRecorder", "main", "round_payloads"]
+
+PLAN_KINDS = ("random", "version", "nan", "inf", "huge", "huge_array", "shape", "spoofed",
+              "wrong_type", "replay", "replay_old", "future")
+
+
+def _plan_dict(sender: str, now_ns: int, ctrl: Any, shape: Sequence[int]) -> dict[str, Any]:
+    return {"v": 1, "type": "Plan", "sender": sender, "seq": 1, "stamp_ns": now_ns,
+            "ctrl_pts_m": {"shape": list(shape), "data": ctrl}, "t0_ns": now_ns,
+            "horizon_s": 3.0, "degree": 3, "r_safe_m": 0.4, "v_max_mps": 1.7, "status": "ok"}
+
+
+def _template(sender: str, now_ns: int) -> Plan:
+    return Plan(sender=sender, seq=1, stamp_ns=now_ns, ctrl_pts_m=np.zeros((6, 3)),
+                t0_ns=now_ns, horizon_s=3.0, degree=3, r_safe_m=0.4, v_max_mps=1.7,
+                status=PlanStatus.OK)
+
+
+class PlanRecorder:
+    """Keeps the oldest and newest real plan seen per agent (for replays); thread-safe."""
+
+    def __init__(self, swarm: str) -> None:
+        self.swarm = swarm
+        self.lock = threading.Lock()
+        self.first: dict[str, Plan] = {}
+        self.last: dict[str, Plan] = {}
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            msg: Plan = decode_from_key(str(sample.key_expr), sample.payload, Plan, self.swarm)  # type: ignore[assignment]
+        except ProtocolError:
+            return  # our own garbage, or someone else's
+        with self.lock:
+            self.first.setdefault(msg.sender, msg)
+            self.last[msg.sender] = msg
+
+    def get(self, agent: str) -> tuple[Plan | None, Plan | None]:
+        with self.lock:
+            return self.first.get(agent), self.last.get(agent)
+
+
+def round_payloads(swarm: str, ids: Sequence[str], k: int, rng: np.random.Generator,
+                   recorder: PlanRecorder | None = None) -> Iterator[tuple[str, str, bytes]]:
+    """One round of rogue messages: ``(kind, key, payload)``; round ``k`` picks its victims
+    from ``ids`` in turn."""
+    n = len(ids)
+    victim, other = ids[k % n], ids[(k + 1) % n]
+    now_ns = time.time_ns()
+    pk = keys.plan_key(swarm, victim)
+    yield "random", pk, rng.bytes(int(rng.integers(1, 200)))
+    d = msgpack.unpackb(encode(_template(victim, now_ns)))
+    d["v"] = 2
+    yield "version", pk, msgpack.packb(d)
+    yield "nan", pk, msgpack.packb(_plan_dict(victim, now_ns, [float("nan")] * 18, (6, 3)))
+    yield "inf", pk, msgpack.packb(_plan_dict(victim, now_ns, [float("inf")] * 18, (6, 3)))
+    yield "huge", pk, rng.bytes(70_000)
+    yield "huge_array", pk, msgpack.packb(_plan_dict(victim, now_ns, [0.0] * 15000, (5000, 3)))
+    yield "shape", pk, msgpack.packb(_plan_dict(victim, now_ns, [0.0] * 9, (3, 3)))
+    yield "spoofed", pk, encode(_template(other, now_ns))
+    yield "wrong_type", pk, encode(Telemetry(
+        sender=victim, seq=1, stamp_ns=now_ns, qp_ms=0.0, step_ms=0.0, status="ok",
+        slack_max=0.0, conflicts=0, neighbours=0, oldest_plan_age_s=0.0, missed_periods=0,
+        invalid_dropped=0, arrived=True, goal_m=np.zeros(3), blocked_by=""))
+    first, last = recorder.get(victim) if recorder is not None else (None, None)
+    if first is not None and last is not None and last.seq > first.seq:
+        yield "replay", pk, encode(first)
+        bump = last.seq + 1000
+        yield "replay_old", pk, encode(replace(
+            last, seq=bump, t0_ns=last.t0_ns - 60_000_000_000,
+            stamp_ns=max(0, last.stamp_ns - 60_000_000_000)))
+        yield "future", pk, encode(replace(last, seq=bump, t0_ns=now_ns + 30_000_000_000))
+    for key in (keys.setpoint_key(swarm, victim), keys.state_key(swarm, victim),
+                keys.mission_key(swarm, victim), keys.control_key(swarm), keys.truth_key(swarm),
+                keys.telemetry_key(swarm, victim)):
+        yield "other_keys", key, rng.bytes(int(rng.integers(1, 120)))
+    yield "other_keys", keys.setpoint_key(swarm, victim), encode(Setpoint(
+        sender=other, seq=1, stamp_ns=now_ns, position_m=np.array([0.0, 0.0, 1.0]),
+        velocity_m_s=np.zeros(3), accel_m_s2=np.zeros(3)))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m faults.rogue",
+        description="Spray a swarm's keys with invalid, spoofed and replayed messages (a "
+        "rogue publisher for fault tests). Prints 'rogue ready', then on exit "
+        "'rogue sent {counts}'.")
+    p.add_argument("--connect", required=True, help="router endpoint, tcp/IP:PORT")
+    p.add_argument("--swarm-id", default="default")
+    p.add_argument("--ids", required=True, help="agent ids to target, comma-separated")
+    p.add_argument("--rate-hz", type=float, default=25.0, help="rounds per second")
+    p.add_argument("--duration", type=float, default=120.0, help="stop after this [s]")
+    p.add_argument("--seed", type=int, default=1)
+    args = p.parse_args(argv)
+    ids = [keys.validate_id(a, "agent id") for a in args.ids.split(",") if a]
+    if not ids or not 0 < args.rate_hz <= 200:
+        p.error("need --ids and 0 < --rate-hz <= 200")
+    stop = threading.Event()
+
+    def on_signal(_signum: int, _frame: FrameType | None) -> None:
+        stop.set()
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, on_signal)
+    rng = np.random.default_rng(args.seed)
+    sent: dict[str, int] = {}
+    recorder = PlanRecorder(args.swarm_id)
+    with open_session(ZenohConfig(mode="client", connect=[args.connect])) as session:
+        sub = session.declare_subscriber(keys.all_plans_key(args.swarm_id), recorder.on_sample)
+        print("rogue ready", flush=True)
+        t_end = time.monotonic() + args.duration
+        t_next = time.monotonic()
+        k = 0
+        while not stop.is_set() and time.monotonic() < t_end:
+            for kind, key, payload in round_payloads(args.swarm_id, ids, k, rng, recorder):
+                session.put(key, payload, congestion_control=zenoh.CongestionControl.DROP)
+                sent[kind] = sent.get(kind, 0) + 1
+            k += 1
+            t_next += 1.0 / args.rate_hz
+            stop.wait(max(0.0, t_next - time.monotonic()))
+        sub.undeclare()
+    print(f"rogue sent {json.dumps(sent, sort_keys=True)}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

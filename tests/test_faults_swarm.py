@@ -1,0 +1,188 @@
+"""Real multi-process swarms flown through real network and process faults.
+
+Each test runs one case of the safety scorecard (:func:`faults.scorecard.run_case`): a
+router host, a sim+coordinator host and one host per agent, in network namespaces, zenoh
+clients over TCP; the fault goes on the wire (nftables on the switch, the delaying proxy) or
+to the processes (SIGKILL, SIGSTOP, router restart, a rogue publisher in its own host). The
+verdict comes from the sim's ground truth in the coordinator's report:
+
+- zero violations of r_min in every case (min distance >= r_min);
+- every live agent arrives (or is reported blocked by a dead drone on its goal) within the
+  scenario's duration;
+- after a partition heals, the partitioned agents' plans reach another host again within
+  3 s (a plan monitor in the sim host records every plan's arrival);
+- killed and frozen agents are avoided (no drone comes within r_min of them);
+- the rogue publisher changes nothing but the drop counters (same outcome as a clean run).
+
+Default (``make test``): a few representative cases on paper-8; ``make test-slow``: the
+whole matrix of docs/faults.md, paper-8 and the 16-agent ``random:16:1``. Marked ``net``;
+skipped with the reason without root or the tools. A failing case here is a design finding
+(docs/faults.md, "Scorecard"), not a flaky test: the numbers are in the assertion message.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from collections.abc import Iterator
+
+import pytest
+
+from faults.netns import cleanup_stale, missing_requirements
+from faults.scorecard import FAULTS, PREFIX, CaseResult, matrix, run_case
+from protocol.scenario import resolve_scenario
+
+_why = missing_requirements()
+
+pytestmark = [
+    pytest.mark.net,
+    pytest.mark.skipif(_why is not None, reason=_why or ""),
+]
+
+RESUME_S = 3.0  # plans of a healed agent are seen again within this [s]
+DEFAULT_CASES = {("paper-8", "delay200"), ("paper-8", "partition1"), ("paper-8", "kill1"),
+                 ("paper-8", "rogue")}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _stale() -> Iterator[None]:
+    cleanup_stale(PREFIX)  # testbeds of earlier runs that were killed
+    yield
+
+
+def fly(scenario: str, fault: str) -> CaseResult:
+    res = run_case(scenario, fault, log=print)
+    print(json.dumps(res.row, default=str))
+    assert res.row.get("error") is None, res.row["error"]
+    assert res.report is not None
+    return res
+
+
+def _explain(res: CaseResult) -> str:
+    r = res.row
+    return (f"{r['scenario']}/{r['fault']}: min distance {r['min_distance_m']} m (pair "
+            f"{r.get('min_pair')}), violations {r['violations']}, close pairs "
+            f"{r.get('close_pairs')}, max plan age {r['max_plan_age_s']} s, lost "
+            f"{r.get('lost')}, arrived {r['arrived']}/{r['live_agents']}, message "
+            f"{r.get('message')!r}, fault timeline {res.events}")
+
+
+def assert_safe(res: CaseResult) -> None:
+    r_min = resolve_scenario(res.row["scenario"]).r_min
+    r = res.row
+    assert r["violations"] == 0, _explain(res)
+    assert r["min_distance_m"] is not None and r["min_distance_m"] >= r_min, _explain(res)
+
+
+def assert_live_agents_arrive(res: CaseResult) -> None:
+    """Every agent alive at the end arrived (or is blocked by a dead drone on its goal)
+    before the scenario's duration ran out."""
+    rep = res.report
+    assert rep is not None
+    sc = resolve_scenario(res.row["scenario"])
+    for a in rep["per_agent"]:
+        if not a["lost"]:
+            assert a["arrived"] or a["blocked"], (a, _explain(res))
+            if a["arrived"]:
+                assert a["arrival_time_s"] <= sc.duration, (a, _explain(res))
+    assert res.row["complete"], _explain(res)
+
+
+def assert_victims_avoided(res: CaseResult) -> None:
+    r_min = resolve_scenario(res.row["scenario"]).r_min
+    d = res.row.get("min_distance_to_victims_m")
+    assert d is not None and d >= r_min, (f"closest approach to {res.victims}: {d} m",
+                                          _explain(res))
+
+
+def assert_plans_resume(res: CaseResult) -> None:
+    """The victims' plans reach the sim host again within RESUME_S of the fault's end."""
+    for v in res.victims:
+        assert res.arrivals.get(v), f"no plans of {v} ever seen by the monitor"
+    r = res.row.get("resume_s")
+    assert isinstance(r, float) and r <= RESUME_S, (f"plans of {res.victims} seen again "
+                                                    f"{r} s after the fault ended",
+                                                    _explain(res))
+
+
+def _gap_during_fault(res: CaseResult, agent: str) -> float:
+    """Largest gap in the monitor's arrivals of ``agent`` around the fault [s]."""
+    xs = sorted(res.arrivals.get(agent, []))
+    if len(xs) < 2:
+        return 0.0
+    return max(b - a for a, b in itertools.pairwise(xs))
+
+
+def check_case(res: CaseResult) -> None:
+    """Every requirement that applies to this case's fault."""
+    spec = FAULTS[res.row["fault"]]
+    n = res.row["agents"]
+    assert_safe(res)
+    if spec.action == "kill":
+        assert res.row["lost"] == res.victims, _explain(res)
+        assert res.row["live_agents"] == n - len(res.victims)
+        assert_victims_avoided(res)
+    else:
+        assert res.row["live_agents"] == n, _explain(res)  # everyone is back at the end
+    if spec.action == "stop":
+        assert_victims_avoided(res)
+    if spec.action in ("partition", "stop", "router"):
+        assert_plans_resume(res)
+        for v in res.victims:  # the fault really silenced them
+            assert _gap_during_fault(res, v) >= 0.8 * spec.length_s or spec.action == "router"
+    if spec.rogue:
+        assert res.row["invalid_dropped"] > 0 and res.rogue_sent, res.row
+    assert_live_agents_arrive(res)
+
+
+# --------------------------------------------------------------------------- default cases
+
+
+@pytest.mark.timeout(300)
+def test_partition_of_one_agent_heals_and_stays_safe() -> None:
+    check_case(fly("paper-8", "partition1"))
+
+
+@pytest.mark.timeout(300)
+def test_killed_agent_is_avoided_and_the_others_arrive() -> None:
+    check_case(fly("paper-8", "kill1"))
+
+
+@pytest.mark.timeout(300)
+def test_delay_200ms_every_link_stays_safe() -> None:
+    res = fly("paper-8", "delay200")
+    check_case(res)
+    assert res.row["max_plan_age_s"] >= 0.4  # the delay was really there (2 x 200 ms)
+
+
+@pytest.mark.timeout(500)
+def test_rogue_publisher_changes_only_the_drop_counters() -> None:
+    clean = fly("paper-8", "none")
+    rogue = fly("paper-8", "rogue")
+    check_case(clean)
+    check_case(rogue)
+    assert clean.row["invalid_dropped"] == 0
+    assert rogue.row["invalid_dropped"] > 0
+    assert sum(rogue.rogue_sent.values()) > 1000, rogue.rogue_sent
+    # the outcome is a clean run's, within the run-to-run spread of the Zenoh swarm
+    assert rogue.row["arrived"] == clean.row["arrived"] == 8
+    tc, tr = clean.row["termination_time_s"], rogue.row["termination_time_s"]
+    assert abs(tr - tc) <= max(2.5, 0.3 * tc), (tc, tr)
+    assert rogue.row["missed_periods_pct"] <= clean.row["missed_periods_pct"] + 2.0
+
+
+# --------------------------------------------------------------------------- the matrix
+
+
+SLOW_CASES = [c for c in matrix() if c not in DEFAULT_CASES]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize(("scenario", "fault"), SLOW_CASES,
+                         ids=[f"{s}-{f}" for s, f in SLOW_CASES])
+def test_fault_matrix(scenario: str, fault: str) -> None:
+    res = fly(scenario, fault)
+    check_case(res)
+    if fault == "none":  # the 0.2 s period holds in namespaces on this machine
+        assert res.row["missed_periods_pct"] <= 5.0, res.row["most_missed"]

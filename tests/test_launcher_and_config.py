@@ -1,0 +1,125 @@
+"""The launcher starts the dashboard and shows its token and URL; a base zenoh config file
+(``--zenoh-config`` / ``$SWARM_ZENOH_CONFIG``) applies to a service's session (here
+user/password authentication against a router that requires it), flags override it."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+import uuid
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from coordinator.launcher import ROOT, Swarm, free_port
+from protocol.errors import ConfigError
+from protocol.session import CONFIG_ENV, ZenohConfig, open_session
+
+
+def test_launcher_starts_the_dashboard_and_prints_token_and_url(tmp_path: Path) -> None:
+    with Swarm(f"d{uuid.uuid4().hex[:8]}", log_dir=tmp_path / "logs") as swarm:
+        swarm.start_router()
+        token, url = swarm.start_dashboard(0, timeout=60.0)
+        assert token.startswith("dashboard token (generated) ") and len(token.split()[-1]) >= 16
+        assert url.startswith("dashboard listening on http://127.0.0.1:")
+        argv = swarm.children["dashboard"].argv
+        assert argv[:8] == [sys.executable, "-m", "dashboard", "--swarm-id", swarm.swarm_id,
+                            "--zenoh-connect", swarm.endpoint, "--port"]
+        address = url.split()[3]
+        deadline = time.monotonic() + 20.0  # the socket is bound before uvicorn serves it
+        while True:
+            try:
+                with urllib.request.urlopen(address, timeout=5) as page:
+                    assert page.status == 200
+                    break
+            except urllib.error.URLError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.1)
+
+
+@pytest.fixture
+def auth_router(tmp_path: Path):
+    """A router that requires user/password authentication (user agent, agent-secret)."""
+    port = free_port()
+    creds = tmp_path / "credentials.txt"
+    creds.write_text("agent:agent-secret\n")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(creds)))
+    with zenoh.open(conf):
+        yield f"tcp/127.0.0.1:{port}"
+
+
+def _client_file(tmp_path: Path, password: str, connect: str = "tcp/127.0.0.1:1") -> Path:
+    path = tmp_path / "client.json5"
+    path.write_text(
+        "// client settings the flags do not carry\n"
+        "{ mode: 'peer', connect: { endpoints: ['" + connect + "'] },\n"
+        "  transport: { auth: { usrpwd: { user: 'agent', password: '" + password + "' } } } }\n")
+    return path
+
+
+def _roundtrip(session: zenoh.Session, key: str) -> bool:
+    got = threading.Event()
+    sub = session.declare_subscriber(key, lambda _s: got.set())
+    try:
+        for _ in range(20):
+            session.put(key, b"x")
+            if got.wait(0.1):
+                return True
+        return False
+    finally:
+        sub.undeclare()
+
+
+def test_client_with_a_config_file_connects_and_flags_override_it(
+        tmp_path: Path, auth_router: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv(CONFIG_ENV, raising=False)
+    # The file's mode and (wrong) endpoint are overridden by the flags; its auth applies.
+    good = _client_file(tmp_path, "agent-secret")
+    cfg = ZenohConfig.from_cli("client", None, auth_router, config_file=str(good))
+    with open_session(cfg) as session:
+        assert list(session.info.routers_zid())
+        assert _roundtrip(session, "swarm/cfg/test")
+    # Without the file (no credentials) the router refuses the client.
+    with pytest.raises(ConfigError):
+        with open_session(ZenohConfig(mode="client", connect=[auth_router])):
+            pass
+    # $SWARM_ZENOH_CONFIG is the default file.
+    monkeypatch.setenv(CONFIG_ENV, str(good))
+    with open_session(ZenohConfig(mode="client", connect=[auth_router])) as session:
+        assert list(session.info.routers_zid())
+    # A missing file is a clear error.
+    with pytest.raises(ConfigError, match="no such file"):
+        ZenohConfig(mode="client", connect=[auth_router],
+                    config_file=str(tmp_path / "nope.json5")).to_zenoh()
+
+
+def test_services_accept_zenoh_config(tmp_path: Path, auth_router: str) -> None:
+    """`swarm agent --zenoh-config FILE` reaches the authenticating router: it claims an id
+    there, which needs a working session."""
+    good = _client_file(tmp_path, "agent-secret")
+    env = {k: v for k, v in os.environ.items() if k != CONFIG_ENV}
+    env["PYTHONPATH"] = str(ROOT)
+    base = [sys.executable, "-m", "agent", "--id", "auto", "--scenario", "paper-4",
+            "--swarm-id", f"c{uuid.uuid4().hex[:8]}", "--zenoh-connect", auth_router,
+            "--claim-timeout", "5", "--no-wait"]
+    proc = subprocess.Popen([*base, "--zenoh-config", str(good)], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True, env=env, cwd=ROOT)
+    try:
+        assert proc.stdout is not None
+        first = proc.stdout.readline()
+        assert first.startswith("claimed agent id a0"), first
+    finally:
+        proc.terminate()
+        proc.wait(20)

@@ -1,0 +1,209 @@
+"""Real drones' code path, end to end: agents with ``--vehicle mavsdk`` (MAVSDK 4 in each
+agent process) fly the sim's PX4-like MAVLink endpoints (``swarm sim --mavlink``), judged by
+the sim's ground truth. Every process is a real OS process; Zenoh on explicit
+tcp/127.0.0.1 ports, MAVLink on UDP 127.0.0.1 ports picked free per test; every wait bounded,
+every child stopped in a finally block (``Swarm``'s context manager).
+
+Covered: 4 MAVSDK agents fly paper-4 (``swarm up --vehicle mavsdk``) with zero violations and
+setpoints >= 20 Hz counted at the emulator; arming refused (exit code 3, PX4's reason in the
+message, the drone stays on the ground, the others fly safely); the MAVLink link dropped in
+flight (the drone hovers in its failsafe, its agent reports ``lost``, the others stay safe);
+a mixed swarm (2 MAVSDK, 2 Zenoh-sim agents) flies paper-4 in one world frame.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import re
+import signal
+import socket
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from coordinator.launcher import ROOT, Swarm, mavsdk_agent_args
+from protocol.scenario import resolve_scenario
+
+SPEC = "paper-4"
+IDS = ["a0", "a1", "a2", "a3"]
+R_MIN = 0.3
+SCENARIO = resolve_scenario(SPEC)
+RATE_LINE = re.compile(r"sim mavlink (\w+): (\d+) setpoints in offboard, ([\d.]+) Hz")
+
+
+def new_id() -> str:
+    return f"m{uuid.uuid4().hex[:8]}"
+
+
+def free_udp_base(n: int = 4) -> int:
+    """A port p in 26000..29999 with p..p+n-1 all free for UDP right now."""
+    for _ in range(200):
+        base = 26000 + random.randrange(4000 - n)
+        socks = []
+        try:
+            for k in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("0.0.0.0", base + k))
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+        return base
+    raise RuntimeError("no free UDP port range")
+
+
+def swarm_up(tmp_path: Path, *extra: str, timeout: float = 120.0) -> tuple[dict[str, Any], str]:
+    """``swarm up paper-4 --vehicle mavsdk ...``; returns (report, sim log)."""
+    report_path = tmp_path / "report.json"
+    logs = tmp_path / "logs"
+    base = free_udp_base()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "coordinator.cli", "up", SPEC, "--vehicle", "mavsdk",
+         "--mavlink-base-port", str(base), "--json", str(report_path), "--swarm-id", new_id(),
+         "--logs", str(logs), *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+        start_new_session=True)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+    assert proc.returncode == 0, out[-3000:]
+    assert "SUCCESS" in out, out[-3000:]
+    return json.loads(report_path.read_text()), (logs / "sim.log").read_text()
+
+
+def check_safe(report: dict[str, Any]) -> None:
+    print("report:", {k: report.get(k) for k in ("success", "arrived", "lost", "blocked",
+                                                 "termination_time_s", "min_distance_m",
+                                                 "violations")})
+    assert report["violations"] == 0, report["message"]
+    assert report["min_distance_m"] >= R_MIN, report["min_distance_m"]
+
+
+def final_positions(report: dict[str, Any]) -> np.ndarray:
+    return np.asarray(report["trajectory_10hz"][-1])
+
+
+def run_manual(tmp_path: Path, sim_extra: list[str], coord_extra: list[str],
+               timeout: float = 90.0) -> tuple[dict[str, Any], Swarm, dict[str, int | None]]:
+    """Router, sim with MAVLink for all four, coordinator, four MAVSDK agents; waits for the
+    coordinator to finish. Returns (report, swarm (closed), agents' exit codes)."""
+    report_path = tmp_path / "report.json"
+    base = free_udp_base()
+    codes: dict[str, int | None] = {}
+    with Swarm(new_id(), log_dir=tmp_path / "logs") as swarm:
+        swarm.start_router()
+        swarm.start_sim(SPEC, ["--mavlink", "--mavlink-base-port", str(base), *sim_extra])
+        swarm.wait_alive("sim", ["sim"], 60.0)
+        coord = swarm.start_coordinator(SPEC, report_path,
+                                        ["--quiet", "--wait-timeout", "90", *coord_extra])
+        swarm.wait_alive("coordinator", ["coordinator"], 60.0)
+        for aid in IDS:
+            swarm.start_agent(aid, SPEC, mavsdk_agent_args(SCENARIO, aid, base, "hold"))
+        coord.wait_line("run started", 90.0)
+        coord.proc.wait(timeout=timeout)
+        for aid in IDS:
+            codes[aid] = swarm.children[f"agent-{aid}"].proc.poll()
+    return json.loads(report_path.read_text()), swarm, codes
+
+
+# --------------------------------------------------------------------------- all MAVSDK
+
+
+@pytest.fixture(scope="module")
+def mavsdk_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], str]:
+    return swarm_up(tmp_path_factory.mktemp("mavsdk4"))
+
+
+def test_four_mavsdk_agents_fly_paper4(mavsdk_run: tuple[dict[str, Any], str]) -> None:
+    report, _ = mavsdk_run
+    assert report["success"], report["message"]
+    assert report["arrived"] == 4 == report["agents"]
+    check_safe(report)
+    assert report["lost"] == [] and report["blocked"] == []
+    # ground truth: every drone ended within tolerance of its goal
+    d = np.linalg.norm(final_positions(report) - SCENARIO.goals(), axis=1)
+    assert (d <= 0.15).all(), d
+    for a in report["per_agent"]:
+        assert a["arrived"] and a["periods"] >= 20 and not a["failsafe"]
+
+
+def test_setpoint_stream_is_at_least_20_hz_at_the_emulator(
+        mavsdk_run: tuple[dict[str, Any], str]) -> None:
+    _, sim_log = mavsdk_run
+    rates = {m.group(1): (int(m.group(2)), float(m.group(3)))
+             for m in RATE_LINE.finditer(sim_log)}
+    assert set(rates) == set(IDS), sim_log[-2000:]
+    for aid, (n, hz) in rates.items():
+        assert n >= 100, (aid, n)  # several seconds in offboard
+        assert hz >= 20.0, (aid, hz)
+
+
+# --------------------------------------------------------------------------- faults
+
+
+def test_arming_refused_exits_with_the_reason_and_others_fly(tmp_path: Path) -> None:
+    report, swarm, codes = run_manual(tmp_path, ["--refuse-arming", "a2"],
+                                      ["--start-with", "a0,a1,a3"])
+    log = (swarm.log_dir / "agent-a2.log").read_text()
+    assert codes["a2"] == 3, (codes, log[-2000:])
+    assert "swarm agent a2: vehicle error:" in log
+    assert "arming refused: COMMAND_DENIED (Arming denied: preflight check failed" in log
+    check_safe(report)
+    # a2's drone never left the ground (ground truth), the others arrived
+    final = final_positions(report)
+    start2 = np.asarray(SCENARIO.agents[2].start)
+    assert final[2][2] == pytest.approx(SCENARIO.bounds_min[2], abs=0.05)
+    assert np.linalg.norm(final[2][:2] - start2[:2]) < 0.05
+    arrived = {a["id"] for a in report["per_agent"] if a["arrived"]}
+    assert {"a1", "a3"} <= arrived, report["per_agent"]
+    assert "a2" not in arrived and "a2" in report["lost"]
+    assert report["success"], report["message"]
+
+
+def test_link_drop_midflight_drone_hovers_others_stay_safe(tmp_path: Path) -> None:
+    report, swarm, codes = run_manual(tmp_path, ["--drop-link", "a1@2.5"], [])
+    sim_log = (swarm.log_dir / "sim.log").read_text()
+    log = (swarm.log_dir / "agent-a1.log").read_text()
+    assert "MAVLink link of a1 dropped" in sim_log
+    assert codes["a1"] is None  # its agent keeps running, publishing status lost
+    assert "a1: vehicle link lost" in log and "publishing plan status lost" in log, log[-2000:]
+    check_safe(report)
+    assert report["lost"] == ["a1"], report["lost"]
+    a1 = next(a for a in report["per_agent"] if a["id"] == "a1")
+    assert a1["failsafe"] and not a1["arrived"]
+    # ground truth: a1 hovers where its failsafe stopped it (last 2 s of the run)
+    traj = np.asarray(report["trajectory_10hz"])
+    tail = traj[-20:, 1]
+    assert np.linalg.norm(tail - tail[-1], axis=1).max() < 0.05, tail
+    goal1 = SCENARIO.goals()[1]
+    assert np.linalg.norm(tail[-1] - goal1) > 0.3  # stopped well short of its goal
+    # the others arrived (or are blocked by the lost drone on their goal)
+    for a in report["per_agent"]:
+        if a["id"] != "a1":
+            assert a["arrived"] or a["blocked"], a
+    assert report["arrived"] >= 2 and report["success"], report["message"]
+
+
+# --------------------------------------------------------------------------- mixed
+
+
+def test_mixed_swarm_two_mavsdk_two_zenoh_fly_paper4(tmp_path: Path) -> None:
+    report, sim_log = swarm_up(tmp_path, "--mavsdk-ids", "a0,a1")
+    assert report["success"] and report["arrived"] == 4, report["message"]
+    check_safe(report)
+    d = np.linalg.norm(final_positions(report) - SCENARIO.goals(), axis=1)
+    assert (d <= 0.15).all(), d  # one world frame: every drone where its goal is
+    rates = {m.group(1) for m in RATE_LINE.finditer(sim_log)}
+    assert rates == {"a0", "a1"}, sim_log[-2000:]  # only these flew over MAVLink
