@@ -374,10 +374,11 @@ def run(cfg: CoordinatorConfig) -> int:
             signal.signal(s, handler)
     if cfg.json_path:
         write_json_atomic(cfg.json_path, report)
+    term = report["termination_time_s"]
     print(f"run finished: {'SUCCESS' if report['success'] else 'FAILED'} "
           f"({report['message']}), arrived {report['arrived']}/{report['agents']}, "
-          f"termination {report['termination_time_s']}, min distance "
-          f"{report['min_distance_m']}, violations {report['violations']}", flush=True)
+          f"termination {'-' if term is None else f'{term:.2f} s'}, min distance "
+          f"{report['min_distance_m']:.3f} m, violations {report['violations']}", flush=True)
     return 0 if report["success"] else 1
 
 
