@@ -31,22 +31,17 @@ import zenoh
 from agent.neighbours import NeighbourPlan
 from agent.transport import NeighbourSink, neighbour_plan_from_wire
 from protocol import keys
-from protocol.codec import DropCounter, decode_from_key, encode
+from protocol.codec import DropCounter, decode_sample, encode
 from protocol.errors import ProtocolError
 from protocol.messages import Command, Control, Mission, Plan, Telemetry
 from protocol.session import declare_stream_publisher
 
-__all__ = ["ZenohTransport", "drop_reason"]
+__all__ = ["ZenohTransport"]
 
 log = logging.getLogger(__name__)
 
 MAX_FUTURE_S = 1.0  # a plan may start at most this far in the receiver's future [s]
 MAX_PAST_S = 30.0  # a plan that started longer ago than this is dropped as stale [s]
-
-
-def drop_reason(exc: ProtocolError) -> str:
-    """``"spoofed"`` for a sender/key mismatch, else ``"invalid"``."""
-    return "spoofed" if "spoofed" in str(exc) else "invalid"
 
 
 class ZenohTransport:
@@ -120,11 +115,7 @@ class ZenohTransport:
 
     # ------------------------------------------------------------------ callbacks
     def _decode(self, sample: zenoh.Sample, expected: type) -> Any:
-        try:
-            return decode_from_key(str(sample.key_expr), sample.payload, expected, self.swarm)
-        except ProtocolError as exc:
-            self.drops.drop(drop_reason(exc), str(exc))
-            return None
+        return decode_sample(sample, expected, self.swarm, self.drops)
 
     def _on_plan(self, sample: zenoh.Sample) -> None:
         msg = self._decode(sample, Plan)

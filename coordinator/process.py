@@ -36,7 +36,7 @@ import zenoh
 
 from coordinator.report import AgentStats, RunRecord, build_report, done
 from protocol import keys
-from protocol.codec import DropCounter, decode_from_key, encode
+from protocol.codec import DropCounter, decode_sample, encode
 from protocol.errors import ProtocolError, SwarmError
 from protocol.files import write_json_atomic
 from protocol.messages import Command, Control, Mission, Phase, RunStatus, Telemetry, Truth
@@ -109,12 +109,7 @@ class Coordinator:
 
     # ------------------------------------------------------------------ callbacks
     def _decode(self, sample: zenoh.Sample, expected: type) -> Any:
-        try:
-            return decode_from_key(str(sample.key_expr), sample.payload, expected,
-                                   self.cfg.swarm)
-        except ProtocolError as exc:
-            self.drops.drop("spoofed" if "spoofed" in str(exc) else "invalid", str(exc))
-            return None
+        return decode_sample(sample, expected, self.cfg.swarm, self.drops)
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         msg = self._decode(sample, Truth)

@@ -30,7 +30,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from protocol import keys
-from protocol.codec import DropCounter, decode_from_key, encode
+from protocol.codec import DropCounter, decode_sample, encode
 from protocol.errors import ConfigError, ProtocolError
 from protocol.messages import (
     Command,
@@ -572,12 +572,7 @@ class ZenohBridge(_SeqMixin):
 
     # ------------------------------------------------------------------ callbacks
     def _decode(self, sample: Any) -> Any:
-        try:
-            return decode_from_key(str(sample.key_expr), sample.payload.to_bytes(),
-                                   swarm=self.swarm)
-        except ProtocolError as exc:
-            self.store.drops.drop("spoofed" if "spoofed" in str(exc) else "invalid", str(exc))
-            return None
+        return decode_sample(sample, None, self.swarm, self.store.drops)
 
     def _on_agent_msg(self, sample: Any) -> None:
         msg = self._decode(sample)

@@ -255,6 +255,24 @@ def decode_from_key(
 # --------------------------------------------------------------------------- drops
 
 
+def drop_reason(exc: ProtocolError) -> str:
+    """``"spoofed"`` for a sender/key mismatch, else ``"invalid"``."""
+    return "spoofed" if "spoofed" in str(exc) else "invalid"
+
+
+def decode_sample(
+    sample: Any, expected_type: type[M] | None, swarm: str | None, drops: DropCounter
+) -> M | Message | None:
+    """Decode a received Zenoh sample with :func:`decode_from_key`; a rejected one is counted
+    in ``drops`` (reason ``spoofed`` or ``invalid``, rate-limited log) and gives None. Never
+    raises: this is what every subscriber callback calls."""
+    try:
+        return decode_from_key(str(sample.key_expr), sample.payload, expected_type, swarm)
+    except ProtocolError as exc:
+        drops.drop(drop_reason(exc), str(exc))
+        return None
+
+
 class DropCounter:
     """Thread-safe count of dropped messages by reason, with rate-limited logging.
 

@@ -45,7 +45,7 @@ import numpy as np
 import zenoh
 
 from protocol import keys
-from protocol.codec import DropCounter, decode_from_key, encode
+from protocol.codec import DropCounter, decode_sample, encode
 from protocol.errors import ProtocolError
 from protocol.messages import Mission, Setpoint, State, Truth
 from protocol.scenario import Scenario, resolve_scenario
@@ -145,12 +145,7 @@ class SimProcess:
 
     # ------------------------------------------------------------------ callbacks
     def _decode(self, sample: zenoh.Sample, expected: type) -> Any:
-        try:
-            return decode_from_key(str(sample.key_expr), sample.payload, expected,
-                                   self.cfg.swarm)
-        except ProtocolError as exc:
-            self.drops.drop("spoofed" if "spoofed" in str(exc) else "invalid", str(exc))
-            return None
+        return decode_sample(sample, expected, self.cfg.swarm, self.drops)
 
     def _on_setpoint(self, sample: zenoh.Sample) -> None:
         msg = self._decode(sample, Setpoint)
