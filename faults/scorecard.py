@@ -278,6 +278,8 @@ def _row(scenario: str, fault: str, n: int, r_min: float, report: dict[str, Any]
     ages = [a.get("max_neighbour_plan_age_s") or 0.0 for a in per]
     missed = {a["id"]: a.get("missed_periods", 0) for a in per}
     worst_missed = max(missed, key=lambda k: missed[k]) if missed else ""
+    if dmin is None or not report.get("periods"):
+        error = error or "no ground truth or no telemetry in the report (sim or agents down)"
     safe = viol == 0 and dmin is not None and dmin >= r_min
     live_ids = [a["id"] for a in per if not a.get("lost")]
     # complete: nobody but the killed agents was lost, and every live agent arrived (or is
@@ -533,9 +535,9 @@ def _keep_logs(case: _Case | None, where: Path, report_path: Path,
 
 
 def verdict(row: dict[str, Any]) -> str:
-    """``ok`` (safe and every live agent arrived or is blocked), ``SAFE, incomplete``,
-    ``UNSAFE`` or ``ERROR``."""
-    if row.get("violations") is None:
+    """``ok`` (safe and every live agent arrived or is blocked), ``safe, incomplete``,
+    ``UNSAFE`` or ``ERROR`` (the case did not run: no report, no ground truth)."""
+    if row.get("violations") is None or row.get("error"):
         return "ERROR"
     if not row.get("safe"):
         return "UNSAFE"

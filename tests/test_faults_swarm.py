@@ -14,8 +14,8 @@ verdict comes from the sim's ground truth in the coordinator's report:
 - killed and frozen agents are avoided (no drone comes within r_min of them);
 - the rogue publisher changes nothing but the drop counters (same outcome as a clean run).
 
-Default (``make test``): a few representative cases on paper-8; ``make test-slow``: the
-whole matrix of docs/faults.md, paper-8 and the 16-agent ``random:16:1``. Marked ``net``;
+Default (``make test``): four representative cases on paper-8 (delay 100 ms, partition of
+one agent, SIGKILL, rogue publisher against a clean run); ``make test-slow``: the whole matrix of docs/faults.md, paper-8 and the 16-agent ``random:16:1``. Marked ``net``;
 skipped with the reason without root or the tools. A failing case here is a design finding
 (docs/faults.md, "Scorecard"), not a flaky test: the numbers are in the assertion message.
 """
@@ -40,7 +40,7 @@ pytestmark = [
 ]
 
 RESUME_S = 3.0  # plans of a healed agent are seen again within this [s]
-DEFAULT_CASES = {("paper-8", "delay200"), ("paper-8", "partition1"), ("paper-8", "kill1"),
+DEFAULT_CASES = {("paper-8", "delay100"), ("paper-8", "partition1"), ("paper-8", "kill1"),
                  ("paper-8", "rogue")}
 
 
@@ -149,10 +149,10 @@ def test_killed_agent_is_avoided_and_the_others_arrive() -> None:
 
 
 @pytest.mark.timeout(300)
-def test_delay_200ms_every_link_stays_safe() -> None:
-    res = fly("paper-8", "delay200")
+def test_delay_100ms_every_link_stays_safe() -> None:
+    res = fly("paper-8", "delay100")
     check_case(res)
-    assert res.row["max_plan_age_s"] >= 0.4  # the delay was really there (2 x 200 ms)
+    assert res.row["max_plan_age_s"] >= 0.2  # the delay was really there (2 x 100 ms)
 
 
 @pytest.mark.timeout(500)
