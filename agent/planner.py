@@ -42,6 +42,7 @@ class SolverError(PlannerError):
 class PlanStatus(enum.StrEnum):
     OK = "ok"  # the QP was solved
     FALLBACK = "fallback"  # the QP failed: brake smoothly to a stop from the measured state
+    BRAKE = "brake"  # a nearby neighbour's plan is too old to trust: brake to a stop
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,8 @@ class PlannerConfig:
     terminal_weight: float = 5.0  # extra weight on the last sample, as a multiple of Q
     r: tuple[float, float, float] = (50.0, 50.0, 200.0)  # acceleration weight R
     eta: float = 100.0  # quadratic slack weight (paper eq. 19)
+    brake_extra_m: float = 0.35  # a constrained neighbour this uncertain (a plan this stale:
+    # 0.2 s past the staleness bound at 1.73 m/s) makes the agent brake to a stop instead
     eta_linear: float = 1.0e4  # linear slack weight: an exact penalty, so the soft
     # constraints give way only when no plan satisfies them (see docs/architecture.md)
     v_max: tuple[float, float, float] = (1.0, 1.0, 1.0)  # per-axis speed limit [m/s]
@@ -429,6 +432,18 @@ class Planner:
                 guard_at_current=cfg.guard_face == "current")
             k = len(sel)
             conflict_ids = tuple(neighbours[j].id for j in sel)
+            if any(neighbours[j].extra_m > cfg.brake_extra_m for j in sel):
+                # Too uncertain to plan around (a partition, a stalled link): stop, and let
+                # the neighbours, who see this braking plan, keep clear. Both sides of a
+                # partition stop; a one-sided stall leaves the other side flying around us.
+                fixed = self.fixed_points(position, velocity)
+                plan = Plan(ctrl=self.braking_ctrl(fixed), t0=now, basis=self.basis)
+                self.prev_plan = plan
+                return PlanResult(plan=plan, status=PlanStatus.BRAKE, solver_status="not run",
+                                  qp_ms=0.0, solve_ms=0.0,
+                                  step_ms=(time.perf_counter() - t_start) * 1e3,
+                                  slack_max=0.0, conflicts=k, deadlock=deadlock,
+                                  conflict_ids=conflict_ids)
         st = self._structure(k)
         fixed = self.fixed_points(position, velocity)
         nf = self.n_free

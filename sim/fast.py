@@ -72,6 +72,7 @@ class SimResult:
     step_ms_p99: float
     max_slack: float
     fallbacks: int
+    brakes: int  # periods in which an agent braked for a too-stale neighbour
     deadlocks: int
     sim_time_s: float
     wall_time_s: float
@@ -101,6 +102,7 @@ class SimResult:
             "step_ms_p99": self.step_ms_p99,
             "max_slack": self.max_slack,
             "fallbacks": self.fallbacks,
+            "brakes": self.brakes,
             "deadlocks_resolved": self.deadlocks,
             "sim_time_s": self.sim_time_s,
             "wall_time_s": self.wall_time_s,
@@ -155,6 +157,7 @@ def simulate(
     step_ms: list[list[float]] = [[] for _ in range(n)]
     max_slack = 0.0
     fallbacks = [0] * n
+    brakes = [0] * n
     deadlocks = [0] * n
     min_d, min_pair = float("inf"), (-1, -1)
     violations = 0
@@ -179,7 +182,8 @@ def simulate(
             qp_ms[i].append(res.qp_ms)
             step_ms[i].append(res.step_ms)
             max_slack = max(max_slack, res.slack_max)
-            fallbacks[i] += res.status != "ok"
+            fallbacks[i] += res.status == "fallback"
+            brakes[i] += res.status == "brake"
             deadlocks[i] += res.deadlock and not planners[i]._progress
             ctrl[i] = res.plan.ctrl
             since[i] = 0
@@ -221,7 +225,7 @@ def simulate(
     per_agent = [
         {"id": ids[i], "arrived": arrived_at[i] is not None, "arrival_time_s": arrived_at[i],
          "qp_ms_mean": float(np.mean(qp_ms[i])), "qp_ms_p99": float(np.percentile(qp_ms[i], 99)),
-         "fallbacks": fallbacks[i]}
+         "fallbacks": fallbacks[i], "brakes": brakes[i]}
         for i in range(n)
     ]
     return SimResult(
@@ -232,7 +236,8 @@ def simulate(
         violations=violations,
         qp_ms_mean=float(all_qp.mean()), qp_ms_p99=float(np.percentile(all_qp, 99)),
         step_ms_mean=float(all_step.mean()), step_ms_p99=float(np.percentile(all_step, 99)),
-        max_slack=max_slack, fallbacks=sum(fallbacks), deadlocks=sum(deadlocks),
+        max_slack=max_slack, fallbacks=sum(fallbacks), brakes=sum(brakes),
+        deadlocks=sum(deadlocks),
         sim_time_s=sim_time, wall_time_s=time.perf_counter() - wall0,
         messages_sent=net.sent, messages_lost=net.lost,
         trajectories=np.array(traj), goals=goals, r_min=scenario.r_min, ids=tuple(ids),
