@@ -230,8 +230,13 @@ def run_bench(args: argparse.Namespace) -> int:
         print()
     if "swarm" in parts and importlib.util.find_spec("coordinator.bench_swarm") is not None:
         bench_swarm: Any = importlib.import_module("coordinator.bench_swarm")
-        results["swarm"] = bench_swarm.run(quick=args.quick)
-        print(bench_swarm.format_tables(results["swarm"]), flush=True)
+        print("swarm over Zenoh: plan latency (router vs peer to peer), then `swarm up "
+              "--agents N` for the largest real-time swarm ...", flush=True)
+        latency = bench_swarm.bench_latency(n_msgs=300 if args.quick else 1000)
+        print(bench_swarm.format_tables(latency=latency), flush=True)
+        scale = bench_swarm.bench_scale(ns=(8, 16) if args.quick else (8, 16, 32, 64))
+        results["swarm"] = {"latency": latency, "scale": scale}
+        print(bench_swarm.format_tables(scale=scale), flush=True)
         print()
     if "faults" in parts and importlib.util.find_spec("faults.scorecard") is not None:
         scorecard: Any = importlib.import_module("faults.scorecard")
