@@ -7,7 +7,7 @@ import sys
 from collections.abc import Sequence
 
 from protocol.errors import SwarmError
-from protocol.session import ZenohConfig
+from protocol.session import add_zenoh_arguments, zenoh_config_from_args
 
 
 def _vec3(text: str) -> tuple[float, float, float]:
@@ -50,13 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="mavsdk: no telemetry for S seconds means the link is lost: the "
                    "vehicle's failsafe holds it, the agent publishes status lost")
     p.add_argument("--setpoint-hz", type=float, default=50.0, help="setpoint rate (>= 50)")
-    p.add_argument("--zenoh-mode", choices=["client", "peer"], default="client")
-    p.add_argument("--zenoh-connect", default="tcp/127.0.0.1:7447",
-                   help="router endpoint(s), comma-separated")
-    p.add_argument("--zenoh-listen", default=None, help="endpoints to listen on (peer mode)")
-    p.add_argument("--zenoh-config", metavar="FILE", default=None,
-                   help="base zenoh config file (json5: TLS, user/password...); the flags "
-                   "above override it (default: $SWARM_ZENOH_CONFIG)")
+    add_zenoh_arguments(p)
     p.add_argument("--lease", type=float, default=2.0,
                    help="zenoh link lease [s]: a frozen agent is noticed after this long")
     return p
@@ -67,8 +61,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from agent.app import AgentConfig, run
 
     try:
-        zc = ZenohConfig.from_cli(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect,
-                                  lease_s=args.lease, config_file=args.zenoh_config)
+        zc = zenoh_config_from_args(args, lease_s=args.lease)
         if args.takeoff_alt < 0:
             raise SwarmError(f"--takeoff-alt: {args.takeoff_alt} < 0")
         if not args.link_timeout > 0:

@@ -41,7 +41,7 @@ from protocol.errors import ProtocolError, SwarmError
 from protocol.files import write_json_atomic
 from protocol.messages import Command, Control, Mission, Phase, RunStatus, Telemetry, Truth
 from protocol.scenario import Scenario, resolve_scenario
-from protocol.session import ZenohConfig, open_session
+from protocol.session import ZenohConfig, add_zenoh_arguments, open_session, zenoh_config_from_args
 
 __all__ = ["Coordinator", "CoordinatorConfig", "run"]
 
@@ -395,16 +395,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wait-timeout", type=float, default=120.0,
                    help="fail if the run cannot start within this [s]")
     p.add_argument("--quiet", action="store_true")
-    p.add_argument("--zenoh-mode", choices=["client", "peer"], default="client")
-    p.add_argument("--zenoh-connect", default="tcp/127.0.0.1:7447")
-    p.add_argument("--zenoh-listen", default=None)
-    p.add_argument("--zenoh-config", metavar="FILE", default=None,
-                   help="base zenoh config file (json5; TLS, auth...); the flags override it "
-                   "(default: $SWARM_ZENOH_CONFIG)")
+    add_zenoh_arguments(p)
     args = p.parse_args(argv)
     try:
-        zc = ZenohConfig.from_cli(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect,
-                                  config_file=args.zenoh_config)
+        zc = zenoh_config_from_args(args)
         start_with = tuple(a for a in args.start_with.split(",") if a) if args.start_with \
             else None
         cfg = CoordinatorConfig(scenario=args.scenario, swarm=args.swarm_id, zenoh=zc,

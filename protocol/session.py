@@ -19,6 +19,7 @@ Choices (see docs/protocol.md):
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 from collections.abc import Iterator, Sequence
@@ -228,3 +229,24 @@ def declare_stream_publisher(
     if priority is not None:
         kwargs["priority"] = priority
     return session.declare_publisher(key, **kwargs)  # type: ignore[arg-type]
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """The Zenoh options every service takes: ``--zenoh-mode``, ``--zenoh-connect``,
+    ``--zenoh-listen``, ``--zenoh-config``; read them back with :func:`zenoh_config_from_args`."""
+    parser.add_argument("--zenoh-mode", choices=["client", "peer"], default="client",
+                        help="client of a router (default), or peer")
+    parser.add_argument("--zenoh-connect", default="tcp/127.0.0.1:7447",
+                        help="router endpoint(s), comma-separated (default tcp/127.0.0.1:7447)")
+    parser.add_argument("--zenoh-listen", default=None,
+                        help="endpoints to listen on (peer mode), comma-separated")
+    parser.add_argument("--zenoh-config", metavar="FILE", default=None,
+                        help="base zenoh config file (json5: TLS, user/password...); the flags "
+                        "above override it (default: $SWARM_ZENOH_CONFIG)")
+
+
+def zenoh_config_from_args(args: argparse.Namespace, lease_s: float | None = None) -> ZenohConfig:
+    """The :class:`ZenohConfig` of options added by :func:`add_zenoh_arguments`."""
+    return ZenohConfig.from_cli(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect,
+                                lease_s=lease_s, config_file=args.zenoh_config)
+

@@ -49,7 +49,13 @@ from protocol.codec import DropCounter, decode_sample, encode
 from protocol.errors import ProtocolError
 from protocol.messages import Mission, Setpoint, State, Truth
 from protocol.scenario import Scenario, resolve_scenario
-from protocol.session import ZenohConfig, declare_stream_publisher, open_session
+from protocol.session import (
+    ZenohConfig,
+    add_zenoh_arguments,
+    declare_stream_publisher,
+    open_session,
+    zenoh_config_from_args,
+)
 from sim.plant import Plant, PlantConfig, min_pair_distance
 
 __all__ = ["SimConfig", "SimProcess", "run"]
@@ -383,18 +389,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--drop-link", metavar="ID@S", action="append", default=[],
                    help="test hook: drone ID's MAVLink link goes silent S seconds after it "
                    "entered OFFBOARD (repeatable)")
-    p.add_argument("--zenoh-mode", choices=["client", "peer"], default="client")
-    p.add_argument("--zenoh-connect", default="tcp/127.0.0.1:7447")
-    p.add_argument("--zenoh-listen", default=None)
-    p.add_argument("--zenoh-config", metavar="FILE", default=None,
-                   help="base zenoh config file (json5; TLS, auth...); the flags override it "
-                   "(default: $SWARM_ZENOH_CONFIG)")
+    add_zenoh_arguments(p)
     args = p.parse_args(argv)
     from protocol.errors import SwarmError
 
     try:
-        zc = ZenohConfig.from_cli(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect,
-                                  config_file=args.zenoh_config)
+        zc = zenoh_config_from_args(args)
         drops = []
         for item in args.drop_link:
             aid, sep, secs = item.partition("@")

@@ -65,7 +65,7 @@ def _yaml_to_data(text: str) -> Any:
 def compose_config(env: dict[str, str] | None = None) -> dict[str, Any]:
     """``docker-compose config`` of deploy/docker-compose.yml, interpolated with ``env``."""
     if COMPOSE_BIN is None:
-        pytest.skip(NO_COMPOSE)
+        pytest.skip(reason=NO_COMPOSE)
     full = {k: v for k, v in os.environ.items() if not k.startswith(("SWARM_", "COMPOSE_"))}
     full.update(env or {})
     res = subprocess.run([COMPOSE_BIN, "-f", str(COMPOSE), "config"], capture_output=True,
@@ -169,7 +169,7 @@ def _report_ok(report: dict[str, Any]) -> None:
 
 def test_compose_file_validates() -> None:
     if COMPOSE_BIN is None:
-        pytest.skip(NO_COMPOSE)
+        pytest.skip(reason=NO_COMPOSE)
     for env in ({}, {"SWARM_SCENARIO": "paper-4", "SWARM_AGENTS": "4"}):
         full = {**{k: v for k, v in os.environ.items() if not k.startswith("SWARM_")}, **env}
         res = subprocess.run([COMPOSE_BIN, "-f", str(COMPOSE), "config", "-q"],
