@@ -13,6 +13,7 @@ there according to the sim's ground truth (within 0.15 m).
 from __future__ import annotations
 
 import collections
+import os
 import secrets
 import shutil
 import threading
@@ -249,4 +250,7 @@ def test_dashboard_watches_and_steers_a_live_swarm(tmp_path: Path,
                 browser.close()
                 watcher.close()
     assert errors == [], errors
-    shutil.copyfile(tmp_path / "dashboard-flying.png", ROOT / "docs" / "img" / "dashboard.png")
+    # the screenshots stay under tmp_path; the README's picture (a paper-8 run) is refreshed
+    # only when asked, so a test run never rewrites the repository
+    if os.environ.get("SWARM_UPDATE_SCREENSHOT") == "1":
+        shutil.copyfile(tmp_path / "dashboard-flying.png", ROOT / "docs" / "img" / "dashboard.png")
