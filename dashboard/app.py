@@ -17,7 +17,12 @@ import asyncio
 import contextlib
 import json
 import math
+import os
 import secrets
+import signal
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -163,6 +168,7 @@ def create_app(settings: DashboardSettings, token: str, bridge: Bridge | None = 
         try:
             yield
         finally:
+            app.state.runner.stop()
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task
@@ -171,6 +177,7 @@ def create_app(settings: DashboardSettings, token: str, bridge: Bridge | None = 
 
     app = FastAPI(title="swarm dashboard", version="1", lifespan=lifespan,
                   description="Watch and steer a live drone swarm (see docs/dashboard.md).")
+    app.state.runner = RunLauncher(settings)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
     def require_token(request: Request) -> None:
@@ -264,10 +271,16 @@ def create_app(settings: DashboardSettings, token: str, bridge: Bridge | None = 
     @app.post("/api/scenario", dependencies=[Depends(require_token)])
     def start_scenario(body: ScenarioBody) -> JSONResponse:
         spec = _scenario_spec(body.scenario, settings.scenario_dir)
-        return JSONResponse(status_code=501, content={"detail": (
-            f"scenario {spec!r} is valid, but the coordinator cannot start a scenario on "
-            "request yet (it runs the one it was started with); start it with "
-            f"`swarm up {spec} --dashboard`")})
+        runner: RunLauncher = app.state.runner
+        if runner.running():
+            raise HTTPException(409, f"a run started from here is still flying ({runner.spec})")
+        if store.alive_count("sim") or store.alive_count(keys.Role.AGENT):
+            raise HTTPException(409, "a swarm is already flying on this router and swarm id "
+                                "(a sim or agents are alive): stop it first")
+        pid = runner.start(spec)
+        return JSONResponse(status_code=202, content={
+            "started": spec, "pid": pid, "log": str(runner.log_path),
+            "report": str(runner.report_path)})
 
     # ------------------------------------------------------------------ websocket
     @app.websocket("/ws")
@@ -347,6 +360,51 @@ def _scenarios(folder: Path | None) -> dict[str, Any]:
                         "r_min": sc.r_min, "duration": sc.duration})
     return {"presets": presets, "generators": generators, "files": out,
             "dir": str(folder) if folder is not None else None}
+
+
+class RunLauncher:
+    """Starts a scenario run (``swarm up SCENARIO`` on the dashboard's own router and swarm
+    id: sim, coordinator and one process per agent) for ``POST /api/scenario``; at most one
+    at a time; stopped (SIGINT, then SIGKILL) when the dashboard stops."""
+
+    def __init__(self, settings: DashboardSettings) -> None:
+        self.settings = settings
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.spec = ""
+        self.log_path: Path | None = None
+        self.report_path: Path | None = None
+
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def start(self, spec: str) -> int:
+        out = self.settings.report_dir or Path(tempfile.mkdtemp(prefix="swarm-dashboard-runs-"))
+        out.mkdir(parents=True, exist_ok=True)
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        self.report_path = out / f"run-{stamp}.json"
+        self.log_path = out / f"run-{stamp}.log"
+        connect = self.settings.zenoh_connect.split(",")[0]
+        argv = [sys.executable, "-m", "coordinator.launcher", spec, "--router", connect,
+                "--swarm-id", self.settings.swarm_id, "--json", str(self.report_path),
+                "--quiet"]
+        with open(self.log_path, "wb") as log:
+            self.proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT,
+                                         stdin=subprocess.DEVNULL, start_new_session=True)
+        self.spec = spec
+        return self.proc.pid
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        if not self.running():
+            return
+        assert self.proc is not None
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.proc.pid, signal.SIGINT)
+        try:
+            self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(timeout_s)
 
 
 def _scenario_spec(text: str, folder: Path | None) -> str:

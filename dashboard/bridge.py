@@ -189,6 +189,11 @@ class SwarmStore:
                 a.lost_at = now
 
     # ------------------------------------------------------------------ queries
+    def alive_count(self, role: str) -> int:
+        """How many nodes of ``role`` hold a liveliness token now."""
+        with self._lock:
+            return len(self._alive.get(role, set()))
+
     def agent_ids(self) -> list[str]:
         with self._lock:
             self._forget(self.clock())

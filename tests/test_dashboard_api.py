@@ -293,16 +293,45 @@ def test_control_rejects_unknown_commands(env: dict[str, Any]) -> None:
     assert r.status_code == 422 and env["bridge"].sent == []
 
 
-def test_scenario_start_is_501_until_the_coordinator_can_take_it(env: dict[str, Any]) -> None:
+class FakeRunner:
+    """Stands in for the process launcher in these pure API tests (the real one is flown in
+    tests/test_dashboard_run.py)."""
+
+    def __init__(self) -> None:
+        self.started: list[str] = []
+        self.spec = ""
+        self.log_path = self.report_path = None
+
+    def running(self) -> bool:
+        return bool(self.started)
+
+    def start(self, spec: str) -> int:
+        self.started.append(spec)
+        self.spec = spec
+        return 4242
+
+    def stop(self) -> None:
+        pass
+
+
+def test_scenario_start_launches_one_run_at_a_time(env: dict[str, Any]) -> None:
     c = env["client"]
-    for spec in ("paper-8", "antipodal:6", "swap.toml"):
-        r = c.post("/api/scenario", json={"scenario": spec}, headers=AUTH)
-        assert r.status_code == 501
-        assert "coordinator cannot start a scenario on request yet" in r.json()["detail"]
-        assert f"swarm up {spec} --dashboard" in r.json()["detail"]
+    runner = FakeRunner()
+    c.app.state.runner = runner
     for spec in ("nonsense", "../../etc/x.toml", "missing.toml", "broken.toml"):
         r = c.post("/api/scenario", json={"scenario": spec}, headers=AUTH)
         assert r.status_code == 422, (spec, r.text)
+    assert runner.started == []
+    r = c.post("/api/scenario", json={"scenario": "paper-4"}, headers=AUTH)
+    assert r.status_code == 202 and r.json()["started"] == "paper-4" and r.json()["pid"] == 4242
+    r = c.post("/api/scenario", json={"scenario": "paper-8"}, headers=AUTH)
+    assert r.status_code == 409 and "still flying" in r.json()["detail"]
+    assert runner.started == ["paper-4"]
+    # another launcher's swarm alive on the same router and swarm id: refused too
+    c.app.state.runner = FakeRunner()
+    env["store"].set_alive("agent", "a0", True)
+    r = c.post("/api/scenario", json={"scenario": "swap.toml"}, headers=AUTH)
+    assert r.status_code == 409 and "already flying" in r.json()["detail"]
     assert env["bridge"].sent == []
 
 

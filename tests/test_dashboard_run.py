@@ -1,0 +1,66 @@
+"""Starting a scenario from the dashboard: a real router and dashboard process; POST
+/api/scenario with the token launches `swarm up paper-4` on the dashboard's router and swarm
+id, the dashboard sees the agents, and the run's report says every agent arrived with zero
+violations of r_min."""
+
+from __future__ import annotations
+
+import json
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from coordinator.launcher import Swarm, free_port
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def post(url: str, body: dict, token: str) -> tuple[int, dict]:
+    req = urllib.request.Request(url, data=json.dumps(body).encode(), method="POST",
+                                 headers={"Content-Type": "application/json",
+                                          "Authorization": f"Bearer {token}"})
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as e:
+        return e.code, json.loads(e.read())
+
+
+def get(url: str) -> dict:
+    with urllib.request.urlopen(url, timeout=10) as r:
+        return json.loads(r.read())
+
+
+def test_dashboard_starts_a_scenario_that_flies_to_completion(tmp_path: Path) -> None:
+    reports = tmp_path / "reports"
+    with Swarm(swarm_id="dashrun", log_dir=tmp_path) as swarm:
+        swarm.start_router()
+        port = free_port()
+        token_line, _ = swarm.start_dashboard(port, report_dir=reports)
+        token = token_line.split()[-1]
+        base = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:  # uvicorn may print before it accepts
+            try:
+                get(base + "/healthz")
+                break
+            except OSError:
+                time.sleep(0.2)
+        status, body = post(base + "/api/scenario", {"scenario": "paper-4"}, "wrong")
+        assert status == 401
+        status, body = post(base + "/api/scenario", {"scenario": "paper-4"}, token)
+        assert status == 202, body
+        report_path = Path(body["report"])
+        seen_agents = 0
+        deadline = time.monotonic() + 150
+        while time.monotonic() < deadline and not report_path.exists():
+            snap = get(base + "/api/snapshot")
+            seen_agents = max(seen_agents, sum(1 for a in snap["agents"] if a.get("alive")))
+            time.sleep(0.5)
+        assert report_path.exists(), (tmp_path / "dashboard.log").read_text()[-2000:]
+        report = json.loads(report_path.read_text())
+    assert seen_agents == 4  # the dashboard watched the run it started
+    assert report["success"] is True and report["arrived"] == 4
+    assert report["violations"] == 0 and report["min_distance_m"] >= 0.3
