@@ -40,6 +40,7 @@ from agent.vehicles.base import Vehicle, VehicleError
 from protocol.errors import ConfigError, SwarmError
 from protocol.scenario import resolve_scenario
 from protocol.session import ZenohConfig, open_session
+from protocol.signals import stop_on_signals
 
 __all__ = ["AUTO_ID", "AgentConfig", "make_vehicle", "run"]
 
@@ -199,21 +200,14 @@ async def _main(cfg: AgentConfig, session: Any) -> int:
 
 def _claim(cfg: AgentConfig, session: Any) -> tuple[AgentConfig, Any]:
     """``--id auto``: claim the lowest free id of the scenario; SIGINT/SIGTERM interrupt."""
-    import threading
 
     from protocol.claim import claim_agent_id
 
     assert cfg.scenario is not None
     ids = [a.id for a in resolve_scenario(cfg.scenario).agents]
-    stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set())
-                for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with stop_on_signals() as stop:
         claim = claim_agent_id(session, cfg.swarm, ids, timeout_s=cfg.claim_timeout_s,
                                stop=stop)
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
     print(f"claimed agent id {claim.agent_id} (swarm {cfg.swarm}, {len(ids)} ids in "
           f"{cfg.scenario})", flush=True)
     return replace(cfg, agent_id=claim.agent_id), claim

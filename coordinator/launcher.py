@@ -31,7 +31,6 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from types import FrameType
 from typing import IO, Any
 
 import zenoh
@@ -39,6 +38,7 @@ import zenoh
 from protocol import keys
 from protocol.errors import SwarmError
 from protocol.session import ZenohConfig
+from protocol.signals import stop_on_signals
 
 __all__ = ["Swarm", "free_port", "main", "mavsdk_agent_args", "rss_mb"]
 
@@ -479,20 +479,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    stop = threading.Event()
-
-    def on_signal(_signum: int, _frame: FrameType | None) -> None:
-        stop.set()
-
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        return up(args, stop)
-    except SwarmError as exc:
-        print(f"swarm up: error: {exc}", file=sys.stderr, flush=True)
-        return 130 if stop.is_set() else 2
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+    with stop_on_signals() as stop:
+        try:
+            return up(args, stop)
+        except SwarmError as exc:
+            print(f"swarm up: error: {exc}", file=sys.stderr, flush=True)
+            return 130 if stop.is_set() else 2
 
 
 if __name__ == "__main__":

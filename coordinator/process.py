@@ -22,13 +22,11 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
 import sys
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -42,6 +40,7 @@ from protocol.files import write_json_atomic
 from protocol.messages import Command, Control, Mission, Phase, RunStatus, Telemetry, Truth
 from protocol.scenario import Scenario, resolve_scenario
 from protocol.session import ZenohConfig, add_zenoh_arguments, open_session, zenoh_config_from_args
+from protocol.signals import stop_on_signals
 
 __all__ = ["Coordinator", "CoordinatorConfig", "run"]
 
@@ -351,22 +350,12 @@ def run(cfg: CoordinatorConfig) -> int:
     if cfg.start_with:
         for a in cfg.start_with:
             scenario.agent(a)
-    stop = threading.Event()
-
-    def on_signal(_signum: int, _frame: FrameType | None) -> None:
-        stop.set()
-
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        with open_session(cfg.zenoh) as session:
-            coord = Coordinator(cfg, scenario, session, out=lambda s: print(s, flush=True))
-            try:
-                report = coord.run(stop)
-            finally:
-                coord.close()
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+    with stop_on_signals() as stop, open_session(cfg.zenoh) as session:
+        coord = Coordinator(cfg, scenario, session, out=lambda s: print(s, flush=True))
+        try:
+            report = coord.run(stop)
+        finally:
+            coord.close()
     if cfg.json_path:
         write_json_atomic(cfg.json_path, report)
     term = report["termination_time_s"]

@@ -30,14 +30,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import random
-import signal
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from types import FrameType
 from typing import Any
 
 import zenoh
@@ -45,6 +43,7 @@ import zenoh
 from protocol import keys
 from protocol.errors import SwarmError
 from protocol.session import ZenohConfig, open_session
+from protocol.signals import stop_on_signals
 
 __all__ = ["SETTLE_S", "Claim", "claim_agent_id", "claims_key", "free_ids", "main"]
 
@@ -168,18 +167,13 @@ def _parser() -> argparse.ArgumentParser:
 
 @contextlib.contextmanager
 def _signals(stop: threading.Event, child: list[subprocess.Popen[bytes]]) -> Iterator[None]:
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        stop.set()
+    def forward(signum: int) -> None:
         for c in child:
             with contextlib.suppress(ProcessLookupError):
                 c.send_signal(signum)
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with stop_on_signals(stop, forward):
         yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

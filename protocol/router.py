@@ -11,16 +11,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import threading
 from collections.abc import Sequence
-from types import FrameType
 
 import zenoh
 
 from protocol.errors import ConfigError, SwarmError
 from protocol.session import ZenohConfig, open_session, parse_endpoints
+from protocol.signals import stop_on_signals
 
 __all__ = ["DEFAULT_LISTEN", "main", "run"]
 
@@ -54,20 +52,10 @@ def run(listen: list[str], config_file: str | None = None) -> int:
     else:
         conf = ZenohConfig(mode="router", listen=list(listen) or [DEFAULT_LISTEN])
         shown = conf.listen
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        stop.set()
-
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        with open_session(conf):
-            print(f"router listening on {','.join(map(str, shown))}", flush=True)
-            while not stop.wait(0.2):
-                pass
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+    with stop_on_signals() as stop, open_session(conf):
+        print(f"router listening on {','.join(map(str, shown))}", flush=True)
+        while not stop.wait(0.2):
+            pass
     return 0
 
 

@@ -32,13 +32,11 @@ then holds it).
 from __future__ import annotations
 
 import logging
-import signal
 import sys
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -56,6 +54,7 @@ from protocol.session import (
     open_session,
     zenoh_config_from_args,
 )
+from protocol.signals import stop_on_signals
 from sim.plant import Plant, PlantConfig, min_pair_distance
 
 __all__ = ["SimConfig", "SimProcess", "run"]
@@ -328,32 +327,22 @@ def run(cfg: SimConfig) -> int:
     """Run the sim until SIGINT/SIGTERM (main thread: installs signal handlers)."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     scenario = resolve_scenario(cfg.scenario)
-    stop = threading.Event()
+    with stop_on_signals() as stop, open_session(cfg.zenoh) as session:
+        sim = SimProcess(cfg, scenario, session)
+        if sim.mavlink_ids:
+            sim.enable_mavlink()
 
-    def on_signal(_signum: int, _frame: FrameType | None) -> None:
-        stop.set()
+        def ready() -> None:
+            print(f"sim ready: {scenario.name}, {scenario.n} drones, "
+                  f"{cfg.step_hz:.0f} Hz", flush=True)
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        with open_session(cfg.zenoh) as session:
-            sim = SimProcess(cfg, scenario, session)
-            if sim.mavlink_ids:
-                sim.enable_mavlink()
-
-            def ready() -> None:
-                print(f"sim ready: {scenario.name}, {scenario.n} drones, "
-                      f"{cfg.step_hz:.0f} Hz", flush=True)
-
-            sim.run(stop, ready)
-            rates = sim.final_mavlink_rates
-            print(f"sim stopped: {sim.steps} steps, {sim.late_steps} late, min distance "
-                  f"{sim.min_distance:.3f} m, {sim.violations} violations, "
-                  f"{sim.drops.total} dropped", flush=True)
-            for aid, (n, hz) in rates.items():
-                print(f"sim mavlink {aid}: {n} setpoints in offboard, {hz:.1f} Hz", flush=True)
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+        sim.run(stop, ready)
+        rates = sim.final_mavlink_rates
+        print(f"sim stopped: {sim.steps} steps, {sim.late_steps} late, min distance "
+              f"{sim.min_distance:.3f} m, {sim.violations} violations, "
+              f"{sim.drops.total} dropped", flush=True)
+        for aid, (n, hz) in rates.items():
+            print(f"sim mavlink {aid}: {n} setpoints in offboard, {hz:.1f} Hz", flush=True)
     return 0
 
 
