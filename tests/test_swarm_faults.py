@@ -19,6 +19,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import zenoh
+from swarm_helpers import leftover_pids
 
 from coordinator.launcher import ROOT, Swarm
 from protocol import keys
@@ -186,16 +187,6 @@ def test_hostile_publisher_changes_nothing_but_drop_counters(tmp_path: Path) -> 
     assert m and int(m.group(1)) > 0.3 * sent["other"] / 11 * 2  # setpoints + missions
 
 
-def _leftovers(swarm_id: str) -> list[int]:
-    pids = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                if f"--swarm-id\x00{swarm_id}".encode() in (d / "cmdline").read_bytes():
-                    pids.append(int(d.name))
-            except OSError:
-                pass
-    return pids
 
 
 def test_swarm_up_stops_every_child_on_sigterm(tmp_path: Path) -> None:
@@ -211,17 +202,17 @@ def test_swarm_up_stops_every_child_on_sigterm(tmp_path: Path) -> None:
         for line in proc.stdout:
             if "agents alive" in line or time.monotonic() > deadline:
                 break
-        assert len(_leftovers(swarm_id)) >= 6  # launcher + sim + coordinator + 4 agents
+        assert len(leftover_pids(swarm_id)) >= 6  # launcher + sim + coordinator + 4 agents
         proc.send_signal(signal.SIGTERM)
         proc.communicate(timeout=30)
         assert proc.returncode != 0  # interrupted: no successful run
         deadline = time.monotonic() + 10
-        while _leftovers(swarm_id) and time.monotonic() < deadline:
+        while leftover_pids(swarm_id) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert _leftovers(swarm_id) == []
+        assert leftover_pids(swarm_id) == []
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(10)
-        for pid in _leftovers(swarm_id):
+        for pid in leftover_pids(swarm_id):
             os.kill(pid, signal.SIGKILL)

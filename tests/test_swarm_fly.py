@@ -14,6 +14,7 @@ import uuid
 from pathlib import Path
 
 import pytest
+from swarm_helpers import leftover_pids
 
 from coordinator.launcher import ROOT, Swarm
 from protocol.scenario import resolve_scenario
@@ -65,16 +66,6 @@ def test_paper4_over_zenoh(tmp_path: Path) -> None:
     assert 4.0 < report["termination_time_s"] < 12.0
 
 
-def _leftovers(swarm_id: str) -> list[int]:
-    pids = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit() and int(d.name) != os.getpid():
-            try:
-                if f"--swarm-id\x00{swarm_id}".encode() in (d / "cmdline").read_bytes():
-                    pids.append(int(d.name))
-            except OSError:
-                pass
-    return pids
 
 
 def test_swarm_up_paper8_matches_the_fast_simulator(tmp_path: Path) -> None:
@@ -94,7 +85,7 @@ def test_swarm_up_paper8_matches_the_fast_simulator(tmp_path: Path) -> None:
     assert proc.returncode == 0, out[-3000:]
     assert "agents arrived                8/8" in out and "SUCCESS" in out  # summary table
     assert "alive 8/8" in out  # progress lines
-    assert _leftovers(swarm_id) == []  # every child stopped
+    assert leftover_pids(swarm_id) == []  # every child stopped
     report = json.loads(report_path.read_text())
     check_clean_run(report, 8)
     rss = report["launcher"]["agent_rss_mb"]
