@@ -153,6 +153,19 @@ class SplineBasis:
             a = np.zeros(3)
         return p, v, a
 
+    def evaluate_many(self, ctrls: np.ndarray, ts: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`evaluate` for many splines at once: ``ctrls`` shape (n, n_ctrl, 3), ``ts``
+        [s] shape (n,) each from its own spline's start. Returns position, velocity and
+        acceleration, each shape (n, 3); past the horizon each holds its end point at rest."""
+        ts = np.asarray(ts, dtype=float)
+        ctrls = np.asarray(ctrls, dtype=float)
+        out = [np.einsum("kn,knj->kj", self.basis(ts, d), ctrls) for d in (0, 1, 2)]
+        past = ts > self.horizon_s
+        out[1][past] = 0.0
+        out[2][past] = 0.0
+        return out[0], out[1], out[2]
+
     def segment_of(self, t: float) -> int:
         """Index of the polynomial piece that contains time ``t`` [s]."""
         n_seg = self.n_ctrl - self.degree

@@ -59,17 +59,18 @@ class PlannerConfig:
     eta: float = 100.0  # quadratic slack weight (paper eq. 19)
     brake_extra_m: float = 0.35  # a constrained neighbour this uncertain (a plan this stale:
     # 0.2 s past the staleness bound at 1.73 m/s) makes the agent brake to a stop instead
-    eta_linear: float = 1.0e4  # linear slack weight: an exact penalty, so the soft
-    # constraints give way only when no plan satisfies them (see docs/architecture.md)
+    eta_linear: float = 1.0e6  # linear slack weight: an exact penalty, so the soft
+    # constraints give way only when no plan satisfies them (see docs/architecture.md); it
+    # must exceed the tracking cost's pull (1e4 did not, 3 m from the goal)
     v_max: tuple[float, float, float] = (1.0, 1.0, 1.0)  # per-axis speed limit [m/s]
     a_max: tuple[float, float, float] = (2.0, 2.0, 2.0)  # per-axis acceleration [m/s^2]
     bounds_min: tuple[float, float, float] = (-1.8, -1.8, 0.0)
     bounds_max: tuple[float, float, float] = (1.8, 1.8, 2.0)
     r_min: float = 0.3  # the distance no pair may come closer than [m]
-    margin: float = 0.1  # planning radius is r_min + margin (tracking error, delay, noise)
+    margin: float = 0.15  # planning radius is r_min + margin (tracking error, delay, noise)
     theta: tuple[float, float, float] = (1.0, 1.0, 1.0)  # ellipsoidal scaling (diagonal)
     detect_factor: float = 1.0  # a conflict is a predicted distance < detect_factor * r_plan
-    guard_radius: float = 1.0  # also constrain neighbours predicted to pass within this [m]
+    guard_radius: float = 1.3  # also constrain neighbours predicted to pass within this [m]
     guard_face: str = "closest"  # guarded neighbours' face: at the "closest" predicted
     # approach (fast), or between the "current" positions (slower, safe in dense swarms)
     tilt_deg: float = 20.0  # right-hand rule: every agent rotates every Voronoi normal by

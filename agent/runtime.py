@@ -264,6 +264,7 @@ class AgentRuntime:
     def step(self, now: float) -> StepReport | None:
         """One period at time ``now`` [s]; None while the vehicle has no state yet, or once
         the vehicle is lost (then a ``lost`` plan and telemetry go out instead)."""
+        self.transport.poll()
         state = self.vehicle.latest_state()
         if state is None:
             self.no_state_periods += 1
@@ -310,7 +311,7 @@ class AgentRuntime:
         )
         self.plan_seq += 1
         self.transport.publish_plan(plan_msg)
-        self.vehicle.follow(result.plan.sample)
+        self.vehicle.follow(result.plan.sample, plan_msg)
         ages = self.table.ages(now)
         in_use = [max(0.0, ages[p.id]) for p in preds if p.cooperative and p.id in ages]
         goal = self.goal if self.goal is not None else target

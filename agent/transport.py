@@ -40,6 +40,11 @@ class Transport(Protocol):
     def start(self, sink: NeighbourSink) -> None:
         """Declare everything and begin delivering neighbour events into ``sink``."""
 
+    def poll(self) -> int:
+        """Deliver into the sink whatever arrived but was not delivered yet (a transport that
+        delivers on its own threads returns 0); the runtime calls it at the start of every
+        period. Returns the number of samples taken."""
+
     def publish_plan(self, plan: Plan) -> None:
         """Send this period's plan to every neighbour (never blocks)."""
 

@@ -3,9 +3,13 @@
 Declares, on an open session:
 
 - publishers (``CongestionControl.DROP``) for ``agent/<id>/plan`` and ``agent/<id>/telemetry``;
-- a subscriber on ``agent/*/plan``: every sample is decoded and validated with
-  :func:`protocol.codec.decode_from_key` (type for the key, sender = id in the key), checked
-  for a plausible start time, converted and offered to the neighbour table;
+- a subscriber on ``agent/*/plan`` into a ring buffer held by zenoh (``PLAN_BUFFER``
+  samples, the oldest dropped when full; no Python callback per sample): :meth:`poll`,
+  which the runtime calls at the start of every period, drains it; every sample is decoded
+  and validated with :func:`protocol.codec.decode_from_key` (type for the key, sender = id
+  in the key), checked for a plausible start time, converted and offered to the neighbour
+  table. A plan that arrives during a period is therefore used from the next one, as it
+  would be anyway: plans are read only when planning;
 - the liveliness token ``alive/agent/<id>`` and a liveliness subscriber (with history) on
   ``alive/agent/*``: PUT marks a neighbour alive, DELETE marks it lost (held obstacle);
 - subscribers on ``mission/*`` and ``control``: latest valid value wins. Another agent's
@@ -14,8 +18,9 @@ Declares, on an open session:
   ``seq = -1``, so that the agent's first real plan replaces it).
 
 Every rejected sample is counted in a :class:`~protocol.codec.DropCounter` by reason
-(``invalid``, ``spoofed``, ``stale``, ``future``). Callbacks run on zenoh's threads and
-only decode and store (single assignments or the table's own lock).
+(``invalid``, ``spoofed``, ``stale``, ``future``). The low-rate callbacks (missions,
+control, liveliness) run on zenoh's threads and only decode and store (single assignments
+or the table's own lock).
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ log = logging.getLogger(__name__)
 
 MAX_FUTURE_S = 1.0  # a plan may start at most this far in the receiver's future [s]
 MAX_PAST_S = 30.0  # a plan that started longer ago than this is dropped as stale [s]
+PLAN_BUFFER = 4096  # plan samples zenoh holds between two polls (>> agents x periods)
 
 
 class ZenohTransport:
@@ -80,12 +86,30 @@ class ZenohTransport:
         self._plan_pub = declare_stream_publisher(s, keys.plan_key(sw, me))
         self._tel_pub = declare_stream_publisher(s, keys.telemetry_key(sw, me))
         self._decl += [self._plan_pub, self._tel_pub]
-        self._decl.append(s.declare_subscriber(keys.all_plans_key(sw), self._on_plan))
+        self._plan_sub = s.declare_subscriber(keys.all_plans_key(sw),
+                                              zenoh.handlers.RingChannel(PLAN_BUFFER))
+        self._decl.append(self._plan_sub)
         self._decl.append(s.declare_subscriber(keys.all_missions_key(sw), self._on_mission))
         self._decl.append(s.declare_subscriber(keys.control_key(sw), self._on_control))
         self._decl.append(s.liveliness().declare_subscriber(
             keys.all_alive_key(sw, keys.Role.AGENT), self._on_alive, history=True))
         self._decl.append(s.liveliness().declare_token(keys.alive_key(sw, keys.Role.AGENT, me)))
+
+    def poll(self) -> int:
+        """Decode and offer every plan that arrived since the last call; returns how many
+        samples were taken."""
+        n = 0
+        sub = getattr(self, "_plan_sub", None)
+        while sub is not None and not self._closed:
+            try:
+                sample = sub.try_recv()
+            except zenoh.ZError:
+                break  # undeclared / session closed
+            if sample is None:
+                break
+            self._on_plan(sample)
+            n += 1
+        return n
 
     def publish_plan(self, plan: Plan) -> None:
         self._plan_pub.put(encode(plan))

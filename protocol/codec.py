@@ -94,6 +94,27 @@ def encode(msg: Message) -> bytes:
     return payload
 
 
+def encode_states(senders: list[str], seq: int, stamp_ns: int, positions: np.ndarray,
+                  velocities: np.ndarray, failsafe: np.ndarray) -> list[bytes]:
+    """``encode(State(...))`` for many drones at once, without building (and re-checking)
+    ``State`` objects: the sim's 50 Hz hot path. ``senders`` must be valid ids; positions
+    and velocities (n, 3) and failsafe (n,) are converted here. The bytes are the same as
+    :func:`encode` gives (tested). Non-finite rows raise :class:`ProtocolError`."""
+    pos = np.asarray(positions, dtype=np.float64)
+    vel = np.asarray(velocities, dtype=np.float64)
+    if not (np.isfinite(pos).all() and np.isfinite(vel).all()):
+        raise ProtocolError("State: non-finite position or velocity")
+    pack = msgpack.packb
+    out = []
+    for sender, p, v, fs in zip(senders, pos.tolist(), vel.tolist(), failsafe.tolist(),
+                                strict=True):
+        out.append(pack({"v": SCHEMA_VERSION, "type": "State", "sender": sender, "seq": seq,
+                         "stamp_ns": stamp_ns, "position_m": {"shape": [3], "data": p},
+                         "velocity_m_s": {"shape": [3], "data": v}, "failsafe": bool(fs)},
+                        use_bin_type=True))
+    return out
+
+
 # --------------------------------------------------------------------------- decode
 
 
@@ -213,6 +234,7 @@ _TOPIC_TYPES: dict[str, str] = {
     "plan": "Plan",
     "state": "State",
     "setpoint": "Setpoint",
+    "trajectory": "Plan",
     "telemetry": "Telemetry",
     "mission": "Mission",
     "control": "Control",

@@ -6,6 +6,7 @@ key                                              payload        published by
 ``swarm/<s>/agent/<id>/plan``                    ``Plan``       agent (stream)
 ``swarm/<s>/agent/<id>/state``                   ``State``      sim / vehicle adapter
 ``swarm/<s>/agent/<id>/setpoint``                ``Setpoint``   agent
+``swarm/<s>/agent/<id>/trajectory``              ``Plan``       agent (its vehicle link)
 ``swarm/<s>/agent/<id>/telemetry``               ``Telemetry``  agent
 ``swarm/<s>/mission/<id>``                       ``Mission``    coordinator
 ``swarm/<s>/control``                            ``Control``    coordinator
@@ -43,6 +44,7 @@ __all__ = [
     "all_setpoints_key",
     "all_states_key",
     "all_telemetry_key",
+    "all_trajectories_key",
     "claim_key",
     "claims_key",
     "control_key",
@@ -56,6 +58,7 @@ __all__ = [
     "status_key",
     "swarm_prefix",
     "telemetry_key",
+    "trajectory_key",
     "truth_key",
     "validate_id",
 ]
@@ -72,6 +75,7 @@ class AgentTopic(StrEnum):
     PLAN = "plan"
     STATE = "state"
     SETPOINT = "setpoint"
+    TRAJECTORY = "trajectory"
     TELEMETRY = "telemetry"
 
 
@@ -124,6 +128,12 @@ def state_key(swarm: str, agent_id: str) -> str:
 def setpoint_key(swarm: str, agent_id: str) -> str:
     """``swarm/<s>/agent/<id>/setpoint``: position/velocity/acceleration setpoint."""
     return _agent_key(swarm, agent_id, AgentTopic.SETPOINT)
+
+
+def trajectory_key(swarm: str, agent_id: str) -> str:
+    """``swarm/<s>/agent/<id>/trajectory``: the spline the agent's (simulated) vehicle should
+    track, as a ``Plan``; the vehicle samples it itself instead of taking 50 Hz setpoints."""
+    return _agent_key(swarm, agent_id, AgentTopic.TRAJECTORY)
 
 
 def telemetry_key(swarm: str, agent_id: str) -> str:
@@ -184,6 +194,11 @@ def all_states_key(swarm: str) -> str:
 def all_setpoints_key(swarm: str) -> str:
     """``swarm/<s>/agent/*/setpoint``."""
     return f"{swarm_prefix(swarm)}/agent/*/{AgentTopic.SETPOINT}"
+
+
+def all_trajectories_key(swarm: str) -> str:
+    """``swarm/<s>/agent/*/trajectory``."""
+    return f"{swarm_prefix(swarm)}/agent/*/{AgentTopic.TRAJECTORY}"
 
 
 def all_telemetry_key(swarm: str) -> str:

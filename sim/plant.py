@@ -70,6 +70,15 @@ class Plant:
         self._sp_a[:] = a
         self._sp_time[:] = now
 
+    def set_reference(self, idx: np.ndarray, p: np.ndarray, v: np.ndarray,
+                      a: np.ndarray) -> None:
+        """Move the references of drones ``idx`` (k,) along what they were told to track
+        (arrays (k, 3)), without touching when their last command arrived (the failsafe
+        timer)."""
+        self._sp_p[idx] = p
+        self._sp_v[idx] = v
+        self._sp_a[idx] = a
+
     def place(self, i: int, p: np.ndarray) -> None:
         """Teleport drone ``i`` to ``p`` at rest (scenario set-up only)."""
         self.positions[i] = p

@@ -4,9 +4,13 @@
   wall-clock deadlines; a late step catches up (at most 10 steps at once, then time is
   dropped and counted in ``late_steps``).
 - Publishes each drone's :class:`State` on ``agent/<id>/state`` at ``state_hz`` (>= 50).
-- Subscribes to ``agent/*/setpoint`` (decoded, validated, sender = key id; drops counted):
-  the newest setpoint of a drone is tracked from its arrival time; a drone whose setpoints
-  stop for longer than the plant's failsafe time (0.5 s) brakes to a hover where it is.
+- Subscribes to ``agent/*/trajectory`` (a ``Plan``: the spline the agent's vehicle should
+  fly; held in a ring buffer by zenoh and drained by the plant loop, no Python callback per
+  sample) and ``agent/*/setpoint`` (decoded, validated, sender = key id; drops counted). The
+  newest command of a drone wins: a trajectory is sampled at every plant step on the shared
+  wall clock (the plan's ``t0_ns`` is on it), a setpoint is tracked from its arrival time.
+  A drone whose commands stop for longer than the plant's failsafe time (0.5 s after the
+  last one arrived) brakes to a hover where it is.
 - Subscribes to ``mission/*``: a drone that has not flown yet is placed at the mission's
   start (the coordinator places the drones).
 - Ground truth every plant step: minimum distance over all pairs (so far), violations of
@@ -42,10 +46,11 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from agent.bspline import SplineBasis
 from protocol import keys
-from protocol.codec import DropCounter, decode_sample, encode
+from protocol.codec import DropCounter, decode_sample, encode, encode_states
 from protocol.errors import ProtocolError
-from protocol.messages import Mission, Setpoint, State, Truth
+from protocol.messages import Mission, Plan, Setpoint, Truth
 from protocol.scenario import Scenario, resolve_scenario
 from protocol.session import (
     ZenohConfig,
@@ -126,10 +131,21 @@ class SimProcess:
         self._state_pubs = [declare_stream_publisher(session, keys.state_key(sw, a))
                             for a in self.ids]
         self._truth_pub = declare_stream_publisher(session, keys.truth_key(sw))
+        self._traj_sub = session.declare_subscriber(
+            keys.all_trajectories_key(sw), zenoh.handlers.RingChannel(8 * self.plant.n + 64))
         self._decl: list[Any] = [
+            self._traj_sub,
             session.declare_subscriber(keys.all_setpoints_key(sw), self._on_setpoint),
             session.declare_subscriber(keys.all_missions_key(sw), self._on_mission),
         ]
+        self.trajectories = 0
+        # Per drone, the trajectory it follows: its layout (index into self._layouts; -1 for
+        # none, i.e. setpoint mode), control points, start [s] and newest seq.
+        self._layouts: list[SplineBasis] = []
+        self._traj_layout = np.full(self.plant.n, -1)
+        self._traj_ctrl: list[np.ndarray] = []  # per layout: (n, n_ctrl, 3)
+        self._traj_t0 = np.zeros(self.plant.n)
+        self._traj_seq = np.full(self.plant.n, -1)
         self._seq = 0
         self._emulators: dict[int, Any] = {}
         self.mavlink_ids = cfg.mavlink_set(self.ids)
@@ -165,9 +181,68 @@ class SimProcess:
             return
         now = self.clock()
         with self.lock:
+            self._traj_layout[i] = -1  # the newest command wins
             self.plant.set_setpoint(i, msg.position_m, msg.velocity_m_s, msg.accel_m_s2, now)
             self.flown[i] = True
             self.setpoints += 1
+
+    def _drain_trajectories(self) -> None:
+        """Adopt every trajectory that arrived since the last plant step (newest seq per
+        drone wins); the arrival time restarts the drone's failsafe timer."""
+        while True:
+            try:
+                sample = self._traj_sub.try_recv()
+            except zenoh.ZError:
+                return
+            if sample is None:
+                return
+            msg = self._decode(sample, Plan)
+            if msg is None:
+                continue
+            i = self.index.get(msg.sender)
+            if i is None:
+                self.drops.drop("unknown", f"no drone {msg.sender!r} in {self.scenario.name}")
+                continue
+            if self._mavlink[i]:
+                self.drops.drop("mavlink", f"{msg.sender} is flown over MAVLink only")
+                continue
+            if self._traj_layout[i] >= 0 and msg.seq <= self._traj_seq[i]:
+                continue  # older or repeated
+            layout = SplineBasis(msg.degree, len(msg.ctrl_pts_m), msg.horizon_s)
+            try:
+                k = self._layouts.index(layout)
+            except ValueError:
+                try:
+                    layout.knots  # noqa: B018 - validates degree / n_ctrl / horizon
+                except ValueError as exc:
+                    self.drops.drop("invalid", f"{msg.sender}: trajectory layout: {exc}")
+                    continue
+                self._layouts.append(layout)
+                self._traj_ctrl.append(np.zeros((self.plant.n, layout.n_ctrl, 3)))
+                k = len(self._layouts) - 1
+            basis = self._layouts[k]
+            t0 = msg.t0_ns / 1e9
+            now = self.clock()
+            ctrl = np.array(msg.ctrl_pts_m, dtype=float)
+            p, v, a = basis.evaluate(ctrl, now - t0)
+            with self.lock:
+                self._traj_layout[i] = k
+                self._traj_ctrl[k][i] = ctrl
+                self._traj_t0[i] = t0
+                self._traj_seq[i] = msg.seq
+                self.plant.set_setpoint(i, p, v, a, now)
+                self.flown[i] = True
+                self.trajectories += 1
+
+    def _sample_trajectories(self, t: float) -> None:
+        """Set every trajectory-following drone's reference to its spline at ``t`` [s]
+        (caller holds the lock)."""
+        for k, basis in enumerate(self._layouts):
+            idx = np.flatnonzero(self._traj_layout == k)
+            if len(idx) == 0:
+                continue
+            p, v, a = basis.evaluate_many(self._traj_ctrl[k][idx], t - self._traj_t0[idx])
+            self.plant.set_reference(idx, p, v, a)
 
     def _on_mission(self, sample: zenoh.Sample) -> None:
         msg = self._decode(sample, Mission)
@@ -257,8 +332,10 @@ class SimProcess:
             while not stop.is_set():
                 now = self.clock()
                 n = 0
+                self._drain_trajectories()
                 while t_sim + dt <= now and n < 10:
                     with self.lock:
+                        self._sample_trajectories(t_sim)
                         self.plant.step(dt, t_sim)
                         d, _, _ = min_pair_distance(self.plant.positions)
                     self.min_distance = min(self.min_distance, d)
@@ -287,12 +364,10 @@ class SimProcess:
             fs = self.plant.in_failsafe(t)
         stamp = max(0, round(t * 1e9))
         self._seq += 1
+        payloads = encode_states(self.ids, self._seq, stamp, pos, vel, fs)
         for i, pub in enumerate(self._state_pubs):
-            if self._mavlink[i]:
-                continue  # its agent publishes the vehicle's own state
-            msg = State(sender=self.ids[i], seq=self._seq, stamp_ns=stamp, position_m=pos[i],
-                        velocity_m_s=vel[i], failsafe=bool(fs[i]))
-            pub.put(encode(msg))
+            if not self._mavlink[i]:  # a MAVLink drone's agent publishes its vehicle's state
+                pub.put(payloads[i])
 
     def truth(self, t: float, sim_time: float) -> Truth:
         with self.lock:
@@ -321,6 +396,8 @@ class SimProcess:
                 pass
         self._decl.clear()
         self._state_pubs.clear()
+        self._layouts.clear()
+        self._traj_ctrl.clear()
 
 
 def run(cfg: SimConfig) -> int:
@@ -356,8 +433,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="swarm sim",
         description="Simulate every drone of a scenario in real time (plant at 100 Hz), "
-        "publishing states and ground truth over Zenoh and tracking the agents' setpoints. "
-        "A drone without setpoints for 0.5 s brakes to a hover. Prints 'sim ready' once up.")
+        "publishing states and ground truth over Zenoh and tracking the agents' trajectories "
+        "(or setpoints). A drone without a new command for 0.5 s brakes to a hover. Prints 'sim ready' once up.")
     p.add_argument("scenario", nargs="?", default="paper-8",
                    help="preset, generator (antipodal:N, random:N:SEED) or .toml file")
     p.add_argument("--swarm-id", default="default")

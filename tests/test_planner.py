@@ -103,6 +103,17 @@ def test_conflict_adds_constraint_and_plan_stays_on_its_side():
     assert np.all(res.plan.ctrl[2:] @ hp.w <= hp.beta + 1e-6)
 
 
+def test_slack_penalty_is_exact_far_from_the_goal() -> None:
+    """4 m from the goal the tracking cost pulls hard; a feasible face must still hold
+    without slack (with the earlier linear weight 1e4 the QP paid slack to get closer)."""
+    p, goal = np.array([-1.5, 0.0, 1.0]), np.array([2.5, 0.0, 1.0])
+    nb = NeighbourPrediction("j", np.tile([-0.5, 0.0, 1.0], (16, 1)))  # hovering 1 m ahead
+    res = Planner(PlannerConfig()).plan(p, np.zeros(3), goal, [nb], 0.0)
+    assert res.conflicts == 1 and res.slack_max < 1e-6
+    weak = Planner(replace(PlannerConfig(), eta_linear=1e4)).plan(p, np.zeros(3), goal, [nb], 0.0)
+    assert weak.slack_max > 0.01
+
+
 def test_far_neighbour_adds_no_rows():
     pl = Planner()
     far = NeighbourPrediction("far", np.tile([5.0, 5.0, 1.0], (len(pl.sample_times), 1)))

@@ -677,3 +677,21 @@ def test_drop_counter_is_thread_safe() -> None:
 def test_phase_enum_values() -> None:
     assert [p.value for p in Phase] == ["waiting", "flying", "done", "failed"]
     assert [c.value for c in Command] == ["start", "stop", "land", "hold"]
+
+
+def test_encode_states_matches_encode_of_state_objects() -> None:
+    """The sim's batch encoder gives exactly the bytes of encode(State(...))."""
+    from protocol.codec import encode_states
+
+    rng = np.random.default_rng(3)
+    pos, vel = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
+    fs = np.array([True, False, False, True, False])
+    ids = [f"a{i}" for i in range(5)]
+    got = encode_states(ids, 17, 123456789, pos, vel, fs)
+    want = [encode(State(sender=ids[i], seq=17, stamp_ns=123456789, position_m=pos[i],
+                         velocity_m_s=vel[i], failsafe=bool(fs[i]))) for i in range(5)]
+    assert got == want
+    assert decode(got[3], State).failsafe is True
+    pos[2, 1] = np.nan
+    with pytest.raises(ProtocolError, match="non-finite"):
+        encode_states(ids, 18, 1, pos, vel, fs)

@@ -47,8 +47,9 @@ class FakeVehicle:
         self.clock.t += cost
         return state
 
-    def follow(self, trajectory) -> None:
+    def follow(self, trajectory, plan=None) -> None:
         self.traj = trajectory
+        self.traj_plan = plan
 
     def healthy(self) -> bool:
         return True
@@ -71,6 +72,9 @@ class FakeTransport:
 
     def start(self, sink) -> None:
         self.sink = sink
+
+    def poll(self) -> int:
+        return 0
 
     def publish_plan(self, plan: Plan) -> None:
         self.plans.append(plan)
@@ -179,7 +183,7 @@ def test_mission_sets_goal_and_rebuilds_planner_for_its_bounds() -> None:
     run_for(rt, clock, 0.2)
     assert rt.planner.config.r_min == 0.25 and rt.planner.config.bounds_max == (3, 3, 3)
     assert np.allclose(rt.goal, [0.5, 0.5, 1.0])
-    assert tr.plans[-1].r_safe_m == pytest.approx(0.35)
+    assert tr.plans[-1].r_safe_m == pytest.approx(0.25 + PlannerConfig().margin)
     assert tr.plans[-1].v_max_mps == pytest.approx(np.sqrt(3.0))
 
 
@@ -205,7 +209,7 @@ def test_late_neighbour_plan_is_evaluated_at_its_age_and_stale_one_grows() -> No
 
 def test_lost_neighbour_is_a_fixed_obstacle_and_blocks_a_goal_it_sits_on() -> None:
     rt, veh, _tr, clock = make(goal=(1.0, 0.0, 1.0), wait=False, position=(0.4, 0.0, 1.0))
-    veh.follow = lambda _traj: None  # the vehicle stays where it is, at rest
+    veh.follow = lambda _traj, _plan=None: None  # the vehicle stays where it is, at rest
     now = clock()
     # a1 hovers 0.15 m from our goal, then its liveliness vanishes
     rt._sink.offer(neighbour("a1", 1, now - 0.1, [1.1, 0.1, 1.0]))
@@ -226,7 +230,7 @@ def test_lost_neighbour_is_a_fixed_obstacle_and_blocks_a_goal_it_sits_on() -> No
 
 def test_a_lost_neighbour_far_from_the_goal_does_not_block() -> None:
     rt, veh, _tr, clock = make(goal=(1.0, 0.0, 1.0), wait=False, position=(0.4, 0.0, 1.0))
-    veh.follow = lambda _traj: None
+    veh.follow = lambda _traj, _plan=None: None
     now = clock()
     rt._sink.offer(neighbour("a1", 1, now, [1.0, 0.8, 1.0]))  # 0.8 m from the goal
     rt._sink.mark_lost("a1", now)

@@ -15,6 +15,8 @@ from typing import Protocol
 
 import numpy as np
 
+from protocol.messages import Plan
+
 # A trajectory the vehicle should track: t [s, agent clock] -> (p, v, a), each shape (3,).
 TrajectoryFn = Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
@@ -43,9 +45,11 @@ class Vehicle(Protocol):
     def latest_state(self) -> VehicleState | None:
         """Newest measured state, or None before the first one arrived."""
 
-    def follow(self, trajectory: TrajectoryFn) -> None:
+    def follow(self, trajectory: TrajectoryFn, plan: Plan | None = None) -> None:
         """Track this trajectory from now on; the vehicle streams setpoints sampled from it at
-        its own rate (>= 20 Hz)."""
+        its own rate (>= 20 Hz). ``plan``, when given, is the same trajectory as a wire plan
+        (control points, start time): a vehicle that tracks splines itself (the sim) is
+        sent that instead."""
 
     def healthy(self) -> bool:
         """False once the link to the vehicle is lost."""

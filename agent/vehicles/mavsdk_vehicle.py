@@ -42,6 +42,7 @@ from agent.vehicles.frames import (
     setpoint_world_enu_to_local_ned,
     vector_ned_to_enu,
 )
+from protocol.messages import Plan
 
 EndAction = Literal["land", "hold"]
 
@@ -147,8 +148,9 @@ class MavsdkVehicle:
     def latest_state(self) -> VehicleState | None:
         return self._state
 
-    def follow(self, trajectory: TrajectoryFn) -> None:
-        """Track ``trajectory`` (t [s, agent clock] -> ENU p, v, a) from now on; latest wins."""
+    def follow(self, trajectory: TrajectoryFn, plan: Plan | None = None) -> None:
+        """Track ``trajectory`` (t [s, agent clock] -> ENU p, v, a) from now on; latest wins.
+        PX4 takes setpoints, so ``plan`` is not used: the trajectory is sampled here."""
         self._trajectory = trajectory
 
     def healthy(self) -> bool:

@@ -1,11 +1,22 @@
 """The sim process over Zenoh as a :class:`~agent.vehicles.base.Vehicle`.
 
-State: the sim publishes ``agent/<id>/state`` at >= 50 Hz; the newest valid one wins.
-Setpoints: once :meth:`ZenohSimVehicle.follow` was called, a thread samples the followed
-trajectory on the injected clock at ``setpoint_hz`` (>= 50 Hz, absolute deadlines) and
-publishes position, velocity and acceleration on ``agent/<id>/setpoint`` (DROP congestion
-control: a slow router never blocks the stream). If the stream stops (the agent died or
-froze), the sim's failsafe brakes the drone to a hover after ~0.5 s.
+State: the sim publishes ``agent/<id>/state`` at >= 50 Hz into a small ring buffer held by
+zenoh (no Python callback per sample); :meth:`ZenohSimVehicle.latest_state` drains it and
+the newest valid one wins.
+
+Commands, two ways:
+
+- :meth:`ZenohSimVehicle.follow` with the plan as a wire ``Plan`` (what the runtime does
+  every period): the plan goes once to ``agent/<id>/trajectory`` and the sim samples the
+  spline itself at its plant rate (like a trajectory setpoint on an autopilot). This costs
+  one message per period instead of 50 setpoints a second, on both sides.
+- ``follow`` with a bare trajectory function (e.g. "hold here"): a thread samples it on the
+  injected clock at ``setpoint_hz`` (>= 50 Hz, absolute deadlines) and publishes position,
+  velocity and acceleration on ``agent/<id>/setpoint``.
+
+Both use DROP congestion control (a slow router never blocks them). If the commands stop
+(the agent died or froze), the sim's failsafe brakes the drone to a hover ~0.5 s after the
+last one.
 
 Frames: world ENU [m]; clock: the shared wall clock [s] (the sim stamps states on it).
 """
@@ -25,7 +36,7 @@ from agent.vehicles.base import TrajectoryFn, VehicleError, VehicleState
 from protocol import keys
 from protocol.codec import DropCounter, decode_from_key, encode
 from protocol.errors import ProtocolError
-from protocol.messages import Setpoint, State
+from protocol.messages import Plan, Setpoint, State
 from protocol.session import declare_stream_publisher
 
 __all__ = ["ZenohSimVehicle"]
@@ -61,7 +72,9 @@ class ZenohSimVehicle:
         self._thread: threading.Thread | None = None
         self._sub: zenoh.Subscriber | None = None
         self._pub: zenoh.Publisher | None = None
+        self._traj_pub: zenoh.Publisher | None = None
         self.setpoints_sent = 0
+        self.trajectories_sent = 0
         self._sp_seq = 0
 
     async def start(self) -> None:
@@ -70,19 +83,31 @@ class ZenohSimVehicle:
         if self._sub is None:
             self._pub = declare_stream_publisher(
                 self.session, keys.setpoint_key(self.swarm, self.agent_id))
+            self._traj_pub = declare_stream_publisher(
+                self.session, keys.trajectory_key(self.swarm, self.agent_id))
             self._sub = self.session.declare_subscriber(
-                keys.state_key(self.swarm, self.agent_id), self._on_state)
+                keys.state_key(self.swarm, self.agent_id), zenoh.handlers.RingChannel(8))
         deadline = time.monotonic() + self.start_timeout_s
-        while self._state is None:
+        while self.latest_state() is None:
             if time.monotonic() > deadline:
                 raise VehicleError(
                     f"no state for {self.agent_id!r} from the sim within "
                     f"{self.start_timeout_s:.0f} s (is `swarm sim` running with this drone?)")
             await asyncio.sleep(0.02)
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._stream, name=f"setpoints-{self.agent_id}",
-                                            daemon=True)
-            self._thread.start()
+
+    def _drain(self) -> None:
+        """Take every state sample zenoh holds for us (at most the ring's size)."""
+        sub = self._sub
+        if sub is None:
+            return
+        while True:
+            try:
+                sample = sub.try_recv()
+            except zenoh.ZError:
+                return  # undeclared / session closed
+            if sample is None:
+                return
+            self._on_state(sample)
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         try:
@@ -99,12 +124,26 @@ class ZenohSimVehicle:
         self._state = VehicleState(np.array(msg.position_m), np.array(msg.velocity_m_s), stamp)
 
     def latest_state(self) -> VehicleState | None:
+        self._drain()
         return self._state
 
-    def follow(self, trajectory: TrajectoryFn) -> None:
+    def follow(self, trajectory: TrajectoryFn, plan: Plan | None = None) -> None:
+        if plan is not None and self._traj_pub is not None:
+            self._traj = None  # the setpoint thread (if any) goes quiet
+            try:
+                self._traj_pub.put(encode(plan))
+                self.trajectories_sent += 1
+            except zenoh.ZError:
+                pass  # session closed
+            return
         self._traj = trajectory
+        if self._thread is None and self._pub is not None:
+            self._thread = threading.Thread(target=self._stream, name=f"setpoints-{self.agent_id}",
+                                            daemon=True)
+            self._thread.start()
 
     def healthy(self) -> bool:
+        self._drain()
         s = self._state
         return s is not None and self.clock() - s.stamp < self.state_timeout_s
 
@@ -139,10 +178,10 @@ class ZenohSimVehicle:
         if self._thread is not None:
             await asyncio.to_thread(self._thread.join, 1.0)
             self._thread = None
-        for d in (self._sub, self._pub):
+        for d in (self._sub, self._pub, self._traj_pub):
             if d is not None:
                 try:
                     d.undeclare()
                 except zenoh.ZError:
                     pass
-        self._sub = self._pub = None
+        self._sub = self._pub = self._traj_pub = None
