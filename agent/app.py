@@ -23,9 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import gc
 import logging
-import os
 import signal
 import sys
 import time
@@ -240,7 +238,4 @@ def run(cfg: AgentConfig) -> int:
             cfg, claim = _claim(cfg, session)
             stack.callback(claim.release)
             runtime_config(cfg)
-        if os.environ.get("SWARM_GC_FREEZE", "1") == "1":
-            gc.collect()
-            gc.freeze()
         return asyncio.run(_main(cfg, session))
