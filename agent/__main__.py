@@ -7,7 +7,7 @@ import sys
 from collections.abc import Sequence
 
 from protocol.errors import SwarmError
-from protocol.session import add_zenoh_arguments, zenoh_config_from_args
+from protocol.session import ZenohConfig, add_zenoh_arguments, zenoh_config_from_args
 
 
 def _vec3(text: str) -> tuple[float, float, float]:
@@ -53,6 +53,13 @@ def build_parser() -> argparse.ArgumentParser:
     add_zenoh_arguments(p)
     p.add_argument("--lease", type=float, default=2.0,
                    help="zenoh link lease [s]: a frozen agent is noticed after this long")
+    p.add_argument("--keep-alive", type=int, default=None, metavar="N",
+                   help="zenoh keep-alives per lease (default zenoh's 4); on a lossy radio "
+                   "use a longer lease and more of them, e.g. --lease 6 --keep-alive 12")
+    p.add_argument("--vehicle-connect", metavar="ENDPOINT", default=None,
+                   help="--vehicle sim: reach the sim's vehicle link at this endpoint (its "
+                   "--vehicle-listen) with a second zenoh session, instead of through the "
+                   "swarm's router; stands for a drone's onboard link, off the radio")
     return p
 
 
@@ -61,7 +68,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     from agent.app import AgentConfig, run
 
     try:
-        zc = zenoh_config_from_args(args, lease_s=args.lease)
+        zc = zenoh_config_from_args(args, lease_s=args.lease, keep_alive=args.keep_alive)
+        vz = None
+        if args.vehicle_connect is not None:
+            if args.vehicle != "sim":
+                raise SwarmError("--vehicle-connect is for --vehicle sim only")
+            vz = ZenohConfig.from_cli("client", connect=args.vehicle_connect, lease_s=2.0)
         if args.takeoff_alt < 0:
             raise SwarmError(f"--takeoff-alt: {args.takeoff_alt} < 0")
         if not args.link_timeout > 0:
@@ -72,7 +84,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                           setpoint_hz=args.setpoint_hz,
                           takeoff_alt_m=args.takeoff_alt or None,
                           end_action=args.end_action, link_timeout_s=args.link_timeout,
-                          claim_timeout_s=args.claim_timeout)
+                          claim_timeout_s=args.claim_timeout, vehicle_zenoh=vz)
         return run(cfg)
     except (SwarmError, ValueError) as exc:
         print(f"swarm agent: error: {exc}", file=sys.stderr, flush=True)

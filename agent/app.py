@@ -71,6 +71,7 @@ class AgentConfig:
     planner_overrides: dict[str, Any] = field(default_factory=dict)
     connect_timeout_s: float = 30.0  # keep trying to reach the router this long [s]
     claim_timeout_s: float | None = None  # --id auto: give up after this long (None: wait)
+    vehicle_zenoh: ZenohConfig | None = None  # sim vehicle on its own session (onboard link)
 
 
 def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> Vehicle:
@@ -149,7 +150,7 @@ async def _announce_lost(runtime: AgentRuntime, vehicle: Vehicle, clock: Callabl
         await asyncio.sleep(0.1)
 
 
-async def _main(cfg: AgentConfig, session: Any) -> int:
+async def _main(cfg: AgentConfig, session: Any, vehicle_session: Any = None) -> int:
     from agent.zenoh_transport import ZenohTransport
 
     clock = time.time  # plans carry wall-clock t0: one clock for every process on the host
@@ -158,7 +159,7 @@ async def _main(cfg: AgentConfig, session: Any) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     transport = ZenohTransport(session, cfg.swarm, cfg.agent_id, clock)
-    vehicle = make_vehicle(cfg, session, clock)
+    vehicle = make_vehicle(cfg, session if vehicle_session is None else vehicle_session, clock)
     runtime = AgentRuntime(runtime_config(cfg), vehicle, transport, clock)
     relay: asyncio.Task[None] | None = None
     try:
@@ -213,6 +214,20 @@ def _claim(cfg: AgentConfig, session: Any) -> tuple[AgentConfig, Any]:
     return replace(cfg, agent_id=claim.agent_id), claim
 
 
+def _open_retrying(stack: contextlib.ExitStack, zc: ZenohConfig, deadline: float,
+                   who: str) -> Any:
+    """Open a session (closed with ``stack``), retrying until ``deadline`` [monotonic s]:
+    the router or the sim may not be up yet."""
+    while True:
+        try:
+            return stack.enter_context(open_session(zc))
+        except ConfigError as exc:  # nobody listening yet, or a loaded host: retry, bounded
+            if time.monotonic() > deadline:
+                raise
+            log.warning("%s: %s; retrying", who, exc)
+            time.sleep(0.5)
+
+
 def run(cfg: AgentConfig) -> int:
     """Run one agent until SIGINT/SIGTERM; returns the exit code."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
@@ -225,17 +240,14 @@ def run(cfg: AgentConfig) -> int:
         runtime_config(cfg)  # fail fast on a bad scenario or id, before touching the network
     with contextlib.ExitStack() as stack:
         deadline = time.monotonic() + cfg.connect_timeout_s
-        while True:
-            try:
-                session = stack.enter_context(open_session(cfg.zenoh))
-                break
-            except ConfigError as exc:  # no router yet, or a loaded host: retry, bounded
-                if time.monotonic() > deadline:
-                    raise
-                log.warning("%s: %s; retrying", cfg.agent_id, exc)
-                time.sleep(0.5)
+        session = _open_retrying(stack, cfg.zenoh, deadline, cfg.agent_id)
         if auto:
             cfg, claim = _claim(cfg, session)
             stack.callback(claim.release)
             runtime_config(cfg)
-        return asyncio.run(_main(cfg, session))
+        vehicle_session = None
+        if cfg.vehicle_zenoh is not None:
+            vehicle_session = _open_retrying(stack, cfg.vehicle_zenoh,
+                                             time.monotonic() + cfg.connect_timeout_s,
+                                             cfg.agent_id)
+        return asyncio.run(_main(cfg, session, vehicle_session))

@@ -73,7 +73,10 @@ class NeighbourTable:
                 return False
             lost_at = cur.lost_at if cur is not None else None
             hold = cur.hold if cur is not None else None
-            if plan.status in ("ok", "fallback"):
+            # A live plan revives a lost neighbour only if it was made after the loss: the
+            # last plans a dying agent sent can still arrive after its liveliness vanished.
+            if plan.status in ("ok", "fallback", "brake") and (
+                    lost_at is None or plan.t0 > lost_at):
                 lost_at, hold = None, None
             self._entries[plan.sender] = _Entry(plan, basis, lost_at, hold)
             self.accepted += 1

@@ -11,6 +11,13 @@ coordinator's ``start``, or after ``stop``/``hold``/``land``, *holds*: it keeps 
 with its hold point as the goal (so it still gives way) and publishes those plans with
 status ``hold``, so that the others avoid it.
 
+Plan time: a plan's control points are pinned to the measured position and velocity, so the
+plan starts at the state's stamp (when it was measured), not at ``now``, whenever that
+state is at most ``max_state_age_s`` old (the shared wall clock stamps both). A vehicle link
+with latency then gets a plan that agrees with where the drone was, and samples it at the
+current time; planning from a 0.3 s old state as if it were current made the drones lag
+their plans and circle their goals (the scorecard's 300 ms delay case).
+
 Lost neighbours: the neighbour table holds a neighbour whose liveliness vanished at its
 predicted position. A vehicle that stops receiving setpoints keeps tracking its last one
 (position with velocity feed-forward) until its failsafe brakes it, so it can end up
@@ -66,6 +73,8 @@ class RuntimeConfig:
     blocked_after_s: float = 2.0  # report blocked_by after this long stopped near it [s]
     blocked_speed_mps: float = 0.1  # "stopped": slower than this [m/s]
     vehicle_loss_final: bool = False  # an unhealthy vehicle (after a healthy one) is lost
+    plan_at_state_time: bool = True  # plans start at the state's stamp (see the module doc)
+    max_state_age_s: float = 1.0  # ... if it is at most this old; else at ``now``
 
 
 @dataclass(frozen=True)
@@ -141,6 +150,8 @@ class AgentRuntime:
         self.vehicle_lost_at: float | None = None  # when the own vehicle was declared lost
         self._lost_point: np.ndarray | None = None
         self._state_stamp = 0.0
+        self.fallbacks = 0  # periods whose QP was not solved (the plan brakes)
+        self._fallback_logged = -math.inf
 
     # ------------------------------------------------------------------ lifecycle
     def start_transport(self) -> None:
@@ -287,7 +298,13 @@ class AgentRuntime:
                 self._hold = pos.copy()
             target = self._hold
         assert target is not None
-        preds = self.table.predictions(now, self.planner.sample_times)
+        # The plan starts where and when the drone was measured: a state that took a while to
+        # arrive (a slow vehicle link) still gives a plan that agrees with the drone's past,
+        # and whoever samples the plan at the current time finds the drone on it.
+        age = now - state.stamp
+        t_plan = state.stamp if (self.config.plan_at_state_time
+                                 and 0.0 <= age <= self.config.max_state_age_s) else now
+        preds = self.table.predictions(t_plan, self.planner.sample_times)
         lost_ids = set(self._sink.lost_at)
         lost_ids |= {k for k, v in list(self._sink.last.items()) if v.status == "lost"
                      and v.seq >= 0}
@@ -296,16 +313,26 @@ class AgentRuntime:
             if not p.cooperative and p.id in lost_ids else p
             for p in preds
         ]
-        obstacles = preds + self._lost_obstacles(now)
-        result = self.planner.plan(pos, vel, target, obstacles, now)
-        if result.status != "ok":
+        obstacles = preds + self._lost_obstacles(t_plan)
+        result = self.planner.plan(pos, vel, target, obstacles, t_plan)
+        if result.status == "fallback":
+            self.fallbacks += 1
+            if now - self._fallback_logged >= 5.0:
+                self._fallback_logged = now
+                log.warning("%s: QP not solved (%s) with %d neighbours constrained; braking "
+                            "(%d fallbacks so far)", self.config.agent_id,
+                            result.solver_status, result.conflicts, self.fallbacks)
+        if result.status == "brake":
+            status = PlanStatus.BRAKE
+        elif result.status != "ok":
             status = PlanStatus.FALLBACK
         else:
             status = PlanStatus.OK if flying else PlanStatus.HOLD
         now_ns = max(0, round(now * 1e9))
         plan_msg = Plan(
             sender=self.config.agent_id, seq=self.plan_seq, stamp_ns=now_ns,
-            ctrl_pts_m=result.plan.ctrl, t0_ns=now_ns, horizon_s=cfg.horizon_s,
+            ctrl_pts_m=result.plan.ctrl, t0_ns=max(0, round(t_plan * 1e9)),
+            horizon_s=cfg.horizon_s,
             degree=cfg.degree, r_safe_m=cfg.r_plan,
             v_max_mps=float(np.linalg.norm(cfg.v_max)), status=status,
         )

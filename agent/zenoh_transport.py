@@ -12,10 +12,12 @@ Declares, on an open session:
   would be anyway: plans are read only when planning;
 - the liveliness token ``alive/agent/<id>`` and a liveliness subscriber (with history) on
   ``alive/agent/*``: PUT marks a neighbour alive, DELETE marks it lost (held obstacle);
-- subscribers on ``mission/*`` and ``control``: latest valid value wins. Another agent's
-  mission also tells where its drone waits before its agent's first plan arrives: it is
-  offered to the table as a fixed obstacle at the mission's start (status ``lost``,
-  ``seq = -1``, so that the agent's first real plan replaces it).
+- a subscriber on ``mission/*`` (a ring buffer drained by :meth:`poll`, like plans) and a
+  callback subscriber on ``control``: latest valid value wins. Another agent's mission also
+  tells where its drone waits before its agent's first plan arrives: it is offered to the
+  table as a fixed obstacle at the mission's start (status ``lost``, ``seq = -1``, so that
+  the agent's first real plan replaces it); once that agent's plans arrive, its missions
+  are skipped without decoding.
 
 Every rejected sample is counted in a :class:`~protocol.codec.DropCounter` by reason
 (``invalid``, ``spoofed``, ``stale``, ``future``). The low-rate callbacks (missions,
@@ -89,26 +91,30 @@ class ZenohTransport:
         self._plan_sub = s.declare_subscriber(keys.all_plans_key(sw),
                                               zenoh.handlers.RingChannel(PLAN_BUFFER))
         self._decl.append(self._plan_sub)
-        self._decl.append(s.declare_subscriber(keys.all_missions_key(sw), self._on_mission))
+        self._mission_sub = s.declare_subscriber(keys.all_missions_key(sw),
+                                                 zenoh.handlers.RingChannel(PLAN_BUFFER))
+        self._decl.append(self._mission_sub)
         self._decl.append(s.declare_subscriber(keys.control_key(sw), self._on_control))
         self._decl.append(s.liveliness().declare_subscriber(
             keys.all_alive_key(sw, keys.Role.AGENT), self._on_alive, history=True))
         self._decl.append(s.liveliness().declare_token(keys.alive_key(sw, keys.Role.AGENT, me)))
 
     def poll(self) -> int:
-        """Decode and offer every plan that arrived since the last call; returns how many
+        """Take every mission and plan that arrived since the last call (missions first:
+        a drone's mission is its obstacle only until its first plan); returns how many
         samples were taken."""
         n = 0
-        sub = getattr(self, "_plan_sub", None)
-        while sub is not None and not self._closed:
-            try:
-                sample = sub.try_recv()
-            except zenoh.ZError:
-                break  # undeclared / session closed
-            if sample is None:
-                break
-            self._on_plan(sample)
-            n += 1
+        for sub, handle in ((getattr(self, "_mission_sub", None), self._on_mission),
+                            (getattr(self, "_plan_sub", None), self._on_plan)):
+            while sub is not None and not self._closed:
+                try:
+                    sample = sub.try_recv()
+                except zenoh.ZError:
+                    break  # undeclared / session closed
+                if sample is None:
+                    break
+                handle(sample)
+                n += 1
         return n
 
     def publish_plan(self, plan: Plan) -> None:
@@ -160,10 +166,13 @@ class ZenohTransport:
             sink.offer(neighbour_plan_from_wire(msg))
 
     def _on_mission(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if key.rpartition("/")[2] in self._planned:
+            return  # another drone that plans already: its mission no longer matters here
         msg = self._decode(sample, Mission)
         if msg is None:
             return
-        target = keys.agent_id_from_key(str(sample.key_expr), self.swarm)
+        target = keys.agent_id_from_key(key, self.swarm)
         if target == self.agent_id:
             self._mission = msg
             return

@@ -25,6 +25,7 @@ class AgentStats:
     max_plan_age_s: float = 0.0
     invalid_dropped: int = 0
     fallbacks: int = 0
+    brakes: int = 0
     blocked_by: str = ""
     reported_arrived: bool = False
     seen: bool = False  # liveliness token ever seen
@@ -46,6 +47,7 @@ class AgentStats:
         self.max_plan_age_s = max(self.max_plan_age_s, float(tel.oldest_plan_age_s))
         self.invalid_dropped = int(tel.invalid_dropped)
         self.fallbacks += tel.status == "fallback"
+        self.brakes += tel.status == "brake"
         self.blocked_by = str(tel.blocked_by)
         self.reported_arrived = bool(tel.arrived)
         if tel.status == "lost":
@@ -116,6 +118,7 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
             "max_neighbour_plan_age_s": st.max_plan_age_s,
             "invalid_dropped": st.invalid_dropped,
             "fallbacks": st.fallbacks,
+            "brakes": st.brakes,
             "failsafe": aid in rec.failsafe_seen,
         })
     arrived = sum(p["arrived"] for p in per_agent)
@@ -140,6 +143,7 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
         "qp_ms_p99": qp_p99,
         "max_slack": max((rec.agents[a].slack_max for a in rec.ids), default=0.0),
         "fallbacks": sum(p["fallbacks"] for p in per_agent),
+        "brakes": sum(p["brakes"] for p in per_agent),
         "lost": lost,
         "blocked": blocked,
         "periods": periods,

@@ -76,6 +76,8 @@ class PlanStatus(StrEnum):
     """Nominal plan from the MPC."""
     FALLBACK = "fallback"
     """Solver failed; the agent is following a safe fallback (e.g. braking) plan."""
+    BRAKE = "brake"
+    """A constrained neighbour's plan is too old to plan around: braking to a stop."""
     HOLD = "hold"
     """Holding position on command."""
     LANDED = "landed"

@@ -86,6 +86,8 @@ class ZenohConfig:
         endpoints only, so tests and multi-swarm hosts never cross-talk).
     :ivar lease_s: link lease [s]: a link that stays silent this long is closed, and with
         it the remote's liveliness tokens. ``None``: zenoh's default (10 s).
+    :ivar keep_alive: keep-alive messages per lease (zenoh's default 4); more of them keep
+        a lossy link's lease from expiring when a few are lost.
     :ivar config_file: base zenoh config file (json5) the settings above are written over;
         ``None``: ``$SWARM_ZENOH_CONFIG`` if set, else zenoh's defaults.
     """
@@ -96,6 +98,7 @@ class ZenohConfig:
     multicast_scouting: bool = False
     lease_s: float | None = None
     config_file: str | None = None
+    keep_alive: int | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -115,6 +118,9 @@ class ZenohConfig:
             or not 0.1 <= self.lease_s <= 3600.0
         ):
             raise ConfigError(f"ZenohConfig.lease_s: {self.lease_s!r} outside [0.1, 3600] s")
+        if self.keep_alive is not None and (type(self.keep_alive) is not int
+                                            or not 1 <= self.keep_alive <= 100):
+            raise ConfigError(f"ZenohConfig.keep_alive: {self.keep_alive!r} outside 1..100")
 
     @classmethod
     def from_cli(
@@ -126,6 +132,7 @@ class ZenohConfig:
         multicast_scouting: bool = False,
         lease_s: float | None = None,
         config_file: str | None = None,
+        keep_alive: int | None = None,
     ) -> ZenohConfig:
         """Build from command-line values; ``listen``/``connect`` are comma-separated.
 
@@ -138,6 +145,7 @@ class ZenohConfig:
             multicast_scouting=multicast_scouting,
             lease_s=lease_s,
             config_file=config_file,
+            keep_alive=keep_alive,
         )
 
     def apply(self, conf: zenoh.Config) -> zenoh.Config:
@@ -149,6 +157,8 @@ class ZenohConfig:
             conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
             if self.lease_s is not None:
                 conf.insert_json5("transport/link/tx/lease", str(round(self.lease_s * 1000)))
+            if self.keep_alive is not None:
+                conf.insert_json5("transport/link/tx/keep_alive", str(self.keep_alive))
         except zenoh.ZError as exc:
             raise ConfigError(f"zenoh rejected the configuration: {exc}") from None
         return conf
@@ -245,8 +255,10 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
                         "above override it (default: $SWARM_ZENOH_CONFIG)")
 
 
-def zenoh_config_from_args(args: argparse.Namespace, lease_s: float | None = None) -> ZenohConfig:
+def zenoh_config_from_args(args: argparse.Namespace, lease_s: float | None = None,
+                           keep_alive: int | None = None) -> ZenohConfig:
     """The :class:`ZenohConfig` of options added by :func:`add_zenoh_arguments`."""
     return ZenohConfig.from_cli(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect,
-                                lease_s=lease_s, config_file=args.zenoh_config)
+                                lease_s=lease_s, config_file=args.zenoh_config,
+                                keep_alive=keep_alive)
 

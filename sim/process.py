@@ -35,6 +35,7 @@ then holds it).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
 import threading
@@ -57,6 +58,7 @@ from protocol.session import (
     add_zenoh_arguments,
     declare_stream_publisher,
     open_session,
+    parse_endpoints,
     zenoh_config_from_args,
 )
 from protocol.signals import stop_on_signals
@@ -82,6 +84,7 @@ class SimConfig:
     mavlink: bool = False  # serve every drone as a MAVLink vehicle on UDP base + i
     mavlink_ids: tuple[str, ...] = ()  # ... or only these drones
     mavlink_base_port: int = 14540
+    vehicle_listen: tuple[str, ...] = ()  # own session for the vehicle link (states, commands)
     refuse_arming: tuple[str, ...] = ()  # MAVLink drones whose arming is denied (tests)
     drop_link: tuple[tuple[str, float], ...] = ()  # (id, s after entering OFFBOARD)
 
@@ -109,7 +112,8 @@ class SimProcess:
     """The plant, its ground truth and its Zenoh endpoints (no signal handling here)."""
 
     def __init__(self, cfg: SimConfig, scenario: Scenario, session: zenoh.Session,
-                 clock: Callable[[], float] = time.time) -> None:
+                 clock: Callable[[], float] = time.time,
+                 vehicle_session: zenoh.Session | None = None) -> None:
         if cfg.step_hz < 50 or cfg.state_hz < 50:
             raise ValueError("step_hz and state_hz must be >= 50")
         self.cfg = cfg
@@ -128,14 +132,15 @@ class SimProcess:
         self.late_steps = 0
         self.setpoints = 0
         sw = cfg.swarm
-        self._state_pubs = [declare_stream_publisher(session, keys.state_key(sw, a))
+        vs = session if vehicle_session is None else vehicle_session  # the vehicle link
+        self._state_pubs = [declare_stream_publisher(vs, keys.state_key(sw, a))
                             for a in self.ids]
         self._truth_pub = declare_stream_publisher(session, keys.truth_key(sw))
-        self._traj_sub = session.declare_subscriber(
+        self._traj_sub = vs.declare_subscriber(
             keys.all_trajectories_key(sw), zenoh.handlers.RingChannel(8 * self.plant.n + 64))
         self._decl: list[Any] = [
             self._traj_sub,
-            session.declare_subscriber(keys.all_setpoints_key(sw), self._on_setpoint),
+            vs.declare_subscriber(keys.all_setpoints_key(sw), self._on_setpoint),
             session.declare_subscriber(keys.all_missions_key(sw), self._on_mission),
         ]
         self.trajectories = 0
@@ -245,6 +250,9 @@ class SimProcess:
             self.plant.set_reference(idx, p, v, a)
 
     def _on_mission(self, sample: zenoh.Sample) -> None:
+        i = self.index.get(str(sample.key_expr).rpartition("/")[2])
+        if i is not None and self.flown[i]:
+            return  # placed only before it flies: skip decoding (64 missions a second)
         msg = self._decode(sample, Mission)
         if msg is None:
             return
@@ -404,8 +412,14 @@ def run(cfg: SimConfig) -> int:
     """Run the sim until SIGINT/SIGTERM (main thread: installs signal handlers)."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     scenario = resolve_scenario(cfg.scenario)
-    with stop_on_signals() as stop, open_session(cfg.zenoh) as session:
-        sim = SimProcess(cfg, scenario, session)
+    with contextlib.ExitStack() as stack:
+        stop = stack.enter_context(stop_on_signals())
+        session = stack.enter_context(open_session(cfg.zenoh))
+        vehicle_session = None
+        if cfg.vehicle_listen:
+            vehicle_session = stack.enter_context(open_session(ZenohConfig(
+                mode="router", listen=list(cfg.vehicle_listen))))
+        sim = SimProcess(cfg, scenario, session, vehicle_session=vehicle_session)
         if sim.mavlink_ids:
             sim.enable_mavlink()
 
@@ -434,7 +448,8 @@ def main(argv: list[str] | None = None) -> int:
         prog="swarm sim",
         description="Simulate every drone of a scenario in real time (plant at 100 Hz), "
         "publishing states and ground truth over Zenoh and tracking the agents' trajectories "
-        "(or setpoints). A drone without a new command for 0.5 s brakes to a hover. Prints 'sim ready' once up.")
+        "(or setpoints). A drone without a new command for 0.5 s brakes to a hover. Prints "
+        "'sim ready' once up.")
     p.add_argument("scenario", nargs="?", default="paper-8",
                    help="preset, generator (antipodal:N, random:N:SEED) or .toml file")
     p.add_argument("--swarm-id", default="default")
@@ -455,6 +470,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--drop-link", metavar="ID@S", action="append", default=[],
                    help="test hook: drone ID's MAVLink link goes silent S seconds after it "
                    "entered OFFBOARD (repeatable)")
+    p.add_argument("--vehicle-listen", metavar="ENDPOINT", default=None,
+                   help="serve the vehicle link (states, trajectories, setpoints) on this "
+                   "endpoint with a second zenoh session (agents: --vehicle-connect), apart "
+                   "from the swarm's router: a drone's onboard link, off the radio")
     add_zenoh_arguments(p)
     args = p.parse_args(argv)
     from protocol.errors import SwarmError
@@ -475,7 +494,9 @@ def main(argv: list[str] | None = None) -> int:
                         plant=PlantConfig(seed=args.seed), mavlink=args.mavlink,
                         mavlink_ids=_ids(args.mavlink_ids),
                         mavlink_base_port=args.mavlink_base_port,
-                        refuse_arming=_ids(args.refuse_arming), drop_link=tuple(drops))
+                        refuse_arming=_ids(args.refuse_arming), drop_link=tuple(drops),
+                        vehicle_listen=tuple(parse_endpoints(args.vehicle_listen,
+                                                             "--vehicle-listen")))
         return run(cfg)
     except (SwarmError, ValueError) as exc:
         print(f"swarm sim: error: {exc}", file=sys.stderr, flush=True)

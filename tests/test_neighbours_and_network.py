@@ -55,6 +55,21 @@ def test_lost_neighbour_is_held_where_it_was_predicted():
     assert t.predictions(2.0, SAMPLES)[0].cooperative
 
 
+def test_plan_sent_before_the_loss_does_not_revive_a_lost_neighbour():
+    """The last plan of a dying agent may arrive after its liveliness vanished (it waited in
+    the receive buffer): it must not turn the dead drone back into a cooperative neighbour
+    whose plan then ages for ever. A plan made after the loss does revive it."""
+    t = NeighbourTable("me")
+    t.offer(line_plan("j", 1, 0.0, [0, 0, 1], [0.5, 0, 0]))
+    t.mark_lost("j", 1.0)
+    assert t.offer(line_plan("j", 2, 0.8, [0.4, 0, 1], [0.5, 0, 0]))  # sent at 0.8 s
+    pred = t.predictions(5.0, SAMPLES)[0]
+    assert not pred.cooperative and np.allclose(pred.positions, [0.5, 0, 1])
+    assert t.offer(line_plan("j", 3, 1.5, [2.0, 0, 1], [0, 0, 0]))  # made after the loss
+    pred = t.predictions(1.5, SAMPLES)[0]
+    assert pred.cooperative and np.allclose(pred.positions[0], [2.0, 0, 1])
+
+
 def test_network_delay_loss_and_reordering_are_seeded():
     msgs = [line_plan("j", k, 0.2 * k, [0, 0, 1], [0, 0, 0]) for k in range(1, 2001)]
     net = SimNetwork(NetworkSpec(delay_s=0.1, jitter_s=0.3, loss=0.2, seed=4))
