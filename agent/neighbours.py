@@ -10,6 +10,10 @@ Latency and loss policy (see docs/architecture.md, "Delay and loss envelope"):
   grows by its speed bound times the excess age;
 - a neighbour whose liveliness vanished (or that says it is lost or landed) becomes a fixed
   obstacle at its last predicted position (held, not extrapolated) until it reappears.
+  If its newest plan was already stale when the liveliness vanished (the token went with a
+  lease expiry, not with a dead process), its link went silent rather than its process
+  died: its drone may still be flying until its own radio-loss check stops it, so the held
+  obstacle keeps growing like a stale plan, up to ``lost_growth_cap_s`` of excess age.
 """
 
 from __future__ import annotations
@@ -44,14 +48,17 @@ class _Entry:
     basis: SplineBasis
     lost_at: float | None = None
     hold: np.ndarray | None = None
+    silent: bool = False  # its plan was already stale when its liveliness vanished
 
 
 class NeighbourTable:
     """Newest plan per neighbour and the predictions the planner needs."""
 
-    def __init__(self, own_id: str, stale_after_s: float = 0.5) -> None:
+    def __init__(self, own_id: str, stale_after_s: float = 0.5,
+                 lost_growth_cap_s: float = 1.5) -> None:
         self.own_id = own_id
         self.stale_after_s = stale_after_s
+        self.lost_growth_cap_s = lost_growth_cap_s
         self._lock = threading.Lock()
         self._entries: dict[str, _Entry] = {}
         self._bases: dict[tuple[int, int, float], SplineBasis] = {}
@@ -75,10 +82,11 @@ class NeighbourTable:
             hold = cur.hold if cur is not None else None
             # A live plan revives a lost neighbour only if it was made after the loss: the
             # last plans a dying agent sent can still arrive after its liveliness vanished.
+            silent = cur.silent if cur is not None else False
             if plan.status in ("ok", "fallback", "brake") and (
                     lost_at is None or plan.t0 > lost_at):
-                lost_at, hold = None, None
-            self._entries[plan.sender] = _Entry(plan, basis, lost_at, hold)
+                lost_at, hold, silent = None, None, False
+            self._entries[plan.sender] = _Entry(plan, basis, lost_at, hold, silent)
             self.accepted += 1
             return True
 
@@ -90,12 +98,13 @@ class NeighbourTable:
                 return
             e.lost_at = now
             e.hold = self._positions(e, np.array([now]))[0]
+            e.silent = now - e.plan.t0 > self.stale_after_s
 
     def mark_alive(self, sender: str) -> None:
         with self._lock:
             e = self._entries.get(sender)
             if e is not None:
-                e.lost_at, e.hold = None, None
+                e.lost_at, e.hold, e.silent = None, None, False
 
     def forget(self, sender: str) -> None:
         """The coordinator says ``sender`` landed and is out of the way."""
@@ -128,7 +137,11 @@ class NeighbourTable:
                 if hold is None:
                     hold = self._positions(e, np.array([now]))[0]
                 pos = np.repeat(hold[None, :], len(times), 0)
-                out.append(NeighbourPrediction(sender, pos, 0.0, cooperative=False))
+                grow = 0.0
+                if e.silent and e.lost_at is not None:
+                    excess = min(now - e.plan.t0 - self.stale_after_s, self.lost_growth_cap_s)
+                    grow = max(0.0, excess) * e.plan.v_max_mps
+                out.append(NeighbourPrediction(sender, pos, grow, cooperative=False))
                 continue
             age = now - e.plan.t0
             extra = max(0.0, age - self.stale_after_s) * e.plan.v_max_mps

@@ -437,14 +437,8 @@ class Planner:
                 # Too uncertain to plan around (a partition, a stalled link): stop, and let
                 # the neighbours, who see this braking plan, keep clear. Both sides of a
                 # partition stop; a one-sided stall leaves the other side flying around us.
-                fixed = self.fixed_points(position, velocity)
-                plan = Plan(ctrl=self.braking_ctrl(fixed), t0=now, basis=self.basis)
-                self.prev_plan = plan
-                return PlanResult(plan=plan, status=PlanStatus.BRAKE, solver_status="not run",
-                                  qp_ms=0.0, solve_ms=0.0,
-                                  step_ms=(time.perf_counter() - t_start) * 1e3,
-                                  slack_max=0.0, conflicts=k, deadlock=deadlock,
-                                  conflict_ids=conflict_ids)
+                return self.brake(position, velocity, now, conflicts=k, deadlock=deadlock,
+                                  conflict_ids=conflict_ids, t_start=t_start)
         st = self._structure(k)
         fixed = self.fixed_points(position, velocity)
         nf = self.n_free
@@ -524,6 +518,20 @@ class Planner:
                               shape=st.a_matrix.shape)
         return {"P": st.p.copy(), "q": q.copy(), "A": a, "b": st.b.copy(), "n_eq": 0,
                 "obj": self._last_obj}
+
+    def brake(self, position: np.ndarray, velocity: np.ndarray, now: float, *,
+              conflicts: int = 0, deadlock: bool = False, conflict_ids: tuple[str, ...] = (),
+              t_start: float | None = None) -> PlanResult:
+        """The braking plan from the measured state, as a result with status ``brake`` (no
+        QP solved): for a neighbour too uncertain to plan around, or a lost radio."""
+        t_start = time.perf_counter() if t_start is None else t_start
+        fixed = self.fixed_points(np.asarray(position, float), np.asarray(velocity, float))
+        plan = Plan(ctrl=self.braking_ctrl(fixed), t0=now, basis=self.basis)
+        self.prev_plan = plan
+        return PlanResult(plan=plan, status=PlanStatus.BRAKE, solver_status="not run",
+                          qp_ms=0.0, solve_ms=0.0, step_ms=(time.perf_counter() - t_start) * 1e3,
+                          slack_max=0.0, conflicts=conflicts, deadlock=deadlock,
+                          conflict_ids=conflict_ids)
 
     def braking_ctrl(self, fixed: np.ndarray) -> np.ndarray:
         """The fallback: keep the measured position and velocity, brake smoothly to a stop."""

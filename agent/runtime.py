@@ -18,6 +18,12 @@ with latency then gets a plan that agrees with where the drone was, and samples 
 current time; planning from a 0.3 s old state as if it were current made the drones lag
 their plans and circle their goals (the scorecard's 300 ms delay case).
 
+Radio loss: the neighbours hold an agent whose liveliness vanished as a fixed obstacle, which
+is only right if its drone stops. A drone whose vehicle link is onboard keeps flying when
+only its radio fails, so the agent brakes to a hover itself when it has heard nothing from
+the swarm (no neighbour plan, no mission) for ``radio_loss_s``, and plans again once it
+hears the swarm again. A lone agent that never heard anyone is not affected.
+
 Lost neighbours: the neighbour table holds a neighbour whose liveliness vanished at its
 predicted position. A vehicle that stops receiving setpoints keeps tracking its last one
 (position with velocity feed-forward) until its failsafe brakes it, so it can end up
@@ -73,6 +79,7 @@ class RuntimeConfig:
     blocked_after_s: float = 2.0  # report blocked_by after this long stopped near it [s]
     blocked_speed_mps: float = 0.1  # "stopped": slower than this [m/s]
     vehicle_loss_final: bool = False  # an unhealthy vehicle (after a healthy one) is lost
+    radio_loss_s: float = 1.0  # nothing heard from the swarm this long: brake and hover
     plan_at_state_time: bool = True  # plans start at the state's stamp (see the module doc)
     max_state_age_s: float = 1.0  # ... if it is at most this old; else at ``now``
 
@@ -151,6 +158,7 @@ class AgentRuntime:
         self._lost_point: np.ndarray | None = None
         self._state_stamp = 0.0
         self.fallbacks = 0  # periods whose QP was not solved (the plan brakes)
+        self._radio_lost = False
         self._fallback_logged = -math.inf
 
     # ------------------------------------------------------------------ lifecycle
@@ -314,7 +322,20 @@ class AgentRuntime:
             for p in preds
         ]
         obstacles = preds + self._lost_obstacles(t_plan)
-        result = self.planner.plan(pos, vel, target, obstacles, t_plan)
+        heard = self.transport.last_heard()
+        if heard is not None and now - heard > self.config.radio_loss_s:
+            # Our radio is down (or everyone else is): the neighbours will soon hold us as
+            # a fixed obstacle where they last saw us heading, which is only true if we stop.
+            if not self._radio_lost:
+                log.warning("%s: nothing heard from the swarm for %.1f s: braking to a hover "
+                            "until it is heard again", self.config.agent_id, now - heard)
+            self._radio_lost = True
+            result = self.planner.brake(pos, vel, t_plan)
+        else:
+            if self._radio_lost:
+                log.info("%s: the swarm is heard again: planning", self.config.agent_id)
+            self._radio_lost = False
+            result = self.planner.plan(pos, vel, target, obstacles, t_plan)
         if result.status == "fallback":
             self.fallbacks += 1
             if now - self._fallback_logged >= 5.0:

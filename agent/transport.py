@@ -60,6 +60,10 @@ class Transport(Protocol):
     def invalid_dropped(self) -> int:
         """Received messages dropped as invalid, spoofed or stale so far."""
 
+    def last_heard(self) -> float | None:
+        """When [s, shared clock] the swarm was last heard (a neighbour's plan or any
+        mission), or None if never: the runtime's radio-loss check."""
+
     def close(self) -> None:
         """Undeclare everything (idempotent)."""
 

@@ -76,6 +76,7 @@ class ZenohTransport:
         self._decl: list[Any] = []
         self._closed = False
         self.received_plans = 0
+        self.last_rx: float | None = None  # when the last neighbour plan or mission came [s]
         self.peers: set[str] = set()
         self._planned: set[str] = set()  # neighbours whose real plans arrived
 
@@ -132,6 +133,9 @@ class ZenohTransport:
     def invalid_dropped(self) -> int:
         return self.drops.total
 
+    def last_heard(self) -> float | None:
+        return self.last_rx
+
     def close(self) -> None:
         if self._closed:
             return
@@ -160,12 +164,14 @@ class ZenohTransport:
             self.drops.drop("stale", f"{msg.sender}: plan started {now - t0:.1f} s ago")
             return
         self.received_plans += 1
+        self.last_rx = now
         self._planned.add(msg.sender)
         sink = self._sink
         if sink is not None:
             sink.offer(neighbour_plan_from_wire(msg))
 
     def _on_mission(self, sample: zenoh.Sample) -> None:
+        self.last_rx = self.clock()  # the coordinator is heard (radio health; not decoded)
         key = str(sample.key_expr)
         if key.rpartition("/")[2] in self._planned:
             return  # another drone that plans already: its mission no longer matters here

@@ -84,6 +84,20 @@ def _check_direction(direction: str) -> None:
         raise FaultsError(f"direction {direction!r}: expected one of {', '.join(DIRECTIONS)}")
 
 
+def _exempt_match(exempt: Iterable[str]) -> str:
+    """nft match (with a trailing space) for frames neither from nor to ``exempt``; ``""``
+    for none. Raises FaultsError for anything but IPv4 addresses."""
+    ips = sorted(set(exempt))
+    for ip in ips:
+        parts = ip.split(".")
+        if len(parts) != 4 or not all(p.isdigit() and 0 <= int(p) <= 255 for p in parts):
+            raise FaultsError(f"exempt: {ip!r} is not an IPv4 address")
+    if not ips:
+        return ""
+    s = "{ " + ", ".join(ips) + " }"
+    return f"ip saddr != {s} ip daddr != {s} "
+
+
 def _add_rules(testbed: Testbed, rules: list[str]) -> list[int]:
     testbed.ensure_nft_table()
     script = "".join(f"add rule bridge {testbed.table} faults {r}\n" for r in rules)
@@ -116,6 +130,7 @@ def loss(
     direction: str = "both",
     *,
     ip_only: bool = True,
+    exempt: Iterable[str] = (),
 ) -> Fault:
     """Drop ``percent`` % of the frames to/from ``hosts`` at random (independently per frame).
 
@@ -124,13 +139,17 @@ def loss(
         its ACK can then both be lost).
     :param ip_only: only IPv4 frames (default), so ARP keeps working and the loss applies
         to the traffic under test only.
+    :param exempt: IPv4 addresses whose traffic with the hosts is spared: a separate, ideal
+        link (the scorecard's onboard vehicle link between each agent and the sim host).
     """
     names = _hosts(testbed, hosts)
     _check_direction(direction)
     if isinstance(percent, bool) or not 0 <= percent <= 100:
         raise FaultsError(f"loss percent {percent!r} outside 0..100")
     ports = _port_set(testbed, names)
-    match_ip = "ether type ip " if ip_only else ""
+    spared = _exempt_match(exempt)
+    match_ip = "ether type ip " if ip_only or spared else ""
+    match_ip += spared
     threshold = round(percent * 100)
     stmt = f"{match_ip}numgen random mod 10000 < {threshold} counter drop"
     rules = []
@@ -138,7 +157,8 @@ def loss(
         rules.append(f"oifname {ports} {stmt}")
     if direction in ("from", "both"):
         rules.append(f"iifname {ports} {stmt}")
-    fault = Fault("loss", names, {"percent": percent, "direction": direction})
+    fault = Fault("loss", names, {"percent": percent, "direction": direction,
+                                  "exempt": sorted(set(exempt))})
     fault.rule_handles = _add_rules(testbed, rules)
     return _register(testbed, fault)
 
@@ -148,22 +168,28 @@ def partition(
     hosts: str | Iterable[str],
     *,
     keep_internal: bool = False,
+    exempt: Iterable[str] = (),
 ) -> Fault:
     """Cut ``hosts`` off the network: drop every frame to or from their ports (ARP included).
 
     :param keep_internal: the listed hosts still reach one another; only traffic between
         them and the rest of the testbed is dropped (a split into two islands).
+    :param exempt: IPv4 addresses whose traffic with the hosts is spared (see :func:`loss`);
+        then only IPv4 frames are dropped, so ARP keeps the spared link working.
     """
     names = _hosts(testbed, hosts)
     ports = _port_set(testbed, names)
+    spared = _exempt_match(exempt)
+    what = f"ether type ip {spared}" if spared else ""
     if keep_internal:
         rules = [
-            f"iifname {ports} oifname != {ports} counter drop",
-            f"iifname != {ports} oifname {ports} counter drop",
+            f"iifname {ports} oifname != {ports} {what}counter drop",
+            f"iifname != {ports} oifname {ports} {what}counter drop",
         ]
     else:
-        rules = [f"iifname {ports} counter drop", f"oifname {ports} counter drop"]
-    fault = Fault("partition", names, {"keep_internal": keep_internal})
+        rules = [f"iifname {ports} {what}counter drop", f"oifname {ports} {what}counter drop"]
+    fault = Fault("partition", names, {"keep_internal": keep_internal,
+                                       "exempt": sorted(set(exempt))})
     fault.rule_handles = _add_rules(testbed, rules)
     return _register(testbed, fault)
 

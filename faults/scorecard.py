@@ -10,7 +10,13 @@ Each case flies one scenario as a real multi-process swarm inside a fresh
   zenoh subscriber that records when each agent's plans arrive, to measure gaps and how
   fast the plan exchange resumes after a fault);
 - one host per agent (``a0``, ``a1``, ...): ``python -m agent --lease 2``, zenoh client of
-  the router over TCP with an explicit endpoint;
+  the router over TCP with an explicit endpoint (the ``-quic`` faults: QUIC over UDP,
+  ``udp/<router>:7447?rel=1``, with the lossy-radio lease of 6 s and 12 keep-alives);
+- the vehicle link: with ``vehicle_link="onboard"`` (the default) each agent reaches its
+  drone in the sim over a second zenoh session straight to the sim host
+  (``--vehicle-connect tcp/<sim>:7450``, the sim's ``--vehicle-listen``), and the network
+  faults spare that traffic: it stands for the drone's onboard link (companion computer to
+  autopilot), which no radio fault touches. ``"radio"``: through the router like the rest;
 - host ``rogue`` (rogue-publisher case only): :mod:`faults.rogue`.
 
 The fault is applied on the wire or to the processes (:data:`FAULTS`): continuous ones
@@ -75,6 +81,8 @@ __all__ = [
 PREFIX = "swsc"  # testbed namespace prefix of the scorecard
 FAULT_AT_S = 2.0  # timed faults start this long after the coordinator's start [s]
 LEASE_S = 2.0  # agents' zenoh lease [s]
+VEHICLE_PORT = 7450  # the sim's vehicle-link endpoint (onboard vehicle link)
+VEHICLE_LINKS = ("onboard", "radio")
 DEFAULT_SCENARIOS = ("paper-8", "random:16:1")
 _ids = itertools.count()
 
@@ -91,6 +99,10 @@ class FaultSpec:
     :ivar who: ``"one"`` (agent a0) or ``"half"`` (the first half of the agents).
     :ivar length_s: how long a partition or freeze lasts [s].
     :ivar rogue: run the rogue publisher for the whole flight.
+    :ivar transport: the agents' link to the router: ``"tcp"`` or ``"quic"`` (QUIC over
+        UDP; no delay proxy for it).
+    :ivar lease_s: the agents' zenoh lease [s]; ``keep_alive``: keep-alives per lease
+        (None: zenoh's 4).
     """
 
     name: str
@@ -101,6 +113,9 @@ class FaultSpec:
     who: str = "one"
     length_s: float = 3.0
     rogue: bool = False
+    transport: str = "tcp"
+    lease_s: float = LEASE_S
+    keep_alive: int | None = None
 
 
 FAULTS: dict[str, FaultSpec] = {f.name: f for f in (
@@ -112,6 +127,10 @@ FAULTS: dict[str, FaultSpec] = {f.name: f for f in (
     FaultSpec("loss50", "50 % random loss on every agent's port, both ways", loss_pct=50),
     FaultSpec("delay200+loss20", "200 ms +-20 % delay and 20 % loss", delay_ms=200,
               loss_pct=20),
+    FaultSpec("loss20-quic", "20 % loss; agents on QUIC/UDP, lease 6 s, 12 keep-alives",
+              loss_pct=20, transport="quic", lease_s=6.0, keep_alive=12),
+    FaultSpec("loss50-quic", "50 % loss; agents on QUIC/UDP, lease 6 s, 12 keep-alives",
+              loss_pct=50, transport="quic", lease_s=6.0, keep_alive=12),
     FaultSpec("partition1", "agent a0 cut off for 3 s", action="partition"),
     FaultSpec("partition-half", "half of the agents cut off for 3 s", action="partition",
               who="half"),
@@ -337,8 +356,10 @@ class _Case:
     """The processes of one case inside one testbed (all stopped by the testbed)."""
 
     def __init__(self, tb: Testbed, scenario: str, spec: FaultSpec, swarm_id: str,
-                 ids: list[str], report_path: Path, log: Callable[[str], None]) -> None:
+                 ids: list[str], report_path: Path, log: Callable[[str], None],
+                 vehicle_link: str = "onboard") -> None:
         self.tb = tb
+        self.vehicle_link = vehicle_link
         self.scenario = scenario
         self.spec = spec
         self.swarm_id = swarm_id
@@ -356,14 +377,39 @@ class _Case:
     def _popen(self, host: str, name: str, *args: str) -> ManagedProcess:
         return self.tb.host(host).popen(python_argv(*args), name=name, env=child_env())
 
+    def exempt(self) -> list[str]:
+        """Addresses the network faults spare: the sim host, for an onboard vehicle link."""
+        return [self.tb.host("sim").ip] if self.vehicle_link == "onboard" else []
+
+    def _start_router(self) -> ManagedProcess:
+        extra = (["--listen", f"udp/{self.tb.host('router').ip}:7447?rel=1"]
+                 if self.spec.transport == "quic" else [])
+        return start_router(self.tb, extra_args=extra)
+
+    def _agent_net(self, a: str) -> list[str]:
+        spec, tb = self.spec, self.tb
+        if spec.transport == "quic":
+            net = ["--zenoh-mode", "client", "--zenoh-connect",
+                   f"udp/{tb.host('router').ip}:7447?rel=1"]
+        else:
+            net = zenoh_client_args(tb, a, via_proxy=self.proxy or False)
+        net += ["--lease", str(spec.lease_s)]
+        if spec.keep_alive is not None:
+            net += ["--keep-alive", str(spec.keep_alive)]
+        if self.vehicle_link == "onboard":
+            net += ["--vehicle-connect", f"tcp/{tb.host('sim').ip}:{VEHICLE_PORT}"]
+        return net
+
     def start(self, timeout_s: float) -> None:
         tb, sid = self.tb, self.swarm_id
-        self.router = start_router(tb)
+        self.router = self._start_router()
         if self.spec.delay_ms > 0:
             self.proxy = start_proxy(tb, "router", delay_ms=self.spec.delay_ms,
                                      jitter_ms=0.2 * self.spec.delay_ms)
+        vehicle = (["--vehicle-listen", f"tcp/{tb.host('sim').ip}:{VEHICLE_PORT}"]
+                   if self.vehicle_link == "onboard" else [])
         sim = self.sim = self._popen("sim", "sim", "-m", "sim", self.scenario, "--swarm-id",
-                                     sid, *zenoh_client_args(tb, "sim"))
+                                     sid, *vehicle, *zenoh_client_args(tb, "sim"))
         self.monitor = self._popen("sim", "monitor", "-c", MONITOR, router_endpoint(tb), sid)
         sim.wait_for_line("sim ready", timeout=60)
         self.monitor.wait_for_line("monitor ready", timeout=60)
@@ -380,8 +426,7 @@ class _Case:
         for a in self.ids:
             self.agents[a] = self._popen(
                 a, f"agent-{a}", "-m", "agent", "--id", a, "--scenario", self.scenario,
-                "--swarm-id", sid, "--lease", str(LEASE_S),
-                *zenoh_client_args(tb, a, via_proxy=self.proxy or False))
+                "--swarm-id", sid, *self._agent_net(a))
         self.coord.wait_for_line("run started", timeout=timeout_s)
 
     def victims(self) -> list[str]:
@@ -404,7 +449,8 @@ class _Case:
         victims = self.victims()
         events["fault_start"] = time.time()
         if spec.action == "partition":
-            cut = nft.partition(tb, victims, keep_internal=len(victims) > 1)
+            cut = nft.partition(tb, victims, keep_internal=len(victims) > 1,
+                                exempt=self.exempt())
             time.sleep(spec.length_s)
             nft.heal(tb, cut)
         elif spec.action == "kill":
@@ -414,7 +460,7 @@ class _Case:
             for v in victims:
                 sigstop(self.agents[v], spec.length_s)
         elif spec.action == "router":
-            self.router = restart(lambda: start_router(tb), self.router)
+            self.router = restart(self._start_router, self.router)
         events["fault_end"] = time.time()
         self.log(f"    {spec.name} applied to {','.join(victims)} at "
                  f"t={events['fault_start'] - events['start']:.1f} s, over at "
@@ -449,8 +495,9 @@ class _Case:
 
 
 def run_case(scenario: str, fault: str, *, log: Callable[[str], None] = print,
-             log_dir: str | Path | None = None) -> CaseResult:
-    """Fly ``scenario`` with ``fault`` (a key of :data:`FAULTS`) in a fresh testbed.
+             log_dir: str | Path | None = None, vehicle_link: str = "onboard") -> CaseResult:
+    """Fly ``scenario`` with ``fault`` (a key of :data:`FAULTS`) in a fresh testbed;
+    ``vehicle_link``: ``"onboard"`` or ``"radio"`` (see the module doc).
 
     Never raises for a failed case: the row then has ``error`` set. With ``log_dir`` the
     run report and every process's stderr are kept there (``<scenario>-<fault>/``).
@@ -461,6 +508,8 @@ def run_case(scenario: str, fault: str, *, log: Callable[[str], None] = print,
     if why is not None:
         raise FaultsError(f"swarm faults: {why}")
     spec = FAULTS[fault]
+    if vehicle_link not in VEHICLE_LINKS:
+        raise FaultsError(f"vehicle_link {vehicle_link!r}: one of {', '.join(VEHICLE_LINKS)}")
     sc = resolve_scenario(scenario)
     ids = [a.id for a in sc.agents]
     hosts = ["router", "sim", *ids, *(["rogue"] if spec.rogue else [])]
@@ -476,13 +525,13 @@ def run_case(scenario: str, fault: str, *, log: Callable[[str], None] = print,
     case: _Case | None = None
     try:
         with Testbed(hosts, prefix=PREFIX) as tb:
-            case = _Case(tb, scenario, spec, swarm_id, ids, report_path, log)
+            case = _Case(tb, scenario, spec, swarm_id, ids, report_path, log, vehicle_link)
             try:
                 case.start(startup_s)
                 events["start"] = time.time()
                 loss = None
                 if spec.loss_pct > 0:
-                    loss = nft.loss(tb, ids, spec.loss_pct)
+                    loss = nft.loss(tb, ids, spec.loss_pct, exempt=case.exempt())
                 case.apply_timed(events)
                 left = events["start"] + sc.duration + 30.0 - time.time()
                 arrivals, sent = case.finish(max(5.0, left))
@@ -508,6 +557,8 @@ def run_case(scenario: str, fault: str, *, log: Callable[[str], None] = print,
     victims = case.victims() if case is not None else []
     row = _row(scenario, fault, len(ids), sc.r_min, report, arrivals, events, victims, error,
                time.monotonic() - t0)
+    row["vehicle_link"] = vehicle_link
+    row["transport"] = spec.transport
     if sent:
         row["rogue_sent"] = sum(sent.values())
     return CaseResult(row=row, report=report, arrivals=arrivals,
@@ -545,14 +596,15 @@ def verdict(row: dict[str, Any]) -> str:
 
 
 def run_matrix(cases: Sequence[tuple[str, str]], *, log: Callable[[str], None] = print,
-               log_dir: str | Path | None = None) -> list[dict[str, Any]]:
+               log_dir: str | Path | None = None,
+               vehicle_link: str = "onboard") -> list[dict[str, Any]]:
     """Run the cases one after the other (never in parallel: 2 cores); the rows."""
     cleanup_stale(PREFIX)
     rows: list[dict[str, Any]] = []
     t0 = time.monotonic()
     for k, (scenario, fault) in enumerate(cases, 1):
         log(f"[{k}/{len(cases)}] {scenario} / {fault}: {FAULTS[fault].text} ...")
-        res = run_case(scenario, fault, log=log, log_dir=log_dir)
+        res = run_case(scenario, fault, log=log, log_dir=log_dir, vehicle_link=vehicle_link)
         r = res.row
         rows.append(r)
         extra = f", resume {r['resume_s']} s" if "resume_s" in r else ""
@@ -616,6 +668,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="write the rows as JSON")
     p.add_argument("--markdown", metavar="FILE", help="write the Markdown table")
     p.add_argument("--logs", metavar="DIR", help="keep each case's report and process logs")
+    p.add_argument("--vehicle-link", choices=VEHICLE_LINKS, default="onboard",
+                   help="onboard (default): each agent reaches its simulated drone over a "
+                   "link the network faults spare, as a companion computer reaches its "
+                   "autopilot; radio: through the router, exposed to every fault")
     return p
 
 
@@ -632,7 +688,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except FaultsError as exc:
         print(f"swarm faults: error: {exc}", file=sys.stderr)
         return 2
-    rows = run_matrix(cases, log=lambda s: print(s, flush=True), log_dir=args.logs)
+    rows = run_matrix(cases, log=lambda s: print(s, flush=True), log_dir=args.logs,
+                      vehicle_link=args.vehicle_link)
     if args.json:
         from protocol.files import write_json_atomic
 

@@ -70,6 +70,25 @@ def test_plan_sent_before_the_loss_does_not_revive_a_lost_neighbour():
     assert pred.cooperative and np.allclose(pred.positions[0], [2.0, 0, 1])
 
 
+def test_neighbour_lost_by_a_silent_link_keeps_growing_up_to_the_cap():
+    """Liveliness that vanished with an already stale plan (a lease expiry: the link went
+    silent, the drone may still fly until its own radio-loss check stops it) grows like a
+    stale plan, capped; one that vanished at once (a dead process) does not grow."""
+    t = NeighbourTable("me", stale_after_s=0.5, lost_growth_cap_s=1.5)
+    t.offer(line_plan("silent", 1, 0.0, [0, 0, 1], [0, 0, 0]))
+    t.offer(line_plan("dead", 1, 0.0, [3, 0, 1], [0, 0, 0]))
+    t.mark_lost("silent", 1.0)  # its plan was 1 s old: a lease expiry
+    t.mark_lost("dead", 0.1)  # at once
+    by_id = {p.id: p for p in t.predictions(1.0, SAMPLES)}
+    assert not by_id["silent"].cooperative
+    assert by_id["silent"].extra_m == pytest.approx(0.5 * 1.5)  # 0.5 s stale x 1.5 m/s
+    assert by_id["dead"].extra_m == 0.0
+    by_id = {p.id: p for p in t.predictions(30.0, SAMPLES)}
+    assert by_id["silent"].extra_m == pytest.approx(1.5 * 1.5)  # capped: 1.5 s x 1.5 m/s
+    t.mark_alive("silent")
+    assert {p.id: p for p in t.predictions(30.0, SAMPLES)}["silent"].cooperative
+
+
 def test_network_delay_loss_and_reordering_are_seeded():
     msgs = [line_plan("j", k, 0.2 * k, [0, 0, 1], [0, 0, 0]) for k in range(1, 2001)]
     net = SimNetwork(NetworkSpec(delay_s=0.1, jitter_s=0.3, loss=0.2, seed=4))

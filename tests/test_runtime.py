@@ -76,6 +76,9 @@ class FakeTransport:
     def poll(self) -> int:
         return 0
 
+    def last_heard(self):
+        return None
+
     def publish_plan(self, plan: Plan) -> None:
         self.plans.append(plan)
 
