@@ -151,7 +151,8 @@ def loss(
     match_ip = "ether type ip " if ip_only or spared else ""
     match_ip += spared
     threshold = round(percent * 100)
-    stmt = f"{match_ip}numgen random mod 10000 < {threshold} counter drop"
+    chance = f"numgen random mod 10000 < {threshold} " if threshold < 10000 else ""
+    stmt = f"{match_ip}{chance}counter drop"
     rules = []
     if direction in ("to", "both"):
         rules.append(f"oifname {ports} {stmt}")

@@ -467,6 +467,31 @@ def test_partition_blocks_and_heal_restores() -> None:
 @pytest.mark.timeout(60)
 @pytest.mark.net
 @pytest.mark.skipif(_why is not None, reason=_why or "")
+def test_exempt_address_is_spared_by_loss_and_partition() -> None:
+    """The onboard vehicle link: with ``exempt=[sim ip]`` a 100 % loss or a partition of a1
+    drops a1's traffic with the router but not with the sim host."""
+    with Testbed(["router", "sim", "a1"]) as tb:
+        sc = write_scripts(tb)
+        a1, sim, router = tb.host("a1").ip, tb.host("sim").ip, tb.host("router").ip
+        for fault in (nft.loss(tb, "a1", 100, exempt=[sim]),
+                      nft.partition(tb, "a1", exempt=[sim])):
+            got = {}
+            for src, port in (("sim", "9001"), ("router", "9002")):
+                sink = script(tb, "a1", sc["udp_sink"], a1, port)
+                script(tb, src, sc["udp_source"], a1, port, "200", ready="done")
+                got[src] = int(sink.wait_for_line("received", timeout=15).split()[1])
+            print(f"{fault.kind} of a1 sparing {sim}: from sim {got['sim']}/200, "
+                  f"from router ({router}) {got['router']}/200")
+            assert got["sim"] == 200 and got["router"] == 0, got
+            assert nft.dropped(tb, fault) >= 200
+            nft.heal(tb, fault)
+        with pytest.raises(FaultsError, match="not an IPv4 address"):
+            nft.loss(tb, "a1", 10, exempt=["sim"])
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.net
+@pytest.mark.skipif(_why is not None, reason=_why or "")
 def test_delay_proxy_latency_order_and_runtime_change() -> None:
     with Testbed(["router", "a0", "a1"]) as tb:
         sc = write_scripts(tb)
