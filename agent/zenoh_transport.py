@@ -41,7 +41,7 @@ from protocol import keys
 from protocol.codec import DropCounter, decode_sample, encode
 from protocol.errors import ProtocolError
 from protocol.messages import Command, Control, Mission, Plan, Telemetry
-from protocol.session import declare_stream_publisher
+from protocol.session import declare_stream_publisher, drain
 
 __all__ = ["ZenohTransport"]
 
@@ -105,15 +105,11 @@ class ZenohTransport:
         a drone's mission is its obstacle only until its first plan); returns how many
         samples were taken."""
         n = 0
+        if self._closed:
+            return n
         for sub, handle in ((getattr(self, "_mission_sub", None), self._on_mission),
                             (getattr(self, "_plan_sub", None), self._on_plan)):
-            while sub is not None and not self._closed:
-                try:
-                    sample = sub.try_recv()
-                except zenoh.ZError:
-                    break  # undeclared / session closed
-                if sample is None:
-                    break
+            for sample in drain(sub):
                 handle(sample)
                 n += 1
         return n

@@ -25,6 +25,7 @@ import os
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Any
 
 import zenoh
 
@@ -239,6 +240,20 @@ def declare_stream_publisher(
     if priority is not None:
         kwargs["priority"] = priority
     return session.declare_publisher(key, **kwargs)  # type: ignore[arg-type]
+
+
+def drain(subscriber: Any) -> Iterator[Any]:
+    """Every sample a ring- or FIFO-channel subscriber holds now, oldest first, without
+    blocking; stops quietly once the subscriber is undeclared or its session closed. Lets a
+    loop take a high-rate stream in one batch instead of a Python callback per sample."""
+    while subscriber is not None:
+        try:
+            sample = subscriber.try_recv()
+        except zenoh.ZError:
+            return
+        if sample is None:
+            return
+        yield sample
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:

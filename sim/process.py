@@ -57,6 +57,7 @@ from protocol.session import (
     ZenohConfig,
     add_zenoh_arguments,
     declare_stream_publisher,
+    drain,
     open_session,
     parse_endpoints,
     zenoh_config_from_args,
@@ -173,17 +174,26 @@ class SimProcess:
     def _decode(self, sample: zenoh.Sample, expected: type) -> Any:
         return decode_sample(sample, expected, self.cfg.swarm, self.drops)
 
-    def _on_setpoint(self, sample: zenoh.Sample) -> None:
-        msg = self._decode(sample, Setpoint)
+    def _commanded(self, sample: zenoh.Sample, expected: type) -> tuple[Any, int] | None:
+        """A valid command (setpoint or trajectory) for a drone the sim flies over Zenoh,
+        with that drone's index; None (counted) for anything else."""
+        msg = self._decode(sample, expected)
         if msg is None:
-            return
+            return None
         i = self.index.get(msg.sender)
         if i is None:
             self.drops.drop("unknown", f"no drone {msg.sender!r} in {self.scenario.name}")
-            return
+            return None
         if self._mavlink[i]:
             self.drops.drop("mavlink", f"{msg.sender} is flown over MAVLink only")
+            return None
+        return msg, i
+
+    def _on_setpoint(self, sample: zenoh.Sample) -> None:
+        got = self._commanded(sample, Setpoint)
+        if got is None:
             return
+        msg, i = got
         now = self.clock()
         with self.lock:
             self._traj_layout[i] = -1  # the newest command wins
@@ -194,23 +204,11 @@ class SimProcess:
     def _drain_trajectories(self) -> None:
         """Adopt every trajectory that arrived since the last plant step (newest seq per
         drone wins); the arrival time restarts the drone's failsafe timer."""
-        while True:
-            try:
-                sample = self._traj_sub.try_recv()
-            except zenoh.ZError:
-                return
-            if sample is None:
-                return
-            msg = self._decode(sample, Plan)
-            if msg is None:
+        for sample in drain(self._traj_sub):
+            got = self._commanded(sample, Plan)
+            if got is None:
                 continue
-            i = self.index.get(msg.sender)
-            if i is None:
-                self.drops.drop("unknown", f"no drone {msg.sender!r} in {self.scenario.name}")
-                continue
-            if self._mavlink[i]:
-                self.drops.drop("mavlink", f"{msg.sender} is flown over MAVLink only")
-                continue
+            msg, i = got
             if self._traj_layout[i] >= 0 and msg.seq <= self._traj_seq[i]:
                 continue  # older or repeated
             layout = SplineBasis(msg.degree, len(msg.ctrl_pts_m), msg.horizon_s)

@@ -37,7 +37,7 @@ from protocol import keys
 from protocol.codec import DropCounter, decode_from_key, encode
 from protocol.errors import ProtocolError
 from protocol.messages import Plan, Setpoint, State
-from protocol.session import declare_stream_publisher
+from protocol.session import declare_stream_publisher, drain
 
 __all__ = ["ZenohSimVehicle"]
 
@@ -97,16 +97,7 @@ class ZenohSimVehicle:
 
     def _drain(self) -> None:
         """Take every state sample zenoh holds for us (at most the ring's size)."""
-        sub = self._sub
-        if sub is None:
-            return
-        while True:
-            try:
-                sample = sub.try_recv()
-            except zenoh.ZError:
-                return  # undeclared / session closed
-            if sample is None:
-                return
+        for sample in drain(self._sub):
             self._on_state(sample)
 
     def _on_state(self, sample: zenoh.Sample) -> None:
