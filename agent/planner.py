@@ -161,6 +161,9 @@ class PlanResult:
     conflict_ids: tuple[str, ...] = ()
 
 
+BRAKE_SPEED_WEIGHT = 12.0  # braking plan: weight of sampled speed against acceleration; the
+# largest that keeps its acceleration control points within 2 m/s^2 from 1 m/s per axis
+# (stops in 0.35 m from 1 m/s; the earlier 4.0 took 0.57 m)
 COST_SCALE = 1e-3  # objective scaling for the solver (see Planner.__init__)
 
 # Structure templates shared by every planner of the same configuration in this process
@@ -249,8 +252,9 @@ class Planner:
         # with position and velocity pinned; a fixed linear map of the pinned points.
         bvel = self.basis.basis(self.sample_times, 1)
         vf, vx = bvel[:, self.n_fixed :] @ E, bvel[:, : self.n_fixed]
-        hb = af.T @ af + 4.0 * vf.T @ vf + 1e-9 * np.eye(nf)
-        self._brake = -np.linalg.solve(hb, af.T @ ax + 4.0 * vf.T @ vx)  # (nf, n_fixed)
+        w = BRAKE_SPEED_WEIGHT
+        hb = af.T @ af + w * vf.T @ vf + 1e-9 * np.eye(nf)
+        self._brake = -np.linalg.solve(hb, af.T @ ax + w * vf.T @ vx)  # (nf, n_fixed)
         self._structs: dict[int, _QpStructure] = {}
         self._settings = self._make_settings(cfg.fast_settings)
         self._robust_settings = self._make_settings(False)

@@ -163,3 +163,18 @@ def test_structure_reused_per_conflict_count():
     for k in range(5):
         pl.plan(np.array([-1.0, 0.0, 1.0]), np.zeros(3), np.array([1.5, 0, 1.0]), [nb], k * 0.2)
     assert set(pl._structs) <= {0, 1}
+
+
+def test_braking_plan_stops_short_within_the_acceleration_limit() -> None:
+    """From the speed limit on every axis the braking plan keeps its acceleration control
+    points within a_max and stops within 0.4 m per axis, at rest."""
+    cfg = PlannerConfig()
+    pl = Planner(cfg)
+    v = np.array(cfg.v_max)
+    ctrl = pl.braking_ctrl(pl.fixed_points(np.zeros(3), v))
+    acc = pl.basis.acc_map @ ctrl
+    assert np.all(np.abs(acc) <= np.array(cfg.a_max) + 1e-6)
+    end, _, _ = pl.basis.evaluate(ctrl, cfg.horizon_s)
+    assert np.all(end <= 0.4) and np.all(end > 0.0)
+    _, v_end, _ = pl.basis.evaluate(ctrl, cfg.horizon_s - 1e-9)
+    assert np.allclose(v_end, 0.0, atol=1e-6)
