@@ -186,8 +186,8 @@ LIVENESS_FINDINGS = {
                    "liveliness lost, the agents hover",
     "delay300": "300 ms each way through the router: neighbour plans 0.6-0.9 s old, past "
                 "the staleness bound; the agents brake and wait",
-    "delay200+loss20": "random:16:1: TCP stalls on top of 0.4 s old plans; some agents brake "
-                       "and wait past the duration",
+    "delay200+loss20": "TCP stalls on top of 0.4 s old plans: a lease can expire (an agent "
+                       "counted lost) or agents brake and wait past the duration",
 }
 
 # Cases that are not reliably safe with this design (docs/faults.md, "Design findings"):
