@@ -128,7 +128,7 @@ def test_dashboard_watches_and_steers_a_live_swarm(tmp_path: Path,
         swarm.start_router()
         dash = swarm.spawn("dashboard", [
             "-m", "dashboard", "--swarm-id", swarm_id, "--zenoh-connect", swarm.endpoint,
-            "--port", str(port), "--token", token, "--report-dir", str(tmp_path)])
+            "--port", str(port), f"--token={token}", "--report-dir", str(tmp_path)])
         dash.wait_line("dashboard listening", 30.0)
         with open_session(ZenohConfig(mode="client", connect=[swarm.endpoint])) as session, \
                 sync_playwright() as pw:
