@@ -164,6 +164,9 @@ class PlanResult:
 BRAKE_SPEED_WEIGHT = 12.0  # braking plan: weight of sampled speed against acceleration; the
 # largest that keeps its acceleration control points within 2 m/s^2 from 1 m/s per axis
 # (stops in 0.35 m from 1 m/s; the earlier 4.0 took 0.57 m)
+SLACK_UNIT = 0.01  # the solver's slack variables are in units of 1 cm: with the 1e6 linear
+# weight in metres the slack columns dwarf the rest and Clarabel needs ~30 % more iterations
+# (at 7 conflicts 0.263 -> 0.138 ms median, same optimum)
 COST_SCALE = 1e-3  # objective scaling for the solver (see Planner.__init__)
 
 # Structure templates shared by every planner of the same configuration in this process
@@ -350,7 +353,7 @@ class Planner:
                     nb_marks.append((j, f, a, len(vals) - 1))
                 rows.append(r)
                 cols.append(3 * nf + j)
-                vals.append(-1.0)
+                vals.append(-SLACK_UNIT)
                 r += 1
         for j in range(k):
             rows.append(r)
@@ -372,7 +375,8 @@ class Planner:
         a_csc = sparse.csc_matrix((a_data.copy(), a_csc.indices, a_csc.indptr), shape=(m, nx))
         # Hessian (constant): block diagonal per axis + 2*eta on slacks; upper triangle.
         blocks = [sparse.csc_matrix(COST_SCALE * h) for h in self._hess]
-        blocks.append(sparse.identity(k, format="csc") * (2.0 * self.config.eta * COST_SCALE))
+        blocks.append(sparse.identity(k, format="csc")
+                      * (2.0 * self.config.eta * COST_SCALE * SLACK_UNIT ** 2))
         p = sparse.triu(sparse.block_diag(blocks, format="csc")).tocsc()
         b = np.zeros(m)
         b[: 6 * nf] = np.stack([np.repeat(self._ub, nf), -np.repeat(self._lb, nf)],
@@ -448,7 +452,7 @@ class Planner:
         nf = self.n_free
         # linear cost
         q = st.q
-        q[3 * nf :] = cfg.eta_linear * COST_SCALE
+        q[3 * nf :] = cfg.eta_linear * COST_SCALE * SLACK_UNIT
         q[: 3 * nf] = (np.einsum("afx,xa->af", self._g_fix_all, fixed)
                        + self._g_goal_all * target[:, None]).ravel()
         # b: equality rows, position box, then velocity and acceleration control points
@@ -488,7 +492,7 @@ class Planner:
         self._last_obj = float(sol.obj_val)
         if status in ("Solved", "AlmostSolved"):
             x = np.asarray(sol.x)
-            slack_max = max(float(np.max(x[3 * nf :])), 0.0) if k else 0.0
+            slack_max = max(SLACK_UNIT * float(np.max(x[3 * nf :])), 0.0) if k else 0.0
             free = self._E @ x[: 3 * nf].reshape(3, nf).T
             ctrl = np.vstack([fixed, free])
             result_status = PlanStatus.OK
