@@ -195,7 +195,7 @@ LIVENESS_FINDINGS = {
 SAFETY_FINDINGS = {
     ("random:16:1", "loss50"): "50 % loss on every link (TCP), onboard vehicle links: two "
     "agents that both hold only stale plans of each other converge for 0.7-1 s before "
-    "the staleness brake or the radio-loss hover stops them (3 of 6 runs: 0.17, 0.24, "
+    "the staleness brake or the radio-loss hover stops them (3 of 7 runs: 0.17, 0.24, "
     "0.28 m)",
 }
 
