@@ -12,10 +12,10 @@
 3. Watches the sim's ground truth (:class:`Truth`: min distance, violations, failsafe,
    positions, from which arrival is computed against the scenario's goals) and the agents'
    telemetry; publishes :class:`RunStatus` at 2 Hz.
-4. Ends when every agent arrived, is lost (liveliness gone, or its telemetry says its
-   vehicle is lost) or is blocked by a lost drone
-   on its goal, or when the scenario's duration runs out; publishes ``stop``, writes the
-   report (:mod:`coordinator.report`) atomically and exits 0 only on success.
+4. Ends when every agent arrived, is lost (liveliness gone for ``lost_grace_s``, or its
+   telemetry says its vehicle is lost) or is blocked by a lost drone on its goal, or when
+   the scenario's duration runs out; publishes ``stop``, writes the report
+   (:mod:`coordinator.report`) atomically and exits 0 only on success.
 """
 
 from __future__ import annotations
@@ -59,6 +59,7 @@ class CoordinatorConfig:
     start_with: tuple[str, ...] | None = None  # start when these are alive (default: all)
     duration_s: float | None = None  # override the scenario's duration
     wait_timeout_s: float = 120.0  # give up if the run cannot start within this
+    lost_grace_s: float = 5.0  # an agent lost this recently may still come back: wait
     quiet: bool = False
 
 
@@ -290,7 +291,7 @@ class Coordinator:
                     self._publish_control(now, Command.START)
                     next_control = now + 1.0
                 with self.lock:
-                    finished = done(rec)
+                    finished = done(rec, rec.elapsed_s, cfg.lost_grace_s)
                 if finished:
                     rec.termination_time_s = max(
                         s.arrival_time_s or 0.0 for s in rec.agents.values())
@@ -383,6 +384,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, help="override the scenario's duration [s]")
     p.add_argument("--wait-timeout", type=float, default=120.0,
                    help="fail if the run cannot start within this [s]")
+    p.add_argument("--lost-grace", type=float, default=5.0, metavar="S",
+                   help="an agent whose liveliness vanished counts as lost for the end of "
+                   "the run only after this long [s]: a lease that expired on a lossy link "
+                   "comes back when its session reconnects (default 5)")
     p.add_argument("--quiet", action="store_true")
     add_zenoh_arguments(p)
     args = p.parse_args(argv)
@@ -393,7 +398,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = CoordinatorConfig(scenario=args.scenario, swarm=args.swarm_id, zenoh=zc,
                                 json_path=args.json, start_with=start_with,
                                 duration_s=args.duration, wait_timeout_s=args.wait_timeout,
-                                quiet=args.quiet)
+                                lost_grace_s=args.lost_grace, quiet=args.quiet)
         return run(cfg)
     except SwarmError as exc:
         print(f"swarm coordinator: error: {exc}", file=sys.stderr, flush=True)

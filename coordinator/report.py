@@ -160,9 +160,18 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
     }
 
 
-def done(rec: RunRecord) -> bool:
+def done(rec: RunRecord, now_s: float | None = None, lost_grace_s: float = 0.0) -> bool:
     """Every agent has arrived, or is lost, or is blocked by a lost one (and at least one
-    agent arrived)."""
+    agent arrived).
+
+    An agent whose liveliness vanished less than ``lost_grace_s`` before ``now_s`` [s since
+    the start] is not settled yet: a lease that expired in a stall of a lossy link comes back
+    when the session reconnects (about 1 s), and the agents it blocked move on then.
+    """
     sts = [rec.agents[a] for a in rec.ids]
+    if now_s is not None and any(
+            s.lost and not s.vehicle_lost and s.lost_at_s is not None
+            and now_s - s.lost_at_s < lost_grace_s for s in sts):
+        return False
     return any(s.arrival_time_s is not None for s in sts) and all(
         s.arrival_time_s is not None or s.lost or s.blocked for s in sts)

@@ -62,6 +62,7 @@ DEFAULT_SUBNET_POOL = "10.213.0.0/16"
 STATE_DIR = Path(os.environ.get("SWARM_FAULTS_STATE_DIR", "/run/swarm-faults"))
 BRIDGE = "br0"
 HOST_IF = "eth0"
+RADIO_RTO_MIN_MS = 50  # minimum TCP RTO of a host tuned for a lossy radio [ms]
 HOST_OFFSET = 10  # host k gets .(10 + k)
 _NAME_RE = re.compile(r"^[a-z][a-z0-9]{0,12}$")  # port "p-<name>" stays <= 15 chars
 _PREFIX_RE = re.compile(r"^[a-z]{1,6}$")
@@ -335,6 +336,18 @@ class Host:
     ) -> subprocess.CompletedProcess[str]:
         """Run ``argv`` to completion in this namespace and capture its output."""
         return run_cmd(argv, ns=self.ns, check=check, timeout=timeout, input_text=input_text)
+
+    def tune_tcp_for_radio(self, rto_min_ms: int = RADIO_RTO_MIN_MS) -> None:
+        """Give this host the kernel TCP settings for a lossy radio link: linear (not
+        exponential) retransmission timeouts for thin streams (``tcp_thin_linear_timeouts``,
+        up to 6 retries) and a minimum RTO of ``rto_min_ms`` with quick ACKs on the test
+        subnet's route (Linux's default minimum is 200 ms). Each namespace has its own
+        copy of these settings; the root namespace is never touched."""
+        assert self.testbed.subnet is not None
+        self.run(["sysctl", "-qw", "net.ipv4.tcp_thin_linear_timeouts=1"])
+        self.run(["ip", "route", "replace", str(self.testbed.subnet), "dev", HOST_IF,
+                  "proto", "kernel", "scope", "link", "src", self.ip,
+                  "rto_min", f"{int(rto_min_ms)}ms", "quickack", "1"])
 
     def __repr__(self) -> str:
         return f"Host({self.name!r}, ns={self.ns!r}, ip={self.ip!r})"

@@ -83,6 +83,7 @@ FAULT_AT_S = 2.0  # timed faults start this long after the coordinator's start [
 LEASE_S = 2.0  # agents' zenoh lease [s]
 VEHICLE_PORT = 7450  # the sim's vehicle-link endpoint (onboard vehicle link)
 VEHICLE_LINKS = ("onboard", "radio")
+KERNEL_TCP = ("radio", "stock")  # the hosts' kernel TCP settings (see run_case)
 DEFAULT_SCENARIOS = ("paper-8", "random:16:1")
 _ids = itertools.count()
 
@@ -495,9 +496,12 @@ class _Case:
 
 
 def run_case(scenario: str, fault: str, *, log: Callable[[str], None] = print,
-             log_dir: str | Path | None = None, vehicle_link: str = "onboard") -> CaseResult:
+             log_dir: str | Path | None = None, vehicle_link: str = "onboard",
+             kernel_tcp: str = "radio") -> CaseResult:
     """Fly ``scenario`` with ``fault`` (a key of :data:`FAULTS`) in a fresh testbed;
-    ``vehicle_link``: ``"onboard"`` or ``"radio"`` (see the module doc).
+    ``vehicle_link``: ``"onboard"`` or ``"radio"``; ``kernel_tcp``: ``"radio"`` (every
+    host's kernel tuned for a lossy link, :meth:`faults.netns.Host.tune_tcp_for_radio`) or
+    ``"stock"`` (see the module doc).
 
     Never raises for a failed case: the row then has ``error`` set. With ``log_dir`` the
     run report and every process's stderr are kept there (``<scenario>-<fault>/``).
@@ -510,6 +514,8 @@ def run_case(scenario: str, fault: str, *, log: Callable[[str], None] = print,
     spec = FAULTS[fault]
     if vehicle_link not in VEHICLE_LINKS:
         raise FaultsError(f"vehicle_link {vehicle_link!r}: one of {', '.join(VEHICLE_LINKS)}")
+    if kernel_tcp not in KERNEL_TCP:
+        raise FaultsError(f"kernel_tcp {kernel_tcp!r}: one of {', '.join(KERNEL_TCP)}")
     sc = resolve_scenario(scenario)
     ids = [a.id for a in sc.agents]
     hosts = ["router", "sim", *ids, *(["rogue"] if spec.rogue else [])]
@@ -525,6 +531,9 @@ def run_case(scenario: str, fault: str, *, log: Callable[[str], None] = print,
     case: _Case | None = None
     try:
         with Testbed(hosts, prefix=PREFIX) as tb:
+            if kernel_tcp == "radio":
+                for h in tb.hosts.values():
+                    h.tune_tcp_for_radio()
             case = _Case(tb, scenario, spec, swarm_id, ids, report_path, log, vehicle_link)
             try:
                 case.start(startup_s)
@@ -558,6 +567,7 @@ def run_case(scenario: str, fault: str, *, log: Callable[[str], None] = print,
     row = _row(scenario, fault, len(ids), sc.r_min, report, arrivals, events, victims, error,
                time.monotonic() - t0)
     row["vehicle_link"] = vehicle_link
+    row["kernel_tcp"] = kernel_tcp
     row["transport"] = spec.transport
     if sent:
         row["rogue_sent"] = sum(sent.values())
@@ -597,14 +607,15 @@ def verdict(row: dict[str, Any]) -> str:
 
 def run_matrix(cases: Sequence[tuple[str, str]], *, log: Callable[[str], None] = print,
                log_dir: str | Path | None = None,
-               vehicle_link: str = "onboard") -> list[dict[str, Any]]:
+               vehicle_link: str = "onboard", kernel_tcp: str = "radio") -> list[dict[str, Any]]:
     """Run the cases one after the other (never in parallel: 2 cores); the rows."""
     cleanup_stale(PREFIX)
     rows: list[dict[str, Any]] = []
     t0 = time.monotonic()
     for k, (scenario, fault) in enumerate(cases, 1):
         log(f"[{k}/{len(cases)}] {scenario} / {fault}: {FAULTS[fault].text} ...")
-        res = run_case(scenario, fault, log=log, log_dir=log_dir, vehicle_link=vehicle_link)
+        res = run_case(scenario, fault, log=log, log_dir=log_dir, vehicle_link=vehicle_link,
+                       kernel_tcp=kernel_tcp)
         r = res.row
         rows.append(r)
         extra = f", resume {r['resume_s']} s" if "resume_s" in r else ""
@@ -672,6 +683,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="onboard (default): each agent reaches its simulated drone over a "
                    "link the network faults spare, as a companion computer reaches its "
                    "autopilot; radio: through the router, exposed to every fault")
+    p.add_argument("--kernel-tcp", choices=KERNEL_TCP, default="radio",
+                   help="radio (default): every host's kernel is tuned for a lossy link "
+                   "(linear retransmission timeouts for thin streams, minimum RTO 50 ms), "
+                   "as deploy/README.md recommends for drones; stock: Linux defaults")
     return p
 
 
@@ -689,7 +704,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"swarm faults: error: {exc}", file=sys.stderr)
         return 2
     rows = run_matrix(cases, log=lambda s: print(s, flush=True), log_dir=args.logs,
-                      vehicle_link=args.vehicle_link)
+                      vehicle_link=args.vehicle_link, kernel_tcp=args.kernel_tcp)
     if args.json:
         from protocol.files import write_json_atomic
 

@@ -391,6 +391,29 @@ def test_testbed_layout_and_safety_route() -> None:
 @pytest.mark.timeout(60)
 @pytest.mark.net
 @pytest.mark.skipif(_why is not None, reason=_why or "")
+def test_radio_tcp_tuning_stays_in_its_namespace() -> None:
+    """The scorecard's kernel TCP profile changes the host's own settings only."""
+    root_before = Path("/proc/sys/net/ipv4/tcp_thin_linear_timeouts").read_text().strip()
+    with Testbed(["a0", "a1"]) as tb:
+        a0, a1 = tb.host("a0"), tb.host("a1")
+        a0.tune_tcp_for_radio(rto_min_ms=40)
+        sysctl = ["sysctl", "-n", "net.ipv4.tcp_thin_linear_timeouts"]
+        assert a0.run(sysctl).stdout.strip() == "1"
+        assert a1.run(sysctl).stdout.strip() == "0"
+        route = a0.run(["ip", "route", "show", str(tb.subnet)]).stdout
+        assert re.search(r"rto_min (lock )?40ms", route) and "quickack 1" in route, route
+        assert "rto_min" not in a1.run(["ip", "route", "show", str(tb.subnet)]).stdout
+        # the route still carries traffic
+        sc = write_scripts(tb)
+        sink = script(tb, "a1", sc["udp_sink"], a1.ip, "9000")
+        script(tb, "a0", sc["udp_source"], a1.ip, "9000", "20", ready="done")
+        assert sink.wait_for_line("received", timeout=10) == "received 20"
+    assert Path("/proc/sys/net/ipv4/tcp_thin_linear_timeouts").read_text().strip() == root_before
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.net
+@pytest.mark.skipif(_why is not None, reason=_why or "")
 def test_zenoh_delivery_then_loss() -> None:
     """No fault: 200/200 in order. 50 % loss: a UDP probe loses 30-70 % of 400 datagrams
     (and the nft counter saw exactly the missing ones); zenoh over TCP loses nothing but its

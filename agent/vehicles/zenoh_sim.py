@@ -96,23 +96,28 @@ class ZenohSimVehicle:
             await asyncio.sleep(0.02)
 
     def _drain(self) -> None:
-        """Take every state sample zenoh holds for us (at most the ring's size)."""
-        for sample in drain(self._sub):
-            self._on_state(sample)
+        """Take every state sample zenoh holds for us (at most the ring's size) and decode
+        them newest first, stopping at the first valid one: the loop needs only the newest
+        state, and the sim sends ten per period."""
+        for sample in reversed(list(drain(self._sub))):
+            if self._on_state(sample):
+                return
 
-    def _on_state(self, sample: zenoh.Sample) -> None:
+    def _on_state(self, sample: zenoh.Sample) -> bool:
+        """Decode one state sample; True if it is valid (whether or not it was newer)."""
         try:
             msg = decode_from_key(str(sample.key_expr), sample.payload, State, self.swarm)
         except ProtocolError as exc:
             self.drops.drop("spoofed" if "spoofed" in str(exc) else "invalid", str(exc))
-            return
+            return False
         if not isinstance(msg, State):  # decode_from_key guarantees it; for the type checker
-            return
+            return False
         stamp = msg.stamp_ns / 1e9
         cur = self._state
         if cur is not None and stamp <= cur.stamp:
-            return  # older or repeated (the sim stamps states on the shared wall clock)
+            return True  # older or repeated (the sim stamps states on the shared wall clock)
         self._state = VehicleState(np.array(msg.position_m), np.array(msg.velocity_m_s), stamp)
+        return True
 
     def latest_state(self) -> VehicleState | None:
         self._drain()
