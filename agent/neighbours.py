@@ -14,6 +14,12 @@ Latency and loss policy (see docs/architecture.md, "Delay and loss envelope"):
   lease expiry, not with a dead process), its link went silent rather than its process
   died: its drone may still be flying until its own radio-loss check stops it, so the held
   obstacle keeps growing like a stale plan, up to ``lost_growth_cap_s`` of excess age.
+- before a neighbour's first plan arrives, the transport offers its start (from its
+  mission) with a negative sequence number: ``seq = -2``, status ``lost``, a fixed obstacle,
+  while its agent is not alive (nobody moves that drone); ``seq = -1``, status ``hold``,
+  once its liveliness is seen: it may be flying while its plans are lost on the way, so it
+  grows like a stale plan from when it was first seen alive, up to ``lost_growth_cap_s``.
+  Its first real plan replaces it.
 """
 
 from __future__ import annotations
@@ -144,7 +150,10 @@ class NeighbourTable:
                 out.append(NeighbourPrediction(sender, pos, grow, cooperative=False))
                 continue
             age = now - e.plan.t0
-            extra = max(0.0, age - self.stale_after_s) * e.plan.v_max_mps
+            excess = age - self.stale_after_s
+            if e.plan.seq < 0:  # a start obstacle of a live agent whose plans never came
+                excess = min(excess, self.lost_growth_cap_s)
+            extra = max(0.0, excess) * e.plan.v_max_mps
             live.setdefault(id(e.basis), []).append((sender, e, extra))
         for group in live.values():
             # one basis evaluation for every plan of this layout

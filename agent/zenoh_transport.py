@@ -15,9 +15,11 @@ Declares, on an open session:
 - a subscriber on ``mission/*`` (a ring buffer drained by :meth:`poll`, like plans) and a
   callback subscriber on ``control``: latest valid value wins. Another agent's mission also
   tells where its drone waits before its agent's first plan arrives: it is offered to the
-  table as a fixed obstacle at the mission's start (status ``lost``, ``seq = -1``, so that
-  the agent's first real plan replaces it); once that agent's plans arrive, its missions
-  are skipped without decoding.
+  table as an obstacle at the mission's start (``seq = -2``, status ``lost``: fixed, while
+  that agent is not alive; ``seq = -1``, status ``hold``: growing like a stale plan, once
+  its liveliness is seen, since its plans may be lost on the way; the agent's first real
+  plan replaces either); once that agent's plans arrive, its missions are skipped without
+  decoding.
 
 Every rejected sample is counted in a :class:`~protocol.codec.DropCounter` by reason
 (``invalid``, ``spoofed``, ``stale``, ``future``). The low-rate callbacks (missions,
@@ -79,6 +81,7 @@ class ZenohTransport:
         self.last_rx: float | None = None  # when the last neighbour plan or mission came [s]
         self.peers: set[str] = set()
         self._planned: set[str] = set()  # neighbours whose real plans arrived
+        self._starts: dict[str, np.ndarray] = {}  # other drones' starts, from their missions
 
     # ------------------------------------------------------------------ Transport
     def start(self, sink: NeighbourSink) -> None:
@@ -178,13 +181,20 @@ class ZenohTransport:
         if target == self.agent_id:
             self._mission = msg
             return
-        # Another drone's mission: until its agent's first plan arrives, that drone sits at
-        # its start (the sim placed it there), so it is a fixed obstacle there.
-        sink = self._sink
-        if sink is not None and target not in self._planned:
-            ctrl = np.repeat(np.asarray(msg.start_m, dtype=float)[None, :], 6, 0)
-            sink.offer(NeighbourPlan(sender=target, seq=-1, t0=self.clock(), ctrl=ctrl,
-                                     status="lost"))
+        # Another drone's mission: until its agent's first plan arrives, that drone is at
+        # its start (the sim placed it there): a fixed obstacle while its agent is not
+        # alive, an uncertain one once it is (see agent.neighbours).
+        self._starts[target] = np.asarray(msg.start_m, dtype=float)
+        self._offer_start(target)
+
+    def _offer_start(self, target: str) -> None:
+        sink, start = self._sink, self._starts.get(target)
+        if sink is None or start is None or target in self._planned:
+            return
+        alive = target in self.peers
+        sink.offer(NeighbourPlan(sender=target, seq=-1 if alive else -2, t0=self.clock(),
+                                 ctrl=np.repeat(start[None, :], 6, 0),
+                                 status="hold" if alive else "lost"))
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         msg = self._decode(sample, Control)
@@ -205,3 +215,4 @@ class ZenohTransport:
         else:
             self.peers.add(peer)
             self._sink.mark_alive(peer)
+            self._offer_start(peer)

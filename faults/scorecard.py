@@ -17,7 +17,10 @@ Each case flies one scenario as a real multi-process swarm inside a fresh
   (``--vehicle-connect tcp/<sim>:7450``, the sim's ``--vehicle-listen``), and the network
   faults spare that traffic: it stands for the drone's onboard link (companion computer to
   autopilot), which no radio fault touches. ``"radio"``: through the router like the rest;
-- host ``rogue`` (rogue-publisher case only): :mod:`faults.rogue`.
+- host ``rogue`` (rogue-publisher case only): :mod:`faults.rogue`;
+- every host's kernel TCP is tuned for a lossy radio (``kernel_tcp="radio"``, the default:
+  linear retransmission timeouts for thin streams, minimum RTO 50 ms;
+  :meth:`faults.netns.Host.tune_tcp_for_radio`), ``"stock"`` keeps Linux's defaults.
 
 The fault is applied on the wire or to the processes (:data:`FAULTS`): continuous ones
 (delay, loss, rogue) for the whole flight, timed ones (partition, SIGKILL, SIGSTOP, router

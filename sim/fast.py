@@ -112,6 +112,10 @@ class SimResult:
         }
 
 
+def others_of(i: int, n: int) -> list[int]:
+    return [j for j in range(n) if j != i]
+
+
 def simulate(
     scenario: Scenario,
     *,
@@ -153,6 +157,15 @@ def simulate(
     phase = [(i * sub) // n if stagger else 0 for i in range(n)]
     since = np.zeros(n, dtype=int)  # plant steps since each agent's plan started
     v_norm = float(np.linalg.norm(cfg.v_max))
+    # What the distributed agents learn from the coordinator's missions before any plan: every
+    # other drone's start, an obstacle that grows like a stale plan (every agent is alive
+    # from the start) until that drone's first plan arrives (agent.zenoh_transport).
+    starts = scenario.starts()
+    for i in range(n):
+        for j in others_of(i, n):
+            tables[i].offer(NeighbourPlan(ids[j], -1, 0.0, np.repeat(starts[j][None, :],
+                                          cfg.n_ctrl, 0), cfg.horizon_s, cfg.degree, v_norm,
+                                          status="hold"))
     qp_ms: list[list[float]] = [[] for _ in range(n)]
     step_ms: list[list[float]] = [[] for _ in range(n)]
     max_slack = 0.0
@@ -169,7 +182,7 @@ def simulate(
     n_steps = int(np.ceil(scenario.duration / plant_dt))
     end_step = None
     ts = 0.0
-    others = [[j for j in range(n) if j != i] for i in range(n)]
+    others = [others_of(i, n) for i in range(n)]
     for m in range(n_steps):
         ts = m * plant_dt
         for r, msg in net.deliver(ts):

@@ -89,6 +89,32 @@ def test_neighbour_lost_by_a_silent_link_keeps_growing_up_to_the_cap():
     assert {p.id: p for p in t.predictions(30.0, SAMPLES)}["silent"].cooperative
 
 
+def test_start_obstacle_is_fixed_until_alive_then_grows_capped_until_a_real_plan():
+    """Before a neighbour's first plan: its start (from its mission) is a fixed obstacle
+    while its agent is not alive (nobody moves that drone), and an uncertain one once it is
+    (its plans may be lost on the way), growing like a stale plan up to the cap."""
+    t = NeighbourTable("me", stale_after_s=0.5, lost_growth_cap_s=1.5)
+    start = [1.0, 0, 1]
+
+    def start_plan(seq, t0, status):
+        return NeighbourPlan("j", seq, t0, np.repeat(np.array([start]), 6, 0), 3.0, 3,
+                             v_max_mps=1.5, status=status)
+
+    assert t.offer(start_plan(-2, 0.0, "lost"))
+    pred = t.predictions(10.0, SAMPLES)[0]
+    assert not pred.cooperative and pred.extra_m == 0.0
+    assert np.allclose(pred.positions, start)
+    assert t.offer(start_plan(-1, 10.0, "hold"))  # its liveliness is seen at 10 s
+    assert t.predictions(10.4, SAMPLES)[0].extra_m == 0.0
+    assert t.predictions(11.0, SAMPLES)[0].extra_m == pytest.approx(0.5 * 1.5)
+    assert t.predictions(60.0, SAMPLES)[0].extra_m == pytest.approx(1.5 * 1.5)  # capped
+    assert t.offer(line_plan("j", 0, 60.0, [2, 0, 1], [0, 0, 0]))  # its first real plan
+    pred = t.predictions(60.0, SAMPLES)[0]
+    assert pred.cooperative and pred.extra_m == 0.0
+    assert np.allclose(pred.positions[0], [2, 0, 1])
+    assert not t.offer(start_plan(-1, 61.0, "hold"))  # a late mission changes nothing
+
+
 def test_network_delay_loss_and_reordering_are_seeded():
     msgs = [line_plan("j", k, 0.2 * k, [0, 0, 1], [0, 0, 0]) for k in range(1, 2001)]
     net = SimNetwork(NetworkSpec(delay_s=0.1, jitter_s=0.3, loss=0.2, seed=4))
