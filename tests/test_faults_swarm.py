@@ -186,8 +186,6 @@ LIVENESS_FINDINGS = {
                    "liveliness lost, the agents hover",
     "delay300": "300 ms each way through the router: neighbour plans 0.6-0.9 s old, past "
                 "the staleness bound; the agents brake and wait",
-    "delay200+loss20": "TCP stalls on top of 0.4 s old plans: a lease can expire (an agent "
-                       "counted lost) or agents brake and wait past the duration",
 }
 
 # Cases that are not reliably safe with this design (docs/faults.md, "Design findings"):
@@ -196,7 +194,8 @@ SAFETY_FINDINGS = {
     ("random:16:1", "loss50"): "50 % loss on every link (TCP), onboard vehicle links: two "
     "agents that both hold only stale plans of each other converge for 0.7-1 s before "
     "the staleness brake or the radio-loss hover stops them (3 of 7 runs: 0.17, 0.24, "
-    "0.28 m)",
+    "0.28 m); safe in 5 of 5 since a live agent's start is an uncertain obstacle, not yet "
+    "proof",
 }
 
 
