@@ -76,6 +76,8 @@ class ZenohTransport:
         self._command: Command | None = None
         self._sink: NeighbourSink | None = None
         self._decl: list[Any] = []
+        self._plan_sub: Any = None  # declared by start()
+        self._mission_sub: Any = None
         self._closed = False
         self.received_plans = 0
         self.last_rx: float | None = None  # when the last neighbour plan or mission came [s]
@@ -110,8 +112,8 @@ class ZenohTransport:
         n = 0
         if self._closed:
             return n
-        for sub, handle in ((getattr(self, "_mission_sub", None), self._on_mission),
-                            (getattr(self, "_plan_sub", None), self._on_plan)):
+        for sub, handle in ((self._mission_sub, self._on_mission),
+                            (self._plan_sub, self._on_plan)):
             for sample in drain(sub):
                 handle(sample)
                 n += 1
