@@ -61,10 +61,15 @@ class NeighbourTable:
     """Newest plan per neighbour and the predictions the planner needs."""
 
     def __init__(self, own_id: str, stale_after_s: float = 0.5,
-                 lost_growth_cap_s: float = 1.5) -> None:
+                 lost_growth_cap_s: float = 1.5,
+                 commitment: tuple[float, float, float] | None = None) -> None:
         self.own_id = own_id
         self.stale_after_s = stale_after_s
         self.lost_growth_cap_s = lost_growth_cap_s
+        # (h, offset [m], accel [m/s^2]) of the planners' commitment (PlannerConfig
+        # commit_*): a plan ``age`` old is then wrong by at most the sum, over the replans
+        # since, of offset + accel * tau^2 / 2 (tau: how far into each newer plan ``now`` is)
+        self.commitment = commitment
         self._lock = threading.Lock()
         self._entries: dict[str, _Entry] = {}
         self._bases: dict[tuple[int, int, float], SplineBasis] = {}
@@ -95,6 +100,13 @@ class NeighbourTable:
             self._entries[plan.sender] = _Entry(plan, basis, lost_at, hold, silent)
             self.accepted += 1
             return True
+
+    def _committed_error(self, age: float) -> float:
+        assert self.commitment is not None
+        h, offset, accel = self.commitment
+        m = int(max(0.0, age) / h + 1e-9)
+        taus = age - h * np.arange(1, m + 1)
+        return float(m * offset + 0.5 * accel * np.sum(taus * taus))
 
     def mark_lost(self, sender: str, now: float) -> None:
         """``sender``'s liveliness vanished at ``now`` [s]: hold it where it was predicted."""
@@ -153,7 +165,11 @@ class NeighbourTable:
             excess = age - self.stale_after_s
             if e.plan.seq < 0:  # a start obstacle of a live agent whose plans never came
                 excess = min(excess, self.lost_growth_cap_s)
-            extra = max(0.0, excess) * e.plan.v_max_mps
+                extra = max(0.0, excess) * e.plan.v_max_mps
+            elif self.commitment is not None:
+                extra = self._committed_error(age)
+            else:
+                extra = max(0.0, excess) * e.plan.v_max_mps
             live.setdefault(id(e.basis), []).append((sender, e, extra))
         for group in live.values():
             # one basis evaluation for every plan of this layout

@@ -80,6 +80,13 @@ class PlannerConfig:
     deadlock_offset_m: float = 0.6  # while resolving, aim this far to the right of the goal
     deadlock_hold_s: float = 2.0  # keep aiming to the right this long after detection
     max_conflicts: int = 64  # neighbours constrained at most (nearest conflicts first)
+    commit_accel: float = 0.3  # > 0: each new plan stays, per axis, within
+    # commit_offset_m + commit_accel * tau^2 / 2 (plus the tracking error it starts with) of
+    # the previous plan at the first commit_samples samples (tau = s h): a bound on how far a
+    # neighbour's unseen replans can have moved it, far below its speed bound times the
+    # plan's age (see docs/architecture.md, "Commitment"); 0: off
+    commit_offset_m: float = 0.01
+    commit_samples: int = 5
     fast_settings: bool = True  # equilibration and iterative refinement off (re-solve if needed)
 
     @property
@@ -106,6 +113,9 @@ class PlannerConfig:
             "bounds": all(lo < hi for lo, hi in zip(self.bounds_min, self.bounds_max, strict=True)),
             "max_conflicts": self.max_conflicts >= 0,
             "guard_face": self.guard_face in ("closest", "current"),
+            "commit_accel": self.commit_accel >= 0,
+            "commit_offset_m": self.commit_offset_m >= 0,
+            "commit_samples": 1 <= self.commit_samples <= self.n_samples,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -219,6 +229,12 @@ class Planner:
         weights[-1] += cfg.terminal_weight
         E = self._E
         bf, bx = bpos[:, self.n_fixed :] @ E, bpos[:, : self.n_fixed]
+        nc = cfg.commit_samples if cfg.commit_accel > 0 else 0
+        self._n_commit = nc
+        self._commit_f, self._commit_x = bf[:nc], bx[:nc]  # samples s = 1..nc
+        tau = self.sample_times[1 : nc + 1]
+        self._commit_tau = tau
+        self._commit_delta = cfg.commit_offset_m + 0.5 * cfg.commit_accel * tau * tau
         af, ax = bacc[:, self.n_fixed :] @ E, bacc[:, : self.n_fixed]
         # Cost per axis a: 0.5 x'H_a x + (G_a @ Pfix_a + hvec_a * g_a)' x
         self._hess = []
@@ -360,6 +376,16 @@ class Planner:
             cols.append(3 * nf + j)
             vals.append(-1.0)
             r += 1
+        # commitment: +-(position of the free points at sample s) <= delta_s -+ the rest
+        for a in range(3):
+            for i in range(self._n_commit):
+                for sign in (1.0, -1.0):
+                    for f in range(nf):
+                        if self._commit_f[i, f] != 0.0:
+                            rows.append(r)
+                            cols.append(var(a, f))
+                            vals.append(sign * self._commit_f[i, f])
+                    r += 1
         m = r
         # Map each (row, col) entry to its place in CSC data, using markers.
         markers = np.arange(1, len(vals) + 1, dtype=float)
@@ -420,6 +446,7 @@ class Planner:
         if not math.isfinite(float(position.sum() + velocity.sum() + goal.sum())):
             raise PlannerError("non-finite state or goal")
         own = self.own_prediction(now, position)
+        track_p = np.abs(position - own[0])  # tracking error against the previous plan
         own[0] = position
         deadlock = self._update_deadlock(now, float(np.linalg.norm(goal - position)))
         tilt = math.radians(cfg.tilt_deg)
@@ -475,6 +502,19 @@ class Planner:
                 b[r : r + k * nf] = np.where(mask, beta[:, None], 1e6).ravel()
             r += k * nf
             b[r : r + k] = 0.0
+        if self._n_commit:
+            r = len(b) - 6 * self._n_commit
+            if self.prev_plan is None:
+                b[r:] = 1e6
+            else:
+                # own[s] is the previous plan at now + s h; the pinned points' share moves
+                rest = own[1 : self._n_commit + 1].T - (self._commit_x @ fixed).T
+                # the new plan starts at the measured state: it may keep the tracking error
+                # the drone has now (position, and velocity carried over tau) on top
+                track_v = np.abs(velocity - self.prev_plan.sample(now)[1])
+                dl = (self._commit_delta[None, :] + track_p[:, None]
+                      + track_v[:, None] * self._commit_tau[None, :])
+                b[r:] = np.stack([dl + rest, dl - rest], axis=-1).ravel()
         self._last = (st, q)
         t_qp = time.perf_counter()
         st.solver.update(q=q, A=st.a_data, b=b)

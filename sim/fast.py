@@ -139,7 +139,9 @@ def simulate(
     goals = scenario.goals()
     plant = Plant(scenario.starts(), plant_config or PlantConfig())
     planners = [Planner(cfg) for _ in range(n)]
-    tables = [NeighbourTable(ids[i], stale_after_s) for i in range(n)]
+    commitment = ((cfg.h, cfg.commit_offset_m, cfg.commit_accel) if cfg.commit_accel > 0
+                  else None)
+    tables = [NeighbourTable(ids[i], stale_after_s, commitment=commitment) for i in range(n)]
     net = SimNetwork(scenario.network)
     h = cfg.h
     sub = round(h / plant_dt)

@@ -132,3 +132,16 @@ def test_network_delay_loss_and_reordering_are_seeded():
     net3 = SimNetwork(NetworkSpec(delay_s=0.1))
     net3.send(0.0, [0], msgs[0])
     assert net3.deliver(0.099) == [] and len(net3.deliver(0.1)) == 1
+
+
+def test_committed_planners_make_a_late_plan_uncertain_by_the_sum_of_their_commitments():
+    """With committing planners (h, offset, accel), a plan ``age`` old is wrong by at most
+    the sum over the replans since of offset + accel tau^2 / 2: far less than the speed
+    bound times its age, and nothing while no replan can have happened."""
+    t = NeighbourTable("me", stale_after_s=0.5, commitment=(0.2, 0.01, 0.3))
+    t.offer(line_plan("j", 1, 0.0, [0, 0, 1], [0.5, 0, 0]))
+    assert t.predictions(0.15, SAMPLES)[0].extra_m == 0.0
+    # 0.8 s: replans at 0.2, 0.4, 0.6, 0.8 s, now 0.6, 0.4, 0.2, 0 s into them
+    expect = 4 * 0.01 + 0.5 * 0.3 * (0.36 + 0.16 + 0.04 + 0.0)
+    assert t.predictions(0.8, SAMPLES)[0].extra_m == pytest.approx(expect)
+    assert expect < 0.3 * 1.5  # the speed rule: (0.8 - 0.5) s x 1.5 m/s

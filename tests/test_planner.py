@@ -178,3 +178,37 @@ def test_braking_plan_stops_short_within_the_acceleration_limit() -> None:
     assert np.all(end <= 0.4) and np.all(end > 0.0)
     _, v_end, _ = pl.basis.evaluate(ctrl, cfg.horizon_s - 1e-9)
     assert np.allclose(v_end, 0.0, atol=1e-6)
+
+
+def _commit_deviation(cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Plan towards +x, fly 0.2 s on that plan exactly, then replan towards -x: the second
+    plan's per-axis deviation from the first at the committed samples, and the bound."""
+    pl = Planner(cfg)
+    start = np.array([0.0, 0.0, 1.0])
+    first = pl.plan(start, np.array([0.8, 0.0, 0.0]), np.array([1.5, 0.0, 1.0]), [], 0.0)
+    p, v, _ = first.plan.sample(cfg.h)
+    second = pl.plan(p, v, np.array([-1.5, 0.0, 1.0]), [], cfg.h)
+    times = cfg.h + np.arange(1, cfg.commit_samples + 1) * cfg.h
+    dev = np.abs(second.plan.positions_at(times) - first.plan.positions_at(times)).max(axis=1)
+    tau = times - cfg.h
+    return dev, cfg.commit_offset_m + 0.5 * cfg.commit_accel * tau * tau
+
+
+def test_a_replan_stays_within_its_commitment_of_the_previous_plan() -> None:
+    """A reversed goal may bend the next plan only by offset + accel tau^2 / 2 at the first
+    committed samples (the drone was on its plan: no tracking error to add); without the
+    commitment the same replan leaves the previous plan by far more."""
+    cfg = PlannerConfig()
+    assert cfg.commit_accel > 0
+    dev, bound = _commit_deviation(cfg)
+    assert np.all(dev <= bound + 1e-6), (dev, bound)
+    assert dev[-1] > 0.5 * bound[-1]  # the bound is what holds it back
+    free_dev, _ = _commit_deviation(replace(cfg, commit_accel=0.0))
+    assert free_dev[-1] > 3 * bound[-1]
+
+
+def test_commitment_settings_are_validated() -> None:
+    for bad in ({"commit_accel": -1.0}, {"commit_offset_m": -0.1}, {"commit_samples": 0},
+                {"commit_samples": 99}):
+        with pytest.raises(PlannerError, match=next(iter(bad))):
+            Planner(replace(PlannerConfig(), **bad))
