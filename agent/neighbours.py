@@ -6,8 +6,10 @@ Thread-safe: transport callbacks call :meth:`NeighbourTable.offer` on their own 
 Latency and loss policy (see docs/architecture.md, "Delay and loss envelope"):
 - plans are ordered by sequence number; an older or repeated one is dropped;
 - a late plan is still a trajectory in time: it is evaluated at the absolute sample times;
-- a plan older than ``stale_after_s`` becomes uncertain: the neighbour's safety radius
-  grows by its speed bound times the excess age;
+- a late plan is uncertain: with committing planners (``commitment``, PlannerConfig
+  ``commit_*``) the neighbour's safety radius grows by the sum of the commitments of the
+  replans it may have made since; without, a plan older than ``stale_after_s`` grows it by
+  its speed bound times the excess age;
 - a neighbour whose liveliness vanished (or that says it is lost or landed) becomes a fixed
   obstacle at its last predicted position (held, not extrapolated) until it reappears.
   If its newest plan was already stale when the liveliness vanished (the token went with a

@@ -57,8 +57,9 @@ class PlannerConfig:
     terminal_weight: float = 5.0  # extra weight on the last sample, as a multiple of Q
     r: tuple[float, float, float] = (50.0, 50.0, 200.0)  # acceleration weight R
     eta: float = 100.0  # quadratic slack weight (paper eq. 19)
-    brake_extra_m: float = 0.35  # a constrained neighbour this uncertain (a plan this stale:
-    # 0.2 s past the staleness bound at 1.73 m/s) makes the agent brake to a stop instead
+    brake_extra_m: float = 0.35  # a constrained neighbour this uncertain (with the
+    # commitment below a plan ~1.15 s old; with the speed rule 0.2 s past the staleness bound
+    # at 1.73 m/s) makes the agent brake to a stop instead
     eta_linear: float = 1.0e6  # linear slack weight: an exact penalty, so the soft
     # constraints give way only when no plan satisfies them (see docs/architecture.md); it
     # must exceed the tracking cost's pull (1e4 did not, 3 m from the goal)

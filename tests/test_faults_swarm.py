@@ -184,8 +184,6 @@ LIVENESS_FINDINGS = {
               "nothing and hover (radio-loss check)",
     "loss50-quic": "QUIC's retransmission backoff also outlasts the 6 s lease at 50 % loss: "
                    "liveliness lost, the agents hover",
-    "delay300": "300 ms each way through the router: neighbour plans 0.6-0.9 s old, past "
-                "the staleness bound; the agents brake and wait",
 }
 
 # Cases that are not reliably safe with this design (docs/faults.md, "Design findings"):
