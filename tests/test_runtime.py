@@ -202,12 +202,18 @@ def test_late_neighbour_plan_is_evaluated_at_its_age_and_stale_one_grows() -> No
     (pred,) = rep.neighbours
     expect = planner.basis.basis(0.3 + planner.sample_times) @ moving
     assert np.allclose(pred.positions, expect)
-    assert pred.extra_m == 0.0
+    # committing planners (the default): one replan (at 0.2 s) may have moved it by
+    # offset + accel * 0.1^2 / 2
+    cfg = PlannerConfig()
+    assert pred.extra_m == pytest.approx(cfg.commit_offset_m + 0.5 * cfg.commit_accel * 0.01)
     assert rep.telemetry.oldest_plan_age_s == pytest.approx(0.3)
     assert rt.table.dropped_old == 1
-    later = now + 1.5  # age 1.8 s: 1.3 s past the 0.5 s staleness bound
+    later = now + 1.5  # age 1.8 s: 9 replans since, 1.6, 1.4, ..., 0 s into them
     (pred,) = rt.step(later).neighbours
-    assert pred.extra_m == pytest.approx(1.3 * np.sqrt(3.0))
+    taus = 1.8 - 0.2 * np.arange(1, 10)
+    assert pred.extra_m == pytest.approx(9 * cfg.commit_offset_m
+                                         + 0.5 * cfg.commit_accel * float(np.sum(taus**2)))
+    assert pred.extra_m < 1.3 * np.sqrt(3.0)  # the speed rule's 1.3 s past the bound
 
 
 def test_lost_neighbour_is_a_fixed_obstacle_and_blocks_a_goal_it_sits_on() -> None:
