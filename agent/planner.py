@@ -179,6 +179,8 @@ SLACK_UNIT = 0.01  # the solver's slack variables are in units of 1 cm: with the
 # weight in metres the slack columns dwarf the rest and Clarabel needs ~30 % more iterations
 # (at 7 conflicts 0.263 -> 0.138 ms median, same optimum)
 COST_SCALE = 1e-3  # objective scaling for the solver (see Planner.__init__)
+COMMIT_YIELD_M = 0.05  # a plan that needs more slack than this [m] with the commitment is
+# solved again without it (the separation wins over the commitment)
 
 # Structure templates shared by every planner of the same configuration in this process
 # (the fast simulator runs many); each planner still owns its Clarabel solver.
@@ -286,6 +288,7 @@ class Planner:
         self._own_basis = np.zeros((len(self.sample_times), n))
         self._last: tuple[_QpStructure, np.ndarray] | None = None
         self._last_obj = float("nan")
+        self.commit_yields = 0  # replans that dropped the commitment to keep the separation
 
     # ------------------------------------------------------------------ structure
     @staticmethod
@@ -528,6 +531,23 @@ class Planner:
                                             self._robust_settings)
             sol = robust.solve()
             status = str(sol.status)
+        if (self._n_commit and k and self.prev_plan is not None
+                and status in ("Solved", "AlmostSolved")
+                and SLACK_UNIT * float(np.max(np.asarray(sol.x)[3 * nf :])) > COMMIT_YIELD_M):
+            # The commitment and the separation disagree: the separation wins. Re-solve
+            # without the commitment rows and keep that plan if it needs less slack (its
+            # neighbours' bound on this replan is then broken, a collision course is not).
+            b_commit = b[len(b) - 6 * self._n_commit :].copy()
+            b[len(b) - 6 * self._n_commit :] = 1e6
+            st.solver.update(b=b)
+            free_sol = st.solver.solve()
+            if (str(free_sol.status) in ("Solved", "AlmostSolved")
+                    and float(np.max(np.asarray(free_sol.x)[3 * nf :]))
+                    < float(np.max(np.asarray(sol.x)[3 * nf :]))):
+                sol = free_sol
+                self.commit_yields += 1
+            else:
+                b[len(b) - 6 * self._n_commit :] = b_commit
         qp_ms = (time.perf_counter() - t_qp) * 1e3
         solve_ms = float(sol.solve_time) * 1e3
         self._last_obj = float(sol.obj_val)

@@ -212,3 +212,31 @@ def test_commitment_settings_are_validated() -> None:
                 {"commit_samples": 99}):
         with pytest.raises(PlannerError, match=next(iter(bad))):
             Planner(replace(PlannerConfig(), **bad))
+
+
+def test_the_separation_wins_over_the_commitment(monkeypatch: pytest.MonkeyPatch) -> None:
+    """An obstacle that appears just ahead needs a sharper turn than the commitment allows:
+    the planner solves again without the commitment and keeps the plan that needs no slack,
+    which stays further from the obstacle than the committed one."""
+    import agent.planner as planner_mod
+
+    def replan(yield_m: float) -> tuple[Planner, object, np.ndarray]:
+        monkeypatch.setattr(planner_mod, "COMMIT_YIELD_M", yield_m)
+        pl = Planner(PlannerConfig())
+        goal = np.array([1.5, 0.0, 1.0])
+        first = pl.plan(np.array([-1.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]), goal, [], 0.0)
+        p, v, _ = first.plan.sample(0.2)
+        obstacle = np.array([p[0] + 0.55, 0.05, 1.0])
+        nb = NeighbourPrediction("x", np.repeat(obstacle[None], 16, 0), 0.0,
+                                 cooperative=False)
+        res = pl.plan(p, v, goal, [nb], 0.2)
+        ts = 0.2 + np.linspace(0.0, 3.0, 61)
+        return pl, res, np.linalg.norm(res.plan.positions_at(ts) - obstacle, axis=1)
+
+    default = planner_mod.COMMIT_YIELD_M
+    pl_c, committed, gap_c = replan(math.inf)  # never yields
+    assert pl_c.commit_yields == 0 and committed.slack_max > 0.05
+    pl, res, gap = replan(default)
+    assert res.status == PlanStatus.OK and pl.commit_yields == 1
+    assert res.slack_max == pytest.approx(0.0, abs=1e-6)
+    assert gap.min() > gap_c.min() + 0.05
