@@ -187,14 +187,10 @@ LIVENESS_FINDINGS = {
 }
 
 # Cases that are not reliably safe with this design (docs/faults.md, "Design findings"):
-# the safety assertion is reported as xfail with its numbers, never as a pass.
-SAFETY_FINDINGS = {
-    ("random:16:1", "loss50"): "50 % loss on every link (TCP), onboard vehicle links: two "
-    "agents that both hold only stale plans of each other converge for 0.7-1 s before "
-    "the staleness brake or the radio-loss hover stops them (3 of 7 runs: 0.17, 0.24, "
-    "0.28 m); safe in 5 of 5 since a live agent's start is an uncertain obstacle, not yet "
-    "proof",
-}
+# the safety assertion is reported as xfail with its numbers, never as a pass. None now:
+# random:16:1 / loss50 (unsafe in 3 of 7 runs of the previous round's code) was safe in 11
+# of 11 runs since a live agent's start is an uncertain obstacle (0.355-0.619 m).
+SAFETY_FINDINGS: dict[tuple[str, str], str] = {}
 
 
 @pytest.mark.slow
