@@ -188,8 +188,8 @@ LIVENESS_FINDINGS = {
 
 # Cases that are not reliably safe with this design (docs/faults.md, "Design findings"):
 # the safety assertion is reported as xfail with its numbers, never as a pass. None now:
-# random:16:1 / loss50 (unsafe in 3 of 7 runs of the previous round's code) was safe in 11
-# of 11 runs since a live agent's start is an uncertain obstacle (0.355-0.619 m).
+# random:16:1 / loss50 (unsafe in 3 of 7 runs of the previous round's code) was safe in 12
+# of 12 runs since a live agent's start is an uncertain obstacle (0.355-0.619 m).
 SAFETY_FINDINGS: dict[tuple[str, str], str] = {}
 
 
