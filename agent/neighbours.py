@@ -59,6 +59,16 @@ class _Entry:
     silent: bool = False  # its plan was already stale when its liveliness vanished
 
 
+def start_obstacle(sender: str, start: np.ndarray, t0: float, alive: bool,
+                   n_ctrl: int = 6) -> NeighbourPlan:
+    """What is known of a drone before its first plan: it is at ``start`` [m]. Fixed
+    (``seq = -2``, ``lost``) while its agent is not alive; uncertain (``seq = -1``, ``hold``,
+    growing from ``t0`` like a stale plan) once it is. Its first real plan replaces either."""
+    return NeighbourPlan(sender=sender, seq=-1 if alive else -2, t0=t0,
+                         ctrl=np.repeat(np.asarray(start, dtype=float)[None, :], n_ctrl, 0),
+                         status="hold" if alive else "lost")
+
+
 class NeighbourTable:
     """Newest plan per neighbour and the predictions the planner needs."""
 
@@ -104,11 +114,12 @@ class NeighbourTable:
             return True
 
     def _committed_error(self, age: float) -> float:
+        """sum_{i=1..m} offset + accel (age - i h)^2 / 2, m = replans since (closed form)."""
         assert self.commitment is not None
         h, offset, accel = self.commitment
         m = int(max(0.0, age) / h + 1e-9)
-        taus = age - h * np.arange(1, m + 1)
-        return float(m * offset + 0.5 * accel * np.sum(taus * taus))
+        squares = m * age * age - age * h * m * (m + 1) + h * h * m * (m + 1) * (2 * m + 1) / 6
+        return m * offset + 0.5 * accel * squares
 
     def mark_lost(self, sender: str, now: float) -> None:
         """``sender``'s liveliness vanished at ``now`` [s]: hold it where it was predicted."""

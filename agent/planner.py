@@ -18,6 +18,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Any
 
 import clarabel
 import numpy as np
@@ -93,6 +94,13 @@ class PlannerConfig:
     @property
     def horizon_s(self) -> float:
         return self.n_samples * self.h
+
+    @property
+    def commitment(self) -> tuple[float, float, float] | None:
+        """(h, offset, accel) for :class:`agent.neighbours.NeighbourTable`: what a neighbour
+        planning with these settings promises about its replans; None when off."""
+        return (self.h, self.commit_offset_m, self.commit_accel) if self.commit_accel > 0 \
+            else None
 
     @property
     def r_plan(self) -> float:
@@ -506,7 +514,7 @@ class Planner:
                 b[r : r + k * nf] = np.where(mask, beta[:, None], 1e6).ravel()
             r += k * nf
             b[r : r + k] = 0.0
-        if self._n_commit:
+        if self._n_commit:  # the commitment rows are b's tail
             r = len(b) - 6 * self._n_commit
             if self.prev_plan is None:
                 b[r:] = 1e6
@@ -531,23 +539,26 @@ class Planner:
                                             self._robust_settings)
             sol = robust.solve()
             status = str(sol.status)
+
+        def slack_m(solution: Any) -> float:  # the largest slack of a solution [m]
+            return SLACK_UNIT * float(np.max(np.asarray(solution.x)[3 * nf :]))
+
         if (self._n_commit and k and self.prev_plan is not None
-                and status in ("Solved", "AlmostSolved")
-                and SLACK_UNIT * float(np.max(np.asarray(sol.x)[3 * nf :])) > COMMIT_YIELD_M):
+                and status in ("Solved", "AlmostSolved") and slack_m(sol) > COMMIT_YIELD_M):
             # The commitment and the separation disagree: the separation wins. Re-solve
             # without the commitment rows and keep that plan if it needs less slack (its
             # neighbours' bound on this replan is then broken, a collision course is not).
-            b_commit = b[len(b) - 6 * self._n_commit :].copy()
-            b[len(b) - 6 * self._n_commit :] = 1e6
+            tail = b[-6 * self._n_commit :]
+            kept = tail.copy()
+            tail[:] = 1e6
             st.solver.update(b=b)
             free_sol = st.solver.solve()
             if (str(free_sol.status) in ("Solved", "AlmostSolved")
-                    and float(np.max(np.asarray(free_sol.x)[3 * nf :]))
-                    < float(np.max(np.asarray(sol.x)[3 * nf :]))):
+                    and slack_m(free_sol) < slack_m(sol)):
                 sol = free_sol
                 self.commit_yields += 1
             else:
-                b[len(b) - 6 * self._n_commit :] = b_commit
+                tail[:] = kept
         qp_ms = (time.perf_counter() - t_qp) * 1e3
         solve_ms = float(sol.solve_time) * 1e3
         self._last_obj = float(sol.obj_val)

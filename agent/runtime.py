@@ -136,11 +136,8 @@ class AgentRuntime:
         self.clock = clock
         self.sleep = sleep
         self.planner = Planner(config.planner)
-        pc = self.planner.config
-        self.table = NeighbourTable(
-            config.agent_id, config.stale_after_s,
-            commitment=(pc.h, pc.commit_offset_m, pc.commit_accel) if pc.commit_accel > 0
-            else None)
+        self.table = NeighbourTable(config.agent_id, config.stale_after_s,
+                                    commitment=self.planner.config.commitment)
         self._sink = _Sink(self.table)
         self.goal: np.ndarray | None = (
             None if config.goal is None else np.asarray(config.goal, dtype=float)

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from agent.neighbours import NeighbourPlan
+from agent.neighbours import start_obstacle
 from agent.transport import NeighbourSink, neighbour_plan_from_wire
 from protocol import keys
 from protocol.codec import DropCounter, decode_sample, encode
@@ -193,10 +193,7 @@ class ZenohTransport:
         sink, start = self._sink, self._starts.get(target)
         if sink is None or start is None or target in self._planned:
             return
-        alive = target in self.peers
-        sink.offer(NeighbourPlan(sender=target, seq=-1 if alive else -2, t0=self.clock(),
-                                 ctrl=np.repeat(start[None, :], 6, 0),
-                                 status="hold" if alive else "lost"))
+        sink.offer(start_obstacle(target, start, self.clock(), alive=target in self.peers))
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         msg = self._decode(sample, Control)

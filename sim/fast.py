@@ -13,13 +13,13 @@ from __future__ import annotations
 import heapq
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from agent.config import planner_config_for
-from agent.neighbours import NeighbourPlan, NeighbourTable
+from agent.neighbours import NeighbourPlan, NeighbourTable, start_obstacle
 from agent.planner import Planner
 from protocol.scenario import NetworkSpec, Scenario
 from sim.plant import Plant, PlantConfig, min_pair_distance
@@ -112,10 +112,6 @@ class SimResult:
         }
 
 
-def others_of(i: int, n: int) -> list[int]:
-    return [j for j in range(n) if j != i]
-
-
 def simulate(
     scenario: Scenario,
     *,
@@ -139,9 +135,8 @@ def simulate(
     goals = scenario.goals()
     plant = Plant(scenario.starts(), plant_config or PlantConfig())
     planners = [Planner(cfg) for _ in range(n)]
-    commitment = ((cfg.h, cfg.commit_offset_m, cfg.commit_accel) if cfg.commit_accel > 0
-                  else None)
-    tables = [NeighbourTable(ids[i], stale_after_s, commitment=commitment) for i in range(n)]
+    tables = [NeighbourTable(ids[i], stale_after_s, commitment=cfg.commitment)
+              for i in range(n)]
     net = SimNetwork(scenario.network)
     h = cfg.h
     sub = round(h / plant_dt)
@@ -164,10 +159,12 @@ def simulate(
     # from the start) until that drone's first plan arrives (agent.zenoh_transport).
     starts = scenario.starts()
     for i in range(n):
-        for j in others_of(i, n):
-            tables[i].offer(NeighbourPlan(ids[j], -1, 0.0, np.repeat(starts[j][None, :],
-                                          cfg.n_ctrl, 0), cfg.horizon_s, cfg.degree, v_norm,
-                                          status="hold"))
+        for j in range(n):
+            if j != i:
+                tables[i].offer(replace(start_obstacle(ids[j], starts[j], 0.0, alive=True,
+                                                       n_ctrl=cfg.n_ctrl),
+                                        horizon_s=cfg.horizon_s, degree=cfg.degree,
+                                        v_max_mps=v_norm))
     qp_ms: list[list[float]] = [[] for _ in range(n)]
     step_ms: list[list[float]] = [[] for _ in range(n)]
     max_slack = 0.0
@@ -184,7 +181,7 @@ def simulate(
     n_steps = int(np.ceil(scenario.duration / plant_dt))
     end_step = None
     ts = 0.0
-    others = [others_of(i, n) for i in range(n)]
+    others = [[j for j in range(n) if j != i] for i in range(n)]
     for m in range(n_steps):
         ts = m * plant_dt
         for r, msg in net.deliver(ts):
