@@ -20,14 +20,17 @@ Latency and loss policy (see docs/architecture.md, "Delay and loss envelope"):
   mission) with a negative sequence number: ``seq = -2``, status ``lost``, a fixed obstacle,
   while its agent is not alive (nobody moves that drone); ``seq = -1``, status ``hold``,
   once its liveliness is seen: it may be flying while its plans are lost on the way, so it
-  grows like a stale plan from when it was first seen alive, up to ``lost_growth_cap_s``.
-  Its first real plan replaces it.
+  grows like a stale plan from when it was first seen alive, or from when the run started
+  (:meth:`NeighbourTable.run_started`) if that was later: before the start nobody flies, so
+  time spent waiting for the start is no uncertainty. Up to ``lost_growth_cap_s``. If its
+  agent dies before it could have flown for ``stale_after_s`` of the run, it is held at its
+  start without growth. Its first real plan replaces it.
 """
 
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -87,11 +90,25 @@ class NeighbourTable:
         self._bases: dict[tuple[int, int, float], SplineBasis] = {}
         self.accepted = 0
         self.dropped_old = 0
+        self._run_start: float | None = None
+
+    def run_started(self, t: float) -> None:
+        """The run started at ``t`` [s]: drones began to move then, so no start obstacle is
+        uncertain by the time before (the first call counts; later ones are ignored)."""
+        with self._lock:
+            if self._run_start is not None:
+                return
+            self._run_start = t
+            for e in self._entries.values():
+                if e.plan.seq < 0 and e.plan.t0 < t:
+                    e.plan = replace(e.plan, t0=t)
 
     def offer(self, plan: NeighbourPlan) -> bool:
         """Keep ``plan`` if it is newer than what we have; True if kept."""
         if plan.sender == self.own_id:
             return False
+        if plan.seq < 0 and self._run_start is not None and plan.t0 < self._run_start:
+            plan = replace(plan, t0=self._run_start)
         key = (plan.degree, len(plan.ctrl), plan.horizon_s)
         with self._lock:
             basis = self._bases.get(key)
@@ -129,7 +146,11 @@ class NeighbourTable:
                 return
             e.lost_at = now
             e.hold = self._positions(e, np.array([now]))[0]
-            e.silent = now - e.plan.t0 > self.stale_after_s
+            if e.plan.seq < 0:  # never planned: it could fly only since the run started
+                e.silent = (self._run_start is not None
+                            and now - max(e.plan.t0, self._run_start) > self.stale_after_s)
+            else:
+                e.silent = now - e.plan.t0 > self.stale_after_s
 
     def mark_alive(self, sender: str) -> None:
         with self._lock:

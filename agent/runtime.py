@@ -300,6 +300,7 @@ class AgentRuntime:
         vel = np.asarray(state.velocity, dtype=float)
         flying = self.flying()
         if flying:
+            self.table.run_started(now)
             self._hold = None
             target = self.goal
         else:

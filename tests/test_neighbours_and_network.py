@@ -115,6 +115,44 @@ def test_start_obstacle_is_fixed_until_alive_then_grows_capped_until_a_real_plan
     assert not t.offer(start_plan(-1, 61.0, "hold"))  # a late mission changes nothing
 
 
+def test_start_obstacle_is_not_uncertain_by_the_wait_for_the_run_start():
+    """Nobody flies before the run starts: a live neighbour seen at 10 s, without a plan,
+    whose agent dies just after the run starts at 40 s (or before this agent saw the
+    start), is held at its start with no growth (the waiting time is no uncertainty); a
+    start obstacle offered before the start grows only from it."""
+    def start_plan(sender, t0):
+        return NeighbourPlan(sender, -1, t0, np.repeat(np.array([[1.0, 0, 1]]), 6, 0), 3.0,
+                             3, v_max_mps=1.5, status="hold")
+
+    for started in (False, True):
+        t = NeighbourTable("me", stale_after_s=0.5, lost_growth_cap_s=1.5)
+        assert t.offer(start_plan("j", 10.0))
+        assert t.offer(start_plan("k", 10.0))
+        if started:
+            t.run_started(40.0)
+            t.run_started(45.0)  # only the first start counts
+        t.mark_lost("j", 40.1)
+        by = {p.id: p for p in t.predictions(41.0, SAMPLES)}
+        if started:
+            assert by["j"].extra_m == 0.0 and not by["j"].cooperative
+            assert by["k"].extra_m == pytest.approx(0.5 * 1.5)  # 1.0 s into the run
+        else:  # no start seen: j died before it could fly; k may be flying unheard
+            assert by["j"].extra_m == 0.0
+            assert by["k"].extra_m == pytest.approx(1.5 * 1.5)
+        assert np.allclose(by["j"].positions, [1.0, 0, 1])
+    t = NeighbourTable("me", stale_after_s=0.5, lost_growth_cap_s=1.5)
+    assert t.offer(start_plan("j", 10.0))
+    t.mark_lost("j", 39.9)  # died before this agent saw the run start: it never flew
+    t.run_started(40.0)
+    assert t.predictions(45.0, SAMPLES)[0].extra_m == 0.0
+    t = NeighbourTable("me", stale_after_s=0.5, lost_growth_cap_s=1.5)
+    t.run_started(40.0)
+    assert t.offer(start_plan("late", 10.0))  # offered after the start, stamped before it
+    assert t.predictions(40.4, SAMPLES)[0].extra_m == 0.0
+    t.mark_lost("late", 41.0)  # silent for 1 s of the run: it may have flown, then stopped
+    assert t.predictions(50.0, SAMPLES)[0].extra_m == pytest.approx(1.5 * 1.5)
+
+
 def test_network_delay_loss_and_reordering_are_seeded():
     msgs = [line_plan("j", k, 0.2 * k, [0, 0, 1], [0, 0, 0]) for k in range(1, 2001)]
     net = SimNetwork(NetworkSpec(delay_s=0.1, jitter_s=0.3, loss=0.2, seed=4))
