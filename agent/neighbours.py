@@ -12,6 +12,8 @@ Latency and loss policy (see docs/architecture.md, "Delay and loss envelope"):
   its speed bound times the excess age;
 - a neighbour whose liveliness vanished (or that says it is lost or landed) becomes a fixed
   obstacle at its last predicted position (held, not extrapolated) until it reappears.
+  If nothing of it had arrived yet, the loss is remembered: a plan (or start) of it that
+  arrives later but was made before the loss is held where it put the drone at the loss.
   If its newest plan was already stale when the liveliness vanished (the token went with a
   lease expiry, not with a dead process), its link went silent rather than its process
   died: its drone may still be flying until its own radio-loss check stops it, so the held
@@ -91,6 +93,8 @@ class NeighbourTable:
         self.accepted = 0
         self.dropped_old = 0
         self._run_start: float | None = None
+        # liveliness vanished before anything of it arrived: when [s]
+        self._gone: dict[str, float] = {}
 
     def run_started(self, t: float) -> None:
         """The run started at ``t`` [s]: drones began to move then, so no start obstacle is
@@ -120,13 +124,17 @@ class NeighbourTable:
                 return False
             lost_at = cur.lost_at if cur is not None else None
             hold = cur.hold if cur is not None else None
+            silent = cur.silent if cur is not None else False
+            # its liveliness vanished before anything of it arrived
+            gone_at = self._gone.pop(plan.sender, None) if cur is None else None
             # A live plan revives a lost neighbour only if it was made after the loss: the
             # last plans a dying agent sent can still arrive after its liveliness vanished.
-            silent = cur.silent if cur is not None else False
-            if plan.status in ("ok", "fallback", "brake") and (
-                    lost_at is None or plan.t0 > lost_at):
-                lost_at, hold, silent = None, None, False
-            self._entries[plan.sender] = _Entry(plan, basis, lost_at, hold, silent)
+            loss = lost_at if lost_at is not None else gone_at
+            if plan.status in ("ok", "fallback", "brake") and (loss is None or plan.t0 > loss):
+                lost_at, hold, silent, gone_at = None, None, False, None
+            entry = self._entries[plan.sender] = _Entry(plan, basis, lost_at, hold, silent)
+            if gone_at is not None:  # held where this plan put it when it was lost
+                self._lose(entry, gone_at)
             self.accepted += 1
             return True
 
@@ -142,18 +150,24 @@ class NeighbourTable:
         """``sender``'s liveliness vanished at ``now`` [s]: hold it where it was predicted."""
         with self._lock:
             e = self._entries.get(sender)
-            if e is None or e.lost_at is not None:
+            if e is None:  # nothing of it arrived yet: its first plan is to be held
+                self._gone.setdefault(sender, now)
                 return
-            e.lost_at = now
-            e.hold = self._positions(e, np.array([now]))[0]
-            if e.plan.seq < 0:  # never planned: it could fly only since the run started
-                e.silent = (self._run_start is not None
-                            and now - max(e.plan.t0, self._run_start) > self.stale_after_s)
-            else:
-                e.silent = now - e.plan.t0 > self.stale_after_s
+            if e.lost_at is None:
+                self._lose(e, now)
+
+    def _lose(self, e: _Entry, now: float) -> None:
+        e.lost_at = now
+        e.hold = self._positions(e, np.array([now]))[0]
+        if e.plan.seq < 0:  # never planned: it could fly only since the run started
+            e.silent = (self._run_start is not None
+                        and now - max(e.plan.t0, self._run_start) > self.stale_after_s)
+        else:
+            e.silent = now - e.plan.t0 > self.stale_after_s
 
     def mark_alive(self, sender: str) -> None:
         with self._lock:
+            self._gone.pop(sender, None)
             e = self._entries.get(sender)
             if e is not None:
                 e.lost_at, e.hold, e.silent = None, None, False
@@ -162,6 +176,7 @@ class NeighbourTable:
         """The coordinator says ``sender`` landed and is out of the way."""
         with self._lock:
             self._entries.pop(sender, None)
+            self._gone.pop(sender, None)
 
     @staticmethod
     def _positions(e: _Entry, times: np.ndarray) -> np.ndarray:

@@ -217,9 +217,11 @@ class ZenohTransport:
             return
         with self._alive_lock:
             if sample.kind == zenoh.SampleKind.DELETE:
+                log.info("%s: neighbour %s gone (liveliness vanished)", self.agent_id, peer)
                 self.peers.discard(peer)
                 self._sink.mark_lost(peer, self.clock())
             else:
+                log.info("%s: neighbour %s alive", self.agent_id, peer)
                 self.peers.add(peer)
                 self._sink.mark_alive(peer)
                 self._offer_start(peer)

@@ -153,6 +153,27 @@ def test_start_obstacle_is_not_uncertain_by_the_wait_for_the_run_start():
     assert t.predictions(50.0, SAMPLES)[0].extra_m == pytest.approx(1.5 * 1.5)
 
 
+def test_a_plan_that_arrives_after_its_senders_death_is_held_not_flown():
+    """The liveliness of j vanishes at 5 s before anything of j arrived; j's last plan
+    (made at 4.9 s, before its death) comes after: j is a fixed obstacle where that plan
+    put it at 5 s, not a live neighbour (whose stale plan would grow without end). A plan
+    made after the loss, or j's liveliness coming back, revives it."""
+    t = NeighbourTable("me", stale_after_s=0.5)
+    t.mark_lost("j", 5.0)
+    assert t.offer(line_plan("j", 0, 4.9, [0, 0, 1], [1, 0, 0]))
+    (pred,) = t.predictions(20.0, SAMPLES)
+    assert not pred.cooperative and pred.extra_m == 0.0
+    assert np.allclose(pred.positions, [0.1, 0, 1], atol=1e-9)
+    assert t.offer(line_plan("j", 1, 5.3, [2, 0, 1], [0, 0, 0]))  # made after the loss
+    (pred,) = t.predictions(5.4, SAMPLES)
+    assert pred.cooperative and np.allclose(pred.positions[0], [2, 0, 1])
+    t = NeighbourTable("me", stale_after_s=0.5)
+    t.mark_lost("k", 5.0)
+    t.mark_alive("k")  # back before its plan came
+    assert t.offer(line_plan("k", 0, 4.9, [0, 0, 1], [1, 0, 0]))
+    assert t.predictions(5.0, SAMPLES)[0].cooperative
+
+
 def test_network_delay_loss_and_reordering_are_seeded():
     msgs = [line_plan("j", k, 0.2 * k, [0, 0, 1], [0, 0, 0]) for k in range(1, 2001)]
     net = SimNetwork(NetworkSpec(delay_s=0.1, jitter_s=0.3, loss=0.2, seed=4))
