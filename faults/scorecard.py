@@ -28,7 +28,7 @@ restart) :data:`FAULT_AT_S` seconds after the coordinator's start. The verdict c
 the sim's ground truth through the coordinator's report: violations of r_min, minimum
 distance, who arrived.
 
-``swarm faults [--quick] [--json FILE] [--markdown FILE] [--scenario SC ...]
+``swarm faults [--quick | --envelope] [--json FILE] [--markdown FILE] [--scenario SC ...]
 [--fault NAME ...] [--logs DIR]``; :func:`run_for_bench` and :func:`format_markdown` serve
 ``swarm bench``. See docs/faults.md ("Scorecard").
 """
@@ -98,7 +98,10 @@ class FaultSpec:
     :ivar name: short id used on the command line and in the rows (``"delay200+loss20"``).
     :ivar delay_ms: one-way delay of the proxy between every agent and the router [ms]
         (jitter +-20 % uniform); 0: no proxy.
-    :ivar loss_pct: random loss on every agent's switch port, both directions [%].
+    :ivar loss_pct: random loss on every agent's switch port [%].
+    :ivar loss_direction: ``"to"`` the agents' hosts (frames leaving the switch towards
+        them) or ``"both"`` directions (a frame and its acknowledgement can both be lost:
+        50 % each way is 75 % loss per round trip).
     :ivar action: timed fault: ``"partition"``, ``"kill"``, ``"stop"``, ``"router"`` or ``""``.
     :ivar who: ``"one"`` (agent a0) or ``"half"`` (the first half of the agents).
     :ivar length_s: how long a partition or freeze lasts [s].
@@ -113,6 +116,7 @@ class FaultSpec:
     text: str
     delay_ms: float = 0.0
     loss_pct: float = 0.0
+    loss_direction: str = "both"
     action: str = ""
     who: str = "one"
     length_s: float = 3.0
@@ -143,6 +147,17 @@ FAULTS: dict[str, FaultSpec] = {f.name: f for f in (
     FaultSpec("router-restart", "router SIGTERMed and restarted", action="router"),
     FaultSpec("rogue", "rogue publisher: garbage, spoofed, replayed messages", rogue=True),
 )}
+
+#: ``--envelope``: the loss sweep that locates where arrival stops holding (not in the
+#: default matrix; docs/faults.md, "Loss envelope").
+ENVELOPE_FAULTS: dict[str, FaultSpec] = {f.name: f for f in (
+    FaultSpec("loss10", "10 % random loss on every agent's port, both ways", loss_pct=10),
+    FaultSpec("loss30", "30 % random loss on every agent's port, both ways", loss_pct=30),
+    FaultSpec("loss40", "40 % random loss on every agent's port, both ways", loss_pct=40),
+    FaultSpec("loss50-to", "50 % random loss towards every agent (their sends pass)",
+              loss_pct=50, loss_direction="to"),
+)}
+ALL_FAULTS: dict[str, FaultSpec] = {**FAULTS, **ENVELOPE_FAULTS}
 
 #: ``--quick``: still covers delay, loss, partition, kill and the rogue publisher (~10 min).
 QUICK_CASES: tuple[tuple[str, str], ...] = (
@@ -204,8 +219,11 @@ class CaseResult:
 
 
 def matrix(scenarios: Sequence[str] | None = None, faults: Sequence[str] | None = None,
-           quick: bool = False) -> list[tuple[str, str]]:
-    """The (scenario, fault) cases to run, in order."""
+           quick: bool = False, envelope: bool = False) -> list[tuple[str, str]]:
+    """The (scenario, fault) cases to run, in order (``envelope``: the loss sweep,
+    :data:`ENVELOPE_FAULTS` with loss20 and loss50, instead of the matrix)."""
+    if envelope and faults is None:
+        faults = ["loss10", "loss20", "loss30", "loss40", "loss50-to", "loss50"]
     if quick and faults is None:
         cases = list(QUICK_CASES)
         if scenarios:
@@ -215,8 +233,8 @@ def matrix(scenarios: Sequence[str] | None = None, faults: Sequence[str] | None 
         return cases
     names = list(faults) if faults else list(FAULTS)
     for n in names:
-        if n not in FAULTS:
-            raise FaultsError(f"unknown fault {n!r}: one of {', '.join(FAULTS)}")
+        if n not in ALL_FAULTS:
+            raise FaultsError(f"unknown fault {n!r}: one of {', '.join(ALL_FAULTS)}")
     return [(s, f) for s in (scenarios or DEFAULT_SCENARIOS) for f in names]
 
 
@@ -307,7 +325,7 @@ def _row(scenario: str, fault: str, n: int, r_min: float, report: dict[str, Any]
     live_ids = [a["id"] for a in per if not a.get("lost")]
     # complete: nobody but the killed agents was lost, and every live agent arrived (or is
     # blocked by a dead drone on its goal)
-    expected_live = n - (len(victims) if FAULTS[fault].action == "kill" else 0)
+    expected_live = n - (len(victims) if ALL_FAULTS[fault].action == "kill" else 0)
     complete = live >= expected_live and all(
         a.get("arrived") or a.get("blocked") for a in per if a["id"] in live_ids)
     row.update(
@@ -346,7 +364,7 @@ def _row(scenario: str, fault: str, n: int, r_min: float, report: dict[str, Any]
         if row["min_distance_to_victims_m"] is not None:
             row["min_distance_to_victims_m"] = round(row["min_distance_to_victims_m"], 3)
     t_end = events.get("fault_end")
-    if FAULTS[fault].action in ("partition", "stop", "router") and t_end is not None \
+    if ALL_FAULTS[fault].action in ("partition", "stop", "router") and t_end is not None \
             and arrivals:
         r = resume_after(arrivals, victims, t_end)
         row["resume_s"] = None if r is None else (round(r, 2) if math.isfinite(r) else "never")
@@ -514,7 +532,7 @@ def run_case(scenario: str, fault: str, *, log: Callable[[str], None] = print,
     why = missing_requirements()
     if why is not None:
         raise FaultsError(f"swarm faults: {why}")
-    spec = FAULTS[fault]
+    spec = ALL_FAULTS[fault]
     if vehicle_link not in VEHICLE_LINKS:
         raise FaultsError(f"vehicle_link {vehicle_link!r}: one of {', '.join(VEHICLE_LINKS)}")
     if kernel_tcp not in KERNEL_TCP:
@@ -543,7 +561,8 @@ def run_case(scenario: str, fault: str, *, log: Callable[[str], None] = print,
                 events["start"] = time.time()
                 loss = None
                 if spec.loss_pct > 0:
-                    loss = nft.loss(tb, ids, spec.loss_pct, exempt=case.exempt())
+                    loss = nft.loss(tb, ids, spec.loss_pct, spec.loss_direction,
+                                    exempt=case.exempt())
                 case.apply_timed(events)
                 left = events["start"] + sc.duration + 30.0 - time.time()
                 arrivals, sent = case.finish(max(5.0, left))
@@ -616,7 +635,7 @@ def run_matrix(cases: Sequence[tuple[str, str]], *, log: Callable[[str], None] =
     rows: list[dict[str, Any]] = []
     t0 = time.monotonic()
     for k, (scenario, fault) in enumerate(cases, 1):
-        log(f"[{k}/{len(cases)}] {scenario} / {fault}: {FAULTS[fault].text} ...")
+        log(f"[{k}/{len(cases)}] {scenario} / {fault}: {ALL_FAULTS[fault].text} ...")
         res = run_case(scenario, fault, log=log, log_dir=log_dir, vehicle_link=vehicle_link,
                        kernel_tcp=kernel_tcp)
         r = res.row
@@ -677,8 +696,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a subset (~10 min): delay, loss, partition, kill, rogue publisher")
     p.add_argument("--scenario", action="append", metavar="SC",
                    help=f"scenario(s) (repeatable; default {', '.join(DEFAULT_SCENARIOS)})")
-    p.add_argument("--fault", action="append", choices=list(FAULTS), metavar="NAME",
-                   help=f"fault(s) (repeatable): {', '.join(FAULTS)}")
+    p.add_argument("--envelope", action="store_true",
+                   help="the loss sweep instead of the matrix: 10, 20, 30, 40 and 50 %% "
+                   "loss both ways and 50 %% towards the agents only (~15 min): where "
+                   "arrival stops holding")
+    p.add_argument("--fault", action="append", choices=list(ALL_FAULTS), metavar="NAME",
+                   help=f"fault(s) (repeatable): {', '.join(ALL_FAULTS)}")
     p.add_argument("--json", metavar="FILE", help="write the rows as JSON")
     p.add_argument("--markdown", metavar="FILE", help="write the Markdown table")
     p.add_argument("--logs", metavar="DIR", help="keep each case's report and process logs")
@@ -700,7 +723,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"swarm faults: {why}", file=sys.stderr)
         return 2
     try:
-        cases = matrix(args.scenario, args.fault, args.quick)
+        cases = matrix(args.scenario, args.fault, args.quick, args.envelope)
         for s in dict.fromkeys(s for s, _ in cases):
             resolve_scenario(s)
     except FaultsError as exc:

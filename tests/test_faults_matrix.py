@@ -1,0 +1,31 @@
+"""The scorecard's case list: the default matrix, --quick, and the --envelope loss sweep."""
+
+import pytest
+
+from faults import FaultsError
+from faults.scorecard import ALL_FAULTS, ENVELOPE_FAULTS, FAULTS, QUICK_CASES, matrix
+
+
+def test_default_matrix_is_every_fault_on_both_scenarios_and_leaves_the_sweep_out():
+    cases = matrix()
+    assert len(cases) == 2 * len(FAULTS) == 30
+    assert {s for s, _ in cases} == {"paper-8", "random:16:1"}
+    assert not {f for _, f in cases} & set(ENVELOPE_FAULTS)
+    assert matrix(quick=True) == list(QUICK_CASES)
+
+
+def test_envelope_is_the_loss_sweep_and_its_faults_are_well_formed():
+    cases = matrix(["paper-8"], envelope=True)
+    assert [f for _, f in cases] == ["loss10", "loss20", "loss30", "loss40", "loss50-to",
+                                     "loss50"]
+    pcts = [ALL_FAULTS[f].loss_pct for _, f in cases]
+    assert pcts == [10, 20, 30, 40, 50, 50]
+    assert ALL_FAULTS["loss50-to"].loss_direction == "to"
+    assert all(ALL_FAULTS[f].loss_direction == "both" for _, f in cases if f != "loss50-to")
+    # --fault picks envelope faults one by one too
+    assert matrix(["paper-8"], ["loss30"]) == [("paper-8", "loss30")]
+
+
+def test_unknown_fault_names_every_choice():
+    with pytest.raises(FaultsError, match="unknown fault 'loss99'.*loss50-to"):
+        matrix(faults=["loss99"])
