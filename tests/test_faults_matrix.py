@@ -27,5 +27,5 @@ def test_envelope_is_the_loss_sweep_and_its_faults_are_well_formed():
 
 
 def test_unknown_fault_names_every_choice():
-    with pytest.raises(FaultsError, match="unknown fault 'loss99'.*loss50-to"):
+    with pytest.raises(FaultsError, match=r"unknown fault 'loss99'.*loss50-to"):
         matrix(faults=["loss99"])

@@ -180,8 +180,9 @@ SLOW_CASES = [c for c in matrix() if c not in DEFAULT_CASES]
 # measured and documented in docs/faults.md ("Design findings"); the arrival requirement is
 # reported as xfail until the design meets it, while the safety assertions above stay hard.
 LIVENESS_FINDINGS = {
-    "loss50": "every agent's TCP link stalls for seconds; leases expire, the agents hear "
-              "nothing and hover (radio-loss check)",
+    "loss50": "every agent's TCP link stalls for seconds (75 % of round trips fail); "
+              "leases expire, the agents hear nothing and hover (radio-loss check); "
+              "python -m faults.linkstudy: 2-9 of 150 messages through one such link",
     "loss50-quic": "QUIC's retransmission backoff also outlasts the 6 s lease at 50 % loss: "
                    "liveliness lost, the agents hover",
 }
