@@ -30,7 +30,6 @@ or the table's own lock).
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -83,11 +82,6 @@ class ZenohTransport:
         self.received_plans = 0
         self.last_rx: float | None = None  # when the last neighbour plan or mission came [s]
         self.peers: set[str] = set()
-        # held while a liveliness change and its table update happen, and while a start
-        # obstacle's alive/not-alive choice is made and offered: else a mission polled on
-        # the control thread can read "alive" just before a death on zenoh's thread and
-        # offer a live start obstacle after it (a dead drone taken for a flying one)
-        self._alive_lock = threading.RLock()
         self._planned: set[str] = set()  # neighbours whose real plans arrived
         self._starts: dict[str, np.ndarray] = {}  # other drones' starts, from their missions
 
@@ -199,8 +193,7 @@ class ZenohTransport:
         sink, start = self._sink, self._starts.get(target)
         if sink is None or start is None or target in self._planned:
             return
-        with self._alive_lock:
-            sink.offer(start_obstacle(target, start, self.clock(), alive=target in self.peers))
+        sink.offer(start_obstacle(target, start, self.clock(), alive=target in self.peers))
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         msg = self._decode(sample, Control)
@@ -215,13 +208,12 @@ class ZenohTransport:
             return
         if peer == self.agent_id or self._sink is None:
             return
-        with self._alive_lock:
-            if sample.kind == zenoh.SampleKind.DELETE:
-                log.info("%s: neighbour %s gone (liveliness vanished)", self.agent_id, peer)
-                self.peers.discard(peer)
-                self._sink.mark_lost(peer, self.clock())
-            else:
-                log.info("%s: neighbour %s alive", self.agent_id, peer)
-                self.peers.add(peer)
-                self._sink.mark_alive(peer)
-                self._offer_start(peer)
+        if sample.kind == zenoh.SampleKind.DELETE:
+            log.info("%s: neighbour %s gone (liveliness vanished)", self.agent_id, peer)
+            self.peers.discard(peer)
+            self._sink.mark_lost(peer, self.clock())
+        else:
+            log.info("%s: neighbour %s alive", self.agent_id, peer)
+            self.peers.add(peer)
+            self._sink.mark_alive(peer)
+            self._offer_start(peer)

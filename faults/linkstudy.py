@@ -35,19 +35,13 @@ TRANSPORTS = ("tcp", "quic", "udp")
 # ``sub EP SECONDS LEASE_MS``; the publisher and subscriber print one JSON line at the end.
 NODE = r"""
 import json, sys, time, zenoh
+from protocol.session import ZenohConfig, open_session
 role, ep, dur = sys.argv[1], sys.argv[2], float(sys.argv[3])
-c = zenoh.Config()
-c.insert_json5("scouting/multicast/enabled", "false")
 if role == "router":
-    c.insert_json5("mode", '"router"')
-    c.insert_json5("listen/endpoints", json.dumps(ep.split(",")))
+    cfg = ZenohConfig(mode="router", listen=ep.split(","))
 else:
-    c.insert_json5("mode", '"client"')
-    c.insert_json5("connect/endpoints", json.dumps([ep]))
-    c.insert_json5("transport/link/tx/lease", sys.argv[4])
-    c.insert_json5("connect/timeout_ms", "-1")
-s = zenoh.open(c)
-try:
+    cfg = ZenohConfig(mode="client", connect=[ep], lease_s=float(sys.argv[4]) / 1000)
+with open_session(cfg) as s:
     if role == "router":
         print("ready", flush=True)
         time.sleep(dur)
@@ -82,8 +76,6 @@ try:
                           "token_lost": gone[0]}), flush=True)
         for d in subs:
             d.undeclare()
-finally:
-    s.close()
 """
 
 

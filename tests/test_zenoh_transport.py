@@ -34,7 +34,8 @@ class _SlowTable(NeighbourTable):
 def test_a_death_during_a_start_offer_leaves_a_dead_obstacle_not_a_live_one():
     """Thread A (the control loop) polls a0's mission while a0 is alive and offers its
     start as a live, growing obstacle; thread B (zenoh) delivers a0's death meanwhile.
-    The death must win: a0 ends up a fixed (non-cooperative) obstacle, never a live one."""
+    The death must win (the table remembers a loss that came before anything of its
+    agent): a0 ends up a fixed (non-cooperative) obstacle, never a live one."""
     with open_session(ZenohConfig(mode="peer")) as session:
         tr = ZenohTransport(session, "sw", "me")
         table = _SlowTable()
@@ -49,7 +50,7 @@ def test_a_death_during_a_start_offer_leaves_a_dead_obstacle_not_a_live_one():
         dying = threading.Thread(target=tr._on_alive, args=(SimpleNamespace(
             key_expr=alive_key, kind=zenoh.SampleKind.DELETE),))
         dying.start()
-        time.sleep(0.1)  # the death waits for the offer in flight, not the other way round
+        time.sleep(0.1)  # the death lands first; the offer in flight comes after it
         table.release.set()
         offering.join(5.0)
         dying.join(5.0)
