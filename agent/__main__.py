@@ -6,6 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from protocol.datagram import parse_hostport
 from protocol.errors import SwarmError
 from protocol.session import ZenohConfig, add_zenoh_arguments, zenoh_config_from_args
 
@@ -60,6 +61,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--vehicle sim: reach the sim's vehicle link at this endpoint (its "
                    "--vehicle-listen) with a second zenoh session, instead of through the "
                    "swarm's router; stands for a drone's onboard link, off the radio")
+    p.add_argument("--plan-relay", metavar="HOST:PORT", default=None,
+                   help="also send every plan as UDP datagrams to this plan relay (swarm "
+                   "router --plan-relay) and take the neighbours' plans from it: a path "
+                   "with no session to lose, for lossy radios")
+    p.add_argument("--plan-copies", type=int, default=2, metavar="N",
+                   help="datagrams per plan with --plan-relay (1..8, default 2): with a "
+                   "delivery probability p each, a plan arrives with 1-(1-p)^N")
     return p
 
 
@@ -78,13 +86,22 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise SwarmError(f"--takeoff-alt: {args.takeoff_alt} < 0")
         if not args.link_timeout > 0:
             raise SwarmError(f"--link-timeout: {args.link_timeout} must be > 0")
+        relay = None
+        if args.plan_relay is not None:
+            try:
+                relay = parse_hostport(args.plan_relay)
+            except ValueError as exc:
+                raise SwarmError(f"--plan-relay: {exc}") from None
+        if not 1 <= args.plan_copies <= 8:
+            raise SwarmError(f"--plan-copies: {args.plan_copies} is not in 1..8")
         cfg = AgentConfig(agent_id=args.id, swarm=args.swarm_id, scenario=args.scenario,
                           goal=args.goal, vehicle=args.vehicle, mavlink=args.mavlink,
                           origin=args.origin, zenoh=zc, wait_for_start=not args.no_wait,
                           setpoint_hz=args.setpoint_hz,
                           takeoff_alt_m=args.takeoff_alt or None,
                           end_action=args.end_action, link_timeout_s=args.link_timeout,
-                          claim_timeout_s=args.claim_timeout, vehicle_zenoh=vz)
+                          claim_timeout_s=args.claim_timeout, vehicle_zenoh=vz,
+                          plan_relay=relay, plan_copies=args.plan_copies)
         return run(cfg)
     except (SwarmError, ValueError) as exc:
         print(f"swarm agent: error: {exc}", file=sys.stderr, flush=True)

@@ -37,6 +37,7 @@ from agent.config import planner_config_for
 from agent.planner import PlannerConfig
 from agent.runtime import AgentRuntime, RuntimeConfig
 from agent.vehicles.base import Vehicle, VehicleError
+from protocol.datagram import DatagramLink
 from protocol.errors import ConfigError, SwarmError
 from protocol.scenario import resolve_scenario
 from protocol.session import ZenohConfig, open_session
@@ -72,6 +73,8 @@ class AgentConfig:
     connect_timeout_s: float = 30.0  # keep trying to reach the router this long [s]
     claim_timeout_s: float | None = None  # --id auto: give up after this long (None: wait)
     vehicle_zenoh: ZenohConfig | None = None  # sim vehicle on its own session (onboard link)
+    plan_relay: tuple[str, int] | None = None  # plan datagrams to/from this relay (UDP)
+    plan_copies: int = 2  # datagrams per plan
 
 
 def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> Vehicle:
@@ -158,7 +161,9 @@ async def _main(cfg: AgentConfig, session: Any, vehicle_session: Any = None) -> 
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
-    transport = ZenohTransport(session, cfg.swarm, cfg.agent_id, clock)
+    datagrams = (None if cfg.plan_relay is None
+                 else DatagramLink(cfg.plan_relay, copies=cfg.plan_copies))
+    transport = ZenohTransport(session, cfg.swarm, cfg.agent_id, clock, datagrams)
     vehicle = make_vehicle(cfg, session if vehicle_session is None else vehicle_session, clock)
     runtime = AgentRuntime(runtime_config(cfg), vehicle, transport, clock)
     relay: asyncio.Task[None] | None = None

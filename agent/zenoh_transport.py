@@ -21,6 +21,13 @@ Declares, on an open session:
   plan replaces either); once that agent's plans arrive, its missions are skipped without
   decoding.
 
+With a :class:`~protocol.datagram.DatagramLink` (``--plan-relay``), every plan (and the
+telemetry, for the coordinator) also goes out as datagrams to the plan relay, and :meth:`poll` drains the datagrams that came back
+from it after the zenoh samples: the same checks, the same table (which keeps only the
+newest plan per sender, so a plan that comes both ways counts once; identical copies of a
+datagram are skipped before decoding). This path has no session to lose: it is what keeps
+plans flowing when the zenoh link stalls on a very lossy radio (docs/faults.md).
+
 Every rejected sample is counted in a :class:`~protocol.codec.DropCounter` by reason
 (``invalid``, ``spoofed``, ``stale``, ``future``). The low-rate callbacks (missions,
 control, liveliness) run on zenoh's threads and only decode and store (single assignments
@@ -40,7 +47,8 @@ import zenoh
 from agent.neighbours import start_obstacle
 from agent.transport import NeighbourSink, neighbour_plan_from_wire
 from protocol import keys
-from protocol.codec import DropCounter, decode_sample, encode
+from protocol.codec import DropCounter, decode_from_key, decode_sample, drop_reason, encode
+from protocol.datagram import DatagramLink, unpack
 from protocol.errors import ProtocolError
 from protocol.messages import Command, Control, Mission, Plan, Telemetry
 from protocol.session import declare_stream_publisher, drain
@@ -66,8 +74,12 @@ class ZenohTransport:
         swarm: str,
         agent_id: str,
         clock: Callable[[], float] = time.time,
+        datagrams: DatagramLink | None = None,
     ) -> None:
         self.session = session
+        self.datagrams = datagrams
+        self.datagram_plans = 0  # valid plans taken from datagrams
+        self._last_datagram: dict[str, bytes] = {}  # per key: the last datagram payload
         self.swarm = keys.validate_id(swarm, "swarm id")
         self.agent_id = keys.validate_id(agent_id, "agent id")
         self.clock = clock
@@ -91,8 +103,10 @@ class ZenohTransport:
             return
         self._sink = sink
         s, sw, me = self.session, self.swarm, self.agent_id
-        self._plan_pub = declare_stream_publisher(s, keys.plan_key(sw, me))
-        self._tel_pub = declare_stream_publisher(s, keys.telemetry_key(sw, me))
+        self._plan_key = keys.plan_key(sw, me)
+        self._plan_pub = declare_stream_publisher(s, self._plan_key)
+        self._tel_key = keys.telemetry_key(sw, me)
+        self._tel_pub = declare_stream_publisher(s, self._tel_key)
         self._decl += [self._plan_pub, self._tel_pub]
         self._plan_sub = s.declare_subscriber(keys.all_plans_key(sw),
                                               zenoh.handlers.RingChannel(PLAN_BUFFER))
@@ -117,13 +131,23 @@ class ZenohTransport:
             for sample in drain(sub):
                 handle(sample)
                 n += 1
+        if self.datagrams is not None:
+            for data in self.datagrams.drain():
+                self._on_datagram(data)
+                n += 1
         return n
 
     def publish_plan(self, plan: Plan) -> None:
-        self._plan_pub.put(encode(plan))
+        payload = encode(plan)
+        self._plan_pub.put(payload)
+        if self.datagrams is not None:
+            self.datagrams.send(self._plan_key, payload)
 
     def publish_telemetry(self, telemetry: Telemetry) -> None:
-        self._tel_pub.put(encode(telemetry))
+        payload = encode(telemetry)
+        self._tel_pub.put(payload)
+        if self.datagrams is not None:
+            self.datagrams.send(self._tel_key, payload)
 
     def latest_mission(self) -> Mission | None:
         return self._mission
@@ -141,6 +165,11 @@ class ZenohTransport:
         if self._closed:
             return
         self._closed = True
+        if self.datagrams is not None:
+            log.info("%s: plan datagrams sent %d, received %d (%d valid new plans)",
+                     self.agent_id, self.datagrams.sent, self.datagrams.received,
+                     self.datagram_plans)
+            self.datagrams.close()
         for d in reversed(self._decl):
             try:
                 d.undeclare()
@@ -154,7 +183,27 @@ class ZenohTransport:
 
     def _on_plan(self, sample: zenoh.Sample) -> None:
         msg = self._decode(sample, Plan)
-        if msg is None or msg.sender == self.agent_id:
+        if msg is not None:
+            self._take_plan(msg)
+
+    def _on_datagram(self, data: bytes) -> None:
+        try:
+            key, payload = unpack(data)
+            if not key.endswith("/plan") or self._last_datagram.get(key) == payload:
+                return  # a hello, telemetry (the coordinator's), or a copy of the last one
+            msg = decode_from_key(key, payload, Plan, self.swarm)
+        except ProtocolError as exc:
+            self.drops.drop(drop_reason(exc), f"datagram: {exc}")
+            return
+        if len(self._last_datagram) >= 4096:  # bounded, whatever a rogue sends
+            self._last_datagram.clear()
+        self._last_datagram[key] = payload
+        if isinstance(msg, Plan):  # always: decode_from_key checked the type
+            self.datagram_plans += 1
+            self._take_plan(msg)
+
+    def _take_plan(self, msg: Plan) -> None:
+        if msg.sender == self.agent_id:
             return
         now = self.clock()
         t0 = msg.t0_ns / 1e9

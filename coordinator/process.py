@@ -34,10 +34,20 @@ import zenoh
 
 from coordinator.report import AgentStats, RunRecord, build_report, done
 from protocol import keys
-from protocol.codec import DropCounter, decode_sample, encode
+from protocol.codec import DropCounter, decode_from_key, decode_sample, drop_reason, encode
+from protocol.datagram import DatagramLink, parse_hostport, unpack
 from protocol.errors import ProtocolError, SwarmError
 from protocol.files import write_json_atomic
-from protocol.messages import Command, Control, Mission, Phase, RunStatus, Telemetry, Truth
+from protocol.messages import (
+    Command,
+    Control,
+    Mission,
+    Phase,
+    Plan,
+    RunStatus,
+    Telemetry,
+    Truth,
+)
 from protocol.scenario import Scenario, resolve_scenario
 from protocol.session import ZenohConfig, add_zenoh_arguments, open_session, zenoh_config_from_args
 from protocol.signals import stop_on_signals
@@ -61,6 +71,7 @@ class CoordinatorConfig:
     wait_timeout_s: float = 120.0  # give up if the run cannot start within this
     lost_grace_s: float = 5.0  # an agent lost this recently may still come back: wait
     quiet: bool = False
+    plan_relay: tuple[str, int] | None = None  # also hear agents on the datagram path
 
 
 class Coordinator:
@@ -68,8 +79,11 @@ class Coordinator:
 
     def __init__(self, cfg: CoordinatorConfig, scenario: Scenario, session: zenoh.Session,
                  clock: Callable[[], float] = time.time,
-                 out: Callable[[str], None] = print) -> None:
+                 out: Callable[[str], None] = print,
+                 datagrams: DatagramLink | None = None) -> None:
         self.cfg = cfg
+        self.datagrams = datagrams
+        self._lost_wall: dict[str, float] = {}  # agent -> when its liveliness vanished [s]
         self.scenario = scenario
         self.session = session
         self.clock = clock
@@ -118,8 +132,10 @@ class Coordinator:
 
     def _on_telemetry(self, sample: zenoh.Sample) -> None:
         msg: Telemetry | None = self._decode(sample, Telemetry)
-        if msg is None:
-            return
+        if msg is not None:
+            self._take_telemetry(msg)
+
+    def _take_telemetry(self, msg: Telemetry) -> None:
         st = self.rec.agents.get(msg.sender)
         if st is None:
             self.drops.drop("unknown", f"telemetry from {msg.sender!r}, not in the scenario")
@@ -168,6 +184,7 @@ class Coordinator:
         with self.lock:
             if sample.kind == zenoh.SampleKind.DELETE:
                 st.alive = False
+                self._lost_wall[aid] = self.clock()
                 st.seen = True  # a token that vanished existed, even if its PUT was missed
                 if self.rec.started_at is not None:
                     st.lost_at_s = self.clock() - self.rec.started_at
@@ -177,6 +194,43 @@ class Coordinator:
                     st.joined_at_s = 0.0 if t0 is None else self.clock() - t0
                 st.alive = st.seen = True
                 st.lost_at_s = None
+
+    def _poll_datagrams(self) -> None:
+        """Telemetry and plans that came on the datagram path (protocol.datagram).
+
+        Telemetry counts like zenoh's (the sequence number drops a second copy). A plan made
+        after an agent's liveliness vanished means that agent is alive, its zenoh session
+        is what broke (on a lossy radio a lease expires while datagrams still pass): it is
+        alive again until its liveliness vanishes again. A plan made before the loss (the
+        last ones of a killed agent, still in flight) revives nothing."""
+        if self.datagrams is None:
+            return
+        for data in self.datagrams.drain():
+            try:
+                key, payload = unpack(data)
+                if not key.endswith(("/telemetry", "/plan")):
+                    continue
+                msg = decode_from_key(key, payload, None, self.cfg.swarm)
+            except ProtocolError as exc:
+                self.drops.drop(drop_reason(exc), f"datagram: {exc}")
+                continue
+            if isinstance(msg, Telemetry):
+                self._take_telemetry(msg)
+            elif isinstance(msg, Plan):
+                self._revive(msg)
+
+    def _revive(self, plan: Plan) -> None:
+        st = self.rec.agents.get(plan.sender)
+        lost = self._lost_wall.get(plan.sender)
+        if st is None or st.alive or lost is None or plan.t0_ns / 1e9 <= lost:
+            return
+        with self.lock:
+            st.alive = True
+            st.lost_at_s = None
+            st.revived += 1
+        del self._lost_wall[plan.sender]
+        self.out(f"{plan.sender}: liveliness lost but its plans still come on the datagram "
+                 "path: alive")
 
     def _on_sim_alive(self, sample: zenoh.Sample) -> None:
         self.sim_alive = sample.kind == zenoh.SampleKind.PUT
@@ -271,6 +325,7 @@ class Coordinator:
                 self._publish_missions(now)
                 next_mission = now + 1.0
             self._process_truth()
+            self._poll_datagrams()
             if self.phase == Phase.WAITING:
                 alive = [a for a in self.expected() if rec.agents[a].alive]
                 if self.sim_alive and len(alive) == len(self.expected()):
@@ -352,11 +407,16 @@ def run(cfg: CoordinatorConfig) -> int:
         for a in cfg.start_with:
             scenario.agent(a)
     with stop_on_signals() as stop, open_session(cfg.zenoh) as session:
-        coord = Coordinator(cfg, scenario, session, out=lambda s: print(s, flush=True))
+        datagrams = (None if cfg.plan_relay is None
+                     else DatagramLink(cfg.plan_relay, copies=1))
+        coord = Coordinator(cfg, scenario, session, out=lambda s: print(s, flush=True),
+                            datagrams=datagrams)
         try:
             report = coord.run(stop)
         finally:
             coord.close()
+            if datagrams is not None:
+                datagrams.close()
     if cfg.json_path:
         write_json_atomic(cfg.json_path, report)
     term = report["termination_time_s"]
@@ -389,16 +449,27 @@ def main(argv: list[str] | None = None) -> int:
                    "the run only after this long [s]: a lease that expired on a lossy link "
                    "comes back when its session reconnects (default 5)")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--plan-relay", metavar="HOST:PORT", default=None,
+                   help="also hear the agents on the datagram path (swarm router "
+                   "--plan-relay): their telemetry, and their plans as a sign of life when "
+                   "a lossy radio broke their zenoh session")
     add_zenoh_arguments(p)
     args = p.parse_args(argv)
     try:
         zc = zenoh_config_from_args(args)
+        relay = None
+        if args.plan_relay is not None:
+            try:
+                relay = parse_hostport(args.plan_relay)
+            except ValueError as exc:
+                raise SwarmError(f"--plan-relay: {exc}") from None
         start_with = tuple(a for a in args.start_with.split(",") if a) if args.start_with \
             else None
         cfg = CoordinatorConfig(scenario=args.scenario, swarm=args.swarm_id, zenoh=zc,
                                 json_path=args.json, start_with=start_with,
                                 duration_s=args.duration, wait_timeout_s=args.wait_timeout,
-                                lost_grace_s=args.lost_grace, quiet=args.quiet)
+                                lost_grace_s=args.lost_grace, quiet=args.quiet,
+                                plan_relay=relay)
         return run(cfg)
     except SwarmError as exc:
         print(f"swarm coordinator: error: {exc}", file=sys.stderr, flush=True)

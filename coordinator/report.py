@@ -34,6 +34,7 @@ class AgentStats:
     joined_at_s: float | None = None  # liveliness first seen [s since start; 0: before]
     arrival_time_s: float | None = None  # ground truth: first time within tolerance
     vehicle_lost: bool = False  # its telemetry said "lost": its vehicle link is gone
+    revived: int = 0  # liveliness lost, then its plans came on the datagram path
 
     def add(self, tel: Any) -> None:
         """Account one :class:`protocol.messages.Telemetry`."""
@@ -108,6 +109,7 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
             "arrival_time_s": st.arrival_time_s,
             "lost": st.lost,
             "lost_at_s": st.lost_at_s,
+            "revived_by_datagrams": st.revived,
             "joined_at_s": st.joined_at_s,
             "blocked": st.blocked,
             "blocked_by": st.blocked_by if st.blocked else "",

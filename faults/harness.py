@@ -162,13 +162,15 @@ def start_proxy(
     distribution: str = "uniform",
     seed: int | None = 1,
     timeout: float = 10.0,
+    udp_target: tuple[str, int] | None = None,
 ) -> ProxyProcess:
     """Start a delaying proxy in ``host`` and register it for ``via_proxy``.
 
     Defaults: target = the router (router host ip, port 7447); listen = ``127.0.0.1:7448``
     when ``host`` is a client (only this host's traffic is delayed), or
     ``<router ip>:7448`` when ``host`` is the router's host (every client that connects to
-    port 7448 is delayed).
+    port 7448 is delayed). ``udp_target``: also delay UDP datagrams sent to the listen
+    address on their way there and back (the plan relay's datagrams).
     """
     h = testbed.host(host)
     if target is None:
@@ -181,6 +183,8 @@ def start_proxy(
                     "--target", f"{target[0]}:{target[1]}", "--delay-ms", str(delay_ms),
                     "--jitter-ms", str(jitter_ms), "--distribution", distribution,
                     *(["--seed", str(seed)] if seed is not None else []),
+                    *(["--udp-target", f"{udp_target[0]}:{udp_target[1]}"]
+                      if udp_target is not None else []),
                     "--control", str(control)),
         name=f"{host}:proxy",
         env=child_env(),

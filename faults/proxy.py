@@ -1,4 +1,4 @@
-"""A userspace delaying TCP proxy (the test kernel has no netem).
+"""A userspace delaying TCP (and UDP) proxy (the test kernel has no netem).
 
 Every chunk read from one side is written to the other side ``delay + jitter`` later, where
 ``jitter`` is drawn per chunk (uniform in ``[-j, +j]`` or normal with std ``j``). Within a
@@ -30,9 +30,12 @@ import contextlib
 import json
 import random
 import signal
+import socket
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
+
+from protocol.datagram import MAX_DATAGRAM, parse_hostport
 
 __all__ = ["DISTRIBUTIONS", "DelayProxy", "ProxyStats", "main", "next_release", "parse_hostport"]
 
@@ -49,17 +52,6 @@ def next_release(prev_release: float, arrival: float, delay: float) -> float:
     return max(prev_release, arrival + max(0.0, delay))
 
 
-def parse_hostport(text: str) -> tuple[str, int]:
-    """``"10.0.0.1:7447"`` → ``("10.0.0.1", 7447)``; ``"[::1]:80"`` works too.
-
-    :raises ValueError: no port or a port outside 0..65535.
-    """
-    host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise ValueError(f"expected HOST:PORT, got {text!r}")
-    return host.strip("[]"), int(port)
-
-
 @dataclass
 class ProxyStats:
     """Counters of a running proxy."""
@@ -69,6 +61,9 @@ class ProxyStats:
     bytes_up: int = 0  # client -> target
     bytes_down: int = 0  # target -> client
     chunks: int = 0
+    datagrams_up: int = 0  # UDP, client -> udp target
+    datagrams_down: int = 0
+    datagrams_dropped: int = 0  # too many UDP flows, or a send that failed
 
 
 class DelayProxy:
@@ -82,6 +77,10 @@ class DelayProxy:
     :param seed: seed of the jitter generator (``None``: random).
     :param chunk_size: largest chunk read at once [bytes].
     :param max_chunks: chunks buffered per direction before back-pressure.
+    :param udp_target: ``(host, port)``: also forward UDP datagrams that arrive on the
+        listen address (same port) there, each delayed like a chunk and never reordered
+        within a client's flow and direction; replies go back to the client from the
+        listen address. None: TCP only.
     """
 
     def __init__(
@@ -95,8 +94,14 @@ class DelayProxy:
         seed: int | None = None,
         chunk_size: int = 65536,
         max_chunks: int = 64,
+        udp_target: tuple[str, int] | None = None,
+        max_udp_flows: int = 256,
     ) -> None:
         self.listen = listen
+        self.udp_target = udp_target
+        self.max_udp_flows = max_udp_flows
+        self._udp: socket.socket | None = None
+        self._flows: dict[tuple[str, int], _UdpFlow] = {}
         self.target = target
         self._rng = random.Random(seed)
         self.delay_ms = 0.0
@@ -155,9 +160,28 @@ class DelayProxy:
         self._server = await asyncio.start_server(
             self._on_client, self.listen[0], self.listen[1], reuse_address=True
         )
+        if self.udp_target is not None:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                sock.bind((self.listen[0], self.port))
+            except OSError:
+                sock.close()
+                raise
+            sock.setblocking(False)
+            self._udp = sock
+            asyncio.get_running_loop().add_reader(sock.fileno(), self._udp_from_clients)
 
     async def close(self) -> None:
         """Stop listening, abort every connection, wait for their tasks."""
+        loop = asyncio.get_running_loop()
+        for flow in self._flows.values():
+            loop.remove_reader(flow.sock.fileno())
+            flow.sock.close()
+        self._flows.clear()
+        if self._udp is not None:
+            loop.remove_reader(self._udp.fileno())
+            self._udp.close()
+            self._udp = None
         if self._server is not None:
             self._server.close()
         tasks = list(self._tasks)
@@ -177,6 +201,64 @@ class DelayProxy:
 
     async def __aexit__(self, *exc: object) -> None:
         await self.close()
+
+    # -- UDP ------------------------------------------------------------------
+
+    def _udp_from_clients(self) -> None:
+        sock, loop = self._udp, asyncio.get_running_loop()
+        if sock is None or self.udp_target is None:
+            return
+        for _ in range(256):
+            try:
+                data, addr = sock.recvfrom(MAX_DATAGRAM + 1)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                continue
+            flow = self._flows.get(addr[:2])
+            if flow is None:
+                if len(self._flows) >= self.max_udp_flows:
+                    self.stats.datagrams_dropped += 1
+                    continue
+                up = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                up.setblocking(False)
+                up.connect(self.udp_target)
+                flow = self._flows[addr[:2]] = _UdpFlow(up)
+                loop.add_reader(up.fileno(), self._udp_from_target, addr[:2])
+            now = loop.time()
+            flow.prev_up = next_release(flow.prev_up, now, self.sample_delay_s())
+            loop.call_at(flow.prev_up, self._udp_send, flow.sock, data, None, True)
+
+    def _udp_from_target(self, client: tuple[str, int]) -> None:
+        flow, loop = self._flows.get(client), asyncio.get_running_loop()
+        if flow is None:
+            return
+        for _ in range(256):
+            try:
+                data = flow.sock.recv(MAX_DATAGRAM + 1)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # the target was unreachable for an earlier datagram
+                continue
+            flow.prev_down = next_release(flow.prev_down, loop.time(), self.sample_delay_s())
+            loop.call_at(flow.prev_down, self._udp_send, self._udp, data, client, False)
+
+    def _udp_send(self, sock: socket.socket | None, data: bytes,
+                  addr: tuple[str, int] | None, up: bool) -> None:
+        if sock is None or sock.fileno() < 0:
+            return  # closed meanwhile
+        try:
+            if addr is None:
+                sock.send(data)
+            else:
+                sock.sendto(data, addr)
+        except OSError:
+            self.stats.datagrams_dropped += 1
+            return
+        if up:
+            self.stats.datagrams_up += 1
+        else:
+            self.stats.datagrams_down += 1
 
     # -- connections ----------------------------------------------------------
 
@@ -248,6 +330,15 @@ class DelayProxy:
             tg.create_task(pump_out())
 
 
+@dataclass
+class _UdpFlow:
+    """One UDP client's socket towards the target and its last release times."""
+
+    sock: socket.socket
+    prev_up: float = 0.0
+    prev_down: float = 0.0
+
+
 # --------------------------------------------------------------------------- CLI
 
 
@@ -272,6 +363,7 @@ async def _serve(args: argparse.Namespace) -> int:
         seed=args.seed,
         chunk_size=args.chunk_size,
         max_chunks=args.max_chunks,
+        udp_target=parse_hostport(args.udp_target) if args.udp_target else None,
     )
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
@@ -298,7 +390,8 @@ async def _serve(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"faults.proxy: error: cannot listen on {args.listen}: {exc}", file=sys.stderr)
         return 2
-    print(f"proxy listening on {proxy.listen[0]}:{proxy.port} -> {args.target} "
+    udp = f" udp -> {args.udp_target}" if args.udp_target else ""
+    print(f"proxy listening on {proxy.listen[0]}:{proxy.port} -> {args.target}{udp} "
           f"delay_ms={proxy.delay_ms:g} jitter_ms={proxy.jitter_ms:g} "
           f"distribution={proxy.distribution}", flush=True)
     try:
@@ -307,7 +400,8 @@ async def _serve(args: argparse.Namespace) -> int:
         await proxy.close()
     s = proxy.stats
     print(f"proxy stopped connections={s.connections} bytes_up={s.bytes_up} "
-          f"bytes_down={s.bytes_down}", flush=True)
+          f"bytes_down={s.bytes_down} datagrams_up={s.datagrams_up} "
+          f"datagrams_down={s.datagrams_down}", flush=True)
     return 0
 
 
@@ -327,12 +421,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--chunk-size", type=int, default=65536, help="bytes per read (65536)")
     p.add_argument("--max-chunks", type=int, default=64,
                    help="chunks buffered per direction before back-pressure (64)")
+    p.add_argument("--udp-target", metavar="HOST:PORT", default=None,
+                   help="also forward UDP datagrams arriving on --listen's address there, "
+                   "each delayed the same way (per client flow, never reordered)")
     p.add_argument("--control", metavar="FILE",
                    help="JSON file re-read on SIGHUP: delay_ms, jitter_ms, distribution")
     args = p.parse_args(argv)
     try:
         parse_hostport(args.listen)
         parse_hostport(args.target)
+        if args.udp_target:
+            parse_hostport(args.udp_target)
         DelayProxy(("", 0), ("", 0), delay_ms=args.delay_ms, jitter_ms=args.jitter_ms)
     except ValueError as exc:
         p.error(str(exc))

@@ -17,6 +17,10 @@ Each case flies one scenario as a real multi-process swarm inside a fresh
   (``--vehicle-connect tcp/<sim>:7450``, the sim's ``--vehicle-listen``), and the network
   faults spare that traffic: it stands for the drone's onboard link (companion computer to
   autopilot), which no radio fault touches. ``"radio"``: through the router like the rest;
+- the plan datagram path (``plan_datagrams=True``, the default): the router host also
+  runs the plan relay (``--plan-relay <router>:7449``, UDP) and every agent sends its plans
+  there as datagrams beside zenoh (``--plan-relay``; through the proxy, which delays UDP
+  too, in delay cases);
 - host ``rogue`` (rogue-publisher case only): :mod:`faults.rogue`;
 - every host's kernel TCP is tuned for a lossy radio (``kernel_tcp="radio"``, the default:
   linear retransmission timeouts for thin streams, minimum RTO 50 ms;
@@ -85,6 +89,7 @@ PREFIX = "swsc"  # testbed namespace prefix of the scorecard
 FAULT_AT_S = 2.0  # timed faults start this long after the coordinator's start [s]
 LEASE_S = 2.0  # agents' zenoh lease [s]
 VEHICLE_PORT = 7450  # the sim's vehicle-link endpoint (onboard vehicle link)
+RELAY_PORT = 7449  # the router host's plan relay (UDP; protocol.datagram)
 VEHICLE_LINKS = ("onboard", "radio")
 KERNEL_TCP = ("radio", "stock")  # the hosts' kernel TCP settings (see run_case)
 DEFAULT_SCENARIOS = ("paper-8", "random:16:1")
@@ -379,8 +384,9 @@ class _Case:
 
     def __init__(self, tb: Testbed, scenario: str, spec: FaultSpec, swarm_id: str,
                  ids: list[str], report_path: Path, log: Callable[[str], None],
-                 vehicle_link: str = "onboard") -> None:
+                 vehicle_link: str = "onboard", plan_datagrams: bool = True) -> None:
         self.tb = tb
+        self.plan_datagrams = plan_datagrams
         self.vehicle_link = vehicle_link
         self.scenario = scenario
         self.spec = spec
@@ -404,9 +410,18 @@ class _Case:
         return [self.tb.host("sim").ip] if self.vehicle_link == "onboard" else []
 
     def _start_router(self) -> ManagedProcess:
-        extra = (["--listen", f"udp/{self.tb.host('router').ip}:7447?rel=1"]
-                 if self.spec.transport == "quic" else [])
+        ip = self.tb.host("router").ip
+        extra = (["--listen", f"udp/{ip}:7447?rel=1"] if self.spec.transport == "quic" else [])
+        if self.plan_datagrams:
+            extra += ["--plan-relay", f"{ip}:{RELAY_PORT}"]
         return start_router(self.tb, extra_args=extra)
+
+    def _relay_address(self) -> str:
+        """Where agents send plan datagrams: the relay, or the delaying proxy in front of
+        it (which forwards UDP to it with the same delay as the zenoh link)."""
+        if self.proxy is not None:
+            return f"{self.proxy.listen[0]}:{self.proxy.listen[1]}"
+        return f"{self.tb.host('router').ip}:{RELAY_PORT}"
 
     def _agent_net(self, a: str) -> list[str]:
         spec, tb = self.spec, self.tb
@@ -420,6 +435,8 @@ class _Case:
             net += ["--keep-alive", str(spec.keep_alive)]
         if self.vehicle_link == "onboard":
             net += ["--vehicle-connect", f"tcp/{tb.host('sim').ip}:{VEHICLE_PORT}"]
+        if self.plan_datagrams:
+            net += ["--plan-relay", self._relay_address()]
         return net
 
     def start(self, timeout_s: float) -> None:
@@ -427,7 +444,9 @@ class _Case:
         self.router = self._start_router()
         if self.spec.delay_ms > 0:
             self.proxy = start_proxy(tb, "router", delay_ms=self.spec.delay_ms,
-                                     jitter_ms=0.2 * self.spec.delay_ms)
+                                     jitter_ms=0.2 * self.spec.delay_ms,
+                                     udp_target=((tb.host("router").ip, RELAY_PORT)
+                                                 if self.plan_datagrams else None))
         vehicle = (["--vehicle-listen", f"tcp/{tb.host('sim').ip}:{VEHICLE_PORT}"]
                    if self.vehicle_link == "onboard" else [])
         sim = self.sim = self._popen("sim", "sim", "-m", "sim", self.scenario, "--swarm-id",
@@ -438,6 +457,8 @@ class _Case:
         self.coord = self._popen("sim", "coordinator", "-m", "coordinator", self.scenario,
                                  "--swarm-id", sid, "--json", str(self.report_path),
                                  "--wait-timeout", str(round(timeout_s)),
+                                 *(["--plan-relay", f"{tb.host('router').ip}:{RELAY_PORT}"]
+                                   if self.plan_datagrams else []),
                                  *zenoh_client_args(tb, "sim"))
         self.coord.wait_for_line("coordinator ready", timeout=60)
         if self.spec.rogue:
@@ -518,11 +539,12 @@ class _Case:
 
 def run_case(scenario: str, fault: str, *, log: Callable[[str], None] = print,
              log_dir: str | Path | None = None, vehicle_link: str = "onboard",
-             kernel_tcp: str = "radio") -> CaseResult:
+             kernel_tcp: str = "radio", plan_datagrams: bool = True) -> CaseResult:
     """Fly ``scenario`` with ``fault`` (a key of :data:`FAULTS`) in a fresh testbed;
     ``vehicle_link``: ``"onboard"`` or ``"radio"``; ``kernel_tcp``: ``"radio"`` (every
     host's kernel tuned for a lossy link, :meth:`faults.netns.Host.tune_tcp_for_radio`) or
-    ``"stock"`` (see the module doc).
+    ``"stock"`` (see the module doc); ``plan_datagrams``: the agents also exchange plans
+    as datagrams through the router host's plan relay (:mod:`protocol.datagram`).
 
     Never raises for a failed case: the row then has ``error`` set. With ``log_dir`` the
     run report and every process's stderr are kept there (``<scenario>-<fault>/``).
@@ -555,7 +577,8 @@ def run_case(scenario: str, fault: str, *, log: Callable[[str], None] = print,
             if kernel_tcp == "radio":
                 for h in tb.hosts.values():
                     h.tune_tcp_for_radio()
-            case = _Case(tb, scenario, spec, swarm_id, ids, report_path, log, vehicle_link)
+            case = _Case(tb, scenario, spec, swarm_id, ids, report_path, log, vehicle_link,
+                         plan_datagrams)
             try:
                 case.start(startup_s)
                 events["start"] = time.time()
@@ -591,6 +614,7 @@ def run_case(scenario: str, fault: str, *, log: Callable[[str], None] = print,
     row["vehicle_link"] = vehicle_link
     row["kernel_tcp"] = kernel_tcp
     row["transport"] = spec.transport
+    row["plan_datagrams"] = plan_datagrams
     if sent:
         row["rogue_sent"] = sum(sent.values())
     return CaseResult(row=row, report=report, arrivals=arrivals,
@@ -629,7 +653,8 @@ def verdict(row: dict[str, Any]) -> str:
 
 def run_matrix(cases: Sequence[tuple[str, str]], *, log: Callable[[str], None] = print,
                log_dir: str | Path | None = None,
-               vehicle_link: str = "onboard", kernel_tcp: str = "radio") -> list[dict[str, Any]]:
+               vehicle_link: str = "onboard", kernel_tcp: str = "radio",
+               plan_datagrams: bool = True) -> list[dict[str, Any]]:
     """Run the cases one after the other (never in parallel: 2 cores); the rows."""
     cleanup_stale(PREFIX)
     rows: list[dict[str, Any]] = []
@@ -637,7 +662,7 @@ def run_matrix(cases: Sequence[tuple[str, str]], *, log: Callable[[str], None] =
     for k, (scenario, fault) in enumerate(cases, 1):
         log(f"[{k}/{len(cases)}] {scenario} / {fault}: {ALL_FAULTS[fault].text} ...")
         res = run_case(scenario, fault, log=log, log_dir=log_dir, vehicle_link=vehicle_link,
-                       kernel_tcp=kernel_tcp)
+                       kernel_tcp=kernel_tcp, plan_datagrams=plan_datagrams)
         r = res.row
         rows.append(r)
         extra = f", resume {r['resume_s']} s" if "resume_s" in r else ""
@@ -713,6 +738,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="radio (default): every host's kernel is tuned for a lossy link "
                    "(linear retransmission timeouts for thin streams, minimum RTO 50 ms), "
                    "as deploy/README.md recommends for drones; stock: Linux defaults")
+    p.add_argument("--no-plan-datagrams", action="store_true",
+                   help="plans over the zenoh session only (default: also as datagrams "
+                   "through the router host's plan relay, swarm agent --plan-relay)")
     return p
 
 
@@ -730,7 +758,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"swarm faults: error: {exc}", file=sys.stderr)
         return 2
     rows = run_matrix(cases, log=lambda s: print(s, flush=True), log_dir=args.logs,
-                      vehicle_link=args.vehicle_link, kernel_tcp=args.kernel_tcp)
+                      vehicle_link=args.vehicle_link, kernel_tcp=args.kernel_tcp,
+                      plan_datagrams=not args.no_plan_datagrams)
     if args.json:
         from protocol.files import write_json_atomic
 

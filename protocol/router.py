@@ -5,6 +5,10 @@ Run ``python -m protocol.router --listen tcp/127.0.0.1:7447``; services then use
 listens only on the given endpoints. It prints one ready line
 ``router listening on <endpoints>`` on stdout once the session is open, and exits with 0
 after SIGINT or SIGTERM.
+
+``--plan-relay HOST:PORT`` also serves the plan datagram path (:mod:`protocol.datagram`):
+a UDP fan-out of the agents' plan datagrams (agents: ``--plan-relay`` to the same address).
+Its ready line ``plan relay on HOST:PORT`` comes before the router's.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from collections.abc import Sequence
 
 import zenoh
 
+from protocol.datagram import PlanRelay, parse_hostport
 from protocol.errors import ConfigError, SwarmError
 from protocol.session import ZenohConfig, open_session, parse_endpoints
 from protocol.signals import stop_on_signals
@@ -25,7 +30,8 @@ __all__ = ["DEFAULT_LISTEN", "main", "run"]
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
-def run(listen: list[str], config_file: str | None = None) -> int:
+def run(listen: list[str], config_file: str | None = None,
+        plan_relay: tuple[str, int] | None = None) -> int:
     """Run a router until SIGINT/SIGTERM.
 
     Must be called from the main thread (it installs signal handlers).
@@ -52,10 +58,24 @@ def run(listen: list[str], config_file: str | None = None) -> int:
     else:
         conf = ZenohConfig(mode="router", listen=list(listen) or [DEFAULT_LISTEN])
         shown = conf.listen
-    with stop_on_signals() as stop, open_session(conf):
-        print(f"router listening on {','.join(map(str, shown))}", flush=True)
-        while not stop.wait(0.2):
-            pass
+    relay = None
+    if plan_relay is not None:
+        try:
+            relay = PlanRelay(plan_relay).start()
+        except OSError as exc:
+            raise ConfigError(f"--plan-relay: {exc}") from None
+        print(f"plan relay on {plan_relay[0]}:{relay.address[1]}", flush=True)
+    try:
+        with stop_on_signals() as stop, open_session(conf):
+            print(f"router listening on {','.join(map(str, shown))}", flush=True)
+            while not stop.wait(0.2):
+                pass
+    finally:
+        if relay is not None:
+            relay.close()
+            st = relay.stats
+            print(f"plan relay stopped received={st.received} forwarded={st.forwarded} "
+                  f"dropped={st.dropped}", flush=True)
     return 0
 
 
@@ -87,9 +107,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         metavar="FILE",
         help="optional zenoh JSON5 config file for advanced settings (TLS, ACLs...)",
     )
+    parser.add_argument(
+        "--plan-relay",
+        default=None,
+        metavar="HOST:PORT",
+        help=(
+            "also relay the agents' plan datagrams on this UDP address (the session-free "
+            "plan path for lossy radios; agents use --plan-relay with the same address)"
+        ),
+    )
     args = parser.parse_args(argv)
     try:
-        return run(parse_endpoints(args.listen, "--listen"), args.config)
+        relay = None
+        if args.plan_relay is not None:
+            try:
+                relay = parse_hostport(args.plan_relay)
+            except ValueError as exc:
+                raise ConfigError(f"--plan-relay: {exc}") from None
+        return run(parse_endpoints(args.listen, "--listen"), args.config, relay)
     except SwarmError as exc:
         print(f"swarm router: error: {exc}", file=sys.stderr, flush=True)
         return 2

@@ -38,7 +38,8 @@ from faults.harness import (
     zenoh_client_config,
 )
 from faults.netns import STATE_DIR, ManagedProcess, Testbed, cleanup_stale, missing_requirements
-from faults.proxy import DelayProxy, next_release, parse_hostport
+from faults.proxy import DelayProxy, next_release
+from protocol.datagram import parse_hostport
 
 # --------------------------------------------------------------------------- scripts
 
