@@ -191,13 +191,13 @@ class ZenohTransport:
             key, payload = unpack(data)
             if not key.endswith("/plan") or self._last_datagram.get(key) == payload:
                 return  # a hello, telemetry (the coordinator's), or a copy of the last one
+            if len(self._last_datagram) >= 4096:  # bounded, whatever a rogue sends
+                self._last_datagram.clear()
+            self._last_datagram[key] = payload
             msg = decode_from_key(key, payload, Plan, self.swarm)
         except ProtocolError as exc:
             self.drops.drop(drop_reason(exc), f"datagram: {exc}")
             return
-        if len(self._last_datagram) >= 4096:  # bounded, whatever a rogue sends
-            self._last_datagram.clear()
-        self._last_datagram[key] = payload
         if isinstance(msg, Plan):  # always: decode_from_key checked the type
             self.datagram_plans += 1
             self._take_plan(msg)

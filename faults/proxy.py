@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import collections
 import contextlib
 import json
 import random
@@ -33,7 +34,7 @@ import signal
 import socket
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from protocol.datagram import MAX_DATAGRAM, parse_hostport
 
@@ -225,9 +226,9 @@ class DelayProxy:
                 up.connect(self.udp_target)
                 flow = self._flows[addr[:2]] = _UdpFlow(up)
                 loop.add_reader(up.fileno(), self._udp_from_target, addr[:2])
-            now = loop.time()
-            flow.prev_up = next_release(flow.prev_up, now, self.sample_delay_s())
-            loop.call_at(flow.prev_up, self._udp_send, flow.sock, data, None, True)
+            flow.prev_up = next_release(flow.prev_up, loop.time(), self.sample_delay_s())
+            flow.up.append((flow.prev_up, data))
+            loop.call_at(flow.prev_up, self._udp_flush, flow, addr[:2], True)
 
     def _udp_from_target(self, client: tuple[str, int]) -> None:
         flow, loop = self._flows.get(client), asyncio.get_running_loop()
@@ -241,24 +242,30 @@ class DelayProxy:
             except OSError:  # the target was unreachable for an earlier datagram
                 continue
             flow.prev_down = next_release(flow.prev_down, loop.time(), self.sample_delay_s())
-            loop.call_at(flow.prev_down, self._udp_send, self._udp, data, client, False)
+            flow.down.append((flow.prev_down, data))
+            loop.call_at(flow.prev_down, self._udp_flush, flow, client, False)
 
-    def _udp_send(self, sock: socket.socket | None, data: bytes,
-                  addr: tuple[str, int] | None, up: bool) -> None:
-        if sock is None or sock.fileno() < 0:
-            return  # closed meanwhile
-        try:
-            if addr is None:
-                sock.send(data)
+    def _udp_flush(self, flow: _UdpFlow, client: tuple[str, int], up: bool) -> None:
+        """Send, in arrival order, every datagram of one direction whose time has come
+        (the event loop may run timers due at the same instant in any order)."""
+        queue, now = (flow.up if up else flow.down), asyncio.get_running_loop().time()
+        sock = flow.sock if up else self._udp
+        while queue and queue[0][0] <= now:
+            _, data = queue.popleft()
+            if sock is None or sock.fileno() < 0:
+                return  # closed meanwhile
+            try:
+                if up:
+                    sock.send(data)
+                else:
+                    sock.sendto(data, client)
+            except OSError:
+                self.stats.datagrams_dropped += 1
+                continue
+            if up:
+                self.stats.datagrams_up += 1
             else:
-                sock.sendto(data, addr)
-        except OSError:
-            self.stats.datagrams_dropped += 1
-            return
-        if up:
-            self.stats.datagrams_up += 1
-        else:
-            self.stats.datagrams_down += 1
+                self.stats.datagrams_down += 1
 
     # -- connections ----------------------------------------------------------
 
@@ -337,6 +344,8 @@ class _UdpFlow:
     sock: socket.socket
     prev_up: float = 0.0
     prev_down: float = 0.0
+    up: collections.deque[tuple[float, bytes]] = field(default_factory=collections.deque)
+    down: collections.deque[tuple[float, bytes]] = field(default_factory=collections.deque)
 
 
 # --------------------------------------------------------------------------- CLI

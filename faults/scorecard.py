@@ -138,6 +138,8 @@ FAULTS: dict[str, FaultSpec] = {f.name: f for f in (
     FaultSpec("delay300", "300 ms +-20 % each way, every agent <-> router", delay_ms=300),
     FaultSpec("loss20", "20 % random loss on every agent's port, both ways", loss_pct=20),
     FaultSpec("loss50", "50 % random loss on every agent's port, both ways", loss_pct=50),
+    FaultSpec("loss50-to", "50 % random loss towards every agent (their sends pass)",
+              loss_pct=50, loss_direction="to"),
     FaultSpec("delay200+loss20", "200 ms +-20 % delay and 20 % loss", delay_ms=200,
               loss_pct=20),
     FaultSpec("loss20-quic", "20 % loss; agents on QUIC/UDP, lease 6 s, 12 keep-alives",
@@ -159,15 +161,13 @@ ENVELOPE_FAULTS: dict[str, FaultSpec] = {f.name: f for f in (
     FaultSpec("loss10", "10 % random loss on every agent's port, both ways", loss_pct=10),
     FaultSpec("loss30", "30 % random loss on every agent's port, both ways", loss_pct=30),
     FaultSpec("loss40", "40 % random loss on every agent's port, both ways", loss_pct=40),
-    FaultSpec("loss50-to", "50 % random loss towards every agent (their sends pass)",
-              loss_pct=50, loss_direction="to"),
 )}
 ALL_FAULTS: dict[str, FaultSpec] = {**FAULTS, **ENVELOPE_FAULTS}
 
 #: ``--quick``: still covers delay, loss, partition, kill and the rogue publisher (~10 min).
 QUICK_CASES: tuple[tuple[str, str], ...] = (
     ("paper-8", "none"), ("paper-8", "delay100"), ("paper-8", "delay200"),
-    ("paper-8", "loss20"), ("paper-8", "partition1"), ("paper-8", "partition-half"),
+    ("paper-8", "loss20"), ("paper-8", "loss50"), ("paper-8", "partition1"), ("paper-8", "partition-half"),
     ("paper-8", "kill1"), ("paper-8", "stop1"), ("paper-8", "router-restart"),
     ("paper-8", "rogue"),
     ("random:16:1", "none"), ("random:16:1", "delay200"), ("random:16:1", "loss20"),

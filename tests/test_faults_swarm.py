@@ -14,8 +14,8 @@ verdict comes from the sim's ground truth in the coordinator's report:
 - killed and frozen agents are avoided (no drone comes within r_min of them);
 - the rogue publisher changes nothing but the drop counters (same outcome as a clean run).
 
-Default (``make test``): four representative cases on paper-8 (delay 100 ms, partition of
-one agent, SIGKILL, rogue publisher against a clean run); ``make test-slow``: the whole matrix of docs/faults.md, paper-8 and the 16-agent ``random:16:1``. Marked ``net``;
+Default (``make test``): five representative cases on paper-8 (delay 100 ms, 50 % loss
+both ways, partition of one agent, SIGKILL, rogue publisher against a clean run); ``make test-slow``: the whole matrix of docs/faults.md, paper-8 and the 16-agent ``random:16:1``. Marked ``net``;
 skipped with the reason without root or the tools. A failing case here is a design finding
 (docs/faults.md, "Scorecard"), not a flaky test: the numbers are in the assertion message.
 """
@@ -41,7 +41,7 @@ pytestmark = [
 
 RESUME_S = 3.0  # plans of a healed agent are seen again within this [s]
 DEFAULT_CASES = {("paper-8", "delay100"), ("paper-8", "partition1"), ("paper-8", "kill1"),
-                 ("paper-8", "rogue")}
+                 ("paper-8", "rogue"), ("paper-8", "loss50")}
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -155,6 +155,15 @@ def test_delay_100ms_every_link_stays_safe() -> None:
     assert res.row["max_plan_age_s"] >= 0.2  # the delay was really there (2 x 100 ms)
 
 
+@pytest.mark.timeout(300)
+def test_loss_50_percent_both_ways_every_agent_arrives_safely() -> None:
+    """75 % of round trips fail: the zenoh links stall and close, plans still come as
+    datagrams (two copies each) and every agent arrives."""
+    res = fly("paper-8", "loss50")
+    check_case(res)
+    assert res.row["max_plan_age_s"] >= 0.6, res.row  # the loss was really there
+
+
 @pytest.mark.timeout(500)
 def test_rogue_publisher_changes_only_the_drop_counters() -> None:
     clean = fly("paper-8", "none")
@@ -179,13 +188,9 @@ SLOW_CASES = [c for c in matrix() if c not in DEFAULT_CASES]
 # Cases where the swarm stays safe but not every live agent arrives within the duration:
 # measured and documented in docs/faults.md ("Design findings"); the arrival requirement is
 # reported as xfail until the design meets it, while the safety assertions above stay hard.
-LIVENESS_FINDINGS = {
-    "loss50": "every agent's TCP link stalls for seconds (75 % of round trips fail); "
-              "leases expire, the agents hear nothing and hover (radio-loss check); "
-              "python -m faults.linkstudy: 2-9 of 150 messages through one such link",
-    "loss50-quic": "QUIC's retransmission backoff also outlasts the 6 s lease at 50 % loss: "
-                   "liveliness lost, the agents hover",
-}
+# None now: loss50 and loss50-quic (zenoh links that stall and close at 75 % round-trip
+# loss) arrive since plans also travel as datagrams (protocol.datagram).
+LIVENESS_FINDINGS: dict[str, str] = {}
 
 # Cases that are not reliably safe with this design (docs/faults.md, "Design findings"):
 # the safety assertion is reported as xfail with its numbers, never as a pass. None now:

@@ -1,0 +1,299 @@
+"""The plan datagram path (protocol.datagram): frames, the relay's fan-out on real UDP
+sockets, the agent transport and the coordinator taking what arrives, the delaying proxy's
+UDP leg."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import statistics
+import time
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from agent.neighbours import NeighbourTable
+from agent.zenoh_transport import ZenohTransport
+from coordinator.process import Coordinator, CoordinatorConfig
+from faults.proxy import DelayProxy
+from protocol import keys
+from protocol.codec import encode
+from protocol.datagram import (
+    MAX_DATAGRAM,
+    DatagramLink,
+    PlanRelay,
+    pack,
+    parse_hostport,
+    unpack,
+)
+from protocol.errors import ProtocolError
+from protocol.messages import Plan, Telemetry
+from protocol.scenario import resolve_scenario
+from protocol.session import ZenohConfig, open_session
+
+SW = "dg"
+
+
+def plan(sender: str, seq: int, t0: float | None = None) -> Plan:
+    t0 = time.time() if t0 is None else t0
+    ctrl = np.linspace([0.0, 0.0, 1.0], [1.0, 0.0, 1.0], 6)
+    return Plan(sender=sender, seq=seq, stamp_ns=time.time_ns(), ctrl_pts_m=ctrl,
+                t0_ns=round(t0 * 1e9), horizon_s=3.0, degree=3, r_safe_m=0.3,
+                v_max_mps=1.0, status="ok")
+
+
+def wait_until(pred: Callable[[], bool], timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return pred()
+
+
+# --------------------------------------------------------------------------- frames
+
+
+def test_frame_round_trip_hello_and_every_malformed_kind_is_rejected() -> None:
+    key = keys.plan_key(SW, "a1")
+    payload = encode(plan("a1", 1))
+    assert unpack(pack(key, payload)) == (key, payload)
+    assert unpack(pack("", b"")) == ("", b"")
+    bad = {
+        "random bytes": b"\x00\x01garbage",
+        "empty": b"",
+        "wrong magic": b"XXXX\x03abc",
+        "cut short": pack(key, b"")[:10],
+        "not utf-8": b"SWD1\x02\xff\xfe",
+        "not a swarm key": pack("other/a1/plan", payload),
+        "oversized": b"SWD1\x00" + b"x" * MAX_DATAGRAM,
+    }
+    for what, data in bad.items():
+        with pytest.raises(ProtocolError):
+            unpack(data)
+            pytest.fail(what)
+    with pytest.raises(ValueError, match="max 255"):
+        pack("swarm/" + "k" * 300, b"")
+    with pytest.raises(ValueError, match="max"):
+        pack(key, b"x" * MAX_DATAGRAM)
+    assert parse_hostport("10.0.0.1:7449") == ("10.0.0.1", 7449)
+    with pytest.raises(ValueError, match="HOST:PORT"):
+        parse_hostport("10.0.0.1")
+
+
+# --------------------------------------------------------------------------- the relay
+
+
+def _drain_until(link: DatagramLink, n: int, timeout_s: float = 5.0) -> list[bytes]:
+    got: list[bytes] = []
+    deadline = time.monotonic() + timeout_s
+    while len(got) < n and time.monotonic() < deadline:
+        got += link.drain()
+        time.sleep(0.005)
+    return got
+
+
+def test_relay_fans_each_datagram_out_to_every_other_client_and_drops_junk() -> None:
+    with PlanRelay(("127.0.0.1", 0)) as relay:
+        addr = relay.address
+        a, b, c = (DatagramLink(addr, copies=2) for _ in range(3))
+        try:
+            for link in (a, b, c):
+                link.hello()
+            assert wait_until(lambda: relay.stats.hellos == 3)
+            key = keys.plan_key(SW, "a")
+            a.send(key, b"payload-1")
+            got_b, got_c = _drain_until(b, 2), _drain_until(c, 2)
+            assert [unpack(d) for d in got_b] == [(key, b"payload-1")] * 2
+            assert [unpack(d) for d in got_c] == [(key, b"payload-1")] * 2
+            time.sleep(0.1)
+            assert [d for d in a.drain() if unpack(d)[0]] == []  # never back to its sender
+            assert relay.stats.forwarded == 4
+            # junk is counted and never forwarded
+            raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            for junk in (b"", b"garbage", b"SWD1\x05ab", b"SWD1\x00" + b"x" * MAX_DATAGRAM):
+                raw.sendto(junk, addr)
+            raw.close()
+            assert wait_until(lambda: relay.stats.dropped == 4)
+            time.sleep(0.1)
+            assert b.drain() == [] and relay.stats.forwarded == 4
+        finally:
+            for link in (a, b, c):
+                link.close()
+
+
+def test_relay_forgets_silent_clients_after_the_ttl_and_caps_their_number() -> None:
+    now = [0.0]
+    relay = PlanRelay(("127.0.0.1", 0), ttl_s=5.0, max_clients=3, clock=lambda: now[0])
+    try:
+        sinks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(4)]
+        for s in sinks:
+            s.bind(("127.0.0.1", 0))
+        addrs = [s.getsockname() for s in sinks]
+        hello, data = pack("", b""), pack(keys.plan_key(SW, "x"), b"p")
+        relay.handle(hello, addrs[0])
+        now[0] = 4.0
+        relay.handle(hello, addrs[1])
+        now[0] = 6.0  # addrs[0] silent for 6 s > ttl
+        relay.handle(data, addrs[2])
+        assert relay.stats.forwarded == 1 and relay.stats.clients == 2
+        relay.handle(hello, addrs[0])
+        relay.handle(hello, addrs[3])  # 4 clients > max 3: the least recently heard goes
+        assert len(relay._clients) == 3 and addrs[1] not in relay._clients
+        for s in sinks:
+            s.close()
+    finally:
+        relay.close()
+
+
+# --------------------------------------------------------------------------- consumers
+
+
+def test_agent_transport_takes_plans_from_datagrams_once_and_counts_garbage() -> None:
+    """Two agents whose zenoh sessions never meet (isolated peers, no scouting): a's plans
+    reach b only through the relay; two copies count as one plan; garbage is dropped."""
+    iso = ZenohConfig(mode="peer", multicast_scouting=False)
+    with PlanRelay(("127.0.0.1", 0)) as relay, open_session(iso) as sa, \
+            open_session(iso) as sb:
+        la = DatagramLink(relay.address, copies=2)
+        lb = DatagramLink(relay.address, copies=2)
+        ta = ZenohTransport(sa, SW, "a", datagrams=la)
+        tb = ZenohTransport(sb, SW, "b", datagrams=lb)
+        table_a, table_b = NeighbourTable("a"), NeighbourTable("b")
+        ta.start(table_a)
+        tb.start(table_b)
+        try:
+            tb.poll()  # b's hello registers it with the relay
+            assert wait_until(lambda: relay.stats.hellos >= 1)
+            ta.publish_plan(plan("a", 1))
+            assert wait_until(lambda: (tb.poll(), tb.datagram_plans)[1] >= 1)
+            time.sleep(0.1)
+            tb.poll()
+            assert tb.datagram_plans == 1 and tb.received_plans == 1  # the copy was skipped
+            assert table_b.dropped_old == 0 and table_b.accepted == 1
+            ta.publish_plan(plan("a", 2))
+            assert wait_until(lambda: (tb.poll(), tb.datagram_plans)[1] >= 2)
+            assert table_b.accepted == 2
+            # spoofed (key a, sender c) and junk: counted, not taken
+            spoof = encode(plan("c", 7))
+            la.send(keys.plan_key(SW, "a"), spoof)
+            raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            raw.bind(("127.0.0.1", 0))
+            raw.sendto(pack("", b""), relay.address)
+            raw.sendto(pack(keys.plan_key(SW, "a"), b"\x93garbage"), relay.address)
+            raw.close()
+            assert wait_until(lambda: (tb.poll(), tb.drops.total)[1] >= 2)
+            assert tb.drops.count("spoofed") == 1 and tb.drops.count("invalid") == 1
+            assert table_b.accepted == 2
+        finally:
+            ta.close()
+            tb.close()
+
+
+def test_coordinator_revives_an_agent_only_with_a_plan_made_after_its_loss() -> None:
+    sc = resolve_scenario("paper-4")
+    with open_session(ZenohConfig(mode="peer", multicast_scouting=False)) as s:
+        coord = Coordinator(CoordinatorConfig(scenario="paper-4", swarm=SW), sc, s,
+                            out=lambda _: None)
+        try:
+            aid = coord.ids[0]
+            st = coord.rec.agents[aid]
+            st.seen, st.alive, st.lost_at_s = True, False, 3.0
+            coord._lost_wall[aid] = 1000.0
+            coord._revive(plan(aid, 5, t0=999.9))  # in flight when it died
+            assert st.lost and st.revived == 0
+            coord._revive(plan(aid, 6, t0=1000.2))
+            assert not st.lost and st.alive and st.revived == 1 and st.lost_at_s is None
+        finally:
+            coord.close()
+
+
+def test_coordinator_counts_telemetry_from_datagrams() -> None:
+    sc = resolve_scenario("paper-4")
+    with PlanRelay(("127.0.0.1", 0)) as relay, \
+            open_session(ZenohConfig(mode="peer", multicast_scouting=False)) as s:
+        link = DatagramLink(relay.address, copies=1)
+        coord = Coordinator(CoordinatorConfig(scenario="paper-4", swarm=SW), sc, s,
+                            out=lambda _: None, datagrams=link)
+        sender = DatagramLink(relay.address, copies=2)
+        try:
+            from protocol.messages import Phase
+
+            coord.phase = Phase.FLYING
+            aid = coord.ids[1]
+            coord._poll_datagrams()  # its hello
+            assert wait_until(lambda: relay.stats.hellos >= 1)
+            for seq in (1, 2):
+                tel = Telemetry(sender=aid, seq=seq, stamp_ns=1, qp_ms=0.2, step_ms=1.0,
+                                status="ok", slack_max=0.0, conflicts=0, neighbours=3,
+                                oldest_plan_age_s=0.4 * seq, missed_periods=0,
+                                invalid_dropped=0, arrived=False, goal_m=[0.0, 0.0, 1.0],
+                                blocked_by="")
+                sender.send(keys.telemetry_key(SW, aid), encode(tel))
+            st = coord.rec.agents[aid]
+            assert wait_until(lambda: (coord._poll_datagrams(), st.periods)[1] >= 2)
+            time.sleep(0.1)
+            coord._poll_datagrams()
+            assert st.periods == 2  # four datagrams, two telemetry messages
+            assert st.max_plan_age_s == pytest.approx(0.8)
+        finally:
+            sender.close()
+            link.close()
+            coord.close()
+
+
+# --------------------------------------------------------------------------- the proxy
+
+
+def test_delay_proxy_delays_udp_both_ways_in_order() -> None:
+    """A UDP echo target behind the proxy: 40 datagrams 2 ms apart, 30 ms +- 10 ms each
+    way; every reply comes back, in order, at least ~2 x 20 ms after it was sent."""
+
+    async def scenario() -> tuple[list[int], list[float], int]:
+        echo = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        echo.bind(("127.0.0.1", 0))
+        echo.setblocking(False)
+        loop = asyncio.get_running_loop()
+
+        def bounce() -> None:
+            for _ in range(64):
+                try:
+                    data, addr = echo.recvfrom(2048)
+                except BlockingIOError:
+                    return
+                echo.sendto(data, addr)
+
+        loop.add_reader(echo.fileno(), bounce)
+        got: list[int] = []
+        rtt: list[float] = []
+        sent_at: dict[int, float] = {}
+        async with DelayProxy(("127.0.0.1", 0), ("127.0.0.1", 1), delay_ms=30, jitter_ms=10,
+                              seed=2, udp_target=echo.getsockname()) as proxy:
+            client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            client.setblocking(False)
+            for i in range(40):
+                sent_at[i] = loop.time()
+                client.sendto(str(i).encode(), ("127.0.0.1", proxy.port))
+                await asyncio.sleep(0.002)
+            deadline = loop.time() + 5.0
+            while len(got) < 40 and loop.time() < deadline:
+                try:
+                    data = client.recv(2048)
+                except BlockingIOError:
+                    await asyncio.sleep(0.005)
+                    continue
+                i = int(data)
+                got.append(i)
+                rtt.append((loop.time() - sent_at[i]) * 1000)
+            ups = proxy.stats.datagrams_up
+            client.close()
+        loop.remove_reader(echo.fileno())
+        echo.close()
+        return got, rtt, ups
+
+    got, rtt, ups = asyncio.run(scenario())
+    assert got == list(range(40)), "lost or reordered"
+    assert ups == 40
+    assert min(rtt) >= 38.0, f"round trip {min(rtt):.1f} ms < 2 x (30 - 10) ms"
+    assert statistics.median(rtt) >= 50.0
