@@ -194,6 +194,7 @@ class Coordinator:
                     st.joined_at_s = 0.0 if t0 is None else self.clock() - t0
                 st.alive = st.seen = True
                 st.lost_at_s = None
+                self._lost_wall.pop(aid, None)
 
     def _poll_datagrams(self) -> None:
         """Telemetry and plans that came on the datagram path (protocol.datagram).
@@ -208,7 +209,10 @@ class Coordinator:
         for data in self.datagrams.drain():
             try:
                 key, payload = unpack(data)
-                if not key.endswith(("/telemetry", "/plan")):
+                if key.endswith("/plan"):
+                    if keys.agent_id_from_key(key, self.cfg.swarm) not in self._lost_wall:
+                        continue  # only a lost agent's plans matter here: skip decoding
+                elif not key.endswith("/telemetry"):
                     continue
                 msg = decode_from_key(key, payload, None, self.cfg.swarm)
             except ProtocolError as exc:
@@ -228,7 +232,7 @@ class Coordinator:
             st.alive = True
             st.lost_at_s = None
             st.revived += 1
-        del self._lost_wall[plan.sender]
+        self._lost_wall.pop(plan.sender, None)
         self.out(f"{plan.sender}: liveliness lost but its plans still come on the datagram "
                  "path: alive")
 

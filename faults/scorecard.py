@@ -161,6 +161,8 @@ ENVELOPE_FAULTS: dict[str, FaultSpec] = {f.name: f for f in (
     FaultSpec("loss10", "10 % random loss on every agent's port, both ways", loss_pct=10),
     FaultSpec("loss30", "30 % random loss on every agent's port, both ways", loss_pct=30),
     FaultSpec("loss40", "40 % random loss on every agent's port, both ways", loss_pct=40),
+    FaultSpec("loss60", "60 % random loss on every agent's port, both ways", loss_pct=60),
+    FaultSpec("loss70", "70 % random loss on every agent's port, both ways", loss_pct=70),
 )}
 ALL_FAULTS: dict[str, FaultSpec] = {**FAULTS, **ENVELOPE_FAULTS}
 
@@ -226,9 +228,10 @@ class CaseResult:
 def matrix(scenarios: Sequence[str] | None = None, faults: Sequence[str] | None = None,
            quick: bool = False, envelope: bool = False) -> list[tuple[str, str]]:
     """The (scenario, fault) cases to run, in order (``envelope``: the loss sweep,
-    :data:`ENVELOPE_FAULTS` with loss20 and loss50, instead of the matrix)."""
+    :data:`ENVELOPE_FAULTS` with loss20, loss50-to and loss50, instead of the matrix)."""
     if envelope and faults is None:
-        faults = ["loss10", "loss20", "loss30", "loss40", "loss50-to", "loss50"]
+        faults = ["loss10", "loss20", "loss30", "loss40", "loss50-to", "loss50", "loss60",
+                  "loss70"]
     if quick and faults is None:
         cases = list(QUICK_CASES)
         if scenarios:
@@ -722,9 +725,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", action="append", metavar="SC",
                    help=f"scenario(s) (repeatable; default {', '.join(DEFAULT_SCENARIOS)})")
     p.add_argument("--envelope", action="store_true",
-                   help="the loss sweep instead of the matrix: 10, 20, 30, 40 and 50 %% "
-                   "loss both ways and 50 %% towards the agents only (~15 min): where "
-                   "arrival stops holding")
+                   help="the loss sweep instead of the matrix: 10 to 70 %% loss both ways "
+                   "and 50 %% towards the agents only (~9 min): where arrival stops holding")
     p.add_argument("--fault", action="append", choices=list(ALL_FAULTS), metavar="NAME",
                    help=f"fault(s) (repeatable): {', '.join(ALL_FAULTS)}")
     p.add_argument("--json", metavar="FILE", help="write the rows as JSON")

@@ -17,9 +17,9 @@ def test_default_matrix_is_every_fault_on_both_scenarios_and_leaves_the_sweep_ou
 def test_envelope_is_the_loss_sweep_and_its_faults_are_well_formed():
     cases = matrix(["paper-8"], envelope=True)
     assert [f for _, f in cases] == ["loss10", "loss20", "loss30", "loss40", "loss50-to",
-                                     "loss50"]
+                                     "loss50", "loss60", "loss70"]
     pcts = [ALL_FAULTS[f].loss_pct for _, f in cases]
-    assert pcts == [10, 20, 30, 40, 50, 50]
+    assert pcts == [10, 20, 30, 40, 50, 50, 60, 70]
     assert ALL_FAULTS["loss50-to"].loss_direction == "to"
     assert all(ALL_FAULTS[f].loss_direction == "both" for _, f in cases if f != "loss50-to")
     # --fault picks envelope faults one by one too
