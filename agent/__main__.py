@@ -68,6 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plan-copies", type=int, default=2, metavar="N",
                    help="datagrams per plan with --plan-relay (1..8, default 2): with a "
                    "delivery probability p each, a plan arrives with 1-(1-p)^N")
+    p.add_argument("--plan-batches", action="store_true",
+                   help="take the neighbours' plans from the router's batches "
+                   "(swarm router --batch-plans) instead of one message per plan: for large "
+                   "swarms; plans arrive up to one batch interval later")
     return p
 
 
@@ -101,7 +105,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                           takeoff_alt_m=args.takeoff_alt or None,
                           end_action=args.end_action, link_timeout_s=args.link_timeout,
                           claim_timeout_s=args.claim_timeout, vehicle_zenoh=vz,
-                          plan_relay=relay, plan_copies=args.plan_copies)
+                          plan_relay=relay, plan_copies=args.plan_copies,
+                          plan_batches=args.plan_batches)
         return run(cfg)
     except (SwarmError, ValueError) as exc:
         print(f"swarm agent: error: {exc}", file=sys.stderr, flush=True)

@@ -75,6 +75,7 @@ class AgentConfig:
     vehicle_zenoh: ZenohConfig | None = None  # sim vehicle on its own session (onboard link)
     plan_relay: tuple[str, int] | None = None  # plan datagrams to/from this relay (UDP)
     plan_copies: int = 2  # datagrams per plan
+    plan_batches: bool = False  # take the router's plan batches instead of every plan
 
 
 def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> Vehicle:
@@ -163,7 +164,8 @@ async def _main(cfg: AgentConfig, session: Any, vehicle_session: Any = None) -> 
         loop.add_signal_handler(sig, stop.set)
     datagrams = (None if cfg.plan_relay is None
                  else DatagramLink(cfg.plan_relay, copies=cfg.plan_copies))
-    transport = ZenohTransport(session, cfg.swarm, cfg.agent_id, clock, datagrams)
+    transport = ZenohTransport(session, cfg.swarm, cfg.agent_id, clock, datagrams,
+                               plan_batches=cfg.plan_batches)
     vehicle = make_vehicle(cfg, session if vehicle_session is None else vehicle_session, clock)
     runtime = AgentRuntime(runtime_config(cfg), vehicle, transport, clock)
     relay: asyncio.Task[None] | None = None

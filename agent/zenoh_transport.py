@@ -28,6 +28,10 @@ newest plan per sender, so a plan that comes both ways counts once; identical co
 datagram are skipped before decoding). This path has no session to lose: it is what keeps
 plans flowing when the zenoh link stalls on a very lossy radio (docs/faults.md).
 
+With ``plan_batches`` (``--plan-batches``) the plan subscriber takes the router's batches
+(``swarm/<s>/plans``, :mod:`protocol.batch`) instead of every agent's plan key; each entry
+is checked as if it had come on its own key.
+
 Every rejected sample is counted in a :class:`~protocol.codec.DropCounter` by reason
 (``invalid``, ``spoofed``, ``stale``, ``future``). The low-rate callbacks (missions,
 control, liveliness) run on zenoh's threads and only decode and store (single assignments
@@ -47,6 +51,7 @@ import zenoh
 from agent.neighbours import start_obstacle
 from agent.transport import NeighbourSink, neighbour_plan_from_wire
 from protocol import keys
+from protocol.batch import unpack_batch
 from protocol.codec import DropCounter, decode_from_key, decode_sample, drop_reason, encode
 from protocol.datagram import DatagramLink, unpack
 from protocol.errors import ProtocolError
@@ -75,7 +80,9 @@ class ZenohTransport:
         agent_id: str,
         clock: Callable[[], float] = time.time,
         datagrams: DatagramLink | None = None,
+        plan_batches: bool = False,
     ) -> None:
+        self.plan_batches = plan_batches
         self.session = session
         self.datagrams = datagrams
         self.datagram_plans = 0  # valid plans taken from datagrams
@@ -108,8 +115,9 @@ class ZenohTransport:
         self._tel_key = keys.telemetry_key(sw, me)
         self._tel_pub = declare_stream_publisher(s, self._tel_key)
         self._decl += [self._plan_pub, self._tel_pub]
-        self._plan_sub = s.declare_subscriber(keys.all_plans_key(sw),
-                                              zenoh.handlers.RingChannel(PLAN_BUFFER))
+        self._plan_sub = s.declare_subscriber(
+            keys.plan_batch_key(sw) if self.plan_batches else keys.all_plans_key(sw),
+            zenoh.handlers.RingChannel(PLAN_BUFFER))
         self._decl.append(self._plan_sub)
         self._mission_sub = s.declare_subscriber(keys.all_missions_key(sw),
                                                  zenoh.handlers.RingChannel(PLAN_BUFFER))
@@ -126,8 +134,9 @@ class ZenohTransport:
         n = 0
         if self._closed:
             return n
+        on_plans = self._on_batch if self.plan_batches else self._on_plan
         for sub, handle in ((self._mission_sub, self._on_mission),
-                            (self._plan_sub, self._on_plan)):
+                            (self._plan_sub, on_plans)):
             for sample in drain(sub):
                 handle(sample)
                 n += 1
@@ -186,21 +195,41 @@ class ZenohTransport:
         if msg is not None:
             self._take_plan(msg)
 
+    def _on_batch(self, sample: zenoh.Sample) -> None:
+        try:
+            items = unpack_batch(sample.payload)
+        except ProtocolError as exc:
+            self.drops.drop("invalid", str(exc))
+            return
+        for key, payload in items:
+            self._on_keyed_plan(key, payload)
+
     def _on_datagram(self, data: bytes) -> None:
         try:
             key, payload = unpack(data)
-            if not key.endswith("/plan") or self._last_datagram.get(key) == payload:
-                return  # a hello, telemetry (the coordinator's), or a copy of the last one
-            if len(self._last_datagram) >= 4096:  # bounded, whatever a rogue sends
-                self._last_datagram.clear()
-            self._last_datagram[key] = payload
-            msg = decode_from_key(key, payload, Plan, self.swarm)
         except ProtocolError as exc:
             self.drops.drop(drop_reason(exc), f"datagram: {exc}")
             return
-        if isinstance(msg, Plan):  # always: decode_from_key checked the type
+        if not key.endswith("/plan") or self._last_datagram.get(key) == payload:
+            return  # a hello, telemetry (the coordinator's), or a copy of the last one
+        if len(self._last_datagram) >= 4096:  # bounded, whatever a rogue sends
+            self._last_datagram.clear()
+        self._last_datagram[key] = payload
+        if self._on_keyed_plan(key, payload, "datagram: "):
             self.datagram_plans += 1
-            self._take_plan(msg)
+
+    def _on_keyed_plan(self, key: str, payload: bytes, what: str = "") -> bool:
+        """A plan that came as bytes on ``key`` (a datagram, a batch entry): the same checks
+        as a zenoh sample on that key; True if it was a valid plan."""
+        try:
+            msg = decode_from_key(key, payload, Plan, self.swarm)
+        except ProtocolError as exc:
+            self.drops.drop(drop_reason(exc), f"{what}{exc}")
+            return False
+        if not isinstance(msg, Plan):  # never: decode_from_key checked the type
+            return False
+        self._take_plan(msg)
+        return True
 
     def _take_plan(self, msg: Plan) -> None:
         if msg.sender == self.agent_id:

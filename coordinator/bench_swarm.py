@@ -105,20 +105,24 @@ def bench_latency(n_msgs: int = 1000, period_s: float = 0.005) -> dict[str, Any]
 
 
 def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = None,
-                timeout_s: float = 600.0, log_dir: str | Path | None = None
-                ) -> list[dict[str, Any]]:
-    """`swarm up --agents N` for each N (antipodal:N, paper-8 for 8): missed periods,
-    real time (< 1 % missed), agent RSS, success, min distance, termination time.
-    ``log_dir``: keep each run's logs and report under ``log_dir/N`` (default: discarded)."""
+                timeout_s: float = 600.0, log_dir: str | Path | None = None,
+                batched: Sequence[int] = ()) -> list[dict[str, Any]]:
+    """`swarm up --agents N` for each N (antipodal:N, paper-8 for 8): missed periods
+    during the flight, real time (< 1 % missed), agent RSS, success, min distance,
+    termination time; then for each N in ``batched`` the same with ``--plan-batches on``
+    (the router batches the plans). ``log_dir``: keep each run's logs and report under
+    ``log_dir/N`` (default: discarded)."""
     rows = []
-    for n in ns:
+    for n, batch in [*((n, False) for n in ns), *((n, True) for n in batched)]:
         with tempfile.TemporaryDirectory(prefix=f"bench-scale-{n}-") as tmp_dir:
-            tmp = Path(log_dir) / str(n) if log_dir is not None else Path(tmp_dir)
+            name = f"{n}-batches" if batch else str(n)
+            tmp = Path(log_dir) / name if log_dir is not None else Path(tmp_dir)
             tmp.mkdir(parents=True, exist_ok=True)
             path = Path(tmp) / "report.json"
             argv = [sys.executable, "-m", "coordinator.cli", "up", "--agents", str(n),
                     "--json", str(path), "--quiet", "--swarm-id", f"bench{n}",
-                    "--logs", str(Path(tmp) / "logs")]
+                    "--logs", str(Path(tmp) / "logs"),
+                    "--plan-batches", "on" if batch else "off"]
             if duration_s is not None:
                 argv += ["--duration", str(duration_s)]
             t0 = time.monotonic()
@@ -129,7 +133,8 @@ def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = 
             except subprocess.TimeoutExpired:
                 rc = None
             wall = time.monotonic() - t0
-            row: dict[str, Any] = {"agents": n, "exit_code": rc, "wall_s": wall}
+            row: dict[str, Any] = {"agents": n, "plan_batches": batch, "exit_code": rc,
+                                   "wall_s": wall}
             if rc == 2:
                 row["error"] = proc.stderr.strip()[-500:]
             if path.exists():
@@ -174,19 +179,25 @@ def format_tables(latency: dict[str, Any] | None = None,
         if out:
             out.append("")
         out.append("swarm up: one process per agent, real time (< 1 % missed periods)")
-        out.append(f"{'N':>3}  {'scenario':<14}  {'success':>7}  {'arrived':>7}  "
+        out.append(f"{'N':>3}  {'plans':<7}  {'scenario':<14}  {'success':>7}  {'arrived':>7}  "
                    f"{'missed %':>8}  {'real time':>9}  {'RSS MB/agent':>12}  "
                    f"{'min dist m':>10}  {'T s':>6}")
         for r in scale:
             out.append(
-                f"{r['agents']:>3}  {r.get('scenario', '-'):<14}  "
+                f"{r['agents']:>3}  {'batched' if r.get('plan_batches') else 'direct':<7}  "
+                f"{r.get('scenario', '-'):<14}  "
                 f"{_fmt(r.get('success'), ''):>7}  {_fmt(r.get('arrived'), 'd'):>7}  "
                 f"{_fmt(r.get('missed_periods_pct'), '.2f'):>8}  "
                 f"{_fmt(r.get('real_time_ok'), ''):>9}  {_fmt(r.get('agent_rss_mb'), '.1f'):>12}  "
                 f"{_fmt(r.get('min_distance_m'), '.3f'):>10}  "
                 f"{_fmt(r.get('termination_time_s'), '.2f'):>6}")
-        ok = [r["agents"] for r in scale if r.get("real_time_ok") and r.get("success")]
-        out.append(f"largest real-time swarm that succeeded: {max(ok) if ok else 'none'}")
+        for batch in (False, True):
+            rows = [r for r in scale if bool(r.get("plan_batches")) == batch]
+            if not rows:
+                continue
+            ok = [r["agents"] for r in rows if r.get("real_time_ok") and r.get("success")]
+            out.append(f"largest real-time swarm that succeeded, plans "
+                       f"{'batched' if batch else 'direct'}: {max(ok) if ok else 'none'}")
     return "\n".join(out)
 
 

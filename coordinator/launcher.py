@@ -179,10 +179,13 @@ class Swarm:
     def zenoh_args(self) -> list[str]:
         return ["--swarm-id", self.swarm_id, "--zenoh-connect", self.endpoint]
 
-    def start_router(self, timeout: float = 20.0) -> None:
+    def start_router(self, timeout: float = 20.0, batch_plans_s: float | None = None) -> None:
+        """Start the router (not for an external one); ``batch_plans_s``: it also publishes
+        plan batches at that interval (agents then need ``--plan-batches``)."""
         if self._external_router:
             return
-        r = self.spawn("router", ["-m", "protocol.router", "--listen", self.endpoint])
+        extra = [] if batch_plans_s is None else ["--batch-plans", str(batch_plans_s)]
+        r = self.spawn("router", ["-m", "protocol.router", "--listen", self.endpoint, *extra])
         r.wait_line("router listening", timeout)
 
     def start_sim(self, scenario: str, extra: Sequence[str] = ()) -> Child:
@@ -351,6 +354,23 @@ def _scenario_spec(scenario: str | None, agents: int | None) -> str:
     return scenario
 
 
+BATCH_S = 0.05  # the router's plan batch interval when batches are on [s]
+BATCH_FROM_N = 24  # --plan-batches auto: on from this many agents (off by default)
+
+
+def batches_wanted(mode: str, n_agents: int, external_router: bool) -> bool:
+    """``--plan-batches``: ``on``, ``off`` or ``auto`` (on from :data:`BATCH_FROM_N` agents,
+    and only with a router the launcher starts itself, which is the one that batches)."""
+    if mode == "on":
+        if external_router:
+            raise SwarmError("--plan-batches on needs the router swarm up starts "
+                             "(not --router): that router makes the batches")
+        return True
+    if mode == "off":
+        return False
+    return n_agents >= BATCH_FROM_N and not external_router
+
+
 def up(args: argparse.Namespace, stop: threading.Event) -> int:
     from coordinator.summary import summary_table
     from protocol.files import write_json_atomic
@@ -364,12 +384,14 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
         if line.startswith(("  t=", "run ", "coordinator ")):
             out(line, flush=True)
 
+    batches = batches_wanted(args.plan_batches, scenario.n, args.router is not None)
     with Swarm(args.swarm_id, args.port, args.router, args.logs) as swarm:
         json_path = Path(args.json) if args.json else swarm.log_dir / "report.json"
         out(f"swarm up: {scenario.name}, {scenario.n} agents, logs in {swarm.log_dir}",
             flush=True)
-        swarm.start_router()
-        out(f"  router on {swarm.endpoint}", flush=True)
+        swarm.start_router(batch_plans_s=BATCH_S if batches else None)
+        out(f"  router on {swarm.endpoint}"
+            + (f", plans in batches every {BATCH_S:g} s" if batches else ""), flush=True)
         swarm.open_session()
         ids = [a.id for a in scenario.agents]
         mav_ids: list[str] = []
@@ -407,6 +429,8 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
         for aid in ids:
             extra = (mavsdk_agent_args(scenario, aid, args.mavlink_base_port)
                      if aid in mav_ids else [])
+            if batches:
+                extra = [*extra, "--plan-batches"]
             swarm.start_agent(aid, spec, extra)
         swarm.wait_alive("agent", ids, 60.0 + 2.0 * len(ids), stop)
         out(f"  {len(ids)} agents alive", flush=True)
@@ -474,6 +498,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="override the scenario's duration [s]")
     p.add_argument("--logs", metavar="DIR", help="folder for the processes' logs")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--plan-batches", choices=["auto", "on", "off"], default="off",
+                   help=f"the router sends the plans on in one batch every {BATCH_S:g} s and "
+                   "the agents read those instead of one message per plan (auto: from "
+                   f"{BATCH_FROM_N} agents; far fewer messages, plans up to {BATCH_S:g} s "
+                   "older)")
     return p
 
 

@@ -19,9 +19,12 @@ class AgentStats:
     id: str
     qp_ms: list[float] = field(default_factory=list)
     slack_max: float = 0.0
-    missed_periods: int = 0
-    periods: int = 0  # telemetry messages seen = periods planned
+    missed_periods: int = 0  # periods missed during the flight (from the agent's own count)
+    periods: int = 0  # periods planned during the flight (from telemetry sequence numbers)
+    telemetry_seen: int = 0  # telemetry messages received (some may be lost on the way)
     last_seq: int = -1
+    first_seq: int | None = None  # the first telemetry of the flight: its seq
+    first_missed: int = 0  # and the agent's missed-period count then
     max_plan_age_s: float = 0.0
     invalid_dropped: int = 0
     fallbacks: int = 0
@@ -40,11 +43,14 @@ class AgentStats:
         """Account one :class:`protocol.messages.Telemetry`."""
         if tel.seq <= self.last_seq:
             return
-        self.periods += 1
+        if self.first_seq is None:  # counts run from here: misses before the start don't count
+            self.first_seq, self.first_missed = int(tel.seq), int(tel.missed_periods)
+        self.telemetry_seen += 1
+        self.periods = int(tel.seq) - self.first_seq + 1  # one telemetry per planned period
         self.last_seq = tel.seq
         self.qp_ms.append(float(tel.qp_ms))
         self.slack_max = max(self.slack_max, float(tel.slack_max))
-        self.missed_periods = int(tel.missed_periods)
+        self.missed_periods = int(tel.missed_periods) - self.first_missed
         self.max_plan_age_s = max(self.max_plan_age_s, float(tel.oldest_plan_age_s))
         self.invalid_dropped = int(tel.invalid_dropped)
         self.fallbacks += tel.status == "fallback"
@@ -117,6 +123,7 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
             "qp_ms_p99": p99,
             "periods": st.periods + st.missed_periods,
             "missed_periods": st.missed_periods,
+            "telemetry_seen": st.telemetry_seen,
             "max_neighbour_plan_age_s": st.max_plan_age_s,
             "invalid_dropped": st.invalid_dropped,
             "fallbacks": st.fallbacks,

@@ -11,6 +11,7 @@ key                                              payload        published by
 ``swarm/<s>/mission/<id>``                       ``Mission``    coordinator
 ``swarm/<s>/control``                            ``Control``    coordinator
 ``swarm/<s>/truth``                              ``Truth``      simulator (ground truth)
+``swarm/<s>/plans``                              plan batch     router (``--batch-plans``)
 ``swarm/<s>/status``                             ``RunStatus``  coordinator
 ``swarm/<s>/report``                             (JSON report)  coordinator
 ``swarm/<s>/claim``                              (queryable)    coordinator (id claiming)
@@ -51,6 +52,7 @@ __all__ = [
     "is_valid_id",
     "mission_key",
     "parse_key",
+    "plan_batch_key",
     "plan_key",
     "report_key",
     "setpoint_key",
@@ -181,6 +183,11 @@ def claims_key(swarm: str, agent_id: str = "*", nonce: str = "*") -> str:
     return f"{swarm_prefix(swarm)}/claims/{aid}/{nonce}"
 
 
+def plan_batch_key(swarm: str) -> str:
+    """``swarm/<s>/plans``: the router's batches of every agent's plans (protocol.batch)."""
+    return f"{swarm_prefix(swarm)}/plans"
+
+
 def all_plans_key(swarm: str) -> str:
     """``swarm/<s>/agent/*/plan``: subscribe to every agent's plan."""
     return f"{swarm_prefix(swarm)}/agent/*/{AgentTopic.PLAN}"
@@ -242,7 +249,7 @@ class ParsedKey:
     topic: str | None = None
 
 
-_SWARM_TOPICS = frozenset({"control", "truth", "status", "report", "claim"})
+_SWARM_TOPICS = frozenset({"control", "truth", "status", "report", "claim", "plans"})
 _AGENT_TOPICS = frozenset(t.value for t in AgentTopic)
 
 
@@ -254,6 +261,21 @@ def parse_key(key: object) -> ParsedKey:
         contains an invalid id.
     """
     text = key if type(key) is str else str(key)
+    parsed = _parsed.get(text)
+    if parsed is None:
+        parsed = _parse(text)
+        if len(_parsed) >= 4096:  # bounded, whatever keys arrive: start over
+            _parsed.clear()
+        _parsed[text] = parsed
+    return parsed
+
+
+# Valid keys seen recently: every agent parses the same few keys hundreds of times a second.
+# Only valid keys are kept (an invalid one raises each time); ParsedKey is immutable.
+_parsed: dict[str, ParsedKey] = {}
+
+
+def _parse(text: str) -> ParsedKey:
     parts = text.split("/")
     if len(parts) < 3 or parts[0] != ROOT or not is_valid_id(parts[1]):
         raise ProtocolError(f"not a swarm key: {text!r}")

@@ -20,6 +20,7 @@ from collections.abc import Sequence
 
 import zenoh
 
+from protocol.batch import PlanBatcher
 from protocol.datagram import PlanRelay, parse_hostport
 from protocol.errors import ConfigError, SwarmError
 from protocol.session import ZenohConfig, open_session, parse_endpoints
@@ -31,7 +32,7 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
 def run(listen: list[str], config_file: str | None = None,
-        plan_relay: tuple[str, int] | None = None) -> int:
+        plan_relay: tuple[str, int] | None = None, batch_plans_s: float | None = None) -> int:
     """Run a router until SIGINT/SIGTERM.
 
     Must be called from the main thread (it installs signal handlers).
@@ -66,10 +67,18 @@ def run(listen: list[str], config_file: str | None = None,
             raise ConfigError(f"--plan-relay: {exc}") from None
         print(f"plan relay on {plan_relay[0]}:{relay.address[1]}", flush=True)
     try:
-        with stop_on_signals() as stop, open_session(conf):
-            print(f"router listening on {','.join(map(str, shown))}", flush=True)
-            while not stop.wait(0.2):
-                pass
+        with stop_on_signals() as stop, open_session(conf) as session:
+            batcher = None if batch_plans_s is None else PlanBatcher(session, batch_plans_s)
+            try:
+                if batcher is not None:
+                    batcher.start()
+                    print(f"plan batches every {batch_plans_s:g} s", flush=True)
+                print(f"router listening on {','.join(map(str, shown))}", flush=True)
+                while not stop.wait(0.2):
+                    pass
+            finally:
+                if batcher is not None:
+                    batcher.close()
     finally:
         if relay is not None:
             relay.close()
@@ -116,15 +125,29 @@ def main(argv: Sequence[str] | None = None) -> int:
             "plan path for lossy radios; agents use --plan-relay with the same address)"
         ),
     )
+    parser.add_argument(
+        "--batch-plans",
+        type=float,
+        default=None,
+        metavar="S",
+        help=(
+            "also publish every swarm's plans as one batch every S seconds on "
+            "swarm/<id>/plans (agents with --plan-batches read those instead of every "
+            "plan: far fewer messages in large swarms; e.g. 0.05)"
+        ),
+    )
     args = parser.parse_args(argv)
     try:
+        if args.batch_plans is not None and not 0.005 <= args.batch_plans <= 1.0:
+            raise ConfigError(f"--batch-plans: {args.batch_plans} s outside 0.005..1")
         relay = None
         if args.plan_relay is not None:
             try:
                 relay = parse_hostport(args.plan_relay)
             except ValueError as exc:
                 raise ConfigError(f"--plan-relay: {exc}") from None
-        return run(parse_endpoints(args.listen, "--listen"), args.config, relay)
+        return run(parse_endpoints(args.listen, "--listen"), args.config, relay,
+                   args.batch_plans)
     except SwarmError as exc:
         print(f"swarm router: error: {exc}", file=sys.stderr, flush=True)
         return 2

@@ -55,3 +55,28 @@ def test_a_lost_vehicle_is_settled_at_once() -> None:
     rec.agents["a1"].alive = False
     assert done(rec, 8.0, 5.0)
     assert build_report(rec)["lost"] == ["a1"]
+
+
+def test_missed_periods_count_the_flight_only_and_survive_lost_telemetry() -> None:
+    """The agent counts its own missed periods from its start; the report counts those of
+    the flight (from the first telemetry seen in it), over the periods the telemetry
+    sequence numbers span, so telemetry lost on the way does not shrink the denominator."""
+    from types import SimpleNamespace
+
+    rec = _record(1)
+    st = rec.agents["a0"]
+
+    def tel(seq: int, missed: int) -> SimpleNamespace:
+        return SimpleNamespace(seq=seq, missed_periods=missed, qp_ms=0.1, slack_max=0.0,
+                               oldest_plan_age_s=0.2, invalid_dropped=0, status="ok",
+                               blocked_by="", arrived=False)
+
+    st.add(tel(40, 7))  # 7 missed while starting up, before the flight
+    for seq in range(41, 140, 3):  # two thirds of the telemetry lost
+        st.add(tel(seq, 7 + (seq >= 100)))
+    st.add(tel(139, 9))
+    st.add(tel(120, 99))  # an old one, late: ignored
+    assert st.periods == 100 and st.missed_periods == 2 and st.telemetry_seen == 35
+    rep = build_report(rec)
+    assert rep["periods"] == 102 and rep["missed_periods"] == 2
+    assert rep["missed_periods_pct"] == 100.0 * 2 / 102
