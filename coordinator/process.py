@@ -101,6 +101,9 @@ class Coordinator:
         self.phase = Phase.WAITING
         self._truth: Truth | None = None
         self._truth_n = 0
+        self._sim_restarts = 0  # the sim's truth sequence went back: a new sim process
+        self._violations_before = 0  # violations counted by the sims before the current one
+        self._violations_now = 0
         self._seq = {"mission": 0, "control": 0, "status": 0}
         sw = cfg.swarm
         lv = session.liveliness()
@@ -276,11 +279,18 @@ class Coordinator:
         msg = self._truth
         if msg is None or msg.seq == self._truth_n:
             return
+        if msg.seq < self._truth_n:  # a restarted sim counts from 0 again: keep the old counts
+            self._sim_restarts += 1
+            self._violations_before += self._violations_now
+            self.out(f"sim restarted (truth seq {self._truth_n} -> {msg.seq}): min distance "
+                     "and violations carry over")
         self._truth_n = msg.seq
         rec = self.rec
         rec.truth_count += 1
-        rec.min_distance_m = msg.min_distance_m if msg.min_distance_m < 1e6 else np.inf
-        rec.violations = msg.violations
+        d = msg.min_distance_m if msg.min_distance_m < 1e6 else np.inf
+        rec.min_distance_m = min(rec.min_distance_m, d) if self._sim_restarts else d
+        self._violations_now = msg.violations
+        rec.violations = self._violations_before + msg.violations
         if rec.started_at is None:
             return
         t = msg.stamp_ns / 1e9 - rec.started_at
@@ -377,6 +387,7 @@ class Coordinator:
             self._publish_control(now, Command.STOP)
         report = build_report(rec)
         report["coordinator_dropped"] = self.drops.as_dict()
+        report["sim_restarts"] = self._sim_restarts
         report["goal_changes"] = [{"id": a, "goal_m": g, "sender": s}
                                   for a, g, s in self.goal_changes]
         if not report["success"] and self.phase == Phase.DONE:

@@ -107,7 +107,8 @@ class FaultSpec:
     :ivar loss_direction: ``"to"`` the agents' hosts (frames leaving the switch towards
         them) or ``"both"`` directions (a frame and its acknowledgement can both be lost:
         50 % each way is 75 % loss per round trip).
-    :ivar action: timed fault: ``"partition"``, ``"kill"``, ``"stop"``, ``"router"`` or ``""``.
+    :ivar action: timed fault: ``"partition"``, ``"kill"``, ``"stop"``, ``"router"``,
+        ``"sim"`` (restart; it resumes from its ``--state-file`` checkpoint) or ``""``.
     :ivar who: ``"one"`` (agent a0) or ``"half"`` (the first half of the agents).
     :ivar length_s: how long a partition or freeze lasts [s].
     :ivar rogue: run the rogue publisher for the whole flight.
@@ -152,6 +153,8 @@ FAULTS: dict[str, FaultSpec] = {f.name: f for f in (
     FaultSpec("kill1", "agent a0 SIGKILLed", action="kill"),
     FaultSpec("stop1", "agent a0 frozen (SIGSTOP) for 3 s", action="stop"),
     FaultSpec("router-restart", "router SIGTERMed and restarted", action="router"),
+    FaultSpec("sim-restart", "sim SIGTERMed and restarted (it resumes from its checkpoint)",
+              action="sim"),
     FaultSpec("rogue", "rogue publisher: garbage, spoofed, replayed messages", rogue=True),
 )}
 
@@ -346,6 +349,7 @@ def _row(scenario: str, fault: str, n: int, r_min: float, report: dict[str, Any]
         max_plan_age_s=round(float(max(ages, default=0.0)), 2),
         max_slack=round(float(report.get("max_slack") or 0.0), 4),
         invalid_dropped=int(report.get("invalid_dropped") or 0),
+        sim_restarts=int(report.get("sim_restarts") or 0),
         success=bool(report.get("success")),
         safe=bool(safe),
         complete=bool(complete),
@@ -404,6 +408,7 @@ class _Case:
         self.monitor: ManagedProcess | None = None
         self.coord: ManagedProcess | None = None
         self.sim: ManagedProcess | None = None
+        self._sim_args: list[str] = []
 
     def _popen(self, host: str, name: str, *args: str) -> ManagedProcess:
         return self.tb.host(host).popen(python_argv(*args), name=name, env=child_env())
@@ -418,6 +423,12 @@ class _Case:
         if self.plan_datagrams:
             extra += ["--plan-relay", f"{ip}:{RELAY_PORT}"]
         return start_router(self.tb, extra_args=extra)
+
+    def _start_sim(self) -> ManagedProcess:
+        """The sim (again, after a restart: it resumes from its checkpoint file)."""
+        sim = self._popen("sim", "sim", *self._sim_args)
+        sim.wait_for_line("sim ready", timeout=60)
+        return sim
 
     def _relay_address(self) -> str:
         """Where agents send plan datagrams: the relay, or the delaying proxy in front of
@@ -452,8 +463,10 @@ class _Case:
                                                  if self.plan_datagrams else None))
         vehicle = (["--vehicle-listen", f"tcp/{tb.host('sim').ip}:{VEHICLE_PORT}"]
                    if self.vehicle_link == "onboard" else [])
-        sim = self.sim = self._popen("sim", "sim", "-m", "sim", self.scenario, "--swarm-id",
-                                     sid, *vehicle, *zenoh_client_args(tb, "sim"))
+        self._sim_args = ["-m", "sim", self.scenario, "--swarm-id", sid, *vehicle,
+                          "--state-file", str(self.report_path.parent / "sim-state.json"),
+                          *zenoh_client_args(tb, "sim")]
+        sim = self.sim = self._popen("sim", "sim", *self._sim_args)
         self.monitor = self._popen("sim", "monitor", "-c", MONITOR, router_endpoint(tb), sid)
         sim.wait_for_line("sim ready", timeout=60)
         self.monitor.wait_for_line("monitor ready", timeout=60)
@@ -478,8 +491,8 @@ class _Case:
     def victims(self) -> list[str]:
         if self.spec.action == "router":
             return list(self.ids)
-        if not self.spec.action:
-            return []
+        if self.spec.action in ("", "sim"):
+            return []  # a sim restart hits the plant, not one agent
         return self.ids[: max(1, len(self.ids) // 2)] if self.spec.who == "half" \
             else self.ids[:1]
 
@@ -507,6 +520,8 @@ class _Case:
                 sigstop(self.agents[v], spec.length_s)
         elif spec.action == "router":
             self.router = restart(self._start_router, self.router)
+        elif spec.action == "sim":
+            self.sim = restart(self._start_sim, self.sim)
         events["fault_end"] = time.time()
         self.log(f"    {spec.name} applied to {','.join(victims)} at "
                  f"t={events['fault_start'] - events['start']:.1f} s, over at "

@@ -36,12 +36,14 @@ then holds it).
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import sys
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -50,7 +52,8 @@ import zenoh
 from agent.bspline import SplineBasis
 from protocol import keys
 from protocol.codec import DropCounter, decode_sample, encode, encode_states
-from protocol.errors import ProtocolError
+from protocol.errors import ProtocolError, SwarmError
+from protocol.files import write_atomic
 from protocol.messages import Mission, Plan, Setpoint, Truth
 from protocol.scenario import Scenario, resolve_scenario
 from protocol.session import (
@@ -70,6 +73,7 @@ __all__ = ["SimConfig", "SimProcess", "run"]
 log = logging.getLogger("sim")
 
 NO_PAIR_M = 1e6  # Truth.min_distance_m sentinel while fewer than two drones exist
+STATE_VERSION = 1  # of the --state-file checkpoint
 
 
 @dataclass(frozen=True)
@@ -88,6 +92,7 @@ class SimConfig:
     vehicle_listen: tuple[str, ...] = ()  # own session for the vehicle link (states, commands)
     refuse_arming: tuple[str, ...] = ()  # MAVLink drones whose arming is denied (tests)
     drop_link: tuple[tuple[str, float], ...] = ()  # (id, s after entering OFFBOARD)
+    state_file: str | None = None  # checkpoint the drones here; resume from it at start
 
     def mavlink_set(self, ids: list[str]) -> list[str]:
         """The drones served over MAVLink, in scenario order; raises ConfigError for an id
@@ -163,6 +168,61 @@ class SimProcess:
         self._offboard_count: dict[int, int] = {}  # its setpoints_received then
         self._dropped: set[int] = set()
         self.final_mavlink_rates: dict[str, tuple[int, float]] = {}
+
+    # ------------------------------------------------------------------ checkpoint
+    def save_state(self, path: str, t: float) -> None:
+        """Checkpoint every drone's position, velocity and whether it flew (atomic JSON)."""
+        with self.lock:
+            pos = self.plant.positions.round(6).tolist()
+            vel = self.plant.velocities.round(6).tolist()
+            flown = self.flown.tolist()
+        write_atomic(path, json.dumps({
+            "version": STATE_VERSION, "scenario": self.scenario.name, "ids": self.ids,
+            "stamp_s": t, "positions_m": pos, "velocities_m_s": vel, "flown": flown,
+        }).encode(), fsync=False)
+
+    def resume_state(self, path: str) -> bool:
+        """Put the drones where a checkpoint left them (a restarted sim); False if there is
+        no checkpoint yet.
+
+        :raises SwarmError: the file is not a checkpoint of this scenario (names the file
+            and the field).
+        """
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+        except FileNotFoundError:
+            return False
+        except OSError as exc:
+            raise SwarmError(f"{path}: cannot read the sim state: {exc}") from None
+        try:
+            data = json.loads(text)
+        except ValueError as exc:
+            raise SwarmError(f"{path}: not JSON: {exc}") from None
+        n = self.plant.n
+
+        def field_of(name: str, shape: tuple[int, ...]) -> np.ndarray:
+            try:
+                a = np.asarray(data[name], dtype=float)
+            except (KeyError, TypeError, ValueError):
+                raise SwarmError(f"{path}: field {name!r} missing or not numbers") from None
+            if a.shape != shape or not np.all(np.isfinite(a)):
+                raise SwarmError(f"{path}: field {name!r} must be finite, shape {shape}, "
+                                 f"got {a.shape}")
+            return a
+
+        if not isinstance(data, dict) or data.get("version") != STATE_VERSION:
+            raise SwarmError(f"{path}: field 'version' must be {STATE_VERSION}")
+        if data.get("ids") != self.ids:
+            raise SwarmError(f"{path}: field 'ids' {data.get('ids')!r} are not the drones of "
+                             f"{self.scenario.name} ({self.ids})")
+        pos, vel = field_of("positions_m", (n, 3)), field_of("velocities_m_s", (n, 3))
+        flown = field_of("flown", (n,)).astype(bool)
+        with self.lock:
+            for i in range(n):
+                self.plant.place(i, pos[i])
+            self.plant.velocities[:] = vel  # no command yet: each brakes to a hover (failsafe)
+            self.flown[:] = flown
+        return True
 
     def ground_position(self, i: int, start: Any = None) -> np.ndarray:
         """Where MAVLink drone ``i`` sits landed: under its start, on the bounds' floor."""
@@ -334,6 +394,7 @@ class SimProcess:
             ready()
         t_sim = self.clock()
         t0 = t_sim
+        save_every = max(1, round(cfg.step_hz / 20.0))  # checkpoint at 20 Hz
         try:
             while not stop.is_set():
                 now = self.clock()
@@ -354,6 +415,8 @@ class SimProcess:
                         self._publish_states(t_sim)
                     if self.steps % truth_every == 0:
                         self._publish_truth(t_sim, t_sim - t0)
+                    if cfg.state_file and self.steps % save_every == 0:
+                        self.save_state(cfg.state_file, t_sim)
                 if n == 10:
                     self.late_steps += max(0, round((now - t_sim) / dt))
                     t_sim = now
@@ -361,6 +424,8 @@ class SimProcess:
                     self._poll_emulators(now)
                 stop.wait(max(0.0, t_sim + dt - self.clock()))
         finally:
+            if cfg.state_file:
+                self.save_state(cfg.state_file, t_sim)  # exact, for a restart after SIGTERM
             self.close()
 
     def _publish_states(self, t: float) -> None:
@@ -418,6 +483,9 @@ def run(cfg: SimConfig) -> int:
             vehicle_session = stack.enter_context(open_session(ZenohConfig(
                 mode="router", listen=list(cfg.vehicle_listen))))
         sim = SimProcess(cfg, scenario, session, vehicle_session=vehicle_session)
+        if cfg.state_file:
+            if sim.resume_state(cfg.state_file):
+                print(f"sim resumed from {cfg.state_file}", flush=True)
         if sim.mavlink_ids:
             sim.enable_mavlink()
 
@@ -472,9 +540,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="serve the vehicle link (states, trajectories, setpoints) on this "
                    "endpoint with a second zenoh session (agents: --vehicle-connect), apart "
                    "from the swarm's router: a drone's onboard link, off the radio")
+    p.add_argument("--state-file", metavar="FILE", default=None,
+                   help="checkpoint every drone's position and velocity to FILE (atomic, "
+                   "20 Hz and at exit) and, if FILE exists at start, resume from it: a "
+                   "restarted sim continues where the drones were (each brakes to a hover "
+                   "until its agent's next trajectory arrives)")
     add_zenoh_arguments(p)
     args = p.parse_args(argv)
-    from protocol.errors import SwarmError
 
     try:
         zc = zenoh_config_from_args(args)
@@ -494,7 +566,8 @@ def main(argv: list[str] | None = None) -> int:
                         mavlink_base_port=args.mavlink_base_port,
                         refuse_arming=_ids(args.refuse_arming), drop_link=tuple(drops),
                         vehicle_listen=tuple(parse_endpoints(args.vehicle_listen,
-                                                             "--vehicle-listen")))
+                                                             "--vehicle-listen")),
+                        state_file=args.state_file)
         return run(cfg)
     except (SwarmError, ValueError) as exc:
         print(f"swarm sim: error: {exc}", file=sys.stderr, flush=True)

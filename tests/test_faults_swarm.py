@@ -132,6 +132,8 @@ def check_case(res: CaseResult) -> None:
             assert _gap_during_fault(res, v) >= 0.8 * spec.length_s or spec.action == "router"
     if spec.rogue:
         assert res.row["invalid_dropped"] > 0 and res.rogue_sent, res.row
+    if spec.action == "sim":  # the plant really went away and came back once
+        assert res.row["sim_restarts"] == 1, res.row
     assert_live_agents_arrive(res)
 
 
