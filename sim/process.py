@@ -16,6 +16,8 @@
 - Ground truth every plant step: minimum distance over all pairs (so far), violations of
   r_min (plant steps with some pair closer than r_min), published as :class:`Truth` at
   ``truth_hz`` (~20 Hz) with the failsafe flags.
+- ``--state-file FILE``: a checkpoint of every drone (position, velocity, flown) at 20 Hz
+  and at exit; a sim started with an existing FILE resumes from it (a restarted sim).
 - Liveliness token ``alive/sim/sim``; prints ``sim ready`` once it is declared; stops on
   SIGINT/SIGTERM.
 
