@@ -499,10 +499,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--logs", metavar="DIR", help="folder for the processes' logs")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--plan-batches", choices=["auto", "on", "off"], default="off",
-                   help=f"the router sends the plans on in one batch every {BATCH_S:g} s and "
-                   "the agents read those instead of one message per plan (auto: from "
-                   f"{BATCH_FROM_N} agents; far fewer messages, plans up to {BATCH_S:g} s "
-                   "older)")
+                   help=f"on: the router sends the plans on in one batch every {BATCH_S:g} s "
+                   "and the agents read those instead of one message per plan (far fewer "
+                   f"messages, plans up to {BATCH_S:g} s older); auto: on from "
+                   f"{BATCH_FROM_N} agents; default off (docs/architecture.md, 'Scale': "
+                   "use it only where the machine keeps the period)")
     return p
 
 
