@@ -6,7 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from protocol.datagram import parse_hostport
+from protocol.datagram import relay_address
 from protocol.errors import SwarmError
 from protocol.session import ZenohConfig, add_zenoh_arguments, zenoh_config_from_args
 
@@ -90,12 +90,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise SwarmError(f"--takeoff-alt: {args.takeoff_alt} < 0")
         if not args.link_timeout > 0:
             raise SwarmError(f"--link-timeout: {args.link_timeout} must be > 0")
-        relay = None
-        if args.plan_relay is not None:
-            try:
-                relay = parse_hostport(args.plan_relay)
-            except ValueError as exc:
-                raise SwarmError(f"--plan-relay: {exc}") from None
+        relay = relay_address(args.plan_relay)
         if not 1 <= args.plan_copies <= 8:
             raise SwarmError(f"--plan-copies: {args.plan_copies} is not in 1..8")
         cfg = AgentConfig(agent_id=args.id, swarm=args.swarm_id, scenario=args.scenario,

@@ -35,7 +35,7 @@ import zenoh
 from coordinator.report import AgentStats, RunRecord, build_report, done
 from protocol import keys
 from protocol.codec import DropCounter, decode_from_key, decode_sample, drop_reason, encode
-from protocol.datagram import DatagramLink, parse_hostport, unpack
+from protocol.datagram import DatagramLink, relay_address, unpack
 from protocol.errors import ProtocolError, SwarmError
 from protocol.files import write_json_atomic
 from protocol.messages import (
@@ -288,7 +288,7 @@ class Coordinator:
         rec = self.rec
         rec.truth_count += 1
         d = msg.min_distance_m if msg.min_distance_m < 1e6 else np.inf
-        rec.min_distance_m = min(rec.min_distance_m, d) if self._sim_restarts else d
+        rec.min_distance_m = min(rec.min_distance_m, d)  # a sim's own minimum only falls
         self._violations_now = msg.violations
         rec.violations = self._violations_before + msg.violations
         if rec.started_at is None:
@@ -472,12 +472,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         zc = zenoh_config_from_args(args)
-        relay = None
-        if args.plan_relay is not None:
-            try:
-                relay = parse_hostport(args.plan_relay)
-            except ValueError as exc:
-                raise SwarmError(f"--plan-relay: {exc}") from None
+        relay = relay_address(args.plan_relay)
         start_with = tuple(a for a in args.start_with.split(",") if a) if args.start_with \
             else None
         cfg = CoordinatorConfig(scenario=args.scenario, swarm=args.swarm_id, zenoh=zc,

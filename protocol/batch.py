@@ -30,8 +30,9 @@ import msgpack
 import zenoh
 
 from protocol import keys
-from protocol.codec import MAX_PAYLOAD_BYTES
+from protocol.codec import MAX_PAYLOAD_BYTES, payload_bytes
 from protocol.errors import ProtocolError
+from protocol.session import declare_stream_publisher
 
 __all__ = ["BATCH_VERSION", "MAX_BATCH_PLANS", "PlanBatcher", "pack_batch", "unpack_batch"]
 
@@ -56,7 +57,7 @@ def unpack_batch(payload: Any) -> list[tuple[str, bytes]]:
     :raises ProtocolError: not a batch of this version, too large, or an entry that is not a
         ``[str, bytes]`` pair (entries are validated one by one by the receiver).
     """
-    data = payload if isinstance(payload, bytes | bytearray) else payload.to_bytes()
+    data = payload_bytes(payload)
     if len(data) > MAX_BATCH_BYTES:
         raise ProtocolError(f"plan batch of {len(data)} bytes (max {MAX_BATCH_BYTES})")
     try:
@@ -124,9 +125,8 @@ class PlanBatcher:
         for swarm, plans in pending.items():
             pub = self._pubs.get(swarm)
             if pub is None:
-                pub = self._pubs[swarm] = self.session.declare_publisher(
-                    keys.plan_batch_key(swarm),
-                    congestion_control=zenoh.CongestionControl.DROP, express=True)
+                pub = self._pubs[swarm] = declare_stream_publisher(
+                    self.session, keys.plan_batch_key(swarm))
             items = list(plans.items())
             for i in range(0, len(items), MAX_BATCH_PLANS):
                 pub.put(pack_batch(items[i:i + MAX_BATCH_PLANS]))

@@ -39,6 +39,7 @@ __all__ = [
     "decode",
     "decode_from_key",
     "encode",
+    "payload_bytes",
 ]
 
 MAX_PAYLOAD_BYTES = 64 * 1024
@@ -141,7 +142,8 @@ def _array_from_wire(value: Any, name: str) -> np.ndarray:
         raise ProtocolError(f"{name}: number out of float64 range") from None
 
 
-def _as_bytes(payload: Any) -> bytes:
+def payload_bytes(payload: Any) -> bytes:
+    """``payload`` (bytes-like or a ``zenoh.ZBytes``) as bytes; ProtocolError otherwise."""
     if isinstance(payload, bytes | bytearray | memoryview):
         return payload  # type: ignore[return-value]
     to_bytes = getattr(payload, "to_bytes", None)  # zenoh.ZBytes
@@ -162,7 +164,7 @@ def decode(payload: Any, expected_type: type[M] | None = None) -> M | Message:
         version, unknown or unexpected type, missing or extra fields, wrong field types,
         non-finite numbers, wrong array shapes, invalid ids.
     """
-    data = _as_bytes(payload)
+    data = payload_bytes(payload)
     if len(data) > MAX_PAYLOAD_BYTES:
         raise ProtocolError(
             f"payload of {len(data)} bytes exceeds the {MAX_PAYLOAD_BYTES}-byte limit"

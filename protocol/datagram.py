@@ -34,7 +34,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from protocol.errors import ProtocolError
+from protocol.errors import ConfigError, ProtocolError
 
 __all__ = [
     "MAGIC",
@@ -44,6 +44,7 @@ __all__ = [
     "RelayStats",
     "pack",
     "parse_hostport",
+    "relay_address",
     "unpack",
 ]
 
@@ -63,6 +64,19 @@ def parse_hostport(text: str) -> tuple[str, int]:
     if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
         raise ValueError(f"expected HOST:PORT, got {text!r}")
     return host.strip("[]"), int(port)
+
+
+def relay_address(text: str | None, flag: str = "--plan-relay") -> tuple[str, int] | None:
+    """The ``HOST:PORT`` of a ``--plan-relay`` flag (None: not given).
+
+    :raises ConfigError: not ``HOST:PORT`` (the message names ``flag``).
+    """
+    if text is None:
+        return None
+    try:
+        return parse_hostport(text)
+    except ValueError as exc:
+        raise ConfigError(f"{flag}: {exc}") from None
 
 
 def pack(key: str, payload: bytes) -> bytes:

@@ -21,7 +21,7 @@ from collections.abc import Sequence
 import zenoh
 
 from protocol.batch import PlanBatcher
-from protocol.datagram import PlanRelay, parse_hostport
+from protocol.datagram import PlanRelay, relay_address
 from protocol.errors import ConfigError, SwarmError
 from protocol.session import ZenohConfig, open_session, parse_endpoints
 from protocol.signals import stop_on_signals
@@ -140,13 +140,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.batch_plans is not None and not 0.005 <= args.batch_plans <= 1.0:
             raise ConfigError(f"--batch-plans: {args.batch_plans} s outside 0.005..1")
-        relay = None
-        if args.plan_relay is not None:
-            try:
-                relay = parse_hostport(args.plan_relay)
-            except ValueError as exc:
-                raise ConfigError(f"--plan-relay: {exc}") from None
-        return run(parse_endpoints(args.listen, "--listen"), args.config, relay,
+        return run(parse_endpoints(args.listen, "--listen"), args.config,
+                   relay_address(args.plan_relay),
                    args.batch_plans)
     except SwarmError as exc:
         print(f"swarm router: error: {exc}", file=sys.stderr, flush=True)
