@@ -63,6 +63,11 @@ STATE_DIR = Path(os.environ.get("SWARM_FAULTS_STATE_DIR", "/run/swarm-faults"))
 BRIDGE = "br0"
 HOST_IF = "eth0"
 RADIO_RTO_MIN_MS = 50  # minimum TCP RTO of a host tuned for a lossy radio [ms]
+#: maximum TCP RTO of a host tuned for a lossy radio [ms]: Linux doubles the RTO on every
+#: retry up to 120 s, so a stream stalled by a 3 s partition may not retransmit until 3 s
+#: after the link is back; capped at 1 s it retransmits within 1 s (kernel >= 6.15).
+RADIO_RTO_MAX_MS = 1000
+RTO_MAX_SYSCTL = Path("/proc/sys/net/ipv4/tcp_rto_max_ms")
 HOST_OFFSET = 10  # host k gets .(10 + k)
 _NAME_RE = re.compile(r"^[a-z][a-z0-9]{0,12}$")  # port "p-<name>" stays <= 15 chars
 _PREFIX_RE = re.compile(r"^[a-z]{1,6}$")
@@ -337,14 +342,23 @@ class Host:
         """Run ``argv`` to completion in this namespace and capture its output."""
         return run_cmd(argv, ns=self.ns, check=check, timeout=timeout, input_text=input_text)
 
-    def tune_tcp_for_radio(self, rto_min_ms: int = RADIO_RTO_MIN_MS) -> None:
+    def tune_tcp_for_radio(self, rto_min_ms: int = RADIO_RTO_MIN_MS,
+                           rto_max_ms: int = RADIO_RTO_MAX_MS) -> None:
         """Give this host the kernel TCP settings for a lossy radio link: linear (not
         exponential) retransmission timeouts for thin streams (``tcp_thin_linear_timeouts``,
-        up to 6 retries) and a minimum RTO of ``rto_min_ms`` with quick ACKs on the test
-        subnet's route (Linux's default minimum is 200 ms). Each namespace has its own
-        copy of these settings; the root namespace is never touched."""
+        up to 6 retries), a minimum RTO of ``rto_min_ms`` with quick ACKs on the test
+        subnet's route (Linux's default minimum is 200 ms) and a maximum RTO of
+        ``rto_max_ms`` (``tcp_rto_max_ms``; Linux's default is 120 s; skipped, with a log
+        line, on kernels older than 6.15 that lack it). Each namespace has its own copy of
+        these settings; the root namespace is never touched."""
         assert self.testbed.subnet is not None
         self.run(["sysctl", "-qw", "net.ipv4.tcp_thin_linear_timeouts=1"])
+        if RTO_MAX_SYSCTL.exists():
+            self.run(["sysctl", "-qw", f"net.ipv4.tcp_rto_max_ms={int(rto_max_ms)}"])
+        else:
+            log.warning("%s: this kernel has no net.ipv4.tcp_rto_max_ms; the RTO stays "
+                        "uncapped (a stalled link may retransmit seconds after it heals)",
+                        self.name)
         self.run(["ip", "route", "replace", str(self.testbed.subnet), "dev", HOST_IF,
                   "proto", "kernel", "scope", "link", "src", self.ip,
                   "rto_min", f"{int(rto_min_ms)}ms", "quickack", "1"])

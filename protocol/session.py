@@ -14,7 +14,9 @@ Choices (see docs/protocol.md):
 - a base config file (``config_file``, ``--zenoh-config FILE`` on every service, else the
   environment variable ``SWARM_ZENOH_CONFIG``) carries what the flags do not: TLS,
   user/password authentication, timeouts (deploy/zenoh/*.json5). The flags' settings (mode,
-  listen and connect endpoints, multicast scouting, lease) are written over it.
+  listen and connect endpoints, multicast scouting, lease) are written over it;
+- a lost router is retried every 0.25 s doubling to 1 s (:data:`RECONNECT_RETRY`), not
+  zenoh's 1 s doubling to 4 s, unless the base file sets ``connect/retry``.
 """
 
 from __future__ import annotations
@@ -42,6 +44,11 @@ __all__ = [
 
 MODES = ("peer", "client", "router")
 CONFIG_ENV = "SWARM_ZENOH_CONFIG"  # base config file when no --zenoh-config is given
+#: How often a session retries a router it lost (or never reached): zenoh's default backs
+#: off 1, 2, 4, 4 ... s, so a client whose first attempts fell in a partition could wait 4 s
+#: more after the network healed; here 0.25 s doubling to at most 1 s. A base config file
+#: that sets ``connect/retry`` keeps its own.
+RECONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 _PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
 
 
@@ -160,6 +167,8 @@ class ZenohConfig:
                 conf.insert_json5("transport/link/tx/lease", str(round(self.lease_s * 1000)))
             if self.keep_alive is not None:
                 conf.insert_json5("transport/link/tx/keep_alive", str(self.keep_alive))
+            if json.loads(conf.get_json("connect/retry")) is None:
+                conf.insert_json5("connect/retry", json.dumps(RECONNECT_RETRY))
         except zenoh.ZError as exc:
             raise ConfigError(f"zenoh rejected the configuration: {exc}") from None
         return conf

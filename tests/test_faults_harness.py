@@ -37,7 +37,15 @@ from faults.harness import (
     zenoh_client_args,
     zenoh_client_config,
 )
-from faults.netns import STATE_DIR, ManagedProcess, Testbed, cleanup_stale, missing_requirements
+from faults.netns import (
+    RADIO_RTO_MAX_MS,
+    RTO_MAX_SYSCTL,
+    STATE_DIR,
+    ManagedProcess,
+    Testbed,
+    cleanup_stale,
+    missing_requirements,
+)
 from faults.proxy import DelayProxy, next_release
 from protocol.datagram import parse_hostport
 
@@ -511,6 +519,46 @@ def test_exempt_address_is_spared_by_loss_and_partition() -> None:
             nft.heal(tb, fault)
         with pytest.raises(FaultsError, match="not an IPv4 address"):
             nft.loss(tb, "a1", 10, exempt=["sim"])
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.net
+@pytest.mark.skipif(_why is not None, reason=_why or "")
+@pytest.mark.skipif(not RTO_MAX_SYSCTL.exists(),
+                    reason="kernel < 6.15: no net.ipv4.tcp_rto_max_ms to cap the RTO")
+def test_radio_tuned_tcp_stream_resumes_within_a_second_of_a_partition_healing() -> None:
+    """A TCP stream stalled by a 3.3 s partition retransmits within 1 s of the heal on a
+    radio-tuned host (maximum RTO 1 s); a stock host's doubling RTO may wait seconds more
+    (printed, not asserted: where its retries land depends on the RTT estimate)."""
+    with Testbed(["a0", "a1", "a2", "a3"]) as tb:
+        for h in ("a0", "a1"):
+            tb.host(h).tune_tcp_for_radio()
+        assert tb.host("a0").run(["sysctl", "-n", "net.ipv4.tcp_rto_max_ms"]).stdout.strip() \
+            == str(RADIO_RTO_MAX_MS)
+        assert tb.host("a2").run(["sysctl", "-n", "net.ipv4.tcp_rto_max_ms"]).stdout.strip() \
+            != str(RADIO_RTO_MAX_MS)
+        sc = write_scripts(tb)
+        sinks = {}
+        for src, dst in (("a0", "a1"), ("a2", "a3")):
+            ip = tb.host(dst).ip
+            sinks[src] = script(tb, dst, sc["line_sink"], ip, "9200", "1")
+            script(tb, src, sc["line_source"], ip, "9200", "400", "20", ready=None)
+        time.sleep(1.5)
+        fault = nft.partition(tb, ["a0", "a2"])
+        time.sleep(3.3)
+        nft.heal(tb, fault)
+        healed = time.monotonic_ns()
+        for sink in sinks.values():
+            sink.wait_for_line("eof", timeout=30)
+        gaps = {}
+        for src, sink in sinks.items():
+            after = [int(ln.split()[3]) for ln in sink.lines() if ln.startswith("line ")
+                     and int(ln.split()[3]) > healed]
+            assert after, f"nothing from {src} after the heal"
+            gaps[src] = (min(after) - healed) / 1e9
+        print(f"first bytes after the heal: radio-tuned {gaps['a0']:.2f} s, "
+              f"stock {gaps['a2']:.2f} s")
+        assert gaps["a0"] <= 1.3, gaps
 
 
 @pytest.mark.timeout(60)

@@ -6,6 +6,7 @@ subprocess is killed in a ``finally`` block.
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import signal
@@ -174,6 +175,18 @@ def test_config_to_zenoh_sets_explicit_endpoints() -> None:
     assert ZenohConfig().to_zenoh().get_json("transport/link/tx/lease") == "10000"
 
 
+def test_config_bounds_reconnect_retries_unless_the_file_sets_them(tmp_path: Path) -> None:
+    conf = ZenohConfig(mode="client", connect=["tcp/127.0.0.1:7001"]).to_zenoh()
+    assert json.loads(conf.get_json("connect/retry")) == {
+        "period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2.0}
+    own = tmp_path / "own.json5"
+    own.write_text("{connect: {retry: {period_init_ms: 500, period_max_ms: 8000,"
+                   " period_increase_factor: 3}}}")
+    conf = ZenohConfig(mode="client", connect=["tcp/127.0.0.1:7001"],
+                       config_file=str(own)).to_zenoh()
+    assert json.loads(conf.get_json("connect/retry"))["period_max_ms"] == 8000
+
+
 def test_config_from_cli_splits_commas() -> None:
     cfg = ZenohConfig.from_cli("client", None, "tcp/127.0.0.1:1, tcp/10.0.0.2:7447,")
     assert cfg.mode == "client"
@@ -336,6 +349,30 @@ def test_router_relays_between_clients_and_stops_on_sigterm() -> None:
             # Stop the router while clients are still connected.
             router.send_signal(signal.SIGTERM)
             assert router.wait(timeout=5.0) == 0
+    finally:
+        stop(router)
+
+
+@pytest.mark.timeout(60)
+def test_client_reconnects_within_a_second_of_the_router_coming_back() -> None:
+    """A client that lost its router retries every <= 1 s (protocol.session.RECONNECT_RETRY):
+    with the router down 3.5 s, zenoh's own back-off (1, 2, 4 s) would reconnect about
+    3.5 s after the router is back; ours within about 1 s."""
+    ep = endpoint()
+    router = spawn(["-m", "protocol.router", "--listen", ep])
+    try:
+        assert read_line(router, timeout_s=20.0) == f"router listening on {ep}"
+        with open_session(ZenohConfig(mode="client", connect=[ep], lease_s=2.0)) as s:
+            wait_for(lambda: bool(list(s.info.routers_zid())), 10.0, "connected to the router")
+            stop(router)  # SIGKILL: the TCP link closes at once
+            wait_for(lambda: not list(s.info.routers_zid()), 10.0, "router loss noticed")
+            time.sleep(3.5)
+            router = spawn(["-m", "protocol.router", "--listen", ep])
+            assert read_line(router, timeout_s=20.0) == f"router listening on {ep}"
+            back = time.monotonic()
+            wait_for(lambda: bool(list(s.info.routers_zid())), 10.0, "reconnected")
+            took = time.monotonic() - back
+            assert took < 1.6, f"reconnected {took:.2f} s after the router was back"
     finally:
         stop(router)
 
