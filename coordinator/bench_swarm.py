@@ -3,8 +3,9 @@
 - :func:`bench_latency`: plan-message latency, publish -> decoded at a neighbour, over
   loopback TCP through a router (the deployment layout), with a direct peer-to-peer link
   measured in the same run as the baseline;
-- :func:`bench_scale`: `swarm up --agents N` for several N: missed control periods, whether
-  that is real time (< 1 % missed), memory per agent process, success, min distance;
+- :func:`bench_scale`: `swarm up --agents N` for several N: missed control periods, the
+  sim's failsafe brakes of live agents' drones, whether that is real time (< 1 % missed and
+  no failsafe brake), memory per agent process, success, min distance;
 - :func:`format_tables`: both as fixed-width text tables.
 """
 
@@ -108,7 +109,8 @@ def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = 
                 timeout_s: float = 600.0, log_dir: str | Path | None = None,
                 batched: Sequence[int] = ()) -> list[dict[str, Any]]:
     """`swarm up --agents N` for each N (antipodal:N, paper-8 for 8): missed periods
-    during the flight, real time (< 1 % missed), agent RSS, success, min distance,
+    during the flight, failsafe brakes, real time (< 1 % missed, no failsafe brake), agent
+    RSS, success, min distance,
     termination time; then for each N in ``batched`` the same with ``--plan-batches on``
     (the router batches the plans). ``log_dir``: keep each run's logs and report under
     ``log_dir/N`` (default: discarded)."""
@@ -143,7 +145,10 @@ def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = 
                 row.update({
                     "scenario": r["scenario"], "success": r["success"], "arrived": r["arrived"],
                     "missed_periods_pct": missed,
-                    "real_time_ok": missed is not None and missed < 1.0,
+                    "failsafe_brakes": r.get("failsafe_brakes"),
+                    # real time: the agents kept their period and no drone's commands stalled
+                    "real_time_ok": (missed is not None and missed < 1.0
+                                     and r.get("failsafe_brakes") == 0),
                     "agent_rss_mb": r.get("launcher", {}).get("agent_rss_mb_mean"),
                     "min_distance_m": r["min_distance_m"], "violations": r["violations"],
                     "termination_time_s": r["termination_time_s"],
@@ -178,9 +183,10 @@ def format_tables(latency: dict[str, Any] | None = None,
     if scale is not None:
         if out:
             out.append("")
-        out.append("swarm up: one process per agent, real time (< 1 % missed periods)")
+        out.append("swarm up: one process per agent, real time (< 1 % missed periods and "
+                   "no failsafe brake: every drone's commands kept coming)")
         out.append(f"{'N':>3}  {'plans':<7}  {'scenario':<14}  {'success':>7}  {'arrived':>7}  "
-                   f"{'missed %':>8}  {'real time':>9}  {'RSS MB/agent':>12}  "
+                   f"{'missed %':>8}  {'failsafe':>8}  {'real time':>9}  {'RSS MB/agent':>12}  "
                    f"{'min dist m':>10}  {'T s':>6}")
         for r in scale:
             out.append(
@@ -188,6 +194,7 @@ def format_tables(latency: dict[str, Any] | None = None,
                 f"{r.get('scenario', '-'):<14}  "
                 f"{_fmt(r.get('success'), ''):>7}  {_fmt(r.get('arrived'), 'd'):>7}  "
                 f"{_fmt(r.get('missed_periods_pct'), '.2f'):>8}  "
+                f"{_fmt(r.get('failsafe_brakes'), 'd'):>8}  "
                 f"{_fmt(r.get('real_time_ok'), ''):>9}  {_fmt(r.get('agent_rss_mb'), '.1f'):>12}  "
                 f"{_fmt(r.get('min_distance_m'), '.3f'):>10}  "
                 f"{_fmt(r.get('termination_time_s'), '.2f'):>6}")

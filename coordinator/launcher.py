@@ -22,6 +22,7 @@ import importlib.util
 import os
 import queue
 import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -76,6 +77,15 @@ def mavsdk_agent_args(scenario: Any, agent_id: str, base_port: int = 14540,
     return ["--vehicle", "mavsdk", "--mavlink", f"udpin://127.0.0.1:{base_port + i}",
             f"--origin={x:g},{y:g},{floor:g}", "--takeoff-alt", f"{max(0.0, z - floor):g}",
             "--end-action", end_action]
+
+
+NICE = shutil.which("nice")
+#: ``swarm up`` runs agents this much nicer than the router, sim and coordinator: on one
+#: machine the plant and the network must not slow down when the agents need more CPU than
+#: there is (on real drones they run on other computers). Overloaded, the agents then fall
+#: behind, which their periods, their plans' ages and the sim's failsafe brakes show, while
+#: the world keeps real time.
+AGENT_NICE = 10
 
 
 class Child:
@@ -170,8 +180,12 @@ class Swarm:
 
     # ------------------------------------------------------------------ processes
     def spawn(self, name: str, module_args: list[str],
-              echo: Callable[[str], None] | None = None) -> Child:
+              echo: Callable[[str], None] | None = None, nice: int = 0) -> Child:
+        """``python <module_args>``; ``nice`` > 0 runs it at that lower CPU priority (through
+        ``nice(1)``, so every thread it starts has it too)."""
         argv = [sys.executable, *module_args]
+        if nice > 0 and NICE is not None:
+            argv = [NICE, "-n", str(int(nice)), *argv]
         child = Child(name, argv, self.log_dir / f"{name}.log", self.env, echo)
         self.children[name] = child
         return child
@@ -197,10 +211,13 @@ class Swarm:
         return self.spawn("coordinator", ["-m", "coordinator", scenario, *self.zenoh_args(),
                                           "--json", str(json_path), *extra], echo=echo)
 
-    def start_agent(self, agent_id: str, scenario: str, extra: Sequence[str] = ()) -> Child:
+    def start_agent(self, agent_id: str, scenario: str, extra: Sequence[str] = (),
+                    nice: int = 0) -> Child:
+        """One agent process; ``nice``: its CPU priority below the router's, sim's and
+        coordinator's (see :data:`AGENT_NICE`)."""
         return self.spawn(f"agent-{agent_id}", ["-m", "agent", "--id", agent_id,
                                                 "--scenario", scenario, *self.zenoh_args(),
-                                                *extra])
+                                                *extra], nice=nice)
 
     def start_dashboard(self, port: int, report_dir: str | Path | None = None,
                         timeout: float = 30.0) -> list[str]:
@@ -384,6 +401,8 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
         if line.startswith(("  t=", "run ", "coordinator ")):
             out(line, flush=True)
 
+    if not 0 <= args.agent_nice <= 19:
+        raise SwarmError(f"--agent-nice: {args.agent_nice} outside 0..19")
     batches = batches_wanted(args.plan_batches, scenario.n, args.router is not None)
     with Swarm(args.swarm_id, args.port, args.router, args.logs) as swarm:
         json_path = Path(args.json) if args.json else swarm.log_dir / "report.json"
@@ -431,7 +450,7 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
                      if aid in mav_ids else [])
             if batches:
                 extra = [*extra, "--plan-batches"]
-            swarm.start_agent(aid, spec, extra)
+            swarm.start_agent(aid, spec, extra, nice=args.agent_nice)
         swarm.wait_alive("agent", ids, 60.0 + 2.0 * len(ids), stop)
         out(f"  {len(ids)} agents alive", flush=True)
         limit = time.monotonic() + scenario.duration + 180.0
@@ -465,6 +484,11 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
     if report.get("lost") or report.get("blocked"):
         out(f"lost: {', '.join(report['lost']) or '-'}; blocked by a lost drone: "
             f"{', '.join(report['blocked']) or '-'}", flush=True)
+    if report.get("failsafe_brakes"):
+        out(f"warning: the sim's failsafe braked live agents' drones {report['failsafe_brakes']} "
+            f"times (no command for 0.5 s): this machine did not keep {report['agents']} "
+            "agents in real time, and a drone that brakes where its plan says it flies on is "
+            "a hazard its neighbours do not expect (docs/architecture.md, 'Scale')", flush=True)
     out(f"report written to {json_path}", flush=True)
     return 0 if report["success"] else 1
 
@@ -504,6 +528,11 @@ def build_parser() -> argparse.ArgumentParser:
                    f"messages, plans up to {BATCH_S:g} s older); auto: on from "
                    f"{BATCH_FROM_N} agents; default off (docs/architecture.md, 'Scale': "
                    "use it only where the machine keeps the period)")
+    p.add_argument("--agent-nice", type=int, default=AGENT_NICE, metavar="N",
+                   help=f"run the agents N nicer (lower CPU priority, 0..19) than the router, "
+                   f"sim and coordinator (default {AGENT_NICE}): on one machine the simulated "
+                   "world and network keep real time when the agents need more CPU than "
+                   "there is; 0: all equal")
     return p
 
 

@@ -315,8 +315,10 @@ class Coordinator:
                 st = rec.agents[aid]
                 if st.arrival_time_s is None and dist_goal[n] <= self.scenario.goal_tolerance:
                     st.arrival_time_s = max(0.0, t)
-                if msg.failsafe[rows[n]] and st.lost:  # the sim holds a dead agent's drone
+                fs = bool(msg.failsafe[rows[n]])
+                if fs and st.lost:  # the sim holds a dead agent's drone
                     rec.failsafe_seen.add(aid)
+                st.note_failsafe(fs)
 
     # ------------------------------------------------------------------ run
     def expected(self) -> list[str]:

@@ -38,6 +38,10 @@ class AgentStats:
     arrival_time_s: float | None = None  # ground truth: first time within tolerance
     vehicle_lost: bool = False  # its telemetry said "lost": its vehicle link is gone
     revived: int = 0  # liveliness lost, then its plans came on the datagram path
+    # the sim's failsafe braked its drone this often while its agent was live: its commands
+    # stopped for the failsafe time (an agent that did not get the CPU, or a lossy link)
+    failsafe_brakes: int = 0
+    in_failsafe: bool | None = None  # in the last ground-truth sample (None: none seen yet)
 
     def add(self, tel: Any) -> None:
         """Account one :class:`protocol.messages.Telemetry`."""
@@ -59,6 +63,15 @@ class AgentStats:
         self.reported_arrived = bool(tel.arrived)
         if tel.status == "lost":
             self.vehicle_lost = True
+
+    def note_failsafe(self, failsafe: bool) -> None:
+        """The sim's failsafe flag for this drone in one ground-truth sample of the flight:
+        a dead or lost agent's drone is held by it (``failsafe_seen``, not counted here); a
+        live agent's drone entering it counts as a failsafe brake (not one that was never
+        commanded yet: its first sample already shows it braking)."""
+        if failsafe and self.in_failsafe is False and self.alive and not self.lost:
+            self.failsafe_brakes += 1
+        self.in_failsafe = failsafe
 
     @property
     def lost(self) -> bool:
@@ -129,6 +142,7 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
             "fallbacks": st.fallbacks,
             "brakes": st.brakes,
             "failsafe": aid in rec.failsafe_seen,
+            "failsafe_brakes": st.failsafe_brakes,
         })
     arrived = sum(p["arrived"] for p in per_agent)
     lost = [p["id"] for p in per_agent if p["lost"]]
@@ -159,6 +173,7 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
         "missed_periods": missed,
         "missed_periods_pct": 100.0 * missed / periods if periods else None,
         "invalid_dropped": sum(p["invalid_dropped"] for p in per_agent),
+        "failsafe_brakes": sum(p["failsafe_brakes"] for p in per_agent),
         "duration_s": rec.duration_s,
         "elapsed_s": rec.elapsed_s,
         "message": rec.message,

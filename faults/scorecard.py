@@ -350,6 +350,7 @@ def _row(scenario: str, fault: str, n: int, r_min: float, report: dict[str, Any]
         max_slack=round(float(report.get("max_slack") or 0.0), 4),
         invalid_dropped=int(report.get("invalid_dropped") or 0),
         sim_restarts=int(report.get("sim_restarts") or 0),
+        failsafe_brakes=int(report.get("failsafe_brakes") or 0),
         success=bool(report.get("success")),
         safe=bool(safe),
         complete=bool(complete),

@@ -139,6 +139,12 @@ class SimProcess:
         self.steps = 0
         self.late_steps = 0
         self.setpoints = 0
+        # failsafe brakes of flown drones (commands stopped for the failsafe time), per drone
+        self.failsafe_entries = np.zeros(self.plant.n, dtype=int)
+        self._in_failsafe = np.zeros(self.plant.n, dtype=bool)
+        self._traj_arrival = np.zeros(self.plant.n)
+        self.traj_gaps: list[float] = []  # [s] between a drone's trajectories, as they arrive
+        self.traj_ages: list[float] = []  # [s] from a trajectory's start to its arrival
         sw = cfg.swarm
         vs = session if vehicle_session is None else vehicle_session  # the vehicle link
         self._state_pubs = [declare_stream_publisher(vs, keys.state_key(sw, a))
@@ -288,6 +294,10 @@ class SimProcess:
             basis = self._layouts[k]
             t0 = msg.t0_ns / 1e9
             now = self.clock()
+            if self.flown[i]:
+                self.traj_gaps.append(now - self._traj_arrival[i])
+            self.traj_ages.append(now - t0)
+            self._traj_arrival[i] = now
             ctrl = np.array(msg.ctrl_pts_m, dtype=float)
             p, v, a = basis.evaluate(ctrl, now - t0)
             with self.lock:
@@ -407,6 +417,7 @@ class SimProcess:
                         self._sample_trajectories(t_sim)
                         self.plant.step(dt, t_sim)
                         d, _, _ = min_pair_distance(self.plant.positions)
+                        self._count_failsafe(t_sim)
                     self.min_distance = min(self.min_distance, d)
                     if d < self.scenario.r_min:
                         self.violations += 1
@@ -429,6 +440,17 @@ class SimProcess:
             if cfg.state_file:
                 self.save_state(cfg.state_file, t_sim)  # exact, for a restart after SIGTERM
             self.close()
+
+    def _count_failsafe(self, t: float) -> None:
+        """Count (and log) every flown drone that enters the failsafe brake."""
+        fs = self.plant.in_failsafe(t) & self.flown
+        new = fs & ~self._in_failsafe
+        self._in_failsafe = fs
+        if new.any():
+            self.failsafe_entries += new
+            for i in np.flatnonzero(new):
+                log.warning("sim: %s: no command for %.1f s: failsafe, braking to a hover",
+                            self.ids[i], self.plant.config.failsafe_s)
 
     def _publish_states(self, t: float) -> None:
         with self.lock:
@@ -499,7 +521,15 @@ def run(cfg: SimConfig) -> int:
         rates = sim.final_mavlink_rates
         print(f"sim stopped: {sim.steps} steps, {sim.late_steps} late, min distance "
               f"{sim.min_distance:.3f} m, {sim.violations} violations, "
-              f"{sim.drops.total} dropped", flush=True)
+              f"{sim.drops.total} dropped, {int(sim.failsafe_entries.sum())} failsafe brakes"
+              + (f" ({', '.join(f'{sim.ids[i]}: {int(k)}' for i, k in enumerate(sim.failsafe_entries) if k)})"
+                 if sim.failsafe_entries.any() else ""), flush=True)
+        for name, xs in (("between trajectories", sim.traj_gaps),
+                         ("trajectory age on arrival", sim.traj_ages)):
+            if xs:
+                q = np.percentile(xs, [50, 99, 100])
+                print(f"sim {name} [s]: median {q[0]:.3f}, p99 {q[1]:.3f}, max {q[2]:.3f}",
+                      flush=True)
         for aid, (n, hz) in rates.items():
             print(f"sim mavlink {aid}: {n} setpoints in offboard, {hz:.1f} Hz", flush=True)
     return 0

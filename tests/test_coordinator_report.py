@@ -80,3 +80,19 @@ def test_missed_periods_count_the_flight_only_and_survive_lost_telemetry() -> No
     rep = build_report(rec)
     assert rep["periods"] == 102 and rep["missed_periods"] == 2
     assert rep["missed_periods_pct"] == 100.0 * 2 / 102
+
+
+def test_failsafe_brakes_count_a_live_agents_entries_only() -> None:
+    """Each time the sim's failsafe starts braking a live agent's drone (its commands
+    stopped) counts once; a lost agent's held drone does not count."""
+    rec = _record(2)
+    live, dead = rec.agents["a0"], rec.agents["a1"]
+    for fs in (True, False, True, True, True, False, False, True, False):
+        live.note_failsafe(fs)  # (the first: not commanded yet when the flight started)
+    dead.alive = False
+    for fs in (False, True, True):
+        dead.note_failsafe(fs)
+    rep = build_report(rec)
+    assert live.failsafe_brakes == 2 and dead.failsafe_brakes == 0
+    assert rep["failsafe_brakes"] == 2
+    assert [p["failsafe_brakes"] for p in rep["per_agent"]] == [2, 0]

@@ -126,6 +126,9 @@ def check_case(res: CaseResult) -> None:
         assert res.row["live_agents"] == n, _explain(res)  # everyone is back at the end
     if spec.action == "stop":
         assert_victims_avoided(res)
+        brakes = {p["id"]: p["failsafe_brakes"] for p in res.report["per_agent"]}
+        # its commands stopped with it: the sim's failsafe braked its drone (and counted it)
+        assert all(brakes[v] >= 1 for v in res.victims), brakes
     if spec.action in ("partition", "stop", "router"):
         assert_plans_resume(res)
         for v in res.victims:  # the fault really silenced them

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from coordinator.launcher import ROOT, Swarm, free_port
+from coordinator.launcher import AGENT_NICE, ROOT, Swarm, free_port
 from protocol.errors import ConfigError
 from protocol.session import CONFIG_ENV, ZenohConfig, open_session
 
@@ -80,6 +80,28 @@ def _roundtrip(session: zenoh.Session, key: str) -> bool:
         return False
     finally:
         sub.undeclare()
+
+
+def test_agents_run_nicer_than_the_world_and_every_thread_has_it(tmp_path: Path) -> None:
+    """swarm up's agents run at a lower CPU priority than the router and sim (AGENT_NICE):
+    the niceness is set before the interpreter starts, so threads started later have it."""
+    probe = ("import os, threading; out = []; t = threading.Thread(target=lambda: "
+             "out.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))); "
+             "t.start(); t.join(); print('nice', os.nice(0), out[0], flush=True)")
+    with Swarm(f"n{uuid.uuid4().hex[:8]}", log_dir=tmp_path / "logs") as swarm:
+        base = os.nice(0)
+        niced = swarm.spawn("niced", ["-c", probe], nice=AGENT_NICE)
+        plain = swarm.spawn("plain", ["-c", probe])
+        want = min(19, base + AGENT_NICE)
+        assert niced.wait_line("nice", 30.0) == f"nice {want} {want}"
+        assert plain.wait_line("nice", 30.0) == f"nice {base} {base}"
+
+
+def test_swarm_up_rejects_a_bad_agent_nice(capsys: pytest.CaptureFixture[str]) -> None:
+    from coordinator.launcher import main as up_main
+
+    assert up_main(["paper-4", "--agent-nice", "25"]) == 2
+    assert "--agent-nice: 25 outside 0..19" in capsys.readouterr().err
 
 
 def test_client_with_a_config_file_connects_and_flags_override_it(

@@ -51,6 +51,7 @@ def check_clean_run(report: dict, n: int) -> None:
     assert report["lost"] == [] and report["blocked"] == []
     assert report["invalid_dropped"] == 0
     assert report["missed_periods_pct"] < 5.0
+    assert report["failsafe_brakes"] == 0  # every drone's commands kept coming
     for a in report["per_agent"]:
         assert a["arrived"] and a["periods"] >= 20
         assert a["qp_ms_mean"] is not None and a["max_neighbour_plan_age_s"] < 1.0
