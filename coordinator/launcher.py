@@ -86,6 +86,9 @@ NICE = shutil.which("nice")
 #: behind, which their periods, their plans' ages and the sim's failsafe brakes show, while
 #: the world keeps real time.
 AGENT_NICE = 10
+#: agents per CPU that ran in real time (no failsafe brake) on the 2-core dev machine
+#: (32 direct: yes; 48 batched: no); ``swarm up`` warns above it
+AGENTS_PER_CPU = 16
 
 
 class Child:
@@ -403,6 +406,12 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
 
     if not 0 <= args.agent_nice <= 19:
         raise SwarmError(f"--agent-nice: {args.agent_nice} outside 0..19")
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    if cpus and scenario.n > AGENTS_PER_CPU * cpus:
+        out(f"warning: {scenario.n} agents on {cpus} CPUs: more than the {AGENTS_PER_CPU} "
+            "per CPU that kept real time where this was measured; an agent that falls behind "
+            "lets its drone's failsafe brake it where its plan says it flies on "
+            "(docs/architecture.md, 'Scale')", flush=True)
     batches = batches_wanted(args.plan_batches, scenario.n, args.router is not None)
     with Swarm(args.swarm_id, args.port, args.router, args.logs) as swarm:
         json_path = Path(args.json) if args.json else swarm.log_dir / "report.json"

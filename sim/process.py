@@ -73,6 +73,7 @@ from sim.plant import Plant, PlantConfig, min_pair_distance
 __all__ = ["SimConfig", "SimProcess", "run"]
 
 log = logging.getLogger("sim")
+FAILSAFE_LOGGED = 10  # failsafe brakes logged one by one; after that every 100th
 
 NO_PAIR_M = 1e6  # Truth.min_distance_m sentinel while fewer than two drones exist
 STATE_VERSION = 1  # of the --state-file checkpoint
@@ -447,10 +448,12 @@ class SimProcess:
         new = fs & ~self._in_failsafe
         self._in_failsafe = fs
         if new.any():
-            self.failsafe_entries += new
             for i in np.flatnonzero(new):
-                log.warning("sim: %s: no command for %.1f s: failsafe, braking to a hover",
-                            self.ids[i], self.plant.config.failsafe_s)
+                total = int(self.failsafe_entries.sum()) + 1
+                if total <= FAILSAFE_LOGGED or total % 100 == 0:  # bounded log
+                    log.warning("sim: %s: no command for %.1f s: failsafe, braking to a hover "
+                                "(%d so far)", self.ids[i], self.plant.config.failsafe_s, total)
+                self.failsafe_entries[i] += 1
 
     def _publish_states(self, t: float) -> None:
         with self.lock:
