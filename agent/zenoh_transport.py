@@ -99,7 +99,8 @@ class ZenohTransport:
         self._mission_sub: Any = None
         self._closed = False
         self.received_plans = 0
-        self.last_rx: float | None = None  # when the last neighbour plan or mission came [s]
+        self.last_rx: float | None = None  # when the last neighbour plan, mission or control
+        # came [s]
         self.peers: set[str] = set()
         self._planned: set[str] = set()  # neighbours whose real plans arrived
         self._starts: dict[str, np.ndarray] = {}  # other drones' starts, from their missions
@@ -277,6 +278,7 @@ class ZenohTransport:
         msg = self._decode(sample, Control)
         if msg is not None:
             self._command = msg.command  # zenoh keeps one publisher's samples in order
+            self.last_rx = self.clock()  # the coordinator is heard (1 Hz while flying)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         try:

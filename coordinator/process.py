@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import sys
 import threading
 import time
@@ -57,6 +58,13 @@ __all__ = ["Coordinator", "CoordinatorConfig", "run"]
 log = logging.getLogger("coordinator")
 NAME = "coordinator"
 STEERING_SENDERS = frozenset({"dashboard"})  # whose missions for an agent are adopted
+# Every agent's mission is republished this often [s] while the coordinator waits for the
+# swarm, and, once it flies, this much less often (the agents have theirs and plans replace
+# the starts; every agent receives every mission, N^2 messages a period); a goal change or
+# an agent (re)appearing publishes them at once, at most every MISSION_MIN_GAP_S.
+MISSION_PERIOD_S = 1.0
+MISSION_PERIOD_FLYING_S = 5.0
+MISSION_MIN_GAP_S = 0.2
 
 
 @dataclass(frozen=True)
@@ -92,6 +100,7 @@ class Coordinator:
         self.goals = np.array(scenario.goals(), dtype=float)
         self.goal_changes: list[tuple[str, list[float], str]] = []
         self.lock = threading.Lock()
+        self._missions_due = threading.Event()  # publish the missions now (goal, join)
         self.drops = DropCounter(NAME)
         self.rec = RunRecord(
             scenario=scenario.name, ids=self.ids, goals=self.goals, r_min=scenario.r_min,
@@ -173,6 +182,7 @@ class Coordinator:
             self.rec.goals[n] = goal
             self.rec.agents[aid].arrival_time_s = None
             self.goal_changes.append((aid, goal.round(3).tolist(), msg.sender))
+        self._missions_due.set()
         self.out(f"goal of {aid} set to {goal.round(3).tolist()} by {msg.sender}")
 
     def _on_agent_alive(self, sample: zenoh.Sample) -> None:
@@ -198,6 +208,8 @@ class Coordinator:
                 st.alive = st.seen = True
                 st.lost_at_s = None
                 self._lost_wall.pop(aid, None)
+        if sample.kind != zenoh.SampleKind.DELETE:
+            self._missions_due.set()  # a joining agent gets its mission without waiting
 
     def _poll_datagrams(self) -> None:
         """Telemetry and plans that came on the datagram path (protocol.datagram).
@@ -334,12 +346,17 @@ class Coordinator:
                  f"{len(self.expected())} agents")
         t_wait = self.clock()
         next_mission = next_control = next_status = next_line = 0.0
+        last_mission = -math.inf
         rec = self.rec
         while not stop.is_set():
             now = self.clock()
-            if now >= next_mission:
+            if now >= next_mission or (self._missions_due.is_set()
+                                       and now - last_mission >= MISSION_MIN_GAP_S):
+                self._missions_due.clear()
                 self._publish_missions(now)
-                next_mission = now + 1.0
+                last_mission = now
+                next_mission = now + (MISSION_PERIOD_FLYING_S if self.phase == Phase.FLYING
+                                      else MISSION_PERIOD_S)
             self._process_truth()
             self._poll_datagrams()
             if self.phase == Phase.WAITING:
