@@ -37,6 +37,7 @@ class Plant:
     _sp_time: np.ndarray = field(init=False)
     _hold: np.ndarray = field(init=False)
     _rng: np.random.Generator = field(init=False)
+    braking: np.ndarray = field(init=False)  # (n,) bool: in the failsafe at the last step
 
     def __post_init__(self) -> None:
         self.positions = np.array(self.positions, dtype=float).reshape(-1, 3)
@@ -48,6 +49,7 @@ class Plant:
         self._sp_time = np.full(n, -np.inf)
         self._hold = self.positions.copy()
         self._rng = np.random.default_rng(self.config.seed)
+        self.braking = np.zeros(n, dtype=bool)
 
     @property
     def n(self) -> int:
@@ -95,7 +97,7 @@ class Plant:
     def step(self, dt: float, now: float) -> None:
         """Advance every drone by ``dt`` [s]; ``now`` [s] is the time at the step's start."""
         c = self.config
-        lost = self.in_failsafe(now)
+        lost = self.braking = self.in_failsafe(now)
         # A drone that lost its setpoints brakes to a hover where it is (PX4's offboard loss):
         # pure velocity damping while it is still moving, then it holds where it stopped.
         moving = np.linalg.norm(self.velocities, axis=1) > 0.1

@@ -43,6 +43,7 @@ import logging
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -74,6 +75,7 @@ __all__ = ["SimConfig", "SimProcess", "run"]
 
 log = logging.getLogger("sim")
 FAILSAFE_LOGGED = 10  # failsafe brakes logged one by one; after that every 100th
+TRAJ_STATS = 100_000  # trajectory gaps and ages kept for the stop line's percentiles
 
 NO_PAIR_M = 1e6  # Truth.min_distance_m sentinel while fewer than two drones exist
 STATE_VERSION = 1  # of the --state-file checkpoint
@@ -144,8 +146,10 @@ class SimProcess:
         self.failsafe_entries = np.zeros(self.plant.n, dtype=int)
         self._in_failsafe = np.zeros(self.plant.n, dtype=bool)
         self._traj_arrival = np.zeros(self.plant.n)
-        self.traj_gaps: list[float] = []  # [s] between a drone's trajectories, as they arrive
-        self.traj_ages: list[float] = []  # [s] from a trajectory's start to its arrival
+        # the latest TRAJ_STATS of: [s] between a drone's trajectories as they arrive, and
+        # from a trajectory's start to its arrival (bounded: a sim may run for hours)
+        self.traj_gaps: deque[float] = deque(maxlen=TRAJ_STATS)
+        self.traj_ages: deque[float] = deque(maxlen=TRAJ_STATS)
         sw = cfg.swarm
         vs = session if vehicle_session is None else vehicle_session  # the vehicle link
         self._state_pubs = [declare_stream_publisher(vs, keys.state_key(sw, a))
@@ -418,7 +422,7 @@ class SimProcess:
                         self._sample_trajectories(t_sim)
                         self.plant.step(dt, t_sim)
                         d, _, _ = min_pair_distance(self.plant.positions)
-                        self._count_failsafe(t_sim)
+                        self._count_failsafe(self.plant.braking)
                     self.min_distance = min(self.min_distance, d)
                     if d < self.scenario.r_min:
                         self.violations += 1
@@ -442,9 +446,10 @@ class SimProcess:
                 self.save_state(cfg.state_file, t_sim)  # exact, for a restart after SIGTERM
             self.close()
 
-    def _count_failsafe(self, t: float) -> None:
-        """Count (and log) every flown drone that enters the failsafe brake."""
-        fs = self.plant.in_failsafe(t) & self.flown
+    def _count_failsafe(self, braking: np.ndarray) -> None:
+        """Count (and log) every flown drone that enters the failsafe brake; ``braking``:
+        the plant's failsafe mask of its last step (:attr:`sim.plant.Plant.braking`)."""
+        fs = braking & self.flown
         new = fs & ~self._in_failsafe
         self._in_failsafe = fs
         if new.any():
@@ -498,6 +503,12 @@ class SimProcess:
         self._traj_ctrl.clear()
 
 
+def _per_drone(ids: list[str], counts: np.ndarray) -> str:
+    """`` (a0: 2, a5: 1)`` for the drones with a count, or ``""``."""
+    got = [f"{a}: {int(k)}" for a, k in zip(ids, counts, strict=True) if k]
+    return f" ({', '.join(got)})" if got else ""
+
+
 def run(cfg: SimConfig) -> int:
     """Run the sim until SIGINT/SIGTERM (main thread: installs signal handlers)."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
@@ -525,10 +536,9 @@ def run(cfg: SimConfig) -> int:
         print(f"sim stopped: {sim.steps} steps, {sim.late_steps} late, min distance "
               f"{sim.min_distance:.3f} m, {sim.violations} violations, "
               f"{sim.drops.total} dropped, {int(sim.failsafe_entries.sum())} failsafe brakes"
-              + (f" ({', '.join(f'{sim.ids[i]}: {int(k)}' for i, k in enumerate(sim.failsafe_entries) if k)})"
-                 if sim.failsafe_entries.any() else ""), flush=True)
+              f"{_per_drone(sim.ids, sim.failsafe_entries)}", flush=True)
         for name, xs in (("between trajectories", sim.traj_gaps),
-                         ("trajectory age on arrival", sim.traj_ages)):
+                         ("trajectory age on arrival", sim.traj_ages)):  # the latest ones
             if xs:
                 q = np.percentile(xs, [50, 99, 100])
                 print(f"sim {name} [s]: median {q[0]:.3f}, p99 {q[1]:.3f}, max {q[2]:.3f}",

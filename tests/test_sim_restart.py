@@ -108,14 +108,14 @@ def test_sim_counts_each_failsafe_brake_of_a_flown_drone() -> None:
             sim.flown[:] = [True, True, False, False]
             for i in range(4):
                 sim.plant.set_setpoint(i, sim.plant.positions[i], np.zeros(3), np.zeros(3), 0.0)
-            sim._count_failsafe(0.1)
+            sim._count_failsafe(sim.plant.in_failsafe(0.1))
             assert sim.failsafe_entries.tolist() == [0, 0, 0, 0]
-            sim._count_failsafe(fs + 0.2)  # every command is older than the failsafe time
-            sim._count_failsafe(fs + 0.3)  # still braking: the same brake
+            sim._count_failsafe(sim.plant.in_failsafe(fs + 0.2))  # every command is older than the failsafe time
+            sim._count_failsafe(sim.plant.in_failsafe(fs + 0.3))  # still braking: the same brake
             assert sim.failsafe_entries.tolist() == [1, 1, 0, 0]
             sim.plant.set_setpoint(0, sim.plant.positions[0], np.zeros(3), np.zeros(3), 1.0)
-            sim._count_failsafe(1.1)  # a0 commanded again
-            sim._count_failsafe(1.0 + fs + 0.1)  # and silent again: a second brake
+            sim._count_failsafe(sim.plant.in_failsafe(1.1))  # a0 commanded again
+            sim._count_failsafe(sim.plant.in_failsafe(1.0 + fs + 0.1))  # and silent again: a second brake
             assert sim.failsafe_entries.tolist() == [2, 1, 0, 0]
         finally:
             sim.close()
