@@ -101,9 +101,13 @@ class Child:
         self.argv = argv
         self.log_path = log_path
         self._log: IO[str] = open(log_path, "w", encoding="utf-8")
+        # Its own process group (stopped as one with killpg), not its own session: Linux
+        # gives every session its own scheduling group (autogroup) and shares the CPU
+        # equally between groups, whatever their processes' nice values. With a session
+        # each, the sim of a 64-agent swarm got 1/67 of the CPU and fell behind real time.
         self.proc = subprocess.Popen(
             argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            text=True, env=env, start_new_session=True, cwd=str(ROOT))
+            text=True, env=env, process_group=0, cwd=str(ROOT))
         self.lines: queue.Queue[str] = queue.Queue()
         self._echo = echo
         self._reader = threading.Thread(target=self._read, name=f"log-{name}", daemon=True)
@@ -196,12 +200,16 @@ class Swarm:
     def zenoh_args(self) -> list[str]:
         return ["--swarm-id", self.swarm_id, "--zenoh-connect", self.endpoint]
 
-    def start_router(self, timeout: float = 20.0, batch_plans_s: float | None = None) -> None:
+    def start_router(self, timeout: float = 20.0, batch_plans_s: float | None = None,
+                     downsample: dict[str, float] | None = None) -> None:
         """Start the router (not for an external one); ``batch_plans_s``: it also publishes
-        plan batches at that interval (agents then need ``--plan-batches``)."""
+        plan batches at that interval (agents then need ``--plan-batches``); ``downsample``:
+        key -> Hz it forwards at most per link (``swarm router --downsample``)."""
         if self._external_router:
             return
         extra = [] if batch_plans_s is None else ["--batch-plans", str(batch_plans_s)]
+        for key, hz in (downsample or {}).items():
+            extra += ["--downsample", f"{key}={hz:g}"]
         r = self.spawn("router", ["-m", "protocol.router", "--listen", self.endpoint, *extra])
         r.wait_line("router listening", timeout)
 
@@ -378,6 +386,29 @@ BATCH_S = 0.05  # the router's plan batch interval when batches are on [s]
 BATCH_FROM_N = 24  # --plan-batches auto: on from this many agents (off by default)
 
 
+AGENT_STATE_HZ = 10.0  # --agent-state-hz auto with plan batches: states to agents [Hz]
+
+
+def agent_state_rate(value: str, batches: bool, external_router: bool) -> float | None:
+    """``--agent-state-hz``: ``all`` (None: every state the sim publishes), a rate in 5..50
+    Hz, or ``auto``: :data:`AGENT_STATE_HZ` when plans go in batches (the large-swarm
+    setting), else all. A rate needs the router swarm up starts (it downsamples)."""
+    if value == "auto":
+        return AGENT_STATE_HZ if batches and not external_router else None
+    if value == "all":
+        return None
+    try:
+        hz = float(value)
+    except ValueError:
+        hz = -1.0
+    if not 5.0 <= hz <= 50.0:
+        raise SwarmError(f"--agent-state-hz: {value!r} is not auto, all or a rate in 5..50 Hz")
+    if external_router:
+        raise SwarmError("--agent-state-hz needs the router swarm up starts (not --router): "
+                         "that router downsamples the states")
+    return hz
+
+
 def batches_wanted(mode: str, n_agents: int, external_router: bool) -> bool:
     """``--plan-batches``: ``on``, ``off`` or ``auto`` (on from :data:`BATCH_FROM_N` agents,
     and only with a router the launcher starts itself, which is the one that batches)."""
@@ -413,13 +444,18 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
             "lets its drone's failsafe brake it where its plan says it flies on "
             "(docs/architecture.md, 'Scale')", flush=True)
     batches = batches_wanted(args.plan_batches, scenario.n, args.router is not None)
+    state_hz = agent_state_rate(args.agent_state_hz, batches, args.router is not None)
     with Swarm(args.swarm_id, args.port, args.router, args.logs) as swarm:
         json_path = Path(args.json) if args.json else swarm.log_dir / "report.json"
         out(f"swarm up: {scenario.name}, {scenario.n} agents, logs in {swarm.log_dir}",
             flush=True)
-        swarm.start_router(batch_plans_s=BATCH_S if batches else None)
+        downsample = ({keys.state_key(args.swarm_id, a.id): state_hz for a in scenario.agents}
+                      if state_hz is not None else None)
+        swarm.start_router(batch_plans_s=BATCH_S if batches else None, downsample=downsample)
         out(f"  router on {swarm.endpoint}"
-            + (f", plans in batches every {BATCH_S:g} s" if batches else ""), flush=True)
+            + (f", plans in batches every {BATCH_S:g} s" if batches else "")
+            + (f", each drone's state to its agent at {state_hz:g} Hz" if state_hz else ""),
+            flush=True)
         swarm.open_session()
         ids = [a.id for a in scenario.agents]
         mav_ids: list[str] = []
@@ -537,6 +573,12 @@ def build_parser() -> argparse.ArgumentParser:
                    f"messages, plans up to {BATCH_S:g} s older); auto: on from "
                    f"{BATCH_FROM_N} agents; default off (docs/architecture.md, 'Scale': "
                    "use it only where the machine keeps the period)")
+    p.add_argument("--agent-state-hz", default="auto", metavar="HZ",
+                   help="rate at which the router forwards each drone's state to its agent "
+                   "(the sim publishes it at 50 Hz; an agent reads one per 0.2 s period): "
+                   f"5..50, all, or auto: {AGENT_STATE_HZ:g} Hz with plan batches, else all. "
+                   "Each state is a zenoh message the agent's receive threads wake for "
+                   "(docs/architecture.md, 'Scale')")
     p.add_argument("--agent-nice", type=int, default=AGENT_NICE, metavar="N",
                    help=f"run the agents N nicer (lower CPU priority, 0..19) than the router, "
                    f"sim and coordinator (default {AGENT_NICE}): on one machine the simulated "

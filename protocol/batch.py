@@ -2,8 +2,8 @@
 per interval, so each agent receives a few messages a second instead of N x 5.
 
 With N agents each one otherwise receives N - 1 plans per period, each its own zenoh
-message (publishers are *express*), hence its own socket read, wake-up of zenoh's receive
-thread and Python sample: at 64 agents about 20 000 deliveries a second on two cores,
+message, mostly its own socket read, wake-up of zenoh's receive thread and Python sample:
+at 64 agents about 20 000 deliveries a second on two cores,
 which is most of what stops a 64-agent swarm from running in real time
 (docs/architecture.md, "Scale"). With batches the router takes every plan once
 (:class:`PlanBatcher`, ``swarm router --batch-plans S``) and every ``S`` seconds
@@ -32,7 +32,7 @@ import zenoh
 from protocol import keys
 from protocol.codec import MAX_PAYLOAD_BYTES, payload_bytes
 from protocol.errors import ProtocolError
-from protocol.session import declare_stream_publisher
+from protocol.session import declare_stream_publisher, drain
 
 __all__ = ["BATCH_VERSION", "MAX_BATCH_PLANS", "PlanBatcher", "pack_batch", "unpack_batch"]
 
@@ -41,6 +41,7 @@ log = logging.getLogger(__name__)
 BATCH_VERSION = 1
 MAX_BATCH_PLANS = 1024  # entries per batch at most (more agents than any swarm here)
 MAX_BATCH_BYTES = 4 * 1024 * 1024
+PLAN_QUEUE = 16384  # plans zenoh holds between two flushes (the oldest dropped when full)
 
 
 def pack_batch(items: list[tuple[str, bytes]]) -> bytes:
@@ -102,24 +103,29 @@ class PlanBatcher:
         self._stop = threading.Event()
         self.received = 0
         self.batches = 0
-        self._sub = session.declare_subscriber("swarm/*/agent/*/plan", self._on_plan)
+        # A channel, not a callback: zenoh's receive threads route every message of every
+        # link; a Python callback on them waits for the GIL (held by this process's batcher
+        # thread, or by a thread the OS has not scheduled) and so stalls routing for all.
+        self._sub = session.declare_subscriber("swarm/*/agent/*/plan",
+                                               zenoh.handlers.RingChannel(PLAN_QUEUE))
         self._thread = threading.Thread(target=self._loop, name="plan-batcher", daemon=True)
 
-    def _on_plan(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        try:
-            swarm = keys.parse_key(key).swarm
-        except ProtocolError as exc:
-            self._on_error(f"plan batcher: {exc}")
-            return
-        payload = sample.payload.to_bytes()
-        with self._lock:
+    def _take(self) -> None:
+        """Move every plan zenoh holds for us into the pending batches (newest per key)."""
+        for sample in drain(self._sub):
+            key = str(sample.key_expr)
+            try:
+                swarm = keys.parse_key(key).swarm
+            except ProtocolError as exc:
+                self._on_error(f"plan batcher: {exc}")
+                continue
             self.received += 1
-            self._pending.setdefault(swarm, {})[key] = payload
+            self._pending.setdefault(swarm, {})[key] = sample.payload.to_bytes()
 
     def flush(self) -> int:
-        """Publish what is pending now; returns how many batches went out."""
+        """Publish what arrived since the last flush; returns how many batches went out."""
         with self._lock:
+            self._take()
             pending, self._pending = self._pending, {}
         n = 0
         for swarm, plans in pending.items():

@@ -20,6 +20,7 @@ never anything else; receivers drop such messages and count them in a
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -30,7 +31,18 @@ import numpy as np
 
 from protocol.errors import ProtocolError
 from protocol.keys import parse_key
-from protocol.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message
+from protocol.messages import (
+    _MAX_U63,
+    MAX_CTRL_PTS,
+    MAX_DEGREE,
+    MAX_HORIZON_S,
+    MESSAGE_TYPES,
+    MIN_CTRL_PTS,
+    SCHEMA_VERSION,
+    Message,
+    Plan,
+    PlanStatus,
+)
 
 __all__ = [
     "MAX_PAYLOAD_BYTES",
@@ -260,6 +272,15 @@ def decode_from_key(
 
     :raises ProtocolError: any of the above fails, or :func:`decode` fails.
     """
+    if expected_type is None or expected_type is Plan:
+        plan = _fast_plan(key, payload, swarm)
+        if plan is not None:
+            return plan  # type: ignore[return-value]
+    return _decode_from_key_full(key, payload, expected_type, swarm)
+
+
+def _decode_from_key_full(key: object, payload: Any, expected_type: type[M] | None,
+                          swarm: str | None) -> M | Message:
     parsed = parse_key(key)
     if swarm is not None and parsed.swarm != swarm:
         raise ProtocolError(f"key {str(key)!r} is not in swarm {swarm!r}")
@@ -273,6 +294,86 @@ def decode_from_key(
     msg = decode(payload, key_type)
     if parsed.kind == "agent":
         check_sender(key, msg)
+    return msg
+
+
+# --------------------------------------------------------------------------- plans, fast
+
+
+_PLAN_STATUS = {m.value: m for m in PlanStatus}
+_PLAN_FIELDS = len(Plan.FIELD_NAMES) + 2  # the fields, "v" and "type"
+
+
+def _fast_plan(key: object, payload: Any, swarm: str | None) -> Plan | None:
+    """The fast path of :func:`decode_from_key` for plans (and trajectories), the hottest
+    message: every agent decodes every other agent's plan each period, which at 64 agents
+    cost more than its own planning (about 20 us a plan; this path takes about a third).
+
+    It returns only a plan it has checked field by field exactly as the message class would
+    (ints are ints in [0, 2**63), floats are finite floats in their ranges, the control
+    points an (n, 3) float array with 4 <= n <= 32 and n > degree, the sender the id in the
+    key, every field present and no other) and builds the same immutable :class:`Plan`;
+    anything else, valid or not, gives None and goes the full way, which accepts or rejects
+    it with its message. Tested to agree with the full way on valid and fuzzed payloads."""
+    try:
+        parsed = parse_key(key)
+    except ProtocolError:
+        return None
+    if (parsed.kind != "agent" or parsed.topic not in ("plan", "trajectory")
+            or (swarm is not None and parsed.swarm != swarm)):
+        return None
+    try:
+        data = payload_bytes(payload)
+    except ProtocolError:
+        return None
+    if len(data) > MAX_PAYLOAD_BYTES:
+        return None
+    try:
+        obj = msgpack.unpackb(data, **_UNPACK_LIMITS)
+    except Exception:  # msgpack's zoo of errors: the full path words the message
+        return None
+    if (type(obj) is not dict or len(obj) != _PLAN_FIELDS or obj.get("type") != "Plan"
+            or obj.get("sender") != parsed.agent_id):
+        return None
+    try:
+        v, seq, stamp, t0, degree = (obj["v"], obj["seq"], obj["stamp_ns"], obj["t0_ns"],
+                                     obj["degree"])
+        horizon, r_safe, v_max = obj["horizon_s"], obj["r_safe_m"], obj["v_max_mps"]
+        status = _PLAN_STATUS.get(obj["status"])  # type: ignore[call-overload]
+        ctrl = obj["ctrl_pts_m"]
+    except (KeyError, TypeError):
+        return None
+    if (type(v) is not int or v != SCHEMA_VERSION or status is None
+            or type(seq) is not int or type(stamp) is not int or type(t0) is not int
+            or type(degree) is not int or not (0 <= seq < _MAX_U63 and 0 <= stamp < _MAX_U63
+                                               and 0 <= t0 < _MAX_U63 and 1 <= degree <= MAX_DEGREE)
+            or type(horizon) is not float or type(r_safe) is not float
+            or type(v_max) is not float
+            or not (0.0 < horizon <= MAX_HORIZON_S and 0.0 < r_safe < math.inf
+                    and 0.0 < v_max < math.inf)):
+        return None
+    if type(ctrl) is not dict or len(ctrl) != 2:
+        return None
+    shape, flat = ctrl.get("shape"), ctrl.get("data")
+    if (type(shape) is not list or len(shape) != 2 or type(flat) is not list
+            or shape[1] != 3 or type(shape[0]) is not int or type(shape[1]) is not int):
+        return None
+    n = shape[0]
+    if not (MIN_CTRL_PTS <= n <= MAX_CTRL_PTS and n > degree) or len(flat) != 3 * n:
+        return None
+    for x in flat:
+        if type(x) is not float:
+            return None
+    if not math.isfinite(sum(flat)):  # a nan or inf entry (or an overflow: the full way)
+        return None
+    arr = np.array(flat, dtype=np.float64).reshape(n, 3)
+    arr.flags.writeable = False
+    msg = object.__new__(Plan)
+    for name, value in (("sender", parsed.agent_id), ("seq", seq), ("stamp_ns", stamp),
+                        ("ctrl_pts_m", arr), ("t0_ns", t0), ("horizon_s", horizon),
+                        ("degree", degree), ("r_safe_m", r_safe), ("v_max_mps", v_max),
+                        ("status", status)):
+        object.__setattr__(msg, name, value)
     return msg
 
 

@@ -26,13 +26,41 @@ from protocol.errors import ConfigError, SwarmError
 from protocol.session import ZenohConfig, open_session, parse_endpoints
 from protocol.signals import stop_on_signals
 
-__all__ = ["DEFAULT_LISTEN", "main", "run"]
+__all__ = ["DEFAULT_LISTEN", "downsampling_config", "main", "parse_downsample", "run"]
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
+def downsampling_config(rules: dict[str, float]) -> list[dict[str, object]]:
+    """zenoh's ``downsampling`` setting for ``rules`` (key expression -> Hz): the router
+    forwards at most that many puts a second on each key expression, on each link it sends
+    on (egress). A rule keeps one clock per link, not per key: a wildcard would share one
+    rate between all the keys it matches, so give one concrete key per stream."""
+    for key, hz in rules.items():
+        if not key or not 0.1 <= hz <= 1000.0:
+            raise ConfigError(f"--downsample {key}={hz:g}: need a key and 0.1..1000 Hz")
+    return [{"flows": ["egress"], "messages": ["put"],
+             "rules": [{"key_expr": k, "freq": float(hz)} for k, hz in rules.items()]}]
+
+
+def parse_downsample(items: Sequence[str]) -> dict[str, float]:
+    """``KEY=HZ`` items (``--downsample``) as a dict; :class:`ConfigError` names a bad one."""
+    out: dict[str, float] = {}
+    for item in items:
+        key, sep, hz = item.rpartition("=")
+        try:
+            rate = float(hz)
+        except ValueError:
+            rate = -1.0
+        if not sep or not key or not 0.1 <= rate <= 1000.0:
+            raise ConfigError(f"--downsample {item!r}: expected KEY=HZ with 0.1 <= HZ <= 1000")
+        out[key] = rate
+    return out
+
+
 def run(listen: list[str], config_file: str | None = None,
-        plan_relay: tuple[str, int] | None = None, batch_plans_s: float | None = None) -> int:
+        plan_relay: tuple[str, int] | None = None, batch_plans_s: float | None = None,
+        downsample: dict[str, float] | None = None) -> int:
     """Run a router until SIGINT/SIGTERM.
 
     Must be called from the main thread (it installs signal handlers).
@@ -40,6 +68,8 @@ def run(listen: list[str], config_file: str | None = None,
     :param listen: endpoints to listen on; empty: :data:`DEFAULT_LISTEN`.
     :param config_file: optional zenoh JSON5 config file, used as it is but for the mode
         (router) and, when ``listen`` is not empty, the listen endpoints.
+    :param downsample: key expression -> Hz: forward at most that rate per link
+        (:func:`downsampling_config`).
     :returns: process exit code: 0 after a clean shutdown.
     :raises ConfigError: bad endpoints or config file, or the session cannot be opened.
     """
@@ -59,6 +89,13 @@ def run(listen: list[str], config_file: str | None = None,
     else:
         conf = ZenohConfig(mode="router", listen=list(listen) or [DEFAULT_LISTEN])
         shown = conf.listen
+    if downsample:
+        if isinstance(conf, ZenohConfig):
+            conf = conf.to_zenoh()
+        try:
+            conf.insert_json5("downsampling", json.dumps(downsampling_config(downsample)))
+        except zenoh.ZError as exc:
+            raise ConfigError(f"--downsample: zenoh rejected it: {exc}") from None
     relay = None
     if plan_relay is not None:
         try:
@@ -73,6 +110,8 @@ def run(listen: list[str], config_file: str | None = None,
                 if batcher is not None:
                     batcher.start()
                     print(f"plan batches every {batch_plans_s:g} s", flush=True)
+                if downsample:
+                    print(f"downsampling {len(downsample)} keys (egress)", flush=True)
                 print(f"router listening on {','.join(map(str, shown))}", flush=True)
                 while not stop.wait(0.2):
                     pass
@@ -136,13 +175,24 @@ def main(argv: Sequence[str] | None = None) -> int:
             "plan: far fewer messages in large swarms; e.g. 0.05)"
         ),
     )
+    parser.add_argument(
+        "--downsample",
+        action="append",
+        default=[],
+        metavar="KEY=HZ",
+        help=(
+            "forward at most HZ puts a second on KEY to each subscriber link (repeatable; "
+            "one concrete key each: a wildcard shares one rate between its keys). swarm up "
+            "uses it for the drones' states to the agents in large swarms on one machine"
+        ),
+    )
     args = parser.parse_args(argv)
     try:
         if args.batch_plans is not None and not 0.005 <= args.batch_plans <= 1.0:
             raise ConfigError(f"--batch-plans: {args.batch_plans} s outside 0.005..1")
         return run(parse_endpoints(args.listen, "--listen"), args.config,
                    relay_address(args.plan_relay),
-                   args.batch_plans)
+                   args.batch_plans, parse_downsample(args.downsample))
     except SwarmError as exc:
         print(f"swarm router: error: {exc}", file=sys.stderr, flush=True)
         return 2

@@ -228,18 +228,22 @@ def declare_stream_publisher(
     session: zenoh.Session,
     key: str,
     *,
-    express: bool = True,
+    express: bool = False,
     priority: zenoh.Priority | None = None,
 ) -> zenoh.Publisher:
     """Declare a publisher for a high-rate stream whose latest sample is all that matters.
 
     Uses :data:`zenoh.CongestionControl.DROP`, so ``put`` never blocks the caller when a
-    link or subscriber is congested, and ``express`` (no batching delay) by default.
+    link or subscriber is congested. Not ``express`` by default: zenoh then batches what is
+    queued on a link into one frame. Measured here through a router (64 keys at 50 Hz, the
+    sim's states): an express ``put`` took about 120 us of the caller's time against 20 us,
+    for 0.3 ms more median latency; the sim spent a third of its time in express puts at 64
+    drones and fell behind real time.
     The publisher is undeclared when the session closes, or with ``with``/``undeclare()``.
 
     :param session: an open session.
     :param key: a concrete key from :mod:`protocol.keys` (no wildcards).
-    :param express: send each sample immediately instead of batching.
+    :param express: flush each sample on its own instead of batching.
     :param priority: zenoh priority; ``None``: zenoh's default (``DATA``).
     """
     kwargs: dict[str, object] = {

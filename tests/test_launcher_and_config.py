@@ -82,19 +82,35 @@ def _roundtrip(session: zenoh.Session, key: str) -> bool:
         sub.undeclare()
 
 
+def _autogroup(path: str = "/proc/self/autogroup") -> str:
+    try:
+        with open(path, encoding="ascii") as f:
+            return f.read().split()[0]
+    except OSError:  # a kernel without autogroup scheduling: nothing to compare
+        return "-"
+
+
 def test_agents_run_nicer_than_the_world_and_every_thread_has_it(tmp_path: Path) -> None:
     """swarm up's agents run at a lower CPU priority than the router and sim (AGENT_NICE):
-    the niceness is set before the interpreter starts, so threads started later have it."""
+    the niceness is set before the interpreter starts, so threads started later have it.
+    Every child is in the launcher's session (and so its autogroup, where Linux has them):
+    the kernel shares the CPU equally between sessions' groups whatever the niceness, so a
+    session per child made the nice value meaningless. Each has its own process group."""
     probe = ("import os, threading; out = []; t = threading.Thread(target=lambda: "
              "out.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))); "
-             "t.start(); t.join(); print('nice', os.nice(0), out[0], flush=True)")
+             "t.start(); t.join(); g = '-'\n"
+             "try: g = open('/proc/self/autogroup').read().split()[0]\n"
+             "except OSError: pass\n"
+             "print('nice', os.nice(0), out[0], 'sid', os.getsid(0), 'own-group', "
+             "os.getpgid(0) == os.getpid(), 'autogroup', g, flush=True)")
     with Swarm(f"n{uuid.uuid4().hex[:8]}", log_dir=tmp_path / "logs") as swarm:
         base = os.nice(0)
         niced = swarm.spawn("niced", ["-c", probe], nice=AGENT_NICE)
         plain = swarm.spawn("plain", ["-c", probe])
         want = min(19, base + AGENT_NICE)
-        assert niced.wait_line("nice", 30.0) == f"nice {want} {want}"
-        assert plain.wait_line("nice", 30.0) == f"nice {base} {base}"
+        same = f"sid {os.getsid(0)} own-group True autogroup {_autogroup()}"
+        assert niced.wait_line("nice", 30.0) == f"nice {want} {want} {same}"
+        assert plain.wait_line("nice", 30.0) == f"nice {base} {base} {same}"
 
 
 def test_swarm_up_rejects_a_bad_agent_nice(capsys: pytest.CaptureFixture[str]) -> None:

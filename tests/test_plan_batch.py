@@ -11,7 +11,7 @@ import pytest
 
 from agent.neighbours import NeighbourTable
 from agent.zenoh_transport import ZenohTransport
-from coordinator.launcher import batches_wanted, free_port
+from coordinator.launcher import AGENT_STATE_HZ, agent_state_rate, batches_wanted, free_port
 from protocol import keys
 from protocol.batch import MAX_BATCH_PLANS, PlanBatcher, pack_batch, unpack_batch
 from protocol.codec import encode
@@ -90,3 +90,16 @@ def test_launcher_turns_batches_on_for_large_swarms_only_with_its_own_router() -
     assert batches_wanted("on", 4, False) and not batches_wanted("off", 64, False)
     with pytest.raises(SwarmError, match="--router"):
         batches_wanted("on", 8, True)
+
+
+def test_launcher_downsamples_states_to_agents_with_batches_or_when_asked() -> None:
+    assert agent_state_rate("auto", True, False) == AGENT_STATE_HZ
+    assert agent_state_rate("auto", False, False) is None  # small swarms: every state
+    assert agent_state_rate("auto", True, True) is None  # an external router: not ours
+    assert agent_state_rate("all", True, False) is None
+    assert agent_state_rate("25", False, False) == 25.0
+    for bad in ("4", "51", "fast", "nan"):
+        with pytest.raises(SwarmError, match=f"--agent-state-hz: '{bad}'"):
+            agent_state_rate(bad, True, False)
+    with pytest.raises(SwarmError, match="--router"):
+        agent_state_rate("10", False, True)

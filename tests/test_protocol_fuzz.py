@@ -10,7 +10,8 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from protocol.codec import decode, encode
+from protocol import codec
+from protocol.codec import decode, decode_from_key, encode
 from protocol.errors import ProtocolError
 from protocol.messages import MESSAGE_TYPES, Message, Mission, Plan, RunStatus, State, Truth
 
@@ -222,3 +223,138 @@ def test_valid_plans_round_trip(pts: list[list[float]], degree: int, horizon_s: 
     out = decode(encode(plan), Plan)
     assert out == plan
     assert np.array_equal(out.ctrl_pts_m, np.asarray(pts, dtype=np.float64))
+
+
+# --------------------------------------------------------------------------- plan fast path
+# decode_from_key takes plans a fast way (codec._fast_plan) and everything else the full way.
+# The fast way may only ever accept what the full way accepts, with the same values.
+
+PLAN_KEY = "swarm/s1/agent/a1/plan"
+
+
+def agree(payload: bytes, key: str = PLAN_KEY) -> bool:
+    """Both ways give the same plan, or the fast way declines; True if the fast way took it."""
+    fast = codec._fast_plan(key, payload, "s1")
+    try:
+        full = codec._decode_from_key_full(key, payload, Plan, "s1")
+    except ProtocolError:
+        assert fast is None, f"fast path accepted what the full path rejects: {fast}"
+        return False
+    if fast is None:
+        return False
+    assert fast == full
+    assert type(fast.status) is type(full.status) and fast.status is full.status
+    assert not fast.ctrl_pts_m.flags.writeable and fast.ctrl_pts_m.dtype == np.float64
+    assert_valid(fast)
+    return True
+
+
+PLAN_WIRE = msgpack.unpackb(encode(SAMPLES[0]), raw=False)
+EDGES: list[Any] = [
+    None, 0, -1, 1, 3, 6, 2**63 - 1, 2**63, 0.0, -0.0, -1.0, 1e-300, 3.0, 60.0, 60.0000001,
+    1e308, math.inf, -math.inf, math.nan, True, False, "ok", "lost", "OK", "a1", "a2", "",
+    [6, 3], [6, 3.0], [3, 3], [33, 3], [6, 3, 1], {"shape": [6, 3]}, b"\x00",
+]
+
+
+def _with(raw: dict[str, Any], path: tuple[str, ...], value: Any) -> dict[str, Any]:
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
+    if len(path) == 1:
+        out[path[0]] = value
+    elif path[1] == "data[i]":  # one control point coordinate
+        data = list(out["ctrl_pts_m"]["data"])
+        data[4] = value
+        out["ctrl_pts_m"]["data"] = data
+    else:
+        out["ctrl_pts_m"][path[1]] = value
+    return out
+
+
+PLAN_PATHS = [(k,) for k in sorted(PLAN_WIRE)] + [("ctrl_pts_m", "shape"),
+                                                  ("ctrl_pts_m", "data"),
+                                                  ("ctrl_pts_m", "data[i]")]
+
+
+def test_plan_fast_path_agrees_with_the_full_decode_on_every_field_edge() -> None:
+    taken = 0
+    for path in PLAN_PATHS:
+        for value in EDGES:
+            taken += agree(msgpack.packb(_with(PLAN_WIRE, path, value), use_bin_type=True))
+        raw = {k: v for k, v in PLAN_WIRE.items() if k != path[0]}  # the field missing
+        taken += agree(msgpack.packb(raw, use_bin_type=True))
+    # the edges that are still valid plans took the fast path (not everything declined)
+    assert taken >= 10, taken
+
+
+@st.composite
+def mutated_plan(draw: st.DrawFn) -> dict[str, Any]:
+    """The sample plan's wire map with one or two mutations aimed at the fast path's checks."""
+    raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in PLAN_WIRE.items()}
+    edge = st.one_of(values, st.sampled_from(
+        [0, -1, 2**63 - 1, 2**63, 0.0, -0.0, 1e-300, 60.0, 60.0000001, math.inf, math.nan,
+         True, 1, 3, 6, "ok", "lost", "OK", "a1", "a2", 3.0, [6, 3], [6, 3.0]]))
+    for _ in range(draw(st.integers(1, 2))):
+        name = draw(st.sampled_from(sorted(raw) + ["ctrl.shape", "ctrl.data", "extra"]))
+        ctrl = raw.get("ctrl_pts_m")
+        if name.startswith("ctrl.") and not (isinstance(ctrl, dict) and ctrl.get("data")):
+            continue  # the array itself was mutated away already
+        if name == "ctrl.shape":
+            raw["ctrl_pts_m"] = {**raw["ctrl_pts_m"], "shape": draw(
+                st.one_of(st.lists(st.integers(-1, 40), max_size=3), edge))}
+        elif name == "ctrl.data":
+            data = list(raw["ctrl_pts_m"]["data"])  # type: ignore[index]
+            data[draw(st.integers(0, len(data) - 1))] = draw(edge)
+            raw["ctrl_pts_m"] = {**raw["ctrl_pts_m"], "data": data}
+        elif name == "extra":
+            raw[draw(st.text(max_size=8))] = draw(edge)
+        elif draw(st.booleans()):
+            raw[name] = draw(edge)
+        else:
+            raw.pop(name)
+    return raw
+
+
+@FUZZ
+@given(mutated_plan())
+def test_plan_fast_path_agrees_with_the_full_decode_on_mutated_plans(raw: dict[str, Any]) -> None:
+    agree(msgpack.packb(raw, use_bin_type=True))
+
+
+@FUZZ
+@given(st.sampled_from(SAMPLES), st.data())
+def test_plan_fast_path_agrees_on_truncated_flipped_and_foreign_payloads(
+        msg: Message, data: st.DataObject) -> None:
+    payload = bytearray(encode(msg))
+    agree(bytes(payload[: data.draw(st.integers(0, len(payload)))]))
+    i = data.draw(st.integers(0, len(payload) - 1))
+    payload[i] ^= data.draw(st.integers(1, 255))
+    agree(bytes(payload))
+    key = data.draw(st.sampled_from([PLAN_KEY, "swarm/s1/agent/a2/plan", "swarm/s2/agent/a1/plan",
+                                     "swarm/s1/agent/a1/trajectory", "swarm/s1/agent/a1/state",
+                                     "swarm/s1/plans", "nonsense"]))
+    agree(encode(msg), key)
+
+
+@FUZZ
+@given(
+    st.lists(st.lists(st.floats(allow_nan=False, allow_infinity=False, width=64),
+                      min_size=3, max_size=3), min_size=4, max_size=32),
+    st.integers(1, 5),
+    st.floats(min_value=1e-3, max_value=60.0),
+    st.sampled_from(["ok", "fallback", "brake", "hold", "lost", "landed"]),
+    st.integers(0, 2**63 - 1),
+)
+def test_plan_fast_path_takes_every_valid_plan_as_the_full_decode_does(
+        pts: list[list[float]], degree: int, horizon_s: float, status: str, seq: int) -> None:
+    try:
+        plan = Plan(sender="a1", seq=seq, stamp_ns=seq, ctrl_pts_m=pts, t0_ns=seq,
+                    horizon_s=horizon_s, degree=degree, r_safe_m=0.2, v_max_mps=1.0,
+                    status=status)
+    except ProtocolError:
+        return  # too few points for the degree
+    payload = encode(plan)
+    if math.isfinite(sum(x for row in pts for x in row)):
+        assert agree(payload), "a plan as encode() writes it must take the fast path"
+    else:
+        agree(payload)  # a sum that overflows goes the full way (and is accepted there)
+    assert decode_from_key(PLAN_KEY, payload, Plan, "s1") == plan

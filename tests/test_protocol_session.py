@@ -417,3 +417,53 @@ def test_router_help_explains(capsys: pytest.CaptureFixture[str]) -> None:
 def test_router_rejects_bad_endpoint(capsys: pytest.CaptureFixture[str]) -> None:
     assert router_main(["--listen", "nonsense"]) == 2
     assert "invalid endpoint 'nonsense'" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(60)
+def test_router_downsamples_each_listed_key_per_subscriber_and_leaves_others() -> None:
+    ep = endpoint()
+    slow = [keys.state_key(SWARM, "a0"), keys.state_key(SWARM, "a1")]
+    fast = keys.state_key(SWARM, "a2")
+    router = spawn(["-m", "protocol.router", "--listen", ep,
+                    *[x for k in slow for x in ("--downsample", f"{k}=10")]])
+    try:
+        assert read_line(router, timeout_s=20.0) == "downsampling 2 keys (egress)"
+        assert read_line(router, timeout_s=20.0) == f"router listening on {ep}"
+        cfg = ZenohConfig(mode="client", connect=[ep])
+        counts: dict[str, int] = {}
+        lock = threading.Lock()
+
+        def count(sample: zenoh.Sample) -> None:
+            with lock:
+                key = str(sample.key_expr)
+                counts[key] = counts.get(key, 0) + 1
+
+        with open_session(cfg) as pub_s, open_session(cfg) as sub_s:
+            sub = sub_s.declare_subscriber(keys.all_states_key(SWARM), count)
+            pubs = [declare_stream_publisher(pub_s, k) for k in [*slow, fast]]
+            wait_for(lambda: all(p.matching_status.matching for p in pubs), 10.0, "matching")
+            start = time.monotonic()
+            sent = 0
+            while time.monotonic() - start < 2.0:  # 50 Hz on every key for 2 s
+                for p in pubs:
+                    p.put(b"state")
+                sent += 1
+                time.sleep(0.02)
+            time.sleep(0.3)
+            sub.undeclare()
+        elapsed = time.monotonic() - start
+        with lock:
+            got = dict(counts)
+        assert sent >= 60, sent  # the loop itself kept about 50 Hz
+        for k in slow:  # 10 Hz each, each key on its own clock (not 10 Hz shared)
+            assert 0.6 * 10 * 2.0 <= got.get(k, 0) <= 10 * elapsed + 2, (k, got)
+        assert got.get(fast, 0) >= 0.9 * sent, (fast, got, sent)  # not listed: all of them
+    finally:
+        stop(router)
+
+
+@pytest.mark.parametrize("item", ["nokey", "=10", "k=0", "k=fast", "k=5000"])
+def test_router_rejects_bad_downsample_items(item: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert router_main(["--listen", endpoint(), "--downsample", item]) == 2
+    err = capsys.readouterr().err
+    assert f"--downsample {item!r}" in err and "KEY=HZ" in err
