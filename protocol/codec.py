@@ -302,6 +302,7 @@ def _decode_from_key_full(key: object, payload: Any, expected_type: type[M] | No
 
 _PLAN_STATUS = {m.value: m for m in PlanStatus}
 _PLAN_FIELDS = len(Plan.FIELD_NAMES) + 2  # the fields, "v" and "type"
+_FLOAT_ONLY = {float}
 
 
 def _fast_plan(key: object, payload: Any, swarm: str | None) -> Plan | None:
@@ -361,19 +362,16 @@ def _fast_plan(key: object, payload: Any, swarm: str | None) -> Plan | None:
     n = shape[0]
     if not (MIN_CTRL_PTS <= n <= MAX_CTRL_PTS and n > degree) or len(flat) != 3 * n:
         return None
-    for x in flat:
-        if type(x) is not float:
-            return None
+    if set(map(type, flat)) != _FLOAT_ONLY:
+        return None
     if not math.isfinite(sum(flat)):  # a nan or inf entry (or an overflow: the full way)
         return None
     arr = np.array(flat, dtype=np.float64).reshape(n, 3)
     arr.flags.writeable = False
     msg = object.__new__(Plan)
-    for name, value in (("sender", parsed.agent_id), ("seq", seq), ("stamp_ns", stamp),
-                        ("ctrl_pts_m", arr), ("t0_ns", t0), ("horizon_s", horizon),
-                        ("degree", degree), ("r_safe_m", r_safe), ("v_max_mps", v_max),
-                        ("status", status)):
-        object.__setattr__(msg, name, value)
+    msg.__dict__.update(sender=parsed.agent_id, seq=seq, stamp_ns=stamp, ctrl_pts_m=arr,
+                        t0_ns=t0, horizon_s=horizon, degree=degree, r_safe_m=r_safe,
+                        v_max_mps=v_max, status=status)  # what a frozen dataclass holds
     return msg
 
 

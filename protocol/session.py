@@ -14,7 +14,9 @@ Choices (see docs/protocol.md):
 - a base config file (``config_file``, ``--zenoh-config FILE`` on every service, else the
   environment variable ``SWARM_ZENOH_CONFIG``) carries what the flags do not: TLS,
   user/password authentication, timeouts (deploy/zenoh/*.json5). The flags' settings (mode,
-  listen and connect endpoints, multicast scouting, lease) are written over it;
+  listen and connect endpoints, multicast scouting, lease) are written over it, and so is
+  zenoh's shared-memory transport, off (``ZenohConfig.shared_memory``: its watchdog thread
+  cost each agent 7 % of its CPU);
 - a lost router is retried every 0.25 s doubling to 1 s (:data:`RECONNECT_RETRY`), not
   zenoh's 1 s doubling to 4 s, unless the base file sets ``connect/retry``.
 """
@@ -98,6 +100,11 @@ class ZenohConfig:
         a lossy link's lease from expiring when a few are lost.
     :ivar config_file: base zenoh config file (json5) the settings above are written over;
         ``None``: ``$SWARM_ZENOH_CONFIG`` if set, else zenoh's defaults.
+    :ivar shared_memory: zenoh's shared-memory transport, written over the base file too.
+        Off by default: the swarm's messages are small (a 64-agent plan batch, the largest,
+        is about 16 KB), and with it on every session ran a watchdog thread that woke 20
+        times a second. Measured at 32 agents: zenoh's threads took 5.1 ms of CPU a second
+        per agent with it, 3.7 without (7 % of an agent's CPU).
     """
 
     mode: str = "peer"
@@ -107,6 +114,7 @@ class ZenohConfig:
     lease_s: float | None = None
     config_file: str | None = None
     keep_alive: int | None = None
+    shared_memory: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -167,6 +175,8 @@ class ZenohConfig:
                 conf.insert_json5("transport/link/tx/lease", str(round(self.lease_s * 1000)))
             if self.keep_alive is not None:
                 conf.insert_json5("transport/link/tx/keep_alive", str(self.keep_alive))
+            conf.insert_json5("transport/shared_memory/enabled",
+                              json.dumps(self.shared_memory))
             if json.loads(conf.get_json("connect/retry")) is None:
                 conf.insert_json5("connect/retry", json.dumps(RECONNECT_RETRY))
         except zenoh.ZError as exc:

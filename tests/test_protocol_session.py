@@ -467,3 +467,12 @@ def test_router_rejects_bad_downsample_items(item: str, capsys: pytest.CaptureFi
     assert router_main(["--listen", endpoint(), "--downsample", item]) == 2
     err = capsys.readouterr().err
     assert f"--downsample {item!r}" in err and "KEY=HZ" in err
+
+
+def test_sessions_run_without_shared_memory_unless_asked() -> None:
+    """zenoh's shared-memory transport is off (its watchdog thread woke every agent 20 times a
+    second); ZenohConfig(shared_memory=True) turns it on."""
+    off = ZenohConfig(mode="peer").to_zenoh()
+    assert json.loads(off.get_json("transport/shared_memory/enabled")) is False
+    on = ZenohConfig(mode="peer", shared_memory=True).to_zenoh()
+    assert json.loads(on.get_json("transport/shared_memory/enabled")) is True
