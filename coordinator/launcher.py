@@ -87,8 +87,8 @@ NICE = shutil.which("nice")
 #: the world keeps real time.
 AGENT_NICE = 10
 #: agents per CPU that ran in real time (no failsafe brake) on the 2-core dev machine
-#: (32 direct: yes; 48 batched: no); ``swarm up`` warns above it
-AGENTS_PER_CPU = 16
+#: (48 batched: yes; 64 batched: in 1 of 4 runs); ``swarm up`` warns above it
+AGENTS_PER_CPU = 24
 
 
 class Child:
