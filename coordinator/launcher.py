@@ -383,7 +383,7 @@ def _scenario_spec(scenario: str | None, agents: int | None) -> str:
 
 
 BATCH_S = 0.05  # the router's plan batch interval when batches are on [s]
-BATCH_FROM_N = 24  # --plan-batches auto: on from this many agents (off by default)
+BATCH_FROM_N = 24  # --plan-batches auto (the default): on from this many agents
 
 
 AGENT_STATE_HZ = 10.0  # --agent-state-hz auto with plan batches: states to agents [Hz]
@@ -567,12 +567,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="override the scenario's duration [s]")
     p.add_argument("--logs", metavar="DIR", help="folder for the processes' logs")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
-    p.add_argument("--plan-batches", choices=["auto", "on", "off"], default="off",
+    p.add_argument("--plan-batches", choices=["auto", "on", "off"], default="auto",
                    help=f"on: the router sends the plans on in one batch every {BATCH_S:g} s "
                    "and the agents read those instead of one message per plan (far fewer "
-                   f"messages, plans up to {BATCH_S:g} s older); auto: on from "
-                   f"{BATCH_FROM_N} agents; default off (docs/architecture.md, 'Scale': "
-                   "use it only where the machine keeps the period)")
+                   f"messages, plans up to {BATCH_S:g} s older); auto (default): on from "
+                   f"{BATCH_FROM_N} agents with the router swarm up starts, where one "
+                   "machine's CPU is the limit (docs/architecture.md, 'Scale': 48 batched "
+                   "agents kept real time here, 64 direct missed 31 %% of their periods)")
     p.add_argument("--agent-state-hz", default="auto", metavar="HZ",
                    help="rate at which the router forwards each drone's state to its agent "
                    "(the sim publishes it at 50 Hz; an agent reads one per 0.2 s period): "
