@@ -35,10 +35,8 @@ def downsampling_config(rules: dict[str, float]) -> list[dict[str, object]]:
     """zenoh's ``downsampling`` setting for ``rules`` (key expression -> Hz): the router
     forwards at most that many puts a second on each key expression, on each link it sends
     on (egress). A rule keeps one clock per link, not per key: a wildcard would share one
-    rate between all the keys it matches, so give one concrete key per stream."""
-    for key, hz in rules.items():
-        if not key or not 0.1 <= hz <= 1000.0:
-            raise ConfigError(f"--downsample {key}={hz:g}: need a key and 0.1..1000 Hz")
+    rate between all the keys it matches, so give one concrete key per stream. The rules
+    come checked from :func:`parse_downsample`."""
     return [{"flows": ["egress"], "messages": ["put"],
              "rules": [{"key_expr": k, "freq": float(hz)} for k, hz in rules.items()]}]
 

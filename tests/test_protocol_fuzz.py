@@ -119,9 +119,24 @@ values = st.recursive(
     ),
     max_leaves=40,
 )
+# values at the edges of the fields' ranges and types (for mutations of valid messages)
+EDGES: list[Any] = [
+    None, 0, -1, 1, 3, 6, 2**63 - 1, 2**63, 0.0, -0.0, -1.0, 1e-300, 3.0, 60.0, 60.0000001,
+    1e308, math.inf, -math.inf, math.nan, True, False, "ok", "lost", "OK", "a1", "a2", "",
+    [6, 3], [6, 3.0], [3, 3], [33, 3], [6, 3, 1], {"shape": [6, 3]}, b"\x00",
+]
+edgy_values = st.one_of(values, st.sampled_from(EDGES))
 field_names = st.sampled_from(
     sorted({n for cls in MESSAGE_TYPES.values() for n in cls.FIELD_NAMES} | {"v", "type"})
 )
+
+
+def cut_and_flipped(payload: bytes, data: st.DataObject) -> tuple[bytes, bytes]:
+    """``payload`` cut short at a drawn length, and with one drawn byte flipped."""
+    cut = payload[: data.draw(st.integers(0, len(payload)))]
+    flipped = bytearray(payload)
+    flipped[data.draw(st.integers(0, len(payload) - 1))] ^= data.draw(st.integers(1, 255))
+    return cut, bytes(flipped)
 
 
 # --------------------------------------------------------------------------- properties
@@ -149,18 +164,18 @@ def test_random_maps_with_valid_header(tag: str, body: dict[str, Any]) -> None:
 
 
 @st.composite
-def mutated(draw: st.DrawFn) -> dict[str, Any]:
-    """A valid wire map with one to three random mutations."""
-    raw = dict(draw(st.sampled_from(SAMPLE_WIRE)))
+def mutated(draw: st.DrawFn, sources: list[dict[str, Any]] = SAMPLE_WIRE) -> dict[str, Any]:
+    """A valid wire map (one of ``sources``) with one to three random mutations."""
+    raw = dict(draw(st.sampled_from(sources)))
     for _ in range(draw(st.integers(1, 3))):
         op = draw(st.sampled_from(["delete", "add", "replace", "array_item", "array_shape"]))
         names = sorted(raw)
         if op == "delete" and names:
             raw.pop(draw(st.sampled_from(names)))
         elif op == "add":
-            raw[draw(st.one_of(field_names, st.text(max_size=12)))] = draw(values)
+            raw[draw(st.one_of(field_names, st.text(max_size=12)))] = draw(edgy_values)
         elif op == "replace" and names:
-            raw[draw(st.sampled_from(names))] = draw(values)
+            raw[draw(st.sampled_from(names))] = draw(edgy_values)
         else:
             arrays = [k for k, v in raw.items() if isinstance(v, dict) and "data" in v]
             if not arrays:
@@ -169,9 +184,9 @@ def mutated(draw: st.DrawFn) -> dict[str, Any]:
             arr = {"shape": list(raw[name]["shape"]), "data": list(raw[name]["data"])}
             if op == "array_item" and arr["data"]:
                 i = draw(st.integers(0, len(arr["data"]) - 1))
-                arr["data"][i] = draw(
-                    st.one_of(st.floats(allow_nan=True, allow_infinity=True), scalars)
-                )
+                arr["data"][i] = draw(st.one_of(
+                    st.floats(allow_nan=True, allow_infinity=True), scalars,
+                    st.sampled_from(EDGES)))
             else:
                 arr["shape"] = draw(st.lists(st.integers(-2, 40), max_size=3))
             raw[name] = arr
@@ -187,12 +202,8 @@ def test_mutated_valid_messages(raw: dict[str, Any]) -> None:
 @FUZZ
 @given(st.sampled_from(SAMPLES), st.data())
 def test_truncated_or_flipped_valid_payloads(msg: Message, data: st.DataObject) -> None:
-    payload = bytearray(encode(msg))
-    cut = data.draw(st.integers(0, len(payload)))
-    check(bytes(payload[:cut]))
-    i = data.draw(st.integers(0, len(payload) - 1))
-    payload[i] ^= data.draw(st.integers(1, 255))
-    check(bytes(payload))
+    for payload in cut_and_flipped(encode(msg), data):
+        check(payload)
 
 
 @FUZZ
@@ -250,11 +261,6 @@ def agree(payload: bytes, key: str = PLAN_KEY) -> bool:
 
 
 PLAN_WIRE = msgpack.unpackb(encode(SAMPLES[0]), raw=False)
-EDGES: list[Any] = [
-    None, 0, -1, 1, 3, 6, 2**63 - 1, 2**63, 0.0, -0.0, -1.0, 1e-300, 3.0, 60.0, 60.0000001,
-    1e308, math.inf, -math.inf, math.nan, True, False, "ok", "lost", "OK", "a1", "a2", "",
-    [6, 3], [6, 3.0], [3, 3], [33, 3], [6, 3, 1], {"shape": [6, 3]}, b"\x00",
-]
 
 
 def _with(raw: dict[str, Any], path: tuple[str, ...], value: Any) -> dict[str, Any]:
@@ -286,36 +292,8 @@ def test_plan_fast_path_agrees_with_the_full_decode_on_every_field_edge() -> Non
     assert taken >= 10, taken
 
 
-@st.composite
-def mutated_plan(draw: st.DrawFn) -> dict[str, Any]:
-    """The sample plan's wire map with one or two mutations aimed at the fast path's checks."""
-    raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in PLAN_WIRE.items()}
-    edge = st.one_of(values, st.sampled_from(
-        [0, -1, 2**63 - 1, 2**63, 0.0, -0.0, 1e-300, 60.0, 60.0000001, math.inf, math.nan,
-         True, 1, 3, 6, "ok", "lost", "OK", "a1", "a2", 3.0, [6, 3], [6, 3.0]]))
-    for _ in range(draw(st.integers(1, 2))):
-        name = draw(st.sampled_from(sorted(raw) + ["ctrl.shape", "ctrl.data", "extra"]))
-        ctrl = raw.get("ctrl_pts_m")
-        if name.startswith("ctrl.") and not (isinstance(ctrl, dict) and ctrl.get("data")):
-            continue  # the array itself was mutated away already
-        if name == "ctrl.shape":
-            raw["ctrl_pts_m"] = {**raw["ctrl_pts_m"], "shape": draw(
-                st.one_of(st.lists(st.integers(-1, 40), max_size=3), edge))}
-        elif name == "ctrl.data":
-            data = list(raw["ctrl_pts_m"]["data"])  # type: ignore[index]
-            data[draw(st.integers(0, len(data) - 1))] = draw(edge)
-            raw["ctrl_pts_m"] = {**raw["ctrl_pts_m"], "data": data}
-        elif name == "extra":
-            raw[draw(st.text(max_size=8))] = draw(edge)
-        elif draw(st.booleans()):
-            raw[name] = draw(edge)
-        else:
-            raw.pop(name)
-    return raw
-
-
 @FUZZ
-@given(mutated_plan())
+@given(mutated([PLAN_WIRE]))
 def test_plan_fast_path_agrees_with_the_full_decode_on_mutated_plans(raw: dict[str, Any]) -> None:
     agree(msgpack.packb(raw, use_bin_type=True))
 
@@ -324,11 +302,8 @@ def test_plan_fast_path_agrees_with_the_full_decode_on_mutated_plans(raw: dict[s
 @given(st.sampled_from(SAMPLES), st.data())
 def test_plan_fast_path_agrees_on_truncated_flipped_and_foreign_payloads(
         msg: Message, data: st.DataObject) -> None:
-    payload = bytearray(encode(msg))
-    agree(bytes(payload[: data.draw(st.integers(0, len(payload)))]))
-    i = data.draw(st.integers(0, len(payload) - 1))
-    payload[i] ^= data.draw(st.integers(1, 255))
-    agree(bytes(payload))
+    for payload in cut_and_flipped(encode(msg), data):
+        agree(payload)
     key = data.draw(st.sampled_from([PLAN_KEY, "swarm/s1/agent/a2/plan", "swarm/s2/agent/a1/plan",
                                      "swarm/s1/agent/a1/trajectory", "swarm/s1/agent/a1/state",
                                      "swarm/s1/plans", "nonsense"]))
