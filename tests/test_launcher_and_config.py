@@ -82,12 +82,18 @@ def _roundtrip(session: zenoh.Session, key: str) -> bool:
         sub.undeclare()
 
 
-def _autogroup(path: str = "/proc/self/autogroup") -> str:
-    try:
-        with open(path, encoding="ascii") as f:
-            return f.read().split()[0]
-    except OSError:  # a kernel without autogroup scheduling: nothing to compare
-        return "-"
+# The autogroup of the calling process, or "-" where the kernel has none (no file, or an
+# empty one, as in some sandboxes): the test and its probe child read it by the same code.
+_AUTOGROUP_SRC = (
+    "def autogroup():\n"
+    "    try:\n"
+    "        with open('/proc/self/autogroup', encoding='ascii') as f:\n"
+    "            return (f.read().split() or ['-'])[0]\n"
+    "    except OSError:\n"
+    "        return '-'\n")
+_scope: dict[str, object] = {}
+exec(_AUTOGROUP_SRC, _scope)
+_autogroup = _scope["autogroup"]
 
 
 def test_agents_run_nicer_than_the_world_and_every_thread_has_it(tmp_path: Path) -> None:
@@ -96,13 +102,11 @@ def test_agents_run_nicer_than_the_world_and_every_thread_has_it(tmp_path: Path)
     Every child is in the launcher's session (and so its autogroup, where Linux has them):
     the kernel shares the CPU equally between sessions' groups whatever the niceness, so a
     session per child made the nice value meaningless. Each has its own process group."""
-    probe = ("import os, threading; out = []; t = threading.Thread(target=lambda: "
-             "out.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))); "
-             "t.start(); t.join(); g = '-'\n"
-             "try: g = open('/proc/self/autogroup').read().split()[0]\n"
-             "except OSError: pass\n"
+    probe = (_AUTOGROUP_SRC + "import os, threading; out = []; t = threading.Thread("
+             "target=lambda: out.append(os.getpriority(os.PRIO_PROCESS, "
+             "threading.get_native_id()))); t.start(); t.join()\n"
              "print('nice', os.nice(0), out[0], 'sid', os.getsid(0), 'own-group', "
-             "os.getpgid(0) == os.getpid(), 'autogroup', g, flush=True)")
+             "os.getpgid(0) == os.getpid(), 'autogroup', autogroup(), flush=True)")
     with Swarm(f"n{uuid.uuid4().hex[:8]}", log_dir=tmp_path / "logs") as swarm:
         base = os.nice(0)
         niced = swarm.spawn("niced", ["-c", probe], nice=AGENT_NICE)
