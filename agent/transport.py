@@ -75,7 +75,7 @@ def neighbour_plan_from_wire(msg: Plan) -> NeighbourPlan:
         sender=msg.sender,
         seq=msg.seq,
         t0=msg.t0_ns / 1e9,
-        ctrl=np.array(msg.ctrl_pts_m, dtype=float),
+        ctrl=np.asarray(msg.ctrl_pts_m, dtype=float),  # read-only already (a wire message)
         horizon_s=msg.horizon_s,
         degree=msg.degree,
         v_max_mps=msg.v_max_mps,

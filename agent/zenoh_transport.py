@@ -29,8 +29,10 @@ datagram are skipped before decoding). This path has no session to lose: it is w
 plans flowing when the zenoh link stalls on a very lossy radio (docs/faults.md).
 
 With ``plan_batches`` (``--plan-batches``) the plan subscriber takes the router's batches
-(``swarm/<s>/plans``, :mod:`protocol.batch`) instead of every agent's plan key; each entry
-is checked as if it had come on its own key.
+(``swarm/<s>/plans``, :mod:`protocol.batch`) instead of every agent's plan key: the plans
+the router decoded come in columns, checked for the whole batch at once by the rules of a
+plan's fields; the ones it rejected come raw and are checked as if they had come on their
+own key (so they are counted here as they would be without batches).
 
 Every rejected sample is counted in a :class:`~protocol.codec.DropCounter` by reason
 (``invalid``, ``spoofed``, ``stale``, ``future``). The low-rate callbacks (missions,
@@ -48,10 +50,10 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from agent.neighbours import start_obstacle
+from agent.neighbours import NeighbourPlan, start_obstacle
 from agent.transport import NeighbourSink, neighbour_plan_from_wire
 from protocol import keys
-from protocol.batch import unpack_batch
+from protocol.batch import PlanBatch, unpack_batch
 from protocol.codec import DropCounter, decode_from_key, decode_sample, drop_reason, encode
 from protocol.datagram import DatagramLink, unpack
 from protocol.errors import ProtocolError
@@ -65,6 +67,19 @@ log = logging.getLogger(__name__)
 MAX_FUTURE_S = 1.0  # a plan may start at most this far in the receiver's future [s]
 MAX_PAST_S = 30.0  # a plan that started longer ago than this is dropped as stale [s]
 PLAN_BUFFER = 4096  # plan samples zenoh holds between two polls (>> agents x periods)
+
+
+def neighbour_plans_from_batch(batch: PlanBatch) -> list[NeighbourPlan]:
+    """The plans of a checked batch as :func:`neighbour_plan_from_wire` gives them, built
+    from its columns (each plan's control points a read-only view of the batch's)."""
+    out, row, ctrl = [], 0, batch.ctrl_pts_m
+    for sender, seq, t0, horizon, degree, n, v_max, status in zip(
+            batch.sender, batch.seq, batch.t0_ns, batch.horizon_s.tolist(), batch.degree,
+            batch.n_ctrl, batch.v_max_mps.tolist(), batch.status, strict=True):
+        out.append(NeighbourPlan(sender, seq, t0 / 1e9, ctrl[row:row + n], horizon, degree,
+                                 v_max, status))
+        row += n
+    return out
 
 
 class ZenohTransport:
@@ -198,12 +213,14 @@ class ZenohTransport:
 
     def _on_batch(self, sample: zenoh.Sample) -> None:
         try:
-            items = unpack_batch(sample.payload)
+            batch = unpack_batch(sample.payload)
         except ProtocolError as exc:
             self.drops.drop("invalid", str(exc))
             return
-        for key, payload in items:
+        for key, payload in batch.raw:  # what the router could not decode: count it here
             self._on_keyed_plan(key, payload)
+        for plan in neighbour_plans_from_batch(batch):
+            self._take(plan)
 
     def _on_datagram(self, data: bytes) -> None:
         try:
@@ -233,22 +250,27 @@ class ZenohTransport:
         return True
 
     def _take_plan(self, msg: Plan) -> None:
-        if msg.sender == self.agent_id:
+        if msg.sender != self.agent_id:
+            self._take(neighbour_plan_from_wire(msg))
+
+    def _take(self, plan: NeighbourPlan) -> None:
+        """A neighbour's valid plan, however it came: dropped if it starts too far in the
+        future or the past, else offered to the neighbour table."""
+        if plan.sender == self.agent_id:
             return
         now = self.clock()
-        t0 = msg.t0_ns / 1e9
-        if t0 > now + MAX_FUTURE_S:
-            self.drops.drop("future", f"{msg.sender}: plan starts {t0 - now:.1f} s ahead")
+        if plan.t0 > now + MAX_FUTURE_S:
+            self.drops.drop("future", f"{plan.sender}: plan starts {plan.t0 - now:.1f} s ahead")
             return
-        if t0 < now - MAX_PAST_S:
-            self.drops.drop("stale", f"{msg.sender}: plan started {now - t0:.1f} s ago")
+        if plan.t0 < now - MAX_PAST_S:
+            self.drops.drop("stale", f"{plan.sender}: plan started {now - plan.t0:.1f} s ago")
             return
         self.received_plans += 1
         self.last_rx = now
-        self._planned.add(msg.sender)
+        self._planned.add(plan.sender)
         sink = self._sink
         if sink is not None:
-            sink.offer(neighbour_plan_from_wire(msg))
+            sink.offer(plan)
 
     def _on_mission(self, sample: zenoh.Sample) -> None:
         self.last_rx = self.clock()  # the coordinator is heard (radio health; not decoded)

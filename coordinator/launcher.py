@@ -18,6 +18,7 @@ wait, SIGKILL). Exit code 0 only when the run succeeded.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import os
 import queue
@@ -86,6 +87,29 @@ NICE = shutil.which("nice")
 #: behind, which their periods, their plans' ages and the sim's failsafe brakes show, while
 #: the world keeps real time.
 AGENT_NICE = 10
+#: ``swarm up`` runs agents under this Linux scheduling policy: ``batch`` (SCHED_BATCH) marks
+#: them as throughput work, so an agent that wakes does not preempt the agent running, which
+#: then finishes its period instead of being cut into slices between 60 others (each slice
+#: starting on cold caches). At 32 agents here: 30 -> 9 preemptions a second per agent and
+#: about 10 % less agent CPU. The router, sim and coordinator stay normal and preempt them.
+AGENT_SCHED = "batch"
+
+
+@functools.cache
+def batch_prefix() -> tuple[str, ...]:
+    """``chrt --batch 0`` if it works here (checked once), else nothing and a warning: the
+    agents then run under the normal policy (a kernel or sandbox may refuse SCHED_BATCH)."""
+    chrt = shutil.which("chrt")
+    if chrt is not None:
+        argv = [chrt, "--batch", "0", sys.executable, "-S", "-c", ""]
+        try:
+            if subprocess.run(argv, capture_output=True, timeout=30).returncode == 0:
+                return (chrt, "--batch", "0")
+        except (OSError, subprocess.SubprocessError):
+            pass
+    print("swarm up: SCHED_BATCH is not available here (chrt missing or refused): the agents "
+          "run under the normal policy", file=sys.stderr, flush=True)
+    return ()
 #: agents per CPU that ran in real time (no failsafe brake) on the 2-core dev machine
 #: (48 batched: yes; 64 batched: in 1 of 4 runs); ``swarm up`` warns above it
 AGENTS_PER_CPU = 24
@@ -187,12 +211,16 @@ class Swarm:
 
     # ------------------------------------------------------------------ processes
     def spawn(self, name: str, module_args: list[str],
-              echo: Callable[[str], None] | None = None, nice: int = 0) -> Child:
+              echo: Callable[[str], None] | None = None, nice: int = 0,
+              batch: bool = False) -> Child:
         """``python <module_args>``; ``nice`` > 0 runs it at that lower CPU priority (through
-        ``nice(1)``, so every thread it starts has it too)."""
+        ``nice(1)``, so every thread it starts has it too); ``batch`` under the SCHED_BATCH
+        policy (through ``chrt(1)``; see :data:`AGENT_SCHED`)."""
         argv = [sys.executable, *module_args]
         if nice > 0 and NICE is not None:
             argv = [NICE, "-n", str(int(nice)), *argv]
+        if batch:
+            argv = [*batch_prefix(), *argv]
         child = Child(name, argv, self.log_dir / f"{name}.log", self.env, echo)
         self.children[name] = child
         return child
@@ -223,12 +251,12 @@ class Swarm:
                                           "--json", str(json_path), *extra], echo=echo)
 
     def start_agent(self, agent_id: str, scenario: str, extra: Sequence[str] = (),
-                    nice: int = 0) -> Child:
+                    nice: int = 0, batch: bool = False) -> Child:
         """One agent process; ``nice``: its CPU priority below the router's, sim's and
-        coordinator's (see :data:`AGENT_NICE`)."""
+        coordinator's (see :data:`AGENT_NICE`); ``batch``: SCHED_BATCH (:data:`AGENT_SCHED`)."""
         return self.spawn(f"agent-{agent_id}", ["-m", "agent", "--id", agent_id,
                                                 "--scenario", scenario, *self.zenoh_args(),
-                                                *extra], nice=nice)
+                                                *extra], nice=nice, batch=batch)
 
     def start_dashboard(self, port: int, report_dir: str | Path | None = None,
                         timeout: float = 30.0) -> list[str]:
@@ -495,7 +523,8 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
                      if aid in mav_ids else [])
             if batches:
                 extra = [*extra, "--plan-batches"]
-            swarm.start_agent(aid, spec, extra, nice=args.agent_nice)
+            swarm.start_agent(aid, spec, extra, nice=args.agent_nice,
+                              batch=args.agent_sched == "batch")
         swarm.wait_alive("agent", ids, 60.0 + 2.0 * len(ids), stop)
         out(f"  {len(ids)} agents alive", flush=True)
         limit = time.monotonic() + scenario.duration + 180.0
@@ -585,6 +614,11 @@ def build_parser() -> argparse.ArgumentParser:
                    f"sim and coordinator (default {AGENT_NICE}): on one machine the simulated "
                    "world and network keep real time when the agents need more CPU than "
                    "there is; 0: all equal")
+    p.add_argument("--agent-sched", choices=("batch", "normal"), default=AGENT_SCHED,
+                   help=f"the agents' Linux scheduling policy (default {AGENT_SCHED}): batch "
+                   "(SCHED_BATCH, through chrt) lets each agent run its period through "
+                   "instead of being preempted by every agent that wakes, which costs "
+                   "less CPU when there are many; normal: like any process")
     return p
 
 

@@ -12,72 +12,211 @@ with ``--plan-batches`` subscribe to that key instead of ``agent/*/plan``. A pla
 up to ``S`` (default 0.05 s) later at its neighbours; the neighbour table evaluates plans at
 absolute time, so a later plan is still exact, only older.
 
-Payload (msgpack): ``{"v": 1, "plans": [[key, payload], ...]}``, each ``payload`` the
-plan's own codec bytes as published on ``key``; at most :data:`MAX_BATCH_PLANS` entries.
-Receivers validate every entry exactly like a sample on ``key`` (codec, sender = id in the
-key); the batch frame itself is checked by :func:`unpack_batch`. The router forwards bytes
-only: it never decodes a plan, and keeps the newest plan per key within one interval.
+The router decodes each plan once, with the codec's checks (sender = the id in its key),
+and sends the valid ones in columns, so that a receiver checks a whole batch with a few
+vectorised tests instead of decoding N - 1 msgpack maps (at 64 agents that decoding was a
+third of an agent's period). Payload (msgpack map, version :data:`BATCH_VERSION`)::
+
+    {"v": 2,
+     "sender": [id, ...], "seq": [int, ...], "stamp_ns": [...], "t0_ns": [...],
+     "degree": [...], "n_ctrl": [...], "status": ["ok", ...],      # one item per plan
+     "horizon_s": f8, "r_safe_m": f8, "v_max_mps": f8,              # float64 LE, one per plan
+     "ctrl_pts_m": f8,                           # every plan's control points, x y z rows
+     "raw": [[key, payload], ...]}               # what the router could not decode
+
+Every value is held to the same rules as the :class:`~protocol.messages.Plan` field it
+carries (:func:`unpack_batch`; a batch that breaks one is dropped whole). ``raw`` carries,
+as received, the plans the router rejected (malformed, spoofed...): receivers check them as
+if they had come on their own key, so their drop counters see what a direct subscriber
+would. At most :data:`MAX_BATCH_PLANS` plans and as many raw entries per batch.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import msgpack
+import numpy as np
 import zenoh
 
 from protocol import keys
-from protocol.codec import MAX_PAYLOAD_BYTES, payload_bytes
+from protocol.codec import decode_from_key, payload_bytes
 from protocol.errors import ProtocolError
+from protocol.messages import (
+    _MAX_U63,
+    MAX_CTRL_PTS,
+    MAX_DEGREE,
+    MAX_HORIZON_S,
+    MIN_CTRL_PTS,
+    Plan,
+    PlanStatus,
+)
 from protocol.session import declare_stream_publisher, drain
 
-__all__ = ["BATCH_VERSION", "MAX_BATCH_PLANS", "PlanBatcher", "pack_batch", "unpack_batch"]
+__all__ = ["BATCH_VERSION", "MAX_BATCH_PLANS", "PlanBatch", "PlanBatcher", "pack_batch",
+           "unpack_batch"]
 
 log = logging.getLogger(__name__)
 
-BATCH_VERSION = 1
-MAX_BATCH_PLANS = 1024  # entries per batch at most (more agents than any swarm here)
+BATCH_VERSION = 2
+MAX_BATCH_PLANS = 1024  # plans (and raw entries) per batch at most (more than any swarm here)
 MAX_BATCH_BYTES = 4 * 1024 * 1024
 PLAN_QUEUE = 16384  # plans zenoh holds between two flushes (the oldest dropped when full)
 
+_LISTS = ("sender", "seq", "stamp_ns", "t0_ns", "degree", "n_ctrl", "status")
+_FLOATS = ("horizon_s", "r_safe_m", "v_max_mps")
+_FRAME = frozenset({"v", *_LISTS, *_FLOATS, "ctrl_pts_m", "raw"})
+_STATUSES = frozenset(m.value for m in PlanStatus)
+_F8 = np.dtype("<f8")
+_INT, _STR = {int}, {str}  # exact types (a bool is not an int here, as in the codec)
 
-def pack_batch(items: list[tuple[str, bytes]]) -> bytes:
-    """One batch of ``(key, payload)`` plans."""
-    if len(items) > MAX_BATCH_PLANS:
-        raise ValueError(f"{len(items)} plans in one batch (max {MAX_BATCH_PLANS})")
-    return msgpack.packb({"v": BATCH_VERSION, "plans": [[k, p] for k, p in items]},
-                         use_bin_type=True)
+
+@dataclass(frozen=True)
+class PlanBatch:
+    """A checked batch: the plans in columns (item ``i`` of each is plan ``i``; its control
+    points are rows ``sum(n_ctrl[:i])`` on of ``ctrl_pts_m``, read-only), and ``raw``."""
+
+    sender: list[str]
+    seq: list[int]
+    stamp_ns: list[int]
+    t0_ns: list[int]
+    degree: list[int]
+    n_ctrl: list[int]
+    status: list[str]
+    horizon_s: np.ndarray
+    r_safe_m: np.ndarray
+    v_max_mps: np.ndarray
+    ctrl_pts_m: np.ndarray
+    raw: list[tuple[str, bytes]] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.sender)
+
+    def plans(self) -> list[Plan]:
+        """The plans as messages (for tools and tests; the agent reads the columns)."""
+        out, row = [], 0
+        for i, n in enumerate(self.n_ctrl):
+            out.append(Plan(sender=self.sender[i], seq=self.seq[i], stamp_ns=self.stamp_ns[i],
+                            ctrl_pts_m=self.ctrl_pts_m[row:row + n], t0_ns=self.t0_ns[i],
+                            horizon_s=float(self.horizon_s[i]), degree=self.degree[i],
+                            r_safe_m=float(self.r_safe_m[i]),
+                            v_max_mps=float(self.v_max_mps[i]), status=PlanStatus(self.status[i])))
+            row += n
+        return out
 
 
-def unpack_batch(payload: Any) -> list[tuple[str, bytes]]:
-    """The ``(key, payload)`` entries of a batch.
+def pack_batch(plans: Sequence[Plan], raw: Sequence[tuple[str, bytes]] = ()) -> bytes:
+    """One batch of validated ``plans`` and ``raw`` ``(key, payload)`` entries."""
+    if len(plans) > MAX_BATCH_PLANS or len(raw) > MAX_BATCH_PLANS:
+        raise ValueError(f"{len(plans)} plans and {len(raw)} raw entries in one batch "
+                         f"(max {MAX_BATCH_PLANS} each)")
+    ctrl = (np.concatenate([p.ctrl_pts_m for p in plans]) if plans
+            else np.zeros((0, 3))).astype(_F8, copy=False)
+    return msgpack.packb({
+        "v": BATCH_VERSION,
+        "sender": [p.sender for p in plans], "seq": [p.seq for p in plans],
+        "stamp_ns": [p.stamp_ns for p in plans], "t0_ns": [p.t0_ns for p in plans],
+        "degree": [p.degree for p in plans], "n_ctrl": [p.n_ctrl for p in plans],
+        "status": [str(p.status) for p in plans],
+        "horizon_s": np.array([p.horizon_s for p in plans], dtype=_F8).tobytes(),
+        "r_safe_m": np.array([p.r_safe_m for p in plans], dtype=_F8).tobytes(),
+        "v_max_mps": np.array([p.v_max_mps for p in plans], dtype=_F8).tobytes(),
+        "ctrl_pts_m": ctrl.tobytes(),
+        "raw": [[k, d] for k, d in raw],
+    }, use_bin_type=True)
 
-    :raises ProtocolError: not a batch of this version, too large, or an entry that is not a
-        ``[str, bytes]`` pair (entries are validated one by one by the receiver).
+
+def _bad(name: str, values: Sequence[Any] | np.ndarray, ok: Callable[[Any], bool],
+         rule: str) -> ProtocolError:
+    i = next(i for i, x in enumerate(values) if not ok(x))
+    return ProtocolError(f"plan batch: {name}[{i}] = {values[i]!r}: {rule}")
+
+
+def _ints(obj: dict[str, Any], name: str, lo: int, hi: int) -> list[int]:
+    values: list[int] = obj[name]
+    if values and not (set(map(type, values)) == _INT and lo <= min(values) and max(values) < hi):
+        raise _bad(name, values, lambda x: type(x) is int and lo <= x < hi,
+                   f"must be an int in [{lo}, {hi})")
+    return values
+
+
+def _floats(obj: dict[str, Any], name: str, n: int) -> np.ndarray:
+    data = obj[name]
+    if type(data) is not bytes or len(data) != 8 * n:
+        raise ProtocolError(f"plan batch: {name} must be {n} float64 ({8 * n} bytes)")
+    return np.frombuffer(data, dtype=_F8)
+
+
+def unpack_batch(payload: Any) -> PlanBatch:
+    """The checked contents of a batch: every plan's fields obey the rules of the
+    :class:`~protocol.messages.Plan` field they carry (ints in [0, 2**63), a known
+    status, a valid sender id, 1 <= degree <= 5, 4 <= n_ctrl <= 32 and n_ctrl > degree,
+    0 < horizon_s <= 60, r_safe_m and v_max_mps finite and > 0, finite control points);
+    ``raw`` entries are ``[str, bytes]`` pairs, to be checked one by one by the receiver.
+
+    :raises ProtocolError: not a batch of this version, too large, or any rule broken
+        (naming the field and the plan's index).
     """
     data = payload_bytes(payload)
     if len(data) > MAX_BATCH_BYTES:
         raise ProtocolError(f"plan batch of {len(data)} bytes (max {MAX_BATCH_BYTES})")
     try:
         obj = msgpack.unpackb(data, raw=False, max_array_len=MAX_BATCH_PLANS,
-                              max_map_len=8, max_bin_len=MAX_PAYLOAD_BYTES)
+                              max_map_len=len(_FRAME), max_bin_len=MAX_BATCH_BYTES)
     except Exception as exc:  # msgpack raises many types
         raise ProtocolError(f"plan batch is not msgpack ({type(exc).__name__})") from None
-    if type(obj) is not dict or obj.get("v") != BATCH_VERSION or len(obj) != 2:
-        raise ProtocolError(f"plan batch must be {{'v': {BATCH_VERSION}, 'plans': [...]}}")
-    plans = obj.get("plans")
-    if type(plans) is not list:
-        raise ProtocolError("plan batch: 'plans' must be a list")
-    out: list[tuple[str, bytes]] = []
-    for entry in plans:
-        if (type(entry) is not list or len(entry) != 2 or type(entry[0]) is not str
-                or type(entry[1]) is not bytes):
-            raise ProtocolError("plan batch: every entry must be [key, payload bytes]")
-        out.append((entry[0], entry[1]))
-    return out
+    if type(obj) is not dict or obj.get("v") != BATCH_VERSION or obj.keys() != _FRAME:
+        raise ProtocolError(f"plan batch must be a version-{BATCH_VERSION} map of "
+                            f"{', '.join(sorted(_FRAME))}")
+    senders = obj["sender"]
+    n = len(senders) if type(senders) is list else -1
+    for name in _LISTS:
+        if type(obj[name]) is not list or len(obj[name]) != n:
+            raise ProtocolError(f"plan batch: {name} must be a list as long as sender")
+    if not (set(map(type, senders)) <= _STR and all(map(keys.ID_PATTERN.fullmatch, senders))):
+        raise _bad("sender", senders,
+                   lambda s: type(s) is str and keys.ID_PATTERN.fullmatch(s) is not None,
+                   "not an agent id")
+    seq = _ints(obj, "seq", 0, _MAX_U63)
+    stamp = _ints(obj, "stamp_ns", 0, _MAX_U63)
+    t0 = _ints(obj, "t0_ns", 0, _MAX_U63)
+    degree = _ints(obj, "degree", 1, MAX_DEGREE + 1)
+    n_ctrl = _ints(obj, "n_ctrl", MIN_CTRL_PTS, MAX_CTRL_PTS + 1)
+    if any(map(int.__le__, n_ctrl, degree)):
+        i = next(i for i, (c, d) in enumerate(zip(n_ctrl, degree, strict=True)) if c <= d)
+        raise ProtocolError(f"plan batch: n_ctrl[{i}] = {n_ctrl[i]}: too few control points "
+                            f"for degree {degree[i]}")
+    status = obj["status"]
+    if not (set(map(type, status)) <= _STR and _STATUSES.issuperset(status)):
+        raise _bad("status", status, lambda x: type(x) is str and x in _STATUSES,
+                   f"not one of {', '.join(sorted(_STATUSES))}")
+    horizon, r_safe, v_max = (_floats(obj, name, n) for name in _FLOATS)
+    if not ((horizon > 0.0) & (horizon <= MAX_HORIZON_S)).all():
+        raise _bad("horizon_s", horizon.tolist(), lambda x: 0.0 < x <= MAX_HORIZON_S,
+                   f"outside (0, {MAX_HORIZON_S:g}]")
+    for name, arr in (("r_safe_m", r_safe), ("v_max_mps", v_max)):
+        if not ((arr > 0.0) & (arr < np.inf)).all():
+            raise _bad(name, arr.tolist(), lambda x: 0.0 < x < np.inf, "must be finite and > 0")
+    ctrl = _floats(obj, "ctrl_pts_m", 3 * sum(n_ctrl)).reshape(-1, 3)
+    if not np.isfinite(ctrl).all():
+        raise ProtocolError("plan batch: ctrl_pts_m holds a non-finite number")
+    raw = obj["raw"]
+    if type(raw) is not list or not all(
+            type(e) is list and len(e) == 2 and type(e[0]) is str and type(e[1]) is bytes
+            for e in raw):
+        raise ProtocolError("plan batch: every raw entry must be [key, payload bytes]")
+    return PlanBatch(senders, seq, stamp, t0, degree, n_ctrl, status, horizon, r_safe, v_max,
+                     ctrl, [(k, d) for k, d in raw])
+
+
+@dataclass
+class _Pending:
+    plans: dict[str, Plan] = field(default_factory=dict)  # key -> newest valid plan
+    raw: list[tuple[str, bytes]] = field(default_factory=list)
 
 
 class PlanBatcher:
@@ -98,11 +237,12 @@ class PlanBatcher:
         self.interval_s = float(interval_s)
         self._on_error = on_error or (lambda m: log.warning("%s", m))
         self._lock = threading.Lock()
-        self._pending: dict[str, dict[str, bytes]] = {}  # swarm -> key -> payload
+        self._pending: dict[str, _Pending] = {}  # by swarm
         self._pubs: dict[str, Any] = {}
         self._stop = threading.Event()
         self.received = 0
         self.batches = 0
+        self.raw_dropped = 0  # rejected plans beyond MAX_BATCH_PLANS in one interval
         # A channel, not a callback: zenoh's receive threads route every message of every
         # link; a Python callback on them waits for the GIL (held by this process's batcher
         # thread, or by a thread the OS has not scheduled) and so stalls routing for all.
@@ -111,7 +251,8 @@ class PlanBatcher:
         self._thread = threading.Thread(target=self._loop, name="plan-batcher", daemon=True)
 
     def _take(self) -> None:
-        """Move every plan zenoh holds for us into the pending batches (newest per key)."""
+        """Move every plan zenoh holds for us into the pending batches: decoded (the newest
+        valid plan per key), or raw if the codec rejects it (for the receivers to count)."""
         for sample in drain(self._sub):
             key = str(sample.key_expr)
             try:
@@ -120,7 +261,17 @@ class PlanBatcher:
                 self._on_error(f"plan batcher: {exc}")
                 continue
             self.received += 1
-            self._pending.setdefault(swarm, {})[key] = sample.payload.to_bytes()
+            data = sample.payload.to_bytes()
+            pending = self._pending.setdefault(swarm, _Pending())
+            try:
+                plan = decode_from_key(key, data, Plan, swarm)
+            except ProtocolError:
+                if len(pending.raw) < MAX_BATCH_PLANS:
+                    pending.raw.append((key, data))
+                else:
+                    self.raw_dropped += 1  # a flood of junk: bounded per interval
+                continue
+            pending.plans[key] = plan  # type: ignore[assignment]
 
     def flush(self) -> int:
         """Publish what arrived since the last flush; returns how many batches went out."""
@@ -128,14 +279,14 @@ class PlanBatcher:
             self._take()
             pending, self._pending = self._pending, {}
         n = 0
-        for swarm, plans in pending.items():
+        for swarm, got in pending.items():
             pub = self._pubs.get(swarm)
             if pub is None:
                 pub = self._pubs[swarm] = declare_stream_publisher(
                     self.session, keys.plan_batch_key(swarm))
-            items = list(plans.items())
-            for i in range(0, len(items), MAX_BATCH_PLANS):
-                pub.put(pack_batch(items[i:i + MAX_BATCH_PLANS]))
+            plans = list(got.plans.values())
+            for i in range(0, max(len(plans), len(got.raw)), MAX_BATCH_PLANS):
+                pub.put(pack_batch(plans[i:i + MAX_BATCH_PLANS], got.raw[i:i + MAX_BATCH_PLANS]))
                 n += 1
         self.batches += n
         return n

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -18,7 +19,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from coordinator.launcher import AGENT_NICE, ROOT, Swarm, free_port
+from coordinator.launcher import AGENT_NICE, ROOT, Swarm, batch_prefix, free_port
 from protocol.errors import ConfigError
 from protocol.session import CONFIG_ENV, ZenohConfig, open_session
 
@@ -97,24 +98,42 @@ _autogroup = _scope["autogroup"]
 
 
 def test_agents_run_nicer_than_the_world_and_every_thread_has_it(tmp_path: Path) -> None:
-    """swarm up's agents run at a lower CPU priority than the router and sim (AGENT_NICE):
-    the niceness is set before the interpreter starts, so threads started later have it.
+    """swarm up's agents run at a lower CPU priority than the router and sim (AGENT_NICE),
+    under SCHED_BATCH (AGENT_SCHED): both are set before the interpreter starts, so threads
+    started later have them.
     Every child is in the launcher's session (and so its autogroup, where Linux has them):
     the kernel shares the CPU equally between sessions' groups whatever the niceness, so a
     session per child made the nice value meaningless. Each has its own process group."""
     probe = (_AUTOGROUP_SRC + "import os, threading; out = []; t = threading.Thread("
-             "target=lambda: out.append(os.getpriority(os.PRIO_PROCESS, "
-             "threading.get_native_id()))); t.start(); t.join()\n"
-             "print('nice', os.nice(0), out[0], 'sid', os.getsid(0), 'own-group', "
+             "target=lambda: out.extend((os.getpriority(os.PRIO_PROCESS, "
+             "threading.get_native_id()), os.sched_getscheduler(threading.get_native_id()))))"
+             "; t.start(); t.join()\n"
+             "print('nice', os.nice(0), out[0], 'policy', os.sched_getscheduler(0), out[1], "
+             "'sid', os.getsid(0), 'own-group', "
              "os.getpgid(0) == os.getpid(), 'autogroup', autogroup(), flush=True)")
     with Swarm(f"n{uuid.uuid4().hex[:8]}", log_dir=tmp_path / "logs") as swarm:
         base = os.nice(0)
-        niced = swarm.spawn("niced", ["-c", probe], nice=AGENT_NICE)
+        niced = swarm.spawn("niced", ["-c", probe], nice=AGENT_NICE, batch=True)
         plain = swarm.spawn("plain", ["-c", probe])
         want = min(19, base + AGENT_NICE)
         same = f"sid {os.getsid(0)} own-group True autogroup {_autogroup()}"
-        assert niced.wait_line("nice", 30.0) == f"nice {want} {want} {same}"
-        assert plain.wait_line("nice", 30.0) == f"nice {base} {base} {same}"
+        normal = os.sched_getscheduler(0)
+        # SCHED_BATCH where this kernel grants it (a sandbox may refuse: then normal, warned)
+        batch = os.SCHED_BATCH if batch_prefix() else normal
+        assert niced.wait_line("nice", 30.0) == f"nice {want} {want} policy {batch} {batch} {same}"
+        assert plain.wait_line("nice", 30.0) == \
+            f"nice {base} {base} policy {normal} {normal} {same}"
+
+
+def test_agents_run_normal_with_a_warning_where_sched_batch_is_refused(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    import coordinator.launcher as launcher
+
+    false = shutil.which("false")
+    assert false is not None
+    monkeypatch.setattr(launcher.shutil, "which", lambda name: false)  # "chrt" that refuses
+    assert launcher.batch_prefix.__wrapped__() == ()
+    assert "SCHED_BATCH is not available here" in capsys.readouterr().err
 
 
 def test_swarm_up_rejects_a_bad_agent_nice(capsys: pytest.CaptureFixture[str]) -> None:

@@ -3,14 +3,20 @@ an agent transport that reads only the batches."""
 
 from __future__ import annotations
 
+import math
+import re
 import time
+from typing import Any
 
 import msgpack
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from agent.neighbours import NeighbourTable
-from agent.zenoh_transport import ZenohTransport
+from agent.transport import neighbour_plan_from_wire
+from agent.zenoh_transport import ZenohTransport, neighbour_plans_from_batch
 from coordinator.launcher import AGENT_STATE_HZ, agent_state_rate, batches_wanted, free_port
 from protocol import keys
 from protocol.batch import MAX_BATCH_PLANS, PlanBatcher, pack_batch, unpack_batch
@@ -18,6 +24,7 @@ from protocol.codec import encode
 from protocol.errors import ProtocolError, SwarmError
 from protocol.messages import Plan
 from protocol.session import ZenohConfig, declare_stream_publisher, open_session
+from tests.test_protocol_fuzz import EDGES, FUZZ, cut_and_flipped
 
 SW = "pb"
 
@@ -29,20 +36,139 @@ def plan(sender: str, seq: int) -> Plan:
                 status="ok")
 
 
-def test_batch_frame_round_trip_and_malformed_batches_are_rejected() -> None:
-    items = [(keys.plan_key(SW, f"a{i}"), encode(plan(f"a{i}", i))) for i in range(5)]
-    assert unpack_batch(pack_batch(items)) == items
-    assert unpack_batch(pack_batch([])) == []
-    bad = [b"junk", msgpack.packb([1, 2]), msgpack.packb({"v": 2, "plans": []}),
-           msgpack.packb({"v": 1, "plans": "x"}), msgpack.packb({"v": 1, "plans": [["k"]]}),
-           msgpack.packb({"v": 1, "plans": [[1, b"x"]]}),
-           msgpack.packb({"v": 1, "plans": [["k", "not bytes"]]}),
-           msgpack.packb({"v": 1, "plans": [], "extra": 1})]
-    for data in bad:
+def _plans() -> list[Plan]:
+    """Plans of several layouts and statuses, with edge values that are still valid."""
+    out = []
+    for i, (n, degree, status) in enumerate([(6, 3, "ok"), (4, 1, "brake"), (8, 5, "lost"),
+                                             (32, 3, "fallback"), (6, 2, "hold")]):
+        ctrl = np.linspace([0.0, -1e6, 1.0], [1e-300, 1e6, -0.0], n)
+        out.append(Plan(sender=f"a-{i}_X", seq=[0, 2**63 - 1, 7, 1, 3][i],
+                        stamp_ns=time.time_ns(), ctrl_pts_m=ctrl, t0_ns=[0, 1, 2**63 - 1, 5, 9][i],
+                        horizon_s=[3.0, 60.0, 1e-3, 0.2, 5.0][i], degree=degree,
+                        r_safe_m=[0.3, 1e-9, 1e300, 0.15, 1.0][i], v_max_mps=1.0 + i,
+                        status=status))
+    return out
+
+
+RAW = [(keys.plan_key(SW, "a1"), b"junk"), (keys.plan_key(SW, "c"), encode(plan("x", 1)))]
+
+
+def test_batch_round_trip_gives_the_same_plans_and_neighbour_plans_as_direct_ones() -> None:
+    plans = _plans()
+    batch = unpack_batch(pack_batch(plans, RAW))
+    assert len(batch) == len(plans) and batch.raw == RAW
+    assert batch.plans() == plans
+    assert not batch.ctrl_pts_m.flags.writeable
+    for got, msg in zip(neighbour_plans_from_batch(batch), plans, strict=True):
+        want = neighbour_plan_from_wire(msg)
+        assert {k: v for k, v in vars(got).items() if k != "ctrl"} == \
+            {k: v for k, v in vars(want).items() if k != "ctrl"}
+        assert np.array_equal(got.ctrl, want.ctrl) and got.ctrl.dtype == np.float64
+        assert not got.ctrl.flags.writeable
+    empty = unpack_batch(pack_batch([]))
+    assert len(empty) == 0 and empty.raw == [] and empty.ctrl_pts_m.shape == (0, 3)
+    with pytest.raises(ValueError):
+        pack_batch([], [("k", b"")] * (MAX_BATCH_PLANS + 1))
+
+
+FRAME = msgpack.unpackb(pack_batch(_plans(), RAW), raw=False)
+F8_EDGES = [0.0, -0.0, -1.0, 60.0000001, math.inf, -math.inf, math.nan, 1e308 * 10]
+
+
+def _f8(values: list[float]) -> bytes:
+    return np.array(values, dtype="<f8").tobytes()
+
+
+def _column(name: str, i: int, value: Any) -> dict[str, Any]:
+    """FRAME with item ``i`` of column ``name`` set to ``value``."""
+    out = dict(FRAME)
+    if isinstance(out[name], bytes):
+        arr = np.frombuffer(out[name], dtype="<f8").copy()
+        arr[i] = value
+        out[name] = arr.tobytes()
+    else:
+        out[name] = [*out[name][:i], value, *out[name][i + 1:]]
+    return out
+
+
+# (column, item, value, what the error names): each breaks one rule of a Plan field
+BROKEN = [
+    ("sender", 1, "a/1", "sender[1]"), ("sender", 0, "", "sender[0]"), ("sender", 2, 7, "sender[2]"),
+    ("sender", 0, "x" * 33, "sender[0]"),
+    ("seq", 1, 2**63, "seq[1]"), ("seq", 0, -1, "seq[0]"), ("seq", 0, True, "seq[0]"),
+    ("seq", 2, 1.0, "seq[2]"), ("stamp_ns", 3, None, "stamp_ns[3]"), ("t0_ns", 4, -5, "t0_ns[4]"),
+    ("degree", 0, 0, "degree[0]"), ("degree", 2, 6, "degree[2]"), ("degree", 1, 4, "n_ctrl[1]"),
+    ("n_ctrl", 3, 33, "n_ctrl[3]"), ("n_ctrl", 1, 3, "n_ctrl[1]"), ("n_ctrl", 0, 5, "ctrl_pts_m"),
+    ("status", 0, "OK", "status[0]"), ("status", 4, None, "status[4]"),
+    ("horizon_s", 0, 0.0, "horizon_s[0]"), ("horizon_s", 1, 60.0000001, "horizon_s[1]"),
+    ("horizon_s", 2, math.nan, "horizon_s[2]"), ("r_safe_m", 3, -0.0, "r_safe_m[3]"),
+    ("r_safe_m", 0, math.inf, "r_safe_m[0]"), ("v_max_mps", 4, math.nan, "v_max_mps[4]"),
+    ("ctrl_pts_m", 7, math.nan, "ctrl_pts_m"), ("ctrl_pts_m", 0, -math.inf, "ctrl_pts_m"),
+]
+
+
+def test_a_batch_breaking_any_plan_rule_is_rejected_naming_the_field_and_plan() -> None:
+    assert len(unpack_batch(msgpack.packb(FRAME, use_bin_type=True))) == 5
+    for name, i, value, named in BROKEN:
+        data = msgpack.packb(_column(name, i, value), use_bin_type=True)
+        with pytest.raises(ProtocolError, match=re.escape(named)):
+            unpack_batch(data)
+    frames = [
+        {"v": 1, "plans": []}, {**FRAME, "v": 3}, {**FRAME, "extra": 1},
+        {k: v for k, v in FRAME.items() if k != "status"}, {**FRAME, "seq": FRAME["seq"][:-1]},
+        {**FRAME, "sender": "a1"}, {**FRAME, "horizon_s": FRAME["horizon_s"][:-1]},
+        {**FRAME, "r_safe_m": [0.3] * 5}, {**FRAME, "ctrl_pts_m": FRAME["ctrl_pts_m"] + _f8([0])},
+        {**FRAME, "raw": [["k"]]}, {**FRAME, "raw": [[1, b"x"]]}, {**FRAME, "raw": [["k", "s"]]},
+        {**FRAME, "raw": "x"}, [1, 2],
+    ]
+    for frame in frames:
+        with pytest.raises(ProtocolError):
+            unpack_batch(msgpack.packb(frame, use_bin_type=True))
+    for data in (b"junk", b"", msgpack.packb(FRAME, use_bin_type=True)[:-3]):
         with pytest.raises(ProtocolError):
             unpack_batch(data)
-    with pytest.raises(ValueError):
-        pack_batch([("k", b"")] * (MAX_BATCH_PLANS + 1))
+
+
+@st.composite
+def mutated_frames(draw: st.DrawFn) -> dict[str, Any]:
+    """FRAME with one to three items, columns or keys replaced by edge values."""
+    frame = dict(FRAME)
+    for _ in range(draw(st.integers(1, 3))):
+        name = draw(st.sampled_from(sorted(FRAME)))
+        op = draw(st.sampled_from(["item", "item", "column", "delete"]))
+        if op == "item" and isinstance(frame.get(name), list | bytes) and name not in ("v", "raw"):
+            frame = _column(name, draw(st.integers(0, 4)),
+                            draw(st.sampled_from(F8_EDGES if isinstance(frame[name], bytes)
+                                                 else EDGES)))
+        elif op == "delete":
+            frame.pop(name, None)
+        else:
+            frame[name] = draw(st.one_of(st.sampled_from(EDGES), st.binary(max_size=64),
+                                         st.lists(st.sampled_from(EDGES), max_size=6)))
+    return frame
+
+
+@FUZZ
+@given(mutated_frames())
+def test_a_mutated_batch_is_rejected_or_holds_only_valid_plans(frame: dict[str, Any]) -> None:
+    """unpack_batch accepts no plan the Plan class would refuse: plans() re-checks each."""
+    try:
+        batch = unpack_batch(msgpack.packb(frame, use_bin_type=True))
+    except ProtocolError:
+        return
+    plans = batch.plans()  # raises ProtocolError (failing the test) on any looser rule
+    assert len(neighbour_plans_from_batch(batch)) == len(plans)
+
+
+@FUZZ
+@given(st.data())
+def test_a_cut_or_flipped_batch_is_rejected_or_holds_only_valid_plans(data: st.DataObject) -> None:
+    for payload in cut_and_flipped(pack_batch(_plans(), RAW), data):
+        try:
+            batch = unpack_batch(payload)
+        except ProtocolError:
+            continue
+        batch.plans()
 
 
 def test_router_batches_plans_and_a_batch_reading_agent_takes_each_once() -> None:
