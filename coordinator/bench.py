@@ -235,7 +235,8 @@ def run_bench(args: argparse.Namespace) -> int:
         latency = bench_swarm.bench_latency(n_msgs=300 if args.quick else 1000)
         print(bench_swarm.format_tables(latency=latency), flush=True)
         scale = bench_swarm.bench_scale(ns=(8, 16) if args.quick else (8, 16, 32, 64),
-                                        batched=() if args.quick else (48, 64))
+                                        batched=() if args.quick else (48, 64),
+                                        batched_normal=() if args.quick else (64,))
         results["swarm"] = {"latency": latency, "scale": scale}
         print(bench_swarm.format_tables(scale=scale), flush=True)
         print()

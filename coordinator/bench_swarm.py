@@ -107,24 +107,30 @@ def bench_latency(n_msgs: int = 1000, period_s: float = 0.005) -> dict[str, Any]
 
 def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = None,
                 timeout_s: float = 600.0, log_dir: str | Path | None = None,
-                batched: Sequence[int] = ()) -> list[dict[str, Any]]:
+                batched: Sequence[int] = (),
+                batched_normal: Sequence[int] = ()) -> list[dict[str, Any]]:
     """`swarm up --agents N` for each N (antipodal:N, paper-8 for 8): missed periods
     during the flight, failsafe brakes, real time (< 1 % missed, no failsafe brake), agent
     RSS, success, min distance,
     termination time; then for each N in ``batched`` the same with ``--plan-batches on``
-    (the router batches the plans). ``log_dir``: keep each run's logs and report under
-    ``log_dir/N`` (default: discarded)."""
+    (the router batches the plans), and for each N in ``batched_normal`` batched with
+    ``--agent-sched normal`` (the baseline of the agents' SCHED_BATCH policy, in the same
+    run). ``log_dir``: keep each run's logs and report under ``log_dir/N`` (default:
+    discarded)."""
     rows = []
-    for n, batch in [*((n, False) for n in ns), *((n, True) for n in batched)]:
+    runs = [*((n, False, "batch") for n in ns), *((n, True, "batch") for n in batched),
+            *((n, True, "normal") for n in batched_normal)]
+    for n, batch, sched in runs:
         with tempfile.TemporaryDirectory(prefix=f"bench-scale-{n}-") as tmp_dir:
             name = f"{n}-batches" if batch else str(n)
+            name += "-normal" if sched == "normal" else ""
             tmp = Path(log_dir) / name if log_dir is not None else Path(tmp_dir)
             tmp.mkdir(parents=True, exist_ok=True)
             path = Path(tmp) / "report.json"
             argv = [sys.executable, "-m", "coordinator.cli", "up", "--agents", str(n),
                     "--json", str(path), "--quiet", "--swarm-id", f"bench{n}",
                     "--logs", str(Path(tmp) / "logs"),
-                    "--plan-batches", "on" if batch else "off"]
+                    "--plan-batches", "on" if batch else "off", "--agent-sched", sched]
             if duration_s is not None:
                 argv += ["--duration", str(duration_s)]
             t0 = time.monotonic()
@@ -135,8 +141,8 @@ def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = 
             except subprocess.TimeoutExpired:
                 rc = None
             wall = time.monotonic() - t0
-            row: dict[str, Any] = {"agents": n, "plan_batches": batch, "exit_code": rc,
-                                   "wall_s": wall}
+            row: dict[str, Any] = {"agents": n, "plan_batches": batch, "agent_sched": sched,
+                                   "exit_code": rc, "wall_s": wall}
             if rc == 2:
                 row["error"] = proc.stderr.strip()[-500:]
             if path.exists():
@@ -185,12 +191,14 @@ def format_tables(latency: dict[str, Any] | None = None,
             out.append("")
         out.append("swarm up: one process per agent, real time (< 1 % missed periods and "
                    "no failsafe brake: every drone's commands kept coming)")
-        out.append(f"{'N':>3}  {'plans':<7}  {'scenario':<14}  {'success':>7}  {'arrived':>7}  "
+        out.append(f"{'N':>3}  {'plans':<7}  {'sched':<6}  {'scenario':<14}  {'success':>7}  "
+                   f"{'arrived':>7}  "
                    f"{'missed %':>8}  {'failsafe':>8}  {'real time':>9}  {'RSS MB/agent':>12}  "
                    f"{'min dist m':>10}  {'T s':>6}")
         for r in scale:
             out.append(
                 f"{r['agents']:>3}  {'batched' if r.get('plan_batches') else 'direct':<7}  "
+                f"{r.get('agent_sched', 'batch'):<6}  "
                 f"{r.get('scenario', '-'):<14}  "
                 f"{_fmt(r.get('success'), ''):>7}  {_fmt(r.get('arrived'), 'd'):>7}  "
                 f"{_fmt(r.get('missed_periods_pct'), '.2f'):>8}  "
@@ -199,7 +207,8 @@ def format_tables(latency: dict[str, Any] | None = None,
                 f"{_fmt(r.get('min_distance_m'), '.3f'):>10}  "
                 f"{_fmt(r.get('termination_time_s'), '.2f'):>6}")
         for batch in (False, True):
-            rows = [r for r in scale if bool(r.get("plan_batches")) == batch]
+            rows = [r for r in scale if bool(r.get("plan_batches")) == batch
+                    and r.get("agent_sched", "batch") == "batch"]
             if not rows:
                 continue
             ok = [r["agents"] for r in rows if r.get("real_time_ok") and r.get("success")]
