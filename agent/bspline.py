@@ -126,27 +126,42 @@ class SplineBasis:
                 out[d, s] = der
         return out
 
+    @cached_property
+    def _poly_flat(self) -> np.ndarray:
+        """:attr:`_poly` as (3, degree + 1, n_seg * n_ctrl): one matrix per derivative."""
+        d, n_seg, p1, n = self._poly.shape
+        return np.ascontiguousarray(self._poly.transpose(0, 2, 1, 3).reshape(d, p1, n_seg * n))
+
     def basis(self, ts: np.ndarray, deriv: int = 0) -> np.ndarray:
         """Basis of the ``deriv``-th derivative (0, 1 or 2) at times ``ts`` [s], shape
         (len(ts), n_ctrl), so that ``basis(ts, d) @ P`` is the d-th derivative of the spline
         at ``ts``. Times are clamped to [0, horizon_s]."""
         if deriv not in (0, 1, 2):
             raise ValueError(f"deriv must be 0, 1 or 2, got {deriv}")
-        ts = np.clip(np.atleast_1d(np.asarray(ts, dtype=float)), 0.0, self.horizon_s)
-        n_seg = self.n_ctrl - self.degree
-        seg = np.minimum((ts / self.segment_s).astype(int), n_seg - 1)
+        ts = np.asarray(ts, dtype=float).reshape(-1)
+        ts = np.minimum(np.maximum(ts, 0.0), self.horizon_s)  # np.clip, without its overhead
+        n_seg, n = self.n_ctrl - self.degree, self.n_ctrl
+        seg = (ts * (1.0 / self.segment_s)).astype(np.intp)
+        np.minimum(seg, n_seg - 1, out=seg)
         u = ts - seg * self.segment_s
-        powers = u[:, None] ** np.arange(self.degree + 1)
-        return np.einsum("kp,kpn->kn", powers, self._poly[deriv][seg])
+        powers = np.empty((len(ts), self.degree + 1))
+        powers[:, 0] = 1.0
+        for k in range(1, self.degree + 1):
+            np.multiply(powers[:, k - 1], u, out=powers[:, k])
+        # every segment's polynomials at once (a few flops more), then each time's segment
+        every = powers @ self._poly_flat[deriv]  # (len(ts), n_seg * n)
+        return every.reshape(len(ts), n_seg, n)[np.arange(len(ts)), seg]
 
     def evaluate(self, ctrl: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position [m], velocity [m/s], acceleration [m/s^2] at time ``t`` [s] from the
         spline start; t is clamped to [0, horizon_s] (beyond the end: the end point, at rest
         only if the plan ends at rest). Each shape (3,)."""
-        tt = np.array([min(max(t, 0.0), self.horizon_s)])
-        p = (self.basis(tt) @ ctrl)[0]
-        v = (self.basis(tt, 1) @ ctrl)[0]
-        a = (self.basis(tt, 2) @ ctrl)[0]
+        tt = min(max(float(t), 0.0), self.horizon_s)
+        seg = min(int(tt * (1.0 / self.segment_s)), self.n_ctrl - self.degree - 1)
+        u = tt - seg * self.segment_s
+        powers = u ** np.arange(self.degree + 1, dtype=float)
+        rows = powers @ self._poly[:, seg]  # (3, n_ctrl): position, velocity, acceleration
+        p, v, a = (row.copy() for row in rows @ np.asarray(ctrl, dtype=float))
         if t > self.horizon_s:
             # past the horizon the plan holds its end point
             v = np.zeros(3)

@@ -191,42 +191,55 @@ class NeighbourTable:
         with self._lock:
             return {k: now - e.plan.t0 for k, e in self._entries.items()}
 
+    def _committed_errors(self, ages: np.ndarray) -> np.ndarray:
+        """:meth:`_committed_error` for many ages at once (the same arithmetic)."""
+        assert self.commitment is not None
+        h, offset, accel = self.commitment
+        m = np.floor(np.maximum(0.0, ages) / h + 1e-9)
+        squares = m * ages * ages - ages * h * m * (m + 1) + h * h * m * (m + 1) * (2 * m + 1) / 6
+        return m * offset + 0.5 * accel * squares
+
     def predictions(self, now: float, sample_offsets: np.ndarray) -> list[NeighbourPrediction]:
         """Every neighbour's predicted positions at ``now + sample_offsets`` [s]."""
         times = now + sample_offsets
         out = []
         with self._lock:
             entries = list(self._entries.items())
-        live: dict[int, list[tuple[str, _Entry, float]]] = {}  # by spline layout
+        live: dict[int, tuple[SplineBasis, list[str], list[NeighbourPlan]]] = {}  # by layout
         for sender, e in entries:
-            if e.lost_at is not None or e.plan.status in ("lost", "landed"):
+            plan = e.plan
+            if e.lost_at is not None or plan.status in ("lost", "landed"):
                 hold = e.hold
                 if hold is None:
                     hold = self._positions(e, np.array([now]))[0]
                 pos = np.repeat(hold[None, :], len(times), 0)
                 grow = 0.0
                 if e.silent and e.lost_at is not None:
-                    excess = min(now - e.plan.t0 - self.stale_after_s, self.lost_growth_cap_s)
-                    grow = max(0.0, excess) * e.plan.v_max_mps
+                    excess = min(now - plan.t0 - self.stale_after_s, self.lost_growth_cap_s)
+                    grow = max(0.0, excess) * plan.v_max_mps
                 out.append(NeighbourPrediction(sender, pos, grow, cooperative=False))
                 continue
-            age = now - e.plan.t0
-            excess = age - self.stale_after_s
-            if e.plan.seq < 0:  # a start obstacle of a live agent whose plans never came
-                excess = min(excess, self.lost_growth_cap_s)
-                extra = max(0.0, excess) * e.plan.v_max_mps
-            elif self.commitment is not None:
-                extra = self._committed_error(age)
+            group = live.get(id(e.basis))
+            if group is None:
+                group = live[id(e.basis)] = (e.basis, [], [])
+            group[1].append(sender)
+            group[2].append(plan)
+        for basis, senders, plans in live.values():
+            # one basis evaluation for every plan of this layout, and the uncertainties
+            n = len(plans)
+            t0 = np.fromiter((p.t0 for p in plans), float, n)
+            v_max = np.fromiter((p.v_max_mps for p in plans), float, n)
+            start = np.fromiter((p.seq < 0 for p in plans), bool, n)
+            age = now - t0
+            over = age - self.stale_after_s  # beyond the staleness bound [s]
+            if self.commitment is not None:
+                extra = self._committed_errors(age)
             else:
-                extra = max(0.0, excess) * e.plan.v_max_mps
-            live.setdefault(id(e.basis), []).append((sender, e, extra))
-        for group in live.values():
-            # one basis evaluation for every plan of this layout
-            basis = group[0][1].basis
-            t0 = np.array([e.plan.t0 for _, e, _ in group])
-            rel = (times[None, :] - t0[:, None]).ravel()
-            b = basis.basis(rel).reshape(len(group), len(times), -1)
-            pos = np.einsum("ksn,knd->ksd", b, np.stack([e.plan.ctrl for _, e, _ in group]))
-            out.extend(NeighbourPrediction(sender, pos[k], extra)
-                       for k, (sender, _, extra) in enumerate(group))
+                extra = np.maximum(0.0, over) * v_max
+            if start.any():  # start obstacles of live agents whose plans never came
+                capped = np.maximum(0.0, np.minimum(over, self.lost_growth_cap_s)) * v_max
+                extra = np.where(start, capped, extra)
+            b = basis.basis((times[None, :] - t0[:, None]).ravel()).reshape(n, len(times), -1)
+            pos = np.matmul(b, np.stack([p.ctrl for p in plans]))
+            out.extend(map(NeighbourPrediction, senders, pos, extra.tolist()))
         return out
