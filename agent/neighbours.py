@@ -138,14 +138,6 @@ class NeighbourTable:
             self.accepted += 1
             return True
 
-    def _committed_error(self, age: float) -> float:
-        """sum_{i=1..m} offset + accel (age - i h)^2 / 2, m = replans since (closed form)."""
-        assert self.commitment is not None
-        h, offset, accel = self.commitment
-        m = int(max(0.0, age) / h + 1e-9)
-        squares = m * age * age - age * h * m * (m + 1) + h * h * m * (m + 1) * (2 * m + 1) / 6
-        return m * offset + 0.5 * accel * squares
-
     def mark_lost(self, sender: str, now: float) -> None:
         """``sender``'s liveliness vanished at ``now`` [s]: hold it where it was predicted."""
         with self._lock:
@@ -192,7 +184,8 @@ class NeighbourTable:
             return {k: now - e.plan.t0 for k, e in self._entries.items()}
 
     def _committed_errors(self, ages: np.ndarray) -> np.ndarray:
-        """:meth:`_committed_error` for many ages at once (the same arithmetic)."""
+        """For each plan age: sum_{i=1..m} offset + accel (age - i h)^2 / 2, m = the replans
+        since (closed form, vectorised)."""
         assert self.commitment is not None
         h, offset, accel = self.commitment
         m = np.floor(np.maximum(0.0, ages) / h + 1e-9)

@@ -204,3 +204,13 @@ def test_committed_planners_make_a_late_plan_uncertain_by_the_sum_of_their_commi
     expect = 4 * 0.01 + 0.5 * 0.3 * (0.36 + 0.16 + 0.04 + 0.0)
     assert t.predictions(0.8, SAMPLES)[0].extra_m == pytest.approx(expect)
     assert expect < 0.3 * 1.5  # the speed rule: (0.8 - 0.5) s x 1.5 m/s
+
+
+def test_the_committed_error_is_the_sum_over_the_replans_since_the_plan() -> None:
+    h, offset, accel = 0.2, 0.03, 2.0
+    table = NeighbourTable("me", commitment=(h, offset, accel))
+    ages = np.array([-0.1, 0.0, 0.1, 0.2, 0.25, 0.6, 1.37])
+    want = [sum(offset + 0.5 * accel * (a - i * h) ** 2 for i in range(1, int(a / h + 1e-9) + 1))
+            for a in ages]
+    assert np.allclose(table._committed_errors(ages), want, rtol=1e-12, atol=1e-15)
+    assert table._committed_errors(ages)[:3].tolist() == [0.0, 0.0, 0.0]  # no replan yet
