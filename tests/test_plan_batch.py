@@ -79,15 +79,19 @@ def _f8(values: list[float]) -> bytes:
     return np.array(values, dtype="<f8").tobytes()
 
 
-def _column(name: str, i: int, value: Any) -> dict[str, Any]:
-    """FRAME with item ``i`` of column ``name`` set to ``value``."""
-    out = dict(FRAME)
-    if isinstance(out[name], bytes):
-        arr = np.frombuffer(out[name], dtype="<f8").copy()
+def _column(name: str, i: int, value: Any, frame: dict[str, Any] = FRAME) -> dict[str, Any]:
+    """``frame`` with item ``i`` of column ``name`` (a list, or float64 bytes) set to
+    ``value``; unchanged if it has no item ``i``."""
+    out = dict(frame)
+    col = out[name]
+    if isinstance(col, bytes):
+        if len(col) % 8 or i >= len(col) // 8:
+            return out
+        arr = np.frombuffer(col, dtype="<f8").copy()
         arr[i] = value
         out[name] = arr.tobytes()
-    else:
-        out[name] = [*out[name][:i], value, *out[name][i + 1:]]
+    elif i < len(col):
+        out[name] = [*col[:i], value, *col[i + 1:]]
     return out
 
 
@@ -137,9 +141,9 @@ def mutated_frames(draw: st.DrawFn) -> dict[str, Any]:
         name = draw(st.sampled_from(sorted(FRAME)))
         op = draw(st.sampled_from(["item", "item", "column", "delete"]))
         if op == "item" and isinstance(frame.get(name), list | bytes) and name not in ("v", "raw"):
-            frame = _column(name, draw(st.integers(0, 4)),
-                            draw(st.sampled_from(F8_EDGES if isinstance(frame[name], bytes)
-                                                 else EDGES)))
+            i = draw(st.integers(0, 4))
+            edges = F8_EDGES if isinstance(frame[name], bytes) else EDGES
+            frame = _column(name, i, draw(st.sampled_from(edges)), frame)
         elif op == "delete":
             frame.pop(name, None)
         else:
