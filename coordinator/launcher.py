@@ -111,7 +111,7 @@ def batch_prefix() -> tuple[str, ...]:
           "run under the normal policy", file=sys.stderr, flush=True)
     return ()
 #: agents per CPU that ran in real time (no failsafe brake) on the 2-core dev machine
-#: (48 batched: yes; 64 batched: in 1 of 4 runs); ``swarm up`` warns above it
+#: (48 batched: yes; 64 batched: in 3 of 23 runs); ``swarm up`` warns above it
 AGENTS_PER_CPU = 24
 
 
