@@ -11,12 +11,15 @@ Implementations: :mod:`agent.zenoh_transport` (Eclipse Zenoh) and the fakes in
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from agent.neighbours import NeighbourPlan
 from protocol.messages import Command, Mission, Plan, Telemetry
+
+if TYPE_CHECKING:  # protocol.batch imports zenoh, which the agent core never does
+    from protocol.batch import PlanBatch
 
 __all__ = ["NeighbourSink", "Transport", "neighbour_plan_from_wire"]
 
@@ -81,3 +84,16 @@ def neighbour_plan_from_wire(msg: Plan) -> NeighbourPlan:
         v_max_mps=msg.v_max_mps,
         status=str(msg.status),
     )
+
+
+def neighbour_plans_from_batch(batch: PlanBatch) -> list[NeighbourPlan]:
+    """The plans of a checked batch as :func:`neighbour_plan_from_wire` gives them, built
+    from its columns (each plan's control points a read-only view of the batch's)."""
+    out, row, ctrl = [], 0, batch.ctrl_pts_m
+    for sender, seq, t0, horizon, degree, n, v_max, status in zip(
+            batch.sender, batch.seq, batch.t0_ns, batch.horizon_s.tolist(), batch.degree,
+            batch.n_ctrl, batch.v_max_mps.tolist(), batch.status, strict=True):
+        out.append(NeighbourPlan(sender, seq, t0 / 1e9, ctrl[row:row + n], horizon, degree,
+                                 v_max, status))
+        row += n
+    return out

@@ -51,9 +51,9 @@ import numpy as np
 import zenoh
 
 from agent.neighbours import NeighbourPlan, start_obstacle
-from agent.transport import NeighbourSink, neighbour_plan_from_wire
+from agent.transport import NeighbourSink, neighbour_plan_from_wire, neighbour_plans_from_batch
 from protocol import keys
-from protocol.batch import PlanBatch, unpack_batch
+from protocol.batch import unpack_batch
 from protocol.codec import DropCounter, decode_from_key, decode_sample, drop_reason, encode
 from protocol.datagram import DatagramLink, unpack
 from protocol.errors import ProtocolError
@@ -67,19 +67,6 @@ log = logging.getLogger(__name__)
 MAX_FUTURE_S = 1.0  # a plan may start at most this far in the receiver's future [s]
 MAX_PAST_S = 30.0  # a plan that started longer ago than this is dropped as stale [s]
 PLAN_BUFFER = 4096  # plan samples zenoh holds between two polls (>> agents x periods)
-
-
-def neighbour_plans_from_batch(batch: PlanBatch) -> list[NeighbourPlan]:
-    """The plans of a checked batch as :func:`neighbour_plan_from_wire` gives them, built
-    from its columns (each plan's control points a read-only view of the batch's)."""
-    out, row, ctrl = [], 0, batch.ctrl_pts_m
-    for sender, seq, t0, horizon, degree, n, v_max, status in zip(
-            batch.sender, batch.seq, batch.t0_ns, batch.horizon_s.tolist(), batch.degree,
-            batch.n_ctrl, batch.v_max_mps.tolist(), batch.status, strict=True):
-        out.append(NeighbourPlan(sender, seq, t0 / 1e9, ctrl[row:row + n], horizon, degree,
-                                 v_max, status))
-        row += n
-    return out
 
 
 class ZenohTransport:
@@ -250,8 +237,7 @@ class ZenohTransport:
         return True
 
     def _take_plan(self, msg: Plan) -> None:
-        if msg.sender != self.agent_id:
-            self._take(neighbour_plan_from_wire(msg))
+        self._take(neighbour_plan_from_wire(msg))
 
     def _take(self, plan: NeighbourPlan) -> None:
         """A neighbour's valid plan, however it came: dropped if it starts too far in the
