@@ -65,6 +65,10 @@ STEERING_SENDERS = frozenset({"dashboard"})  # whose missions for an agent are a
 MISSION_PERIOD_S = 1.0
 MISSION_PERIOD_FLYING_S = 5.0
 MISSION_MIN_GAP_S = 0.2
+# An agent is ready to fly once this many telemetries in a row (a period each) showed it
+# planning with a plan of every other expected agent, none older than ready_plan_age_s.
+READY_STREAK = 3
+READY_FRESH_S = 1.0  # ... the last of them at most this old [s]
 
 
 @dataclass(frozen=True)
@@ -77,6 +81,11 @@ class CoordinatorConfig:
     start_with: tuple[str, ...] | None = None  # start when these are alive (default: all)
     duration_s: float | None = None  # override the scenario's duration
     wait_timeout_s: float = 120.0  # give up if the run cannot start within this
+    # Once every expected agent is alive, wait (on their telemetry) up to ready_timeout_s
+    # for each to plan with fresh plans of all the others; then start anyway, saying who
+    # was not ready. 0: start as soon as they are alive.
+    ready_timeout_s: float = 20.0
+    ready_plan_age_s: float = 1.0
     lost_grace_s: float = 5.0  # an agent lost this recently may still come back: wait
     quiet: bool = False
     plan_relay: tuple[str, int] | None = None  # also hear agents on the datagram path
@@ -108,6 +117,10 @@ class Coordinator:
             duration_s=cfg.duration_s if cfg.duration_s is not None else scenario.duration)
         self.sim_alive = False
         self.phase = Phase.WAITING
+        # per agent, before the start: (ready telemetries in a row, when the last came)
+        self._ready: dict[str, tuple[int, float]] = {}
+        self.ready_wait_s: float | None = None  # from all alive to the start [s]
+        self.not_ready: list[str] = []  # expected agents not ready when the wait ran out
         self._truth: Truth | None = None
         self._truth_n = 0
         self._sim_restarts = 0  # the sim's truth sequence went back: a new sim process
@@ -155,6 +168,19 @@ class Coordinator:
         with self.lock:
             if self.phase == Phase.FLYING:
                 st.add(msg)
+            elif self.phase == Phase.WAITING:
+                ok = (msg.neighbours >= len(self.expected()) - 1
+                      and msg.oldest_plan_age_s <= self.cfg.ready_plan_age_s)
+                streak = self._ready.get(msg.sender, (0, 0.0))[0]
+                self._ready[msg.sender] = (streak + 1 if ok else 0, self.clock())
+
+    def _unready(self, now: float) -> list[str]:
+        """Expected agents not (or no longer) ready to fly: their telemetry has not shown
+        them planning with fresh plans of every other expected agent."""
+        with self.lock:
+            return [a for a in self.expected()
+                    if (r := self._ready.get(a)) is None or r[0] < READY_STREAK
+                    or now - r[1] > READY_FRESH_S]
 
     def _on_mission(self, sample: zenoh.Sample) -> None:
         """Adopt a goal set from the dashboard (our own missions come back here too)."""
@@ -345,6 +371,7 @@ class Coordinator:
         self.out(f"coordinator ready: {self.scenario.name}, waiting for the sim and "
                  f"{len(self.expected())} agents")
         t_wait = self.clock()
+        t_alive: float | None = None  # since when the sim and every expected agent are alive
         next_mission = next_control = next_status = next_line = 0.0
         last_mission = -math.inf
         rec = self.rec
@@ -361,11 +388,26 @@ class Coordinator:
             self._poll_datagrams()
             if self.phase == Phase.WAITING:
                 alive = [a for a in self.expected() if rec.agents[a].alive]
-                if self.sim_alive and len(alive) == len(self.expected()):
+                everyone = self.sim_alive and len(alive) == len(self.expected())
+                if not everyone:
+                    t_alive = None
+                elif t_alive is None:
+                    t_alive = now
+                unready = self._unready(now) if everyone and cfg.ready_timeout_s > 0 else []
+                if everyone and (not unready or now - t_alive >= cfg.ready_timeout_s):
+                    assert t_alive is not None
                     self.phase = Phase.FLYING
                     rec.started_at = now
+                    self.ready_wait_s = now - t_alive
+                    self.not_ready = unready
                     self._publish_missions(now)
-                    self.out(f"run started: {len(alive)} agents alive")
+                    if unready:
+                        self.out(f"run started: {len(alive)} agents alive; not ready after "
+                                 f"{cfg.ready_timeout_s:.0f} s (no fresh plans of every "
+                                 f"other agent): {_some(unready)}")
+                    else:
+                        self.out(f"run started: {len(alive)} agents alive, all planning "
+                                 f"with fresh plans (waited {self.ready_wait_s:.1f} s)")
                 elif now - t_wait > cfg.wait_timeout_s:
                     rec.message = (f"gave up after {cfg.wait_timeout_s:.0f} s: sim "
                                    f"{'up' if self.sim_alive else 'missing'}, "
@@ -406,6 +448,8 @@ class Coordinator:
             self._publish_control(now, Command.STOP)
         report = build_report(rec)
         report["coordinator_dropped"] = self.drops.as_dict()
+        report["ready_wait_s"] = self.ready_wait_s
+        report["not_ready_at_start"] = list(self.not_ready)
         report["sim_restarts"] = self._sim_restarts
         report["goal_changes"] = [{"id": a, "goal_m": g, "sender": s}
                                   for a, g, s in self.goal_changes]
@@ -431,6 +475,10 @@ class Coordinator:
             except zenoh.ZError:
                 pass
         self._decl.clear()
+
+
+def _some(ids: list[str], most: int = 8) -> str:
+    return ", ".join(ids[:most]) + (f" and {len(ids) - most} more" if len(ids) > most else "")
 
 
 def run(cfg: CoordinatorConfig) -> int:
@@ -478,6 +526,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, help="override the scenario's duration [s]")
     p.add_argument("--wait-timeout", type=float, default=120.0,
                    help="fail if the run cannot start within this [s]")
+    p.add_argument("--ready-timeout", type=float, default=20.0, metavar="S",
+                   help="once every expected agent is alive, wait up to this long [s] for "
+                   "each one's telemetry to show it planning with a plan of every other, "
+                   "none older than --ready-plan-age, then start anyway and name who was "
+                   "not ready; 0: start as soon as they are alive (default 20)")
+    p.add_argument("--ready-plan-age", type=float, default=1.0, metavar="S",
+                   help="the oldest neighbour plan a ready agent may use [s] (default 1)")
     p.add_argument("--lost-grace", type=float, default=5.0, metavar="S",
                    help="an agent whose liveliness vanished counts as lost for the end of "
                    "the run only after this long [s]: a lease that expired on a lossy link "
@@ -490,6 +545,10 @@ def main(argv: list[str] | None = None) -> int:
     add_zenoh_arguments(p)
     args = p.parse_args(argv)
     try:
+        if not (math.isfinite(args.ready_timeout) and args.ready_timeout >= 0):
+            raise SwarmError(f"--ready-timeout: {args.ready_timeout} must be >= 0")
+        if not (math.isfinite(args.ready_plan_age) and args.ready_plan_age > 0):
+            raise SwarmError(f"--ready-plan-age: {args.ready_plan_age} must be > 0")
         zc = zenoh_config_from_args(args)
         relay = relay_address(args.plan_relay)
         start_with = tuple(a for a in args.start_with.split(",") if a) if args.start_with \
@@ -497,6 +556,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = CoordinatorConfig(scenario=args.scenario, swarm=args.swarm_id, zenoh=zc,
                                 json_path=args.json, start_with=start_with,
                                 duration_s=args.duration, wait_timeout_s=args.wait_timeout,
+                                ready_timeout_s=args.ready_timeout,
+                                ready_plan_age_s=args.ready_plan_age,
                                 lost_grace_s=args.lost_grace, quiet=args.quiet,
                                 plan_relay=relay)
         return run(cfg)

@@ -1,0 +1,140 @@
+"""The coordinator starts a run once every expected agent plans with fresh plans of all the
+others (its telemetry says so), not merely once their liveliness tokens are up; after
+``ready_timeout_s`` it starts anyway and names who was not ready."""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import pytest
+
+from coordinator.process import READY_STREAK, Coordinator, CoordinatorConfig, main
+from protocol.messages import Phase, Telemetry
+from protocol.scenario import resolve_scenario
+from protocol.session import ZenohConfig, open_session
+
+ISO = ZenohConfig(mode="peer", multicast_scouting=False)
+SW = "ready"
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def tel(aid: str, seq: int, neighbours: int = 3, age: float = 0.3) -> Telemetry:
+    return Telemetry(sender=aid, seq=seq, stamp_ns=1, qp_ms=0.2, step_ms=1.0, status="hold",
+                     slack_max=0.0, conflicts=0, neighbours=neighbours,
+                     oldest_plan_age_s=age, missed_periods=0, invalid_dropped=0,
+                     arrived=False, goal_m=[0.0, 0.0, 1.0], blocked_by="")
+
+
+def _coordinator(session: Any, clock: Any = time.time, **kw: Any) -> Coordinator:
+    sc = resolve_scenario("paper-4")
+    return Coordinator(CoordinatorConfig(scenario="paper-4", swarm=SW, **kw), sc, session,
+                       clock=clock, out=lambda _: None)
+
+
+def test_an_agent_is_ready_after_a_streak_of_fresh_complete_telemetry() -> None:
+    clock = Clock()
+    with open_session(ISO) as s:
+        coord = _coordinator(s, clock)
+        try:
+            ids = coord.ids
+            assert coord._unready(clock()) == ids  # nothing heard yet
+            for seq in range(READY_STREAK - 1):
+                for a in ids:
+                    coord._take_telemetry(tel(a, seq))
+            assert coord._unready(clock()) == ids  # one telemetry short of the streak
+            for a in ids:
+                coord._take_telemetry(tel(a, READY_STREAK))
+            assert coord._unready(clock()) == []
+            # a plan older than ready_plan_age_s, or a neighbour missing, resets the streak
+            coord._take_telemetry(tel(ids[1], 10, age=1.2))
+            coord._take_telemetry(tel(ids[2], 10, neighbours=2))
+            assert coord._unready(clock()) == [ids[1], ids[2]]
+            # and silence makes a ready agent unready again
+            clock.t += 1.5
+            assert coord._unready(clock()) == ids
+        finally:
+            coord.close()
+
+
+def _run_until_flying(coord: Coordinator, feed: Any = None) -> float:
+    """Run the coordinator (sim and agents marked alive) until it starts, then stop it;
+    the wall time it took to start [s] (asserts it did start)."""
+    coord.sim_alive = True
+    for st in coord.rec.agents.values():
+        st.alive = st.seen = True
+    stop = threading.Event()
+    th = threading.Thread(target=coord.run, args=(stop,), daemon=True)
+    t0 = time.monotonic()
+    th.start()
+    try:
+        seq = 0
+        while coord.phase == Phase.WAITING and time.monotonic() - t0 < 20.0:
+            if feed is not None:
+                feed(seq)
+                seq += 1
+            time.sleep(0.05)
+        assert coord.phase == Phase.FLYING
+        return time.monotonic() - t0
+    finally:
+        stop.set()
+        th.join(10.0)
+        assert not th.is_alive()
+
+
+def test_the_run_starts_as_soon_as_everyone_is_ready() -> None:
+    with open_session(ISO) as s:
+        coord = _coordinator(s, ready_timeout_s=15.0)
+        try:
+            waited = _run_until_flying(
+                coord, lambda seq: [coord._take_telemetry(tel(a, seq)) for a in coord.ids])
+            assert coord.not_ready == []
+            assert waited < 10.0  # well before the ready timeout
+            assert coord.ready_wait_s is not None and coord.ready_wait_s < 10.0
+        finally:
+            coord.close()
+
+
+def test_after_the_ready_timeout_the_run_starts_and_names_who_was_not_ready() -> None:
+    with open_session(ISO) as s:
+        coord = _coordinator(s, ready_timeout_s=0.6)
+        try:
+            # a2 plans with a stale neighbour plan all along; the others are fine
+            def feed(seq: int) -> None:
+                for a in coord.ids:
+                    coord._take_telemetry(tel(a, seq, age=2.0 if a == coord.ids[2] else 0.3))
+
+            waited = _run_until_flying(coord, feed)
+            assert coord.not_ready == [coord.ids[2]]
+            assert 0.6 <= waited < 10.0
+            assert coord.ready_wait_s is not None and coord.ready_wait_s >= 0.6
+        finally:
+            coord.close()
+
+
+def test_ready_timeout_zero_starts_on_liveliness_alone() -> None:
+    with open_session(ISO) as s:
+        coord = _coordinator(s, ready_timeout_s=0.0)
+        try:
+            _run_until_flying(coord)  # no telemetry at all
+            assert coord.not_ready == []
+            assert coord.ready_wait_s is not None and coord.ready_wait_s < 1.0
+        finally:
+            coord.close()
+
+
+@pytest.mark.parametrize(("flag", "value"), [("--ready-timeout", "-1"),
+                                             ("--ready-timeout", "nan"),
+                                             ("--ready-plan-age", "0")])
+def test_bad_ready_flags_are_named(flag: str, value: str,
+                                   capsys: pytest.CaptureFixture[str]) -> None:
+    assert main([flag, value]) == 2
+    assert f"{flag}: {value}" in capsys.readouterr().err
