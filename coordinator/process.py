@@ -394,8 +394,8 @@ class Coordinator:
                 elif t_alive is None:
                     t_alive = now
                 unready = self._unready(now) if everyone and cfg.ready_timeout_s > 0 else []
-                if everyone and (not unready or now - t_alive >= cfg.ready_timeout_s):
-                    assert t_alive is not None
+                if t_alive is not None and (not unready
+                                            or now - t_alive >= cfg.ready_timeout_s):
                     self.phase = Phase.FLYING
                     rec.started_at = now
                     self.ready_wait_s = now - t_alive

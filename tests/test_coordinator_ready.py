@@ -8,6 +8,7 @@ import threading
 import time
 from typing import Any
 
+import numpy as np
 import pytest
 
 from coordinator.process import READY_STREAK, Coordinator, CoordinatorConfig, main
@@ -31,7 +32,7 @@ def tel(aid: str, seq: int, neighbours: int = 3, age: float = 0.3) -> Telemetry:
     return Telemetry(sender=aid, seq=seq, stamp_ns=1, qp_ms=0.2, step_ms=1.0, status="hold",
                      slack_max=0.0, conflicts=0, neighbours=neighbours,
                      oldest_plan_age_s=age, missed_periods=0, invalid_dropped=0,
-                     arrived=False, goal_m=[0.0, 0.0, 1.0], blocked_by="")
+                     arrived=False, goal_m=np.array([0.0, 0.0, 1.0]), blocked_by="")
 
 
 def _coordinator(session: Any, clock: Any = time.time, **kw: Any) -> Coordinator:
@@ -94,8 +95,11 @@ def test_the_run_starts_as_soon_as_everyone_is_ready() -> None:
     with open_session(ISO) as s:
         coord = _coordinator(s, ready_timeout_s=15.0)
         try:
-            waited = _run_until_flying(
-                coord, lambda seq: [coord._take_telemetry(tel(a, seq)) for a in coord.ids])
+            def feed(seq: int) -> None:
+                for a in coord.ids:
+                    coord._take_telemetry(tel(a, seq))
+
+            waited = _run_until_flying(coord, feed)
             assert coord.not_ready == []
             assert waited < 10.0  # well before the ready timeout
             assert coord.ready_wait_s is not None and coord.ready_wait_s < 10.0
