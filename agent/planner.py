@@ -79,7 +79,8 @@ class PlannerConfig:
     # this about +z; the same angle everywhere keeps each pair's half-planes parallel
     deadlock_window_s: float = 2.0  # no progress over this long, in conflict: deadlock
     deadlock_progress_m: float = 0.05  # "progress" is getting this much closer to the goal
-    deadlock_offset_m: float = 0.6  # while resolving, aim this far to the right of the goal
+    deadlock_offset_m: float = 1.2  # while resolving, aim this far to the right of the goal
+    # (0.6 m left 33 of 64 drones jammed in the centre: tests/data/jam-64.toml)
     deadlock_hold_s: float = 2.0  # keep aiming to the right this long after detection
     max_conflicts: int = 64  # neighbours constrained at most (nearest conflicts first)
     commit_accel: float = 0.3  # > 0: each new plan stays, per axis, within
