@@ -111,8 +111,8 @@ def batch_prefix() -> tuple[str, ...]:
           "run under the normal policy", file=sys.stderr, flush=True)
     return ()
 #: agents per CPU that ran in real time (no failsafe brake) on the 2-core dev machine
-#: (48 batched: yes; 64 batched: in 3 of 23 runs); ``swarm up`` warns above it
-AGENTS_PER_CPU = 24
+#: (64 batched: in 8 of 9 runs with the coordinator's ready wait); ``swarm up`` warns above it
+AGENTS_PER_CPU = 32
 
 
 class Child:
@@ -601,8 +601,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "and the agents read those instead of one message per plan (far fewer "
                    f"messages, plans up to {BATCH_S:g} s older); auto (default): on from "
                    f"{BATCH_FROM_N} agents with the router swarm up starts, where one "
-                   "machine's CPU is the limit (docs/architecture.md, 'Scale': 48 batched "
-                   "agents kept real time here, 64 direct missed 31 %% of their periods)")
+                   "machine's CPU is the limit (docs/architecture.md, 'Scale': 64 batched "
+                   "agents kept real time here, 64 direct missed 4-8 %% of their periods)")
     p.add_argument("--agent-state-hz", default="auto", metavar="HZ",
                    help="rate at which the router forwards each drone's state to its agent "
                    "(the sim publishes it at 50 Hz; an agent reads one per 0.2 s period): "
