@@ -117,8 +117,9 @@ class Coordinator:
             duration_s=cfg.duration_s if cfg.duration_s is not None else scenario.duration)
         self.sim_alive = False
         self.phase = Phase.WAITING
-        # per agent, before the start: (ready telemetries in a row, when the last came)
-        self._ready: dict[str, tuple[int, float]] = {}
+        # per agent, before the start: (ready telemetries in a row, when the last came, its
+        # sequence number)
+        self._ready: dict[str, tuple[int, float, int]] = {}
         self.ready_wait_s: float | None = None  # from all alive to the start [s]
         self.not_ready: list[str] = []  # expected agents not ready when the wait ran out
         self._truth: Truth | None = None
@@ -169,10 +170,12 @@ class Coordinator:
             if self.phase == Phase.FLYING:
                 st.add(msg)
             elif self.phase == Phase.WAITING:
+                streak, _, seq = self._ready.get(msg.sender, (0, 0.0, -1))
+                if msg.seq <= seq:
+                    return  # a copy (the datagram path) or older: one period counts once
                 ok = (msg.neighbours >= len(self.expected()) - 1
                       and msg.oldest_plan_age_s <= self.cfg.ready_plan_age_s)
-                streak = self._ready.get(msg.sender, (0, 0.0))[0]
-                self._ready[msg.sender] = (streak + 1 if ok else 0, self.clock())
+                self._ready[msg.sender] = (streak + 1 if ok else 0, self.clock(), msg.seq)
 
     def _unready(self, now: float) -> list[str]:
         """Expected agents not (or no longer) ready to fly: their telemetry has not shown

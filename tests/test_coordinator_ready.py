@@ -52,6 +52,9 @@ def test_an_agent_is_ready_after_a_streak_of_fresh_complete_telemetry() -> None:
                 for a in ids:
                     coord._take_telemetry(tel(a, seq))
             assert coord._unready(clock()) == ids  # one telemetry short of the streak
+            for a in ids:  # the same period again (its datagram copy) counts nothing
+                coord._take_telemetry(tel(a, READY_STREAK - 2))
+            assert coord._unready(clock()) == ids
             for a in ids:
                 coord._take_telemetry(tel(a, READY_STREAK))
             assert coord._unready(clock()) == []
