@@ -4,8 +4,10 @@
    on ``mission/<id>`` about once a second for the whole run (late joiners pick it up; the
    sim places a drone that has not flown yet at the mission's start).
 2. Waits on liveliness tokens (``alive/sim/*`` and ``alive/agent/<id>`` of every expected
-   agent; never on sleeps), then publishes :class:`Control` ``start``, again about once a
-   second while flying.
+   agent; never on sleeps), then on each expected agent's telemetry showing it ready (three
+   periods in a row planning with a plan of every other, none older than
+   ``ready_plan_age_s``; at most ``ready_timeout_s``), then publishes :class:`Control`
+   ``start``, again about once a second while flying.
    A ``Mission`` for an agent from the dashboard (sender ``dashboard``) is adopted: its
    goal replaces the scenario's in what the coordinator republishes and in the arrival
    check (an arrival at the old goal is forgotten, arrival at the new one is counted).
@@ -518,7 +520,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="swarm coordinator",
         description="Hand every agent of a scenario its mission, start the run once the sim "
-        "and every expected agent are alive (liveliness tokens), stop it when all arrived "
+        "and every expected agent are alive (liveliness tokens) and ready (their telemetry: "
+        "planning with fresh plans of all the others), stop it when all arrived "
         "or the duration ran out, and write the run report. Exit 0 only on success.")
     p.add_argument("scenario", nargs="?", default="paper-8")
     p.add_argument("--swarm-id", default="default")
