@@ -4,8 +4,10 @@ others (its telemetry says so), not merely once their liveliness tokens are up; 
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -94,48 +96,42 @@ def _run_until_flying(coord: Coordinator, feed: Any = None) -> float:
         assert not th.is_alive()
 
 
-def test_the_run_starts_as_soon_as_everyone_is_ready() -> None:
+@contextlib.contextmanager
+def _flown(ready_timeout_s: float, stale: tuple[str, ...] = (),
+           feed: bool = True) -> Iterator[tuple[Coordinator, float]]:
+    """A coordinator run until it started (every agent sending telemetry each 0.05 s,
+    those in ``stale`` with a 2 s old neighbour plan; none if not ``feed``): it and the wall
+    time the start took [s]."""
     with open_session(ISO) as s:
-        coord = _coordinator(s, ready_timeout_s=15.0)
+        coord = _coordinator(s, ready_timeout_s=ready_timeout_s)
         try:
-            def feed(seq: int) -> None:
+            def send(seq: int) -> None:
                 for a in coord.ids:
-                    coord._take_telemetry(tel(a, seq))
+                    coord._take_telemetry(tel(a, seq, age=2.0 if a in stale else 0.3))
 
-            waited = _run_until_flying(coord, feed)
-            assert coord.not_ready == []
-            assert waited < 10.0  # well before the ready timeout
-            assert coord.ready_wait_s is not None and coord.ready_wait_s < 10.0
+            yield coord, _run_until_flying(coord, send if feed else None)
         finally:
             coord.close()
+
+
+def test_the_run_starts_as_soon_as_everyone_is_ready() -> None:
+    with _flown(15.0) as (coord, waited):
+        assert coord.not_ready == []
+        assert waited < 10.0  # well before the ready timeout
+        assert coord.ready_wait_s is not None and coord.ready_wait_s < 10.0
 
 
 def test_after_the_ready_timeout_the_run_starts_and_names_who_was_not_ready() -> None:
-    with open_session(ISO) as s:
-        coord = _coordinator(s, ready_timeout_s=0.6)
-        try:
-            # a2 plans with a stale neighbour plan all along; the others are fine
-            def feed(seq: int) -> None:
-                for a in coord.ids:
-                    coord._take_telemetry(tel(a, seq, age=2.0 if a == coord.ids[2] else 0.3))
-
-            waited = _run_until_flying(coord, feed)
-            assert coord.not_ready == [coord.ids[2]]
-            assert 0.6 <= waited < 10.0
-            assert coord.ready_wait_s is not None and coord.ready_wait_s >= 0.6
-        finally:
-            coord.close()
+    with _flown(0.6, stale=("a2",)) as (coord, waited):  # a2 uses a stale plan all along
+        assert coord.not_ready == ["a2"]
+        assert 0.6 <= waited < 10.0
+        assert coord.ready_wait_s is not None and coord.ready_wait_s >= 0.6
 
 
 def test_ready_timeout_zero_starts_on_liveliness_alone() -> None:
-    with open_session(ISO) as s:
-        coord = _coordinator(s, ready_timeout_s=0.0)
-        try:
-            _run_until_flying(coord)  # no telemetry at all
-            assert coord.not_ready == []
-            assert coord.ready_wait_s is not None and coord.ready_wait_s < 1.0
-        finally:
-            coord.close()
+    with _flown(0.0, feed=False) as (coord, _):  # no telemetry at all
+        assert coord.not_ready == []
+        assert coord.ready_wait_s is not None and coord.ready_wait_s < 1.0
 
 
 @pytest.mark.parametrize(("flag", "value"), [("--ready-timeout", "-1"),
