@@ -236,7 +236,8 @@ def run_bench(args: argparse.Namespace) -> int:
         print(bench_swarm.format_tables(latency=latency), flush=True)
         scale = bench_swarm.bench_scale(ns=(8, 16) if args.quick else (8, 16, 32, 64),
                                         batched=() if args.quick else (48, 64),
-                                        batched_normal=() if args.quick else (64,))
+                                        batched_normal=() if args.quick else (64,),
+                                        log_dir=getattr(args, "swarm_logs", None))
         results["swarm"] = {"latency": latency, "scale": scale}
         print(bench_swarm.format_tables(scale=scale), flush=True)
         print()

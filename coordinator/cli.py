@@ -72,6 +72,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
     b.add_argument("--only", choices=["planner", "sim", "swarm", "faults"], action="append",
                    help="run only these parts (repeatable)")
+    b.add_argument("--swarm-logs", metavar="DIR",
+                   help="keep each `swarm up` run's logs and report under DIR/N[-batches]"
+                   "[-normal] (default: discarded), e.g. to replay a run that did not "
+                   "finish from its trajectory")
     b.set_defaults(func=_bench)
 
     _add_later_commands(sub)
