@@ -111,7 +111,7 @@ def batch_prefix() -> tuple[str, ...]:
           "run under the normal policy", file=sys.stderr, flush=True)
     return ()
 #: agents per CPU that ran in real time (no failsafe brake) on the 2-core dev machine
-#: (64 batched: in 14 of 15 runs with the coordinator's ready wait); ``swarm up`` warns above it
+#: (64 batched: in 16 of 17 runs with the coordinator's ready wait); ``swarm up`` warns above it
 AGENTS_PER_CPU = 32
 
 
