@@ -237,7 +237,7 @@ def run_bench(args: argparse.Namespace) -> int:
         scale = bench_swarm.bench_scale(ns=(8, 16) if args.quick else (8, 16, 32, 64),
                                         batched=() if args.quick else (48, 64),
                                         batched_normal=() if args.quick else (64,),
-                                        log_dir=getattr(args, "swarm_logs", None))
+                                        log_dir=args.swarm_logs)
         results["swarm"] = {"latency": latency, "scale": scale}
         print(bench_swarm.format_tables(scale=scale), flush=True)
         print()
