@@ -46,6 +46,14 @@ class PlanStatus(enum.StrEnum):
     BRAKE = "brake"  # a nearby neighbour's plan is too old to trust: brake to a stop
 
 
+# Escapes tried in turn by an agent stalled again right after a detection that made no
+# progress (the first detection uses the right-hand rule): (side of the goal direction,
+# +1 right / -1 left; also fly over or under the others). The right-hand rule is tried
+# twice first, since in dense crossings it usually needs a second go.
+DEADLOCK_ESCAPES: tuple[tuple[float, bool], ...] = ((1.0, False), (-1.0, False),
+                                                    (-1.0, True), (1.0, True))
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
     """Planner parameters. Units: m, s, m/s, m/s^2. Per-axis tuples are (x, y, z)."""
@@ -82,6 +90,12 @@ class PlannerConfig:
     deadlock_offset_m: float = 1.2  # while resolving, aim this far to the right of the goal
     # (0.6 m left 33 of 64 drones jammed in the centre: tests/data/jam-64.toml)
     deadlock_hold_s: float = 2.0  # keep aiming to the right this long after detection
+    deadlock_escalate: bool = True  # a detection right after one that made no progress
+    # tries the next escape of DEADLOCK_ESCAPES (right again, left, left and over/under,
+    # right and over/under, ...): the right-hand rule alone pushed a drone stuck against a wall of
+    # hovering drones into that wall or the box's face (1 of 30 perturbed jams,
+    # docs/architecture.md "Deadlock"); False: always the right-hand rule
+    deadlock_climb_m: float = 0.1  # over/under: aim this far inside the box's top/bottom
     max_conflicts: int = 64  # neighbours constrained at most (nearest conflicts first)
     commit_accel: float = 0.3  # > 0: each new plan stays, per axis, within
     # commit_offset_m + commit_accel * tau^2 / 2 (plus the tracking error it starts with) of
@@ -292,6 +306,7 @@ class Planner:
         # deadlock detection state
         self._progress: deque[tuple[float, float]] = deque()
         self._deadlock_until = -math.inf
+        self._deadlock_level = 0  # detections in a row without progress in between
         self.prev_plan: Plan | None = None
         self._own_offset = math.nan
         self._own_basis = np.zeros((len(self.sample_times), n))
@@ -625,14 +640,24 @@ class Planner:
 
     def _deadlock_target(self, position: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Right-hand rule for a stalled agent: aim to the right of the goal direction (seen
-        from above). Only the target moves; the half-planes stay the same, so safety does not
-        depend on the neighbours doing the same at the same time."""
+        from above). Stalled again right after (``deadlock_escalate``): the next escape of
+        :data:`DEADLOCK_ESCAPES`. Only the target moves; the half-planes stay the same, so
+        safety does not depend on the neighbours doing the same at the same time."""
         d = goal - position
         horiz = np.array([d[1], -d[0], 0.0])  # d rotated by -90 degrees about +z
         norm = float(np.linalg.norm(horiz))
         if norm < 1e-6:
             return goal
-        target = goal + self.config.deadlock_offset_m * horiz / norm
+        cfg = self.config
+        side, climb = 1.0, False  # the right-hand rule
+        if cfg.deadlock_escalate and self._deadlock_level >= 2:
+            side, climb = DEADLOCK_ESCAPES[(self._deadlock_level - 2) % len(DEADLOCK_ESCAPES)]
+        target = goal + side * cfg.deadlock_offset_m * horiz / norm
+        if climb:
+            # over the wall from the box's upper half, under it from the lower half
+            mid = 0.5 * (self._lb[2] + self._ub[2])
+            target[2] = (self._ub[2] - cfg.deadlock_climb_m if position[2] >= mid
+                         else self._lb[2] + cfg.deadlock_climb_m)
         return np.clip(target, self._lb, self._ub)
 
     def _update_deadlock(self, now: float, dist: float) -> bool:
@@ -650,7 +675,10 @@ class Planner:
         )
         if stalled:
             self._deadlock_until = now + cfg.deadlock_hold_s
+            self._deadlock_level += 1
             self._progress.clear()
+        elif now - t0 >= cfg.deadlock_window_s - 1e-9:
+            self._deadlock_level = 0  # a whole window with progress (or at the goal)
         return stalled
 
 

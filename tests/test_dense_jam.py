@@ -23,3 +23,21 @@ def test_a_jam_of_33_drones_in_the_centre_flies_out() -> None:
     assert r.arrived == 64 and r.success
     assert r.termination_time_s is not None and r.termination_time_s < 60.0
     assert r.violations == 0 and r.min_distance_m >= sc.r_min
+
+
+RING = Path(__file__).parent / "data" / "jam-64-ring.toml"
+
+
+@pytest.mark.slow
+def test_a_drone_stuck_at_the_goal_ring_escapes_only_with_escalation() -> None:
+    """tests/data/jam-64-ring.toml: a perturbed jam-64 where one drone ends up pressed
+    against the ring of drones hovering at their goals, and the right-hand rule pushes it
+    further into them. Without escalation it stays stuck (62/64 in 60 s); with it (left,
+    left and over/under, ...) every drone arrives."""
+    sc = resolve_scenario(str(RING))
+    plain = simulate(sc, planner_overrides={"deadlock_escalate": False})
+    assert plain.arrived < 64 and not plain.success
+    r = simulate(sc)
+    assert r.arrived == 64 and r.success
+    assert r.termination_time_s is not None and r.termination_time_s < 40.0
+    assert r.violations == 0 and r.min_distance_m >= sc.r_min

@@ -157,6 +157,56 @@ def test_deadlock_detected_and_target_moves_right():
     assert target[1] < goal[1]  # to the right of +x is -y
 
 
+def _stall_targets(pl, pos, goal, periods, t0=0.0):
+    """Plan ``periods`` times held at ``pos``; the target at each new deadlock detection."""
+    targets, level = [], pl._deadlock_level
+    for k in range(periods):
+        pl.plan(pos, np.zeros(3), goal, [], t0 + k * pl.config.h)
+        if pl._deadlock_level != level:
+            level = pl._deadlock_level
+            targets.append(pl._deadlock_target(pos, goal))
+    return targets
+
+
+def test_a_deadlock_that_persists_escalates_right_left_over():
+    """Held in place, the agent is detected stalled every 2 s; after the right-hand rule it
+    tries it once more, then left, left and over, right and over, and round again; the
+    climbing targets 0.1 m under the box's top (the agent is in the box's upper half)."""
+    cfg = PlannerConfig()
+    pl = Planner(cfg)
+    pos, goal = np.array([0.0, 0.0, 1.2]), np.array([1.5, 0.0, 1.2])
+    targets = _stall_targets(pl, pos, goal, 66)  # 13 s: detections at 2, 4, ..., 12 s
+    assert len(targets) == 6
+    side = [float(np.sign(t[1] - goal[1])) for t in targets]
+    assert side == [-1.0, -1.0, 1.0, 1.0, -1.0, -1.0]  # right of +x is -y
+    z = [round(float(t[2]), 6) for t in targets]
+    top = cfg.bounds_max[2] - cfg.deadlock_climb_m
+    assert z == [1.2, 1.2, 1.2, top, top, 1.2]
+    low = _stall_targets(Planner(cfg), pos * [1, 1, 0] + [0, 0, 0.5],
+                         goal * [1, 1, 0] + [0, 0, 0.5], 66)
+    assert round(float(low[3][2]), 6) == cfg.bounds_min[2] + cfg.deadlock_climb_m  # under
+    # without escalation every detection is the right-hand rule
+    plain = _stall_targets(Planner(replace(cfg, deadlock_escalate=False)), pos, goal, 66)
+    assert len(plain) == 6 and all(t[1] < goal[1] and t[2] == 1.2 for t in plain)
+
+
+def test_progress_resets_the_escalation():
+    """Two stalls, then a window of progress toward the goal: the next stall starts again
+    with the right-hand rule."""
+    cfg = PlannerConfig()
+    pl = Planner(cfg)
+    pos, goal = np.array([0.0, 0.0, 1.0]), np.array([2.0, 0.0, 1.0])
+    assert len(_stall_targets(pl, pos, goal, 26)) == 2 and pl._deadlock_level == 2
+    t = 26 * cfg.h
+    for k in range(16):  # 3.2 s, 0.05 m closer per period
+        pos = pos + [0.05, 0.0, 0.0]
+        pl.plan(pos, np.zeros(3), goal, [], t)
+        t += cfg.h
+    assert pl._deadlock_level == 0
+    again = _stall_targets(pl, pos, goal, 16, t0=t)
+    assert len(again) == 1 and again[0][1] < goal[1]
+
+
 def test_structure_reused_per_conflict_count():
     pl = Planner()
     nb = _head_on(pl, pl.config)
