@@ -198,7 +198,7 @@ def test_progress_resets_the_escalation():
     pos, goal = np.array([0.0, 0.0, 1.0]), np.array([2.0, 0.0, 1.0])
     assert len(_stall_targets(pl, pos, goal, 26)) == 2 and pl._deadlock_level == 2
     t = 26 * cfg.h
-    for k in range(16):  # 3.2 s, 0.05 m closer per period
+    for _ in range(16):  # 3.2 s, 0.05 m closer per period
         pos = pos + [0.05, 0.0, 0.0]
         pl.plan(pos, np.zeros(3), goal, [], t)
         t += cfg.h
