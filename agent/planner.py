@@ -92,8 +92,8 @@ class PlannerConfig:
     deadlock_hold_s: float = 2.0  # keep aiming to the right this long after detection
     deadlock_escalate: bool = True  # a detection right after one that made no progress
     # tries the next escape of DEADLOCK_ESCAPES (right again, left, left and over/under,
-    # right and over/under, ...): the right-hand rule alone pushed a drone stuck against a wall of
-    # hovering drones into that wall or the box's face (1 of 30 perturbed jams,
+    # right and over/under, ...): the right-hand rule alone pushed a drone stuck against a
+    # wall of hovering drones into that wall or the box's face (3 of 90 perturbed jams,
     # docs/architecture.md "Deadlock"); False: always the right-hand rule
     deadlock_climb_m: float = 0.1  # over/under: aim this far inside the box's top/bottom
     max_conflicts: int = 64  # neighbours constrained at most (nearest conflicts first)
@@ -140,6 +140,8 @@ class PlannerConfig:
             "commit_accel": self.commit_accel >= 0,
             "commit_offset_m": self.commit_offset_m >= 0,
             "commit_samples": 1 <= self.commit_samples <= self.n_samples,
+            "deadlock_climb_m": (0 <= self.deadlock_climb_m
+                                 <= 0.5 * (self.bounds_max[2] - self.bounds_min[2])),
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:

@@ -188,6 +188,8 @@ def test_a_deadlock_that_persists_escalates_right_left_over():
     # without escalation every detection is the right-hand rule
     plain = _stall_targets(Planner(replace(cfg, deadlock_escalate=False)), pos, goal, 66)
     assert len(plain) == 6 and all(t[1] < goal[1] and t[2] == 1.2 for t in plain)
+    with pytest.raises(PlannerError, match="deadlock_climb_m"):
+        Planner(replace(cfg, deadlock_climb_m=1.5))  # more than half the box's height
 
 
 def test_progress_resets_the_escalation():
