@@ -49,7 +49,7 @@ class PlanStatus(enum.StrEnum):
 # Escapes tried in turn by an agent stalled again right after a detection that made no
 # progress (the first detection uses the right-hand rule): (side of the goal direction,
 # +1 right / -1 left; also fly over or under the others). The right-hand rule is tried
-# twice first, since in dense crossings it usually needs a second go.
+# twice first: going left at once cost 1-4 s on antipodal:24 to :48 (fast simulator).
 DEADLOCK_ESCAPES: tuple[tuple[float, bool], ...] = ((1.0, False), (-1.0, False),
                                                     (-1.0, True), (1.0, True))
 
