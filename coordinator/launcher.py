@@ -110,8 +110,10 @@ def batch_prefix() -> tuple[str, ...]:
     print("swarm up: SCHED_BATCH is not available here (chrt missing or refused): the agents "
           "run under the normal policy", file=sys.stderr, flush=True)
     return ()
-#: agents per CPU that ran in real time (no failsafe brake) on the 2-core dev machine
-#: (64 batched: in 16 of 17 runs with the coordinator's ready wait); ``swarm up`` warns above it
+#: agents per CPU that ran in real time (no failsafe brake) on the 2-core dev machine of
+#: 2026-12-13 (64 batched: in 16 of 17 runs with the coordinator's ready wait; a machine of
+#: the same kind 1.6-2.5x slower kept real time only up to 32 agents, 16 per CPU);
+#: ``swarm up`` warns above it
 AGENTS_PER_CPU = 32
 
 
