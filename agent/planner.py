@@ -670,16 +670,13 @@ class Planner:
         if now < self._deadlock_until:
             return True
         t0, d0 = self._progress[0]
-        stalled = (
-            now - t0 >= cfg.deadlock_window_s - 1e-9
-            and d0 - dist < cfg.deadlock_progress_m
-            and dist > cfg.r_plan
-        )
+        whole_window = now - t0 >= cfg.deadlock_window_s - 1e-9
+        stalled = whole_window and d0 - dist < cfg.deadlock_progress_m and dist > cfg.r_plan
         if stalled:
             self._deadlock_until = now + cfg.deadlock_hold_s
             self._deadlock_level += 1
             self._progress.clear()
-        elif now - t0 >= cfg.deadlock_window_s - 1e-9:
+        elif whole_window:
             self._deadlock_level = 0  # a whole window with progress (or at the goal)
         return stalled
 

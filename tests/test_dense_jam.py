@@ -32,8 +32,8 @@ RING = Path(__file__).parent / "data" / "jam-64-ring.toml"
 def test_a_drone_stuck_at_the_goal_ring_escapes_only_with_escalation() -> None:
     """tests/data/jam-64-ring.toml: a perturbed jam-64 where one drone ends up pressed
     against the ring of drones hovering at their goals, and the right-hand rule pushes it
-    further into them. Without escalation it stays stuck (62/64 in 60 s); with it (left,
-    left and over/under, ...) every drone arrives."""
+    further into them. Without escalation it stays stuck (62/64 in 60 s); with it (right
+    again, left, left and over/under, ...) every drone arrives."""
     sc = resolve_scenario(str(RING))
     plain = simulate(sc, planner_overrides={"deadlock_escalate": False})
     assert plain.arrived < 64 and not plain.success
