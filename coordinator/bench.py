@@ -15,6 +15,7 @@ import argparse
 import importlib.util
 import sys
 import time
+import timeit
 from typing import Any
 
 import numpy as np
@@ -180,6 +181,29 @@ def bench_sim(repeats: int = 3) -> dict[str, Any]:
             "realtime_factor_min": float(np.min(speeds)), "success": res.success}
 
 
+def bench_codec(n: int = 2000, rounds: int = 5) -> dict[str, Any]:
+    """Per-plan decode times [us], quietest of ``rounds``: msgpack's unpacking of the bytes
+    (the baseline), the full checked decode, and the agents' fast path (codec._fast_plan)."""
+    import msgpack
+
+    from protocol import keys
+    from protocol.codec import decode, decode_from_key, encode
+    from protocol.messages import Plan as PlanMsg
+    from protocol.messages import PlanStatus
+
+    rng = np.random.default_rng(7)
+    payload = encode(PlanMsg(sender="a1", seq=1, stamp_ns=1, t0_ns=1, degree=3,
+                             ctrl_pts_m=rng.normal(size=(6, 3)), horizon_s=3.0,
+                             r_safe_m=0.45, v_max_mps=1.73, status=PlanStatus.OK))
+    key = keys.plan_key("bench", "a1")
+    fns = {"msgpack_unpackb_us": lambda: msgpack.unpackb(payload),
+           "decode_full_us": lambda: decode(payload, PlanMsg),
+           "decode_fast_us": lambda: decode_from_key(key, payload, PlanMsg, swarm="bench")}
+    best = {k: min(timeit.timeit(f, number=n) for _ in range(rounds)) / n * 1e6
+            for k, f in fns.items()}
+    return best
+
+
 def format_planner_table(rows: list[dict[str, Any]]) -> str:
     head = ("conflicts", "step med [ms]", "step p99", "Clarabel med [ms]", "Clarabel p99",
             "CasADi/qpOASES med [ms]", "qpOASES p99", "ratio (qpOASES/Clarabel)", "solved")
@@ -219,6 +243,16 @@ def run_bench(args: argparse.Namespace) -> int:
         rows = bench_planner(n, rounds=rounds)
         results["planner"] = rows
         print(format_planner_table(rows), flush=True)
+        c = bench_codec(500 if args.quick else 2000)
+        results["codec"] = c
+        print("plan decode, 6 control points (per plan, quietest of 5; msgpack's unpacking "
+              "as the baseline)")
+        print(_table([("msgpack.unpackb [us]", "full decode [us]", "fast path [us]",
+                       "full/unpackb", "fast/unpackb"),
+                      (f"{c['msgpack_unpackb_us']:.1f}", f"{c['decode_full_us']:.1f}",
+                       f"{c['decode_fast_us']:.1f}",
+                       f"{c['decode_full_us'] / c['msgpack_unpackb_us']:.1f}x",
+                       f"{c['decode_fast_us'] / c['msgpack_unpackb_us']:.1f}x")]), flush=True)
         print()
     if "sim" in parts:
         s = bench_sim(1 if args.quick else 3)

@@ -495,10 +495,19 @@ def test_decode_accepts_bytearray_and_memoryview() -> None:
 
 
 def test_decode_plan_is_fast() -> None:
+    """The full, checked decode of a plan costs a small multiple of msgpack's own unpacking
+    of the same bytes, measured interleaved in the same run (3.9-7.8x here; an absolute
+    bound failed on a slower machine: 53 us against 50). The absolute figures are in
+    `swarm bench --only planner`."""
     payload = encode(make_plan(ctrl_pts_m=RNG.normal(size=(16, 3))))
-    n = 2000
-    best_s = min(timeit.repeat(lambda: decode(payload, Plan), number=n, repeat=5)) / n
-    assert best_s < 50e-6, f"decode(Plan) took {best_s * 1e6:.1f} us"
+    n = 1000
+    full, base = [], []
+    for _ in range(5):
+        full.append(timeit.timeit(lambda: decode(payload, Plan), number=n) / n)
+        base.append(timeit.timeit(lambda: msgpack.unpackb(payload), number=n) / n)
+    ratio = min(full) / min(base)
+    assert ratio < 20.0, (f"decode(Plan) took {min(full) * 1e6:.1f} us, {ratio:.1f}x "
+                          f"msgpack.unpackb's {min(base) * 1e6:.1f} us")
 
 
 # --------------------------------------------------------------------------- keys
