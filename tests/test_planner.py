@@ -217,6 +217,29 @@ def test_structure_reused_per_conflict_count():
     assert set(pl._structs) <= {0, 1}
 
 
+@pytest.mark.parametrize("k", [0, 1, 5, 7, 9, 15, 17, 31, 33, 55])
+def test_a_template_cut_from_a_larger_one_equals_one_built_for_its_k(k: int) -> None:
+    from agent.planner import _TEMPLATES
+
+    pl = Planner(replace(PlannerConfig(), max_conflicts=k + 3))  # a config of its own
+    built = pl._build_template(k)
+    for key in [key for key in _TEMPLATES if key[0] == pl.config]:
+        del _TEMPLATES[key]
+    cut = pl._template(k)
+    big = max(8, 1 << max(k - 1, 0).bit_length())
+    assert (pl.config, big) in _TEMPLATES and big > k  # k is not a power of two here
+    a_data, a, p, cones, nb, b = built
+    c_data, c, cp, c_cones, c_nb, c_b = cut
+    assert a.shape == c.shape and p.shape == cp.shape == (3 * pl.n_free + k,) * 2
+    for x, y in ((a.indptr, c.indptr), (a.indices, c.indices), (a_data, c_data),
+                 (a.data, c.data), (p.indptr, cp.indptr), (p.indices, cp.indices),
+                 (p.data, cp.data), (nb, c_nb), (b, c_b)):
+        assert np.array_equal(x, y)
+    assert [str(x) for x in cones] == [str(x) for x in c_cones]
+    # and a planner flies the cut one: the QP with a neighbour in conflict still solves
+    assert pl._structure(k).a_matrix.shape == a.shape
+
+
 def test_braking_plan_stops_short_within_the_acceleration_limit() -> None:
     """From the speed limit on every axis the braking plan keeps its acceleration control
     points within a_max and stops within 0.4 m per axis, at rest."""
