@@ -32,7 +32,8 @@ Latency and loss policy (see docs/architecture.md, "Delay and loss envelope"):
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -40,10 +41,12 @@ from agent.bspline import SplineBasis
 from agent.planner import NeighbourPrediction
 
 
-@dataclass(frozen=True)
-class NeighbourPlan:
+class NeighbourPlan(NamedTuple):
     """A neighbour's plan as received. ctrl [m] (n_ctrl, 3); t0 [s] plan start on the
-    receiver's clock; horizon_s, degree: its spline layout; v_max_mps: its speed bound."""
+    receiver's clock; horizon_s, degree: its spline layout; v_max_mps: its speed bound.
+
+    A named tuple, not a frozen dataclass: an agent of a 64-drone swarm makes 315 of these
+    a second, and a tuple is built in a third of the time."""
 
     sender: str
     seq: int
@@ -105,38 +108,51 @@ class NeighbourTable:
             self._run_start = t
             for e in self._entries.values():
                 if e.plan.seq < 0 and e.plan.t0 < t:
-                    e.plan = replace(e.plan, t0=t)
+                    e.plan = e.plan._replace(t0=t)
 
     def offer(self, plan: NeighbourPlan) -> bool:
         """Keep ``plan`` if it is newer than what we have; True if kept."""
+        with self._lock:
+            return self._offer(plan)
+
+    def offer_many(self, plans: list[NeighbourPlan]) -> list[NeighbourPlan]:
+        """:meth:`offer` each of ``plans`` in turn (one lock for all); the plans kept."""
+        with self._lock:
+            return [plan for plan in plans if self._offer(plan)]
+
+    def _offer(self, plan: NeighbourPlan) -> bool:  # with the lock held
         if plan.sender == self.own_id:
             return False
         if plan.seq < 0 and self._run_start is not None and plan.t0 < self._run_start:
-            plan = replace(plan, t0=self._run_start)
+            plan = plan._replace(t0=self._run_start)
         key = (plan.degree, len(plan.ctrl), plan.horizon_s)
-        with self._lock:
-            basis = self._bases.get(key)
-            if basis is None:
-                basis = self._bases[key] = SplineBasis(plan.degree, len(plan.ctrl), plan.horizon_s)
-            cur = self._entries.get(plan.sender)
-            if cur is not None and plan.seq <= cur.plan.seq:
+        basis = self._bases.get(key)
+        if basis is None:
+            basis = self._bases[key] = SplineBasis(plan.degree, len(plan.ctrl), plan.horizon_s)
+        cur = self._entries.get(plan.sender)
+        if cur is not None:
+            if plan.seq <= cur.plan.seq:
                 self.dropped_old += 1
                 return False
-            lost_at = cur.lost_at if cur is not None else None
-            hold = cur.hold if cur is not None else None
-            silent = cur.silent if cur is not None else False
-            # its liveliness vanished before anything of it arrived
-            gone_at = self._gone.pop(plan.sender, None) if cur is None else None
-            # A live plan revives a lost neighbour only if it was made after the loss: the
-            # last plans a dying agent sent can still arrive after its liveliness vanished.
-            loss = lost_at if lost_at is not None else gone_at
-            if plan.status in ("ok", "fallback", "brake") and (loss is None or plan.t0 > loss):
-                lost_at, hold, silent, gone_at = None, None, False, None
-            entry = self._entries[plan.sender] = _Entry(plan, basis, lost_at, hold, silent)
-            if gone_at is not None:  # held where this plan put it when it was lost
-                self._lose(entry, gone_at)
-            self.accepted += 1
-            return True
+            if cur.lost_at is None:  # the usual case: nothing to revive or hold
+                cur.plan, cur.basis = plan, basis
+                self.accepted += 1
+                return True
+        lost_at = cur.lost_at if cur is not None else None
+        hold = cur.hold if cur is not None else None
+        silent = cur.silent if cur is not None else False
+        # its liveliness vanished before anything of it arrived
+        gone_at = self._gone.pop(plan.sender, None) if cur is None else None
+        # A live plan revives a lost neighbour only if it was made after the loss: the
+        # last plans a dying agent sent can still arrive after its liveliness vanished.
+        loss = lost_at if lost_at is not None else gone_at
+        if plan.status in ("ok", "fallback", "brake") and (loss is None or plan.t0 > loss):
+            lost_at, hold, silent, gone_at = None, None, False, None
+        entry = self._entries[plan.sender] = _Entry(plan, basis, lost_at, hold, silent)
+        if gone_at is not None:  # held where this plan put it when it was lost
+            self._lose(entry, gone_at)
+        self.accepted += 1
+        return True
 
     def mark_lost(self, sender: str, now: float) -> None:
         """``sender``'s liveliness vanished at ``now`` [s]: hold it where it was predicted."""

@@ -110,6 +110,12 @@ class _Sink:
             self.last[plan.sender] = plan
         return kept
 
+    def offer_many(self, plans: list[NeighbourPlan]) -> list[NeighbourPlan]:
+        kept = self.table.offer_many(plans)
+        for plan in kept:
+            self.last[plan.sender] = plan
+        return kept
+
     def mark_lost(self, sender: str, now: float) -> None:
         self.table.mark_lost(sender, now)
         self.lost_at.setdefault(sender, now)

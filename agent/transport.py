@@ -30,6 +30,10 @@ class NeighbourSink(Protocol):
     def offer(self, plan: NeighbourPlan) -> bool:
         """A neighbour's plan arrived; True if it was newer than the one held."""
 
+    def offer_many(self, plans: list[NeighbourPlan]) -> list[NeighbourPlan]:
+        """Several plans arrived together (a batch): :meth:`offer` each in turn; returns
+        the plans kept."""
+
     def mark_lost(self, sender: str, now: float) -> None:
         """``sender``'s liveliness vanished at ``now`` [s, shared clock]."""
 

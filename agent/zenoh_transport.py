@@ -206,8 +206,10 @@ class ZenohTransport:
             return
         for key, payload in batch.raw:  # what the router could not decode: count it here
             self._on_keyed_plan(key, payload)
-        for plan in neighbour_plans_from_batch(batch):
-            self._take(plan)
+        sink, now = self._sink, self.clock()
+        plans = [p for p in neighbour_plans_from_batch(batch) if self._admit(p, now)]
+        if plans and sink is not None:
+            sink.offer_many(plans)
 
     def _on_datagram(self, data: bytes) -> None:
         try:
@@ -240,23 +242,27 @@ class ZenohTransport:
         self._take(neighbour_plan_from_wire(msg))
 
     def _take(self, plan: NeighbourPlan) -> None:
-        """A neighbour's valid plan, however it came: dropped if it starts too far in the
-        future or the past, else offered to the neighbour table."""
+        """A neighbour's valid plan, however it came: offered to the neighbour table if
+        :meth:`_admit` lets it in."""
+        sink = self._sink
+        if self._admit(plan, self.clock()) and sink is not None:
+            sink.offer(plan)
+
+    def _admit(self, plan: NeighbourPlan, now: float) -> bool:
+        """False for our own plan and (counted as dropped) one that starts too far in the
+        future or the past; else True, and the plan counts as heard at ``now``."""
         if plan.sender == self.agent_id:
-            return
-        now = self.clock()
+            return False
         if plan.t0 > now + MAX_FUTURE_S:
             self.drops.drop("future", f"{plan.sender}: plan starts {plan.t0 - now:.1f} s ahead")
-            return
+            return False
         if plan.t0 < now - MAX_PAST_S:
             self.drops.drop("stale", f"{plan.sender}: plan started {now - plan.t0:.1f} s ago")
-            return
+            return False
         self.received_plans += 1
         self.last_rx = now
         self._planned.add(plan.sender)
-        sink = self._sink
-        if sink is not None:
-            sink.offer(plan)
+        return True
 
     def _on_mission(self, sample: zenoh.Sample) -> None:
         self.last_rx = self.clock()  # the coordinator is heard (radio health; not decoded)

@@ -34,6 +34,7 @@ would. At most :data:`MAX_BATCH_PLANS` plans and as many raw entries per batch.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -151,6 +152,30 @@ def _floats(obj: dict[str, Any], name: str, n: int) -> np.ndarray:
     return np.frombuffer(data, dtype=_F8)
 
 
+def _within(values: list[float], lo: float, hi: float) -> bool:
+    """lo < every value <= hi, none NaN (on a list: for a batch's few plans, three numpy
+    reductions cost more than the Python builtins)."""
+    return not values or (all(map(math.isfinite, values)) and lo < min(values)
+                          and max(values) <= hi)
+
+
+_CHECKED_IDS: set[str] = set()  # sender ids that matched keys.ID_PATTERN (the same few
+# dozen come in every batch); bounded, so a flood of made-up ids cannot grow it for ever
+_CHECKED_IDS_MAX = 65536
+
+
+def _valid_ids(senders: list[Any]) -> bool:
+    if not set(map(type, senders)) <= _STR:
+        return False
+    if _CHECKED_IDS.issuperset(senders):
+        return True
+    if not all(map(keys.ID_PATTERN.fullmatch, senders)):
+        return False
+    if len(_CHECKED_IDS) < _CHECKED_IDS_MAX:
+        _CHECKED_IDS.update(senders)
+    return True
+
+
 def unpack_batch(payload: Any) -> PlanBatch:
     """The checked contents of a batch: every plan's fields obey the rules of the
     :class:`~protocol.messages.Plan` field they carry (ints in [0, 2**63), a known
@@ -177,7 +202,7 @@ def unpack_batch(payload: Any) -> PlanBatch:
     for name in _LISTS:
         if type(obj[name]) is not list or len(obj[name]) != n:
             raise ProtocolError(f"plan batch: {name} must be a list as long as sender")
-    if not (set(map(type, senders)) <= _STR and all(map(keys.ID_PATTERN.fullmatch, senders))):
+    if not _valid_ids(senders):
         raise _bad("sender", senders,
                    lambda s: type(s) is str and keys.ID_PATTERN.fullmatch(s) is not None,
                    "not an agent id")
@@ -195,11 +220,11 @@ def unpack_batch(payload: Any) -> PlanBatch:
         raise _bad("status", status, lambda x: type(x) is str and x in _STATUSES,
                    f"not one of {', '.join(sorted(_STATUSES))}")
     horizon, r_safe, v_max = (_floats(obj, name, n) for name in _FLOATS)
-    if not ((horizon > 0.0) & (horizon <= MAX_HORIZON_S)).all():
+    if not _within(horizon.tolist(), 0.0, MAX_HORIZON_S):
         raise _bad("horizon_s", horizon.tolist(), lambda x: 0.0 < x <= MAX_HORIZON_S,
                    f"outside (0, {MAX_HORIZON_S:g}]")
     for name, arr in (("r_safe_m", r_safe), ("v_max_mps", v_max)):
-        if not ((arr > 0.0) & (arr < np.inf)).all():
+        if not _within(arr.tolist(), 0.0, math.inf):
             raise _bad(name, arr.tolist(), lambda x: 0.0 < x < np.inf, "must be finite and > 0")
     ctrl = _floats(obj, "ctrl_pts_m", 3 * sum(n_ctrl)).reshape(-1, 3)
     if not np.isfinite(ctrl).all():

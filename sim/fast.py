@@ -13,7 +13,7 @@ from __future__ import annotations
 import heapq
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -161,10 +161,9 @@ def simulate(
     for i in range(n):
         for j in range(n):
             if j != i:
-                tables[i].offer(replace(start_obstacle(ids[j], starts[j], 0.0, alive=True,
-                                                       n_ctrl=cfg.n_ctrl),
-                                        horizon_s=cfg.horizon_s, degree=cfg.degree,
-                                        v_max_mps=v_norm))
+                tables[i].offer(start_obstacle(ids[j], starts[j], 0.0, alive=True,
+                                               n_ctrl=cfg.n_ctrl)._replace(
+                    horizon_s=cfg.horizon_s, degree=cfg.degree, v_max_mps=v_norm))
     qp_ms: list[list[float]] = [[] for _ in range(n)]
     step_ms: list[list[float]] = [[] for _ in range(n)]
     max_slack = 0.0

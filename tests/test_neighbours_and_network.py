@@ -214,3 +214,33 @@ def test_the_committed_error_is_the_sum_over_the_replans_since_the_plan() -> Non
             for a in ages]
     assert np.allclose(table._committed_errors(ages), want, rtol=1e-12, atol=1e-15)
     assert table._committed_errors(ages)[:3].tolist() == [0.0, 0.0, 0.0]  # no replan yet
+
+
+def test_offering_plans_together_keeps_what_offering_them_one_by_one_keeps() -> None:
+    """offer_many (a batch's plans under one lock, the usual newer plan stored in place) ends
+    in the same table as offer in turn: old and duplicate plans dropped, our own echo
+    ignored, a lost neighbour held until a plan made after its loss revives it."""
+    rng = np.random.default_rng(3)
+    one, many = NeighbourTable("me"), NeighbourTable("me")
+    seqs = {"j": 0, "k": 0}
+    for step in range(40):
+        t = 0.2 * step
+        batch = []
+        for sender in ("j", "k", "me", "j"):  # "j" twice: the second is a duplicate
+            seq = seqs.get(sender, 0) + int(rng.integers(-1, 3))
+            seqs[sender] = max(seqs.get(sender, 0), seq)
+            batch.append(line_plan(sender, seq, t - 0.1 * rng.random(), rng.normal(size=3),
+                                   rng.normal(size=3)))
+        kept = [p for p in batch if one.offer(p)]
+        assert many.offer_many(batch) == kept
+        if step in (10, 25):
+            one.mark_lost("k", t)
+            many.mark_lost("k", t)
+        if step == 30:
+            one.mark_alive("j")
+            many.mark_alive("j")
+        assert (one.accepted, one.dropped_old) == (many.accepted, many.dropped_old)
+        for a, b in zip(one.predictions(t, SAMPLES), many.predictions(t, SAMPLES), strict=True):
+            assert (a.id, a.extra_m, a.cooperative) == (b.id, b.extra_m, b.cooperative)
+            assert np.array_equal(a.positions, b.positions)
+    assert one.dropped_old > 5 and one.accepted > 40

@@ -61,8 +61,8 @@ def test_batch_round_trip_gives_the_same_plans_and_neighbour_plans_as_direct_one
     assert not batch.ctrl_pts_m.flags.writeable
     for got, msg in zip(neighbour_plans_from_batch(batch), plans, strict=True):
         want = neighbour_plan_from_wire(msg)
-        assert {k: v for k, v in vars(got).items() if k != "ctrl"} == \
-            {k: v for k, v in vars(want).items() if k != "ctrl"}
+        assert got._replace(ctrl=None) == want._replace(ctrl=None)
+        assert [type(x) for x in got] == [type(x) for x in want]
         assert np.array_equal(got.ctrl, want.ctrl) and got.ctrl.dtype == np.float64
         assert not got.ctrl.flags.writeable
     empty = unpack_batch(pack_batch([]))
