@@ -18,7 +18,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import clarabel
 import numpy as np
@@ -150,13 +150,14 @@ class PlannerConfig:
             raise PlannerError(f"degree {self.degree} with n_ctrl {self.n_ctrl} is not supported")
 
 
-@dataclass(frozen=True)
-class NeighbourPrediction:
+class NeighbourPrediction(NamedTuple):
     """What agent i knows of neighbour j, at the planner's sample times.
 
     positions: predicted positions [m], shape (n_samples + 1, 3), at now + s*h, s = 0..Np.
     extra_m: uncertainty of that prediction (stale plan) [m], taken wholly by i.
     cooperative: False for a neighbour that no longer plans (lost, landed): a fixed obstacle.
+
+    A named tuple (like agent.neighbours.NeighbourPlan): each period makes one per neighbour.
     """
 
     id: str

@@ -325,7 +325,7 @@ class AgentRuntime:
         lost_ids |= {k for k, v in list(self._sink.last.items()) if v.status == "lost"
                      and v.seq >= 0}
         preds = [
-            replace(p, extra_m=p.extra_m + self.config.lost_extra_m)
+            p._replace(extra_m=p.extra_m + self.config.lost_extra_m)
             if not p.cooperative and p.id in lost_ids else p
             for p in preds
         ]
