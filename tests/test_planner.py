@@ -217,11 +217,14 @@ def test_structure_reused_per_conflict_count():
     assert set(pl._structs) <= {0, 1}
 
 
-@pytest.mark.parametrize("k", [0, 1, 5, 7, 9, 15, 17, 31, 33, 55])
-def test_a_template_cut_from_a_larger_one_equals_one_built_for_its_k(k: int) -> None:
+@pytest.mark.parametrize(("k", "layout"), [
+    *((k, {}) for k in (0, 1, 5, 7, 9, 15, 17, 31, 33, 55)),
+    (9, {"commit_accel": 0.0}), (20, {"n_ctrl": 8}), (3, {"n_ctrl": 5, "commit_accel": 0.0})])
+def test_a_template_cut_from_a_larger_one_equals_one_built_for_its_k(
+        k: int, layout: dict[str, float]) -> None:
     from agent.planner import _TEMPLATES
 
-    pl = Planner(replace(PlannerConfig(), max_conflicts=k + 3))  # a config of its own
+    pl = Planner(replace(PlannerConfig(), max_conflicts=k + 3, **layout))  # a config of its own
     built = pl._build_template(k)
     for key in [key for key in _TEMPLATES if key[0] == pl.config]:
         del _TEMPLATES[key]
