@@ -350,18 +350,6 @@ class Planner:
         self._structs[k] = st
         return st
 
-    def prepare(self, k_max: int) -> bool:
-        """Build the QP structure (template and Clarabel solver) of the smallest conflict
-        count up to ``k_max`` (and ``max_conflicts``) not built yet; False if all are. A
-        drone in a dense swarm meets a new count every few periods, most of them as the
-        swarm is densest, and the first meeting costs about 1 ms (27 counts per drone in
-        antipodal:64): the agent builds them in its idle time before the run starts."""
-        for k in range(min(k_max, self.config.max_conflicts) + 1):
-            if k not in self._structs:
-                self._structure(k)
-                return True
-        return False
-
     def _template(self, k: int) -> tuple:  # type: ignore[type-arg]
         """The QP's fixed parts for ``k`` conflicts (see :meth:`_build_template`), cut from
         the template for the next power of two (at least :data:`TEMPLATE_MIN_K`), which is

@@ -59,9 +59,6 @@ from protocol.messages import Command, Mission, Plan, PlanStatus, Telemetry
 __all__ = ["AgentRuntime", "RuntimeConfig", "StepReport"]
 
 log = logging.getLogger("agent")
-# Before the run starts the agent builds the planner's QP structures in the idle time of its
-# periods (Planner.prepare), one at a time, and only while this much of a period is left [s].
-PREPARE_SLACK_S = 0.02
 
 Clock = Callable[[], float]
 Sleep = Callable[[float], Awaitable[None]]
@@ -190,10 +187,6 @@ class AgentRuntime:
                 deadline += h
                 continue
             if now < deadline:
-                if (deadline - now > PREPARE_SLACK_S and not self.flying()
-                        and self.planner.prepare(len(self.table.ids()))):
-                    await self.sleep(0.0)  # one QP structure built: let other tasks run
-                    continue
                 await self.sleep(deadline - now)
                 continue
             self.step(now)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -156,32 +155,6 @@ def test_waits_for_start_then_flies_to_the_goal_and_reports_arrival() -> None:
     tr.command = Command.STOP
     run_for(rt, clock, 0.4)
     assert tr.plans[-1].status == PlanStatus.HOLD
-
-
-def test_before_the_start_idle_time_builds_a_qp_structure_per_possible_conflict_count() -> None:
-    """Waiting for the start, the agent builds the planner's structures for 0..(neighbours
-    in its table) conflicts in the idle time of its periods; once flying it builds none."""
-    rt, _veh, tr, clock = make(goal=(1.0, 0.0, 1.0))
-    for j in range(5):  # five neighbours far away: no conflict, no structure of its own
-        rt._sink.offer(neighbour(f"n{j}", 0, clock(), [10.0 + j, 10.0, 1.0]))
-    run_for(rt, clock, 0.6)
-    assert set(rt.planner._structs) == set(range(6))
-    assert rt.missed_periods == 0 and rt.periods == 3
-    tr.command = Command.START
-    for j in range(5, 9):
-        rt._sink.offer(neighbour(f"n{j}", 0, clock(), [10.0 + j, 10.0, 1.0]))
-    run_for(rt, clock, 0.6)
-    assert set(rt.planner._structs) == set(range(6))  # flying: nothing more in idle time
-    assert not rt.planner.prepare(3) and rt.planner.prepare(7)
-    assert set(rt.planner._structs) == set(range(7))
-
-
-def test_prepare_stops_at_the_planners_conflict_cap() -> None:
-    pl = Planner(replace(PlannerConfig(), max_conflicts=2))
-    built = 0
-    while pl.prepare(10):
-        built += 1
-    assert built == 3 and set(pl._structs) == {0, 1, 2}
 
 
 def test_deadlines_are_absolute_and_late_periods_are_counted() -> None:
