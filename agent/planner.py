@@ -311,6 +311,7 @@ class Planner:
         self._progress: deque[tuple[float, float]] = deque()
         self._deadlock_until = -math.inf
         self._deadlock_level = 0  # detections in a row without progress in between
+        self._progress_goal: tuple[float, ...] = ()  # the goal the progress is measured to
         self.prev_plan: Plan | None = None
         self._own_offset = math.nan
         self._own_basis = np.zeros((len(self.sample_times), n))
@@ -523,7 +524,7 @@ class Planner:
         own = self.own_prediction(now, position)
         track_p = np.abs(position - own[0])  # tracking error against the previous plan
         own[0] = position
-        deadlock = self._update_deadlock(now, float(np.linalg.norm(goal - position)))
+        deadlock = self._update_deadlock(now, goal, float(np.linalg.norm(goal - position)))
         tilt = math.radians(cfg.tilt_deg)
         target = self._deadlock_target(position, goal) if deadlock else goal
         r_plan = cfg.r_plan
@@ -707,15 +708,29 @@ class Planner:
                          else self._lb[2] + cfg.deadlock_climb_m)
         return np.clip(target, self._lb, self._ub)
 
-    def _update_deadlock(self, now: float, dist: float) -> bool:
+    def _update_deadlock(self, now: float, goal: np.ndarray, dist: float) -> bool:
         cfg = self.config
+        key = tuple(goal.tolist())
+        if key != self._progress_goal:
+            # a new goal (the first, or a mission's; or the hold before the run gives way to
+            # the goal): progress toward the old one says nothing, and neither does its stall
+            self._progress_goal = key
+            self._progress.clear()
+            self._deadlock_until = -math.inf
+            self._deadlock_level = 0
         self._progress.append((now, dist))
-        while self._progress and self._progress[0][0] < now - cfg.deadlock_window_s:
+        # Keep the newest entry at least a window old: the planning instants of a live
+        # agent (measured state stamps) are never exact multiples of h, so dropping every
+        # entry older than the window would leave less than a whole window, always, and the
+        # agent would never see itself stalled (the Zenoh swarm's agents never did, before
+        # session 12: docs/architecture.md, "Deadlock").
+        edge = now - cfg.deadlock_window_s + 1e-9
+        while len(self._progress) > 1 and self._progress[1][0] <= edge:
             self._progress.popleft()
         if now < self._deadlock_until:
             return True
         t0, d0 = self._progress[0]
-        whole_window = now - t0 >= cfg.deadlock_window_s - 1e-9
+        whole_window = t0 <= edge
         stalled = whole_window and d0 - dist < cfg.deadlock_progress_m and dist > cfg.r_plan
         if stalled:
             self._deadlock_until = now + cfg.deadlock_hold_s

@@ -29,14 +29,14 @@ RING = Path(__file__).parent / "data" / "jam-64-ring.toml"
 
 
 @pytest.mark.slow
-def test_a_drone_stuck_at_the_goal_ring_escapes_only_with_escalation() -> None:
+def test_a_drone_stuck_at_the_goal_ring_escapes() -> None:
     """tests/data/jam-64-ring.toml: a perturbed jam-64 where one drone ends up pressed
     against the ring of drones hovering at their goals, and the right-hand rule pushes it
-    further into them. Without escalation it stays stuck (62/64 in 60 s); with it (right
+    further into them. Without escalation it stayed stuck (62/64 in 60 s) until session 12
+    changed when a stall is detected (a whole window, also at unaligned planning instants);
+    since then the right-hand rule alone gets it out too, in 23.3 s. With escalation (right
     again, left, left and over/under, ...) every drone arrives."""
     sc = resolve_scenario(str(RING))
-    plain = simulate(sc, planner_overrides={"deadlock_escalate": False})
-    assert plain.arrived < 64 and not plain.success
     r = simulate(sc)
     assert r.arrived == 64 and r.success
     assert r.termination_time_s is not None and r.termination_time_s < 40.0

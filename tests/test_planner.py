@@ -192,6 +192,44 @@ def test_a_deadlock_that_persists_escalates_right_left_over():
         Planner(replace(cfg, deadlock_climb_m=1.5))  # more than half the box's height
 
 
+def test_deadlock_detected_at_unaligned_planning_instants():
+    """A live agent plans at its measured state's stamp, never at exact multiples of h:
+    here 0-30 ms after each period's start, with one period missed. Held in place, it is
+    still found stalled once a whole window has passed, and again and again (before session
+    12 the window never counted as whole here, and a live agent never saw a deadlock)."""
+    cfg = PlannerConfig()
+    pl = Planner(cfg)
+    pos, goal = np.array([0.0, 0.0, 1.0]), np.array([1.5, 0.0, 1.0])
+    rng = np.random.default_rng(3)
+    times = [k * cfg.h + float(rng.uniform(0.0, 0.03)) for k in range(66) if k != 17]
+    detected = []
+    for t in times:
+        level = pl._deadlock_level
+        pl.plan(pos, np.zeros(3), goal, [], t)
+        if pl._deadlock_level != level:
+            detected.append(t)
+    # a whole window after the start, then a whole window after the first instant past
+    # each detection (2.2 s apart at exact multiples of h, as in the test above)
+    assert len(detected) == 5, detected
+    assert 2.0 <= detected[0] <= 2.0 + cfg.h + 0.03
+    gaps = np.diff(detected)
+    assert np.all((gaps >= 2.0 + cfg.h - 0.03) & (gaps <= 2.0 + 2 * cfg.h + 0.03)), gaps
+
+
+def test_a_new_goal_restarts_the_progress_window():
+    """Holding its start (the goal is where it is) and then given a goal 3 m away, an agent
+    has made no progress toward that goal yet, and is not stalled: the window restarts at
+    the new goal. Held there for a whole window, it is."""
+    cfg = PlannerConfig()
+    pl = Planner(cfg)
+    pos = np.array([0.0, 0.0, 1.0])
+    for k in range(20):  # 4 s of holding
+        assert not pl.plan(pos, np.zeros(3), pos, [], k * cfg.h).deadlock
+    goal = np.array([3.0, 0.0, 1.0])
+    flags = [pl.plan(pos, np.zeros(3), goal, [], (20 + k) * cfg.h).deadlock for k in range(12)]
+    assert flags.index(True) == 10  # after a whole window (2 s) toward the new goal
+
+
 def test_progress_resets_the_escalation():
     """Two stalls, then a window of progress toward the goal: the next stall starts again
     with the right-hand rule."""
