@@ -312,6 +312,7 @@ class Planner:
         self._deadlock_until = -math.inf
         self._deadlock_level = 0  # detections in a row without progress in between
         self._progress_goal: tuple[float, ...] = ()  # the goal the progress is measured to
+        self.deadlocks = 0  # stalls detected so far (each starts an escape)
         self.prev_plan: Plan | None = None
         self._own_offset = math.nan
         self._own_basis = np.zeros((len(self.sample_times), n))
@@ -735,6 +736,7 @@ class Planner:
         if stalled:
             self._deadlock_until = now + cfg.deadlock_hold_s
             self._deadlock_level += 1
+            self.deadlocks += 1
             self._progress.clear()
         elif whole_window:
             self._deadlock_level = 0  # a whole window with progress (or at the goal)

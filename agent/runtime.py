@@ -283,7 +283,8 @@ class AgentRuntime:
             step_ms=0.0, status=str(PlanStatus.LOST), slack_max=0.0, conflicts=0,
             neighbours=0, oldest_plan_age_s=0.0, missed_periods=self.missed_periods,
             invalid_dropped=self.transport.invalid_dropped(), arrived=False,
-            goal_m=goal if goal is not None else self._lost_point, blocked_by="")
+            goal_m=goal if goal is not None else self._lost_point, blocked_by="",
+            deadlocks=self.planner.deadlocks)
         self.telemetry_seq += 1
         self.transport.publish_telemetry(tel)
 
@@ -387,6 +388,7 @@ class AgentRuntime:
             missed_periods=self.missed_periods,
             invalid_dropped=self.transport.invalid_dropped(),
             arrived=bool(arrived), goal_m=goal, blocked_by=blocked_by,
+            deadlocks=self.planner.deadlocks,
         )
         self.telemetry_seq += 1
         self.transport.publish_telemetry(tel)

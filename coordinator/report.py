@@ -25,6 +25,8 @@ class AgentStats:
     last_seq: int = -1
     first_seq: int | None = None  # the first telemetry of the flight: its seq
     first_missed: int = 0  # and the agent's missed-period count then
+    first_deadlocks: int = 0  # and its count of detected stalls then
+    deadlocks: int = 0  # stalls its planner detected during the flight
     max_plan_age_s: float = 0.0
     invalid_dropped: int = 0
     fallbacks: int = 0
@@ -49,12 +51,14 @@ class AgentStats:
             return
         if self.first_seq is None:  # counts run from here: misses before the start don't count
             self.first_seq, self.first_missed = int(tel.seq), int(tel.missed_periods)
+            self.first_deadlocks = int(tel.deadlocks)
         self.telemetry_seen += 1
         self.periods = int(tel.seq) - self.first_seq + 1  # one telemetry per planned period
         self.last_seq = tel.seq
         self.qp_ms.append(float(tel.qp_ms))
         self.slack_max = max(self.slack_max, float(tel.slack_max))
         self.missed_periods = int(tel.missed_periods) - self.first_missed
+        self.deadlocks = int(tel.deadlocks) - self.first_deadlocks
         self.max_plan_age_s = max(self.max_plan_age_s, float(tel.oldest_plan_age_s))
         self.invalid_dropped = int(tel.invalid_dropped)
         self.fallbacks += tel.status == "fallback"
@@ -141,6 +145,7 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
             "invalid_dropped": st.invalid_dropped,
             "fallbacks": st.fallbacks,
             "brakes": st.brakes,
+            "deadlocks": st.deadlocks,
             "failsafe": aid in rec.failsafe_seen,
             "failsafe_brakes": st.failsafe_brakes,
         })
@@ -167,6 +172,7 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
         "max_slack": max((rec.agents[a].slack_max for a in rec.ids), default=0.0),
         "fallbacks": sum(p["fallbacks"] for p in per_agent),
         "brakes": sum(p["brakes"] for p in per_agent),
+        "deadlocks_resolved": sum(p["deadlocks"] for p in per_agent),
         "lost": lost,
         "blocked": blocked,
         "periods": periods,

@@ -35,6 +35,8 @@ def summary_table(report: dict[str, Any]) -> str:
         _f(paper and paper["qp_ms_mean"], ".1f"))
     add("QP solve p99 [ms]", _f(report.get("qp_ms_p99"), ".3f"), "")
     add("max slack [m]", _f(report.get("max_slack"), ".3f"), "")
+    if "deadlocks_resolved" in report:  # stalls detected, each starting an escape
+        add("deadlock escapes", str(report["deadlocks_resolved"]), "")
     if "failsafe_brakes" in report:  # swarm up: the sim braked a live agent's drone
         add("failsafe brakes", str(report["failsafe_brakes"]), "")
     add("result", "SUCCESS" if report["success"] else "FAILED", "")

@@ -421,6 +421,8 @@ class Telemetry(Message):
     :ivar arrived: True once within tolerance of the goal.
     :ivar goal_m: current goal [m; world frame], shape ``(3,)``.
     :ivar blocked_by: id of the neighbour blocking progress, or ``""``.
+    :ivar deadlocks: stalls the planner detected so far (each starts a deadlock escape),
+        ``>= 0``.
     """
 
     qp_ms: float
@@ -435,6 +437,7 @@ class Telemetry(Message):
     arrived: bool
     goal_m: np.ndarray
     blocked_by: str
+    deadlocks: int = 0
 
     _FIELDS: ClassVar[dict[str, Coercer]] = {
         "qp_ms": _float,
@@ -449,6 +452,7 @@ class Telemetry(Message):
         "arrived": _bool,
         "goal_m": _VEC3,
         "blocked_by": _id_or_empty,
+        "deadlocks": _int,
     }
 
     def _check(self) -> None:

@@ -169,7 +169,6 @@ def simulate(
     max_slack = 0.0
     fallbacks = [0] * n
     brakes = [0] * n
-    deadlocks = [0] * n
     min_d, min_pair = float("inf"), (-1, -1)
     violations = 0
     arrived_at: list[float | None] = [None] * n
@@ -195,7 +194,6 @@ def simulate(
             max_slack = max(max_slack, res.slack_max)
             fallbacks[i] += res.status == "fallback"
             brakes[i] += res.status == "brake"
-            deadlocks[i] += res.deadlock and not planners[i]._progress
             ctrl[i] = res.plan.ctrl
             since[i] = 0
             seqs[i] += 1
@@ -248,7 +246,7 @@ def simulate(
         qp_ms_mean=float(all_qp.mean()), qp_ms_p99=float(np.percentile(all_qp, 99)),
         step_ms_mean=float(all_step.mean()), step_ms_p99=float(np.percentile(all_step, 99)),
         max_slack=max_slack, fallbacks=sum(fallbacks), brakes=sum(brakes),
-        deadlocks=sum(deadlocks),
+        deadlocks=sum(p.deadlocks for p in planners),
         sim_time_s=sim_time, wall_time_s=time.perf_counter() - wall0,
         messages_sent=net.sent, messages_lost=net.lost,
         trajectories=np.array(traj), goals=goals, r_min=scenario.r_min, ids=tuple(ids),

@@ -69,7 +69,7 @@ def test_missed_periods_count_the_flight_only_and_survive_lost_telemetry() -> No
     def tel(seq: int, missed: int) -> SimpleNamespace:
         return SimpleNamespace(seq=seq, missed_periods=missed, qp_ms=0.1, slack_max=0.0,
                                oldest_plan_age_s=0.2, invalid_dropped=0, status="ok",
-                               blocked_by="", arrived=False)
+                               blocked_by="", arrived=False, deadlocks=0)
 
     st.add(tel(40, 7))  # 7 missed while starting up, before the flight
     for seq in range(41, 140, 3):  # two thirds of the telemetry lost
@@ -96,3 +96,31 @@ def test_failsafe_brakes_count_a_live_agents_entries_only() -> None:
     assert live.failsafe_brakes == 2 and dead.failsafe_brakes == 0
     assert rep["failsafe_brakes"] == 2
     assert [p["failsafe_brakes"] for p in rep["per_agent"]] == [2, 0]
+
+
+# Keys of `swarm simulate --json` a distributed run cannot give: the fast simulator's own
+# clock and wall time (a live run has elapsed_s), its network's message counts (no process
+# sees every link), and the whole planning step's time (live telemetry carries the QP time).
+SIM_ONLY_KEYS = {"sim_time_s", "wall_time_s", "messages_sent", "messages_lost",
+                 "step_ms_mean", "step_ms_p99"}
+
+
+def test_the_run_report_has_the_fast_simulators_keys() -> None:
+    """The coordinator's report carries every key of `swarm simulate --json` but those a
+    distributed run cannot know; its deadlock count comes from the agents' telemetry."""
+    from protocol.messages import Telemetry
+    from protocol.scenario import resolve_scenario
+    from sim.fast import simulate
+
+    sim_keys = set(simulate(resolve_scenario("paper-4")).report())
+    rec = _record(2)
+    for seq, count in ((4, 2), (5, 2), (9, 5)):  # the first telemetry of the flight had 2
+        rec.agents["a0"].add(Telemetry(
+            sender="a0", seq=seq, stamp_ns=1, qp_ms=0.5, step_ms=1.0, status="ok",
+            slack_max=0.0, conflicts=0, neighbours=1, oldest_plan_age_s=0.1,
+            missed_periods=0, invalid_dropped=0, arrived=False, goal_m=(1.0, 0.0, 1.0),
+            blocked_by="", deadlocks=count))
+    report = build_report(rec)
+    assert sim_keys - SIM_ONLY_KEYS <= set(report), sorted(sim_keys - set(report))
+    assert report["deadlocks_resolved"] == 3
+    assert [a["deadlocks"] for a in report["per_agent"]] == [3, 0]

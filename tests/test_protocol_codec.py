@@ -76,6 +76,7 @@ def sample_messages() -> list[Message]:
             arrived=False,
             goal_m=[4.0, 4.0, 1.5],
             blocked_by="a2",
+            deadlocks=3,
         ),
         Mission(
             **{**HDR, "sender": "coordinator"},
