@@ -33,12 +33,15 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
+from itertools import repeat
 from typing import NamedTuple
 
 import numpy as np
 
 from agent.bspline import SplineBasis
 from agent.planner import NeighbourPrediction
+
+_LIVE = frozenset(("ok", "escape", "fallback", "brake"))  # statuses of a planning agent
 
 
 class NeighbourPlan(NamedTuple):
@@ -146,7 +149,7 @@ class NeighbourTable:
         # A live plan revives a lost neighbour only if it was made after the loss: the
         # last plans a dying agent sent can still arrive after its liveliness vanished.
         loss = lost_at if lost_at is not None else gone_at
-        if plan.status in ("ok", "fallback", "brake") and (loss is None or plan.t0 > loss):
+        if plan.status in _LIVE and (loss is None or plan.t0 > loss):
             lost_at, hold, silent, gone_at = None, None, False, None
         entry = self._entries[plan.sender] = _Entry(plan, basis, lost_at, hold, silent)
         if gone_at is not None:  # held where this plan put it when it was lost
@@ -250,5 +253,7 @@ class NeighbourTable:
                 extra = np.where(start, capped, extra)
             b = basis.basis((times[None, :] - t0[:, None]).ravel()).reshape(n, len(times), -1)
             pos = np.matmul(b, np.stack([p.ctrl for p in plans]))
-            out.extend(map(NeighbourPrediction, senders, pos, extra.tolist()))
+            escaping = [p.status == "escape" for p in plans]
+            out.extend(map(NeighbourPrediction, senders, pos, extra.tolist(), repeat(True),
+                           escaping))
         return out

@@ -96,6 +96,11 @@ class PlannerConfig:
     # wall of hovering drones into that wall or the box's face (3 of 90 perturbed jams,
     # docs/architecture.md "Deadlock"); False: always the right-hand rule
     deadlock_climb_m: float = 0.1  # over/under: aim this far inside the box's top/bottom
+    yield_m: float = 0.3  # an agent within yield_m + 0.1 of its goal, with a neighbour
+    # escaping a deadlock (plan status "escape") closer than yield_radius_m, aims this far
+    # from its goal, away from it: drones at their goals never move aside otherwise, and
+    # one pushed outside a ring of them stays caged (tests/data/cage-64.toml); 0: off
+    yield_radius_m: float = 0.7
     max_conflicts: int = 64  # neighbours constrained at most (nearest conflicts first)
     commit_accel: float = 0.3  # > 0: each new plan stays, per axis, within
     # commit_offset_m + commit_accel * tau^2 / 2 (plus the tracking error it starts with) of
@@ -142,6 +147,8 @@ class PlannerConfig:
             "commit_samples": 1 <= self.commit_samples <= self.n_samples,
             "deadlock_climb_m": (0 <= self.deadlock_climb_m
                                  <= 0.5 * (self.bounds_max[2] - self.bounds_min[2])),
+            "yield_m": self.yield_m >= 0,
+            "yield_radius_m": self.yield_radius_m > 0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -156,6 +163,7 @@ class NeighbourPrediction(NamedTuple):
     positions: predicted positions [m], shape (n_samples + 1, 3), at now + s*h, s = 0..Np.
     extra_m: uncertainty of that prediction (stale plan) [m], taken wholly by i.
     cooperative: False for a neighbour that no longer plans (lost, landed): a fixed obstacle.
+    escaping: its plan was made resolving a deadlock (status ``escape``).
 
     A named tuple (like agent.neighbours.NeighbourPlan): each period makes one per neighbour.
     """
@@ -164,6 +172,7 @@ class NeighbourPrediction(NamedTuple):
     positions: np.ndarray
     extra_m: float = 0.0
     cooperative: bool = True
+    escaping: bool = False
 
 
 @dataclass(frozen=True)
@@ -313,6 +322,7 @@ class Planner:
         self._deadlock_level = 0  # detections in a row without progress in between
         self._progress_goal: tuple[float, ...] = ()  # the goal the progress is measured to
         self.deadlocks = 0  # stalls detected so far (each starts an escape)
+        self.yields = 0  # periods spent making room for an escaping neighbour
         self.prev_plan: Plan | None = None
         self._own_offset = math.nan
         self._own_basis = np.zeros((len(self.sample_times), n))
@@ -527,7 +537,12 @@ class Planner:
         own[0] = position
         deadlock = self._update_deadlock(now, goal, float(np.linalg.norm(goal - position)))
         tilt = math.radians(cfg.tilt_deg)
-        target = self._deadlock_target(position, goal) if deadlock else goal
+        if deadlock:
+            target = self._deadlock_target(position, goal)
+        elif cfg.yield_m > 0 and neighbours:
+            target = self._yield_target(position, goal, neighbours)
+        else:
+            target = goal
         r_plan = cfg.r_plan
         # Which neighbours to constrain: a predicted conflict (first sample closer than the
         # detection radius), or, not on a collision course but passing within the guard
@@ -708,6 +723,27 @@ class Planner:
             target[2] = (self._ub[2] - cfg.deadlock_climb_m if position[2] >= mid
                          else self._lb[2] + cfg.deadlock_climb_m)
         return np.clip(target, self._lb, self._ub)
+
+    def _yield_target(self, position: np.ndarray, goal: np.ndarray,
+                      neighbours: list[NeighbourPrediction]) -> np.ndarray:
+        """At (or near) its goal, with escaping neighbours close by: ``yield_m`` from the
+        goal, away from them (the mean of the unit directions), else the goal. Like the
+        deadlock target, only the tracking target moves, never a half-plane."""
+        cfg = self.config
+        if float(np.linalg.norm(position - goal)) > cfg.yield_m + 0.1:
+            return goal
+        away = np.zeros(3)
+        for nb in neighbours:
+            if nb.escaping and nb.cooperative:
+                d = position - nb.positions[0]
+                n = float(np.linalg.norm(d))
+                if 1e-6 < n < cfg.yield_radius_m:
+                    away += d / n
+        n = float(np.linalg.norm(away))
+        if n < 1e-6:
+            return goal
+        self.yields += 1
+        return np.clip(goal + cfg.yield_m * away / n, self._lb, self._ub)
 
     def _update_deadlock(self, now: float, goal: np.ndarray, dist: float) -> bool:
         cfg = self.config

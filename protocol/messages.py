@@ -80,6 +80,9 @@ class PlanStatus(StrEnum):
     """A constrained neighbour's plan is too old to plan around: braking to a stop."""
     HOLD = "hold"
     """Holding position on command."""
+    ESCAPE = "escape"
+    """Nominal plan made while resolving a deadlock (aiming beside its goal): neighbours
+    holding at their goals close by make room."""
     LANDED = "landed"
     """On the ground; not an obstacle in the air."""
     LOST = "lost"

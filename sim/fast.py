@@ -198,7 +198,8 @@ def simulate(
             since[i] = 0
             seqs[i] += 1
             msg = NeighbourPlan(ids[i], seqs[i], ts, res.plan.ctrl, cfg.horizon_s,
-                                cfg.degree, v_norm)
+                                cfg.degree, v_norm,
+                                "escape" if res.deadlock and res.status == "ok" else "ok")
             net.send(ts, others[i], msg)
         # the vehicle tracks the plan, sampled at every plant step (clamped before the
         # first plan, when the plan is a constant hover)

@@ -163,11 +163,17 @@ def test_dashboard_watches_and_steers_a_live_swarm(tmp_path: Path,
 
                 # 3. drawn positions move, and are the sim's states (same seq, same place)
                 wait_for(page, "Object.keys(window.__swarm.drawn).length === 4", 5, "4 drawn")
+                # (polled for up to 4 s: the drones start from rest, and on a loaded machine
+                # two of four had moved 0.18 m in the first second)
                 first = drawn(page)
-                page.wait_for_timeout(1000)
-                second = drawn(page)
-                moved = {a: float(np.linalg.norm(np.subtract(
-                    [second[a][c] for c in "xyz"], [first[a][c] for c in "xyz"]))) for a in IDS}
+                for _ in range(8):
+                    page.wait_for_timeout(500)
+                    second = drawn(page)
+                    moved = {a: float(np.linalg.norm(np.subtract(
+                        [second[a][c] for c in "xyz"], [first[a][c] for c in "xyz"])))
+                        for a in IDS}
+                    if sum(m > 0.2 for m in moved.values()) >= 3:
+                        break
                 assert sum(m > 0.2 for m in moved.values()) >= 3, moved
                 checked = 0
                 for _ in range(5):

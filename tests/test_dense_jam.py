@@ -41,3 +41,23 @@ def test_a_drone_stuck_at_the_goal_ring_escapes() -> None:
     assert r.arrived == 64 and r.success
     assert r.termination_time_s is not None and r.termination_time_s < 40.0
     assert r.violations == 0 and r.min_distance_m >= sc.r_min
+
+
+CAGE = Path(__file__).parent / "data" / "cage-64.toml"
+
+
+@pytest.mark.slow
+def test_a_drone_caged_outside_the_goal_ring_gets_in_when_its_neighbours_make_room() -> None:
+    """tests/data/cage-64.toml: a live 64-agent run left a24 outside the ring of drones at
+    their goals, wedged against the box's face; the ring's gaps are narrower than 2 r_plan
+    and drones at their goals never moved, so no escape got it in (63/64 arrived in 94 s;
+    in the fast simulator 63/64 in 60 s). Neighbours at their goals now make room for a
+    drone escaping a deadlock (``yield_m``): every drone arrives, well within the duration."""
+    sc = resolve_scenario(str(CAGE))
+    caged = simulate(sc, planner_overrides={"yield_m": 0.0})
+    assert caged.arrived == 63 and not caged.success
+    assert [a["id"] for a in caged.per_agent if not a["arrived"]] == ["a24"]
+    r = simulate(sc)
+    assert r.arrived == 64 and r.success
+    assert r.termination_time_s is not None and r.termination_time_s < 30.0
+    assert r.violations == 0 and r.min_distance_m >= sc.r_min

@@ -244,3 +244,17 @@ def test_offering_plans_together_keeps_what_offering_them_one_by_one_keeps() -> 
             assert (a.id, a.extra_m, a.cooperative) == (b.id, b.extra_m, b.cooperative)
             assert np.array_equal(a.positions, b.positions)
     assert one.dropped_old > 5 and one.accepted > 40
+
+
+def test_an_escaping_plan_is_a_live_plan_marked_escaping() -> None:
+    """A plan made resolving a deadlock (status ``escape``) is as live as an ``ok`` one (it
+    revives a neighbour lost before it was made) and its prediction says so."""
+    t = NeighbourTable("me")
+    t.offer(line_plan("j", 1, 0.0, [0, 0, 1], [0.5, 0, 0]))
+    t.offer(line_plan("k", 1, 0.0, [2, 0, 1], [0, 0, 0]))
+    assert [p.escaping for p in t.predictions(0.5, SAMPLES)] == [False, False]
+    t.mark_lost("j", 1.0)
+    assert t.offer(line_plan("j", 2, 1.5, [1.0, 0, 1], [0, 0, 0])._replace(status="escape"))
+    by_id = {p.id: p for p in t.predictions(1.5, SAMPLES)}
+    assert by_id["j"].cooperative and by_id["j"].escaping
+    assert not by_id["k"].escaping

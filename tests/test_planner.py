@@ -230,6 +230,42 @@ def test_a_new_goal_restarts_the_progress_window():
     assert flags.index(True) == 10  # after a whole window (2 s) toward the new goal
 
 
+def test_at_its_goal_an_agent_makes_room_for_an_escaping_neighbour():
+    """An agent holding its goal with a neighbour 0.5 m away that is escaping a deadlock
+    aims yield_m from its goal, away from it (its first plan moves that way); with the same
+    neighbour not escaping, or farther than yield_radius_m, or itself far from its goal, it
+    aims at its goal. yield_m = 0 turns it off."""
+    from agent.planner import NeighbourPrediction
+
+    cfg = PlannerConfig()
+    goal = np.array([0.0, 0.0, 1.0])
+    n_s = cfg.n_samples + 1
+
+    def nb(at, escaping):
+        return NeighbourPrediction("j", np.repeat(np.asarray(at, float)[None, :], n_s, 0),
+                                   escaping=escaping)
+
+    def target(pos, neighbour, c=cfg):
+        pl = Planner(c)
+        return pl._yield_target(np.asarray(pos, float), goal, [neighbour]), pl
+
+    t, pl = target(goal, nb([0.5, 0.0, 1.0], True))
+    assert np.allclose(t, goal + [-cfg.yield_m, 0.0, 0.0]) and pl.yields == 1
+    assert np.allclose(target(goal, nb([0.5, 0.0, 1.0], False))[0], goal)
+    assert np.allclose(target(goal, nb([cfg.yield_radius_m + 0.05, 0, 1.0], True))[0], goal)
+    far = goal + [0.0, cfg.yield_m + 0.15, 0.0]
+    assert np.allclose(target(far, nb(far + [0.5, 0, 0], True))[0], goal)
+    # through plan(): the switch, and the plan's direction
+    pl = Planner(cfg)
+    res = pl.plan(goal, np.zeros(3), goal, [nb([0.5, 0.0, 1.0], True)], 0.0)
+    assert res.plan.ctrl[-1][0] < goal[0] - 0.05  # moving away from the neighbour (-x)
+    off = Planner(replace(cfg, yield_m=0.0))
+    res = off.plan(goal, np.zeros(3), goal, [nb([0.5, 0.0, 1.0], True)], 0.0)
+    assert abs(res.plan.ctrl[-1][0] - goal[0]) < 0.02 and off.yields == 0
+    with pytest.raises(PlannerError, match="yield_radius_m"):
+        Planner(replace(cfg, yield_radius_m=0.0))
+
+
 def test_progress_resets_the_escalation():
     """Two stalls, then a window of progress toward the goal: the next stall starts again
     with the right-hand rule."""
