@@ -5,8 +5,8 @@ Each drone of jam-64 not at its goal is moved by a random step (normal, sigma ac
 up, z kept in 0.1..1.9 m; a step that would bring it within 0.33 m of another drone is drawn
 again, up to 50 times, else the drone stays). Seed -1 is jam-64 itself.
 
-    .venv/bin/python tests/data/jam_variants.py --seeds -1..88            # escalation on
-    .venv/bin/python tests/data/jam_variants.py --seeds -1..88 --plain    # right-hand rule only
+    .venv/bin/python tests/data/jam_variants.py --seeds=-1..88            # escalation on
+    .venv/bin/python tests/data/jam_variants.py --seeds=-1..88 --plain    # right-hand rule only
     .venv/bin/python tests/data/jam_variants.py --write 2 OUT.toml        # one variant's file
 """
 
