@@ -13,7 +13,7 @@ codec or the receiver's own checks (docs/protocol.md, "Validation and drop polic
 kind            payload
 ==============  =============================================================================
 random          random bytes on a plan key
-version         a valid plan re-packed with ``"v": 2``
+version         a valid plan re-packed with the next schema version
 nan / inf       a plan whose control points hold NaN / +inf
 huge            70 000 random bytes (over the 64 KiB limit) on a plan key
 huge_array      a msgpack plan with 5000 control points (135 kB: over the limit, the array cap)
@@ -52,7 +52,7 @@ import zenoh
 from protocol import keys
 from protocol.codec import decode_from_key, encode
 from protocol.errors import ProtocolError
-from protocol.messages import Plan, PlanStatus, Setpoint, Telemetry
+from protocol.messages import SCHEMA_VERSION, Plan, PlanStatus, Setpoint, Telemetry
 from protocol.session import ZenohConfig, open_session
 
 __all__ = ["PlanRecorder", "main", "round_payloads"]
@@ -62,7 +62,7 @@ PLAN_KINDS = ("random", "version", "nan", "inf", "huge", "huge_array", "shape", 
 
 
 def _plan_dict(sender: str, now_ns: int, ctrl: Any, shape: Sequence[int]) -> dict[str, Any]:
-    return {"v": 1, "type": "Plan", "sender": sender, "seq": 1, "stamp_ns": now_ns,
+    return {"v": SCHEMA_VERSION, "type": "Plan", "sender": sender, "seq": 1, "stamp_ns": now_ns,
             "ctrl_pts_m": {"shape": list(shape), "data": ctrl}, "t0_ns": now_ns,
             "horizon_s": 3.0, "degree": 3, "r_safe_m": 0.4, "v_max_mps": 1.7, "status": "ok"}
 
@@ -106,7 +106,7 @@ def round_payloads(swarm: str, ids: Sequence[str], k: int, rng: np.random.Genera
     pk = keys.plan_key(swarm, victim)
     yield "random", pk, rng.bytes(int(rng.integers(1, 200)))
     d = msgpack.unpackb(encode(_template(victim, now_ns)))
-    d["v"] = 2
+    d["v"] = SCHEMA_VERSION + 1
     yield "version", pk, msgpack.packb(d)
     yield "nan", pk, msgpack.packb(_plan_dict(victim, now_ns, [float("nan")] * 18, (6, 3)))
     yield "inf", pk, msgpack.packb(_plan_dict(victim, now_ns, [float("inf")] * 18, (6, 3)))

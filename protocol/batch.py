@@ -17,7 +17,7 @@ and sends the valid ones in columns, so that a receiver checks a whole batch wit
 vectorised tests instead of decoding N - 1 msgpack maps (at 64 agents that decoding was a
 third of an agent's period). Payload (msgpack map, version :data:`BATCH_VERSION`)::
 
-    {"v": 2,
+    {"v": 3,
      "sender": [id, ...], "seq": [int, ...], "stamp_ns": [...], "t0_ns": [...],
      "degree": [...], "n_ctrl": [...], "status": ["ok", ...],      # one item per plan
      "horizon_s": f8, "r_safe_m": f8, "v_max_mps": f8,              # float64 LE, one per plan
@@ -63,7 +63,7 @@ __all__ = ["BATCH_VERSION", "MAX_BATCH_PLANS", "PlanBatch", "PlanBatcher", "pack
 
 log = logging.getLogger(__name__)
 
-BATCH_VERSION = 2
+BATCH_VERSION = 3  # 3: a plan's status may be "escape" (schema version 2)
 MAX_BATCH_PLANS = 1024  # plans (and raw entries) per batch at most (more than any swarm here)
 MAX_BATCH_BYTES = 4 * 1024 * 1024
 PLAN_QUEUE = 16384  # plans zenoh holds between two flushes (the oldest dropped when full)

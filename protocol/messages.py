@@ -54,8 +54,10 @@ __all__ = [
     "Truth",
 ]
 
-SCHEMA_VERSION = 1
-"""The only wire schema version this code reads and writes."""
+SCHEMA_VERSION = 2
+"""The only wire schema version this code reads and writes. 2 (session 12): Telemetry has
+``deadlocks`` and a Plan's status may be ``escape``; a version-1 process would drop both as
+invalid, so mixed versions are refused by version, not field by field."""
 
 MIN_CTRL_PTS = 4
 MAX_CTRL_PTS = 32

@@ -19,7 +19,7 @@ from agent.transport import neighbour_plan_from_wire, neighbour_plans_from_batch
 from agent.zenoh_transport import ZenohTransport
 from coordinator.launcher import AGENT_STATE_HZ, agent_state_rate, batches_wanted, free_port
 from protocol import keys
-from protocol.batch import MAX_BATCH_PLANS, PlanBatcher, pack_batch, unpack_batch
+from protocol.batch import BATCH_VERSION, MAX_BATCH_PLANS, PlanBatcher, pack_batch, unpack_batch
 from protocol.codec import encode
 from protocol.errors import ProtocolError, SwarmError
 from protocol.messages import Plan
@@ -118,7 +118,7 @@ def test_a_batch_breaking_any_plan_rule_is_rejected_naming_the_field_and_plan() 
         with pytest.raises(ProtocolError, match=re.escape(named)):
             unpack_batch(data)
     frames = [
-        {"v": 1, "plans": []}, {**FRAME, "v": 3}, {**FRAME, "extra": 1},
+        {"v": 1, "plans": []}, {**FRAME, "v": BATCH_VERSION + 1}, {**FRAME, "v": 2}, {**FRAME, "extra": 1},
         {k: v for k, v in FRAME.items() if k != "status"}, {**FRAME, "seq": FRAME["seq"][:-1]},
         {**FRAME, "sender": "a1"}, {**FRAME, "horizon_s": FRAME["horizon_s"][:-1]},
         {**FRAME, "r_safe_m": [0.3] * 5}, {**FRAME, "ctrl_pts_m": FRAME["ctrl_pts_m"] + _f8([0])},

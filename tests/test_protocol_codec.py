@@ -153,7 +153,7 @@ def test_every_message_type_is_covered_by_samples() -> None:
 @pytest.mark.parametrize("msg", sample_messages(), ids=lambda m: type(m).__name__)
 def test_wire_has_version_type_and_flat_arrays(msg: Message) -> None:
     raw = wire(msg)
-    assert raw["v"] == SCHEMA_VERSION == 1
+    assert raw["v"] == SCHEMA_VERSION == 2
     assert raw["type"] == type(msg).__name__
     assert set(raw) == {"v", "type", *type(msg).FIELD_NAMES}
     for name in type(msg).ARRAY_FIELDS:
@@ -215,12 +215,12 @@ def test_error_hierarchy() -> None:
 def test_rejects_unsupported_version_with_clear_message() -> None:
     raw = wire(make_plan())
     raw["v"] = 7
-    with pytest.raises(ProtocolError, match=r"unsupported schema version 7 \(only 1\)"):
+    with pytest.raises(ProtocolError, match=r"unsupported schema version 7 \(only 2\)"):
         decode(pack(raw))
 
 
-@pytest.mark.parametrize("version", [0, 2, -1, 1.0, True, "1", None, [1]])
-def test_rejects_any_version_but_int_one(version: object) -> None:
+@pytest.mark.parametrize("version", [0, 1, 3, -1, 2.0, True, "2", None, [2]])
+def test_rejects_any_version_but_the_current_int(version: object) -> None:
     raw = wire(make_plan())
     raw["v"] = version
     with pytest.raises(ProtocolError, match="schema version"):

@@ -13,7 +13,16 @@ from hypothesis import strategies as st
 from protocol import codec
 from protocol.codec import decode, decode_from_key, encode
 from protocol.errors import ProtocolError
-from protocol.messages import MESSAGE_TYPES, Message, Mission, Plan, RunStatus, State, Truth
+from protocol.messages import (
+    MESSAGE_TYPES,
+    SCHEMA_VERSION,
+    Message,
+    Mission,
+    Plan,
+    RunStatus,
+    State,
+    Truth,
+)
 
 FUZZ = settings(
     max_examples=400,
@@ -160,7 +169,7 @@ def test_arbitrary_msgpack_values(obj: Any) -> None:
     st.dictionaries(st.one_of(field_names, st.text(max_size=12)), values, max_size=10),
 )
 def test_random_maps_with_valid_header(tag: str, body: dict[str, Any]) -> None:
-    check(msgpack.packb({**body, "v": 1, "type": tag}, use_bin_type=True))
+    check(msgpack.packb({**body, "v": SCHEMA_VERSION, "type": tag}, use_bin_type=True))
 
 
 @st.composite

@@ -24,7 +24,7 @@ from swarm_helpers import leftover_pids
 from coordinator.launcher import ROOT, Swarm
 from protocol import keys
 from protocol.codec import encode
-from protocol.messages import Plan, PlanStatus, Setpoint, Telemetry
+from protocol.messages import SCHEMA_VERSION, Plan, PlanStatus, Setpoint, Telemetry
 from protocol.session import ZenohConfig
 
 SPEC = "paper-4"
@@ -132,7 +132,7 @@ def test_hostile_publisher_changes_nothing_but_drop_counters(tmp_path: Path) -> 
     spoofed_plan = encode(good)  # sender a2, sent on a1's key
     spoofed_sp = encode(Setpoint(sender="a1", seq=1, stamp_ns=1, position_m=(1.7, 1.7, 1.9),
                                  velocity_m_s=(0, 0, 0), accel_m_s2=(0, 0, 0)))
-    nan_plan = _raw({"v": 1, "type": "Plan", "sender": "a1", "seq": 1, "stamp_ns": 1,
+    nan_plan = _raw({"v": SCHEMA_VERSION, "type": "Plan", "sender": "a1", "seq": 1, "stamp_ns": 1,
                      "ctrl_pts_m": {"shape": [6, 3], "data": [float("nan")] * 18},
                      "t0_ns": 1, "horizon_s": 3.0, "degree": 3, "r_safe_m": 0.4,
                      "v_max_mps": 1.7, "status": "ok"})
