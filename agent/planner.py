@@ -206,6 +206,13 @@ class PlanResult:
     deadlock: bool
     conflict_ids: tuple[str, ...] = ()
 
+    @property
+    def flown_status(self) -> str:
+        """The status a flying agent's plan carries on the wire (protocol PlanStatus):
+        ``escape`` for a solved plan made resolving a deadlock (neighbours at their goals
+        make room), else ``status``. Shared by the agent and the fast simulator."""
+        return "escape" if self.deadlock and self.status == PlanStatus.OK else str(self.status)
+
 
 BRAKE_SPEED_WEIGHT = 12.0  # braking plan: weight of sampled speed against acceleration; the
 # largest that keeps its acceleration control points within 2 m/s^2 from 1 m/s per axis

@@ -357,8 +357,7 @@ class AgentRuntime:
         elif result.status != "ok":
             status = PlanStatus.FALLBACK
         else:
-            status = ((PlanStatus.ESCAPE if result.deadlock else PlanStatus.OK) if flying
-                      else PlanStatus.HOLD)
+            status = PlanStatus(result.flown_status) if flying else PlanStatus.HOLD
         now_ns = max(0, round(now * 1e9))
         plan_msg = Plan(
             sender=self.config.agent_id, seq=self.plan_seq, stamp_ns=now_ns,

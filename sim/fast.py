@@ -198,8 +198,7 @@ def simulate(
             since[i] = 0
             seqs[i] += 1
             msg = NeighbourPlan(ids[i], seqs[i], ts, res.plan.ctrl, cfg.horizon_s,
-                                cfg.degree, v_norm,
-                                "escape" if res.deadlock and res.status == "ok" else "ok")
+                                cfg.degree, v_norm, res.flown_status)
             net.send(ts, others[i], msg)
         # the vehicle tracks the plan, sampled at every plant step (clamped before the
         # first plan, when the plan is a constant hover)

@@ -149,10 +149,13 @@ def test_deadlock_detected_and_target_moves_right():
     # an agent held in place far from its goal: no progress for longer than the window
     pos, goal = np.array([0.0, 0.0, 1.0]), np.array([1.5, 0.0, 1.0])
     flags = []
+    statuses = set()
     for k in range(20):
         res = pl.plan(pos, np.zeros(3), goal, [], k * cfg.h)
         flags.append(res.deadlock)
+        statuses.add((res.deadlock, res.flown_status))
     assert any(flags)
+    assert statuses == {(False, "ok"), (True, "escape")}  # what its plans carry on the wire
     target = pl._deadlock_target(pos, goal)
     assert target[1] < goal[1]  # to the right of +x is -y
 
