@@ -92,9 +92,8 @@ def test_sigkill_agent_midflight_leaves_others_safe_and_arriving(tmp_path: Path)
 
 
 def test_dead_drone_on_a_goal_is_reported_as_blocking_not_as_a_failure(tmp_path: Path) -> None:
-    """a0 dies hovering at its start, which is a2's goal: a2 reports blocked_by a0 (and its
-    planner detects the stall), the others arrive, and the run counts as a success with a2
-    blocked."""
+    """a0 dies hovering at its start, which is a2's goal: a2 reports blocked_by a0, the
+    others arrive, and the run counts as a success with a2 blocked."""
     report_path = tmp_path / "r.json"
     with Swarm(new_id(), log_dir=tmp_path / "logs") as swarm:
         coord = start_base(swarm, report_path, ["--start-with", "a1,a2,a3"])
@@ -108,9 +107,9 @@ def test_dead_drone_on_a_goal_is_reported_as_blocking_not_as_a_failure(tmp_path:
     assert report["lost"] == ["a0"] and report["blocked"] == ["a2"]
     blocked = next(a for a in report["per_agent"] if a["id"] == "a2")
     assert blocked["blocked_by"] == "a0" and not blocked["arrived"]
-    # stalled behind the dead drone, its planner saw the stall and tried an escape (live
-    # agents plan at state stamps; before session 12 they never detected one: 0 here)
-    assert blocked["deadlocks"] >= 1 and report["deadlocks_resolved"] >= blocked["deadlocks"]
+    # (its deadlock count is not asserted: the run ends once a2 is reported blocked, which
+    # can come before it has stood still for a whole 2 s stall window; 0 in one of 4 runs)
+    assert report["deadlocks_resolved"] == sum(a["deadlocks"] for a in report["per_agent"])
     assert report["arrived"] == 2  # a1 and a3
     assert report["violations"] == 0 and report["min_distance_m"] >= R_MIN
     assert rc == 0 and report["success"], report["message"]
