@@ -85,7 +85,8 @@ class PlannerConfig:
     # approach (fast), or between the "current" positions (slower, safe in dense swarms)
     tilt_deg: float = 20.0  # right-hand rule: every agent rotates every Voronoi normal by
     # this about +z; the same angle everywhere keeps each pair's half-planes parallel
-    deadlock_window_s: float = 2.0  # no progress over this long, in conflict: deadlock
+    deadlock_window_s: float = 2.0  # no progress over this long (planning all along), with a
+    # neighbour constrained: deadlock
     deadlock_progress_m: float = 0.05  # "progress" is getting this much closer to the goal
     deadlock_offset_m: float = 1.2  # while resolving, aim this far to the right of the goal
     # (0.6 m left 33 of 64 drones jammed in the centre: tests/data/jam-64.toml)
@@ -542,14 +543,7 @@ class Planner:
         own = self.own_prediction(now, position)
         track_p = np.abs(position - own[0])  # tracking error against the previous plan
         own[0] = position
-        deadlock = self._update_deadlock(now, goal, float(np.linalg.norm(goal - position)))
         tilt = math.radians(cfg.tilt_deg)
-        if deadlock:
-            target = self._deadlock_target(position, goal)
-        elif cfg.yield_m > 0 and neighbours:
-            target = self._yield_target(position, goal, neighbours)
-        else:
-            target = goal
         r_plan = cfg.r_plan
         # Which neighbours to constrain: a predicted conflict (first sample closer than the
         # detection radius), or, not on a collision course but passing within the guard
@@ -567,12 +561,21 @@ class Planner:
                 guard_at_current=cfg.guard_face == "current")
             k = len(sel)
             conflict_ids = tuple(neighbours[j].id for j in sel)
-            if any(neighbours[j].extra_m > cfg.brake_extra_m for j in sel):
-                # Too uncertain to plan around (a partition, a stalled link): stop, and let
-                # the neighbours, who see this braking plan, keep clear. Both sides of a
-                # partition stop; a one-sided stall leaves the other side flying around us.
-                return self.brake(position, velocity, now, conflicts=k, deadlock=deadlock,
-                                  conflict_ids=conflict_ids, t_start=t_start)
+        # a stall is a deadlock only with a neighbour in the way (one constrained)
+        deadlock = self._update_deadlock(now, goal, float(np.linalg.norm(goal - position)),
+                                         k > 0)
+        if deadlock:
+            target = self._deadlock_target(position, goal)
+        elif cfg.yield_m > 0 and neighbours:
+            target = self._yield_target(position, goal, neighbours)
+        else:
+            target = goal
+        if k and any(neighbours[j].extra_m > cfg.brake_extra_m for j in sel):
+            # Too uncertain to plan around (a partition, a stalled link): stop, and let the
+            # neighbours, who see this braking plan, keep clear. Both sides of a partition
+            # stop; a one-sided stall leaves the other side flying around us.
+            return self.brake(position, velocity, now, conflicts=k, deadlock=deadlock,
+                              conflict_ids=conflict_ids, t_start=t_start)
         st = self._structure(k)
         fixed = self.fixed_points(position, velocity)
         nf = self.n_free
@@ -752,7 +755,19 @@ class Planner:
         self.yields += 1
         return np.clip(goal + cfg.yield_m * away / n, self._lb, self._ub)
 
-    def _update_deadlock(self, now: float, goal: np.ndarray, dist: float) -> bool:
+    def restart_progress(self) -> None:
+        """Forget the progress window (the stall detection starts over; an escape under way
+        and the escalation level stay): call it when the drone was not seen to follow its
+        plans, e.g. planning from a state too old to be the drone's (a plant or telemetry
+        outage). A window over such a gap would read the outage as a stall."""
+        self._progress.clear()
+
+    def _update_deadlock(self, now: float, goal: np.ndarray, dist: float,
+                         in_conflict: bool) -> bool:
+        """Whether this plan resolves a deadlock: one starts when the agent, with a neighbour
+        constrained (``in_conflict``), got less than ``deadlock_progress_m`` closer to its
+        goal over a whole ``deadlock_window_s`` (planning all along) and lasts
+        ``deadlock_hold_s``."""
         cfg = self.config
         key = tuple(goal.tolist())
         if key != self._progress_goal:
@@ -762,6 +777,10 @@ class Planner:
             self._progress.clear()
             self._deadlock_until = -math.inf
             self._deadlock_level = 0
+        if self._progress and now - self._progress[-1][0] > 0.5 * cfg.deadlock_window_s:
+            # no plan for a while (braked for radio loss, a stalled process): the drone did
+            # not try to make progress, so the window says nothing about a deadlock
+            self._progress.clear()
         self._progress.append((now, dist))
         # Keep the newest entry at least a window old: the planning instants of a live
         # agent (measured state stamps) are never exact multiples of h, so dropping every
@@ -775,7 +794,8 @@ class Planner:
             return True
         t0, d0 = self._progress[0]
         whole_window = t0 <= edge
-        stalled = whole_window and d0 - dist < cfg.deadlock_progress_m and dist > cfg.r_plan
+        stalled = (whole_window and in_conflict and d0 - dist < cfg.deadlock_progress_m
+                   and dist > cfg.r_plan)
         if stalled:
             self._deadlock_until = now + cfg.deadlock_hold_s
             self._deadlock_level += 1

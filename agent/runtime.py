@@ -321,6 +321,10 @@ class AgentRuntime:
         age = now - state.stamp
         t_plan = state.stamp if (self.config.plan_at_state_time
                                  and 0.0 <= age <= self.config.max_state_age_s) else now
+        if age > self.config.max_state_age_s:
+            # no fresh state (the plant or its telemetry is down): the drone is not seen to
+            # move, which must not read as a deadlock once the states come back
+            self.planner.restart_progress()
         preds = self.table.predictions(t_plan, self.planner.sample_times)
         lost_ids = set(self._sink.lost_at)
         lost_ids |= {k for k, v in list(self._sink.last.items()) if v.status == "lost"

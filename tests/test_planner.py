@@ -143,15 +143,22 @@ def test_bad_input_raises_planner_error():
         Planner(replace(PlannerConfig(), h=-1.0))
 
 
+def _in_the_way(pos, cfg=PlannerConfig()):
+    """A neighbour hovering 0.6 m ahead of ``pos`` (+x): constrained in every plan."""
+    at = np.asarray(pos, float) + [0.6, 0.0, 0.0]
+    return [NeighbourPrediction("w", np.repeat(at[None, :], cfg.n_samples + 1, 0))]
+
+
 def test_deadlock_detected_and_target_moves_right():
     cfg = PlannerConfig()
     pl = Planner(cfg)
-    # an agent held in place far from its goal: no progress for longer than the window
+    # an agent held in place far from its goal, behind a neighbour: no progress for longer
+    # than the window
     pos, goal = np.array([0.0, 0.0, 1.0]), np.array([1.5, 0.0, 1.0])
     flags = []
     statuses = set()
     for k in range(20):
-        res = pl.plan(pos, np.zeros(3), goal, [], k * cfg.h)
+        res = pl.plan(pos, np.zeros(3), goal, _in_the_way(pos), k * cfg.h)
         flags.append(res.deadlock)
         statuses.add((res.deadlock, res.flown_status))
     assert any(flags)
@@ -161,10 +168,11 @@ def test_deadlock_detected_and_target_moves_right():
 
 
 def _stall_targets(pl, pos, goal, periods, t0=0.0):
-    """Plan ``periods`` times held at ``pos``; the target at each new deadlock detection."""
+    """Plan ``periods`` times held at ``pos`` behind a neighbour; the target at each new
+    deadlock detection."""
     targets, level = [], pl._deadlock_level
     for k in range(periods):
-        pl.plan(pos, np.zeros(3), goal, [], t0 + k * pl.config.h)
+        pl.plan(pos, np.zeros(3), goal, _in_the_way(pos), t0 + k * pl.config.h)
         if pl._deadlock_level != level:
             level = pl._deadlock_level
             targets.append(pl._deadlock_target(pos, goal))
@@ -208,7 +216,7 @@ def test_deadlock_detected_at_unaligned_planning_instants():
     detected = []
     for t in times:
         level = pl._deadlock_level
-        pl.plan(pos, np.zeros(3), goal, [], t)
+        pl.plan(pos, np.zeros(3), goal, _in_the_way(pos), t)
         if pl._deadlock_level != level:
             detected.append(t)
     # a whole window after the start, then a whole window after the first instant past
@@ -229,8 +237,49 @@ def test_a_new_goal_restarts_the_progress_window():
     for k in range(20):  # 4 s of holding
         assert not pl.plan(pos, np.zeros(3), pos, [], k * cfg.h).deadlock
     goal = np.array([3.0, 0.0, 1.0])
-    flags = [pl.plan(pos, np.zeros(3), goal, [], (20 + k) * cfg.h).deadlock for k in range(12)]
+    flags = [pl.plan(pos, np.zeros(3), goal, _in_the_way(pos), (20 + k) * cfg.h).deadlock
+             for k in range(12)]
     assert flags.index(True) == 10  # after a whole window (2 s) toward the new goal
+
+
+def test_a_stall_with_no_neighbour_in_the_way_is_not_a_deadlock():
+    """Held in place far from its goal with no neighbour constrained, an agent is not
+    deadlocked: an escape cannot help it (the plant did not follow, or nothing is there to
+    get around), and one would only send it circling its goal. With a neighbour in the way
+    the same stall is one."""
+    cfg = PlannerConfig()
+    pos, goal = np.array([0.0, 0.0, 1.0]), np.array([1.5, 0.0, 1.0])
+    pl = Planner(cfg)
+    assert not any(pl.plan(pos, np.zeros(3), goal, [], k * cfg.h).deadlock for k in range(30))
+    assert pl.deadlocks == 0
+    pl = Planner(cfg)
+    assert any(pl.plan(pos, np.zeros(3), goal, _in_the_way(pos), k * cfg.h).deadlock
+               for k in range(30))
+
+
+def test_a_gap_in_planning_restarts_the_progress_window():
+    """No plan for longer than half the window (the agent braked for radio loss, or its
+    process stalled): the drone did not try to make progress, so the stall window starts
+    again after the gap; so does restart_progress (the runtime calls it on a stale state).
+    Held in place behind a neighbour throughout, the agent is found stalled a whole window
+    after the gap, not at the first plan after it."""
+    cfg = PlannerConfig()
+    pos, goal = np.array([0.0, 0.0, 1.0]), np.array([1.5, 0.0, 1.0])
+    way = _in_the_way(pos)
+
+    def first_detection(pl, times):
+        return next((t for t in times if pl.plan(pos, np.zeros(3), goal, way, t).deadlock),
+                    None)
+
+    before = [k * cfg.h for k in range(6)]  # 0 .. 1.0 s
+    after = [3.0 + k * cfg.h for k in range(15)]  # 3.0 .. 5.8 s: 2 s of no plan
+    pl = Planner(cfg)
+    assert first_detection(pl, before) is None
+    assert first_detection(pl, after) == pytest.approx(5.0)
+    pl = Planner(cfg)  # no gap, but the window restarted at 1.0 s
+    assert first_detection(pl, before) is None
+    pl.restart_progress()
+    assert first_detection(pl, [1.2 + k * cfg.h for k in range(15)]) == pytest.approx(3.2)
 
 
 def test_at_its_goal_an_agent_makes_room_for_an_escaping_neighbour():

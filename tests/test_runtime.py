@@ -178,6 +178,38 @@ def test_a_step_late_by_less_than_half_a_period_is_not_missed() -> None:
     assert rt.missed_periods == 0 and rt.periods == 10
 
 
+def _held_for_4_s(fresh: bool) -> tuple[int, set[PlanStatus]]:
+    """Deadlocks detected and plan statuses sent over 4 s of a drone that does not move,
+    its states fresh or (``fresh`` False) one state that grows old: the plant is down."""
+    rt, veh, tr, clock = make(goal=(2.0, 0.0, 1.0), wait=False)
+    t0 = clock()
+    held = VehicleState(np.array([0.0, 0.0, 1.0]), np.zeros(3), t0)
+
+    def state() -> VehicleState:
+        return VehicleState(held.position, held.velocity, clock()) if fresh else held
+
+    veh.latest_state = state
+    for k in range(20):
+        clock.t = t0 + k * 0.2
+        # a neighbour hovering beside the path, 0.8 m away: constrained, not in the way
+        rt._sink.offer(neighbour("a1", k, clock.t, [0.0, 0.8, 1.0]))
+        rep = rt.step(clock.t)
+        assert rep is not None and rep.result.conflicts == 1
+    return rt.planner.deadlocks, {p.status for p in tr.plans}
+
+
+def test_a_plant_outage_is_not_read_as_a_deadlock() -> None:
+    """The sim (or the telemetry) goes away for 4 s: the agent plans on from the last state
+    it has, which does not move. That is no deadlock even with a neighbour constrained: the
+    runtime restarts the planner's stall window while the state is too old (a restarted sim
+    sent drones circling their goals on escapes: tests/test_faults_swarm.py, sim-restart).
+    The same 4 s with fresh states of a drone that does not move is one."""
+    deadlocks, statuses = _held_for_4_s(fresh=False)
+    assert deadlocks == 0 and PlanStatus.ESCAPE not in statuses
+    deadlocks, statuses = _held_for_4_s(fresh=True)
+    assert deadlocks == 1 and PlanStatus.ESCAPE in statuses
+
+
 def test_mission_sets_goal_and_rebuilds_planner_for_its_bounds() -> None:
     rt, _veh, tr, clock = make(goal=None, wait=False)
     tr.mission = Mission(sender="coordinator", seq=1, stamp_ns=1, goal_m=(0.5, 0.5, 1.0),
