@@ -328,6 +328,7 @@ class Planner:
         self._progress: deque[tuple[float, float]] = deque()
         self._deadlock_until = -math.inf
         self._deadlock_level = 0  # detections in a row without progress in between
+        self._escape_from: float | None = None  # distance to the goal the escape began at
         self._progress_goal: tuple[float, ...] = ()  # the goal the progress is measured to
         self.deadlocks = 0  # stalls detected so far (each starts an escape)
         self.yields = 0  # periods spent making room for an escaping neighbour
@@ -767,7 +768,9 @@ class Planner:
         """Whether this plan resolves a deadlock: one starts when the agent, with a neighbour
         constrained (``in_conflict``), got less than ``deadlock_progress_m`` closer to its
         goal over a whole ``deadlock_window_s`` (planning all along) and lasts
-        ``deadlock_hold_s``."""
+        ``deadlock_hold_s``. The window after an escape starts when the escape ends, and it
+        is measured from the distance the escape began at: stalled again means the escape
+        did not help (the next one escalates)."""
         cfg = self.config
         key = tuple(goal.tolist())
         if key != self._progress_goal:
@@ -777,10 +780,23 @@ class Planner:
             self._progress.clear()
             self._deadlock_until = -math.inf
             self._deadlock_level = 0
+            self._escape_from = None
         if self._progress and now - self._progress[-1][0] > 0.5 * cfg.deadlock_window_s:
             # no plan for a while (braked for radio loss, a stalled process): the drone did
             # not try to make progress, so the window says nothing about a deadlock
             self._progress.clear()
+        if now < self._deadlock_until:
+            return True  # escaping
+        if self._escape_from is not None:
+            # The escape is over. Judge it by a whole window of planning toward the goal
+            # from here, against the distance it started from: its own motion (aside, or
+            # around the goal: the target turns with the drone) is no stall, and counting
+            # it as one chained escape to escape, which circled drones that nothing blocked
+            # around their goals (docs/architecture.md, "Deadlock").
+            self._progress.clear()
+            self._progress.append((now, self._escape_from))
+            self._escape_from = None
+            return False
         self._progress.append((now, dist))
         # Keep the newest entry at least a window old: the planning instants of a live
         # agent (measured state stamps) are never exact multiples of h, so dropping every
@@ -790,8 +806,6 @@ class Planner:
         edge = now - cfg.deadlock_window_s + 1e-9
         while len(self._progress) > 1 and self._progress[1][0] <= edge:
             self._progress.popleft()
-        if now < self._deadlock_until:
-            return True
         t0, d0 = self._progress[0]
         whole_window = t0 <= edge
         stalled = (whole_window and in_conflict and d0 - dist < cfg.deadlock_progress_m
@@ -800,6 +814,7 @@ class Planner:
             self._deadlock_until = now + cfg.deadlock_hold_s
             self._deadlock_level += 1
             self.deadlocks += 1
+            self._escape_from = dist
             self._progress.clear()
         elif whole_window:
             self._deadlock_level = 0  # a whole window with progress (or at the goal)

@@ -180,13 +180,14 @@ def _stall_targets(pl, pos, goal, periods, t0=0.0):
 
 
 def test_a_deadlock_that_persists_escalates_right_left_over():
-    """Held in place, the agent is detected stalled every 2 s; after the right-hand rule it
-    tries it once more, then left, left and over, right and over, and round again; the
+    """Held in place, the agent is detected stalled every 4 s (a 2 s escape, then a whole
+    window toward the goal that gets no closer than where the escape began); after the
+    right-hand rule it tries it once more, then left, left and over, right and over, and round again; the
     climbing targets 0.1 m under the box's top (the agent is in the box's upper half)."""
     cfg = PlannerConfig()
     pl = Planner(cfg)
     pos, goal = np.array([0.0, 0.0, 1.2]), np.array([1.5, 0.0, 1.2])
-    targets = _stall_targets(pl, pos, goal, 66)  # 13 s: detections at 2, 4, ..., 12 s
+    targets = _stall_targets(pl, pos, goal, 116)  # 23 s: detections at 2, 6, ..., 22 s
     assert len(targets) == 6
     side = [float(np.sign(t[1] - goal[1])) for t in targets]
     assert side == [-1.0, -1.0, 1.0, 1.0, -1.0, -1.0]  # right of +x is -y
@@ -194,10 +195,10 @@ def test_a_deadlock_that_persists_escalates_right_left_over():
     top = cfg.bounds_max[2] - cfg.deadlock_climb_m
     assert z == [1.2, 1.2, 1.2, top, top, 1.2]
     low = _stall_targets(Planner(cfg), pos * [1, 1, 0] + [0, 0, 0.5],
-                         goal * [1, 1, 0] + [0, 0, 0.5], 66)
+                         goal * [1, 1, 0] + [0, 0, 0.5], 116)
     assert round(float(low[3][2]), 6) == cfg.bounds_min[2] + cfg.deadlock_climb_m  # under
     # without escalation every detection is the right-hand rule
-    plain = _stall_targets(Planner(replace(cfg, deadlock_escalate=False)), pos, goal, 66)
+    plain = _stall_targets(Planner(replace(cfg, deadlock_escalate=False)), pos, goal, 116)
     assert len(plain) == 6 and all(t[1] < goal[1] and t[2] == 1.2 for t in plain)
     with pytest.raises(PlannerError, match="deadlock_climb_m"):
         Planner(replace(cfg, deadlock_climb_m=1.5))  # more than half the box's height
@@ -212,19 +213,19 @@ def test_deadlock_detected_at_unaligned_planning_instants():
     pl = Planner(cfg)
     pos, goal = np.array([0.0, 0.0, 1.0]), np.array([1.5, 0.0, 1.0])
     rng = np.random.default_rng(3)
-    times = [k * cfg.h + float(rng.uniform(0.0, 0.03)) for k in range(66) if k != 17]
+    times = [k * cfg.h + float(rng.uniform(0.0, 0.03)) for k in range(130) if k != 17]
     detected = []
     for t in times:
         level = pl._deadlock_level
         pl.plan(pos, np.zeros(3), goal, _in_the_way(pos), t)
         if pl._deadlock_level != level:
             detected.append(t)
-    # a whole window after the start, then a whole window after the first instant past
-    # each detection (2.2 s apart at exact multiples of h, as in the test above)
-    assert len(detected) == 5, detected
+    # a whole window after the start, then the 2 s escape and a whole window after the
+    # first instant past it (4 s apart at exact multiples of h, as in the test above)
+    assert len(detected) == 6, detected
     assert 2.0 <= detected[0] <= 2.0 + cfg.h + 0.03
     gaps = np.diff(detected)
-    assert np.all((gaps >= 2.0 + cfg.h - 0.03) & (gaps <= 2.0 + 2 * cfg.h + 0.03)), gaps
+    assert np.all((gaps >= 4.0 - 0.03) & (gaps <= 4.0 + 2 * cfg.h + 0.03)), gaps
 
 
 def test_a_new_goal_restarts_the_progress_window():
@@ -324,9 +325,9 @@ def test_progress_resets_the_escalation():
     cfg = PlannerConfig()
     pl = Planner(cfg)
     pos, goal = np.array([0.0, 0.0, 1.0]), np.array([2.0, 0.0, 1.0])
-    assert len(_stall_targets(pl, pos, goal, 26)) == 2 and pl._deadlock_level == 2
-    t = 26 * cfg.h
-    for _ in range(16):  # 3.2 s, 0.05 m closer per period
+    assert len(_stall_targets(pl, pos, goal, 31)) == 2 and pl._deadlock_level == 2
+    t = 31 * cfg.h
+    for _ in range(26):  # 5.2 s (the escape, then a window), 0.05 m closer per period
         pos = pos + [0.05, 0.0, 0.0]
         pl.plan(pos, np.zeros(3), goal, [], t)
         t += cfg.h
@@ -444,3 +445,37 @@ def test_the_separation_wins_over_the_commitment(monkeypatch: pytest.MonkeyPatch
     assert res.status == PlanStatus.OK and pl.commit_yields == 1
     assert res.slack_max == pytest.approx(0.0, abs=1e-6)
     assert gap.min() > gap_c.min() + 0.05
+
+
+def _fly_home_after_a_stall(pl, goal, neighbour_at, start, held_s, seconds):
+    """Held at ``start`` for ``held_s`` (a stall: the plant did not follow), then flying its
+    plans exactly, beside a neighbour hovering at ``neighbour_at``: the planning instants
+    at which it reached its goal tolerance (0.1 m) and the deadlocks detected."""
+    cfg = pl.config
+    nb = [NeighbourPrediction("b", np.repeat(np.asarray(neighbour_at, float)[None, :],
+                                             cfg.n_samples + 1, 0))]
+    pos, vel = np.asarray(start, float), np.zeros(3)
+    for k in range(round(seconds / cfg.h)):
+        t = k * cfg.h
+        res = pl.plan(pos, vel, goal, nb, t)
+        if t >= held_s:
+            p, v, _ = res.plan.sample(t + cfg.h)
+            pos, vel = np.asarray(p), np.asarray(v)
+        if np.linalg.norm(pos - goal) <= 0.1:
+            return t, pl.deadlocks
+    return None, pl.deadlocks
+
+
+def test_after_an_escape_a_drone_nothing_blocks_flies_home():
+    """A stall near the goal with a neighbour 0.9 m away (hovering at its own goal), as
+    after a sim restart or a burst of loss: one escape, then the drone flies home. Before
+    session 13 the window after an escape measured the escape itself (aside, and around
+    the goal as the target turns with the drone), found no progress, and chained escape
+    to escape: drones circled their goals, and once until the run's 46 s ran out
+    (tests/test_faults_swarm.py, random:16:1). Now the window after an escape starts when
+    it ends."""
+    cfg = PlannerConfig()
+    goal = np.array([1.5, -0.5, 1.5])
+    t, deadlocks = _fly_home_after_a_stall(Planner(cfg), goal, goal + [-0.3, 0.85, 0.0],
+                                           goal + [-0.5, -0.2, 0.0], 2.2, 30.0)
+    assert deadlocks == 1 and t is not None and t < 8.0, (t, deadlocks)
