@@ -792,8 +792,8 @@ class Planner:
             # from here, against the distance it started from: its own motion (aside, or
             # around the goal: the target turns with the drone) is no stall, and counting
             # it as one chained escape to escape, which circled drones that nothing blocked
-            # around their goals (docs/architecture.md, "Deadlock").
-            self._progress.clear()
+            # around their goals (docs/architecture.md, "Deadlock"). The window is empty:
+            # emptied at the detection, nothing added while escaping.
             self._progress.append((now, self._escape_from))
             self._escape_from = None
             return False
