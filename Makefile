@@ -4,6 +4,10 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 PYTEST  := $(BIN)/python -m pytest
+# Byte-compile the project before running it: every agent, sim, router and coordinator
+# process imports it, and where PYTHONDONTWRITEBYTECODE is set (CI images, this sandbox)
+# each would compile it again (0.1 s of CPU a process: 7 s for a 64-drone swarm).
+PYC     := $(BIN)/python -m compileall -q agent protocol sim coordinator dashboard faults >/dev/null
 
 .PHONY: venv up test test-slow test-all lint bench clean
 
@@ -16,12 +20,15 @@ $(STAMP): pyproject.toml constraints.txt
 venv: $(STAMP)
 
 up: $(STAMP)
+	$(PYC)
 	$(BIN)/swarm up
 
 test: $(STAMP)
+	$(PYC)
 	$(PYTEST) -m "not slow" -q
 
 test-slow: $(STAMP)
+	$(PYC)
 	$(PYTEST) -m "slow" -q || [ $$? -eq 5 ]  # exit 5: no slow test selected
 
 lint: $(STAMP)
@@ -29,7 +36,9 @@ lint: $(STAMP)
 	$(BIN)/mypy
 
 bench: $(STAMP)
+	$(PYC)
 	$(BIN)/swarm bench
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
+	find agent protocol sim coordinator dashboard faults tests -name __pycache__ -prune -exec rm -rf {} +

@@ -84,6 +84,16 @@ def test_errors_name_file_key_and_value(tmp_path, edit, key, value):
     assert str(p) in msg and key in msg and value in msg, msg
 
 
+def test_the_first_pair_too_close_is_named_with_its_gap(tmp_path):
+    agents = "".join(f'[[agents]]\nstart = [{x}, 0.0, 1.0]\ngoal = [{x}, 1.0, 1.0]\n'
+                     for x in (-1.0, 0.5, -0.9, 0.6))  # pairs (0, 2) and (1, 3) too close
+    p = write(tmp_path, "version = 1\nr_min = 0.3\n" + agents)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario_file(p)
+    msg = str(info.value)
+    assert "agents[2].start = [-0.9, 0.0, 1.0]: only 0.100 m from agents[0].start" in msg, msg
+
+
 def test_not_toml_and_missing_file(tmp_path):
     p = write(tmp_path, "version = = 1")
     with pytest.raises(ScenarioError, match="not valid TOML"):
