@@ -409,6 +409,7 @@ class _Case:
         self.monitor: ManagedProcess | None = None
         self.coord: ManagedProcess | None = None
         self.sim: ManagedProcess | None = None
+        self.replaced: list[ManagedProcess] = []  # restarted processes, oldest first (logs)
         self._sim_args: list[str] = []
 
     def _popen(self, host: str, name: str, *args: str) -> ManagedProcess:
@@ -520,8 +521,10 @@ class _Case:
             for v in victims:
                 sigstop(self.agents[v], spec.length_s)
         elif spec.action == "router":
+            self.replaced += [p for p in (self.router,) if p is not None]
             self.router = restart(self._start_router, self.router)
         elif spec.action == "sim":
+            self.replaced += [p for p in (self.sim,) if p is not None]
             self.sim = restart(self._start_sim, self.sim)
         events["fault_end"] = time.time()
         self.log(f"    {spec.name} applied to {','.join(victims)} at "
@@ -651,10 +654,17 @@ def _keep_logs(case: _Case | None, where: Path, report_path: Path,
         shutil.copy(report_path, where / "report.json")
     procs: list[ManagedProcess | None] = [case.router, case.sim, case.coord, case.monitor, case.rogue,
                                           *case.agents.values()]
+    runs: dict[str, int] = {}
+    for p in case.replaced:  # a restarted process's earlier runs: NAME-1.log, NAME-2.log...
+        runs[p.name] = runs.get(p.name, 0) + 1
+        _write_log(p, where / f"{p.name.replace(':', '-')}-{runs[p.name]}.log")
     for p in procs:
         if p is not None:
-            (where / f"{p.name.replace(':', '-')}.log").write_text(
-                "\n".join(p.lines()) + "\n--- stderr ---\n" + p.stderr_text())
+            _write_log(p, where / f"{p.name.replace(':', '-')}.log")
+
+
+def _write_log(p: ManagedProcess, path: Path) -> None:
+    path.write_text("\n".join(p.lines()) + "\n--- stderr ---\n" + p.stderr_text())
 
 
 # --------------------------------------------------------------------------- the matrix

@@ -25,6 +25,7 @@ from __future__ import annotations
 import itertools
 import json
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
@@ -50,12 +51,27 @@ def _stale() -> Iterator[None]:
     yield
 
 
-def fly(scenario: str, fault: str) -> CaseResult:
-    res = run_case(scenario, fault, log=print)
+def fly(scenario: str, fault: str, log_dir: Path | None = None) -> CaseResult:
+    res = run_case(scenario, fault, log=print, log_dir=log_dir)
     print(json.dumps(res.row, default=str))
     assert res.row.get("error") is None, res.row["error"]
     assert res.report is not None
     return res
+
+
+# restarted by a fault action: its kept log's name, and its ready line
+RESTARTED = {"sim": ("sim", "sim ready"), "router": ("router-router", "router listening on")}
+
+
+def assert_both_runs_logged(log_dir: Path, scenario: str, fault: str, action: str) -> None:
+    """The kept logs of a restarted process hold both of its runs: NAME-1.log the first
+    (until the restart), NAME.log the second."""
+    name, ready = RESTARTED[action]
+    where = log_dir / f"{scenario}-{fault}".replace(":", "_")
+    kept = sorted(p.name for p in where.iterdir())
+    first, second = (where / f"{name}-1.log").read_text(), (where / f"{name}.log").read_text()
+    assert ready in first and ready in second, kept
+    assert first != second, kept
 
 
 def _explain(res: CaseResult) -> str:
@@ -208,8 +224,11 @@ SAFETY_FINDINGS: dict[tuple[str, str], str] = {}
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize(("scenario", "fault"), SLOW_CASES,
                          ids=[f"{s}-{f}" for s, f in SLOW_CASES])
-def test_fault_matrix(scenario: str, fault: str) -> None:
-    res = fly(scenario, fault)
+def test_fault_matrix(scenario: str, fault: str, tmp_path: Path) -> None:
+    action = FAULTS[fault].action
+    res = fly(scenario, fault, tmp_path if action in RESTARTED else None)
+    if action in RESTARTED:
+        assert_both_runs_logged(tmp_path, scenario, fault, action)
     if (scenario, fault) in SAFETY_FINDINGS:
         try:
             assert_safe(res)
