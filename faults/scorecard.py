@@ -655,9 +655,9 @@ def _keep_logs(case: _Case | None, where: Path, report_path: Path,
     procs: list[ManagedProcess | None] = [case.router, case.sim, case.coord, case.monitor, case.rogue,
                                           *case.agents.values()]
     runs: dict[str, int] = {}
-    for p in case.replaced:  # a restarted process's earlier runs: NAME-1.log, NAME-2.log...
-        runs[p.name] = runs.get(p.name, 0) + 1
-        _write_log(p, where / f"{p.name.replace(':', '-')}-{runs[p.name]}.log")
+    for old in case.replaced:  # a restarted process's earlier runs: NAME-1.log, NAME-2.log...
+        runs[old.name] = runs.get(old.name, 0) + 1
+        _write_log(old, where / f"{old.name.replace(':', '-')}-{runs[old.name]}.log")
     for p in procs:
         if p is not None:
             _write_log(p, where / f"{p.name.replace(':', '-')}.log")
