@@ -212,8 +212,10 @@ def format_tables(latency: dict[str, Any] | None = None,
             if not rows:
                 continue
             ok = [r["agents"] for r in rows if r.get("real_time_ok") and r.get("success")]
+            tried = ", ".join(str(r["agents"]) for r in rows)
             out.append(f"largest real-time swarm that succeeded, plans "
-                       f"{'batched' if batch else 'direct'}: {max(ok) if ok else 'none'}")
+                       f"{'batched' if batch else 'direct'}: {max(ok) if ok else 'none'} "
+                       f"(of {tried})")
     return "\n".join(out)
 
 

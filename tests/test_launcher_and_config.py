@@ -184,3 +184,19 @@ def test_services_accept_zenoh_config(tmp_path: Path, auth_router: str) -> None:
     finally:
         proc.terminate()
         proc.wait(20)
+
+
+def test_bench_table_names_the_swarm_sizes_each_verdict_is_of() -> None:
+    from coordinator.bench_swarm import format_tables
+
+    def row(n: int, batch: bool, ok: bool, sched: str = "batch") -> dict[str, object]:
+        return {"agents": n, "plan_batches": batch, "agent_sched": sched, "success": True,
+                "real_time_ok": ok, "arrived": n, "missed_periods_pct": 0.0 if ok else 2.1,
+                "failsafe_brakes": 0 if ok else 9}
+
+    text = format_tables(None, [row(8, False, True), row(32, False, True), row(64, False, False),
+                                row(48, True, False), row(64, True, False),
+                                row(64, True, True, "normal")])
+    assert "plans direct: 32 (of 8, 32, 64)" in text
+    # the normal-policy baseline is not counted: the batched rows of the default had none
+    assert "plans batched: none (of 48, 64)" in text
