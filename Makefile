@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 PYTEST  := $(BIN)/python -m pytest
 # Byte-compile the project before running it: every agent, sim, router and coordinator
-# process imports it, and where PYTHONDONTWRITEBYTECODE is set (CI images, this sandbox)
+# process imports it, and where PYTHONDONTWRITEBYTECODE is set (as in some CI images)
 # each would compile it again (0.1 s of CPU a process: 7 s for a 64-drone swarm).
 PYC     := $(BIN)/python -m compileall -q agent protocol sim coordinator dashboard faults >/dev/null
 
