@@ -562,11 +562,23 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
             f"{', '.join(report['blocked']) or '-'}", flush=True)
     if report.get("failsafe_brakes"):
         out(f"warning: the sim's failsafe braked live agents' drones {report['failsafe_brakes']} "
-            f"times (no command for 0.5 s): this machine did not keep {report['agents']} "
-            "agents in real time, and a drone that brakes where its plan says it flies on is "
-            "a hazard its neighbours do not expect (docs/architecture.md, 'Scale')", flush=True)
+            f"times (no command for 0.5 s{failsafe_times(report)}): this machine did not keep "
+            f"{report['agents']} agents in real time, and a drone that brakes where its plan "
+            "says it flies on is a hazard its neighbours do not expect "
+            "(docs/architecture.md, 'Scale')", flush=True)
     out(f"report written to {json_path}", flush=True)
     return 0 if report["success"] else 1
+
+
+def failsafe_times(report: dict[str, Any], most: int = 5) -> str:
+    """``"; a12 at 3.2 s, a7 at 11.0 s, ..."``: the first ``most`` failsafe brakes of the
+    report's flight, by time (from each agent's ``failsafe_at_s``), or ``""``."""
+    times = sorted((t, a["id"]) for a in report.get("per_agent", [])
+                   for t in a.get("failsafe_at_s", []))
+    if not times:
+        return ""
+    shown = ", ".join(f"{aid} at {t:.1f} s" for t, aid in times[:most])
+    return f"; {shown}{', ...' if len(times) > most else ''}"
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -361,7 +361,7 @@ class Coordinator:
                 fs = bool(msg.failsafe[rows[n]])
                 if fs and st.lost:  # the sim holds a dead agent's drone
                     rec.failsafe_seen.add(aid)
-                st.note_failsafe(fs)
+                st.note_failsafe(fs, t)
 
     # ------------------------------------------------------------------ run
     def expected(self) -> list[str]:

@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+MAX_FAILSAFE_TIMES = 100  # failsafe brake times kept per agent (the count goes on)
+
 __all__ = ["AgentStats", "RunRecord", "build_report"]
 
 
@@ -43,6 +45,7 @@ class AgentStats:
     # the sim's failsafe braked its drone this often while its agent was live: its commands
     # stopped for the failsafe time (an agent that did not get the CPU, or a lossy link)
     failsafe_brakes: int = 0
+    failsafe_at_s: list[float] = field(default_factory=list)  # when each began [s of flight]
     in_failsafe: bool | None = None  # in the last ground-truth sample (None: none seen yet)
 
     def add(self, tel: Any) -> None:
@@ -68,13 +71,16 @@ class AgentStats:
         if tel.status == "lost":
             self.vehicle_lost = True
 
-    def note_failsafe(self, failsafe: bool) -> None:
-        """The sim's failsafe flag for this drone in one ground-truth sample of the flight:
-        a dead or lost agent's drone is held by it (``failsafe_seen``, not counted here); a
-        live agent's drone entering it counts as a failsafe brake (not one that was never
-        commanded yet: its first sample already shows it braking)."""
+    def note_failsafe(self, failsafe: bool, t: float | None = None) -> None:
+        """The sim's failsafe flag for this drone in one ground-truth sample of the flight
+        (at ``t`` s of flight): a dead or lost agent's drone is held by it
+        (``failsafe_seen``, not counted here); a live agent's drone entering it counts as a
+        failsafe brake (not one that was never commanded yet: its first sample already
+        shows it braking)."""
         if failsafe and self.in_failsafe is False and self.alive and not self.lost:
             self.failsafe_brakes += 1
+            if t is not None and len(self.failsafe_at_s) < MAX_FAILSAFE_TIMES:
+                self.failsafe_at_s.append(round(max(0.0, t), 2))
         self.in_failsafe = failsafe
 
     @property
@@ -148,6 +154,7 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
             "deadlocks": st.deadlocks,
             "failsafe": aid in rec.failsafe_seen,
             "failsafe_brakes": st.failsafe_brakes,
+            "failsafe_at_s": list(st.failsafe_at_s),
         })
     arrived = sum(p["arrived"] for p in per_agent)
     lost = [p["id"] for p in per_agent if p["lost"]]

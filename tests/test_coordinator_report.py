@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from coordinator.launcher import failsafe_times
 from coordinator.report import AgentStats, RunRecord, build_report, done
 
 
@@ -87,15 +88,20 @@ def test_failsafe_brakes_count_a_live_agents_entries_only() -> None:
     stopped) counts once; a lost agent's held drone does not count."""
     rec = _record(2)
     live, dead = rec.agents["a0"], rec.agents["a1"]
-    for fs in (True, False, True, True, True, False, False, True, False):
-        live.note_failsafe(fs)  # (the first: not commanded yet when the flight started)
+    for i, fs in enumerate((True, False, True, True, True, False, False, True, False)):
+        live.note_failsafe(fs, 1.5 * i)  # (the first: not commanded yet when it started)
     dead.alive = False
-    for fs in (False, True, True):
-        dead.note_failsafe(fs)
+    for i, fs in enumerate((False, True, True)):
+        dead.note_failsafe(fs, 1.5 * i)
     rep = build_report(rec)
     assert live.failsafe_brakes == 2 and dead.failsafe_brakes == 0
     assert rep["failsafe_brakes"] == 2
     assert [p["failsafe_brakes"] for p in rep["per_agent"]] == [2, 0]
+    # when each began, in seconds of flight, for finding where the commands stalled
+    assert [p["failsafe_at_s"] for p in rep["per_agent"]] == [[3.0, 10.5], []]
+    assert failsafe_times(rep) == "; a0 at 3.0 s, a0 at 10.5 s"
+    assert failsafe_times(rep, most=1) == "; a0 at 3.0 s, ..."
+    assert failsafe_times(build_report(_record(2))) == ""
 
 
 # Keys of `swarm simulate --json` a distributed run cannot give: the fast simulator's own
