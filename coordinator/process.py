@@ -1,11 +1,12 @@
 """`swarm coordinator`: runs one scenario over Zenoh and writes the run report.
 
 1. Loads the scenario; publishes each agent's :class:`Mission` (goal, start, r_min, bounds)
-   on ``mission/<id>`` about once a second for the whole run (late joiners pick it up; the
+   on ``mission/<id>`` every second before the start, every 5 s in flight from 5 s after
+   it, and at once when an agent joins (late joiners pick it up; the
    sim places a drone that has not flown yet at the mission's start).
 2. Waits on liveliness tokens (``alive/sim/*`` and ``alive/agent/<id>`` of every expected
    agent; never on sleeps), then on each expected agent's telemetry showing it ready (three
-   periods in a row planning with a plan of every other, none older than
+   periods in a row, each on time, planning with a plan of every other, none older than
    ``ready_plan_age_s``; at most ``ready_timeout_s``), then publishes :class:`Control`
    ``start``, again about once a second while flying.
    A ``Mission`` for an agent from the dashboard (sender ``dashboard``) is adopted: its
@@ -68,9 +69,13 @@ MISSION_PERIOD_S = 1.0
 MISSION_PERIOD_FLYING_S = 5.0
 MISSION_MIN_GAP_S = 0.2
 # An agent is ready to fly once this many telemetries in a row (a period each) showed it
-# planning with a plan of every other expected agent, none older than ready_plan_age_s.
+# planning with a plan of every other expected agent, none older than ready_plan_age_s,
+# and keeping its period: each came within READY_GAP_S of the one before, with no period
+# missed in between, and the last is at most READY_GAP_S old. Without the period rule a
+# 64-agent run started while agents were still stalling in the launch storm: a fifth to a
+# third of its failsafe brakes came in the first second of flight.
 READY_STREAK = 3
-READY_FRESH_S = 1.0  # ... the last of them at most this old [s]
+READY_GAP_S = 0.35  # the period (0.2 s) and some jitter, well inside the failsafe's 0.5 s
 
 
 @dataclass(frozen=True)
@@ -120,8 +125,8 @@ class Coordinator:
         self.sim_alive = False
         self.phase = Phase.WAITING
         # per agent, before the start: (ready telemetries in a row, when the last came, its
-        # sequence number)
-        self._ready: dict[str, tuple[int, float, int]] = {}
+        # sequence number, its missed periods)
+        self._ready: dict[str, tuple[int, float, int, int]] = {}
         self.ready_wait_s: float | None = None  # from all alive to the start [s]
         self.not_ready: list[str] = []  # expected agents not ready when the wait ran out
         self._truth: Truth | None = None
@@ -172,20 +177,24 @@ class Coordinator:
             if self.phase == Phase.FLYING:
                 st.add(msg)
             elif self.phase == Phase.WAITING:
-                streak, _, seq = self._ready.get(msg.sender, (0, 0.0, -1))
+                streak, last, seq, missed = self._ready.get(msg.sender, (0, -math.inf, -1, 0))
                 if msg.seq <= seq:
                     return  # a copy (the datagram path) or older: one period counts once
+                now = self.clock()
                 ok = (msg.neighbours >= len(self.expected()) - 1
                       and msg.oldest_plan_age_s <= self.cfg.ready_plan_age_s)
-                self._ready[msg.sender] = (streak + 1 if ok else 0, self.clock(), msg.seq)
+                on_time = now - last <= READY_GAP_S and msg.missed_periods == missed
+                streak = (streak + 1 if on_time else 1) if ok else 0
+                self._ready[msg.sender] = (streak, now, msg.seq, msg.missed_periods)
 
     def _unready(self, now: float) -> list[str]:
         """Expected agents not (or no longer) ready to fly: their telemetry has not shown
-        them planning with fresh plans of every other expected agent."""
+        them planning with fresh plans of every other expected agent, period after period
+        (:data:`READY_STREAK`, :data:`READY_GAP_S`)."""
         with self.lock:
             return [a for a in self.expected()
                     if (r := self._ready.get(a)) is None or r[0] < READY_STREAK
-                    or now - r[1] > READY_FRESH_S]
+                    or now - r[1] > READY_GAP_S]
 
     def _on_mission(self, sample: zenoh.Sample) -> None:
         """Adopt a goal set from the dashboard (our own missions come back here too)."""
@@ -405,7 +414,10 @@ class Coordinator:
                     rec.started_at = now
                     self.ready_wait_s = now - t_alive
                     self.not_ready = unready
-                    self._publish_missions(now)
+                    # No mission burst as the flight starts: every agent has its mission
+                    # (it is planning), and at 64 agents one round is 64 x 64 deliveries,
+                    # CPU the agents need in the first seconds, when they all start at once.
+                    next_mission = now + MISSION_PERIOD_FLYING_S
                     if unready:
                         self.out(f"run started: {len(alive)} agents alive; not ready after "
                                  f"{cfg.ready_timeout_s:.0f} s (no fresh plans of every "

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from coordinator.process import READY_STREAK, Coordinator, CoordinatorConfig, main
+from coordinator.process import READY_GAP_S, READY_STREAK, Coordinator, CoordinatorConfig, main
 from protocol.messages import Phase, Telemetry
 from protocol.scenario import resolve_scenario
 from protocol.session import ZenohConfig, open_session
@@ -30,10 +30,11 @@ class Clock:
         return self.t
 
 
-def tel(aid: str, seq: int, neighbours: int = 3, age: float = 0.3) -> Telemetry:
+def tel(aid: str, seq: int, neighbours: int = 3, age: float = 0.3,
+        missed: int = 0) -> Telemetry:
     return Telemetry(sender=aid, seq=seq, stamp_ns=1, qp_ms=0.2, step_ms=1.0, status="hold",
                      slack_max=0.0, conflicts=0, neighbours=neighbours,
-                     oldest_plan_age_s=age, missed_periods=0, invalid_dropped=0,
+                     oldest_plan_age_s=age, missed_periods=missed, invalid_dropped=0,
                      arrived=False, goal_m=np.array([0.0, 0.0, 1.0]), blocked_by="")
 
 
@@ -49,24 +50,69 @@ def test_an_agent_is_ready_after_a_streak_of_fresh_complete_telemetry() -> None:
         coord = _coordinator(s, clock)
         try:
             ids = coord.ids
+
+            def period(seq: int, **kw: Any) -> None:  # every agent's telemetry, 0.2 s on
+                clock.t += 0.2
+                for a in ids:
+                    coord._take_telemetry(tel(a, seq, **kw))
+
             assert coord._unready(clock()) == ids  # nothing heard yet
             for seq in range(READY_STREAK - 1):
-                for a in ids:
-                    coord._take_telemetry(tel(a, seq))
+                period(seq)
             assert coord._unready(clock()) == ids  # one telemetry short of the streak
             for a in ids:  # the same period again (its datagram copy) counts nothing
                 coord._take_telemetry(tel(a, READY_STREAK - 2))
             assert coord._unready(clock()) == ids
-            for a in ids:
-                coord._take_telemetry(tel(a, READY_STREAK))
+            period(READY_STREAK)
             assert coord._unready(clock()) == []
             # a plan older than ready_plan_age_s, or a neighbour missing, resets the streak
+            clock.t += 0.2
             coord._take_telemetry(tel(ids[1], 10, age=1.2))
             coord._take_telemetry(tel(ids[2], 10, neighbours=2))
+            coord._take_telemetry(tel(ids[0], 10))
+            coord._take_telemetry(tel(ids[3], 10))
             assert coord._unready(clock()) == [ids[1], ids[2]]
             # and silence makes a ready agent unready again
             clock.t += 1.5
             assert coord._unready(clock()) == ids
+        finally:
+            coord.close()
+
+
+def test_an_agent_that_does_not_keep_its_period_is_not_ready() -> None:
+    """Complete, fresh telemetry is not enough: an agent whose periods come late or are
+    skipped (the launch storm of a big swarm) starts its streak again, and one whose last
+    telemetry is older than a period and its jitter is not ready now."""
+    clock = Clock()
+    with open_session(ISO) as s:
+        coord = _coordinator(s, clock)
+        try:
+            ids = coord.ids
+            a = ids[0]
+            seq = 0
+
+            def one(gap: float, missed: int = 0) -> None:
+                nonlocal seq
+                clock.t += gap
+                coord._take_telemetry(tel(a, seq, missed=missed))
+                seq += 1
+
+            for _ in range(READY_STREAK):
+                one(0.2)
+            assert a not in coord._unready(clock())
+            clock.t += READY_GAP_S + 0.05  # nothing for longer than a period and its jitter
+            assert a in coord._unready(clock())
+            one(0.0)  # a late period: the streak starts again
+            for _ in range(READY_STREAK - 2):
+                one(0.2)
+            assert a in coord._unready(clock())
+            one(0.2)
+            assert a not in coord._unready(clock())
+            one(0.2, missed=1)  # on time, but a period was skipped before it
+            assert a in coord._unready(clock())
+            for _ in range(READY_STREAK - 1):
+                one(0.2, missed=1)
+            assert a not in coord._unready(clock())
         finally:
             coord.close()
 
