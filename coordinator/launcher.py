@@ -453,7 +453,7 @@ def batches_wanted(mode: str, n_agents: int, external_router: bool) -> bool:
 
 
 def up(args: argparse.Namespace, stop: threading.Event) -> int:
-    from coordinator.summary import summary_table
+    from coordinator.summary import failsafe_times, summary_table
     from protocol.files import write_json_atomic
     from protocol.scenario import resolve_scenario
 
@@ -568,17 +568,6 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
             "(docs/architecture.md, 'Scale')", flush=True)
     out(f"report written to {json_path}", flush=True)
     return 0 if report["success"] else 1
-
-
-def failsafe_times(report: dict[str, Any], most: int = 5) -> str:
-    """``"; a12 at 3.2 s, a7 at 11.0 s, ..."``: the first ``most`` failsafe brakes of the
-    report's flight, by time (from each agent's ``failsafe_at_s``), or ``""``."""
-    times = sorted((t, a["id"]) for a in report.get("per_agent", [])
-                   for t in a.get("failsafe_at_s", []))
-    if not times:
-        return ""
-    shown = ", ".join(f"{aid} at {t:.1f} s" for t, aid in times[:most])
-    return f"; {shown}{', ...' if len(times) > most else ''}"
 
 
 def build_parser() -> argparse.ArgumentParser:

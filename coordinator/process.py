@@ -72,8 +72,8 @@ MISSION_MIN_GAP_S = 0.2
 # planning with a plan of every other expected agent, none older than ready_plan_age_s,
 # and keeping its period: each came within READY_GAP_S of the one before, with no period
 # missed in between, and the last is at most READY_GAP_S old. Without the period rule a
-# 64-agent run started while agents were still stalling in the launch storm: a fifth to a
-# third of its failsafe brakes came in the first second of flight.
+# 64-agent run started while agents were still stalling in the launch storm: in two of
+# three such runs a third and nearly half of the failsafe brakes came in the first second.
 READY_STREAK = 3
 READY_GAP_S = 0.35  # the period (0.2 s) and some jitter, well inside the failsafe's 0.5 s
 

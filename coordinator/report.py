@@ -71,7 +71,7 @@ class AgentStats:
         if tel.status == "lost":
             self.vehicle_lost = True
 
-    def note_failsafe(self, failsafe: bool, t: float | None = None) -> None:
+    def note_failsafe(self, failsafe: bool, t: float) -> None:
         """The sim's failsafe flag for this drone in one ground-truth sample of the flight
         (at ``t`` s of flight): a dead or lost agent's drone is held by it
         (``failsafe_seen``, not counted here); a live agent's drone entering it counts as a
@@ -79,7 +79,7 @@ class AgentStats:
         shows it braking)."""
         if failsafe and self.in_failsafe is False and self.alive and not self.lost:
             self.failsafe_brakes += 1
-            if t is not None and len(self.failsafe_at_s) < MAX_FAILSAFE_TIMES:
+            if len(self.failsafe_at_s) < MAX_FAILSAFE_TIMES:
                 self.failsafe_at_s.append(round(max(0.0, t), 2))
         self.in_failsafe = failsafe
 

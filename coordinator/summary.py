@@ -47,3 +47,14 @@ def summary_table(report: dict[str, Any]) -> str:
         if k == 0:
             lines.append("  ".join("-" * w for w in widths))
     return "\n".join(lines)
+
+
+def failsafe_times(report: dict[str, Any], most: int = 5) -> str:
+    """``"; a12 at 3.2 s, a7 at 11.0 s, ..."``: the first ``most`` failsafe brakes of the
+    report's flight, by time (from each agent's ``failsafe_at_s``), or ``""``."""
+    times = sorted((t, a["id"]) for a in report.get("per_agent", [])
+                   for t in a.get("failsafe_at_s", []))
+    if not times:
+        return ""
+    shown = ", ".join(f"{aid} at {t:.1f} s" for t, aid in times[:most])
+    return f"; {shown}{', ...' if len(times) > most else ''}"

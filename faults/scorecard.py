@@ -521,10 +521,12 @@ class _Case:
             for v in victims:
                 sigstop(self.agents[v], spec.length_s)
         elif spec.action == "router":
-            self.replaced += [p for p in (self.router,) if p is not None]
+            assert self.router is not None
+            self.replaced.append(self.router)
             self.router = restart(self._start_router, self.router)
         elif spec.action == "sim":
-            self.replaced += [p for p in (self.sim,) if p is not None]
+            assert self.sim is not None
+            self.replaced.append(self.sim)
             self.sim = restart(self._start_sim, self.sim)
         events["fault_end"] = time.time()
         self.log(f"    {spec.name} applied to {','.join(victims)} at "

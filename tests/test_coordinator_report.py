@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from coordinator.launcher import failsafe_times
 from coordinator.report import AgentStats, RunRecord, build_report, done
+from coordinator.summary import failsafe_times
 
 
 def _record(n: int = 3) -> RunRecord:
