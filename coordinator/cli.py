@@ -57,6 +57,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="plant noise seed (default 0)")
     s.add_argument("--noise", type=float, metavar="M_S2",
                    help="plant acceleration noise std [m/s^2] (default 0.02)")
+    s.add_argument("--stall", action="append", metavar="ID:FROM:TO", default=[],
+                   help="agent ID does not plan from FROM to TO [s] (a frozen companion "
+                   "computer): its drone flies on along its last plan and brakes to a hover "
+                   "after the plant's failsafe time (0.5 s); repeatable, one per agent")
     s.add_argument("--quiet", action="store_true", help="no progress lines")
     s.set_defaults(func=_simulate)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from dataclasses import replace
 
@@ -13,8 +14,31 @@ from sim.fast import simulate
 from sim.plant import PlantConfig
 
 
+def parse_stalls(specs: list[str], ids: list[str]) -> dict[str, tuple[float, float]]:
+    """``--stall ID:FROM:TO`` values -> {id: (from, to)}; ScenarioError naming the bad one."""
+    out: dict[str, tuple[float, float]] = {}
+    for spec in specs:
+        aid, _, times = spec.partition(":")
+        t_from, _, t_to = times.partition(":")
+        try:
+            interval = (float(t_from), float(t_to))
+        except ValueError:
+            raise ScenarioError(f"--stall {spec!r}: expected ID:FROM:TO with times in "
+                                "seconds") from None
+        if aid not in ids:
+            raise ScenarioError(f"--stall {spec!r}: no agent {aid!r} in the scenario")
+        if aid in out:
+            raise ScenarioError(f"--stall {spec!r}: {aid} already stalls (one interval each)")
+        if not (math.isfinite(interval[0]) and math.isfinite(interval[1])
+                and 0.0 <= interval[0] <= interval[1]):
+            raise ScenarioError(f"--stall {spec!r}: need 0 <= FROM <= TO")
+        out[aid] = interval
+    return out
+
+
 def run_simulate(args: argparse.Namespace) -> int:
     scenario = resolve_scenario(args.scenario)
+    stalls = parse_stalls(getattr(args, "stall", []), [a.id for a in scenario.agents])
     net = {}
     for key, val in (("delay_s", args.delay), ("jitter_s", args.jitter), ("loss", args.loss)):
         if val is not None:
@@ -35,7 +59,8 @@ def run_simulate(args: argparse.Namespace) -> int:
 
     print(f"simulating {scenario.name}: {scenario.n} agents, r_min {scenario.r_min} m, "
           f"up to {scenario.duration:.0f} s", file=sys.stderr, flush=True)
-    result = simulate(scenario, plant_config=plant, progress=None if args.quiet else progress)
+    result = simulate(scenario, plant_config=plant, stalls=stalls,
+                      progress=None if args.quiet else progress)
     report = result.report()
     report["network"] = scenario.to_dict()["network"]
     print(summary_table(report))

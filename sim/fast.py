@@ -83,6 +83,8 @@ class SimResult:
     r_min: float = 0.3
     ids: tuple[str, ...] = ()
     per_agent: list[dict[str, Any]] = field(default_factory=list)
+    failsafe_brakes: int = 0  # times the plant braked a drone whose plans stopped (stalls)
+    stalls: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     def report(self) -> dict[str, Any]:
         """The JSON run report (keys shared with the coordinator's report)."""
@@ -109,6 +111,8 @@ class SimResult:
             "messages_sent": self.messages_sent,
             "messages_lost": self.messages_lost,
             "per_agent": self.per_agent,
+            **({"failsafe_brakes": self.failsafe_brakes,
+                "stalls": {k: list(v) for k, v in self.stalls.items()}} if self.stalls else {}),
         }
 
 
@@ -122,16 +126,28 @@ def simulate(
     settle_s: float = 0.0,
     stagger: bool = True,
     progress: Callable[[float, int, float], None] | None = None,
+    stalls: dict[str, tuple[float, float]] | None = None,
 ) -> SimResult:
     """Fly ``scenario`` in virtual time and return the ground-truth outcome.
 
     ``stagger``: spread the agents' planning instants over the period (as independent
     processes are); False plans all agents at the same instants (the paper's setting).
+    ``stalls``: agent id -> (from, to) [s]: that agent does not plan in between (a frozen
+    or starved companion computer, the fault ``stop1``). Its drone flies on along its last
+    plan, and ``plant_config.failsafe_s`` after that plan the plant brakes it to a hover,
+    as the sim (and PX4 on offboard loss) does.
     """
     wall0 = time.perf_counter()
     cfg = planner_config_for(scenario, **(planner_overrides or {}))
     n = scenario.n
     ids = [a.id for a in scenario.agents]
+    stalled = []  # (index, from, to)
+    for aid, (t_from, t_to) in (stalls or {}).items():
+        if aid not in ids:
+            raise ValueError(f"stalls: {aid!r} is not an agent of {scenario.name}")
+        if not 0.0 <= t_from <= t_to:
+            raise ValueError(f"stalls: {aid}: ({t_from}, {t_to}) is not a time interval")
+        stalled.append((ids.index(aid), t_from, t_to))
     goals = scenario.goals()
     plant = Plant(scenario.starts(), plant_config or PlantConfig())
     planners = [Planner(cfg) for _ in range(n)]
@@ -142,7 +158,9 @@ def simulate(
     sub = round(h / plant_dt)
     if sub < 1 or abs(sub * plant_dt - h) > 1e-9:
         raise ValueError(f"plant_dt {plant_dt} must divide the control period {h}")
-    offsets = np.arange(sub) * plant_dt
+    # a drone samples its plan at every plant step since the plan started (clamped at the
+    # horizon's end: a stalled agent's drone flies its last plan to the end)
+    offsets = np.arange(round(cfg.horizon_s / plant_dt)) * plant_dt
     basis = planners[0].basis
     b_p, b_v, b_a = basis.basis(offsets), basis.basis(offsets, 1), basis.basis(offsets, 2)
     sample_offsets = planners[0].sample_times
@@ -153,6 +171,7 @@ def simulate(
     # over the period, so a delay shorter than a period still changes what each one sees.
     phase = [(i * sub) // n if stagger else 0 for i in range(n)]
     since = np.zeros(n, dtype=int)  # plant steps since each agent's plan started
+    commanded = np.zeros(n)  # when each drone's last plan came (its failsafe timer) [s]
     v_norm = float(np.linalg.norm(cfg.v_max))
     # What the distributed agents learn from the coordinator's missions before any plan: every
     # other drone's start, an obstacle that grows like a stale plan (every agent is alive
@@ -169,6 +188,8 @@ def simulate(
     max_slack = 0.0
     fallbacks = [0] * n
     brakes = [0] * n
+    failsafe = np.zeros(n, dtype=int)  # the plant's failsafe brakes per drone
+    was_braking = np.zeros(n, dtype=bool)
     min_d, min_pair = float("inf"), (-1, -1)
     violations = 0
     arrived_at: list[float | None] = [None] * n
@@ -185,7 +206,8 @@ def simulate(
         for r, msg in net.deliver(ts):
             tables[r].offer(msg)
         for i in range(n):
-            if (m - phase[i]) % sub:
+            if (m - phase[i]) % sub or any(j == i and t_from <= ts < t_to
+                                           for j, t_from, t_to in stalled):
                 continue
             preds = tables[i].predictions(ts, sample_offsets)
             res = planners[i].plan(plant.positions[i], plant.velocities[i], goals[i], preds, ts)
@@ -196,18 +218,21 @@ def simulate(
             brakes[i] += res.status == "brake"
             ctrl[i] = res.plan.ctrl
             since[i] = 0
+            commanded[i] = ts
             seqs[i] += 1
             msg = NeighbourPlan(ids[i], seqs[i], ts, res.plan.ctrl, cfg.horizon_s,
                                 cfg.degree, v_norm, res.flown_status)
             net.send(ts, others[i], msg)
         # the vehicle tracks the plan, sampled at every plant step (clamped before the
         # first plan, when the plan is a constant hover)
-        idx = np.minimum(since, sub - 1)
+        idx = np.minimum(since, len(offsets) - 1)
         plant.set_setpoints(np.einsum("nk,nkd->nd", b_p[idx], ctrl),
                             np.einsum("nk,nkd->nd", b_v[idx], ctrl),
-                            np.einsum("nk,nkd->nd", b_a[idx], ctrl), ts)
+                            np.einsum("nk,nkd->nd", b_a[idx], ctrl), commanded)
         since += 1
         plant.step(plant_dt, ts)
+        failsafe += plant.braking & ~was_braking
+        was_braking = plant.braking
         d, a, b = min_pair_distance(plant.positions)
         if d < min_d:
             min_d, min_pair = d, (a, b)
@@ -234,7 +259,8 @@ def simulate(
     per_agent = [
         {"id": ids[i], "arrived": arrived_at[i] is not None, "arrival_time_s": arrived_at[i],
          "qp_ms_mean": float(np.mean(qp_ms[i])), "qp_ms_p99": float(np.percentile(qp_ms[i], 99)),
-         "fallbacks": fallbacks[i], "brakes": brakes[i]}
+         "fallbacks": fallbacks[i], "brakes": brakes[i],
+         **({"failsafe_brakes": int(failsafe[i])} if stalled else {})}
         for i in range(n)
     ]
     return SimResult(
@@ -250,5 +276,6 @@ def simulate(
         sim_time_s=sim_time, wall_time_s=time.perf_counter() - wall0,
         messages_sent=net.sent, messages_lost=net.lost,
         trajectories=np.array(traj), goals=goals, r_min=scenario.r_min, ids=tuple(ids),
-        per_agent=per_agent,
+        per_agent=per_agent, failsafe_brakes=int(failsafe.sum()),
+        stalls={ids[i]: (t_from, t_to) for i, t_from, t_to in stalled},
     )

@@ -65,8 +65,10 @@ class Plant:
         self._sp_a[i] = a
         self._sp_time[i] = now
 
-    def set_setpoints(self, p: np.ndarray, v: np.ndarray, a: np.ndarray, now: float) -> None:
-        """Every drone's setpoint at once; arrays shape (n, 3)."""
+    def set_setpoints(self, p: np.ndarray, v: np.ndarray, a: np.ndarray,
+                      now: float | np.ndarray) -> None:
+        """Every drone's setpoint at once; arrays shape (n, 3); ``now`` [s]: when they were
+        commanded (the failsafe timer), one time or one per drone (n,)."""
         self._sp_p[:] = p
         self._sp_v[:] = v
         self._sp_a[:] = a

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from protocol.scenario import resolve_scenario
@@ -92,3 +93,57 @@ def test_simulate_command_fails_clearly(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "coordinator.cli", "simulate", str(short),
                            "--quiet"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1 and "FAILED" in proc.stdout
+
+
+def _crossing(a_start, a_goal):
+    from protocol.scenario import parse_scenario
+
+    return parse_scenario({
+        "version": 1, "name": "stall", "r_min": 0.3, "duration": 20.0, "goal_tolerance": 0.1,
+        "bounds": {"min": [-3.5, -3.5, 0.0], "max": [3.5, 3.5, 2.0]},
+        "agents": [{"id": "b", "start": [-3.0, 0.0, 1.0], "goal": [3.0, 0.0, 1.0]},
+                   {"id": "a", "start": list(a_start), "goal": list(a_goal)}]})
+
+
+def test_a_stalled_agents_drone_flies_its_last_plan_then_brakes_to_a_hover():
+    """``stalls``: agent b does not plan from 2 to 5 s. Its drone flies on along its last
+    plan until the plant's failsafe (0.5 s after that plan), brakes, hovers until b plans
+    again, then arrives; a, crossing where b stopped, keeps clear of it."""
+    r = simulate(_crossing((-1.0, -3.0, 1.0), (-1.0, 3.0, 1.0)), stalls={"b": (2.0, 5.0)})
+    assert_safe_and_arrived(r)
+    b = r.trajectories[:, 0]  # 10 Hz: sample k is at (k + 1) * 0.1 s
+    at = {t: b[round(t * 10) - 1] for t in (2.0, 2.3, 3.0, 4.9)}
+    assert at[2.3][0] - at[2.0][0] > 0.15  # still flying its plan before the failsafe
+    assert np.linalg.norm(at[4.9] - at[3.0]) < 0.05  # braked, hovering where it stopped
+    assert -1.3 < at[3.0][0] < -0.7  # short of where its plan went (x ~ 0 by 3 s)
+    assert r.failsafe_brakes == 1
+    assert [p["failsafe_brakes"] for p in r.per_agent] == [1, 0]
+    assert r.report()["stalls"] == {"b": [2.0, 5.0]}
+
+
+def test_every_agent_stalling_once_in_the_dense_phase_is_safe():
+    """All 16 agents of antipodal:16 each stall once, 0.6-1.4 s, at random times in the
+    dense phase: every drone is braked by its failsafe once, its neighbours still planning
+    around its last plan (docs/faults.md, finding 7), and no pair comes within r_min."""
+    sc = resolve_scenario("antipodal:16")
+    rng = np.random.default_rng(0)
+    starts, lengths = rng.uniform(4.0, 12.0, sc.n), rng.uniform(0.6, 1.4, sc.n)
+    stalls = {a.id: (float(t), float(t + d))
+              for a, t, d in zip(sc.agents, starts, lengths, strict=True)}
+    r = simulate(sc, stalls=stalls)
+    assert_safe_and_arrived(r)
+    assert r.failsafe_brakes == sc.n  # each stall outlasts the failsafe time once
+    assert r.min_distance_m > 0.4
+
+
+def test_a_stall_must_name_an_agent_and_an_interval():
+    with pytest.raises(ValueError, match="'z' is not an agent"):
+        simulate(resolve_scenario("paper-4"), stalls={"z": (1.0, 2.0)})
+    with pytest.raises(ValueError, match="not a time interval"):
+        simulate(resolve_scenario("paper-4"), stalls={"a0": (2.0, 1.0)})
+    for spec, why in (("a9:1:2", "no agent 'a9'"), ("a0:1", "ID:FROM:TO"),
+                      ("a0:2:1", "0 <= FROM <= TO"), ("a0:x:2", "ID:FROM:TO")):
+        proc = subprocess.run([sys.executable, "-m", "coordinator.cli", "simulate", "paper-4",
+                               "--stall", spec, "--quiet"], capture_output=True, text=True,
+                              timeout=60)
+        assert proc.returncode == 2 and why in proc.stderr and spec in proc.stderr, proc.stderr
