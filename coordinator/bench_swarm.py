@@ -148,6 +148,7 @@ def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = 
             if path.exists():
                 r = json.loads(path.read_text())
                 missed = r.get("missed_periods_pct")
+                cpu = r.get("launcher", {}).get("cpu_in_flight", {})
                 row.update({
                     "scenario": r["scenario"], "success": r["success"], "arrived": r["arrived"],
                     "missed_periods_pct": missed,
@@ -156,6 +157,9 @@ def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = 
                     "real_time_ok": (missed is not None and missed < 1.0
                                      and r.get("failsafe_brakes") == 0),
                     "agent_rss_mb": r.get("launcher", {}).get("agent_rss_mb_mean"),
+                    # what the flight cost: an agent's CPU per period, all processes' cores
+                    "agent_ms_per_period": cpu.get("agent_ms_per_period"),
+                    "cpu_cores": cpu.get("total_cores"),
                     "min_distance_m": r["min_distance_m"], "violations": r["violations"],
                     "termination_time_s": r["termination_time_s"],
                     "qp_ms_p99": r["qp_ms_p99"],
@@ -194,7 +198,7 @@ def format_tables(latency: dict[str, Any] | None = None,
         out.append(f"{'N':>3}  {'plans':<7}  {'sched':<6}  {'scenario':<14}  {'success':>7}  "
                    f"{'arrived':>7}  "
                    f"{'missed %':>8}  {'failsafe':>8}  {'real time':>9}  {'RSS MB/agent':>12}  "
-                   f"{'min dist m':>10}  {'T s':>6}")
+                   f"{'CPU ms/period':>13}  {'cores':>5}  {'min dist m':>10}  {'T s':>6}")
         for r in scale:
             out.append(
                 f"{r['agents']:>3}  {'batched' if r.get('plan_batches') else 'direct':<7}  "
@@ -204,6 +208,8 @@ def format_tables(latency: dict[str, Any] | None = None,
                 f"{_fmt(r.get('missed_periods_pct'), '.2f'):>8}  "
                 f"{_fmt(r.get('failsafe_brakes'), 'd'):>8}  "
                 f"{_fmt(r.get('real_time_ok'), ''):>9}  {_fmt(r.get('agent_rss_mb'), '.1f'):>12}  "
+                f"{_fmt(r.get('agent_ms_per_period'), '.2f'):>13}  "
+                f"{_fmt(r.get('cpu_cores'), '.2f'):>5}  "
                 f"{_fmt(r.get('min_distance_m'), '.3f'):>10}  "
                 f"{_fmt(r.get('termination_time_s'), '.2f'):>6}")
         for batch in (False, True):

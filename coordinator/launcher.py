@@ -65,6 +65,39 @@ def rss_mb(pid: int) -> float | None:
     return None
 
 
+CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def cpu_s(pid: int) -> float | None:
+    """CPU time [s] (user + system, all threads) process ``pid`` has used (Linux /proc),
+    None if gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+        return (int(fields[11]) + int(fields[12])) / CLK_TCK
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def flight_cpu(first: dict[str, float], last: dict[str, float], window_s: float,
+               period_s: float) -> dict[str, Any]:
+    """What the children used between two :func:`cpu_s` snapshots (child name -> s) taken
+    ``window_s`` apart in flight: cores per role (``agent-*`` summed), and an agent's CPU
+    per planning period [ms] (mean over the agents seen in both)."""
+    used = {n: last[n] - first[n] for n in first.keys() & last.keys()}
+    agents = [v for n, v in used.items() if n.startswith("agent-")]
+    out: dict[str, Any] = {"window_s": round(window_s, 2)}
+    if window_s <= 0:
+        return out
+    out["agents_cores"] = round(sum(agents) / window_s, 3)
+    out["agent_ms_per_period"] = (round(1e3 * sum(agents) / len(agents) / (window_s / period_s),
+                                        3) if agents else None)
+    for role in ("sim", "router", "coordinator", "dashboard"):
+        if role in used:
+            out[f"{role}_cores"] = round(used[role] / window_s, 3)
+    out["total_cores"] = round(sum(used.values()) / window_s, 3)
+    return out
+
+
 def mavsdk_agent_args(scenario: Any, agent_id: str, base_port: int = 14540,
                       end_action: str = "land") -> list[str]:
     """The agent flags that fly drone ``agent_id`` of ``scenario`` (a
@@ -461,7 +494,11 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
     scenario = resolve_scenario(spec)
     out = print
 
+    started: list[float] = []  # when the coordinator said the run started (monotonic)
+
     def echo(line: str) -> None:
+        if line.startswith("run started"):
+            started.append(time.monotonic())
         if line.startswith(("  t=", "run ", "coordinator ")):
             out(line, flush=True)
 
@@ -531,11 +568,23 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
         out(f"  {len(ids)} agents alive", flush=True)
         limit = time.monotonic() + scenario.duration + 180.0
         rss: dict[str, float] = {}
+        # CPU of every child from the run's start to the coordinator's end: the first and
+        # the latest snapshot in flight (child name -> s), with their times
+        first_cpu: tuple[float, dict[str, float]] | None = None
+        last_cpu: tuple[float, dict[str, float]] | None = None
         while coord.alive() and not stop.is_set() and time.monotonic() < limit:
             for aid, pid in swarm.agent_pids().items():
                 m = rss_mb(pid)
                 if m is not None:
                     rss[aid] = max(rss.get(aid, 0.0), m)
+            if started:
+                snap_t = time.monotonic()
+                snap = {n: v for n, c in swarm.children.items()
+                        if (v := cpu_s(c.proc.pid)) is not None}
+                if first_cpu is None:
+                    first_cpu = (snap_t, snap)
+                else:
+                    last_cpu = (snap_t, snap)
             stop.wait(0.5)
         if coord.alive():
             swarm.stop("coordinator", 10.0)
@@ -555,6 +604,12 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
             "agent_rss_mb_mean": sum(rss.values()) / len(rss) if rss else None,
             "log_dir": str(swarm.log_dir),
         }
+        if first_cpu is not None and last_cpu is not None:
+            from agent.config import planner_config_for
+
+            report["launcher"]["cpu_in_flight"] = flight_cpu(
+                first_cpu[1], last_cpu[1], last_cpu[0] - first_cpu[0],
+                planner_config_for(scenario).h)
         write_json_atomic(json_path, report)
     out(summary_table(report), flush=True)
     if report.get("lost") or report.get("blocked"):

@@ -39,6 +39,11 @@ def summary_table(report: dict[str, Any]) -> str:
         add("deadlock escapes", str(report["deadlocks_resolved"]), "")
     if "failsafe_brakes" in report:  # swarm up: the sim braked a live agent's drone
         add("failsafe brakes", str(report["failsafe_brakes"]), "")
+    cpu = report.get("launcher", {}).get("cpu_in_flight", {})
+    if cpu.get("agent_ms_per_period") is not None:  # swarm up: what the flight cost
+        add("agent CPU per period [ms]", f"{cpu['agent_ms_per_period']:.2f}", "")
+        add("CPU in flight [cores]", f"{cpu['total_cores']:.2f} (agents "
+            f"{cpu['agents_cores']:.2f})", "")
     add("result", "SUCCESS" if report["success"] else "FAILED", "")
     widths = [max(len(str(r[c])) for r in rows) for c in range(len(rows[0]))]
     lines = []

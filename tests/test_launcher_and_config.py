@@ -200,3 +200,26 @@ def test_bench_table_names_the_swarm_sizes_each_verdict_is_of() -> None:
     assert "plans direct: 32 (of 8, 32, 64)" in text
     # the normal-policy baseline is not counted: the batched rows of the default had none
     assert "plans batched: none (of 48, 64)" in text
+
+
+def test_flight_cpu_is_what_each_role_used_between_two_snapshots() -> None:
+    from coordinator.launcher import cpu_s, flight_cpu
+
+    first = {"agent-a0": 1.0, "agent-a1": 2.0, "sim": 5.0, "router": 1.0, "coordinator": 0.5}
+    last = {"agent-a0": 1.4, "agent-a1": 2.2, "sim": 6.0, "router": 1.5, "coordinator": 0.6,
+            "agent-late": 9.0}  # not in the first snapshot: not counted
+    cpu = flight_cpu(first, last, 10.0, 0.2)
+    # agents: 0.6 s of CPU in 10 s; each used 0.3 s over 50 periods: 6 ms a period
+    assert cpu["agents_cores"] == pytest.approx(0.06)
+    assert cpu["agent_ms_per_period"] == pytest.approx(6.0)
+    assert cpu["sim_cores"] == pytest.approx(0.1) and cpu["router_cores"] == pytest.approx(0.05)
+    assert cpu["total_cores"] == pytest.approx(0.22)
+    assert flight_cpu(first, last, 0.0, 0.2) == {"window_s": 0.0}
+    # this process's own CPU, as /proc counts it, grows as it works
+    before = cpu_s(os.getpid())
+    end = time.process_time() + 0.1
+    while time.process_time() < end:
+        pass
+    after = cpu_s(os.getpid())
+    assert before is not None and after is not None and after - before >= 0.05
+    assert cpu_s(2 ** 22 + 12345) is None  # no such process

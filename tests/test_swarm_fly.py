@@ -91,6 +91,12 @@ def test_swarm_up_paper8_matches_the_fast_simulator(tmp_path: Path) -> None:
     check_clean_run(report, 8)
     rss = report["launcher"]["agent_rss_mb"]
     assert len(rss) == 8 and all(20 < m < 400 for m in rss.values())
+    # what the flight cost, from /proc between the run's start and the coordinator's end
+    cpu = report["launcher"]["cpu_in_flight"]
+    assert cpu["window_s"] > 0.5 * report["termination_time_s"]
+    assert 0.1 < cpu["agent_ms_per_period"] < 200.0  # some CPU, less than a period's 200 ms
+    assert cpu["agents_cores"] <= cpu["total_cores"] <= 2.0 * (os.cpu_count() or 1)
+    assert "agent CPU per period [ms]" in out
     fast = simulate(resolve_scenario("paper-8"))
     assert fast.success and report["success"]
     assert report["termination_time_s"] == pytest.approx(fast.termination_time_s, abs=2.5)
