@@ -445,7 +445,10 @@ def _scenario_spec(scenario: str | None, agents: int | None) -> str:
     return scenario
 
 
-BATCH_S = 0.05  # the router's plan batch interval when batches are on [s]
+# the router's plan batch interval when batches are on [s]: 0.1 s took 7 % less of an agent's
+# CPU a period than 0.05 s in eight interleaved 64-agent pairs, with flights as long
+# (docs/architecture.md, 'Scale', session 15)
+BATCH_S = 0.1
 BATCH_FROM_N = 24  # --plan-batches auto (the default): on from this many agents
 
 

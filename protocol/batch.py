@@ -9,7 +9,7 @@ which is most of what stops a 64-agent swarm from running in real time
 (:class:`PlanBatcher`, ``swarm router --batch-plans S``) and every ``S`` seconds
 publishes, per swarm, the plans that arrived since on ``swarm/<s>/plans``; agents started
 with ``--plan-batches`` subscribe to that key instead of ``agent/*/plan``. A plan is then
-up to ``S`` (default 0.05 s) later at its neighbours; the neighbour table evaluates plans at
+up to ``S`` (``swarm up``: 0.1 s) later at its neighbours; the neighbour table evaluates plans at
 absolute time, so a later plan is still exact, only older.
 
 The router decodes each plan once, with the codec's checks (sender = the id in its key),

@@ -170,7 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         help=(
             "also publish every swarm's plans as one batch every S seconds on "
             "swarm/<id>/plans (agents with --plan-batches read those instead of every "
-            "plan: far fewer messages in large swarms; e.g. 0.05)"
+            "plan: far fewer messages in large swarms; swarm up uses 0.1)"
         ),
     )
     parser.add_argument(
