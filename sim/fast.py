@@ -141,13 +141,13 @@ def simulate(
     cfg = planner_config_for(scenario, **(planner_overrides or {}))
     n = scenario.n
     ids = [a.id for a in scenario.agents]
-    stalled = []  # (index, from, to)
+    stalled: dict[int, tuple[float, float]] = {}  # agent index -> (from, to) [s]
     for aid, (t_from, t_to) in (stalls or {}).items():
         if aid not in ids:
             raise ValueError(f"stalls: {aid!r} is not an agent of {scenario.name}")
         if not 0.0 <= t_from <= t_to:
             raise ValueError(f"stalls: {aid}: ({t_from}, {t_to}) is not a time interval")
-        stalled.append((ids.index(aid), t_from, t_to))
+        stalled[ids.index(aid)] = (t_from, t_to)
     goals = scenario.goals()
     plant = Plant(scenario.starts(), plant_config or PlantConfig())
     planners = [Planner(cfg) for _ in range(n)]
@@ -206,8 +206,7 @@ def simulate(
         for r, msg in net.deliver(ts):
             tables[r].offer(msg)
         for i in range(n):
-            if (m - phase[i]) % sub or any(j == i and t_from <= ts < t_to
-                                           for j, t_from, t_to in stalled):
+            if (m - phase[i]) % sub or (i in stalled and stalled[i][0] <= ts < stalled[i][1]):
                 continue
             preds = tables[i].predictions(ts, sample_offsets)
             res = planners[i].plan(plant.positions[i], plant.velocities[i], goals[i], preds, ts)
@@ -277,5 +276,5 @@ def simulate(
         messages_sent=net.sent, messages_lost=net.lost,
         trajectories=np.array(traj), goals=goals, r_min=scenario.r_min, ids=tuple(ids),
         per_agent=per_agent, failsafe_brakes=int(failsafe.sum()),
-        stalls={ids[i]: (t_from, t_to) for i, t_from, t_to in stalled},
+        stalls={ids[i]: interval for i, interval in stalled.items()},
     )
