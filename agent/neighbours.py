@@ -1,7 +1,10 @@
 """What an agent knows of its neighbours: the newest plan of each, its age, its liveliness.
 
-Thread-safe: transport callbacks call :meth:`NeighbourTable.offer` on their own threads
-(latest value wins); the control loop calls :meth:`NeighbourTable.predictions`.
+Thread-safe: transport callbacks call :meth:`NeighbourTable.offer` (or, for a batch,
+:meth:`NeighbourTable.offer_columns`) on their own threads (latest value wins); the control
+loop calls :meth:`NeighbourTable.prediction_set` (or :meth:`NeighbourTable.predictions`).
+The plans are kept in columns, one block per spline layout (docs/architecture.md,
+"Neighbour handling").
 
 Latency and loss policy (see docs/architecture.md, "Delay and loss envelope"):
 - plans are ordered by sequence number; an older or repeated one is dropped;
@@ -31,15 +34,14 @@ Latency and loss policy (see docs/architecture.md, "Delay and loss envelope"):
 
 from __future__ import annotations
 
+import math
 import threading
-from dataclasses import dataclass
-from itertools import repeat
 from typing import NamedTuple
 
 import numpy as np
 
 from agent.bspline import SplineBasis
-from agent.planner import NeighbourPrediction
+from agent.planner import NeighbourPrediction, NeighbourSet, Reach
 
 _LIVE = frozenset(("ok", "escape", "fallback", "brake"))  # statuses of a planning agent
 
@@ -61,15 +63,6 @@ class NeighbourPlan(NamedTuple):
     status: str = "ok"
 
 
-@dataclass
-class _Entry:
-    plan: NeighbourPlan
-    basis: SplineBasis
-    lost_at: float | None = None
-    hold: np.ndarray | None = None
-    silent: bool = False  # its plan was already stale when its liveliness vanished
-
-
 def start_obstacle(sender: str, start: np.ndarray, t0: float, alive: bool,
                    n_ctrl: int = 6) -> NeighbourPlan:
     """What is known of a drone before its first plan: it is at ``start`` [m]. Fixed
@@ -80,8 +73,82 @@ def start_obstacle(sender: str, start: np.ndarray, t0: float, alive: bool,
                          status="hold" if alive else "lost")
 
 
+_HELD = frozenset(("lost", "landed"))  # statuses of a fixed obstacle
+
+
+class _Block:
+    """The neighbours of one spline layout, in columns: slot ``i`` is one sender's newest
+    plan (seq, t0, v_max, status, ctrl) and what is known of its loss (lost_at, NaN while
+    alive; hold; silent). Slots of senders that moved to another layout or were forgotten
+    are unused and reused."""
+
+    def __init__(self, basis: SplineBasis, cap: int = 16) -> None:
+        self.basis = basis
+        self.senders: list[str] = []
+        self.index: dict[str, int] = {}  # sender -> slot, for the senders in this block
+        self.free: list[int] = []
+        self.used = np.zeros(cap, dtype=bool)
+        self.seq = np.zeros(cap, dtype=np.int64)
+        self.t0 = np.zeros(cap)
+        self.v_max = np.zeros(cap)
+        self.status = np.full(cap, "", dtype=object)
+        self.ctrl = np.zeros((cap, basis.n_ctrl, 3))
+        self.lost_at = np.full(cap, np.nan)
+        self.hold = np.zeros((cap, 3))
+        self.has_hold = np.zeros(cap, dtype=bool)
+        self.silent = np.zeros(cap, dtype=bool)
+
+    _COLUMNS = ("used", "seq", "t0", "v_max", "status", "ctrl", "lost_at", "hold", "has_hold",
+                "silent")
+
+    def add(self, sender: str) -> int:
+        """A new slot for ``sender`` (not lost, nothing held)."""
+        if self.free:
+            i = self.free.pop()
+            self.senders[i] = sender
+            self.index[sender] = i
+        else:
+            i = len(self.senders)
+            self.senders.append(sender)
+            self.index[sender] = i
+            if i == len(self.used):  # full: twice the room, same contents
+                for name in self._COLUMNS:
+                    old = getattr(self, name)
+                    new = np.empty((2 * len(old), *old.shape[1:]), dtype=old.dtype)
+                    new[: len(old)] = old
+                    setattr(self, name, new)
+        self.used[i] = True
+        self.lost_at[i] = np.nan
+        self.has_hold[i] = self.silent[i] = False
+        return i
+
+    def remove(self, i: int) -> None:
+        self.used[i] = False
+        self.index.pop(self.senders[i], None)
+        self.free.append(i)
+
+    def write(self, i: int, plan: NeighbourPlan) -> None:
+        self.seq[i], self.t0[i], self.v_max[i] = plan.seq, plan.t0, plan.v_max_mps
+        self.status[i] = plan.status
+        self.ctrl[i] = plan.ctrl
+
+    def plan(self, i: int) -> NeighbourPlan:
+        b = self.basis
+        return NeighbourPlan(self.senders[i], int(self.seq[i]), float(self.t0[i]),
+                             self.ctrl[i].copy(), b.horizon_s, b.degree, float(self.v_max[i]),
+                             str(self.status[i]))
+
+    def position(self, i: int, t: float) -> np.ndarray:
+        """Where slot ``i``'s plan puts its drone at time ``t`` [s]."""
+        return self.basis.basis(np.array([t - self.t0[i]]))[0] @ self.ctrl[i]
+
+
 class NeighbourTable:
-    """Newest plan per neighbour and the predictions the planner needs."""
+    """Newest plan per neighbour and the predictions the planner needs.
+
+    The plans are held in columns, one :class:`_Block` per spline layout: a batch of plans
+    is taken with a few array writes (:meth:`offer_columns`) and the predictions of every
+    live neighbour come from one basis evaluation (:meth:`prediction_set`)."""
 
     def __init__(self, own_id: str, stale_after_s: float = 0.5,
                  lost_growth_cap_s: float = 1.5,
@@ -94,13 +161,20 @@ class NeighbourTable:
         # since, of offset + accel * tau^2 / 2 (tau: how far into each newer plan ``now`` is)
         self.commitment = commitment
         self._lock = threading.Lock()
-        self._entries: dict[str, _Entry] = {}
-        self._bases: dict[tuple[int, int, float], SplineBasis] = {}
+        self._blocks: dict[tuple[int, int, float], _Block] = {}  # by layout
+        self._slots: dict[str, tuple[_Block, int]] = {}  # sender -> its block and slot
         self.accepted = 0
         self.dropped_old = 0
         self._run_start: float | None = None
         # liveliness vanished before anything of it arrived: when [s]
         self._gone: dict[str, float] = {}
+
+    def _block(self, degree: int, n_ctrl: int, horizon_s: float) -> _Block:
+        key = (degree, n_ctrl, horizon_s)
+        blk = self._blocks.get(key)
+        if blk is None:
+            blk = self._blocks[key] = _Block(SplineBasis(degree, n_ctrl, horizon_s))
+        return blk
 
     def run_started(self, t: float) -> None:
         """The run started at ``t`` [s]: drones began to move then, so no start obstacle is
@@ -109,9 +183,9 @@ class NeighbourTable:
             if self._run_start is not None:
                 return
             self._run_start = t
-            for e in self._entries.values():
-                if e.plan.seq < 0 and e.plan.t0 < t:
-                    e.plan = e.plan._replace(t0=t)
+            for blk in self._blocks.values():
+                early = blk.used & (blk.seq < 0) & (blk.t0 < t)
+                blk.t0[early] = t
 
     def offer(self, plan: NeighbourPlan) -> bool:
         """Keep ``plan`` if it is newer than what we have; True if kept."""
@@ -123,84 +197,169 @@ class NeighbourTable:
         with self._lock:
             return [plan for plan in plans if self._offer(plan)]
 
+    def offer_columns(self, senders: list[str], seq: np.ndarray, t0: np.ndarray,
+                      ctrl: np.ndarray, v_max: np.ndarray, status: list[str],
+                      degree: int, horizon_s: float) -> int:
+        """:meth:`offer` the plans of one layout given in columns (a batch): ``seq`` (n,),
+        ``t0`` (n,) [s], ``ctrl`` (n, n_ctrl, 3) [m], ``v_max`` (n,) [m/s], ``status``;
+        every plan is held to the same rules as :meth:`offer`, in order. The usual plan (a
+        newer one of a known, live neighbour of this layout) is stored with one array write
+        per column for all; the others go through :meth:`offer` one by one. Returns how
+        many were kept."""
+        n = len(senders)
+        seq_in, t0_in, ctrl_in, v_max_in, status_in = seq, t0, ctrl, v_max, status
+        with self._lock:
+            before = self.accepted
+            blk = self._blocks.get((degree, ctrl.shape[1], horizon_s))
+            if blk is None or len(set(senders)) != n:
+                slow = list(range(n))
+            else:
+                idx = list(map(blk.index.get, senders))  # slots (None: not in this block)
+                if None in idx:
+                    slow = [r for r in range(n) if idx[r] is None]
+                    rows = np.array([r for r in range(n) if idx[r] is not None], dtype=np.intp)
+                    seq, t0, ctrl, v_max = seq[rows], t0[rows], ctrl[rows], v_max[rows]
+                    status = [status[r] for r in rows.tolist()]
+                    idx = [i for i in idx if i is not None]
+                else:
+                    slow, rows = [], None
+                if idx:
+                    i_arr = np.array(idx, dtype=np.intp)
+                    newer = seq > blk.seq[i_arr]
+                    fast = newer & (seq >= 0) & np.isnan(blk.lost_at[i_arr])
+                    n_fast = int(np.count_nonzero(fast))
+                    self.dropped_old += len(idx) - int(np.count_nonzero(newer))
+                    if n_fast < len(idx):  # older ones dropped; lost ones plan by plan
+                        back = np.flatnonzero(newer & ~fast)
+                        slow.extend((back if rows is None else rows[back]).tolist())
+                        keep = np.flatnonzero(fast)
+                        i_arr, seq, t0, ctrl, v_max = (i_arr[keep], seq[keep], t0[keep],
+                                                       ctrl[keep], v_max[keep])
+                        status = [status[r] for r in keep.tolist()]
+                    if n_fast:
+                        blk.seq[i_arr], blk.t0[i_arr], blk.v_max[i_arr] = seq, t0, v_max
+                        blk.status[i_arr] = status
+                        blk.ctrl[i_arr] = ctrl
+                        self.accepted += n_fast
+            if slow:
+                for r in sorted(slow):
+                    self._offer(NeighbourPlan(senders[r], int(seq_in[r]), float(t0_in[r]),
+                                              ctrl_in[r], horizon_s, degree, float(v_max_in[r]),
+                                              status_in[r]))
+            return self.accepted - before
+
     def _offer(self, plan: NeighbourPlan) -> bool:  # with the lock held
         if plan.sender == self.own_id:
             return False
         if plan.seq < 0 and self._run_start is not None and plan.t0 < self._run_start:
             plan = plan._replace(t0=self._run_start)
-        key = (plan.degree, len(plan.ctrl), plan.horizon_s)
-        basis = self._bases.get(key)
-        if basis is None:
-            basis = self._bases[key] = SplineBasis(plan.degree, len(plan.ctrl), plan.horizon_s)
-        cur = self._entries.get(plan.sender)
-        if cur is not None:
-            if plan.seq <= cur.plan.seq:
+        blk = self._block(plan.degree, len(plan.ctrl), plan.horizon_s)
+        where = self._slots.get(plan.sender)
+        lost_at: float | None = None
+        hold: np.ndarray | None = None
+        silent = False
+        gone_at: float | None = None
+        if where is not None:
+            cur, i = where
+            if plan.seq <= cur.seq[i]:
                 self.dropped_old += 1
                 return False
-            if cur.lost_at is None:  # the usual case: nothing to revive or hold
-                cur.plan, cur.basis = plan, basis
+            if not math.isnan(cur.lost_at[i]):
+                lost_at = float(cur.lost_at[i])
+                hold = cur.hold[i].copy() if cur.has_hold[i] else None
+                silent = bool(cur.silent[i])
+            elif cur is blk:  # the usual case: nothing to revive or hold
+                blk.write(i, plan)
                 self.accepted += 1
                 return True
-        lost_at = cur.lost_at if cur is not None else None
-        hold = cur.hold if cur is not None else None
-        silent = cur.silent if cur is not None else False
-        # its liveliness vanished before anything of it arrived
-        gone_at = self._gone.pop(plan.sender, None) if cur is None else None
+        else:
+            # its liveliness vanished before anything of it arrived
+            gone_at = self._gone.pop(plan.sender, None)
         # A live plan revives a lost neighbour only if it was made after the loss: the
         # last plans a dying agent sent can still arrive after its liveliness vanished.
         loss = lost_at if lost_at is not None else gone_at
         if plan.status in _LIVE and (loss is None or plan.t0 > loss):
             lost_at, hold, silent, gone_at = None, None, False, None
-        entry = self._entries[plan.sender] = _Entry(plan, basis, lost_at, hold, silent)
+        if where is not None and where[0] is blk:
+            i = where[1]
+        else:  # new, or its layout changed
+            if where is not None:
+                where[0].remove(where[1])
+            i = blk.add(plan.sender)
+            self._slots[plan.sender] = (blk, i)
+        blk.write(i, plan)
+        blk.lost_at[i] = np.nan if lost_at is None else lost_at
+        blk.has_hold[i] = hold is not None
+        if hold is not None:
+            blk.hold[i] = hold
+        blk.silent[i] = silent
         if gone_at is not None:  # held where this plan put it when it was lost
-            self._lose(entry, gone_at)
+            self._lose(blk, i, gone_at)
         self.accepted += 1
         return True
 
     def mark_lost(self, sender: str, now: float) -> None:
         """``sender``'s liveliness vanished at ``now`` [s]: hold it where it was predicted."""
         with self._lock:
-            e = self._entries.get(sender)
-            if e is None:  # nothing of it arrived yet: its first plan is to be held
+            where = self._slots.get(sender)
+            if where is None:  # nothing of it arrived yet: its first plan is to be held
                 self._gone.setdefault(sender, now)
                 return
-            if e.lost_at is None:
-                self._lose(e, now)
+            if math.isnan(where[0].lost_at[where[1]]):
+                self._lose(*where, now)
 
-    def _lose(self, e: _Entry, now: float) -> None:
-        e.lost_at = now
-        e.hold = self._positions(e, np.array([now]))[0]
-        if e.plan.seq < 0:  # never planned: it could fly only since the run started
-            e.silent = (self._run_start is not None
-                        and now - max(e.plan.t0, self._run_start) > self.stale_after_s)
+    def _lose(self, blk: _Block, i: int, now: float) -> None:
+        blk.lost_at[i] = now
+        blk.hold[i] = blk.position(i, now)
+        blk.has_hold[i] = True
+        t0 = float(blk.t0[i])
+        if blk.seq[i] < 0:  # never planned: it could fly only since the run started
+            blk.silent[i] = (self._run_start is not None
+                             and now - max(t0, self._run_start) > self.stale_after_s)
         else:
-            e.silent = now - e.plan.t0 > self.stale_after_s
+            blk.silent[i] = now - t0 > self.stale_after_s
 
     def mark_alive(self, sender: str) -> None:
         with self._lock:
             self._gone.pop(sender, None)
-            e = self._entries.get(sender)
-            if e is not None:
-                e.lost_at, e.hold, e.silent = None, None, False
+            where = self._slots.get(sender)
+            if where is not None:
+                blk, i = where
+                blk.lost_at[i] = np.nan
+                blk.has_hold[i] = blk.silent[i] = False
 
     def forget(self, sender: str) -> None:
         """The coordinator says ``sender`` landed and is out of the way."""
         with self._lock:
-            self._entries.pop(sender, None)
+            where = self._slots.pop(sender, None)
+            if where is not None:
+                where[0].remove(where[1])
             self._gone.pop(sender, None)
-
-    @staticmethod
-    def _positions(e: _Entry, times: np.ndarray) -> np.ndarray:
-        return e.basis.basis(times - e.plan.t0) @ e.plan.ctrl
 
     def ids(self) -> list[str]:
         with self._lock:
-            return sorted(self._entries)
+            return sorted(self._slots)
+
+    def plan(self, sender: str) -> NeighbourPlan | None:
+        """``sender``'s newest plan kept, or None."""
+        with self._lock:
+            where = self._slots.get(sender)
+            return None if where is None else where[0].plan(where[1])
+
+    def lost_plan_ids(self) -> set[str]:
+        """The neighbours whose newest plan (a real one, not a start) says ``lost``."""
+        with self._lock:
+            out: set[str] = set()
+            for blk in self._blocks.values():
+                n = len(blk.senders)
+                hit = blk.used[:n] & (blk.status[:n] == "lost") & (blk.seq[:n] >= 0)
+                out.update(blk.senders[i] for i in np.flatnonzero(hit).tolist())
+            return out
 
     def ages(self, now: float) -> dict[str, float]:
         """Age [s] of each neighbour's newest plan at ``now``."""
         with self._lock:
-            return {k: now - e.plan.t0 for k, e in self._entries.items()}
+            return {k: now - float(blk.t0[i]) for k, (blk, i) in self._slots.items()}
 
     def _committed_errors(self, ages: np.ndarray) -> np.ndarray:
         """For each plan age: sum_{i=1..m} offset + accel (age - i h)^2 / 2, m = the replans
@@ -213,47 +372,71 @@ class NeighbourTable:
 
     def predictions(self, now: float, sample_offsets: np.ndarray) -> list[NeighbourPrediction]:
         """Every neighbour's predicted positions at ``now + sample_offsets`` [s]."""
+        return list(self.prediction_set(now, sample_offsets))
+
+    def prediction_set(self, now: float, sample_offsets: np.ndarray,
+                       reach: Reach | None = None) -> NeighbourSet:
+        """:meth:`predictions` in columns: the live neighbours first, then the fixed
+        obstacles (lost or landed). With ``reach`` (:meth:`agent.planner.Planner.reach`),
+        a live neighbour whose plan cannot come within it is left out (the spline stays
+        inside the box of its control points): it could not shape the plan."""
         times = now + sample_offsets
-        out = []
+        n_s = len(times)
+        parts = []
         with self._lock:
-            entries = list(self._entries.items())
-        live: dict[int, tuple[SplineBasis, list[str], list[NeighbourPlan]]] = {}  # by layout
-        for sender, e in entries:
-            plan = e.plan
-            if e.lost_at is not None or plan.status in ("lost", "landed"):
-                hold = e.hold
-                if hold is None:
-                    hold = self._positions(e, np.array([now]))[0]
-                pos = np.repeat(hold[None, :], len(times), 0)
-                grow = 0.0
-                if e.silent and e.lost_at is not None:
-                    excess = min(now - plan.t0 - self.stale_after_s, self.lost_growth_cap_s)
-                    grow = max(0.0, excess) * plan.v_max_mps
-                out.append(NeighbourPrediction(sender, pos, grow, cooperative=False))
-                continue
-            group = live.get(id(e.basis))
-            if group is None:
-                group = live[id(e.basis)] = (e.basis, [], [])
-            group[1].append(sender)
-            group[2].append(plan)
-        for basis, senders, plans in live.values():
-            # one basis evaluation for every plan of this layout, and the uncertainties
-            n = len(plans)
-            t0 = np.fromiter((p.t0 for p in plans), float, n)
-            v_max = np.fromiter((p.v_max_mps for p in plans), float, n)
-            start = np.fromiter((p.seq < 0 for p in plans), bool, n)
+            for blk in self._blocks.values():
+                n = len(blk.senders)
+                if n:
+                    parts.extend(self._block_predictions(blk, n, now, times, reach))
+        if not parts:
+            return NeighbourSet.empty(n_s)
+        return NeighbourSet.concat(parts)
+
+    def _block_predictions(self, blk: _Block, n: int, now: float, times: np.ndarray,
+                           reach: Reach | None) -> list[NeighbourSet]:
+        used, status, t0_all = blk.used[:n], blk.status[:n], blk.t0[:n]
+        held = used & (~np.isnan(blk.lost_at[:n]) | (status == "lost") | (status == "landed"))
+        live = np.flatnonzero(used & ~held)
+        out = []
+        n_s = len(times)
+        if len(live):
+            t0 = t0_all[live]
+            v_max = blk.v_max[live]
             age = now - t0
             over = age - self.stale_after_s  # beyond the staleness bound [s]
             if self.commitment is not None:
                 extra = self._committed_errors(age)
             else:
                 extra = np.maximum(0.0, over) * v_max
-            if start.any():  # start obstacles of live agents whose plans never came
+            start = blk.seq[live] < 0  # start obstacles of live agents whose plans never came
+            if start.any():
                 capped = np.maximum(0.0, np.minimum(over, self.lost_growth_cap_s)) * v_max
                 extra = np.where(start, capped, extra)
-            b = basis.basis((times[None, :] - t0[:, None]).ravel()).reshape(n, len(times), -1)
-            pos = np.matmul(b, np.stack([p.ctrl for p in plans]))
-            escaping = [p.status == "escape" for p in plans]
-            out.extend(map(NeighbourPrediction, senders, pos, extra.tolist(), repeat(True),
-                           escaping))
+            known, oldest = len(live), float(t0.min())
+            ctrl = blk.ctrl[live]
+            if reach is not None:
+                near = np.flatnonzero(reach.keep(ctrl.min(axis=1), ctrl.max(axis=1), extra))
+                if len(near) < len(live):
+                    live, t0, extra, ctrl = live[near], t0[near], extra[near], ctrl[near]
+            k = len(live)
+            b = blk.basis.basis((times[None, :] - t0[:, None]).ravel()).reshape(
+                k, n_s, blk.basis.n_ctrl)
+            pos = np.matmul(b, ctrl)
+            ids = [blk.senders[i] for i in live.tolist()]
+            out.append(NeighbourSet(ids, pos, extra, np.ones(k, dtype=bool),
+                                    status[live] == "escape", t0, known, oldest))
+        fixed = np.flatnonzero(held).tolist()
+        if fixed:
+            pos = np.empty((len(fixed), n_s, 3))
+            grow = np.zeros(len(fixed))
+            for m, i in enumerate(fixed):
+                pos[m] = blk.hold[i] if blk.has_hold[i] else blk.position(i, now)
+                lost_at = blk.lost_at[i]
+                if blk.silent[i] and not math.isnan(lost_at):
+                    excess = min(now - float(blk.t0[i]) - self.stale_after_s,
+                                 self.lost_growth_cap_s)
+                    grow[m] = max(0.0, excess) * float(blk.v_max[i])
+            out.append(NeighbourSet([blk.senders[i] for i in fixed], pos, grow,
+                                    np.zeros(len(fixed), dtype=bool),
+                                    np.zeros(len(fixed), dtype=bool), np.full(len(fixed), np.nan)))
         return out

@@ -17,6 +17,7 @@ import enum
 import math
 import time
 from collections import deque
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -174,6 +175,112 @@ class NeighbourPrediction(NamedTuple):
     extra_m: float = 0.0
     cooperative: bool = True
     escaping: bool = False
+
+
+class NeighbourSet:
+    """Every neighbour's :class:`NeighbourPrediction` in columns, as the planner takes them
+    (:meth:`agent.neighbours.NeighbourTable.prediction_set` makes one per period without a
+    tuple per neighbour; a 64-drone swarm's agent has 63 of them).
+
+    ids: the neighbours' ids; positions (n, n_samples + 1, 3) [m]; extra (n,) [m];
+    cooperative, escaping (n,) bool (as in :class:`NeighbourPrediction`); t0 (n,) [s]: when
+    each cooperative neighbour's plan started (NaN for a fixed obstacle). Iterating or
+    indexing gives :class:`NeighbourPrediction` tuples.
+
+    A set made for a :class:`Reach` leaves out the neighbours that cannot shape the plan;
+    ``known`` still counts every neighbour and ``oldest_t0`` [s] is the earliest start of
+    every cooperative one's plan (inf if none)."""
+
+    __slots__ = (
+        "cooperative",
+        "escaping",
+        "extra",
+        "ids",
+        "known",
+        "oldest_t0",
+        "positions",
+        "t0",
+    )
+
+    def __init__(self, ids: list[str], positions: np.ndarray, extra: np.ndarray,
+                 cooperative: np.ndarray, escaping: np.ndarray, t0: np.ndarray,
+                 known: int | None = None, oldest_t0: float | None = None) -> None:
+        self.ids, self.positions, self.extra = ids, positions, extra
+        self.cooperative, self.escaping, self.t0 = cooperative, escaping, t0
+        self.known = len(ids) if known is None else known
+        if oldest_t0 is None:
+            coop = t0[cooperative]
+            oldest_t0 = float(coop.min()) if len(coop) else math.inf
+        self.oldest_t0 = oldest_t0
+
+    @classmethod
+    def of(cls, items: Sequence[NeighbourPrediction] | NeighbourSet,
+           n_samples: int = 0) -> NeighbourSet:
+        """``items`` as a set (itself if it is one); ``n_samples``: the samples per
+        prediction, for an empty set."""
+        if isinstance(items, NeighbourSet):
+            return items
+        if not items:
+            return cls.empty(n_samples)
+        return cls([nb.id for nb in items], np.stack([nb.positions for nb in items]),
+                   np.array([nb.extra_m for nb in items], dtype=float),
+                   np.array([nb.cooperative for nb in items], dtype=bool),
+                   np.array([nb.escaping for nb in items], dtype=bool),
+                   np.full(len(items), np.nan))
+
+    @classmethod
+    def empty(cls, n_samples: int) -> NeighbourSet:
+        return cls([], np.zeros((0, n_samples, 3)), np.zeros(0), np.zeros(0, dtype=bool),
+                   np.zeros(0, dtype=bool), np.zeros(0))
+
+    @classmethod
+    def concat(cls, parts: Sequence[NeighbourSet]) -> NeighbourSet:
+        known = sum(p.known for p in parts)
+        oldest = min((p.oldest_t0 for p in parts), default=math.inf)
+        full = [p for p in parts if len(p)] or list(parts[:1])
+        if len(full) == 1 and full[0].known == known:
+            return full[0]
+        return cls([i for p in full for i in p.ids],
+                   np.concatenate([p.positions for p in full]),
+                   np.concatenate([p.extra for p in full]),
+                   np.concatenate([p.cooperative for p in full]),
+                   np.concatenate([p.escaping for p in full]),
+                   np.concatenate([p.t0 for p in full]), known, oldest)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def __getitem__(self, j: int) -> NeighbourPrediction:
+        return NeighbourPrediction(self.ids[j], self.positions[j], float(self.extra[j]),
+                                   bool(self.cooperative[j]), bool(self.escaping[j]))
+
+    def __iter__(self) -> Iterator[NeighbourPrediction]:
+        return map(self.__getitem__, range(len(self.ids)))
+
+
+class Reach(NamedTuple):
+    """Which neighbours a plan can be shaped by (:meth:`Planner.reach`): the box
+    ``lo``..``hi`` [m] around the agent's own predicted positions, and the radii within
+    which a neighbour's prediction is looked at (``radius``, in the scaled distance
+    ``||d / theta||``: the larger of the conflict and guard radii, plus the neighbour's
+    extra radius; ``yield_radius`` [m]: escaping neighbours). A neighbour whose predicted
+    positions all lie in a box farther than both is never constrained and never yielded
+    to, so the neighbour table skips it (:meth:`keep`)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    theta: np.ndarray
+    radius: float
+    yield_radius: float
+
+    def keep(self, lo: np.ndarray, hi: np.ndarray, extra: np.ndarray) -> np.ndarray:
+        """For neighbours whose predictions lie in the boxes ``lo``..``hi`` (k, 3) [m],
+        with extra radii ``extra`` (k,): which may shape the plan (k,) bool."""
+        gap = np.maximum(0.0, np.maximum(lo - self.hi, self.lo - hi))  # (k, 3) [m]
+        scaled = gap / self.theta
+        r = self.radius + extra + 1e-9
+        return ((np.einsum("kd,kd->k", scaled, scaled) < r * r)
+                | (np.einsum("kd,kd->k", gap, gap) < self.yield_radius ** 2))
 
 
 @dataclass(frozen=True)
@@ -522,18 +629,30 @@ class Planner:
             self._own_basis = self.basis.basis(offset + self.sample_times)
         return self._own_basis @ self.prev_plan.ctrl
 
+    def reach(self, now: float, position: np.ndarray) -> Reach:
+        """The :class:`Reach` of :meth:`plan` at ``now`` from ``position``: the box of the
+        own prediction it compares the neighbours with."""
+        own = self.own_prediction(now, position)
+        own[0] = position
+        cfg = self.config
+        return Reach(own.min(axis=0), own.max(axis=0), self._theta,
+                     max(cfg.detect_factor * cfg.r_plan, cfg.guard_radius),
+                     cfg.yield_radius_m if cfg.yield_m > 0 else 0.0)
+
     def plan(
         self,
         position: np.ndarray,
         velocity: np.ndarray,
         goal: np.ndarray,
-        neighbours: list[NeighbourPrediction],
+        neighbours: Sequence[NeighbourPrediction] | NeighbourSet,
         now: float,
     ) -> PlanResult:
         """Plan from the measured state at time ``now`` [s].
 
-        position [m], velocity [m/s], goal [m]: shape (3,), world frame.
+        position [m], velocity [m/s], goal [m]: shape (3,), world frame; ``neighbours``:
+        their predictions at ``now`` + :attr:`sample_times`, as tuples or in columns.
         """
+        nbs = NeighbourSet.of(neighbours, len(self.sample_times))
         t_start = time.perf_counter()
         cfg = self.config
         position = np.asarray(position, dtype=float)
@@ -552,26 +671,24 @@ class Planner:
         # approach, so that no new plan can cut in between two replans.
         k = 0
         conflict_ids: tuple[str, ...] = ()
-        if neighbours:
+        if len(nbs):
             sel, first, w, beta = select_constraints(
-                own, np.stack([nb.positions for nb in neighbours]),
-                np.array([nb.extra_m for nb in neighbours]),
-                np.array([nb.cooperative for nb in neighbours]),
+                own, nbs.positions, nbs.extra, nbs.cooperative,
                 detect_radius=cfg.detect_factor * r_plan, guard_radius=cfg.guard_radius,
                 r_plan=r_plan, theta=self._theta, tilt_rad=tilt, max_count=cfg.max_conflicts,
                 guard_at_current=cfg.guard_face == "current")
             k = len(sel)
-            conflict_ids = tuple(neighbours[j].id for j in sel)
+            conflict_ids = tuple(nbs.ids[j] for j in sel.tolist())
         # a stall is a deadlock only with a neighbour in the way (one constrained)
         deadlock = self._update_deadlock(now, goal, float(np.linalg.norm(goal - position)),
                                          k > 0)
         if deadlock:
             target = self._deadlock_target(position, goal)
-        elif cfg.yield_m > 0 and neighbours:
-            target = self._yield_target(position, goal, neighbours)
+        elif cfg.yield_m > 0 and len(nbs):
+            target = self._yield_target(position, goal, nbs)
         else:
             target = goal
-        if k and any(neighbours[j].extra_m > cfg.brake_extra_m for j in sel):
+        if k and float(nbs.extra[sel].max()) > cfg.brake_extra_m:
             # Too uncertain to plan around (a partition, a stalled link): stop, and let the
             # neighbours, who see this braking plan, keep clear. Both sides of a partition
             # stop; a one-sided stall leaves the other side flying around us.
@@ -736,20 +853,21 @@ class Planner:
         return np.clip(target, self._lb, self._ub)
 
     def _yield_target(self, position: np.ndarray, goal: np.ndarray,
-                      neighbours: list[NeighbourPrediction]) -> np.ndarray:
+                      neighbours: Sequence[NeighbourPrediction] | NeighbourSet
+                      ) -> np.ndarray:
         """At (or near) its goal, with escaping neighbours close by: ``yield_m`` from the
         goal, away from them (the mean of the unit directions), else the goal. Like the
         deadlock target, only the tracking target moves, never a half-plane."""
         cfg = self.config
         if float(np.linalg.norm(position - goal)) > cfg.yield_m + 0.1:
             return goal
+        nbs = NeighbourSet.of(neighbours, len(self.sample_times))
         away = np.zeros(3)
-        for nb in neighbours:
-            if nb.escaping and nb.cooperative:
-                d = position - nb.positions[0]
-                n = float(np.linalg.norm(d))
-                if 1e-6 < n < cfg.yield_radius_m:
-                    away += d / n
+        for j in np.flatnonzero(nbs.escaping & nbs.cooperative).tolist():
+            d = position - nbs.positions[j, 0]
+            n = float(np.linalg.norm(d))
+            if 1e-6 < n < cfg.yield_radius_m:
+                away += d / n
         n = float(np.linalg.norm(away))
         if n < 1e-6:
             return goal

@@ -50,8 +50,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from agent.bspline import SplineBasis
-from agent.neighbours import NeighbourPlan, NeighbourTable
-from agent.planner import NeighbourPrediction, Planner, PlannerConfig, PlanResult
+from agent.neighbours import NeighbourTable
+from agent.planner import NeighbourPrediction, NeighbourSet, Planner, PlannerConfig, PlanResult
 from agent.transport import Transport
 from agent.vehicles.base import Vehicle
 from protocol.messages import Command, Mission, Plan, PlanStatus, Telemetry
@@ -91,30 +91,20 @@ class StepReport:
     result: PlanResult
     plan: Plan
     telemetry: Telemetry
-    neighbours: list[NeighbourPrediction]
+    neighbours: NeighbourSet  # the predictions planned with (iterates as NeighbourPrediction)
 
 
 class _Sink:
-    """Forwards transport events to the neighbour table and remembers, per neighbour, the
-    newest plan and when its liveliness vanished (thread-safe through the table's lock and
-    the GIL: single assignments only)."""
+    """Forwards transport events to the neighbour table and remembers, per neighbour, when
+    its liveliness vanished (thread-safe through the table's lock and the GIL: single
+    assignments only)."""
 
     def __init__(self, table: NeighbourTable) -> None:
         self.table = table
-        self.last: dict[str, NeighbourPlan] = {}
         self.lost_at: dict[str, float] = {}
-
-    def offer(self, plan: NeighbourPlan) -> bool:
-        kept = self.table.offer(plan)
-        if kept:
-            self.last[plan.sender] = plan
-        return kept
-
-    def offer_many(self, plans: list[NeighbourPlan]) -> list[NeighbourPlan]:
-        kept = self.table.offer_many(plans)
-        for plan in kept:
-            self.last[plan.sender] = plan
-        return kept
+        self.offer = table.offer
+        self.offer_many = table.offer_many
+        self.offer_columns = table.offer_columns
 
     def mark_lost(self, sender: str, now: float) -> None:
         self.table.mark_lost(sender, now)
@@ -217,12 +207,12 @@ class AgentRuntime:
         if new != cfg:
             self.planner = Planner(new)
 
-    def _lost_obstacles(self, now: float) -> list[NeighbourPrediction]:
+    def _lost_obstacles(self, now: float) -> NeighbourSet:
         """Fixed obstacles along the segment a lost neighbour may coast (see module doc)."""
         out = []
         n_s = len(self.planner.sample_times)
         for sender, t_lost in list(self._sink.lost_at.items()):
-            plan = self._sink.last.get(sender)
+            plan = self.table.plan(sender)
             if plan is None:
                 continue
             key = (plan.degree, len(plan.ctrl), plan.horizon_s)
@@ -236,7 +226,7 @@ class AgentRuntime:
                 q = p + drift * (k / n_pts)
                 out.append(NeighbourPrediction(sender, np.repeat(q[None, :], n_s, 0),
                                                self.config.lost_extra_m, cooperative=False))
-        return out
+        return NeighbourSet.of(out, n_s)
 
     def _check_vehicle(self, now: float, pos: np.ndarray, vel: np.ndarray) -> bool:
         """True once the own vehicle is lost (see the module doc)."""
@@ -325,16 +315,15 @@ class AgentRuntime:
             # no fresh state (the plant or its telemetry is down): the drone is not seen to
             # move, which must not read as a deadlock once the states come back
             self.planner.restart_progress()
-        preds = self.table.predictions(t_plan, self.planner.sample_times)
-        lost_ids = set(self._sink.lost_at)
-        lost_ids |= {k for k, v in list(self._sink.last.items()) if v.status == "lost"
-                     and v.seq >= 0}
-        preds = [
-            p._replace(extra_m=p.extra_m + self.config.lost_extra_m)
-            if not p.cooperative and p.id in lost_ids else p
-            for p in preds
-        ]
-        obstacles = preds + self._lost_obstacles(t_plan)
+        preds = self.table.prediction_set(t_plan, self.planner.sample_times,
+                                          self.planner.reach(t_plan, pos))
+        fixed = np.flatnonzero(~preds.cooperative).tolist()
+        if fixed:
+            lost_ids = set(self._sink.lost_at) | self.table.lost_plan_ids()
+            for j in fixed:
+                if preds.ids[j] in lost_ids:
+                    preds.extra[j] += self.config.lost_extra_m
+        obstacles = NeighbourSet.concat([preds, self._lost_obstacles(t_plan)])
         heard = self.transport.last_heard()
         if heard is not None and now - heard > self.config.radio_loss_s:
             # Our radio is down (or everyone else is): the neighbours will soon hold us as
@@ -373,8 +362,6 @@ class AgentRuntime:
         self.plan_seq += 1
         self.transport.publish_plan(plan_msg)
         self.vehicle.follow(result.plan.sample, plan_msg)
-        ages = self.table.ages(now)
-        in_use = [max(0.0, ages[p.id]) for p in preds if p.cooperative and p.id in ages]
         goal = self.goal if self.goal is not None else target
         arrived = flying and float(np.linalg.norm(pos - goal)) <= self.config.goal_tolerance
         blocker = "" if arrived or not flying else self._blocker(goal, vel, obstacles)
@@ -387,8 +374,10 @@ class AgentRuntime:
             sender=self.config.agent_id, seq=self.telemetry_seq, stamp_ns=now_ns,
             qp_ms=max(0.0, result.qp_ms), step_ms=max(0.0, result.step_ms),
             status=str(status), slack_max=max(0.0, result.slack_max),
-            conflicts=result.conflicts, neighbours=len(preds),
-            oldest_plan_age_s=max(in_use, default=0.0),
+            conflicts=result.conflicts, neighbours=preds.known,
+            # the oldest plan in use: the cooperative neighbours' (a fixed obstacle has none)
+            oldest_plan_age_s=(max(0.0, now - preds.oldest_t0) if preds.oldest_t0 < math.inf
+                               else 0.0),
             missed_periods=self.missed_periods,
             invalid_dropped=self.transport.invalid_dropped(),
             arrived=bool(arrived), goal_m=goal, blocked_by=blocked_by,
@@ -400,7 +389,7 @@ class AgentRuntime:
         return self.last
 
     def _blocker(self, goal: np.ndarray, vel: np.ndarray,
-                 obstacles: list[NeighbourPrediction]) -> str:
+                 obstacles: NeighbourSet) -> str:
         """The nearest fixed obstacle (lost or landed neighbour) that keeps this agent from
         its goal, or ``""``. Certainly blocking: closer to the goal than the radius the
         planner keeps from it (planning radius plus its extra radius) minus the arrival
@@ -411,12 +400,10 @@ class AgentRuntime:
         stopped = float(np.linalg.norm(vel)) <= self.config.blocked_speed_mps
         widen = 1.0 / math.cos(math.radians(cfg.tilt_deg))
         best, best_d = "", math.inf
-        for p in obstacles:
-            if p.cooperative:
-                continue
-            d = float(np.linalg.norm(p.positions[0] - goal))
-            radius = cfg.r_plan + p.extra_m
+        for j in np.flatnonzero(~obstacles.cooperative).tolist():
+            d = float(np.linalg.norm(obstacles.positions[j, 0] - goal))
+            radius = cfg.r_plan + float(obstacles.extra[j])
             blocking = d < radius - tol or (stopped and d < radius * widen + tol)
             if blocking and d < best_d:
-                best, best_d = p.id, d
+                best, best_d = obstacles.ids[j], d
         return best

@@ -34,6 +34,12 @@ class NeighbourSink(Protocol):
         """Several plans arrived together (a batch): :meth:`offer` each in turn; returns
         the plans kept."""
 
+    def offer_columns(self, senders: list[str], seq: np.ndarray, t0: np.ndarray,
+                      ctrl: np.ndarray, v_max: np.ndarray, status: list[str],
+                      degree: int, horizon_s: float) -> int:
+        """Plans of one layout arrived together, in columns (a batch; see
+        :meth:`agent.neighbours.NeighbourTable.offer_columns`); returns how many were kept."""
+
     def mark_lost(self, sender: str, now: float) -> None:
         """``sender``'s liveliness vanished at ``now`` [s, shared clock]."""
 

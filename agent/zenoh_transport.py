@@ -207,9 +207,45 @@ class ZenohTransport:
         for key, payload in batch.raw:  # what the router could not decode: count it here
             self._on_keyed_plan(key, payload)
         sink, now = self._sink, self.clock()
-        plans = [p for p in neighbour_plans_from_batch(batch) if self._admit(p, now)]
-        if plans and sink is not None:
-            sink.offer_many(plans)
+        n = len(batch)
+        if not n:
+            return
+        degree, n_ctrl = batch.degree[0], batch.n_ctrl[0]
+        horizon = batch.horizon_s
+        if (batch.degree.count(degree) != n or batch.n_ctrl.count(n_ctrl) != n
+                or not (horizon == horizon[0]).all()):  # mixed layouts: plan by plan
+            plans = [p for p in neighbour_plans_from_batch(batch) if self._admit(p, now)]
+            if plans and sink is not None:
+                sink.offer_many(plans)
+            return
+        # one layout (the usual batch): admitted and offered in columns
+        t0 = np.array(batch.t0_ns, dtype=np.int64) / 1e9
+        senders = batch.sender
+        ok = (t0 <= now + MAX_FUTURE_S) & (t0 >= now - MAX_PAST_S)
+        if self.agent_id in senders:
+            ok[[r for r, s in enumerate(senders) if s == self.agent_id]] = False
+        take = None
+        if not ok.all():
+            for r in np.flatnonzero(~ok).tolist():  # our own plan, or one counted as dropped
+                self._admit(NeighbourPlan(senders[r], batch.seq[r], float(t0[r]),
+                                          batch.ctrl_pts_m[:0]), now)
+            take = np.flatnonzero(ok)
+            if not len(take):
+                return
+            senders = [senders[r] for r in take.tolist()]
+        self.received_plans += len(senders)
+        self.last_rx = now
+        self._planned.update(senders)
+        if sink is None:
+            return
+        seq = np.array(batch.seq, dtype=np.int64)
+        ctrl = batch.ctrl_pts_m.reshape(n, n_ctrl, 3)
+        v_max = batch.v_max_mps
+        status = batch.status
+        if take is not None:
+            seq, t0, ctrl, v_max = seq[take], t0[take], ctrl[take], v_max[take]
+            status = [status[r] for r in take.tolist()]
+        sink.offer_columns(senders, seq, t0, ctrl, v_max, status, degree, float(horizon[0]))
 
     def _on_datagram(self, data: bytes) -> None:
         try:

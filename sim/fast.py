@@ -208,7 +208,8 @@ def simulate(
         for i in range(n):
             if (m - phase[i]) % sub or (i in stalled and stalled[i][0] <= ts < stalled[i][1]):
                 continue
-            preds = tables[i].predictions(ts, sample_offsets)
+            preds = tables[i].prediction_set(ts, sample_offsets,
+                                             planners[i].reach(ts, plant.positions[i]))
             res = planners[i].plan(plant.positions[i], plant.velocities[i], goals[i], preds, ts)
             qp_ms[i].append(res.qp_ms)
             step_ms[i].append(res.step_ms)

@@ -258,3 +258,90 @@ def test_an_escaping_plan_is_a_live_plan_marked_escaping() -> None:
     by_id = {p.id: p for p in t.predictions(1.5, SAMPLES)}
     assert by_id["j"].cooperative and by_id["j"].escaping
     assert not by_id["k"].escaping
+
+
+def test_offering_a_batch_in_columns_keeps_what_offering_its_plans_one_by_one_keeps() -> None:
+    """offer_columns (a batch's plans in columns, the usual newer plan of a known live
+    neighbour written with one array write per column) ends in the same table as offer in
+    turn: old plans and our own echo dropped, new senders added, a lost neighbour held
+    until a plan made after its loss revives it, a batch with a sender twice taken in order."""
+    rng = np.random.default_rng(5)
+    one, cols = NeighbourTable("me"), NeighbourTable("me")
+    slow = [0]
+    scalar = cols._offer
+
+    def counted(plan: NeighbourPlan) -> bool:
+        slow[0] += 1
+        return scalar(plan)
+
+    cols._offer = counted  # type: ignore[method-assign]
+    seqs: dict[str, int] = {}
+    statuses = ["ok", "ok", "ok", "escape", "lost", "hold"]
+    for step in range(60):
+        t = 0.2 * step
+        senders = (["j", "k", "me"] + (["m"] if step >= 12 else [])
+                   + (["j"] if step % 9 == 4 else []))
+        batch = []
+        for sender in senders:
+            seq = seqs.get(sender, 0) + int(rng.integers(-1, 3))
+            seqs[sender] = max(seqs.get(sender, 0), seq)
+            plan = line_plan(sender, seq, t - 0.1 * rng.random(), rng.normal(size=3),
+                             rng.normal(size=3))
+            batch.append(plan._replace(status=statuses[int(rng.integers(len(statuses)))]))
+        kept = sum(one.offer(p) for p in batch)
+        got = cols.offer_columns([p.sender for p in batch], np.array([p.seq for p in batch]),
+                                 np.array([p.t0 for p in batch]),
+                                 np.stack([p.ctrl for p in batch]),
+                                 np.array([p.v_max_mps for p in batch]),
+                                 [p.status for p in batch], 3, 3.0)
+        assert got == kept
+        if step in (10, 25, 40):
+            one.mark_lost("k", t)
+            cols.mark_lost("k", t)
+        if step in (30, 45):
+            one.mark_alive("j")
+            cols.mark_alive("j")
+        assert (one.accepted, one.dropped_old) == (cols.accepted, cols.dropped_old)
+        a_set = {p.id: p for p in one.predictions(t, SAMPLES)}
+        b_set = {p.id: p for p in cols.predictions(t, SAMPLES)}
+        assert a_set.keys() == b_set.keys()
+        for key, a in a_set.items():
+            b = b_set[key]
+            assert (a.extra_m, a.cooperative, a.escaping) == (b.extra_m, b.cooperative, b.escaping)
+            assert np.array_equal(a.positions, b.positions)
+        assert one.ages(t) == cols.ages(t)
+    assert one.dropped_old > 40 and one.accepted > 60
+    assert cols.plan("m") is not None and cols.plan("me") is None
+    assert 0 < slow[0] < cols.accepted + cols.dropped_old  # both paths were taken
+
+
+def test_a_neighbour_is_left_out_of_the_predictions_only_if_it_cannot_shape_the_plan() -> None:
+    """prediction_set with the planner's reach leaves out the neighbours whose plans stay
+    farther than the conflict, guard and yield radii from the agent's own prediction (a
+    spline stays in the box of its control points): the plan is the same as with every
+    neighbour, the far ones are left out, and the count and oldest plan age still cover all."""
+    from agent.planner import Planner, PlannerConfig
+
+    rng = np.random.default_rng(11)
+    cfg = PlannerConfig(bounds_min=(-30.0, -30.0, 0.0), bounds_max=(30.0, 30.0, 4.0))
+    full, pruned = Planner(cfg), Planner(cfg)
+    pos, vel, goal = np.array([0.0, 0.0, 1.0]), np.zeros(3), np.array([6.0, 0.0, 1.0])
+    left_out = 0
+    for step in range(25):
+        t = 0.2 * step
+        table = NeighbourTable("me", commitment=cfg.commitment)
+        for j in range(40):
+            start = pos + rng.uniform(-12, 12, size=3) * np.array([1, 1, 0.1])
+            table.offer(line_plan(f"n{j}", step, t - 0.3 * rng.random(), start,
+                                  rng.normal(scale=0.8, size=3)))
+        every = table.prediction_set(t, full.sample_times)
+        near = table.prediction_set(t, pruned.sample_times, pruned.reach(t, pos))
+        assert every.known == near.known == 40 and every.oldest_t0 == near.oldest_t0
+        assert set(near.ids) <= set(every.ids)
+        left_out += len(every) - len(near)
+        a = full.plan(pos, vel, goal, every, t)
+        b = pruned.plan(pos, vel, goal, near, t)
+        assert set(a.conflict_ids) == set(b.conflict_ids)
+        assert np.allclose(a.plan.ctrl, b.plan.ctrl, atol=1e-6)
+        pos, vel = a.plan.sample(t + 0.2)[:2]
+    assert left_out > 25 * 10  # most of them are far most of the time
