@@ -210,42 +210,34 @@ class ZenohTransport:
         n = len(batch)
         if not n:
             return
+        senders, seq, t0_ns = batch.sender, batch.seq, batch.t0_ns
         degree, n_ctrl = batch.degree[0], batch.n_ctrl[0]
-        horizon = batch.horizon_s
+        horizon = batch.horizon_s.tolist()
         if (batch.degree.count(degree) != n or batch.n_ctrl.count(n_ctrl) != n
-                or not (horizon == horizon[0]).all()):  # mixed layouts: plan by plan
+                or horizon.count(horizon[0]) != n
+                or min(t0_ns) / 1e9 < now - MAX_PAST_S or max(t0_ns) / 1e9 > now + MAX_FUTURE_S):
+            # mixed layouts, or a plan to drop as stale or from the future: plan by plan
             plans = [p for p in neighbour_plans_from_batch(batch) if self._admit(p, now)]
             if plans and sink is not None:
                 sink.offer_many(plans)
             return
-        # one layout (the usual batch): admitted and offered in columns
-        t0 = np.array(batch.t0_ns, dtype=np.int64) / 1e9
-        senders = batch.sender
-        ok = (t0 <= now + MAX_FUTURE_S) & (t0 >= now - MAX_PAST_S)
-        if self.agent_id in senders:
-            ok[[r for r, s in enumerate(senders) if s == self.agent_id]] = False
-        take = None
-        if not ok.all():
-            for r in np.flatnonzero(~ok).tolist():  # our own plan, or one counted as dropped
-                self._admit(NeighbourPlan(senders[r], batch.seq[r], float(t0[r]),
-                                          batch.ctrl_pts_m[:0]), now)
-            take = np.flatnonzero(ok)
-            if not len(take):
-                return
-            senders = [senders[r] for r in take.tolist()]
+        # the usual batch (one layout, every plan within its time bounds): in columns
+        t0 = np.array(t0_ns, dtype=np.int64) / 1e9
+        ctrl, v_max, status = batch.ctrl_pts_m.reshape(n, n_ctrl, 3), batch.v_max_mps, batch.status
+        me = self.agent_id
+        while me in senders:  # our own plan came back with the others': not a neighbour's
+            r = senders.index(me)
+            senders, seq, status = (senders[:r] + senders[r + 1:], seq[:r] + seq[r + 1:],
+                                    status[:r] + status[r + 1:])
+            t0, ctrl, v_max = (np.concatenate((x[:r], x[r + 1:])) for x in (t0, ctrl, v_max))
+        if not senders:
+            return
         self.received_plans += len(senders)
         self.last_rx = now
         self._planned.update(senders)
-        if sink is None:
-            return
-        seq = np.array(batch.seq, dtype=np.int64)
-        ctrl = batch.ctrl_pts_m.reshape(n, n_ctrl, 3)
-        v_max = batch.v_max_mps
-        status = batch.status
-        if take is not None:
-            seq, t0, ctrl, v_max = seq[take], t0[take], ctrl[take], v_max[take]
-            status = [status[r] for r in take.tolist()]
-        sink.offer_columns(senders, seq, t0, ctrl, v_max, status, degree, float(horizon[0]))
+        if sink is not None:
+            sink.offer_columns(senders, np.array(seq, dtype=np.int64), t0, ctrl, v_max, status,
+                               degree, horizon[0])
 
     def _on_datagram(self, data: bytes) -> None:
         try:

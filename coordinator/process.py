@@ -53,7 +53,13 @@ from protocol.messages import (
     Truth,
 )
 from protocol.scenario import Scenario, resolve_scenario
-from protocol.session import ZenohConfig, add_zenoh_arguments, open_session, zenoh_config_from_args
+from protocol.session import (
+    ZenohConfig,
+    add_zenoh_arguments,
+    drain,
+    open_session,
+    zenoh_config_from_args,
+)
 from protocol.signals import stop_on_signals
 
 __all__ = ["Coordinator", "CoordinatorConfig", "run"]
@@ -65,6 +71,8 @@ STEERING_SENDERS = frozenset({"dashboard"})  # whose missions for an agent are a
 # swarm, and, once it flies, this much less often (the agents have theirs and plans replace
 # the starts; every agent receives every mission, N^2 messages a period); a goal change or
 # an agent (re)appearing publishes them at once, at most every MISSION_MIN_GAP_S.
+TRUTH_BUFFER = 16  # truth samples zenoh holds between two loop ticks (the newest is used)
+TELEMETRY_BUFFER = 16384  # telemetry samples held between two ticks (64 agents: ~7 a tick)
 MISSION_PERIOD_S = 1.0
 MISSION_PERIOD_FLYING_S = 5.0
 MISSION_MIN_GAP_S = 0.2
@@ -137,9 +145,16 @@ class Coordinator:
         self._seq = {"mission": 0, "control": 0, "status": 0}
         sw = cfg.swarm
         lv = session.liveliness()
+        # Truth (50 Hz) and telemetry (every agent, 5 Hz each) wait in ring buffers held by
+        # zenoh until the loop drains them (:meth:`_poll`): a Python callback per sample
+        # costs a thread hand-off each, which at 64 agents was most of this process's CPU.
+        self._truth_sub = session.declare_subscriber(keys.truth_key(sw),
+                                                     zenoh.handlers.RingChannel(TRUTH_BUFFER))
+        self._telemetry_sub = session.declare_subscriber(
+            keys.all_telemetry_key(sw), zenoh.handlers.RingChannel(TELEMETRY_BUFFER))
         self._decl: list[Any] = [
-            session.declare_subscriber(keys.truth_key(sw), self._on_truth),
-            session.declare_subscriber(keys.all_telemetry_key(sw), self._on_telemetry),
+            self._truth_sub,
+            self._telemetry_sub,
             session.declare_subscriber(keys.all_missions_key(sw), self._on_mission),
             lv.declare_subscriber(keys.all_alive_key(sw, keys.Role.AGENT), self._on_agent_alive,
                                   history=True),
@@ -158,10 +173,17 @@ class Coordinator:
     def _decode(self, sample: zenoh.Sample, expected: type) -> Any:
         return decode_sample(sample, expected, self.cfg.swarm, self.drops)
 
-    def _on_truth(self, sample: zenoh.Sample) -> None:
-        msg = self._decode(sample, Truth)
-        if msg is not None:
-            self._truth = msg  # processed on the coordinator's own thread
+    def _poll(self) -> None:
+        """Take the telemetry that arrived since the last call, in order, and the newest
+        valid truth (the loop uses only the newest; the sim's minimum distance and
+        violation count are its own running figures)."""
+        for sample in drain(self._telemetry_sub):
+            self._on_telemetry(sample)
+        for sample in reversed(list(drain(self._truth_sub))):
+            msg = self._decode(sample, Truth)
+            if msg is not None:
+                self._truth = msg
+                break
 
     def _on_telemetry(self, sample: zenoh.Sample) -> None:
         msg: Telemetry | None = self._decode(sample, Telemetry)
@@ -398,6 +420,7 @@ class Coordinator:
                 last_mission = now
                 next_mission = now + (MISSION_PERIOD_FLYING_S if self.phase == Phase.FLYING
                                       else MISSION_PERIOD_S)
+            self._poll()
             self._process_truth()
             self._poll_datagrams()
             if self.phase == Phase.WAITING:
@@ -460,6 +483,7 @@ class Coordinator:
             rec.message = "interrupted"
             self.phase = Phase.FAILED
         now = self.clock()
+        self._poll()
         self._process_truth()
         for _ in range(3):
             self._publish_control(now, Command.STOP)
