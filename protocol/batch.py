@@ -206,9 +206,12 @@ def unpack_batch(payload: Any) -> PlanBatch:
         raise _bad("sender", senders,
                    lambda s: type(s) is str and keys.ID_PATTERN.fullmatch(s) is not None,
                    "not an agent id")
-    seq = _ints(obj, "seq", 0, _MAX_U63)
-    stamp = _ints(obj, "stamp_ns", 0, _MAX_U63)
-    t0 = _ints(obj, "t0_ns", 0, _MAX_U63)
+    seq, stamp, t0 = obj["seq"], obj["stamp_ns"], obj["t0_ns"]
+    every = seq + stamp + t0  # the same rule for all three: one check, else the first broken
+    if every and not (set(map(type, every)) == _INT and min(every) >= 0
+                      and max(every) < _MAX_U63):
+        for name in ("seq", "stamp_ns", "t0_ns"):
+            _ints(obj, name, 0, _MAX_U63)
     degree = _ints(obj, "degree", 1, MAX_DEGREE + 1)
     n_ctrl = _ints(obj, "n_ctrl", MIN_CTRL_PTS, MAX_CTRL_PTS + 1)
     if any(map(int.__le__, n_ctrl, degree)):
@@ -223,9 +226,11 @@ def unpack_batch(payload: Any) -> PlanBatch:
     if not _within(horizon.tolist(), 0.0, MAX_HORIZON_S):
         raise _bad("horizon_s", horizon.tolist(), lambda x: 0.0 < x <= MAX_HORIZON_S,
                    f"outside (0, {MAX_HORIZON_S:g}]")
-    for name, arr in (("r_safe_m", r_safe), ("v_max_mps", v_max)):
-        if not _within(arr.tolist(), 0.0, math.inf):
-            raise _bad(name, arr.tolist(), lambda x: 0.0 < x < np.inf, "must be finite and > 0")
+    if not _within(r_safe.tolist() + v_max.tolist(), 0.0, math.inf):
+        for name, arr in (("r_safe_m", r_safe), ("v_max_mps", v_max)):
+            if not _within(arr.tolist(), 0.0, math.inf):
+                raise _bad(name, arr.tolist(), lambda x: 0.0 < x < np.inf,
+                           "must be finite and > 0")
     ctrl = _floats(obj, "ctrl_pts_m", 3 * sum(n_ctrl)).reshape(-1, 3)
     if not np.isfinite(ctrl).all():
         raise ProtocolError("plan batch: ctrl_pts_m holds a non-finite number")
