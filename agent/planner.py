@@ -428,6 +428,8 @@ class Planner:
         w = BRAKE_SPEED_WEIGHT
         hb = af.T @ af + w * vf.T @ vf + 1e-9 * np.eye(nf)
         self._brake = -np.linalg.solve(hb, af.T @ ax + w * vf.T @ vx)  # (nf, n_fixed)
+        self._dyn_pm = np.empty((*self._dyn_lim.shape, 2))  # b's dynamic rows, per period
+        self._commit_pm = np.empty((3, nc, 2))  # b's commitment rows, per period
         self._structs: dict[int, _QpStructure] = {}
         self._settings = self._make_settings(cfg.fast_settings)
         self._robust_settings = self._make_settings(False)
@@ -706,9 +708,11 @@ class Planner:
         b = st.b
         r = st.n_box_pos_end
         const = (self._dyn_x @ fixed).T  # (3, rows): pinned points' share of V and A points
-        block = np.stack([self._dyn_lim - const, self._dyn_lim + const], axis=-1).ravel()
-        b[r : r + block.size] = block
-        r += block.size
+        pm = self._dyn_pm  # (3, rows, 2): limit - const, limit + const
+        np.subtract(self._dyn_lim, const, out=pm[..., 0])
+        np.add(self._dyn_lim, const, out=pm[..., 1])
+        b[r : r + pm.size] = pm.ravel()
+        r += pm.size
         # neighbour rows: the free points that shape the trajectory from the conflict on
         # (for 6 control points, degree 3 and two pinned points: all free points)
         if k:
@@ -734,7 +738,10 @@ class Planner:
                 track_v = np.abs(velocity - self.prev_plan.sample(now)[1])
                 dl = (self._commit_delta[None, :] + track_p[:, None]
                       + track_v[:, None] * self._commit_tau[None, :])
-                b[r:] = np.stack([dl + rest, dl - rest], axis=-1).ravel()
+                pm = self._commit_pm  # (3, n_commit, 2): dl + rest, dl - rest
+                np.add(dl, rest, out=pm[..., 0])
+                np.subtract(dl, rest, out=pm[..., 1])
+                b[r:] = pm.ravel()
         self._last = (st, q)
         t_qp = time.perf_counter()
         st.solver.update(q=q, A=st.a_data, b=b)
@@ -774,7 +781,7 @@ class Planner:
             x = np.asarray(sol.x)
             slack_max = max(SLACK_UNIT * float(np.max(x[3 * nf :])), 0.0) if k else 0.0
             free = self._E @ x[: 3 * nf].reshape(3, nf).T
-            ctrl = np.vstack([fixed, free])
+            ctrl = np.concatenate((fixed, free))
             result_status = PlanStatus.OK
         else:
             ctrl = self.braking_ctrl(fixed)
