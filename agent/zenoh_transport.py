@@ -31,8 +31,10 @@ plans flowing when the zenoh link stalls on a very lossy radio (docs/faults.md).
 With ``plan_batches`` (``--plan-batches``) the plan subscriber takes the router's batches
 (``swarm/<s>/plans``, :mod:`protocol.batch`) instead of every agent's plan key: the plans
 the router decoded come in columns, checked for the whole batch at once by the rules of a
-plan's fields; the ones it rejected come raw and are checked as if they had come on their
-own key (so they are counted here as they would be without batches).
+plan's fields, and a batch of one layout whose plans are all within their time bounds (the
+usual one) goes to the table in columns (:meth:`~agent.neighbours.NeighbourTable.offer_columns`);
+any other plan by plan. The ones the router rejected come raw and are checked as if they
+had come on their own key (so they are counted here as they would be without batches).
 
 Every rejected sample is counted in a :class:`~protocol.codec.DropCounter` by reason
 (``invalid``, ``spoofed``, ``stale``, ``future``). The low-rate callbacks (missions,
