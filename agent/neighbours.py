@@ -114,7 +114,7 @@ class _Block:
             if i == len(self.used):  # full: twice the room, same contents
                 for name in self._COLUMNS:
                     old = getattr(self, name)
-                    new = np.empty((2 * len(old), *old.shape[1:]), dtype=old.dtype)
+                    new = np.zeros((2 * len(old), *old.shape[1:]), dtype=old.dtype)
                     new[: len(old)] = old
                     setattr(self, name, new)
         self.used[i] = True
@@ -184,7 +184,8 @@ class NeighbourTable:
                 return
             self._run_start = t
             for blk in self._blocks.values():
-                early = blk.used & (blk.seq < 0) & (blk.t0 < t)
+                n = len(blk.senders)
+                early = np.flatnonzero(blk.used[:n] & (blk.seq[:n] < 0) & (blk.t0[:n] < t))
                 blk.t0[early] = t
 
     def offer(self, plan: NeighbourPlan) -> bool:

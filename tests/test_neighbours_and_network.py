@@ -345,3 +345,24 @@ def test_a_neighbour_is_left_out_of_the_predictions_only_if_it_cannot_shape_the_
         assert np.allclose(a.plan.ctrl, b.plan.ctrl, atol=1e-6)
         pos, vel = a.plan.sample(t + 0.2)[:2]
     assert left_out > 25 * 10  # most of them are far most of the time
+
+
+def test_the_columns_grow_without_losing_what_they_hold() -> None:
+    """The table's columns start small and double as neighbours arrive: the neighbours
+    already held (lost ones at their held point, live ones on their plans) stay as they were."""
+    t = NeighbourTable("me")
+    for j in range(12):
+        t.offer(line_plan(f"n{j}", 1, 0.0, [float(j), 0.0, 1.0], [0.0, 1.0, 0.0]))
+    t.mark_lost("n3", 0.5)
+    t.mark_lost("n7", 1.0)
+    before = {p.id: p for p in t.predictions(1.5, SAMPLES)}
+    for j in range(12, 70):  # from 16 slots to 128
+        t.offer(line_plan(f"n{j}", 1, 0.0, [float(j), 5.0, 1.0], [0.0, 1.0, 0.0]))
+    after = {p.id: p for p in t.predictions(1.5, SAMPLES)}
+    assert len(after) == 70 and t.accepted == 70
+    for key, p in before.items():
+        q = after[key]
+        assert (q.cooperative, q.extra_m) == (p.cooperative, p.extra_m)
+        assert np.array_equal(q.positions, p.positions)
+    assert not after["n3"].cooperative and np.allclose(after["n3"].positions, [3.0, 0.5, 1.0])
+    assert after["n69"].cooperative and np.allclose(after["n69"].positions[0], [69.0, 6.5, 1.0])
