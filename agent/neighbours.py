@@ -73,9 +73,6 @@ def start_obstacle(sender: str, start: np.ndarray, t0: float, alive: bool,
                          status="hold" if alive else "lost")
 
 
-_HELD = frozenset(("lost", "landed"))  # statuses of a fixed obstacle
-
-
 class _Block:
     """The neighbours of one spline layout, in columns: slot ``i`` is one sender's newest
     plan (seq, t0, v_max, status, ctrl) and what is known of its loss (lost_at, NaN while

@@ -167,7 +167,8 @@ class NeighbourPrediction(NamedTuple):
     cooperative: False for a neighbour that no longer plans (lost, landed): a fixed obstacle.
     escaping: its plan was made resolving a deadlock (status ``escape``).
 
-    A named tuple (like agent.neighbours.NeighbourPlan): each period makes one per neighbour.
+    A named tuple (like agent.neighbours.NeighbourPlan); the agent's loop and the fast
+    simulator pass the planner a :class:`NeighbourSet` instead, which gives these on demand.
     """
 
     id: str
@@ -444,6 +445,7 @@ class Planner:
         self.prev_plan: Plan | None = None
         self._own_offset = math.nan
         self._own_basis = np.zeros((len(self.sample_times), n))
+        self._own_memo: tuple[float, Plan, np.ndarray] | None = None
         self._last: tuple[_QpStructure, np.ndarray] | None = None
         self._last_obj = float("nan")
         self.commit_yields = 0  # replans that dropped the commitment to keep the separation
@@ -629,7 +631,10 @@ class Planner:
         if offset != self._own_offset:  # periods usually repeat the same offset
             self._own_offset = offset
             self._own_basis = self.basis.basis(offset + self.sample_times)
-        return self._own_basis @ self.prev_plan.ctrl
+        memo = self._own_memo  # reach() and plan() ask for the same one each period
+        if memo is None or memo[0] != offset or memo[1] is not self.prev_plan:
+            memo = self._own_memo = (offset, self.prev_plan, self._own_basis @ self.prev_plan.ctrl)
+        return memo[2].copy()
 
     def reach(self, now: float, position: np.ndarray) -> Reach:
         """The :class:`Reach` of :meth:`plan` at ``now`` from ``position``: the box of the
