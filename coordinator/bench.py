@@ -5,7 +5,8 @@
   paper's toolchain) as the baseline, and the ratio.
 - sim: fast-simulator throughput (simulated seconds per wall second) on paper-8.
 - swarm: plan-message latency over Zenoh and the largest real-time swarm (when the
-  distributed swarm's bench module is present).
+  distributed swarm's bench module is present); then the headroom: 64 agents again while
+  CPU thieves take ``--headroom`` cores away (the row with nothing taken is its baseline).
 - faults: the fault scorecard (when present).
 """
 
@@ -271,6 +272,8 @@ def run_bench(args: argparse.Namespace) -> int:
         scale = bench_swarm.bench_scale(ns=(8, 16) if args.quick else (8, 16, 32, 64),
                                         batched=() if args.quick else (48, 64),
                                         batched_normal=() if args.quick else (64,),
+                                        headroom=(() if args.quick else
+                                                  [(64, c) for c in args.headroom]),
                                         log_dir=args.swarm_logs)
         results["swarm"] = {"latency": latency, "scale": scale}
         print(bench_swarm.format_tables(scale=scale), flush=True)

@@ -5,13 +5,17 @@
   measured in the same run as the baseline;
 - :func:`bench_scale`: `swarm up --agents N` for several N: missed control periods, the
   sim's failsafe brakes of live agents' drones, whether that is real time (< 1 % missed and
-  no failsafe brake), memory per agent process, success, min distance;
+  no failsafe brake), memory per agent process, success, min distance; and the headroom
+  rows: the same flight with CPU thieves (:mod:`coordinator.cpu_thief`) taking a fixed
+  share of the machine away, as a busy hour on a shared machine does;
 - :func:`format_tables`: both as fixed-width text tables.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -24,6 +28,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from coordinator.cpu_thief import Taken, steal_cpu
 from coordinator.launcher import ROOT, Swarm, free_port
 from protocol import keys
 from protocol.codec import decode_from_key, encode
@@ -108,22 +113,28 @@ def bench_latency(n_msgs: int = 1000, period_s: float = 0.005) -> dict[str, Any]
 def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = None,
                 timeout_s: float = 600.0, log_dir: str | Path | None = None,
                 batched: Sequence[int] = (),
-                batched_normal: Sequence[int] = ()) -> list[dict[str, Any]]:
+                batched_normal: Sequence[int] = (),
+                headroom: Sequence[tuple[int, float]] = ()) -> list[dict[str, Any]]:
     """`swarm up --agents N` for each N (antipodal:N, paper-8 for 8): missed periods
     during the flight, failsafe brakes, real time (< 1 % missed, no failsafe brake), agent
     RSS, success, min distance,
     termination time; then for each N in ``batched`` the same with ``--plan-batches on``
     (the router batches the plans), and for each N in ``batched_normal`` batched with
     ``--agent-sched normal`` (the baseline of the agents' SCHED_BATCH policy, in the same
-    run). ``log_dir``: keep each run's logs and report under ``log_dir/N`` (default:
+    run), and for each ``(N, cores)`` in ``headroom`` N batched while two CPU thieves take
+    ``cores`` of the machine (row key ``cpu_taken_cores``: what they measured taking).
+    ``log_dir``: keep each run's logs and report under ``log_dir/N`` (default:
     discarded)."""
     rows = []
-    runs = [*((n, False, "batch") for n in ns), *((n, True, "batch") for n in batched),
-            *((n, True, "normal") for n in batched_normal)]
-    for n, batch, sched in runs:
+    runs = [*((n, False, "batch", 0.0) for n in ns),
+            *((n, True, "batch", 0.0) for n in batched),
+            *((n, True, "normal", 0.0) for n in batched_normal),
+            *((n, True, "batch", float(c)) for n, c in headroom)]
+    for n, batch, sched, steal in runs:
         with tempfile.TemporaryDirectory(prefix=f"bench-scale-{n}-") as tmp_dir:
             name = f"{n}-batches" if batch else str(n)
             name += "-normal" if sched == "normal" else ""
+            name += f"-taken-{steal:g}" if steal else ""
             tmp = Path(log_dir) / name if log_dir is not None else Path(tmp_dir)
             tmp.mkdir(parents=True, exist_ok=True)
             path = Path(tmp) / "report.json"
@@ -134,15 +145,20 @@ def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = 
             if duration_s is not None:
                 argv += ["--duration", str(duration_s)]
             t0 = time.monotonic()
-            try:
-                proc = subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s,
-                                      cwd=ROOT)
-                rc: int | None = proc.returncode
-            except subprocess.TimeoutExpired:
-                rc = None
+            with (steal_cpu(steal) if steal else contextlib.nullcontext()) as taken:
+                try:
+                    proc = subprocess.run(argv, capture_output=True, text=True,
+                                          timeout=timeout_s, cwd=ROOT)
+                    rc: int | None = proc.returncode
+                except subprocess.TimeoutExpired:
+                    rc = None
             wall = time.monotonic() - t0
             row: dict[str, Any] = {"agents": n, "plan_batches": batch, "agent_sched": sched,
                                    "exit_code": rc, "wall_s": wall}
+            if isinstance(taken, Taken):
+                row.update({"cpu_taken_asked": taken.asked_cores,
+                            "cpu_taken_cores": taken.cores, "thief_nice": taken.nice,
+                            "cpu_count": os.cpu_count()})
             if rc == 2:
                 row["error"] = proc.stderr.strip()[-500:]
             if path.exists():
@@ -178,6 +194,26 @@ def _fmt(v: Any, spec: str) -> str:
     return format(v, spec)
 
 
+def _taken(row: dict[str, Any]) -> float | None:
+    """The cores CPU thieves took during a row's flight: 0 for an ordinary row, None if the
+    thieves' measurement was lost."""
+    return row.get("cpu_taken_cores") if "cpu_taken_asked" in row else 0.0
+
+
+def _headroom_line(r: dict[str, Any]) -> str:
+    took = _taken(r)
+    took_s = "an unmeasured share" if took is None else f"{took:.2f}"
+    missed = r.get("missed_periods_pct")
+    verdict = ("failed" if not r.get("success") else
+               "real time" if r.get("real_time_ok") else "not real time")
+    return (f"headroom: {r['agents']} agents, plans "
+            f"{'batched' if r.get('plan_batches') else 'direct'}, {took_s} of "
+            f"{r.get('cpu_count', '?')} cores taken by CPU thieves (asked "
+            f"{r['cpu_taken_asked']:g}): {_fmt(missed, '.2f')} % missed periods (< 1 %: "
+            f"{_fmt(None if missed is None else missed < 1.0, '')}), "
+            f"{_fmt(r.get('failsafe_brakes'), 'd')} failsafe brakes: {verdict}")
+
+
 def format_tables(latency: dict[str, Any] | None = None,
                   scale: list[dict[str, Any]] | None = None) -> str:
     """Fixed-width text tables of :func:`bench_latency` and :func:`bench_scale` results."""
@@ -194,8 +230,10 @@ def format_tables(latency: dict[str, Any] | None = None,
         if out:
             out.append("")
         out.append("swarm up: one process per agent, real time (< 1 % missed periods and "
-                   "no failsafe brake: every drone's commands kept coming)")
-        out.append(f"{'N':>3}  {'plans':<7}  {'sched':<6}  {'scenario':<14}  {'success':>7}  "
+                   "no failsafe brake: every drone's commands kept coming); taken: cores that "
+                   "CPU thieves took during the flight")
+        out.append(f"{'N':>3}  {'plans':<7}  {'sched':<6}  {'taken':>5}  {'scenario':<14}  "
+                   f"{'success':>7}  "
                    f"{'arrived':>7}  "
                    f"{'missed %':>8}  {'failsafe':>8}  {'real time':>9}  {'RSS MB/agent':>12}  "
                    f"{'CPU ms/period':>13}  {'cores':>5}  {'min dist m':>10}  {'T s':>6}")
@@ -203,6 +241,7 @@ def format_tables(latency: dict[str, Any] | None = None,
             out.append(
                 f"{r['agents']:>3}  {'batched' if r.get('plan_batches') else 'direct':<7}  "
                 f"{r.get('agent_sched', 'batch'):<6}  "
+                f"{_fmt(_taken(r), '.2f'):>5}  "
                 f"{r.get('scenario', '-'):<14}  "
                 f"{_fmt(r.get('success'), ''):>7}  {_fmt(r.get('arrived'), 'd'):>7}  "
                 f"{_fmt(r.get('missed_periods_pct'), '.2f'):>8}  "
@@ -214,7 +253,7 @@ def format_tables(latency: dict[str, Any] | None = None,
                 f"{_fmt(r.get('termination_time_s'), '.2f'):>6}")
         for batch in (False, True):
             rows = [r for r in scale if bool(r.get("plan_batches")) == batch
-                    and r.get("agent_sched", "batch") == "batch"]
+                    and r.get("agent_sched", "batch") == "batch" and "cpu_taken_asked" not in r]
             if not rows:
                 continue
             ok = [r["agents"] for r in rows if r.get("real_time_ok") and r.get("success")]
@@ -222,6 +261,7 @@ def format_tables(latency: dict[str, Any] | None = None,
             out.append(f"largest real-time swarm that succeeded, plans "
                        f"{'batched' if batch else 'direct'}: {max(ok) if ok else 'none'} "
                        f"(of {tried})")
+        out += [_headroom_line(r) for r in scale if "cpu_taken_asked" in r]
     return "\n".join(out)
 
 

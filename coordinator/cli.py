@@ -19,6 +19,26 @@ def _simulate(args: argparse.Namespace) -> int:
     return run_simulate(args)
 
 
+#: the bench's headroom rows take this much CPU [cores] from a 64-agent flight: an eighth and
+#: a quarter of the 2-core machine this was built on (docs/architecture.md, "Scale")
+HEADROOM_CORES = (0.25, 0.5)
+
+
+def _headroom_cores(text: str) -> tuple[float, ...]:
+    """``--headroom``: comma-separated cores, each in (0, 2]; ``0`` alone: no rows."""
+    out = []
+    for part in text.split(","):
+        try:
+            v = float(part)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{part!r} is not a number of cores") from None
+        if not 0.0 <= v <= 2.0:
+            raise argparse.ArgumentTypeError(f"{part!r}: the thieves take 0 to 2 cores")
+        if v > 0:
+            out.append(v)
+    return tuple(out)
+
+
 def _bench(args: argparse.Namespace) -> int:
     from coordinator.bench import run_bench
 
@@ -78,8 +98,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run only these parts (repeatable)")
     b.add_argument("--swarm-logs", metavar="DIR",
                    help="keep each `swarm up` run's logs and report under DIR/N[-batches]"
-                   "[-normal] (default: discarded), e.g. to replay a run that did not "
+                   "[-normal][-taken-CORES] (default: discarded), e.g. to replay a run that did not "
                    "finish from its trajectory")
+    b.add_argument("--headroom", type=_headroom_cores, default=HEADROOM_CORES,
+                   metavar="CORES[,CORES...]",
+                   help="the headroom rows: fly 64 agents (plans batched) once more for each "
+                   "CORES while two CPU thieves at nice -10 take that much of the machine, as "
+                   "a busy hour on a shared machine does "
+                   f"({','.join(f'{c:g}' for c in HEADROOM_CORES)}; 0: no headroom rows)")
     b.set_defaults(func=_bench)
 
     _add_later_commands(sub)

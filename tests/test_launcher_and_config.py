@@ -202,6 +202,45 @@ def test_bench_table_names_the_swarm_sizes_each_verdict_is_of() -> None:
     assert "plans batched: none (of 48, 64)" in text
 
 
+def test_bench_headroom_rows_are_reported_apart_from_the_largest_swarm() -> None:
+    from coordinator.bench_swarm import format_tables
+
+    base = {"agents": 64, "plan_batches": True, "agent_sched": "batch", "success": True,
+            "arrived": 64}
+    quiet = {**base, "real_time_ok": True, "missed_periods_pct": 0.0, "failsafe_brakes": 0}
+    taken = {**base, "real_time_ok": False, "missed_periods_pct": 0.33, "failsafe_brakes": 7,
+             "cpu_taken_asked": 0.25, "cpu_taken_cores": 0.249, "cpu_count": 2}
+    lost = {**taken, "cpu_taken_asked": 0.5, "cpu_taken_cores": None, "real_time_ok": True,
+            "missed_periods_pct": 0.0, "failsafe_brakes": 0}
+    text = format_tables(None, [quiet, taken, lost])
+    lines = text.splitlines()
+    rows = [ln for ln in lines if ln.lstrip().startswith("64 ")]
+    assert [r.split()[3] for r in rows] == ["0.00", "0.25", "-"]  # the taken column
+    # a failed headroom row does not make the largest real-time swarm smaller
+    assert "plans batched: 64 (of 64)" in text
+    assert ("headroom: 64 agents, plans batched, 0.25 of 2 cores taken by CPU thieves (asked "
+            "0.25): 0.33 % missed periods (< 1 %: yes), 7 failsafe brakes: not real time"
+            in lines)
+    assert any(ln.startswith("headroom: 64 agents, plans batched, an unmeasured share of 2 "
+                             "cores") and ln.endswith(": real time") for ln in lines)
+
+
+def test_cpu_thieves_take_the_cpu_they_are_asked_for_and_end_with_the_block() -> None:
+    from coordinator.cpu_thief import steal_cpu
+
+    with steal_cpu(0.3, thieves=2) as taken:
+        time.sleep(2.0)
+    # each thief measured its own CPU time over its wall time: 0.15 cores each, made up
+    # after any hold-up (up to 50 ms), so on a loaded machine too
+    assert taken.cores is not None and 0.2 <= taken.cores <= 0.4, taken
+    assert len(taken.nice) == 2
+    if os.geteuid() == 0:
+        assert taken.nice == [-10, -10]  # ahead of the swarm
+    with pytest.raises(ValueError, match=r"cores 2\.5"):
+        with steal_cpu(2.5):
+            pass
+
+
 def test_flight_cpu_is_what_each_role_used_between_two_snapshots() -> None:
     from coordinator.launcher import cpu_s, flight_cpu
 
