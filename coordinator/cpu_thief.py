@@ -1,5 +1,5 @@
 """CPU thieves: processes that take a fixed share of the machine's CPU away from a swarm, so
-`swarm bench` can show how much headroom the swarm keeps (the "headroom" row).
+`swarm bench` can show how much headroom the swarm keeps (the "headroom" rows).
 
 A shared machine's busy hour takes CPU from the swarm; how much a swarm survives is its
 headroom. A thief measures it on demand: it runs at ``nice -10`` when allowed (root), so it
@@ -52,7 +52,8 @@ def _die_with_parent() -> None:
 
 
 def run_thief(duty: float, seconds: float) -> dict[str, float]:
-    """Spin ``duty`` of every :data:`SLICE_S` of CPU time, until SIGTERM or ``seconds``."""
+    """Take ``duty`` of one core (see the module doc) until SIGTERM or ``seconds``; returns
+    the CPU time used, the wall time and the niceness it ran at."""
     stop = False
 
     def on_term(_sig: int, _frame: object) -> None:
@@ -123,9 +124,10 @@ def steal_cpu(cores: float, thieves: int = 2) -> Iterator[Taken]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m coordinator.cpu_thief",
-        description="Take a fixed share of one core: spin DUTY of every 10 ms of this "
-        "process's CPU time, at nice -10 when allowed, until SIGTERM or SECONDS; print the "
-        "CPU taken as JSON at the end.")
+        description="Take a fixed share of one core: at nice -10 when allowed, spin in 10 ms "
+        "slices until the CPU time used is DUTY of the time since the start (a hold-up is "
+        "made up, up to 50 ms), until SIGTERM or SECONDS; print the CPU taken as JSON at "
+        "the end.")
     ap.add_argument("--duty", type=float, required=True,
                     help="share of one core to take, in (0, 1]")
     ap.add_argument("--seconds", type=float, default=60.0,
