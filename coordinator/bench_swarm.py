@@ -256,11 +256,18 @@ def format_tables(latency: dict[str, Any] | None = None,
                     and r.get("agent_sched", "batch") == "batch" and "cpu_taken_asked" not in r]
             if not rows:
                 continue
-            ok = [r["agents"] for r in rows if r.get("real_time_ok") and r.get("success")]
+            mode = "batched" if batch else "direct"
             tried = ", ".join(str(r["agents"]) for r in rows)
-            out.append(f"largest real-time swarm that succeeded, plans "
-                       f"{'batched' if batch else 'direct'}: {max(ok) if ok else 'none'} "
-                       f"(of {tried})")
+            # the criterion: < 1 % missed periods; the bench's real time also wants
+            # no failsafe brake (no drone's commands stalled for 0.5 s)
+            within = [r["agents"] for r in rows if r.get("success")
+                      and r.get("missed_periods_pct") is not None
+                      and r["missed_periods_pct"] < 1.0]
+            ok = [r["agents"] for r in rows if r.get("real_time_ok") and r.get("success")]
+            out.append(f"largest swarm that succeeded with < 1 % missed periods, plans {mode}: "
+                       f"{max(within) if within else 'none'} (of {tried})")
+            out.append(f"largest real-time swarm that succeeded, plans {mode}: "
+                       f"{max(ok) if ok else 'none'} (of {tried})")
         out += [_headroom_line(r) for r in scale if "cpu_taken_asked" in r]
     return "\n".join(out)
 

@@ -197,9 +197,18 @@ def test_bench_table_names_the_swarm_sizes_each_verdict_is_of() -> None:
     text = format_tables(None, [row(8, False, True), row(32, False, True), row(64, False, False),
                                 row(48, True, False), row(64, True, False),
                                 row(64, True, True, "normal")])
-    assert "plans direct: 32 (of 8, 32, 64)" in text
+    assert "largest real-time swarm that succeeded, plans direct: 32 (of 8, 32, 64)" in text
     # the normal-policy baseline is not counted: the batched rows of the default had none
-    assert "plans batched: none (of 48, 64)" in text
+    assert "largest real-time swarm that succeeded, plans batched: none (of 48, 64)" in text
+    # the criterion alone (< 1 % missed, failsafe brakes aside)
+    assert ("largest swarm that succeeded with < 1 % missed periods, plans direct: 32 "
+            "(of 8, 32, 64)") in text
+    edge = {"agents": 64, "plan_batches": True, "agent_sched": "batch", "success": True,
+            "real_time_ok": False, "arrived": 64, "missed_periods_pct": 0.38,
+            "failsafe_brakes": 4}
+    text = format_tables(None, [row(48, True, True), edge])
+    assert "largest swarm that succeeded with < 1 % missed periods, plans batched: 64" in text
+    assert "largest real-time swarm that succeeded, plans batched: 48 (of 48, 64)" in text
 
 
 def test_bench_headroom_rows_are_reported_apart_from_the_largest_swarm() -> None:
