@@ -37,6 +37,20 @@ from protocol.session import ZenohConfig, declare_stream_publisher
 
 __all__ = ["bench_latency", "bench_scale", "format_tables"]
 
+#: the issue's real-time criterion: fewer missed periods than this [%] (the bench's real time
+#: also wants no failsafe brake)
+MISSED_PCT_MAX = 1.0
+
+
+def _within_missed(missed: float | None) -> bool | None:
+    """Whether a flight's missed periods [%] meet :data:`MISSED_PCT_MAX` (None: unknown)."""
+    return None if missed is None else missed < MISSED_PCT_MAX
+
+
+def _is_headroom(row: dict[str, Any]) -> bool:
+    """A row flown while CPU thieves took part of the machine."""
+    return "cpu_taken_asked" in row
+
 
 def _measure(pub_cfg: ZenohConfig, sub_cfg: ZenohConfig, n_msgs: int, period_s: float,
              swarm: str) -> list[float]:
@@ -170,7 +184,7 @@ def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = 
                     "missed_periods_pct": missed,
                     "failsafe_brakes": r.get("failsafe_brakes"),
                     # real time: the agents kept their period and no drone's commands stalled
-                    "real_time_ok": (missed is not None and missed < 1.0
+                    "real_time_ok": (_within_missed(missed) is True
                                      and r.get("failsafe_brakes") == 0),
                     "agent_rss_mb": r.get("launcher", {}).get("agent_rss_mb_mean"),
                     # what the flight cost: an agent's CPU per period, all processes' cores
@@ -197,7 +211,7 @@ def _fmt(v: Any, spec: str) -> str:
 def _taken(row: dict[str, Any]) -> float | None:
     """The cores CPU thieves took during a row's flight: 0 for an ordinary row, None if the
     thieves' measurement was lost."""
-    return row.get("cpu_taken_cores") if "cpu_taken_asked" in row else 0.0
+    return row.get("cpu_taken_cores") if _is_headroom(row) else 0.0
 
 
 def _headroom_line(r: dict[str, Any]) -> str:
@@ -210,7 +224,7 @@ def _headroom_line(r: dict[str, Any]) -> str:
             f"{'batched' if r.get('plan_batches') else 'direct'}, {took_s} of "
             f"{r.get('cpu_count', '?')} cores taken by CPU thieves (asked "
             f"{r['cpu_taken_asked']:g}): {_fmt(missed, '.2f')} % missed periods (< 1 %: "
-            f"{_fmt(None if missed is None else missed < 1.0, '')}), "
+            f"{_fmt(_within_missed(missed), '')}), "
             f"{_fmt(r.get('failsafe_brakes'), 'd')} failsafe brakes: {verdict}")
 
 
@@ -253,22 +267,21 @@ def format_tables(latency: dict[str, Any] | None = None,
                 f"{_fmt(r.get('termination_time_s'), '.2f'):>6}")
         for batch in (False, True):
             rows = [r for r in scale if bool(r.get("plan_batches")) == batch
-                    and r.get("agent_sched", "batch") == "batch" and "cpu_taken_asked" not in r]
+                    and r.get("agent_sched", "batch") == "batch" and not _is_headroom(r)]
             if not rows:
                 continue
             mode = "batched" if batch else "direct"
             tried = ", ".join(str(r["agents"]) for r in rows)
             # the issue's criterion: < 1 % missed periods; the bench's real time also wants
             # no failsafe brake (no drone's commands stalled for 0.5 s)
-            within = [r["agents"] for r in rows if r.get("success")
-                      and r.get("missed_periods_pct") is not None
-                      and r["missed_periods_pct"] < 1.0]
+            within = [r["agents"] for r in rows
+                      if r.get("success") and _within_missed(r.get("missed_periods_pct"))]
             ok = [r["agents"] for r in rows if r.get("real_time_ok") and r.get("success")]
             out.append(f"largest swarm that succeeded with < 1 % missed periods, plans {mode}: "
                        f"{max(within) if within else 'none'} (of {tried})")
             out.append(f"largest real-time swarm that succeeded, plans {mode}: "
                        f"{max(ok) if ok else 'none'} (of {tried})")
-        out += [_headroom_line(r) for r in scale if "cpu_taken_asked" in r]
+        out += [_headroom_line(r) for r in scale if _is_headroom(r)]
     return "\n".join(out)
 
 
