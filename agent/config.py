@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.error_budget import ErrorBudget, MarginChoice, derive_margin
+from agent.error_budget import ErrorBudget, MarginChoice, authority_needed, derive_margin
 from agent.planner_config import PlannerConfig
 from protocol.scenario import Scenario, ScenarioError, typed_settings
 
@@ -49,17 +49,29 @@ def planner_config_for(scenario: Scenario, **overrides: Any) -> PlannerConfig:
     (checked: :func:`planner_overrides`), then ``overrides``; the margin and the plan-start
     tolerance from its vehicles' errors (:func:`margin_choice_for`) unless set there.
 
-    :raises ScenarioError: the [planner] table is bad, or two goals are closer than the
-    planning radius r_min + margin: the margin the errors need does not fit the scenario
-    (the message names the figures)."""
+    :raises ScenarioError: the [planner] table is bad; the airframe's authority cannot
+    hold the plans in the scenario's wind; or two goals are closer than the planning radius
+    r_min + margin, or the drones at that radius crowd the box: the margin the errors need
+    does not fit the scenario (the message names the figures)."""
     base = PlannerConfig(r_min=scenario.r_min, bounds_min=scenario.bounds_min,
                          bounds_max=scenario.bounds_max)
     settings = {**planner_overrides(scenario), **overrides}
     choice = margin_choice_for(scenario, **overrides)
     derived = {"margin": choice.margin_m, "pin_tolerance_m": choice.pin_tolerance_m}
     cfg = replace(base, **{**derived, **settings, "margin": choice.margin_m})
+    _check_authority(scenario, cfg)
     _check_fits(scenario, cfg, choice)
     return cfg
+
+
+def _check_authority(scenario: Scenario, cfg: PlannerConfig) -> None:
+    """Refuse a scenario whose airframe cannot fly its plans in its wind
+    (:func:`agent.error_budget.authority_needed`)."""
+    needed, authority, why = authority_needed(scenario.plant, max(cfg.a_max))
+    if needed > authority:
+        raise ScenarioError(
+            f"{scenario.source}: the airframe's acceleration authority plant.accel_max_mps2 = "
+            f"{authority:g} m/s^2 cannot hold its plans in this wind: it needs {why}")
 
 
 def _check_fits(scenario: Scenario, cfg: PlannerConfig, choice: MarginChoice) -> None:

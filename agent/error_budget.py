@@ -25,7 +25,7 @@ PIN_MIN_M = 0.05  # the smallest plan-start tolerance, once any error is configu
 PLANT_DEFAULTS: dict[str, Any] = {
     "kp": 12.0, "ki": 0.0, "drag_per_s": 0.5, "gust_sigma_mps": 0.0, "gust_tau_s": 2.0,
     "wind_mps": (0.0, 0.0, 0.0), "lag_s": 0.0, "est_noise_m": 0.0, "est_noise_mps": 0.0,
-    "est_bias_m": 0.0,
+    "est_bias_m": 0.0, "accel_max_mps2": 6.0,
 }
 
 
@@ -66,6 +66,23 @@ class ErrorBudget:
                    track_offset_m=drag * wind / kp if ki == 0 else 0.0,
                    lag_m=float(t["lag_s"]) * jerk_max / kp, est_noise_m=float(t["est_noise_m"]),
                    est_noise_mps=float(t["est_noise_mps"]), est_bias_m=float(t["est_bias_m"]))
+
+
+def authority_needed(table: Mapping[str, Any], a_max: float) -> tuple[float, float, str]:
+    """The acceleration per axis [m/s^2] the airframe a ``[plant]`` table describes must
+    have to fly plans of acceleration ``a_max`` in its wind, and the authority it has
+    (``accel_max_mps2``), with the sum in words: ``a_max + drag (|wind| + K_SIGMA
+    gust_sigma)``. A gust force beyond what is left after the plan's own acceleration
+    saturates the position loop, and the drone is blown off its plan by far more than any
+    margin covers (3 sigma: 99.87 % of instants per axis)."""
+    t = {**PLANT_DEFAULTS, **dict(table)}
+    drag = float(t["drag_per_s"])
+    wind = math.sqrt(sum(float(w) ** 2 for w in t["wind_mps"]))
+    gust = float(t["gust_sigma_mps"])
+    needed = a_max + drag * (wind + K_SIGMA * gust)
+    why = (f"plans' {a_max:g} + drag {drag:g} 1/s x (wind {wind:g} + {K_SIGMA:g} x gusts "
+           f"{gust:g} m/s) = {needed:.2f} m/s^2 per axis")
+    return needed, float(t["accel_max_mps2"]), why
 
 
 @dataclass(frozen=True)

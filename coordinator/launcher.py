@@ -38,7 +38,7 @@ from protocol import keys
 from protocol.errors import SwarmError
 from protocol.processes import ManagedProcess
 from protocol.signals import stop_on_signals
-from sim.plant_config import add_plant_arguments, plant_config_for, plant_flag_args, plant_overrides
+from sim.plant_config import add_plant_arguments, plant_config_for, plant_overrides
 
 __all__ = ["cpu_s", "flight_cpu", "main", "rss_mb"]
 
@@ -137,10 +137,12 @@ class _Run:
         self.stop = stop
         self.out = out
         self.spec = _scenario_spec(args.scenario, args.agents)
-        self.scenario = resolve_scenario(self.spec)
-        planner_config_for(self.scenario)  # refuse a bad [planner] table before anything starts
-        self.plant_overrides = plant_overrides(args)  # and a bad [plant] table or flag
-        plant_config_for(self.scenario, self.plant_overrides)
+        # the plant flags become the scenario's [plant] keys, so the agents derive their
+        # margin from the vehicles the sim flies (every child reads the scenario file
+        # :meth:`write_scenario` writes)
+        self.scenario = resolve_scenario(self.spec).with_plant(**plant_overrides(args))
+        plant_config_for(self.scenario)  # refuse a bad [plant] table or flag,
+        planner_config_for(self.scenario)  # a bad [planner] table, a margin that cannot fit
         self.ids = [a.id for a in self.scenario.agents]
         if not 0 <= args.agent_nice <= 19:
             raise SwarmError(f"--agent-nice: {args.agent_nice} outside 0..19")
@@ -150,6 +152,16 @@ class _Run:
         self.state_hz = agent_state_rate(args.agent_state_hz, self.batches,
                                          args.router is not None)
         self.started: list[float] = []  # when the coordinator said the run started (monotonic)
+
+    def write_scenario(self, log_dir: Path) -> None:
+        """Write the scenario the swarm flies (plant flags applied) to
+        ``<log_dir>/scenario.toml``; the children read it by its absolute path, so a scenario
+        file given relative to any folder works and every process flies the same one."""
+        from protocol.files import write_atomic
+
+        path = write_atomic(log_dir.resolve() / "scenario.toml",
+                            self.scenario.to_toml().encode())
+        self.spec = str(path)
 
     def echo(self, line: str) -> None:
         """The coordinator's output: notes the run's start, shows its progress lines."""
@@ -173,7 +185,7 @@ class _Run:
         base = self.args.mavlink_base_port
         extra = (["--mavlink-ids", ",".join(mav_ids), "--mavlink-base-port", str(base)]
                  if mav_ids else [])
-        swarm.start_sim(self.spec, [*extra, *plant_flag_args(self.plant_overrides)])
+        swarm.start_sim(self.spec, extra)
         swarm.wait_alive("sim", ["sim"], 60.0, self.stop)
         if mav_ids:
             self.out(f"  MAVLink vehicles {', '.join(mav_ids)} on udp {base}+i, flown "
@@ -216,6 +228,7 @@ class _Run:
         self.out(f"swarm up: {self.scenario.name}, {self.scenario.n} agents, logs in "
                  f"{swarm.log_dir}", flush=True)
         mav_ids = _mavsdk_ids(self.args, self.ids, self.scenario.name)
+        self.write_scenario(swarm.log_dir)
         self.start_router(swarm, mav_ids)
         self.start_sim(swarm, mav_ids)
         coord = self.start_coordinator(swarm, json_path)
@@ -373,7 +386,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(SCHED_BATCH, through chrt) lets each agent run its period through "
                    "instead of being preempted by every agent that wakes, which costs "
                    "less CPU when there are many; normal: like any process")
-    add_plant_arguments(p)  # passed on to the sim
+    add_plant_arguments(p)  # set the scenario's [plant] keys for every process
     return p
 
 

@@ -97,6 +97,12 @@ class Scenario:
         """This scenario with these [plant] keys set (checked where the plant is made)."""
         return replace(self, plant={**self.plant, **{k: _freeze(v) for k, v in kw.items()}})
 
+    def to_toml(self) -> str:
+        """This scenario as a scenario file (TOML) that loads back to it."""
+        import tomli_w
+
+        return tomli_w.dumps(self.to_dict())
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "version": 1, "name": self.name, "r_min": self.r_min, "duration": self.duration,

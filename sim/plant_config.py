@@ -27,7 +27,7 @@ from typing import Any
 from protocol.scenario import Scenario, ScenarioError, typed_settings
 from sim.plant import PlantConfig
 
-__all__ = ["add_plant_arguments", "plant_config_for", "plant_flag_args", "plant_overrides"]
+__all__ = ["add_plant_arguments", "plant_config_for", "plant_overrides"]
 
 # key -> (lower bound, whether the bound is open, upper bound or None)
 _RANGES: dict[str, tuple[float, bool, float | None]] = {
@@ -140,14 +140,4 @@ def plant_overrides(args: argparse.Namespace) -> dict[str, Any]:
         v = getattr(args, f"plant_{key}", None)
         if v is not None:
             out[key] = list(v) if isinstance(v, tuple) else v
-    return out
-
-
-def plant_flag_args(overrides: dict[str, Any]) -> list[str]:
-    """``overrides`` (:func:`plant_overrides`) as the flags that give them again, for a child
-    process (``swarm up`` passes them to the sim)."""
-    out: list[str] = []
-    for key, v in overrides.items():
-        text = ",".join(repr(float(x)) for x in v) if isinstance(v, list | tuple) else repr(v)
-        out += [_FLAGS[key][0], text]
     return out

@@ -109,6 +109,18 @@ def test_a_margin_that_crowds_the_box_is_refused() -> None:
     # paper-8 in 4 m/s gusts: 0.05 + 3 sqrt(2) (0.5 * 4 / 12) = 0.757 m, r_plan 1.057 m:
     # 8 balls of 1.057 m fill 8 pi/6 1.057^3 / 25.92 = 19 % of the box
     with pytest.raises(ScenarioError, match=r"fill 19\.1% of the 25\.9 m\^3 box, more than the 15%"):
-        planner_config_for(resolve_scenario("paper-8").with_plant(gust_sigma_mps=4.0))
+        planner_config_for(resolve_scenario("paper-8").with_plant(gust_sigma_mps=4.0,
+                                                                  accel_max_mps2=10.0))
     assert planner_config_for(resolve_scenario("paper-8").with_plant(
-        gust_sigma_mps=3.0)).margin == pytest.approx(0.05 + 3 * math.sqrt(2) * 0.125)
+        gust_sigma_mps=3.0, accel_max_mps2=10.0)).margin == pytest.approx(
+            0.05 + 3 * math.sqrt(2) * 0.125)
+
+
+def test_an_airframe_without_the_authority_for_its_wind_is_refused() -> None:
+    # plans of 2 m/s^2 plus 0.5 1/s x (1 m/s of wind + 3 x 2.5 m/s of gusts) = 6.25 m/s^2
+    windy = resolve_scenario("paper-8").with_plant(gust_sigma_mps=2.5, wind_mps=(0.6, 0.8, 0))
+    with pytest.raises(ScenarioError, match=r"accel_max_mps2 = 6 m/s\^2 cannot hold its plans "
+                       r"in this wind: it needs plans' 2 \+ drag 0.5 1/s x \(wind 1 \+ 3 x "
+                       r"gusts 2.5 m/s\) = 6.25 m/s\^2"):
+        planner_config_for(windy)
+    assert planner_config_for(windy.with_plant(accel_max_mps2=6.25)).r_plan > 0.3

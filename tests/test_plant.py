@@ -327,22 +327,30 @@ def test_windy_noisy_paper_8_arrives(windy_paper_8) -> None:  # type: ignore[no-
     assert windy_paper_8.arrived == 8 and windy_paper_8.success
 
 
-def test_plant_flags_given_again_to_a_child_parse_to_the_same_overrides() -> None:
-    """`swarm up` passes its plant flags to the sim: parsed there, they are the same keys
-    and values (the wind's three components and a one-number wind along +x)."""
-    import argparse
+def test_swarm_up_plant_flags_reach_every_process_through_its_scenario_file(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """`swarm up`'s plant flags become [plant] keys of the scenario file it writes to its
+    log folder and gives every child: the agents derive their margin from the same gusts the
+    sim flies (0.15 m as set without them, larger with 2 m/s gusts), and flags the airframe
+    or the scenario cannot fly are refused before anything starts."""
+    import threading
 
-    from sim.plant_config import add_plant_arguments, plant_flag_args, plant_overrides
+    from agent.config import planner_config_for
+    from coordinator.launcher import _Run, build_parser
+    from protocol.scenario import ScenarioError, load_scenario_file
 
-    def parse(argv: list[str]) -> dict:
-        p = argparse.ArgumentParser()
-        add_plant_arguments(p)
-        return plant_overrides(p.parse_args(argv))
+    def run_for(argv: list[str]) -> _Run:
+        return _Run(build_parser().parse_args(argv), threading.Event(), out=lambda *a, **k: None)
 
-    given = parse(["--wind", "1,-0.5,0.1", "--gust", "1.5", "--lag", "0.1", "--seed", "4",
-                   "--est-dropout", "0.2", "--ki", "2"])
-    assert given == {"wind_mps": [1.0, -0.5, 0.1], "gust_sigma_mps": 1.5, "lag_s": 0.1,
-                     "seed": 4, "est_dropout": 0.2, "ki": 2.0}
-    assert parse(plant_flag_args(given)) == given
-    assert parse(["--wind", "2"]) == {"wind_mps": [2.0, 0.0, 0.0]}
-    assert parse([]) == {} and plant_flag_args({}) == []
+    calm = run_for(["paper-8"])
+    windy = run_for(["paper-8", "--wind", "1,-0.5,0.1", "--gust", "2", "--seed", "4"])
+    windy.write_scenario(tmp_path)
+    flown = load_scenario_file(windy.spec)
+    assert windy.spec == str((tmp_path / "scenario.toml").resolve())
+    assert flown.plant["gust_sigma_mps"] == 2.0 and list(flown.plant["wind_mps"]) == [1.0, -0.5, 0.1]
+    assert flown.agents == calm.scenario.agents and flown.name == "paper-8"
+    assert planner_config_for(calm.scenario).margin == pytest.approx(0.15)
+    assert planner_config_for(flown).margin > 0.35
+    with pytest.raises(ScenarioError, match="authority plant.accel_max_mps2 = 6 m/s"):
+        run_for(["paper-8", "--gust", "4"])  # 2 + 0.5 x 3 x 4 = 8 m/s^2 needed
+    with pytest.raises(ScenarioError, match="planning radius r_min"):
+        run_for(["paper-8", "--est-noise", "0.2"])
