@@ -33,8 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="swarm bench",
         description="Print benchmark tables: planner step and Clarabel solve times for 1, 3, 7 "
         "and 15 neighbours in conflict, the same QPs solved through CasADi (qpOASES) as the "
-        "baseline in the same run, simulator throughput, the swarm over Zenoh and the fault "
-        "scorecard. Runs from a source checkout (`make bench`).",
+        "baseline in the same run, simulator throughput, the safety envelope over wind, "
+        "estimate noise and lag, the swarm over Zenoh and the fault scorecard. Runs from a source checkout (`make bench`).",
     )
     b.add_argument("--instances", type=int, default=300, help="QP instances per row (300)")
     b.add_argument("--quick", action="store_true", help="fewer instances, for a smoke run")

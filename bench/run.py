@@ -4,6 +4,8 @@
   the same QPs through CasADi's qpOASES as the baseline (:mod:`bench.planner`), and the
   plan decode times;
 - sim: the fast simulator's real-time factor on paper-8 (:mod:`bench.simulator`);
+- envelope: violations and arrival over wind gusts, estimate noise and tracking lag in the
+  fast simulator, with ``swarm up`` spot checks (:mod:`bench.envelope`);
 - swarm: plan-message latency over Zenoh and the largest real-time swarm; then the headroom:
   64 agents again while CPU thieves take ``--headroom`` cores away (the row with nothing
   taken is its baseline) (:mod:`bench.swarm`);
@@ -21,12 +23,13 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+from bench.envelope import SPOTS
 from bench.markdown import Part, document, write_markdown
 from bench.provenance import machine
 from bench.tables import Table
 from protocol.files import write_json_atomic
 
-PARTS = ("planner", "sim", "swarm", "faults")
+PARTS = ("planner", "sim", "envelope", "swarm", "faults")
 QUICK_INSTANCES = 60
 
 #: a part's figures (merged into the JSON) and its report section (None: it could not run
@@ -69,6 +72,32 @@ def _sim(args: argparse.Namespace) -> Outcome:
     return {"sim": s}, Part("Fast simulator", intro, [table])
 
 
+def _envelope(args: argparse.Namespace) -> Outcome:
+    import tempfile
+    from pathlib import Path
+
+    from bench.envelope import FULL, QUICK, intro, plot, spot_checks, spot_table, sweep
+    from bench.envelope import tables as envelope_tables
+
+    grid = QUICK if args.quick else FULL
+    text = intro(grid["seeds"])
+    print(text, flush=True)
+    results = sweep(grid, progress=lambda line: print(line, file=sys.stderr, flush=True))
+    blocks: list[Table | str] = [_show(t) for t in envelope_tables(results)]
+    spots: list[dict[str, Any]] = []
+    if not args.quick:
+        with tempfile.TemporaryDirectory(prefix="envelope-") as logs:
+            spots = spot_checks(SPOTS, Path(logs), progress=lambda line: print(
+                line, file=sys.stderr, flush=True))
+        blocks.append(_show(spot_table(spots)))
+    if args.markdown:
+        plot(results, Path(args.markdown).parent / "img" / "envelope.png")
+        blocks.append("![the envelope: closest pair over r_min per cell](img/envelope.png)")
+    print()
+    return ({"envelope": {"cells": results, "spots": spots}},
+            Part("Envelope: wind, estimate error, tracking lag", text, blocks))
+
+
 def _swarm(args: argparse.Namespace) -> Outcome:
     from bench.swarm import bench_latency, bench_scale, latency_table, scale_table
 
@@ -100,7 +129,8 @@ def _faults(args: argparse.Namespace) -> Outcome:
 
 
 RUNNERS: dict[str, Callable[[argparse.Namespace], Outcome]] = {
-    "planner": _planner, "sim": _sim, "swarm": _swarm, "faults": _faults}
+    "planner": _planner, "sim": _sim, "envelope": _envelope, "swarm": _swarm,
+    "faults": _faults}
 
 
 def _mode(args: argparse.Namespace, ran: list[str]) -> str:
@@ -108,12 +138,16 @@ def _mode(args: argparse.Namespace, ran: list[str]) -> str:
     if args.quick:
         sizes = {"planner": f"{QUICK_INSTANCES} QP instances per row in 1 round",
                  "sim": "1 simulator run",
+                 "envelope": "a 2 x 2 x 2 grid on paper-8 and random:16:1, 1 seed, no spot "
+                 "checks",
                  "swarm": "300 latency messages, swarms of 8 and 16 agents only (no batched, "
                  "baseline-policy or headroom rows)"}
     else:
         cores = ", ".join(f"{c:g}" for c in args.headroom) or "no"
         sizes = {"planner": f"{args.instances} QP instances per row, quietest of 3 rounds",
                  "sim": "median of 3 simulator runs",
+                 "envelope": "3 x 4 x 3 cells on 4 scenarios, 3 seeds each, "
+                 f"{len(SPOTS)} swarm up spot checks",
                  "swarm": "1000 latency messages, swarms of 8, 16, 32 and 64 agents, 48 and 64 "
                  f"batched, 64 under the normal policy, headroom rows with {cores} cores taken"}
     done = [f"{p}: {sizes[p]}" for p in ran if p in sizes]

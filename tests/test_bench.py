@@ -150,7 +150,7 @@ def test_the_markdown_report_has_its_header_then_the_parts(
     assert any(ln.startswith(f"- Python: {platform.python_version()}") for ln in lines)
     assert any(ln.startswith("- code: bvc-swarm ") for ln in lines)
     assert "- command: `swarm bench --quick`" in lines
-    assert "- parts run: sim" in lines and "- parts not run: planner, swarm, faults" in lines
+    assert "- parts run: sim" in lines and "- parts not run: planner, envelope, swarm, faults" in lines
     assert any(ln.startswith("- mode: quick") for ln in lines)
     assert text.index("## Fast simulator") < text.index("| paper-8 | 30.0x |")
     assert [p.name for p in out.parent.iterdir()] == ["benchmarks.md"]
@@ -242,4 +242,4 @@ def test_the_swarm_and_faults_parts_print_and_report_their_tables(
     assert "- largest real-time swarm that succeeded, plans direct: 8 (of 8)" in text
     # the scorecard could not run here: no section, and the header says so
     assert "## Fault scorecard" not in text
-    assert "- parts run: swarm" in text and "- parts not run: planner, sim, faults" in text
+    assert "- parts run: swarm" in text and "- parts not run: planner, sim, envelope, faults" in text

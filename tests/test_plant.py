@@ -350,7 +350,7 @@ def test_swarm_up_plant_flags_reach_every_process_through_its_scenario_file(tmp_
     assert flown.agents == calm.scenario.agents and flown.name == "paper-8"
     assert planner_config_for(calm.scenario).margin == pytest.approx(0.15)
     assert planner_config_for(flown).margin > 0.35
-    with pytest.raises(ScenarioError, match="authority plant.accel_max_mps2 = 6 m/s"):
+    with pytest.raises(ScenarioError, match=r"authority plant\.accel_max_mps2 = 6 m/s"):
         run_for(["paper-8", "--gust", "4"])  # 2 + 0.5 x 3 x 4 = 8 m/s^2 needed
     with pytest.raises(ScenarioError, match="planning radius r_min"):
         run_for(["paper-8", "--est-noise", "0.2"])
