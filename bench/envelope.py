@@ -162,7 +162,10 @@ def intro(seeds: int) -> str:
             "s lag. `refused`: the stack does not start it, because the airframe lacks the "
             "authority for the gusts (`authority`), two goals lie closer than r_min + margin "
             "(`goals`; antipodal:16's are 0.585 m apart, so any margin over 0.285 m), or the "
-            "drones at that radius fill more than 15 % of the box (`box fill`).")
+            "drones at that radius fill more than 15 % of the box (`box fill`). The misses at "
+            "10 cm are drones whose drifting estimate bias (5 cm per axis there) grew past "
+            "the 0.1 m goal tolerance: they hold their goal by their estimate, and the truth, "
+            "which judges arrival, stays outside it; none of them loses separation.")
 
 
 def tables(results: Sequence[dict[str, Any]]) -> list[str]:
