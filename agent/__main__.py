@@ -6,6 +6,8 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from protocol.commandline import parser as commandline_parser
+from protocol.commandline import setup_logging
 from protocol.datagram import relay_address
 from protocol.errors import SwarmError
 from protocol.session import ZenohConfig, add_zenoh_arguments, zenoh_config_from_args
@@ -20,7 +22,7 @@ def _vec3(text: str) -> tuple[float, float, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = commandline_parser(
         prog="swarm agent",
         description="Run one drone's agent: plan every 0.2 s against the neighbours' plans "
         "(buffered Voronoi cells, Clarabel QP), publish the plan over Zenoh, fly the vehicle. "
@@ -79,6 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    setup_logging(args)
     from agent.app import AgentConfig, run
 
     try:

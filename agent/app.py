@@ -37,6 +37,7 @@ from agent.planner import PlannerConfig
 from agent.runtime import AgentRuntime, RuntimeConfig, runtime_config_for
 from agent.vehicles.base import Vehicle, VehicleError
 from protocol.clock import to_ns
+from protocol.commandline import EXIT_VEHICLE
 from protocol.datagram import DatagramLink
 from protocol.errors import ConfigError, ProtocolError, SwarmError
 from protocol.scenario import resolve_scenario
@@ -49,7 +50,6 @@ __all__ = ["AUTO_ID", "AgentConfig", "make_vehicle", "run", "runtime_config"]
 log = logging.getLogger("agent")
 
 AUTO_ID = "auto"  # --id auto: claim the lowest free id of the scenario
-EXIT_VEHICLE = 3  # the vehicle refused or failed to start
 
 
 @dataclass(frozen=True)
@@ -242,7 +242,6 @@ def _open_retrying(stack: contextlib.ExitStack, zc: ZenohConfig, deadline: float
 
 def run(cfg: AgentConfig) -> int:
     """Run one agent until SIGINT/SIGTERM; returns the exit code."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     auto = cfg.agent_id == AUTO_ID
     if auto:
         if cfg.scenario is None:

@@ -7,6 +7,8 @@ import shlex
 import sys
 
 from bench.run import PARTS, run_bench
+from protocol.commandline import parser as commandline_parser
+from protocol.commandline import setup_logging
 
 #: the headroom rows take this much CPU [cores] from a 64-agent flight: an eighth and a
 #: quarter of a 2-core machine (docs/architecture.md, "Scale")
@@ -29,7 +31,7 @@ def headroom_cores(text: str) -> tuple[float, ...]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    b = argparse.ArgumentParser(
+    b = commandline_parser(
         prog="swarm bench",
         description="Print benchmark tables: planner step and Clarabel solve times for 1, 3, 7 "
         "and 15 neighbours in conflict, the same QPs solved through CasADi (qpOASES) as the "
@@ -60,6 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
+    setup_logging(args)
     return run_bench(args, command=shlex.join(["swarm", "bench", *argv]))
 
 

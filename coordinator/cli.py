@@ -13,6 +13,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from protocol.commandline import EXIT_INTERRUPTED, EXIT_REFUSED
 from protocol.scenario import ScenarioError
 
 #: in a source checkout, the bench package sits beside the product packages (outside the
@@ -44,10 +45,21 @@ def build_parser() -> argparse.ArgumentParser:
         description="Drone-swarm flight stack: B-spline MPC planners with buffered Voronoi "
         "cells, exchanging plans over Eclipse Zenoh.",
     )
+    p.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     _add_commands(sub)
     return p
+
+
+def _version() -> str:
+    """The installed distribution's version (pyproject.toml's), or that it is not installed."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("bvc-swarm")
+    except PackageNotFoundError:
+        return "(not installed)"
 
 
 def _add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -79,7 +91,7 @@ def _delegate(module: str) -> Callable[[argparse.Namespace], int]:
         if module.startswith("bench.") and not _load_checkout_bench():
             print("swarm bench: the bench runs from a source checkout (`make bench`), not "
                   "from an installed package", file=sys.stderr)
-            return 2
+            return EXIT_REFUSED
         mod = importlib.import_module(module)
         return int(mod.main(args.rest) or 0)
 
@@ -96,10 +108,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args))
     except ScenarioError as exc:
         print(f"swarm: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_REFUSED
     except KeyboardInterrupt:
         print("swarm: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

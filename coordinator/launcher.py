@@ -35,6 +35,8 @@ from typing import Any
 from coordinator.swarm import AGENT_NICE, AGENT_SCHED, Swarm, mavsdk_agent_args
 from coordinator.usage import cpu_s, flight_cpu, rss_mb
 from protocol import keys
+from protocol.commandline import parser as commandline_parser
+from protocol.commandline import setup_logging
 from protocol.errors import SwarmError
 from protocol.processes import ManagedProcess
 from protocol.signals import stop_on_signals
@@ -332,7 +334,7 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = commandline_parser(
         prog="swarm up",
         description="Fly a scenario with one OS process per agent over Zenoh on this machine: "
         "a router, the sim, the coordinator and the agents (all Zenoh clients of the router, "
@@ -392,6 +394,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    setup_logging(args)
+    for name in ("json", "logs", "credentials"):  # the children run in the project's folder
+        if getattr(args, name):
+            setattr(args, name, str(Path(getattr(args, name)).absolute()))
     with stop_on_signals() as stop:
         try:
             return up(args, stop)

@@ -43,6 +43,8 @@ from coordinator.run_state import NAME, RunMachine
 from protocol import keys
 from protocol.clock import to_ns
 from protocol.codec import DropCounter, SampleDecoder, decode_from_key, drop_reason, encode
+from protocol.commandline import parser as commandline_parser
+from protocol.commandline import setup_logging
 from protocol.datagram import DatagramLink, relay_address, unpack
 from protocol.errors import ProtocolError, SwarmError
 from protocol.files import check_writable, write_json_atomic
@@ -316,7 +318,6 @@ class Coordinator:
 
 def run(cfg: CoordinatorConfig) -> int:
     """Coordinate one run (main thread); exit code 0 only on success."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     if cfg.json_path:
         check_writable(cfg.json_path)  # before anything flies, not after the flight
     scenario = resolve_scenario(cfg.scenario)
@@ -355,9 +356,7 @@ def finished_line(report: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    p = argparse.ArgumentParser(
+    p = commandline_parser(
         prog="swarm coordinator",
         description="Hand every agent of a scenario its mission, start the run once the sim "
         "and every expected agent are alive (liveliness tokens) and ready (their telemetry: "
@@ -390,6 +389,7 @@ def main(argv: list[str] | None = None) -> int:
                    "a lossy radio broke their zenoh session")
     add_zenoh_arguments(p)
     args = p.parse_args(argv)
+    setup_logging(args)
     try:
         if not (math.isfinite(args.ready_timeout) and args.ready_timeout >= 0):
             raise SwarmError(f"--ready-timeout: {args.ready_timeout} must be >= 0")

@@ -10,13 +10,15 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from protocol.commandline import parser as commandline_parser
+from protocol.commandline import setup_logging
 from protocol.errors import SwarmError
 
 __all__ = ["build_parser", "main", "run"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = commandline_parser(
         prog="swarm dashboard",
         description="Serve the web dashboard: watch the live swarm (top and side views, "
         "planned B-splines, agent table, minimum distance, alerts) and steer it (goals, "
@@ -46,7 +48,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(settings: object) -> int:
     """Serve until SIGINT/SIGTERM (uvicorn handles the signals)."""
-    import logging
     import socket
 
     import uvicorn
@@ -59,7 +60,6 @@ def run(settings: object) -> int:
     if settings.token is None and settings.token_file is None:
         settings.token_file = Path(tempfile.mkdtemp(prefix="swarm-dashboard-")) / "token"
     token, generated = resolve_token(settings)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     sock = socket.socket(socket.AF_INET6 if ":" in settings.host else socket.AF_INET)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
@@ -85,6 +85,7 @@ def run(settings: object) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    setup_logging(args)
     from dashboard.settings import DashboardSettings
 
     overrides = {k: v for k, v in vars(args).items() if v is not None}

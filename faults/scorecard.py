@@ -24,6 +24,8 @@ from faults.catalogue import ALL_FAULTS, DEFAULT_SCENARIOS, matrix
 from faults.errors import FaultsError
 from faults.netns import cleanup_stale, missing_requirements
 from faults.rows import verdict
+from protocol.commandline import parser as commandline_parser
+from protocol.commandline import setup_logging
 from protocol.scenario import resolve_scenario
 
 __all__ = ["build_parser", "format_markdown", "main", "run_for_bench", "run_matrix"]
@@ -92,7 +94,7 @@ def run_for_bench(quick: bool) -> list[dict[str, Any]]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = commandline_parser(
         prog="swarm faults",
         description="The safety scorecard: fly scenarios x faults as real multi-process "
         "swarms in network namespaces (router, sim+coordinator, one host per agent; zenoh "
@@ -126,6 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    setup_logging(args)
     why = missing_requirements()
     if why is not None:
         print(f"swarm faults: {why}", file=sys.stderr)

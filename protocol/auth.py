@@ -48,7 +48,6 @@ owner only (0600).
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import secrets
@@ -59,6 +58,8 @@ from pathlib import Path
 from typing import Any
 
 from protocol import keys
+from protocol.commandline import parser as commandline_parser
+from protocol.commandline import setup_logging
 from protocol.errors import ConfigError, ProtocolError, SwarmError
 from protocol.session import CONFIG_ENV, ZenohConfig
 
@@ -515,7 +516,7 @@ def load_plan_key(path: str | None = None) -> bytes:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``swarm credentials SCENARIO --out DIR``: write a swarm's credentials bundle."""
-    p = argparse.ArgumentParser(
+    p = commandline_parser(
         prog="swarm credentials",
         description="Write a swarm's Zenoh credentials and access control: router.json5 (the "
         "router's config with the ACL), router-vehicle.json5 (the sim's vehicle link, swarm sim "
@@ -547,6 +548,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="agents (comma-separated, or 'all') that publish their own drone's "
                    "state (real vehicles relayed by their agent)")
     args = p.parse_args(argv)
+    setup_logging(args)
     from protocol.scenario import resolve_scenario
     from protocol.session import parse_endpoints
 

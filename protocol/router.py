@@ -21,7 +21,6 @@ admits any client, for development on loopback, and warns so on stderr.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from collections.abc import Sequence
@@ -30,6 +29,8 @@ import zenoh
 
 from protocol.auth import has_access_control
 from protocol.batch import PlanBatcher
+from protocol.commandline import parser as commandline_parser
+from protocol.commandline import setup_logging
 from protocol.datagram import PlanRelay, relay_address
 from protocol.errors import ConfigError, SwarmError
 from protocol.session import ZenohConfig, open_session, parse_endpoints
@@ -147,18 +148,19 @@ def run(listen: list[str], config_file: str | None = None,
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry: parse ``argv`` and call :func:`run`."""
-    parser = argparse.ArgumentParser(
+    parser = commandline_parser(
         prog="swarm router",
         description=(
             "Run a Zenoh router for the swarm. Agents, the simulator, the coordinator and "
-            "the dashboard connect to it in client mode (--mode client --connect <endpoint>). "
+            "the dashboard connect to it as clients (their --zenoh-connect <endpoint>). "
             "Multicast scouting is off; the router listens only on the given endpoints. "
             "Prints 'router listening on <endpoints>' when ready; stops cleanly (exit 0) "
             "on Ctrl-C or SIGTERM."
         ),
     )
     parser.add_argument(
-        "--listen",
+        "--zenoh-listen", "--listen",
+        dest="listen",
         action="append",
         default=[],
         metavar="ENDPOINTS",
@@ -168,7 +170,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ),
     )
     parser.add_argument(
-        "--config",
+        "--zenoh-config", "--config",
+        dest="config",
         default=None,
         metavar="FILE",
         help="zenoh JSON5 config file: authentication, access control, TLS (swarm "
@@ -213,6 +216,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ),
     )
     args = parser.parse_args(argv)
+    setup_logging(args)
     try:
         if args.batch_plans is not None and not 0.005 <= args.batch_plans <= 1.0:
             raise ConfigError(f"--batch-plans: {args.batch_plans} s outside 0.005..1")

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -220,11 +221,21 @@ def open_session(cfg: ZenohConfig | zenoh.Config) -> Iterator[zenoh.Session]:
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
-        raise ConfigError(f"cannot open zenoh session ({_describe(cfg)}): {exc}") from None
+        raise ConfigError(f"cannot open zenoh session ({_describe(cfg)}): "
+                          f"{zenoh_reason(exc)}") from None
     try:
         yield session
     finally:
         session.close()
+
+
+def zenoh_reason(exc: BaseException) -> str:
+    """Zenoh's error text without the Rust source location it ends with (``at
+    /root/.cargo/.../orchestrator.rs:447.``), and, when no router answered, what to check."""
+    text = re.sub(r"\s+at \S+\.rs:\d+\.?\s*$", "", str(exc)).strip()
+    if text.startswith("Unable to connect"):
+        text += " (is a router listening there? `swarm router`, or `swarm up` starts one)"
+    return text
 
 
 def _describe(cfg: ZenohConfig | zenoh.Config) -> str:

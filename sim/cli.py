@@ -7,6 +7,8 @@ import math
 import sys
 
 from coordinator.summary import summary_table
+from protocol.commandline import parser as commandline_parser
+from protocol.commandline import setup_logging
 from protocol.files import write_json_atomic
 from protocol.scenario import ScenarioError, resolve_scenario
 from sim.fast import simulate
@@ -19,7 +21,7 @@ SCENARIO_HELP = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    s = argparse.ArgumentParser(
+    s = commandline_parser(
         prog="swarm simulate",
         description="Fly a scenario in one process, in virtual time: every agent runs the real "
         "planner, plans pass through a simulated network ([network] in the scenario), the "
@@ -106,4 +108,6 @@ def run_simulate(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_simulate(build_parser().parse_args(argv))
+    args = build_parser().parse_args(argv)
+    setup_logging(args)
+    return run_simulate(args)

@@ -72,6 +72,8 @@ from protocol import keys
 from protocol.auth import vehicle_link_config
 from protocol.clock import from_ns, to_ns
 from protocol.codec import DropCounter, SampleDecoder, encode, encode_states
+from protocol.commandline import parser as commandline_parser
+from protocol.commandline import setup_logging
 from protocol.error_figures import ErrorStats
 from protocol.errors import SwarmError
 from protocol.files import write_atomic
@@ -546,7 +548,6 @@ def _per_drone(ids: list[str], counts: np.ndarray) -> str:
 
 def run(cfg: SimConfig) -> int:
     """Run the sim until SIGINT/SIGTERM (main thread: installs signal handlers)."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     scenario = resolve_scenario(cfg.scenario)
     vehicle_conf = vehicle_link_config(cfg.vehicle_listen) if cfg.vehicle_listen else None
     with contextlib.ExitStack() as stack:
@@ -598,9 +599,7 @@ def _ids(text: str) -> tuple[str, ...]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    p = argparse.ArgumentParser(
+    p = commandline_parser(
         prog="swarm sim",
         description="Simulate every drone of a scenario in real time (plant at 100 Hz), "
         "publishing states and ground truth over Zenoh and tracking the agents' trajectories "
@@ -640,6 +639,7 @@ def main(argv: list[str] | None = None) -> int:
     add_zenoh_arguments(p)
     add_plant_arguments(p)
     args = p.parse_args(argv)
+    setup_logging(args)
 
     try:
         zc = zenoh_config_from_args(args)

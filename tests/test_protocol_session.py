@@ -413,9 +413,10 @@ def test_router_help_explains(capsys: pytest.CaptureFixture[str]) -> None:
         router_main(["--help"])
     assert exc.value.code == 0
     out = capsys.readouterr().out
-    assert "--listen" in out
-    assert "client mode" in out
-    assert "SIGTERM" in out
+    assert "--zenoh-listen ENDPOINTS, --listen ENDPOINTS" in out  # the services' spelling too
+    assert "--zenoh-config FILE, --config FILE" in out
+    assert "as clients (their --zenoh-connect <endpoint>)" in out and "--mode" not in out
+    assert "(default: tcp/127.0.0.1:7447)" in out and "SIGTERM" in out
 
 
 def test_router_refuses_to_run_open_unless_insecure(tmp_path: Path,
