@@ -10,6 +10,7 @@ from protocol.commandline import parser as commandline_parser
 from protocol.commandline import setup_logging
 from protocol.datagram import relay_address
 from protocol.errors import SwarmError
+from protocol.metrics import add_metrics_arguments, metrics_endpoint
 from protocol.session import ZenohConfig, add_zenoh_arguments, zenoh_config_from_args
 
 
@@ -76,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="take the neighbours' plans from the router's batches "
                    "(swarm router --batch-plans) instead of one message per plan: for large "
                    "swarms; plans arrive up to one batch interval later")
+    add_metrics_arguments(p)
     return p
 
 
@@ -100,6 +102,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         relay = relay_address(args.plan_relay)
         if not 1 <= args.plan_copies <= 8:
             raise SwarmError(f"--plan-copies: {args.plan_copies} is not in 1..8")
+        metrics_port, metrics_host = metrics_endpoint(args)
         cfg = AgentConfig(agent_id=args.id, swarm=args.swarm_id, scenario=args.scenario,
                           goal=args.goal, vehicle=args.vehicle, mavlink=args.mavlink,
                           origin=args.origin, zenoh=zc, wait_for_start=not args.no_wait,
@@ -108,7 +111,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                           end_action=args.end_action, link_timeout_s=args.link_timeout,
                           claim_timeout_s=args.claim_timeout, vehicle_zenoh=vz,
                           plan_relay=relay, plan_copies=args.plan_copies,
-                          plan_batches=args.plan_batches)
+                          plan_batches=args.plan_batches,
+                          metrics_port=metrics_port, metrics_host=metrics_host)
         return run(cfg)
     except (SwarmError, ValueError) as exc:
         print(f"swarm agent: error: {exc}", file=sys.stderr, flush=True)

@@ -40,6 +40,7 @@ from protocol.clock import to_ns
 from protocol.commandline import EXIT_VEHICLE
 from protocol.datagram import DatagramLink
 from protocol.errors import ConfigError, ProtocolError, SwarmError
+from protocol.metrics import MetricsServer
 from protocol.scenario import resolve_scenario
 from protocol.sequence import seq_origin
 from protocol.session import ZenohConfig, open_session
@@ -77,6 +78,8 @@ class AgentConfig:
     plan_relay: tuple[str, int] | None = None  # plan datagrams to/from this relay (UDP)
     plan_copies: int = 2  # datagrams per plan
     plan_batches: bool = False  # take the router's plan batches instead of every plan
+    metrics_port: int | None = None  # serve Prometheus metrics here (None: off; 0: any)
+    metrics_host: str = "127.0.0.1"
 
 
 def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> Vehicle:
@@ -171,6 +174,7 @@ async def _main(cfg: AgentConfig, session: Any, vehicle_session: Any = None) -> 
     vehicle = make_vehicle(cfg, session if vehicle_session is None else vehicle_session, clock)
     runtime = AgentRuntime(config, vehicle, transport, clock)
     relay: asyncio.Task[None] | None = None
+    metrics = _serve_metrics(cfg, runtime, transport)
     try:
         runtime.start_transport()
         print(f"agent {cfg.agent_id} ready", flush=True)
@@ -206,6 +210,22 @@ async def _main(cfg: AgentConfig, session: Any, vehicle_session: Any = None) -> 
         with contextlib.suppress(Exception):
             await vehicle.stop()
         transport.close()
+        if metrics is not None:
+            metrics.__exit__(None, None, None)
+
+
+def _serve_metrics(cfg: AgentConfig, runtime: AgentRuntime, transport: Any
+                   ) -> MetricsServer | None:
+    """With ``cfg.metrics_port``: the agent's metrics (:mod:`agent.metrics`), observed each
+    period and each plan received, served until the agent stops."""
+    if cfg.metrics_port is None:
+        return None
+    from agent.metrics import AgentMetrics
+
+    metrics = AgentMetrics(runtime, transport, cfg.agent_id)
+    runtime.step_observer = metrics.observe_step
+    transport.on_plan_latency = metrics.observe_plan_latency
+    return MetricsServer(metrics.registry, cfg.metrics_port, cfg.metrics_host).__enter__()
 
 
 def _claim(cfg: AgentConfig, session: Any) -> tuple[AgentConfig, Any]:

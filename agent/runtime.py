@@ -210,6 +210,8 @@ class AgentRuntime:
         self._good_state: tuple[np.ndarray, np.ndarray] | None = None  # last plausible one
         self.step_errors = 0  # periods that raised (each answered by a braking plan)
         self._error_logged = -math.inf
+        # called with each period's report (metrics); what it raises is logged, not flown
+        self.step_observer: Callable[[StepReport], None] | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def start_transport(self) -> None:
@@ -236,8 +238,18 @@ class AgentRuntime:
                 self.step(now)
             except Exception as exc:  # no input may end the agent: it brakes
                 self._step_failed(now, exc)
+            self._observe()
             self.periods += 1
             deadline += h
+
+    def _observe(self) -> None:
+        """Hand the period's report to :attr:`step_observer`; its failure is only logged."""
+        if self.step_observer is None or self.last is None:
+            return
+        try:
+            self.step_observer(self.last)
+        except Exception:
+            log.exception("%s: step observer failed", self.config.agent_id)
 
     # ------------------------------------------------------------------ one period
     def flying(self) -> bool:

@@ -119,6 +119,7 @@ class ZenohTransport:
         self._mission_sub: Any = None
         self._closed = False
         self.received_plans = 0
+        self.on_plan_latency: Callable[[float], None] | None = None  # each admitted plan
         self.last_rx: float | None = None  # when the last neighbour plan, mission or control
         # came [s]
         self.peers: set[str] = set()
@@ -313,6 +314,8 @@ class ZenohTransport:
             return False
         self.received_plans += 1
         self.last_rx = now
+        if self.on_plan_latency is not None:  # metrics: the plan's start to its arrival
+            self.on_plan_latency(now - plan.t0)
         if len(self._planned) < MAX_SENDERS:  # bounded, whatever ids a rogue makes up
             self._planned.add(plan.sender)
         return True

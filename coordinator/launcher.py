@@ -146,6 +146,10 @@ class _Run:
         plant_config_for(self.scenario)  # refuse a bad [plant] table or flag,
         planner_config_for(self.scenario)  # a bad [planner] table, a margin that cannot fit
         self.ids = [a.id for a in self.scenario.agents]
+        base = args.metrics_base_port
+        if base is not None and not 1024 <= base <= 65535 - 2 - self.scenario.n:
+            raise SwarmError(f"--metrics-base-port: {base} leaves no room for "
+                             f"{2 + self.scenario.n} ports below 65536 (1024.. only)")
         if not 0 <= args.agent_nice <= 19:
             raise SwarmError(f"--agent-nice: {args.agent_nice} outside 0..19")
         _warn_cpus(self.scenario.n, out)
@@ -164,6 +168,12 @@ class _Run:
         path = write_atomic(log_dir.resolve() / "scenario.toml",
                             self.scenario.to_toml().encode())
         self.spec = str(path)
+
+    def metrics_args(self, offset: int) -> list[str]:
+        """``--metrics-port`` for the child at ``offset`` from ``--metrics-base-port``
+        (sim 0, coordinator 1, agent i 2 + i), or nothing without it."""
+        base = self.args.metrics_base_port
+        return [] if base is None else ["--metrics-port", str(base + offset)]
 
     def echo(self, line: str) -> None:
         """The coordinator's output: notes the run's start, shows its progress lines."""
@@ -187,7 +197,7 @@ class _Run:
         base = self.args.mavlink_base_port
         extra = (["--mavlink-ids", ",".join(mav_ids), "--mavlink-base-port", str(base)]
                  if mav_ids else [])
-        swarm.start_sim(self.spec, extra)
+        swarm.start_sim(self.spec, [*extra, *self.metrics_args(0)])
         swarm.wait_alive("sim", ["sim"], 60.0, self.stop)
         if mav_ids:
             self.out(f"  MAVLink vehicles {', '.join(mav_ids)} on udp {base}+i, flown "
@@ -197,7 +207,8 @@ class _Run:
         extra = ["--quiet"] if self.args.quiet else []
         if self.args.duration is not None:
             extra += ["--duration", str(self.args.duration)]
-        coord = swarm.start_coordinator(self.spec, json_path, extra, echo=self.echo)
+        coord = swarm.start_coordinator(self.spec, json_path, [*extra, *self.metrics_args(1)],
+                                        echo=self.echo)
         swarm.wait_alive("coordinator", ["coordinator"], 60.0, self.stop)
         return coord
 
@@ -219,6 +230,7 @@ class _Run:
                      if aid in mav_ids else [])
             if self.batches:
                 extra = [*extra, "--plan-batches"]
+            extra = [*extra, *self.metrics_args(2 + self.ids.index(aid))]
             swarm.start_agent(aid, self.spec, extra, nice=self.args.agent_nice,
                               batch=self.args.agent_sched == "batch")
         swarm.wait_alive("agent", self.ids, 60.0 + 2.0 * len(self.ids), self.stop)
@@ -388,6 +400,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(SCHED_BATCH, through chrt) lets each agent run its period through "
                    "instead of being preempted by every agent that wakes, which costs "
                    "less CPU when there are many; normal: like any process")
+    p.add_argument("--metrics-base-port", type=int, metavar="BASE",
+                   help="serve each process's Prometheus metrics on loopback: the sim on "
+                   "BASE, the coordinator on BASE+1, agent i on BASE+2+i (default: off)")
     add_plant_arguments(p)  # set the scenario's [plant] keys for every process
     return p
 

@@ -26,6 +26,7 @@ no I/O; :class:`Coordinator` is its Zenoh shell, and :func:`main` the command li
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -58,6 +59,7 @@ from protocol.messages import (
     Telemetry,
     Truth,
 )
+from protocol.metrics import MetricsServer, add_metrics_arguments, metrics_endpoint
 from protocol.plausible import Plausible
 from protocol.scenario import Scenario, resolve_scenario
 from protocol.sequence import seq_plausible
@@ -96,6 +98,8 @@ class CoordinatorConfig:
     lost_grace_s: float = 5.0  # an agent lost this recently may still come back: wait
     quiet: bool = False
     plan_relay: tuple[str, int] | None = None  # also hear agents on the datagram path
+    metrics_port: int | None = None  # serve Prometheus metrics here (None: off; 0: any)
+    metrics_host: str = "127.0.0.1"
 
 
 class Coordinator:
@@ -330,7 +334,8 @@ def run(cfg: CoordinatorConfig) -> int:
         coord = Coordinator(cfg, scenario, session, out=lambda s: print(s, flush=True),
                             datagrams=datagrams)
         try:
-            report = coord.run(stop)
+            with _metrics(cfg, coord):
+                report = coord.run(stop)
         finally:
             coord.close()
             if datagrams is not None:
@@ -343,6 +348,17 @@ def run(cfg: CoordinatorConfig) -> int:
                              f"({exc.strerror or exc})") from None
     print(finished_line(report), flush=True)
     return 0 if report["success"] else 1
+
+
+def _metrics(cfg: CoordinatorConfig, coord: Coordinator) -> contextlib.AbstractContextManager[
+        Any]:
+    """The coordinator's metrics served while it runs (``cfg.metrics_port``), or nothing."""
+    if cfg.metrics_port is None:
+        return contextlib.nullcontext()
+    from coordinator.metrics import coordinator_registry
+
+    return MetricsServer(coordinator_registry(coord.machine), cfg.metrics_port,
+                         cfg.metrics_host)
 
 
 def finished_line(report: dict[str, Any]) -> str:
@@ -388,6 +404,7 @@ def main(argv: list[str] | None = None) -> int:
                    "--plan-relay): their telemetry, and their plans as a sign of life when "
                    "a lossy radio broke their zenoh session")
     add_zenoh_arguments(p)
+    add_metrics_arguments(p)
     args = p.parse_args(argv)
     setup_logging(args)
     try:
@@ -399,13 +416,15 @@ def main(argv: list[str] | None = None) -> int:
         relay = relay_address(args.plan_relay)
         start_with = tuple(a for a in args.start_with.split(",") if a) if args.start_with \
             else None
+        metrics_port, metrics_host = metrics_endpoint(args)
         cfg = CoordinatorConfig(scenario=args.scenario, swarm=args.swarm_id, zenoh=zc,
                                 json_path=args.json, start_with=start_with,
                                 duration_s=args.duration, wait_timeout_s=args.wait_timeout,
                                 ready_timeout_s=args.ready_timeout,
                                 ready_plan_age_s=args.ready_plan_age,
                                 lost_grace_s=args.lost_grace, quiet=args.quiet,
-                                plan_relay=relay)
+                                plan_relay=relay,
+                                metrics_port=metrics_port, metrics_host=metrics_host)
         return run(cfg)
     except SwarmError as exc:
         print(f"swarm coordinator: error: {exc}", file=sys.stderr, flush=True)

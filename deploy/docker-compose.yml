@@ -35,6 +35,10 @@ x-swarm: &swarm
   environment:
     SWARM_HEALTH_TCP: "router:7447"
     SWARM_ZENOH_CONFIG: "/run/swarm/zenoh.json5"
+    # Prometheus metrics on this port inside the swarm network (never published): set
+    # SWARM_METRICS_PORT=9464 with the `metrics` profile; empty: off
+    SWARM_METRICS_PORT: "${SWARM_METRICS_PORT:-}"
+    SWARM_METRICS_HOST: "0.0.0.0"
   healthcheck:
     # the router accepts a TCP connection (see the HEALTHCHECK note in deploy/Dockerfile)
     test: ["CMD", "python", "-c", "import os,socket; h,p=os.environ['SWARM_HEALTH_TCP'].rsplit(':',1); socket.create_connection((h,int(p)),2).close()"]
@@ -93,13 +97,16 @@ services:
   dashboard:
     <<: *swarm
     depends_on: *router-healthy
+    # (Prometheus scrapes it as http://dashboard:8000/metrics: that name is allowed)
     command: ["dashboard", "--host", "0.0.0.0", "--port", "8000",
+              "--allowed-origins", "http://dashboard:8000",
               "--swarm-id", "${SWARM_ID:-default}", "--report-dir", "/data/reports",
               "--zenoh-mode", "client", "--zenoh-connect", "tcp/router:7447"]
     environment:
       SWARM_HEALTH_TCP: "127.0.0.1:8000"
       SWARM_ZENOH_CONFIG: "/run/swarm/zenoh.json5"
       SWARM_DASHBOARD_TOKEN: "${SWARM_DASHBOARD_TOKEN:-}"
+      SWARM_METRICS_PORT: ""  # its metrics are at /metrics on its own port
     ports:
       - "127.0.0.1:8000:8000"
     volumes:
@@ -116,6 +123,55 @@ services:
               "--zenoh-mode", "client", "--zenoh-connect", "tcp/router:7447", "--lease", "2"]
     deploy:
       replicas: ${SWARM_AGENTS:-8}
+
+  # the `metrics` profile: `SWARM_METRICS_PORT=9464 docker compose -f ... --profile metrics
+  # up`; Grafana on http://127.0.0.1:3000, read-only, its data source and the swarm's
+  # dashboard provisioned from deploy/metrics/
+  prometheus:
+    image: prom/prometheus:v3.1.0
+    profiles: [metrics]
+    command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.retention.time=7d"]
+    volumes:
+      - ./metrics/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      # the agents' targets, written by `swarm credentials --compose`
+      - ${SWARM_SECRETS:-./secrets}/prometheus-agents.json:/etc/prometheus/agents.json:ro
+    restart: unless-stopped
+    networks: [swarm]
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:9090/-/ready"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+    cpus: 0.5
+    mem_limit: 512m
+
+  grafana:
+    image: grafana/grafana:11.4.0
+    profiles: [metrics]
+    depends_on: [prometheus]
+    environment:
+      # read-only: viewers without a login (on loopback, as the dashboard's read pages),
+      # no login form and no basic auth, so nobody can sign in to change what is
+      # provisioned from deploy/metrics/
+      GF_AUTH_ANONYMOUS_ENABLED: "true"
+      GF_AUTH_ANONYMOUS_ORG_ROLE: "Viewer"
+      GF_AUTH_DISABLE_LOGIN_FORM: "true"
+      GF_AUTH_BASIC_ENABLED: "false"
+      GF_USERS_ALLOW_SIGN_UP: "false"
+    ports:
+      - "127.0.0.1:3000:3000"
+    volumes:
+      - ./metrics/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./metrics/grafana/dashboards:/var/lib/grafana/dashboards:ro
+    restart: unless-stopped
+    networks: [swarm]
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:3000/api/health"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+    cpus: 0.5
+    mem_limit: 256m
 
 networks:
   swarm: {}

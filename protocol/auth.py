@@ -474,6 +474,9 @@ def write_bundle(creds: Credentials, folder: str | Path, listen: Sequence[str],
     return bundle
 
 
+COMPOSE_METRICS_PORT = 9464  # SWARM_METRICS_PORT of the compose `metrics` profile
+
+
 def write_compose_agents(creds: Credentials, bundle: Bundle, scenario: str) -> Path:
     """``compose.agents.yml`` in the bundle: an override of deploy/docker-compose.yml with
     one agent service per id (``agent-<id>``, ``--id <id>``), each mounting only its own
@@ -491,6 +494,12 @@ def write_compose_agents(creds: Credentials, bundle: Bundle, scenario: str) -> P
             "depends_on": {"router": {"condition": "service_healthy"}},
             "volumes": [f"{bundle.client(user).resolve()}:/run/swarm/zenoh.json5:ro"],
         }
+    # the Prometheus targets of the `metrics` profile (deploy/metrics/prometheus.yml)
+    targets = [{"targets": [f"{agent_user(a)}:{COMPOSE_METRICS_PORT}" for a in creds.agents],
+                "labels": {"job": "agent"}}]
+    sd = bundle.folder / "prometheus-agents.json"  # no secret in it; Prometheus reads it
+    sd.write_text(json.dumps(targets, indent=2) + "\n")
+    sd.chmod(0o644)
     path = bundle.folder / "compose.agents.yml"
     return write_private(path, json.dumps({"services": services}, indent=2) + "\n")
 

@@ -78,6 +78,7 @@ from protocol.error_figures import ErrorStats
 from protocol.errors import SwarmError
 from protocol.files import write_atomic
 from protocol.messages import NO_PAIR_M, Plan, Setpoint, Truth
+from protocol.metrics import MetricsServer, add_metrics_arguments, metrics_endpoint
 from protocol.scenario import Scenario, resolve_scenario
 from protocol.sequence import seq_plausible
 from protocol.session import (
@@ -124,6 +125,8 @@ class SimConfig:
     refuse_arming: tuple[str, ...] = ()  # MAVLink drones whose arming is denied (tests)
     drop_link: tuple[tuple[str, float], ...] = ()  # (id, s after entering OFFBOARD)
     state_file: str | None = None  # checkpoint the drones here; resume from it at start
+    metrics_port: int | None = None  # serve Prometheus metrics here (None: off; 0: any)
+    metrics_host: str = "127.0.0.1"
 
     def mavlink_set(self, ids: list[str]) -> list[str]:
         """The drones served over MAVLink, in scenario order; raises ConfigError for an id
@@ -561,6 +564,10 @@ def run(cfg: SimConfig) -> int:
                 print(f"sim resumed from {cfg.state_file}", flush=True)
         if sim.mavlink_ids:
             sim.enable_mavlink()
+        if cfg.metrics_port is not None:
+            from sim.metrics import sim_registry
+            stack.enter_context(MetricsServer(sim_registry(sim), cfg.metrics_port,
+                                              cfg.metrics_host))
 
         def ready() -> None:
             print(f"sim ready: {scenario.name}, {scenario.n} drones, "
@@ -637,6 +644,7 @@ def main(argv: list[str] | None = None) -> int:
                    "restarted sim continues where the drones were (each brakes to a hover "
                    "until its agent's next trajectory arrives)")
     add_zenoh_arguments(p)
+    add_metrics_arguments(p)
     add_plant_arguments(p)
     args = p.parse_args(argv)
     setup_logging(args)
@@ -652,6 +660,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise SwarmError(f"--drop-link: expected ID@SECONDS, got {item!r}") from None
             if not sep:
                 raise SwarmError(f"--drop-link: expected ID@SECONDS, got {item!r}")
+        metrics_port, metrics_host = metrics_endpoint(args)
         cfg = SimConfig(scenario=args.scenario, swarm=args.swarm_id, zenoh=zc,
                         step_hz=args.step_hz, state_hz=args.state_hz, truth_hz=args.truth_hz,
                         plant_overrides=tuple(plant_overrides(args).items()),
@@ -661,7 +670,8 @@ def main(argv: list[str] | None = None) -> int:
                         refuse_arming=_ids(args.refuse_arming), drop_link=tuple(drops),
                         vehicle_listen=tuple(parse_endpoints(args.vehicle_listen,
                                                              "--vehicle-listen")),
-                        state_file=args.state_file)
+                        state_file=args.state_file,
+                        metrics_port=metrics_port, metrics_host=metrics_host)
         return run(cfg)
     except (SwarmError, ValueError) as exc:
         print(f"swarm sim: error: {exc}", file=sys.stderr, flush=True)

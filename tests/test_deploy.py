@@ -183,10 +183,15 @@ def test_compose_file_validates() -> None:
         assert res.returncode == 0, res.stderr
 
 
+METRICS_SERVICES = ("prometheus", "grafana")
+
+
 def test_compose_services_are_complete() -> None:
     cfg = compose_config()
     services = cfg["services"]
-    assert set(services) == {"router", *SWARM_SERVICES}
+    assert set(services) == {"router", *SWARM_SERVICES, *METRICS_SERVICES}
+    for name in METRICS_SERVICES:  # only with `--profile metrics`
+        assert services[name]["profiles"] == ["metrics"], name
     pin = re.search(r"^eclipse-zenoh==(\S+)$", (ROOT / "constraints.txt").read_text(), re.M)
     assert pin and services["router"]["image"] == f"eclipse/zenoh:{pin.group(1)}"
     for name, svc in services.items():
@@ -448,3 +453,66 @@ def test_multi_host_layout_flies_in_namespaces() -> None:
         report = json.loads((reports / "report.json").read_text())
         _report_ok(report)
         assert rc == 0
+
+
+# --------------------------------------------------------------------------- metrics profile
+def _exported_metric_names() -> set[str]:
+    """Every metric name the agent, sim and coordinator registries export (families and
+    their samples: ``_total``, ``_bucket``, ``_sum``, ``_count``), from stand-ins holding
+    the counters they read."""
+    from types import SimpleNamespace
+
+    import numpy as np
+    from prometheus_client import generate_latest
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from agent.metrics import AgentMetrics
+    from coordinator.metrics import coordinator_registry
+    from protocol.codec import DropCounter
+    from protocol.messages import Phase
+    from sim.metrics import sim_registry
+
+    drops = DropCounter("t")
+    drops.drop("seq")
+    tel = SimpleNamespace(neighbours=3, conflicts=1, oldest_plan_age_s=0.1)
+    rt = SimpleNamespace(periods=1, missed_periods=0, step_errors=0, fallbacks=0,
+                         refused=drops, last=SimpleNamespace(telemetry=tel))
+    agent = AgentMetrics(rt, SimpleNamespace(drops=drops, received_plans=2), "a0")
+    agent.observe_step(SimpleNamespace(result=SimpleNamespace(qp_ms=0.2, step_ms=0.5),
+                                       telemetry=tel))
+    agent.observe_plan_latency(0.01)
+    sim = SimpleNamespace(steps=1, late_steps=0, setpoints=0, trajectories=1, violations=0,
+                          failsafe_entries=np.zeros(2), drops=drops, min_distance=0.5)
+    rec = SimpleNamespace(agents={}, elapsed_s=1.0, ids=["a0"], violations=0, truth_count=1,
+                          min_distance_m=0.5)
+    machine = SimpleNamespace(lock=threading.Lock(), rec=rec, phase=Phase.FLYING, drops=drops)
+    names: set[str] = set()
+    for reg in (agent.registry, sim_registry(sim), coordinator_registry(machine)):
+        for fam in text_string_to_metric_families(generate_latest(reg).decode()):
+            names |= {fam.name, *(smp.name for smp in fam.samples)}
+    return names
+
+
+def test_metrics_profile_scrapes_every_service_and_its_dashboard_uses_real_metrics(
+        tmp_path: Path) -> None:
+    """The `metrics` profile: Prometheus scrapes sim, coordinator, dashboard and each
+    agent (the targets `swarm credentials --compose` writes, on the port the profile sets),
+    and every metric the provisioned Grafana dashboard queries is one the services export."""
+    import yaml
+
+    prom = yaml.safe_load((DEPLOY / "metrics" / "prometheus.yml").read_text())
+    jobs = {j["job_name"]: j for j in prom["scrape_configs"]}
+    assert set(jobs) == {"sim", "coordinator", "dashboard", "agent"}
+    assert jobs["sim"]["static_configs"][0]["targets"] == [f"sim:{auth.COMPOSE_METRICS_PORT}"]
+    assert jobs["agent"]["file_sd_configs"][0]["files"] == ["/etc/prometheus/agents.json"]
+    assert auth.main(["paper-4", "--out", str(tmp_path), "--compose"]) == 0
+    sd = json.loads((tmp_path / "prometheus-agents.json").read_text())
+    assert sd[0]["targets"] == [f"agent-{a}:{auth.COMPOSE_METRICS_PORT}" for a in sorted(IDS)]
+    dash = json.loads((DEPLOY / "metrics" / "grafana" / "dashboards" / "swarm.json").read_text())
+    used = {m for p in dash["panels"] for t in p["targets"]
+            for m in re.findall(r"\bswarm_[a-z_]+", t["expr"])}
+    assert len(used) >= 10 and used <= _exported_metric_names(), used - _exported_metric_names()
+    ds = yaml.safe_load((DEPLOY / "metrics" / "grafana" / "provisioning" / "datasources" /
+                         "prometheus.yml").read_text())["datasources"][0]
+    assert ds["url"] == "http://prometheus:9090"
+    assert {p["datasource"]["uid"] for p in dash["panels"]} == {ds["uid"]}
