@@ -17,6 +17,7 @@ import argparse
 import io
 import json
 import queue
+import signal
 import subprocess
 import sys
 import tempfile
@@ -137,7 +138,9 @@ def dashboard_figure(out_dir: Path, version: str, scenario: str = DASHBOARD_SCEN
             lines = _Lines(proc)
             lines.wait_for("dashboard listening", 120.0)
             png, status = _screenshot(f"http://127.0.0.1:{port}/", at_s)
-            rc = proc.wait(timeout=300.0)
+            lines.wait_for("the dashboard stays up", 300.0)  # the run is over
+            proc.send_signal(signal.SIGINT)  # the launcher then exits with the run's code
+            rc = proc.wait(timeout=60.0)
         finally:
             if proc.poll() is None:
                 proc.terminate()

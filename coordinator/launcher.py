@@ -342,7 +342,21 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
                 first_cpu[1], last_cpu[1], last_cpu[0] - first_cpu[0],
                 planner_config_for(scenario).h)
         write_json_atomic(json_path, report)
-    return _print_outcome(report, json_path, out)
+        code = _print_outcome(report, json_path, out)
+        if args.dashboard and "dashboard" in swarm.children:
+            _keep_dashboard(run, swarm)
+    return code
+
+
+def _keep_dashboard(run: _Run, swarm: Swarm) -> None:
+    """After the run: stop the sim and the agents, keep the router and the dashboard (the
+    finished run, its report; the next run started from its page) until Ctrl-C."""
+    for name in [n for n in swarm.children if n == "sim" or n.startswith("agent-")]:
+        swarm.stop(name)
+    run.out(f"the dashboard stays up on http://127.0.0.1:{run.args.dashboard_port}/ with "
+            "this run and its report; fly the next one from its page; Ctrl-C ends it",
+            flush=True)
+    run.stop.wait()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -356,7 +370,9 @@ def build_parser() -> argparse.ArgumentParser:
                    ".toml file (default: paper-8, or antipodal:N with --agents N)")
     p.add_argument("--agents", type=int, help="number of agents (antipodal:N without SCENARIO)")
     p.add_argument("--dashboard", action="store_true",
-                   help="also start the dashboard (if the dashboard package is installed)")
+                   help="also start the dashboard (if the dashboard package is installed); it "
+                   "stays up after the run, with the router, until Ctrl-C: the next run can "
+                   "be started from its page")
     p.add_argument("--dashboard-port", type=int, default=8000)
     p.add_argument("--vehicle", choices=["sim", "mavsdk"], default="sim",
                    help="mavsdk: the sim serves its drones as PX4-like MAVLink vehicles and "

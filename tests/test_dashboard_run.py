@@ -64,3 +64,69 @@ def test_dashboard_starts_a_scenario_that_flies_to_completion(tmp_path: Path) ->
     assert seen_agents == 4  # the dashboard watched the run it started
     assert report["success"] is True and report["arrived"] == 4
     assert report["violations"] == 0 and report["min_distance_m"] >= 0.3
+
+
+@pytest.mark.slow
+@pytest.mark.browser
+@pytest.mark.timeout(420)
+@pytest.mark.skipif(not Path("/usr/bin/chromium").exists(),
+                    reason="Debian's chromium (/usr/bin/chromium) is not installed")
+def test_swarm_up_dashboard_stays_and_flies_the_next_run_from_its_page(tmp_path: Path) -> None:
+    """`swarm up paper-4 --dashboard`: after the run the page still answers with the run's
+    report; in a real browser the scenario picker lists the presets, and `fly` with the token
+    starts paper-4 again on the same router, which flies to success; Ctrl-C then ends the
+    launcher with the first run's exit code."""
+    import signal
+    import subprocess
+    import sys
+
+    from playwright.sync_api import sync_playwright
+
+    from coordinator.swarm import ROOT
+
+    port = free_port()
+    logs = tmp_path / "logs"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "coordinator.cli", "up", "paper-4", "--dashboard",
+         "--dashboard-port", str(port), "--logs", str(logs), "--swarm-id", "staying"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:  # bounded by the test's timeout
+            lines.append(line)
+            if line.startswith("the dashboard stays up"):
+                break
+        assert lines and lines[-1].startswith("the dashboard stays up"), "".join(lines[-30:])
+        base = f"http://127.0.0.1:{port}"
+        first = get(base + "/api/reports")
+        assert [r["report"]["success"] for r in first["live"]] == [True]
+        token = (logs / "dashboard.token").read_text().strip()
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path="/usr/bin/chromium",
+                                         args=["--no-sandbox", "--headless"], headless=True)
+            try:
+                page = browser.new_page()
+                page.goto(base + "/", wait_until="load", timeout=20_000)
+                page.wait_for_function("window.__swarm && window.__swarm.scenarios && "
+                                       "window.__swarm.scenarios.includes('paper-8')",
+                                       timeout=20_000)
+                page.fill("#token", token)
+                page.fill("#scenario", "paper-4")
+                page.click("#btn-fly")
+                page.wait_for_function("window.__swarm.lastPost && "
+                                       "window.__swarm.lastPost.status === 202", timeout=20_000)
+                report_path = Path(page.evaluate("window.__swarm.lastPost.body.report"))
+            finally:
+                browser.close()
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and not report_path.exists():
+            time.sleep(0.5)
+        second = json.loads(report_path.read_text())
+        assert second["success"] and second["arrived"] == 4 and second["violations"] == 0
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=60) == 0  # the first run's outcome
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)

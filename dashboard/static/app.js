@@ -465,6 +465,30 @@
       post("/api/control", { command }).then((res) => { if (res) say(`sent ${command}`); });
     });
   }
+  async function loadScenarios() {
+    try {
+      const res = await fetch("/api/scenarios");
+      const data = await res.json();
+      const names = [...data.presets.map((p) => p.name),
+                     ...data.files.filter((f) => !f.error).map((f) => f.name),
+                     ...data.generators.map((g) => g.pattern.replace(":N:SEED", ":16:1").replace(":N", ":8"))];
+      $("scenarios").replaceChildren(...names.map((n) => {
+        const o = document.createElement("option");
+        o.value = n;
+        return o;
+      }));
+      S.scenarios = names;
+    } catch (e) {
+      S.scenarios = [];
+    }
+  }
+  $("btn-fly").addEventListener("click", () => {
+    const spec = $("scenario").value.trim() || "paper-4";
+    post("/api/scenario", { scenario: spec }).then((res) => {
+      if (res) say(`flying ${res.started}: its report will be in ${res.report}`);
+    });
+  });
+  loadScenarios();
   canvases.top.addEventListener("click", onCanvasClick);
   canvases.side.addEventListener("click", onCanvasClick);
   window.addEventListener("resize", () => { dirty = true; });
