@@ -1,7 +1,9 @@
 """`make figures`: every figure in docs/img, made from the current code.
 
-- ``paper-4.png``, ``paper-8.png``: the fast simulator flies the scenario
-  (:func:`sim.plot.plot_result`, titled with what it flew and the code version);
+- one figure per scenario family, ``paper-4.png``, ``paper-8.png``, ``antipodal-16.png``
+  and ``random-16-1.png``: the fast simulator flies the scenario (:func:`sim.plot.plot_result`:
+  top and side views, the closest pair joined and circled, the legend outside the axes;
+  titled with what it flew and the code version);
 - ``dashboard.png``: the dashboard in headless Chromium (Debian's /usr/bin/chromium through
   Playwright) during a real ``swarm up paper-8 --dashboard`` run, captioned below the page
   with the scenario, the moment and how the run ended.
@@ -30,7 +32,7 @@ from bench.provenance import code_version
 from coordinator.swarm import ROOT, free_port
 from protocol.files import write_atomic
 
-SIM_FIGURES = ("paper-4", "paper-8")
+SIM_FIGURES = ("paper-4", "paper-8", "antipodal:16", "random:16:1")  # one per family
 DASHBOARD_SCENARIO = "paper-8"
 DASHBOARD_AT_S = 3.0  # the screenshot: this long into the run
 CHROMIUM = "/usr/bin/chromium"
@@ -47,7 +49,7 @@ def sim_figure(name: str, out_dir: Path, version: str) -> bool:
     from sim.plot import plot_result
 
     result = simulate(resolve_scenario(name))
-    path = plot_result(result, name, out_dir / f"{name}.png",
+    path = plot_result(result, name, out_dir / f"{name.replace(':', '-')}.png",
                        note=f"fast simulator, {version}")
     print(f"{path}: {result.arrived}/{result.agents} arrived, T = {result.termination_time_s} s, "
           f"min distance {result.min_distance_m:.3f} m", flush=True)

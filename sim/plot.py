@@ -53,9 +53,16 @@ def plot_run(trajectories: np.ndarray, goals: np.ndarray, r_min: float, path: st
         ax_top.plot(goals[a, 0], goals[a, 1], "D", color=c, ms=7, mfc="none", mew=1.5)
         ax_side.plot(xs, zs, color=c, lw=1.5)
         ax_side.plot(goals[a, 0], goals[a, 2], "D", color=c, ms=7, mfc="none", mew=1.5)
-        # r_min circle at the run's closest approach
+        # r_min circle at the run's closest approach, in both views
         if n > 1 and a in (i, j):
             ax_top.add_patch(plt.Circle((xs[k], ys[k]), r_min / 2, color=c, fill=False, ls="--"))
+            ax_side.add_patch(plt.Circle((xs[k], zs[k]), r_min / 2, color=c, fill=False,
+                                         ls="--"))
+    if n > 1:  # the closest pair joined, where and when it was closest
+        p, q = trajectories[k, i], trajectories[k, j]
+        what = f"closest pair {ids[i] if ids else i}-{ids[j] if ids else j}"
+        ax_top.plot([p[0], q[0]], [p[1], q[1]], "k-", lw=1.2, label=what)
+        ax_side.plot([p[0], q[0]], [p[2], q[2]], "k-", lw=1.2)
     ax_top.set_title("top view (x-y) [m]" + (f"; closest approach {dist[k, i, j]:.3f} m" if n > 1 else ""))
     ax_side.set_title("side view (x-z) [m]")
     for ax in (ax_top, ax_side):
@@ -65,12 +72,14 @@ def plot_run(trajectories: np.ndarray, goals: np.ndarray, r_min: float, path: st
     ax_top.set_ylabel("y [m]")
     ax_side.set_xlabel("x [m]")
     ax_side.set_ylabel("z [m]")
-    if n <= 16:
-        ax_top.legend(fontsize=7, loc="upper right", ncol=2)
+    # the legend outside the axes, right of the side view: o start, diamond goal
+    handles, labels = ax_top.get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5),
+               ncol=1 if n <= 16 else 2, title="o start, \u25c7 goal", title_fontsize=7)
     fig.suptitle(title + f"  (dashed: r_min/2 = {r_min / 2:.2f} m around the closest pair)")
     fig.tight_layout()
     tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110)
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
     plt.close(fig)
     tmp.replace(path)
     return path
