@@ -1,23 +1,32 @@
 """A PX4-like MAVLink vehicle over UDP, flying one drone of the :class:`~sim.plant.Plant`.
 
-It speaks just enough of PX4's MAVLink dialect for MAVSDK to accept it as a PX4 autopilot:
-heartbeat with PX4 custom modes, the telemetry MAVSDK's health and position need, the
-command, parameter and offboard protocols. It is a test and simulation double, not a PX4
-model. Its parts, each in a module of its own:
+It speaks enough of PX4's MAVLink dialect for MAVSDK to fly it as a PX4 autopilot and for a
+ground station (MAVProxy, QGroundControl) to watch it: heartbeat with PX4 custom modes, the
+telemetry MAVSDK's health and position need, GPS, battery, the command, parameter, mission
+(geofence) and offboard protocols. It is a test and simulation double, not a PX4 model. Its
+parts, each in a module of its own:
 
 - :mod:`sim.px4_vehicle`: the flight side (:class:`Px4Mode`, arming, takeoff, landing,
-  offboard) on the plant; AUTO.LOITER and POSCTL hold where the drone is, the plant's own
-  hover behaviour when it receives no setpoints.
+  offboard, PX4's failsafes) on the plant; AUTO.LOITER and POSCTL hold where the drone is,
+  the plant's own hover behaviour when it receives no setpoints; with
+  :mod:`sim.px4_params`, :mod:`sim.px4_fence` and :mod:`sim.px4_battery`.
 - :mod:`sim.mavlink_link`: the UDP socket and MAVLink 2 framing.
 - :mod:`sim.mavlink_telemetry`: the streams and the messages sent on request.
-- :mod:`sim.mavlink_handlers`: what is done with each message received.
+- :mod:`sim.mavlink_handlers`: what is done with each message received, with
+  :mod:`sim.mavlink_mission` for the mission protocol.
 
-Transport: a UDP socket bound to an ephemeral port on 127.0.0.1 that sends to
-``127.0.0.1:<port>``, i.e. pymavlink's ``udpout:127.0.0.1:<port>``. MAVSDK listens there
-with ``udpin://0.0.0.0:<port>`` (or ``udpin://127.0.0.1:<port>``) and answers to the address
-our packets came from; this is PX4 SITL's direction (the autopilot sends first, the ground
-station listens) and the one the tests use. The reverse (MAVSDK ``udpout://`` to a bound
-emulator) is not supported.
+Transport, as PX4 SITL's (the autopilot sends first, the ground station listens):
+
+- the *onboard* link to the drone's own computer: a UDP socket bound to an ephemeral port on
+  127.0.0.1 that sends to ``127.0.0.1:<port>``, i.e. pymavlink's ``udpout:127.0.0.1:<port>``.
+  MAVSDK listens there with ``udpin://0.0.0.0:<port>`` (or ``udpin://127.0.0.1:<port>``) and
+  answers to the address our packets came from. The reverse (MAVSDK ``udpout://`` to a bound
+  emulator) is not supported.
+- with ``gcs_port``, a *normal* link to a ground station listening on ``127.0.0.1:<gcs_port>``
+  (14550: MAVProxy ``--master=udpin:127.0.0.1:14550``, QGroundControl's default), over a
+  :class:`~sim.mavlink_link.Radio` the vehicles of an :class:`EmulatedSwarm` share.
+
+Both links take every command; :meth:`MavlinkEmulator.drop_link` drops the onboard one.
 
 Frames: MAVLink positions are in the vehicle's local NED frame; the plant is in the world
 ENU frame; ``origin_enu`` [m] is the world ENU position of the local NED origin. The position
@@ -41,9 +50,11 @@ import numpy as np
 
 from protocol.frames import Vec3
 from sim.mavlink_handlers import MessageHandler
-from sim.mavlink_link import MavlinkLink
+from sim.mavlink_link import MavlinkLink, Radio
+from sim.mavlink_mission import MissionStore
 from sim.mavlink_telemetry import Telemetry
 from sim.plant import Plant
+from sim.px4_params import ParamTable
 from sim.px4_vehicle import EmulatorConfig, Px4Mode, Px4Vehicle
 
 __all__ = [
@@ -63,7 +74,8 @@ class MavlinkEmulator:
 
     ``clock`` [s] must be the clock the plant is stepped with. The plant is stepped by the
     owner, never by the emulator. The flight state (:attr:`mode`, :attr:`armed`, ...) is
-    :attr:`vehicle`'s.
+    :attr:`vehicle`'s. ``gcs_port``: also stream to a ground station there, over ``radio``
+    (a socket of its own when None).
     """
 
     def __init__(
@@ -79,6 +91,8 @@ class MavlinkEmulator:
         config: EmulatorConfig | None = None,
         lock: threading.Lock | threading.RLock | None = None,
         host: str = "127.0.0.1",
+        gcs_port: int | None = None,
+        radio: Radio | None = None,
     ) -> None:
         self.plant = plant
         self.index = index
@@ -90,6 +104,9 @@ class MavlinkEmulator:
         self._lock = lock or threading.RLock()
 
         self._link = MavlinkLink(sysid, port, host)
+        self._links = [self._link]
+        if gcs_port is not None:
+            self._links.append(MavlinkLink(sysid, gcs_port, host, radio))
         self.vehicle = Px4Vehicle(
             plant,
             index,
@@ -100,16 +117,26 @@ class MavlinkEmulator:
             announce=self._announce,
             say=self._say,
         )
-        self._telemetry = Telemetry(self._link, self.vehicle, self.config, t0=clock())
-        self._handler = MessageHandler(self._link, self.vehicle, self._telemetry)
+        t0 = clock()
+        self._telemetries = [
+            Telemetry(link, self.vehicle, self.config, t0, "onboard" if k == 0 else "normal")
+            for k, link in enumerate(self._links)
+        ]
+        self.missions = MissionStore(on_fence=self.vehicle.load_fence)
+        self._handlers = [
+            MessageHandler(link, self.vehicle, tel, self.missions)
+            for link, tel in zip(self._links, self._telemetries, strict=True)
+        ]
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
 
     def _announce(self) -> None:
-        self._telemetry.heartbeat()
+        for tel in self._telemetries:
+            tel.heartbeat()
 
     def _say(self, severity: int, text: str) -> None:
-        self._telemetry.statustext(severity, text)
+        for tel in self._telemetries:
+            tel.statustext(severity, text)
 
     # ----------------------------------------------------------------- state
 
@@ -127,7 +154,7 @@ class MavlinkEmulator:
         return self.vehicle.landed_state
 
     @property
-    def params(self) -> dict[str, float]:
+    def params(self) -> ParamTable:
         return self.vehicle.params
 
     @property
@@ -146,8 +173,8 @@ class MavlinkEmulator:
 
     @property
     def commands_received(self) -> list[int]:
-        """Every command id addressed to us, in arrival order."""
-        return self._handler.commands_received
+        """Every command id addressed to us over the onboard link, in arrival order."""
+        return self._handlers[0].commands_received
 
     @property
     def link_up(self) -> bool:
@@ -179,7 +206,8 @@ class MavlinkEmulator:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
-        self._link.close()
+        for link in self._links:
+            link.close()
 
     def __enter__(self) -> MavlinkEmulator:
         return self
@@ -193,7 +221,8 @@ class MavlinkEmulator:
         self.close()
 
     def drop_link(self) -> None:
-        """Lose the link: from now on nothing is sent and everything received is dropped."""
+        """Lose the onboard link: from now on nothing is sent and everything received is
+        dropped."""
         self._link.drop()
 
     def restore_link(self) -> None:
@@ -204,15 +233,21 @@ class MavlinkEmulator:
 
     def poll(self, now: float) -> None:
         """Handle everything received, run the flight mode, send what is due. ``now`` [s]."""
-        for msg in self._link.receive():
-            self._handler.handle(msg, now)
+        for link, handler in zip(self._links, self._handlers, strict=True):
+            for msg in link.receive():
+                handler.handle(msg, now)
         self.vehicle.fly(now)
-        self._telemetry.send_due(now)
+        for handler, tel in zip(self._handlers, self._telemetries, strict=True):
+            handler.missions.poll(now)
+            tel.send_due(now)
 
 
 class EmulatedSwarm:
     """``n`` emulators serving drones 0..n-1 of ``plant``, and the plant stepped at
-    ``step_hz`` in real time on ``clock``, all on one thread. Use :func:`run_emulated_swarm`."""
+    ``step_hz`` in real time on ``clock``, all on one thread. Use :func:`run_emulated_swarm`.
+    ``gcs_port``: every vehicle also streams to a ground station there, over one shared
+    :class:`~sim.mavlink_link.Radio`. ``on_step(t)`` runs after each plant step [s, clock],
+    under the lock (a truth log)."""
 
     def __init__(
         self,
@@ -224,6 +259,8 @@ class EmulatedSwarm:
         refuse_arming: Sequence[bool] | bool = False,
         step_hz: float = 100.0,
         config: EmulatorConfig | None = None,
+        gcs_port: int | None = None,
+        on_step: Callable[[float], None] | None = None,
     ) -> None:
         if n > plant.n:
             raise ValueError(f"n={n} emulators but the plant has {plant.n} drones")
@@ -233,6 +270,8 @@ class EmulatedSwarm:
         self.clock = clock
         self.dt = 1.0 / step_hz
         self.lock = threading.RLock()
+        self._on_step = on_step
+        self._radio = None if gcs_port is None else Radio(gcs_port)
         self.emulators = [
             MavlinkEmulator(
                 plant,
@@ -244,6 +283,8 @@ class EmulatedSwarm:
                 refuse[i],
                 config=config,
                 lock=self.lock,
+                gcs_port=gcs_port,
+                radio=self._radio,
             )
             for i in range(n)
         ]
@@ -264,6 +305,8 @@ class EmulatedSwarm:
                     self.plant.step(self.dt, sim_t)
                     sim_t += self.dt
                     steps += 1
+                    if self._on_step is not None:
+                        self._on_step(sim_t)
                 if steps == 10:
                     sim_t = now  # fell behind: drop time rather than spiral
                 for emulator in self.emulators:
@@ -299,10 +342,13 @@ def run_emulated_swarm(
     refuse_arming: Sequence[bool] | bool = False,
     step_hz: float = 100.0,
     config: EmulatorConfig | None = None,
+    gcs_port: int | None = None,
+    on_step: Callable[[float], None] | None = None,
 ) -> EmulatedSwarm:
-    """Start serving ``n`` emulators (sysid 1+i on UDP port base_port+i) and stepping the
-    plant at ``step_hz`` in real time. Returns the running swarm; close it (or use it as a
-    context manager) to stop."""
+    """Start serving ``n`` emulators (sysid 1+i on UDP port base_port+i, and to a ground
+    station on ``gcs_port`` if given) and stepping the plant at ``step_hz`` in real time.
+    Returns the running swarm; close it (or use it as a context manager) to stop."""
     return EmulatedSwarm(
-        plant, n, base_port, clock, origins_enu, refuse_arming, step_hz, config
+        plant, n, base_port, clock, origins_enu, refuse_arming, step_hz, config, gcs_port,
+        on_step
     ).start()

@@ -1,6 +1,12 @@
-"""What an emulated PX4 does with the MAVLink messages it receives: the command protocol
-(COMMAND_LONG / COMMAND_INT, answered with COMMAND_ACK), offboard setpoints
-(SET_POSITION_TARGET_LOCAL_NED) and the parameter protocol.
+"""What an emulated PX4 does with the MAVLink messages it receives on one link: the command
+protocol (COMMAND_LONG / COMMAND_INT, answered with COMMAND_ACK), offboard setpoints
+(SET_POSITION_TARGET_LOCAL_NED), the parameter protocol, the mission protocol
+(:mod:`sim.mavlink_mission`: fences), a ground station's heartbeat, and MAVLink FTP, which
+it refuses (a NAK: file not found), so a ground station falls back to the parameter
+protocol at once.
+
+Parameters: REAL32 values as floats, INT32 ones encoded bytewise in the float field, as PX4
+sends them (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE).
 
 Messages addressed to another system are ignored; so is every message type not named here.
 """
@@ -9,12 +15,15 @@ from __future__ import annotations
 
 import logging
 import math
+import struct
 from collections.abc import Callable
 
 from pymavlink.dialects.v20 import common as mav
 
 from sim.mavlink_link import MavlinkLink
+from sim.mavlink_mission import MissionServer, MissionStore
 from sim.mavlink_telemetry import Telemetry
+from sim.px4_params import ParamTable
 from sim.px4_vehicle import Px4Mode, Px4Vehicle
 
 __all__ = ["MessageHandler"]
@@ -29,6 +38,9 @@ _IGNORE_ACC = 0b111 << 6
 # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces a disarm in the air.
 _FORCE_DISARM = 21196.0
 
+# MAVLink FTP: the NAK opcode and its "file not found" error.
+_FTP_NAK, _FTP_ERR_FILE_NOT_FOUND = 129, 10
+
 Params = tuple[float, ...]
 """A command's param1..param7 (COMMAND_INT's x and y as floats)."""
 
@@ -39,20 +51,25 @@ class MessageHandler:
     ``commands_received`` lists every command id addressed to us, in arrival order.
     """
 
-    def __init__(self, link: MavlinkLink, vehicle: Px4Vehicle, telemetry: Telemetry) -> None:
+    def __init__(self, link: MavlinkLink, vehicle: Px4Vehicle, telemetry: Telemetry,
+                 missions: MissionStore) -> None:
         self._link = link
         self._mav = link.mav
         self._vehicle = vehicle
         self._telemetry = telemetry
         self._params = ParamServer(link, vehicle.params)
+        self.missions = MissionServer(link, missions)
         self.commands_received: list[int] = []
         self._by_type: dict[str, Callable[[mav.MAVLink_message, float], None]] = {
+            "HEARTBEAT": self._heartbeat,
             "COMMAND_LONG": self._command_long,
             "COMMAND_INT": self._command_int,
             "SET_POSITION_TARGET_LOCAL_NED": self._setpoint,
             "PARAM_REQUEST_READ": lambda msg, _now: self._params.read(msg),
             "PARAM_REQUEST_LIST": lambda _msg, _now: self._params.send_all(),
             "PARAM_SET": lambda msg, _now: self._params.set(msg),
+            "FILE_TRANSFER_PROTOCOL": lambda msg, _now: self._ftp(msg),
+            **self.missions.handlers(),
         }
         self._by_command: dict[int, Callable[[mav.MAVLink_message, Params, float], None]] = {
             mav.MAV_CMD_COMPONENT_ARM_DISARM: self._arm_disarm,
@@ -67,8 +84,25 @@ class MessageHandler:
     def handle(self, msg: mav.MAVLink_message, now: float) -> None:
         """Act on ``msg``, received at ``now`` [s]."""
         handler = self._by_type.get(msg.get_type())
-        if handler is not None and msg.target_system in (0, self._vehicle.sysid):
+        if handler is not None and getattr(msg, "target_system", 0) in (0, self._vehicle.sysid):
             handler(msg, now)
+
+    def _heartbeat(self, msg: mav.MAVLink_message, now: float) -> None:
+        if msg.type == mav.MAV_TYPE_GCS:
+            self._vehicle.gcs_heard(now)
+
+    def _ftp(self, msg: mav.MAVLink_message) -> None:
+        """Every MAVLink FTP request gets a NAK (file not found): no file system here."""
+        payload = bytes(msg.payload)
+        if len(payload) < 12:
+            return
+        seq, session, opcode = struct.unpack_from("<HBB", payload)
+        nak = bytearray(251)
+        struct.pack_into("<HBBBBBBI", nak, 0, (seq + 1) & 0xFFFF, session, _FTP_NAK, 1, opcode,
+                         0, 0, 0)
+        nak[12] = _FTP_ERR_FILE_NOT_FOUND
+        self._link.send(self._mav.file_transfer_protocol_encode(
+            0, msg.get_srcSystem(), msg.get_srcComponent(), list(nak)))
 
     # ----------------------------------------------------------------- setpoints
 
@@ -163,15 +197,15 @@ class MessageHandler:
 
 
 class ParamServer:
-    """The parameter protocol over ``link`` for ``params`` (all REAL32, in insertion order)."""
+    """The parameter protocol over ``link`` for ``params``, in their listing order."""
 
-    def __init__(self, link: MavlinkLink, params: dict[str, float]) -> None:
+    def __init__(self, link: MavlinkLink, params: ParamTable) -> None:
         self._link = link
         self._params = params
 
     def read(self, msg: mav.MAVLink_message) -> None:
         """PARAM_REQUEST_READ: by index if it is valid, else by name."""
-        names = list(self._params)
+        names = self._params.names
         name = _param_name(msg.param_id)
         if 0 <= msg.param_index < len(names):
             self._send_value(msg.param_index)
@@ -184,25 +218,35 @@ class ParamServer:
             self._send_value(k)
 
     def set(self, msg: mav.MAVLink_message) -> None:
-        """PARAM_SET, answered with the new PARAM_VALUE. PX4 stays silent for an unknown
-        parameter; the client times out."""
+        """PARAM_SET, answered with the value the parameter has afterwards (unchanged when
+        refused: read-only, or an action the emulator does not fly). PX4 stays silent for an
+        unknown parameter; the client times out."""
         name = _param_name(msg.param_id)
         if name not in self._params:
             return
-        self._params[name] = float(msg.param_value)
-        self._send_value(list(self._params).index(name))
+        spec = self._params.specs[name]
+        value = _decode(msg.param_value) if spec.integer else float(msg.param_value)
+        if not self._params.set(name, value):
+            _log.warning("PARAM_SET %s = %g refused", name, value)
+        self._send_value(self._params.names.index(name))
 
     def _send_value(self, index: int) -> None:
-        name = list(self._params)[index]
-        self._link.send(
-            self._link.mav.param_value_encode(
-                name.encode(),
-                float(self._params[name]),
-                mav.MAV_PARAM_TYPE_REAL32,
-                len(self._params),
-                index,
-            )
-        )
+        name = self._params.names[index]
+        spec = self._params.specs[name]
+        value = self._params[name]
+        wire, kind = ((_encode(int(value)), mav.MAV_PARAM_TYPE_INT32) if spec.integer
+                      else (value, mav.MAV_PARAM_TYPE_REAL32))
+        self._link.send(self._link.mav.param_value_encode(
+            name.encode(), wire, kind, len(self._params), index))
+
+
+def _encode(value: int) -> float:
+    """An INT32 in the float field, bytewise."""
+    return float(struct.unpack("<f", struct.pack("<i", value))[0])
+
+
+def _decode(wire: float) -> float:
+    return float(struct.unpack("<i", struct.pack("<f", wire))[0])
 
 
 def _param_name(raw: bytes | str) -> str:

@@ -3,12 +3,17 @@ and offboard, on one drone of the :class:`~sim.plant.Plant`.
 
 AUTO.LOITER and POSCTL mean "hold where you are", which is exactly the plant's own hover
 behaviour when it receives no setpoints, so only AUTO.TAKEOFF, AUTO.LAND and OFFBOARD feed
-the plant setpoints. :class:`Px4Vehicle` speaks no MAVLink itself: it announces the changes
+the plant setpoints. PX4's own safety actions, each from its parameters (:mod:`sim.px4_params`):
+offboard loss (``COM_OF_LOSS_T``, ``COM_OBL_RC_ACT``), ground station heartbeat loss
+(``COM_DL_LOSS_T``, ``NAV_DLL_ACT``) and a geofence breach (:mod:`sim.px4_fence`,
+``GF_ACTION``); the battery (:mod:`sim.px4_battery`) drains as it flies. :class:`Px4Vehicle` speaks no MAVLink itself: it announces the changes
 a heartbeat shows and says its STATUSTEXTs through the two callbacks it is given
 (:mod:`sim.mavlink_emulator` wires them to its telemetry).
 
 Frames: the plant is in the world ENU frame, PX4 in the vehicle's local NED frame, whose
-origin lies at ``origin_enu`` [m; world ENU].
+origin lies at ``origin_enu`` [m; world ENU]; the world frame's origin is the geodetic point
+``EmulatorConfig.swarm_origin`` (:mod:`protocol.geodetic`), which gives the GPS positions.
+Home is where the vehicle sat at boot, and where it was last armed.
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
@@ -28,7 +33,20 @@ from protocol.frames import (
     vector_enu_to_ned,
     vector_ned_to_enu,
 )
+from protocol.geodetic import DEFAULT_SWARM_ORIGIN, GeoPoint, enu_to_geodetic
 from sim.plant import Plant
+from sim.px4_battery import Battery, BatteryConfig
+from sim.px4_fence import Fence, FenceError
+from sim.px4_params import (
+    DLL_HOLD,
+    DLL_LAND,
+    GF_HOLD,
+    GF_LAND,
+    GF_WARN,
+    OBL_LAND,
+    ParamTable,
+    px4_params,
+)
 
 __all__ = ["EmulatorConfig", "Px4Mode", "Px4Vehicle"]
 
@@ -72,6 +90,8 @@ class EmulatorConfig:
     descend_m_s: float = 0.7
     arrive_tol_m: float = 0.05
     refusal_reason: str = "Arming denied: preflight check failed (emulated)"
+    swarm_origin: GeoPoint = DEFAULT_SWARM_ORIGIN  # geodetic point of world ENU (0, 0, 0)
+    battery: BatteryConfig = field(default_factory=BatteryConfig)
 
 
 Announce = Callable[[], None]
@@ -84,8 +104,8 @@ class Px4Vehicle:
     """Drone ``index`` of ``plant`` flown the way PX4 flies it (MAVLink system ``sysid``).
 
     The command methods return the MAV_RESULT PX4 would acknowledge. ``params`` holds the PX4
-    parameters the vehicle reads (``MIS_TAKEOFF_ALT``, ``COM_OF_LOSS_T``); the plant is
-    stepped by its owner, never by the vehicle.
+    parameters (:func:`sim.px4_params.px4_params`) and is what the vehicle reads; the plant
+    is stepped by its owner, never by the vehicle.
     """
 
     def __init__(
@@ -112,12 +132,18 @@ class Px4Vehicle:
         self.mode = Px4Mode.POSCTL
         self.armed = False
         self.landed_state = mav.MAV_LANDED_STATE_ON_GROUND
-        self.params: dict[str, float] = {
-            "MIS_TAKEOFF_ALT": config.takeoff_alt_m,
-            "COM_OF_LOSS_T": config.offboard_loss_s,
-        }
+        b = config.battery
+        self.params = ParamTable(px4_params(
+            plant.config, config.takeoff_alt_m, config.climb_m_s, config.descend_m_s,
+            config.offboard_loss_s, b.capacity_mah, b.cells, sysid))
         self.setpoints_received = 0
         self.last_setpoint_time = -math.inf
+        self.battery = Battery(b)
+        self.fence = Fence()
+        self.fence_breach: str | None = None  # what the vehicle breaches now
+        self.home_enu = np.array(plant.positions[index], dtype=float)
+        self.gcs_heard_at = -math.inf  # last ground station heartbeat [s]
+        self._dll_acted = False
 
         self._ground_z_enu = float(plant.positions[index][2])
         self._task_start = np.zeros(3)
@@ -135,6 +161,42 @@ class Px4Vehicle:
     def estimate_age_s(self) -> float:
         """How old [s] the estimate :meth:`state_ned` gives is (a lost update repeats)."""
         return float(self.plant.est_age_s[self.index])
+
+    def geodetic(self, p_enu: np.ndarray) -> GeoPoint:
+        """World ENU position [m] -> (lat [deg], lon [deg], alt [m AMSL])."""
+        return enu_to_geodetic(p_enu, self.config.swarm_origin)
+
+    def global_position(self) -> tuple[GeoPoint, np.ndarray]:
+        """The estimated geodetic position and velocity [m/s, NED]: what GPS and the
+        estimator report."""
+        i = self.index
+        return (self.geodetic(self.plant.est_positions[i]),
+                vector_enu_to_ned(self.plant.est_velocities[i]))
+
+    def home_ned(self) -> np.ndarray:
+        """Home in the local NED frame [m]."""
+        return position_world_enu_to_local_ned(self.home_enu, self.origin_enu)
+
+    # ----------------------------------------------------------------- fence, ground station
+
+    def load_fence(self, items: list[mav.MAVLink_mission_item_int_message]) -> str | None:
+        """Install uploaded fence items; None, or why they make no fence (the old stays)."""
+        try:
+            self.fence.load(items, self.config.swarm_origin)
+        except FenceError as e:
+            return str(e)
+        _log.info("sysid %d: fence of %d areas", self.sysid, len(self.fence.areas))
+        return None
+
+    def fence_enabled(self) -> bool:
+        """Whether a fence or a distance limit is in force."""
+        p = self.params
+        return self.fence.present or p["GF_MAX_HOR_DIST"] > 0 or p["GF_MAX_VER_DIST"] > 0
+
+    def gcs_heard(self, now: float) -> None:
+        """A ground station's heartbeat arrived at ``now`` [s]."""
+        self.gcs_heard_at = now
+        self._dll_acted = False
 
     # ----------------------------------------------------------------- modes
 
@@ -188,6 +250,7 @@ class Px4Vehicle:
             return mav.MAV_RESULT_DENIED
         self.armed = True
         self._ground_z_enu = float(self.plant.positions[self.index][2])
+        self.home_enu = np.array(self.plant.positions[self.index], dtype=float)
         self._announce()
         return mav.MAV_RESULT_ACCEPTED
 
@@ -228,7 +291,11 @@ class Px4Vehicle:
     # ----------------------------------------------------------------- flying
 
     def fly(self, now: float) -> None:
-        """Run the current mode's task at ``now`` [s]."""
+        """Run the current mode's task and PX4's safety checks at ``now`` [s]."""
+        self.battery.update(now, self.armed, self.plant.velocities[self.index])
+        if self.armed:
+            self._watch_fence(now)
+            self._watch_data_link(now)
         if self.mode is Px4Mode.OFFBOARD:
             self._watch_offboard(now)
         elif self.mode is Px4Mode.TAKEOFF:
@@ -236,29 +303,65 @@ class Px4Vehicle:
         elif self.mode is Px4Mode.LAND and self.armed:
             self._descend(now)
 
-    def _watch_offboard(self, now: float) -> None:
-        if now - self.last_setpoint_time > self.config.offboard_loss_s:
-            # The plant brakes to a hover by itself once setpoints stop (its failsafe).
-            self._say(mav.MAV_SEVERITY_WARNING, "Failsafe: offboard lost, holding")
+    def _failsafe(self, why: str, land: bool, now: float) -> None:
+        """PX4's failsafe action: land, or hold where it is (the plant brakes to a hover by
+        itself once setpoints stop)."""
+        if land:
+            self._say(mav.MAV_SEVERITY_WARNING, f"Failsafe: {why}, landing")
+            self.set_mode(Px4Mode.LAND, now)
+        else:
+            self._say(mav.MAV_SEVERITY_WARNING, f"Failsafe: {why}, holding")
             self.set_mode(Px4Mode.LOITER, now)
+
+    def _watch_offboard(self, now: float) -> None:
+        if now - self.last_setpoint_time > self.params["COM_OF_LOSS_T"]:
+            # Position, Altitude and Manual need RC, which the emulator has none of: hold.
+            self._failsafe("offboard lost", self.params["COM_OBL_RC_ACT"] == OBL_LAND, now)
+
+    def _watch_data_link(self, now: float) -> None:
+        action = int(self.params["NAV_DLL_ACT"])
+        if action not in (DLL_HOLD, DLL_LAND) or self._dll_acted \
+                or not math.isfinite(self.gcs_heard_at):
+            return
+        if now - self.gcs_heard_at > self.params["COM_DL_LOSS_T"]:
+            self._dll_acted = True
+            if self.mode is not Px4Mode.LAND:
+                self._failsafe("no ground station", action == DLL_LAND, now)
+
+    def _watch_fence(self, now: float) -> None:
+        p = self.params
+        breach = self.fence.breach(self.plant.est_positions[self.index], self.home_enu,
+                                   p["GF_MAX_HOR_DIST"], p["GF_MAX_VER_DIST"])
+        new = breach is not None and self.fence_breach is None
+        self.fence_breach = breach
+        if not new or self.landed_state == mav.MAV_LANDED_STATE_ON_GROUND:
+            return
+        action = int(p["GF_ACTION"])
+        if action == GF_WARN:
+            self._say(mav.MAV_SEVERITY_CRITICAL, f"Geofence violated: {breach}")
+        elif action in (GF_HOLD, GF_LAND) and self.mode is not Px4Mode.LAND:
+            _log.warning("sysid %d: geofence breached: %s", self.sysid, breach)
+            self._failsafe("geofence breach", action == GF_LAND, now)
 
     def _climb(self, now: float) -> None:
         c, i = self.config, self.index
-        z = min(self._task_target_z, self._task_start[2] + c.climb_m_s * (now - self._task_t0))
+        climb = self.params["MPC_TKO_SPEED"]
+        z = min(self._task_target_z, self._task_start[2] + climb * (now - self._task_t0))
         # Done once there and settled, so AUTO.LOITER (the plant's hold) keeps it there.
         done = (
             abs(self.plant.positions[i][2] - self._task_target_z) <= c.arrive_tol_m
             and float(np.linalg.norm(self.plant.velocities[i])) < 0.1
         )
-        self._track_z(z, 0.0 if z >= self._task_target_z else c.climb_m_s, now)
+        self._track_z(z, 0.0 if z >= self._task_target_z else climb, now)
         if done:
             self.landed_state = mav.MAV_LANDED_STATE_IN_AIR
             self.set_mode(Px4Mode.LOITER, now)
 
     def _descend(self, now: float) -> None:
         c, i = self.config, self.index
-        z = max(self._ground_z_enu, self._task_start[2] - c.descend_m_s * (now - self._task_t0))
-        self._track_z(z, 0.0 if z <= self._ground_z_enu else -c.descend_m_s, now)
+        sink = self.params["MPC_LAND_SPEED"]
+        z = max(self._ground_z_enu, self._task_start[2] - sink * (now - self._task_t0))
+        self._track_z(z, 0.0 if z <= self._ground_z_enu else -sink, now)
         on_ground = self.plant.positions[i][2] <= self._ground_z_enu + c.arrive_tol_m
         if on_ground and abs(self.plant.velocities[i][2]) < 0.1:
             self.landed_state = mav.MAV_LANDED_STATE_ON_GROUND
