@@ -63,10 +63,21 @@ __all__ = [
     "MavlinkEmulator",
     "Px4Mode",
     "Px4Vehicle",
+    "ekf_origins",
     "run_emulated_swarm",
 ]
 
 Clock = Callable[[], float]
+
+
+def ekf_origins(ground_enu: np.ndarray, offset_m: float) -> np.ndarray:
+    """Where each vehicle's estimator starts its local frame [m, world ENU], shape (n, 3):
+    ``offset_m`` from where it sits (``ground_enu``, (n, 3)), vehicle i towards 360 i / n
+    degrees (0: east), as if each had been switched on elsewhere and carried to its start
+    (0: where it sits, as PX4 at boot)."""
+    ground = np.asarray(ground_enu, dtype=float).reshape(-1, 3)
+    angle = 2.0 * np.pi * np.arange(len(ground)) / max(1, len(ground))
+    return ground + offset_m * np.stack([np.cos(angle), np.sin(angle), np.zeros_like(angle)], 1)
 
 
 class MavlinkEmulator:

@@ -1,6 +1,6 @@
 """An emulated vehicle's battery: a LiPo pack drained by the thrust the drone flies with.
 
-Current [A]: ``idle_a`` disarmed; armed, ``hover_a`` scaled by the thrust the achieved
+Current [A]: ``idle_a`` disarmed, ``spin_a`` armed on the ground; in the air, ``hover_a`` scaled by the thrust the achieved
 acceleration needs relative to hover (|a + g| / g, at most 4: a climb or a hard turn draws
 more). The
 charge drawn integrates it; the voltage falls linearly per cell from ``cell_full_v`` to
@@ -26,6 +26,7 @@ class BatteryConfig:
     cells: int = 4
     hover_a: float = 14.0
     idle_a: float = 0.4
+    spin_a: float = 1.5
     cell_full_v: float = 4.2
     cell_empty_v: float = 3.5
     resistance_ohm: float = 0.02
@@ -58,7 +59,7 @@ class Battery:
     def voltage_v(self) -> float:
         return self.cell_v * self.config.cells
 
-    def update(self, now: float, armed: bool, velocity_enu: np.ndarray) -> None:
+    def update(self, now: float, armed: bool, flying: bool, velocity_enu: np.ndarray) -> None:
         """Draw the current of the time since the last update; ``velocity_enu`` [m/s] is the
         drone's true velocity at ``now`` [s] (its change gives the acceleration flown)."""
         c = self.config
@@ -67,11 +68,11 @@ class Battery:
             self._last_t, self._last_v = now, v.copy()
             return
         dt = now - self._last_t
-        if armed:
+        if armed and flying:
             a = (v - self._last_v) / dt + np.array([0.0, 0.0, _G])
             self.current_a = min(4.0, float(np.linalg.norm(a)) / _G) * c.hover_a
         else:
-            self.current_a = c.idle_a
+            self.current_a = c.spin_a if armed else c.idle_a
         self.consumed_mah += self.current_a * dt / 3.6
         self.energy_j += self.current_a * self.voltage_v * dt
         self._last_t, self._last_v = now, v.copy()

@@ -292,7 +292,8 @@ class Px4Vehicle:
 
     def fly(self, now: float) -> None:
         """Run the current mode's task and PX4's safety checks at ``now`` [s]."""
-        self.battery.update(now, self.armed, self.plant.velocities[self.index])
+        flying = self.landed_state != mav.MAV_LANDED_STATE_ON_GROUND
+        self.battery.update(now, self.armed, flying, self.plant.velocities[self.index])
         if self.armed:
             self._watch_fence(now)
             self._watch_data_link(now)
