@@ -8,6 +8,7 @@ from collections.abc import Sequence
 
 from protocol.datagram import relay_address
 from protocol.errors import SwarmError
+from protocol.geodetic import DEFAULT_SWARM_ORIGIN, geo_point
 from protocol.session import ZenohConfig, add_zenoh_arguments, zenoh_config_from_args
 
 
@@ -17,6 +18,11 @@ def _vec3(text: str) -> tuple[float, float, float]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected x,y,z in metres, got {text!r}") from None
     return (x, y, z)
+
+
+def _origin(text: str) -> tuple[float, float, float] | None:
+    """``x,y,z``, or None for an empty value (a unit's unset ``${SWARM_ORIGIN}``)."""
+    return _vec3(text) if text.strip() else None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,8 +46,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", choices=["sim", "mavsdk"], default="sim")
     p.add_argument("--mavlink", default="udpin://0.0.0.0:14540",
                    help="MAVSDK connection URL (--vehicle mavsdk)")
-    p.add_argument("--origin", type=_vec3, default=(0.0, 0.0, 0.0),
-                   help="world ENU position x,y,z [m] of the vehicle's NED origin (mavsdk)")
+    p.add_argument("--origin", type=_origin, default=None,
+                   help="mavsdk: world ENU position x,y,z [m] of the vehicle's NED origin, "
+                   "set by hand (default, or empty: from GPS, relative to --swarm-origin)")
+    p.add_argument("--swarm-origin", type=geo_point, default=DEFAULT_SWARM_ORIGIN,
+                   metavar="LAT,LON,ALT", help="mavsdk: the geodetic point [deg, deg, m AMSL] "
+                   "of the swarm frame's ENU origin (default PX4 SITL's, %(default)s)")
     p.add_argument("--takeoff-alt", type=float, default=1.0, metavar="M",
                    help="mavsdk: climb M metres with PX4's takeoff before offboard "
                    "(0: no takeoff, enter offboard where the vehicle is; default 1.0)")
@@ -99,7 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise SwarmError(f"--plan-copies: {args.plan_copies} is not in 1..8")
         cfg = AgentConfig(agent_id=args.id, swarm=args.swarm_id, scenario=args.scenario,
                           goal=args.goal, vehicle=args.vehicle, mavlink=args.mavlink,
-                          origin=args.origin, zenoh=zc, wait_for_start=not args.no_wait,
+                          origin=args.origin, swarm_origin=args.swarm_origin, zenoh=zc, wait_for_start=not args.no_wait,
                           setpoint_hz=args.setpoint_hz,
                           takeoff_alt_m=args.takeoff_alt or None,
                           end_action=args.end_action, link_timeout_s=args.link_timeout,

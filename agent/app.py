@@ -39,6 +39,7 @@ from agent.vehicles.base import Vehicle, VehicleError
 from protocol.clock import to_ns
 from protocol.datagram import DatagramLink
 from protocol.errors import ConfigError, ProtocolError, SwarmError
+from protocol.geodetic import DEFAULT_SWARM_ORIGIN
 from protocol.scenario import resolve_scenario
 from protocol.sequence import seq_origin
 from protocol.session import ZenohConfig, open_session
@@ -62,7 +63,8 @@ class AgentConfig:
     goal: tuple[float, float, float] | None = None
     vehicle: str = "sim"  # "sim" or "mavsdk"
     mavlink: str = "udpin://0.0.0.0:14540"
-    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    origin: tuple[float, float, float] | None = None  # mavsdk: hand-set; None: from GPS
+    swarm_origin: tuple[float, float, float] = DEFAULT_SWARM_ORIGIN  # lat, lon, alt AMSL
     takeoff_alt_m: float | None = 1.0  # mavsdk: climb this much before offboard; None: hold
     end_action: str = "land"  # mavsdk: "land" or "hold" when the agent stops
     link_timeout_s: float = 0.6  # mavsdk: telemetry older than this means the link is lost
@@ -90,7 +92,8 @@ def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> 
 
         if cfg.end_action not in ("land", "hold"):
             raise SwarmError(f"--end-action: {cfg.end_action!r} is not land or hold")
-        return MavsdkVehicle(cfg.mavlink, origin_enu=cfg.origin, takeoff_alt_m=cfg.takeoff_alt_m,
+        return MavsdkVehicle(cfg.mavlink, origin_enu=cfg.origin, swarm_origin=cfg.swarm_origin,
+                             takeoff_alt_m=cfg.takeoff_alt_m,
                              end_action="land" if cfg.end_action == "land" else "hold",
                              setpoint_hz=cfg.setpoint_hz, clock=clock,
                              telemetry_timeout_s=cfg.link_timeout_s,

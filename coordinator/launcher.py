@@ -183,8 +183,8 @@ class _Run:
 
     def start_sim(self, swarm: Swarm, mav_ids: list[str]) -> None:
         base = self.args.mavlink_base_port
-        extra = (["--mavlink-ids", ",".join(mav_ids), "--mavlink-base-port", str(base)]
-                 if mav_ids else [])
+        extra = (["--mavlink-ids", ",".join(mav_ids), "--mavlink-base-port", str(base),
+                  "--ekf-origin-offset", str(self.args.ekf_origin_offset)] if mav_ids else [])
         swarm.start_sim(self.spec, extra)
         swarm.wait_alive("sim", ["sim"], 60.0, self.stop)
         if mav_ids:
@@ -352,6 +352,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "through MAVSDK, the others over Zenoh (a mixed swarm)")
     p.add_argument("--mavlink-base-port", type=int, default=14540, metavar="BASE",
                    help="UDP port of drone 0's MAVLink endpoint (drone i: BASE+i)")
+    p.add_argument("--ekf-origin-offset", type=float, default=0.0, metavar="M",
+                   help="with --vehicle mavsdk: each MAVLink vehicle's local NED origin lies M "
+                   "metres from where it sits (the agents find it from GPS; default 0)")
     p.add_argument("--router", metavar="ENDPOINT",
                    help="use this running router instead of starting one")
     p.add_argument("--credentials", metavar="DIR",

@@ -54,18 +54,19 @@ def free_port() -> int:
 
 
 def mavsdk_agent_args(scenario: Any, agent_id: str, base_port: int = 14540,
-                      end_action: str = "land") -> list[str]:
+                      end_action: str = "land", origin_by_hand: bool = False) -> list[str]:
     """The agent flags that fly drone ``agent_id`` of ``scenario`` (a
     :class:`protocol.scenario.Scenario`) through MAVSDK against ``swarm sim --mavlink``: its
-    endpoint (UDP ``base_port + i``), its NED origin (the sim's: under its start, on the
-    bounds' floor) and the takeoff that lifts it from there to its start's height."""
+    endpoint (UDP ``base_port + i``) and the takeoff that lifts it from the bounds' floor to
+    its start's height. The agent finds its vehicle's NED origin from GPS;
+    ``origin_by_hand`` sets it instead to the sim's default (under its start, on the floor)."""
     ids = [a.id for a in scenario.agents]
     i = ids.index(agent_id)
     x, y, z = (float(v) for v in scenario.agents[i].start)
     floor = float(scenario.bounds_min[2])
-    return ["--vehicle", "mavsdk", "--mavlink", f"udpin://127.0.0.1:{base_port + i}",
-            f"--origin={x:g},{y:g},{floor:g}", "--takeoff-alt", f"{max(0.0, z - floor):g}",
-            "--end-action", end_action]
+    origin = [f"--origin={x:g},{y:g},{floor:g}"] if origin_by_hand else []
+    return ["--vehicle", "mavsdk", "--mavlink", f"udpin://127.0.0.1:{base_port + i}", *origin,
+            "--takeoff-alt", f"{max(0.0, z - floor):g}", "--end-action", end_action]
 
 
 NICE = shutil.which("nice")

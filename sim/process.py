@@ -43,7 +43,8 @@ default), driven by the same plant and polled from the plant loop under the same
 drone is flown *only* through MAVLink (``SET_POSITION_TARGET_LOCAL_NED`` in OFFBOARD; Zenoh
 setpoints for it are dropped as ``mavlink``); it starts landed, on the floor of the scenario
 bounds under its start (its local NED origin, like PX4's home: ``(start x, start y,
-bounds_min z)``), and the sim does not publish its ``State`` (its agent publishes the state it
+bounds_min z)``, or ``--ekf-origin-offset`` metres from there, a direction per drone:
+:func:`sim.mavlink_emulator.ekf_origins`), and the sim does not publish its ``State`` (its agent publishes the state it
 gets from the vehicle, as on a real drone). Ground truth covers every drone. Test hooks:
 ``refuse_arming`` (ids whose arming is denied) and ``drop_link`` ((id, s): the MAVLink link
 of that drone goes silent that long after it entered OFFBOARD; its offboard-loss failsafe
@@ -118,6 +119,7 @@ class SimConfig:
     mavlink: bool = False  # serve every drone as a MAVLink vehicle on UDP base + i
     mavlink_ids: tuple[str, ...] = ()  # ... or only these drones
     mavlink_base_port: int = 14540
+    ekf_origin_offset_m: float = 0.0  # a MAVLink drone's NED origin this far from its ground
     vehicle_listen: tuple[str, ...] = ()  # own session for the vehicle link (states, commands)
     refuse_arming: tuple[str, ...] = ()  # MAVLink drones whose arming is denied (tests)
     drop_link: tuple[tuple[str, float], ...] = ()  # (id, s after entering OFFBOARD)
@@ -372,14 +374,16 @@ class SimProcess:
     def enable_mavlink(self) -> None:
         """Serve the MAVLink drones as PX4-like vehicles: drone ``i`` as system ``1 + i``
         towards UDP ``127.0.0.1:<base_port + i>``, its local NED origin at
-        :meth:`ground_position`."""
-        from sim.mavlink_emulator import MavlinkEmulator
+        :meth:`ground_position` (or ``ekf_origin_offset_m`` from there)."""
+        from sim.mavlink_emulator import MavlinkEmulator, ekf_origins
 
+        ground = np.array([self.ground_position(i) for i in range(len(self.ids))])
+        origins = ekf_origins(ground, self.cfg.ekf_origin_offset_m)
         for aid in self.mavlink_ids:
             i = self.index[aid]
             port = self.cfg.mavlink_base_port + i
             self._emulators[i] = MavlinkEmulator(
-                self.plant, i, port, 1 + i, self.clock, self.ground_position(i),
+                self.plant, i, port, 1 + i, self.clock, origins[i],
                 aid in self.cfg.refuse_arming, lock=self.lock)
             log.info("%s: MAVLink system %d -> udp 127.0.0.1:%d", aid, 1 + i, port)
 
@@ -620,6 +624,9 @@ def main(argv: list[str] | None = None) -> int:
                    "take Zenoh setpoints (a mixed swarm)")
     p.add_argument("--mavlink-base-port", type=int, default=14540, metavar="BASE",
                    help="UDP port of drone 0's MAVLink endpoint (default 14540)")
+    p.add_argument("--ekf-origin-offset", type=float, default=0.0, metavar="M",
+                   help="a MAVLink drone's local NED origin lies M metres from where it sits, "
+                   "in a direction of its own (default 0: where it sits)")
     p.add_argument("--refuse-arming", metavar="IDS", default="",
                    help="test hook: these MAVLink drones deny arming")
     p.add_argument("--drop-link", metavar="ID@S", action="append", default=[],
@@ -658,6 +665,7 @@ def main(argv: list[str] | None = None) -> int:
                         mavlink=args.mavlink,
                         mavlink_ids=_ids(args.mavlink_ids),
                         mavlink_base_port=args.mavlink_base_port,
+                        ekf_origin_offset_m=args.ekf_origin_offset,
                         refuse_arming=_ids(args.refuse_arming), drop_link=tuple(drops),
                         vehicle_listen=tuple(parse_endpoints(args.vehicle_listen,
                                                              "--vehicle-listen")),

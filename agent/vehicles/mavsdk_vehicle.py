@@ -8,6 +8,13 @@ the agent core reaches it through a factory.
 
 Frames: the agent works in the world ENU frame [m]; PX4 in its local NED frame, whose origin
 lies at ``origin_enu`` [m; world ENU]. All conversions go through :mod:`agent.vehicles.frames`.
+The world frame is the swarm's: an ENU tangent plane at the geodetic ``swarm_origin``
+(:mod:`protocol.geodetic`). At start the vehicle finds where its local origin lies in it from
+GPS: PX4's estimator origin (GPS_GLOBAL_ORIGIN) relative to the swarm origin, checked against
+its global position (GLOBAL_POSITION_INT) and local position (LOCAL_POSITION_NED), which must
+put it in the same place within ``frame_tolerance_m``. A hand-set ``origin_enu`` overrides it
+(a vehicle whose GPS does not give the frame: indoors, a motion-capture frame); a global
+position that disagrees with it is then only reported.
 Time: trajectories are sampled and states stamped on the injected ``clock`` [s].
 """
 
@@ -32,7 +39,7 @@ from mavsdk.asyncio.plugins.offboard import (
     PositionNedYaw,
     VelocityNedYaw,
 )
-from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync, TelemetryError
 
 from agent.vehicles.base import TrajectoryFn, VehicleError, VehicleState
 from agent.vehicles.frames import (
@@ -42,6 +49,7 @@ from agent.vehicles.frames import (
     setpoint_world_enu_to_local_ned,
     vector_ned_to_enu,
 )
+from protocol.geodetic import DEFAULT_SWARM_ORIGIN, GeoPoint, geodetic_to_enu
 from protocol.messages import Plan
 
 EndAction = Literal["land", "hold"]
@@ -50,7 +58,8 @@ EndAction = Literal["land", "hold"]
 class MavsdkVehicle:
     """One PX4 vehicle at MAVSDK connection ``url`` (e.g. ``"udpin://0.0.0.0:14540"``).
 
-    ``origin_enu`` [m]: world ENU position of the vehicle's local NED origin.
+    ``origin_enu`` [m]: world ENU position of the vehicle's local NED origin; None: found
+    from GPS at start, relative to ``swarm_origin`` (lat [deg], lon [deg], alt [m AMSL]).
     ``takeoff_alt_m`` [m]: climb this much with PX4's takeoff before offboard; None keeps the
     vehicle where it is (Hold). ``end_action``: what :meth:`stop` leaves the vehicle doing.
     ``setpoint_hz``: rate of the position+velocity+acceleration setpoint stream.
@@ -62,7 +71,7 @@ class MavsdkVehicle:
     def __init__(
         self,
         url: str,
-        origin_enu: Vec3 = (0.0, 0.0, 0.0),
+        origin_enu: Vec3 | None = None,
         takeoff_alt_m: float | None = 2.0,
         end_action: EndAction = "land",
         setpoint_hz: float = 30.0,
@@ -77,6 +86,8 @@ class MavsdkVehicle:
         offboard_retries: int = 3,
         offboard_backoff_s: float = 0.25,
         yaw_deg: float | None = None,
+        swarm_origin: GeoPoint = DEFAULT_SWARM_ORIGIN,
+        frame_tolerance_m: float = 3.0,
     ) -> None:
         if end_action not in ("land", "hold"):
             raise ValueError(f"end_action must be 'land' or 'hold', got {end_action!r}")
@@ -85,7 +96,10 @@ class MavsdkVehicle:
         if takeoff_alt_m is not None and not takeoff_alt_m > 0:
             raise ValueError(f"takeoff_alt_m must be > 0 or None, got {takeoff_alt_m}")
         self.url = url
-        self.origin_enu = as_vec3(origin_enu, "origin_enu")
+        self.origin_set = origin_enu is not None
+        self.origin_enu = None if origin_enu is None else as_vec3(origin_enu, "origin_enu")
+        self.swarm_origin = swarm_origin
+        self.frame_tolerance_m = frame_tolerance_m
         self.takeoff_alt_m = takeoff_alt_m
         self.end_action: EndAction = end_action
         self.setpoint_hz = setpoint_hz
@@ -116,6 +130,8 @@ class MavsdkVehicle:
         self._connected = False
         self._state: VehicleState | None = None
         self._last_telemetry = -math.inf
+        self._ned: tuple[np.ndarray, np.ndarray] | None = None  # latest local p, v [NED]
+        self._global: tuple[float, float, float] | None = None  # latest lat, lon, alt AMSL
         self._trajectory: TrajectoryFn | None = None
         self._hold_setpoint: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._status_texts: deque[tuple[float, str]] = deque(maxlen=20)
@@ -132,6 +148,7 @@ class MavsdkVehicle:
             return
         try:
             await self._connect()
+            await self._locate()
             await self._wait_healthy()
             await self._arm()
             if self.takeoff_alt_m is not None:
@@ -208,7 +225,59 @@ class MavsdkVehicle:
         self._spawn(self._watch_connection(system), "connection")
         self._spawn(self._collect_status_texts(self._telemetry), "statustext")
         self._spawn(self._track_telemetry(self._telemetry), "telemetry")
+        self._spawn(self._track_global(self._telemetry), "global position")
         self._log.info("%s: autopilot %d connected", self.url, await system.get_system_id())
+
+    async def _locate(self) -> None:
+        """Where the local NED origin lies in the swarm frame: from GPS, or the hand-set
+        ``origin_enu`` checked against GPS (see the module's description)."""
+        if self.origin_enu is None:
+            lat, lon, alt = await self._gps_global_origin()
+            self.origin_enu = geodetic_to_enu((lat, lon, alt), self.swarm_origin)
+            self._log.info("%s: EKF origin %.7f, %.7f, %.2f m: world ENU (%.2f, %.2f, %.2f) m",
+                           self.url, lat, lon, alt, *self.origin_enu)
+        gap = await self._frame_gap()
+        if gap is None or gap <= self.frame_tolerance_m:
+            return
+        what = (f"{self.url}: global and local position disagree by {gap:.1f} m in the swarm "
+                f"frame (origin {tuple(round(float(x), 2) for x in self.origin_enu)} m)")
+        if not self.origin_set:
+            raise VehicleError(what)
+        self._log.warning("%s; the hand-set origin is used", what)
+
+    async def _gps_global_origin(self) -> tuple[float, float, float]:
+        """PX4's estimator origin (lat, lon, alt AMSL), asked for until health_timeout_s."""
+        assert self._telemetry is not None
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.health_timeout_s
+        last = "no answer"
+        while loop.time() < deadline:
+            try:
+                o = await asyncio.wait_for(self._telemetry.get_gps_global_origin(),
+                                           self.command_timeout_s)
+            except (TelemetryError, TimeoutError) as e:
+                last = str(e) or type(e).__name__
+            else:
+                if all(math.isfinite(x) for x in (o.latitude_deg, o.longitude_deg,
+                                                   o.altitude_m)):
+                    return (o.latitude_deg, o.longitude_deg, o.altitude_m)
+                last = "not finite"
+            await asyncio.sleep(0.5)
+        raise VehicleError(f"{self.url}: no GPS global origin within {self.health_timeout_s:g}"
+                           f" s ({last}); without GPS, give the origin by hand (--origin)")
+
+    async def _frame_gap(self, wait_s: float = 3.0) -> float | None:
+        """How far apart [m] the global position and the local one (through the origin) put
+        the vehicle in the swarm frame; None without a global position within ``wait_s``."""
+        assert self.origin_enu is not None
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(wait_s):
+                await self._wait_for(lambda: self._global is not None and self._ned is not None)
+        if self._global is None or self._ned is None:
+            return None
+        by_gps = geodetic_to_enu(self._global, self.swarm_origin)
+        by_local = position_local_ned_to_world_enu(self._ned[0], self.origin_enu)
+        return float(np.linalg.norm(by_gps - by_local))
 
     async def _wait_healthy(self) -> None:
         assert self._telemetry is not None
@@ -373,14 +442,23 @@ class MavsdkVehicle:
                     self._log.warning("%s: non-finite telemetry (position %s m NED, velocity "
                                       "%s m/s NED; %d so far)", self.url, p_ned, v_ned,
                                       self.bad_readings)
-            with np.errstate(invalid="ignore"):  # a NaN or inf stays one, quietly
-                self._state = VehicleState(
-                    position=position_local_ned_to_world_enu(p_ned, self.origin_enu),
-                    velocity=vector_ned_to_enu(v_ned),
-                    stamp=now,
-                )
+            self._ned = (np.array(p_ned, dtype=float), np.array(v_ned, dtype=float))
+            if self.origin_enu is not None:  # no world position before the frame is known
+                with np.errstate(invalid="ignore"):  # a NaN or inf stays one, quietly
+                    self._state = VehicleState(
+                        position=position_local_ned_to_world_enu(p_ned, self.origin_enu),
+                        velocity=vector_ned_to_enu(v_ned),
+                        stamp=now,
+                    )
             self._last_telemetry = now
             await self._notify()
+
+    async def _track_global(self, telemetry: TelemetryAsync) -> None:
+        async for pos in telemetry.subscribe_position():
+            g = (pos.latitude_deg, pos.longitude_deg, pos.absolute_altitude_m)
+            if all(math.isfinite(x) for x in g):
+                self._global = g
+                await self._notify()
 
     def _sample(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The setpoint for now [world ENU]: the trajectory's, or the hold point before one."""
@@ -392,7 +470,7 @@ class MavsdkVehicle:
         return self._hold_setpoint
 
     async def _send_setpoint(self, p: np.ndarray, v: np.ndarray, a: np.ndarray) -> None:
-        assert self._offboard is not None
+        assert self._offboard is not None and self.origin_enu is not None
         p_ned, v_ned, a_ned = setpoint_world_enu_to_local_ned(p, v, a, self.origin_enu)
         yaw = float(self.yaw_deg or 0.0)
         await self._offboard.set_position_velocity_acceleration_ned(
@@ -498,6 +576,9 @@ class MavsdkVehicle:
         self._telemetry = self._action = self._offboard = None
         self._system = None
         self._connected = False
+        self._ned = self._global = None
+        if not self.origin_set:
+            self.origin_enu = None  # found again at the next start: the vehicle may reboot
         mavsdk, self._mavsdk = self._mavsdk, None
         if mavsdk is not None:
             await asyncio.get_running_loop().run_in_executor(None, mavsdk.destroy)
