@@ -8,7 +8,10 @@ Covered: 4 MAVSDK agents fly paper-4 (``swarm up --vehicle mavsdk``) with zero v
 setpoints >= 20 Hz counted at the emulator; arming refused (exit code 3, PX4's reason in the
 message, the drone stays on the ground, the others fly safely); the MAVLink link dropped in
 flight (the drone hovers in its failsafe, its agent reports ``lost``, the others stay safe);
-a mixed swarm (2 MAVSDK, 2 Zenoh-sim agents) flies paper-4 in one world frame.
+a mixed swarm (2 MAVSDK, 2 Zenoh-sim agents) flies paper-4 in one world frame; one frame
+from GPS: with every vehicle's EKF origin 30 m from where it sits (``--ekf-origin-offset``)
+the agents place their vehicles from GPS and fly paper-4 safely, while the same flight with
+each origin set by hand where the vehicle sits (the GPS mapping off) fails.
 """
 
 from __future__ import annotations
@@ -30,12 +33,15 @@ import pytest
 
 from coordinator.swarm import ROOT, Swarm, mavsdk_agent_args
 from protocol.scenario import resolve_scenario
+from sim.mavlink_emulator import ekf_origins
 
 SPEC = "paper-4"
 IDS = ["a0", "a1", "a2", "a3"]
 R_MIN = 0.3
 SCENARIO = resolve_scenario(SPEC)
 RATE_LINE = re.compile(r"sim mavlink (\w+): (\d+) setpoints in offboard, ([\d.]+) Hz")
+ORIGIN_LINE = re.compile(r"EKF origin [-\d., ]+ m: world ENU \(([-\d.]+), ([-\d.]+), ([-\d.]+)\) m")
+OFFSET_M = 30.0  # each vehicle's EKF origin this far from where it sits
 
 
 def new_id() -> str:
@@ -95,8 +101,16 @@ def final_positions(report: dict[str, Any]) -> np.ndarray:
     return np.asarray(report["trajectory_10hz"][-1])
 
 
+def ground_positions() -> np.ndarray:
+    """Where the sim's MAVLink drones sit landed: under their starts, on the floor."""
+    p = np.array([a.start for a in SCENARIO.agents], dtype=float)
+    p[:, 2] = SCENARIO.bounds_min[2]
+    return p
+
+
 def run_manual(tmp_path: Path, sim_extra: list[str], coord_extra: list[str],
-               timeout: float = 90.0) -> tuple[dict[str, Any], Swarm, dict[str, int | None]]:
+               timeout: float = 90.0, origin_by_hand: bool = False,
+               ) -> tuple[dict[str, Any], Swarm, dict[str, int | None]]:
     """Router, sim with MAVLink for all four, coordinator, four MAVSDK agents; waits for the
     coordinator to finish. Returns (report, swarm (closed), agents' exit codes)."""
     report_path = tmp_path / "report.json"
@@ -110,7 +124,8 @@ def run_manual(tmp_path: Path, sim_extra: list[str], coord_extra: list[str],
                                         ["--quiet", "--wait-timeout", "90", *coord_extra])
         swarm.wait_alive("coordinator", ["coordinator"], 60.0)
         for aid in IDS:
-            swarm.start_agent(aid, SPEC, mavsdk_agent_args(SCENARIO, aid, base, "hold"))
+            swarm.start_agent(aid, SPEC, mavsdk_agent_args(SCENARIO, aid, base, "hold",
+                                                           origin_by_hand))
         coord.wait_for_line("run started", 90.0)
         coord.wait(timeout=timeout)
         for aid in IDS:
@@ -207,3 +222,40 @@ def test_mixed_swarm_two_mavsdk_two_zenoh_fly_paper4(tmp_path: Path) -> None:
     assert (d <= 0.15).all(), d  # one world frame: every drone where its goal is
     rates = {m.group(1) for m in RATE_LINE.finditer(sim_log)}
     assert rates == {"a0", "a1"}, sim_log[-2000:]  # only these flew over MAVLink
+
+
+# --------------------------------------------------------------------------- one frame from GPS
+
+
+def test_gps_frame_flies_paper4_with_ekf_origins_30_m_apart(tmp_path: Path) -> None:
+    report, _ = swarm_up(tmp_path, "--ekf-origin-offset", f"{OFFSET_M:g}")
+    assert report["success"] and report["arrived"] == 4, report["message"]
+    check_safe(report)
+    d = np.linalg.norm(final_positions(report) - SCENARIO.goals(), axis=1)
+    assert (d <= 0.15).all(), d
+    # each agent placed its vehicle's origin from GPS where the emulator put it (30 m off)
+    expected = ekf_origins(ground_positions(), OFFSET_M)
+    assert np.linalg.norm(expected - ground_positions(), axis=1).min() == pytest.approx(30.0)
+    for i, aid in enumerate(IDS):
+        log = (tmp_path / "logs" / f"agent-{aid}.log").read_text()
+        m = ORIGIN_LINE.search(log)
+        assert m, log[-2000:]
+        found = np.array([float(x) for x in m.groups()])
+        assert np.linalg.norm(found - expected[i]) < 0.05, (aid, found, expected[i])
+
+
+def test_same_flight_without_the_gps_mapping_fails(tmp_path: Path) -> None:
+    """Each origin set by hand where the vehicle sits, as without the mapping: every agent
+    sees its drone 30 m from where it is, and the swarm does not fly paper-4."""
+    report, swarm, codes = run_manual(
+        tmp_path, ["--ekf-origin-offset", f"{OFFSET_M:g}"], ["--duration", "15"],
+        origin_by_hand=True)
+    print("report:", {k: report.get(k) for k in ("success", "arrived", "violations", "lost",
+                                                 "message")}, codes)
+    refused = [a for a, c in codes.items() if c not in (None, 0)]
+    assert (not report["success"] or report["arrived"] < 4 or report["violations"] > 0
+            or refused), report
+    for aid in IDS:  # and each agent said why: GPS puts its vehicle 30 m away
+        log = (swarm.log_dir / f"agent-{aid}.log").read_text()
+        m = re.search(r"global and local position disagree by ([\d.]+) m", log)
+        assert m and float(m.group(1)) == pytest.approx(OFFSET_M, abs=0.5), log[-2000:]
