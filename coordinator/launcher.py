@@ -5,6 +5,9 @@ the coordinator and one ``python -m agent`` process per drone, all Zenoh clients
 router (a client/router star scales with N; a peer mesh would open N^2 links). With
 ``--vehicle mavsdk`` the sim also serves its drones as PX4-like MAVLink vehicles (UDP
 ``base + i``) and those agents fly them through MAVSDK (``--mavsdk-ids`` for a mixed swarm).
+``--external`` (with ``--vehicle mavsdk``) starts no sim: the agents fly autopilots already
+running (``swarm emulate``, PX4 SITL, real drones) and the coordinator takes its figures from
+their vehicles' states (``truth_source: "vehicles"``).
 ``--dashboard`` starts the dashboard and prints its URL and its token file's path. Readiness is
 waited for on real signals: the router's ready line, then liveliness tokens (never fixed
 sleeps). The router runs with authentication and an access control list made for the run
@@ -119,6 +122,8 @@ def _mavsdk_ids(args: argparse.Namespace, ids: list[str], scenario_name: str) ->
             raise SwarmError("--mavsdk-ids needs --vehicle mavsdk")
         return []
     wanted = [a for a in (args.mavsdk_ids or "").split(",") if a] or ids
+    if args.external and set(wanted) != set(ids):
+        raise SwarmError("--external flies every drone through MAVSDK (no sim for the rest)")
     unknown = sorted(set(wanted) - set(ids))
     if unknown:
         raise SwarmError(f"--mavsdk-ids: {unknown} not in {scenario_name}")
@@ -193,6 +198,8 @@ class _Run:
 
     def start_coordinator(self, swarm: Swarm, json_path: Path) -> ManagedProcess:
         extra = ["--quiet"] if self.args.quiet else []
+        if self.args.external:
+            extra += ["--truth-source", "vehicles"]
         if self.args.duration is not None:
             extra += ["--duration", str(self.args.duration)]
         coord = swarm.start_coordinator(self.spec, json_path, extra, echo=self.echo)
@@ -229,8 +236,11 @@ class _Run:
                  f"{swarm.log_dir}", flush=True)
         mav_ids = _mavsdk_ids(self.args, self.ids, self.scenario.name)
         self.write_scenario(swarm.log_dir)
+        if self.args.external and not mav_ids:
+            raise SwarmError("--external needs --vehicle mavsdk")
         self.start_router(swarm, mav_ids)
-        self.start_sim(swarm, mav_ids)
+        if not self.args.external:
+            self.start_sim(swarm, mav_ids)
         coord = self.start_coordinator(swarm, json_path)
         if self.args.dashboard:
             self.start_dashboard(swarm, json_path.parent)
@@ -352,6 +362,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "through MAVSDK, the others over Zenoh (a mixed swarm)")
     p.add_argument("--mavlink-base-port", type=int, default=14540, metavar="BASE",
                    help="UDP port of drone 0's MAVLink endpoint (drone i: BASE+i)")
+    p.add_argument("--external", action="store_true",
+                   help="with --vehicle mavsdk: start no sim; fly the autopilots already "
+                   "sending to udp BASE+i (swarm emulate, PX4 SITL, real drones) and report "
+                   "from their telemetry")
     p.add_argument("--ekf-origin-offset", type=float, default=0.0, metavar="M",
                    help="with --vehicle mavsdk: each MAVLink vehicle's local NED origin lies M "
                    "metres from where it sits (the agents find it from GPS; default 0)")

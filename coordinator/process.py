@@ -40,6 +40,7 @@ import numpy as np
 import zenoh
 
 from coordinator.run_state import NAME, RunMachine
+from coordinator.vehicle_truth import VehicleTruth
 from protocol import keys
 from protocol.clock import to_ns
 from protocol.codec import DropCounter, SampleDecoder, decode_from_key, drop_reason, encode
@@ -53,6 +54,7 @@ from protocol.messages import (
     Mission,
     Plan,
     RunStatus,
+    State,
     Telemetry,
     Truth,
 )
@@ -72,6 +74,7 @@ __all__ = ["Coordinator", "CoordinatorConfig", "run"]
 
 log = logging.getLogger("coordinator")
 STEERING_SENDERS = frozenset({"dashboard"})  # whose missions for an agent are adopted
+STATE_BUFFER = 1024  # vehicle states zenoh holds between two loop ticks (50 Hz per agent)
 TRUTH_BUFFER = 16  # truth samples zenoh holds between two loop ticks (the newest is used)
 TELEMETRY_BUFFER = 16384  # telemetry samples held between two ticks (64 agents: ~7 a tick)
 
@@ -94,6 +97,9 @@ class CoordinatorConfig:
     lost_grace_s: float = 5.0  # an agent lost this recently may still come back: wait
     quiet: bool = False
     plan_relay: tuple[str, int] | None = None  # also hear agents on the datagram path
+    # "sim": the sim's ground truth; "vehicles": no sim, the figures from the agents' relayed
+    # vehicle states (coordinator.vehicle_truth)
+    truth_source: str = "sim"
 
 
 class Coordinator:
@@ -125,8 +131,14 @@ class Coordinator:
         # Truth (50 Hz) and telemetry (every agent, 5 Hz each) wait in ring buffers held by
         # zenoh until the loop drains them (:meth:`_poll`): a Python callback per sample
         # costs a thread hand-off each, most of this process's CPU at 64 agents.
-        self._truth_sub = session.declare_subscriber(keys.truth_key(sw),
-                                                     zenoh.handlers.RingChannel(TRUTH_BUFFER))
+        # the sim's truth, or (no sim) the agents' vehicle states to make it from
+        self._vehicles = (VehicleTruth(self.machine.ids, scenario.r_min)
+                          if cfg.truth_source == "vehicles" else None)
+        self.machine.sim_alive = self._vehicles is not None  # no sim to wait for
+        self._truth_sub = session.declare_subscriber(
+            keys.truth_key(sw) if self._vehicles is None else keys.all_states_key(sw),
+            zenoh.handlers.RingChannel(TRUTH_BUFFER if self._vehicles is None
+                                       else STATE_BUFFER))
         self._telemetry_sub = session.declare_subscriber(
             keys.all_telemetry_key(sw), zenoh.handlers.RingChannel(TELEMETRY_BUFFER))
         self._decl: list[Any] = [
@@ -165,6 +177,9 @@ class Coordinator:
             msg: Telemetry | None = self._decode(sample, Telemetry)
             if msg is not None and self._admit(msg, "telemetry"):
                 self._take_telemetry(msg, "telemetry")
+        if self._vehicles is not None:
+            self._poll_vehicles()
+            return
         for sample in reversed(list(drain(self._truth_sub))):
             truth = self._decode(sample, Truth)
             if truth is not None and self._admit(truth, "truth"):
@@ -172,6 +187,17 @@ class Coordinator:
                 break
         if self._truth is not None:
             self._take(self.machine.take_truth, self._truth, "truth")
+
+    def _poll_vehicles(self) -> None:
+        """The agents' relayed vehicle states since the last call, as one truth sample."""
+        assert self._vehicles is not None
+        for sample in drain(self._truth_sub):
+            msg = self._decode(sample, State)
+            if msg is not None and self._admit(msg, "state"):
+                self._vehicles.take(msg)
+        truth = self._vehicles.truth(self.clock())
+        if truth is not None:
+            self._take(self.machine.take_truth, truth, "vehicle truth")
 
     def _on_mission(self, sample: zenoh.Sample) -> None:
         """Adopt a goal set from the dashboard (our own missions come back here too)."""
@@ -300,6 +326,7 @@ class Coordinator:
         for _ in range(3):
             self._publish_control(now, Command.STOP)
         report = self.machine.report()
+        report["truth_source"] = self.cfg.truth_source
         self._publish_status(now)
         self.session.put(keys.report_key(self.cfg.swarm), json.dumps(
             {k: v for k, v in report.items() if k != "trajectory_10hz"}).encode())
@@ -383,6 +410,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="an agent whose liveliness vanished counts as lost for the end of "
                    "the run only after this long [s]: a lease that expired on a lossy link "
                    "comes back when its session reconnects (default 5)")
+    p.add_argument("--truth-source", choices=["sim", "vehicles"], default="sim",
+                   help="vehicles: no sim; start once the agents are ready and take positions, "
+                   "minimum distance and violations from their vehicles' relayed states "
+                   "(default sim: the sim's ground truth)")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--plan-relay", metavar="HOST:PORT", default=None,
                    help="also hear the agents on the datagram path (swarm router "
@@ -405,7 +436,7 @@ def main(argv: list[str] | None = None) -> int:
                                 ready_timeout_s=args.ready_timeout,
                                 ready_plan_age_s=args.ready_plan_age,
                                 lost_grace_s=args.lost_grace, quiet=args.quiet,
-                                plan_relay=relay)
+                                plan_relay=relay, truth_source=args.truth_source)
         return run(cfg)
     except SwarmError as exc:
         print(f"swarm coordinator: error: {exc}", file=sys.stderr, flush=True)

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_mavlink_emulate import free_udp_ports as free_ports
-from test_mavlink_emulate import ground, start_emulate, stop
+from emulate_helpers import free_udp_ports as free_ports
+from emulate_helpers import ground, start_emulate, stop
 
 from protocol.geodetic import DEFAULT_SWARM_ORIGIN, enu_to_geodetic
 

@@ -14,13 +14,8 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
-import random
-import signal
-import socket
 import struct
 import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -28,76 +23,18 @@ from typing import Any
 
 import numpy as np
 import pytest
+from emulate_helpers import free_udp_ports, ground, start_emulate, stop
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
-from coordinator.swarm import ROOT
 from protocol.geodetic import DEFAULT_SWARM_ORIGIN, enu_to_geodetic, geodetic_to_enu
-from protocol.scenario import resolve_scenario
 from sim.mavlink_emulator import ekf_origins
 from sim.plant import PlantConfig
 from sim.px4_battery import Battery, BatteryConfig
 from sim.px4_fence import Fence
 from sim.px4_params import ParamTable, px4_params
 
-SCENARIO = resolve_scenario("paper-4")
 OFFSET_M = 30.0
-
-
-def free_udp_ports(n: int) -> int:
-    """A port p in 30000..33999 with p..p+n-1 free for UDP right now."""
-    for _ in range(200):
-        base = 30000 + random.randrange(4000 - n)
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-        return base
-    raise RuntimeError("no free UDP port range")
-
-
-def ground() -> np.ndarray:
-    p = np.array([a.start for a in SCENARIO.agents], dtype=float)
-    p[:, 2] = SCENARIO.bounds_min[2]
-    return p
-
-
-def start_emulate(tmp_path: Path, base: int, gcs: int, *extra: str) -> subprocess.Popen[str]:
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "coordinator.cli", "emulate", "paper-4", "--base-port",
-         str(base), "--gcs-port", str(gcs), *extra], stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT, text=True, cwd=ROOT, start_new_session=True)
-    assert proc.stdout is not None
-    deadline = time.monotonic() + 30.0
-    lines = []
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        lines.append(line)
-        if line.startswith("emulate ready"):
-            return proc
-    stop(proc)
-    raise AssertionError("no 'emulate ready' within 30 s:\n" + "".join(lines))
-
-
-def stop(proc: subprocess.Popen[str]) -> str:
-    """SIGTERM, then SIGKILL after 10 s; the rest of its output."""
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-    try:
-        out, _ = proc.communicate(timeout=10)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        out, _ = proc.communicate(timeout=10)
-    return out or ""
 
 
 @pytest.fixture

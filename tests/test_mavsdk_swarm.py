@@ -145,6 +145,7 @@ def test_four_mavsdk_agents_fly_paper4(mavsdk_run: tuple[dict[str, Any], str]) -
     report, _ = mavsdk_run
     assert report["success"], report["message"]
     assert report["arrived"] == 4 == report["agents"]
+    assert report["truth_source"] == "sim"
     check_safe(report)
     assert report["lost"] == [] and report["blocked"] == []
     # ground truth: every drone ended within tolerance of its goal
