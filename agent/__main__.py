@@ -6,9 +6,12 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from protocol.commandline import parser as commandline_parser
+from protocol.commandline import setup_logging
 from protocol.datagram import relay_address
 from protocol.errors import SwarmError
 from protocol.geodetic import DEFAULT_SWARM_ORIGIN, geo_point
+from protocol.metrics import add_metrics_arguments, metrics_endpoint
 from protocol.session import ZenohConfig, add_zenoh_arguments, zenoh_config_from_args
 
 
@@ -26,7 +29,7 @@ def _origin(text: str) -> tuple[float, float, float] | None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = commandline_parser(
         prog="swarm agent",
         description="Run one drone's agent: plan every 0.2 s against the neighbours' plans "
         "(buffered Voronoi cells, Clarabel QP), publish the plan over Zenoh, fly the vehicle. "
@@ -84,11 +87,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="take the neighbours' plans from the router's batches "
                    "(swarm router --batch-plans) instead of one message per plan: for large "
                    "swarms; plans arrive up to one batch interval later")
+    add_metrics_arguments(p)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    setup_logging(args)
     from agent.app import AgentConfig, run
 
     try:
@@ -107,15 +112,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         relay = relay_address(args.plan_relay)
         if not 1 <= args.plan_copies <= 8:
             raise SwarmError(f"--plan-copies: {args.plan_copies} is not in 1..8")
+        metrics_port, metrics_host = metrics_endpoint(args)
         cfg = AgentConfig(agent_id=args.id, swarm=args.swarm_id, scenario=args.scenario,
                           goal=args.goal, vehicle=args.vehicle, mavlink=args.mavlink,
-                          origin=args.origin, swarm_origin=args.swarm_origin, zenoh=zc, wait_for_start=not args.no_wait,
+                          origin=args.origin, swarm_origin=args.swarm_origin, zenoh=zc,
+                          wait_for_start=not args.no_wait,
                           setpoint_hz=args.setpoint_hz,
                           takeoff_alt_m=args.takeoff_alt or None,
                           end_action=args.end_action, link_timeout_s=args.link_timeout,
                           claim_timeout_s=args.claim_timeout, vehicle_zenoh=vz,
                           plan_relay=relay, plan_copies=args.plan_copies,
-                          plan_batches=args.plan_batches)
+                          plan_batches=args.plan_batches,
+                          metrics_port=metrics_port, metrics_host=metrics_host)
         return run(cfg)
     except (SwarmError, ValueError) as exc:
         print(f"swarm agent: error: {exc}", file=sys.stderr, flush=True)

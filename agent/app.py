@@ -37,9 +37,11 @@ from agent.planner import PlannerConfig
 from agent.runtime import AgentRuntime, RuntimeConfig, runtime_config_for
 from agent.vehicles.base import Vehicle, VehicleError
 from protocol.clock import to_ns
+from protocol.commandline import EXIT_VEHICLE
 from protocol.datagram import DatagramLink
 from protocol.errors import ConfigError, ProtocolError, SwarmError
 from protocol.geodetic import DEFAULT_SWARM_ORIGIN
+from protocol.metrics import MetricsServer
 from protocol.scenario import resolve_scenario
 from protocol.sequence import seq_origin
 from protocol.session import ZenohConfig, open_session
@@ -50,7 +52,6 @@ __all__ = ["AUTO_ID", "AgentConfig", "make_vehicle", "run", "runtime_config"]
 log = logging.getLogger("agent")
 
 AUTO_ID = "auto"  # --id auto: claim the lowest free id of the scenario
-EXIT_VEHICLE = 3  # the vehicle refused or failed to start
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,8 @@ class AgentConfig:
     plan_relay: tuple[str, int] | None = None  # plan datagrams to/from this relay (UDP)
     plan_copies: int = 2  # datagrams per plan
     plan_batches: bool = False  # take the router's plan batches instead of every plan
+    metrics_port: int | None = None  # serve Prometheus metrics here (None: off; 0: any)
+    metrics_host: str = "127.0.0.1"
 
 
 def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> Vehicle:
@@ -174,6 +177,7 @@ async def _main(cfg: AgentConfig, session: Any, vehicle_session: Any = None) -> 
     vehicle = make_vehicle(cfg, session if vehicle_session is None else vehicle_session, clock)
     runtime = AgentRuntime(config, vehicle, transport, clock)
     relay: asyncio.Task[None] | None = None
+    metrics = _serve_metrics(cfg, runtime, transport)
     try:
         runtime.start_transport()
         print(f"agent {cfg.agent_id} ready", flush=True)
@@ -209,6 +213,22 @@ async def _main(cfg: AgentConfig, session: Any, vehicle_session: Any = None) -> 
         with contextlib.suppress(Exception):
             await vehicle.stop()
         transport.close()
+        if metrics is not None:
+            metrics.__exit__(None, None, None)
+
+
+def _serve_metrics(cfg: AgentConfig, runtime: AgentRuntime, transport: Any
+                   ) -> MetricsServer | None:
+    """With ``cfg.metrics_port``: the agent's metrics (:mod:`agent.metrics`), observed each
+    period and each plan received, served until the agent stops."""
+    if cfg.metrics_port is None:
+        return None
+    from agent.metrics import AgentMetrics
+
+    metrics = AgentMetrics(runtime, transport, cfg.agent_id)
+    runtime.step_observer = metrics.observe_step
+    transport.on_plan_latency = metrics.observe_plan_latency
+    return MetricsServer(metrics.registry, cfg.metrics_port, cfg.metrics_host).__enter__()
 
 
 def _claim(cfg: AgentConfig, session: Any) -> tuple[AgentConfig, Any]:
@@ -245,7 +265,6 @@ def _open_retrying(stack: contextlib.ExitStack, zc: ZenohConfig, deadline: float
 
 def run(cfg: AgentConfig) -> int:
     """Run one agent until SIGINT/SIGTERM; returns the exit code."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     auto = cfg.agent_id == AUTO_ID
     if auto:
         if cfg.scenario is None:

@@ -26,6 +26,7 @@ no I/O; :class:`Coordinator` is its Zenoh shell, and :func:`main` the command li
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -44,6 +45,8 @@ from coordinator.vehicle_truth import VehicleTruth
 from protocol import keys
 from protocol.clock import to_ns
 from protocol.codec import DropCounter, SampleDecoder, decode_from_key, drop_reason, encode
+from protocol.commandline import parser as commandline_parser
+from protocol.commandline import setup_logging
 from protocol.datagram import DatagramLink, relay_address, unpack
 from protocol.errors import ProtocolError, SwarmError
 from protocol.files import check_writable, write_json_atomic
@@ -58,6 +61,7 @@ from protocol.messages import (
     Telemetry,
     Truth,
 )
+from protocol.metrics import MetricsServer, add_metrics_arguments, metrics_endpoint
 from protocol.plausible import Plausible
 from protocol.scenario import Scenario, resolve_scenario
 from protocol.sequence import seq_plausible
@@ -100,6 +104,8 @@ class CoordinatorConfig:
     # "sim": the sim's ground truth; "vehicles": no sim, the figures from the agents' relayed
     # vehicle states (coordinator.vehicle_truth)
     truth_source: str = "sim"
+    metrics_port: int | None = None  # serve Prometheus metrics here (None: off; 0: any)
+    metrics_host: str = "127.0.0.1"
 
 
 class Coordinator:
@@ -343,7 +349,6 @@ class Coordinator:
 
 def run(cfg: CoordinatorConfig) -> int:
     """Coordinate one run (main thread); exit code 0 only on success."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     if cfg.json_path:
         check_writable(cfg.json_path)  # before anything flies, not after the flight
     scenario = resolve_scenario(cfg.scenario)
@@ -356,7 +361,8 @@ def run(cfg: CoordinatorConfig) -> int:
         coord = Coordinator(cfg, scenario, session, out=lambda s: print(s, flush=True),
                             datagrams=datagrams)
         try:
-            report = coord.run(stop)
+            with _metrics(cfg, coord):
+                report = coord.run(stop)
         finally:
             coord.close()
             if datagrams is not None:
@@ -371,6 +377,17 @@ def run(cfg: CoordinatorConfig) -> int:
     return 0 if report["success"] else 1
 
 
+def _metrics(cfg: CoordinatorConfig, coord: Coordinator) -> contextlib.AbstractContextManager[
+        Any]:
+    """The coordinator's metrics served while it runs (``cfg.metrics_port``), or nothing."""
+    if cfg.metrics_port is None:
+        return contextlib.nullcontext()
+    from coordinator.metrics import coordinator_registry
+
+    return MetricsServer(coordinator_registry(coord.machine), cfg.metrics_port,
+                         cfg.metrics_host)
+
+
 def finished_line(report: dict[str, Any]) -> str:
     """The run's one-line verdict (``-`` for what a run did not measure: a one-agent run
     has no pair, so no minimum distance)."""
@@ -382,9 +399,7 @@ def finished_line(report: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    p = argparse.ArgumentParser(
+    p = commandline_parser(
         prog="swarm coordinator",
         description="Hand every agent of a scenario its mission, start the run once the sim "
         "and every expected agent are alive (liveliness tokens) and ready (their telemetry: "
@@ -420,7 +435,9 @@ def main(argv: list[str] | None = None) -> int:
                    "--plan-relay): their telemetry, and their plans as a sign of life when "
                    "a lossy radio broke their zenoh session")
     add_zenoh_arguments(p)
+    add_metrics_arguments(p)
     args = p.parse_args(argv)
+    setup_logging(args)
     try:
         if not (math.isfinite(args.ready_timeout) and args.ready_timeout >= 0):
             raise SwarmError(f"--ready-timeout: {args.ready_timeout} must be >= 0")
@@ -430,13 +447,15 @@ def main(argv: list[str] | None = None) -> int:
         relay = relay_address(args.plan_relay)
         start_with = tuple(a for a in args.start_with.split(",") if a) if args.start_with \
             else None
+        metrics_port, metrics_host = metrics_endpoint(args)
         cfg = CoordinatorConfig(scenario=args.scenario, swarm=args.swarm_id, zenoh=zc,
                                 json_path=args.json, start_with=start_with,
                                 duration_s=args.duration, wait_timeout_s=args.wait_timeout,
                                 ready_timeout_s=args.ready_timeout,
                                 ready_plan_age_s=args.ready_plan_age,
                                 lost_grace_s=args.lost_grace, quiet=args.quiet,
-                                plan_relay=relay, truth_source=args.truth_source)
+                                plan_relay=relay, truth_source=args.truth_source,
+                                metrics_port=metrics_port, metrics_host=metrics_host)
         return run(cfg)
     except SwarmError as exc:
         print(f"swarm coordinator: error: {exc}", file=sys.stderr, flush=True)
