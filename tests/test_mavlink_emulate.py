@@ -301,3 +301,55 @@ async def _fence_flight() -> None:
         finally:
             await asyncio.get_running_loop().run_in_executor(None, ground_station.destroy)
             swarm.close()
+
+
+def _flying_vehicle(**params: float) -> tuple[Any, Any, list[str]]:
+    """A Px4Vehicle in the air in OFFBOARD at t = 0, on a plant it steps itself; its
+    STATUSTEXTs collected."""
+    from sim.plant import Plant
+    from sim.px4_vehicle import EmulatorConfig, Px4Mode, Px4Vehicle
+
+    plant = Plant(np.array([[0.0, 0.0, 0.0]]))
+    said: list[str] = []
+    v = Px4Vehicle(plant, 0, 1, np.zeros(3), EmulatorConfig(), False,
+                   announce=lambda: None, say=lambda _s, text: said.append(text))
+    for name, value in params.items():
+        assert v.params.set(name, value), name
+    assert v.arm() == mav.MAV_RESULT_ACCEPTED
+    v.landed_state = mav.MAV_LANDED_STATE_IN_AIR
+    v.offboard_setpoint((0.0, 0.0, -2.0), None, None, 0.0)
+    v.set_mode(Px4Mode.OFFBOARD, 0.0)
+    return v, plant, said
+
+
+def test_offboard_loss_takes_px4s_action() -> None:
+    from sim.px4_vehicle import Px4Mode
+
+    v, _, said = _flying_vehicle()  # COM_OBL_RC_ACT 0 (Position): no RC here, so hold
+    v.fly(0.4)
+    assert v.mode is Px4Mode.OFFBOARD  # within COM_OF_LOSS_T (0.5 s)
+    v.fly(0.6)
+    assert v.mode is Px4Mode.LOITER and said == ["Failsafe: offboard lost, holding"]
+    v, _, said = _flying_vehicle(COM_OBL_RC_ACT=4, COM_OF_LOSS_T=1.0)  # Land
+    v.fly(0.9)
+    assert v.mode is Px4Mode.OFFBOARD
+    v.fly(1.1)
+    assert v.mode is Px4Mode.LAND and said == ["Failsafe: offboard lost, landing"]
+
+
+def test_ground_station_loss_takes_nav_dll_act_once_heard() -> None:
+    from sim.px4_vehicle import Px4Mode
+
+    v, _, said = _flying_vehicle(NAV_DLL_ACT=3, COM_DL_LOSS_T=5)  # Land after 5 s
+    for t in np.arange(0.0, 20.0, 0.1):  # setpoints keep coming: only the GCS is missing
+        v.offboard_setpoint((0.0, 0.0, -2.0), None, None, float(t))
+        v.fly(float(t))
+    assert v.mode is Px4Mode.OFFBOARD and said == []  # never heard a GCS: nothing to lose
+    v.gcs_heard(20.0)
+    for t in np.arange(20.0, 26.0, 0.1):
+        v.offboard_setpoint((0.0, 0.0, -2.0), None, None, float(t))
+        v.fly(float(t))
+        if v.mode is Px4Mode.LAND:
+            break
+    assert v.mode is Px4Mode.LAND and t == pytest.approx(25.1, abs=0.15)
+    assert said[0] == "Failsafe: no ground station, landing"  # (then lands: never stepped)
