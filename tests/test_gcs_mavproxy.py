@@ -6,7 +6,8 @@ From MAVProxy's own output: it detects all four vehicles, fetches each one's par
 shows each one's PX4 mode, arming state, global position (in the swarm frame, where each
 drone sits) and battery; it arms one, takes it off, lands it and names each arming state and
 mode on the way (the battery drawing hover current in the air); and it prints no fence
-breach, no FTP timeout and no health alarm. Loopback only, free ports; every wait bounded; both
+breach, no FTP timeout and no health alarm. A real breach does show: with a 2 m ceiling set
+from MAVProxy (GF_MAX_VER_DIST), a 3 m takeoff ends in "fence breach" and a hold at 2 m. Loopback only, free ports; every wait bounded; both
 processes stopped in a finally block.
 """
 
@@ -149,6 +150,22 @@ def test_mavproxy_sees_the_four_emulated_vehicles(tmp_path: Path) -> None:
         said = [line for line in gs.lines if not DUMP.search(line)]  # not our status dumps
         alarms = [line for line in said if ALARMS.search(line)]
         assert alarms == [], alarms
+
+        # a real breach does show: a 2 m ceiling (GF_MAX_VER_DIST), a 3 m takeoff
+        mark = gs.send("vehicle 4")
+        gs.wait(r"Received 22 parameters", mark, timeout=15.0)  # vehicle 4's, to set one
+        mark = gs.send("param set GF_MAX_VER_DIST 2")
+        gs.wait(r"fence enabled", mark)  # SYS_STATUS: the geofence present and enabled
+        gs.wait(r"\bARMED\b", gs.send("arm throttle"))
+        mark = gs.send("takeoff 3")
+        gs.wait(r"fence breach", mark, timeout=15.0)
+        gs.wait(r"Mode LOITER", mark, timeout=10.0)  # GF_ACTION 2: PX4 holds there
+        time.sleep(1.5)
+        alt = gs.status("GLOBAL_POSITION_INT")["relative_alt"] * 1e-3
+        assert 2.0 < alt < 2.6, alt  # held just above the ceiling, short of 3 m
+        mark = gs.send("long NAV_LAND")
+        gs.wait(r"fence OK", mark, timeout=15.0)  # back under the ceiling
+        gs.wait(r"\bDISARMED\b", mark, timeout=20.0)
     finally:
         gs.close()
         stop(emulate)
