@@ -40,6 +40,7 @@ from protocol.clock import to_ns
 from protocol.commandline import EXIT_VEHICLE
 from protocol.datagram import DatagramLink
 from protocol.errors import ConfigError, ProtocolError, SwarmError
+from protocol.geodetic import DEFAULT_SWARM_ORIGIN
 from protocol.metrics import MetricsServer
 from protocol.scenario import resolve_scenario
 from protocol.sequence import seq_origin
@@ -63,7 +64,8 @@ class AgentConfig:
     goal: tuple[float, float, float] | None = None
     vehicle: str = "sim"  # "sim" or "mavsdk"
     mavlink: str = "udpin://0.0.0.0:14540"
-    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    origin: tuple[float, float, float] | None = None  # mavsdk: hand-set; None: from GPS
+    swarm_origin: tuple[float, float, float] = DEFAULT_SWARM_ORIGIN  # lat, lon, alt AMSL
     takeoff_alt_m: float | None = 1.0  # mavsdk: climb this much before offboard; None: hold
     end_action: str = "land"  # mavsdk: "land" or "hold" when the agent stops
     link_timeout_s: float = 0.6  # mavsdk: telemetry older than this means the link is lost
@@ -93,7 +95,8 @@ def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> 
 
         if cfg.end_action not in ("land", "hold"):
             raise SwarmError(f"--end-action: {cfg.end_action!r} is not land or hold")
-        return MavsdkVehicle(cfg.mavlink, origin_enu=cfg.origin, takeoff_alt_m=cfg.takeoff_alt_m,
+        return MavsdkVehicle(cfg.mavlink, origin_enu=cfg.origin, swarm_origin=cfg.swarm_origin,
+                             takeoff_alt_m=cfg.takeoff_alt_m,
                              end_action="land" if cfg.end_action == "land" else "hold",
                              setpoint_hz=cfg.setpoint_hz, clock=clock,
                              telemetry_timeout_s=cfg.link_timeout_s,
