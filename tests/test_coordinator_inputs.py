@@ -238,7 +238,8 @@ def test_no_input_makes_the_coordinator_raise(batch: list[tuple[str, Message]],
     report = c.machine.report()
     json.dumps(report)
     assert c.drops.count("failed") == 0, c.drops.as_dict()
-    assert set(c.drops.as_dict()) <= {"implausible", "unknown", "invalid", "spoofed"}
+    # each refusal has its reason (a seq far from the clock: "seq"), none is a failure
+    assert set(c.drops.as_dict()) <= {"implausible", "unknown", "invalid", "spoofed", "seq"}
 
 
 @settings(max_examples=300, deadline=None)
