@@ -270,7 +270,7 @@ class Coordinator:
             sender=NAME, seq=self._seq["status"], stamp_ns=to_ns(now), phase=self.machine.phase,
             alive=alive, expected=len(self.machine.ids), arrived=arrived,
             min_distance_m=min(dmin, NO_PAIR_M), elapsed_s=max(0.0, rec.elapsed_s),
-            message=rec.message[:1024]))
+            message=self.machine.status_message()[:1024]))
 
     # ------------------------------------------------------------------ run
     def run(self, stop: threading.Event) -> dict[str, Any]:

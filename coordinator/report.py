@@ -9,12 +9,14 @@ from typing import Any
 
 import numpy as np
 
+from protocol.efficiency import efficiency, per_agent_efficiency, swarm_efficiency
 from protocol.error_figures import margin_warning, per_agent_errors, swarm_errors
+from protocol.progress import StuckWatch
 from protocol.sequence import new_epoch
 
 MAX_FAILSAFE_TIMES = 100  # failsafe brake times kept per agent (the count goes on)
 
-__all__ = ["AgentStats", "RunRecord", "build_report"]
+__all__ = ["AgentStats", "RunRecord", "blocker_of", "blocking_radius", "build_report", "done"]
 
 
 @dataclass
@@ -36,8 +38,11 @@ class AgentStats:
     invalid_dropped: int = 0
     fallbacks: int = 0
     brakes: int = 0
-    blocked_by: str = ""
+    blocked_by: str = ""  # the fixed obstacle its telemetry names (its belief, not a verdict)
     reported_arrived: bool = False
+    landed: bool = False  # its last telemetry said "landed"
+    status: str = ""  # its last telemetry's status
+    conflicts: int = 0  # and the neighbours whose safety constraint was active then
     seen: bool = False  # liveliness token ever seen
     alive: bool = False
     lost_at_s: float | None = None  # liveliness vanished at [s since start]
@@ -77,6 +82,8 @@ class AgentStats:
         self.brakes += tel.status == "brake"
         self.blocked_by = str(tel.blocked_by)
         self.reported_arrived = bool(tel.arrived)
+        self.landed = tel.status == "landed"
+        self.status, self.conflicts = str(tel.status), int(tel.conflicts)
         if tel.status == "lost":
             self.vehicle_lost = True
 
@@ -99,7 +106,9 @@ class AgentStats:
         return (self.seen and not self.alive) or self.vehicle_lost
 
     @property
-    def blocked(self) -> bool:
+    def reports_blocked(self) -> bool:
+        """Live, not arrived (ground truth), and its telemetry names a blocker: a claim the
+        coordinator checks against its own view (:func:`blocker_of`)."""
         return self.alive and self.arrival_time_s is None and bool(self.blocked_by)
 
 
@@ -129,6 +138,11 @@ class RunRecord:
     estimate_error_m: np.ndarray | None = None
     margin_m: float = 0.15  # the planner's margin the tracking errors are compared with
     margin_why: str = ""  # how the agents derived it (agent.config.margin_choice_for)
+    positions: np.ndarray | None = None  # the last ground-truth positions (``ids`` order)
+    starts: np.ndarray | None = None  # the scenario's starts (None: the first sample's)
+    # a fixed drone closer than this to an agent's goal (ground truth) keeps it from there
+    block_radius_m: float = 0.75
+    stuck: StuckWatch | None = None  # drones without progress (protocol.progress)
 
     def margin_warning(self) -> str | None:
         """The warning line when the realised tracking errors exceed the planner's margin
@@ -139,6 +153,72 @@ class RunRecord:
                               self.ids)
 
 
+def blocking_radius(r_plan: float, margin: float, tilt_deg: float, tolerance: float) -> float:
+    """How close [m] to an agent's goal a fixed drone (ground truth) may keep the agent from
+    it: the planner's radius ``r_plan`` plus one ``margin`` (the gap between the truth and
+    the position the agent holds the obstacle at), widened by the faces' tilt, plus the
+    arrival ``tolerance``."""
+    return (r_plan + margin) / math.cos(math.radians(tilt_deg)) + tolerance
+
+
+def blocker_state(rec: RunRecord, aid: str) -> str:
+    """``"lost"`` or ``"landed"``: agent ``aid`` by the coordinator's own view (its liveliness,
+    its vehicle's loss, its own ``landed`` status), else ``""`` (it is live and flying)."""
+    st = rec.agents.get(aid)
+    if st is None:
+        return ""
+    return "lost" if st.lost else "landed" if st.landed else ""
+
+
+def blocker_distance(rec: RunRecord, aid: str) -> float | None:
+    """Ground-truth distance [m] of the blocker agent ``aid`` names from ``aid``'s goal, or
+    None (no blocker named, or no truth yet)."""
+    blocker = rec.agents[aid].blocked_by
+    if not blocker or blocker not in rec.ids or rec.positions is None:
+        return None
+    i, j = rec.ids.index(aid), rec.ids.index(blocker)
+    return float(np.linalg.norm(np.asarray(rec.positions)[j] - np.asarray(rec.goals)[i]))
+
+
+def blocker_of(rec: RunRecord, aid: str) -> str:
+    """The drone that keeps live agent ``aid`` from its goal by the coordinator's view, or
+    ``""``: the agent reports it (:attr:`AgentStats.reports_blocked`), the coordinator holds
+    it lost or landed (:func:`blocker_state`), and its true position is within
+    :attr:`RunRecord.block_radius_m` of the goal. What the agent believes of a neighbour
+    alone is never enough: a live blocker, or one far from the goal, blocks nothing."""
+    st = rec.agents[aid]
+    if not st.reports_blocked or not blocker_state(rec, st.blocked_by):
+        return ""
+    d = blocker_distance(rec, aid)
+    return st.blocked_by if d is not None and d <= rec.block_radius_m else ""
+
+
+def settled(rec: RunRecord, aid: str) -> bool:
+    """Agent ``aid`` arrived (ground truth), is lost, or is blocked (:func:`blocker_of`)."""
+    st = rec.agents[aid]
+    return st.arrival_time_s is not None or st.lost or bool(blocker_of(rec, aid))
+
+
+def blocked_note(rec: RunRecord) -> str:
+    """``"; a2 blocked by a0 (lost, 0.21 m from its goal)"`` for every blocked agent, and
+    ``"; a3 not arrived (reports blocked by a5: live, 1.40 m from its goal)"`` for every
+    live agent whose claim the coordinator does not share; ``""`` when there are none."""
+    parts = []
+    for aid in rec.ids:
+        st = rec.agents[aid]
+        if not st.reports_blocked:
+            continue
+        d = blocker_distance(rec, aid)
+        where = "no truth" if d is None else f"{d:.2f} m from its goal"
+        state = blocker_state(rec, st.blocked_by) or "live"
+        if blocker_of(rec, aid):
+            parts.append(f"{aid} blocked by {st.blocked_by} ({state}, {where})")
+        else:
+            parts.append(f"{aid} not arrived (reports blocked by {st.blocked_by}: {state}, "
+                         f"{where})")
+    return "".join(f"; {p}" for p in parts)
+
+
 def _stats(xs: list[float]) -> tuple[float | None, float | None]:
     if not xs:
         return None, None
@@ -146,10 +226,19 @@ def _stats(xs: list[float]) -> tuple[float | None, float | None]:
     return float(a.mean()), float(np.percentile(a, 99))
 
 
-def _agent_row(rec: RunRecord, i: int, aid: str) -> dict[str, Any]:
+def flight_efficiency(rec: RunRecord) -> dict[str, Any]:
+    """:func:`protocol.efficiency.efficiency` of the run's ground-truth trajectory."""
+    traj = np.asarray(rec.trajectory, dtype=float).reshape(-1, len(rec.ids), 3)
+    starts = rec.starts if rec.starts is not None else (traj[0] if len(traj) else rec.goals)
+    return efficiency(traj, starts, rec.goals, rec.ids)
+
+
+def _agent_row(rec: RunRecord, i: int, aid: str, eff: dict[str, Any]) -> dict[str, Any]:
     """One agent's entry in the report (``per_agent``)."""
     st = rec.agents[aid]
     mean, p99 = _stats(st.qp_ms)
+    blocker = blocker_of(rec, aid)
+    d_blocker = blocker_distance(rec, aid) if st.reports_blocked else None
     return {
         "id": aid,
         "arrived": st.arrival_time_s is not None,
@@ -158,8 +247,12 @@ def _agent_row(rec: RunRecord, i: int, aid: str) -> dict[str, Any]:
         "lost_at_s": st.lost_at_s,
         "revived_by_datagrams": st.revived,
         "joined_at_s": st.joined_at_s,
-        "blocked": st.blocked,
-        "blocked_by": st.blocked_by if st.blocked else "",
+        "blocked": bool(blocker),
+        "blocked_by": blocker,  # by the coordinator's view (blocker_of)
+        "blocker_state": blocker_state(rec, blocker) if blocker else "",
+        # what its telemetry claimed (not arrived), and that blocker's true distance [m]
+        "reported_blocked_by": st.blocked_by if st.reports_blocked else "",
+        "blocker_goal_distance_m": None if d_blocker is None else round(d_blocker, 3),
         "qp_ms_mean": mean,
         "qp_ms_p99": p99,
         "periods": st.periods + st.missed_periods,
@@ -173,6 +266,7 @@ def _agent_row(rec: RunRecord, i: int, aid: str) -> dict[str, Any]:
         "failsafe": aid in rec.failsafe_seen,
         "failsafe_brakes": st.failsafe_brakes,
         "failsafe_at_s": list(st.failsafe_at_s),
+        **per_agent_efficiency(eff, i),
         **(per_agent_errors(rec.tracking_error_m, rec.estimate_error_m, i)
            if rec.tracking_error_m is not None and rec.estimate_error_m is not None
            else {}),
@@ -180,9 +274,11 @@ def _agent_row(rec: RunRecord, i: int, aid: str) -> dict[str, Any]:
 
 
 def build_report(rec: RunRecord) -> dict[str, Any]:
-    """The JSON run report. ``success``: the run ended before its duration with every live,
-    unblocked agent arrived (ground truth) and zero violations of r_min."""
-    per_agent = [_agent_row(rec, i, aid) for i, aid in enumerate(rec.ids)]
+    """The JSON run report. ``success``: the run ended before its duration with every agent
+    arrived (ground truth), lost, or blocked by a lost or landed drone on its goal by the
+    coordinator's view (:func:`blocker_of`), and zero violations of r_min."""
+    eff = flight_efficiency(rec)
+    per_agent = [_agent_row(rec, i, aid, eff) for i, aid in enumerate(rec.ids)]
     all_qp = [q for aid in rec.ids for q in rec.agents[aid].qp_ms]
     arrived = sum(p["arrived"] for p in per_agent)
     lost = [p["id"] for p in per_agent if p["lost"]]
@@ -191,7 +287,8 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
     periods = sum(p["periods"] for p in per_agent)
     missed = sum(p["missed_periods"] for p in per_agent)
     success = (rec.termination_time_s is not None and rec.violations == 0
-               and rec.truth_count > 0 and arrived > 0)
+               and rec.truth_count > 0 and arrived > 0
+               and all(settled(rec, aid) for aid in rec.ids))
     return {
         "scenario": rec.scenario,
         "success": bool(success),
@@ -210,6 +307,8 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
         "deadlocks_resolved": sum(p["deadlocks"] for p in per_agent),
         "lost": lost,
         "blocked": blocked,
+        "blocked_by": {p["id"]: p["blocked_by"] for p in per_agent if p["blocked"]},
+        "stuck": [] if rec.stuck is None else [dict(e) for e in rec.stuck.episodes],
         "periods": periods,
         "missed_periods": missed,
         "missed_periods_pct": 100.0 * missed / periods if periods else None,
@@ -225,6 +324,7 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
         "margin_m": rec.margin_m,
         "margin_why": rec.margin_why,
         "margin_warning": rec.margin_warning(),
+        **swarm_efficiency(eff),
         "ids": list(rec.ids),
         "goals": np.asarray(rec.goals).round(6).tolist(),
         "trajectory_10hz": rec.trajectory,
@@ -232,8 +332,8 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
 
 
 def done(rec: RunRecord, now_s: float | None = None, lost_grace_s: float = 0.0) -> bool:
-    """Every agent has arrived, or is lost, or is blocked by a lost one (and at least one
-    agent arrived).
+    """Every agent has arrived, or is lost, or is blocked by a lost or landed drone on its
+    goal by the coordinator's view (:func:`settled`), and at least one agent arrived.
 
     An agent whose liveliness vanished less than ``lost_grace_s`` before ``now_s`` [s since
     the start] is not settled yet: a lease that expired in a stall of a lossy link comes back
@@ -245,4 +345,4 @@ def done(rec: RunRecord, now_s: float | None = None, lost_grace_s: float = 0.0) 
             and now_s - s.lost_at_s < lost_grace_s for s in sts):
         return False
     return any(s.arrival_time_s is not None for s in sts) and all(
-        s.arrival_time_s is not None or s.lost or s.blocked for s in sts)
+        settled(rec, a) for a in rec.ids)

@@ -19,10 +19,18 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from agent.config import margin_choice_for, planner_config_for
-from coordinator.report import AgentStats, RunRecord, build_report, done
+from coordinator.report import (
+    AgentStats,
+    RunRecord,
+    blocked_note,
+    blocking_radius,
+    build_report,
+    done,
+)
 from protocol.clock import from_ns
 from protocol.codec import DropCounter
 from protocol.messages import NO_PAIR_M, Mission, Phase, Plan, Telemetry, Truth
+from protocol.progress import StuckWatch, stuck_status, stuck_text
 from protocol.scenario import Scenario
 
 if TYPE_CHECKING:
@@ -82,12 +90,17 @@ class RunMachine:
         self.goal_changes: list[tuple[str, list[float], str]] = []
         self.lock = threading.Lock()
         self.missions_wanted = threading.Event()  # publish the missions now (goal, join)
+        planner = planner_config_for(scenario)
         self.rec = RunRecord(
             scenario=scenario.name, ids=self.ids, goals=self.goals, r_min=scenario.r_min,
             agents={a: AgentStats(a) for a in self.ids},
             duration_s=cfg.duration_s if cfg.duration_s is not None else scenario.duration,
-            margin_m=planner_config_for(scenario).margin,
-            margin_why=margin_choice_for(scenario).why)
+            margin_m=planner.margin, margin_why=margin_choice_for(scenario).why,
+            starts=np.array(scenario.starts(), dtype=float),
+            block_radius_m=blocking_radius(planner.r_plan, planner.margin, planner.tilt_deg,
+                                           scenario.goal_tolerance),
+            stuck=StuckWatch(self.ids, scenario.goal_tolerance, 2.0 * planner.r_plan,
+                             (scenario.bounds_min, scenario.bounds_max)))
         self.sim_alive = False
         self.phase = Phase.WAITING
         self.lost_wall: dict[str, float] = {}  # agent -> when its liveliness vanished [s]
@@ -270,6 +283,7 @@ class RunMachine:
             if rec.min_pair == ("", "") or d[i, j] <= rec.min_distance_m + 1e-3:
                 rec.min_pair = (self.ids[min(i, j)], self.ids[max(i, j)])
         with self.lock:
+            rec.positions = p
             dist_goal = np.linalg.norm(p - self.goals, axis=1)
             for n, aid in enumerate(self.ids):
                 st = rec.agents[aid]
@@ -279,6 +293,29 @@ class RunMachine:
                 if fs and st.lost:  # the sim holds a dead agent's drone
                     rec.failsafe_seen.add(aid)
                 st.note_failsafe(fs, t)
+            began = self._watch_progress(t, p)
+        for ep in began:
+            self.out(stuck_text(ep))
+
+    def _watch_progress(self, t: float, p: np.ndarray) -> list[dict[str, Any]]:
+        """Feed the truth at flight time ``t`` [s] to the stuck drones' watch (the live
+        agents' drones); the episodes that began now, with what each agent last said."""
+        assert self.rec.stuck is not None
+        agents = [self.rec.agents[a] for a in self.ids]
+
+        def said(i: int) -> dict[str, Any]:
+            st = agents[i]
+            return {"status": st.status, "conflicts": st.conflicts, "blocked_by": st.blocked_by}
+
+        return self.rec.stuck.update(t, p, self.goals, [not st.lost for st in agents], said)
+
+    def status_message(self) -> str:
+        """The run status's message: the run's own once it has one, else the drones stuck
+        now (:func:`protocol.progress.stuck_status`)."""
+        with self.lock:
+            if self.rec.message or self.rec.stuck is None:
+                return self.rec.message
+            return stuck_status(self.rec.stuck.stuck_now())
 
     # ------------------------------------------------------------------ ticks
     def begin(self, now: float) -> None:
@@ -360,13 +397,17 @@ class RunMachine:
         rec.elapsed_s = now - rec.started_at
         with self.lock:
             finished = done(rec, rec.elapsed_s, self.cfg.lost_grace_s)
+            ended = finished or rec.elapsed_s > rec.duration_s
+            note = blocked_note(rec) if ended else ""
+            if ended and not finished and rec.stuck is not None and rec.stuck.stuck_now():
+                note += "; " + stuck_status(rec.stuck.stuck_now())
         if finished:
             rec.termination_time_s = max(s.arrival_time_s or 0.0 for s in rec.agents.values())
-            rec.message = "all live, unblocked agents arrived"
+            rec.message = "all live, unblocked agents arrived" + note
             self.phase = Phase.DONE
             return True
-        if rec.elapsed_s > rec.duration_s:
-            rec.message = f"duration of {rec.duration_s:.0f} s ran out"
+        if ended:
+            rec.message = f"duration of {rec.duration_s:.0f} s ran out" + note
             self.phase = Phase.FAILED
             return True
         if now >= self._next_line and not self.cfg.quiet:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from protocol.progress import STUCK_AFTER_S
+
 # The paper's Table 2 (Matlab + CasADi), for comparison in the summary.
 PAPER_TABLE2 = {
     "paper-4": {"termination_time_s": 7.0, "min_distance_m": 0.459, "qp_ms_mean": 13.9},
@@ -31,6 +33,11 @@ def summary_table(report: dict[str, Any]) -> str:
     add(f"min distance [m] (r_min {r_min})", _f(report.get("min_distance_m"), ".3f"),
         _f(paper and paper["min_distance_m"], ".3f"))
     add("violations of r_min", str(report["violations"]), "")
+    if report.get("path_ratio") is not None:  # from the ground-truth trajectories
+        add("path / straight line (total, worst)", f"{report['path_ratio']:.3f} "
+            f"({report['path_ratio_worst']} {_f(report.get('path_ratio_max'), '.3f')})", "")
+        add("altitude excursion max [m]", _f(report.get("altitude_excursion_m"), ".3f"), "")
+        add("squared jerk integral [m^2/s^5]", _f(report.get("jerk_sq_integral"), ".1f"), "")
     add("QP solve mean [ms]", _f(report.get("qp_ms_mean"), ".3f"),
         _f(paper and paper["qp_ms_mean"], ".1f"))
     add("QP solve p99 [ms]", _f(report.get("qp_ms_p99"), ".3f"), "")
@@ -40,6 +47,8 @@ def summary_table(report: dict[str, Any]) -> str:
         e = report.get(key)  # the worst drone's (the plant's figures)
         if e is not None:
             add(label, f"{e['p99']:.3f} / {e['max']:.3f}", "")
+    if "stuck" in report:  # drones that made no progress toward their goals for a while
+        add(f"stuck (no progress {STUCK_AFTER_S:g} s)", stuck_summary(report["stuck"]), "")
     if "deadlocks_resolved" in report:  # stalls detected, each starting an escape
         add("deadlock escapes", str(report["deadlocks_resolved"]), "")
     if "failsafe_brakes" in report:  # swarm up: the sim braked a live agent's drone
@@ -68,3 +77,13 @@ def failsafe_times(report: dict[str, Any], most: int = 5) -> str:
         return ""
     shown = ", ".join(f"{aid} at {t:.1f} s" for t, aid in times[:most])
     return f"; {shown}{', ...' if len(times) > most else ''}"
+
+
+def stuck_summary(episodes: list[dict[str, Any]], most: int = 3) -> str:
+    """``"2: a3 4.2 s 0.16 m from goal, a7 9.0 s ..."``: how many stuck episodes, and the
+    first ``most`` (who, since when, how far from its goal), or ``"0"``."""
+    if not episodes:
+        return "0"
+    shown = ", ".join(f"{e['id']} {e['since_s']:.1f} s {e['goal_distance_m']:.2f} m from goal"
+                      for e in episodes[:most])
+    return f"{len(episodes)}: {shown}{' ...' if len(episodes) > most else ''}"

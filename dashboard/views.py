@@ -13,6 +13,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial.distance import cdist
 
+from protocol.progress import parse_stuck_status
+
 __all__ = ["MAX_PAIR_ALERTS", "QP_BUCKETS_MS", "alerts", "closest_pair", "metrics_text"]
 
 QP_BUCKETS_MS = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0)
@@ -86,7 +88,7 @@ def metrics_text(snap: dict[str, Any], hist: dict[str, tuple[list[int], float, i
            [("", int(snap["connected"]))])
     metric("swarm_alerts", "gauge", "active alerts, by kind",
            [(f'{{kind="{k}"}}', sum(al["kind"] == k for al in snap["alerts"]))
-            for k in ("too_close", "lost", "stale")])
+            for k in ("too_close", "lost", "stale", "stuck")])
     return "\n".join(out) + "\n"
 
 
@@ -121,9 +123,11 @@ def _distances(pts: list[tuple[str, Any]]) -> np.ndarray:
 
 
 def alerts(agents: list[dict[str, Any]], r_min: float | None,
-           stale_after_s: float) -> list[dict[str, Any]]:
+           stale_after_s: float, status: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """Pairs closer than ``r_min`` (closest first, at most :data:`MAX_PAIR_ALERTS`), lost
-    agents, and alive agents whose plan is older than ``stale_after_s``."""
+    agents, alive agents whose plan is older than ``stale_after_s``, and the drones the
+    coordinator's run ``status`` names stuck while flying (no progress toward their goals,
+    :func:`protocol.progress.stuck_status`)."""
     out: list[dict[str, Any]] = []
     if r_min is not None:
         pts = [(a["id"], a["position_m"]) for a in agents
@@ -150,4 +154,7 @@ def alerts(agents: list[dict[str, Any]], r_min: float | None,
         elif a["alive"] and a["plan_age_s"] is not None and a["plan_age_s"] > stale_after_s:
             out.append({"kind": "stale", "agents": [a["id"]],
                         "text": f"{a['id']}: plan is {a['plan_age_s']:.1f} s old"})
+    if status is not None and status.get("phase") == "flying":
+        for aid, text in parse_stuck_status(str(status.get("message") or "")):
+            out.append({"kind": "stuck", "agents": [aid], "text": text})
     return out

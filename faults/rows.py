@@ -82,6 +82,17 @@ def max_gap(arrivals: dict[str, list[float]], agent: str, t_from: float,
     return float(np.max(np.diff(xs)))
 
 
+def _settled(agent: dict[str, Any], lost: list[str]) -> bool:
+    """A report's agent entry is done with: lost, arrived (ground truth), or blocked by a
+    drone the coordinator holds lost or landed (``blocker_state``; a lost one also among
+    the report's ``lost``). An agent's own claim (``reported_blocked_by``) is not enough."""
+    if agent.get("lost") or agent.get("arrived"):
+        return True
+    blocker, state = agent.get("blocked_by") or "", agent.get("blocker_state") or ""
+    return bool(agent.get("blocked") and blocker and (
+        (state == "lost" and blocker in lost) or state == "landed"))
+
+
 def build_row(scenario: str, fault: str, n: int, r_min: float,
               report: dict[str, Any] | None, arrivals: dict[str, list[float]],
               events: dict[str, float], victims: list[str], error: str | None,
@@ -109,12 +120,8 @@ def build_row(scenario: str, fault: str, n: int, r_min: float,
     if dmin is None or not report.get("periods"):
         error = error or "no ground truth or no telemetry in the report (sim or agents down)"
     safe = viol == 0 and dmin is not None and dmin >= r_min
-    live_ids = [a["id"] for a in per if not a.get("lost")]
-    # complete: nobody but the killed agents was lost, and every live agent arrived (or is
-    # blocked by a dead drone on its goal)
     expected_live = n - (len(victims) if ALL_FAULTS[fault].action == "kill" else 0)
-    complete = live >= expected_live and all(
-        a.get("arrived") or a.get("blocked") for a in per if a["id"] in live_ids)
+    complete = live >= expected_live and all(_settled(a, lost) for a in per)
     row.update(
         live_agents=live,
         arrived=arrived,
@@ -174,10 +181,12 @@ def _recovery(fault: str, arrivals: dict[str, list[float]], events: dict[str, fl
 
 
 def verdict(row: dict[str, Any]) -> str:
-    """``ok`` (safe and every live agent arrived or is blocked), ``safe, incomplete``,
+    """``ok`` (safe, and ``complete``: every live agent arrived or is blocked by a lost or
+    landed drone by the coordinator's view, and the report says ``success``),
+    ``safe, incomplete``,
     ``UNSAFE`` or ``ERROR`` (the case did not run: no report, no ground truth)."""
     if row.get("violations") is None or row.get("error"):
         return "ERROR"
     if not row.get("safe"):
         return "UNSAFE"
-    return "ok" if row.get("complete") else "safe, incomplete"
+    return "ok" if row.get("complete") and row.get("success") else "safe, incomplete"

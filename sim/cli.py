@@ -10,6 +10,7 @@ from coordinator.summary import summary_table
 from protocol.commandline import parser as commandline_parser
 from protocol.commandline import setup_logging
 from protocol.files import write_json_atomic
+from protocol.progress import stuck_text
 from protocol.scenario import ScenarioError, resolve_scenario
 from sim.fast import simulate
 from sim.plant_config import add_plant_arguments, plant_config_for, plant_overrides
@@ -89,6 +90,8 @@ def run_simulate(args: argparse.Namespace) -> int:
     report = result.report()
     report["network"] = scenario.to_dict()["network"]
     print(summary_table(report))
+    for ep in report["stuck"]:
+        print(stuck_text(ep))
     print(f"margin {result.margin_m:.3f} m: {result.margin_why}")
     warning = result.margin_warning()
     if warning:

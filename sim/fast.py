@@ -25,8 +25,10 @@ from agent.config import margin_choice_for
 from agent.neighbours import NeighbourPlan
 from agent.qp import QpTemplates
 from agent.runtime import AgentRuntime, StepReport, runtime_config_for
+from protocol.efficiency import efficiency, per_agent_efficiency, swarm_efficiency
 from protocol.error_figures import ErrorStats, margin_warning, per_agent_errors, swarm_errors
 from protocol.messages import PlanStatus
+from protocol.progress import StuckWatch
 from protocol.scenario import Scenario
 from sim.network import SimNetwork, SimTransport, mission_for
 from sim.plant import Plant, PlantConfig, min_pair_distance
@@ -71,6 +73,10 @@ class SimResult:
     estimate_error_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
     margin_m: float = 0.15  # the planner's margin the errors are compared with
     margin_why: str = ""  # how the agents derived it (agent.config.margin_choice_for)
+    # path ratio, altitude excursion, squared jerk (protocol.efficiency.efficiency)
+    efficiency: dict[str, Any] = field(default_factory=dict, repr=False)
+    # drones that made no progress toward their goals (protocol.progress.StuckWatch)
+    stuck: list[dict[str, Any]] = field(default_factory=list)
 
     def margin_warning(self) -> str | None:
         """The warning line when the realised tracking errors exceed the planner's margin
@@ -106,6 +112,8 @@ class SimResult:
             **swarm_errors(self.tracking_error_m, self.estimate_error_m),
             "margin_m": self.margin_m,
             "margin_why": self.margin_why,
+            **swarm_efficiency(self.efficiency),
+            "stuck": [dict(e) for e in self.stuck],
             **({"failsafe_brakes": self.failsafe_brakes,
                 "stalls": {k: list(v) for k, v in self.stalls.items()}} if self.stalls else {}),
         }
@@ -146,8 +154,11 @@ def simulate(
     fleet = _Fleet(scenario, plant, net, clock, plant_dt,
                    planner_overrides=planner_overrides or {}, stale_after_s=stale_after_s)
     schedule = _Schedule(scenario.n, fleet.sub, stagger, stalled)
-    truth = _GroundTruth(scenario, plant_dt, settle_s)
     stats = _AgentStats(scenario.n)
+    truth = _GroundTruth(scenario, plant_dt, settle_s,
+                         StuckWatch(fleet.ids, scenario.goal_tolerance,
+                                    2.0 * fleet.runtimes[0].config.planner.r_plan,
+                                    (scenario.bounds_min, scenario.bounds_max)), stats.said)
     ts = 0.0
     for m in range(int(np.ceil(scenario.duration / plant_dt))):
         ts = clock.now = m * plant_dt
@@ -260,24 +271,34 @@ class _AgentStats:
         self.max_slack = 0.0
         self.fallbacks = [0] * n
         self.brakes = [0] * n
+        self.status = [""] * n  # each agent's last status, and its conflicts then
+        self.conflicts = [0] * n
 
     def add(self, i: int, report: StepReport | None) -> None:
         if report is None:
             return
         res = report.result
+        self.status[i], self.conflicts[i] = str(res.status), int(res.conflicts)
         self.qp_ms[i].append(res.qp_ms)
         self.step_ms[i].append(res.step_ms)
         self.max_slack = max(self.max_slack, res.slack_max)
         self.fallbacks[i] += res.status is PlanStatus.FALLBACK
         self.brakes[i] += res.status is PlanStatus.BRAKE
 
+    def said(self, i: int) -> dict[str, Any]:
+        """Agent ``i``'s last status and conflicts (for a stuck episode)."""
+        return {"status": self.status[i], "conflicts": self.conflicts[i]}
+
 
 class _GroundTruth:
     """The outcome measured on the plant at every plant step of ``plant_dt`` [s]: the
     closest pair, steps closer than ``r_min``, arrivals, termination, the failsafe's brakes
-    and the positions at 10 Hz; the run ends ``settle_s`` [s] after termination."""
+    and the positions at 10 Hz (fed to ``stuck``, with the agents' own words from
+    ``said``); the run ends ``settle_s`` [s] after termination."""
 
-    def __init__(self, scenario: Scenario, plant_dt: float, settle_s: float) -> None:
+    def __init__(self, scenario: Scenario, plant_dt: float, settle_s: float,
+                 stuck: StuckWatch, said: Callable[[int], dict[str, Any]]) -> None:
+        self.stuck, self.said = stuck, said
         n = scenario.n
         self.goals = scenario.goals()
         self.r_min, self.tolerance = scenario.r_min, scenario.goal_tolerance
@@ -316,6 +337,7 @@ class _GroundTruth:
                 self.end_step = m + int(np.ceil(self.settle_s / self.plant_dt))
         if m % self._traj_every == self._traj_every - 1:
             self.traj.append(plant.positions.copy())
+            self.stuck.update(ts + self.plant_dt, self.traj[-1], self.goals, context=self.said)
 
     def n_arrived(self) -> int:
         return sum(a is not None for a in self.arrived_at)
@@ -338,8 +360,12 @@ def _result(scenario: Scenario, fleet: _Fleet, truth: _GroundTruth, stats: _Agen
         for i in range(n)
     ]
     tracking, estimate = truth.tracking.figures(), truth.estimate.figures()
+    starts = scenario.starts()
+    flown = np.concatenate([starts[None], np.asarray(truth.traj).reshape(-1, n, 3)])
+    eff = efficiency(flown, starts, truth.goals, ids)  # from rest at the starts at t = 0
     for i, entry in enumerate(per_agent):
         entry.update(per_agent_errors(tracking, estimate, i))
+        entry.update(per_agent_efficiency(eff, i))
     a, b = truth.min_pair
     return SimResult(
         scenario=scenario.name, agents=n,
@@ -358,4 +384,5 @@ def _result(scenario: Scenario, fleet: _Fleet, truth: _GroundTruth, stats: _Agen
         stalls={ids[i]: interval for i, interval in stalled.items()},
         tracking_error_m=tracking, estimate_error_m=estimate,
         margin_m=fleet.runtimes[0].config.planner.margin, margin_why=fleet.margin.why,
+        efficiency=eff, stuck=list(truth.stuck.episodes),
     )

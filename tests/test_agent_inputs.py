@@ -327,7 +327,7 @@ def test_every_rogue_message_is_refused_by_the_agent_and_it_flies_on() -> None:
 def _telemetry(seq: int, missed: int) -> SimpleNamespace:
     return SimpleNamespace(seq=seq, missed_periods=missed, deadlocks=0, qp_ms=1.0,
                            slack_max=0.0, oldest_plan_age_s=0.1, invalid_dropped=0,
-                           status="ok", blocked_by="", arrived=False)
+                           status="ok", blocked_by="", arrived=False, conflicts=0)
 
 
 def test_the_coordinator_counts_periods_across_an_agent_restart() -> None:

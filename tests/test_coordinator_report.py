@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from coordinator.report import AgentStats, RunRecord, build_report, done
+from coordinator.report import AgentStats, RunRecord, blocker_of, build_report, done
 from coordinator.summary import failsafe_times
 
 
@@ -33,7 +34,8 @@ def test_a_freshly_lost_agent_is_waited_for_until_the_grace_ends() -> None:
     lost.alive, lost.lost_at_s = False, 8.0
     blocked = rec.agents["a2"]
     blocked.blocked_by = "a1"
-    assert lost.lost and blocked.blocked
+    rec.positions = np.zeros((3, 3))  # the lost drone hovers on a2's goal (ground truth)
+    assert lost.lost and blocker_of(rec, "a2") == "a1"
     assert not done(rec, 8.5, 5.0)
     assert not done(rec, 12.9, 5.0)
     assert done(rec, 13.0, 5.0)
@@ -70,7 +72,7 @@ def test_missed_periods_count_the_flight_only_and_survive_lost_telemetry() -> No
     def tel(seq: int, missed: int) -> SimpleNamespace:
         return SimpleNamespace(seq=seq, missed_periods=missed, qp_ms=0.1, slack_max=0.0,
                                oldest_plan_age_s=0.2, invalid_dropped=0, status="ok",
-                               blocked_by="", arrived=False, deadlocks=0)
+                               blocked_by="", arrived=False, deadlocks=0, conflicts=0)
 
     st.add(tel(40, 7))  # 7 missed while starting up, before the flight
     for seq in range(41, 140, 3):  # two thirds of the telemetry lost
@@ -130,3 +132,77 @@ def test_the_run_report_has_the_fast_simulators_keys() -> None:
     assert sim_keys - SIM_ONLY_KEYS <= set(report), sorted(sim_keys - set(report))
     assert report["deadlocks_resolved"] == 3
     assert [a["deadlocks"] for a in report["per_agent"]] == [3, 0]
+
+
+def _blocked_run() -> RunRecord:
+    """a0 and a1 arrived; a2 (goal at the origin) reports a1 blocking it; a1 sits 0.2 m
+    from a2's goal (ground truth)."""
+    rec = _record()
+    rec.goals[:2] = [[2.0, 0.0, 1.0], [0.2, 0.0, 0.0]]
+    rec.positions = rec.goals.copy()
+    rec.agents["a0"].arrival_time_s, rec.agents["a1"].arrival_time_s = 5.0, 6.0
+    rec.agents["a2"].blocked_by = "a1"
+    rec.truth_count, rec.termination_time_s = 40, 6.0
+    return rec
+
+
+def test_a_blocker_live_by_the_coordinators_view_fails_the_run() -> None:
+    """a2 holds a1 as a fixed obstacle, but a1 is live and flying by the coordinator's
+    view: the agent's belief settles nothing, the run goes on and does not succeed."""
+    rec = _blocked_run()
+    assert not done(rec, 30.0, 0.0)
+    rep = build_report(rec)
+    a2 = rep["per_agent"][2]
+    assert rep["success"] is False and rep["blocked"] == [] and rep["blocked_by"] == {}
+    assert (a2["blocked"], a2["blocked_by"], a2["reported_blocked_by"]) == (False, "", "a1")
+    assert a2["blocker_goal_distance_m"] == 0.2
+    from coordinator.report import blocked_note
+    assert blocked_note(rec) == ("; a2 not arrived (reports blocked by a1: live, 0.20 m from "
+                                 "its goal)")
+
+
+def test_a_blocker_lost_by_the_coordinators_view_settles_the_agent_and_is_named() -> None:
+    """a1's liveliness vanished while it hovers 0.2 m from a2's goal: a2 is blocked by it,
+    the run is done and a success, and the report names a1. The same lost drone 1.5 m
+    from the goal (by the truth) blocks nothing, whatever a2 believes."""
+    rec = _blocked_run()
+    rec.agents["a1"].alive, rec.agents["a1"].lost_at_s = False, 7.0
+    assert done(rec, 30.0, 0.0)
+    rep = build_report(rec)
+    a2 = rep["per_agent"][2]
+    assert rep["success"] is True and rep["blocked"] == ["a2"]
+    assert rep["blocked_by"] == {"a2": "a1"} and rep["lost"] == ["a1"]
+    assert (a2["blocked"], a2["blocked_by"], a2["blocker_state"]) == (True, "a1", "lost")
+    rec.positions[1] = [1.5, 0.0, 0.0]
+    assert not done(rec, 30.0, 0.0) and build_report(rec)["success"] is False
+    # a landed blocker (its own status) on the goal settles it too
+    rec.positions[1] = [0.2, 0.0, 0.0]
+    rec.agents["a1"].alive, rec.agents["a1"].seen = True, True
+    rec.agents["a1"].lost_at_s = None
+    assert not done(rec, 30.0, 0.0)
+    rec.agents["a1"].landed = True
+    assert done(rec, 30.0, 0.0) and build_report(rec)["per_agent"][2]["blocker_state"] == "landed"
+
+
+def test_the_report_and_the_summary_carry_the_flights_efficiency() -> None:
+    """From the coordinator's 10 Hz ground truth: a0 flies 1 m straight, a1 1 m with one
+    sample 0.5 m up at the midpoint (path 0.8 + 2 hypot(0.1, 0.5) = 1.82 m): worst a1 at
+    1.82, total (1 + 1.82) / 2, excursion 0.5 m; the summary table prints them."""
+    from coordinator.summary import summary_table
+
+    rec = _record(2)
+    rec.starts = np.array([[0.0, 0.0, 1.0], [0.0, 2.0, 1.0]])
+    rec.goals = rec.starts + [1.0, 0.0, 0.0]
+    xs = np.linspace(0.0, 1.0, 11)
+    for k, x in enumerate(xs):
+        up = 0.5 if k == 5 else 0.0
+        rec.trajectory.append([[x, 0.0, 1.0], [x, 2.0, 1.0 + up]])
+    rep = build_report(rec)
+    a1 = 0.8 + 2 * np.hypot(0.1, 0.5)
+    assert rep["path_ratio_worst"] == "a1" and rep["path_ratio_max"] == pytest.approx(a1, abs=1e-4)
+    assert rep["path_ratio"] == pytest.approx((1.0 + a1) / 2, abs=1e-4)
+    assert rep["altitude_excursion_m"] == 0.5
+    assert rep["per_agent"][0]["path_ratio"] == 1.0
+    assert rep["per_agent"][1]["altitude_excursion_m"] == 0.5
+    table = summary_table(rep)
+    assert "path / straight line (total, worst)" in table and "altitude excursion max [m]" in table

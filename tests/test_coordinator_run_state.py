@@ -192,3 +192,40 @@ def test_a_lost_agent_is_revived_by_a_plan_made_after_the_loss() -> None:
     m.revive(plan(clock() + 0.1))
     assert not m.is_lost("a1") and m.rec.agents["a1"].alive and m.rec.agents["a1"].revived == 1
     assert lines[-1].startswith("a1: liveliness lost but its plans still come")
+
+
+def test_a_drone_without_progress_is_reported_live_and_in_the_report() -> None:
+    """Three drones arrive by 1 s; the fourth hovers 0.16 m beyond its goal (no drone near,
+    0.44 m from the box's x max face) and reports blocked by a neighbour it holds as a fixed obstacle, while that
+    neighbour is live: 3 s after its last progress the coordinator says so in a line and
+    in its status; the duration runs out, the run fails naming it and its claim."""
+    m, clock, lines = machine(ready_timeout_s=0.0, duration_s=8.0)
+    fly(m, clock)
+    t0 = clock()
+    goals = SC.goals()
+    held = goals.copy()
+    held[3] += [0.16, 0.0, 0.0]
+    m.take_telemetry(Telemetry(
+        sender="a3", seq=5, stamp_ns=1, qp_ms=0.2, step_ms=1.0, status="ok", slack_max=0.0,
+        conflicts=1, neighbours=3, oldest_plan_age_s=0.2, missed_periods=0,
+        invalid_dropped=0, arrived=False, goal_m=goals[3], blocked_by="a1"))
+    for k in range(1, 90):  # 10 Hz truths for 8.9 s
+        clock.t = t0 + 0.1 * k
+        m.take_truth(truth(k, clock(), held if k >= 10 else SC.starts()))
+        if m.step(clock()).ended:
+            break
+    assert m.phase == Phase.FAILED
+    stuck_lines = [s for s in lines if "stuck since" in s]
+    assert stuck_lines == [f"a3 stuck since 1.0 s at {held[3].round(3).tolist()}, 0.16 m "
+                           "from its goal; box x max; reports blocked by a1; status ok, "
+                           "1 conflicts"]
+    report = m.report()
+    (ep,) = report["stuck"]
+    assert (ep["id"], ep["since_s"], ep["detected_s"], ep["until_s"]) == ("a3", 1.0, 4.0, None)
+    assert ep["goal_distance_m"] == 0.16 and ep["blocked_by"] == "a1"
+    assert not report["success"] and report["blocked"] == []
+    assert m.rec.message.startswith("duration of 8 s ran out; a3 not arrived (reports blocked "
+                                    "by a1: live, ")
+    assert m.rec.message.endswith("; stuck: a3 since 1.0 s (0.16 m from its goal)")
+    m.rec.message = ""  # while it flew, the status named it
+    assert m.status_message() == "stuck: a3 since 1.0 s (0.16 m from its goal)"

@@ -169,7 +169,15 @@ def test_arming_refused_exits_with_the_reason_and_others_fly(tmp_path: Path) -> 
     arrived = {a["id"] for a in report["per_agent"] if a["arrived"]}
     assert {"a1", "a3"} <= arrived, report["per_agent"]
     assert "a2" not in arrived and "a2" in report["lost"]
-    assert report["success"], report["message"]
+    # a0's goal lies above a2's start: a0 holds a2 as an obstacle at that start, where its
+    # mission put it, while the truth has a2 on the ground 1 m below. The agent's belief is
+    # no verdict: unless a0 arrived, the run is not a success and says what held a0.
+    if "a0" not in arrived:
+        assert not report["success"], report["message"]
+        assert "a0" in report["message"] and "a2" in report["message"], report["message"]
+        assert any(e["id"] == "a0" for e in report["stuck"]), report["stuck"]
+    else:
+        assert report["success"], report["message"]
 
 
 def test_link_drop_midflight_drone_hovers_others_stay_safe(tmp_path: Path) -> None:
