@@ -15,8 +15,12 @@ from protocol.progress import StuckWatch
 from protocol.sequence import new_epoch
 
 MAX_FAILSAFE_TIMES = 100  # failsafe brake times kept per agent (the count goes on)
+GROUND_M = 0.1  # a drone at most this high [m] above the box's floor ...
+GROUND_SPEED_MPS = 0.1  # ... and slower than this is on the ground (ground truth)
+FLOWN_M = 0.1  # a drone this far [m] from where the flight found it has flown
 
-__all__ = ["AgentStats", "RunRecord", "blocker_of", "blocking_radius", "build_report", "done"]
+__all__ = ["AgentStats", "RunRecord", "blocker_of", "blocking_radius", "build_report", "done",
+           "fixed_near"]
 
 
 @dataclass
@@ -40,7 +44,15 @@ class AgentStats:
     brakes: int = 0
     blocked_by: str = ""  # the fixed obstacle its telemetry names (its belief, not a verdict)
     reported_arrived: bool = False
-    landed: bool = False  # its last telemetry said "landed"
+    # ground truth: its drone on the floor at rest in the last sample, and whether it ever
+    # moved FLOWN_M from where the flight's first sample found it (from there, its start)
+    grounded: bool = False
+    flown: bool = False
+    first_m: np.ndarray | None = None
+    # where the swarm holds it since it was lost: where the truth had it when the coordinator
+    # saw it lost (the agents hold a lost neighbour where its last plan put it then), or
+    # its start if it never flew (the agents hold one that never planned at its start)
+    held_m: np.ndarray | None = None
     status: str = ""  # its last telemetry's status
     conflicts: int = 0  # and the neighbours whose safety constraint was active then
     seen: bool = False  # liveliness token ever seen
@@ -82,7 +94,6 @@ class AgentStats:
         self.brakes += tel.status == "brake"
         self.blocked_by = str(tel.blocked_by)
         self.reported_arrived = bool(tel.arrived)
-        self.landed = tel.status == "landed"
         self.status, self.conflicts = str(tel.status), int(tel.conflicts)
         if tel.status == "lost":
             self.vehicle_lost = True
@@ -98,6 +109,19 @@ class AgentStats:
             if len(self.failsafe_at_s) < MAX_FAILSAFE_TIMES:
                 self.failsafe_at_s.append(round(max(0.0, t), 2))
         self.in_failsafe = failsafe
+
+    def note_truth(self, position: np.ndarray, speed: float, floor_z: float,
+                   start: np.ndarray) -> None:
+        """Its drone's ground truth in one sample of the flight: on the ground or not,
+        flown or not, and, lost, where the swarm holds it (:attr:`held_m`)."""
+        if self.first_m is None:
+            self.first_m = np.array(position, dtype=float)
+        self.flown = self.flown or bool(np.linalg.norm(position - self.first_m) >= FLOWN_M)
+        self.grounded = bool(position[2] - floor_z <= GROUND_M and speed < GROUND_SPEED_MPS)
+        if self.lost and self.held_m is None:
+            self.held_m = np.array(position if self.flown else start, dtype=float)
+        elif not self.lost:
+            self.held_m = None
 
     @property
     def lost(self) -> bool:
@@ -140,7 +164,9 @@ class RunRecord:
     margin_why: str = ""  # how the agents derived it (agent.config.margin_choice_for)
     positions: np.ndarray | None = None  # the last ground-truth positions (``ids`` order)
     starts: np.ndarray | None = None  # the scenario's starts (None: the first sample's)
-    # a fixed drone closer than this to an agent's goal (ground truth) keeps it from there
+    floor_z_m: float = 0.0  # the box's floor (a drone on it, at rest, is on the ground)
+    # a fixed drone closer than this to an agent's goal (where the truth has it, or where
+    # the swarm holds it) keeps it from there
     block_radius_m: float = 0.75
     stuck: StuckWatch | None = None  # drones without progress (protocol.progress)
 
@@ -162,35 +188,46 @@ def blocking_radius(r_plan: float, margin: float, tilt_deg: float, tolerance: fl
 
 
 def blocker_state(rec: RunRecord, aid: str) -> str:
-    """``"lost"`` or ``"landed"``: agent ``aid`` by the coordinator's own view (its liveliness,
-    its vehicle's loss, its own ``landed`` status), else ``""`` (it is live and flying)."""
+    """Agent ``aid`` by the coordinator's own view: ``"grounded"`` (its drone on the floor at
+    rest by the ground truth, never flown: it never took off), ``"landed"`` (the same after
+    it flew), ``"lost"`` (its liveliness gone, or its vehicle lost), else ``""`` (it is
+    flying, its agent live). What its agent says of itself plays no part."""
     st = rec.agents.get(aid)
     if st is None:
         return ""
-    return "lost" if st.lost else "landed" if st.landed else ""
+    if st.grounded:
+        return "landed" if st.flown else "grounded"
+    return "lost" if st.lost else ""
 
 
-def blocker_distance(rec: RunRecord, aid: str) -> float | None:
-    """Ground-truth distance [m] of the blocker agent ``aid`` names from ``aid``'s goal, or
-    None (no blocker named, or no truth yet)."""
+def blocker_distances(rec: RunRecord, aid: str) -> tuple[float | None, float | None]:
+    """The distances [m] from agent ``aid``'s goal of the blocker it names: where the ground
+    truth has it now, and where the swarm holds it (:attr:`AgentStats.held_m`, a lost
+    blocker only); None for what is not known (no blocker named, no truth yet)."""
     blocker = rec.agents[aid].blocked_by
-    if not blocker or blocker not in rec.ids or rec.positions is None:
-        return None
-    i, j = rec.ids.index(aid), rec.ids.index(blocker)
-    return float(np.linalg.norm(np.asarray(rec.positions)[j] - np.asarray(rec.goals)[i]))
+    if not blocker or blocker not in rec.ids:
+        return None, None
+    goal = np.asarray(rec.goals)[rec.ids.index(aid)]
+    truth = None
+    if rec.positions is not None:
+        truth = float(np.linalg.norm(np.asarray(rec.positions)[rec.ids.index(blocker)] - goal))
+    held_m = rec.agents[blocker].held_m
+    held = None if held_m is None else float(np.linalg.norm(held_m - goal))
+    return truth, held
 
 
 def blocker_of(rec: RunRecord, aid: str) -> str:
     """The drone that keeps live agent ``aid`` from its goal by the coordinator's view, or
     ``""``: the agent reports it (:attr:`AgentStats.reports_blocked`), the coordinator holds
-    it lost or landed (:func:`blocker_state`), and its true position is within
+    it lost, grounded or landed (:func:`blocker_state`), and its true position, or the
+    position the swarm holds it at since it was lost, is within
     :attr:`RunRecord.block_radius_m` of the goal. What the agent believes of a neighbour
-    alone is never enough: a live blocker, or one far from the goal, blocks nothing."""
+    alone is never enough: a flying blocker, or one far from the goal, blocks nothing."""
     st = rec.agents[aid]
     if not st.reports_blocked or not blocker_state(rec, st.blocked_by):
         return ""
-    d = blocker_distance(rec, aid)
-    return st.blocked_by if d is not None and d <= rec.block_radius_m else ""
+    near = [d for d in blocker_distances(rec, aid) if d is not None]
+    return st.blocked_by if near and min(near) <= rec.block_radius_m else ""
 
 
 def settled(rec: RunRecord, aid: str) -> bool:
@@ -199,18 +236,42 @@ def settled(rec: RunRecord, aid: str) -> bool:
     return st.arrival_time_s is not None or st.lost or bool(blocker_of(rec, aid))
 
 
+def fixed_near(rec: RunRecord, aid: str, position: Any, within: float) -> list[dict[str, Any]]:
+    """The drones other than ``aid`` that nobody moves by the coordinator's view (lost,
+    grounded or landed: :func:`blocker_state`) within ``within`` [m] of ``position``, where
+    the swarm holds each (:attr:`AgentStats.held_m`, else its truth), closest first:
+    ``{"id", "distance_m", "state"}``."""
+    out = []
+    for j, other in enumerate(rec.ids):
+        state = blocker_state(rec, other) if other != aid else ""
+        held = rec.agents[other].held_m
+        if not state or (held is None and rec.positions is None):
+            continue
+        where = held if held is not None else np.asarray(rec.positions)[j]
+        d = float(np.linalg.norm(np.asarray(where) - np.asarray(position)))
+        if d < within:
+            out.append({"id": other, "distance_m": round(d, 3), "state": state})
+    return sorted(out, key=lambda e: e["distance_m"])
+
+
+def _where(truth: float | None, held: float | None) -> str:
+    """``"0.21 m from its goal"``, ``"1.00 m from its goal, held 0.58 m from it"``."""
+    text = "no truth" if truth is None else f"{truth:.2f} m from its goal"
+    return text if held is None else f"{text}, held {held:.2f} m from it"
+
+
 def blocked_note(rec: RunRecord) -> str:
-    """``"; a2 blocked by a0 (lost, 0.21 m from its goal)"`` for every blocked agent, and
-    ``"; a3 not arrived (reports blocked by a5: live, 1.40 m from its goal)"`` for every
-    live agent whose claim the coordinator does not share; ``""`` when there are none."""
+    """``"; a2 blocked by a0 (lost, 1.00 m from its goal, held 0.58 m from it)"`` for every
+    blocked agent, and ``"; a3 not arrived (reports blocked by a5: flying, 1.40 m from its
+    goal)"`` for every live agent whose claim the coordinator does not share; ``""`` when
+    there are none."""
     parts = []
     for aid in rec.ids:
         st = rec.agents[aid]
         if not st.reports_blocked:
             continue
-        d = blocker_distance(rec, aid)
-        where = "no truth" if d is None else f"{d:.2f} m from its goal"
-        state = blocker_state(rec, st.blocked_by) or "live"
+        where = _where(*blocker_distances(rec, aid))
+        state = blocker_state(rec, st.blocked_by) or "flying"
         if blocker_of(rec, aid):
             parts.append(f"{aid} blocked by {st.blocked_by} ({state}, {where})")
         else:
@@ -238,7 +299,7 @@ def _agent_row(rec: RunRecord, i: int, aid: str, eff: dict[str, Any]) -> dict[st
     st = rec.agents[aid]
     mean, p99 = _stats(st.qp_ms)
     blocker = blocker_of(rec, aid)
-    d_blocker = blocker_distance(rec, aid) if st.reports_blocked else None
+    d_truth, d_held = blocker_distances(rec, aid) if st.reports_blocked else (None, None)
     return {
         "id": aid,
         "arrived": st.arrival_time_s is not None,
@@ -250,9 +311,12 @@ def _agent_row(rec: RunRecord, i: int, aid: str, eff: dict[str, Any]) -> dict[st
         "blocked": bool(blocker),
         "blocked_by": blocker,  # by the coordinator's view (blocker_of)
         "blocker_state": blocker_state(rec, blocker) if blocker else "",
-        # what its telemetry claimed (not arrived), and that blocker's true distance [m]
+        # what its telemetry claimed (not arrived), and that blocker's distances [m] from
+        # its goal: where the truth has it, where the swarm holds it (blocker_distances)
         "reported_blocked_by": st.blocked_by if st.reports_blocked else "",
-        "blocker_goal_distance_m": None if d_blocker is None else round(d_blocker, 3),
+        "blocker_goal_distance_m": None if d_truth is None else round(d_truth, 3),
+        "blocker_held_goal_distance_m": None if d_held is None else round(d_held, 3),
+        "grounded": st.grounded,  # ground truth: on the floor at rest at the end
         "qp_ms_mean": mean,
         "qp_ms_p99": p99,
         "periods": st.periods + st.missed_periods,
@@ -275,8 +339,8 @@ def _agent_row(rec: RunRecord, i: int, aid: str, eff: dict[str, Any]) -> dict[st
 
 def build_report(rec: RunRecord) -> dict[str, Any]:
     """The JSON run report. ``success``: the run ended before its duration with every agent
-    arrived (ground truth), lost, or blocked by a lost or landed drone on its goal by the
-    coordinator's view (:func:`blocker_of`), and zero violations of r_min."""
+    arrived (ground truth), lost, or blocked by a lost, grounded or landed drone on its goal
+    by the coordinator's view (:func:`blocker_of`), and zero violations of r_min."""
     eff = flight_efficiency(rec)
     per_agent = [_agent_row(rec, i, aid, eff) for i, aid in enumerate(rec.ids)]
     all_qp = [q for aid in rec.ids for q in rec.agents[aid].qp_ms]
@@ -332,8 +396,8 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
 
 
 def done(rec: RunRecord, now_s: float | None = None, lost_grace_s: float = 0.0) -> bool:
-    """Every agent has arrived, or is lost, or is blocked by a lost or landed drone on its
-    goal by the coordinator's view (:func:`settled`), and at least one agent arrived.
+    """Every agent has arrived, or is lost, or is blocked by a lost, grounded or landed drone
+    on its goal by the coordinator's view (:func:`settled`), and at least one agent arrived.
 
     An agent whose liveliness vanished less than ``lost_grace_s`` before ``now_s`` [s since
     the start] is not settled yet: a lease that expired in a stall of a lossy link comes back

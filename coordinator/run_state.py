@@ -26,6 +26,7 @@ from coordinator.report import (
     blocking_radius,
     build_report,
     done,
+    fixed_near,
 )
 from protocol.clock import from_ns
 from protocol.codec import DropCounter
@@ -97,6 +98,7 @@ class RunMachine:
             duration_s=cfg.duration_s if cfg.duration_s is not None else scenario.duration,
             margin_m=planner.margin, margin_why=margin_choice_for(scenario).why,
             starts=np.array(scenario.starts(), dtype=float),
+            floor_z_m=float(scenario.bounds_min[2]),
             block_radius_m=blocking_radius(planner.r_plan, planner.margin, planner.tilt_deg,
                                            scenario.goal_tolerance),
             stuck=StuckWatch(self.ids, scenario.goal_tolerance, 2.0 * planner.r_plan,
@@ -274,6 +276,7 @@ class RunMachine:
         if len(rows) != len(found):
             return
         p = np.asarray(msg.positions_m)[rows]
+        speed = np.linalg.norm(np.asarray(msg.velocities_m_s)[rows], axis=1)
         if rec.truth_count % 2 == 0:
             rec.trajectory.append(p.round(4).tolist())
         if len(p) > 1:  # a one-agent run has no pair
@@ -282,6 +285,7 @@ class RunMachine:
             i, j = divmod(int(np.argmin(d)), len(p))
             if rec.min_pair == ("", "") or d[i, j] <= rec.min_distance_m + 1e-3:
                 rec.min_pair = (self.ids[min(i, j)], self.ids[max(i, j)])
+        starts = rec.starts if rec.starts is not None else p
         with self.lock:
             rec.positions = p
             dist_goal = np.linalg.norm(p - self.goals, axis=1)
@@ -293,6 +297,7 @@ class RunMachine:
                 if fs and st.lost:  # the sim holds a dead agent's drone
                     rec.failsafe_seen.add(aid)
                 st.note_failsafe(fs, t)
+                st.note_truth(p[n], float(speed[n]), rec.floor_z_m, starts[n])
             began = self._watch_progress(t, p)
         for ep in began:
             self.out(stuck_text(ep))
@@ -301,13 +306,15 @@ class RunMachine:
         """Feed the truth at flight time ``t`` [s] to the stuck drones' watch (the live
         agents' drones); the episodes that began now, with what each agent last said."""
         assert self.rec.stuck is not None
-        agents = [self.rec.agents[a] for a in self.ids]
+        rec, agents = self.rec, [self.rec.agents[a] for a in self.ids]
+        near_m = rec.stuck.near_m
 
         def said(i: int) -> dict[str, Any]:
             st = agents[i]
-            return {"status": st.status, "conflicts": st.conflicts, "blocked_by": st.blocked_by}
+            return {"status": st.status, "conflicts": st.conflicts, "blocked_by": st.blocked_by,
+                    "held": fixed_near(rec, self.ids[i], p[i], near_m)}
 
-        return self.rec.stuck.update(t, p, self.goals, [not st.lost for st in agents], said)
+        return rec.stuck.update(t, p, self.goals, [not st.lost for st in agents], said)
 
     def status_message(self) -> str:
         """The run status's message: the run's own once it has one, else the drones stuck

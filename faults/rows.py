@@ -84,13 +84,14 @@ def max_gap(arrivals: dict[str, list[float]], agent: str, t_from: float,
 
 def _settled(agent: dict[str, Any], lost: list[str]) -> bool:
     """A report's agent entry is done with: lost, arrived (ground truth), or blocked by a
-    drone the coordinator holds lost or landed (``blocker_state``; a lost one also among
-    the report's ``lost``). An agent's own claim (``reported_blocked_by``) is not enough."""
+    drone the coordinator holds lost, grounded or landed (``blocker_state``; a lost one
+    also among the report's ``lost``). An agent's own claim (``reported_blocked_by``) is
+    not enough."""
     if agent.get("lost") or agent.get("arrived"):
         return True
     blocker, state = agent.get("blocked_by") or "", agent.get("blocker_state") or ""
     return bool(agent.get("blocked") and blocker and (
-        (state == "lost" and blocker in lost) or state == "landed"))
+        (state == "lost" and blocker in lost) or state in ("grounded", "landed")))
 
 
 def build_row(scenario: str, fault: str, n: int, r_min: float,
@@ -181,8 +182,8 @@ def _recovery(fault: str, arrivals: dict[str, list[float]], events: dict[str, fl
 
 
 def verdict(row: dict[str, Any]) -> str:
-    """``ok`` (safe, and ``complete``: every live agent arrived or is blocked by a lost or
-    landed drone by the coordinator's view, and the report says ``success``),
+    """``ok`` (safe, and ``complete``: every live agent arrived or is blocked by a lost,
+    grounded or landed drone by the coordinator's view, and the report says ``success``),
     ``safe, incomplete``,
     ``UNSAFE`` or ``ERROR`` (the case did not run: no report, no ground truth)."""
     if row.get("violations") is None or row.get("error"):

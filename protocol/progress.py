@@ -114,13 +114,18 @@ class StuckWatch:
 
 def stuck_text(ep: dict[str, Any]) -> str:
     """One episode in words: ``"a3 stuck since 4.2 s at [0.1, 0.5, 1.0], 0.16 m from its
-    goal; near a5 0.47 m (at its goal); box z min; reports blocked by a5"``."""
+    goal; near a5 0.47 m (at its goal); held a2 0.52 m (lost); box z min; reports blocked
+    by a2"``: ``held`` (from the caller) are drones nobody moves, where the swarm holds
+    them."""
     parts = [f"{ep['id']} stuck since {ep['since_s']:.1f} s at {ep['position_m']}, "
              f"{ep['goal_distance_m']:.2f} m from its goal"]
     if ep["near"]:
         parts.append("near " + ", ".join(
             f"{n['id']} {n['distance_m']:.2f} m{' (at its goal)' if n['at_its_goal'] else ''}"
             for n in ep["near"]))
+    if ep.get("held"):
+        parts.append("held " + ", ".join(f"{h['id']} {h['distance_m']:.2f} m ({h['state']})"
+                                         for h in ep["held"]))
     if ep["box"]:
         parts.append("box " + ", ".join(ep["box"]))
     if ep.get("blocked_by"):

@@ -157,8 +157,8 @@ def test_a_blocker_live_by_the_coordinators_view_fails_the_run() -> None:
     assert (a2["blocked"], a2["blocked_by"], a2["reported_blocked_by"]) == (False, "", "a1")
     assert a2["blocker_goal_distance_m"] == 0.2
     from coordinator.report import blocked_note
-    assert blocked_note(rec) == ("; a2 not arrived (reports blocked by a1: live, 0.20 m from "
-                                 "its goal)")
+    assert blocked_note(rec) == ("; a2 not arrived (reports blocked by a1: flying, 0.20 m "
+                                 "from its goal)")
 
 
 def test_a_blocker_lost_by_the_coordinators_view_settles_the_agent_and_is_named() -> None:
@@ -175,13 +175,58 @@ def test_a_blocker_lost_by_the_coordinators_view_settles_the_agent_and_is_named(
     assert (a2["blocked"], a2["blocked_by"], a2["blocker_state"]) == (True, "a1", "lost")
     rec.positions[1] = [1.5, 0.0, 0.0]
     assert not done(rec, 30.0, 0.0) and build_report(rec)["success"] is False
-    # a landed blocker (its own status) on the goal settles it too
-    rec.positions[1] = [0.2, 0.0, 0.0]
-    rec.agents["a1"].alive, rec.agents["a1"].seen = True, True
-    rec.agents["a1"].lost_at_s = None
-    assert not done(rec, 30.0, 0.0)
-    rec.agents["a1"].landed = True
-    assert done(rec, 30.0, 0.0) and build_report(rec)["per_agent"][2]["blocker_state"] == "landed"
+    # where the swarm holds it since the loss (the truth then): 0.3 m from a2's goal
+    rec.agents["a1"].held_m = np.array([0.3, 0.0, 0.0])
+    assert done(rec, 30.0, 0.0)
+    a2 = build_report(rec)["per_agent"][2]
+    assert (a2["blocker_goal_distance_m"], a2["blocker_held_goal_distance_m"]) == (1.5, 0.3)
+    from coordinator.report import blocked_note
+    assert blocked_note(rec) == ("; a2 blocked by a1 (lost, 1.50 m from its goal, held 0.30 m "
+                                 "from it)")
+
+
+def test_a_grounded_or_landed_blocker_by_the_truth_settles_the_agent() -> None:
+    """a1's agent is live, but the truth has its drone on the floor at rest 0.2 m from a2's
+    goal, where it has been since the flight began (grounded) or after it flew 1.2 m
+    (landed): either settles a2. Drifting at 0.2 m/s, or 0.15 m above the floor, it is
+    flying, and a2 is not settled."""
+    rec = _blocked_run()
+    start = np.array([0.2, 0.0, 1.0])
+    a1 = rec.agents["a1"]
+    a1.note_truth(np.array([0.2, 0.0, 0.0]), 0.0, 0.0, start)
+    assert (a1.grounded, a1.flown, a1.held_m) == (True, False, None)
+    assert done(rec, 30.0, 0.0)
+    a2 = build_report(rec)["per_agent"][2]
+    assert (a2["blocked_by"], a2["blocker_state"]) == ("a1", "grounded")
+    a1.note_truth(np.array([0.2, 0.0, 0.0]), 0.2, 0.0, start)
+    assert not a1.grounded and not done(rec, 30.0, 0.0)
+    a1.note_truth(np.array([0.2, 0.0, 0.15]), 0.0, 0.0, start)
+    assert not a1.grounded and not done(rec, 30.0, 0.0)
+    a1.note_truth(np.array([1.4, 0.0, 1.0]), 1.0, 0.0, start)
+    a1.note_truth(np.array([0.2, 0.0, 0.05]), 0.05, 0.0, start)
+    assert (a1.grounded, a1.flown) == (True, True) and done(rec, 30.0, 0.0)
+    assert build_report(rec)["per_agent"][2]["blocker_state"] == "landed"
+
+
+def test_a_lost_drone_is_held_where_the_truth_had_it_at_the_loss_or_at_its_start() -> None:
+    """A drone lost after it flew is held where the first truth after the loss put it;
+    one that never flew (its agent died on the ground) at its start, 1 m above the floor
+    where the truth has it; a revived one is held nowhere."""
+    flew, never = AgentStats("a0"), AgentStats("a1")
+    start = np.array([1.2, 1.2, 1.0])
+    for st in (flew, never):
+        st.seen = st.alive = True
+        st.note_truth(np.array([1.2, 1.2, 0.0]), 0.0, 0.0, start)
+    flew.note_truth(np.array([1.2, 1.2, 0.8]), 0.5, 0.0, start)
+    for st in (flew, never):
+        st.alive = False
+        st.note_truth(st.first_m + [0.0, 0.0, 0.9 if st is flew else 0.0], 0.3, 0.0, start)
+    assert flew.held_m.tolist() == [1.2, 1.2, 0.9] and never.held_m.tolist() == start.tolist()
+    flew.note_truth(np.array([0.0, 0.0, 1.0]), 0.0, 0.0, start)  # drifts on: held stays
+    assert flew.held_m.tolist() == [1.2, 1.2, 0.9]
+    flew.alive = True
+    flew.note_truth(np.array([0.0, 0.0, 1.0]), 0.0, 0.0, start)
+    assert flew.held_m is None
 
 
 def test_the_report_and_the_summary_carry_the_flights_efficiency() -> None:

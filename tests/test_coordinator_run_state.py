@@ -196,8 +196,8 @@ def test_a_lost_agent_is_revived_by_a_plan_made_after_the_loss() -> None:
 
 def test_a_drone_without_progress_is_reported_live_and_in_the_report() -> None:
     """Three drones arrive by 1 s; the fourth hovers 0.16 m beyond its goal (no drone near,
-    0.44 m from the box's x max face) and reports blocked by a neighbour it holds as a fixed obstacle, while that
-    neighbour is live: 3 s after its last progress the coordinator says so in a line and
+    0.44 m from the box's x max face) and reports blocked by a neighbour it holds as a
+    fixed obstacle, while that neighbour is live and flying: 3 s after its last progress the coordinator says so in a line and
     in its status; the duration runs out, the run fails naming it and its claim."""
     m, clock, lines = machine(ready_timeout_s=0.0, duration_s=8.0)
     fly(m, clock)
@@ -225,7 +225,7 @@ def test_a_drone_without_progress_is_reported_live_and_in_the_report() -> None:
     assert ep["goal_distance_m"] == 0.16 and ep["blocked_by"] == "a1"
     assert not report["success"] and report["blocked"] == []
     assert m.rec.message.startswith("duration of 8 s ran out; a3 not arrived (reports blocked "
-                                    "by a1: live, ")
+                                    "by a1: flying, ")
     assert m.rec.message.endswith("; stuck: a3 since 1.0 s (0.16 m from its goal)")
     m.rec.message = ""  # while it flew, the status named it
     assert m.status_message() == "stuck: a3 since 1.0 s (0.16 m from its goal)"

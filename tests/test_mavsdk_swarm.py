@@ -169,15 +169,23 @@ def test_arming_refused_exits_with_the_reason_and_others_fly(tmp_path: Path) -> 
     arrived = {a["id"] for a in report["per_agent"] if a["arrived"]}
     assert {"a1", "a3"} <= arrived, report["per_agent"]
     assert "a2" not in arrived and "a2" in report["lost"]
-    # a0's goal lies above a2's start: a0 holds a2 as an obstacle at that start, where its
-    # mission put it, while the truth has a2 on the ground 1 m below. The agent's belief is
-    # no verdict: unless a0 arrived, the run is not a success and says what held a0.
-    if "a0" not in arrived:
-        assert not report["success"], report["message"]
-        assert "a0" in report["message"] and "a2" in report["message"], report["message"]
-        assert any(e["id"] == "a0" for e in report["stuck"]), report["stuck"]
-    else:
-        assert report["success"], report["message"]
+    # a0's goal is a2's start: a0 holds a2 as an obstacle there (a2 never planned), while
+    # the truth has a2 on the ground 1 m below. By the coordinator's view a2 is grounded
+    # (its drone on the floor at rest, never flown, its agent gone), and the swarm holds it
+    # at its start, on a0's goal: a0, unless it arrived, is blocked by a grounded drone,
+    # which settles it; the report and the message name a2 with both distances.
+    a2 = next(a for a in report["per_agent"] if a["id"] == "a2")
+    assert a2["grounded"] and a2["lost"], a2
+    a0 = next(a for a in report["per_agent"] if a["id"] == "a0")
+    if not a0["arrived"]:
+        assert (a0["blocked"], a0["blocked_by"], a0["blocker_state"]) == (
+            True, "a2", "grounded"), a0
+        assert a0["blocker_held_goal_distance_m"] == pytest.approx(0.0, abs=1e-6)
+        assert a0["blocker_goal_distance_m"] == pytest.approx(1.0, abs=0.05)
+        assert report["blocked_by"] == {"a0": "a2"}
+        assert re.search(r"a0 blocked by a2 \(grounded, (0\.9[5-9]|1\.0[0-5]) m from its "
+                         r"goal, held 0\.00 m from it\)", report["message"]), report["message"]
+    assert report["success"], report["message"]
 
 
 def test_link_drop_midflight_drone_hovers_others_stay_safe(tmp_path: Path) -> None:

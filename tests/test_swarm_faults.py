@@ -82,11 +82,35 @@ def test_sigkill_agent_midflight_leaves_others_safe_and_arriving(tmp_path: Path)
     dead = next(a for a in report["per_agent"] if a["id"] == "a0")
     assert dead["lost"] and not dead["arrived"] and dead["failsafe"]  # the sim's hover
     assert report["violations"] == 0 and report["min_distance_m"] >= R_MIN
+    # The swarm holds killed a0 where its last plan put it at the loss (the truth then, by
+    # the coordinator's view); its drone flew on that plan until the sim's failsafe braked
+    # it, farther on. a2, whose goal is a0's start, may stop short behind the held a0: it
+    # counts as blocked only by a0, lost, held or truly within the blocking radius of its
+    # goal, and the message names it with both distances.
+    radius = blocking_radius_of(SPEC)
     for a in report["per_agent"]:
-        if a["id"] != "a0":
-            assert a["arrived"] or a["blocked"], a
+        if a["id"] == "a0" or a["arrived"]:
+            continue
+        assert (a["blocked"], a["blocked_by"], a["blocker_state"]) == (True, "a0", "lost"), a
+        held, truth = a["blocker_held_goal_distance_m"], a["blocker_goal_distance_m"]
+        assert held is not None and truth is not None and min(held, truth) <= radius, a
+        said = re.search(rf"{a['id']} blocked by a0 \(lost, ([\d.]+) m from its goal, "
+                         r"held ([\d.]+) m from it\)", report["message"])
+        assert said, report["message"]
+        assert abs(float(said[1]) - truth) <= 0.006 and abs(float(said[2]) - held) <= 0.006
     assert report["arrived"] + len(report["blocked"]) == 3
     assert rc == 0 and report["success"], report["message"]
+
+
+def blocking_radius_of(spec: str) -> float:
+    """The coordinator's blocking radius [m] for ``spec`` (coordinator.report)."""
+    from agent.config import planner_config_for
+    from coordinator.report import blocking_radius
+    from protocol.scenario import resolve_scenario
+
+    scenario = resolve_scenario(spec)
+    cfg = planner_config_for(scenario)
+    return blocking_radius(cfg.r_plan, cfg.margin, cfg.tilt_deg, scenario.goal_tolerance)
 
 
 def test_dead_drone_on_a_goal_is_reported_as_blocking_not_as_a_failure(tmp_path: Path) -> None:
