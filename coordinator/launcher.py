@@ -298,8 +298,9 @@ def _print_outcome(report: dict[str, Any], json_path: Path, out: Callable[..., N
 
     out(summary_table(report), flush=True)
     if report.get("lost") or report.get("blocked"):
-        out(f"lost: {', '.join(report['lost']) or '-'}; blocked by a lost drone: "
-            f"{', '.join(report['blocked']) or '-'}", flush=True)
+        by = report.get("blocked_by") or {a: "?" for a in report["blocked"]}
+        out(f"lost: {', '.join(report['lost']) or '-'}; blocked by a drone nobody moves: "
+            f"{', '.join(f'{a} by {b}' for a, b in by.items()) or '-'}", flush=True)
     if report.get("failsafe_brakes"):
         out(f"warning: the sim's failsafe braked live agents' drones {report['failsafe_brakes']} "
             f"times (no command for 0.5 s{failsafe_times(report)}): this machine did not keep "

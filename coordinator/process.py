@@ -16,7 +16,8 @@
    positions, from which arrival is computed against the scenario's goals) and the agents'
    telemetry; publishes :class:`RunStatus` at 2 Hz.
 4. Ends when every agent arrived, is lost (liveliness gone for ``lost_grace_s``, or its
-   telemetry says its vehicle is lost) or is blocked by a lost drone on its goal, or when
+   telemetry says its vehicle is lost) or is blocked by a lost, grounded or landed drone
+   on its goal (:func:`coordinator.report.blocker_of`), or when
    the scenario's duration runs out; publishes ``stop``, writes the report
    (:mod:`coordinator.report`) atomically and exits 0 only on success.
 

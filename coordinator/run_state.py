@@ -305,16 +305,16 @@ class RunMachine:
     def _watch_progress(self, t: float, p: np.ndarray) -> list[dict[str, Any]]:
         """Feed the truth at flight time ``t`` [s] to the stuck drones' watch (the live
         agents' drones); the episodes that began now, with what each agent last said."""
-        assert self.rec.stuck is not None
-        rec, agents = self.rec, [self.rec.agents[a] for a in self.ids]
-        near_m = rec.stuck.near_m
+        rec, agents, watch = self.rec, [self.rec.agents[a] for a in self.ids], self.rec.stuck
+        assert watch is not None
+        near_m = watch.near_m
 
         def said(i: int) -> dict[str, Any]:
             st = agents[i]
             return {"status": st.status, "conflicts": st.conflicts, "blocked_by": st.blocked_by,
                     "held": fixed_near(rec, self.ids[i], p[i], near_m)}
 
-        return rec.stuck.update(t, p, self.goals, [not st.lost for st in agents], said)
+        return watch.update(t, p, self.goals, [not st.lost for st in agents], said)
 
     def status_message(self) -> str:
         """The run status's message: the run's own once it has one, else the drones stuck

@@ -229,3 +229,96 @@ def test_a_drone_without_progress_is_reported_live_and_in_the_report() -> None:
     assert m.rec.message.endswith("; stuck: a3 since 1.0 s (0.16 m from its goal)")
     m.rec.message = ""  # while it flew, the status named it
     assert m.status_message() == "stuck: a3 since 1.0 s (0.16 m from its goal)"
+
+
+def _claim(aid: str, seq: int, blocker: str) -> Telemetry:
+    return Telemetry(sender=aid, seq=seq, stamp_ns=1, qp_ms=0.2, step_ms=1.0, status="ok",
+                     slack_max=0.0, conflicts=1, neighbours=3, oldest_plan_age_s=0.2,
+                     missed_periods=0, invalid_dropped=0, arrived=False,
+                     goal_m=SC.goals()[int(aid[1:])], blocked_by=blocker)
+
+
+def test_a_drone_held_behind_a_killed_one_is_blocked_by_where_the_swarm_holds_it() -> None:
+    """a0 flies 0.3 m from its start (a2's goal), its agent dies at 1 s, and its drone
+    drifts on to 1 m from there; a2 hovers 0.16 m from its goal behind a0 as the swarm
+    holds it (where the truth had it at the loss). a2 is reported stuck at 4.1 s with the
+    held a0 named (not near it by the truth); once it reports a0 as its blocker, the run
+    is done and a success, the message naming a0 with both distances."""
+    m, clock, lines = machine(ready_timeout_s=0.0, duration_s=20.0, lost_grace_s=0.0,
+                              quiet=True)
+    fly(m, clock)
+    t0, starts, goals = clock(), np.array(SC.starts()), np.array(SC.goals())
+    way = (goals[0] - starts[0]) / np.linalg.norm(goals[0] - starts[0])
+    p = starts.copy()
+    m.take_telemetry(_claim("a2", 3, ""))
+    for k in range(1, 80):
+        clock.t = t0 + 0.1 * k
+        if k == 5:
+            p[0] = starts[0] + 0.3 * way
+        if k == 10:
+            m.agent_alive("a0", False)
+        if k == 11:
+            p[0] = starts[0] + 1.0 * way
+            p[1], p[3] = goals[1], goals[3]
+            p[2] = goals[2] + [-0.16, 0.0, 0.0]
+        if k == 50:
+            m.take_telemetry(_claim("a2", 4, "a0"))
+        m.take_truth(truth(k, clock(), p))
+        if m.step(clock()).ended:
+            break
+    assert (m.phase, k) == (Phase.DONE, 50)
+    assert m.rec.agents["a0"].held_m.round(3).tolist() == (starts[0] + 0.3 * way).round(
+        3).tolist()
+    (line,) = [s for s in lines if "stuck since" in s]
+    assert line == ("a2 stuck since 1.1 s at [-1.36, -1.2, 1.0], 0.16 m from its goal; held "
+                    "a0 0.43 m (lost); box x min; status ok, 1 conflicts")
+    rep = m.report()
+    a2 = rep["per_agent"][2]
+    assert rep["success"] and rep["blocked_by"] == {"a2": "a0"} and rep["lost"] == ["a0"]
+    assert (a2["blocker_state"], a2["blocker_goal_distance_m"],
+            a2["blocker_held_goal_distance_m"]) == ("lost", 1.0, 0.3)
+    assert rep["message"] == ("all live, unblocked agents arrived; a2 blocked by a0 (lost, "
+                              "1.00 m from its goal, held 0.30 m from it)")
+    assert rep["stuck"][0]["held"] == [{"id": "a0", "distance_m": 0.428, "state": "lost"}]
+
+
+def test_a_drone_whose_goal_is_a_grounded_drones_start_is_blocked_by_it() -> None:
+    """a2's agent dies before the flight and its drone sits on the floor 1 m below its
+    start (arming refused), which is a0's goal: the swarm holds a2 at that start. a0 stops
+    0.3 m short and reports a2: a2 is grounded by the truth, a0 blocked by it, the run a
+    success. The same claim against a live a2 hovering 0.5 m below its start (flying)
+    settles nothing: the run fails naming the claim."""
+    for dies, z, phase in ((True, 0.0, Phase.DONE), (False, 0.5, Phase.FAILED)):
+        m, clock, _ = machine(ready_timeout_s=0.0, duration_s=6.0, lost_grace_s=0.0,
+                              quiet=True, start_with=("a0", "a1", "a3"))
+        everyone_alive(m)
+        if dies:
+            m.agent_alive("a2", False)
+        m.step(clock())
+        assert m.phase == Phase.FLYING
+        t0, starts, goals = clock(), np.array(SC.starts()), np.array(SC.goals())
+        p = starts.copy()
+        p[2, 2] = z
+        m.take_truth(truth(1, t0, p))
+        p[0] = goals[0] - [0.3, 0.0, 0.0]
+        p[1], p[3] = goals[1], goals[3]
+        m.take_telemetry(_claim("a0", 3, "a2"))
+        for k in range(2, 70):
+            clock.t = t0 + 0.1 * k
+            m.take_truth(truth(k, clock(), p))
+            if m.step(clock()).ended:
+                break
+        assert m.phase == phase
+        rep = m.report()
+        a0 = rep["per_agent"][0]
+        assert a0["reported_blocked_by"] == "a2" and rep["per_agent"][2]["grounded"] is dies
+        if dies:
+            assert rep["success"] and (a0["blocked_by"], a0["blocker_state"]) == (
+                "a2", "grounded")
+            assert rep["message"] == ("all live, unblocked agents arrived; a0 blocked by a2 "
+                                      "(grounded, 1.00 m from its goal, held 0.00 m from it)")
+        else:
+            assert not rep["success"] and a0["blocked_by"] == ""
+            assert rep["message"].startswith("duration of 6 s ran out; a0 not arrived "
+                                             "(reports blocked by a2: flying, 0.50 m from "
+                                             "its goal)")
