@@ -51,8 +51,9 @@ def planner_config_for(scenario: Scenario, **overrides: Any) -> PlannerConfig:
 
     :raises ScenarioError: the [planner] table is bad; the airframe's authority cannot
     hold the plans in the scenario's wind; or two goals are closer than the planning radius
-    r_min + margin, or the drones at that radius crowd the box: the margin the errors need
-    does not fit the scenario (the message names the figures)."""
+    r_min + margin along the planner's faces (:func:`held_separation`), or the drones at
+    that radius crowd the box: the margin the errors need does not fit the scenario (the
+    message names the agents, their goals and the figures)."""
     base = PlannerConfig(r_min=scenario.r_min, bounds_min=scenario.bounds_min,
                          bounds_max=scenario.bounds_max)
     settings = {**planner_overrides(scenario), **overrides}
@@ -74,23 +75,46 @@ def _check_authority(scenario: Scenario, cfg: PlannerConfig) -> None:
             f"{authority:g} m/s^2 cannot hold its plans in this wind: it needs {why}")
 
 
+def _xyz(p: Any) -> str:
+    return "(" + ", ".join(f"{float(x):g}" for x in np.round(np.asarray(p, dtype=float), 3)) + ")"
+
+
+def held_separation(points: np.ndarray, theta: Any, tilt_deg: float) -> np.ndarray:
+    """Per pair of ``points`` (n, 3) [m], the separation the planner's buffered Voronoi
+    faces see between two drones at rest there: the offset (scaled by ``theta``) along
+    its normal turned by ``tilt_deg`` about +z, (|d_xy|^2 cos(tilt) + d_z^2) / |d|. The
+    planner can hold both only when it is at least the planning radius; the diagonal is
+    inf."""
+    d = (points[:, None, :] - points[None, :, :]) / np.asarray(theta, dtype=float)
+    norm = np.linalg.norm(d, axis=2)
+    np.fill_diagonal(norm, np.inf)
+    along = ((d[..., :2] ** 2).sum(axis=-1) * math.cos(math.radians(tilt_deg))
+             + d[..., 2] ** 2)
+    sep = along / norm
+    np.fill_diagonal(sep, np.inf)
+    return np.asarray(sep)
+
+
 def _check_fits(scenario: Scenario, cfg: PlannerConfig, choice: MarginChoice) -> None:
-    """Refuse a scenario whose goals lie closer together than ``cfg.r_plan`` (no two drones
-    could hold them; starts need only r_min, which the scenario's own check asks: the
-    planner moves drones that start closer apart), or whose drones, as balls of diameter
-    r_plan, fill more than :data:`MAX_FILL` of the box."""
-    for what, pts in (("goals", scenario.goals()),):
-        if len(pts) < 2:
-            continue
-        d = np.linalg.norm((pts[:, None, :] - pts[None, :, :]) / np.asarray(cfg.theta), axis=2)
-        d[np.diag_indices(len(pts))] = np.inf
-        i, j = divmod(int(np.argmin(d)), len(pts))
-        if d[i, j] < cfg.r_plan:
-            ids = scenario.agents
+    """Refuse a scenario two of whose goals the planner could not hold at once: their
+    separation along its tilted faces (:func:`held_separation`) below ``cfg.r_plan``
+    (starts need only r_min, which the scenario's own check asks: the planner moves drones
+    that start closer apart); or whose drones, as balls of diameter r_plan, fill more than
+    :data:`MAX_FILL` of the box."""
+    pts = np.asarray(scenario.goals(), dtype=float)
+    if len(pts) >= 2:
+        sep = held_separation(pts, cfg.theta, cfg.tilt_deg)
+        i, j = divmod(int(np.argmin(sep)), len(pts))
+        if sep[i, j] < cfg.r_plan:
+            a, b = scenario.agents[min(i, j)], scenario.agents[max(i, j)]
+            gap = float(np.linalg.norm((pts[i] - pts[j]) / np.asarray(cfg.theta)))
             raise ScenarioError(
-                f"{scenario.source}: the {what} of {ids[i].id} and {ids[j].id} are "
-                f"{d[i, j]:.3f} m apart, closer than the planning radius r_min + margin = "
-                f"{cfg.r_min:g} + {cfg.margin:.3f} = {cfg.r_plan:.3f} m ({choice.why})")
+                f"{scenario.source}: the goals of {a.id} {_xyz(a.goal)} and {b.id} "
+                f"{_xyz(b.goal)} are {gap:.3f} m apart, {sep[i, j]:.3f} m along the planner's "
+                f"faces (tilted {cfg.tilt_deg:g} deg about z): closer than the planning "
+                f"radius r_min + margin = {cfg.r_min:g} + {cfg.margin:.3f} = "
+                f"{cfg.r_plan:.3f} m, so the two cannot both hover at their goals "
+                f"({choice.why})")
     volume = float(np.prod(np.subtract(cfg.bounds_max, cfg.bounds_min)))
     fill = scenario.n * math.pi / 6.0 * cfg.r_plan ** 3 / volume
     if fill > MAX_FILL:
