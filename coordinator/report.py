@@ -190,12 +190,13 @@ def blocking_radius(r_plan: float, margin: float, tilt_deg: float, tolerance: fl
 def blocker_state(rec: RunRecord, aid: str) -> str:
     """Agent ``aid`` by the coordinator's own view: ``"grounded"`` (its drone on the floor at
     rest by the ground truth, never flown: it never took off), ``"landed"`` (the same after
-    it flew), ``"lost"`` (its liveliness gone, or its vehicle lost), else ``""`` (it is
+    it flew; not a live agent's drone that arrived at a goal on the floor: it may still
+    make room), ``"lost"`` (its liveliness gone, or its vehicle lost), else ``""`` (it is
     flying, its agent live). What its agent says of itself plays no part."""
     st = rec.agents.get(aid)
     if st is None:
         return ""
-    if st.grounded:
+    if st.grounded and not (st.flown and st.arrival_time_s is not None and not st.lost):
         return "landed" if st.flown else "grounded"
     return "lost" if st.lost else ""
 

@@ -188,24 +188,32 @@ def test_a_blocker_lost_by_the_coordinators_view_settles_the_agent_and_is_named(
 def test_a_grounded_or_landed_blocker_by_the_truth_settles_the_agent() -> None:
     """a1's agent is live, but the truth has its drone on the floor at rest 0.2 m from a2's
     goal, where it has been since the flight began (grounded) or after it flew 1.2 m
-    (landed): either settles a2. Drifting at 0.2 m/s, or 0.15 m above the floor, it is
-    flying, and a2 is not settled."""
+    (landed): either blocks a2. Drifting at 0.2 m/s, or 0.15 m above the floor, it is
+    flying and blocks nothing; landed on a goal of its own on the floor, its live agent may
+    still move it to make room, and it blocks nothing until it is lost. The run itself is
+    done only once a1, live, arrived or is lost."""
     rec = _blocked_run()
     start = np.array([0.2, 0.0, 1.0])
     a1 = rec.agents["a1"]
+    a1.seen = a1.alive = True
+    a1.arrival_time_s, rec.goals[1] = None, [1.0, 1.0, 1.0]  # it has a goal elsewhere
     a1.note_truth(np.array([0.2, 0.0, 0.0]), 0.0, 0.0, start)
     assert (a1.grounded, a1.flown, a1.held_m) == (True, False, None)
-    assert done(rec, 30.0, 0.0)
+    assert blocker_of(rec, "a2") == "a1" and not done(rec, 30.0, 0.0)  # a1 has not arrived
     a2 = build_report(rec)["per_agent"][2]
     assert (a2["blocked_by"], a2["blocker_state"]) == ("a1", "grounded")
     a1.note_truth(np.array([0.2, 0.0, 0.0]), 0.2, 0.0, start)
-    assert not a1.grounded and not done(rec, 30.0, 0.0)
+    assert not a1.grounded and blocker_of(rec, "a2") == ""
     a1.note_truth(np.array([0.2, 0.0, 0.15]), 0.0, 0.0, start)
-    assert not a1.grounded and not done(rec, 30.0, 0.0)
+    assert not a1.grounded and blocker_of(rec, "a2") == ""
     a1.note_truth(np.array([1.4, 0.0, 1.0]), 1.0, 0.0, start)
     a1.note_truth(np.array([0.2, 0.0, 0.05]), 0.05, 0.0, start)
-    assert (a1.grounded, a1.flown) == (True, True) and done(rec, 30.0, 0.0)
+    assert (a1.grounded, a1.flown) == (True, True) and blocker_of(rec, "a2") == "a1"
     assert build_report(rec)["per_agent"][2]["blocker_state"] == "landed"
+    a1.arrival_time_s = 6.0  # landed at its own goal, its agent live
+    assert blocker_of(rec, "a2") == "" and not done(rec, 30.0, 0.0)
+    a1.alive = False
+    assert blocker_of(rec, "a2") == "a1" and done(rec, 30.0, 0.0)
 
 
 def test_a_lost_drone_is_held_where_the_truth_had_it_at_the_loss_or_at_its_start() -> None:
