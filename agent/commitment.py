@@ -18,7 +18,8 @@ import numpy as np
 
 from agent.plan_layout import PlanLayout
 from agent.planner_config import PlannerConfig
-from agent.qp import OFF, QpSolution, QpStructure
+from agent.qp import OFF, QpSolution
+from agent.qp_structure import QpStructure
 
 COMMIT_YIELD_M = 0.05  # a plan that needs more slack [m] than this with the commitment is
 # solved again without it: the separation wins over the commitment

@@ -4,14 +4,16 @@ clock it reads is the injected ``timer`` (wall time, for the diagnostics ``qp_ms
 
 Each period the agent calls :meth:`Planner.plan` with its measured state, its goal, the
 predictions of its neighbours at the planner's sample times, and the current time. The
-planner solves one small QP with Clarabel over the free control points of a clamped cubic
-B-spline and returns the new plan (control points and start time) with diagnostics.
+planner solves one small QP over the free control points of a clamped cubic B-spline (with
+DAQP, warm-started from the previous period, or Clarabel: :attr:`PlannerConfig.solver`;
+Clarabel whenever DAQP fails) and returns the new plan (control points and start time) with
+diagnostics.
 
 The planner composes its parts, each in a module of its own: the plan's parametrization
-(:mod:`agent.plan_layout`), the buffered Voronoi half-planes (:mod:`agent.bvc`), the QP and
-its solves (:mod:`agent.qp`), the commitment to the previous plan (:mod:`agent.commitment`),
-the braking plan (:mod:`agent.braking`), and deadlocks and yielding
-(:mod:`agent.deadlock`). The names other modules import from here are re-exported.
+(:mod:`agent.plan_layout`), the buffered Voronoi half-planes (:mod:`agent.bvc`), the QP
+(:mod:`agent.qp`) and its solves (:mod:`agent.qp_structure`), the commitment to the
+previous plan (:mod:`agent.commitment`), the braking plan (:mod:`agent.braking`), and
+deadlocks and yielding (:mod:`agent.deadlock`). The names other modules import from here are re-exported.
 """
 
 from __future__ import annotations
@@ -32,7 +34,8 @@ from agent.deadlock import DeadlockResolver, GoalYield
 from agent.neighbour_set import NeighbourPrediction, NeighbourSet, Reach
 from agent.plan_layout import PlanLayout
 from agent.planner_config import PlannerConfig, PlannerError
-from agent.qp import QpProblem, QpSolution, QpStructure, QpTemplates, SolverError, solver_settings
+from agent.qp import QpProblem, QpSolution, QpTemplates, SolverError
+from agent.qp_structure import QpStructure, make_structure, solver_name
 from protocol.messages import PlanStatus
 
 __all__ = [
@@ -75,14 +78,17 @@ class PlanResult:
 
     plan: Trajectory
     status: PlanStatus  # OK (the QP was solved), FALLBACK (it was not: braking) or BRAKE
-    solver_status: str  # Clarabel's status name; "not run" for a braking plan
-    qp_ms: float  # Clarabel data update + solve (and re-solves), wall time [ms]
-    solve_ms: float  # Clarabel's own solve time [ms]
+    solver_status: str  # the status of the solve the plan is made from (agent.qp.SOLVED's
+    # names); "not run" for a braking plan
+    qp_ms: float  # the solvers' data update + solve (and re-solves), wall time [ms]
+    solve_ms: float  # the solver's own solve time [ms]
     step_ms: float  # the whole plan(): assembly + solve + unpacking, wall time [ms]
     slack_max: float  # the largest slack of the plan's half-planes [m]
     conflicts: int  # neighbours constrained
     deadlock: bool  # the plan resolves a deadlock (aims beside the goal)
     conflict_ids: tuple[str, ...] = ()  # the constrained neighbours' ids
+    solver: str = ""  # the solver whose solution the plan is: "daqp" or "clarabel" (the
+    # fallback when DAQP failed); "" for a braking plan
 
     @property
     def flown_status(self) -> PlanStatus:
@@ -131,8 +137,7 @@ class Planner:
         self.qp = QpProblem(cfg, layout, self.commitment.rows_free)
         self.templates = templates if templates is not None else QpTemplates()
         self._structs: dict[int, QpStructure] = {}
-        self._settings = solver_settings(cfg.fast_settings)
-        self._robust_settings = solver_settings(False) if cfg.fast_settings else None
+        self.solver = solver_name(cfg)  # the solver tried first
         self.deadlock_resolver = DeadlockResolver(cfg)
         self.yielding = GoalYield(cfg)
         self._timer = timer
@@ -162,13 +167,17 @@ class Planner:
         drone was not seen to follow its plans (a state too old to be the drone's)."""
         self.deadlock_resolver.restart_progress()
 
+    @property
+    def solver_fallbacks(self) -> int:
+        """QPs the first solver (DAQP) failed and Clarabel solved instead, so far."""
+        return sum(st.fallbacks for st in self._structs.values())
+
     def _structure(self, k: int) -> QpStructure:
-        """This planner's QP (its own Clarabel solver) for ``k`` conflicts."""
+        """This planner's QP (its own solvers) for ``k`` conflicts."""
         st = self._structs.get(k)
         if st is None:
-            st = self._structs[k] = QpStructure(self.templates.get(self.qp, k), k,
-                                                self.n_free, self._settings,
-                                                self._robust_settings)
+            st = self._structs[k] = make_structure(self.templates, self.qp, k, self.solver,
+                                                   self.config.fast_settings)
         return st
 
     # ------------------------------------------------------------------ planning
@@ -323,7 +332,7 @@ class Planner:
         return PlanResult(plan=plan, status=status, solver_status=sol.status, qp_ms=qp_ms,
                           solve_ms=sol.solve_ms, step_ms=(self._timer() - t_start) * 1e3,
                           slack_max=slack_max, conflicts=c.k, deadlock=deadlock,
-                          conflict_ids=c.ids)
+                          conflict_ids=c.ids, solver=sol.solver if sol.solved else "")
 
     def export_qp(self) -> dict[str, Any]:
         """The last QP as solved: P (upper triangle, CSC), q, A (CSC), b, the number of

@@ -6,7 +6,10 @@ Units: m, s, m/s, m/s^2; per-axis tuples are (x, y, z) in the world frame. A sce
 
 from __future__ import annotations
 
+import importlib.util
 from dataclasses import dataclass
+
+SOLVERS = ("auto", "daqp", "clarabel")  # PlannerConfig.solver
 
 
 class PlannerError(Exception):
@@ -75,6 +78,10 @@ class PlannerConfig:
     # measured state (Planner.plan_start); 0: always from the measured state
     fast_settings: bool = True  # Clarabel's equilibration and iterative refinement off; a
     # QP that fails so is solved again with them on
+    solver: str = "auto"  # the QP solver tried first: "daqp" (a dual active-set solver,
+    # warm-started from the previous period's active set), "clarabel" (interior point), or
+    # "auto": DAQP when the daqp package is installed, else Clarabel. Clarabel solves any
+    # QP the first solver fails (agent.qp_structure)
 
     @property
     def horizon_s(self) -> float:
@@ -117,9 +124,14 @@ class PlannerConfig:
                                  <= 0.5 * (self.bounds_max[2] - self.bounds_min[2])),
             "yield_m": self.yield_m >= 0,
             "yield_radius_m": self.yield_radius_m > 0,
+            "solver": self.solver in SOLVERS,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
-            raise PlannerError(f"invalid planner settings: {', '.join(bad)}")
+            solvers = f" (solver: one of {', '.join(SOLVERS)})" if "solver" in bad else ""
+            raise PlannerError(f"invalid planner settings: {', '.join(bad)}{solvers}")
+        if self.solver == "daqp" and importlib.util.find_spec("daqp") is None:
+            raise PlannerError("planner solver 'daqp' needs the daqp package (pip install "
+                               "daqp), or solver = 'clarabel' or 'auto'")
         if self.degree < 2 or self.n_ctrl < self.degree + 1:
             raise PlannerError(f"degree {self.degree} with n_ctrl {self.n_ctrl} is not supported")

@@ -1,4 +1,5 @@
-"""The planner's quadratic program and its Clarabel solves.
+"""The planner's quadratic program: its matrices, the per-period refills, and the templates of
+its structure per number of conflicts.
 
 Variables x, shape (3 n_free + k,): the decision variables y of
 :class:`agent.plan_layout.PlanLayout` per axis (x, then y, then z; n_free each) [m], then one
@@ -15,15 +16,17 @@ Objective ``0.5 x'P x + q'x``, all scaled by :data:`COST_SCALE`: tracking of the
 samples and acceleration per axis, ``eta eps^2 + eta_linear eps`` on the slacks [eps in m].
 
 The sparsity structure for k conflicts (a :class:`QpTemplate`) is built once per
-configuration and k and kept by a :class:`QpTemplates`; each planner makes its own Clarabel
-solver from it (:class:`QpStructure`), and each period only q, A's data and b are refilled in
-place (:class:`QpProblem`).
+configuration and k and kept by a :class:`QpTemplates`, with each solver's own form of it
+(DAQP's dense one: :mod:`agent.qp_daqp`); each planner makes its own solvers from them
+(:class:`agent.qp_structure.QpStructure`), and each period only q, A's data and b are refilled
+in place (:class:`QpProblem`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, TypeVar, cast
 
 import clarabel
 import numpy as np
@@ -32,35 +35,28 @@ from scipy import sparse
 from agent.plan_layout import PlanLayout
 from agent.planner_config import PlannerConfig, PlannerError
 
-COST_SCALE = 1e-3  # the objective is scaled by this before Clarabel sees it: with
+if TYPE_CHECKING:
+    from agent.qp_structure import QpStructure
+
+T = TypeVar("T")
+
+COST_SCALE = 1e-3  # the objective is scaled by this before a solver sees it: for Clarabel with
 # equilibration off, the raw weights cost extra interior-point iterations; scaling changes
 # no minimizer
 SLACK_UNIT = 0.01  # the slack variables' unit [m]: in metres, with the 1e6 linear weight, the
 # slack columns dwarf the rest and Clarabel needs more iterations to the same optimum
 TEMPLATE_MIN_K = 8  # the smallest template built row by row; fewer conflicts are cut from it
 OFF = 1e6  # a right-hand side [m] no row reaches: the row is off
-SOLVED = frozenset(("Solved", "AlmostSolved"))  # Clarabel's statuses of a usable solution
+SOLVED = frozenset(("Solved", "AlmostSolved"))  # the statuses of a usable solution (Clarabel's
+# names, which agent.qp_daqp maps DAQP's exit flags onto)
 
 
 class SolverError(PlannerError):
-    """Clarabel did not solve the QP; ``status`` is Clarabel's status name."""
+    """The QP was not solved; ``status`` is the solver's status name."""
 
     def __init__(self, status: str, message: str = "") -> None:
         super().__init__(message or f"QP not solved: {status}")
         self.status = status
-
-
-def solver_settings(fast: bool) -> clarabel.DefaultSettings:
-    """Clarabel's settings; ``fast``: equilibration and iterative refinement off."""
-    s = clarabel.DefaultSettings()
-    s.verbose = False
-    s.presolve_enable = False
-    s.input_sparse_dropzeros = False
-    s.max_iter = 100
-    if fast:
-        s.equilibrate_enable = False
-        s.iterative_refinement_enable = False
-    return s
 
 
 class QpTemplate(NamedTuple):
@@ -294,6 +290,7 @@ class QpTemplates:
 
     def __init__(self) -> None:
         self._cache: dict[tuple[PlannerConfig, int], QpTemplate] = {}
+        self._derived: dict[tuple[PlannerConfig, int, str], Any] = {}
 
     def get(self, problem: QpProblem, k: int) -> QpTemplate:
         """The template for ``problem``'s configuration and ``k`` conflicts."""
@@ -308,6 +305,16 @@ class QpTemplates:
         tmpl = self._cache[(cfg, k)] = full if k == big else cut_template(problem, full, big, k)
         return tmpl
 
+    def derived(self, problem: QpProblem, k: int, name: str,
+                make: Callable[[QpProblem, QpTemplate, int], T]) -> T:
+        """A solver's own form ``name`` of the template for ``problem``'s configuration and
+        ``k`` conflicts: ``make(problem, template, k)``, made on first use and kept."""
+        key = (problem.config, k, name)
+        form = self._derived.get(key)
+        if form is None:
+            form = self._derived[key] = make(problem, self.get(problem, k), k)
+        return cast(T, form)
+
     def __contains__(self, key: object) -> bool:
         """Whether the template for ``key`` = (configuration, k) was made."""
         return key in self._cache
@@ -318,19 +325,15 @@ class QpTemplates:
 
 @dataclass(frozen=True)
 class QpSolution:
-    """One Clarabel solve: ``status`` (Clarabel's status name), ``x`` (3 n_free + k,), the
-    objective ``obj`` (scaled by COST_SCALE) and Clarabel's own ``solve_ms`` [ms]."""
+    """One solve: ``status`` (see :data:`SOLVED`), ``x`` (3 n_free + k,), the objective
+    ``obj`` (scaled by COST_SCALE), the solver's own ``solve_ms`` [ms] and its name."""
 
     status: str
     x: np.ndarray
     obj: float
     solve_ms: float
     n_y: int  # leading entries of x that are the decision variables y
-
-    @classmethod
-    def of(cls, sol: Any, n_y: int) -> QpSolution:
-        return cls(str(sol.status), np.asarray(sol.x), float(sol.obj_val),
-                   float(sol.solve_time) * 1e3, n_y)
+    solver: str = ""  # "daqp" or "clarabel"
 
     @property
     def solved(self) -> bool:
@@ -346,50 +349,7 @@ class QpSolution:
         return self.x[: self.n_y].reshape(3, self.n_y // 3).T
 
 
-class QpStructure:
-    """One Clarabel solver with a fixed sparsity pattern for ``k`` conflicts, and the
-    buffers refilled each period: ``q`` (3 n_free + k,), ``a_data`` (A's nonzeros in CSC
-    order), ``b`` (m,); ``nb_pos`` (k, n_free, 3) says where in a_data the half-planes' w
-    go. ``robust``: the settings of the re-solve of a QP the solver failed (None: none)."""
-
-    def __init__(self, template: QpTemplate, k: int, n_free: int,
-                 settings: clarabel.DefaultSettings,
-                 robust: clarabel.DefaultSettings | None) -> None:
-        self.k = k
-        self.n_y = 3 * n_free
-        self.a_data = template.a_data.copy()
-        self.b = template.b.copy()
-        self.q = np.zeros(template.a.shape[1])
-        self.nb_pos = template.nb_entries
-        self.a_matrix = template.a  # the pattern, for re-solves and exports
-        self.p = template.p
-        self.cones = template.cones
-        self.solver = clarabel.DefaultSolver(self.p, self.q, self._a(), self.b, self.cones,
-                                             settings)
-        self._robust = robust
-
-    def _a(self) -> sparse.csc_matrix:
-        """A with the current data (a copy)."""
-        a = self.a_matrix
-        return sparse.csc_matrix((self.a_data.copy(), a.indices, a.indptr), shape=a.shape)
-
-    def solve(self) -> QpSolution:
-        """Solve with the buffers as filled; if that fails and ``robust`` is set, solve once
-        more with a new solver on those settings."""
-        self.solver.update(q=self.q, A=self.a_data, b=self.b)
-        sol = self.solver.solve()
-        if str(sol.status) not in SOLVED and self._robust is not None:
-            sol = clarabel.DefaultSolver(self.p, self.q, self._a(), self.b.copy(), self.cones,
-                                         self._robust).solve()
-        return QpSolution.of(sol, self.n_y)
-
-    def solve_again(self) -> QpSolution:
-        """Solve again after a change of ``b`` only."""
-        self.solver.update(b=self.b)
-        return QpSolution.of(self.solver.solve(), self.n_y)
-
-    def export(self) -> dict[str, Any]:
-        """P (upper triangle, CSC), q, A (CSC), b and the number of leading equality rows
-        (none): ``A x + s = b``, s in R+^m."""
-        return {"P": self.p.copy(), "q": self.q.copy(), "A": self._a(), "b": self.b.copy(),
-                "n_eq": 0}
+def with_data(pattern: sparse.csc_matrix, data: np.ndarray) -> sparse.csc_matrix:
+    """The matrix of ``pattern`` with the nonzeros ``data`` (a copy), in CSC order."""
+    return sparse.csc_matrix((data.copy(), pattern.indices, pattern.indptr),
+                             shape=pattern.shape)

@@ -13,7 +13,8 @@ from agent.neighbour_set import NeighbourPrediction
 from agent.plan_layout import PlanLayout
 from agent.planner import Planner, PlanResult, PlanStatus, Trajectory
 from agent.planner_config import PlannerConfig
-from agent.qp import OFF, QpProblem, QpSolution, QpStructure, QpTemplates, solver_settings
+from agent.qp import OFF, QpProblem, QpSolution, QpTemplates
+from agent.qp_structure import QpStructure
 
 CFG = PlannerConfig()
 
@@ -142,7 +143,7 @@ def test_a_structure_has_the_rows_and_columns_of_its_k() -> None:
     problem = _problem()
     assert problem.dyn_f.shape == (7, 3) and problem.n_box_rows == 60
     for k in (0, 3, 9):
-        st = QpStructure(QpTemplates().get(problem, k), k, 3, solver_settings(True), None)
+        st = QpStructure(QpTemplates().get(problem, k), k, 3)
         assert st.a_matrix.shape == (60 + 4 * k + 30, 9 + k) and st.q.shape == (9 + k,)
         assert st.nb_pos.shape == (k, 3, 3)
 

@@ -1,0 +1,154 @@
+"""The planner's QP solved by DAQP, a dual active-set solver for small dense QPs.
+
+DAQP takes ``min 0.5 x'H x + f'x`` subject to ``lower <= x <= upper`` (simple bounds, one
+per variable) and ``blower <= A_g x <= bupper`` (general rows), with H and A_g dense. The
+QP of :mod:`agent.qp` maps onto that form entry for entry, with the same variables and
+objective (the slacks stay variables of their own, so the optimum is the same):
+
+- the position box ``+-y`` rows and the slacks' ``-eps <= 0`` rows are the simple bounds
+  (``lb <= y <= ub``, ``0 <= eps``);
+- each signed pair of rows ``+(m x) <= b+``, ``-(m x) <= b-`` (the dynamic limits and the
+  commitment) is one two-sided row ``-b- <= m x <= b+``;
+- the neighbours' half-planes are one-sided rows.
+
+The dense form of a template (:class:`DaqpForm`) is made once per configuration and k and
+shared; each :class:`DaqpQp` owns a DAQP workspace (``daqp.Model``) set up once, whose H is
+factorized once. Each period only the neighbours' entries of A and the bounds that the
+planner refilled are gathered into the workspace's own arrays, in place, and the workspace
+keeps the working set of its last solve: the next period's solve starts from the
+constraints that were active (a warm start); after a failed solve the next one starts cold.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import time
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from agent.qp import QpProblem, QpSolution, QpTemplate
+
+INF = 1e30  # DAQP's infinity: a bound no row reaches
+ITER_LIMIT = 1000  # active-set iterations before a solve counts as failed (the planner's
+# QPs take 10-60)
+STATUS = {1: "Solved", -1: "PrimalInfeasible", -2: "Cycling",
+          -3: "DualInfeasible", -4: "MaxIterations", -5: "NonConvex",
+          -6: "OverdeterminedInitial", -7: "MaxTime", -8: "Unsupported"}
+# DAQP's exit flags under the status names of Clarabel (agent.qp.SOLVED) that mean the same
+
+
+def available() -> bool:
+    """Whether the ``daqp`` package is installed."""
+    return importlib.util.find_spec("daqp") is not None
+
+
+class DaqpForm(NamedTuple):
+    """A template's QP in DAQP's dense form, for k conflicts (n = 3 n_free + k variables,
+    mA general rows: first the two-sided pairs, then the neighbours' rows)."""
+
+    h: np.ndarray  # (n, n) the Hessian, both triangles
+    a: np.ndarray  # (mA, n) the general rows, neighbour coefficients structural (1.0)
+    upper_rows: np.ndarray  # (mA,) the row of the template's b that is each row's upper bound
+    lower_rows: np.ndarray  # (pairs,) the row of b whose negation is the lower bound of
+    # the first ``pairs`` general rows
+    nb_flat: np.ndarray  # (k, n_free, 3) index into a.ravel() of each neighbour row's w
+    x_lower: np.ndarray  # (n,) simple bounds: lb per axis on y, 0 on the slacks
+    x_upper: np.ndarray  # (n,) ub per axis on y, INF on the slacks
+
+
+def _rows(problem: QpProblem, k: int, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The template's rows, in the order of the form's general rows: the '+' rows of the
+    signed pairs (dynamic limits, commitment), their '-' rows, and the neighbours' rows."""
+    nf = problem.n_free
+    r_nb = problem.n_box_rows
+    r_commit = r_nb + k * nf + k  # after the neighbours' rows and the slacks' rows
+    plus = np.r_[6 * nf : r_nb : 2, r_commit : m : 2]
+    return plus, plus + 1, np.arange(r_nb, r_nb + k * nf)
+
+
+def daqp_form(problem: QpProblem, template: QpTemplate, k: int) -> DaqpForm:
+    """The dense form of ``template`` (:func:`agent.qp.build_template`) for ``k``
+    conflicts, with the row layout of ``problem``."""
+    nf, a_csc = problem.n_free, template.a
+    m, n = a_csc.shape
+    dense = a_csc.toarray()
+    plus, minus, nb = _rows(problem, k, m)
+    if not np.array_equal(dense[minus], -dense[plus]):
+        raise ValueError("the QP's signed rows are not pairs")
+    a = np.ascontiguousarray(np.vstack([dense[plus], dense[nb]]))
+    where = np.full(m, -1)  # template row -> general row of the form
+    where[plus] = np.arange(plus.size)
+    where[nb] = plus.size + np.arange(nb.size)
+    cols = np.repeat(np.arange(n), np.diff(a_csc.indptr))  # each CSC entry's column
+    e = template.nb_entries
+    nb_flat = where[a_csc.indices[e]] * n + cols[e]
+    p = template.p.toarray()
+    h = p + p.T - np.diag(np.diag(p))
+    b0 = template.b
+    x_lower = np.zeros(n)
+    x_upper = np.full(n, INF)
+    x_upper[: 3 * nf] = b0[0 : 6 * nf : 2]  # +y <= ub
+    x_lower[: 3 * nf] = -b0[1 : 6 * nf : 2]  # -y <= -lb
+    return DaqpForm(h, a, np.r_[plus, nb], minus, nb_flat, x_lower, x_upper)
+
+
+class DaqpQp:
+    """One DAQP workspace for the QP whose buffers ``q`` (n,), ``a_data`` (A's nonzeros in
+    the template's CSC order, of which the neighbours' entries ``nb_pos`` are read) and
+    ``b`` (m,) the planner refills each period (:class:`agent.qp_structure.QpStructure`)."""
+
+    name = "daqp"
+
+    def __init__(self, form: DaqpForm, q: np.ndarray, a_data: np.ndarray, b: np.ndarray,
+                 nb_pos: np.ndarray, n_y: int) -> None:
+        import daqp
+
+        self.form = form
+        self.q, self.a_data, self.b, self.nb_pos, self.n_y = q, a_data, b, nb_pos, n_y
+        n, n_rows = form.h.shape[0], form.a.shape[0]
+        self.a = form.a.copy()  # the workspace reads these arrays; they are refilled here
+        self.upper = np.concatenate([form.x_upper, np.full(n_rows, INF)])
+        self.lower = np.concatenate([form.x_lower, np.full(n_rows, -INF)])
+        self._pairs = self.lower[n : n + form.lower_rows.size]  # views into the bounds
+        self._rows_upper = self.upper[n:]
+        self._cold = np.zeros(n + n_rows, dtype=np.intc)  # sense: all inactive inequalities
+        self.model: Any = daqp.Model()
+        self.model.settings = {"iter_limit": ITER_LIMIT}
+        flag, _ = self.model.setup(form.h, q, self.a, self.upper, self.lower, self._cold)
+        if flag < 0:
+            raise ValueError(f"DAQP could not set the QP up (exit flag {flag})")
+        self._warm = False  # the workspace holds the working set of a successful solve
+
+    def _gather_bounds(self) -> None:
+        """The general rows' bounds from ``b``, in place."""
+        f = self.form
+        np.take(self.b, f.upper_rows, out=self._rows_upper)
+        np.take(self.b, f.lower_rows, out=self._pairs)
+        np.negative(self._pairs, out=self._pairs)
+
+    def solve(self) -> QpSolution:
+        """Solve with ``q``, the neighbours' entries of ``a_data`` and ``b`` as filled."""
+        self.a.flat[self.form.nb_flat] = self.a_data[self.nb_pos]
+        self._gather_bounds()
+        sense = None if self._warm else self._cold
+        return self._solve(self.model.update(A=self.a, f=self.q, bupper=self.upper,
+                                             blower=self.lower, sense=sense))
+
+    def solve_again(self) -> QpSolution:
+        """Solve again after a change of ``b`` only."""
+        self._gather_bounds()
+        sense = None if self._warm else self._cold
+        return self._solve(self.model.update(bupper=self.upper, blower=self.lower,
+                                             sense=sense))
+
+    def _solve(self, update_flag: int) -> QpSolution:
+        t0 = time.perf_counter()
+        if update_flag < 0:
+            x, fval, flag = np.full(self.q.size, np.nan), np.nan, update_flag
+        else:
+            x, fval, flag, _ = self.model.solve()
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        status = STATUS.get(int(flag), f"ExitFlag{int(flag)}")
+        self._warm = status == "Solved"
+        return QpSolution(status, x, float(fval), solve_ms, self.n_y, self.name)
