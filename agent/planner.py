@@ -145,7 +145,7 @@ class Planner:
         self._own_offset = math.nan
         self._own_basis = np.zeros((len(self.sample_times), cfg.n_ctrl))
         self._own_memo: tuple[float, Trajectory, np.ndarray] | None = None
-        self._last: tuple[QpStructure, float] | None = None  # for export_qp: (QP, objective)
+        self._last: tuple[QpStructure, QpSolution] | None = None  # the last QP and solution
 
     @property
     def deadlocks(self) -> int:
@@ -291,11 +291,11 @@ class Planner:
         fixed = self.fixed_points(position, velocity)
         self._fill(st, fixed, target, c, own, track_p, velocity, now)
         t_qp = self._timer()
-        sol = st.solve()
+        sol = st.solve(c.ids, self._last[0] if self._last is not None else None)
         if self.commitment.n and c.k and self.prev_plan is not None:
             sol = self.commitment.yield_to_separation(st, sol)
         qp_ms = (self._timer() - t_qp) * 1e3
-        self._last = (st, sol.obj)
+        self._last = (st, sol)
         return self._result(sol, fixed, now, c, deadlock, qp_ms, t_start)
 
     def _fill(self, st: QpStructure, fixed: np.ndarray, target: np.ndarray, c: _Constraints,
@@ -340,8 +340,8 @@ class Planner:
         benchmarks against other solvers."""
         if self._last is None:
             raise PlannerError("no QP solved yet")
-        st, obj = self._last
-        return {**st.export(), "obj": obj}
+        st, sol = self._last
+        return {**st.export(), "obj": sol.obj}
 
     def brake(self, position: np.ndarray, velocity: np.ndarray, now: float, *,
               conflicts: int = 0, deadlock: bool = False, conflict_ids: tuple[str, ...] = (),

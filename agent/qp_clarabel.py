@@ -4,6 +4,7 @@ another solver fails, and a solver of its own (``PlannerConfig.solver = "clarabe
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import clarabel
@@ -57,6 +58,10 @@ class ClarabelQp:
             sol = clarabel.DefaultSolver(self.p, self.q, with_data(self.a_matrix, self.a_data), self.b.copy(), self.cones,
                                          self._robust).solve()
         return solution(sol, self.n_y)
+
+    def start_from(self, other: object, other_ids: Sequence[str],
+                   ids: Sequence[str]) -> None:
+        """Nothing: an interior-point solve starts from its own initial point."""
 
     def solve_again(self) -> QpSolution:
         """Solve again after a change of ``b`` only."""

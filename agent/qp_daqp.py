@@ -14,20 +14,26 @@ objective (the slacks stay variables of their own, so the optimum is the same):
 The dense form of a template (:class:`DaqpForm`) is made once per configuration and k and
 shared; each :class:`DaqpQp` owns a DAQP workspace (``daqp.Model``) set up once, whose H is
 factorized once. Each period only the neighbours' entries of A and the bounds that the
-planner refilled are gathered into the workspace's own arrays, in place, and the workspace
-keeps the working set of its last solve: the next period's solve starts from the
-constraints that were active (a warm start); after a failed solve the next one starts cold.
+planner refilled are gathered into the workspace's own arrays, in place. Each solve starts
+from the working set of the planner's previous solve (a warm start): the workspace's own
+when the conflicts are the same neighbours in the same order, else carried over row by row
+and neighbour by neighbour (:func:`carried`) from the workspace that made it; after a
+failed solve the next one starts cold.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import time
-from typing import Any, NamedTuple
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
 from agent.qp import QpProblem, QpSolution, QpTemplate
+
+if TYPE_CHECKING:
+    from agent.qp_structure import QpSolver
 
 INF = 1e30  # DAQP's infinity: a bound no row reaches
 ITER_LIMIT = 1000  # active-set iterations before a solve counts as failed (the planner's
@@ -93,6 +99,28 @@ def daqp_form(problem: QpProblem, template: QpTemplate, k: int) -> DaqpForm:
     return DaqpForm(h, a, np.r_[plus, nb], minus, nb_flat, x_lower, x_upper)
 
 
+def carried(active: np.ndarray, old_ids: Sequence[str], ids: Sequence[str], n_y: int,
+            pairs: int) -> np.ndarray:
+    """The working set ``active`` (DAQP's sense flags) of a form for the neighbours
+    ``old_ids``, carried over to the form for ``ids`` (n_y decision variables, ``pairs``
+    two-sided rows in both): the flags of y's bounds and of the two-sided rows, and of each
+    neighbour's slack bound and rows where it is in both; the rest inactive."""
+    n_free = n_y // 3
+    n_old, n_new = n_y + len(old_ids), n_y + len(ids)
+    out = np.zeros(n_new + pairs + len(ids) * n_free, dtype=np.intc)
+    out[:n_y] = active[:n_y]
+    out[n_new : n_new + pairs] = active[n_old : n_old + pairs]
+    where = {nid: i for i, nid in enumerate(old_ids)}
+    for j, nid in enumerate(ids):
+        i = where.get(nid)
+        if i is None:
+            continue
+        out[n_y + j] = active[n_y + i]
+        new_r, old_r = n_new + pairs + j * n_free, n_old + pairs + i * n_free
+        out[new_r : new_r + n_free] = active[old_r : old_r + n_free]
+    return out
+
+
 class DaqpQp:
     """One DAQP workspace for the QP whose buffers ``q`` (n,), ``a_data`` (A's nonzeros in
     the template's CSC order, of which the neighbours' entries ``nb_pos`` are read) and
@@ -119,6 +147,30 @@ class DaqpQp:
         if flag < 0:
             raise ValueError(f"DAQP could not set the QP up (exit flag {flag})")
         self._warm = False  # the workspace holds the working set of a successful solve
+        self._start: np.ndarray | None = self._cold  # the next solve's working set; None:
+        # the workspace's own (its last solve's)
+        self.active = self._cold.copy()  # the last solution's active constraints (sense)
+        self.iterations = 0  # the last solve's active-set iterations
+
+    @property
+    def warm(self) -> bool:
+        """Whether the last solve succeeded (its working set can start the next)."""
+        return self._warm
+
+    def start_from(self, other: QpSolver, other_ids: Sequence[str],
+                   ids: Sequence[str]) -> None:
+        """Start the next solve, with the neighbours ``ids``, from the working set of
+        ``other``'s last solve (neighbours ``other_ids``): the same rows of the box,
+        dynamic limits and commitment, and each neighbour's rows where it is in both. The
+        workspace's own working set when that is the one (same workspace and ids); a cold
+        start when ``other`` is no warm DAQP workspace."""
+        if other is self and tuple(other_ids) == tuple(ids):
+            self._start = None if self._warm else self._cold
+        elif isinstance(other, DaqpQp) and other.warm:
+            self._start = carried(other.active, other_ids, ids, self.n_y,
+                                  self.form.lower_rows.size)
+        else:
+            self._start = self._cold
 
     def _gather_bounds(self) -> None:
         """The general rows' bounds from ``b``, in place."""
@@ -131,24 +183,28 @@ class DaqpQp:
         """Solve with ``q``, the neighbours' entries of ``a_data`` and ``b`` as filled."""
         self.a.flat[self.form.nb_flat] = self.a_data[self.nb_pos]
         self._gather_bounds()
-        sense = None if self._warm else self._cold
         return self._solve(self.model.update(A=self.a, f=self.q, bupper=self.upper,
-                                             blower=self.lower, sense=sense))
+                                             blower=self.lower, sense=self._start))
 
     def solve_again(self) -> QpSolution:
-        """Solve again after a change of ``b`` only."""
+        """Solve again after a change of ``b`` only, from the last solve's working set."""
         self._gather_bounds()
-        sense = None if self._warm else self._cold
         return self._solve(self.model.update(bupper=self.upper, blower=self.lower,
-                                             sense=sense))
+                                             sense=None if self._warm else self._cold))
 
     def _solve(self, update_flag: int) -> QpSolution:
         t0 = time.perf_counter()
         if update_flag < 0:
             x, fval, flag = np.full(self.q.size, np.nan), np.nan, update_flag
+            self.iterations = 0
         else:
-            x, fval, flag, _ = self.model.solve()
+            x, fval, flag, info = self.model.solve()
+            self.iterations = int(info["iterations"])
         solve_ms = (time.perf_counter() - t0) * 1e3
         status = STATUS.get(int(flag), f"ExitFlag{int(flag)}")
         self._warm = status == "Solved"
+        self._start = None if self._warm else self._cold
+        if self._warm:  # active: upper bound (1), lower bound (1 + 2)
+            lam = info["lam"]
+            self.active[:] = np.where(lam > 0, 1, np.where(lam < 0, 3, 0))
         return QpSolution(status, x, float(fval), solve_ms, self.n_y, self.name)

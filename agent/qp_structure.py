@@ -6,7 +6,7 @@ solved, an exception, a non-finite solution), and each fallback is counted."""
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 import numpy as np
@@ -25,6 +25,9 @@ class QpSolver(Protocol):
     def solve(self) -> QpSolution: ...
 
     def solve_again(self) -> QpSolution: ...
+
+    def start_from(self, other: QpSolver, other_ids: Sequence[str],
+                   ids: Sequence[str]) -> None: ...
 
 
 def solver_name(config: PlannerConfig) -> str:
@@ -64,6 +67,7 @@ class QpStructure:
                                         self.n_y)
         else:
             self.first = self.clarabel()
+        self.ids: tuple[str, ...] = ()  # the neighbours of the last solve, in row order
         self.fallbacks = 0  # solves of the first solver that failed, solved by Clarabel
         self.failure = ""  # the last such failure: its status, or the exception
 
@@ -74,8 +78,14 @@ class QpStructure:
                                         self.a_data, self.b, self.n_y, self._fast)
         return self._clarabel
 
-    def solve(self) -> QpSolution:
-        """Solve with the buffers as filled."""
+    def solve(self, ids: tuple[str, ...] = (),
+              previous: QpStructure | None = None) -> QpSolution:
+        """Solve with the buffers as filled, for the constrained neighbours ``ids`` (in
+        the order of their rows), from the working set of the ``previous`` structure's
+        last solve (an active-set solver's warm start)."""
+        if previous is not None:
+            self.first.start_from(previous.first, previous.ids, ids)
+        self.ids = ids
         return self._run(self.first.solve)
 
     def solve_again(self) -> QpSolution:
@@ -88,9 +98,11 @@ class QpStructure:
             return solve()
         try:
             sol = solve()
-            if sol.solved and math.isfinite(sol.obj) and bool(np.isfinite(sol.x).all()):
+            finite = math.isfinite(sol.obj) and bool(np.isfinite(sol.x).all())
+            if sol.solved and finite:
                 return sol
-            self.failure = f"{self.first.name}: {sol.status}"
+            self.failure = f"{self.first.name}: " + (sol.status if not sol.solved
+                                                     else "non-finite solution")
         except Exception as exc:  # any failure of the first solver falls back
             self.failure = f"{self.first.name}: {type(exc).__name__}: {exc}"
         self.fallbacks += 1

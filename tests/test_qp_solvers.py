@@ -1,0 +1,248 @@
+"""The planner's QP solvers: DAQP (the first solver) against Clarabel on real planner QPs,
+the fallback to Clarabel when DAQP fails, DAQP's dense form of the QP, and its warm start."""
+
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import pytest
+
+from agent import qp_daqp
+from agent.commitment import Commitment
+from agent.neighbour_set import NeighbourPrediction
+from agent.plan_layout import PlanLayout
+from agent.planner import Planner, PlannerConfig, PlannerError, PlanStatus, Trajectory
+from agent.qp import QpProblem, QpSolution, QpTemplates, with_data
+from agent.qp_daqp import DaqpQp, carried, daqp_form
+from agent.qp_structure import QpStructure
+
+CFG = PlannerConfig(bounds_min=(-4, -4, 0), bounds_max=(4, 4, 3), solver="daqp")
+CONFLICTS = (1, 3, 7, 15)
+
+
+def _crossing(rng: np.random.Generator, k: int, ts: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[NeighbourPrediction]]:
+    """A drone at a random place and speed heading for a random goal, and ``k`` neighbours
+    that cross its straight-on path at random times from random directions."""
+    p0 = rng.uniform([-2.5, -2.5, 0.8], [2.5, 2.5, 2.2])
+    goal = rng.uniform([-3.5, -3.5, 0.5], [3.5, 3.5, 2.5])
+    v0 = 0.7 * (goal - p0) / max(np.linalg.norm(goal - p0), 1e-3) + rng.normal(0, 0.05, 3)
+    own = p0 + ts[:, None] * v0
+    nbs = []
+    for j in range(k):
+        s = int(rng.integers(2, len(ts) - 1))
+        ang = rng.uniform(0, 2 * np.pi)
+        vel = 0.8 * np.array([np.cos(ang), np.sin(ang), rng.uniform(-0.1, 0.1)])
+        pos = own[s] + rng.normal(0, 0.1, 3) + (ts - ts[s])[:, None] * vel
+        nbs.append(NeighbourPrediction(f"n{j}", pos))
+    return p0, v0, goal, nbs
+
+
+def _straight(planner: Planner, p0: np.ndarray, v0: np.ndarray) -> Trajectory:
+    """A previous plan straight on at ``v0`` (control points at the Greville abscissae)."""
+    b = planner.basis
+    greville = np.array([b.knots[m + 1 : m + 1 + b.degree].mean() for m in range(b.n_ctrl)])
+    return Trajectory(ctrl=p0 + greville[:, None] * v0, t0=0.0, basis=b)
+
+
+def _violation(st: QpStructure, x: np.ndarray) -> float:
+    """The largest violation of ``A x <= b`` [m] (Clarabel's form of the QP as filled)."""
+    return float(np.max(with_data(st.a_matrix, st.a_data) @ x - st.b))
+
+
+@pytest.mark.parametrize("k", CONFLICTS)
+def test_daqp_finds_clarabels_optimum_on_real_planner_qps(k: int) -> None:
+    """80 planner QPs per conflict count (320 in all), each as the planner filled and
+    DAQP solved it, solved again by Clarabel on the same buffers: the same objective
+    within 1e-6 relative, DAQP's solution within 1e-6 m of every constraint, and DAQP
+    never failed."""
+    rng = np.random.default_rng(100 + k)
+    planner = Planner(CFG)
+    assert planner.solver == "daqp"
+    worst_obj = worst_row = 0.0
+    for _ in range(80):
+        p0, v0, goal, nbs = _crossing(rng, k, planner.sample_times)
+        planner.prev_plan = _straight(planner, p0, v0)
+        res = planner.plan(p0, v0, goal, nbs, 0.0)
+        assert res.status is PlanStatus.OK and res.solver == "daqp"
+        st, sol = planner._last  # type: ignore[misc]
+        assert sol.solver == "daqp" and planner.export_qp()["obj"] == sol.obj
+        ref = st.clarabel().solve()
+        assert ref.solved and ref.solver == "clarabel"
+        worst_obj = max(worst_obj, abs(sol.obj - ref.obj) / max(1.0, abs(ref.obj)))
+        worst_row = max(worst_row, _violation(st, sol.x))
+    assert planner.solver_fallbacks == 0
+    assert worst_obj < 1e-6
+    assert worst_row < 1e-6
+
+
+def _problem(cfg: PlannerConfig = CFG) -> QpProblem:
+    layout = PlanLayout(cfg)
+    return QpProblem(cfg, layout, Commitment(cfg, layout).rows_free)
+
+
+@pytest.mark.parametrize("k", [0, 2, 9])
+def test_the_dense_form_has_the_rows_of_the_qp(k: int) -> None:
+    """For random A's neighbour entries, b and x, DAQP's form violates its bounds by as
+    much as Clarabel's form its rows: the same constraints, paired and moved."""
+    problem = _problem()
+    templates = QpTemplates()
+    st = QpStructure(templates.get(problem, k), k, problem.n_free)
+    form = daqp_form(problem, templates.get(problem, k), k)
+    assert templates.derived(problem, k, "daqp", daqp_form) is templates.derived(
+        problem, k, "daqp", daqp_form)
+    rng = np.random.default_rng(k)
+    n_pairs = form.lower_rows.size
+    assert form.a.shape == (n_pairs + k * problem.n_free, 9 + k)
+    assert n_pairs == 21 + 15  # 3 axes x 7 dynamic rows, 3 axes x 5 commitment samples
+    for _ in range(20):
+        st.a_data[st.nb_pos] = rng.normal(size=(k, 1, 3))
+        st.b[problem.n_box_rows :] = rng.uniform(0.0, 2.0, st.b.size - problem.n_box_rows)
+        x = rng.normal(0, 2.0, st.q.size)
+        x[9:] = np.abs(x[9:])  # slacks inside their bound; the rest anywhere
+        a = form.a.copy()
+        a.flat[form.nb_flat] = st.a_data[st.nb_pos]
+        upper, lower = st.b[form.upper_rows], -st.b[form.lower_rows]
+        ax = a @ x
+        gaps = np.concatenate([ax - upper, lower - ax[:n_pairs], x - form.x_upper,
+                               form.x_lower - x])
+        assert gaps.max() == pytest.approx(_violation(st, x), abs=1e-12)
+
+
+def _flight(planner: Planner, periods: int, seed: int):
+    """A drone flying through crossing traffic for ``periods`` periods, following each
+    plan exactly; yields each period's result."""
+    rng = np.random.default_rng(seed)
+    ts = planner.sample_times
+    h = planner.config.h
+    p, v, goal = np.array([-3.0, 0.0, 1.2]), np.zeros(3), np.array([3.0, 0.3, 1.4])
+    starts = [(rng.uniform([-2, -4, 0.9], [2, -1, 1.5]), rng.uniform(0.3, 0.6))
+              for _ in range(12)]
+    for i in range(periods):
+        now = i * h
+        nbs = [NeighbourPrediction(f"n{j}", s + (now + ts)[:, None] * np.array([0, sp, 0]))
+               for j, (s, sp) in enumerate(starts)]
+        res = planner.plan(p, v, goal, nbs, now)
+        yield res
+        p, v, _ = res.plan.sample(now + h)
+
+
+def test_a_warm_start_finds_the_cold_starts_solution_in_fewer_iterations() -> None:
+    """Each period's QP along a flight, solved warm by the planner (from the previous
+    period's working set) and cold by a new DAQP workspace on the same buffers: the same
+    solution within 1e-6 m and objective within 1e-9 relative, with fewer than half the
+    active-set iterations warm."""
+    planner = Planner(CFG)
+    warm_iters = cold_iters = constrained = 0
+    for res in _flight(planner, 60, seed=3):
+        assert res.status is PlanStatus.OK and res.solver == "daqp"
+        st, warm_sol = planner._last  # type: ignore[misc]
+        warm: Any = st.first
+        warm_iters += warm.iterations
+        cold = DaqpQp(warm.form, st.q.copy(), st.a_data.copy(), st.b.copy(), st.nb_pos,
+                      st.n_y)
+        cold_sol = cold.solve()
+        cold_iters += cold.iterations
+        assert cold_sol.solved
+        assert np.allclose(warm_sol.x, cold_sol.x, atol=1e-6, rtol=0)
+        assert warm_sol.obj == pytest.approx(cold_sol.obj, rel=1e-9, abs=1e-12)
+        constrained += res.conflicts > 0
+    assert constrained >= 20  # neighbours constrained in most periods
+    assert planner.solver_fallbacks == 0
+    assert warm_iters < 0.5 * cold_iters
+
+
+def test_a_working_set_is_carried_over_row_by_row_and_neighbour_by_neighbour() -> None:
+    """From neighbours (a, b, c) to (c, d, a), 9 decision variables (3 free points) and 2
+    two-sided rows: y's bounds and the pairs as they were, c's and a's slack bound and rows
+    moved to their new places, d's inactive."""
+    n_y, pairs, nf = 9, 2, 3
+    old = np.arange(1, n_y + 3 + pairs + 3 * nf + 1, dtype=np.intc)  # distinct flags
+    new = carried(old, ("a", "b", "c"), ("c", "d", "a"), n_y, pairs)
+    assert new.shape == old.shape
+    assert np.array_equal(new[:n_y], old[:n_y])
+    assert list(new[n_y : n_y + 3]) == [old[n_y + 2], 0, old[n_y]]  # slack bounds
+    rows_old, rows_new = old[n_y + 3 + pairs :], new[n_y + 3 + pairs :]
+    assert np.array_equal(new[n_y + 3 : n_y + 3 + pairs], old[n_y + 3 : n_y + 3 + pairs])
+    assert np.array_equal(rows_new, np.r_[rows_old[6:9], [0, 0, 0], rows_old[0:3]])
+    fewer = carried(old, ("a", "b", "c"), ("b",), n_y, pairs)
+    assert fewer.size == n_y + 1 + pairs + nf and fewer[n_y] == old[n_y + 1]
+    assert np.array_equal(fewer[-nf:], rows_old[3:6])
+
+
+# --------------------------------------------------------------------------- fallback
+def _one_conflict(planner: Planner) -> list[NeighbourPrediction]:
+    ts = planner.sample_times
+    return [NeighbourPrediction("j", np.stack([1.0 - 0.8 * ts, 0 * ts, 1 + 0 * ts], axis=1))]
+
+
+def _plan(planner: Planner):
+    planner.prev_plan = None  # each plan from scratch, no commitment
+    return planner.plan(np.array([-1.0, 0.0, 1.0]), np.array([0.5, 0, 0]),
+                        np.array([1.5, 0.0, 1.0]), _one_conflict(planner), 0.0)
+
+
+def test_clarabel_solves_what_daqp_fails_and_the_fallback_is_counted(monkeypatch) -> None:
+    reference = _plan(Planner(replace(CFG, solver="clarabel")))
+    assert reference.solver == "clarabel"
+    planner = Planner(CFG)
+    assert _plan(planner).solver == "daqp" and planner.solver_fallbacks == 0
+    st = planner._structs[1]
+    st.first.model.settings = {"iter_limit": 1}  # type: ignore[attr-defined]
+    res = _plan(planner)  # DAQP stops at its iteration limit: Clarabel plans
+    assert res.status is PlanStatus.OK and res.solver == "clarabel"
+    assert planner.solver_fallbacks == 1 and st.failure == "daqp: MaxIterations"
+    assert np.allclose(res.plan.ctrl, reference.plan.ctrl, atol=1e-5)
+
+    def broken(self: DaqpQp) -> Any:
+        raise RuntimeError("workspace lost")
+
+    monkeypatch.setattr(DaqpQp, "solve", broken)
+    res = _plan(planner)
+    assert res.status is PlanStatus.OK and res.solver == "clarabel"
+    assert planner.solver_fallbacks == 2
+    assert st.failure == "daqp: RuntimeError: workspace lost"
+
+    def nan(self: DaqpQp) -> QpSolution:  # "solved", with a non-finite entry
+        return QpSolution("Solved", np.full(self.q.size, np.nan), 0.0, 0.0, self.n_y, "daqp")
+
+    monkeypatch.setattr(DaqpQp, "solve", nan)
+    res = _plan(planner)
+    assert res.solver == "clarabel" and planner.solver_fallbacks == 3
+    assert st.failure == "daqp: non-finite solution"
+    assert np.allclose(res.plan.ctrl, reference.plan.ctrl, atol=1e-5)
+
+
+def test_an_infeasible_qp_falls_back_to_clarabel_then_to_braking() -> None:
+    """A velocity beyond what the acceleration limit can absorb: DAQP finds the QP
+    infeasible, Clarabel too, and the plan brakes from the measured state."""
+    planner = Planner(replace(CFG, v_max=(0.2, 0.2, 0.2), a_max=(0.1, 0.1, 0.1)))
+    v = np.array([1.0, 0.0, 0.0])
+    res = planner.plan(np.array([0.0, 0.0, 1.0]), v, np.array([1.0, 0.0, 1.0]), [], 0.0)
+    assert res.status is PlanStatus.FALLBACK and res.solver == ""
+    assert planner.solver_fallbacks == 1
+    assert planner._structs[0].failure == "daqp: PrimalInfeasible"
+    assert res.solver_status not in ("Solved", "AlmostSolved")  # Clarabel's verdict
+    p0, v0, _ = res.plan.sample(0.0)
+    assert np.allclose(p0, [0, 0, 1]) and np.allclose(v0, v)
+    # the next feasible period starts cold and is solved by DAQP again
+    ok = planner.plan(np.array([0.0, 0.0, 1.0]), np.zeros(3), np.array([1.0, 0.0, 1.0]),
+                      [], 3.0)
+    assert ok.status is PlanStatus.OK and ok.solver == "daqp"
+
+
+# --------------------------------------------------------------------------- settings
+def test_the_solver_setting_is_checked_and_auto_picks_daqp_when_installed(monkeypatch):
+    with pytest.raises(PlannerError, match=r"solver.*one of auto, daqp, clarabel"):
+        Planner(replace(CFG, solver="osqp"))
+    assert Planner(replace(CFG, solver="auto")).solver == "daqp"
+    assert Planner(replace(CFG, solver="clarabel")).solver == "clarabel"
+    monkeypatch.setattr(qp_daqp, "available", lambda: False)
+    assert Planner(replace(CFG, solver="auto")).solver == "clarabel"
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "daqp" else real(name, *a))
+    with pytest.raises(PlannerError, match="needs the daqp package"):
+        Planner(CFG)
