@@ -336,12 +336,13 @@ class Planner:
 
     def export_qp(self) -> dict[str, Any]:
         """The last QP as solved: P (upper triangle, CSC), q, A (CSC), b, the number of
-        leading equality rows (none) and the objective; ``A x + s = b``, s in R+^m. For
-        benchmarks against other solvers."""
+        leading equality rows (none), the objective and the ids of the constrained
+        neighbours in the order of their rows; ``A x + s = b``, s in R+^m. For benchmarks
+        against other solvers."""
         if self._last is None:
             raise PlannerError("no QP solved yet")
         st, sol = self._last
-        return {**st.export(), "obj": sol.obj}
+        return {**st.export(), "obj": sol.obj, "ids": st.ids}
 
     def brake(self, position: np.ndarray, velocity: np.ndarray, now: float, *,
               conflicts: int = 0, deadlock: bool = False, conflict_ids: tuple[str, ...] = (),

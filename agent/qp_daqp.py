@@ -149,21 +149,28 @@ class DaqpQp:
         self._warm = False  # the workspace holds the working set of a successful solve
         self._start: np.ndarray | None = self._cold  # the next solve's working set; None:
         # the workspace's own (its last solve's)
-        self.active = self._cold.copy()  # the last solution's active constraints (sense)
+        self._lam = np.zeros(n + n_rows)  # the last solution's multipliers
         self.iterations = 0  # the last solve's active-set iterations
+
+    @property
+    def active(self) -> np.ndarray:
+        """The last solution's active constraints as DAQP's sense flags: an upper bound 1,
+        a lower bound 1 + 2, inactive 0."""
+        lam = self._lam
+        return np.where(lam > 0, 1, np.where(lam < 0, 3, 0)).astype(np.intc)
 
     @property
     def warm(self) -> bool:
         """Whether the last solve succeeded (its working set can start the next)."""
         return self._warm
 
-    def start_from(self, other: QpSolver, other_ids: Sequence[str],
+    def start_from(self, other: QpSolver | None, other_ids: Sequence[str],
                    ids: Sequence[str]) -> None:
         """Start the next solve, with the neighbours ``ids``, from the working set of
         ``other``'s last solve (neighbours ``other_ids``): the same rows of the box,
         dynamic limits and commitment, and each neighbour's rows where it is in both. The
         workspace's own working set when that is the one (same workspace and ids); a cold
-        start when ``other`` is no warm DAQP workspace."""
+        start when ``other`` is None or no warm DAQP workspace."""
         if other is self and tuple(other_ids) == tuple(ids):
             self._start = None if self._warm else self._cold
         elif isinstance(other, DaqpQp) and other.warm:
@@ -204,7 +211,6 @@ class DaqpQp:
         status = STATUS.get(int(flag), f"ExitFlag{int(flag)}")
         self._warm = status == "Solved"
         self._start = None if self._warm else self._cold
-        if self._warm:  # active: upper bound (1), lower bound (1 + 2)
-            lam = info["lam"]
-            self.active[:] = np.where(lam > 0, 1, np.where(lam < 0, 3, 0))
+        if self._warm:
+            self._lam = info["lam"]
         return QpSolution(status, x, float(fval), solve_ms, self.n_y, self.name)

@@ -26,8 +26,9 @@ class QpSolver(Protocol):
 
     def solve_again(self) -> QpSolution: ...
 
-    def start_from(self, other: QpSolver, other_ids: Sequence[str],
-                   ids: Sequence[str]) -> None: ...
+    def start_from(self, other: QpSolver | None, other_ids: Sequence[str],
+                   ids: Sequence[str]) -> None:
+        """Start the next solve from ``other``'s last working set (None: a cold start)."""
 
 
 def solver_name(config: PlannerConfig) -> str:

@@ -1,8 +1,8 @@
 """`swarm bench`: benchmark tables, each with a baseline measured in the same run.
 
-- planner: planner step and Clarabel solve time for 1, 3, 7 and 15 neighbours in conflict,
-  the same QPs through CasADi's qpOASES as the baseline (:mod:`bench.planner`), and the
-  plan decode times;
+- planner: planner step, and DAQP and Clarabel solve times for 1, 3, 7 and 15 neighbours
+  in conflict, the same QPs through CasADi's qpOASES as the baseline (:mod:`bench.planner`),
+  and the plan decode times;
 - sim: the fast simulator's real-time factor on paper-8 (:mod:`bench.simulator`);
 - envelope: violations and arrival over wind gusts, estimate noise and tracking lag in the
   fast simulator, with ``swarm up`` spot checks (:mod:`bench.envelope`);
@@ -43,20 +43,31 @@ def _show(block: Table | str) -> Table | str:
 
 
 def _planner(args: argparse.Namespace) -> Outcome:
-    from bench.planner import bench_codec, bench_planner, codec_table, planner_table
+    from bench.planner import (
+        bench_codec,
+        bench_planner,
+        codec_table,
+        planner_table,
+        ratio_table,
+    )
 
     n = QUICK_INSTANCES if args.quick else args.instances
     rounds = 1 if args.quick else 3
-    intro = (f"planner and QP ({n} instances per row, quietest of {rounds} rounds; targets at 7 "
-             "conflicts: Clarabel median <= 0.15 ms, p99 <= 0.3 ms, step median <= 0.3 ms; "
-             "paper: 13.9 / 18.4 ms)")
+    intro = (f"planner and QP ({n} instances per row, quietest of {rounds} rounds): the step "
+             "(assembly, solve, unpacking) with the planner's solver, DAQP (its default, "
+             "warm-started from the previous solve; Clarabel when it fails) and Clarabel "
+             "each in a planner of its own on the same instances, and CasADi/qpOASES on the "
+             "QPs DAQP solved; targets: qpOASES / DAQP >= 4x at 7 and 15 conflicts, "
+             "qpOASES / step >= 2x, p99 <= 2x the median; paper: 13.9 / 18.4 ms")
     print(intro, flush=True)
     rows = bench_planner(n, rounds=rounds)
     planner = _show(planner_table(rows))
+    ratios = _show(ratio_table(rows))
     c = bench_codec(500 if args.quick else 2000)
     codec = _show(codec_table(c))
     print()
-    return {"planner": rows, "codec": c}, Part("Planner and QP", intro, [planner, codec])
+    return ({"planner": rows, "codec": c},
+            Part("Planner and QP", intro, [planner, ratios, codec]))
 
 
 def _sim(args: argparse.Namespace) -> Outcome:
