@@ -146,6 +146,8 @@ class Planner:
         self._own_basis = np.zeros((len(self.sample_times), cfg.n_ctrl))
         self._own_memo: tuple[float, Trajectory, np.ndarray] | None = None
         self._last: tuple[QpStructure, QpSolution] | None = None  # the last QP and solution
+        self._solver_failure = ""
+        self._solver_fallbacks = 0
 
     @property
     def deadlocks(self) -> int:
@@ -170,7 +172,13 @@ class Planner:
     @property
     def solver_fallbacks(self) -> int:
         """QPs the first solver (DAQP) failed and Clarabel solved instead, so far."""
-        return sum(st.fallbacks for st in self._structs.values())
+        return self._solver_fallbacks
+
+    @property
+    def solver_failure(self) -> str:
+        """How the first solver failed in the last period it did ("solver: status" or
+        "solver: exception"); "" when it never did."""
+        return self._solver_failure
 
     def _structure(self, k: int) -> QpStructure:
         """This planner's QP (its own solvers) for ``k`` conflicts."""
@@ -291,10 +299,14 @@ class Planner:
         fixed = self.fixed_points(position, velocity)
         self._fill(st, fixed, target, c, own, track_p, velocity, now)
         t_qp = self._timer()
+        fallbacks = st.fallbacks
         sol = st.solve(c.ids, self._last[0] if self._last is not None else None)
         if self.commitment.n and c.k and self.prev_plan is not None:
             sol = self.commitment.yield_to_separation(st, sol)
         qp_ms = (self._timer() - t_qp) * 1e3
+        if st.fallbacks != fallbacks:
+            self._solver_fallbacks += st.fallbacks - fallbacks
+            self._solver_failure = st.failure
         self._last = (st, sol)
         return self._result(sol, fixed, now, c, deadlock, qp_ms, t_start)
 

@@ -203,6 +203,7 @@ class AgentRuntime:
         self.fallbacks = 0  # periods whose QP was not solved (the plan brakes)
         self._radio_lost = False
         self._fallback_logged = -math.inf
+        self._solver_logged = -math.inf  # when a fallback to Clarabel was last logged
         self._v_max_for: PlannerConfig | None = None  # the config self._v_max is of
         self._v_max = 0.0
         self.refused = DropCounter(config.agent_id, logger=log)  # inputs refused, by reason
@@ -505,7 +506,13 @@ class AgentRuntime:
         if self._radio_lost:
             log.info("%s: the swarm is heard again: planning", self.config.agent_id)
         self._radio_lost = False
+        fallbacks = self.planner.solver_fallbacks
         result = self.planner.plan(pos, vel, target, obstacles, t_plan)
+        if self.planner.solver_fallbacks != fallbacks and now - self._solver_logged >= 5.0:
+            self._solver_logged = now
+            log.warning("%s: QP solver failed (%s); Clarabel solved it instead (%d times so "
+                        "far)", self.config.agent_id, self.planner.solver_failure,
+                        self.planner.solver_fallbacks)
         if result.status is PlanStatus.FALLBACK:
             self.fallbacks += 1
             if now - self._fallback_logged >= 5.0:

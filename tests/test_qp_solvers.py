@@ -192,6 +192,7 @@ def test_clarabel_solves_what_daqp_fails_and_the_fallback_is_counted(monkeypatch
     res = _plan(planner)  # DAQP stops at its iteration limit: Clarabel plans
     assert res.status is PlanStatus.OK and res.solver == "clarabel"
     assert planner.solver_fallbacks == 1 and st.failure == "daqp: MaxIterations"
+    assert planner.solver_failure == "daqp: MaxIterations"
     assert np.allclose(res.plan.ctrl, reference.plan.ctrl, atol=1e-5)
 
     def broken(self: DaqpQp) -> Any:
@@ -246,3 +247,23 @@ def test_the_solver_setting_is_checked_and_auto_picks_daqp_when_installed(monkey
                         lambda name, *a: None if name == "daqp" else real(name, *a))
     with pytest.raises(PlannerError, match="needs the daqp package"):
         Planner(CFG)
+
+
+def test_the_agent_logs_a_fallback_to_clarabel_and_flies_on(monkeypatch, caplog) -> None:
+    """DAQP failing in every period: the agent still flies to its goal on Clarabel's plans,
+    and says so (at most once every 5 s)."""
+    from tests.test_runtime import make, run_for
+
+    def broken(self: DaqpQp) -> Any:
+        raise RuntimeError("workspace lost")
+
+    monkeypatch.setattr(DaqpQp, "solve", broken)
+    rt, veh, _, clock = make(goal=(1.0, 0.0, 1.0), wait=False)
+    assert rt.planner.solver == "daqp"
+    with caplog.at_level("WARNING", logger="agent"):
+        run_for(rt, clock, 6.0)
+    assert np.linalg.norm(veh.p - [1.0, 0.0, 1.0]) < 0.1
+    assert rt.planner.solver_fallbacks == 30 and rt.fallbacks == 0  # every period
+    said = [r.getMessage() for r in caplog.records if "Clarabel solved it" in r.getMessage()]
+    assert len(said) == 2  # at 0 s and 5 s
+    assert "daqp: RuntimeError: workspace lost" in said[0]
