@@ -145,6 +145,8 @@ class Planner:
         self._own_offset = math.nan
         self._own_basis = np.zeros((len(self.sample_times), cfg.n_ctrl))
         self._own_memo: tuple[float, Trajectory, np.ndarray] | None = None
+        self._vel_offset = math.nan
+        self._vel_row = np.zeros(cfg.n_ctrl)  # the velocity basis row at _vel_offset
         self._last: tuple[QpStructure, QpSolution] | None = None  # the last QP and solution
         self._solver_failure = ""
         self._solver_fallbacks = 0
@@ -206,6 +208,17 @@ class Planner:
         if memo is None or memo[0] != offset or memo[1] is not self.prev_plan:
             memo = self._own_memo = (offset, self.prev_plan, self._own_basis @ self.prev_plan.ctrl)
         return memo[2].copy()
+
+    def _previous_velocity(self, now: float) -> np.ndarray:
+        """The previous plan's velocity [m/s] at ``now`` [s], shape (3,) (zero past its
+        end); the basis row is kept while periods repeat the same offset."""
+        assert self.prev_plan is not None
+        offset = now - self.prev_plan.t0
+        if offset != self._vel_offset:
+            self._vel_offset = offset
+            self._vel_row = (np.zeros(self.config.n_ctrl) if offset > self.basis.horizon_s
+                             else self.basis.basis(np.array([offset]), 1)[0])
+        return self._vel_row @ self.prev_plan.ctrl
 
     def plan_start(self, position: np.ndarray, velocity: np.ndarray,
                    now: float) -> tuple[np.ndarray, np.ndarray]:
@@ -325,7 +338,7 @@ class Planner:
             else:
                 # the new plan starts at the measured state: it may keep the tracking error
                 # the drone has now (position, and velocity carried over tau) on top
-                track_v = np.abs(velocity - self.prev_plan.sample(now)[1])
+                track_v = np.abs(velocity - self._previous_velocity(now))
                 commitment.fill(tail, own, fixed, track_p, track_v)
 
     def _result(self, sol: QpSolution, fixed: np.ndarray, now: float, c: _Constraints,

@@ -342,7 +342,7 @@ class QpSolution:
     @property
     def slack_m(self) -> float:
         """The largest slack [m]; needs at least one constrained neighbour."""
-        return SLACK_UNIT * float(np.max(self.x[self.n_y :]))
+        return SLACK_UNIT * float(self.x[self.n_y :].max())
 
     def y(self) -> np.ndarray:
         """The decision variables, shape (n_free, 3) [m]."""

@@ -100,14 +100,18 @@ def daqp_form(problem: QpProblem, template: QpTemplate, k: int) -> DaqpForm:
 
 
 def carried(active: np.ndarray, old_ids: Sequence[str], ids: Sequence[str], n_y: int,
-            pairs: int) -> np.ndarray:
+            pairs: int, out: np.ndarray | None = None) -> np.ndarray:
     """The working set ``active`` (DAQP's sense flags) of a form for the neighbours
     ``old_ids``, carried over to the form for ``ids`` (n_y decision variables, ``pairs``
     two-sided rows in both): the flags of y's bounds and of the two-sided rows, and of each
-    neighbour's slack bound and rows where it is in both; the rest inactive."""
+    neighbour's slack bound and rows where it is in both; the rest inactive. Into ``out``
+    (intc, of the new form's size) when given."""
     n_free = n_y // 3
     n_old, n_new = n_y + len(old_ids), n_y + len(ids)
-    out = np.zeros(n_new + pairs + len(ids) * n_free, dtype=np.intc)
+    if out is None:
+        out = np.zeros(n_new + pairs + len(ids) * n_free, dtype=np.intc)
+    else:
+        out[:] = 0
     out[:n_y] = active[:n_y]
     out[n_new : n_new + pairs] = active[n_old : n_old + pairs]
     where = {nid: i for i, nid in enumerate(old_ids)}
@@ -141,6 +145,8 @@ class DaqpQp:
         self._pairs = self.lower[n : n + form.lower_rows.size]  # views into the bounds
         self._rows_upper = self.upper[n:]
         self._cold = np.zeros(n + n_rows, dtype=np.intc)  # sense: all inactive inequalities
+        self._carried = self._cold.copy()  # sense: a working set carried over
+        self._nb = np.zeros(form.nb_flat.shape)  # the neighbours' entries of A
         self.model: Any = daqp.Model()
         self.model.settings = {"iter_limit": ITER_LIMIT}
         flag, _ = self.model.setup(form.h, q, self.a, self.upper, self.lower, self._cold)
@@ -175,7 +181,7 @@ class DaqpQp:
             self._start = None if self._warm else self._cold
         elif isinstance(other, DaqpQp) and other.warm:
             self._start = carried(other.active, other_ids, ids, self.n_y,
-                                  self.form.lower_rows.size)
+                                  self.form.lower_rows.size, self._carried)
         else:
             self._start = self._cold
 
@@ -188,7 +194,8 @@ class DaqpQp:
 
     def solve(self) -> QpSolution:
         """Solve with ``q``, the neighbours' entries of ``a_data`` and ``b`` as filled."""
-        self.a.flat[self.form.nb_flat] = self.a_data[self.nb_pos]
+        np.take(self.a_data, self.nb_pos, out=self._nb)
+        np.put(self.a, self.form.nb_flat, self._nb)
         self._gather_bounds()
         return self._solve(self.model.update(A=self.a, f=self.q, bupper=self.upper,
                                              blower=self.lower, sense=self._start))
