@@ -115,17 +115,20 @@ def _round(planner: Planner, data: list[Instance], qps: list[Any] | None = None
     return out
 
 
-def _quietest(planner: Planner, data: list[Instance], rounds: int,
-              qps: list[dict[str, Any]]) -> dict[str, list[float]]:
-    """The round with the lowest median step time of ``rounds`` (the machine is shared);
-    the QPs of the last round into ``qps``."""
+def _least(planner: Planner, data: list[Instance], rounds: int,
+           qps: list[dict[str, Any]]) -> dict[str, list[float]]:
+    """``rounds`` passes over the instances, each instance's least step and QP time of them
+    (the machine is shared: a pass preempted at one instance keeps its other times); the
+    QPs of the last pass into ``qps``."""
     for inst in data[:20]:  # warm-up: the structures that will occur
         _plan(planner, inst)
     best: dict[str, list[float]] | None = None
     for r in range(rounds):
         out = _round(planner, data, qps if r == rounds - 1 else None)
-        if best is None or np.median(out["step"]) < np.median(best["step"]):
-            best = out
+        if best is not None:
+            for key in ("step", "qp"):
+                out[key] = np.minimum(out[key], best[key]).tolist()
+        best = out
     assert best is not None
     return best
 
@@ -176,16 +179,13 @@ class _Solves:
         return sum(st.fallbacks for st in self.structs.values())
 
 
-def _quietest_solves(solves: _Solves, qps: list[dict[str, Any]], warm: bool, rounds: int
-                     ) -> tuple[list[float], list[float]]:
-    """:meth:`_Solves.timed`, the round with the lowest median of ``rounds``."""
-    best: tuple[list[float], list[float]] | None = None
-    for _ in range(rounds):
-        out = solves.timed(qps, warm)
-        if best is None or np.median(out[0]) < np.median(best[0]):
-            best = out
-    assert best is not None
-    return best
+def _least_solves(solves: _Solves, qps: list[dict[str, Any]], warm: bool, rounds: int
+                  ) -> tuple[list[float], list[float]]:
+    """:meth:`_Solves.timed` in ``rounds`` passes, each QP's least time of them."""
+    times, objs = solves.timed(qps, warm)
+    for _ in range(rounds - 1):
+        times = np.minimum(times, solves.timed(qps, warm)[0]).tolist()
+    return times, objs
 
 
 def bench_planner(instances: int = 300, seed: int = 7, rounds: int = 3) -> list[dict[str, Any]]:
@@ -203,7 +203,7 @@ def bench_planner(instances: int = 300, seed: int = 7, rounds: int = 3) -> list[
         data = _instances(k, instances, seed + k)
         planner = Planner(cfg)
         qps: list[dict[str, Any]] = []
-        best = _quietest(planner, data, rounds, qps)
+        best = _least(planner, data, rounds, qps)
         row: dict[str, Any] = {
             "neighbours_in_conflict": k,
             "solver": planner.solver,
@@ -215,19 +215,19 @@ def bench_planner(instances: int = 300, seed: int = 7, rounds: int = 3) -> list[
         }
         row["step_ms_median"], row["step_ms_p99"] = _stats(best["step"])
         row["planner_qp_ms_median"], row["planner_qp_ms_p99"] = _stats(best["qp"])
-        clar, clar_obj = _quietest_solves(_Solves(planner, "clarabel"), qps, False, rounds)
+        clar, clar_obj = _least_solves(_Solves(planner, "clarabel"), qps, False, rounds)
         row["clarabel_ms_median"], row["clarabel_ms_p99"] = _stats(clar)
         if planner.solver == "daqp":
             daqp = _Solves(planner, "daqp")
-            cold, daqp_obj = _quietest_solves(daqp, qps, False, rounds)
-            warm, _ = _quietest_solves(daqp, qps, True, rounds)
+            cold, daqp_obj = _least_solves(daqp, qps, False, rounds)
+            warm, _ = _least_solves(daqp, qps, True, rounds)
             row["daqp_ms_median"], row["daqp_ms_p99"] = _stats(cold)
             row["daqp_warm_ms_median"], row["daqp_warm_ms_p99"] = _stats(warm)
             row["daqp_fallbacks"] = daqp.fallbacks
             row["daqp_clarabel_obj_rel_diff_max"] = float(np.max(
                 np.abs(np.subtract(daqp_obj, clar_obj)) / np.maximum(1.0, np.abs(clar_obj))))
         if ca is not None:
-            row.update(_casadi_baseline(ca, qps[1::2]))
+            row.update(_casadi_baseline(ca, qps[1::2], rounds))
         rows.append(_ratios(row))
     return rows
 
@@ -240,6 +240,8 @@ def _ratios(row: dict[str, Any]) -> dict[str, Any]:
             row[f"qpoases_over_{name}"] = cas / row[f"{name}_ms_median"]
     if cas is not None:
         row["qpoases_over_step"] = cas / row["step_ms_median"]
+        row["qpoases_with_conversion_over_step"] = (
+            row["casadi_qpoases_with_conversion_ms_median"] / row["step_ms_median"])
     row["step_p99_over_median"] = row["step_ms_p99"] / row["step_ms_median"]
     for name in ("daqp", "daqp_warm"):
         if row.get(f"{name}_ms_median"):
@@ -247,33 +249,43 @@ def _ratios(row: dict[str, Any]) -> dict[str, Any]:
     return row
 
 
-def _casadi_baseline(ca: Any, qps: list[dict[str, Any]]) -> dict[str, Any]:
-    """Solve the same QPs with CasADi's qpOASES plugin; time only the solver call."""
-    times = []
+def _casadi_baseline(ca: Any, qps: list[dict[str, Any]], rounds: int = 1) -> dict[str, Any]:
+    """Solve the same QPs with CasADi's qpOASES plugin, a solver per shape, each QP's least
+    time of ``rounds``: the solver call alone [ms], and with the conversion of its numpy
+    arguments to CasADi matrices before it."""
     solvers: dict[tuple[int, int], Any] = {}
-    agree = []
+    dense = []
     for qp in qps:
-        p = qp["P"]
-        pd = p.toarray()
+        pd = qp["P"].toarray()
         h = pd + pd.T - np.diag(np.diag(pd))  # full symmetric Hessian from the upper triangle
         a = qp["A"].toarray()
-        b, n_eq = qp["b"], qp["n_eq"]
-        key = a.shape
-        if key not in solvers:
+        if a.shape not in solvers:
             pattern = {"h": ca.DM(h).sparsity(), "a": ca.DM(a).sparsity()}
             opts = {"printLevel": "none", "error_on_fail": False}
-            solvers[key] = _quiet(lambda p=pattern, o=opts: ca.conic("bench", "qpoases", p, o))
-        lba = np.full(len(b), -np.inf)
-        lba[:n_eq] = b[:n_eq]
-        t0 = time.perf_counter()
-        sol = solvers[key](h=ca.DM(h), g=ca.DM(qp["q"]), a=ca.DM(a), lba=ca.DM(lba),
-                           uba=ca.DM(b))
-        times.append((time.perf_counter() - t0) * 1e3)
-        cost = float(sol["cost"])
-        if np.isfinite(qp["obj"]):
-            agree.append(abs(cost - qp["obj"]) / max(1.0, abs(qp["obj"])))
-    med, p99 = _stats(times)
+            solvers[a.shape] = _quiet(lambda p=pattern, o=opts: ca.conic("bench", "qpoases", p,
+                                                                         o))
+        lba = np.full(len(qp["b"]), -np.inf)
+        lba[: qp["n_eq"]] = qp["b"][: qp["n_eq"]]
+        dense.append((solvers[a.shape], h, a, lba))
+    call = np.full(len(qps), np.inf)
+    convert = np.full(len(qps), np.inf)
+    agree: list[float] = []
+    for _ in range(rounds):
+        agree = []
+        for i, ((solver, h, a, lba), qp) in enumerate(zip(dense, qps, strict=True)):
+            t0 = time.perf_counter()
+            kw = {"h": ca.DM(h), "g": ca.DM(qp["q"]), "a": ca.DM(a), "lba": ca.DM(lba),
+                  "uba": ca.DM(qp["b"])}
+            t1 = time.perf_counter()
+            sol = solver(**kw)
+            t2 = time.perf_counter()
+            call[i] = min(call[i], (t2 - t1) * 1e3)
+            convert[i] = min(convert[i], (t2 - t0) * 1e3)
+            if np.isfinite(qp["obj"]):
+                agree.append(abs(float(sol["cost"]) - qp["obj"]) / max(1.0, abs(qp["obj"])))
+    med, p99 = _stats(call.tolist())
     return {"casadi_qpoases_ms_median": med, "casadi_qpoases_ms_p99": p99,
+            "casadi_qpoases_with_conversion_ms_median": float(np.median(convert)),
             "objective_rel_diff_median": float(np.median(agree)) if agree else None}
 
 
@@ -331,27 +343,30 @@ def planner_table(rows: list[dict[str, Any]]) -> Table:
     head = ("conflicts", "solver", "step med [ms]", "step p99", "planner QP med [ms]",
             "DAQP cold med [ms]", "DAQP cold p99", "DAQP warm med [ms]", "DAQP warm p99",
             "Clarabel med [ms]", "Clarabel p99", "CasADi/qpOASES med [ms]", "qpOASES p99",
-            "solved", "fallbacks")
+            "qpOASES with conversion med [ms]", "solved", "fallbacks")
     keys = ("step_ms_median", "step_ms_p99", "planner_qp_ms_median", "daqp_ms_median",
             "daqp_ms_p99", "daqp_warm_ms_median", "daqp_warm_ms_p99", "clarabel_ms_median",
-            "clarabel_ms_p99", "casadi_qpoases_ms_median", "casadi_qpoases_ms_p99")
+            "clarabel_ms_p99", "casadi_qpoases_ms_median", "casadi_qpoases_ms_p99",
+            "casadi_qpoases_with_conversion_ms_median")
     lines = [(str(r["neighbours_in_conflict"]), r["solver"], *(_ms(r, key) for key in keys),
               f"{r['solved']}/{r['instances']}", str(r["solver_fallbacks"])) for r in rows]
     return Table(head, lines, align="rl", title=(
         "times per conflict count: the step (assembly, solve, unpacking) and its QP time "
         "(every solve of the step) with the planner's solver, each step warm from the same "
         "scene one period earlier; the step's QP solved again by DAQP, cold and warm (from "
-        "its previous period's working set), by Clarabel and by CasADi/qpOASES (both cold)"))
+        "its previous period's working set), by Clarabel and by CasADi/qpOASES (both cold; "
+        "qpOASES: the solver call alone, and with its arguments' conversion from numpy); "
+        "each instance's least time of the rounds"))
 
 
 def ratio_table(rows: list[dict[str, Any]]) -> Table:
     """The ratios of :func:`planner_table`'s times that the targets speak of, and how far
     DAQP's objectives are from Clarabel's."""
     head = ("conflicts", "qpOASES / DAQP cold", "qpOASES / DAQP warm", "qpOASES / step",
-            "step p99 / med", "DAQP cold p99 / med", "DAQP warm p99 / med",
+            "qpOASES with conversion / step", "step p99 / med", "DAQP cold p99 / med", "DAQP warm p99 / med",
             "qpOASES / Clarabel", "DAQP vs Clarabel objective")
     keys = ("qpoases_over_daqp", "qpoases_over_daqp_warm", "qpoases_over_step",
-            "step_p99_over_median", "daqp_p99_over_median", "daqp_warm_p99_over_median",
+            "qpoases_with_conversion_over_step", "step_p99_over_median", "daqp_p99_over_median", "daqp_warm_p99_over_median",
             "qpoases_over_clarabel")
     lines = []
     for r in rows:

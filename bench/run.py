@@ -53,12 +53,14 @@ def _planner(args: argparse.Namespace) -> Outcome:
 
     n = QUICK_INSTANCES if args.quick else args.instances
     rounds = 1 if args.quick else 3
-    intro = (f"planner and QP ({n} instances per row, quietest of {rounds} rounds): the step "
-             "(assembly, solve, unpacking) with the planner's solver, DAQP (its default, "
-             "warm-started from the previous solve; Clarabel when it fails) and Clarabel "
-             "each in a planner of its own on the same instances, and CasADi/qpOASES on the "
-             "QPs DAQP solved; targets: qpOASES / DAQP >= 4x at 7 and 15 conflicts, "
-             "qpOASES / step >= 2x, p99 <= 2x the median; paper: 13.9 / 18.4 ms")
+    intro = (f"planner and QP ({n} instances per row, each instance's least time of {rounds} "
+             "rounds): the planner step (assembly, solve, unpacking) with its solver (DAQP "
+             "by default, warm-started from the previous period; Clarabel when it fails), "
+             "each instance planned one period earlier first, as in flight; the step's QP "
+             "solved again by DAQP (cold, and warm from that period), Clarabel and "
+             "CasADi/qpOASES (the solver call alone); targets at 7 and 15 conflicts: "
+             "qpOASES / DAQP >= 4x, qpOASES / step >= 2x, p99 <= 2x the median; paper: "
+             "13.9 / 18.4 ms")
     print(intro, flush=True)
     rows = bench_planner(n, rounds=rounds)
     planner = _show(planner_table(rows))
@@ -155,7 +157,7 @@ def _mode(args: argparse.Namespace, ran: list[str]) -> str:
                  "baseline-policy or headroom rows)"}
     else:
         cores = ", ".join(f"{c:g}" for c in args.headroom) or "no"
-        sizes = {"planner": f"{args.instances} QP instances per row, quietest of 3 rounds",
+        sizes = {"planner": f"{args.instances} QP instances per row, least of 3 rounds each",
                  "sim": "median of 3 simulator runs",
                  "envelope": "3 x 4 x 3 cells on 4 scenarios, 3 seeds each, "
                  f"{len(SPOTS)} swarm up spot checks",
