@@ -194,6 +194,7 @@ class DaqpQp:
 
     def solve(self) -> QpSolution:
         """Solve with ``q``, the neighbours' entries of ``a_data`` and ``b`` as filled."""
+        self._warm = False  # until this solve succeeds: the workspace's data may be stale
         np.take(self.a_data, self.nb_pos, out=self._nb)
         np.put(self.a, self.form.nb_flat, self._nb)
         self._gather_bounds()
@@ -201,10 +202,13 @@ class DaqpQp:
                                              blower=self.lower, sense=self._start))
 
     def solve_again(self) -> QpSolution:
-        """Solve again after a change of ``b`` only, from the last solve's working set."""
+        """Solve again after a change of ``b`` only, from the last solve's working set
+        (after a failed solve: all of the data again, from a cold start)."""
+        if not self._warm:
+            self._start = self._cold
+            return self.solve()
         self._gather_bounds()
-        return self._solve(self.model.update(bupper=self.upper, blower=self.lower,
-                                             sense=None if self._warm else self._cold))
+        return self._solve(self.model.update(bupper=self.upper, blower=self.lower))
 
     def _solve(self, update_flag: int) -> QpSolution:
         t0 = time.perf_counter()

@@ -60,17 +60,23 @@ class QpStructure:
         self.cones = template.cones
         self._fast = fast
         self._clarabel: ClarabelQp | None = None
-        self.first: QpSolver
-        if solver == "daqp":
-            if form is None:
-                raise ValueError("the solver 'daqp' needs the template's DAQP form")
-            self.first = qp_daqp.DaqpQp(form, self.q, self.a_data, self.b, self.nb_pos,
-                                        self.n_y)
-        else:
-            self.first = self.clarabel()
         self.ids: tuple[str, ...] = ()  # the neighbours of the last solve, in row order
         self.fallbacks = 0  # solves of the first solver that failed, solved by Clarabel
         self.failure = ""  # the last such failure: its status, or the exception
+        self.first: QpSolver = self._first(solver, form)
+
+    def _first(self, solver: str, form: qp_daqp.DaqpForm | None) -> QpSolver:
+        """The solver tried first: DAQP on ``form``, or Clarabel (also when DAQP cannot
+        set the QP up: the reason in :attr:`failure`)."""
+        if solver == "daqp":
+            if form is None:
+                raise ValueError("the solver 'daqp' needs the template's DAQP form")
+            try:
+                return qp_daqp.DaqpQp(form, self.q, self.a_data, self.b, self.nb_pos,
+                                      self.n_y)
+            except Exception as exc:  # any failure of DAQP's setup leaves Clarabel
+                self.failure = f"daqp: {type(exc).__name__}: {exc}"
+        return self.clarabel()
 
     def clarabel(self) -> ClarabelQp:
         """The Clarabel solver of these buffers (made on first use)."""

@@ -214,6 +214,36 @@ def test_clarabel_solves_what_daqp_fails_and_the_fallback_is_counted(monkeypatch
     assert np.allclose(res.plan.ctrl, reference.plan.ctrl, atol=1e-5)
 
 
+def test_a_solve_again_after_a_failed_solve_takes_all_the_data_again() -> None:
+    """A re-solve (b changed) after a failed DAQP solve does not trust the workspace: with
+    q and b both changed it finds Clarabel's optimum of the new QP."""
+    planner = Planner(CFG)
+    _plan(planner)
+    st = planner._structs[1]
+    daqp: Any = st.first
+    daqp.model.settings = {"iter_limit": 1}
+    assert daqp.solve().status == "MaxIterations" and not daqp.warm
+    daqp.model.settings = {"iter_limit": qp_daqp.ITER_LIMIT}
+    st.q[:9] *= 1.5
+    st.b[-30:] += 0.05
+    again = daqp.solve_again()
+    ref = st.clarabel().solve()
+    assert again.solved and ref.solved
+    assert again.obj == pytest.approx(ref.obj, rel=1e-6)
+
+
+def test_a_daqp_that_cannot_set_the_qp_up_leaves_clarabel_to_solve_it(monkeypatch) -> None:
+    def refuse(self: DaqpQp, *args: Any) -> None:
+        raise ValueError("DAQP could not set the QP up (exit flag -5)")
+
+    monkeypatch.setattr(DaqpQp, "__init__", refuse)
+    planner = Planner(CFG)
+    res = _plan(planner)
+    assert res.status is PlanStatus.OK and res.solver == "clarabel"
+    assert planner._structs[1].failure == "daqp: ValueError: DAQP could not set the QP up " \
+        "(exit flag -5)"
+
+
 def test_an_infeasible_qp_falls_back_to_clarabel_then_to_braking() -> None:
     """A velocity beyond what the acceleration limit can absorb: DAQP finds the QP
     infeasible, Clarabel too, and the plan brakes from the measured state."""
