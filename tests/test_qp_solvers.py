@@ -297,3 +297,16 @@ def test_the_agent_logs_a_fallback_to_clarabel_and_flies_on(monkeypatch, caplog)
     said = [r.getMessage() for r in caplog.records if "Clarabel solved it" in r.getMessage()]
     assert len(said) == 2  # at 0 s and 5 s
     assert "daqp: RuntimeError: workspace lost" in said[0]
+
+
+def test_a_scenarios_planner_table_chooses_the_solver(tmp_path) -> None:
+    from agent.config import planner_config_for
+    from protocol.scenario import ScenarioError, load_scenario_file
+    from tests.test_scenario_files import GOOD, write
+
+    chosen = planner_config_for(load_scenario_file(write(tmp_path, GOOD.replace(
+        "tilt_deg = 15.0", 'tilt_deg = 15.0\nsolver = "clarabel"', 1))))
+    assert chosen.solver == "clarabel" and Planner(chosen).solver == "clarabel"
+    bad = write(tmp_path, GOOD.replace("tilt_deg = 15.0", 'solver = "osqp"', 1))
+    with pytest.raises(ScenarioError, match="solver"):
+        planner_config_for(load_scenario_file(bad))
