@@ -13,7 +13,8 @@ The planner composes its parts, each in a module of its own: the plan's parametr
 (:mod:`agent.plan_layout`), the buffered Voronoi half-planes (:mod:`agent.bvc`), the QP
 (:mod:`agent.qp`) and its solves (:mod:`agent.qp_structure`), the commitment to the
 previous plan (:mod:`agent.commitment`), the braking plan (:mod:`agent.braking`), and
-deadlocks and yielding (:mod:`agent.deadlock`). The names other modules import from here are re-exported.
+deadlocks and yielding (:mod:`agent.deadlock`). The names other modules import from here
+are re-exported.
 """
 
 from __future__ import annotations
@@ -209,16 +210,15 @@ class Planner:
             memo = self._own_memo = (offset, self.prev_plan, self._own_basis @ self.prev_plan.ctrl)
         return memo[2].copy()
 
-    def _previous_velocity(self, now: float) -> np.ndarray:
-        """The previous plan's velocity [m/s] at ``now`` [s], shape (3,) (zero past its
-        end); the basis row is kept while periods repeat the same offset."""
-        assert self.prev_plan is not None
-        offset = now - self.prev_plan.t0
+    def _velocity_of(self, plan: Trajectory, now: float) -> np.ndarray:
+        """The velocity [m/s] of ``plan`` (the previous plan) at ``now`` [s], shape (3,)
+        (zero past its end); the basis row is kept while periods repeat the same offset."""
+        offset = now - plan.t0
         if offset != self._vel_offset:
             self._vel_offset = offset
             self._vel_row = (np.zeros(self.config.n_ctrl) if offset > self.basis.horizon_s
                              else self.basis.basis(np.array([offset]), 1)[0])
-        return self._vel_row @ self.prev_plan.ctrl
+        return self._vel_row @ plan.ctrl
 
     def plan_start(self, position: np.ndarray, velocity: np.ndarray,
                    now: float) -> tuple[np.ndarray, np.ndarray]:
@@ -338,7 +338,7 @@ class Planner:
             else:
                 # the new plan starts at the measured state: it may keep the tracking error
                 # the drone has now (position, and velocity carried over tau) on top
-                track_v = np.abs(velocity - self._previous_velocity(now))
+                track_v = np.abs(velocity - self._velocity_of(self.prev_plan, now))
                 commitment.fill(tail, own, fixed, track_p, track_v)
 
     def _result(self, sol: QpSolution, fixed: np.ndarray, now: float, c: _Constraints,
