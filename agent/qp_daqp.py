@@ -152,38 +152,48 @@ class DaqpQp:
         flag, _ = self.model.setup(form.h, q, self.a, self.upper, self.lower, self._cold)
         if flag < 0:
             raise ValueError(f"DAQP could not set the QP up (exit flag {flag})")
-        self._warm = False  # the workspace holds the working set of a successful solve
-        self._start: np.ndarray | None = self._cold  # the next solve's working set; None:
-        # the workspace's own (its last solve's)
-        self._lam = np.zeros(n + n_rows)  # the last solution's multipliers
+        self._warm = False  # _lam holds the duals of a successful solve() (a period's first)
+        self._own = False  # the workspace's working set is that solve's (no re-solve since)
+        self._fresh = False  # the workspace holds the data of the last solve()
+        self._start: np.ndarray | None = None  # the next solve's working set, when chosen
+        # by start_from (None: not chosen)
+        self._lam = np.zeros(n + n_rows)  # the multipliers of that solution
         self.iterations = 0  # the last solve's active-set iterations
 
     @property
     def active(self) -> np.ndarray:
-        """The last solution's active constraints as DAQP's sense flags: an upper bound 1,
-        a lower bound 1 + 2, inactive 0."""
+        """The active constraints of the last successful :meth:`solve` as DAQP's sense
+        flags: an upper bound 1, a lower bound 1 + 2, inactive 0."""
         lam = self._lam
         return np.where(lam > 0, 1, np.where(lam < 0, 3, 0)).astype(np.intc)
 
     @property
     def warm(self) -> bool:
-        """Whether the last solve succeeded (its working set can start the next)."""
+        """Whether the last :meth:`solve` succeeded (its working set can start the next)."""
         return self._warm
 
     def start_from(self, other: QpSolver | None, other_ids: Sequence[str],
                    ids: Sequence[str]) -> None:
         """Start the next solve, with the neighbours ``ids``, from the working set of
-        ``other``'s last solve (neighbours ``other_ids``): the same rows of the box,
-        dynamic limits and commitment, and each neighbour's rows where it is in both. The
-        workspace's own working set when that is the one (same workspace and ids); a cold
-        start when ``other`` is None or no warm DAQP workspace."""
+        ``other``'s last :meth:`solve` (neighbours ``other_ids``; a re-solve of the same
+        period without the commitment does not count): the same rows of the box, dynamic
+        limits and commitment, and each neighbour's rows where it is in both. A cold start
+        when ``other`` is None or no warm DAQP workspace."""
         if other is self and tuple(other_ids) == tuple(ids):
-            self._start = None if self._warm else self._cold
+            self._start = self._own_start()
         elif isinstance(other, DaqpQp) and other.warm:
             self._start = carried(other.active, other_ids, ids, self.n_y,
                                   self.form.lower_rows.size, self._carried)
         else:
             self._start = self._cold
+
+    def _own_start(self) -> np.ndarray | None:
+        """The sense that starts the next solve from this workspace's last :meth:`solve`:
+        None (the workspace's own working set, when no re-solve came since), its active set,
+        or cold."""
+        if not self._warm:
+            return self._cold
+        return None if self._own else self.active
 
     def _gather_bounds(self) -> None:
         """The general rows' bounds from ``b``, in place."""
@@ -193,35 +203,45 @@ class DaqpQp:
         np.negative(self._pairs, out=self._pairs)
 
     def solve(self) -> QpSolution:
-        """Solve with ``q``, the neighbours' entries of ``a_data`` and ``b`` as filled."""
-        self._warm = False  # until this solve succeeds: the workspace's data may be stale
+        """Solve with ``q``, the neighbours' entries of ``a_data`` and ``b`` as filled, from
+        the working set :meth:`start_from` chose (else from this workspace's last solve)."""
+        start = self._own_start() if self._start is None else self._start
+        self._start = None
+        self._warm = self._own = self._fresh = False  # until this solve succeeds
         np.take(self.a_data, self.nb_pos, out=self._nb)
         np.put(self.a, self.form.nb_flat, self._nb)
         self._gather_bounds()
-        return self._solve(self.model.update(A=self.a, f=self.q, bupper=self.upper,
-                                             blower=self.lower, sense=self._start))
+        flag = self.model.update(A=self.a, f=self.q, bupper=self.upper, blower=self.lower,
+                                 sense=start)
+        self._fresh = flag >= 0
+        sol, lam = self._solve(flag)
+        if sol.solved:
+            self._warm = self._own = True
+            self._lam = lam
+        return sol
 
     def solve_again(self) -> QpSolution:
         """Solve again after a change of ``b`` only, from the last solve's working set
         (after a failed solve: all of the data again, from a cold start)."""
-        if not self._warm:
+        if not (self._fresh and self._warm):
             self._start = self._cold
             return self.solve()
         self._gather_bounds()
-        return self._solve(self.model.update(bupper=self.upper, blower=self.lower))
+        self._own = False  # the workspace's working set becomes this solve's
+        return self._solve(self.model.update(bupper=self.upper, blower=self.lower))[0]
 
-    def _solve(self, update_flag: int) -> QpSolution:
+    def _solve(self, update_flag: int) -> tuple[QpSolution, np.ndarray]:
+        """The workspace's solve after an update that returned ``update_flag``; with the
+        multipliers of its solution."""
         t0 = time.perf_counter()
+        lam = self._lam
         if update_flag < 0:
             x, fval, flag = np.full(self.q.size, np.nan), np.nan, update_flag
             self.iterations = 0
         else:
             x, fval, flag, info = self.model.solve()
             self.iterations = int(info["iterations"])
+            lam = info["lam"]
         solve_ms = (time.perf_counter() - t0) * 1e3
         status = STATUS.get(int(flag), f"ExitFlag{int(flag)}")
-        self._warm = status == "Solved"
-        self._start = None if self._warm else self._cold
-        if self._warm:
-            self._lam = info["lam"]
-        return QpSolution(status, x, float(fval), solve_ms, self.n_y, self.name)
+        return QpSolution(status, x, float(fval), solve_ms, self.n_y, self.name), lam

@@ -13,6 +13,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from agent.commitment import Commitment
 from agent.planner import (
     NeighbourPrediction,
     NeighbourSet,
@@ -22,6 +23,7 @@ from agent.planner import (
     PlanStatus,
     Trajectory,
 )
+from agent.qp import QpSolution
 from agent.qp_structure import QpStructure, make_structure
 from bench.tables import Table
 
@@ -84,20 +86,45 @@ def _stats(xs: list[float]) -> tuple[float, float]:
     return float(np.median(a)), float(np.percentile(a, 99))
 
 
+def _first_qp(planner: Planner, p0: np.ndarray, v0: np.ndarray, goal: np.ndarray,
+              nbs: NeighbourSet, now: float) -> dict[str, Any]:
+    """Plan from this state (untimed) and return the QP of the period's first solve, as
+    solved: the one every period solves, and the one the next period's solve starts from
+    (the commitment solves some periods once more without its rows; export_qp gives the last
+    QP solved)."""
+    commitment = planner.commitment
+    first: list[dict[str, Any]] = []
+
+    def keep_first(st: QpStructure, sol: QpSolution) -> QpSolution:
+        first.append({**st.export(), "obj": sol.obj, "ids": st.ids})
+        return Commitment.yield_to_separation(commitment, st, sol)
+
+    commitment.yield_to_separation = keep_first  # type: ignore[method-assign]
+    try:
+        planner.plan(p0, v0, goal, nbs, now)
+    finally:
+        del commitment.yield_to_separation
+    return first[0] if first else planner.export_qp()
+
+
 def _plan(planner: Planner, inst: Instance, exported: list[Any] | None = None) -> PlanResult:
     """Plan ``inst``: its previous period first (untimed: the working set the step starts
-    from), then the timed step; both QPs, as solved, appended to ``exported``."""
+    from), then the timed step; the first QPs of both periods (:func:`_first_qp`) appended
+    to ``exported``."""
     h = planner.config.h
     planner.prev_plan = _straight_plan(planner, inst.p_prev, inst.v0, -h)
     planner.restart_progress()
-    planner.plan(inst.p_prev, inst.v0, inst.goal, inst.nbs_prev, -h)
-    if exported is not None:
-        exported.append(planner.export_qp())
+    if exported is None:
+        planner.plan(inst.p_prev, inst.v0, inst.goal, inst.nbs_prev, -h)
+    else:
+        exported.append(_first_qp(planner, inst.p_prev, inst.v0, inst.goal, inst.nbs_prev, -h))
     planner.prev_plan = _straight_plan(planner, inst.p0, inst.v0)
     planner.restart_progress()
     res = planner.plan(inst.p0, inst.v0, inst.goal, inst.nbs, 0.0)
-    if exported is not None:
-        exported.append(planner.export_qp())
+    if exported is not None:  # the same step again, untimed, for its first QP
+        planner.prev_plan = _straight_plan(planner, inst.p0, inst.v0)
+        planner.restart_progress()
+        exported.append(_first_qp(planner, inst.p0, inst.v0, inst.goal, inst.nbs, 0.0))
     return res
 
 
@@ -154,9 +181,9 @@ class _Solves:
         return st
 
     def timed(self, qps: list[dict[str, Any]], warm: bool) -> tuple[list[float], list[float]]:
-        """Each step's QP (the odd entries of ``qps``) solved cold, or ``warm`` from the
-        working set of its previous period's QP (solved first, untimed): the wall times
-        [ms] of the solver's data update and solve, and the objectives."""
+        """Each step's first QP (the odd entries of ``qps``) solved cold, or ``warm`` from
+        the working set of its previous period's first QP (solved first, untimed): the wall
+        times [ms] of the solver's data update and solve, and the objectives."""
         times, objs = [], []
         for prev, qp in zip(qps[0::2], qps[1::2], strict=True):
             if warm:
@@ -352,11 +379,12 @@ def planner_table(rows: list[dict[str, Any]]) -> Table:
               f"{r['solved']}/{r['instances']}", str(r["solver_fallbacks"])) for r in rows]
     return Table(head, lines, align="rl", title=(
         "times per conflict count: the step (assembly, solve, unpacking) and its QP time "
-        "(every solve of the step) with the planner's solver, each step warm from the same "
-        "scene one period earlier; the step's QP solved again by DAQP, cold and warm (from "
-        "its previous period's working set), by Clarabel and by CasADi/qpOASES (both cold; "
-        "qpOASES: the solver call alone, and with its arguments' conversion from numpy); "
-        "each instance's least time of the rounds"))
+        "(every solve of the step, with the commitment's re-solve without its rows) with the "
+        "planner's solver, each step warm from the same scene one period earlier; the "
+        "step's first QP solved again by DAQP, cold and warm (from the previous period's "
+        "first QP), by Clarabel and by CasADi/qpOASES (both cold; qpOASES: the solver call "
+        "alone, and with its arguments' conversion from numpy); each instance's least time "
+        "of the rounds"))
 
 
 def ratio_table(rows: list[dict[str, Any]]) -> Table:

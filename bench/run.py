@@ -56,7 +56,7 @@ def _planner(args: argparse.Namespace) -> Outcome:
     intro = (f"planner and QP ({n} instances per row, each instance's least time of {rounds} "
              "rounds): the planner step (assembly, solve, unpacking) with its solver (DAQP "
              "by default, warm-started from the previous period; Clarabel when it fails), "
-             "each instance planned one period earlier first, as in flight; the step's QP "
+             "each instance planned one period earlier first, as in flight; the step's first QP "
              "solved again by DAQP (cold, and warm from that period), Clarabel and "
              "CasADi/qpOASES (the solver call alone); targets at 7 and 15 conflicts: "
              "qpOASES / DAQP >= 4x, qpOASES / step >= 2x, p99 <= 2x the median; paper: "
