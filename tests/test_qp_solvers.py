@@ -152,6 +152,32 @@ def test_a_warm_start_finds_the_cold_starts_solution_in_fewer_iterations() -> No
     assert warm_iters < 0.5 * cold_iters
 
 
+def test_the_next_solve_starts_from_the_first_solve_not_the_re_solve_without_commitment():
+    """A period's QP, its re-solve with the commitment rows off, then the same QP again:
+    it starts from the first solve's working set (the commitment rows the re-solve let
+    go), and takes a single iteration to the same solution."""
+    planner = Planner(CFG)
+    rng = np.random.default_rng(9)
+    p0, v0, _, nbs = _crossing(rng, 3, planner.sample_times)
+    planner.prev_plan = _straight(planner, p0, v0)
+    planner.plan(p0, v0, p0 - 2.0 * v0, nbs, 0.0)  # the goal behind: the commitment holds
+    st, _ = planner._last  # type: ignore[misc]
+    daqp: Any = st.first
+    tail = st.b[-30:]
+    kept = tail.copy()
+    first = daqp.solve()
+    n = st.q.size
+    commit_rows = daqp.active[n + 21 : n + 36]  # the 15 commitment pairs' flags
+    assert first.solved and np.count_nonzero(commit_rows) >= 2
+    tail[:] = 1e6  # off, as the commitment's re-solve
+    free = daqp.solve_again()
+    assert free.solved and free.obj < first.obj - 1e-6
+    tail[:] = kept
+    daqp.start_from(daqp, st.ids, st.ids)
+    again = daqp.solve()
+    assert daqp.iterations == 1 and np.allclose(again.x, first.x, atol=1e-9)
+
+
 def test_a_working_set_is_carried_over_row_by_row_and_neighbour_by_neighbour() -> None:
     """From neighbours (a, b, c) to (c, d, a), 9 decision variables (3 free points) and 2
     two-sided rows: y's bounds and the pairs as they were, c's and a's slack bound and rows
