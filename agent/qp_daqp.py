@@ -14,11 +14,12 @@ objective (the slacks stay variables of their own, so the optimum is the same):
 The dense form of a template (:class:`DaqpForm`) is made once per configuration and k and
 shared; each :class:`DaqpQp` owns a DAQP workspace (``daqp.Model``) set up once, whose H is
 factorized once. Each period only the neighbours' entries of A and the bounds that the
-planner refilled are gathered into the workspace's own arrays, in place. Each solve starts
-from the working set of the planner's previous solve (a warm start): the workspace's own
-when the conflicts are the same neighbours in the same order, else carried over row by row
-and neighbour by neighbour (:func:`carried`) from the workspace that made it; after a
-failed solve the next one starts cold.
+planner refilled are gathered into the workspace's own arrays, in place. Each period's
+solve starts from the working set of the previous period's (a warm start; the commitment's
+re-solve without its rows does not count): the workspace's own when the conflicts are the
+same neighbours in the same order, else carried over row by row and neighbour by neighbour
+(:func:`carried`) from the workspace that made it; after a failed solve the next one starts
+cold.
 """
 
 from __future__ import annotations
