@@ -1,8 +1,8 @@
 """`swarm bench`: benchmark tables, each with a baseline measured in the same run.
 
-- planner: planner step and Clarabel solve time for 1, 3, 7 and 15 neighbours in conflict,
-  the same QPs through CasADi's qpOASES as the baseline (:mod:`bench.planner`), and the
-  plan decode times;
+- planner: planner step, and DAQP and Clarabel solve times for 1, 3, 7 and 15 neighbours
+  in conflict, the same QPs through CasADi's qpOASES as the baseline (:mod:`bench.planner`),
+  and the plan decode times;
 - sim: the fast simulator's real-time factor on paper-8 (:mod:`bench.simulator`);
 - envelope: violations and arrival over wind gusts, estimate noise and tracking lag in the
   fast simulator, with ``swarm up`` spot checks (:mod:`bench.envelope`);
@@ -43,20 +43,33 @@ def _show(block: Table | str) -> Table | str:
 
 
 def _planner(args: argparse.Namespace) -> Outcome:
-    from bench.planner import bench_codec, bench_planner, codec_table, planner_table
+    from bench.planner import (
+        bench_codec,
+        bench_planner,
+        codec_table,
+        planner_table,
+        ratio_table,
+    )
 
     n = QUICK_INSTANCES if args.quick else args.instances
     rounds = 1 if args.quick else 3
-    intro = (f"planner and QP ({n} instances per row, quietest of {rounds} rounds; targets at 7 "
-             "conflicts: Clarabel median <= 0.15 ms, p99 <= 0.3 ms, step median <= 0.3 ms; "
-             "paper: 13.9 / 18.4 ms)")
+    intro = (f"planner and QP ({n} instances per row, each instance's least time of {rounds} "
+             "rounds): the planner step (assembly, solve, unpacking) with its solver (DAQP "
+             "by default, warm-started from the previous period; Clarabel when it fails), "
+             "each instance planned one period earlier first, as in flight; the step's first QP "
+             "solved again by DAQP (cold, and warm from that period), Clarabel and "
+             "CasADi/qpOASES (the solver call alone); targets at 7 and 15 conflicts: "
+             "qpOASES / DAQP >= 4x, qpOASES / step >= 2x, p99 <= 2x the median; paper: "
+             "13.9 / 18.4 ms")
     print(intro, flush=True)
     rows = bench_planner(n, rounds=rounds)
     planner = _show(planner_table(rows))
+    ratios = _show(ratio_table(rows))
     c = bench_codec(500 if args.quick else 2000)
     codec = _show(codec_table(c))
     print()
-    return {"planner": rows, "codec": c}, Part("Planner and QP", intro, [planner, codec])
+    return ({"planner": rows, "codec": c},
+            Part("Planner and QP", intro, [planner, ratios, codec]))
 
 
 def _sim(args: argparse.Namespace) -> Outcome:
@@ -144,7 +157,7 @@ def _mode(args: argparse.Namespace, ran: list[str]) -> str:
                  "baseline-policy or headroom rows)"}
     else:
         cores = ", ".join(f"{c:g}" for c in args.headroom) or "no"
-        sizes = {"planner": f"{args.instances} QP instances per row, quietest of 3 rounds",
+        sizes = {"planner": f"{args.instances} QP instances per row, least of 3 rounds each",
                  "sim": "median of 3 simulator runs",
                  "envelope": "3 x 4 x 3 cells on 4 scenarios, 3 seeds each, "
                  f"{len(SPOTS)} swarm up spot checks",
