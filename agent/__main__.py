@@ -78,6 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "(swarm router --batch-plans) instead of one message per plan: for large "
                    "swarms; plans arrive up to one batch interval later")
     add_metrics_arguments(p)
+    p.add_argument("--publish-inputs", action="store_true",
+                   help="publish what the planner is given each period (state, target, the "
+                   "neighbours' predictions) on agent/<id>/inputs, so that a recording "
+                   "replans exactly (swarm replay --replan); swarm up sets it while it records")
     return p
 
 
@@ -111,7 +115,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                           end_action=args.end_action, link_timeout_s=args.link_timeout,
                           claim_timeout_s=args.claim_timeout, vehicle_zenoh=vz,
                           plan_relay=relay, plan_copies=args.plan_copies,
-                          plan_batches=args.plan_batches,
+                          plan_batches=args.plan_batches, publish_inputs=args.publish_inputs,
                           metrics_port=metrics_port, metrics_host=metrics_host)
         return run(cfg)
     except (SwarmError, ValueError) as exc:

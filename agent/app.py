@@ -80,6 +80,7 @@ class AgentConfig:
     plan_batches: bool = False  # take the router's plan batches instead of every plan
     metrics_port: int | None = None  # serve Prometheus metrics here (None: off; 0: any)
     metrics_host: str = "127.0.0.1"
+    publish_inputs: bool = False  # every planner call's inputs on agent/<id>/inputs
 
 
 def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> Vehicle:
@@ -146,6 +147,17 @@ async def _relay_state(session: Any, cfg: AgentConfig, vehicle: Vehicle,
             pub.undeclare()
 
 
+def _inputs_publisher(session: Any, cfg: AgentConfig) -> Any:
+    """The :class:`protocol.plan_inputs.InputsLog` that publishes each planner call's
+    inputs on ``agent/<id>/inputs`` (never blocking: a congested link drops them)."""
+    from protocol import keys
+    from protocol.plan_inputs import InputsLog, encode
+    from protocol.session import declare_stream_publisher
+
+    pub = declare_stream_publisher(session, keys.inputs_key(cfg.swarm, cfg.agent_id))
+    return InputsLog(cfg.agent_id, lambda rec: pub.put(encode(rec)))
+
+
 async def _announce_lost(runtime: AgentRuntime, vehicle: Vehicle, clock: Callable[[], float],
                          times: int = 3) -> None:
     """A vehicle that could not start stays where it is: tell the neighbours (a ``lost``
@@ -173,6 +185,8 @@ async def _main(cfg: AgentConfig, session: Any, vehicle_session: Any = None) -> 
                                plan_batches=cfg.plan_batches, layout=config.planner)
     vehicle = make_vehicle(cfg, session if vehicle_session is None else vehicle_session, clock)
     runtime = AgentRuntime(config, vehicle, transport, clock)
+    if cfg.publish_inputs:
+        runtime.inputs = _inputs_publisher(session, cfg)
     relay: asyncio.Task[None] | None = None
     metrics = _serve_metrics(cfg, runtime, transport)
     try:

@@ -75,6 +75,7 @@ from protocol.messages import (
     PlanStatus,
     Telemetry,
 )
+from protocol.plan_inputs import InputsLog
 from protocol.scenario import Scenario
 from protocol.sequence import seq_origin
 
@@ -212,6 +213,9 @@ class AgentRuntime:
         self._error_logged = -math.inf
         # called with each period's report (metrics); what it raises is logged, not flown
         self.step_observer: Callable[[StepReport], None] | None = None
+        # every planner call's inputs go here when set (swarm agent --publish-inputs)
+        self.inputs: InputsLog | None = None
+        self._restarted = False  # the deadlock detector's progress restarted this period
 
     # ------------------------------------------------------------------ lifecycle
     def start_transport(self) -> None:
@@ -406,6 +410,10 @@ class AgentRuntime:
             result = self.planner.brake(pos, vel, t_plan)
         else:
             result = self._plan(now, t_plan, pos, vel, target, obstacles)
+        if self.inputs is not None:
+            self.inputs.call(self.planner, self.plan_seq, to_ns(now),
+                             "brake" if measured is None or self._radio_lost else "plan",
+                             self._restarted, t_plan, pos, vel, target, obstacles)
         status = self._status(result, flying)
         plan_msg = self._publish_plan(now, t_plan, result.plan.ctrl, status)
         self.vehicle.follow(result.plan.sample, plan_msg)
@@ -457,6 +465,9 @@ class AgentRuntime:
         try:
             pos, vel = self._good_state
             result = self.planner.brake(pos, vel, now)
+            if self.inputs is not None:
+                self.inputs.call(self.planner, self.plan_seq, to_ns(now), "brake", False, now,
+                                 pos, vel, pos, NeighbourSet.empty(len(self.planner.sample_times)))
             plan = self._publish_plan(now, now, result.plan.ctrl, PlanStatus.BRAKE)
             self.vehicle.follow(result.plan.sample, plan)
         except Exception as again:  # the loop must live; counted above
@@ -481,7 +492,8 @@ class AgentRuntime:
         that agrees with the drone's past, and whoever samples the plan at the current time
         finds the drone on it; ``now`` for a state too old for that."""
         age = now - stamp
-        if age > self.config.max_state_age_s:
+        self._restarted = age > self.config.max_state_age_s
+        if self._restarted:
             # no fresh state (the plant or its telemetry is down): the drone is not seen to
             # move, which must not read as a deadlock once the states come back
             self.planner.restart_progress()

@@ -76,6 +76,8 @@ def _add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type
         ("sim", "sim.process", "the real-time plant for every drone, with ground truth"),
         ("coordinator", "coordinator.process", "missions, start, termination, run report"),
         ("up", "coordinator.launcher", "fly a scenario: router, sim, coordinator, N agents"),
+        ("replay", "coordinator.replay", "a flight recording (run.mcap): its channels and "
+         "events; --replan: the planners fed their recorded inputs again"),
         # web dashboard (dashboard/): watch and steer the live swarm in a browser
         ("dashboard", "dashboard.__main__", "web dashboard: watch and steer the live swarm"),
         # fault injection (faults/): the safety scorecard in network namespaces (root)

@@ -5,7 +5,11 @@ the coordinator and one ``python -m agent`` process per drone, all Zenoh clients
 router (a client/router star scales with N; a peer mesh would open N^2 links). With
 ``--vehicle mavsdk`` the sim also serves its drones as PX4-like MAVLink vehicles (UDP
 ``base + i``) and those agents fly them through MAVSDK (``--mavsdk-ids`` for a mixed swarm).
-``--dashboard`` starts the dashboard and prints its URL and its token file's path. Readiness is
+``--dashboard`` starts the dashboard and prints its URL and its token file's path. A recorder
+(:mod:`coordinator.recorder`, its own process and router user) writes every message of the run
+to ``run.mcap`` in the log folder (``--record FILE`` elsewhere, ``--no-record`` none), and the
+agents then publish their planner's inputs so that ``swarm replay --replan`` replans the flight
+exactly. Readiness is
 waited for on real signals: the router's ready line, then liveliness tokens (never fixed
 sleeps). The router runs with authentication and an access control list made for the run
 (:mod:`protocol.auth`): each child logs in as its own user (``agent-<id>`` per agent) with
@@ -158,6 +162,7 @@ class _Run:
         self.state_hz = agent_state_rate(args.agent_state_hz, self.batches,
                                          args.router is not None)
         self.started: list[float] = []  # when the coordinator said the run started (monotonic)
+        self.recording: Path | None = None  # the MCAP file the recorder writes
 
     def write_scenario(self, log_dir: Path) -> None:
         """Write the scenario the swarm flies (plant flags applied) to
@@ -192,6 +197,20 @@ class _Run:
                  + (f", each drone's state to its agent at {self.state_hz:g} Hz"
                     if self.state_hz else ""), flush=True)
         swarm.open_session()
+
+    def start_recorder(self, swarm: Swarm) -> None:
+        """The recorder (unless ``--no-record``), subscribed before anything else flies."""
+        if self.args.no_record:
+            return
+        from protocol.auth import RECORDER
+
+        out = (Path(self.args.record) if self.args.record else swarm.log_dir / "run.mcap")
+        self.recording = out.resolve()
+        rec = swarm.spawn("recorder", ["-m", "coordinator.recorder", self.spec,
+                                       *swarm.zenoh_args(), "--out", str(self.recording)],
+                          user=RECORDER)
+        rec.wait_for_line("recorder ready", 30.0)
+        self.out(f"  recording to {self.recording}", flush=True)
 
     def start_sim(self, swarm: Swarm, mav_ids: list[str]) -> None:
         base = self.args.mavlink_base_port
@@ -231,6 +250,8 @@ class _Run:
             if self.batches:
                 extra = [*extra, "--plan-batches"]
             extra = [*extra, *self.metrics_args(2 + self.ids.index(aid))]
+            if self.recording is not None:
+                extra = [*extra, "--publish-inputs"]
             swarm.start_agent(aid, self.spec, extra, nice=self.args.agent_nice,
                               batch=self.args.agent_sched == "batch")
         swarm.wait_alive("agent", self.ids, 60.0 + 2.0 * len(self.ids), self.stop)
@@ -244,6 +265,7 @@ class _Run:
         mav_ids = _mavsdk_ids(self.args, self.ids, self.scenario.name)
         self.write_scenario(swarm.log_dir)
         self.start_router(swarm, mav_ids)
+        self.start_recorder(swarm)
         self.start_sim(swarm, mav_ids)
         coord = self.start_coordinator(swarm, json_path)
         if self.args.dashboard:
@@ -334,6 +356,7 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
             "agent_rss_mb": rss,
             "agent_rss_mb_mean": sum(rss.values()) / len(rss) if rss else None,
             "log_dir": str(swarm.log_dir),
+            "recording": None if run.recording is None else str(run.recording),
         }
         if first_cpu is not None and last_cpu is not None:
             from agent.config import planner_config_for
@@ -342,6 +365,10 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
                 first_cpu[1], last_cpu[1], last_cpu[0] - first_cpu[0],
                 planner_config_for(scenario).h)
         write_json_atomic(json_path, report)
+        if run.recording is not None:  # the run is over: the recorder writes its footer
+            swarm.stop("recorder", 10.0)
+            out(f"recording {'written to' if run.recording.is_file() else 'missing:'} "
+                f"{run.recording}", flush=True)
         code = _print_outcome(report, json_path, out)
         if args.dashboard and "dashboard" in swarm.children:
             _keep_dashboard(run, swarm)
@@ -393,6 +420,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="override the scenario's duration [s]")
     p.add_argument("--logs", metavar="DIR", help="folder for the processes' logs")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    rec = p.add_mutually_exclusive_group()
+    rec.add_argument("--record", metavar="FILE",
+                     help="write the flight recording (MCAP: every message, the scenario, "
+                     "the events, Foxglove scenes) here (default: run.mcap in the log folder)")
+    rec.add_argument("--no-record", action="store_true",
+                     help="no flight recording (and the agents do not publish their "
+                     "planner's inputs)")
     p.add_argument("--plan-batches", choices=["auto", "on", "off"], default="auto",
                    help=f"on: the router sends the plans on in one batch every {BATCH_S:g} s "
                    "and the agents read those instead of one message per plan (far fewer "

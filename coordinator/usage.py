@@ -46,7 +46,7 @@ def flight_cpu(first: dict[str, float], last: dict[str, float], window_s: float,
     out["agents_cores"] = round(sum(agents) / window_s, 3)
     out["agent_ms_per_period"] = (round(1e3 * sum(agents) / len(agents) / (window_s / period_s),
                                         3) if agents else None)
-    for role in ("sim", "router", "coordinator", "dashboard"):
+    for role in ("sim", "router", "coordinator", "dashboard", "recorder"):
         if role in used:
             out[f"{role}_cores"] = round(used[role] / window_s, 3)
     out["total_cores"] = round(sum(used.values()) / window_s, 3)

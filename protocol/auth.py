@@ -7,7 +7,7 @@ authentication), and the router's ACL lets each user publish only its own keys
 ==========================  ===========================================================
 user                        may publish (put/delete) and hold liveliness tokens on
 ==========================  ===========================================================
-``agent-<id>`` (one each)   ``agent/<id>/{plan,setpoint,trajectory,telemetry}`` (and
+``agent-<id>`` (one each)   ``agent/<id>/{plan,setpoint,trajectory,telemetry,inputs}`` (and
                             ``agent/<id>/state`` when its vehicle is a real one that it
                             relays), ``alive/agent/<id>``, ``claims/<id>/*``
 ``sim``                     ``agent/*/state``, ``truth``, ``alive/sim/*``
@@ -15,6 +15,7 @@ user                        may publish (put/delete) and hold liveliness tokens 
                             ``alive/coordinator/*``
 ``dashboard``               ``mission/*``, ``control``, ``alive/dashboard/*``
 ``observer``                nothing (it only watches: ``swarm up`` itself, tools, tests)
+``recorder``                nothing (it records every message of the swarm: ``run.mcap``)
 ``edge`` (if asked for)     everything of the swarm: a second router linked to the first
                             (``router-edge.json5``), which holds the same ACL for its own
                             clients and knows the first one by its zenoh id
@@ -68,6 +69,7 @@ __all__ = [
     "EDGE",
     "OBSERVER",
     "PLAN_KEY_ENV",
+    "RECORDER",
     "SERVICE_USERS",
     "VEHICLE_CONFIG_ENV",
     "Bundle",
@@ -97,13 +99,14 @@ VEHICLE_CONFIG_ENV = "SWARM_VEHICLE_CONFIG"
 #: --router``, whose children each log in with their own file from it)
 CREDENTIALS_ENV = "SWARM_CREDENTIALS_DIR"
 OBSERVER = "observer"
+RECORDER = "recorder"  # coordinator.recorder: reads everything, publishes nothing
 EDGE = "edge"  # a second router linked to the first (router-edge.json5)
-SERVICE_USERS = ("sim", "coordinator", "dashboard", OBSERVER)
+SERVICE_USERS = ("sim", "coordinator", "dashboard", OBSERVER, RECORDER)
 PLAN_KEY_BYTES = 32
 _READ = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query"]
 _DELIVER = ["put", "delete", "reply", "liveliness_token", "declare_subscriber",
             "declare_liveliness_subscriber", "liveliness_query", "query"]
-_AGENT_TOPICS = ("plan", "setpoint", "trajectory", "telemetry")
+_AGENT_TOPICS = ("plan", "setpoint", "trajectory", "telemetry", "inputs")
 _VEHICLE_TOPICS = ("trajectory", "setpoint")  # an agent's commands to its drone
 _ROUTER_LINK = [*_DELIVER, "declare_queryable"]  # what two linked routers exchange
 
@@ -232,6 +235,7 @@ def access_control(creds: Credentials, edge: bool = False) -> dict[str, Any]:
     _grant(acl, "dashboard", ["dashboard"], [f"{p}/mission/*", f"{p}/control"],
            [f"{p}/alive/dashboard/*"])
     _grant(acl, OBSERVER, [OBSERVER], [], [])
+    _grant(acl, RECORDER, [RECORDER], [], [])
     if EDGE in creds.passwords and not edge:
         acl["rules"].append(_rule("edge-link", _ROUTER_LINK, "ingress", [f"{p}/**"]))
         acl["subjects"].append({"id": EDGE, "usernames": [EDGE]})

@@ -8,6 +8,7 @@ key                                              payload        published by
 ``swarm/<s>/agent/<id>/setpoint``                ``Setpoint``   agent
 ``swarm/<s>/agent/<id>/trajectory``              ``Plan``       agent (its vehicle link)
 ``swarm/<s>/agent/<id>/telemetry``               ``Telemetry``  agent
+``swarm/<s>/agent/<id>/inputs``                  planner input  agent (``--publish-inputs``)
 ``swarm/<s>/mission/<id>``                       ``Mission``    coordinator
 ``swarm/<s>/control``                            ``Control``    coordinator
 ``swarm/<s>/truth``                              ``Truth``      simulator (ground truth)
@@ -49,6 +50,7 @@ __all__ = [
     "claim_key",
     "claims_key",
     "control_key",
+    "inputs_key",
     "is_valid_id",
     "mission_key",
     "parse_key",
@@ -79,6 +81,7 @@ class AgentTopic(StrEnum):
     SETPOINT = "setpoint"
     TRAJECTORY = "trajectory"
     TELEMETRY = "telemetry"
+    INPUTS = "inputs"  # protocol.plan_inputs: what the planner was given, for replanning
 
 
 EVERY_SWARM_PLANS = "swarm/*/agent/*/plan"
@@ -160,6 +163,11 @@ def trajectory_key(swarm: str, agent_id: str) -> str:
 def telemetry_key(swarm: str, agent_id: str) -> str:
     """``swarm/<s>/agent/<id>/telemetry``: planner health figures."""
     return _agent_key(swarm, agent_id, AgentTopic.TELEMETRY)
+
+
+def inputs_key(swarm: str, agent_id: str) -> str:
+    """``swarm/<s>/agent/<id>/inputs``: each planner call's inputs (:mod:`protocol.plan_inputs`)."""
+    return _agent_key(swarm, agent_id, AgentTopic.INPUTS)
 
 
 def mission_key(swarm: str, agent_id: str) -> str:

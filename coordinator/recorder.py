@@ -1,0 +1,319 @@
+"""`swarm up`'s flight recorder: every message of one swarm into an MCAP file.
+
+``python -m coordinator.recorder SCENARIO --out run.mcap`` is a Zenoh client of the swarm's
+router, logged in as the user ``recorder`` (:mod:`protocol.auth`: it may read every key of
+the swarm and publish none). It subscribes to ``swarm/<s>/**`` and writes, with the ``mcap``
+library (zstd chunks, with a summary and message index):
+
+- every message as received, on a channel per key (topic ``/<key without swarm/<s>/>``,
+  e.g. ``/agent/a0/plan``), its bytes unchanged (message encoding ``msgpack``, the
+  project's codec; schema ``bvc_swarm.<Type>``, a JSON Schema of the codec's map, so that
+  the planner's inputs replan exactly, :mod:`coordinator.replay`): plans, trajectories,
+  states, setpoints, telemetry, the planner's inputs (``/agent/<id>/inputs``), missions,
+  control, truth, status, plan batches; the report in JSON;
+- the run's events (:mod:`coordinator.run_events`) on ``/events`` (JSON);
+- the scenario flown, on ``/scenario`` (JSON with its TOML), as an attachment
+  ``scenario.toml`` and in the metadata ``scenario``;
+- for Foxglove, in its well-known protobuf schemas (:mod:`coordinator.foxglove_scene`):
+  ``/foxglove/drones`` (``foxglove.SceneUpdate``: a sphere of diameter r_min per drone),
+  ``/foxglove/poses`` (``foxglove.PosesInFrame``), both from the ground truth, and
+  ``/foxglove/plans`` (``foxglove.SceneUpdate``: each plan as a line strip).
+
+A message's log time is when the recorder received it, its publish time the sender's stamp.
+The channels of the scenario's agents exist from the start (a setpoint channel stays empty
+while the drones follow trajectories). The file is written as ``<out>.part`` and renamed to
+``<out>`` once complete (footer and summary written), on SIGINT/SIGTERM as at any other
+end: an ``<out>`` is never half written. It prints ``recorder ready`` once subscribed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from coordinator import foxglove_scene as fox
+from coordinator.run_events import EVENT_SCHEMA, RunEvents
+from protocol import keys
+from protocol.codec import decode_from_key
+from protocol.errors import ProtocolError, SwarmError
+from protocol.messages import MESSAGE_TYPES, Command, Message, Phase, Plan, PlanStatus, Truth
+from protocol.plan_inputs import INPUTS_VERSION
+from protocol.scenario import Scenario
+
+__all__ = ["Recorder", "main", "message_schema", "topic_of"]
+
+MSGPACK = "msgpack"
+#: the message type each key carries (keys of :mod:`protocol.keys`)
+_TOPIC_TYPES = {"plan": "Plan", "trajectory": "Plan", "state": "State",
+                "setpoint": "Setpoint", "telemetry": "Telemetry", "mission": "Mission",
+                "control": "Control", "truth": "Truth", "status": "RunStatus"}
+_DECODED = frozenset(("plan", "telemetry", "truth", "control", "status", "mission"))
+_ARRAY = {"type": "object", "required": ["shape", "data"], "properties": {
+    "shape": {"type": "array", "items": {"type": "integer"}},
+    "data": {"type": "array", "items": {"type": "number"}}}}
+_F8 = {"type": "object", "required": ["shape", "f8"], "description": "float64 LE bytes",
+       "properties": {"shape": {"type": "array", "items": {"type": "integer"}},
+                      "f8": {"type": "string", "contentEncoding": "binary"}}}
+_ENUMS = {"PlanStatus": PlanStatus, "Command": Command, "Phase": Phase}
+_SIMPLE: dict[str, dict[str, Any]] = {
+    "str": {"type": "string"}, "int": {"type": "integer"}, "float": {"type": "number"},
+    "bool": {"type": "boolean"}, "np.ndarray": _ARRAY,
+    "tuple[str, ...]": {"type": "array", "items": {"type": "string"}},
+    "tuple[bool, ...]": {"type": "array", "items": {"type": "boolean"}}}
+
+
+def message_schema(cls: type[Message]) -> dict[str, Any]:
+    """A JSON Schema of ``cls``'s wire map (:mod:`protocol.codec`), from its fields."""
+    from dataclasses import fields
+
+    props: dict[str, Any] = {"v": {"const": 3}, "type": {"const": cls.__name__}}
+    for f in fields(cls):
+        ann = str(f.type)
+        enum = _ENUMS.get(ann)
+        props[f.name] = ({"type": "string", "enum": [m.value for m in enum]} if enum
+                         else _SIMPLE.get(ann, {}))
+    return {"title": f"bvc_swarm.{cls.__name__}", "type": "object", "properties": props,
+            "required": list(props), "description": (cls.__doc__ or "").split("\n")[0]}
+
+
+INPUTS_SCHEMA: dict[str, Any] = {
+    "title": "bvc_swarm.PlanInputs", "type": "object",
+    "description": "one planner call's inputs (protocol.plan_inputs)",
+    "properties": {"v": {"const": INPUTS_VERSION}, "sender": {"type": "string"},
+                   "seq": {"type": "integer"}, "stamp_ns": {"type": "integer"},
+                   "index": {"type": "integer"}, "planner": {"type": "integer"},
+                   "call": {"enum": ["plan", "brake"]}, "restart": {"type": "boolean"},
+                   "t_plan": {"type": "number"}, "position": _F8, "velocity": _F8,
+                   "target": _F8, "ids": {"type": "array", "items": {"type": "string"}},
+                   "positions": _F8, "extra": _F8,
+                   "cooperative": {"type": "array", "items": {"type": "boolean"}},
+                   "escaping": {"type": "array", "items": {"type": "boolean"}},
+                   "config": {"type": ["object", "null"]}}}
+_OBJECT = {"type": "object"}
+
+
+def topic_of(key: str, swarm: str) -> str:
+    """The MCAP topic of Zenoh key ``key``: ``/`` and the key without ``swarm/<s>/``."""
+    prefix = keys.swarm_prefix(swarm) + "/"
+    return "/" + (key[len(prefix):] if key.startswith(prefix) else key)
+
+
+class Recorder:
+    """One MCAP file being written: :meth:`record` each received sample, :meth:`finish`
+    once (idempotent). Not thread-safe: one thread writes."""
+
+    def __init__(self, out: str | Path, swarm: str, scenario: Scenario | None = None,
+                 scenario_toml: str = "") -> None:
+        self.out = Path(out)
+        self.part = self.out.with_name(self.out.name + ".part")
+        self.swarm = keys.validate_id(swarm, "swarm id")
+        self.r_min_m = scenario.r_min if scenario is not None else 0.3
+        agent_ids = [a.id for a in scenario.agents] if scenario is not None else []
+        self._file = open(self.part, "wb")  # closed in finish()
+        self.writer = Writer(self._file, compression=CompressionType.ZSTD)
+        self.writer.start(profile="", library="bvc-swarm coordinator.recorder")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._seq: dict[int, int] = {}
+        self.counts: collections.Counter[str] = collections.Counter()
+        self.invalid = 0
+        self.events = RunEvents(
+            {a.id: np.asarray(a.goal, dtype=float) for a in scenario.agents}
+            if scenario is not None else None,
+            scenario.goal_tolerance if scenario is not None else 0.1)
+        self.plans = fox.PlanSampler()
+        self.done = False
+        self._begin(scenario_toml, agent_ids)
+
+    # ------------------------------------------------------------------ channels
+    def _schema(self, name: str, encoding: str, data: bytes) -> int:
+        sid = self._schemas.get(name)
+        if sid is None:
+            sid = self._schemas[name] = self.writer.register_schema(name, encoding, data)
+        return sid
+
+    def _json_schema(self, schema: dict[str, Any]) -> int:
+        return self._schema(schema["title"], "jsonschema", json.dumps(schema).encode())
+
+    def _channel(self, topic: str, encoding: str, schema_id: int) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            cid = self._channels[topic] = self.writer.register_channel(
+                topic, encoding, schema_id)
+        return cid
+
+    def _raw_channel(self, key: str, kind: str) -> int:
+        """The channel of key ``key`` (its kind/topic ``kind``), made on first use."""
+        topic = topic_of(key, self.swarm)
+        cid = self._channels.get(topic)
+        if cid is not None:
+            return cid
+        type_name = _TOPIC_TYPES.get(kind)
+        if type_name is not None:
+            return self._channel(topic, MSGPACK,
+                                 self._json_schema(message_schema(MESSAGE_TYPES[type_name])))
+        if kind == "inputs":
+            return self._channel(topic, MSGPACK, self._json_schema(INPUTS_SCHEMA))
+        if kind == "report":
+            return self._channel(topic, "json", self._json_schema(
+                {**_OBJECT, "title": "bvc_swarm.RunReport"}))
+        if kind == "plans":
+            return self._channel(topic, MSGPACK, self._json_schema(
+                {**_OBJECT, "title": "bvc_swarm.PlanBatch"}))
+        return self._channel(topic, "application/octet-stream", 0)
+
+    def _begin(self, scenario_toml: str, agent_ids: Sequence[str]) -> None:
+        now = time.time_ns()
+        if scenario_toml:
+            self.writer.add_attachment(now, now, "scenario.toml", "application/toml",
+                                       scenario_toml.encode())
+            self.writer.add_metadata("scenario", {"swarm": self.swarm, "toml": scenario_toml})
+            sid = self._json_schema({"title": "bvc_swarm.Scenario", "type": "object",
+                                     "properties": {"toml": {"type": "string"}}})
+            self._add(self._channel("/scenario", "json", sid), now, now,
+                      json.dumps({"toml": scenario_toml}).encode())
+        self._channel("/events", "json", self._json_schema(EVENT_SCHEMA))
+        for topic, cls in (("/foxglove/drones", fox.SceneUpdate),
+                           ("/foxglove/poses", fox.PosesInFrame),
+                           ("/foxglove/plans", fox.SceneUpdate)):
+            sid = self._schema(cls.DESCRIPTOR.full_name, "protobuf", fox.schema_data(cls))
+            self._channel(topic, "protobuf", sid)
+        for aid in agent_ids:
+            for topic in ("plan", "trajectory", "state", "setpoint", "telemetry", "inputs"):
+                self._raw_channel(keys.swarm_prefix(self.swarm) + f"/agent/{aid}/{topic}",
+                                  topic)
+            self._raw_channel(keys.mission_key(self.swarm, aid), "mission")
+        for kind in ("control", "truth", "status", "report"):
+            self._raw_channel(f"{keys.swarm_prefix(self.swarm)}/{kind}", kind)
+
+    # ------------------------------------------------------------------ messages
+    def _add(self, cid: int, log_ns: int, publish_ns: int, data: bytes) -> None:
+        seq = self._seq.get(cid, 0)
+        self._seq[cid] = seq + 1
+        self.writer.add_message(cid, log_time=log_ns, data=data, publish_time=publish_ns,
+                                sequence=seq % 2**32)
+
+    def record(self, key: str, payload: bytes, t_ns: int) -> None:
+        """Write the sample ``payload`` received on ``key`` at ``t_ns`` [ns, wall clock],
+        and what it adds to the derived channels."""
+        if self.done:
+            return
+        try:
+            parsed = keys.parse_key(key)
+            kind = str(parsed.topic if parsed.kind == "agent" else parsed.kind)
+            agent = parsed.agent_id or ""
+        except ProtocolError:
+            kind = agent = ""
+        msg: Message | None = None
+        if kind in _DECODED:
+            try:
+                msg = decode_from_key(key, payload, swarm=self.swarm)
+            except ProtocolError:
+                self.invalid += 1
+        self._add(self._raw_channel(key, kind), t_ns,
+                  msg.stamp_ns if msg is not None else t_ns, payload)
+        self.counts[kind or "other"] += 1
+        if msg is not None:
+            self._derived(msg, kind, t_ns, agent)
+
+    def _derived(self, msg: Message, kind: str, t_ns: int, agent: str) -> None:
+        """The events, and the Foxglove channels, ``msg`` makes."""
+        for event in self.events.feed(msg, t_ns, agent):
+            self._add(self._channels["/events"], t_ns, t_ns, json.dumps(event).encode())
+        if isinstance(msg, Truth):
+            self._add(self._channels["/foxglove/drones"], t_ns, msg.stamp_ns,
+                      fox.drones_scene(msg, self.r_min_m, msg.stamp_ns).SerializeToString())
+            self._add(self._channels["/foxglove/poses"], t_ns, msg.stamp_ns,
+                      fox.drone_poses(msg, msg.stamp_ns).SerializeToString())
+        elif isinstance(msg, Plan) and kind == "plan":
+            scene = fox.plan_scene(msg, self.plans.points(msg))
+            self._add(self._channels["/foxglove/plans"], t_ns, msg.stamp_ns,
+                      scene.SerializeToString())
+
+    def finish(self) -> Path:
+        """Write the footer and summary, close the file and give it its name."""
+        if not self.done:
+            self.done = True
+            try:
+                self.writer.finish()
+                self._file.flush()
+                os.fsync(self._file.fileno())
+            finally:
+                self._file.close()
+            os.replace(self.part, self.out)
+        return self.out
+
+
+def _record_until(rec: Recorder, session: Any, stop: threading.Event) -> None:
+    """Subscribe to the swarm's keys and write what arrives until ``stop`` is set. The
+    callback, on zenoh's threads, only queues; this thread writes every 50 ms."""
+    queue: collections.deque[tuple[str, bytes, int]] = collections.deque()
+
+    def on_sample(sample: Any) -> None:
+        queue.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+    sub = session.declare_subscriber(f"{keys.swarm_prefix(rec.swarm)}/**", on_sample)
+    print(f"recorder ready: swarm {rec.swarm} into {rec.out}", flush=True)
+    try:
+        while not stop.wait(0.05):
+            while queue:
+                rec.record(*queue.popleft())
+    finally:
+        sub.undeclare()
+        while queue:
+            rec.record(*queue.popleft())
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from protocol.session import add_zenoh_arguments
+
+    p = argparse.ArgumentParser(
+        prog="python -m coordinator.recorder",
+        description="Record every message of a swarm into an MCAP file until SIGINT or "
+        "SIGTERM (swarm up starts one per run; swarm replay reads the file).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("scenario", help="the scenario flown (its TOML goes into the file)")
+    p.add_argument("--out", required=True, metavar="FILE", help="the MCAP file to write")
+    p.add_argument("--swarm-id", default="default")
+    add_zenoh_arguments(p)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from protocol.scenario import resolve_scenario
+    from protocol.session import open_session, zenoh_config_from_args
+    from protocol.signals import stop_on_signals
+
+    args = build_parser().parse_args(argv)
+    try:
+        scenario = resolve_scenario(args.scenario)
+        path = Path(args.scenario)
+        toml = path.read_text() if path.is_file() else scenario.to_toml()
+        with stop_on_signals() as stop, open_session(zenoh_config_from_args(args)) as session:
+            rec = Recorder(args.out, args.swarm_id, scenario, toml)
+            try:
+                _record_until(rec, session, stop)
+            finally:
+                rec.finish()
+    except (SwarmError, OSError) as exc:
+        print(f"recorder: error: {exc}", file=sys.stderr, flush=True)
+        return 2
+    print(f"recording written to {rec.out}: {sum(rec.counts.values())} messages "
+          f"({', '.join(f'{k} {v}' for k, v in sorted(rec.counts.items()))}), "
+          f"{rec.invalid} invalid", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
