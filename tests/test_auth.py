@@ -42,7 +42,7 @@ def test_bundle_files_are_private_and_parse_as_zenoh_configs(tmp_path: Path) -> 
     bundle = write_bundle(creds, tmp_path / "b", ["tcp/0.0.0.0:7447"], ["tcp/router:7447"])
     assert stat.S_IMODE(bundle.folder.stat().st_mode) == 0o700
     files = sorted(bundle.folder.iterdir())
-    assert len(files) == 4 + len(creds.users) == 4 + 4 + 3
+    assert len(files) == 4 + len(creds.users) == 4 + 5 + 3  # services, agents
     assert all(stat.S_IMODE(f.stat().st_mode) == 0o600 for f in files)
     lines = bundle.dictionary.read_text().splitlines()
     assert sorted(line.split(":")[0] for line in lines) == sorted(creds.users)
@@ -98,7 +98,7 @@ def test_swarm_credentials_command_writes_a_tls_bundle(tmp_path: Path,
                "tls/0.0.0.0:7447", "--connect", "tls/10.0.0.1:7447", "--tls-dir",
                "/etc/swarm/tls", "--install-dir", "/etc/swarm/auth"])
     assert rc == 0, capsys.readouterr().err
-    assert "4 agents, 8 users" in capsys.readouterr().out
+    assert "4 agents, 9 users" in capsys.readouterr().out
     router = zenoh.Config.from_file(str(out / "router.json5"))
     assert json.loads(router.get_json("listen/endpoints")) == ["tls/0.0.0.0:7447"]
     assert json.loads(router.get_json("transport/auth/usrpwd/dictionary_file")) == \
