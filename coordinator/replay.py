@@ -116,8 +116,9 @@ class AgentReplan:
 def _planner_config(fields_: dict[str, Any]) -> Any:
     from agent.planner import PlannerConfig
 
-    return PlannerConfig(**{k: tuple(v) if isinstance(v, list) else v
-                            for k, v in fields_.items()})
+    values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v
+                              for k, v in fields_.items()}
+    return PlannerConfig(**values)
 
 
 def _call(planner: Any, rec: PlanInputs) -> np.ndarray:
