@@ -111,6 +111,7 @@ def _swarm(args: argparse.Namespace) -> Outcome:
                         batched=() if args.quick else (48, 64),
                         batched_normal=() if args.quick else (64,),
                         headroom=(() if args.quick else [(64, c) for c in args.headroom]),
+                        unrecorded=(8,),
                         log_dir=args.swarm_logs)
     sc = _show(scale_table(scale))
     print()

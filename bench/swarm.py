@@ -130,7 +130,8 @@ def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = 
                 timeout_s: float = 600.0, log_dir: str | Path | None = None,
                 batched: Sequence[int] = (),
                 batched_normal: Sequence[int] = (),
-                headroom: Sequence[tuple[int, float]] = ()) -> list[dict[str, Any]]:
+                headroom: Sequence[tuple[int, float]] = (),
+                unrecorded: Sequence[int] = ()) -> list[dict[str, Any]]:
     """`swarm up --agents N` for each N (antipodal:N, paper-8 for 8): missed periods
     during the flight, failsafe brakes, real time (< 1 % missed, no failsafe brake), agent
     RSS, success, min distance,
@@ -138,19 +139,23 @@ def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = 
     (the router batches the plans), and for each N in ``batched_normal`` batched with
     ``--agent-sched normal`` (the baseline of the agents' SCHED_BATCH policy, in the same
     run), and for each ``(N, cores)`` in ``headroom`` N batched while two CPU thieves take
-    ``cores`` of the machine (row key ``cpu_taken_cores``: what they measured taking).
+    ``cores`` of the machine (row key ``cpu_taken_cores``: what they measured taking), and
+    for each N in ``unrecorded`` N direct with ``--no-record`` (the cost of the flight
+    recording, which every other run makes: row keys ``recorded``, ``recorder_cores``).
     ``log_dir``: keep each run's logs and report under ``log_dir/N`` (default:
     discarded)."""
     rows = []
-    runs = [*((n, False, "batch", 0.0) for n in ns),
-            *((n, True, "batch", 0.0) for n in batched),
-            *((n, True, "normal", 0.0) for n in batched_normal),
-            *((n, True, "batch", float(c)) for n, c in headroom)]
-    for n, batch, sched, steal in runs:
+    runs = [*((n, False, "batch", 0.0, True) for n in ns),
+            *((n, True, "batch", 0.0, True) for n in batched),
+            *((n, True, "normal", 0.0, True) for n in batched_normal),
+            *((n, True, "batch", float(c), True) for n, c in headroom),
+            *((n, False, "batch", 0.0, False) for n in unrecorded)]
+    for n, batch, sched, steal, record in runs:
         with tempfile.TemporaryDirectory(prefix=f"bench-scale-{n}-") as tmp_dir:
             name = f"{n}-batches" if batch else str(n)
             name += "-normal" if sched == "normal" else ""
             name += f"-taken-{steal:g}" if steal else ""
+            name += "" if record else "-unrecorded"
             tmp = Path(log_dir) / name if log_dir is not None else Path(tmp_dir)
             tmp.mkdir(parents=True, exist_ok=True)
             path = Path(tmp) / "report.json"
@@ -160,6 +165,8 @@ def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = 
                     "--plan-batches", "on" if batch else "off", "--agent-sched", sched]
             if duration_s is not None:
                 argv += ["--duration", str(duration_s)]
+            if not record:
+                argv.append("--no-record")
             t0 = time.monotonic()
             with (steal_cpu(steal) if steal else contextlib.nullcontext()) as taken:
                 try:
@@ -170,7 +177,7 @@ def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = 
                     rc = None
             wall = time.monotonic() - t0
             row: dict[str, Any] = {"agents": n, "plan_batches": batch, "agent_sched": sched,
-                                   "exit_code": rc, "wall_s": wall}
+                                   "exit_code": rc, "wall_s": wall, "recorded": record}
             if isinstance(taken, Taken):
                 row.update({"cpu_taken_asked": taken.asked_cores,
                             "cpu_taken_cores": taken.cores, "thief_nice": taken.nice,
@@ -192,6 +199,7 @@ def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = 
                     # what the flight cost: an agent's CPU per period, all processes' cores
                     "agent_ms_per_period": cpu.get("agent_ms_per_period"),
                     "cpu_cores": cpu.get("total_cores"),
+                    "recorder_cores": cpu.get("recorder_cores"),
                     "min_distance_m": r["min_distance_m"], "violations": r["violations"],
                     "termination_time_s": r["termination_time_s"],
                     "qp_ms_p99": r["qp_ms_p99"],
@@ -246,7 +254,8 @@ def _largest(scale: list[dict[str, Any]]) -> list[str]:
     out = []
     for batch in (False, True):
         rows = [r for r in scale if bool(r.get("plan_batches")) == batch
-                and r.get("agent_sched", "batch") == "batch" and not _is_headroom(r)]
+                and r.get("agent_sched", "batch") == "batch" and not _is_headroom(r)
+                and r.get("recorded", True)]
         if not rows:
             continue
         mode = "batched" if batch else "direct"
@@ -261,24 +270,46 @@ def _largest(scale: list[dict[str, Any]]) -> list[str]:
     return out
 
 
+def _recording_lines(scale: list[dict[str, Any]]) -> list[str]:
+    """What the flight recording cost: each unrecorded row against the recorded direct row
+    of the same size."""
+    out = []
+    for r in scale:
+        if r.get("recorded", True):
+            continue
+        rec = next((x for x in scale if x["agents"] == r["agents"] and x.get("recorded", True)
+                    and not x.get("plan_batches") and not _is_headroom(x)
+                    and x.get("agent_sched", "batch") == "batch"), None)
+        if rec is not None:
+            out.append(f"recording: {r['agents']} agents in flight used "
+                       f"{_fmt(rec.get('cpu_cores'), '.2f')} cores recorded (the recorder "
+                       f"{_fmt(rec.get('recorder_cores'), '.3f')}, an agent "
+                       f"{_fmt(rec.get('agent_ms_per_period'), '.2f')} ms per period), "
+                       f"{_fmt(r.get('cpu_cores'), '.2f')} unrecorded "
+                       f"({_fmt(r.get('agent_ms_per_period'), '.2f')} ms per period)")
+    return out
+
+
 def scale_table(scale: list[dict[str, Any]]) -> Table:
     """:func:`bench_scale`'s rows, then the largest swarms and the headroom verdicts."""
-    head = ("N", "plans", "sched", "taken", "scenario", "success", "arrived", "missed %",
+    head = ("N", "plans", "sched", "taken", "rec", "scenario", "success", "arrived", "missed %",
             "failsafe", "real time", "RSS MB/agent", "CPU ms/period", "cores", "min dist m",
             "T s")
     rows = [(str(r["agents"]), "batched" if r.get("plan_batches") else "direct",
-             r.get("agent_sched", "batch"), _fmt(_taken(r), ".2f"), r.get("scenario", "-"),
+             r.get("agent_sched", "batch"), _fmt(_taken(r), ".2f"),
+             "yes" if r.get("recorded", True) else "no", r.get("scenario", "-"),
              _fmt(r.get("success"), ""), _fmt(r.get("arrived"), "d"),
              _fmt(r.get("missed_periods_pct"), ".2f"), _fmt(r.get("failsafe_brakes"), "d"),
              _fmt(r.get("real_time_ok"), ""), _fmt(r.get("agent_rss_mb"), ".1f"),
              _fmt(r.get("agent_ms_per_period"), ".2f"), _fmt(r.get("cpu_cores"), ".2f"),
              _fmt(r.get("min_distance_m"), ".3f"), _fmt(r.get("termination_time_s"), ".2f"))
             for r in scale]
-    return Table(head, rows, align="rllrl",
+    return Table(head, rows, align="rllrll",
                  title="swarm up: one process per agent, real time (< 1 % missed periods and "
                  "no failsafe brake: every drone's commands kept coming); taken: cores that "
                  "CPU thieves took during the flight",
-                 notes=(*_largest(scale), *(_headroom_line(r) for r in scale if _is_headroom(r))))
+                 notes=(*_largest(scale), *(_headroom_line(r) for r in scale if _is_headroom(r)),
+                        *_recording_lines(scale)))
 
 
 def format_tables(latency: dict[str, Any] | None = None,

@@ -440,3 +440,20 @@ def test_run_events_are_edges_of_the_messages() -> None:
                      expected=2, arrived=2, min_distance_m=0.5, elapsed_s=3.0, message="ok")
     assert [e["kind"] for e in ev.feed(done, 17)] == ["end"]
     assert ev.feed(_truth(0.5, home, failsafe=(True, True)), 18) == []  # after the end
+
+
+def test_the_bench_reports_what_recording_costs() -> None:
+    from bench.swarm import format_tables
+
+    def row(n: int, recorded: bool, cores: float, ms: float) -> dict[str, object]:
+        return {"agents": n, "plan_batches": False, "agent_sched": "batch", "success": True,
+                "real_time_ok": True, "arrived": n, "missed_periods_pct": 0.0,
+                "failsafe_brakes": 0, "recorded": recorded, "cpu_cores": cores,
+                "recorder_cores": 0.07 if recorded else None, "agent_ms_per_period": ms}
+
+    text = format_tables(None, [row(8, True, 0.45, 4.7), row(16, True, 0.9, 5.0),
+                                row(8, False, 0.34, 4.4)])
+    assert ("recording: 8 agents in flight used 0.45 cores recorded (the recorder 0.070, an "
+            "agent 4.70 ms per period), 0.34 unrecorded (4.40 ms per period)") in text
+    # the unrecorded row is a baseline, not another swarm size
+    assert "largest real-time swarm that succeeded, plans direct: 16 (of 8, 16)" in text
