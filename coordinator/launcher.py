@@ -198,14 +198,22 @@ class _Run:
                     if self.state_hz else ""), flush=True)
         swarm.open_session()
 
+    def recording_path(self, swarm: Swarm) -> Path | None:
+        """Where the recording goes (None: ``--no-record``), checked writable (relative to
+        the caller's folder: the children run in the project's)."""
+        if self.args.no_record:
+            return None
+        from protocol.files import check_writable
+
+        out = Path(self.args.record) if self.args.record else swarm.log_dir / "run.mcap"
+        return check_writable(out.resolve(), "recording")
+
     def start_recorder(self, swarm: Swarm) -> None:
         """The recorder (unless ``--no-record``), subscribed before anything else flies."""
-        if self.args.no_record:
+        if self.recording is None:
             return
         from protocol.auth import RECORDER
 
-        out = (Path(self.args.record) if self.args.record else swarm.log_dir / "run.mcap")
-        self.recording = out.resolve()
         rec = swarm.spawn("recorder", ["-m", "coordinator.recorder", self.spec,
                                        *swarm.zenoh_args(), "--out", str(self.recording)],
                           user=RECORDER)
@@ -264,6 +272,7 @@ class _Run:
                  f"{swarm.log_dir}", flush=True)
         mav_ids = _mavsdk_ids(self.args, self.ids, self.scenario.name)
         self.write_scenario(swarm.log_dir)
+        self.recording = self.recording_path(swarm)
         self.start_router(swarm, mav_ids)
         self.start_recorder(swarm)
         self.start_sim(swarm, mav_ids)

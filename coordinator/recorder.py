@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import logging
 import os
 import sys
 import threading
@@ -47,13 +48,25 @@ from coordinator.run_events import EVENT_SCHEMA, RunEvents
 from protocol import keys
 from protocol.codec import decode_from_key
 from protocol.errors import ProtocolError, SwarmError
-from protocol.messages import MESSAGE_TYPES, Command, Message, Phase, Plan, PlanStatus, Truth
+from protocol.messages import (
+    MESSAGE_TYPES,
+    SCHEMA_VERSION,
+    Command,
+    Message,
+    Phase,
+    Plan,
+    PlanStatus,
+    Truth,
+)
 from protocol.plan_inputs import INPUTS_VERSION
 from protocol.scenario import Scenario
 
 __all__ = ["Recorder", "main", "message_schema", "topic_of"]
 
+log = logging.getLogger(__name__)
+
 MSGPACK = "msgpack"
+MAX_CHANNELS = 4096  # keys beyond this many share the topic /other (bounded, whatever arrives)
 #: the message type each key carries (keys of :mod:`protocol.keys`)
 _TOPIC_TYPES = {"plan": "Plan", "trajectory": "Plan", "state": "State",
                 "setpoint": "Setpoint", "telemetry": "Telemetry", "mission": "Mission",
@@ -77,7 +90,7 @@ def message_schema(cls: type[Message]) -> dict[str, Any]:
     """A JSON Schema of ``cls``'s wire map (:mod:`protocol.codec`), from its fields."""
     from dataclasses import fields
 
-    props: dict[str, Any] = {"v": {"const": 3}, "type": {"const": cls.__name__}}
+    props: dict[str, Any] = {"v": {"const": SCHEMA_VERSION}, "type": {"const": cls.__name__}}
     for f in fields(cls):
         ann = str(f.type)
         enum = _ENUMS.get(ann)
@@ -127,7 +140,8 @@ class Recorder:
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
         self.counts: collections.Counter[str] = collections.Counter()
-        self.invalid = 0
+        self.invalid = 0  # samples that did not decode (recorded all the same)
+        self.failed = 0  # derived messages that could not be made from a sample
         self.events = RunEvents(
             {a.id: np.asarray(a.goal, dtype=float) for a in scenario.agents}
             if scenario is not None else None,
@@ -159,6 +173,10 @@ class Recorder:
         cid = self._channels.get(topic)
         if cid is not None:
             return cid
+        if len(self._channels) >= MAX_CHANNELS:
+            topic, kind = "/other", ""
+            if topic in self._channels:
+                return self._channels[topic]
         type_name = _TOPIC_TYPES.get(kind)
         if type_name is not None:
             return self._channel(topic, MSGPACK,
@@ -224,8 +242,15 @@ class Recorder:
         self._add(self._raw_channel(key, kind), t_ns,
                   msg.stamp_ns if msg is not None else t_ns, payload)
         self.counts[kind or "other"] += 1
-        if msg is not None:
+        if msg is None:
+            return
+        try:
             self._derived(msg, kind, t_ns, agent)
+        except Exception as exc:  # no input may end the recorder: the raw sample is kept
+            self.failed += 1
+            if self.failed == 1:
+                log.warning("recorder: nothing derived from %s: %s: %s", key,
+                            type(exc).__name__, exc)
 
     def _derived(self, msg: Message, kind: str, t_ns: int, agent: str) -> None:
         """The events, and the Foxglove channels, ``msg`` makes."""
@@ -311,7 +336,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     print(f"recording written to {rec.out}: {sum(rec.counts.values())} messages "
           f"({', '.join(f'{k} {v}' for k, v in sorted(rec.counts.items()))}), "
-          f"{rec.invalid} invalid", flush=True)
+          f"{rec.invalid} invalid, {rec.failed} without derived messages", flush=True)
     return 0
 
 
