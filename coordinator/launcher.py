@@ -53,6 +53,11 @@ __all__ = ["cpu_s", "flight_cpu", "main", "rss_mb"]
 #: 'Scale': a slower machine of the same kind keeps real time only up to about half of it)
 AGENTS_PER_CPU = 32
 
+#: the recorder's CPU priority (nice): the lowest, so that on a loaded machine it gives way to
+#: the agents, the sim and the router; a recorder that falls behind only loses samples (the
+#: router drops what its link cannot take), never delays the swarm
+RECORDER_NICE = 19
+
 
 def _scenario_spec(scenario: str | None, agents: int | None) -> str:
     from protocol.scenario import ScenarioError, resolve_scenario
@@ -216,7 +221,7 @@ class _Run:
 
         rec = swarm.spawn("recorder", ["-m", "coordinator.recorder", self.spec,
                                        *swarm.zenoh_args(), "--out", str(self.recording)],
-                          user=RECORDER)
+                          user=RECORDER, nice=RECORDER_NICE)
         rec.wait_for_line("recorder ready", 30.0)
         self.out(f"  recording to {self.recording}", flush=True)
 

@@ -213,6 +213,20 @@ def test_replay_replans_the_flight_exactly(flight: dict[str, Any]) -> None:
         assert "stopped" not in line
 
 
+@pytest.mark.slow
+def test_a_paper8_flight_replans_exactly(tmp_path: Path) -> None:
+    swarm_id = f"r{uuid.uuid4().hex[:8]}"
+    out = _finish(_swarm(["up", "paper-8", "--swarm-id", swarm_id, "--logs",
+                          str(tmp_path / "logs")]), 180)
+    assert leftover_pids(swarm_id) == []
+    assert "SUCCESS" in out, out[-2000:]
+    done = _replay(tmp_path / "logs" / "run.mcap")
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert _largest(done.stdout) < 1e-9
+    n = int(re.search(r"over (\d+) plans of 8 agents", done.stdout).group(1))  # type: ignore[union-attr]
+    assert n > 8 * 30  # every agent's whole flight (paper-8: about 10 s, 5 plans a second)
+
+
 def _rewrite(src: Path, dst: Path, change: Any) -> None:
     """Copy recording ``src`` to ``dst`` with ``change(inputs) -> inputs | None`` applied to
     each planner-input record (None: unchanged)."""
