@@ -474,7 +474,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args)
-    for name in ("json", "logs", "credentials"):  # the children run in the project's folder
+    for name in ("json", "logs", "credentials", "record"):  # the children run in the project's
         if getattr(args, name):
             setattr(args, name, str(Path(getattr(args, name)).absolute()))
     with stop_on_signals() as stop:

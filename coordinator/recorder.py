@@ -301,13 +301,12 @@ def _record_until(rec: Recorder, session: Any, stop: threading.Event) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from protocol.commandline import parser
     from protocol.session import add_zenoh_arguments
 
-    p = argparse.ArgumentParser(
-        prog="python -m coordinator.recorder",
-        description="Record every message of a swarm into an MCAP file until SIGINT or "
-        "SIGTERM (swarm up starts one per run; swarm replay reads the file).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = parser("python -m coordinator.recorder",
+               "Record every message of a swarm into an MCAP file until SIGINT or SIGTERM "
+               "(swarm up starts one per run; swarm replay reads the file).")
     p.add_argument("scenario", help="the scenario flown (its TOML goes into the file)")
     p.add_argument("--out", required=True, metavar="FILE", help="the MCAP file to write")
     p.add_argument("--swarm-id", default="default")
@@ -316,11 +315,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from protocol.commandline import EXIT_REFUSED, setup_logging
     from protocol.scenario import resolve_scenario
     from protocol.session import open_session, zenoh_config_from_args
     from protocol.signals import stop_on_signals
 
     args = build_parser().parse_args(argv)
+    setup_logging(args)
     try:
         scenario = resolve_scenario(args.scenario)
         path = Path(args.scenario)
@@ -333,7 +334,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 rec.finish()
     except (SwarmError, OSError) as exc:
         print(f"recorder: error: {exc}", file=sys.stderr, flush=True)
-        return 2
+        return EXIT_REFUSED
     print(f"recording written to {rec.out}: {sum(rec.counts.values())} messages "
           f"({', '.join(f'{k} {v}' for k, v in sorted(rec.counts.items()))}), "
           f"{rec.invalid} invalid, {rec.failed} without derived messages", flush=True)

@@ -31,6 +31,7 @@ import numpy as np
 
 from protocol.clock import to_ns
 from protocol.codec import decode
+from protocol.commandline import EXIT_FAILED, EXIT_OK
 from protocol.errors import ProtocolError
 from protocol.messages import Plan
 from protocol.plan_inputs import PlanInputs
@@ -199,14 +200,15 @@ def replan(rec: Recording, tolerance: float) -> int:
     print(f"largest difference from the recorded plans: {worst:.3e} m over {compared} plans "
           f"of {len(results)} agents (tolerance {tolerance:g} m): "
           + ("replanned exactly" if ok else "DIFFERENT" if compared else "nothing to replan"))
-    return 0 if ok else 1
+    return EXIT_OK if ok else EXIT_FAILED
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="swarm replay",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        description="Read a flight recording (the run.mcap swarm up writes in its log "
+    from protocol.commandline import parser
+
+    p = parser(
+        "swarm replay",
+        "Read a flight recording (the run.mcap swarm up writes in its log "
         "folder): print its channels, message counts and events; with --replan, feed each "
         "agent's recorded planner inputs to a fresh planner and print the largest "
         "difference from the plans it published (0 m for an unaltered recording). "
@@ -223,18 +225,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from protocol.commandline import EXIT_REFUSED, setup_logging
+
     args = build_parser().parse_args(argv)
+    setup_logging(args)
     path = Path(args.file)
     try:
         rec = read_recording(path, replan=args.replan)
     except Exception as exc:  # OSError, or mcap's errors for a file that is not one
         print(f"swarm replay: error: {path}: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_REFUSED
     if not args.quiet:
         _print_summary(path, rec)
     if rec.invalid:
         print(f"  ({rec.invalid} inputs or plans did not decode)")
-    return replan(rec, args.tolerance) if args.replan else 0
+    return replan(rec, args.tolerance) if args.replan else EXIT_OK
 
 
 if __name__ == "__main__":
