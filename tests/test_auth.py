@@ -53,7 +53,9 @@ def test_bundle_files_are_private_and_parse_as_zenoh_configs(tmp_path: Path) -> 
     acl = json.loads(router.get_json("access_control"))
     by_id = {r["id"]: r for r in acl["rules"]}
     assert by_id["agent-a0-publish"]["key_exprs"] == [
-        f"swarm/{SW}/agent/a0/{t}" for t in ("plan", "setpoint", "trajectory", "telemetry")]
+        f"swarm/{SW}/agent/a0/{t}"
+        for t in ("plan", "setpoint", "trajectory", "telemetry", "inputs")]
+    assert "recorder-publish" not in by_id and "recorder-tokens" not in by_id  # reads only
     assert f"swarm/{SW}/agent/a2/state" in by_id["agent-a2-publish"]["key_exprs"]
     assert not any("state" in k for k in by_id["agent-a1-publish"]["key_exprs"])
     vehicle = json.loads(zenoh.Config.from_file(str(bundle.vehicle_router))
