@@ -471,3 +471,26 @@ def test_the_bench_reports_what_recording_costs() -> None:
             "agent 4.70 ms per period), 0.34 unrecorded (4.40 ms per period)") in text
     # the unrecorded row is a baseline, not another swarm size
     assert "largest real-time swarm that succeeded, plans direct: 16 (of 8, 16)" in text
+
+
+def test_the_recorder_keeps_junk_and_names_the_file_only_when_complete(tmp_path: Path) -> None:
+    from coordinator.recorder import Recorder
+    from protocol.codec import encode
+    from protocol.scenario import resolve_scenario
+
+    out = tmp_path / "run.mcap"
+    rec = Recorder(out, "s1", resolve_scenario("paper-4"), "name = 'x'\n")
+    truth = _truth(0.1, [[0.0, 0, 1], [0.2, 0, 1]], violations=1)
+    samples = [("swarm/s1/agent/a0/plan", b"\x93junk"), ("swarm/s1/truth", b""),
+               ("swarm/s1/truth", encode(truth)), ("swarm/s1/agent/a0/inputs", b"junk too"),
+               ("swarm/s1/nonsense/key", b"?")]
+    for i, (key, data) in enumerate(samples):
+        rec.record(key, data, 1_000 + i)
+    assert rec.invalid == 2 and not out.exists() and rec.part.exists()  # not complete yet
+    assert rec.finish() == out and out.is_file() and not rec.part.exists()
+    rec.record("swarm/s1/truth", encode(truth), 2_000)  # after the end: ignored
+    _summary, messages = _read(out)
+    got = [(ch.topic, bytes(m.data)) for _s, ch, m in messages
+           if not ch.topic.startswith(("/foxglove", "/events", "/scenario"))]
+    assert got == [("/" + k.split("/", 2)[2], d) for k, d in samples]  # bytes as received
+    assert sum(ch.topic == "/foxglove/drones" for _s, ch, _m in messages) == 1
