@@ -8,7 +8,11 @@ router (a client/router star scales with N; a peer mesh would open N^2 links). W
 ``--external`` (with ``--vehicle mavsdk``) starts no sim: the agents fly autopilots already
 running (``swarm emulate``, PX4 SITL, real drones) and the coordinator takes its figures from
 their vehicles' states (``truth_source: "vehicles"``).
-``--dashboard`` starts the dashboard and prints its URL and its token file's path. Readiness is
+``--dashboard`` starts the dashboard and prints its URL and its token file's path. A recorder
+(:mod:`coordinator.recorder`, its own process and router user) writes every message of the run
+to ``run.mcap`` in the log folder (``--record FILE`` elsewhere, ``--no-record`` none), and the
+agents then publish their planner's inputs so that ``swarm replay --replan`` replans the flight
+exactly. Readiness is
 waited for on real signals: the router's ready line, then liveliness tokens (never fixed
 sleeps). The router runs with authentication and an access control list made for the run
 (:mod:`protocol.auth`): each child logs in as its own user (``agent-<id>`` per agent) with
@@ -51,6 +55,11 @@ __all__ = ["cpu_s", "flight_cpu", "main", "rss_mb"]
 #: batches and the coordinator's ready wait; ``swarm up`` warns above it (docs/architecture.md,
 #: 'Scale': a slower machine of the same kind keeps real time only up to about half of it)
 AGENTS_PER_CPU = 32
+
+#: the recorder's CPU priority (nice): the lowest, so that on a loaded machine it gives way to
+#: the agents, the sim and the router; a recorder that falls behind only loses samples (the
+#: router drops what its link cannot take), never delays the swarm
+RECORDER_NICE = 19
 
 
 def _scenario_spec(scenario: str | None, agents: int | None) -> str:
@@ -163,6 +172,7 @@ class _Run:
         self.state_hz = agent_state_rate(args.agent_state_hz, self.batches,
                                          args.router is not None)
         self.started: list[float] = []  # when the coordinator said the run started (monotonic)
+        self.recording: Path | None = None  # the MCAP file the recorder writes
 
     def write_scenario(self, log_dir: Path) -> None:
         """Write the scenario the swarm flies (plant flags applied) to
@@ -197,6 +207,28 @@ class _Run:
                  + (f", each drone's state to its agent at {self.state_hz:g} Hz"
                     if self.state_hz else ""), flush=True)
         swarm.open_session()
+
+    def recording_path(self, swarm: Swarm) -> Path | None:
+        """Where the recording goes (None: ``--no-record``), checked writable (relative to
+        the caller's folder: the children run in the project's)."""
+        if self.args.no_record:
+            return None
+        from protocol.files import check_writable
+
+        out = Path(self.args.record) if self.args.record else swarm.log_dir / "run.mcap"
+        return check_writable(out.resolve(), "recording")
+
+    def start_recorder(self, swarm: Swarm) -> None:
+        """The recorder (unless ``--no-record``), subscribed before anything else flies."""
+        if self.recording is None:
+            return
+        from protocol.auth import RECORDER
+
+        rec = swarm.spawn("recorder", ["-m", "coordinator.recorder", self.spec,
+                                       *swarm.zenoh_args(), "--out", str(self.recording)],
+                          user=RECORDER, nice=RECORDER_NICE)
+        rec.wait_for_line("recorder ready", 30.0)
+        self.out(f"  recording to {self.recording}", flush=True)
 
     def start_sim(self, swarm: Swarm, mav_ids: list[str]) -> None:
         base = self.args.mavlink_base_port
@@ -238,6 +270,8 @@ class _Run:
             if self.batches:
                 extra = [*extra, "--plan-batches"]
             extra = [*extra, *self.metrics_args(2 + self.ids.index(aid))]
+            if self.recording is not None:
+                extra = [*extra, "--publish-inputs"]
             swarm.start_agent(aid, self.spec, extra, nice=self.args.agent_nice,
                               batch=self.args.agent_sched == "batch")
         swarm.wait_alive("agent", self.ids, 60.0 + 2.0 * len(self.ids), self.stop)
@@ -252,7 +286,9 @@ class _Run:
         self.write_scenario(swarm.log_dir)
         if self.args.external and not mav_ids:
             raise SwarmError("--external needs --vehicle mavsdk")
+        self.recording = self.recording_path(swarm)
         self.start_router(swarm, mav_ids)
+        self.start_recorder(swarm)
         if not self.args.external:
             self.start_sim(swarm, mav_ids)
         coord = self.start_coordinator(swarm, json_path)
@@ -345,6 +381,7 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
             "agent_rss_mb": rss,
             "agent_rss_mb_mean": sum(rss.values()) / len(rss) if rss else None,
             "log_dir": str(swarm.log_dir),
+            "recording": None if run.recording is None else str(run.recording),
         }
         if first_cpu is not None and last_cpu is not None:
             from agent.config import planner_config_for
@@ -353,6 +390,10 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
                 first_cpu[1], last_cpu[1], last_cpu[0] - first_cpu[0],
                 planner_config_for(scenario).h)
         write_json_atomic(json_path, report)
+        if run.recording is not None:  # the run is over: the recorder writes its footer
+            swarm.stop("recorder", 10.0)
+            out(f"recording {'written to' if run.recording.is_file() else 'missing:'} "
+                f"{run.recording}", flush=True)
         code = _print_outcome(report, json_path, out)
         if args.dashboard and "dashboard" in swarm.children:
             _keep_dashboard(run, swarm)
@@ -411,6 +452,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="override the scenario's duration [s]")
     p.add_argument("--logs", metavar="DIR", help="folder for the processes' logs")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    rec = p.add_mutually_exclusive_group()
+    rec.add_argument("--record", metavar="FILE",
+                     help="write the flight recording (MCAP: every message, the scenario, "
+                     "the events, Foxglove scenes) here (default: run.mcap in the log folder)")
+    rec.add_argument("--no-record", action="store_true",
+                     help="no flight recording (and the agents do not publish their "
+                     "planner's inputs)")
     p.add_argument("--plan-batches", choices=["auto", "on", "off"], default="auto",
                    help=f"on: the router sends the plans on in one batch every {BATCH_S:g} s "
                    "and the agents read those instead of one message per plan (far fewer "
@@ -444,7 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args)
-    for name in ("json", "logs", "credentials"):  # the children run in the project's folder
+    for name in ("json", "logs", "credentials", "record"):  # the children run in the project's
         if getattr(args, name):
             setattr(args, name, str(Path(getattr(args, name)).absolute()))
     with stop_on_signals() as stop:
