@@ -16,27 +16,14 @@ import numpy as np
 
 from coordinator.swarm import ROOT
 from protocol.scenario import resolve_scenario
+from swarm_helpers import free_port_range
 
 SCENARIO = resolve_scenario("paper-4")
 
 
 def free_udp_ports(n: int) -> int:
     """A port p in 30000..33999 with p..p+n-1 free for UDP right now."""
-    for _ in range(200):
-        base = 30000 + random.randrange(4000 - n)
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-        return base
-    raise RuntimeError("no free UDP port range")
+    return free_port_range(n, socket.SOCK_DGRAM, lo=30000, span=4000)
 
 
 def ground() -> np.ndarray:

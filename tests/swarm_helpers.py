@@ -3,10 +3,33 @@
 from __future__ import annotations
 
 import os
+import random
+import socket
 from pathlib import Path
 from typing import Any
 
 from faults.harness import UserSessions
+
+
+def free_port_range(n: int, kind: int = socket.SOCK_STREAM, host: str = "127.0.0.1",
+                    lo: int = 30000, span: int = 8000) -> int:
+    """A port p in lo..lo+span-1 with p..p+n-1 all free on ``host`` for ``kind``
+    (SOCK_STREAM or SOCK_DGRAM) right now."""
+    for _ in range(200):
+        base = lo + random.randrange(span - n)
+        socks = []
+        try:
+            for k in range(n):
+                s = socket.socket(socket.AF_INET, kind)
+                socks.append(s)
+                s.bind((host, base + k))
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+        return base
+    raise RuntimeError(f"no {n} free ports from {lo}")
 
 
 def leftover_pids(swarm_id: str) -> list[int]:

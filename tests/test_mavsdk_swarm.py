@@ -50,21 +50,7 @@ def new_id() -> str:
 
 def free_udp_base(n: int = 4) -> int:
     """A port p in 26000..29999 with p..p+n-1 all free for UDP right now."""
-    for _ in range(200):
-        base = 26000 + random.randrange(4000 - n)
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("0.0.0.0", base + k))
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-        return base
-    raise RuntimeError("no free UDP port range")
+    return free_port_range(n, socket.SOCK_DGRAM, host="0.0.0.0", lo=26000, span=4000)
 
 
 def swarm_up(tmp_path: Path, *extra: str, timeout: float = 120.0) -> tuple[dict[str, Any], str]:

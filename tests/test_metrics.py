@@ -18,6 +18,7 @@ from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.parser import text_string_to_metric_families
 
 from coordinator.swarm import ROOT
+from swarm_helpers import free_port_range
 from protocol.metrics import Figure, Figures, MetricsServer
 
 
@@ -54,24 +55,6 @@ def test_a_metrics_server_serves_its_registry_and_frees_the_port() -> None:
         s.bind(("127.0.0.1", port))
 
 
-def _free_base(n: int) -> int:
-    """A base port with ``n`` free ports above it."""
-    for _ in range(50):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + n > 65535:
-            continue
-        try:
-            for p in range(base, base + n):
-                with socket.socket() as s:
-                    s.bind(("127.0.0.1", p))
-            return base
-        except OSError:
-            continue
-    raise RuntimeError("no free port range")
-
-
 def _scrape_until(proc: subprocess.Popen, ports: dict[str, int]) -> dict[str, str]:
     """The latest scrape of each port while ``proc`` runs (bounded by its timeout)."""
     last: dict[str, str] = {}
@@ -87,7 +70,7 @@ def _scrape_until(proc: subprocess.Popen, ports: dict[str, int]) -> dict[str, st
 
 
 def test_every_service_of_a_flight_serves_its_metrics(tmp_path: Path) -> None:
-    base = _free_base(6)
+    base = free_port_range(6)
     report = tmp_path / "report.json"
     proc = subprocess.Popen(
         [sys.executable, "-m", "coordinator.cli", "up", "paper-4", "--quiet", "--swarm-id",
