@@ -190,9 +190,10 @@ def _lifespan(store: SwarmStore, slot: _BridgeSlot, settings: DashboardSettings)
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         own: ZenohBridge | None = None
         if slot.bridge is None:
-            own = ZenohBridge(store, settings.zenoh())
+            own = ZenohBridge(store, settings.zenoh(), 1.0 / settings.snapshot_hz)
             own.start()
             slot.bridge = own
+            app.state.intake = own.intake
         hub = SnapshotHub(store, settings.snapshot_hz)
         app.state.hub = hub
         task = asyncio.create_task(hub.broadcast(), name="snapshot-broadcast")
@@ -253,9 +254,13 @@ def _add_page_routes(app: FastAPI, store: SwarmStore) -> None:
         return HTMLResponse((STATIC / "index.html").read_text(encoding="utf-8"))
 
     @app.get("/healthz")
-    def healthz() -> dict[str, Any]:
-        return {"ok": True, "swarm": store.swarm, "connected": store.connected,
-                "agents": len(store.agent_ids())}
+    def healthz(request: Request) -> dict[str, Any]:
+        out = {"ok": True, "swarm": store.swarm, "connected": store.connected,
+               "agents": len(store.agent_ids())}
+        intake = getattr(request.app.state, "intake", None)
+        if intake is not None:  # the Zenoh bridge's: samples drained, and replaced unread
+            out["intake"] = {"taken": intake.taken, "superseded": intake.superseded}
+        return out
 
     @app.get("/metrics", response_class=PlainTextResponse)
     def metrics(request: Request) -> PlainTextResponse:

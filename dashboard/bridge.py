@@ -6,11 +6,16 @@ Zenoh shell that fills it and publishes steering messages.
   :meth:`SwarmStore.snapshot` builds the JSON-able picture the page and the API serve.
 - :class:`ZenohBridge` opens the session (retrying with backoff while no router answers, so
   the dashboard can start before the swarm), subscribes to plans, states, telemetry,
-  missions, truth, run status, reports and liveliness tokens, and hands every sample to the
-  store. Callbacks run on zenoh's threads and only decode, check and store; anything that
-  fails validation (:mod:`protocol.codec`) or plausibility (:mod:`protocol.plausible`,
-  against the agent's last mission), or would grow the agent table past ``max_agents``, is
-  dropped and counted in a :class:`~protocol.codec.DropCounter`.
+  missions, truth, run status, reports and liveliness tokens, and hands the samples to the
+  store. The streams (plans, states, telemetry, missions, truth, status) go into ring
+  buffers held by zenoh (no Python on zenoh's threads); the bridge's own thread drains them
+  every ``intake_period_s`` (:class:`Intake`) and decodes only the newest sample of each key
+  (all of them on telemetry keys, whose QP times are counted), so its work grows with the
+  keys, not with the rate anyone publishes at. Reports and liveliness changes, rare and each
+  one meaningful, come by callback. Anything that fails validation (:mod:`protocol.codec`)
+  or plausibility (:mod:`protocol.plausible`, against the agent's last mission), or would
+  grow the agent table past ``max_agents``, is dropped and counted in a
+  :class:`~protocol.codec.DropCounter`.
 
 Times: ``stamp_ns`` fields are the senders' clocks; ages (plan age, telemetry age) are
 measured from the dashboard's own receipt time, so they stay right across hosts whose
@@ -48,12 +53,13 @@ from protocol.messages import (
     Truth,
 )
 from protocol.plausible import Plausible
-from protocol.session import ZenohConfig
+from protocol.session import ZenohConfig, drain
 
 __all__ = [
     "QP_BUCKETS_MS",
     "Bridge",
     "GoalError",
+    "Intake",
     "SwarmStore",
     "ZenohBridge",
     "goal_mission",
@@ -69,11 +75,29 @@ MAX_LIVE_REPORT_BYTES = 4 * 1024 * 1024
 """Largest run report taken from ``swarm/<s>/report`` [bytes] (it comes without its
 trajectory samples)."""
 ROLES = frozenset(r.value for r in keys.Role)
+INTAKE_PERIOD_S = 0.1
+"""How often the bridge drains its ring buffers [s] (the default frame period)."""
+RING_CAPACITY = 8192
+"""Samples each stream's ring buffer holds between two drains: 256 agents' states at 50 Hz
+fill a sixth of it in a period; beyond it the oldest samples are dropped first (by zenoh,
+uncounted), so the memory a flood can hold is bounded by what the link carries in one
+period."""
+INTAKE_BUDGET = 0.3
+"""Share of each intake period the samples of agents without a liveliness token may take
+(the rest of the process's time builds and sends the frames)."""
+MAX_WAITING_PER_AGENT = 4
+"""Keys that may wait for the intake, per agent the table holds (an agent has 4 streams)."""
+FORGET_EVERY_S = 1.0
+"""A full agent table looks for agents to forget at most this often [s] (not per refusal)."""
 
 
 def _vec(a: Any) -> list[Any]:
-    """``a`` as (nested) lists of floats rounded to 0.1 mm (keeping its shape)."""
-    return np.round(np.asarray(a, dtype=float), 4).tolist()  # type: ignore[no-any-return]
+    """``a`` as (nested) lists of floats rounded to 0.1 mm (keeping its shape); a vector
+    without numpy's per-call overhead (the snapshot makes two per agent)."""
+    v = np.asarray(a, dtype=float)
+    if v.ndim == 1:
+        return [round(x, 4) for x in v.tolist()]
+    return np.round(v, 4).tolist()  # type: ignore[no-any-return]
 
 
 @dataclass
@@ -129,6 +153,7 @@ class SwarmStore:
         self._status_at: float | None = None
         self._reports: deque[dict[str, Any]] = deque(maxlen=MAX_REPORTS)
         self._alive: dict[str, set[str]] = {}
+        self._forgot_at = float("-inf")
         self.connected = False
         self.published = 0
 
@@ -139,7 +164,8 @@ class SwarmStore:
         a = self._agents.get(agent_id)
         if a is None:
             if len(self._agents) >= self.max_agents:
-                self._forget(now)
+                if now - self._forgot_at >= FORGET_EVERY_S:
+                    self._forget(now)
                 if len(self._agents) >= self.max_agents:
                     return None
             a = self._agents[agent_id] = _Agent(agent_id)
@@ -249,6 +275,11 @@ class SwarmStore:
         with self._lock:
             return len(self._alive.get(role, set()))
 
+    def alive_ids(self, role: str) -> set[str]:
+        """The nodes of ``role`` that hold a liveliness token now (a copy)."""
+        with self._lock:
+            return set(self._alive.get(role, ()))
+
     def agent_ids(self) -> list[str]:
         with self._lock:
             self._forget(self.clock())
@@ -275,6 +306,7 @@ class SwarmStore:
             return list(self._reports)
 
     def _forget(self, now: float) -> None:
+        self._forgot_at = now
         gone = [k for k, a in self._agents.items()
                 if not a.alive and now - a.last_heard > self.forget_after_s]
         for k in gone:
@@ -430,20 +462,110 @@ class _SeqMixin:
             return n
 
 
+# --------------------------------------------------------------------------- intake
+def _key_node(key: str) -> str | None:
+    """The id in ``swarm/<s>/agent/<id>/...`` or ``swarm/<s>/mission/<id>``, None for a
+    swarm-wide key (truth, status)."""
+    parts = key.split("/", 4)
+    return parts[3] if len(parts) > 3 else None
+
+
+class Intake:
+    """The stream subscribers' ring buffers and what takes their samples, on one thread.
+
+    :meth:`take` drains every buffer and keeps the newest sample of each key waiting; it
+    then hands the waiting samples to their handlers within ``budget_s`` of wall time:
+    first those of the swarm-wide keys and of agents that hold a liveliness token (which a
+    stranger cannot fake under the router's ACL; on a stream added with ``every=True``
+    each of their samples, in order: telemetry, whose QP times are counted), then the rest,
+    the longest waiting first. What the budget leaves waits for the next call, replaced by
+    anything newer on its key; at most ``max_waiting`` keys wait, a sample of a key beyond
+    them is dropped and counted (reason ``backlog``). So the work per call is bounded,
+    whatever the rate or number of senders, and the swarm's own agents are never behind.
+
+    ``taken`` counts the samples drained, ``superseded`` those a newer sample on the same
+    key replaced before they were looked at; a handler that raises is counted in ``drops``
+    (reason ``handler_failed``) and the others go on.
+    """
+
+    def __init__(self, drops: DropCounter, budget_s: float, max_waiting: int,
+                 priority: Callable[[], set[str]] = set,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.drops = drops
+        self.budget_s = float(budget_s)
+        self.max_waiting = int(max_waiting)
+        self.priority = priority
+        self.clock = clock
+        self.streams: list[tuple[Any, Callable[[Any], None], bool]] = []
+        self.waiting: dict[str, tuple[Any, Callable[[Any], None]]] = {}
+        self.taken = 0
+        self.superseded = 0
+
+    def add(self, subscriber: Any, handler: Callable[[Any], None], every: bool = False) -> None:
+        self.streams.append((subscriber, handler, every))
+
+    def take(self) -> int:
+        """Drain every stream once and handle what the budget allows; returns how many
+        samples were handled."""
+        t_end = self.clock() + self.budget_s
+        first = self.priority()
+        urgent: list[tuple[Any, Callable[[Any], None]]] = []
+        for sub, handler, every in self.streams:
+            for sample in drain(sub):
+                self.taken += 1
+                key = str(sample.key_expr)
+                node = _key_node(key)
+                if every and (node is None or node in first):
+                    urgent.append((sample, handler))
+                elif key in self.waiting:
+                    self.superseded += 1
+                    self.waiting[key] = (sample, handler)
+                elif len(self.waiting) < self.max_waiting:
+                    self.waiting[key] = (sample, handler)
+                else:
+                    self.drops.drop("backlog", f"{len(self.waiting)} keys wait already")
+        for key, item in list(self.waiting.items()):
+            node = _key_node(key)
+            if node is None or node in first:
+                urgent.append(item)
+                del self.waiting[key]
+        for sample, handler in urgent:
+            self._handle(sample, handler)
+        handled = len(urgent)
+        while self.waiting and self.clock() < t_end:
+            key = next(iter(self.waiting))
+            self._handle(*self.waiting.pop(key))
+            handled += 1
+        return handled
+
+    def _handle(self, sample: Any, handler: Callable[[Any], None]) -> None:
+        try:
+            handler(sample)
+        except Exception as exc:  # no input may end the intake: counted
+            self.drops.drop("handler_failed", f"{type(exc).__name__}: {exc}"[:300])
+
+
 # --------------------------------------------------------------------------- zenoh shell
 class ZenohBridge(_SeqMixin):
     """Fills a :class:`SwarmStore` from Zenoh and publishes steering messages.
 
     :meth:`start` runs a thread that opens the session, retrying with backoff (0.5 s up to
-    5 s) while it cannot (client mode with no router yet); zenoh reconnects an open client
-    session to a restarted router by itself. :meth:`close` undeclares and closes.
+    5 s) while it cannot (client mode with no router yet), then drains the stream buffers
+    every ``intake_period_s`` (:class:`Intake`) and watches the router link; zenoh
+    reconnects an open client session to a restarted router by itself. :meth:`close`
+    undeclares and closes.
     """
 
-    def __init__(self, store: SwarmStore, zenoh_config: ZenohConfig) -> None:
+    def __init__(self, store: SwarmStore, zenoh_config: ZenohConfig,
+                 intake_period_s: float = INTAKE_PERIOD_S) -> None:
         super().__init__()
         self.store = store
         self.cfg = zenoh_config
         self.swarm = store.swarm
+        self.intake_period_s = float(intake_period_s)
+        self.intake = Intake(store.drops, INTAKE_BUDGET * self.intake_period_s,
+                             MAX_WAITING_PER_AGENT * store.max_agents,
+                             lambda: store.alive_ids(keys.Role.AGENT))
         self._decode = SampleDecoder(self.swarm, store.drops)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -484,28 +606,42 @@ class ZenohBridge(_SeqMixin):
                 raise
             self._session = session
             break
-        while not self._stop.is_set():  # watch the router link (client mode)
+        link_due = 0.0
+        while not self._stop.is_set():
             s = self._session
             if s is None:
                 break
-            try:
-                linked = self.cfg.mode != "client" or bool(list(s.info.routers_zid()))
-            except Exception:  # the session is closing
-                linked = False
-            self.store.connected = linked
-            self._stop.wait(0.5)
+            t = time.monotonic()
+            self.intake.take()
+            if t >= link_due:  # watch the router link (client mode)
+                self.store.connected = self._linked(s)
+                link_due = t + 0.5
+            self._stop.wait(max(0.0, t + self.intake_period_s - time.monotonic()))
         self.store.connected = False
 
+    def _linked(self, s: Any) -> bool:
+        try:
+            return self.cfg.mode != "client" or bool(list(s.info.routers_zid()))
+        except Exception:  # the session is closing
+            return False
+
     def _declare(self, s: Any) -> None:
+        import zenoh
+
         sw = self.swarm
+        streams = [(keys.all_missions_key(sw), self._on_mission, False),  # first: the
+                   # others are checked against the missions' volumes
+                   (keys.all_plans_key(sw), self._on_agent_msg, False),
+                   (keys.all_states_key(sw), self._on_agent_msg, False),
+                   (keys.all_telemetry_key(sw), self._on_agent_msg, True),
+                   (keys.truth_key(sw), self._on_truth, False),
+                   (keys.status_key(sw), self._on_status, False)]
+        for key, handler, every in streams:
+            sub = s.declare_subscriber(key, zenoh.handlers.RingChannel(RING_CAPACITY))
+            self._decl.append(sub)
+            self.intake.add(sub, handler, every)
         lv = s.liveliness()
-        self._decl = [
-            s.declare_subscriber(keys.all_plans_key(sw), self._on_agent_msg),
-            s.declare_subscriber(keys.all_states_key(sw), self._on_agent_msg),
-            s.declare_subscriber(keys.all_telemetry_key(sw), self._on_agent_msg),
-            s.declare_subscriber(keys.all_missions_key(sw), self._on_mission),
-            s.declare_subscriber(keys.truth_key(sw), self._on_truth),
-            s.declare_subscriber(keys.status_key(sw), self._on_status),
+        self._decl += [
             s.declare_subscriber(keys.report_key(sw), self._on_report),
             lv.declare_subscriber(keys.all_alive_key(sw), self._on_alive, history=True),
             lv.declare_token(keys.alive_key(sw, keys.Role.DASHBOARD, SENDER)),
@@ -523,6 +659,7 @@ class ZenohBridge(_SeqMixin):
             except Exception:  # the session may be gone already
                 pass
         self._decl.clear()
+        self.intake.streams.clear()
         if s is not None:
             s.close()
         self.store.connected = False
