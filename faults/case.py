@@ -23,7 +23,10 @@ Each case runs in a fresh :class:`faults.netns.Testbed`:
   runs the plan relay (``--plan-relay <router>:7449``, UDP) and every agent sends its plans
   there as datagrams beside zenoh (``--plan-relay``; through the proxy, which delays UDP
   too, in delay cases);
-- host ``rogue`` (rogue-publisher case only): :mod:`faults.rogue`;
+- host ``rogue`` (rogue-publisher case only): :mod:`faults.rogue`, which also floods the
+  dashboard with fake senders and watches its frames; the dashboard (``python -m
+  dashboard``, as ``swarm up --dashboard`` starts it) then runs on host ``sim``, on
+  ``<sim ip>:8000``;
 - every host's kernel TCP is tuned for a lossy radio (``kernel_tcp="radio"``, the default:
   linear retransmission timeouts for thin streams, minimum RTO 50 ms;
   :meth:`faults.netns.Host.tune_tcp_for_radio`), ``"stock"`` keeps Linux's defaults.
@@ -66,7 +69,7 @@ from faults.harness import (
 )
 from faults.netns import ManagedProcess, Testbed, missing_requirements
 from faults.rogue import GHOST_IDS
-from faults.rows import build_row
+from faults.rows import build_row, dashboard_columns
 from protocol.auth import CREDENTIALS_ENV, OBSERVER, PLAN_KEY_ENV, agent_user
 from protocol.scenario import resolve_scenario
 
@@ -78,6 +81,8 @@ RESTART_AFTER_S = 3.0  # a killed agent starts again this long after (RestartSec
 # deploy/companion/swarm-agent@.service)
 VEHICLE_PORT = 7450  # the sim's vehicle-link endpoint (onboard vehicle link)
 RELAY_PORT = 7449  # the router host's plan relay (UDP; protocol.datagram)
+DASHBOARD_PORT = 8000  # the rogue case's dashboard, on the sim host (HTTP and /ws)
+ROGUE_NICE = ("nice", "-n", "10")  # the rogue's CPU priority (nice(1) execs: same pid)
 VEHICLE_LINKS = ("onboard", "radio")
 KERNEL_TCP = ("radio", "stock")  # the hosts' kernel TCP settings (see run_case)
 _ids = itertools.count()
@@ -94,6 +99,7 @@ class CaseResult:
     events: dict[str, float] = field(default_factory=dict)
     victims: list[str] = field(default_factory=list)
     rogue_sent: dict[str, int] = field(default_factory=dict)
+    dashboard: dict[str, Any] = field(default_factory=dict)
 
 
 class _Case:
@@ -115,6 +121,10 @@ class _Case:
         self.proxy: ProxyProcess | None = None
         self.agents: dict[str, ManagedProcess] = {}
         self.rogue: ManagedProcess | None = None
+        self.dashboard: ManagedProcess | None = None
+        self.dashboard_seen: dict[str, Any] = {}  # the rogue's flood result (faults.rogue)
+        self.agent_exits: list[str] | None = None  # agents whose process had ended when
+        # the flight did
         self.monitor: ManagedProcess | None = None
         self.coord: ManagedProcess | None = None
         self.sim: ManagedProcess | None = None
@@ -195,16 +205,30 @@ class _Case:
                                    if self.plan_datagrams else []),
                                  *zenoh_client_args(tb, "sim"), user="coordinator")
         self.coord.wait_for_line("coordinator ready", timeout=60)
-        if self.spec.rogue:  # an insider: every user's credentials (faults.rogue)
+        if self.spec.rogue:  # an insider: every user's credentials (faults.rogue), at a
+            # lower CPU priority than the swarm (on a real swarm it has a machine of its own)
+            url = self._start_dashboard()
             self.rogue = tb.host("rogue").popen(
-                python_argv("-m", "faults.rogue", "--connect", router_endpoint(tb),
-                            "--swarm-id", sid, "--ids", ",".join(self.ids), "--duration",
-                            "600"),
+                [*ROGUE_NICE, *python_argv(
+                    "-m", "faults.rogue", "--connect", router_endpoint(tb), "--swarm-id",
+                    sid, "--ids", ",".join(self.ids), "--duration", "600", "--dashboard", url)],
                 name="rogue", env={**self.env, CREDENTIALS_ENV: str(self.auth.folder)})
             self.rogue.wait_for_line("rogue ready", timeout=60)
         for a in self.ids:
             self.agents[a] = self._start_agent(a)
         self.coord.wait_for_line("run started", timeout=timeout_s)
+
+    def _start_dashboard(self) -> str:
+        """The dashboard on the sim host, as ``swarm up --dashboard`` starts it (its token
+        in a file beside the report); returns its URL."""
+        ip = self.tb.host("sim").ip
+        self.dashboard = self._popen(
+            "sim", "dashboard", "-m", "dashboard", "--swarm-id", self.swarm_id, "--host", ip,
+            "--port", str(DASHBOARD_PORT),
+            "--token-file", str(self.report_path.parent / "dashboard.token"),
+            *zenoh_client_args(self.tb, "sim"), user="dashboard")
+        self.dashboard.wait_for_line("dashboard listening", timeout=60)
+        return f"http://{ip}:{DASHBOARD_PORT}"
 
     def _start_agent(self, a: str) -> ManagedProcess:
         return self._popen(a, f"agent-{a}", "-m", "agent", "--id", a, "--scenario",
@@ -294,6 +318,7 @@ class _Case:
             self.coord.wait(timeout=timeout_s)
         except Exception:  # subprocess.TimeoutExpired: stop it, it still writes its report
             self.coord.stop(timeout=10)
+        self.agent_exits = sorted(a for a, p in self.agents.items() if not p.alive())
         arrivals: dict[str, list[float]] = {}
         sent: dict[str, int] = {}
         start = self.monitor.line_count()
@@ -308,11 +333,24 @@ class _Case:
             self.rogue.send_signal(signal.SIGTERM, group=False)
             try:
                 line = self.rogue.wait_for_line(lambda s: s.startswith("rogue sent"),
-                                                timeout=10)
+                                                timeout=30)
                 sent = json.loads(line[len("rogue sent "):])
             except (FaultsError, ValueError) as exc:
                 self.log(f"    (rogue: {exc})")
+            self.dashboard_seen = self._dashboard_seen()
         return arrivals, sent
+
+    def _dashboard_seen(self) -> dict[str, Any]:
+        """The rogue's ``rogue dashboard`` line, and whether the dashboard process lives."""
+        if self.dashboard is None or self.rogue is None:
+            return {}
+        found = [x for x in self.rogue.lines() if x.startswith("rogue dashboard ")]
+        try:
+            seen = json.loads(found[-1][len("rogue dashboard "):]) if found else {}
+        except ValueError:
+            seen = {}
+        seen["process_alive"] = self.dashboard.alive()
+        return dict(seen)
 
 
 def run_case(scenario: str, fault: str, *, log: Callable[[str], None] = print,
@@ -367,11 +405,16 @@ def run_case(scenario: str, fault: str, *, log: Callable[[str], None] = print,
                     error, time.monotonic() - t0)
     row.update(vehicle_link=vehicle_link, kernel_tcp=kernel_tcp, transport=spec.transport,
                plan_datagrams=plan_datagrams)
+    if case is not None and case.agent_exits is not None:
+        row["agent_exits"] = len(case.agent_exits)
     if sent:
         row["rogue_sent"] = sum(sent.values())
+    seen = case.dashboard_seen if case is not None else {}
+    if spec.rogue:
+        row.update(dashboard_columns(seen))
     return CaseResult(row=row, report=report, arrivals=arrivals,
                       events={k: v - events.get("start", 0.0) for k, v in events.items()},
-                      victims=victims, rogue_sent=sent)
+                      victims=victims, rogue_sent=sent, dashboard=seen)
 
 
 def _check_options(fault: str, vehicle_link: str, kernel_tcp: str) -> FaultSpec:
@@ -406,7 +449,7 @@ def _keep_logs(case: _Case | None, where: Path, report_path: Path,
     if report_path.exists():
         shutil.copy(report_path, where / "report.json")
     procs: list[ManagedProcess | None] = [case.router, case.sim, case.coord, case.monitor, case.rogue,
-                                          *case.agents.values()]
+                                          case.dashboard, *case.agents.values()]
     runs: dict[str, int] = {}
     for old in case.replaced:  # a restarted process's earlier runs: NAME-1.log, NAME-2.log...
         runs[old.name] = runs.get(old.name, 0) + 1

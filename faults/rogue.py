@@ -1,9 +1,10 @@
 """A rogue publisher: sprays a swarm's keys with invalid, forged and replayed messages.
 
 ``python -m faults.rogue --connect tcp/IP:7447 --swarm-id S --ids a0,a1,... [--rate-hz 25]
-[--duration 60] [--seed 1]`` runs as a zenoh client (in its own testbed host, see
-:mod:`faults.scorecard`), prints ``rogue ready`` once connected and, on SIGTERM/SIGINT or
-after ``--duration``, ``rogue sent {json counts per kind}``.
+[--duration 60] [--seed 1] [--dashboard http://IP:PORT [--flood-s 10]]`` runs as a zenoh
+client (in its own testbed host, see :mod:`faults.scorecard`), prints ``rogue ready`` once
+connected and, on SIGTERM/SIGINT or after ``--duration``, ``rogue sent {json counts per
+kind}``.
 
 It attacks as an insider: with a credentials bundle (``$SWARM_CREDENTIALS_DIR``,
 :mod:`protocol.auth`) it sends each message as the user the router's ACL lets publish on its
@@ -47,6 +48,11 @@ forged_mission  a plausible mission for the victim from sender ``rogue`` (refuse
 forged_control  ``land`` from sender ``rogue`` and ``stop`` from the victim's id (refused)
 ==============  =============================================================================
 
+With ``--dashboard`` it also floods that dashboard (:class:`faults.flood.DashboardFlood`,
+as the sim: states of 540 made-up ids at 10 Hz) for ``--flood-s`` seconds once a plan of
+every agent of ``--ids`` was seen, timing the dashboard's frames on ``/ws``; on exit it
+prints ``rogue dashboard {json}`` (:meth:`~faults.flood.DashboardFlood.result`).
+
 The missions go out only once the victim's plans were seen (its mission is then the victim's
 alone: its neighbours no longer read it) and carry the victim's own position as their start.
 
@@ -76,6 +82,7 @@ import msgpack
 import numpy as np
 import zenoh
 
+from faults.flood import DashboardFlood
 from faults.harness import UserSessions
 from protocol import keys
 from protocol.auth import CREDENTIALS_ENV, OBSERVER, Bundle
@@ -92,7 +99,7 @@ from protocol.messages import (
     Setpoint,
     Telemetry,
 )
-from protocol.sequence import seq_origin
+from protocol.sequence import seq_origin, seq_plausible
 from protocol.session import ZenohConfig
 
 __all__ = ["PlanRecorder", "main", "round_payloads"]
@@ -118,7 +125,9 @@ def _template(sender: str, now_ns: int) -> Plan:
 
 
 class PlanRecorder:
-    """Keeps the oldest and newest real plan seen per agent (for replays); thread-safe."""
+    """Keeps the oldest and newest real plan seen per agent (for replays); thread-safe. A
+    plan with a seq no sender can have yet is not a real one (the rogue's own ``huge_seq``
+    comes back to it): not kept, so a replay's bumped seq stays in range."""
 
     def __init__(self, swarm: str) -> None:
         self.swarm = swarm
@@ -131,6 +140,8 @@ class PlanRecorder:
             msg: Plan = decode_from_key(str(sample.key_expr), sample.payload, Plan, self.swarm)  # type: ignore[assignment]
         except ProtocolError:
             return  # our own garbage, or someone else's
+        if not seq_plausible(msg.seq, time.time()):
+            return
         with self.lock:
             self.first.setdefault(msg.sender, msg)
             self.last[msg.sender] = msg
@@ -240,6 +251,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--rate-hz", type=float, default=25.0, help="rounds per second")
     p.add_argument("--duration", type=float, default=120.0, help="stop after this [s]")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--dashboard", metavar="URL", help="also flood this dashboard "
+                   "(http://IP:PORT) with fake senders and time its frames; prints "
+                   "'rogue dashboard {json}' on exit")
+    p.add_argument("--flood-s", type=float, default=10.0, help="how long the flood lasts [s]")
     args = p.parse_args(argv)
     ids = [keys.validate_id(a, "agent id") for a in args.ids.split(",") if a]
     if not ids or not 0 < args.rate_hz <= 200:
@@ -263,6 +278,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     with UserSessions(config_of) as sessions:
         sub = sessions.session(OBSERVER).declare_subscriber(keys.all_plans_key(args.swarm_id),
                                                             recorder.on_sample)
+        flood = None
+        if args.dashboard:
+            sessions.for_key(keys.state_key(args.swarm_id, ids[0]))  # opened here, not
+            # by two threads at once
+            flood = DashboardFlood(sessions.put, args.swarm_id, ids, args.dashboard.rstrip("/"),
+                                   args.flood_s, stop,
+                                   ready=lambda: all(recorder.get(a)[1] for a in ids))
+            flood.start()
         print("rogue ready", flush=True)
         t_end = time.monotonic() + args.duration
         t_next = time.monotonic()
@@ -275,6 +298,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             t_next += 1.0 / args.rate_hz
             stop.wait(max(0.0, t_next - time.monotonic()))
         sub.undeclare()
+        if flood is not None:
+            print(f"rogue dashboard {json.dumps(flood.result(), sort_keys=True)}", flush=True)
+            sent.update(flood.sent)
     print(f"rogue sent {json.dumps(sent, sort_keys=True)}", flush=True)
     return 0
 

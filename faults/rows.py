@@ -17,6 +17,7 @@ from faults.catalogue import ALL_FAULTS
 __all__ = [
     "build_row",
     "close_pairs",
+    "dashboard_columns",
     "max_gap",
     "min_distance_to",
     "resume_after",
@@ -154,6 +155,30 @@ def build_row(scenario: str, fault: str, n: int, r_min: float,
             row["min_distance_to_victims_m"] = round(row["min_distance_to_victims_m"], 3)
     row.update(_recovery(fault, arrivals, events, victims))
     return row
+
+
+def dashboard_columns(seen: dict[str, Any]) -> dict[str, Any]:
+    """The rogue case's dashboard columns from the rogue's flood result (``rogue dashboard``
+    of :mod:`faults.rogue`, with ``process_alive`` added by the case): alive at the end,
+    the flood's fake senders and rate, the frames made in its window and their intervals'
+    median, 90th percentile and largest [ms], the fewest of the swarm's own agents a frame
+    showed, the dashboard's refusals by reason, and ``dashboard_ok`` (alive, frames on their
+    10 Hz period: :meth:`faults.flood.DashboardFlood.result`). An empty ``seen``: no result
+    came."""
+    return {
+        "dashboard_alive": bool(seen.get("process_alive") and seen.get("alive")),
+        "dashboard_flood_senders": seen.get("senders"),
+        "dashboard_flood_hz": seen.get("hz"),
+        "dashboard_window_s": seen.get("window_s"),
+        "dashboard_frames": seen.get("frames"),
+        "dashboard_frame_p50_ms": seen.get("interval_p50_ms"),
+        "dashboard_frame_p90_ms": seen.get("interval_p90_ms"),
+        "dashboard_frame_max_ms": seen.get("interval_max_ms"),
+        "dashboard_agents_shown": (f"{seen['ids_shown']}/{seen['ids']}"
+                                   if "ids" in seen else None),
+        "dashboard_refused": dict(seen.get("dropped") or {}),
+        "dashboard_ok": bool(seen.get("ok") and seen.get("process_alive")),
+    }
 
 
 def _recovery(fault: str, arrivals: dict[str, list[float]], events: dict[str, float],

@@ -46,6 +46,12 @@ def run_matrix(cases: Sequence[tuple[str, str]], *, log: Callable[[str], None] =
         extra = (f", resume {r['resume_s']} s" if "resume_s" in r else
                  f", restarted agent's plans taken after {r['restart_used_s']} s"
                  if "restart_used_s" in r else "")
+        if "dashboard_ok" in r:
+            extra += (f", dashboard {'ok' if r['dashboard_ok'] else 'NOT ok'} (alive "
+                      f"{r['dashboard_alive']}, {r['dashboard_frames']} frames in "
+                      f"{r['dashboard_window_s']} s of flood, interval p50 "
+                      f"{r['dashboard_frame_p50_ms']} / p90 {r['dashboard_frame_p90_ms']} ms, "
+                      f"refused {r['dashboard_refused']})")
         log(f"[{k}/{len(cases)}] {scenario} / {fault}: {verdict(r)}: arrived "
             f"{r.get('arrived')}/{r.get('live_agents')} live, min distance "
             f"{r.get('min_distance_m')} m, violations {r.get('violations')}, T "

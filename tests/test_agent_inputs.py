@@ -451,3 +451,19 @@ def test_any_valid_message_on_the_agents_keys_leaves_the_handlers_and_the_next_s
     controls = [decode(p, Control) for k, p in messages if k.endswith("/control")]
     taken = [c.command for c in controls if c.sender == "coordinator"]
     assert tr.latest_command() == (taken[-1] if taken else None)  # the coordinator's only
+
+
+def test_the_rogues_recorder_keeps_no_forged_seq_and_its_replays_stay_in_range() -> None:
+    """The rogue's own huge_seq plans come back to its recorder: it keeps only plans with a
+    seq a sender can have, so the replays it bumps by 1000 stay valid messages."""
+    from faults.rogue import PlanRecorder, round_payloads
+
+    now = time.time()
+    rec = PlanRecorder(SW)
+    first, real = plan("a0", seq_origin(now), now), plan("a0", seq_origin(now) + 1, now)
+    for p in (first, real, plan("a0", 2**63 - 1, now)):
+        rec.on_sample(sample(keys.plan_key(SW, "a0"), encode(p)))
+    assert rec.get("a0") == (first, real)
+    kinds = [k for k, _, _ in round_payloads(SW, ["a0", "a1"], 0, np.random.default_rng(1),
+                                             rec)]
+    assert kinds.count("replay_old") == 1 and kinds.count("future") == 1

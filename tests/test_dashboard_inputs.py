@@ -245,3 +245,27 @@ def test_no_liveliness_key_makes_the_handler_raise(suffix: str, put: bool) -> No
         b._on_alive(sample(key, b"", zenoh.SampleKind.PUT if put else zenoh.SampleKind.DELETE))
     json.dumps(b.store.snapshot(), allow_nan=False)
     assert sum(len(v) for v in b.store.snapshot()["alive"].values()) <= 3
+
+
+def test_the_flood_fills_the_table_to_its_cap_and_keeps_the_swarms_own_agents() -> None:
+    """faults.flood's states, two rounds through the bridge's handler after the swarm's
+    own 8 agents: the table holds 512 (the 8 among them), the fakes beyond it are refused
+    as ``too_many_agents`` and the liars' stale states as ``implausible``."""
+    from faults.flood import FLOOD_LIARS, flood_ids, flood_round
+
+    br = bridge()
+    own = [f"a{i}" for i in range(8)]
+    for a in own:
+        br._on_agent_msg(sample(keys.plan_key(SW, a), encode(plan(a))))
+    fakes = flood_ids(400)
+    sent = {"flood_state": 0, "flood_implausible": 0}
+    for k in range(2):
+        for kind, key, payload in flood_round(SW, fakes, k, now_ns()):
+            sent[kind] += 1
+            br._on_agent_msg(sample(key, payload))
+    ids = br.store.agent_ids()
+    drops = br.store.drops.as_dict()
+    assert len(ids) == MAX_TABLE_AGENTS and set(own) <= set(ids)
+    assert sent["flood_implausible"] == drops["implausible"] == 2 * FLOOD_LIARS
+    beyond = len(own) + len(fakes) - FLOOD_LIARS - MAX_TABLE_AGENTS  # 16 find no row
+    assert beyond == 16 and drops["too_many_agents"] == 2 * beyond  # a state each round
