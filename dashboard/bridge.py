@@ -82,9 +82,12 @@ RING_CAPACITY = 8192
 fill a sixth of it in a period; beyond it the oldest samples are dropped first (by zenoh,
 uncounted), so the memory a flood can hold is bounded by what the link carries in one
 period."""
-INTAKE_BUDGET = 0.3
+INTAKE_BUDGET = 0.1
 """Share of each intake period the samples of agents without a liveliness token may take
 (the rest of the process's time builds and sends the frames)."""
+BEHIND_SHARE = 0.25
+"""The share of that budget they get when the intake woke late (the process is short of
+CPU: the frames and the swarm's own agents first)."""
 MAX_WAITING_PER_AGENT = 4
 """Keys that may wait for the intake, per agent the table holds (an agent has 4 streams)."""
 FORGET_EVERY_S = 1.0
@@ -113,8 +116,9 @@ class _Agent:
     telemetry_at: float | None = None
     mission: Mission | None = None
     mission_at: float | None = None
-    plan_view: dict[str, Any] | None = None  # the plan and mission as the snapshot shows
-    mission_view: dict[str, Any] | None = None  # them, made once when they arrive
+    plan_view: dict[str, Any] | None = None  # the plan, mission and state's position and
+    mission_view: dict[str, Any] | None = None  # velocity as the snapshot shows them,
+    state_view: tuple[list[float], list[float]] | None = None  # made once when they arrive
     alive: bool = False
     seen_alive: bool = False
     lost_at: float | None = None
@@ -191,10 +195,11 @@ class SwarmStore:
 
     def add_state(self, msg: State) -> None:
         now = self.clock()
+        view = (_vec(msg.position_m), _vec(msg.velocity_m_s))
         with self._lock:
             a = self._agent(msg.sender, now)
             if a is not None:
-                a.state, a.state_at = msg, now
+                a.state, a.state_at, a.state_view = msg, now, view
         self._refused(a, msg.sender)
 
     def add_telemetry(self, msg: Telemetry) -> None:
@@ -315,8 +320,8 @@ class SwarmStore:
     def _position(self, a: _Agent, truth_rows: dict[str, int]) -> tuple[
             list[float] | None, int | None, int | None, str]:
         """Position [m], its stamp [ns], the message's seq, and its source."""
-        if a.state is not None:
-            return _vec(a.state.position_m), a.state.stamp_ns, a.state.seq, "state"
+        if a.state is not None and a.state_view is not None:
+            return a.state_view[0], a.state.stamp_ns, a.state.seq, "state"
         t = self._truth
         if t is not None and a.id in truth_rows:
             return _vec(t.positions_m[truth_rows[a.id]]), t.stamp_ns, t.seq, "truth"
@@ -350,7 +355,7 @@ class SwarmStore:
         return {
             "id": a.id, "alive": a.alive, "status": status, "position_m": pos,
             "position_stamp_ns": stamp, "position_seq": seq, "position_source": source,
-            "velocity_m_s": _vec(a.state.velocity_m_s) if a.state is not None else None,
+            "velocity_m_s": a.state_view[1] if a.state_view is not None else None,
             "failsafe": bool(a.state.failsafe) if a.state is not None else False,
             "goal_m": goal, "plan": plan, "telemetry": tel, "mission": mission,
             "plan_age_s": plan["age_s"] if plan is not None else None,
@@ -504,10 +509,10 @@ class Intake:
     def add(self, subscriber: Any, handler: Callable[[Any], None], every: bool = False) -> None:
         self.streams.append((subscriber, handler, every))
 
-    def take(self) -> int:
-        """Drain every stream once and handle what the budget allows; returns how many
-        samples were handled."""
-        t_end = self.clock() + self.budget_s
+    def take(self, share: float = 1.0) -> int:
+        """Drain every stream once and handle what ``share`` of the budget allows; returns
+        how many samples were handled."""
+        t_end = self.clock() + share * self.budget_s
         first = self.priority()
         urgent: list[tuple[Any, Callable[[Any], None]]] = []
         for sub, handler, every in self.streams:
@@ -551,7 +556,8 @@ class ZenohBridge(_SeqMixin):
 
     :meth:`start` runs a thread that opens the session, retrying with backoff (0.5 s up to
     5 s) while it cannot (client mode with no router yet), then drains the stream buffers
-    every ``intake_period_s`` (:class:`Intake`) and watches the router link; zenoh
+    every ``intake_period_s`` (:class:`Intake`; when it wakes more than half a period late,
+    the strangers get :data:`BEHIND_SHARE` of their budget) and watches the router link; zenoh
     reconnects an open client session to a restarted router by itself. :meth:`close`
     undeclares and closes.
     """
@@ -607,12 +613,15 @@ class ZenohBridge(_SeqMixin):
             self._session = session
             break
         link_due = 0.0
+        t = time.monotonic()
         while not self._stop.is_set():
             s = self._session
             if s is None:
                 break
-            t = time.monotonic()
-            self.intake.take()
+            now = time.monotonic()
+            late = now - t > 1.5 * self.intake_period_s  # since the last take's start
+            t = now
+            self.intake.take(BEHIND_SHARE if late else 1.0)
             if t >= link_due:  # watch the router link (client mode)
                 self.store.connected = self._linked(s)
                 link_due = t + 0.5

@@ -17,8 +17,8 @@ telemetry needs that agent's own credentials (and a plan reaches every agent: th
 ``layouts`` covers that).
 
 A WebSocket client on the dashboard's ``/ws`` (:class:`FrameWatch`) records when each frame
-was made (its ``now_ns``, the dashboard's clock) from a second before the first round to a
-second after the last.
+was made (its ``now_ns``, the dashboard's clock) from :data:`BEFORE_S` before the first
+round to a second after the last.
 """
 
 from __future__ import annotations
@@ -54,6 +54,7 @@ LIAR_LAG_NS = 120_000_000_000  # twice the plausible clock skew (protocol.plausi
 FLOOD_HZ = 10.0  # rounds per second by default: a state of every fake id each round
 FLOOD_AT = np.array([1000.0, 0.0, 1.0])  # the fakes' corner, 1 km from any scenario [m]
 FRAME_PERIOD_S = 0.100  # the dashboard's frame period (10 Hz) and the flood's criterion
+BEFORE_S = 2.0  # frames watched before the flood [s]
 FRAME_SLACK_S = 0.010  # scheduling jitter an interval may add to the period (see result)
 
 
@@ -183,7 +184,7 @@ class DashboardFlood:
     def _run(self) -> None:
         while not self.stop.is_set() and not self.ready():
             self.stop.wait(0.2)
-        self.stop.wait(1.0)  # a second of frames before the flood
+        self.stop.wait(BEFORE_S)  # frames without the flood, to compare with
         t_start = t_next = time.monotonic()
         w_start, k = time.time(), 0
         while not self.stop.is_set() and time.monotonic() < t_start + self.seconds:
@@ -205,8 +206,8 @@ class DashboardFlood:
         self._thread.join(timeout)
 
     def result(self) -> dict[str, Any]:
-        """The flood's window (frames, intervals), the dashboard's state now, and what was
-        sent; ``ok``: it is alive and its frames kept the 10 Hz period: at least 90 % of
+        """The flood's window (frames, intervals), the same of the :data:`BEFORE_S` before it
+        (``before``), the dashboard's state now, and what was sent; ``ok``: it is alive and its frames kept the 10 Hz period: at least 90 % of
         the frames made, and the 90th percentile of their intervals within
         :data:`FRAME_PERIOD_S` plus :data:`FRAME_SLACK_S` (an idle dashboard's intervals
         scatter a few ms either side of the period: a late frame, then one on time)."""
@@ -216,6 +217,9 @@ class DashboardFlood:
                                "hz": self.hz, "sent": dict(self.sent)}
         if self.window is not None:
             out.update(self.watch.window(*self.window))
+            before = self.watch.window(self.window[0] - BEFORE_S, self.window[0])
+            out["before"] = {k: before[k] for k in ("frames", "interval_p50_ms",
+                                                   "interval_p90_ms")}
         out.update(dashboard_state(self.base))
         p90, frames = out.get("interval_p90_ms"), out.get("frames", 0)
         want = 0.9 * out.get("window_s", 0.0) / FRAME_PERIOD_S

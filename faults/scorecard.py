@@ -50,7 +50,9 @@ def run_matrix(cases: Sequence[tuple[str, str]], *, log: Callable[[str], None] =
             extra += (f", dashboard {'ok' if r['dashboard_ok'] else 'NOT ok'} (alive "
                       f"{r['dashboard_alive']}, {r['dashboard_frames']} frames in "
                       f"{r['dashboard_window_s']} s of flood, interval p50 "
-                      f"{r['dashboard_frame_p50_ms']} / p90 {r['dashboard_frame_p90_ms']} ms, "
+                      f"{r['dashboard_frame_p50_ms']} / p90 {r['dashboard_frame_p90_ms']} ms "
+                      f"(before it {r['dashboard_before_p50_ms']} / "
+                      f"{r['dashboard_before_p90_ms']} ms), "
                       f"refused {r['dashboard_refused']})")
         log(f"[{k}/{len(cases)}] {scenario} / {fault}: {verdict(r)}: arrived "
             f"{r.get('arrived')}/{r.get('live_agents')} live, min distance "

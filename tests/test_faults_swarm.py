@@ -202,6 +202,17 @@ def test_rogue_publisher_changes_only_the_drop_counters() -> None:
     tc, tr = clean.row["termination_time_s"], rogue.row["termination_time_s"]
     assert abs(tr - tc) <= max(2.5, 0.3 * tc), (tc, tr)
     assert rogue.row["missed_periods_pct"] <= clean.row["missed_periods_pct"] + 2.0
+    assert rogue.row["agent_exits"] == clean.row["agent_exits"] == 0
+    # the flood of fake senders at the dashboard (faults.flood): it lives, shows the swarm's
+    # own agents in every frame, refuses what overflows its table and keeps making frames.
+    # Its 100 ms criterion is tests/test_dashboard_flood.py's; here it shares 2 cores with
+    # the whole swarm (dashboard_ok is in the row, not asserted)
+    r = rogue.row
+    assert r["dashboard_alive"] and r["dashboard_agents_shown"] == "8/8", r
+    assert r["dashboard_refused"].get("too_many_agents", 0) > 0
+    assert r["dashboard_refused"].get("implausible", 0) > 0
+    assert r["dashboard_frames"] >= 0.4 * 10 * r["dashboard_window_s"], r
+    assert r["dashboard_frame_p50_ms"] <= 150.0, r
 
 
 # --------------------------------------------------------------------------- the matrix
