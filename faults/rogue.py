@@ -1,10 +1,10 @@
 """A rogue publisher: sprays a swarm's keys with invalid, forged and replayed messages.
 
 ``python -m faults.rogue --connect tcp/IP:7447 --swarm-id S --ids a0,a1,... [--rate-hz 25]
-[--duration 60] [--seed 1] [--dashboard http://IP:PORT [--flood-s 10]]`` runs as a zenoh
-client (in its own testbed host, see :mod:`faults.scorecard`), prints ``rogue ready`` once
-connected and, on SIGTERM/SIGINT or after ``--duration``, ``rogue sent {json counts per
-kind}``.
+[--duration 60] [--seed 1] [--dashboard http://IP:PORT [--flood-s 10] [--flood-hz 5]]``
+runs as a zenoh client (in its own testbed host, see :mod:`faults.scorecard`), prints
+``rogue ready`` once connected and, on SIGTERM/SIGINT or after ``--duration``, ``rogue
+sent {json counts per kind}``.
 
 It attacks as an insider: with a credentials bundle (``$SWARM_CREDENTIALS_DIR``,
 :mod:`protocol.auth`) it sends each message as the user the router's ACL lets publish on its
@@ -49,9 +49,10 @@ forged_control  ``land`` from sender ``rogue`` and ``stop`` from the victim's id
 ==============  =============================================================================
 
 With ``--dashboard`` it also floods that dashboard (:class:`faults.flood.DashboardFlood`,
-as the sim: states of 540 made-up ids at 10 Hz) for ``--flood-s`` seconds once a plan of
-every agent of ``--ids`` was seen, timing the dashboard's frames on ``/ws``; on exit it
-prints ``rogue dashboard {json}`` (:meth:`~faults.flood.DashboardFlood.result`).
+as the sim: states of 540 made-up ids, ``--flood-hz`` rounds a second) for ``--flood-s``
+seconds once a plan of every agent of ``--ids`` was seen, timing the dashboard's frames on
+``/ws``; on exit it prints ``rogue dashboard {json}``
+(:meth:`~faults.flood.DashboardFlood.result`).
 
 The missions go out only once the victim's plans were seen (its mission is then the victim's
 alone: its neighbours no longer read it) and carry the victim's own position as their start.
@@ -255,6 +256,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                    "(http://IP:PORT) with fake senders and time its frames; prints "
                    "'rogue dashboard {json}' on exit")
     p.add_argument("--flood-s", type=float, default=10.0, help="how long the flood lasts [s]")
+    p.add_argument("--flood-hz", type=float, default=5.0, help="flood rounds per second (a "
+                   "state of each fake id a round; default 5: the agents share the cores)")
     args = p.parse_args(argv)
     ids = [keys.validate_id(a, "agent id") for a in args.ids.split(",") if a]
     if not ids or not 0 < args.rate_hz <= 200:
@@ -283,7 +286,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             sessions.for_key(keys.state_key(args.swarm_id, ids[0]))  # opened here, not
             # by two threads at once
             flood = DashboardFlood(sessions.put, args.swarm_id, ids, args.dashboard.rstrip("/"),
-                                   args.flood_s, stop,
+                                   args.flood_s, stop, hz=args.flood_hz,
                                    ready=lambda: all(recorder.get(a)[1] for a in ids))
             flood.start()
         print("rogue ready", flush=True)
