@@ -84,6 +84,7 @@ def flood_round(swarm: str, ids: Sequence[str], k: int,
 
 
 _MADE = re.compile(r'"now_ns":(\d+)')
+_SKIPPED = re.compile(r"^swarm_dashboard_ws_frames_skipped (\d+)", re.M)
 
 
 class FrameWatch:
@@ -146,15 +147,20 @@ def _get_json(url: str) -> Any:
 
 def dashboard_state(base: str) -> dict[str, Any]:
     """The dashboard's health and refusals now: ``alive`` (``/healthz`` answered), its
-    ``agents``, ``intake`` (samples taken and superseded) and ``dropped``
-    (``/api/snapshot``'s counts per reason)."""
+    ``agents``, ``intake`` (samples taken and superseded), ``dropped`` (``/api/snapshot``'s
+    counts per reason) and ``ws_skipped`` (frames made but skipped because a WebSocket
+    client had not taken the one before: a slow client, ``/metrics``)."""
     try:
         health = _get_json(f"{base}/healthz")
         snap = _get_json(f"{base}/api/snapshot")
+        with urllib.request.urlopen(f"{base}/metrics", timeout=5) as r:
+            metrics = r.read().decode()
     except (OSError, ValueError) as exc:
         return {"alive": False, "error": f"{type(exc).__name__}: {exc}"[:300]}
+    skipped = _SKIPPED.search(metrics)
     return {"alive": bool(health.get("ok")), "agents": int(health.get("agents", 0)),
-            "intake": health.get("intake", {}), "dropped": snap.get("dropped", {})}
+            "intake": health.get("intake", {}), "dropped": snap.get("dropped", {}),
+            "ws_skipped": int(skipped.group(1)) if skipped else None}
 
 
 class DashboardFlood:
@@ -212,6 +218,7 @@ class DashboardFlood:
         :data:`FRAME_PERIOD_S` plus :data:`FRAME_SLACK_S` (an idle dashboard's intervals
         scatter a few ms either side of the period: a late frame, then one on time)."""
         self.join(5.0)
+        state = dashboard_state(self.base)  # while the watch is a client (ws_skipped)
         self.watch.stop()
         out: dict[str, Any] = {"rounds": self.rounds, "senders": len(self.fakes),
                                "hz": self.hz, "sent": dict(self.sent)}
@@ -220,7 +227,7 @@ class DashboardFlood:
             before = self.watch.window(self.window[0] - BEFORE_S, self.window[0])
             out["before"] = {k: before[k] for k in ("frames", "interval_p50_ms",
                                                    "interval_p90_ms")}
-        out.update(dashboard_state(self.base))
+        out.update(state)
         p90, frames = out.get("interval_p90_ms"), out.get("frames", 0)
         want = 0.9 * out.get("window_s", 0.0) / FRAME_PERIOD_S
         out["ok"] = bool(out["alive"] and p90 is not None and frames >= want
