@@ -42,7 +42,7 @@ class FaultSpec:
         ``"sim"`` (restart; it resumes from its ``--state-file`` checkpoint) or ``""``.
     :ivar who: ``"one"`` (agent a0) or ``"half"`` (the first half of the agents).
     :ivar length_s: how long a partition or freeze lasts [s].
-    :ivar rogue: run the rogue publisher for the whole flight.
+    :ivar rogue: run the rogue publisher for the whole flight, and the dashboard it floods.
     :ivar transport: the agents' link to the router: ``"tcp"`` or ``"quic"`` (QUIC over
         UDP; no delay proxy for it).
     :ivar lease_s: the agents' zenoh lease [s]; ``keep_alive``: keep-alives per lease
@@ -88,7 +88,8 @@ FAULTS: dict[str, FaultSpec] = {f.name: f for f in (
     FaultSpec("router-restart", "router SIGTERMed and restarted", action="router"),
     FaultSpec("sim-restart", "sim SIGTERMed and restarted (it resumes from its checkpoint)",
               action="sim"),
-    FaultSpec("rogue", "rogue publisher: garbage, spoofed, replayed messages", rogue=True),
+    FaultSpec("rogue", "rogue publisher: garbage, spoofed, replayed messages; a flood of "
+              "fake senders at the dashboard", rogue=True),
 )}
 
 #: ``--envelope``: the loss sweep that locates where arrival stops holding (not in the
