@@ -37,8 +37,11 @@ from agent.planner import PlannerConfig
 from agent.runtime import AgentRuntime, RuntimeConfig, runtime_config_for
 from agent.vehicles.base import Vehicle, VehicleError
 from protocol.clock import to_ns
+from protocol.commandline import EXIT_VEHICLE
 from protocol.datagram import DatagramLink
 from protocol.errors import ConfigError, ProtocolError, SwarmError
+from protocol.geodetic import DEFAULT_SWARM_ORIGIN
+from protocol.metrics import MetricsServer
 from protocol.scenario import resolve_scenario
 from protocol.sequence import seq_origin
 from protocol.session import ZenohConfig, open_session
@@ -49,7 +52,6 @@ __all__ = ["AUTO_ID", "AgentConfig", "make_vehicle", "run", "runtime_config"]
 log = logging.getLogger("agent")
 
 AUTO_ID = "auto"  # --id auto: claim the lowest free id of the scenario
-EXIT_VEHICLE = 3  # the vehicle refused or failed to start
 
 
 @dataclass(frozen=True)
@@ -62,7 +64,8 @@ class AgentConfig:
     goal: tuple[float, float, float] | None = None
     vehicle: str = "sim"  # "sim" or "mavsdk"
     mavlink: str = "udpin://0.0.0.0:14540"
-    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    origin: tuple[float, float, float] | None = None  # mavsdk: hand-set; None: from GPS
+    swarm_origin: tuple[float, float, float] = DEFAULT_SWARM_ORIGIN  # lat, lon, alt AMSL
     takeoff_alt_m: float | None = 1.0  # mavsdk: climb this much before offboard; None: hold
     end_action: str = "land"  # mavsdk: "land" or "hold" when the agent stops
     link_timeout_s: float = 0.6  # mavsdk: telemetry older than this means the link is lost
@@ -77,6 +80,8 @@ class AgentConfig:
     plan_relay: tuple[str, int] | None = None  # plan datagrams to/from this relay (UDP)
     plan_copies: int = 2  # datagrams per plan
     plan_batches: bool = False  # take the router's plan batches instead of every plan
+    metrics_port: int | None = None  # serve Prometheus metrics here (None: off; 0: any)
+    metrics_host: str = "127.0.0.1"
 
 
 def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> Vehicle:
@@ -90,7 +95,8 @@ def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> 
 
         if cfg.end_action not in ("land", "hold"):
             raise SwarmError(f"--end-action: {cfg.end_action!r} is not land or hold")
-        return MavsdkVehicle(cfg.mavlink, origin_enu=cfg.origin, takeoff_alt_m=cfg.takeoff_alt_m,
+        return MavsdkVehicle(cfg.mavlink, origin_enu=cfg.origin, swarm_origin=cfg.swarm_origin,
+                             takeoff_alt_m=cfg.takeoff_alt_m,
                              end_action="land" if cfg.end_action == "land" else "hold",
                              setpoint_hz=cfg.setpoint_hz, clock=clock,
                              telemetry_timeout_s=cfg.link_timeout_s,
@@ -171,6 +177,7 @@ async def _main(cfg: AgentConfig, session: Any, vehicle_session: Any = None) -> 
     vehicle = make_vehicle(cfg, session if vehicle_session is None else vehicle_session, clock)
     runtime = AgentRuntime(config, vehicle, transport, clock)
     relay: asyncio.Task[None] | None = None
+    metrics = _serve_metrics(cfg, runtime, transport)
     try:
         runtime.start_transport()
         print(f"agent {cfg.agent_id} ready", flush=True)
@@ -206,6 +213,22 @@ async def _main(cfg: AgentConfig, session: Any, vehicle_session: Any = None) -> 
         with contextlib.suppress(Exception):
             await vehicle.stop()
         transport.close()
+        if metrics is not None:
+            metrics.__exit__(None, None, None)
+
+
+def _serve_metrics(cfg: AgentConfig, runtime: AgentRuntime, transport: Any
+                   ) -> MetricsServer | None:
+    """With ``cfg.metrics_port``: the agent's metrics (:mod:`agent.metrics`), observed each
+    period and each plan received, served until the agent stops."""
+    if cfg.metrics_port is None:
+        return None
+    from agent.metrics import AgentMetrics
+
+    metrics = AgentMetrics(runtime, transport, cfg.agent_id)
+    runtime.step_observer = metrics.observe_step
+    transport.on_plan_latency = metrics.observe_plan_latency
+    return MetricsServer(metrics.registry, cfg.metrics_port, cfg.metrics_host).__enter__()
 
 
 def _claim(cfg: AgentConfig, session: Any) -> tuple[AgentConfig, Any]:
@@ -242,7 +265,6 @@ def _open_retrying(stack: contextlib.ExitStack, zc: ZenohConfig, deadline: float
 
 def run(cfg: AgentConfig) -> int:
     """Run one agent until SIGINT/SIGTERM; returns the exit code."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     auto = cfg.agent_id == AUTO_ID
     if auto:
         if cfg.scenario is None:

@@ -13,6 +13,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from protocol.commandline import EXIT_INTERRUPTED, EXIT_REFUSED
 from protocol.scenario import ScenarioError
 
 #: in a source checkout, the bench package sits beside the product packages (outside the
@@ -44,10 +45,21 @@ def build_parser() -> argparse.ArgumentParser:
         description="Drone-swarm flight stack: B-spline MPC planners with buffered Voronoi "
         "cells, exchanging plans over Eclipse Zenoh.",
     )
+    p.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     _add_commands(sub)
     return p
+
+
+def _version() -> str:
+    """The installed distribution's version (pyproject.toml's), or that it is not installed."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("bvc-swarm")
+    except PackageNotFoundError:
+        return "(not installed)"
 
 
 def _add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -64,6 +76,8 @@ def _add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type
         ("sim", "sim.process", "the real-time plant for every drone, with ground truth"),
         ("coordinator", "coordinator.process", "missions, start, termination, run report"),
         ("up", "coordinator.launcher", "fly a scenario: router, sim, coordinator, N agents"),
+        ("emulate", "sim.emulate", "a scenario's drones as PX4-like MAVLink autopilots, "
+         "nothing else (UDP 14540+i to the agents, 14550 to a ground station)"),
         # web dashboard (dashboard/): watch and steer the live swarm in a browser
         ("dashboard", "dashboard.__main__", "web dashboard: watch and steer the live swarm"),
         # fault injection (faults/): the safety scorecard in network namespaces (root)
@@ -79,7 +93,7 @@ def _delegate(module: str) -> Callable[[argparse.Namespace], int]:
         if module.startswith("bench.") and not _load_checkout_bench():
             print("swarm bench: the bench runs from a source checkout (`make bench`), not "
                   "from an installed package", file=sys.stderr)
-            return 2
+            return EXIT_REFUSED
         mod = importlib.import_module(module)
         return int(mod.main(args.rest) or 0)
 
@@ -96,10 +110,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args))
     except ScenarioError as exc:
         print(f"swarm: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_REFUSED
     except KeyboardInterrupt:
         print("swarm: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

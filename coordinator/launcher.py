@@ -5,6 +5,9 @@ the coordinator and one ``python -m agent`` process per drone, all Zenoh clients
 router (a client/router star scales with N; a peer mesh would open N^2 links). With
 ``--vehicle mavsdk`` the sim also serves its drones as PX4-like MAVLink vehicles (UDP
 ``base + i``) and those agents fly them through MAVSDK (``--mavsdk-ids`` for a mixed swarm).
+``--external`` (with ``--vehicle mavsdk``) starts no sim: the agents fly autopilots already
+running (``swarm emulate``, PX4 SITL, real drones) and the coordinator takes its figures from
+their vehicles' states (``truth_source: "vehicles"``).
 ``--dashboard`` starts the dashboard and prints its URL and its token file's path. Readiness is
 waited for on real signals: the router's ready line, then liveliness tokens (never fixed
 sleeps). The router runs with authentication and an access control list made for the run
@@ -35,6 +38,8 @@ from typing import Any
 from coordinator.swarm import AGENT_NICE, AGENT_SCHED, Swarm, mavsdk_agent_args
 from coordinator.usage import cpu_s, flight_cpu, rss_mb
 from protocol import keys
+from protocol.commandline import parser as commandline_parser
+from protocol.commandline import setup_logging
 from protocol.errors import SwarmError
 from protocol.processes import ManagedProcess
 from protocol.signals import stop_on_signals
@@ -119,6 +124,8 @@ def _mavsdk_ids(args: argparse.Namespace, ids: list[str], scenario_name: str) ->
             raise SwarmError("--mavsdk-ids needs --vehicle mavsdk")
         return []
     wanted = [a for a in (args.mavsdk_ids or "").split(",") if a] or ids
+    if args.external and set(wanted) != set(ids):
+        raise SwarmError("--external flies every drone through MAVSDK (no sim for the rest)")
     unknown = sorted(set(wanted) - set(ids))
     if unknown:
         raise SwarmError(f"--mavsdk-ids: {unknown} not in {scenario_name}")
@@ -144,6 +151,10 @@ class _Run:
         plant_config_for(self.scenario)  # refuse a bad [plant] table or flag,
         planner_config_for(self.scenario)  # a bad [planner] table, a margin that cannot fit
         self.ids = [a.id for a in self.scenario.agents]
+        base = args.metrics_base_port
+        if base is not None and not 1024 <= base <= 65535 - 2 - self.scenario.n:
+            raise SwarmError(f"--metrics-base-port: {base} leaves no room for "
+                             f"{2 + self.scenario.n} ports below 65536 (1024.. only)")
         if not 0 <= args.agent_nice <= 19:
             raise SwarmError(f"--agent-nice: {args.agent_nice} outside 0..19")
         _warn_cpus(self.scenario.n, out)
@@ -162,6 +173,12 @@ class _Run:
         path = write_atomic(log_dir.resolve() / "scenario.toml",
                             self.scenario.to_toml().encode())
         self.spec = str(path)
+
+    def metrics_args(self, offset: int) -> list[str]:
+        """``--metrics-port`` for the child at ``offset`` from ``--metrics-base-port``
+        (sim 0, coordinator 1, agent i 2 + i), or nothing without it."""
+        base = self.args.metrics_base_port
+        return [] if base is None else ["--metrics-port", str(base + offset)]
 
     def echo(self, line: str) -> None:
         """The coordinator's output: notes the run's start, shows its progress lines."""
@@ -183,9 +200,9 @@ class _Run:
 
     def start_sim(self, swarm: Swarm, mav_ids: list[str]) -> None:
         base = self.args.mavlink_base_port
-        extra = (["--mavlink-ids", ",".join(mav_ids), "--mavlink-base-port", str(base)]
-                 if mav_ids else [])
-        swarm.start_sim(self.spec, extra)
+        extra = (["--mavlink-ids", ",".join(mav_ids), "--mavlink-base-port", str(base),
+                  "--ekf-origin-offset", str(self.args.ekf_origin_offset)] if mav_ids else [])
+        swarm.start_sim(self.spec, [*extra, *self.metrics_args(0)])
         swarm.wait_alive("sim", ["sim"], 60.0, self.stop)
         if mav_ids:
             self.out(f"  MAVLink vehicles {', '.join(mav_ids)} on udp {base}+i, flown "
@@ -193,9 +210,12 @@ class _Run:
 
     def start_coordinator(self, swarm: Swarm, json_path: Path) -> ManagedProcess:
         extra = ["--quiet"] if self.args.quiet else []
+        if self.args.external:
+            extra += ["--truth-source", "vehicles"]
         if self.args.duration is not None:
             extra += ["--duration", str(self.args.duration)]
-        coord = swarm.start_coordinator(self.spec, json_path, extra, echo=self.echo)
+        coord = swarm.start_coordinator(self.spec, json_path, [*extra, *self.metrics_args(1)],
+                                        echo=self.echo)
         swarm.wait_alive("coordinator", ["coordinator"], 60.0, self.stop)
         return coord
 
@@ -217,6 +237,7 @@ class _Run:
                      if aid in mav_ids else [])
             if self.batches:
                 extra = [*extra, "--plan-batches"]
+            extra = [*extra, *self.metrics_args(2 + self.ids.index(aid))]
             swarm.start_agent(aid, self.spec, extra, nice=self.args.agent_nice,
                               batch=self.args.agent_sched == "batch")
         swarm.wait_alive("agent", self.ids, 60.0 + 2.0 * len(self.ids), self.stop)
@@ -229,8 +250,11 @@ class _Run:
                  f"{swarm.log_dir}", flush=True)
         mav_ids = _mavsdk_ids(self.args, self.ids, self.scenario.name)
         self.write_scenario(swarm.log_dir)
+        if self.args.external and not mav_ids:
+            raise SwarmError("--external needs --vehicle mavsdk")
         self.start_router(swarm, mav_ids)
-        self.start_sim(swarm, mav_ids)
+        if not self.args.external:
+            self.start_sim(swarm, mav_ids)
         coord = self.start_coordinator(swarm, json_path)
         if self.args.dashboard:
             self.start_dashboard(swarm, json_path.parent)
@@ -328,11 +352,25 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
                 first_cpu[1], last_cpu[1], last_cpu[0] - first_cpu[0],
                 planner_config_for(scenario).h)
         write_json_atomic(json_path, report)
-    return _print_outcome(report, json_path, out)
+        code = _print_outcome(report, json_path, out)
+        if args.dashboard and "dashboard" in swarm.children:
+            _keep_dashboard(run, swarm)
+    return code
+
+
+def _keep_dashboard(run: _Run, swarm: Swarm) -> None:
+    """After the run: stop the sim and the agents, keep the router and the dashboard (the
+    finished run, its report; the next run started from its page) until Ctrl-C."""
+    for name in [n for n in swarm.children if n == "sim" or n.startswith("agent-")]:
+        swarm.stop(name)
+    run.out(f"the dashboard stays up on http://127.0.0.1:{run.args.dashboard_port}/ with "
+            "this run and its report; fly the next one from its page; Ctrl-C ends it",
+            flush=True)
+    run.stop.wait()
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = commandline_parser(
         prog="swarm up",
         description="Fly a scenario with one OS process per agent over Zenoh on this machine: "
         "a router, the sim, the coordinator and the agents (all Zenoh clients of the router, "
@@ -342,7 +380,9 @@ def build_parser() -> argparse.ArgumentParser:
                    ".toml file (default: paper-8, or antipodal:N with --agents N)")
     p.add_argument("--agents", type=int, help="number of agents (antipodal:N without SCENARIO)")
     p.add_argument("--dashboard", action="store_true",
-                   help="also start the dashboard (if the dashboard package is installed)")
+                   help="also start the dashboard (if the dashboard package is installed); it "
+                   "stays up after the run, with the router, until Ctrl-C: the next run can "
+                   "be started from its page")
     p.add_argument("--dashboard-port", type=int, default=8000)
     p.add_argument("--vehicle", choices=["sim", "mavsdk"], default="sim",
                    help="mavsdk: the sim serves its drones as PX4-like MAVLink vehicles and "
@@ -352,6 +392,13 @@ def build_parser() -> argparse.ArgumentParser:
                    "through MAVSDK, the others over Zenoh (a mixed swarm)")
     p.add_argument("--mavlink-base-port", type=int, default=14540, metavar="BASE",
                    help="UDP port of drone 0's MAVLink endpoint (drone i: BASE+i)")
+    p.add_argument("--external", action="store_true",
+                   help="with --vehicle mavsdk: start no sim; fly the autopilots already "
+                   "sending to udp BASE+i (swarm emulate, PX4 SITL, real drones) and report "
+                   "from their telemetry")
+    p.add_argument("--ekf-origin-offset", type=float, default=0.0, metavar="M",
+                   help="with --vehicle mavsdk: each MAVLink vehicle's local NED origin lies M "
+                   "metres from where it sits (the agents find it from GPS; default 0)")
     p.add_argument("--router", metavar="ENDPOINT",
                    help="use this running router instead of starting one")
     p.add_argument("--credentials", metavar="DIR",
@@ -386,12 +433,19 @@ def build_parser() -> argparse.ArgumentParser:
                    "(SCHED_BATCH, through chrt) lets each agent run its period through "
                    "instead of being preempted by every agent that wakes, which costs "
                    "less CPU when there are many; normal: like any process")
+    p.add_argument("--metrics-base-port", type=int, metavar="BASE",
+                   help="serve each process's Prometheus metrics on loopback: the sim on "
+                   "BASE, the coordinator on BASE+1, agent i on BASE+2+i (default: off)")
     add_plant_arguments(p)  # set the scenario's [plant] keys for every process
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    setup_logging(args)
+    for name in ("json", "logs", "credentials"):  # the children run in the project's folder
+        if getattr(args, name):
+            setattr(args, name, str(Path(getattr(args, name)).absolute()))
     with stop_on_signals() as stop:
         try:
             return up(args, stop)

@@ -26,6 +26,7 @@ no I/O; :class:`Coordinator` is its Zenoh shell, and :func:`main` the command li
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -40,9 +41,12 @@ import numpy as np
 import zenoh
 
 from coordinator.run_state import NAME, RunMachine
+from coordinator.vehicle_truth import VehicleTruth
 from protocol import keys
 from protocol.clock import to_ns
 from protocol.codec import DropCounter, SampleDecoder, decode_from_key, drop_reason, encode
+from protocol.commandline import parser as commandline_parser
+from protocol.commandline import setup_logging
 from protocol.datagram import DatagramLink, relay_address, unpack
 from protocol.errors import ProtocolError, SwarmError
 from protocol.files import check_writable, write_json_atomic
@@ -53,9 +57,11 @@ from protocol.messages import (
     Mission,
     Plan,
     RunStatus,
+    State,
     Telemetry,
     Truth,
 )
+from protocol.metrics import MetricsServer, add_metrics_arguments, metrics_endpoint
 from protocol.plausible import Plausible
 from protocol.scenario import Scenario, resolve_scenario
 from protocol.sequence import seq_plausible
@@ -72,6 +78,7 @@ __all__ = ["Coordinator", "CoordinatorConfig", "run"]
 
 log = logging.getLogger("coordinator")
 STEERING_SENDERS = frozenset({"dashboard"})  # whose missions for an agent are adopted
+STATE_BUFFER = 1024  # vehicle states zenoh holds between two loop ticks (50 Hz per agent)
 TRUTH_BUFFER = 16  # truth samples zenoh holds between two loop ticks (the newest is used)
 TELEMETRY_BUFFER = 16384  # telemetry samples held between two ticks (64 agents: ~7 a tick)
 
@@ -94,6 +101,11 @@ class CoordinatorConfig:
     lost_grace_s: float = 5.0  # an agent lost this recently may still come back: wait
     quiet: bool = False
     plan_relay: tuple[str, int] | None = None  # also hear agents on the datagram path
+    # "sim": the sim's ground truth; "vehicles": no sim, the figures from the agents' relayed
+    # vehicle states (coordinator.vehicle_truth)
+    truth_source: str = "sim"
+    metrics_port: int | None = None  # serve Prometheus metrics here (None: off; 0: any)
+    metrics_host: str = "127.0.0.1"
 
 
 class Coordinator:
@@ -125,8 +137,14 @@ class Coordinator:
         # Truth (50 Hz) and telemetry (every agent, 5 Hz each) wait in ring buffers held by
         # zenoh until the loop drains them (:meth:`_poll`): a Python callback per sample
         # costs a thread hand-off each, most of this process's CPU at 64 agents.
-        self._truth_sub = session.declare_subscriber(keys.truth_key(sw),
-                                                     zenoh.handlers.RingChannel(TRUTH_BUFFER))
+        # the sim's truth, or (no sim) the agents' vehicle states to make it from
+        self._vehicles = (VehicleTruth(self.machine.ids, scenario.r_min)
+                          if cfg.truth_source == "vehicles" else None)
+        self.machine.sim_alive = self._vehicles is not None  # no sim to wait for
+        self._truth_sub = session.declare_subscriber(
+            keys.truth_key(sw) if self._vehicles is None else keys.all_states_key(sw),
+            zenoh.handlers.RingChannel(TRUTH_BUFFER if self._vehicles is None
+                                       else STATE_BUFFER))
         self._telemetry_sub = session.declare_subscriber(
             keys.all_telemetry_key(sw), zenoh.handlers.RingChannel(TELEMETRY_BUFFER))
         self._decl: list[Any] = [
@@ -165,6 +183,9 @@ class Coordinator:
             msg: Telemetry | None = self._decode(sample, Telemetry)
             if msg is not None and self._admit(msg, "telemetry"):
                 self._take_telemetry(msg, "telemetry")
+        if self._vehicles is not None:
+            self._poll_vehicles()
+            return
         for sample in reversed(list(drain(self._truth_sub))):
             truth = self._decode(sample, Truth)
             if truth is not None and self._admit(truth, "truth"):
@@ -172,6 +193,17 @@ class Coordinator:
                 break
         if self._truth is not None:
             self._take(self.machine.take_truth, self._truth, "truth")
+
+    def _poll_vehicles(self) -> None:
+        """The agents' relayed vehicle states since the last call, as one truth sample."""
+        assert self._vehicles is not None
+        for sample in drain(self._truth_sub):
+            msg = self._decode(sample, State)
+            if msg is not None and self._admit(msg, "state"):
+                self._vehicles.take(msg)
+        truth = self._vehicles.truth(self.clock())
+        if truth is not None:
+            self._take(self.machine.take_truth, truth, "vehicle truth")
 
     def _on_mission(self, sample: zenoh.Sample) -> None:
         """Adopt a goal set from the dashboard (our own missions come back here too)."""
@@ -300,6 +332,7 @@ class Coordinator:
         for _ in range(3):
             self._publish_control(now, Command.STOP)
         report = self.machine.report()
+        report["truth_source"] = self.cfg.truth_source
         self._publish_status(now)
         self.session.put(keys.report_key(self.cfg.swarm), json.dumps(
             {k: v for k, v in report.items() if k != "trajectory_10hz"}).encode())
@@ -316,7 +349,6 @@ class Coordinator:
 
 def run(cfg: CoordinatorConfig) -> int:
     """Coordinate one run (main thread); exit code 0 only on success."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     if cfg.json_path:
         check_writable(cfg.json_path)  # before anything flies, not after the flight
     scenario = resolve_scenario(cfg.scenario)
@@ -329,7 +361,8 @@ def run(cfg: CoordinatorConfig) -> int:
         coord = Coordinator(cfg, scenario, session, out=lambda s: print(s, flush=True),
                             datagrams=datagrams)
         try:
-            report = coord.run(stop)
+            with _metrics(cfg, coord):
+                report = coord.run(stop)
         finally:
             coord.close()
             if datagrams is not None:
@@ -344,6 +377,17 @@ def run(cfg: CoordinatorConfig) -> int:
     return 0 if report["success"] else 1
 
 
+def _metrics(cfg: CoordinatorConfig, coord: Coordinator) -> contextlib.AbstractContextManager[
+        Any]:
+    """The coordinator's metrics served while it runs (``cfg.metrics_port``), or nothing."""
+    if cfg.metrics_port is None:
+        return contextlib.nullcontext()
+    from coordinator.metrics import coordinator_registry
+
+    return MetricsServer(coordinator_registry(coord.machine), cfg.metrics_port,
+                         cfg.metrics_host)
+
+
 def finished_line(report: dict[str, Any]) -> str:
     """The run's one-line verdict (``-`` for what a run did not measure: a one-agent run
     has no pair, so no minimum distance)."""
@@ -355,9 +399,7 @@ def finished_line(report: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    p = argparse.ArgumentParser(
+    p = commandline_parser(
         prog="swarm coordinator",
         description="Hand every agent of a scenario its mission, start the run once the sim "
         "and every expected agent are alive (liveliness tokens) and ready (their telemetry: "
@@ -383,13 +425,19 @@ def main(argv: list[str] | None = None) -> int:
                    help="an agent whose liveliness vanished counts as lost for the end of "
                    "the run only after this long [s]: a lease that expired on a lossy link "
                    "comes back when its session reconnects (default 5)")
+    p.add_argument("--truth-source", choices=["sim", "vehicles"], default="sim",
+                   help="vehicles: no sim; start once the agents are ready and take positions, "
+                   "minimum distance and violations from their vehicles' relayed states "
+                   "(default sim: the sim's ground truth)")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--plan-relay", metavar="HOST:PORT", default=None,
                    help="also hear the agents on the datagram path (swarm router "
                    "--plan-relay): their telemetry, and their plans as a sign of life when "
                    "a lossy radio broke their zenoh session")
     add_zenoh_arguments(p)
+    add_metrics_arguments(p)
     args = p.parse_args(argv)
+    setup_logging(args)
     try:
         if not (math.isfinite(args.ready_timeout) and args.ready_timeout >= 0):
             raise SwarmError(f"--ready-timeout: {args.ready_timeout} must be >= 0")
@@ -399,13 +447,15 @@ def main(argv: list[str] | None = None) -> int:
         relay = relay_address(args.plan_relay)
         start_with = tuple(a for a in args.start_with.split(",") if a) if args.start_with \
             else None
+        metrics_port, metrics_host = metrics_endpoint(args)
         cfg = CoordinatorConfig(scenario=args.scenario, swarm=args.swarm_id, zenoh=zc,
                                 json_path=args.json, start_with=start_with,
                                 duration_s=args.duration, wait_timeout_s=args.wait_timeout,
                                 ready_timeout_s=args.ready_timeout,
                                 ready_plan_age_s=args.ready_plan_age,
                                 lost_grace_s=args.lost_grace, quiet=args.quiet,
-                                plan_relay=relay)
+                                plan_relay=relay, truth_source=args.truth_source,
+                                metrics_port=metrics_port, metrics_host=metrics_host)
         return run(cfg)
     except SwarmError as exc:
         print(f"swarm coordinator: error: {exc}", file=sys.stderr, flush=True)

@@ -48,7 +48,6 @@ owner only (0600).
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import secrets
@@ -59,6 +58,8 @@ from pathlib import Path
 from typing import Any
 
 from protocol import keys
+from protocol.commandline import parser as commandline_parser
+from protocol.commandline import setup_logging
 from protocol.errors import ConfigError, ProtocolError, SwarmError
 from protocol.session import CONFIG_ENV, ZenohConfig
 
@@ -473,6 +474,9 @@ def write_bundle(creds: Credentials, folder: str | Path, listen: Sequence[str],
     return bundle
 
 
+COMPOSE_METRICS_PORT = 9464  # SWARM_METRICS_PORT of the compose `metrics` profile
+
+
 def write_compose_agents(creds: Credentials, bundle: Bundle, scenario: str) -> Path:
     """``compose.agents.yml`` in the bundle: an override of deploy/docker-compose.yml with
     one agent service per id (``agent-<id>``, ``--id <id>``), each mounting only its own
@@ -490,6 +494,12 @@ def write_compose_agents(creds: Credentials, bundle: Bundle, scenario: str) -> P
             "depends_on": {"router": {"condition": "service_healthy"}},
             "volumes": [f"{bundle.client(user).resolve()}:/run/swarm/zenoh.json5:ro"],
         }
+    # the Prometheus targets of the `metrics` profile (deploy/metrics/prometheus.yml)
+    targets = [{"targets": [f"{agent_user(a)}:{COMPOSE_METRICS_PORT}" for a in creds.agents],
+                "labels": {"job": "agent"}}]
+    sd = bundle.folder / "prometheus-agents.json"  # no secret in it; Prometheus reads it
+    sd.write_text(json.dumps(targets, indent=2) + "\n")
+    sd.chmod(0o644)
     path = bundle.folder / "compose.agents.yml"
     return write_private(path, json.dumps({"services": services}, indent=2) + "\n")
 
@@ -515,7 +525,7 @@ def load_plan_key(path: str | None = None) -> bytes:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``swarm credentials SCENARIO --out DIR``: write a swarm's credentials bundle."""
-    p = argparse.ArgumentParser(
+    p = commandline_parser(
         prog="swarm credentials",
         description="Write a swarm's Zenoh credentials and access control: router.json5 (the "
         "router's config with the ACL), router-vehicle.json5 (the sim's vehicle link, swarm sim "
@@ -547,6 +557,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="agents (comma-separated, or 'all') that publish their own drone's "
                    "state (real vehicles relayed by their agent)")
     args = p.parse_args(argv)
+    setup_logging(args)
     from protocol.scenario import resolve_scenario
     from protocol.session import parse_endpoints
 

@@ -43,7 +43,8 @@ default), driven by the same plant and polled from the plant loop under the same
 drone is flown *only* through MAVLink (``SET_POSITION_TARGET_LOCAL_NED`` in OFFBOARD; Zenoh
 setpoints for it are dropped as ``mavlink``); it starts landed, on the floor of the scenario
 bounds under its start (its local NED origin, like PX4's home: ``(start x, start y,
-bounds_min z)``), and the sim does not publish its ``State`` (its agent publishes the state it
+bounds_min z)``, or ``--ekf-origin-offset`` metres from there, a direction per drone:
+:func:`sim.mavlink_emulator.ekf_origins`), and the sim does not publish its ``State`` (its agent publishes the state it
 gets from the vehicle, as on a real drone). Ground truth covers every drone. Test hooks:
 ``refuse_arming`` (ids whose arming is denied) and ``drop_link`` ((id, s): the MAVLink link
 of that drone goes silent that long after it entered OFFBOARD; its offboard-loss failsafe
@@ -72,10 +73,13 @@ from protocol import keys
 from protocol.auth import vehicle_link_config
 from protocol.clock import from_ns, to_ns
 from protocol.codec import DropCounter, SampleDecoder, encode, encode_states
+from protocol.commandline import parser as commandline_parser
+from protocol.commandline import setup_logging
 from protocol.error_figures import ErrorStats
 from protocol.errors import SwarmError
 from protocol.files import write_atomic
 from protocol.messages import NO_PAIR_M, Plan, Setpoint, Truth
+from protocol.metrics import MetricsServer, add_metrics_arguments, metrics_endpoint
 from protocol.scenario import Scenario, resolve_scenario
 from protocol.sequence import seq_plausible
 from protocol.session import (
@@ -118,10 +122,13 @@ class SimConfig:
     mavlink: bool = False  # serve every drone as a MAVLink vehicle on UDP base + i
     mavlink_ids: tuple[str, ...] = ()  # ... or only these drones
     mavlink_base_port: int = 14540
+    ekf_origin_offset_m: float = 0.0  # a MAVLink drone's NED origin this far from its ground
     vehicle_listen: tuple[str, ...] = ()  # own session for the vehicle link (states, commands)
     refuse_arming: tuple[str, ...] = ()  # MAVLink drones whose arming is denied (tests)
     drop_link: tuple[tuple[str, float], ...] = ()  # (id, s after entering OFFBOARD)
     state_file: str | None = None  # checkpoint the drones here; resume from it at start
+    metrics_port: int | None = None  # serve Prometheus metrics here (None: off; 0: any)
+    metrics_host: str = "127.0.0.1"
 
     def mavlink_set(self, ids: list[str]) -> list[str]:
         """The drones served over MAVLink, in scenario order; raises ConfigError for an id
@@ -372,14 +379,16 @@ class SimProcess:
     def enable_mavlink(self) -> None:
         """Serve the MAVLink drones as PX4-like vehicles: drone ``i`` as system ``1 + i``
         towards UDP ``127.0.0.1:<base_port + i>``, its local NED origin at
-        :meth:`ground_position`."""
-        from sim.mavlink_emulator import MavlinkEmulator
+        :meth:`ground_position` (or ``ekf_origin_offset_m`` from there)."""
+        from sim.mavlink_emulator import MavlinkEmulator, ekf_origins
 
+        ground = np.array([self.ground_position(i) for i in range(len(self.ids))])
+        origins = ekf_origins(ground, self.cfg.ekf_origin_offset_m)
         for aid in self.mavlink_ids:
             i = self.index[aid]
             port = self.cfg.mavlink_base_port + i
             self._emulators[i] = MavlinkEmulator(
-                self.plant, i, port, 1 + i, self.clock, self.ground_position(i),
+                self.plant, i, port, 1 + i, self.clock, origins[i],
                 aid in self.cfg.refuse_arming, lock=self.lock)
             log.info("%s: MAVLink system %d -> udp 127.0.0.1:%d", aid, 1 + i, port)
 
@@ -546,7 +555,6 @@ def _per_drone(ids: list[str], counts: np.ndarray) -> str:
 
 def run(cfg: SimConfig) -> int:
     """Run the sim until SIGINT/SIGTERM (main thread: installs signal handlers)."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     scenario = resolve_scenario(cfg.scenario)
     vehicle_conf = vehicle_link_config(cfg.vehicle_listen) if cfg.vehicle_listen else None
     with contextlib.ExitStack() as stack:
@@ -560,6 +568,10 @@ def run(cfg: SimConfig) -> int:
                 print(f"sim resumed from {cfg.state_file}", flush=True)
         if sim.mavlink_ids:
             sim.enable_mavlink()
+        if cfg.metrics_port is not None:
+            from sim.metrics import sim_registry
+            stack.enter_context(MetricsServer(sim_registry(sim), cfg.metrics_port,
+                                              cfg.metrics_host))
 
         def ready() -> None:
             print(f"sim ready: {scenario.name}, {scenario.n} drones, "
@@ -598,9 +610,7 @@ def _ids(text: str) -> tuple[str, ...]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    p = argparse.ArgumentParser(
+    p = commandline_parser(
         prog="swarm sim",
         description="Simulate every drone of a scenario in real time (plant at 100 Hz), "
         "publishing states and ground truth over Zenoh and tracking the agents' trajectories "
@@ -620,6 +630,9 @@ def main(argv: list[str] | None = None) -> int:
                    "take Zenoh setpoints (a mixed swarm)")
     p.add_argument("--mavlink-base-port", type=int, default=14540, metavar="BASE",
                    help="UDP port of drone 0's MAVLink endpoint (default 14540)")
+    p.add_argument("--ekf-origin-offset", type=float, default=0.0, metavar="M",
+                   help="a MAVLink drone's local NED origin lies M metres from where it sits, "
+                   "in a direction of its own (default 0: where it sits)")
     p.add_argument("--refuse-arming", metavar="IDS", default="",
                    help="test hook: these MAVLink drones deny arming")
     p.add_argument("--drop-link", metavar="ID@S", action="append", default=[],
@@ -638,8 +651,10 @@ def main(argv: list[str] | None = None) -> int:
                    "restarted sim continues where the drones were (each brakes to a hover "
                    "until its agent's next trajectory arrives)")
     add_zenoh_arguments(p)
+    add_metrics_arguments(p)
     add_plant_arguments(p)
     args = p.parse_args(argv)
+    setup_logging(args)
 
     try:
         zc = zenoh_config_from_args(args)
@@ -652,16 +667,19 @@ def main(argv: list[str] | None = None) -> int:
                 raise SwarmError(f"--drop-link: expected ID@SECONDS, got {item!r}") from None
             if not sep:
                 raise SwarmError(f"--drop-link: expected ID@SECONDS, got {item!r}")
+        metrics_port, metrics_host = metrics_endpoint(args)
         cfg = SimConfig(scenario=args.scenario, swarm=args.swarm_id, zenoh=zc,
                         step_hz=args.step_hz, state_hz=args.state_hz, truth_hz=args.truth_hz,
                         plant_overrides=tuple(plant_overrides(args).items()),
                         mavlink=args.mavlink,
                         mavlink_ids=_ids(args.mavlink_ids),
                         mavlink_base_port=args.mavlink_base_port,
+                        ekf_origin_offset_m=args.ekf_origin_offset,
                         refuse_arming=_ids(args.refuse_arming), drop_link=tuple(drops),
                         vehicle_listen=tuple(parse_endpoints(args.vehicle_listen,
                                                              "--vehicle-listen")),
-                        state_file=args.state_file)
+                        state_file=args.state_file,
+                        metrics_port=metrics_port, metrics_host=metrics_host)
         return run(cfg)
     except (SwarmError, ValueError) as exc:
         print(f"swarm sim: error: {exc}", file=sys.stderr, flush=True)
