@@ -38,8 +38,7 @@ from typing import Any
 import numpy as np
 
 from protocol import keys
-from protocol.codec import encode
-from protocol.messages import State
+from protocol.codec import encode_states
 from protocol.sequence import seq_origin
 from protocol.session import add_zenoh_arguments, zenoh_config_from_args
 
@@ -65,22 +64,29 @@ def flood_ids(senders: int = FLOOD_SENDERS) -> list[str]:
             + [f"l{i:03d}" for i in range(FLOOD_LIARS)])
 
 
-def _fake_at(i: int) -> np.ndarray:
-    """Where fake ``i`` hovers: a 0.25 m grid, 1 km from any scenario's volume [m]."""
-    return FLOOD_AT + np.array([0.25 * (i % 24), 0.25 * (i // 24), 0.0])
+def _fake_at(n: int) -> np.ndarray:
+    """Where the ``n`` fakes hover, shape (n, 3): a 0.25 m grid 1 km from any scenario's
+    volume [m]."""
+    i = np.arange(n)
+    return FLOOD_AT + np.stack([0.25 * (i % 24), 0.25 * (i // 24), np.zeros(n)], axis=1)
 
 
 def flood_round(swarm: str, ids: Sequence[str], k: int,
                 now_ns: int) -> Iterator[tuple[str, str, bytes]]:
     """Round ``k`` of the flood, ``(kind, key, payload)``: a state of every id of ``ids``
-    (kind ``flood_state``; the liars' ``flood_implausible``, stamped 2 min ago)."""
+    (kind ``flood_state``; the liars' ``flood_implausible``, stamped 2 min ago), encoded
+    as the sim encodes its states (:func:`protocol.codec.encode_states`)."""
     seq = seq_origin(now_ns / 1e9) + k
-    for i, aid in enumerate(ids):
-        liar = aid.startswith("l")
-        yield ("flood_implausible" if liar else "flood_state"), keys.state_key(swarm, aid), \
-            encode(State(sender=aid, seq=seq, stamp_ns=now_ns - (LIAR_LAG_NS if liar else 0),
-                         position_m=_fake_at(i), velocity_m_s=np.array([0.1, 0.0, 0.0]),
-                         failsafe=False))
+    pos = _fake_at(len(ids))
+    vel = np.tile([0.1, 0.0, 0.0], (len(ids), 1))
+    liar = np.array([a.startswith("l") for a in ids])
+    for mask, kind, stamp in ((~liar, "flood_state", now_ns),
+                              (liar, "flood_implausible", now_ns - LIAR_LAG_NS)):
+        senders = [a for a, m in zip(ids, mask, strict=True) if m]
+        payloads = encode_states(senders, seq, stamp, pos[mask], vel[mask],
+                                 np.zeros(len(senders), dtype=bool))
+        for aid, payload in zip(senders, payloads, strict=True):
+            yield kind, keys.state_key(swarm, aid), payload
 
 
 _MADE = re.compile(r'"now_ns":(\d+)')
