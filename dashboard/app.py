@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import math
 import secrets
 import signal
@@ -28,6 +27,7 @@ from importlib.resources import files
 from pathlib import Path
 from typing import Any, Literal
 
+import orjson
 from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
 from fastapi.staticfiles import StaticFiles
@@ -124,8 +124,9 @@ class SnapshotHub:
         return sum(c.skipped for c in self.clients)
 
     def frame(self) -> str:
-        """The snapshot as a JSON text frame (runs in a worker thread)."""
-        return json.dumps(self.store.snapshot(), separators=(",", ":"))
+        """The snapshot as a JSON text frame (runs in a worker thread; orjson: a tenth of
+        the standard library's time with hundreds of agents)."""
+        return orjson.dumps(self.store.snapshot(), option=orjson.OPT_SERIALIZE_NUMPY).decode()
 
     async def broadcast(self) -> None:
         """Build and offer a snapshot every period while someone listens, on a fixed
@@ -190,9 +191,10 @@ def _lifespan(store: SwarmStore, slot: _BridgeSlot, settings: DashboardSettings)
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         own: ZenohBridge | None = None
         if slot.bridge is None:
-            own = ZenohBridge(store, settings.zenoh())
+            own = ZenohBridge(store, settings.zenoh(), 1.0 / settings.snapshot_hz)
             own.start()
             slot.bridge = own
+            app.state.intake = own.intake
         hub = SnapshotHub(store, settings.snapshot_hz)
         app.state.hub = hub
         task = asyncio.create_task(hub.broadcast(), name="snapshot-broadcast")
@@ -253,9 +255,13 @@ def _add_page_routes(app: FastAPI, store: SwarmStore) -> None:
         return HTMLResponse((STATIC / "index.html").read_text(encoding="utf-8"))
 
     @app.get("/healthz")
-    def healthz() -> dict[str, Any]:
-        return {"ok": True, "swarm": store.swarm, "connected": store.connected,
-                "agents": len(store.agent_ids())}
+    def healthz(request: Request) -> dict[str, Any]:
+        out = {"ok": True, "swarm": store.swarm, "connected": store.connected,
+               "agents": len(store.agent_ids())}
+        intake = getattr(request.app.state, "intake", None)
+        if intake is not None:  # the Zenoh bridge's: samples drained, and replaced unread
+            out["intake"] = {"taken": intake.taken, "superseded": intake.superseded}
+        return out
 
     @app.get("/metrics", response_class=PlainTextResponse)
     def metrics(request: Request) -> PlainTextResponse:
