@@ -4,7 +4,6 @@ started and stopped (bounded), and where paper-4's drones sit landed."""
 from __future__ import annotations
 
 import os
-import random
 import signal
 import socket
 import subprocess
@@ -13,10 +12,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+from swarm_helpers import free_port_range
 
 from coordinator.swarm import ROOT
 from protocol.scenario import resolve_scenario
-from swarm_helpers import free_port_range
 
 SCENARIO = resolve_scenario("paper-4")
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import re
 import signal
 import socket
@@ -30,6 +29,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from swarm_helpers import free_port_range
 
 from coordinator.swarm import ROOT, Swarm, mavsdk_agent_args
 from protocol.scenario import resolve_scenario

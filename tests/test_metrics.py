@@ -16,9 +16,9 @@ from pathlib import Path
 
 from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.parser import text_string_to_metric_families
+from swarm_helpers import free_port_range
 
 from coordinator.swarm import ROOT
-from swarm_helpers import free_port_range
 from protocol.metrics import Figure, Figures, MetricsServer
 
 
