@@ -399,7 +399,7 @@ class SwarmStore:
             "has_data": bool(agents), "agents": agents, "truth": truth, "status": status,
             "alive": alive_roles, "r_min_m": r_min, "bounds": bounds,
             "min_distance_m": dmin, "closest_pair": pair,
-            "alerts": alerts(agents, r_min, self.stale_after_s),
+            "alerts": alerts(agents, r_min, self.stale_after_s, status),
             "dropped": self.drops.as_dict(),
         }
 

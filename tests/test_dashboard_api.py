@@ -174,6 +174,24 @@ def test_alerts_for_too_close_lost_and_stale(env: dict[str, Any]) -> None:
     assert [a["id"] for a in env["client"].get("/api/snapshot").json()["agents"]] == ["a0", "a1"]
 
 
+def test_a_drone_the_run_status_names_stuck_is_a_live_alert(env: dict[str, Any]) -> None:
+    """The coordinator's status message names the stuck drones (protocol.progress): the
+    snapshot's alerts carry each one with its text, while the run flies."""
+    from protocol.progress import stuck_status
+
+    store, clock = env["store"], env["clock"]
+    feed(store, clock, {"a0": (0.0, 0.0, 1.0), "a1": (1.5, 1.5, 1.0)})
+    episode = {"id": "a1", "since_s": 4.2, "goal_distance_m": 0.16,
+               "near": [{"id": "a0"}]}
+    store.add_status(RunStatus(sender="coordinator", seq=2, stamp_ns=2, phase=Phase.FLYING,
+                               alive=2, expected=2, arrived=1, min_distance_m=0.5,
+                               elapsed_s=6.0, message=stuck_status([episode])))
+    alerts = env["client"].get("/api/snapshot").json()["alerts"]
+    stuck = [a for a in alerts if a["kind"] == "stuck"]
+    assert [a["agents"] for a in stuck] == [["a1"]]
+    assert "since 4.2 s (0.16 m from its goal, near a0)" in stuck[0]["text"]
+
+
 def test_reports_from_zenoh_and_from_the_report_dir(env: dict[str, Any]) -> None:
     env["store"].add_report({"success": False, "message": "duration ran out",
                              "trajectory_10hz": [[1]]})
