@@ -29,8 +29,9 @@ from typing import Any, Literal
 
 import orjson
 from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket
-from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
+from fastapi.responses import HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
+from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic import BaseModel, Field, field_validator
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
@@ -44,6 +45,7 @@ from dashboard.bridge import (
 )
 from dashboard.folders import FileRefused, report_files, scenario_request, scenarios, strip_report
 from dashboard.guard import OriginGuard
+from dashboard.metrics import DashboardMetrics
 from dashboard.settings import DashboardSettings
 from protocol import keys
 from protocol.errors import ConfigError, SwarmError
@@ -263,20 +265,11 @@ def _add_page_routes(app: FastAPI, store: SwarmStore) -> None:
             out["intake"] = {"taken": intake.taken, "superseded": intake.superseded}
         return out
 
-    @app.get("/metrics", response_class=PlainTextResponse)
-    def metrics(request: Request) -> PlainTextResponse:
-        text = store.metrics()
-        hub: SnapshotHub | None = getattr(request.app.state, "hub", None)
-        if hub is not None:
-            text += (
-                "# HELP swarm_dashboard_ws_clients connected WebSocket clients\n"
-                "# TYPE swarm_dashboard_ws_clients gauge\n"
-                f"swarm_dashboard_ws_clients {len(hub.clients)}\n"
-                "# HELP swarm_dashboard_ws_frames_skipped frames not sent to a slow client "
-                "(connected clients)\n"
-                "# TYPE swarm_dashboard_ws_frames_skipped gauge\n"
-                f"swarm_dashboard_ws_frames_skipped {hub.skipped}\n")
-        return PlainTextResponse(text, media_type="text/plain; version=0.0.4")
+    metrics = DashboardMetrics(store, lambda: getattr(app.state, "hub", None))
+
+    @app.get("/metrics")
+    def metrics_page() -> Response:
+        return Response(metrics.text(), media_type=CONTENT_TYPE_LATEST)
 
     @app.get("/favicon.ico", include_in_schema=False)
     def favicon() -> Response:

@@ -35,7 +35,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from dashboard.folders import FileRefused, parse_report
-from dashboard.views import QP_BUCKETS_MS, alerts, closest_pair, metrics_text
+from dashboard.views import QP_BUCKETS_MS, alerts, closest_pair
 from protocol import keys
 from protocol.clock import to_ns
 from protocol.codec import DropCounter, SampleDecoder, encode, payload_bytes
@@ -403,12 +403,11 @@ class SwarmStore:
             "dropped": self.drops.as_dict(),
         }
 
-    def metrics(self) -> str:
-        """Prometheus text exposition (format 0.0.4) of the swarm's health."""
-        snap = self.snapshot()
+    def qp_histograms(self) -> dict[str, tuple[list[int], float, int]]:
+        """Per agent the QP times its telemetry reported: bucket counts (bounds
+        :data:`QP_BUCKETS_MS`, then +Inf), their sum [ms] and count (:mod:`dashboard.metrics`)."""
         with self._lock:
-            hist = {k: (list(a.qp_counts), a.qp_sum_ms, a.qp_n) for k, a in self._agents.items()}
-        return metrics_text(snap, hist)
+            return {k: (list(a.qp_counts), a.qp_sum_ms, a.qp_n) for k, a in self._agents.items()}
 
 
 # --------------------------------------------------------------------------- steering

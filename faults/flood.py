@@ -90,7 +90,6 @@ def flood_round(swarm: str, ids: Sequence[str], k: int,
 
 
 _MADE = re.compile(r'"now_ns":(\d+)')
-_SKIPPED = re.compile(r"^swarm_dashboard_ws_frames_skipped (\d+)", re.M)
 
 
 class FrameWatch:
@@ -160,13 +159,22 @@ def dashboard_state(base: str) -> dict[str, Any]:
         health = _get_json(f"{base}/healthz")
         snap = _get_json(f"{base}/api/snapshot")
         with urllib.request.urlopen(f"{base}/metrics", timeout=5) as r:
-            metrics = r.read().decode()
+            skipped = _sample(r.read().decode(), "swarm_dashboard_ws_frames_skipped_total")
     except (OSError, ValueError) as exc:
         return {"alive": False, "error": f"{type(exc).__name__}: {exc}"[:300]}
-    skipped = _SKIPPED.search(metrics)
     return {"alive": bool(health.get("ok")), "agents": int(health.get("agents", 0)),
             "intake": health.get("intake", {}), "dropped": snap.get("dropped", {}),
-            "ws_skipped": int(skipped.group(1)) if skipped else None}
+            "ws_skipped": int(skipped) if skipped is not None else None}
+
+
+def _sample(text: str, name: str) -> float | None:
+    """The value of the sample ``name`` in a Prometheus exposition, or None.
+
+    :raises ValueError: the text is not an exposition."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    return next((smp.value for fam in text_string_to_metric_families(text)
+                 for smp in fam.samples if smp.name == name), None)
 
 
 class DashboardFlood:

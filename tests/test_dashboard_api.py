@@ -213,28 +213,33 @@ def test_scenarios_lists_presets_generators_and_toml_files(env: dict[str, Any]) 
 
 
 def test_metrics_are_prometheus_text(env: dict[str, Any]) -> None:
+    """/metrics parses with prometheus_client's own parser: seconds, counters with _total,
+    the agents' QP times as a histogram."""
+    from prometheus_client.parser import text_string_to_metric_families
+
     store, clock = env["store"], env["clock"]
     feed(store, clock, {"a0": (0.0, 0.0, 1.0), "a1": (1.0, 0.0, 1.0)})
     store.drops.drop("invalid", "test")
     r = env["client"].get("/metrics")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
-    values: dict[str, float] = {}
-    for line in r.text.splitlines():
-        if line and not line.startswith("#"):
-            name, value = line.rsplit(" ", 1)
-            values[name] = float(value)
-    assert values["swarm_agents_alive"] == 2
-    assert values['swarm_plan_age_seconds{agent="a0"}'] == 0.0
-    assert values['swarm_qp_ms_bucket{agent="a1",le="1"}'] == 0  # 1.2 ms
-    assert values['swarm_qp_ms_bucket{agent="a1",le="2"}'] == 1
-    assert values['swarm_qp_ms_bucket{agent="a1",le="+Inf"}'] == 1
-    assert values['swarm_qp_ms_count{agent="a0"}'] == 1
-    assert values["swarm_min_distance_meters"] == pytest.approx(1.0)
-    assert values["swarm_min_distance_so_far_meters"] == 0.5
-    assert values["swarm_violations"] == 0
-    assert values['swarm_dashboard_dropped_messages_total{reason="invalid"}'] == 1
-    assert values["swarm_dashboard_ws_clients"] == 0
-
+    fams = {f.name: f for f in text_string_to_metric_families(r.text)}
+    values = {(smp.name, tuple(sorted(smp.labels.items()))): smp.value
+              for f in fams.values() for smp in f.samples}
+    assert values[("swarm_agents_alive", ())] == 2
+    assert values[("swarm_plan_age_seconds", (("agent", "a0"),))] == 0.0
+    assert values[("swarm_agent_last_qp_seconds", (("agent", "a1"),))] == pytest.approx(1.2e-3)
+    assert fams["swarm_dashboard_qp_seconds"].type == "histogram"
+    assert values[("swarm_dashboard_qp_seconds_bucket", (("agent", "a1"), ("le", "0.001")))] == 0
+    assert values[("swarm_dashboard_qp_seconds_bucket", (("agent", "a1"), ("le", "0.002")))] == 1
+    assert values[("swarm_dashboard_qp_seconds_count", (("agent", "a0"),))] == 1
+    assert values[("swarm_min_distance_meters", ())] == pytest.approx(1.0)
+    assert values[("swarm_min_distance_so_far_meters", ())] == 0.5
+    assert fams["swarm_violation_steps"].type == "counter"
+    assert values[("swarm_violation_steps_total", ())] == 0
+    assert values[("swarm_dashboard_dropped_messages_total", (("reason", "invalid"),))] == 1
+    assert values[("swarm_dashboard_ws_clients", ())] == 0
+    counters = [f for f in fams.values() if f.type == "counter"]
+    assert counters and all(smp.name.endswith("_total") for f in counters for smp in f.samples)
 
 # --------------------------------------------------------------------------- control API
 CONTROL_CALLS = [
