@@ -23,6 +23,7 @@ import copy
 import json
 import logging
 import os
+import sys
 import time
 from typing import Any
 
@@ -89,6 +90,22 @@ def add_log_arguments(p: argparse.ArgumentParser) -> None:
                    "else text)")
 
 
+class _StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
+    """A handler that writes to whatever ``sys.stderr`` is when a line is logged (a stream
+    replaced after the set-up, as a test harness does, is followed, never a closed one)."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property  # type: ignore[override]
+    def stream(self) -> Any:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value: Any) -> None:
+        pass
+
+
 class JsonFormatter(logging.Formatter):
     """One JSON object a line: time (UTC, ISO 8601), level, logger, message[, exc]."""
 
@@ -117,7 +134,7 @@ def setup_logging(args: argparse.Namespace | None = None) -> None:
     """Configure the root logger as :func:`log_choice` says (replacing any handler), and
     export the choice so the processes this one starts log the same way."""
     level, fmt = log_choice(args)
-    handler = logging.StreamHandler()
+    handler = _StderrHandler()
     handler.setFormatter(JsonFormatter() if fmt == "json" else logging.Formatter(TEXT_FORMAT))
     logging.basicConfig(level=level.upper(), handlers=[handler], force=True)
     os.environ[LEVEL_ENV], os.environ[FORMAT_ENV] = level, fmt

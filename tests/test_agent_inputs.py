@@ -361,7 +361,8 @@ def test_the_mavsdk_adapter_passes_a_non_finite_reading_on_counted() -> None:
             for item in (pv(1.0, 0.5), pv(1.0, float("nan")), pv(float("inf"), 0.0)):
                 yield item
 
-    veh = MavsdkVehicle("udpin://0.0.0.0:14999", clock=lambda: 5.0)
+    veh = MavsdkVehicle("udpin://0.0.0.0:14999", origin_enu=(0.0, 0.0, 0.0),  # set by hand
+                        clock=lambda: 5.0)
     asyncio.run(veh._track_telemetry(Telemetry()))  # type: ignore[arg-type]
     assert veh.bad_readings == 2
     st = veh.latest_state()

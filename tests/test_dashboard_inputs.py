@@ -233,7 +233,12 @@ def test_no_message_makes_a_handler_raise(batch: list[tuple[str, Message]],
                            zenoh.SampleKind.PUT if alive else zenoh.SampleKind.DELETE))
     snap = b.store.snapshot()
     json.dumps(snap, allow_nan=False)  # the page gets plain, finite JSON
-    assert b.store.metrics().endswith("\n")
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from dashboard.metrics import DashboardMetrics
+
+    text = DashboardMetrics(b.store, lambda: None).text().decode()
+    assert {f.name for f in text_string_to_metric_families(text)} >= {"swarm_agents_known"}
     assert set(b.store.drops.as_dict()) <= {"implausible", "spoofed", "invalid"}
 
 
