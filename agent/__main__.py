@@ -63,6 +63,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--link-timeout", type=float, default=0.6, metavar="S",
                    help="mavsdk: no telemetry for S seconds means the link is lost: the "
                    "vehicle's failsafe holds it, the agent publishes status lost")
+    p.add_argument("--land-after", type=float, default=10.0, metavar="S",
+                   help="nothing heard from the swarm (plans, missions, control) for S "
+                   "seconds: land where it is (after hovering from 1 s; default 10)")
+    p.add_argument("--fence-margin", type=float, default=1.0, metavar="M",
+                   help="mavsdk: the geofence uploaded before arming is the scenario's "
+                   "volume grown by M metres (default 1.0)")
+    p.add_argument("--fence-action", choices=["hold", "land"], default="hold",
+                   help="mavsdk: what PX4 does on a fence breach (GF_ACTION; default hold)")
+    p.add_argument("--px4-failsafe", choices=["set", "check"], default="set",
+                   help="mavsdk: PX4's failsafe parameters (COM_OF_LOSS_T, COM_OBL_RC_ACT, "
+                   "NAV_DLL_ACT, COM_DL_LOSS_T, GF_ACTION): set those that would leave the "
+                   "drone flying with nobody planning it, or only check them; either way "
+                   "arming is refused, naming the parameter, if they stay unsafe")
     p.add_argument("--setpoint-hz", type=float, default=50.0, help="setpoint rate (>= 50)")
     add_zenoh_arguments(p)
     p.add_argument("--lease", type=float, default=2.0,
@@ -107,6 +120,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                                       config_file=args.zenoh_config)
         if args.takeoff_alt < 0:
             raise SwarmError(f"--takeoff-alt: {args.takeoff_alt} < 0")
+        if not args.land_after > 1.0:
+            raise SwarmError(f"--land-after: {args.land_after} s must be > 1 s (the hover)")
+        if not args.fence_margin >= 0:
+            raise SwarmError(f"--fence-margin: {args.fence_margin} < 0")
         if not args.link_timeout > 0:
             raise SwarmError(f"--link-timeout: {args.link_timeout} must be > 0")
         relay = relay_address(args.plan_relay)
@@ -120,6 +137,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                           setpoint_hz=args.setpoint_hz,
                           takeoff_alt_m=args.takeoff_alt or None,
                           end_action=args.end_action, link_timeout_s=args.link_timeout,
+                          land_after_s=args.land_after, fence_margin_m=args.fence_margin,
+                          fence_action=args.fence_action,
+                          fix_failsafe=args.px4_failsafe == "set",
                           claim_timeout_s=args.claim_timeout, vehicle_zenoh=vz,
                           plan_relay=relay, plan_copies=args.plan_copies,
                           plan_batches=args.plan_batches,

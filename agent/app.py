@@ -69,6 +69,10 @@ class AgentConfig:
     takeoff_alt_m: float | None = 1.0  # mavsdk: climb this much before offboard; None: hold
     end_action: str = "land"  # mavsdk: "land" or "hold" when the agent stops
     link_timeout_s: float = 0.6  # mavsdk: telemetry older than this means the link is lost
+    land_after_s: float = 10.0  # nothing heard from the swarm this long: land (agent.ladder)
+    fence_margin_m: float = 1.0  # mavsdk: geofence = the scenario's volume grown by this [m]
+    fence_action: str = "hold"  # mavsdk: GF_ACTION on a breach, "hold" or "land"
+    fix_failsafe: bool = True  # mavsdk: set PX4's failsafe parameters where they are unsafe
     zenoh: ZenohConfig = field(default_factory=lambda: ZenohConfig(
         mode="client", connect=["tcp/127.0.0.1:7447"], lease_s=2.0))
     wait_for_start: bool = True
@@ -96,6 +100,7 @@ def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> 
         if cfg.end_action not in ("land", "hold"):
             raise SwarmError(f"--end-action: {cfg.end_action!r} is not land or hold")
         return MavsdkVehicle(cfg.mavlink, origin_enu=cfg.origin, swarm_origin=cfg.swarm_origin,
+                             fence=_fence(cfg), fix_failsafe=cfg.fix_failsafe,
                              takeoff_alt_m=cfg.takeoff_alt_m,
                              end_action="land" if cfg.end_action == "land" else "hold",
                              setpoint_hz=cfg.setpoint_hz, clock=clock,
@@ -104,12 +109,23 @@ def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> 
     raise SwarmError(f"--vehicle: unknown vehicle {cfg.vehicle!r} (sim or mavsdk)")
 
 
+def _fence(cfg: AgentConfig) -> Any:
+    """The geofence for a MAVSDK vehicle: the scenario's volume (None without a scenario)."""
+    from agent.vehicles.px4_safety import FenceSpec
+
+    if cfg.scenario is None:
+        return None
+    sc = resolve_scenario(cfg.scenario)
+    return FenceSpec(sc.bounds_min, sc.bounds_max, cfg.fence_margin_m, cfg.fence_action)
+
+
 def runtime_config(cfg: AgentConfig) -> RuntimeConfig:
     """Planner and loop settings: from the scenario if given
     (:func:`agent.runtime.runtime_config_for`, as the fast simulator configures its agents),
     else the defaults."""
     loop: dict[str, Any] = {"wait_for_start": cfg.wait_for_start,
-                            "vehicle_loss_final": cfg.vehicle == "mavsdk"}
+                            "vehicle_loss_final": cfg.vehicle == "mavsdk",
+                            "land_after_s": cfg.land_after_s}
     if cfg.scenario is not None:
         return runtime_config_for(resolve_scenario(cfg.scenario), cfg.agent_id, goal=cfg.goal,
                                   planner_overrides=cfg.planner_overrides, **loop)

@@ -31,6 +31,13 @@ further along: up to about ``lost_drift_s`` times its speed at the loss. The run
 therefore adds fixed obstacles along that segment (see docs/architecture.md). A neighbour
 that says ``lost`` in its own plan gets the same extra radius.
 
+Failsafe ladder (:mod:`agent.ladder`): a neighbour's plan too old to plan around: brake;
+nothing heard from the swarm for ``radio_loss_s``: hover; for ``land_after_s``, or a ``land``
+command: land. Landing plans a descent to the flight volume's floor below where it began
+(still around the neighbours it knows); once down the vehicle's own land mode takes over
+(:meth:`agent.vehicles.base.Vehicle.land`) and the agent publishes a constant plan there with
+status ``landed`` each period.
+
 Own vehicle lost (``RuntimeConfig.vehicle_loss_final``, the MAVSDK vehicle): once the vehicle
 was healthy and then reports unhealthy (link or telemetry gone), the vehicle's own failsafe
 flies it; the runtime stops planning for good, points the vehicle at where it expects the
@@ -52,6 +59,7 @@ import numpy as np
 
 from agent.bspline import SplineBasis
 from agent.config import planner_config_for
+from agent.ladder import FailsafeLadder, Rung, touched_down
 from agent.neighbours import NeighbourTable
 from agent.planner import (
     NeighbourPrediction,
@@ -102,6 +110,7 @@ class RuntimeConfig:
     blocked_speed_mps: float = 0.1  # "stopped": slower than this [m/s]
     vehicle_loss_final: bool = False  # an unhealthy vehicle (after a healthy one) is lost
     radio_loss_s: float = 1.0  # nothing heard from the swarm this long: brake and hover
+    land_after_s: float = 10.0  # ... this long: land (agent.ladder)
     plan_at_state_time: bool = True  # plans start at the state's stamp (see the module doc)
     max_state_age_s: float = 1.0  # ... if it is at most this old; else at ``now``
     telemetry: bool = True  # publish telemetry every period (False: none is made, for a
@@ -111,6 +120,7 @@ class RuntimeConfig:
     # grown by volume_margin_m (None, without a scenario: a mission sets the volume)
     volume_margin_m: float = 2.0  # vehicle positions must lie inside the flight volume
     # (the scenario's, else the planner's current bounds) grown by this much [m]
+    touchdown_m: float = 0.15  # landing: down within this of the volume's floor [m]
 
 
 def runtime_config_for(scenario: Scenario, agent_id: str, *,
@@ -202,6 +212,9 @@ class AgentRuntime:
         self._state_stamp = 0.0
         self.fallbacks = 0  # periods whose QP was not solved (the plan brakes)
         self._radio_lost = False
+        self.ladder = FailsafeLadder(config.radio_loss_s, config.land_after_s)
+        self.landed_at: float | None = None  # when the drone was down after landing
+        self._land_point: np.ndarray | None = None  # where landing began, then where down
         self._fallback_logged = -math.inf
         self._v_max_for: PlannerConfig | None = None  # the config self._v_max is of
         self._v_max = 0.0
@@ -356,31 +369,79 @@ class AgentRuntime:
                   np.round(p, 2).tolist())
         return True
 
+    def _rung(self, now: float) -> Rung:
+        """The failsafe ladder's rung this period; says when landing begins."""
+        landing = self.ladder.landing_since is not None
+        rung = self.ladder.rung(now, self.transport.last_heard(), self.transport.latest_command())
+        if rung is Rung.LAND and not landing:
+            log.warning("%s: landing: %s", self.config.agent_id, self.ladder.land_reason)
+        return rung
+
+    def _floor(self) -> float:
+        """The flight volume's floor [m, world z]: where a landing ends."""
+        lo = self.config.volume[0] if self.config.volume is not None \
+            else self.planner.config.bounds_min
+        return float(lo[2])
+
+    def _down(self, pos: np.ndarray, vel: np.ndarray) -> bool:
+        return touched_down(pos, vel, self._floor(), self.config.touchdown_m)
+
+    def _land_target(self, pos: np.ndarray) -> np.ndarray:
+        """The floor under where landing began [m]."""
+        if self._land_point is None:
+            self._land_point = np.array([pos[0], pos[1], self._floor()], dtype=float)
+        return self._land_point
+
+    def _landed_step(self, now: float, pos: np.ndarray) -> None:
+        """Down after landing: the first time, hand the drone to the vehicle's land mode;
+        each period a constant ``landed`` plan where it came down, and telemetry."""
+        if self.landed_at is None:
+            self.landed_at = now
+            self._land_point = pos.copy()
+            log.warning("%s: landed at %s m, %.1f s after landing began", self.config.agent_id,
+                        np.round(pos, 2).tolist(), now - (self.ladder.landing_since or now))
+            self.vehicle.land()
+        assert self._land_point is not None
+        self._fixed_step(now, self._land_point, PlanStatus.LANDED)
+
     def publish_lost(self, now: float, position: np.ndarray) -> Plan:
         """Publish a constant plan at ``position`` [m] with status ``lost`` (neighbours keep
         clear of it as a fixed obstacle): the vehicle cannot fly as planned."""
+        return self._publish_fixed(now, position, PlanStatus.LOST)
+
+    def _publish_fixed(self, now: float, position: np.ndarray, status: PlanStatus) -> Plan:
         ctrl = np.repeat(np.asarray(position, dtype=float).reshape(1, 3),
                          self.planner.config.n_ctrl, 0)
-        return self._publish_plan(now, now, ctrl, PlanStatus.LOST)
+        return self._publish_plan(now, now, ctrl, status)
 
     def _lost_step(self, now: float, goal: np.ndarray | None) -> None:
         assert self._lost_point is not None
-        self.publish_lost(now, self._lost_point)
+        self._fixed_step(now, self._lost_point, PlanStatus.LOST, goal)
+
+    def _fixed_step(self, now: float, point: np.ndarray, status: PlanStatus,
+                    goal: np.ndarray | None = None) -> None:
+        """A constant plan at ``point`` [m] with ``status`` (a landed vehicle pointed at it;
+        a lost one was pointed once, at the loss), and telemetry with that status."""
+        plan = self._publish_fixed(now, point, status)
+        if status is not PlanStatus.LOST:
+            p, zero = np.asarray(point, dtype=float), np.zeros(3)
+            self.vehicle.follow(lambda _t: (p, zero, zero), plan)
         if not self.config.telemetry:
             return
         tel = Telemetry(
             sender=self.config.agent_id, seq=self.telemetry_seq, stamp_ns=to_ns(now), qp_ms=0.0,
-            step_ms=0.0, status=str(PlanStatus.LOST), slack_max=0.0, conflicts=0,
+            step_ms=0.0, status=str(status), slack_max=0.0, conflicts=0,
             neighbours=0, oldest_plan_age_s=0.0, missed_periods=self.missed_periods,
             invalid_dropped=self.transport.invalid_dropped() + self.refused.total, arrived=False,
-            goal_m=goal if goal is not None else self._lost_point, blocked_by="",
+            goal_m=goal if goal is not None else point, blocked_by="",
             deadlocks=self.planner.deadlocks)
         self.telemetry_seq += 1
         self.transport.publish_telemetry(tel)
 
     def step(self, now: float) -> StepReport | None:
-        """One period at time ``now`` [s]; None while the vehicle has no state yet, or once
-        the vehicle is lost (then a ``lost`` plan and telemetry go out instead)."""
+        """One period at time ``now`` [s]; None while the vehicle has no state yet, once the
+        vehicle is lost or once it landed (then a ``lost`` or ``landed`` plan and telemetry
+        go out instead)."""
         self.transport.poll()
         state = self.vehicle.latest_state()
         measured = None if state is None else self._plausible_state(state.position,
@@ -396,8 +457,12 @@ class AgentRuntime:
             self._lost_step(now, self.goal)
             return None
         self._apply_mission()
-        flying = self.flying()
-        target = self._target(now, flying, pos)
+        rung = self._rung(now)
+        if rung is Rung.LAND and (self.landed_at is not None or self._down(pos, vel)):
+            self._landed_step(now, pos)
+            return None
+        flying = self.flying() and rung is not Rung.LAND
+        target = self._land_target(pos) if rung is Rung.LAND else self._target(now, flying, pos)
         t_plan = self._plan_time(now, self._state_stamp if measured is not None else now)
         preds = self.table.prediction_set(t_plan, self.planner.sample_times,
                                           self.planner.reach(t_plan, pos))
@@ -405,7 +470,7 @@ class AgentRuntime:
         if measured is None:  # an implausible reading: brake from the last good state
             result = self.planner.brake(pos, vel, t_plan)
         else:
-            result = self._plan(now, t_plan, pos, vel, target, obstacles)
+            result = self._plan(now, t_plan, pos, vel, target, obstacles, rung)
         status = self._status(result, flying)
         plan_msg = self._publish_plan(now, t_plan, result.plan.ctrl, status)
         self.vehicle.follow(result.plan.sample, plan_msg)
@@ -502,11 +567,11 @@ class AgentRuntime:
         return NeighbourSet.concat([preds, self._lost_obstacles(t_plan)])
 
     def _plan(self, now: float, t_plan: float, pos: np.ndarray, vel: np.ndarray,
-              target: np.ndarray, obstacles: NeighbourSet) -> PlanResult:
-        """This period's plan from ``t_plan``: to ``target``, or a braking plan while nothing
-        was heard from the swarm for ``radio_loss_s`` (see the module doc)."""
+              target: np.ndarray, obstacles: NeighbourSet, rung: Rung) -> PlanResult:
+        """This period's plan from ``t_plan``: to ``target``, or a braking plan on the
+        ladder's hover rung (see the module doc)."""
         heard = self.transport.last_heard()
-        if heard is not None and now - heard > self.config.radio_loss_s:
+        if rung is Rung.HOVER and heard is not None:
             # Our radio is down (or everyone else is): the neighbours will soon hold us as
             # a fixed obstacle where they last saw us heading, which is only true if we stop.
             if not self._radio_lost:

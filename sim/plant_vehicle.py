@@ -101,5 +101,8 @@ class PlantVehicle:
     def healthy(self) -> bool:
         return True
 
+    def land(self) -> None:
+        """No land mode: the plant holds the drone where its plans say."""
+
     async def stop(self) -> None:
         """Nothing to release."""

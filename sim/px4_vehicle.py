@@ -90,6 +90,7 @@ class EmulatorConfig:
     descend_m_s: float = 0.7
     arrive_tol_m: float = 0.05
     refusal_reason: str = "Arming denied: preflight check failed (emulated)"
+    refuse_fence: bool = False  # test switch: every fence upload is refused (MAV_MISSION_INVALID)
     swarm_origin: GeoPoint = DEFAULT_SWARM_ORIGIN  # geodetic point of world ENU (0, 0, 0)
     battery: BatteryConfig = field(default_factory=BatteryConfig)
 
@@ -181,6 +182,8 @@ class Px4Vehicle:
 
     def load_fence(self, items: list[mav.MAVLink_mission_item_int_message]) -> str | None:
         """Install uploaded fence items; None, or why they make no fence (the old stays)."""
+        if self.config.refuse_fence:
+            return "fence uploads refused (emulator test switch)"
         try:
             self.fence.load(items, self.config.swarm_origin)
         except FenceError as e:

@@ -54,6 +54,9 @@ class FakeVehicle:
     def healthy(self) -> bool:
         return True
 
+    def land(self) -> None:
+        self.landed_calls = getattr(self, "landed_calls", 0) + 1
+
     async def start(self) -> None:
         pass
 

@@ -54,5 +54,10 @@ class Vehicle(Protocol):
     def healthy(self) -> bool:
         """False once the link to the vehicle is lost."""
 
+    def land(self) -> None:
+        """The drone is down after a planned descent: hand it to the vehicle's own land mode
+        (PX4: AUTO.LAND, which disarms on touchdown), which ignores :meth:`follow` from then
+        on. A vehicle without one (the sim) keeps following what it is sent."""
+
     async def stop(self) -> None:
         """Leave offboard and land or hold, as configured; release every resource."""

@@ -49,6 +49,12 @@ from agent.vehicles.frames import (
     setpoint_world_enu_to_local_ned,
     vector_ned_to_enu,
 )
+from agent.vehicles.px4_safety import (
+    FailsafeLimits,
+    FenceSpec,
+    apply_failsafe,
+    upload_fence,
+)
 from protocol.geodetic import DEFAULT_SWARM_ORIGIN, GeoPoint, geodetic_to_enu
 from protocol.messages import Plan
 
@@ -64,6 +70,10 @@ class MavsdkVehicle:
     vehicle where it is (Hold). ``end_action``: what :meth:`stop` leaves the vehicle doing.
     ``setpoint_hz``: rate of the position+velocity+acceleration setpoint stream.
     ``clock`` [s]: the agent's clock, for trajectory sampling, state stamps and link health.
+    Before arming (:mod:`agent.vehicles.px4_safety`): ``fence`` (None: none) is uploaded as
+    the vehicle's geofence with its breach action, and PX4's failsafe parameters are read
+    (with ``fix_failsafe`` set where they would leave the drone flying unplanned) and
+    checked against ``failsafe_limits``; arming is refused, with the reason, if either fails.
 
     ``setpoints_sent`` counts setpoints handed to MAVSDK, so tests can measure the rate.
     """
@@ -88,6 +98,9 @@ class MavsdkVehicle:
         yaw_deg: float | None = None,
         swarm_origin: GeoPoint = DEFAULT_SWARM_ORIGIN,
         frame_tolerance_m: float = 3.0,
+        fence: FenceSpec | None = None,
+        fix_failsafe: bool = True,
+        failsafe_limits: FailsafeLimits = FailsafeLimits(),
     ) -> None:
         if end_action not in ("land", "hold"):
             raise ValueError(f"end_action must be 'land' or 'hold', got {end_action!r}")
@@ -111,6 +124,10 @@ class MavsdkVehicle:
         self.offboard_retries = offboard_retries
         self.offboard_backoff_s = offboard_backoff_s
         self.yaw_deg = yaw_deg
+        self.fence = fence
+        self.fix_failsafe = fix_failsafe
+        self.failsafe_limits = failsafe_limits
+        self.failsafe_params: dict[str, float] = {}  # as read before arming
         self._clock = clock
         self._log = log or logging.getLogger(__name__)
 
@@ -127,6 +144,7 @@ class MavsdkVehicle:
         self._streaming = False
         self._offboard_active = False
         self._started = False
+        self._landing = False
         self._connected = False
         self._state: VehicleState | None = None
         self._last_telemetry = -math.inf
@@ -150,6 +168,7 @@ class MavsdkVehicle:
             await self._connect()
             await self._locate()
             await self._wait_healthy()
+            await self._prepare_autopilot()
             await self._arm()
             if self.takeoff_alt_m is not None:
                 await self._take_off(self.takeoff_alt_m)
@@ -170,7 +189,8 @@ class MavsdkVehicle:
     def follow(self, trajectory: TrajectoryFn, plan: Plan | None = None) -> None:
         """Track ``trajectory`` (t [s, agent clock] -> ENU p, v, a) from now on; latest wins.
         PX4 takes setpoints, so ``plan`` is not used: the trajectory is sampled here."""
-        self._trajectory = trajectory
+        if not self._landing:
+            self._trajectory = trajectory
 
     def healthy(self) -> bool:
         """False once MAVSDK reports the system disconnected or telemetry is older than
@@ -180,6 +200,25 @@ class MavsdkVehicle:
             and self._connected
             and self._clock() - self._last_telemetry <= self.telemetry_timeout_s
         )
+
+    def land(self) -> None:
+        """Hand the drone to PX4's land mode (AUTO.LAND: it descends where it is and disarms
+        on touchdown); setpoints stop and :meth:`follow` is ignored from now on."""
+        if not self._started or self._landing or self._action is None:
+            return
+        self._landing = True
+        if self._state is not None:  # until PX4 takes over: stay here, not on the old plan
+            here = np.array(self._state.position, dtype=float)
+            self._hold_setpoint = (here, np.zeros(3), np.zeros(3))
+        self._trajectory = None
+        self._spawn(self._land(), "land")
+
+    async def _land(self) -> None:
+        assert self._action is not None
+        self._log.warning("%s: landing (PX4 land mode)", self.url)
+        await self._try("land", self._action.land())
+        await self._stop_streaming()
+        self._offboard_active = False
 
     async def stop(self) -> None:
         """Stop streaming, leave offboard, land or hold, and release MAVSDK. Idempotent; never
@@ -192,14 +231,14 @@ class MavsdkVehicle:
             if self._offboard_active and self._offboard is not None:
                 await self._try("offboard stop", self._offboard.stop())
             if self._action is not None:
-                if self.end_action == "land":
+                if self.end_action == "land" or self._landing:
                     await self._try("land", self._action.land())
                 elif not self._offboard_active:
                     await self._try("hold", self._action.hold())
         elif self._started:
             self._log.warning("%s: link lost, leaving the vehicle to its failsafe", self.url)
         self._offboard_active = False
-        self._started = False
+        self._started = self._landing = False
         await self._release()
 
     # ----------------------------------------------------------------- start steps
@@ -301,6 +340,23 @@ class MavsdkVehicle:
             raise VehicleError(
                 f"{self.url}: not ready within {self.health_timeout_s:g} s ({detail})"
             ) from None
+
+    async def _prepare_autopilot(self) -> None:
+        """The fence and the failsafe parameters, before arming (see the class doc)."""
+        assert self._system is not None and self._state is not None
+        try:
+            if self.fence is not None:
+                await upload_fence(self._system, self.fence, self.swarm_origin,
+                                   float(self._state.position[2]), self.command_timeout_s,
+                                   self._log, self.url)
+            else:
+                self._log.warning("%s: no flight volume given: no geofence uploaded", self.url)
+            action = self.fence.action if self.fence is not None else "hold"
+            self.failsafe_params = await apply_failsafe(
+                self._system, action, self.fix_failsafe, self.command_timeout_s, self._log,
+                self.url, self.failsafe_limits)
+        except VehicleError as e:
+            raise VehicleError(f"{self.url}: arming refused: {e}") from None
 
     async def _arm(self) -> None:
         assert self._action is not None

@@ -147,6 +147,9 @@ class ZenohSimVehicle:
                                             daemon=True)
             self._thread.start()
 
+    def land(self) -> None:
+        """The sim has no land mode: the drone stays where the plans it is sent hold it."""
+
     def healthy(self) -> bool:
         self._drain()
         s = self._state
