@@ -76,6 +76,8 @@ def _add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type
         ("sim", "sim.process", "the real-time plant for every drone, with ground truth"),
         ("coordinator", "coordinator.process", "missions, start, termination, run report"),
         ("up", "coordinator.launcher", "fly a scenario: router, sim, coordinator, N agents"),
+        ("control", "coordinator.control", "send the swarm start, stop, hold or land, as the "
+         "dashboard's buttons do"),
         ("emulate", "sim.emulate", "a scenario's drones as PX4-like MAVLink autopilots, "
          "nothing else (UDP 14540+i to the agents, 14550 to a ground station)"),
         # web dashboard (dashboard/): watch and steer the live swarm in a browser

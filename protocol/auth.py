@@ -77,6 +77,7 @@ __all__ = [
     "agent_user",
     "client_config",
     "credential_agent_id",
+    "credential_user",
     "has_access_control",
     "load_plan_key",
     "main",
@@ -291,16 +292,23 @@ def publisher(key: str) -> str:
     return by_kind[parsed.kind]
 
 
+def credential_user(conf: Any) -> str | None:
+    """The user the credentials of ``conf`` (a :class:`protocol.session.ZenohConfig`) log
+    in as, else None (no credentials)."""
+    try:
+        user = json.loads(conf.to_zenoh().get_json("transport/auth/usrpwd/user"))
+    except ValueError:
+        return None
+    return user if isinstance(user, str) and user else None
+
+
 def credential_agent_id(conf: Any) -> str | None:
     """The agent id the credentials of ``conf`` (a :class:`protocol.session.ZenohConfig`)
     log in as (user ``agent-<id>``), else None: ``--id auto`` then claims that id only, since
     the router's ACL gives it no other (a claim token it drops is still visible to its own
     session, so the claim could not tell)."""
-    try:
-        user = json.loads(conf.to_zenoh().get_json("transport/auth/usrpwd/user"))
-    except ValueError:
-        return None
-    if isinstance(user, str) and user.startswith("agent-") and keys.is_valid_id(user[6:]):
+    user = credential_user(conf)
+    if user is not None and user.startswith("agent-") and keys.is_valid_id(user[6:]):
         return user[6:]
     return None
 

@@ -1,0 +1,92 @@
+"""`swarm control` against a flying `swarm up` swarm (real router with credentials, sim,
+coordinator and four agents as OS processes): `land`, sent with the dashboard's
+credentials, lands every drone (the sim's ground truth), and each agent reports
+``landed``; credentials of another user are refused before anything is sent."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coordinator.control import reached, sender_for
+from coordinator.swarm import ROOT
+from protocol.messages import Command
+from protocol.session import CONFIG_ENV, ZenohConfig
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def control(*args: str, env: dict[str, str], timeout: float = 60.0
+            ) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "coordinator.cli", "control", *args],
+                          capture_output=True, text=True, cwd=ROOT, timeout=timeout,
+                          env={**os.environ, **env})
+
+
+def test_control_land_lands_a_flying_swarm(tmp_path: Path) -> None:
+    port, logs, report = free_tcp_port(), tmp_path / "logs", tmp_path / "report.json"
+    swarm = f"c{uuid.uuid4().hex[:8]}"
+    up = subprocess.Popen(
+        [sys.executable, "-m", "coordinator.cli", "up", "paper-4", "--port", str(port),
+         "--swarm-id", swarm, "--logs", str(logs), "--json", str(report), "--duration", "25"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+        start_new_session=True)
+    lines: list[str] = []
+    try:
+        assert up.stdout is not None
+        deadline = time.monotonic() + 90.0
+        while time.monotonic() < deadline:
+            line = up.stdout.readline()
+            lines.append(line)
+            if not line or "run started" in line:
+                break
+        assert "run started" in lines[-1], "".join(lines)[-3000:]
+        time.sleep(2.0)  # in the air, on the way to the goals
+        env = {CONFIG_ENV: str(logs / "auth" / "client-dashboard.json5")}
+        done = control("land", "--swarm-id", swarm, "--zenoh-connect", f"tcp/127.0.0.1:{port}",
+                       "--wait", "20", env=env)
+        assert done.returncode == 0, done.stdout + done.stderr
+        assert f"land sent to swarm {swarm} as dashboard" in done.stdout
+        for aid in ("a0", "a1", "a2", "a3"):
+            assert f"swarm control: {aid} landed" in done.stdout, done.stdout
+        up.communicate(timeout=60)
+    finally:
+        if up.poll() is None:
+            os.killpg(up.pid, signal.SIGKILL)
+            up.wait(10)
+    rep = json.loads(report.read_text())
+    traj = np.asarray(rep["trajectory_10hz"])  # (t, agent, xyz), the sim's ground truth
+    assert traj[:, :, 2].max() > 0.9  # it flew at 1 m before
+    final = traj[-1]
+    assert np.abs(final[:, 2]).max() < 0.15, final  # every drone down on the floor (z = 0)
+    assert rep["violations"] == 0
+
+
+def test_control_refuses_credentials_of_another_user(tmp_path: Path) -> None:
+    from protocol.auth import Credentials, write_bundle
+
+    creds = Credentials.generate("s1", ["a0"])
+    bundle = write_bundle(creds, tmp_path / "auth", ["tcp/127.0.0.1:1"], ["tcp/127.0.0.1:1"])
+    agent = ZenohConfig.from_cli("client", connect="tcp/127.0.0.1:1",
+                                 config_file=str(bundle.client("agent-a0")))
+    with pytest.raises(Exception, match="only coordinator or dashboard may publish control"):
+        sender_for(agent, "dashboard")
+    dash = ZenohConfig.from_cli("client", connect="tcp/127.0.0.1:1",
+                                config_file=str(bundle.client("dashboard")))
+    assert sender_for(dash, "coordinator") == "dashboard"
+    assert reached(Command.LAND, "landed") and not reached(Command.LAND, "hold")
+    assert reached(Command.START, "ok") and not reached(Command.START, "hold")
