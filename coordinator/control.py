@@ -69,6 +69,8 @@ def _watch(session: object, swarm: str, command: Command, wait_s: float) -> dict
                                   Telemetry, swarm)
         except ProtocolError:
             return
+        if not isinstance(msg, Telemetry):  # decode_from_key guarantees it
+            return
         with lock:
             statuses[msg.sender] = msg.status
 
