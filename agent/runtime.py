@@ -467,6 +467,8 @@ class AgentRuntime:
         preds = self.table.prediction_set(t_plan, self.planner.sample_times,
                                           self.planner.reach(t_plan, pos))
         obstacles = self._with_lost(preds, t_plan)
+        if rung is Rung.LAND:  # descend around them, however uncertain: never brake aloft
+            np.minimum(obstacles.extra, self.planner.config.brake_extra_m, out=obstacles.extra)
         if measured is None:  # an implausible reading: brake from the last good state
             result = self.planner.brake(pos, vel, t_plan)
         else:
@@ -579,7 +581,7 @@ class AgentRuntime:
                             "until it is heard again", self.config.agent_id, now - heard)
             self._radio_lost = True
             return self.planner.brake(pos, vel, t_plan)
-        if self._radio_lost:
+        if self._radio_lost and rung is Rung.PLAN:
             log.info("%s: the swarm is heard again: planning", self.config.agent_id)
         self._radio_lost = False
         result = self.planner.plan(pos, vel, target, obstacles, t_plan)

@@ -112,3 +112,16 @@ def test_the_ladder_alone() -> None:
     with pytest.raises(ValueError):
         FailsafeLadder(2.0, 1.0)
     assert PlanStatus.LANDED == "landed"
+
+
+def test_landing_descends_beside_a_neighbour_it_no_longer_hears() -> None:
+    from test_runtime import neighbour
+
+    rt, veh, tr, clock = make()
+    rt._sink.offer(neighbour("a1", 1, clock(), [-0.5, 0.0, 1.0]))  # hovering 1 m away
+    fly(rt, veh, clock, 9.0, tr)
+    rt._sink.mark_lost("a1", clock())  # its liveliness gone too
+    log = fly(rt, veh, clock, 8.0, tr)
+    assert log[-1][1] == "landed" and veh.p[2] <= 0.15
+    # a stale neighbour's radius would brake it aloft; landing plans around it instead
+    assert min(float(np.linalg.norm(p - [-0.5, 0.0, 1.0])) for _, _, p in log) > 0.3
