@@ -197,6 +197,9 @@ def test_dashboard_watches_and_steers_a_live_swarm(tmp_path: Path,
                 assert sorted(rows.nth(i).get_attribute("data-id") for i in range(4)) == IDS
                 qp = [rows.nth(i).locator("td").nth(4).inner_text() for i in range(4)]
                 assert all(float(v) > 0 for v in qp), qp
+                # the link column: each agent heard within the last second, no failsafe
+                link = [rows.nth(i).locator("td").nth(8).inner_text() for i in range(4)]
+                assert all(v.startswith("ok ") and float(v.split()[1]) < 1.0 for v in link), link
                 plan = page.evaluate("window.__swarm.snap.agents[0].plan")
                 ctrl = np.array(plan["ctrl_pts_m"])
                 basis = SplineBasis(plan["degree"], len(ctrl), plan["horizon_s"])

@@ -284,6 +284,16 @@
   const rows = new Map(); // id -> {tr, cells: [...]} created once per agent
   let lastDom = 0;
   function setText(el, text) { if (el.textContent !== text) el.textContent = text; }
+  // the link to an agent, from what it relays: the age of its newest plan or telemetry [s]
+  // (older than 1 s: stale), its vehicle's failsafe, lost once its liveliness is gone
+  const linkHealth = (a) => {
+    if (a.status === "lost") return { text: `lost ${fmt(a.lost_for_s, 1)} s`, bad: true };
+    const ages = [a.plan_age_s, a.telemetry && a.telemetry.age_s].filter((v) => v !== null && v !== undefined);
+    if (!ages.length) return { text: "–", bad: false };
+    const age = Math.min(...ages);
+    const text = `${age > 1 ? "stale" : "ok"} ${age.toFixed(1)} s` + (a.failsafe ? ", vehicle failsafe" : "");
+    return { text, bad: age > 1 || a.failsafe };
+  };
   const fmt = (v, digits) => (v === null || v === undefined ? "–" : Number(v).toFixed(digits));
 
   function updateDom(snap, force) {
@@ -322,7 +332,7 @@
         const tr = document.createElement("tr");
         tr.dataset.id = a.id;
         const cells = [];
-        for (let i = 0; i < 8; i++) { const td = document.createElement("td"); tr.appendChild(td); cells.push(td); }
+        for (let i = 0; i < 9; i++) { const td = document.createElement("td"); tr.appendChild(td); cells.push(td); }
         cells[0].className = "sw";
         const sw = document.createElement("span");
         sw.style.background = colour(a.id).solid;
@@ -341,6 +351,9 @@
       setText(r.cells[5], t ? fmt(t.slack_max, 3) : "–");
       setText(r.cells[6], t ? String(t.conflicts) : "–");
       setText(r.cells[7], fmt(toGoal, 2));
+      const link = linkHealth(a);
+      setText(r.cells[8], link.text);
+      r.cells[8].className = link.bad ? "bad" : "";
       r.tr.classList.toggle("sel", a.id === S.selected);
       r.tr.classList.toggle("lost", a.status === "lost");
     }
