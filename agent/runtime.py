@@ -7,7 +7,8 @@ drift). A period whose start is later than its deadline by more than ``h / 2`` i
 as missed and skipped; the loop moves on to the next deadline that can still be met.
 
 Modes: an agent without a goal, or with one but (``wait_for_start``) before the
-coordinator's ``start``, or after ``stop``/``hold``/``land``, *holds*: it keeps planning
+coordinator's ``start``, or after ``stop``/``hold``, *holds* (``land`` lands: the failsafe
+ladder below): it keeps planning
 with its hold point as the goal (so it still gives way) and publishes those plans with
 status ``hold``, so that the others avoid it.
 
