@@ -162,3 +162,44 @@ def test_unsafe_failsafe_parameters_refuse_arming(params: dict[str, float],
             assert float(plant.positions[0][2]) == pytest.approx(0.0, abs=0.02)
 
     run(body)
+
+
+# --------------------------------------------------------------------------- the agent process
+
+def test_agent_with_unsafe_parameters_exits_3_naming_them(tmp_path: Any) -> None:
+    """`swarm agent --px4-failsafe check` against `swarm emulate` (PX4's defaults: offboard
+    loss holds, no data-link action): exit 3, the reason on stderr, the drone on the ground."""
+    import json
+    import socket
+    import subprocess
+    import sys
+
+    from emulate_helpers import start_emulate, stop
+
+    from coordinator.swarm import ROOT
+
+    base, gcs = free_udp_ports(4), free_udp_ports(1)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    truth = tmp_path / "truth.jsonl"
+    emulate = start_emulate(tmp_path, base, gcs, "--truth-log", str(truth))
+    router = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "router", "--listen",
+                               f"tcp/127.0.0.1:{port}", "--insecure"], cwd=ROOT,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        agent = subprocess.run(
+            [sys.executable, "-m", "coordinator.cli", "agent", "--id", "a0", "--scenario",
+             "paper-4", "--vehicle", "mavsdk", "--mavlink", f"udpin://127.0.0.1:{base}",
+             "--zenoh-connect", f"tcp/127.0.0.1:{port}", "--px4-failsafe", "check"],
+            capture_output=True, text=True, cwd=ROOT, timeout=90)
+    finally:
+        router.terminate()
+        router.wait(10)
+        stop(emulate)
+    assert agent.returncode == 3, agent.stdout[-2000:] + agent.stderr[-2000:]
+    assert "swarm agent a0: vehicle error:" in agent.stderr
+    assert "arming refused: COM_OBL_RC_ACT = 0 holds on offboard loss and NAV_DLL_ACT = 0" \
+        in agent.stderr, agent.stderr[-2000:]
+    ticks = [json.loads(line) for line in truth.read_text().splitlines()[1:]]
+    assert not any(r["armed"][0] for r in ticks if "armed" in r)
