@@ -101,6 +101,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "(swarm router --batch-plans) instead of one message per plan: for large "
                    "swarms; plans arrive up to one batch interval later")
     add_metrics_arguments(p)
+    p.add_argument("--publish-inputs", action="store_true",
+                   help="publish what the planner is given each period (state, target, the "
+                   "neighbours' predictions) on agent/<id>/inputs, so that a recording "
+                   "replans exactly (swarm replay --replan); swarm up sets it while it records")
     return p
 
 
@@ -142,7 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                           fix_failsafe=args.px4_failsafe == "set",
                           claim_timeout_s=args.claim_timeout, vehicle_zenoh=vz,
                           plan_relay=relay, plan_copies=args.plan_copies,
-                          plan_batches=args.plan_batches,
+                          plan_batches=args.plan_batches, publish_inputs=args.publish_inputs,
                           metrics_port=metrics_port, metrics_host=metrics_host)
         return run(cfg)
     except (SwarmError, ValueError) as exc:

@@ -9,12 +9,18 @@ from typing import Any
 
 import numpy as np
 
+from protocol.efficiency import efficiency, per_agent_efficiency, swarm_efficiency
 from protocol.error_figures import margin_warning, per_agent_errors, swarm_errors
+from protocol.progress import StuckWatch
 from protocol.sequence import new_epoch
 
 MAX_FAILSAFE_TIMES = 100  # failsafe brake times kept per agent (the count goes on)
+GROUND_M = 0.1  # a drone at most this high [m] above the box's floor ...
+GROUND_SPEED_MPS = 0.1  # ... and slower than this is on the ground (ground truth)
+FLOWN_M = 0.1  # a drone this far [m] from where the flight found it has flown
 
-__all__ = ["AgentStats", "RunRecord", "build_report"]
+__all__ = ["AgentStats", "RunRecord", "blocker_of", "blocking_radius", "build_report", "done",
+           "fixed_near"]
 
 
 @dataclass
@@ -36,8 +42,19 @@ class AgentStats:
     invalid_dropped: int = 0
     fallbacks: int = 0
     brakes: int = 0
-    blocked_by: str = ""
+    blocked_by: str = ""  # the fixed obstacle its telemetry names (its belief, not a verdict)
     reported_arrived: bool = False
+    # ground truth: its drone on the floor at rest in the last sample, and whether it ever
+    # moved FLOWN_M from where the flight's first sample found it (from there, its start)
+    grounded: bool = False
+    flown: bool = False
+    first_m: np.ndarray | None = None
+    # where the swarm holds it since it was lost: where the truth had it when the coordinator
+    # saw it lost (the agents hold a lost neighbour where its last plan put it then), or
+    # its start if it never flew (the agents hold one that never planned at its start)
+    held_m: np.ndarray | None = None
+    status: str = ""  # its last telemetry's status
+    conflicts: int = 0  # and the neighbours whose safety constraint was active then
     seen: bool = False  # liveliness token ever seen
     alive: bool = False
     lost_at_s: float | None = None  # liveliness vanished at [s since start]
@@ -77,6 +94,7 @@ class AgentStats:
         self.brakes += tel.status == "brake"
         self.blocked_by = str(tel.blocked_by)
         self.reported_arrived = bool(tel.arrived)
+        self.status, self.conflicts = str(tel.status), int(tel.conflicts)
         if tel.status == "lost":
             self.vehicle_lost = True
 
@@ -92,6 +110,19 @@ class AgentStats:
                 self.failsafe_at_s.append(round(max(0.0, t), 2))
         self.in_failsafe = failsafe
 
+    def note_truth(self, position: np.ndarray, speed: float, floor_z: float,
+                   start: np.ndarray) -> None:
+        """Its drone's ground truth in one sample of the flight: on the ground or not,
+        flown or not, and, lost, where the swarm holds it (:attr:`held_m`)."""
+        if self.first_m is None:
+            self.first_m = np.array(position, dtype=float)
+        self.flown = self.flown or bool(np.linalg.norm(position - self.first_m) >= FLOWN_M)
+        self.grounded = bool(position[2] - floor_z <= GROUND_M and speed < GROUND_SPEED_MPS)
+        if self.lost and self.held_m is None:
+            self.held_m = np.array(position if self.flown else start, dtype=float)
+        elif not self.lost:
+            self.held_m = None
+
     @property
     def lost(self) -> bool:
         """Liveliness gone, or alive but its vehicle is lost (the vehicle's failsafe holds
@@ -99,7 +130,9 @@ class AgentStats:
         return (self.seen and not self.alive) or self.vehicle_lost
 
     @property
-    def blocked(self) -> bool:
+    def reports_blocked(self) -> bool:
+        """Live, not arrived (ground truth), and its telemetry names a blocker: a claim the
+        coordinator checks against its own view (:func:`blocker_of`)."""
         return self.alive and self.arrival_time_s is None and bool(self.blocked_by)
 
 
@@ -129,6 +162,13 @@ class RunRecord:
     estimate_error_m: np.ndarray | None = None
     margin_m: float = 0.15  # the planner's margin the tracking errors are compared with
     margin_why: str = ""  # how the agents derived it (agent.config.margin_choice_for)
+    positions: np.ndarray | None = None  # the last ground-truth positions (``ids`` order)
+    starts: np.ndarray | None = None  # the scenario's starts (None: the first sample's)
+    floor_z_m: float = 0.0  # the box's floor (a drone on it, at rest, is on the ground)
+    # a fixed drone closer than this to an agent's goal (where the truth has it, or where
+    # the swarm holds it) keeps it from there
+    block_radius_m: float = 0.75
+    stuck: StuckWatch | None = None  # drones without progress (protocol.progress)
 
     def margin_warning(self) -> str | None:
         """The warning line when the realised tracking errors exceed the planner's margin
@@ -139,6 +179,108 @@ class RunRecord:
                               self.ids)
 
 
+def blocking_radius(r_plan: float, margin: float, tilt_deg: float, tolerance: float) -> float:
+    """How close [m] to an agent's goal a fixed drone (ground truth) may keep the agent from
+    it: the planner's radius ``r_plan`` plus one ``margin`` (the gap between the truth and
+    the position the agent holds the obstacle at), widened by the faces' tilt, plus the
+    arrival ``tolerance``."""
+    return (r_plan + margin) / math.cos(math.radians(tilt_deg)) + tolerance
+
+
+def blocker_state(rec: RunRecord, aid: str) -> str:
+    """Agent ``aid`` by the coordinator's own view: ``"grounded"`` (its drone on the floor at
+    rest by the ground truth, never flown: it never took off), ``"landed"`` (the same after
+    it flew; not a live agent's drone that arrived at a goal on the floor: it may still
+    make room), ``"lost"`` (its liveliness gone, or its vehicle lost), else ``""`` (it is
+    flying, its agent live). What its agent says of itself plays no part."""
+    st = rec.agents.get(aid)
+    if st is None:
+        return ""
+    if st.grounded and not (st.flown and st.arrival_time_s is not None and not st.lost):
+        return "landed" if st.flown else "grounded"
+    return "lost" if st.lost else ""
+
+
+def blocker_distances(rec: RunRecord, aid: str) -> tuple[float | None, float | None]:
+    """The distances [m] from agent ``aid``'s goal of the blocker it names: where the ground
+    truth has it now, and where the swarm holds it (:attr:`AgentStats.held_m`, a lost
+    blocker only); None for what is not known (no blocker named, no truth yet)."""
+    blocker = rec.agents[aid].blocked_by
+    if not blocker or blocker not in rec.ids:
+        return None, None
+    goal = np.asarray(rec.goals)[rec.ids.index(aid)]
+    truth = None
+    if rec.positions is not None:
+        truth = float(np.linalg.norm(np.asarray(rec.positions)[rec.ids.index(blocker)] - goal))
+    held_m = rec.agents[blocker].held_m
+    held = None if held_m is None else float(np.linalg.norm(held_m - goal))
+    return truth, held
+
+
+def blocker_of(rec: RunRecord, aid: str) -> str:
+    """The drone that keeps live agent ``aid`` from its goal by the coordinator's view, or
+    ``""``: the agent reports it (:attr:`AgentStats.reports_blocked`), the coordinator holds
+    it lost, grounded or landed (:func:`blocker_state`), and its true position, or the
+    position the swarm holds it at since it was lost, is within
+    :attr:`RunRecord.block_radius_m` of the goal. What the agent believes of a neighbour
+    alone is never enough: a flying blocker, or one far from the goal, blocks nothing."""
+    st = rec.agents[aid]
+    if not st.reports_blocked or not blocker_state(rec, st.blocked_by):
+        return ""
+    near = [d for d in blocker_distances(rec, aid) if d is not None]
+    return st.blocked_by if near and min(near) <= rec.block_radius_m else ""
+
+
+def settled(rec: RunRecord, aid: str) -> bool:
+    """Agent ``aid`` arrived (ground truth), is lost, or is blocked (:func:`blocker_of`)."""
+    st = rec.agents[aid]
+    return st.arrival_time_s is not None or st.lost or bool(blocker_of(rec, aid))
+
+
+def fixed_near(rec: RunRecord, aid: str, position: Any, within: float) -> list[dict[str, Any]]:
+    """The drones other than ``aid`` that nobody moves by the coordinator's view (lost,
+    grounded or landed: :func:`blocker_state`) within ``within`` [m] of ``position``, where
+    the swarm holds each (:attr:`AgentStats.held_m`, else its truth), closest first:
+    ``{"id", "distance_m", "state"}``."""
+    out = []
+    for j, other in enumerate(rec.ids):
+        state = blocker_state(rec, other) if other != aid else ""
+        held = rec.agents[other].held_m
+        if not state or (held is None and rec.positions is None):
+            continue
+        where = held if held is not None else np.asarray(rec.positions)[j]
+        d = float(np.linalg.norm(np.asarray(where) - np.asarray(position)))
+        if d < within:
+            out.append({"id": other, "distance_m": round(d, 3), "state": state})
+    return sorted(out, key=lambda e: e["distance_m"])
+
+
+def _where(truth: float | None, held: float | None) -> str:
+    """``"0.21 m from its goal"``, ``"1.00 m from its goal, held 0.58 m from it"``."""
+    text = "no truth" if truth is None else f"{truth:.2f} m from its goal"
+    return text if held is None else f"{text}, held {held:.2f} m from it"
+
+
+def blocked_note(rec: RunRecord) -> str:
+    """``"; a2 blocked by a0 (lost, 1.00 m from its goal, held 0.58 m from it)"`` for every
+    blocked agent, and ``"; a3 not arrived (reports blocked by a5: flying, 1.40 m from its
+    goal)"`` for every live agent whose claim the coordinator does not share; ``""`` when
+    there are none."""
+    parts = []
+    for aid in rec.ids:
+        st = rec.agents[aid]
+        if not st.reports_blocked:
+            continue
+        where = _where(*blocker_distances(rec, aid))
+        state = blocker_state(rec, st.blocked_by) or "flying"
+        if blocker_of(rec, aid):
+            parts.append(f"{aid} blocked by {st.blocked_by} ({state}, {where})")
+        else:
+            parts.append(f"{aid} not arrived (reports blocked by {st.blocked_by}: {state}, "
+                         f"{where})")
+    return "".join(f"; {p}" for p in parts)
+
+
 def _stats(xs: list[float]) -> tuple[float | None, float | None]:
     if not xs:
         return None, None
@@ -146,10 +288,19 @@ def _stats(xs: list[float]) -> tuple[float | None, float | None]:
     return float(a.mean()), float(np.percentile(a, 99))
 
 
-def _agent_row(rec: RunRecord, i: int, aid: str) -> dict[str, Any]:
+def flight_efficiency(rec: RunRecord) -> dict[str, Any]:
+    """:func:`protocol.efficiency.efficiency` of the run's ground-truth trajectory."""
+    traj = np.asarray(rec.trajectory, dtype=float).reshape(-1, len(rec.ids), 3)
+    starts = rec.starts if rec.starts is not None else (traj[0] if len(traj) else rec.goals)
+    return efficiency(traj, starts, rec.goals, rec.ids)
+
+
+def _agent_row(rec: RunRecord, i: int, aid: str, eff: dict[str, Any]) -> dict[str, Any]:
     """One agent's entry in the report (``per_agent``)."""
     st = rec.agents[aid]
     mean, p99 = _stats(st.qp_ms)
+    blocker = blocker_of(rec, aid)
+    d_truth, d_held = blocker_distances(rec, aid) if st.reports_blocked else (None, None)
     return {
         "id": aid,
         "arrived": st.arrival_time_s is not None,
@@ -158,8 +309,15 @@ def _agent_row(rec: RunRecord, i: int, aid: str) -> dict[str, Any]:
         "lost_at_s": st.lost_at_s,
         "revived_by_datagrams": st.revived,
         "joined_at_s": st.joined_at_s,
-        "blocked": st.blocked,
-        "blocked_by": st.blocked_by if st.blocked else "",
+        "blocked": bool(blocker),
+        "blocked_by": blocker,  # by the coordinator's view (blocker_of)
+        "blocker_state": blocker_state(rec, blocker) if blocker else "",
+        # what its telemetry claimed (not arrived), and that blocker's distances [m] from
+        # its goal: where the truth has it, where the swarm holds it (blocker_distances)
+        "reported_blocked_by": st.blocked_by if st.reports_blocked else "",
+        "blocker_goal_distance_m": None if d_truth is None else round(d_truth, 3),
+        "blocker_held_goal_distance_m": None if d_held is None else round(d_held, 3),
+        "grounded": st.grounded,  # ground truth: on the floor at rest at the end
         "qp_ms_mean": mean,
         "qp_ms_p99": p99,
         "periods": st.periods + st.missed_periods,
@@ -173,6 +331,7 @@ def _agent_row(rec: RunRecord, i: int, aid: str) -> dict[str, Any]:
         "failsafe": aid in rec.failsafe_seen,
         "failsafe_brakes": st.failsafe_brakes,
         "failsafe_at_s": list(st.failsafe_at_s),
+        **per_agent_efficiency(eff, i),
         **(per_agent_errors(rec.tracking_error_m, rec.estimate_error_m, i)
            if rec.tracking_error_m is not None and rec.estimate_error_m is not None
            else {}),
@@ -180,9 +339,11 @@ def _agent_row(rec: RunRecord, i: int, aid: str) -> dict[str, Any]:
 
 
 def build_report(rec: RunRecord) -> dict[str, Any]:
-    """The JSON run report. ``success``: the run ended before its duration with every live,
-    unblocked agent arrived (ground truth) and zero violations of r_min."""
-    per_agent = [_agent_row(rec, i, aid) for i, aid in enumerate(rec.ids)]
+    """The JSON run report. ``success``: the run ended before its duration with every agent
+    arrived (ground truth), lost, or blocked by a lost, grounded or landed drone on its goal
+    by the coordinator's view (:func:`blocker_of`), and zero violations of r_min."""
+    eff = flight_efficiency(rec)
+    per_agent = [_agent_row(rec, i, aid, eff) for i, aid in enumerate(rec.ids)]
     all_qp = [q for aid in rec.ids for q in rec.agents[aid].qp_ms]
     arrived = sum(p["arrived"] for p in per_agent)
     lost = [p["id"] for p in per_agent if p["lost"]]
@@ -191,7 +352,8 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
     periods = sum(p["periods"] for p in per_agent)
     missed = sum(p["missed_periods"] for p in per_agent)
     success = (rec.termination_time_s is not None and rec.violations == 0
-               and rec.truth_count > 0 and arrived > 0)
+               and rec.truth_count > 0 and arrived > 0
+               and all(settled(rec, aid) for aid in rec.ids))
     return {
         "scenario": rec.scenario,
         "success": bool(success),
@@ -210,6 +372,8 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
         "deadlocks_resolved": sum(p["deadlocks"] for p in per_agent),
         "lost": lost,
         "blocked": blocked,
+        "blocked_by": {p["id"]: p["blocked_by"] for p in per_agent if p["blocked"]},
+        "stuck": [] if rec.stuck is None else [dict(e) for e in rec.stuck.episodes],
         "periods": periods,
         "missed_periods": missed,
         "missed_periods_pct": 100.0 * missed / periods if periods else None,
@@ -225,6 +389,7 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
         "margin_m": rec.margin_m,
         "margin_why": rec.margin_why,
         "margin_warning": rec.margin_warning(),
+        **swarm_efficiency(eff),
         "ids": list(rec.ids),
         "goals": np.asarray(rec.goals).round(6).tolist(),
         "trajectory_10hz": rec.trajectory,
@@ -232,8 +397,8 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
 
 
 def done(rec: RunRecord, now_s: float | None = None, lost_grace_s: float = 0.0) -> bool:
-    """Every agent has arrived, or is lost, or is blocked by a lost one (and at least one
-    agent arrived).
+    """Every agent has arrived, or is lost, or is blocked by a lost, grounded or landed drone
+    on its goal by the coordinator's view (:func:`settled`), and at least one agent arrived.
 
     An agent whose liveliness vanished less than ``lost_grace_s`` before ``now_s`` [s since
     the start] is not settled yet: a lease that expired in a stall of a lossy link comes back
@@ -245,4 +410,4 @@ def done(rec: RunRecord, now_s: float | None = None, lost_grace_s: float = 0.0) 
             and now_s - s.lost_at_s < lost_grace_s for s in sts):
         return False
     return any(s.arrival_time_s is not None for s in sts) and all(
-        s.arrival_time_s is not None or s.lost or s.blocked for s in sts)
+        settled(rec, a) for a in rec.ids)

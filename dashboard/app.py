@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import math
 import secrets
 import signal
@@ -28,9 +27,11 @@ from importlib.resources import files
 from pathlib import Path
 from typing import Any, Literal
 
+import orjson
 from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket
-from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
+from fastapi.responses import HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
+from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic import BaseModel, Field, field_validator
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
@@ -44,6 +45,7 @@ from dashboard.bridge import (
 )
 from dashboard.folders import FileRefused, report_files, scenario_request, scenarios, strip_report
 from dashboard.guard import OriginGuard
+from dashboard.metrics import DashboardMetrics
 from dashboard.settings import DashboardSettings
 from protocol import keys
 from protocol.errors import ConfigError, SwarmError
@@ -124,8 +126,9 @@ class SnapshotHub:
         return sum(c.skipped for c in self.clients)
 
     def frame(self) -> str:
-        """The snapshot as a JSON text frame (runs in a worker thread)."""
-        return json.dumps(self.store.snapshot(), separators=(",", ":"))
+        """The snapshot as a JSON text frame (runs in a worker thread; orjson: a tenth of
+        the standard library's time with hundreds of agents)."""
+        return orjson.dumps(self.store.snapshot(), option=orjson.OPT_SERIALIZE_NUMPY).decode()
 
     async def broadcast(self) -> None:
         """Build and offer a snapshot every period while someone listens, on a fixed
@@ -190,9 +193,10 @@ def _lifespan(store: SwarmStore, slot: _BridgeSlot, settings: DashboardSettings)
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         own: ZenohBridge | None = None
         if slot.bridge is None:
-            own = ZenohBridge(store, settings.zenoh())
+            own = ZenohBridge(store, settings.zenoh(), 1.0 / settings.snapshot_hz)
             own.start()
             slot.bridge = own
+            app.state.intake = own.intake
         hub = SnapshotHub(store, settings.snapshot_hz)
         app.state.hub = hub
         task = asyncio.create_task(hub.broadcast(), name="snapshot-broadcast")
@@ -253,24 +257,19 @@ def _add_page_routes(app: FastAPI, store: SwarmStore) -> None:
         return HTMLResponse((STATIC / "index.html").read_text(encoding="utf-8"))
 
     @app.get("/healthz")
-    def healthz() -> dict[str, Any]:
-        return {"ok": True, "swarm": store.swarm, "connected": store.connected,
-                "agents": len(store.agent_ids())}
+    def healthz(request: Request) -> dict[str, Any]:
+        out = {"ok": True, "swarm": store.swarm, "connected": store.connected,
+               "agents": len(store.agent_ids())}
+        intake = getattr(request.app.state, "intake", None)
+        if intake is not None:  # the Zenoh bridge's: samples drained, and replaced unread
+            out["intake"] = {"taken": intake.taken, "superseded": intake.superseded}
+        return out
 
-    @app.get("/metrics", response_class=PlainTextResponse)
-    def metrics(request: Request) -> PlainTextResponse:
-        text = store.metrics()
-        hub: SnapshotHub | None = getattr(request.app.state, "hub", None)
-        if hub is not None:
-            text += (
-                "# HELP swarm_dashboard_ws_clients connected WebSocket clients\n"
-                "# TYPE swarm_dashboard_ws_clients gauge\n"
-                f"swarm_dashboard_ws_clients {len(hub.clients)}\n"
-                "# HELP swarm_dashboard_ws_frames_skipped frames not sent to a slow client "
-                "(connected clients)\n"
-                "# TYPE swarm_dashboard_ws_frames_skipped gauge\n"
-                f"swarm_dashboard_ws_frames_skipped {hub.skipped}\n")
-        return PlainTextResponse(text, media_type="text/plain; version=0.0.4")
+    metrics = DashboardMetrics(store, lambda: getattr(app.state, "hub", None))
+
+    @app.get("/metrics")
+    def metrics_page() -> Response:
+        return Response(metrics.text(), media_type=CONTENT_TYPE_LATEST)
 
     @app.get("/favicon.ico", include_in_schema=False)
     def favicon() -> Response:

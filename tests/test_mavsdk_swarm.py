@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import re
 import signal
 import socket
@@ -30,6 +29,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from swarm_helpers import free_port_range
 
 from coordinator.swarm import ROOT, Swarm, mavsdk_agent_args
 from protocol.scenario import resolve_scenario
@@ -50,21 +50,7 @@ def new_id() -> str:
 
 def free_udp_base(n: int = 4) -> int:
     """A port p in 26000..29999 with p..p+n-1 all free for UDP right now."""
-    for _ in range(200):
-        base = 26000 + random.randrange(4000 - n)
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("0.0.0.0", base + k))
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-        return base
-    raise RuntimeError("no free UDP port range")
+    return free_port_range(n, socket.SOCK_DGRAM, host="0.0.0.0", lo=26000, span=4000)
 
 
 def swarm_up(tmp_path: Path, *extra: str, timeout: float = 120.0) -> tuple[dict[str, Any], str]:
@@ -185,6 +171,22 @@ def test_arming_refused_exits_with_the_reason_and_others_fly(tmp_path: Path) -> 
     arrived = {a["id"] for a in report["per_agent"] if a["arrived"]}
     assert {"a1", "a3"} <= arrived, report["per_agent"]
     assert "a2" not in arrived and "a2" in report["lost"]
+    # a0's goal is a2's start: a0 holds a2 as an obstacle there (a2 never planned), while
+    # the truth has a2 on the ground 1 m below. By the coordinator's view a2 is grounded
+    # (its drone on the floor at rest, never flown, its agent gone), and the swarm holds it
+    # at its start, on a0's goal: a0, unless it arrived, is blocked by a grounded drone,
+    # which settles it; the report and the message name a2 with both distances.
+    a2 = next(a for a in report["per_agent"] if a["id"] == "a2")
+    assert a2["grounded"] and a2["lost"], a2
+    a0 = next(a for a in report["per_agent"] if a["id"] == "a0")
+    if not a0["arrived"]:
+        assert (a0["blocked"], a0["blocked_by"], a0["blocker_state"]) == (
+            True, "a2", "grounded"), a0
+        assert a0["blocker_held_goal_distance_m"] == pytest.approx(0.0, abs=1e-6)
+        assert a0["blocker_goal_distance_m"] == pytest.approx(1.0, abs=0.05)
+        assert report["blocked_by"] == {"a0": "a2"}
+        assert re.search(r"a0 blocked by a2 \(grounded, (0\.9[5-9]|1\.0[0-5]) m from its "
+                         r"goal, held 0\.00 m from it\)", report["message"]), report["message"]
     assert report["success"], report["message"]
 
 
