@@ -8,7 +8,8 @@
    agent; never on sleeps), then on each expected agent's telemetry showing it ready (three
    periods in a row, each on time, planning with a plan of every other, none older than
    ``ready_plan_age_s``; at most ``ready_timeout_s``), then publishes :class:`Control`
-   ``start``, again about once a second while flying.
+   ``start``, again about once a second while flying, unless the dashboard said ``stop``,
+   ``hold`` or ``land`` (its buttons, ``swarm control``) until it says ``start``.
    A ``Mission`` for an agent from the dashboard (sender ``dashboard``) is adopted: its
    goal replaces the scenario's in what the coordinator republishes and in the arrival
    check (an arrival at the old goal is forgotten, arrival at the new one is counted).
@@ -133,6 +134,7 @@ class Coordinator:
         self.machine = RunMachine(cfg, scenario, clock, out, self.drops)
         self._truth: Truth | None = None
         self._seq = {"mission": 0, "control": 0, "status": 0}
+        self._start_paused = False  # the dashboard said stop, hold or land: no start repeats
         sw = cfg.swarm
         lv = session.liveliness()
         # Truth (50 Hz) and telemetry (every agent, 5 Hz each) wait in ring buffers held by
@@ -152,6 +154,7 @@ class Coordinator:
             self._truth_sub,
             self._telemetry_sub,
             session.declare_subscriber(keys.all_missions_key(sw), self._on_mission),
+            session.declare_subscriber(keys.control_key(sw), self._on_control),
             lv.declare_subscriber(keys.all_alive_key(sw, keys.Role.AGENT), self._on_agent_alive,
                                   history=True),
             lv.declare_subscriber(keys.all_alive_key(sw, keys.Role.SIM), self._on_sim_alive,
@@ -220,6 +223,18 @@ class Coordinator:
         except ProtocolError:
             return
         self._take(lambda m: self.machine.adopt_goal(aid, m), msg, "mission")
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        """A stop, hold or land from the dashboard (its buttons, ``swarm control``) pauses
+        the repeated ``start``, so the swarm stays as told; its ``start`` resumes it."""
+        msg: Control | None = self._decode(sample, Control)
+        if msg is None or msg.sender not in STEERING_SENDERS or not self._admit(msg, "control"):
+            return
+        paused = msg.command != Command.START
+        if paused != self._start_paused:
+            self.out(f"the dashboard said {msg.command}: start "
+                     f"{'paused' if paused else 'resumed'}")
+        self._start_paused = paused
 
     def _take_telemetry(self, msg: Telemetry, what: str) -> None:
         """Telemetry to the run machine unless its seq is one no agent can have yet
@@ -315,7 +330,7 @@ class Coordinator:
             self._poll()
             self._poll_datagrams()
             step = m.step(now)
-            if step.control:
+            if step.control and not self._start_paused:
                 self._publish_control(now, Command.START)
             if step.ended:
                 break

@@ -1,6 +1,7 @@
 """`swarm control` against a flying `swarm up` swarm (real router with credentials, sim,
-coordinator and four agents as OS processes): `land`, sent with the dashboard's
-credentials, lands every drone (the sim's ground truth), and each agent reports
+coordinator and four agents as OS processes), sent with the dashboard's credentials:
+`stop` holds every drone (the coordinator's repeated start does not undo it), `start`
+flies on, `land` lands every drone (the sim's ground truth) and each agent reports
 ``landed``; credentials of another user are refused before anything is sent."""
 
 from __future__ import annotations
@@ -21,7 +22,10 @@ import pytest
 from coordinator.control import reached, sender_for
 from coordinator.swarm import ROOT
 from protocol.messages import Command
+from protocol.scenario import resolve_scenario
 from protocol.session import CONFIG_ENV, ZenohConfig
+
+SCENARIO = resolve_scenario("paper-4")
 
 
 def free_tcp_port() -> int:
@@ -55,10 +59,19 @@ def test_control_land_lands_a_flying_swarm(tmp_path: Path) -> None:
             if not line or "run started" in line:
                 break
         assert "run started" in lines[-1], "".join(lines)[-3000:]
-        time.sleep(2.0)  # in the air, on the way to the goals
+        t_run = time.monotonic()
+        time.sleep(1.0)  # in the air, on the way to the goals
         env = {CONFIG_ENV: str(logs / "auth" / "client-dashboard.json5")}
-        done = control("land", "--swarm-id", swarm, "--zenoh-connect", f"tcp/127.0.0.1:{port}",
-                       "--wait", "20", env=env)
+        where = ("--swarm-id", swarm, "--zenoh-connect", f"tcp/127.0.0.1:{port}")
+        held = control("stop", *where, "--wait", "10", env=env)
+        assert held.returncode == 0, held.stdout + held.stderr
+        assert held.stdout.count(" hold\n") == 4, held.stdout
+        time.sleep(6.0)  # held (back at the point of the stop): the coordinator's repeated
+        # start does not undo the stop
+        flying = control("start", *where, "--wait", "10", env=env)
+        t_start = time.monotonic()  # the agents reported flying again by now
+        assert flying.returncode == 0 and "not taken" not in flying.stdout, flying.stdout
+        done = control("land", *where, "--wait", "20", env=env)
         assert done.returncode == 0, done.stdout + done.stderr
         assert f"land sent to swarm {swarm} as dashboard" in done.stdout
         for aid in ("a0", "a1", "a2", "a3"):
@@ -71,6 +84,17 @@ def test_control_land_lands_a_flying_swarm(tmp_path: Path) -> None:
     rep = json.loads(report.read_text())
     traj = np.asarray(rep["trajectory_10hz"])  # (t, agent, xyz), the sim's ground truth
     assert traj[:, :, 2].max() > 0.9  # it flew at 1 m before
+    # held: 6 s after the stop no drone had gone on to its goal (paper-4 takes about 8 s
+    # all told); after the start each got closer to it than it ever was while held
+    goals = np.array([a.goal for a in SCENARIO.agents])
+    to_goal = np.linalg.norm(traj - goals, axis=2)  # (t, agent)
+    k_start = round((t_start - t_run) * 10)
+    print("to goal when started again [m]:", np.round(to_goal[k_start], 2))
+    assert to_goal[k_start - 5].min() > 1.0, to_goal[k_start - 5]
+    assert (to_goal[k_start:].min(axis=0) < to_goal[k_start - 30:k_start].min(axis=0) - 0.3).all()
+    coord_log = (logs / "coordinator.log").read_text()
+    assert "the dashboard said stop: start paused" in coord_log
+    assert "the dashboard said start: start resumed" in coord_log
     final = traj[-1]
     assert np.abs(final[:, 2]).max() < 0.15, final  # every drone down on the floor (z = 0)
     assert rep["violations"] == 0
