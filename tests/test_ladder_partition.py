@@ -1,10 +1,13 @@
 """The failsafe ladder on a real swarm: `swarm emulate paper-4` (four PX4-like autopilots),
 a router, and `swarm up --vehicle mavsdk --external` against them. Mid-flight the router is
-killed: every agent is cut off from the ground and its peers while its MAVLink
-link stays up (a frozen router, SIGSTOP, cuts them off as well, but its full TCP buffers
-can stall an agent's zenoh puts long enough to read as a lost vehicle link on a loaded
-host; a killed one cannot). By the emulator's own truth log, every drone hovers from about 1 s after the
-cut and lands (descends to the floor, PX4 disarms it) after the agents' --land-after, 10 s.
+killed: every agent is cut off from the ground and its peers while its MAVLink link stays
+up. By the emulator's own truth log, every drone hovers from about 1 s after the cut and
+lands (descends to the floor, PX4 disarms it) after the agents' --land-after, 10 s.
+
+The agents run at the test's CPU priority (``--agent-nice 0``): niced below everything on a
+loaded host, an agent's loop can stall past its --link-timeout (0.6 s) of MAVSDK telemetry,
+and it then takes its vehicle for lost and stops planning (agent.runtime, "Own vehicle
+lost"), which is a different failsafe from the one tested here.
 """
 
 from __future__ import annotations
