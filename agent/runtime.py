@@ -400,10 +400,11 @@ class AgentRuntime:
 
     def _landed_step(self, now: float, pos: np.ndarray) -> None:
         """Down after landing: the first time, hand the drone to the vehicle's land mode;
-        each period a constant ``landed`` plan where it came down, and telemetry."""
+        each period a constant ``landed`` plan on the floor where it came down (the sim's
+        drone settles there), and telemetry."""
         if self.landed_at is None:
             self.landed_at = now
-            self._land_point = pos.copy()
+            self._land_point = np.array([pos[0], pos[1], self._floor()], dtype=float)
             log.warning("%s: landed at %s m, %.1f s after landing began", self.config.agent_id,
                         np.round(pos, 2).tolist(), now - (self.ladder.landing_since or now))
             self.vehicle.land()

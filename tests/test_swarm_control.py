@@ -96,7 +96,7 @@ def test_control_land_lands_a_flying_swarm(tmp_path: Path) -> None:
     assert "the dashboard said stop: start paused" in coord_log
     assert "the dashboard said start: start resumed" in coord_log
     final = traj[-1]
-    assert np.abs(final[:, 2]).max() < 0.15, final  # every drone down on the floor (z = 0)
+    assert np.abs(final[:, 2]).max() < 0.05, final  # every drone down on the floor (z = 0)
     assert rep["violations"] == 0
 
 
