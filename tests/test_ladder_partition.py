@@ -96,8 +96,8 @@ def test_cut_off_from_the_ground_hover_then_land(tmp_path: Path) -> None:
     v = np.linalg.norm(np.array([r["velocities_m_s"] for r in rows]), axis=2)
     armed = np.array([r["armed"] for r in rows])
     assert v[(t > -0.5) & (t < 0.0)].max() > 0.2  # moving when cut off
-    hover = (t > 2.5) & (t < LAND_AFTER_S - 0.5)
-    print("speed while cut off, 2.5..9.5 s: max", v[hover].max(), "height min",
+    hover = (t > 3.5) & (t < LAND_AFTER_S - 0.5)  # braked by 3.5 s: 1 s of silence, then ~1 m/s
+    print("speed while cut off, 3.5..9.5 s: max", v[hover].max(), "height min",
           p[hover, :, 2].min())
     z = p[hover, :, 2]
     assert v[hover].max() < 0.1 and np.abs(z - z[0]).max() < 0.05  # hovering ...
