@@ -9,7 +9,8 @@ import time
 from types import SimpleNamespace
 from typing import Any
 
-from dashboard.bridge import Intake, SwarmStore, ZenohBridge
+from dashboard.bridge import SwarmStore, ZenohBridge
+from dashboard.intake import Intake
 from protocol import keys
 from protocol.codec import DropCounter, encode
 from protocol.messages import State
