@@ -9,6 +9,8 @@ from __future__ import annotations
 import importlib.util
 from dataclasses import dataclass
 
+from protocol.messages import MAX_RADIUS_M
+
 SOLVERS = ("auto", "daqp", "clarabel")  # PlannerConfig.solver
 
 
@@ -110,6 +112,8 @@ class PlannerConfig:
             "eta": self.eta > 0,
             "r_min": self.r_min > 0,
             "margin": self.margin >= 0,
+            # the radius its plans carry must be one the wire takes (protocol.messages)
+            "r_min + margin": self.r_min + self.margin <= MAX_RADIUS_M,
             "pin_tolerance_m": self.pin_tolerance_m >= 0,
             "v_max": all(v > 0 for v in self.v_max),
             "a_max": all(a > 0 for a in self.a_max),

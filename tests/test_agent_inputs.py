@@ -267,8 +267,12 @@ def test_any_valid_looking_input_leaves_the_agent_planning(goal, lo, size, start
     veh.latest_state = lambda: SimpleNamespace(position=np.array(pos, float),
                                                velocity=np.array(vel, float), stamp=clock())
     clock.t += 0.2
-    rep = rt.step(clock())  # must not raise
-    assert rep is not None and np.isfinite(rep.plan.ctrl_pts_m).all()
+    n = len(tr.plans)
+    rep = rt.step(clock())  # must not raise, and must publish a finite plan
+    assert len(tr.plans) == n + 1 and np.isfinite(tr.plans[-1].ctrl_pts_m).all()
+    if rep is None:  # only once landed (a land command) or with the vehicle lost
+        assert rt.landed_at is not None or rt.vehicle_lost_at is not None
+        assert tr.plans[-1].status in (PlanStatus.LANDED, PlanStatus.LOST)
 
 
 # --------------------------------------------------------------------------- the rogue
