@@ -77,6 +77,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="take the neighbours' plans from the router's batches "
                    "(swarm router --batch-plans) instead of one message per plan: for large "
                    "swarms; plans arrive up to one batch interval later")
+    p.add_argument("--near-plans", action="store_true",
+                   help="take only this agent's personal batches (swarm router --batch-plans "
+                   "S --near-plans): the plans that can constrain it, and the ids of the "
+                   "senders far from it, which it sets aside instead of ageing")
     add_metrics_arguments(p)
     return p
 
@@ -111,7 +115,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                           end_action=args.end_action, link_timeout_s=args.link_timeout,
                           claim_timeout_s=args.claim_timeout, vehicle_zenoh=vz,
                           plan_relay=relay, plan_copies=args.plan_copies,
-                          plan_batches=args.plan_batches,
+                          plan_batches=args.plan_batches, near_plans=args.near_plans,
                           metrics_port=metrics_port, metrics_host=metrics_host)
         return run(cfg)
     except (SwarmError, ValueError) as exc:

@@ -78,6 +78,7 @@ class AgentConfig:
     plan_relay: tuple[str, int] | None = None  # plan datagrams to/from this relay (UDP)
     plan_copies: int = 2  # datagrams per plan
     plan_batches: bool = False  # take the router's plan batches instead of every plan
+    near_plans: bool = False  # take this agent's personal batches only (protocol.batch)
     metrics_port: int | None = None  # serve Prometheus metrics here (None: off; 0: any)
     metrics_host: str = "127.0.0.1"
 
@@ -170,7 +171,8 @@ async def _main(cfg: AgentConfig, session: Any, vehicle_session: Any = None) -> 
                  else DatagramLink(cfg.plan_relay, copies=cfg.plan_copies))
     config = runtime_config(cfg)
     transport = ZenohTransport(session, cfg.swarm, cfg.agent_id, clock, datagrams,
-                               plan_batches=cfg.plan_batches, layout=config.planner)
+                               plan_batches=cfg.plan_batches, layout=config.planner,
+                               near_plans=cfg.near_plans)
     vehicle = make_vehicle(cfg, session if vehicle_session is None else vehicle_session, clock)
     runtime = AgentRuntime(config, vehicle, transport, clock)
     relay: asyncio.Task[None] | None = None

@@ -30,6 +30,10 @@ Latency and loss policy (see docs/architecture.md, "Delay and loss envelope"):
   time spent waiting for the start is no uncertainty. Up to ``lost_growth_cap_s``. If its
   agent dies before it could have flown for ``stale_after_s`` of the run, it is held at its
   start without growth. Its first real plan replaces it.
+- senders the router's personal batches name far (:meth:`NeighbourTable.set_far`) are set
+  aside: neither predicted nor aged (still counted as known), while the notice is fresh; a
+  plan of one that arrives, or a notice without it, takes it back. A notice that is not
+  renewed expires, and then their plans are predicted and age as any other.
 """
 
 from __future__ import annotations
@@ -108,9 +112,10 @@ class _Block:
         self.hold = np.zeros((cap, 3))
         self.has_hold = np.zeros(cap, dtype=bool)
         self.silent = np.zeros(cap, dtype=bool)
+        self.far = np.zeros(cap, dtype=bool)  # set aside: named far by the router
 
     _COLUMNS = ("used", "seq", "t0", "v_max", "status", "ctrl", "lost_at", "hold", "has_hold",
-                "silent")
+                "silent", "far")
 
     def add(self, sender: str) -> int:
         """A new slot for ``sender`` (not lost, nothing held)."""
@@ -130,7 +135,7 @@ class _Block:
                     setattr(self, name, new)
         self.used[i] = True
         self.lost_at[i] = np.nan
-        self.has_hold[i] = self.silent[i] = False
+        self.has_hold[i] = self.silent[i] = self.far[i] = False
         return i
 
     def remove(self, i: int) -> None:
@@ -181,6 +186,9 @@ class NeighbourTable:
         self._run_start: float | None = None
         # liveliness vanished before anything of it arrived: when [s]
         self._gone: dict[str, float] = {}
+        self._far: frozenset[str] = frozenset()  # set aside (set_far) until _far_until [s]
+        self._far_until = -math.inf
+        self.offered = 0  # plans offered (every path), kept or not
 
     def _block(self, degree: int, n_ctrl: int, horizon_s: float) -> _Block | None:
         """The block of this layout; a new one if fewer than MAX_LAYOUTS exist, else None."""
@@ -214,12 +222,29 @@ class NeighbourTable:
     def offer(self, plan: NeighbourPlan) -> bool:
         """Keep ``plan`` if it is newer than what we have; True if kept."""
         with self._lock:
+            self.offered += 1
             return self._offer(plan)
 
     def offer_many(self, plans: list[NeighbourPlan]) -> list[NeighbourPlan]:
         """:meth:`offer` each of ``plans`` in turn (one lock for all); the plans kept."""
         with self._lock:
+            self.offered += len(plans)
             return [plan for plan in plans if self._offer(plan)]
+
+    def set_far(self, senders: list[str], until: float) -> None:
+        """The router says ``senders`` are far from this agent (their plans cannot constrain
+        it before its next notice): set them aside until ``until`` [s]; the senders of the
+        previous notice that are not in this one are taken back."""
+        new = frozenset(senders)
+        with self._lock:
+            for sender in self._far.symmetric_difference(new):
+                where = self._slots.get(sender)
+                if where is not None:
+                    where[0].far[where[1]] = sender in new
+            self._far, self._far_until = new, until
+
+    def _take_back(self, sender: str) -> None:  # with the lock held: a plan of it arrived
+        self._far = self._far - {sender}
 
     def offer_columns(self, senders: list[str], seq: np.ndarray, t0: np.ndarray,
                       ctrl: np.ndarray, v_max: np.ndarray, status: list[str],
@@ -233,6 +258,7 @@ class NeighbourTable:
         n = len(senders)
         seq_in, t0_in, ctrl_in, v_max_in, status_in = seq, t0, ctrl, v_max, status
         with self._lock:
+            self.offered += n
             before = self.accepted
             blk = self._blocks.get((degree, ctrl.shape[1], horizon_s))
             if blk is None or len(set(senders)) != n:
@@ -264,6 +290,9 @@ class NeighbourTable:
                         blk.seq[i_arr], blk.t0[i_arr], blk.v_max[i_arr] = seq, t0, v_max
                         blk.status[i_arr] = status
                         blk.ctrl[i_arr] = ctrl
+                        blk.far[i_arr] = False
+                        if self._far:
+                            self._far = self._far.difference(senders)
                         self.accepted += n_fast
             if slow:
                 for r in sorted(slow):
@@ -288,6 +317,8 @@ class NeighbourTable:
         if blk is None:
             self.dropped_layout += 1
             return False
+        if plan.sender in self._far and plan.seq >= 0:
+            self._take_back(plan.sender)
         lost_at: float | None = None
         hold: np.ndarray | None = None
         silent = False
@@ -300,6 +331,7 @@ class NeighbourTable:
                 silent = bool(cur.silent[i])
             elif cur is blk:  # the usual case: nothing to revive or hold
                 blk.write(i, plan)
+                blk.far[i] = plan.sender in self._far
                 self.accepted += 1
                 return True
         else:
@@ -323,6 +355,7 @@ class NeighbourTable:
         if hold is not None:
             blk.hold[i] = hold
         blk.silent[i] = silent
+        blk.far[i] = plan.sender in self._far
         if gone_at is not None:  # held where this plan put it when it was lost
             self._lose(blk, i, gone_at)
         self.accepted += 1
@@ -426,9 +459,17 @@ class NeighbourTable:
                            reach: Reach | None) -> list[NeighbourSet]:
         used, status, t0_all = blk.used[:n], blk.status[:n], blk.t0[:n]
         held = used & (~np.isnan(blk.lost_at[:n]) | (status == "lost") | (status == "landed"))
+        n_aside = 0
+        if now < self._far_until:  # the router's notice is fresh: its far senders set aside
+            aside = used & blk.far[:n]
+            n_aside = int(np.count_nonzero(aside & ~held))
+            used, held = used & ~aside, held & ~aside
         live = np.flatnonzero(used & ~held)
         out = []
         n_s = len(times)
+        if not len(live) and n_aside:  # only far ones: known, none predicted
+            out.append(NeighbourSet([], np.zeros((0, n_s, 3)), np.zeros(0), np.zeros(0, bool),
+                                    np.zeros(0, bool), np.zeros(0), n_aside, math.inf))
         if len(live):
             t0 = t0_all[live]
             v_max = blk.v_max[live]
@@ -442,7 +483,7 @@ class NeighbourTable:
             if start.any():
                 capped = np.maximum(0.0, np.minimum(over, self.lost_growth_cap_s)) * v_max
                 extra = np.where(start, capped, extra)
-            known, oldest = len(live), float(t0.min())
+            known, oldest = len(live) + n_aside, float(t0.min())
             ctrl = blk.ctrl[live]
             if reach is not None:
                 near = np.flatnonzero(reach.keep(ctrl.min(axis=1), ctrl.max(axis=1), extra))

@@ -150,6 +150,7 @@ class _Sink:
         self.offer = table.offer
         self.offer_many = table.offer_many
         self.offer_columns = table.offer_columns
+        self.set_far = table.set_far
 
     def mark_lost(self, sender: str, now: float) -> None:
         self.table.mark_lost(sender, now)
@@ -190,6 +191,8 @@ class AgentRuntime:
         self.plan_seq = self.telemetry_seq = seq_origin(clock())  # protocol.sequence
         self.periods = 0  # periods run
         self.missed_periods = 0  # periods started late by more than h/2, or skipped
+        self.messages = 0  # samples the transport took (plans, batches, missions) so far
+        self.plans_used = 0  # neighbours predicted for the planner, summed over periods
         self.no_state_periods = 0  # periods without a vehicle state yet
         self.last: StepReport | None = None
         self._started = False
@@ -381,7 +384,7 @@ class AgentRuntime:
     def step(self, now: float) -> StepReport | None:
         """One period at time ``now`` [s]; None while the vehicle has no state yet, or once
         the vehicle is lost (then a ``lost`` plan and telemetry go out instead)."""
-        self.transport.poll()
+        self.messages += self.transport.poll()
         state = self.vehicle.latest_state()
         measured = None if state is None else self._plausible_state(state.position,
                                                                     state.velocity)
@@ -401,6 +404,7 @@ class AgentRuntime:
         t_plan = self._plan_time(now, self._state_stamp if measured is not None else now)
         preds = self.table.prediction_set(t_plan, self.planner.sample_times,
                                           self.planner.reach(t_plan, pos))
+        self.plans_used += len(preds)
         obstacles = self._with_lost(preds, t_plan)
         if measured is None:  # an implausible reading: brake from the last good state
             result = self.planner.brake(pos, vel, t_plan)
@@ -581,7 +585,8 @@ class AgentRuntime:
             missed_periods=self.missed_periods,
             invalid_dropped=self.transport.invalid_dropped() + self.refused.total,
             arrived=bool(arrived), goal_m=goal, blocked_by=blocked_by,
-            deadlocks=self.planner.deadlocks,
+            deadlocks=self.planner.deadlocks, plans_received=self.table.offered,
+            plans_used=self.plans_used, messages=self.messages,
         )
         self.telemetry_seq += 1
         self.transport.publish_telemetry(tel)

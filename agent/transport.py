@@ -41,6 +41,11 @@ class NeighbourSink(Protocol):
         """Plans of one layout arrived together, in columns (a batch; see
         :meth:`agent.neighbours.NeighbourTable.offer_columns`); returns how many were kept."""
 
+    def set_far(self, senders: list[str], until: float) -> None:
+        """The router's personal batch names ``senders`` far from this agent: set them
+        aside until ``until`` [s, shared clock] (see
+        :meth:`agent.neighbours.NeighbourTable.set_far`)."""
+
     def mark_lost(self, sender: str, now: float) -> None:
         """``sender``'s liveliness vanished at ``now`` [s, shared clock]."""
 

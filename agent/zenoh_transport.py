@@ -40,6 +40,12 @@ usual one) goes to the table in columns (:meth:`~agent.neighbours.NeighbourTable
 any other plan by plan. The ones the router rejected come raw and are checked as if they
 had come on their own key (so they are counted here as they would be without batches).
 
+With ``near_plans`` as well (``--near-plans``) it takes its personal batches only
+(``swarm/<s>/plans/near/<id>``: the plans that can constrain this agent, checked by the
+same rules), and hands each batch's far list to the table
+(:meth:`~agent.neighbours.NeighbourTable.set_far`), which sets those senders aside for
+:data:`FAR_NOTICE_S`; a batch that does not come in that time lets them age again.
+
 Every rejected sample is counted in a :class:`~protocol.codec.DropCounter` by reason
 (``invalid``, ``spoofed``, ``stale``, ``future``, ``seq``: a seq no sender can have yet,
 :mod:`protocol.sequence`; ``sender``, ``implausible``). The low-rate callbacks (missions,
@@ -79,6 +85,10 @@ MAX_FUTURE_S = 1.0  # a plan may start at most this far in the receiver's future
 MAX_PAST_S = 30.0  # a plan that started longer ago than this is dropped as stale [s]
 PLAN_BUFFER = 4096  # plan samples zenoh holds between two polls (>> agents x periods)
 MAX_SENDERS = 1024  # ids remembered as planning, or with a start (>> the largest swarm)
+FAR_NOTICE_S = 0.35
+"""How long a personal batch's far list holds after it arrived [s]: with the delivery's
+latency bound (0.15 s) at most the batcher's window (:attr:`protocol.batch.PlanBatcher.window_s`,
+0.5 s with batches every 0.1 s), so the notice never outlives the decision it carries."""
 
 
 class ZenohTransport:
@@ -98,9 +108,11 @@ class ZenohTransport:
         datagrams: DatagramLink | None = None,
         plan_batches: bool = False,
         layout: PlannerConfig | None = None,
+        near_plans: bool = False,
     ) -> None:
         self.layout = layout if layout is not None else PlannerConfig()
-        self.plan_batches = plan_batches
+        self.near_plans = near_plans
+        self.plan_batches = plan_batches or near_plans
         self.session = session
         self.datagrams = datagrams
         self.datagram_plans = 0  # valid plans taken from datagrams
@@ -137,9 +149,9 @@ class ZenohTransport:
         self._tel_key = keys.telemetry_key(sw, me)
         self._tel_pub = declare_stream_publisher(s, self._tel_key)
         self._decl += [self._plan_pub, self._tel_pub]
-        self._plan_sub = s.declare_subscriber(
-            keys.plan_batch_key(sw) if self.plan_batches else keys.all_plans_key(sw),
-            zenoh.handlers.RingChannel(PLAN_BUFFER))
+        plans = (keys.near_batch_key(sw, me) if self.near_plans
+                 else keys.plan_batch_key(sw) if self.plan_batches else keys.all_plans_key(sw))
+        self._plan_sub = s.declare_subscriber(plans, zenoh.handlers.RingChannel(PLAN_BUFFER))
         self._decl.append(self._plan_sub)
         self._mission_sub = s.declare_subscriber(keys.all_missions_key(sw),
                                                  zenoh.handlers.RingChannel(PLAN_BUFFER))
@@ -225,6 +237,9 @@ class ZenohTransport:
         for key, payload in batch.raw:  # what the router could not decode: count it here
             self._on_keyed_plan(key, payload)
         sink, now = self._sink, self.clock()
+        if self.near_plans and sink is not None:
+            sink.set_far([s for s in batch.far if s != self.agent_id], now + FAR_NOTICE_S)
+            self.last_rx = now  # the router is heard, whether or not a plan is in view
         n = len(batch)
         if not n:
             return

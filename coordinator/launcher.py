@@ -65,6 +65,7 @@ def _scenario_spec(scenario: str | None, agents: int | None) -> str:
 # period than 0.05 s, with flights as long (docs/architecture.md, 'Scale')
 BATCH_S = 0.1
 BATCH_FROM_N = 24  # --plan-batches auto (the default): on from this many agents
+AUTO_NEAR = False  # --plan-batches auto: personal batches (near) where batches are on
 
 
 AGENT_STATE_HZ = 10.0  # --agent-state-hz auto with plan batches: states to agents [Hz]
@@ -91,11 +92,12 @@ def agent_state_rate(value: str, batches: bool, external_router: bool) -> float 
 
 
 def batches_wanted(mode: str, n_agents: int, external_router: bool) -> bool:
-    """``--plan-batches``: ``on``, ``off`` or ``auto`` (on from :data:`BATCH_FROM_N` agents,
-    and only with a router the launcher starts itself, which is the one that batches)."""
-    if mode == "on":
+    """``--plan-batches``: ``on`` or ``near`` (personal batches), ``off`` or ``auto`` (on
+    from :data:`BATCH_FROM_N` agents, and only with a router the launcher starts itself,
+    which is the one that batches)."""
+    if mode in ("on", "near"):
         if external_router:
-            raise SwarmError("--plan-batches on needs the router swarm up starts "
+            raise SwarmError(f"--plan-batches {mode} needs the router swarm up starts "
                              "(not --router): that router makes the batches")
         return True
     if mode == "off":
@@ -155,6 +157,8 @@ class _Run:
         _warn_cpus(self.scenario.n, out)
         self.batches = batches_wanted(args.plan_batches, self.scenario.n,
                                       args.router is not None)
+        self.near = self.batches and (args.plan_batches == "near"
+                                      or (args.plan_batches == "auto" and AUTO_NEAR))
         self.state_hz = agent_state_rate(args.agent_state_hz, self.batches,
                                          args.router is not None)
         self.started: list[float] = []  # when the coordinator said the run started (monotonic)
@@ -186,9 +190,11 @@ class _Run:
         downsample = ({keys.state_key(self.args.swarm_id, aid): self.state_hz
                        for aid in self.ids} if self.state_hz is not None else None)
         swarm.start_router(batch_plans_s=BATCH_S if self.batches else None,
-                           downsample=downsample, agent_ids=self.ids, vehicle_state=mav_ids)
+                           downsample=downsample, agent_ids=self.ids, vehicle_state=mav_ids,
+                           near_plans=self.near)
         self.out(f"  router on {swarm.endpoint}"
                  + (f", plans in batches every {BATCH_S:g} s" if self.batches else "")
+                 + (" (personal: the plans near each agent)" if self.near else "")
                  + (f", each drone's state to its agent at {self.state_hz:g} Hz"
                     if self.state_hz else ""), flush=True)
         swarm.open_session()
@@ -229,7 +235,7 @@ class _Run:
             extra = (mavsdk_agent_args(self.scenario, aid, self.args.mavlink_base_port)
                      if aid in mav_ids else [])
             if self.batches:
-                extra = [*extra, "--plan-batches"]
+                extra = [*extra, "--plan-batches", *(["--near-plans"] if self.near else [])]
             extra = [*extra, *self.metrics_args(2 + self.ids.index(aid))]
             swarm.start_agent(aid, self.spec, extra, nice=self.args.agent_nice,
                               batch=self.args.agent_sched == "batch")
@@ -393,10 +399,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="override the scenario's duration [s]")
     p.add_argument("--logs", metavar="DIR", help="folder for the processes' logs")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
-    p.add_argument("--plan-batches", choices=["auto", "on", "off"], default="auto",
+    p.add_argument("--plan-batches", choices=["auto", "on", "near", "off"], default="auto",
                    help=f"on: the router sends the plans on in one batch every {BATCH_S:g} s "
                    "and the agents read those instead of one message per plan (far fewer "
-                   f"messages, plans up to {BATCH_S:g} s older); auto (default): on from "
+                   f"messages, plans up to {BATCH_S:g} s older); near: each agent gets its "
+                   "own batch, with only the plans that can constrain it (its cost stays "
+                   "flat in the swarm's size); auto (default): on from "
                    f"{BATCH_FROM_N} agents with the router swarm up starts, where one "
                    "machine's CPU is the limit (docs/architecture.md, 'Scale': 64 batched "
                    "agents kept real time here, 64 direct missed 4-8 %% of their periods)")

@@ -51,6 +51,10 @@ class AgentStats:
     failsafe_at_s: list[float] = field(default_factory=list)  # when each began [s of flight]
     in_failsafe: bool | None = None  # in the last ground-truth sample (None: none seen yet)
     _carried: tuple[int, int, int] = (0, 0, 0)  # periods, misses, stalls of earlier epochs
+    # plans received, plans used, messages and stamp [ns]: at the flight's first telemetry
+    # (of this epoch) and at the last
+    traffic_first: tuple[int, int, int, int] = (0, 0, 0, 0)
+    traffic_last: tuple[int, int, int, int] = (0, 0, 0, 0)
 
     def add(self, tel: Any) -> None:
         """Account one :class:`protocol.messages.Telemetry`."""
@@ -63,6 +67,8 @@ class AgentStats:
         if self.first_seq is None:  # counts run from here: misses before the start don't count
             self.first_seq, self.first_missed = int(tel.seq), int(tel.missed_periods)
             self.first_deadlocks = int(tel.deadlocks)
+            self.traffic_first = _traffic(tel)
+        self.traffic_last = _traffic(tel)
         periods, missed, deadlocks = self._carried
         self.telemetry_seen += 1
         self.periods = periods + int(tel.seq) - self.first_seq + 1  # one telemetry a period
@@ -79,6 +85,16 @@ class AgentStats:
         self.reported_arrived = bool(tel.arrived)
         if tel.status == "lost":
             self.vehicle_lost = True
+
+    def traffic(self) -> dict[str, Any]:
+        """Plans received and used, and messages, during the flight: totals, per second
+        and per period (None before two telemetry messages)."""
+        (r0, u0, m0, t0), (r1, u1, m1, t1) = self.traffic_first, self.traffic_last
+        span_s, periods = (t1 - t0) / 1e9, self.periods - 1
+        return {"plans_received": r1 - r0, "plans_used": u1 - u0,
+                "plans_received_per_s": (r1 - r0) / span_s if span_s > 0 else None,
+                "messages_per_s": (m1 - m0) / span_s if span_s > 0 else None,
+                "plans_used_per_period": (u1 - u0) / periods if periods > 0 else None}
 
     def note_failsafe(self, failsafe: bool, t: float) -> None:
         """The sim's failsafe flag for this drone in one ground-truth sample of the flight
@@ -101,6 +117,12 @@ class AgentStats:
     @property
     def blocked(self) -> bool:
         return self.alive and self.arrival_time_s is None and bool(self.blocked_by)
+
+
+def _traffic(tel: Any) -> tuple[int, int, int, int]:
+    """What a telemetry message says of the traffic so far (0 for a figure it lacks)."""
+    return tuple(int(getattr(tel, name, 0))  # type: ignore[return-value]
+                 for name in ("plans_received", "plans_used", "messages", "stamp_ns"))
 
 
 @dataclass
@@ -173,6 +195,7 @@ def _agent_row(rec: RunRecord, i: int, aid: str) -> dict[str, Any]:
         "failsafe": aid in rec.failsafe_seen,
         "failsafe_brakes": st.failsafe_brakes,
         "failsafe_at_s": list(st.failsafe_at_s),
+        **st.traffic(),
         **(per_agent_errors(rec.tracking_error_m, rec.estimate_error_m, i)
            if rec.tracking_error_m is not None and rec.estimate_error_m is not None
            else {}),

@@ -171,18 +171,20 @@ class Swarm:
     def start_router(self, timeout: float = 20.0, batch_plans_s: float | None = None,
                      downsample: dict[str, float] | None = None,
                      agent_ids: Sequence[str] = DEFAULT_AGENT_IDS,
-                     vehicle_state: Sequence[str] = ()) -> None:
+                     vehicle_state: Sequence[str] = (), near_plans: bool = False) -> None:
         """Start the router (not for an external one) with fresh credentials for the sim,
         the coordinator, the dashboard, the launcher (observer) and ``agent_ids``, each
         agent allowed only its own keys (and its drone's state if in ``vehicle_state``:
         agents that relay a MAVLink vehicle); ``batch_plans_s``: it also publishes plan
         batches at that interval (agents then need ``--plan-batches``); ``downsample``:
-        key -> Hz it forwards at most per link (``swarm router --downsample``)."""
+        key -> Hz it forwards at most per link (``swarm router --downsample``); ``near_plans``:
+        with batches, each agent's personal batch too (``swarm router --near-plans``)."""
         if self._external_router:
             return
         creds = Credentials.generate(self.swarm_id, agent_ids, vehicle_state)
         self.auth = write_bundle(creds, self.log_dir / "auth", [self.endpoint], [self.endpoint])
         extra = [] if batch_plans_s is None else ["--batch-plans", str(batch_plans_s)]
+        extra += ["--near-plans"] if near_plans and batch_plans_s is not None else []
         for key, hz in (downsample or {}).items():
             extra += ["--downsample", f"{key}={hz:g}"]
         r = self.spawn("router", ["-m", "protocol.router", "--config", str(self.auth.router),

@@ -17,12 +17,13 @@ and sends the valid ones in columns, so that a receiver checks a whole batch wit
 vectorised tests instead of decoding N - 1 msgpack maps (at 64 agents that decoding was a
 third of an agent's period). Payload (msgpack map, version :data:`BATCH_VERSION`)::
 
-    {"v": 3,
+    {"v": 4,
      "sender": [id, ...], "seq": [int, ...], "stamp_ns": [...], "t0_ns": [...],
      "degree": [...], "n_ctrl": [...], "status": ["ok", ...],      # one item per plan
      "horizon_s": f8, "r_safe_m": f8, "v_max_mps": f8,              # float64 LE, one per plan
      "ctrl_pts_m": f8,                           # every plan's control points, x y z rows
-     "raw": [[key, payload], ...]}               # what the router could not decode
+     "raw": [[key, payload], ...],               # what the router could not decode
+     "far": [id, ...]}                           # personal batches: the senders far away
 
 Every value is held to the same rules as the :class:`~protocol.messages.Plan` field it
 carries (:func:`unpack_batch`; a batch that breaks one is dropped whole). ``raw`` carries,
@@ -32,6 +33,19 @@ would; a rejected payload over the codec's 64 KiB limit is passed on cut to its 
 64 KiB + 1 bytes (still refused as oversized, so one junk entry of any size never makes a
 batch too large to take), and at most :data:`MAX_RAW_BYTES` of raw entries go out per
 interval. At most :data:`MAX_BATCH_PLANS` plans and as many raw entries per batch.
+
+**Personal batches** (``swarm router --batch-plans S --near-plans``; agents with
+``--near-plans``): the batcher also keeps every sender's latest plan and, every interval,
+publishes to each agent on its own key ``swarm/<s>/plans/near/<id>`` only the plans that
+can constrain it (:mod:`protocol.nearby`: the senders whose plan's box, grown by the speed
+bound over the plan's age and the window :attr:`PlanBatcher.window_s`, comes within
+:attr:`PlanBatcher.reach_m` of the receiver's grown box): the new ones, and the latest of a
+sender that has just come into view; and in ``far`` every other sender it knows (the raw
+entries go in the swarm-wide batch only, so that junk is not multiplied by N). The
+receiver sets the far senders aside instead of letting their plans age
+(:meth:`agent.neighbours.NeighbourTable.set_far`), for as long as the notice is fresh. An
+agent that has published no plan yet gets every sender's latest plan and no far list. The
+swarm-wide batch goes on as before for the observers.
 """
 
 from __future__ import annotations
@@ -39,6 +53,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -48,6 +63,7 @@ import numpy as np
 import zenoh
 
 from protocol import keys
+from protocol.clock import from_ns
 from protocol.codec import MAX_PAYLOAD_BYTES, decode_from_key, payload_bytes
 from protocol.errors import ProtocolError
 from protocol.messages import (
@@ -62,6 +78,7 @@ from protocol.messages import (
     Plan,
     PlanStatus,
 )
+from protocol.nearby import box_of, grown_boxes, near_matrix
 from protocol.session import declare_stream_publisher, drain
 
 __all__ = ["BATCH_VERSION", "MAX_BATCH_PLANS", "PlanBatch", "PlanBatcher", "pack_batch",
@@ -69,15 +86,16 @@ __all__ = ["BATCH_VERSION", "MAX_BATCH_PLANS", "PlanBatch", "PlanBatcher", "pack
 
 log = logging.getLogger(__name__)
 
-BATCH_VERSION = 3  # 3: a plan's status may be "escape" (schema version 2)
+BATCH_VERSION = 4  # 4: the far senders of a personal batch (3: status "escape")
 MAX_BATCH_PLANS = 1024  # plans (and raw entries) per batch at most (more than any swarm here)
 MAX_BATCH_BYTES = 4 * 1024 * 1024
 MAX_RAW_BYTES = 1024 * 1024  # raw entries' bytes per interval at most: a batch stays small
+NEAR_REACH_M = 1.5  # personal batches: grown boxes closer than this are in view [m]
 PLAN_QUEUE = 16384  # plans zenoh holds between two flushes (the oldest dropped when full)
 
 _LISTS = ("sender", "seq", "stamp_ns", "t0_ns", "degree", "n_ctrl", "status")
 _FLOATS = ("horizon_s", "r_safe_m", "v_max_mps")
-_FRAME = frozenset({"v", *_LISTS, *_FLOATS, "ctrl_pts_m", "raw"})
+_FRAME = frozenset({"v", *_LISTS, *_FLOATS, "ctrl_pts_m", "raw", "far"})
 _STATUSES = frozenset(m.value for m in PlanStatus)
 _F8 = np.dtype("<f8")
 _INT, _STR = {int}, {str}  # exact types (a bool is not an int here, as in the codec)
@@ -101,6 +119,7 @@ class PlanBatch:
     ctrl_pts_m: np.ndarray
     raw: list[tuple[str, bytes]] = field(default_factory=list)
     bad_raw: int = 0  # raw entries that were not [key, payload bytes]: skipped, the rest kept
+    far: list[str] = field(default_factory=list)  # personal batches: the senders far away
 
     def __len__(self) -> int:
         return len(self.sender)
@@ -118,11 +137,13 @@ class PlanBatch:
         return out
 
 
-def pack_batch(plans: Sequence[Plan], raw: Sequence[tuple[str, bytes]] = ()) -> bytes:
-    """One batch of validated ``plans`` and ``raw`` ``(key, payload)`` entries."""
-    if len(plans) > MAX_BATCH_PLANS or len(raw) > MAX_BATCH_PLANS:
-        raise ValueError(f"{len(plans)} plans and {len(raw)} raw entries in one batch "
-                         f"(max {MAX_BATCH_PLANS} each)")
+def pack_batch(plans: Sequence[Plan], raw: Sequence[tuple[str, bytes]] = (),
+               far: Sequence[str] = ()) -> bytes:
+    """One batch of validated ``plans``, ``raw`` ``(key, payload)`` entries and ``far``
+    sender ids (a personal batch's)."""
+    if max(len(plans), len(raw), len(far)) > MAX_BATCH_PLANS:
+        raise ValueError(f"{len(plans)} plans, {len(raw)} raw entries and {len(far)} far ids "
+                         f"in one batch (max {MAX_BATCH_PLANS} each)")
     ctrl = (np.concatenate([p.ctrl_pts_m for p in plans]) if plans
             else np.zeros((0, 3))).astype(_F8, copy=False)
     return msgpack.packb({
@@ -136,6 +157,7 @@ def pack_batch(plans: Sequence[Plan], raw: Sequence[tuple[str, bytes]] = ()) -> 
         "v_max_mps": np.array([p.v_max_mps for p in plans], dtype=_F8).tobytes(),
         "ctrl_pts_m": ctrl.tobytes(),
         "raw": [[k, d] for k, d in raw],
+        "far": list(far),
     }, use_bin_type=True)
 
 
@@ -197,7 +219,7 @@ def unpack_batch(payload: Any) -> PlanBatch:
     within ±MAX_COORD_M);
     ``raw`` entries are ``[str, bytes]`` pairs, to be checked one by one by the receiver
     (an entry that is not such a pair is skipped and counted in ``bad_raw``; the plans and
-    the other entries are kept).
+    the other entries are kept); ``far`` is a list of valid sender ids.
 
     :raises ProtocolError: not a batch of this version, too large, or any rule broken
         (naming the field and the plan's index).
@@ -256,8 +278,11 @@ def unpack_batch(payload: Any) -> PlanBatch:
         raise ProtocolError("plan batch: raw must be a list of [key, payload bytes]")
     good = [(e[0], e[1]) for e in raw
             if type(e) is list and len(e) == 2 and type(e[0]) is str and type(e[1]) is bytes]
+    far = obj["far"]
+    if type(far) is not list or not _valid_ids(far):
+        raise ProtocolError("plan batch: far must be a list of agent ids")
     return PlanBatch(senders, seq, stamp, t0, degree, n_ctrl, status, horizon, r_safe, v_max,
-                     ctrl, good, len(raw) - len(good))
+                     ctrl, good, len(raw) - len(good), far)
 
 
 @dataclass
@@ -267,29 +292,91 @@ class _Pending:
     raw_bytes: int = 0
 
 
+@dataclass
+class _Near:
+    """One swarm's state for personal batches: every sender's latest plan and its box,
+    and the senders each receiver had in view at the last flush."""
+
+    plans: dict[str, Plan] = field(default_factory=dict)
+    boxes: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    in_view: dict[str, set[str]] = field(default_factory=dict)
+
+    def take(self, plan: Plan) -> None:
+        if plan.sender in self.plans or len(self.plans) < MAX_BATCH_PLANS:
+            self.plans[plan.sender] = plan
+            self.boxes[plan.sender] = box_of(plan.ctrl_pts_m)
+
+    def batches(self, fresh: set[str], now: float, window_s: float,
+                reach_m: float) -> list[tuple[str, list[Plan], list[str]]]:
+        """Per receiver (a sender whose latest plan started at most
+        :data:`RECEIVER_TIMEOUT_S` ago): the plans to send it (the new ones in view and the
+        latest of those just come into view) and the senders far from it."""
+        ids = list(self.plans)
+        plans = [self.plans[i] for i in ids]
+        t0 = np.array([from_ns(p.t0_ns) for p in plans])
+        lo, hi = grown_boxes(np.array([self.boxes[i][0] for i in ids]),
+                             np.array([self.boxes[i][1] for i in ids]),
+                             np.array([p.v_max_mps for p in plans]), t0, now, window_s)
+        near = near_matrix(lo, hi, reach_m)
+        out = []
+        for r, rid in enumerate(ids):
+            if now - t0[r] > RECEIVER_TIMEOUT_S:
+                self.in_view.pop(rid, None)
+                continue
+            row = near[r]
+            row[r] = False
+            view = [ids[j] for j in np.flatnonzero(row).tolist()]
+            before = self.in_view.get(rid, set())
+            send = [self.plans[j] for j in view if j in fresh or j not in before]
+            far = [ids[j] for j in np.flatnonzero(~row).tolist() if j != r]
+            self.in_view[rid] = set(view)
+            out.append((rid, send, far))
+        return out
+
+
+RECEIVER_TIMEOUT_S = 5.0  # an agent whose latest plan is older gets no personal batch [s]
+
+
 class PlanBatcher:
     """In the router process: gather ``swarm/*/agent/*/plan`` and publish per swarm every
-    ``interval_s`` the plans that arrived since (newest per key) on ``swarm/<s>/plans``.
+    ``interval_s`` the plans that arrived since (newest per key) on ``swarm/<s>/plans``;
+    with ``near``, also each agent's personal batch on ``swarm/<s>/plans/near/<id>``.
 
     :param session: the router's own session.
     :param interval_s: batch interval [s].
     :param on_error: called with a message for a plan on a key that is not a plan key
         (never raised on zenoh's thread).
+    :param near: also publish personal batches (module docstring).
+    :param reach_m: personal batches: senders whose grown box comes within this of the
+        receiver's are in view [m] (at least the largest radius at which a planner looks at
+        a neighbour: PlannerConfig's guard radius, 1.3 m, scaled by ``theta``).
+    :param window_s: personal batches: how long a decision must hold [s]: the batch
+        interval, one planning period and the delivery's latency bound (default: the
+        interval + 0.3 s).
+    :param clock: the shared wall clock [s] (plans' ``t0_ns`` are on it).
     """
 
     def __init__(self, session: zenoh.Session, interval_s: float = 0.05,
-                 on_error: Callable[[str], None] | None = None) -> None:
+                 on_error: Callable[[str], None] | None = None, near: bool = False,
+                 reach_m: float = NEAR_REACH_M, window_s: float | None = None,
+                 clock: Callable[[], float] = time.time) -> None:
         if not 0.005 <= interval_s <= 1.0:
             raise ValueError(f"batch interval {interval_s!r} s outside 0.005..1")
         self.session = session
         self.interval_s = float(interval_s)
+        self.near = near
+        self.reach_m = float(reach_m)
+        self.window_s = self.interval_s + 0.3 if window_s is None else float(window_s)
+        self.clock = clock
         self._on_error = on_error or (lambda m: log.warning("%s", m))
         self._lock = threading.Lock()
         self._pending: dict[str, _Pending] = {}  # by swarm
-        self._pubs: dict[str, Any] = {}
+        self._near: dict[str, _Near] = {}  # by swarm (personal batches)
+        self._pubs: dict[str, Any] = {}  # by key
         self._stop = threading.Event()
         self.received = 0
         self.batches = 0
+        self.personal = 0  # personal batches sent
         self.raw_dropped = 0  # rejected plans beyond MAX_BATCH_PLANS in one interval
         # A channel, not a callback: zenoh's receive threads route every message of every
         # link; a Python callback on them waits for the GIL (held by this process's batcher
@@ -325,22 +412,48 @@ class PlanBatcher:
                 continue
             pending.plans[key] = plan  # type: ignore[assignment]
 
+    def _put(self, key: str, payload: bytes) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = declare_stream_publisher(self.session, key)
+        pub.put(payload)
+
     def flush(self) -> int:
-        """Publish what arrived since the last flush; returns how many batches went out."""
+        """Publish what arrived since the last flush; returns how many batches went out
+        (personal ones included)."""
         with self._lock:
             self._take()
             pending, self._pending = self._pending, {}
         n = 0
         for swarm, got in pending.items():
-            pub = self._pubs.get(swarm)
-            if pub is None:
-                pub = self._pubs[swarm] = declare_stream_publisher(
-                    self.session, keys.plan_batch_key(swarm))
             plans = list(got.plans.values())
             for i in range(0, max(len(plans), len(got.raw)), MAX_BATCH_PLANS):
-                pub.put(pack_batch(plans[i:i + MAX_BATCH_PLANS], got.raw[i:i + MAX_BATCH_PLANS]))
+                self._put(keys.plan_batch_key(swarm),
+                          pack_batch(plans[i:i + MAX_BATCH_PLANS], got.raw[i:i + MAX_BATCH_PLANS]))
                 n += 1
+        if self.near:
+            n += self._flush_near(pending)
         self.batches += n
+        return n
+
+    def _flush_near(self, pending: dict[str, _Pending]) -> int:
+        """Every receiver's personal batch (sent every interval, even with no plan in it:
+        its far list is what lets the receiver set those senders aside)."""
+        for swarm, got in pending.items():
+            state = self._near.setdefault(swarm, _Near())
+            for plan in got.plans.values():
+                state.take(plan)
+        n, now = 0, self.clock()
+        for swarm, state in self._near.items():
+            new = pending.get(swarm)
+            fresh = {p.sender for p in new.plans.values()} if new is not None else set()
+            for rid, send, far in state.batches(fresh, now, self.window_s, self.reach_m):
+                key = keys.near_batch_key(swarm, rid)
+                for i in range(0, max(len(send), 1), MAX_BATCH_PLANS):
+                    self._put(key, pack_batch(send[i:i + MAX_BATCH_PLANS], (),
+                                              far[:MAX_BATCH_PLANS]))
+                    n += 1
+        self.personal += n
         return n
 
     def _loop(self) -> None:

@@ -12,6 +12,9 @@ key                                              payload        published by
 ``swarm/<s>/control``                            ``Control``    coordinator
 ``swarm/<s>/truth``                              ``Truth``      simulator (ground truth)
 ``swarm/<s>/plans``                              plan batch     router (``--batch-plans``)
+``swarm/<s>/plans/near/<id>``                    plan batch     router (``--near-plans``):
+                                                                the plans that can
+                                                                constrain agent ``<id>``
 ``swarm/<s>/status``                             ``RunStatus``  coordinator
 ``swarm/<s>/report``                             (JSON report)  coordinator
 ``swarm/<s>/claim``                              (none)         nobody: reserved
@@ -51,6 +54,7 @@ __all__ = [
     "control_key",
     "is_valid_id",
     "mission_key",
+    "near_batch_key",
     "parse_key",
     "plan_batch_key",
     "plan_key",
@@ -208,6 +212,12 @@ def plan_batch_key(swarm: str) -> str:
     return f"{swarm_prefix(swarm)}/plans"
 
 
+def near_batch_key(swarm: str, agent_id: str) -> str:
+    """``swarm/<s>/plans/near/<id>``: the router's personal batches for agent ``<id>``: the
+    plans that can constrain it and the ids of the senders far from it (protocol.batch)."""
+    return f"{plan_batch_key(swarm)}/near/{validate_id(agent_id, 'agent id')}"
+
+
 def all_plans_key(swarm: str) -> str:
     """``swarm/<s>/agent/*/plan``: subscribe to every agent's plan."""
     return f"{swarm_prefix(swarm)}/agent/*/{AgentTopic.PLAN}"
@@ -257,7 +267,8 @@ class ParsedKey:
     """A concrete swarm key split into its parts.
 
     :ivar swarm: swarm id.
-    :ivar kind: ``"agent"``, ``"mission"``, ``"alive"``, ``"claims"`` (topic: the nonce) or a swarm-wide topic
+    :ivar kind: ``"agent"``, ``"mission"``, ``"alive"``, ``"claims"`` (topic: the nonce),
+        ``"plans"`` (topic ``"near"`` with the agent id: a personal batch) or a swarm-wide topic
         (``"control"``, ``"truth"``, ``"status"``, ``"report"``, ``"claim"``).
     :ivar agent_id: the agent / node id in the key, or ``None`` for swarm-wide topics.
     :ivar topic: for ``kind == "agent"`` the :class:`AgentTopic`; for ``"alive"`` the role.
@@ -304,6 +315,8 @@ def _parse(text: str) -> ParsedKey:
         return ParsedKey(swarm, kind, validate_id(rest[0], "agent id"), rest[1])
     if kind == "mission" and len(rest) == 1:
         return ParsedKey(swarm, kind, validate_id(rest[0], "agent id"))
+    if kind == "plans" and len(rest) == 2 and rest[0] == "near":
+        return ParsedKey(swarm, kind, validate_id(rest[1], "agent id"), "near")
     if kind == "claims" and len(rest) == 2 and re.fullmatch(r"[0-9a-f]{16}", rest[1]):
         return ParsedKey(swarm, kind, validate_id(rest[0], "agent id"), rest[1])
     if kind == "alive" and len(rest) == 2:

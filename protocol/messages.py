@@ -64,10 +64,11 @@ __all__ = [
     "Truth",
 ]
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """The only wire schema version this code reads and writes. In version 2 Telemetry has
 ``deadlocks`` and a Plan's status may be ``escape``; in version 3 Truth has
-``tracking_error_m`` and ``estimate_error_m``. An older process would drop these as invalid,
+``tracking_error_m`` and ``estimate_error_m``; in version 4 Telemetry has
+``plans_received``, ``plans_used`` and ``messages``. An older process would drop these as invalid,
 so mixed versions are refused by version, not field by field."""
 
 MIN_CTRL_PTS = 4
@@ -462,6 +463,12 @@ class Telemetry(Message):
     :ivar blocked_by: id of the neighbour blocking progress, or ``""``.
     :ivar deadlocks: stalls the planner detected so far (each starts a deadlock escape),
         ``>= 0``.
+    :ivar plans_received: neighbours' plans received so far (every path, kept or not),
+        ``>= 0``.
+    :ivar plans_used: neighbours predicted for the planner so far (those in reach, and
+        fixed obstacles), summed over periods, ``>= 0``.
+    :ivar messages: messages taken from the network so far (plans or plan batches,
+        missions, datagrams), ``>= 0``.
     """
 
     qp_ms: float
@@ -477,6 +484,9 @@ class Telemetry(Message):
     goal_m: np.ndarray
     blocked_by: str
     deadlocks: int = 0
+    plans_received: int = 0
+    plans_used: int = 0
+    messages: int = 0
 
     _FIELDS: ClassVar[dict[str, Coercer]] = {
         "qp_ms": _float,
@@ -492,6 +502,9 @@ class Telemetry(Message):
         "goal_m": _POS3,
         "blocked_by": _id_or_empty,
         "deadlocks": _int,
+        "plans_received": _int,
+        "plans_used": _int,
+        "messages": _int,
     }
 
     def _check(self) -> None:

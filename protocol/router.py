@@ -68,7 +68,8 @@ def parse_downsample(items: Sequence[str]) -> dict[str, float]:
 
 def run(listen: list[str], config_file: str | None = None,
         plan_relay: tuple[str, int] | None = None, batch_plans_s: float | None = None,
-        downsample: dict[str, float] | None = None, insecure: bool = False) -> int:
+        downsample: dict[str, float] | None = None, insecure: bool = False,
+        near_plans: bool = False) -> int:
     """Run a router until SIGINT/SIGTERM.
 
     Must be called from the main thread (it installs signal handlers).
@@ -78,6 +79,8 @@ def run(listen: list[str], config_file: str | None = None,
         (router) and, when ``listen`` is not empty, the listen endpoints.
     :param downsample: key expression -> Hz: forward at most that rate per link
         (:func:`downsampling_config`).
+    :param near_plans: with ``batch_plans_s``, also each agent's personal batch
+        (:class:`~protocol.batch.PlanBatcher` ``near``).
     :param insecure: run without access control (any client may publish anything) when the
         config does not enable it; otherwise that is refused.
     :returns: process exit code: 0 after a clean shutdown.
@@ -124,11 +127,13 @@ def run(listen: list[str], config_file: str | None = None,
         print(f"plan relay on {plan_relay[0]}:{relay.address[1]}", flush=True)
     try:
         with stop_on_signals() as stop, open_session(conf) as session:
-            batcher = None if batch_plans_s is None else PlanBatcher(session, batch_plans_s)
+            batcher = (None if batch_plans_s is None
+                       else PlanBatcher(session, batch_plans_s, near=near_plans))
             try:
                 if batcher is not None:
                     batcher.start()
-                    print(f"plan batches every {batch_plans_s:g} s", flush=True)
+                    print(f"plan batches every {batch_plans_s:g} s"
+                          + (", personal ones too" if near_plans else ""), flush=True)
                 if downsample:
                     print(f"downsampling {len(downsample)} keys (egress)", flush=True)
                 print(f"router listening on {','.join(map(str, shown))}", flush=True)
@@ -205,6 +210,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         ),
     )
     parser.add_argument(
+        "--near-plans",
+        action="store_true",
+        help=(
+            "with --batch-plans, also send each agent its personal batch on "
+            "swarm/<id>/plans/near/<agent>: only the plans that can constrain it, and the "
+            "ids of the senders far from it (agents with --near-plans read that instead)"
+        ),
+    )
+    parser.add_argument(
         "--downsample",
         action="append",
         default=[],
@@ -220,9 +234,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.batch_plans is not None and not 0.005 <= args.batch_plans <= 1.0:
             raise ConfigError(f"--batch-plans: {args.batch_plans} s outside 0.005..1")
+        if args.near_plans and args.batch_plans is None:
+            raise ConfigError("--near-plans needs --batch-plans S")
         return run(parse_endpoints(args.listen, "--listen"), args.config,
                    relay_address(args.plan_relay),
-                   args.batch_plans, parse_downsample(args.downsample), args.insecure)
+                   args.batch_plans, parse_downsample(args.downsample), args.insecure,
+                   args.near_plans)
     except SwarmError as exc:
         print(f"swarm router: error: {exc}", file=sys.stderr, flush=True)
         return 2

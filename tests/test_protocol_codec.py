@@ -153,7 +153,7 @@ def test_every_message_type_is_covered_by_samples() -> None:
 @pytest.mark.parametrize("msg", sample_messages(), ids=lambda m: type(m).__name__)
 def test_wire_has_version_type_and_flat_arrays(msg: Message) -> None:
     raw = wire(msg)
-    assert raw["v"] == SCHEMA_VERSION == 3
+    assert raw["v"] == SCHEMA_VERSION == 4
     assert raw["type"] == type(msg).__name__
     assert set(raw) == {"v", "type", *type(msg).FIELD_NAMES}
     for name in type(msg).ARRAY_FIELDS:
@@ -215,11 +215,11 @@ def test_error_hierarchy() -> None:
 def test_rejects_unsupported_version_with_clear_message() -> None:
     raw = wire(make_plan())
     raw["v"] = 7
-    with pytest.raises(ProtocolError, match=r"unsupported schema version 7 \(only 3\)"):
+    with pytest.raises(ProtocolError, match=r"unsupported schema version 7 \(only 4\)"):
         decode(pack(raw))
 
 
-@pytest.mark.parametrize("version", [0, 1, 2, 4, -1, 3.0, True, "3", None, [3]])
+@pytest.mark.parametrize("version", [0, 1, 2, 3, 5, -1, 4.0, True, "4", None, [4]])
 def test_rejects_any_version_but_the_current_int(version: object) -> None:
     raw = wire(make_plan())
     raw["v"] = version
