@@ -44,7 +44,12 @@ With ``near_plans`` as well (``--near-plans``) it takes its personal batches onl
 (``swarm/<s>/plans/near/<id>``: the plans that can constrain this agent, checked by the
 same rules), and hands each batch's far list to the table
 (:meth:`~agent.neighbours.NeighbourTable.set_far`), which sets those senders aside for
-:data:`FAR_NOTICE_S`; a batch that does not come in that time lets them age again.
+:data:`FAR_NOTICE_S`; a batch that does not come in that time lets them age again. The
+other drones' missions then matter only until every drone whose start it knows is
+accounted for by the router (its plans came, or a batch named it far), and at least
+:data:`MISSION_ROUND_S` after the first mission (every mission is sent again within it):
+the mission subscriber then narrows to this agent's own key, so that nothing it receives
+grows with the swarm.
 
 Every rejected sample is counted in a :class:`~protocol.codec.DropCounter` by reason
 (``invalid``, ``spoofed``, ``stale``, ``future``, ``seq``: a seq no sender can have yet,
@@ -85,6 +90,7 @@ MAX_FUTURE_S = 1.0  # a plan may start at most this far in the receiver's future
 MAX_PAST_S = 30.0  # a plan that started longer ago than this is dropped as stale [s]
 PLAN_BUFFER = 4096  # plan samples zenoh holds between two polls (>> agents x periods)
 MAX_SENDERS = 1024  # ids remembered as planning, or with a start (>> the largest swarm)
+MISSION_ROUND_S = 6.0  # the coordinator sends every mission again within this [s]
 FAR_NOTICE_S = 0.35
 """How long a personal batch's far list holds after it arrived [s]: with the delivery's
 latency bound (0.15 s) at most the batcher's window (:attr:`protocol.batch.PlanBatcher.window_s`,
@@ -137,6 +143,9 @@ class ZenohTransport:
         self.peers: set[str] = set()
         self._planned: set[str] = set()  # neighbours whose real plans arrived
         self._starts: dict[str, np.ndarray] = {}  # other drones' starts, from their missions
+        self._far: set[str] = set()  # the senders the latest personal batch named far
+        self._first_mission: float | None = None  # when the first valid mission came [s]
+        self.missions_narrowed = False  # near_plans: only this agent's mission key
 
     # ------------------------------------------------------------------ Transport
     def start(self, sink: NeighbourSink) -> None:
@@ -174,11 +183,35 @@ class ZenohTransport:
             for sample in drain(sub):
                 handle(sample)
                 n += 1
+        if self.near_plans and not self.missions_narrowed and self._accounted():
+            self._narrow_missions()
         if self.datagrams is not None:
             for data in self.datagrams.drain():
                 self._on_datagram(data)
                 n += 1
         return n
+
+    def _accounted(self) -> bool:
+        """Every other drone whose start is known is accounted for by the router, and the
+        missions have had a round to arrive."""
+        first = self._first_mission
+        return (first is not None and self._mission is not None
+                and self.clock() - first >= MISSION_ROUND_S
+                and all(a in self._planned or a in self._far for a in self._starts))
+
+    def _narrow_missions(self) -> None:
+        """Take this agent's own mission only (near_plans, :meth:`_accounted`)."""
+        narrow = self.session.declare_subscriber(keys.mission_key(self.swarm, self.agent_id),
+                                                 zenoh.handlers.RingChannel(PLAN_BUFFER))
+        wide, self._mission_sub = self._mission_sub, narrow
+        self._decl = [narrow if d is wide else d for d in self._decl]
+        try:
+            wide.undeclare()
+        except zenoh.ZError:
+            pass
+        self.missions_narrowed = True
+        log.info("%s: every drone accounted for by the router: own mission only",
+                 self.agent_id)
 
     def publish_plan(self, plan: Plan) -> None:
         payload = encode(plan)
@@ -238,6 +271,7 @@ class ZenohTransport:
             self._on_keyed_plan(key, payload)
         sink, now = self._sink, self.clock()
         if self.near_plans and sink is not None:
+            self._far = set(batch.far)
             sink.set_far([s for s in batch.far if s != self.agent_id], now + FAR_NOTICE_S)
             self.last_rx = now  # the router is heard, whether or not a plan is in view
         n = len(batch)
@@ -344,6 +378,8 @@ class ZenohTransport:
         if msg is None or not self._from_ground(msg):
             return
         self.last_rx = self.clock()  # a valid mission: the coordinator is heard
+        if self._first_mission is None:
+            self._first_mission = self.last_rx
         target = keys.agent_id_from_key(key, self.swarm)
         if target == self.agent_id:
             self._mission = msg

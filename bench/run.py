@@ -31,6 +31,7 @@ from protocol.files import write_json_atomic
 
 PARTS = ("planner", "sim", "envelope", "swarm", "faults")
 QUICK_INSTANCES = 60
+DENSITY_NS = (8, 16, 32, 64)  # the swarm part's constant-density rows (random:N:1)
 
 #: a part's figures (merged into the JSON) and its report section (None: it could not run
 #: on this machine)
@@ -99,7 +100,7 @@ def _envelope(args: argparse.Namespace) -> Outcome:
 
 
 def _swarm(args: argparse.Namespace) -> Outcome:
-    from bench.swarm import bench_latency, bench_scale, latency_table, scale_table
+    from bench.swarm import bench_latency, bench_scale, density_table, latency_table, scale_table
 
     intro = ("swarm over Zenoh: plan latency (router vs peer to peer), then `swarm up "
              "--agents N` for the largest real-time swarm ...")
@@ -111,11 +112,15 @@ def _swarm(args: argparse.Namespace) -> Outcome:
                         batched=() if args.quick else (48, 64),
                         batched_normal=() if args.quick else (64,),
                         headroom=(() if args.quick else [(64, c) for c in args.headroom]),
+                        density=DENSITY_NS,
+                        density_modes=("near",) if args.quick else ("on", "near"),
                         log_dir=args.swarm_logs)
     sc = _show(scale_table(scale))
     print()
+    dens = _show(density_table(scale))
+    print()
     return ({"swarm": {"latency": latency, "scale": scale}},
-            Part("Swarm over Zenoh", intro, [lat, sc]))
+            Part("Swarm over Zenoh", intro, [lat, sc, dens]))
 
 
 def _faults(args: argparse.Namespace) -> Outcome:
@@ -141,7 +146,8 @@ def _mode(args: argparse.Namespace, ran: list[str]) -> str:
                  "envelope": "a 2 x 2 x 2 grid on paper-8 and random:16:1, 1 seed, no spot "
                  "checks",
                  "swarm": "300 latency messages, swarms of 8 and 16 agents only (no batched, "
-                 "baseline-policy or headroom rows)"}
+                 "baseline-policy or headroom rows), random:N:1 for N = 8, 16, 32, 64 with "
+                 "personal batches"}
     else:
         cores = ", ".join(f"{c:g}" for c in args.headroom) or "no"
         sizes = {"planner": f"{args.instances} QP instances per row, quietest of 3 rounds",
@@ -149,7 +155,8 @@ def _mode(args: argparse.Namespace, ran: list[str]) -> str:
                  "envelope": "3 x 4 x 3 cells on 4 scenarios, 3 seeds each, "
                  f"{len(SPOTS)} swarm up spot checks",
                  "swarm": "1000 latency messages, swarms of 8, 16, 32 and 64 agents, 48 and 64 "
-                 f"batched, 64 under the normal policy, headroom rows with {cores} cores taken"}
+                 f"batched, 64 under the normal policy, headroom rows with {cores} cores taken, "
+                 "random:N:1 for N = 8, 16, 32, 64 with batches and personal batches"}
     done = [f"{p}: {sizes[p]}" for p in ran if p in sizes]
     mode = "quick (a smoke run, not the full bench)" if args.quick else "full"
     return "; ".join([mode, *done])

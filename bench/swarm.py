@@ -7,7 +7,9 @@
   sim's failsafe brakes of live agents' drones, whether that is real time (< 1 % missed and
   no failsafe brake), memory per agent process, success, min distance; and the headroom
   rows: the same flight with CPU thieves (:mod:`bench.cpu_thief`) taking a fixed
-  share of the machine away, as a busy hour on a shared machine does;
+  share of the machine away, as a busy hour on a shared machine does; and the
+  constant-density rows (random:N:SEED, plans batched or personal), with the messages and
+  plans an agent received and its CPU per period (:func:`density_table`);
 - :func:`latency_table`, :func:`scale_table`: both as :class:`bench.tables.Table`;
   :func:`format_tables`: both as fixed-width text.
 """
@@ -24,7 +26,7 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import zenoh
@@ -37,7 +39,8 @@ from protocol.codec import decode_from_key, encode
 from protocol.messages import Plan, PlanStatus
 from protocol.session import ZenohConfig, declare_stream_publisher
 
-__all__ = ["bench_latency", "bench_scale", "format_tables", "latency_table", "scale_table"]
+__all__ = ["bench_latency", "bench_scale", "density_table", "format_tables", "latency_table",
+           "scale_table"]
 
 #: the real-time criterion: fewer missed periods than this [%] (the bench's real time also
 #: wants no failsafe brake)
@@ -126,11 +129,30 @@ def bench_latency(n_msgs: int = 1000, period_s: float = 0.005) -> dict[str, Any]
     return out
 
 
+class _Run(NamedTuple):
+    """One `swarm up` flight of the bench: ``mode`` is its ``--plan-batches``."""
+
+    agents: int
+    mode: str = "off"
+    sched: str = "batch"
+    steal: float = 0.0
+    scenario: str | None = None  # None: antipodal:N (paper-8 for 8)
+
+    @property
+    def name(self) -> str:
+        return (f"{self.agents}" + {"off": "", "on": "-batches", "near": "-near"}[self.mode]
+                + ("-normal" if self.sched == "normal" else "")
+                + (f"-taken-{self.steal:g}" if self.steal else "")
+                + (f"-{self.scenario.replace(':', '_')}" if self.scenario else ""))
+
+
 def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = None,
                 timeout_s: float = 600.0, log_dir: str | Path | None = None,
                 batched: Sequence[int] = (),
                 batched_normal: Sequence[int] = (),
-                headroom: Sequence[tuple[int, float]] = ()) -> list[dict[str, Any]]:
+                headroom: Sequence[tuple[int, float]] = (),
+                density: Sequence[int] = (), density_modes: Sequence[str] = ("near",),
+                density_seed: int = 1) -> list[dict[str, Any]]:
     """`swarm up --agents N` for each N (antipodal:N, paper-8 for 8): missed periods
     during the flight, failsafe brakes, real time (< 1 % missed, no failsafe brake), agent
     RSS, success, min distance,
@@ -138,68 +160,91 @@ def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = 
     (the router batches the plans), and for each N in ``batched_normal`` batched with
     ``--agent-sched normal`` (the baseline of the agents' SCHED_BATCH policy, in the same
     run), and for each ``(N, cores)`` in ``headroom`` N batched while two CPU thieves take
-    ``cores`` of the machine (row key ``cpu_taken_cores``: what they measured taking).
-    ``log_dir``: keep each run's logs and report under ``log_dir/N`` (default:
+    ``cores`` of the machine (row key ``cpu_taken_cores``: what they measured taking);
+    then the constant-density rows: ``random:N:density_seed`` (its box grows as sqrt(N)) for
+    each N in ``density`` and each ``--plan-batches`` mode in ``density_modes``, with what
+    an agent received (:func:`density_table`).
+    ``log_dir``: keep each run's logs and report under ``log_dir/<row>`` (default:
     discarded)."""
-    rows = []
-    runs = [*((n, False, "batch", 0.0) for n in ns),
-            *((n, True, "batch", 0.0) for n in batched),
-            *((n, True, "normal", 0.0) for n in batched_normal),
-            *((n, True, "batch", float(c)) for n, c in headroom)]
-    for n, batch, sched, steal in runs:
-        with tempfile.TemporaryDirectory(prefix=f"bench-scale-{n}-") as tmp_dir:
-            name = f"{n}-batches" if batch else str(n)
-            name += "-normal" if sched == "normal" else ""
-            name += f"-taken-{steal:g}" if steal else ""
-            tmp = Path(log_dir) / name if log_dir is not None else Path(tmp_dir)
-            tmp.mkdir(parents=True, exist_ok=True)
-            path = Path(tmp) / "report.json"
-            argv = [sys.executable, "-m", "coordinator.cli", "up", "--agents", str(n),
-                    "--json", str(path), "--quiet", "--swarm-id", f"bench{n}",
-                    "--logs", str(Path(tmp) / "logs"),
-                    "--plan-batches", "on" if batch else "off", "--agent-sched", sched]
-            if duration_s is not None:
-                argv += ["--duration", str(duration_s)]
-            t0 = time.monotonic()
-            with (steal_cpu(steal) if steal else contextlib.nullcontext()) as taken:
-                try:
-                    proc = subprocess.run(argv, capture_output=True, text=True,
-                                          timeout=timeout_s, cwd=ROOT)
-                    rc: int | None = proc.returncode
-                except subprocess.TimeoutExpired:
-                    rc = None
-            wall = time.monotonic() - t0
-            row: dict[str, Any] = {"agents": n, "plan_batches": batch, "agent_sched": sched,
-                                   "exit_code": rc, "wall_s": wall}
-            if isinstance(taken, Taken):
-                row.update({"cpu_taken_asked": taken.asked_cores,
-                            "cpu_taken_cores": taken.cores, "thief_nice": taken.nice,
-                            "cpu_count": os.cpu_count()})
-            if rc == 2:
-                row["error"] = proc.stderr.strip()[-500:]
-            if path.exists():
-                r = json.loads(path.read_text())
-                missed = r.get("missed_periods_pct")
-                cpu = r.get("launcher", {}).get("cpu_in_flight", {})
-                row.update({
-                    "scenario": r["scenario"], "success": r["success"], "arrived": r["arrived"],
-                    "missed_periods_pct": missed,
-                    "failsafe_brakes": r.get("failsafe_brakes"),
-                    # real time: the agents kept their period and no drone's commands stalled
-                    "real_time_ok": (_within_missed(missed) is True
-                                     and r.get("failsafe_brakes") == 0),
-                    "agent_rss_mb": r.get("launcher", {}).get("agent_rss_mb_mean"),
-                    # what the flight cost: an agent's CPU per period, all processes' cores
-                    "agent_ms_per_period": cpu.get("agent_ms_per_period"),
-                    "cpu_cores": cpu.get("total_cores"),
-                    "min_distance_m": r["min_distance_m"], "violations": r["violations"],
-                    "termination_time_s": r["termination_time_s"],
-                    "qp_ms_p99": r["qp_ms_p99"],
-                })
-            else:
-                row.update({"success": False, "real_time_ok": False})
-            rows.append(row)
-    return rows
+    runs = [*(_Run(n) for n in ns), *(_Run(n, "on") for n in batched),
+            *(_Run(n, "on", "normal") for n in batched_normal),
+            *(_Run(n, "on", steal=float(c)) for n, c in headroom),
+            *(_Run(n, m, scenario=f"random:{n}:{density_seed}")
+              for n in density for m in density_modes)]
+    return [_flight(run, duration_s, timeout_s, log_dir) for run in runs]
+
+
+def _flight(run: _Run, duration_s: float | None, timeout_s: float,
+            log_dir: str | Path | None) -> dict[str, Any]:
+    """Fly ``run`` with `swarm up` and return its row."""
+    n = run.agents
+    with tempfile.TemporaryDirectory(prefix=f"bench-scale-{n}-") as tmp_dir:
+        tmp = Path(log_dir) / run.name if log_dir is not None else Path(tmp_dir)
+        tmp.mkdir(parents=True, exist_ok=True)
+        path = Path(tmp) / "report.json"
+        argv = [sys.executable, "-m", "coordinator.cli", "up",
+                *([run.scenario] if run.scenario else ["--agents", str(n)]),
+                "--json", str(path), "--quiet", "--swarm-id", f"bench{n}",
+                "--logs", str(Path(tmp) / "logs"),
+                "--plan-batches", run.mode, "--agent-sched", run.sched]
+        if duration_s is not None:
+            argv += ["--duration", str(duration_s)]
+        t0 = time.monotonic()
+        with (steal_cpu(run.steal) if run.steal else contextlib.nullcontext()) as taken:
+            try:
+                proc = subprocess.run(argv, capture_output=True, text=True,
+                                      timeout=timeout_s, cwd=ROOT)
+                rc: int | None = proc.returncode
+            except subprocess.TimeoutExpired:
+                rc = None
+        row: dict[str, Any] = {"agents": n, "plan_batches": run.mode != "off",
+                               "plan_mode": run.mode, "agent_sched": run.sched,
+                               "exit_code": rc, "wall_s": time.monotonic() - t0}
+        if run.scenario:
+            row["density"] = True
+        if isinstance(taken, Taken):
+            row.update({"cpu_taken_asked": taken.asked_cores,
+                        "cpu_taken_cores": taken.cores, "thief_nice": taken.nice,
+                        "cpu_count": os.cpu_count()})
+        if rc == 2:
+            row["error"] = proc.stderr.strip()[-500:]
+        if path.exists():
+            row.update(_report_row(json.loads(path.read_text())))
+        else:
+            row.update({"success": False, "real_time_ok": False})
+        return row
+
+
+def _mean(values: list[Any]) -> float | None:
+    got = [float(v) for v in values if v is not None]
+    return sum(got) / len(got) if got else None
+
+
+def _report_row(r: dict[str, Any]) -> dict[str, Any]:
+    """A row's figures from its run report."""
+    missed = r.get("missed_periods_pct")
+    cpu = r.get("launcher", {}).get("cpu_in_flight", {})
+    per = r.get("per_agent", [])
+    return {
+        "scenario": r["scenario"], "success": r["success"], "arrived": r["arrived"],
+        "missed_periods_pct": missed,
+        "failsafe_brakes": r.get("failsafe_brakes"),
+        # real time: the agents kept their period and no drone's commands stalled
+        "real_time_ok": (_within_missed(missed) is True and r.get("failsafe_brakes") == 0),
+        "agent_rss_mb": r.get("launcher", {}).get("agent_rss_mb_mean"),
+        # what the flight cost: an agent's CPU per period, all processes' cores
+        "agent_ms_per_period": cpu.get("agent_ms_per_period"),
+        "cpu_cores": cpu.get("total_cores"),
+        "min_distance_m": r["min_distance_m"], "violations": r["violations"],
+        "termination_time_s": r["termination_time_s"],
+        "qp_ms_p99": r["qp_ms_p99"],
+        # what an agent received (the agents' mean): messages and plans a second, the
+        # neighbours it predicted for its planner a period, and how often it braked
+        "messages_per_s": _mean([a.get("messages_per_s") for a in per]),
+        "plans_received_per_s": _mean([a.get("plans_received_per_s") for a in per]),
+        "plans_used_per_period": _mean([a.get("plans_used_per_period") for a in per]),
+        "brakes": sum(int(a.get("brakes", 0)) for a in per),
+    }
 
 
 def _fmt(v: Any, spec: str) -> str:
@@ -262,7 +307,9 @@ def _largest(scale: list[dict[str, Any]]) -> list[str]:
 
 
 def scale_table(scale: list[dict[str, Any]]) -> Table:
-    """:func:`bench_scale`'s rows, then the largest swarms and the headroom verdicts."""
+    """:func:`bench_scale`'s rows (but the constant-density ones: :func:`density_table`),
+    then the largest swarms and the headroom verdicts."""
+    scale = [r for r in scale if not r.get("density")]
     head = ("N", "plans", "sched", "taken", "scenario", "success", "arrived", "missed %",
             "failsafe", "real time", "RSS MB/agent", "CPU ms/period", "cores", "min dist m",
             "T s")
@@ -279,6 +326,49 @@ def scale_table(scale: list[dict[str, Any]]) -> Table:
                  "no failsafe brake: every drone's commands kept coming); taken: cores that "
                  "CPU thieves took during the flight",
                  notes=(*_largest(scale), *(_headroom_line(r) for r in scale if _is_headroom(r))))
+
+
+FLAT_PCT = 25.0  # constant density: an agent's cost "flat in N" within this [%]
+
+
+def _spread(rows: list[dict[str, Any]], key: str) -> str:
+    """The largest over the smallest swarm's ``key`` of ``rows``, and whether that stays
+    within :data:`FLAT_PCT` (either way)."""
+    ends = [r.get(key) for r in (rows[0], rows[-1])]
+    if None in ends or not ends[0]:
+        return f"{key}: -"
+    ratio = ends[1] / ends[0]
+    flat = abs(ratio - 1.0) * 100.0 <= FLAT_PCT
+    return (f"{key}: {ends[0]:.2f} at {rows[0]['agents']} agents, {ends[1]:.2f} at "
+            f"{rows[-1]['agents']} ({ratio:.2f}x; within {FLAT_PCT:g} %: "
+            f"{'yes' if flat else 'no'})")
+
+
+def density_table(scale: list[dict[str, Any]]) -> Table:
+    """The constant-density rows of :func:`bench_scale` (random:N:SEED, whose box grows as
+    sqrt(N)): what one agent received (the agents' mean) against (N - 1) x 5 plans a second
+    without any filter, and its CPU; then, per mode, the largest swarm's figures over the
+    smallest's."""
+    rows = [r for r in scale if r.get("density")]
+    head = ("N", "plans", "scenario", "success", "arrived", "violations", "brakes", "missed %",
+            "messages/s", "plans/s", "of (N-1)x5", "used/period", "CPU ms/period")
+    body = [(str(r["agents"]), r.get("plan_mode", "-"), r.get("scenario", "-"),
+             _fmt(r.get("success"), ""), _fmt(r.get("arrived"), "d"),
+             _fmt(r.get("violations"), "d"), _fmt(r.get("brakes"), "d"),
+             _fmt(r.get("missed_periods_pct"), ".2f"), _fmt(r.get("messages_per_s"), ".1f"),
+             _fmt(r.get("plans_received_per_s"), ".1f"), str(5 * (r["agents"] - 1)),
+             _fmt(r.get("plans_used_per_period"), ".1f"),
+             _fmt(r.get("agent_ms_per_period"), ".2f")) for r in rows]
+    notes = []
+    for mode in dict.fromkeys(r.get("plan_mode") for r in rows):
+        mine = sorted((r for r in rows if r.get("plan_mode") == mode), key=lambda r: r["agents"])
+        if len(mine) > 1:
+            notes += [f"plans {mode}: " + _spread(mine, k)
+                      for k in ("messages_per_s", "agent_ms_per_period", "plans_received_per_s")]
+    return Table(head, body, align="rll",
+                 title="swarm up at constant density: what one agent receives (messages and "
+                 "plans a second, neighbours predicted a period) and its CPU a period",
+                 notes=tuple(notes))
 
 
 def format_tables(latency: dict[str, Any] | None = None,

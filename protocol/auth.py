@@ -20,7 +20,8 @@ user                        may publish (put/delete) and hold liveliness tokens 
                             clients and knows the first one by its zenoh id
 ==========================  ===========================================================
 
-Every user may subscribe to and query the swarm's keys (``swarm/<s>/**``); anything else is
+Every user may subscribe to and query the swarm's keys (``swarm/<s>/**``), but an agent
+receives no other agent's personal plan batch (``plans/near/<other>``); anything else is
 denied. A client without valid credentials cannot open a session at all. A denied put is
 dropped at the router without an error to its sender. The router's own session (the plan
 batches of ``swarm router --batch-plans``) is not a client and needs no rule.
@@ -248,7 +249,27 @@ def access_control(creds: Credentials, edge: bool = False) -> dict[str, Any]:
         _grant(acl, agent_user(aid), [agent_user(aid)],
                [f"{p}/agent/{aid}/{t}" for t in topics],
                [f"{p}/alive/agent/{aid}", f"{p}/claims/{aid}/*"])
+        _deny_others_near(acl, creds, aid)
     return _admit_members(acl)
+
+
+def _deny_others_near(acl: dict[str, Any], creds: Credentials, aid: str) -> None:
+    """Agent ``aid`` receives no other agent's personal plan batch
+    (``plans/near/<other>``, :mod:`protocol.batch`): a deny rule, which wins over the
+    members' read rules (nobody but the router's batcher publishes there: no rule grants
+    it)."""
+    others = [keys.near_batch_key(creds.swarm, o) for o in creds.agents if o != aid]
+    if not others:
+        return
+    user = agent_user(aid)
+    rule = {**_rule(f"{user}-others-near", ["put", "delete"], "egress", others),
+            "permission": "deny"}
+    acl["rules"].append(rule)
+    policy = next((q for q in acl["policies"] if q["id"] == user), None)
+    if policy is None:
+        acl["policies"].append({"id": user, "rules": [rule["id"]], "subjects": [user]})
+    else:
+        policy["rules"].append(rule["id"])
 
 
 def vehicle_access_control(creds: Credentials) -> dict[str, Any]:
