@@ -43,8 +43,9 @@ had come on their own key (so they are counted here as they would be without bat
 With ``near_plans`` as well (``--near-plans``) it takes its personal batches only
 (``swarm/<s>/plans/near/<id>``: the plans that can constrain this agent, checked by the
 same rules), and hands each batch's far list to the table
-(:meth:`~agent.neighbours.NeighbourTable.set_far`), which sets those senders aside for
-:data:`FAR_NOTICE_S`; a batch that does not come in that time lets them age again. The
+(:meth:`~agent.neighbours.NeighbourTable.set_far`), which sets those senders aside until
+the batch's ``far_until_ns`` (at most :data:`MAX_FAR_NOTICE_S` ahead); a batch that does not
+come in that time lets them age again. The
 other drones' missions then matter only until every drone whose start it knows is
 accounted for by the router (its plans came, or a batch named it far), and at least
 :data:`MISSION_ROUND_S` after the first mission (every mission is sent again within it):
@@ -91,10 +92,7 @@ MAX_PAST_S = 30.0  # a plan that started longer ago than this is dropped as stal
 PLAN_BUFFER = 4096  # plan samples zenoh holds between two polls (>> agents x periods)
 MAX_SENDERS = 1024  # ids remembered as planning, or with a start (>> the largest swarm)
 MISSION_ROUND_S = 6.0  # the coordinator sends every mission again within this [s]
-FAR_NOTICE_S = 0.35
-"""How long a personal batch's far list holds after it arrived [s]: with the delivery's
-latency bound (0.15 s) at most the batcher's window (:attr:`protocol.batch.PlanBatcher.window_s`,
-0.5 s with batches every 0.1 s), so the notice never outlives the decision it carries."""
+MAX_FAR_NOTICE_S = 1.0  # a personal batch's far list is relied on at most this long [s]
 
 
 class ZenohTransport:
@@ -272,7 +270,8 @@ class ZenohTransport:
         sink, now = self._sink, self.clock()
         if self.near_plans and sink is not None:
             self._far = set(batch.far)
-            sink.set_far([s for s in batch.far if s != self.agent_id], now + FAR_NOTICE_S)
+            until = min(from_ns(batch.far_until_ns), now + MAX_FAR_NOTICE_S)
+            sink.set_far([s for s in batch.far if s != self.agent_id], until)
             self.last_rx = now  # the router is heard, whether or not a plan is in view
         n = len(batch)
         if not n:

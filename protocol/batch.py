@@ -23,7 +23,8 @@ third of an agent's period). Payload (msgpack map, version :data:`BATCH_VERSION`
      "horizon_s": f8, "r_safe_m": f8, "v_max_mps": f8,              # float64 LE, one per plan
      "ctrl_pts_m": f8,                           # every plan's control points, x y z rows
      "raw": [[key, payload], ...],               # what the router could not decode
-     "far": [id, ...]}                           # personal batches: the senders far away
+     "far": [id, ...],                           # personal batches: the senders far away
+     "far_until_ns": int}                        # and until when that may be relied on
 
 Every value is held to the same rules as the :class:`~protocol.messages.Plan` field it
 carries (:func:`unpack_batch`; a batch that breaks one is dropped whole). ``raw`` carries,
@@ -43,7 +44,9 @@ bound over the plan's age and the window :attr:`PlanBatcher.window_s`, comes wit
 sender that has just come into view; and in ``far`` every other sender it knows (the raw
 entries go in the swarm-wide batch only, so that junk is not multiplied by N). The
 receiver sets the far senders aside instead of letting their plans age
-(:meth:`agent.neighbours.NeighbourTable.set_far`), for as long as the notice is fresh. An
+(:meth:`agent.neighbours.NeighbourTable.set_far`) until ``far_until_ns`` (the decision's
+instant plus :attr:`PlanBatcher.notice_s`, on the shared clock: a batch delivered or read
+late has less of it left, none once it is too late). An
 agent that has published no plan yet gets every sender's latest plan and no far list. The
 swarm-wide batch goes on as before for the observers.
 """
@@ -63,7 +66,7 @@ import numpy as np
 import zenoh
 
 from protocol import keys
-from protocol.clock import from_ns
+from protocol.clock import from_ns, to_ns
 from protocol.codec import MAX_PAYLOAD_BYTES, decode_from_key, payload_bytes
 from protocol.errors import ProtocolError
 from protocol.messages import (
@@ -95,7 +98,7 @@ PLAN_QUEUE = 16384  # plans zenoh holds between two flushes (the oldest dropped 
 
 _LISTS = ("sender", "seq", "stamp_ns", "t0_ns", "degree", "n_ctrl", "status")
 _FLOATS = ("horizon_s", "r_safe_m", "v_max_mps")
-_FRAME = frozenset({"v", *_LISTS, *_FLOATS, "ctrl_pts_m", "raw", "far"})
+_FRAME = frozenset({"v", *_LISTS, *_FLOATS, "ctrl_pts_m", "raw", "far", "far_until_ns"})
 _STATUSES = frozenset(m.value for m in PlanStatus)
 _F8 = np.dtype("<f8")
 _INT, _STR = {int}, {str}  # exact types (a bool is not an int here, as in the codec)
@@ -120,6 +123,7 @@ class PlanBatch:
     raw: list[tuple[str, bytes]] = field(default_factory=list)
     bad_raw: int = 0  # raw entries that were not [key, payload bytes]: skipped, the rest kept
     far: list[str] = field(default_factory=list)  # personal batches: the senders far away
+    far_until_ns: int = 0  # until when the far list may be relied on [ns, shared clock]
 
     def __len__(self) -> int:
         return len(self.sender)
@@ -138,9 +142,9 @@ class PlanBatch:
 
 
 def pack_batch(plans: Sequence[Plan], raw: Sequence[tuple[str, bytes]] = (),
-               far: Sequence[str] = ()) -> bytes:
+               far: Sequence[str] = (), far_until_ns: int = 0) -> bytes:
     """One batch of validated ``plans``, ``raw`` ``(key, payload)`` entries and ``far``
-    sender ids (a personal batch's)."""
+    sender ids, to be relied on until ``far_until_ns`` (a personal batch's)."""
     if max(len(plans), len(raw), len(far)) > MAX_BATCH_PLANS:
         raise ValueError(f"{len(plans)} plans, {len(raw)} raw entries and {len(far)} far ids "
                          f"in one batch (max {MAX_BATCH_PLANS} each)")
@@ -157,7 +161,7 @@ def pack_batch(plans: Sequence[Plan], raw: Sequence[tuple[str, bytes]] = (),
         "v_max_mps": np.array([p.v_max_mps for p in plans], dtype=_F8).tobytes(),
         "ctrl_pts_m": ctrl.tobytes(),
         "raw": [[k, d] for k, d in raw],
-        "far": list(far),
+        "far": list(far), "far_until_ns": int(far_until_ns),
     }, use_bin_type=True)
 
 
@@ -219,7 +223,8 @@ def unpack_batch(payload: Any) -> PlanBatch:
     within ±MAX_COORD_M);
     ``raw`` entries are ``[str, bytes]`` pairs, to be checked one by one by the receiver
     (an entry that is not such a pair is skipped and counted in ``bad_raw``; the plans and
-    the other entries are kept); ``far`` is a list of valid sender ids.
+    the other entries are kept); ``far`` is a list of valid sender ids, ``far_until_ns`` an
+    int in [0, 2**63).
 
     :raises ProtocolError: not a batch of this version, too large, or any rule broken
         (naming the field and the plan's index).
@@ -278,11 +283,14 @@ def unpack_batch(payload: Any) -> PlanBatch:
         raise ProtocolError("plan batch: raw must be a list of [key, payload bytes]")
     good = [(e[0], e[1]) for e in raw
             if type(e) is list and len(e) == 2 and type(e[0]) is str and type(e[1]) is bytes]
-    far = obj["far"]
+    far, until = obj["far"], obj["far_until_ns"]
     if type(far) is not list or not _valid_ids(far):
         raise ProtocolError("plan batch: far must be a list of agent ids")
+    if type(until) is not int or not 0 <= until < _MAX_U63:
+        raise ProtocolError(f"plan batch: far_until_ns = {until!r}: must be an int in "
+                            "[0, 2**63)")
     return PlanBatch(senders, seq, stamp, t0, degree, n_ctrl, status, horizon, r_safe, v_max,
-                     ctrl, good, len(raw) - len(good), far)
+                     ctrl, good, len(raw) - len(good), far, until)
 
 
 @dataclass
@@ -350,15 +358,19 @@ class PlanBatcher:
     :param reach_m: personal batches: senders whose grown box comes within this of the
         receiver's are in view [m] (at least the largest radius at which a planner looks at
         a neighbour: PlannerConfig's guard radius, 1.3 m, scaled by ``theta``).
-    :param window_s: personal batches: how long a decision must hold [s]: the batch
-        interval, one planning period and the delivery's latency bound (default: the
-        interval + 0.3 s).
+    :param notice_s: personal batches: how long after the decision a receiver may rely on
+        its far list [s] (``far_until_ns``; default: the interval + 0.25 s, the next
+        batch's due time and its jitter).
+    :param window_s: personal batches: how long a decision must hold [s]: the notice, one
+        planning period that plans with it and the 0.15 s the drone needs to be on a newer
+        plan (default: the notice + 0.35 s).
     :param clock: the shared wall clock [s] (plans' ``t0_ns`` are on it).
     """
 
     def __init__(self, session: zenoh.Session, interval_s: float = 0.05,
                  on_error: Callable[[str], None] | None = None, near: bool = False,
-                 reach_m: float = NEAR_REACH_M, window_s: float | None = None,
+                 reach_m: float = NEAR_REACH_M, notice_s: float | None = None,
+                 window_s: float | None = None,
                  clock: Callable[[], float] = time.time) -> None:
         if not 0.005 <= interval_s <= 1.0:
             raise ValueError(f"batch interval {interval_s!r} s outside 0.005..1")
@@ -366,7 +378,11 @@ class PlanBatcher:
         self.interval_s = float(interval_s)
         self.near = near
         self.reach_m = float(reach_m)
-        self.window_s = self.interval_s + 0.3 if window_s is None else float(window_s)
+        self.notice_s = self.interval_s + 0.25 if notice_s is None else float(notice_s)
+        self.window_s = self.notice_s + 0.35 if window_s is None else float(window_s)
+        if not self.window_s > self.notice_s > 0:
+            raise ValueError(f"window {self.window_s!r} s must exceed the notice "
+                             f"{self.notice_s!r} s > 0")
         self.clock = clock
         self._on_error = on_error or (lambda m: log.warning("%s", m))
         self._lock = threading.Lock()
@@ -444,6 +460,7 @@ class PlanBatcher:
             for plan in got.plans.values():
                 state.take(plan)
         n, now = 0, self.clock()
+        until = to_ns(now + self.notice_s)
         for swarm, state in self._near.items():
             new = pending.get(swarm)
             fresh = {p.sender for p in new.plans.values()} if new is not None else set()
@@ -451,7 +468,7 @@ class PlanBatcher:
                 key = keys.near_batch_key(swarm, rid)
                 for i in range(0, max(len(send), 1), MAX_BATCH_PLANS):
                     self._put(key, pack_batch(send[i:i + MAX_BATCH_PLANS], (),
-                                              far[:MAX_BATCH_PLANS]))
+                                              far[:MAX_BATCH_PLANS], until))
                     n += 1
         self.personal += n
         return n

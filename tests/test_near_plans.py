@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from agent.bspline import SplineBasis
 from agent.neighbours import NeighbourPlan, NeighbourTable
-from agent.zenoh_transport import FAR_NOTICE_S, ZenohTransport
+from agent.zenoh_transport import ZenohTransport
 from protocol import keys
 from protocol.batch import _Near, pack_batch, unpack_batch
 from protocol.clock import to_ns
@@ -26,7 +26,8 @@ from protocol.scenario import random_scenario
 from protocol.session import declare_stream_publisher, open_session
 
 V = 1.7320508075688772  # the planner's default speed bound (norm) [m/s]
-WINDOW = 0.5
+WINDOW = 0.7  # the batcher's default window with batches every 0.1 s [s]
+NOTICE = 0.35  # and its notice [s]
 REACH = 1.5
 BASIS = SplineBasis(3, 6, 3.0)
 
@@ -106,7 +107,7 @@ def test_far_pairs_are_left_out_at_constant_density() -> None:
     near = near_matrix(lo, hi, REACH)
     np.fill_diagonal(near, False)
     in_view = near.sum(axis=1)
-    assert in_view.mean() < 0.35 * 63, in_view.mean()
+    assert in_view.mean() < 0.45 * 63, in_view.mean()
     dist = np.linalg.norm(starts[:, None] - starts[None], axis=2)
     assert dist[near].max() < REACH + 2 * V * WINDOW * np.sqrt(3)
     assert (dist[~near & ~np.eye(64, dtype=bool)] >= REACH).all()
@@ -148,6 +149,7 @@ def test_a_personal_batch_carries_its_far_list_through_the_checks() -> None:
     batch = unpack_batch(pack_batch([plan], (), ["b", "c-1"]))
     assert batch.far == ["b", "c-1"] and batch.plans()[0].sender == "a"
     assert unpack_batch(pack_batch([plan])).far == []
+    assert unpack_batch(pack_batch([], (), ["b"], 2**63 - 1)).far_until_ns == 2**63 - 1
     for bad in (["b/*"], [""], [3], "b"):
         frame = pack_batch([plan], (), ["b"]).replace(b"\xa3far\x91\xa1b",
                                                         b"\xa3far" + _packed(bad))
@@ -172,12 +174,12 @@ def test_the_table_sets_far_senders_aside_and_takes_them_back() -> None:
     later = t + 5.0  # both plans 5 s old: a plan this old is very uncertain
     grown = table.prediction_set(later, np.zeros(1))
     assert grown.ids == ["a", "b"] and (grown.extra > 1.0).all()
-    table.set_far(["b"], later + FAR_NOTICE_S)
+    table.set_far(["b"], later + NOTICE)
     aside = table.prediction_set(later, np.zeros(1))
     assert aside.ids == ["a"] and aside.known == 2  # b is known, neither predicted nor aged
     assert aside.oldest_t0 == t
     # the notice expires: b ages again, as without personal batches
-    back = table.prediction_set(later + FAR_NOTICE_S + 0.01, np.zeros(1))
+    back = table.prediction_set(later + NOTICE + 0.01, np.zeros(1))
     assert back.ids == ["a", "b"]
     # a notice without b takes it back at once
     table.set_far(["b"], later + 1.0)
@@ -247,3 +249,49 @@ def test_agents_take_their_own_personal_batch_only_through_the_router() -> None:
         assert got_a2, "a2 got no personal batch of its own"
         assert sorted(unpack_batch(got_a2[-1]).far) == ["a0", "a1"]
         assert spy.try_recv() is None  # a1's batches never reached a2
+
+
+def test_launcher_flies_personal_batches_only_with_its_own_router() -> None:
+    from coordinator.launcher import batches_wanted
+    from protocol.errors import SwarmError
+
+    assert batches_wanted("near", 8, external_router=False)
+    with pytest.raises(SwarmError, match="--plan-batches near"):
+        batches_wanted("near", 64, external_router=True)
+
+
+def test_the_density_table_judges_flatness_by_the_smallest_and_largest_swarm() -> None:
+    from bench.swarm import density_table
+
+    rows = [{"agents": n, "density": True, "plan_mode": "near", "scenario": f"random:{n}:1",
+             "messages_per_s": m, "agent_ms_per_period": c, "plans_received_per_s": p}
+            for n, m, c, p in ((8, 10.0, 3.0, 35.0), (16, 10.5, 3.1, 60.0),
+                               (64, 12.4, 3.8, 150.0))]
+    notes = "\n".join(density_table(rows).notes)
+    assert "messages_per_s: 10.00 at 8 agents, 12.40 at 64 (1.24x; within 25 %: yes)" in notes
+    assert "agent_ms_per_period: 3.00 at 8 agents, 3.80 at 64 (1.27x; within 25 %: no)" in notes
+    assert "plans_received_per_s" in notes and density_table(rows).rows[2][10] == "315"
+
+
+def test_a_personal_batch_read_late_sets_nothing_aside_for_longer_than_its_decision() -> None:
+    """The far list holds until the batch's own far_until_ns (the decision's instant plus
+    the notice), however late the agent reads it."""
+    from types import SimpleNamespace
+
+    now = [1000.0]
+    tr = ZenohTransport(None, "s", "me", clock=lambda: now[0], near_plans=True)  # type: ignore[arg-type]
+    table = NeighbourTable("me")
+    tr._sink = table
+    for sender in ("a", "b"):
+        table.offer(_np(sender, 1, 5.0, now[0]))
+    fresh = pack_batch([], (), ["a", "b"], to_ns(now[0] + NOTICE))
+    tr._on_batch(SimpleNamespace(payload=fresh))
+    assert table.prediction_set(now[0] + 0.3, np.zeros(1)).ids == []
+    assert table.prediction_set(now[0] + 0.36, np.zeros(1)).ids == ["a", "b"]
+    now[0] += 1.0  # read a second late: already expired
+    tr._on_batch(SimpleNamespace(payload=fresh))
+    assert table.prediction_set(now[0], np.zeros(1)).ids == ["a", "b"]
+    # a notice far in the future is relied on for MAX_FAR_NOTICE_S at most
+    tr._on_batch(SimpleNamespace(payload=pack_batch([], (), ["a"], to_ns(now[0] + 60.0))))
+    assert table.prediction_set(now[0] + 0.9, np.zeros(1)).ids == ["b"]
+    assert table.prediction_set(now[0] + 1.01, np.zeros(1)).ids == ["a", "b"]
