@@ -474,7 +474,16 @@ class PlanBatcher:
         return n
 
     def _loop(self) -> None:
-        while not self._stop.wait(self.interval_s):
+        """Flush on absolute deadlines, one interval apart (a slow flush does not stretch
+        the interval; a deadline already past is skipped)."""
+        due = time.monotonic()
+        while True:
+            due += self.interval_s
+            late = time.monotonic() - due
+            if late > 0:
+                due += math.ceil(late / self.interval_s) * self.interval_s
+            if self._stop.wait(max(0.0, due - time.monotonic())):
+                return
             try:
                 self.flush()
             except zenoh.ZError as exc:  # the session is closing
