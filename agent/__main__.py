@@ -10,6 +10,7 @@ from protocol.commandline import parser as commandline_parser
 from protocol.commandline import setup_logging
 from protocol.datagram import relay_address
 from protocol.errors import SwarmError
+from protocol.geodetic import DEFAULT_SWARM_ORIGIN, geo_point
 from protocol.metrics import add_metrics_arguments, metrics_endpoint
 from protocol.session import ZenohConfig, add_zenoh_arguments, zenoh_config_from_args
 
@@ -20,6 +21,11 @@ def _vec3(text: str) -> tuple[float, float, float]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected x,y,z in metres, got {text!r}") from None
     return (x, y, z)
+
+
+def _origin(text: str) -> tuple[float, float, float] | None:
+    """``x,y,z``, or None for an empty value (a unit's unset ``${SWARM_ORIGIN}``)."""
+    return _vec3(text) if text.strip() else None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,8 +49,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", choices=["sim", "mavsdk"], default="sim")
     p.add_argument("--mavlink", default="udpin://0.0.0.0:14540",
                    help="MAVSDK connection URL (--vehicle mavsdk)")
-    p.add_argument("--origin", type=_vec3, default=(0.0, 0.0, 0.0),
-                   help="world ENU position x,y,z [m] of the vehicle's NED origin (mavsdk)")
+    p.add_argument("--origin", type=_origin, default=None,
+                   help="mavsdk: world ENU position x,y,z [m] of the vehicle's NED origin, "
+                   "set by hand (default, or empty: from GPS, relative to --swarm-origin)")
+    p.add_argument("--swarm-origin", type=geo_point, default=DEFAULT_SWARM_ORIGIN,
+                   metavar="LAT,LON,ALT", help="mavsdk: the geodetic point [deg, deg, m AMSL] "
+                   "of the swarm frame's ENU origin (default PX4 SITL's, %(default)s)")
     p.add_argument("--takeoff-alt", type=float, default=1.0, metavar="M",
                    help="mavsdk: climb M metres with PX4's takeoff before offboard "
                    "(0: no takeoff, enter offboard where the vehicle is; default 1.0)")
@@ -53,6 +63,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--link-timeout", type=float, default=0.6, metavar="S",
                    help="mavsdk: no telemetry for S seconds means the link is lost: the "
                    "vehicle's failsafe holds it, the agent publishes status lost")
+    p.add_argument("--land-after", type=float, default=10.0, metavar="S",
+                   help="nothing heard from the swarm (plans, missions, control) for S "
+                   "seconds: land where it is (after hovering from 1 s; default 10)")
+    p.add_argument("--fence-margin", type=float, default=1.0, metavar="M",
+                   help="mavsdk: the geofence uploaded before arming is the scenario's "
+                   "volume grown by M metres (default 1.0)")
+    p.add_argument("--fence-action", choices=["hold", "land"], default="hold",
+                   help="mavsdk: what PX4 does on a fence breach (GF_ACTION; default hold)")
+    p.add_argument("--px4-failsafe", choices=["set", "check"], default="set",
+                   help="mavsdk: PX4's failsafe parameters (COM_OF_LOSS_T, COM_OBL_RC_ACT, "
+                   "NAV_DLL_ACT, COM_DL_LOSS_T, GF_ACTION): set those that would leave the "
+                   "drone flying with nobody planning it, or only check them; either way "
+                   "arming is refused, naming the parameter, if they stay unsafe")
     p.add_argument("--setpoint-hz", type=float, default=50.0, help="setpoint rate (>= 50)")
     add_zenoh_arguments(p)
     p.add_argument("--lease", type=float, default=2.0,
@@ -82,6 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "S --near-plans): the plans that can constrain it, and the ids of the "
                    "senders far from it, which it sets aside instead of ageing")
     add_metrics_arguments(p)
+    p.add_argument("--publish-inputs", action="store_true",
+                   help="publish what the planner is given each period (state, target, the "
+                   "neighbours' predictions) on agent/<id>/inputs, so that a recording "
+                   "replans exactly (swarm replay --replan); swarm up sets it while it records")
     return p
 
 
@@ -101,6 +128,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                                       config_file=args.zenoh_config)
         if args.takeoff_alt < 0:
             raise SwarmError(f"--takeoff-alt: {args.takeoff_alt} < 0")
+        if not args.land_after > 1.0:
+            raise SwarmError(f"--land-after: {args.land_after} s must be > 1 s (the hover)")
+        if not args.fence_margin >= 0:
+            raise SwarmError(f"--fence-margin: {args.fence_margin} < 0")
         if not args.link_timeout > 0:
             raise SwarmError(f"--link-timeout: {args.link_timeout} must be > 0")
         relay = relay_address(args.plan_relay)
@@ -109,13 +140,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         metrics_port, metrics_host = metrics_endpoint(args)
         cfg = AgentConfig(agent_id=args.id, swarm=args.swarm_id, scenario=args.scenario,
                           goal=args.goal, vehicle=args.vehicle, mavlink=args.mavlink,
-                          origin=args.origin, zenoh=zc, wait_for_start=not args.no_wait,
+                          origin=args.origin, swarm_origin=args.swarm_origin, zenoh=zc,
+                          wait_for_start=not args.no_wait,
                           setpoint_hz=args.setpoint_hz,
                           takeoff_alt_m=args.takeoff_alt or None,
                           end_action=args.end_action, link_timeout_s=args.link_timeout,
+                          land_after_s=args.land_after, fence_margin_m=args.fence_margin,
+                          fence_action=args.fence_action,
+                          fix_failsafe=args.px4_failsafe == "set",
                           claim_timeout_s=args.claim_timeout, vehicle_zenoh=vz,
                           plan_relay=relay, plan_copies=args.plan_copies,
                           plan_batches=args.plan_batches, near_plans=args.near_plans,
+                          publish_inputs=args.publish_inputs,
                           metrics_port=metrics_port, metrics_host=metrics_host)
         return run(cfg)
     except (SwarmError, ValueError) as exc:

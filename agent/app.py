@@ -40,6 +40,7 @@ from protocol.clock import to_ns
 from protocol.commandline import EXIT_VEHICLE
 from protocol.datagram import DatagramLink
 from protocol.errors import ConfigError, ProtocolError, SwarmError
+from protocol.geodetic import DEFAULT_SWARM_ORIGIN
 from protocol.metrics import MetricsServer
 from protocol.scenario import resolve_scenario
 from protocol.sequence import seq_origin
@@ -63,10 +64,15 @@ class AgentConfig:
     goal: tuple[float, float, float] | None = None
     vehicle: str = "sim"  # "sim" or "mavsdk"
     mavlink: str = "udpin://0.0.0.0:14540"
-    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    origin: tuple[float, float, float] | None = None  # mavsdk: hand-set; None: from GPS
+    swarm_origin: tuple[float, float, float] = DEFAULT_SWARM_ORIGIN  # lat, lon, alt AMSL
     takeoff_alt_m: float | None = 1.0  # mavsdk: climb this much before offboard; None: hold
     end_action: str = "land"  # mavsdk: "land" or "hold" when the agent stops
     link_timeout_s: float = 0.6  # mavsdk: telemetry older than this means the link is lost
+    land_after_s: float = 10.0  # nothing heard from the swarm this long: land (agent.ladder)
+    fence_margin_m: float = 1.0  # mavsdk: geofence = the scenario's volume grown by this [m]
+    fence_action: str = "hold"  # mavsdk: GF_ACTION on a breach, "hold" or "land"
+    fix_failsafe: bool = True  # mavsdk: set PX4's failsafe parameters where they are unsafe
     zenoh: ZenohConfig = field(default_factory=lambda: ZenohConfig(
         mode="client", connect=["tcp/127.0.0.1:7447"], lease_s=2.0))
     wait_for_start: bool = True
@@ -81,6 +87,7 @@ class AgentConfig:
     near_plans: bool = False  # take this agent's personal batches only (protocol.batch)
     metrics_port: int | None = None  # serve Prometheus metrics here (None: off; 0: any)
     metrics_host: str = "127.0.0.1"
+    publish_inputs: bool = False  # every planner call's inputs on agent/<id>/inputs
 
 
 def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> Vehicle:
@@ -94,7 +101,9 @@ def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> 
 
         if cfg.end_action not in ("land", "hold"):
             raise SwarmError(f"--end-action: {cfg.end_action!r} is not land or hold")
-        return MavsdkVehicle(cfg.mavlink, origin_enu=cfg.origin, takeoff_alt_m=cfg.takeoff_alt_m,
+        return MavsdkVehicle(cfg.mavlink, origin_enu=cfg.origin, swarm_origin=cfg.swarm_origin,
+                             fence=_fence(cfg), fix_failsafe=cfg.fix_failsafe,
+                             takeoff_alt_m=cfg.takeoff_alt_m,
                              end_action="land" if cfg.end_action == "land" else "hold",
                              setpoint_hz=cfg.setpoint_hz, clock=clock,
                              telemetry_timeout_s=cfg.link_timeout_s,
@@ -102,12 +111,23 @@ def make_vehicle(cfg: AgentConfig, session: Any, clock: Callable[[], float]) -> 
     raise SwarmError(f"--vehicle: unknown vehicle {cfg.vehicle!r} (sim or mavsdk)")
 
 
+def _fence(cfg: AgentConfig) -> Any:
+    """The geofence for a MAVSDK vehicle: the scenario's volume (None without a scenario)."""
+    from agent.vehicles.px4_safety import FenceSpec
+
+    if cfg.scenario is None:
+        return None
+    sc = resolve_scenario(cfg.scenario)
+    return FenceSpec(sc.bounds_min, sc.bounds_max, cfg.fence_margin_m, cfg.fence_action)
+
+
 def runtime_config(cfg: AgentConfig) -> RuntimeConfig:
     """Planner and loop settings: from the scenario if given
     (:func:`agent.runtime.runtime_config_for`, as the fast simulator configures its agents),
     else the defaults."""
     loop: dict[str, Any] = {"wait_for_start": cfg.wait_for_start,
-                            "vehicle_loss_final": cfg.vehicle == "mavsdk"}
+                            "vehicle_loss_final": cfg.vehicle == "mavsdk",
+                            "land_after_s": cfg.land_after_s}
     if cfg.scenario is not None:
         return runtime_config_for(resolve_scenario(cfg.scenario), cfg.agent_id, goal=cfg.goal,
                                   planner_overrides=cfg.planner_overrides, **loop)
@@ -147,6 +167,17 @@ async def _relay_state(session: Any, cfg: AgentConfig, vehicle: Vehicle,
             pub.undeclare()
 
 
+def _inputs_publisher(session: Any, cfg: AgentConfig) -> Any:
+    """The :class:`protocol.plan_inputs.InputsLog` that publishes each planner call's
+    inputs on ``agent/<id>/inputs`` (never blocking: a congested link drops them)."""
+    from protocol import keys
+    from protocol.plan_inputs import InputsLog, encode
+    from protocol.session import declare_stream_publisher
+
+    pub = declare_stream_publisher(session, keys.inputs_key(cfg.swarm, cfg.agent_id))
+    return InputsLog(cfg.agent_id, lambda rec: pub.put(encode(rec)))
+
+
 async def _announce_lost(runtime: AgentRuntime, vehicle: Vehicle, clock: Callable[[], float],
                          times: int = 3) -> None:
     """A vehicle that could not start stays where it is: tell the neighbours (a ``lost``
@@ -175,6 +206,8 @@ async def _main(cfg: AgentConfig, session: Any, vehicle_session: Any = None) -> 
                                near_plans=cfg.near_plans)
     vehicle = make_vehicle(cfg, session if vehicle_session is None else vehicle_session, clock)
     runtime = AgentRuntime(config, vehicle, transport, clock)
+    if cfg.publish_inputs:
+        runtime.inputs = _inputs_publisher(session, cfg)
     relay: asyncio.Task[None] | None = None
     metrics = _serve_metrics(cfg, runtime, transport)
     try:

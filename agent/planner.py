@@ -4,14 +4,17 @@ clock it reads is the injected ``timer`` (wall time, for the diagnostics ``qp_ms
 
 Each period the agent calls :meth:`Planner.plan` with its measured state, its goal, the
 predictions of its neighbours at the planner's sample times, and the current time. The
-planner solves one small QP with Clarabel over the free control points of a clamped cubic
-B-spline and returns the new plan (control points and start time) with diagnostics.
+planner solves one small QP over the free control points of a clamped cubic B-spline (with
+DAQP, warm-started from the previous period, or Clarabel: :attr:`PlannerConfig.solver`;
+Clarabel whenever DAQP fails) and returns the new plan (control points and start time) with
+diagnostics.
 
 The planner composes its parts, each in a module of its own: the plan's parametrization
-(:mod:`agent.plan_layout`), the buffered Voronoi half-planes (:mod:`agent.bvc`), the QP and
-its solves (:mod:`agent.qp`), the commitment to the previous plan (:mod:`agent.commitment`),
-the braking plan (:mod:`agent.braking`), and deadlocks and yielding
-(:mod:`agent.deadlock`). The names other modules import from here are re-exported.
+(:mod:`agent.plan_layout`), the buffered Voronoi half-planes (:mod:`agent.bvc`), the QP
+(:mod:`agent.qp`) and its solves (:mod:`agent.qp_structure`), the commitment to the
+previous plan (:mod:`agent.commitment`), the braking plan (:mod:`agent.braking`), and
+deadlocks and yielding (:mod:`agent.deadlock`). The names other modules import from here
+are re-exported.
 """
 
 from __future__ import annotations
@@ -32,7 +35,8 @@ from agent.deadlock import DeadlockResolver, GoalYield
 from agent.neighbour_set import NeighbourPrediction, NeighbourSet, Reach
 from agent.plan_layout import PlanLayout
 from agent.planner_config import PlannerConfig, PlannerError
-from agent.qp import QpProblem, QpSolution, QpStructure, QpTemplates, SolverError, solver_settings
+from agent.qp import QpProblem, QpSolution, QpTemplates, SolverError
+from agent.qp_structure import QpStructure, make_structure, solver_name
 from protocol.messages import PlanStatus
 
 __all__ = [
@@ -75,14 +79,17 @@ class PlanResult:
 
     plan: Trajectory
     status: PlanStatus  # OK (the QP was solved), FALLBACK (it was not: braking) or BRAKE
-    solver_status: str  # Clarabel's status name; "not run" for a braking plan
-    qp_ms: float  # Clarabel data update + solve (and re-solves), wall time [ms]
-    solve_ms: float  # Clarabel's own solve time [ms]
+    solver_status: str  # the status of the solve the plan is made from (agent.qp.SOLVED's
+    # names); "not run" for a braking plan
+    qp_ms: float  # the solvers' data update + solve (and re-solves), wall time [ms]
+    solve_ms: float  # the solver's own solve time [ms]
     step_ms: float  # the whole plan(): assembly + solve + unpacking, wall time [ms]
     slack_max: float  # the largest slack of the plan's half-planes [m]
     conflicts: int  # neighbours constrained
     deadlock: bool  # the plan resolves a deadlock (aims beside the goal)
     conflict_ids: tuple[str, ...] = ()  # the constrained neighbours' ids
+    solver: str = ""  # the solver whose solution the plan is: "daqp" or "clarabel" (the
+    # fallback when DAQP failed); "" for a braking plan
 
     @property
     def flown_status(self) -> PlanStatus:
@@ -131,8 +138,7 @@ class Planner:
         self.qp = QpProblem(cfg, layout, self.commitment.rows_free)
         self.templates = templates if templates is not None else QpTemplates()
         self._structs: dict[int, QpStructure] = {}
-        self._settings = solver_settings(cfg.fast_settings)
-        self._robust_settings = solver_settings(False) if cfg.fast_settings else None
+        self.solver = solver_name(cfg)  # the solver tried first
         self.deadlock_resolver = DeadlockResolver(cfg)
         self.yielding = GoalYield(cfg)
         self._timer = timer
@@ -140,7 +146,11 @@ class Planner:
         self._own_offset = math.nan
         self._own_basis = np.zeros((len(self.sample_times), cfg.n_ctrl))
         self._own_memo: tuple[float, Trajectory, np.ndarray] | None = None
-        self._last: tuple[QpStructure, float] | None = None  # for export_qp: (QP, objective)
+        self._vel_offset = math.nan
+        self._vel_row = np.zeros(cfg.n_ctrl)  # the velocity basis row at _vel_offset
+        self._last: tuple[QpStructure, QpSolution] | None = None  # the last QP and solution
+        self._solver_failure = ""
+        self._solver_fallbacks = 0
 
     @property
     def deadlocks(self) -> int:
@@ -162,13 +172,23 @@ class Planner:
         drone was not seen to follow its plans (a state too old to be the drone's)."""
         self.deadlock_resolver.restart_progress()
 
+    @property
+    def solver_fallbacks(self) -> int:
+        """QPs the first solver (DAQP) failed and Clarabel solved instead, so far."""
+        return self._solver_fallbacks
+
+    @property
+    def solver_failure(self) -> str:
+        """How the first solver failed in the last period it did ("solver: status" or
+        "solver: exception"); "" when it never did."""
+        return self._solver_failure
+
     def _structure(self, k: int) -> QpStructure:
-        """This planner's QP (its own Clarabel solver) for ``k`` conflicts."""
+        """This planner's QP (its own solvers) for ``k`` conflicts."""
         st = self._structs.get(k)
         if st is None:
-            st = self._structs[k] = QpStructure(self.templates.get(self.qp, k), k,
-                                                self.n_free, self._settings,
-                                                self._robust_settings)
+            st = self._structs[k] = make_structure(self.templates, self.qp, k, self.solver,
+                                                   self.config.fast_settings)
         return st
 
     # ------------------------------------------------------------------ planning
@@ -189,6 +209,16 @@ class Planner:
         if memo is None or memo[0] != offset or memo[1] is not self.prev_plan:
             memo = self._own_memo = (offset, self.prev_plan, self._own_basis @ self.prev_plan.ctrl)
         return memo[2].copy()
+
+    def _velocity_of(self, plan: Trajectory, now: float) -> np.ndarray:
+        """The velocity [m/s] of ``plan`` (the previous plan) at ``now`` [s], shape (3,)
+        (zero past its end); the basis row is kept while periods repeat the same offset."""
+        offset = now - plan.t0
+        if offset != self._vel_offset:
+            self._vel_offset = offset
+            self._vel_row = (np.zeros(self.config.n_ctrl) if offset > self.basis.horizon_s
+                             else self.basis.basis(np.array([offset]), 1)[0])
+        return self._vel_row @ plan.ctrl
 
     def plan_start(self, position: np.ndarray, velocity: np.ndarray,
                    now: float) -> tuple[np.ndarray, np.ndarray]:
@@ -282,11 +312,15 @@ class Planner:
         fixed = self.fixed_points(position, velocity)
         self._fill(st, fixed, target, c, own, track_p, velocity, now)
         t_qp = self._timer()
-        sol = st.solve()
+        fallbacks = st.fallbacks
+        sol = st.solve(c.ids, self._last[0] if self._last is not None else None)
         if self.commitment.n and c.k and self.prev_plan is not None:
             sol = self.commitment.yield_to_separation(st, sol)
         qp_ms = (self._timer() - t_qp) * 1e3
-        self._last = (st, sol.obj)
+        if st.fallbacks != fallbacks:
+            self._solver_fallbacks += st.fallbacks - fallbacks
+            self._solver_failure = st.failure
+        self._last = (st, sol)
         return self._result(sol, fixed, now, c, deadlock, qp_ms, t_start)
 
     def _fill(self, st: QpStructure, fixed: np.ndarray, target: np.ndarray, c: _Constraints,
@@ -304,7 +338,7 @@ class Planner:
             else:
                 # the new plan starts at the measured state: it may keep the tracking error
                 # the drone has now (position, and velocity carried over tau) on top
-                track_v = np.abs(velocity - self.prev_plan.sample(now)[1])
+                track_v = np.abs(velocity - self._velocity_of(self.prev_plan, now))
                 commitment.fill(tail, own, fixed, track_p, track_v)
 
     def _result(self, sol: QpSolution, fixed: np.ndarray, now: float, c: _Constraints,
@@ -323,16 +357,17 @@ class Planner:
         return PlanResult(plan=plan, status=status, solver_status=sol.status, qp_ms=qp_ms,
                           solve_ms=sol.solve_ms, step_ms=(self._timer() - t_start) * 1e3,
                           slack_max=slack_max, conflicts=c.k, deadlock=deadlock,
-                          conflict_ids=c.ids)
+                          conflict_ids=c.ids, solver=sol.solver if sol.solved else "")
 
     def export_qp(self) -> dict[str, Any]:
         """The last QP as solved: P (upper triangle, CSC), q, A (CSC), b, the number of
-        leading equality rows (none) and the objective; ``A x + s = b``, s in R+^m. For
-        benchmarks against other solvers."""
+        leading equality rows (none), the objective and the ids of the constrained
+        neighbours in the order of their rows; ``A x + s = b``, s in R+^m. For benchmarks
+        against other solvers."""
         if self._last is None:
             raise PlannerError("no QP solved yet")
-        st, obj = self._last
-        return {**st.export(), "obj": obj}
+        st, sol = self._last
+        return {**st.export(), "obj": sol.obj, "ids": st.ids}
 
     def brake(self, position: np.ndarray, velocity: np.ndarray, now: float, *,
               conflicts: int = 0, deadlock: bool = False, conflict_ids: tuple[str, ...] = (),

@@ -137,12 +137,14 @@ class _Run(NamedTuple):
     sched: str = "batch"
     steal: float = 0.0
     scenario: str | None = None  # None: antipodal:N (paper-8 for 8)
+    record: bool = True  # False: --no-record
 
     @property
     def name(self) -> str:
         return (f"{self.agents}" + {"off": "", "on": "-batches", "near": "-near"}[self.mode]
                 + ("-normal" if self.sched == "normal" else "")
                 + (f"-taken-{self.steal:g}" if self.steal else "")
+                + ("" if self.record else "-unrecorded")
                 + (f"-{self.scenario.replace(':', '_')}" if self.scenario else ""))
 
 
@@ -151,6 +153,7 @@ def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = 
                 batched: Sequence[int] = (),
                 batched_normal: Sequence[int] = (),
                 headroom: Sequence[tuple[int, float]] = (),
+                unrecorded: Sequence[int] = (),
                 density: Sequence[int] = (), density_modes: Sequence[str] = ("near",),
                 density_seed: int = 1) -> list[dict[str, Any]]:
     """`swarm up --agents N` for each N (antipodal:N, paper-8 for 8): missed periods
@@ -160,7 +163,9 @@ def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = 
     (the router batches the plans), and for each N in ``batched_normal`` batched with
     ``--agent-sched normal`` (the baseline of the agents' SCHED_BATCH policy, in the same
     run), and for each ``(N, cores)`` in ``headroom`` N batched while two CPU thieves take
-    ``cores`` of the machine (row key ``cpu_taken_cores``: what they measured taking);
+    ``cores`` of the machine (row key ``cpu_taken_cores``: what they measured taking), and
+    for each N in ``unrecorded`` N direct with ``--no-record`` (the cost of the flight
+    recording, which every other run makes: row keys ``recorded``, ``recorder_cores``);
     then the constant-density rows: ``random:N:density_seed`` (its box grows as sqrt(N)) for
     each N in ``density`` and each ``--plan-batches`` mode in ``density_modes``, with what
     an agent received (:func:`density_table`).
@@ -169,6 +174,7 @@ def bench_scale(ns: Sequence[int] = (8, 16, 32, 64), duration_s: float | None = 
     runs = [*(_Run(n) for n in ns), *(_Run(n, "on") for n in batched),
             *(_Run(n, "on", "normal") for n in batched_normal),
             *(_Run(n, "on", steal=float(c)) for n, c in headroom),
+            *(_Run(n, record=False) for n in unrecorded),
             *(_Run(n, m, scenario=f"random:{n}:{density_seed}")
               for n in density for m in density_modes)]
     return [_flight(run, duration_s, timeout_s, log_dir) for run in runs]
@@ -189,6 +195,8 @@ def _flight(run: _Run, duration_s: float | None, timeout_s: float,
                 "--plan-batches", run.mode, "--agent-sched", run.sched]
         if duration_s is not None:
             argv += ["--duration", str(duration_s)]
+        if not run.record:
+            argv.append("--no-record")
         t0 = time.monotonic()
         with (steal_cpu(run.steal) if run.steal else contextlib.nullcontext()) as taken:
             try:
@@ -199,7 +207,8 @@ def _flight(run: _Run, duration_s: float | None, timeout_s: float,
                 rc = None
         row: dict[str, Any] = {"agents": n, "plan_batches": run.mode != "off",
                                "plan_mode": run.mode, "agent_sched": run.sched,
-                               "exit_code": rc, "wall_s": time.monotonic() - t0}
+                               "exit_code": rc, "wall_s": time.monotonic() - t0,
+                               "recorded": run.record}
         if run.scenario:
             row["density"] = True
         if isinstance(taken, Taken):
@@ -235,6 +244,7 @@ def _report_row(r: dict[str, Any]) -> dict[str, Any]:
         # what the flight cost: an agent's CPU per period, all processes' cores
         "agent_ms_per_period": cpu.get("agent_ms_per_period"),
         "cpu_cores": cpu.get("total_cores"),
+        "recorder_cores": cpu.get("recorder_cores"),
         "min_distance_m": r["min_distance_m"], "violations": r["violations"],
         "termination_time_s": r["termination_time_s"],
         "qp_ms_p99": r["qp_ms_p99"],
@@ -291,7 +301,8 @@ def _largest(scale: list[dict[str, Any]]) -> list[str]:
     out = []
     for batch in (False, True):
         rows = [r for r in scale if bool(r.get("plan_batches")) == batch
-                and r.get("agent_sched", "batch") == "batch" and not _is_headroom(r)]
+                and r.get("agent_sched", "batch") == "batch" and not _is_headroom(r)
+                and r.get("recorded", True)]
         if not rows:
             continue
         mode = "batched" if batch else "direct"
@@ -306,6 +317,26 @@ def _largest(scale: list[dict[str, Any]]) -> list[str]:
     return out
 
 
+def _recording_lines(scale: list[dict[str, Any]]) -> list[str]:
+    """What the flight recording cost: each unrecorded row against the recorded direct row
+    of the same size."""
+    out = []
+    for r in scale:
+        if r.get("recorded", True):
+            continue
+        rec = next((x for x in scale if x["agents"] == r["agents"] and x.get("recorded", True)
+                    and not x.get("plan_batches") and not _is_headroom(x)
+                    and x.get("agent_sched", "batch") == "batch"), None)
+        if rec is not None:
+            out.append(f"recording: {r['agents']} agents in flight used "
+                       f"{_fmt(rec.get('cpu_cores'), '.2f')} cores recorded (the recorder "
+                       f"{_fmt(rec.get('recorder_cores'), '.3f')}, an agent "
+                       f"{_fmt(rec.get('agent_ms_per_period'), '.2f')} ms per period), "
+                       f"{_fmt(r.get('cpu_cores'), '.2f')} unrecorded "
+                       f"({_fmt(r.get('agent_ms_per_period'), '.2f')} ms per period)")
+    return out
+
+
 def scale_table(scale: list[dict[str, Any]]) -> Table:
     """:func:`bench_scale`'s rows (but the constant-density ones: :func:`density_table`),
     then the largest swarms and the headroom verdicts."""
@@ -314,18 +345,20 @@ def scale_table(scale: list[dict[str, Any]]) -> Table:
             "failsafe", "real time", "RSS MB/agent", "CPU ms/period", "cores", "min dist m",
             "T s")
     rows = [(str(r["agents"]), "batched" if r.get("plan_batches") else "direct",
-             r.get("agent_sched", "batch"), _fmt(_taken(r), ".2f"), r.get("scenario", "-"),
+             r.get("agent_sched", "batch"), _fmt(_taken(r), ".2f"),
+             "yes" if r.get("recorded", True) else "no", r.get("scenario", "-"),
              _fmt(r.get("success"), ""), _fmt(r.get("arrived"), "d"),
              _fmt(r.get("missed_periods_pct"), ".2f"), _fmt(r.get("failsafe_brakes"), "d"),
              _fmt(r.get("real_time_ok"), ""), _fmt(r.get("agent_rss_mb"), ".1f"),
              _fmt(r.get("agent_ms_per_period"), ".2f"), _fmt(r.get("cpu_cores"), ".2f"),
              _fmt(r.get("min_distance_m"), ".3f"), _fmt(r.get("termination_time_s"), ".2f"))
             for r in scale]
-    return Table(head, rows, align="rllrl",
+    return Table(head, rows, align="rllrll",
                  title="swarm up: one process per agent, real time (< 1 % missed periods and "
                  "no failsafe brake: every drone's commands kept coming); taken: cores that "
                  "CPU thieves took during the flight",
-                 notes=(*_largest(scale), *(_headroom_line(r) for r in scale if _is_headroom(r))))
+                 notes=(*_largest(scale), *(_headroom_line(r) for r in scale if _is_headroom(r)),
+                        *_recording_lines(scale)))
 
 
 FLAT_PCT = 25.0  # constant density: an agent's cost "flat in N" within this [%]

@@ -5,7 +5,14 @@ the coordinator and one ``python -m agent`` process per drone, all Zenoh clients
 router (a client/router star scales with N; a peer mesh would open N^2 links). With
 ``--vehicle mavsdk`` the sim also serves its drones as PX4-like MAVLink vehicles (UDP
 ``base + i``) and those agents fly them through MAVSDK (``--mavsdk-ids`` for a mixed swarm).
-``--dashboard`` starts the dashboard and prints its URL and its token file's path. Readiness is
+``--external`` (with ``--vehicle mavsdk``) starts no sim: the agents fly autopilots already
+running (``swarm emulate``, PX4 SITL, real drones) and the coordinator takes its figures from
+their vehicles' states (``truth_source: "vehicles"``).
+``--dashboard`` starts the dashboard and prints its URL and its token file's path. A recorder
+(:mod:`coordinator.recorder`, its own process and router user) writes every message of the run
+to ``run.mcap`` in the log folder (``--record FILE`` elsewhere, ``--no-record`` none), and the
+agents then publish their planner's inputs so that ``swarm replay --replan`` replans the flight
+exactly. Readiness is
 waited for on real signals: the router's ready line, then liveliness tokens (never fixed
 sleeps). The router runs with authentication and an access control list made for the run
 (:mod:`protocol.auth`): each child logs in as its own user (``agent-<id>`` per agent) with
@@ -48,6 +55,11 @@ __all__ = ["cpu_s", "flight_cpu", "main", "rss_mb"]
 #: batches and the coordinator's ready wait; ``swarm up`` warns above it (docs/architecture.md,
 #: 'Scale': a slower machine of the same kind keeps real time only up to about half of it)
 AGENTS_PER_CPU = 32
+
+#: the recorder's CPU priority (nice): the lowest, so that on a loaded machine it gives way to
+#: the agents, the sim and the router; a recorder that falls behind only loses samples (the
+#: router drops what its link cannot take), never delays the swarm
+RECORDER_NICE = 19
 
 
 def _scenario_spec(scenario: str | None, agents: int | None) -> str:
@@ -123,6 +135,8 @@ def _mavsdk_ids(args: argparse.Namespace, ids: list[str], scenario_name: str) ->
             raise SwarmError("--mavsdk-ids needs --vehicle mavsdk")
         return []
     wanted = [a for a in (args.mavsdk_ids or "").split(",") if a] or ids
+    if args.external and set(wanted) != set(ids):
+        raise SwarmError("--external flies every drone through MAVSDK (no sim for the rest)")
     unknown = sorted(set(wanted) - set(ids))
     if unknown:
         raise SwarmError(f"--mavsdk-ids: {unknown} not in {scenario_name}")
@@ -162,6 +176,7 @@ class _Run:
         self.state_hz = agent_state_rate(args.agent_state_hz, self.batches,
                                          args.router is not None)
         self.started: list[float] = []  # when the coordinator said the run started (monotonic)
+        self.recording: Path | None = None  # the MCAP file the recorder writes
 
     def write_scenario(self, log_dir: Path) -> None:
         """Write the scenario the swarm flies (plant flags applied) to
@@ -199,10 +214,32 @@ class _Run:
                     if self.state_hz else ""), flush=True)
         swarm.open_session()
 
+    def recording_path(self, swarm: Swarm) -> Path | None:
+        """Where the recording goes (None: ``--no-record``), checked writable (relative to
+        the caller's folder: the children run in the project's)."""
+        if self.args.no_record:
+            return None
+        from protocol.files import check_writable
+
+        out = Path(self.args.record) if self.args.record else swarm.log_dir / "run.mcap"
+        return check_writable(out.resolve(), "recording")
+
+    def start_recorder(self, swarm: Swarm) -> None:
+        """The recorder (unless ``--no-record``), subscribed before anything else flies."""
+        if self.recording is None:
+            return
+        from protocol.auth import RECORDER
+
+        rec = swarm.spawn("recorder", ["-m", "coordinator.recorder", self.spec,
+                                       *swarm.zenoh_args(), "--out", str(self.recording)],
+                          user=RECORDER, nice=RECORDER_NICE)
+        rec.wait_for_line("recorder ready", 30.0)
+        self.out(f"  recording to {self.recording}", flush=True)
+
     def start_sim(self, swarm: Swarm, mav_ids: list[str]) -> None:
         base = self.args.mavlink_base_port
-        extra = (["--mavlink-ids", ",".join(mav_ids), "--mavlink-base-port", str(base)]
-                 if mav_ids else [])
+        extra = (["--mavlink-ids", ",".join(mav_ids), "--mavlink-base-port", str(base),
+                  "--ekf-origin-offset", str(self.args.ekf_origin_offset)] if mav_ids else [])
         swarm.start_sim(self.spec, [*extra, *self.metrics_args(0)])
         swarm.wait_alive("sim", ["sim"], 60.0, self.stop)
         if mav_ids:
@@ -211,6 +248,8 @@ class _Run:
 
     def start_coordinator(self, swarm: Swarm, json_path: Path) -> ManagedProcess:
         extra = ["--quiet"] if self.args.quiet else []
+        if self.args.external:
+            extra += ["--truth-source", "vehicles"]
         if self.args.duration is not None:
             extra += ["--duration", str(self.args.duration)]
         coord = swarm.start_coordinator(self.spec, json_path, [*extra, *self.metrics_args(1)],
@@ -237,6 +276,8 @@ class _Run:
             if self.batches:
                 extra = [*extra, "--plan-batches", *(["--near-plans"] if self.near else [])]
             extra = [*extra, *self.metrics_args(2 + self.ids.index(aid))]
+            if self.recording is not None:
+                extra = [*extra, "--publish-inputs"]
             swarm.start_agent(aid, self.spec, extra, nice=self.args.agent_nice,
                               batch=self.args.agent_sched == "batch")
         swarm.wait_alive("agent", self.ids, 60.0 + 2.0 * len(self.ids), self.stop)
@@ -249,8 +290,13 @@ class _Run:
                  f"{swarm.log_dir}", flush=True)
         mav_ids = _mavsdk_ids(self.args, self.ids, self.scenario.name)
         self.write_scenario(swarm.log_dir)
+        if self.args.external and not mav_ids:
+            raise SwarmError("--external needs --vehicle mavsdk")
+        self.recording = self.recording_path(swarm)
         self.start_router(swarm, mav_ids)
-        self.start_sim(swarm, mav_ids)
+        self.start_recorder(swarm)
+        if not self.args.external:
+            self.start_sim(swarm, mav_ids)
         coord = self.start_coordinator(swarm, json_path)
         if self.args.dashboard:
             self.start_dashboard(swarm, json_path.parent)
@@ -304,8 +350,9 @@ def _print_outcome(report: dict[str, Any], json_path: Path, out: Callable[..., N
 
     out(summary_table(report), flush=True)
     if report.get("lost") or report.get("blocked"):
-        out(f"lost: {', '.join(report['lost']) or '-'}; blocked by a lost drone: "
-            f"{', '.join(report['blocked']) or '-'}", flush=True)
+        by = report.get("blocked_by") or {a: "?" for a in report["blocked"]}
+        out(f"lost: {', '.join(report['lost']) or '-'}; blocked by a drone nobody moves: "
+            f"{', '.join(f'{a} by {b}' for a, b in by.items()) or '-'}", flush=True)
     if report.get("failsafe_brakes"):
         out(f"warning: the sim's failsafe braked live agents' drones {report['failsafe_brakes']} "
             f"times (no command for 0.5 s{failsafe_times(report)}): this machine did not keep "
@@ -340,6 +387,7 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
             "agent_rss_mb": rss,
             "agent_rss_mb_mean": sum(rss.values()) / len(rss) if rss else None,
             "log_dir": str(swarm.log_dir),
+            "recording": None if run.recording is None else str(run.recording),
         }
         if first_cpu is not None and last_cpu is not None:
             from agent.config import planner_config_for
@@ -348,6 +396,10 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
                 first_cpu[1], last_cpu[1], last_cpu[0] - first_cpu[0],
                 planner_config_for(scenario).h)
         write_json_atomic(json_path, report)
+        if run.recording is not None:  # the run is over: the recorder writes its footer
+            swarm.stop("recorder", 10.0)
+            out(f"recording {'written to' if run.recording.is_file() else 'missing:'} "
+                f"{run.recording}", flush=True)
         code = _print_outcome(report, json_path, out)
         if args.dashboard and "dashboard" in swarm.children:
             _keep_dashboard(run, swarm)
@@ -388,6 +440,13 @@ def build_parser() -> argparse.ArgumentParser:
                    "through MAVSDK, the others over Zenoh (a mixed swarm)")
     p.add_argument("--mavlink-base-port", type=int, default=14540, metavar="BASE",
                    help="UDP port of drone 0's MAVLink endpoint (drone i: BASE+i)")
+    p.add_argument("--external", action="store_true",
+                   help="with --vehicle mavsdk: start no sim; fly the autopilots already "
+                   "sending to udp BASE+i (swarm emulate, PX4 SITL, real drones) and report "
+                   "from their telemetry")
+    p.add_argument("--ekf-origin-offset", type=float, default=0.0, metavar="M",
+                   help="with --vehicle mavsdk: each MAVLink vehicle's local NED origin lies M "
+                   "metres from where it sits (the agents find it from GPS; default 0)")
     p.add_argument("--router", metavar="ENDPOINT",
                    help="use this running router instead of starting one")
     p.add_argument("--credentials", metavar="DIR",
@@ -399,6 +458,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="override the scenario's duration [s]")
     p.add_argument("--logs", metavar="DIR", help="folder for the processes' logs")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    rec = p.add_mutually_exclusive_group()
+    rec.add_argument("--record", metavar="FILE",
+                     help="write the flight recording (MCAP: every message, the scenario, "
+                     "the events, Foxglove scenes) here (default: run.mcap in the log folder)")
+    rec.add_argument("--no-record", action="store_true",
+                     help="no flight recording (and the agents do not publish their "
+                     "planner's inputs)")
     p.add_argument("--plan-batches", choices=["auto", "on", "near", "off"], default="auto",
                    help=f"on: the router sends the plans on in one batch every {BATCH_S:g} s "
                    "and the agents read those instead of one message per plan (far fewer "
@@ -434,7 +500,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args)
-    for name in ("json", "logs", "credentials"):  # the children run in the project's folder
+    for name in ("json", "logs", "credentials", "record"):  # the children run in the project's
         if getattr(args, name):
             setattr(args, name, str(Path(getattr(args, name)).absolute()))
     with stop_on_signals() as stop:

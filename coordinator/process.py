@@ -8,7 +8,8 @@
    agent; never on sleeps), then on each expected agent's telemetry showing it ready (three
    periods in a row, each on time, planning with a plan of every other, none older than
    ``ready_plan_age_s``; at most ``ready_timeout_s``), then publishes :class:`Control`
-   ``start``, again about once a second while flying.
+   ``start``, again about once a second while flying, unless the dashboard said ``stop``,
+   ``hold`` or ``land`` (its buttons, ``swarm control``) until it says ``start``.
    A ``Mission`` for an agent from the dashboard (sender ``dashboard``) is adopted: its
    goal replaces the scenario's in what the coordinator republishes and in the arrival
    check (an arrival at the old goal is forgotten, arrival at the new one is counted).
@@ -16,7 +17,8 @@
    positions, from which arrival is computed against the scenario's goals) and the agents'
    telemetry; publishes :class:`RunStatus` at 2 Hz.
 4. Ends when every agent arrived, is lost (liveliness gone for ``lost_grace_s``, or its
-   telemetry says its vehicle is lost) or is blocked by a lost drone on its goal, or when
+   telemetry says its vehicle is lost) or is blocked by a lost, grounded or landed drone
+   on its goal (:func:`coordinator.report.blocker_of`), or when
    the scenario's duration runs out; publishes ``stop``, writes the report
    (:mod:`coordinator.report`) atomically and exits 0 only on success.
 
@@ -41,6 +43,7 @@ import numpy as np
 import zenoh
 
 from coordinator.run_state import NAME, RunMachine
+from coordinator.vehicle_truth import VehicleTruth
 from protocol import keys
 from protocol.clock import to_ns
 from protocol.codec import DropCounter, SampleDecoder, decode_from_key, drop_reason, encode
@@ -56,6 +59,7 @@ from protocol.messages import (
     Mission,
     Plan,
     RunStatus,
+    State,
     Telemetry,
     Truth,
 )
@@ -76,6 +80,7 @@ __all__ = ["Coordinator", "CoordinatorConfig", "run"]
 
 log = logging.getLogger("coordinator")
 STEERING_SENDERS = frozenset({"dashboard"})  # whose missions for an agent are adopted
+STATE_BUFFER = 1024  # vehicle states zenoh holds between two loop ticks (50 Hz per agent)
 TRUTH_BUFFER = 16  # truth samples zenoh holds between two loop ticks (the newest is used)
 TELEMETRY_BUFFER = 16384  # telemetry samples held between two ticks (64 agents: ~7 a tick)
 
@@ -98,6 +103,9 @@ class CoordinatorConfig:
     lost_grace_s: float = 5.0  # an agent lost this recently may still come back: wait
     quiet: bool = False
     plan_relay: tuple[str, int] | None = None  # also hear agents on the datagram path
+    # "sim": the sim's ground truth; "vehicles": no sim, the figures from the agents' relayed
+    # vehicle states (coordinator.vehicle_truth)
+    truth_source: str = "sim"
     metrics_port: int | None = None  # serve Prometheus metrics here (None: off; 0: any)
     metrics_host: str = "127.0.0.1"
 
@@ -126,19 +134,27 @@ class Coordinator:
         self.machine = RunMachine(cfg, scenario, clock, out, self.drops)
         self._truth: Truth | None = None
         self._seq = {"mission": 0, "control": 0, "status": 0}
+        self._start_paused = False  # the dashboard said stop, hold or land: no start repeats
         sw = cfg.swarm
         lv = session.liveliness()
         # Truth (50 Hz) and telemetry (every agent, 5 Hz each) wait in ring buffers held by
         # zenoh until the loop drains them (:meth:`_poll`): a Python callback per sample
         # costs a thread hand-off each, most of this process's CPU at 64 agents.
-        self._truth_sub = session.declare_subscriber(keys.truth_key(sw),
-                                                     zenoh.handlers.RingChannel(TRUTH_BUFFER))
+        # the sim's truth, or (no sim) the agents' vehicle states to make it from
+        self._vehicles = (VehicleTruth(self.machine.ids, scenario.r_min)
+                          if cfg.truth_source == "vehicles" else None)
+        self.machine.sim_alive = self._vehicles is not None  # no sim to wait for
+        self._truth_sub = session.declare_subscriber(
+            keys.truth_key(sw) if self._vehicles is None else keys.all_states_key(sw),
+            zenoh.handlers.RingChannel(TRUTH_BUFFER if self._vehicles is None
+                                       else STATE_BUFFER))
         self._telemetry_sub = session.declare_subscriber(
             keys.all_telemetry_key(sw), zenoh.handlers.RingChannel(TELEMETRY_BUFFER))
         self._decl: list[Any] = [
             self._truth_sub,
             self._telemetry_sub,
             session.declare_subscriber(keys.all_missions_key(sw), self._on_mission),
+            session.declare_subscriber(keys.control_key(sw), self._on_control),
             lv.declare_subscriber(keys.all_alive_key(sw, keys.Role.AGENT), self._on_agent_alive,
                                   history=True),
             lv.declare_subscriber(keys.all_alive_key(sw, keys.Role.SIM), self._on_sim_alive,
@@ -171,6 +187,9 @@ class Coordinator:
             msg: Telemetry | None = self._decode(sample, Telemetry)
             if msg is not None and self._admit(msg, "telemetry"):
                 self._take_telemetry(msg, "telemetry")
+        if self._vehicles is not None:
+            self._poll_vehicles()
+            return
         for sample in reversed(list(drain(self._truth_sub))):
             truth = self._decode(sample, Truth)
             if truth is not None and self._admit(truth, "truth"):
@@ -178,6 +197,17 @@ class Coordinator:
                 break
         if self._truth is not None:
             self._take(self.machine.take_truth, self._truth, "truth")
+
+    def _poll_vehicles(self) -> None:
+        """The agents' relayed vehicle states since the last call, as one truth sample."""
+        assert self._vehicles is not None
+        for sample in drain(self._truth_sub):
+            msg = self._decode(sample, State)
+            if msg is not None and self._admit(msg, "state"):
+                self._vehicles.take(msg)
+        truth = self._vehicles.truth(self.clock())
+        if truth is not None:
+            self._take(self.machine.take_truth, truth, "vehicle truth")
 
     def _on_mission(self, sample: zenoh.Sample) -> None:
         """Adopt a goal set from the dashboard (our own missions come back here too)."""
@@ -193,6 +223,18 @@ class Coordinator:
         except ProtocolError:
             return
         self._take(lambda m: self.machine.adopt_goal(aid, m), msg, "mission")
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        """A stop, hold or land from the dashboard (its buttons, ``swarm control``) pauses
+        the repeated ``start``, so the swarm stays as told; its ``start`` resumes it."""
+        msg: Control | None = self._decode(sample, Control)
+        if msg is None or msg.sender not in STEERING_SENDERS or not self._admit(msg, "control"):
+            return
+        paused = msg.command != Command.START
+        if paused != self._start_paused:
+            self.out(f"the dashboard said {msg.command}: start "
+                     f"{'paused' if paused else 'resumed'}")
+        self._start_paused = paused
 
     def _take_telemetry(self, msg: Telemetry, what: str) -> None:
         """Telemetry to the run machine unless its seq is one no agent can have yet
@@ -270,7 +312,7 @@ class Coordinator:
             sender=NAME, seq=self._seq["status"], stamp_ns=to_ns(now), phase=self.machine.phase,
             alive=alive, expected=len(self.machine.ids), arrived=arrived,
             min_distance_m=min(dmin, NO_PAIR_M), elapsed_s=max(0.0, rec.elapsed_s),
-            message=rec.message[:1024]))
+            message=self.machine.status_message()[:1024]))
 
     # ------------------------------------------------------------------ run
     def run(self, stop: threading.Event) -> dict[str, Any]:
@@ -288,7 +330,7 @@ class Coordinator:
             self._poll()
             self._poll_datagrams()
             step = m.step(now)
-            if step.control:
+            if step.control and not self._start_paused:
                 self._publish_control(now, Command.START)
             if step.ended:
                 break
@@ -306,6 +348,7 @@ class Coordinator:
         for _ in range(3):
             self._publish_control(now, Command.STOP)
         report = self.machine.report()
+        report["truth_source"] = self.cfg.truth_source
         self._publish_status(now)
         self.session.put(keys.report_key(self.cfg.swarm), json.dumps(
             {k: v for k, v in report.items() if k != "trajectory_10hz"}).encode())
@@ -398,6 +441,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="an agent whose liveliness vanished counts as lost for the end of "
                    "the run only after this long [s]: a lease that expired on a lossy link "
                    "comes back when its session reconnects (default 5)")
+    p.add_argument("--truth-source", choices=["sim", "vehicles"], default="sim",
+                   help="vehicles: no sim; start once the agents are ready and take positions, "
+                   "minimum distance and violations from their vehicles' relayed states "
+                   "(default sim: the sim's ground truth)")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--plan-relay", metavar="HOST:PORT", default=None,
                    help="also hear the agents on the datagram path (swarm router "
@@ -423,7 +470,7 @@ def main(argv: list[str] | None = None) -> int:
                                 ready_timeout_s=args.ready_timeout,
                                 ready_plan_age_s=args.ready_plan_age,
                                 lost_grace_s=args.lost_grace, quiet=args.quiet,
-                                plan_relay=relay,
+                                plan_relay=relay, truth_source=args.truth_source,
                                 metrics_port=metrics_port, metrics_host=metrics_host)
         return run(cfg)
     except SwarmError as exc:

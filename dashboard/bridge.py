@@ -6,11 +6,16 @@ Zenoh shell that fills it and publishes steering messages.
   :meth:`SwarmStore.snapshot` builds the JSON-able picture the page and the API serve.
 - :class:`ZenohBridge` opens the session (retrying with backoff while no router answers, so
   the dashboard can start before the swarm), subscribes to plans, states, telemetry,
-  missions, truth, run status, reports and liveliness tokens, and hands every sample to the
-  store. Callbacks run on zenoh's threads and only decode, check and store; anything that
-  fails validation (:mod:`protocol.codec`) or plausibility (:mod:`protocol.plausible`,
-  against the agent's last mission), or would grow the agent table past ``max_agents``, is
-  dropped and counted in a :class:`~protocol.codec.DropCounter`.
+  missions, truth, run status, reports and liveliness tokens, and hands the samples to the
+  store. The streams (plans, states, telemetry, missions, truth, status) go into ring
+  buffers held by zenoh (no Python on zenoh's threads); the bridge's own thread drains them
+  every ``intake_period_s`` (:class:`Intake`) and decodes only the newest sample of each key
+  (all of them on telemetry keys, whose QP times are counted), so its work grows with the
+  keys, not with the rate anyone publishes at. Reports and liveliness changes, rare and each
+  one meaningful, come by callback. Anything that fails validation (:mod:`protocol.codec`)
+  or plausibility (:mod:`protocol.plausible`, against the agent's last mission), or would
+  grow the agent table past ``max_agents``, is dropped and counted in a
+  :class:`~protocol.codec.DropCounter`.
 
 Times: ``stamp_ns`` fields are the senders' clocks; ages (plan age, telemetry age) are
 measured from the dashboard's own receipt time, so they stay right across hosts whose
@@ -30,7 +35,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from dashboard.folders import FileRefused, parse_report
-from dashboard.views import QP_BUCKETS_MS, alerts, closest_pair, metrics_text
+from dashboard.intake import Intake
+from dashboard.views import QP_BUCKETS_MS, alerts, closest_pair
 from protocol import keys
 from protocol.clock import to_ns
 from protocol.codec import DropCounter, SampleDecoder, encode, payload_bytes
@@ -69,11 +75,32 @@ MAX_LIVE_REPORT_BYTES = 4 * 1024 * 1024
 """Largest run report taken from ``swarm/<s>/report`` [bytes] (it comes without its
 trajectory samples)."""
 ROLES = frozenset(r.value for r in keys.Role)
+INTAKE_PERIOD_S = 0.1
+"""How often the bridge drains its ring buffers [s] (the default frame period)."""
+RING_CAPACITY = 8192
+"""Samples each stream's ring buffer holds between two drains: 256 agents' states at 50 Hz
+fill a sixth of it in a period; beyond it the oldest samples are dropped first (by zenoh,
+uncounted), so the memory a flood can hold is bounded by what the link carries in one
+period."""
+INTAKE_BUDGET = 0.1
+"""Share of each intake period the samples of agents without a liveliness token may take
+(the rest of the process's time builds and sends the frames)."""
+BEHIND_SHARE = 0.25
+"""The share of that budget they get when the intake woke late (the process is short of
+CPU: the frames and the swarm's own agents first)."""
+MAX_WAITING_PER_AGENT = 4
+"""Keys that may wait for the intake, per agent the table holds (an agent has 4 streams)."""
+FORGET_EVERY_S = 1.0
+"""A full agent table looks for agents to forget at most this often [s] (not per refusal)."""
 
 
 def _vec(a: Any) -> list[Any]:
-    """``a`` as (nested) lists of floats rounded to 0.1 mm (keeping its shape)."""
-    return np.round(np.asarray(a, dtype=float), 4).tolist()  # type: ignore[no-any-return]
+    """``a`` as (nested) lists of floats rounded to 0.1 mm (keeping its shape); a vector
+    without numpy's per-call overhead (the snapshot makes two per agent)."""
+    v = np.asarray(a, dtype=float)
+    if v.ndim == 1:
+        return [round(x, 4) for x in v.tolist()]
+    return np.round(v, 4).tolist()  # type: ignore[no-any-return]
 
 
 @dataclass
@@ -89,8 +116,9 @@ class _Agent:
     telemetry_at: float | None = None
     mission: Mission | None = None
     mission_at: float | None = None
-    plan_view: dict[str, Any] | None = None  # the plan and mission as the snapshot shows
-    mission_view: dict[str, Any] | None = None  # them, made once when they arrive
+    plan_view: dict[str, Any] | None = None  # the plan, mission and state's position and
+    mission_view: dict[str, Any] | None = None  # velocity as the snapshot shows them,
+    state_view: tuple[list[float], list[float]] | None = None  # made once when they arrive
     alive: bool = False
     seen_alive: bool = False
     lost_at: float | None = None
@@ -129,6 +157,7 @@ class SwarmStore:
         self._status_at: float | None = None
         self._reports: deque[dict[str, Any]] = deque(maxlen=MAX_REPORTS)
         self._alive: dict[str, set[str]] = {}
+        self._forgot_at = float("-inf")
         self.connected = False
         self.published = 0
 
@@ -139,7 +168,8 @@ class SwarmStore:
         a = self._agents.get(agent_id)
         if a is None:
             if len(self._agents) >= self.max_agents:
-                self._forget(now)
+                if now - self._forgot_at >= FORGET_EVERY_S:
+                    self._forget(now)
                 if len(self._agents) >= self.max_agents:
                     return None
             a = self._agents[agent_id] = _Agent(agent_id)
@@ -165,10 +195,11 @@ class SwarmStore:
 
     def add_state(self, msg: State) -> None:
         now = self.clock()
+        view = (_vec(msg.position_m), _vec(msg.velocity_m_s))
         with self._lock:
             a = self._agent(msg.sender, now)
             if a is not None:
-                a.state, a.state_at = msg, now
+                a.state, a.state_at, a.state_view = msg, now, view
         self._refused(a, msg.sender)
 
     def add_telemetry(self, msg: Telemetry) -> None:
@@ -249,6 +280,11 @@ class SwarmStore:
         with self._lock:
             return len(self._alive.get(role, set()))
 
+    def alive_ids(self, role: str) -> set[str]:
+        """The nodes of ``role`` that hold a liveliness token now (a copy)."""
+        with self._lock:
+            return set(self._alive.get(role, ()))
+
     def agent_ids(self) -> list[str]:
         with self._lock:
             self._forget(self.clock())
@@ -275,6 +311,7 @@ class SwarmStore:
             return list(self._reports)
 
     def _forget(self, now: float) -> None:
+        self._forgot_at = now
         gone = [k for k, a in self._agents.items()
                 if not a.alive and now - a.last_heard > self.forget_after_s]
         for k in gone:
@@ -283,8 +320,8 @@ class SwarmStore:
     def _position(self, a: _Agent, truth_rows: dict[str, int]) -> tuple[
             list[float] | None, int | None, int | None, str]:
         """Position [m], its stamp [ns], the message's seq, and its source."""
-        if a.state is not None:
-            return _vec(a.state.position_m), a.state.stamp_ns, a.state.seq, "state"
+        if a.state is not None and a.state_view is not None:
+            return a.state_view[0], a.state.stamp_ns, a.state.seq, "state"
         t = self._truth
         if t is not None and a.id in truth_rows:
             return _vec(t.positions_m[truth_rows[a.id]]), t.stamp_ns, t.seq, "truth"
@@ -318,7 +355,7 @@ class SwarmStore:
         return {
             "id": a.id, "alive": a.alive, "status": status, "position_m": pos,
             "position_stamp_ns": stamp, "position_seq": seq, "position_source": source,
-            "velocity_m_s": _vec(a.state.velocity_m_s) if a.state is not None else None,
+            "velocity_m_s": a.state_view[1] if a.state_view is not None else None,
             "failsafe": bool(a.state.failsafe) if a.state is not None else False,
             "goal_m": goal, "plan": plan, "telemetry": tel, "mission": mission,
             "plan_age_s": plan["age_s"] if plan is not None else None,
@@ -362,16 +399,15 @@ class SwarmStore:
             "has_data": bool(agents), "agents": agents, "truth": truth, "status": status,
             "alive": alive_roles, "r_min_m": r_min, "bounds": bounds,
             "min_distance_m": dmin, "closest_pair": pair,
-            "alerts": alerts(agents, r_min, self.stale_after_s),
+            "alerts": alerts(agents, r_min, self.stale_after_s, status),
             "dropped": self.drops.as_dict(),
         }
 
-    def metrics(self) -> str:
-        """Prometheus text exposition (format 0.0.4) of the swarm's health."""
-        snap = self.snapshot()
+    def qp_histograms(self) -> dict[str, tuple[list[int], float, int]]:
+        """Per agent the QP times its telemetry reported: bucket counts (bounds
+        :data:`QP_BUCKETS_MS`, then +Inf), their sum [ms] and count (:mod:`dashboard.metrics`)."""
         with self._lock:
-            hist = {k: (list(a.qp_counts), a.qp_sum_ms, a.qp_n) for k, a in self._agents.items()}
-        return metrics_text(snap, hist)
+            return {k: (list(a.qp_counts), a.qp_sum_ms, a.qp_n) for k, a in self._agents.items()}
 
 
 # --------------------------------------------------------------------------- steering
@@ -435,15 +471,23 @@ class ZenohBridge(_SeqMixin):
     """Fills a :class:`SwarmStore` from Zenoh and publishes steering messages.
 
     :meth:`start` runs a thread that opens the session, retrying with backoff (0.5 s up to
-    5 s) while it cannot (client mode with no router yet); zenoh reconnects an open client
-    session to a restarted router by itself. :meth:`close` undeclares and closes.
+    5 s) while it cannot (client mode with no router yet), then drains the stream buffers
+    every ``intake_period_s`` (:class:`Intake`; when it wakes more than half a period late,
+    the strangers get :data:`BEHIND_SHARE` of their budget) and watches the router link; zenoh
+    reconnects an open client session to a restarted router by itself. :meth:`close`
+    undeclares and closes.
     """
 
-    def __init__(self, store: SwarmStore, zenoh_config: ZenohConfig) -> None:
+    def __init__(self, store: SwarmStore, zenoh_config: ZenohConfig,
+                 intake_period_s: float = INTAKE_PERIOD_S) -> None:
         super().__init__()
         self.store = store
         self.cfg = zenoh_config
         self.swarm = store.swarm
+        self.intake_period_s = float(intake_period_s)
+        self.intake = Intake(store.drops, INTAKE_BUDGET * self.intake_period_s,
+                             MAX_WAITING_PER_AGENT * store.max_agents,
+                             lambda: store.alive_ids(keys.Role.AGENT))
         self._decode = SampleDecoder(self.swarm, store.drops)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -484,28 +528,45 @@ class ZenohBridge(_SeqMixin):
                 raise
             self._session = session
             break
-        while not self._stop.is_set():  # watch the router link (client mode)
+        link_due = 0.0
+        t = time.monotonic()
+        while not self._stop.is_set():
             s = self._session
             if s is None:
                 break
-            try:
-                linked = self.cfg.mode != "client" or bool(list(s.info.routers_zid()))
-            except Exception:  # the session is closing
-                linked = False
-            self.store.connected = linked
-            self._stop.wait(0.5)
+            now = time.monotonic()
+            late = now - t > 1.5 * self.intake_period_s  # since the last take's start
+            t = now
+            self.intake.take(BEHIND_SHARE if late else 1.0)
+            if t >= link_due:  # watch the router link (client mode)
+                self.store.connected = self._linked(s)
+                link_due = t + 0.5
+            self._stop.wait(max(0.0, t + self.intake_period_s - time.monotonic()))
         self.store.connected = False
 
+    def _linked(self, s: Any) -> bool:
+        try:
+            return self.cfg.mode != "client" or bool(list(s.info.routers_zid()))
+        except Exception:  # the session is closing
+            return False
+
     def _declare(self, s: Any) -> None:
+        import zenoh
+
         sw = self.swarm
+        streams = [(keys.all_missions_key(sw), self._on_mission, False),  # first: the
+                   # others are checked against the missions' volumes
+                   (keys.all_plans_key(sw), self._on_agent_msg, False),
+                   (keys.all_states_key(sw), self._on_agent_msg, False),
+                   (keys.all_telemetry_key(sw), self._on_agent_msg, True),
+                   (keys.truth_key(sw), self._on_truth, False),
+                   (keys.status_key(sw), self._on_status, False)]
+        for key, handler, every in streams:
+            sub = s.declare_subscriber(key, zenoh.handlers.RingChannel(RING_CAPACITY))
+            self._decl.append(sub)
+            self.intake.add(sub, handler, every)
         lv = s.liveliness()
-        self._decl = [
-            s.declare_subscriber(keys.all_plans_key(sw), self._on_agent_msg),
-            s.declare_subscriber(keys.all_states_key(sw), self._on_agent_msg),
-            s.declare_subscriber(keys.all_telemetry_key(sw), self._on_agent_msg),
-            s.declare_subscriber(keys.all_missions_key(sw), self._on_mission),
-            s.declare_subscriber(keys.truth_key(sw), self._on_truth),
-            s.declare_subscriber(keys.status_key(sw), self._on_status),
+        self._decl += [
             s.declare_subscriber(keys.report_key(sw), self._on_report),
             lv.declare_subscriber(keys.all_alive_key(sw), self._on_alive, history=True),
             lv.declare_token(keys.alive_key(sw, keys.Role.DASHBOARD, SENDER)),
@@ -523,6 +584,7 @@ class ZenohBridge(_SeqMixin):
             except Exception:  # the session may be gone already
                 pass
         self._decl.clear()
+        self.intake.streams.clear()
         if s is not None:
             s.close()
         self.store.connected = False

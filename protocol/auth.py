@@ -7,7 +7,7 @@ authentication), and the router's ACL lets each user publish only its own keys
 ==========================  ===========================================================
 user                        may publish (put/delete) and hold liveliness tokens on
 ==========================  ===========================================================
-``agent-<id>`` (one each)   ``agent/<id>/{plan,setpoint,trajectory,telemetry}`` (and
+``agent-<id>`` (one each)   ``agent/<id>/{plan,setpoint,trajectory,telemetry,inputs}`` (and
                             ``agent/<id>/state`` when its vehicle is a real one that it
                             relays), ``alive/agent/<id>``, ``claims/<id>/*``
 ``sim``                     ``agent/*/state``, ``truth``, ``alive/sim/*``
@@ -15,6 +15,7 @@ user                        may publish (put/delete) and hold liveliness tokens 
                             ``alive/coordinator/*``
 ``dashboard``               ``mission/*``, ``control``, ``alive/dashboard/*``
 ``observer``                nothing (it only watches: ``swarm up`` itself, tools, tests)
+``recorder``                nothing (it records every message of the swarm: ``run.mcap``)
 ``edge`` (if asked for)     everything of the swarm: a second router linked to the first
                             (``router-edge.json5``), which holds the same ACL for its own
                             clients and knows the first one by its zenoh id
@@ -69,6 +70,7 @@ __all__ = [
     "EDGE",
     "OBSERVER",
     "PLAN_KEY_ENV",
+    "RECORDER",
     "SERVICE_USERS",
     "VEHICLE_CONFIG_ENV",
     "Bundle",
@@ -78,6 +80,7 @@ __all__ = [
     "agent_user",
     "client_config",
     "credential_agent_id",
+    "credential_user",
     "has_access_control",
     "load_plan_key",
     "main",
@@ -98,13 +101,14 @@ VEHICLE_CONFIG_ENV = "SWARM_VEHICLE_CONFIG"
 #: --router``, whose children each log in with their own file from it)
 CREDENTIALS_ENV = "SWARM_CREDENTIALS_DIR"
 OBSERVER = "observer"
+RECORDER = "recorder"  # coordinator.recorder: reads everything, publishes nothing
 EDGE = "edge"  # a second router linked to the first (router-edge.json5)
-SERVICE_USERS = ("sim", "coordinator", "dashboard", OBSERVER)
+SERVICE_USERS = ("sim", "coordinator", "dashboard", OBSERVER, RECORDER)
 PLAN_KEY_BYTES = 32
 _READ = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query"]
 _DELIVER = ["put", "delete", "reply", "liveliness_token", "declare_subscriber",
             "declare_liveliness_subscriber", "liveliness_query", "query"]
-_AGENT_TOPICS = ("plan", "setpoint", "trajectory", "telemetry")
+_AGENT_TOPICS = ("plan", "setpoint", "trajectory", "telemetry", "inputs")
 _VEHICLE_TOPICS = ("trajectory", "setpoint")  # an agent's commands to its drone
 _ROUTER_LINK = [*_DELIVER, "declare_queryable"]  # what two linked routers exchange
 
@@ -233,6 +237,7 @@ def access_control(creds: Credentials, edge: bool = False) -> dict[str, Any]:
     _grant(acl, "dashboard", ["dashboard"], [f"{p}/mission/*", f"{p}/control"],
            [f"{p}/alive/dashboard/*"])
     _grant(acl, OBSERVER, [OBSERVER], [], [])
+    _grant(acl, RECORDER, [RECORDER], [], [])
     if EDGE in creds.passwords and not edge:
         acl["rules"].append(_rule("edge-link", _ROUTER_LINK, "ingress", [f"{p}/**"]))
         acl["subjects"].append({"id": EDGE, "usernames": [EDGE]})
@@ -312,16 +317,23 @@ def publisher(key: str) -> str:
     return by_kind[parsed.kind]
 
 
+def credential_user(conf: Any) -> str | None:
+    """The user the credentials of ``conf`` (a :class:`protocol.session.ZenohConfig`) log
+    in as, else None (no credentials)."""
+    try:
+        user = json.loads(conf.to_zenoh().get_json("transport/auth/usrpwd/user"))
+    except ValueError:
+        return None
+    return user if isinstance(user, str) and user else None
+
+
 def credential_agent_id(conf: Any) -> str | None:
     """The agent id the credentials of ``conf`` (a :class:`protocol.session.ZenohConfig`)
     log in as (user ``agent-<id>``), else None: ``--id auto`` then claims that id only, since
     the router's ACL gives it no other (a claim token it drops is still visible to its own
     session, so the claim could not tell)."""
-    try:
-        user = json.loads(conf.to_zenoh().get_json("transport/auth/usrpwd/user"))
-    except ValueError:
-        return None
-    if isinstance(user, str) and user.startswith("agent-") and keys.is_valid_id(user[6:]):
+    user = credential_user(conf)
+    if user is not None and user.startswith("agent-") and keys.is_valid_id(user[6:]):
         return user[6:]
     return None
 

@@ -174,6 +174,24 @@ def test_alerts_for_too_close_lost_and_stale(env: dict[str, Any]) -> None:
     assert [a["id"] for a in env["client"].get("/api/snapshot").json()["agents"]] == ["a0", "a1"]
 
 
+def test_a_drone_the_run_status_names_stuck_is_a_live_alert(env: dict[str, Any]) -> None:
+    """The coordinator's status message names the stuck drones (protocol.progress): the
+    snapshot's alerts carry each one with its text, while the run flies."""
+    from protocol.progress import stuck_status
+
+    store, clock = env["store"], env["clock"]
+    feed(store, clock, {"a0": (0.0, 0.0, 1.0), "a1": (1.5, 1.5, 1.0)})
+    episode = {"id": "a1", "since_s": 4.2, "goal_distance_m": 0.16,
+               "near": [{"id": "a0"}]}
+    store.add_status(RunStatus(sender="coordinator", seq=2, stamp_ns=2, phase=Phase.FLYING,
+                               alive=2, expected=2, arrived=1, min_distance_m=0.5,
+                               elapsed_s=6.0, message=stuck_status([episode])))
+    alerts = env["client"].get("/api/snapshot").json()["alerts"]
+    stuck = [a for a in alerts if a["kind"] == "stuck"]
+    assert [a["agents"] for a in stuck] == [["a1"]]
+    assert "since 4.2 s (0.16 m from its goal, near a0)" in stuck[0]["text"]
+
+
 def test_reports_from_zenoh_and_from_the_report_dir(env: dict[str, Any]) -> None:
     env["store"].add_report({"success": False, "message": "duration ran out",
                              "trajectory_10hz": [[1]]})
@@ -195,28 +213,33 @@ def test_scenarios_lists_presets_generators_and_toml_files(env: dict[str, Any]) 
 
 
 def test_metrics_are_prometheus_text(env: dict[str, Any]) -> None:
+    """/metrics parses with prometheus_client's own parser: seconds, counters with _total,
+    the agents' QP times as a histogram."""
+    from prometheus_client.parser import text_string_to_metric_families
+
     store, clock = env["store"], env["clock"]
     feed(store, clock, {"a0": (0.0, 0.0, 1.0), "a1": (1.0, 0.0, 1.0)})
     store.drops.drop("invalid", "test")
     r = env["client"].get("/metrics")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
-    values: dict[str, float] = {}
-    for line in r.text.splitlines():
-        if line and not line.startswith("#"):
-            name, value = line.rsplit(" ", 1)
-            values[name] = float(value)
-    assert values["swarm_agents_alive"] == 2
-    assert values['swarm_plan_age_seconds{agent="a0"}'] == 0.0
-    assert values['swarm_qp_ms_bucket{agent="a1",le="1"}'] == 0  # 1.2 ms
-    assert values['swarm_qp_ms_bucket{agent="a1",le="2"}'] == 1
-    assert values['swarm_qp_ms_bucket{agent="a1",le="+Inf"}'] == 1
-    assert values['swarm_qp_ms_count{agent="a0"}'] == 1
-    assert values["swarm_min_distance_meters"] == pytest.approx(1.0)
-    assert values["swarm_min_distance_so_far_meters"] == 0.5
-    assert values["swarm_violations"] == 0
-    assert values['swarm_dashboard_dropped_messages_total{reason="invalid"}'] == 1
-    assert values["swarm_dashboard_ws_clients"] == 0
-
+    fams = {f.name: f for f in text_string_to_metric_families(r.text)}
+    values = {(smp.name, tuple(sorted(smp.labels.items()))): smp.value
+              for f in fams.values() for smp in f.samples}
+    assert values[("swarm_agents_alive", ())] == 2
+    assert values[("swarm_plan_age_seconds", (("agent", "a0"),))] == 0.0
+    assert values[("swarm_agent_last_qp_seconds", (("agent", "a1"),))] == pytest.approx(1.2e-3)
+    assert fams["swarm_dashboard_qp_seconds"].type == "histogram"
+    assert values[("swarm_dashboard_qp_seconds_bucket", (("agent", "a1"), ("le", "0.001")))] == 0
+    assert values[("swarm_dashboard_qp_seconds_bucket", (("agent", "a1"), ("le", "0.002")))] == 1
+    assert values[("swarm_dashboard_qp_seconds_count", (("agent", "a0"),))] == 1
+    assert values[("swarm_min_distance_meters", ())] == pytest.approx(1.0)
+    assert values[("swarm_min_distance_so_far_meters", ())] == 0.5
+    assert fams["swarm_violation_steps"].type == "counter"
+    assert values[("swarm_violation_steps_total", ())] == 0
+    assert values[("swarm_dashboard_dropped_messages_total", (("reason", "invalid"),))] == 1
+    assert values[("swarm_dashboard_ws_clients", ())] == 0
+    counters = [f for f in fams.values() if f.type == "counter"]
+    assert counters and all(smp.name.endswith("_total") for f in counters for smp in f.samples)
 
 # --------------------------------------------------------------------------- control API
 CONTROL_CALLS = [
