@@ -341,7 +341,7 @@ def scale_table(scale: list[dict[str, Any]]) -> Table:
     """:func:`bench_scale`'s rows (but the constant-density ones: :func:`density_table`),
     then the largest swarms and the headroom verdicts."""
     scale = [r for r in scale if not r.get("density")]
-    head = ("N", "plans", "sched", "taken", "scenario", "success", "arrived", "missed %",
+    head = ("N", "plans", "sched", "taken", "rec", "scenario", "success", "arrived", "missed %",
             "failsafe", "real time", "RSS MB/agent", "CPU ms/period", "cores", "min dist m",
             "T s")
     rows = [(str(r["agents"]), "batched" if r.get("plan_batches") else "direct",

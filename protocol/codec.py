@@ -2,7 +2,7 @@
 
 Wire form of a message: a msgpack map with string keys::
 
-    {"v": 3, "type": "Plan", "sender": "a1", "seq": 7, "stamp_ns": ...,
+    {"v": 4, "type": "Plan", "sender": "a1", "seq": 7, "stamp_ns": ...,
      "ctrl_pts_m": {"shape": [8, 3], "data": [x0, y0, z0, x1, ...]}, ...}
 
 - ``"v"`` is the schema version (:data:`~protocol.messages.SCHEMA_VERSION`), ``"type"``
