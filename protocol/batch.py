@@ -215,6 +215,17 @@ def _valid_ids(senders: list[Any]) -> bool:
     return True
 
 
+def _far(obj: dict[str, Any]) -> tuple[list[str], int]:
+    """A batch's far list (valid ids) and its ``far_until_ns`` (an int in [0, 2**63))."""
+    far, until = obj["far"], obj["far_until_ns"]
+    if type(far) is not list or not _valid_ids(far):
+        raise ProtocolError("plan batch: far must be a list of agent ids")
+    if type(until) is not int or not 0 <= until < _MAX_U63:
+        raise ProtocolError(f"plan batch: far_until_ns = {until!r}: must be an int in "
+                            "[0, 2**63)")
+    return far, until
+
+
 def unpack_batch(payload: Any) -> PlanBatch:
     """The checked contents of a batch: every plan's fields obey the rules of the
     :class:`~protocol.messages.Plan` field they carry (ints in [0, 2**63), a known
@@ -283,12 +294,7 @@ def unpack_batch(payload: Any) -> PlanBatch:
         raise ProtocolError("plan batch: raw must be a list of [key, payload bytes]")
     good = [(e[0], e[1]) for e in raw
             if type(e) is list and len(e) == 2 and type(e[0]) is str and type(e[1]) is bytes]
-    far, until = obj["far"], obj["far_until_ns"]
-    if type(far) is not list or not _valid_ids(far):
-        raise ProtocolError("plan batch: far must be a list of agent ids")
-    if type(until) is not int or not 0 <= until < _MAX_U63:
-        raise ProtocolError(f"plan batch: far_until_ns = {until!r}: must be an int in "
-                            "[0, 2**63)")
+    far, until = _far(obj)
     return PlanBatch(senders, seq, stamp, t0, degree, n_ctrl, status, horizon, r_safe, v_max,
                      ctrl, good, len(raw) - len(good), far, until)
 
