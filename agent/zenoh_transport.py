@@ -40,6 +40,18 @@ usual one) goes to the table in columns (:meth:`~agent.neighbours.NeighbourTable
 any other plan by plan. The ones the router rejected come raw and are checked as if they
 had come on their own key (so they are counted here as they would be without batches).
 
+With ``near_plans`` as well (``--near-plans``) it takes its personal batches only
+(``swarm/<s>/plans/near/<id>``: the plans that can constrain this agent, checked by the
+same rules), and hands each batch's far list to the table
+(:meth:`~agent.neighbours.NeighbourTable.set_far`), which sets those senders aside until
+the batch's ``far_until_ns`` (at most :data:`MAX_FAR_NOTICE_S` ahead); a batch that does not
+come in that time lets them age again. The
+other drones' missions then matter only until every drone whose start it knows is
+accounted for by the router (its plans came, or a batch named it far), and at least
+:data:`MISSION_ROUND_S` after the first mission (every mission is sent again within it):
+the mission subscriber then narrows to this agent's own key, so that nothing it receives
+grows with the swarm.
+
 Every rejected sample is counted in a :class:`~protocol.codec.DropCounter` by reason
 (``invalid``, ``spoofed``, ``stale``, ``future``, ``seq``: a seq no sender can have yet,
 :mod:`protocol.sequence`; ``sender``, ``implausible``). The low-rate callbacks (missions,
@@ -79,6 +91,8 @@ MAX_FUTURE_S = 1.0  # a plan may start at most this far in the receiver's future
 MAX_PAST_S = 30.0  # a plan that started longer ago than this is dropped as stale [s]
 PLAN_BUFFER = 4096  # plan samples zenoh holds between two polls (>> agents x periods)
 MAX_SENDERS = 1024  # ids remembered as planning, or with a start (>> the largest swarm)
+MISSION_ROUND_S = 6.0  # the coordinator sends every mission again within this [s]
+MAX_FAR_NOTICE_S = 1.0  # a personal batch's far list is relied on at most this long [s]
 
 
 class ZenohTransport:
@@ -98,9 +112,11 @@ class ZenohTransport:
         datagrams: DatagramLink | None = None,
         plan_batches: bool = False,
         layout: PlannerConfig | None = None,
+        near_plans: bool = False,
     ) -> None:
         self.layout = layout if layout is not None else PlannerConfig()
-        self.plan_batches = plan_batches
+        self.near_plans = near_plans
+        self.plan_batches = plan_batches or near_plans
         self.session = session
         self.datagrams = datagrams
         self.datagram_plans = 0  # valid plans taken from datagrams
@@ -125,6 +141,9 @@ class ZenohTransport:
         self.peers: set[str] = set()
         self._planned: set[str] = set()  # neighbours whose real plans arrived
         self._starts: dict[str, np.ndarray] = {}  # other drones' starts, from their missions
+        self._far: set[str] = set()  # the senders the latest personal batch named far
+        self._first_mission: float | None = None  # when the first valid mission came [s]
+        self.missions_narrowed = False  # near_plans: only this agent's mission key
 
     # ------------------------------------------------------------------ Transport
     def start(self, sink: NeighbourSink) -> None:
@@ -137,9 +156,9 @@ class ZenohTransport:
         self._tel_key = keys.telemetry_key(sw, me)
         self._tel_pub = declare_stream_publisher(s, self._tel_key)
         self._decl += [self._plan_pub, self._tel_pub]
-        self._plan_sub = s.declare_subscriber(
-            keys.plan_batch_key(sw) if self.plan_batches else keys.all_plans_key(sw),
-            zenoh.handlers.RingChannel(PLAN_BUFFER))
+        plans = (keys.near_batch_key(sw, me) if self.near_plans
+                 else keys.plan_batch_key(sw) if self.plan_batches else keys.all_plans_key(sw))
+        self._plan_sub = s.declare_subscriber(plans, zenoh.handlers.RingChannel(PLAN_BUFFER))
         self._decl.append(self._plan_sub)
         self._mission_sub = s.declare_subscriber(keys.all_missions_key(sw),
                                                  zenoh.handlers.RingChannel(PLAN_BUFFER))
@@ -162,11 +181,35 @@ class ZenohTransport:
             for sample in drain(sub):
                 handle(sample)
                 n += 1
+        if self.near_plans and not self.missions_narrowed and self._accounted():
+            self._narrow_missions()
         if self.datagrams is not None:
             for data in self.datagrams.drain():
                 self._on_datagram(data)
                 n += 1
         return n
+
+    def _accounted(self) -> bool:
+        """Every other drone whose start is known is accounted for by the router, and the
+        missions have had a round to arrive."""
+        first = self._first_mission
+        return (first is not None and self._mission is not None
+                and self.clock() - first >= MISSION_ROUND_S
+                and all(a in self._planned or a in self._far for a in self._starts))
+
+    def _narrow_missions(self) -> None:
+        """Take this agent's own mission only (near_plans, :meth:`_accounted`)."""
+        narrow = self.session.declare_subscriber(keys.mission_key(self.swarm, self.agent_id),
+                                                 zenoh.handlers.RingChannel(PLAN_BUFFER))
+        wide, self._mission_sub = self._mission_sub, narrow
+        self._decl = [narrow if d is wide else d for d in self._decl]
+        try:
+            wide.undeclare()
+        except zenoh.ZError:
+            pass
+        self.missions_narrowed = True
+        log.info("%s: every drone accounted for by the router: own mission only",
+                 self.agent_id)
 
     def publish_plan(self, plan: Plan) -> None:
         payload = encode(plan)
@@ -225,6 +268,11 @@ class ZenohTransport:
         for key, payload in batch.raw:  # what the router could not decode: count it here
             self._on_keyed_plan(key, payload)
         sink, now = self._sink, self.clock()
+        if self.near_plans and sink is not None:
+            self._far = set(batch.far)
+            until = min(from_ns(batch.far_until_ns), now + MAX_FAR_NOTICE_S)
+            sink.set_far([s for s in batch.far if s != self.agent_id], until)
+            self.last_rx = now  # the router is heard, whether or not a plan is in view
         n = len(batch)
         if not n:
             return
@@ -329,6 +377,8 @@ class ZenohTransport:
         if msg is None or not self._from_ground(msg):
             return
         self.last_rx = self.clock()  # a valid mission: the coordinator is heard
+        if self._first_mission is None:
+            self._first_mission = self.last_rx
         target = keys.agent_id_from_key(key, self.swarm)
         if target == self.agent_id:
             self._mission = msg
