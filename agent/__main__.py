@@ -28,25 +28,9 @@ def _origin(text: str) -> tuple[float, float, float] | None:
     return _vec3(text) if text.strip() else None
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = commandline_parser(
-        prog="swarm agent",
-        description="Run one drone's agent: plan every 0.2 s against the neighbours' plans "
-        "(buffered Voronoi cells, Clarabel QP), publish the plan over Zenoh, fly the vehicle. "
-        "Without a goal (no --scenario/--goal and no mission from the coordinator) it holds "
-        "its position. Stops cleanly on Ctrl-C/SIGTERM.",
-    )
-    p.add_argument("--id", required=True,
-                   help="agent id ([A-Za-z0-9_-]{1,32}), or 'auto': claim the lowest free id "
-                   "of --scenario (liveliness tokens; held while the agent runs)")
-    p.add_argument("--claim-timeout", type=float, default=None,
-                   help="--id auto: give up after this long [s] (default: wait for a free id)")
-    p.add_argument("--swarm-id", default="default", help="swarm id (key prefix swarm/<id>/)")
-    p.add_argument("--scenario", help="scenario to take the goal, bounds and planner from")
-    p.add_argument("--goal", type=_vec3, help="goal x,y,z [m] (overrides the scenario's)")
-    p.add_argument("--no-wait", action="store_true",
-                   help="fly at once instead of waiting for the coordinator's start")
-    p.add_argument("--vehicle", choices=["sim", "mavsdk"], default="sim")
+def _add_mavsdk_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags of a MAVSDK vehicle (``--vehicle mavsdk``): link, frame, takeoff, the
+    ladder's landing, the geofence and PX4's failsafe parameters."""
     p.add_argument("--mavlink", default="udpin://0.0.0.0:14540",
                    help="MAVSDK connection URL (--vehicle mavsdk)")
     p.add_argument("--origin", type=_origin, default=None,
@@ -76,6 +60,28 @@ def build_parser() -> argparse.ArgumentParser:
                    "NAV_DLL_ACT, COM_DL_LOSS_T, GF_ACTION): set those that would leave the "
                    "drone flying with nobody planning it, or only check them; either way "
                    "arming is refused, naming the parameter, if they stay unsafe")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = commandline_parser(
+        prog="swarm agent",
+        description="Run one drone's agent: plan every 0.2 s against the neighbours' plans "
+        "(buffered Voronoi cells, Clarabel QP), publish the plan over Zenoh, fly the vehicle. "
+        "Without a goal (no --scenario/--goal and no mission from the coordinator) it holds "
+        "its position. Stops cleanly on Ctrl-C/SIGTERM.",
+    )
+    p.add_argument("--id", required=True,
+                   help="agent id ([A-Za-z0-9_-]{1,32}), or 'auto': claim the lowest free id "
+                   "of --scenario (liveliness tokens; held while the agent runs)")
+    p.add_argument("--claim-timeout", type=float, default=None,
+                   help="--id auto: give up after this long [s] (default: wait for a free id)")
+    p.add_argument("--swarm-id", default="default", help="swarm id (key prefix swarm/<id>/)")
+    p.add_argument("--scenario", help="scenario to take the goal, bounds and planner from")
+    p.add_argument("--goal", type=_vec3, help="goal x,y,z [m] (overrides the scenario's)")
+    p.add_argument("--no-wait", action="store_true",
+                   help="fly at once instead of waiting for the coordinator's start")
+    p.add_argument("--vehicle", choices=["sim", "mavsdk"], default="sim")
+    _add_mavsdk_arguments(p)
     p.add_argument("--setpoint-hz", type=float, default=50.0, help="setpoint rate (>= 50)")
     add_zenoh_arguments(p)
     p.add_argument("--lease", type=float, default=2.0,

@@ -71,13 +71,12 @@ from agent.planner import (
     PlanResult,
     QpTemplates,
 )
+from agent.state_check import state_refusal
 from agent.transport import Transport
 from agent.vehicles.base import Vehicle
 from protocol.clock import to_ns
 from protocol.codec import DropCounter
 from protocol.messages import (
-    MAX_COORD_M,
-    MAX_SPEED_MPS,
     Command,
     Mission,
     Plan,
@@ -502,29 +501,14 @@ class AgentRuntime:
 
     def _plausible_state(self, position: object, velocity: object
                          ) -> tuple[np.ndarray, np.ndarray] | None:
-        """The vehicle's reading as arrays (3,) if it is plausible: finite, the position inside
-        the flight volume (grown by ``volume_margin_m``), the speed at most ``MAX_SPEED_MPS``;
-        else None, counted (reason ``state``, logged rate-limited): the step then brakes
-        from the last good state."""
-        try:
-            pos = np.asarray(position, dtype=float).reshape(3)
-            vel = np.asarray(velocity, dtype=float).reshape(3)
-        except (TypeError, ValueError) as exc:
-            self.refused.drop("state", f"vehicle state refused ({exc}): braking")
-            return None
-        lo, hi = self._volume
-        if not (np.isfinite(pos).all() and np.isfinite(vel).all()):
-            why = "non-finite"
-        elif (pos < lo).any() or (pos > hi).any() or (np.abs(pos) > MAX_COORD_M).any():
-            why = "position outside the flight volume"
-        elif float(np.linalg.norm(vel)) > MAX_SPEED_MPS:
-            why = f"speed over {MAX_SPEED_MPS:g} m/s"
-        else:
-            return pos, vel
-        self.refused.drop("state", f"vehicle state refused ({why}: position "
-                          f"{pos.tolist()} m, velocity {vel.tolist()} m/s): braking from the "
-                          "last good state")
-        return None
+        """The vehicle's reading as arrays (3,) if it is plausible
+        (:func:`agent.state_check.state_refusal`); else None, counted (reason ``state``,
+        logged rate-limited): the step then brakes from the last good state."""
+        state, why = state_refusal(position, velocity, *self._volume)
+        if state is None:
+            self.refused.drop("state", f"vehicle state refused ({why}): braking from the "
+                              "last good state")
+        return state
 
     def _step_failed(self, now: float, exc: Exception) -> None:
         """A period raised: count it, say why (at most every 5 s, with the traceback), and

@@ -21,9 +21,11 @@ admits any client, for development on loopback, and warns so on stderr.
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 import zenoh
 
@@ -66,27 +68,13 @@ def parse_downsample(items: Sequence[str]) -> dict[str, float]:
     return out
 
 
-def run(listen: list[str], config_file: str | None = None,
-        plan_relay: tuple[str, int] | None = None, batch_plans_s: float | None = None,
-        downsample: dict[str, float] | None = None, insecure: bool = False,
-        near_plans: bool = False) -> int:
-    """Run a router until SIGINT/SIGTERM.
+def _router_config(listen: list[str], config_file: str | None, insecure: bool
+                   ) -> tuple[ZenohConfig | zenoh.Config, list[Any]]:
+    """The router's configuration (``config_file`` as it is but for the mode and, when
+    given, the listen endpoints) and the endpoints it listens on; refused without access
+    control unless ``insecure`` (then a warning is printed).
 
-    Must be called from the main thread (it installs signal handlers).
-
-    :param listen: endpoints to listen on; empty: :data:`DEFAULT_LISTEN`.
-    :param config_file: optional zenoh JSON5 config file, used as it is but for the mode
-        (router) and, when ``listen`` is not empty, the listen endpoints.
-    :param downsample: key expression -> Hz: forward at most that rate per link
-        (:func:`downsampling_config`).
-    :param near_plans: with ``batch_plans_s``, also each agent's personal batch
-        (:class:`~protocol.batch.PlanBatcher` ``near``).
-    :param insecure: run without access control (any client may publish anything) when the
-        config does not enable it; otherwise that is refused.
-    :returns: process exit code: 0 after a clean shutdown.
-    :raises ConfigError: bad endpoints or config file, no access control without
-        ``insecure``, or the session cannot be opened.
-    """
+    :raises ConfigError: the file does not load, or it enables no access control."""
     conf: ZenohConfig | zenoh.Config
     if config_file is not None:
         # The file is the configuration (listen and connect endpoints, TLS, ACLs); only the
@@ -111,6 +99,31 @@ def run(listen: list[str], config_file: str | None = None,
     if not guarded:
         print(f"swarm router: warning: --insecure: no access control: any client that reaches "
               f"{','.join(map(str, shown))} may publish anything", file=sys.stderr, flush=True)
+    return conf, list(shown)
+
+
+def run(listen: list[str], config_file: str | None = None,
+        plan_relay: tuple[str, int] | None = None, batch_plans_s: float | None = None,
+        downsample: dict[str, float] | None = None, insecure: bool = False,
+        near_plans: bool = False) -> int:
+    """Run a router until SIGINT/SIGTERM.
+
+    Must be called from the main thread (it installs signal handlers).
+
+    :param listen: endpoints to listen on; empty: :data:`DEFAULT_LISTEN`.
+    :param config_file: optional zenoh JSON5 config file, used as it is but for the mode
+        (router) and, when ``listen`` is not empty, the listen endpoints.
+    :param downsample: key expression -> Hz: forward at most that rate per link
+        (:func:`downsampling_config`).
+    :param near_plans: with ``batch_plans_s``, also each agent's personal batch
+        (:class:`~protocol.batch.PlanBatcher` ``near``).
+    :param insecure: run without access control (any client may publish anything) when the
+        config does not enable it; otherwise that is refused.
+    :returns: process exit code: 0 after a clean shutdown.
+    :raises ConfigError: bad endpoints or config file, no access control without
+        ``insecure``, or the session cannot be opened.
+    """
+    conf, shown = _router_config(listen, config_file, insecure)
     if downsample:
         if isinstance(conf, ZenohConfig):
             conf = conf.to_zenoh()
@@ -151,8 +164,8 @@ def run(listen: list[str], config_file: str | None = None,
     return 0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Command-line entry: parse ``argv`` and call :func:`run`."""
+def build_parser() -> argparse.ArgumentParser:
+    """``swarm router``'s flags."""
     parser = commandline_parser(
         prog="swarm router",
         description=(
@@ -229,6 +242,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             "uses it for the drones' states to the agents in large swarms on one machine"
         ),
     )
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry: parse ``argv`` and call :func:`run`."""
+    parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging(args)
     try:
