@@ -489,13 +489,7 @@ class NeighbourTable:
                 near = np.flatnonzero(reach.keep(ctrl.min(axis=1), ctrl.max(axis=1), extra))
                 if len(near) < len(live):
                     live, t0, extra, ctrl = live[near], t0[near], extra[near], ctrl[near]
-            k = len(live)
-            b = blk.basis.basis((times[None, :] - t0[:, None]).ravel()).reshape(
-                k, n_s, blk.basis.n_ctrl)
-            pos = np.matmul(b, ctrl)
-            ids = [blk.senders[i] for i in live.tolist()]
-            out.append(NeighbourSet(ids, pos, extra, np.ones(k, dtype=bool),
-                                    status[live] == "escape", t0, known, oldest))
+            out.append(self._live_set(blk, live, times, t0, extra, ctrl, known, oldest))
         fixed = np.flatnonzero(held).tolist()
         if fixed:
             pos = np.empty((len(fixed), n_s, 3))
@@ -511,3 +505,20 @@ class NeighbourTable:
                                     np.zeros(len(fixed), dtype=bool),
                                     np.zeros(len(fixed), dtype=bool), np.full(len(fixed), np.nan)))
         return out
+
+    @staticmethod
+    def _live_set(blk: _Block, live: np.ndarray, times: np.ndarray, t0: np.ndarray,
+                  extra: np.ndarray, ctrl: np.ndarray, known: int, oldest: float
+                  ) -> NeighbourSet:
+        """The predicted positions of a block's ``live`` rows at ``times``; none near (all
+        left out by the reach): no basis is evaluated, so a sender's plans far away cost
+        nothing, whatever their layout."""
+        k, n_s = len(live), len(times)
+        if not k:
+            return NeighbourSet([], np.zeros((0, n_s, 3)), np.zeros(0), np.zeros(0, bool),
+                                np.zeros(0, bool), np.zeros(0), known, oldest)
+        b = blk.basis.basis((times[None, :] - t0[:, None]).ravel()).reshape(
+            k, n_s, blk.basis.n_ctrl)
+        ids = [blk.senders[i] for i in live.tolist()]
+        return NeighbourSet(ids, np.matmul(b, ctrl), extra, np.ones(k, dtype=bool),
+                            blk.status[live] == "escape", t0, known, oldest)

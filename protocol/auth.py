@@ -60,6 +60,7 @@ from pathlib import Path
 from typing import Any
 
 from protocol import keys
+from protocol.codec import MAX_PAYLOAD_BYTES
 from protocol.commandline import parser as commandline_parser
 from protocol.commandline import setup_logging
 from protocol.errors import ConfigError, ProtocolError, SwarmError
@@ -338,6 +339,19 @@ def credential_agent_id(conf: Any) -> str | None:
     return None
 
 
+ROUTER_MAX_MESSAGE_BYTES = MAX_PAYLOAD_BYTES + 4096
+"""The largest message a router takes from a link [bytes]: the codec's payload limit plus
+room for the key and zenoh's headers. A router drops a larger one where it arrives (the link
+stays up), so an oversize publication never takes a receiver's bandwidth."""
+
+MESSAGE_LIMIT_KEY = "transport/link/rx/max_message_size"
+"""Where a zenoh config holds :data:`ROUTER_MAX_MESSAGE_BYTES`."""
+
+
+def _rx_limit() -> dict[str, Any]:
+    return {"rx": {"max_message_size": ROUTER_MAX_MESSAGE_BYTES}}
+
+
 def router_config(creds: Credentials, dictionary_file: str, listen: Sequence[str],
                   connect: Sequence[str] = (), tls: TlsFiles | None = None,
                   connect_user: str | None = None) -> dict[str, Any]:
@@ -350,7 +364,8 @@ def router_config(creds: Credentials, dictionary_file: str, listen: Sequence[str
         "listen": {"endpoints": list(listen)},
         "connect": {"endpoints": list(connect), "timeout_ms": -1},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
-        "transport": {"auth": {"usrpwd": {"dictionary_file": dictionary_file}}},
+        "transport": {"auth": {"usrpwd": {"dictionary_file": dictionary_file}},
+                      "link": _rx_limit()},
         "access_control": access_control(creds, edge=connect_user is not None),
         "adminspace": {"enabled": True, "permissions": {"read": True, "write": False}},
     }
@@ -360,9 +375,9 @@ def router_config(creds: Credentials, dictionary_file: str, listen: Sequence[str
         conf["transport"]["auth"]["usrpwd"].update(
             user=connect_user, password=creds.passwords[connect_user])
     if tls is not None:
-        conf["transport"]["link"] = {"tls": {
+        conf["transport"]["link"]["tls"] = {
             "root_ca_certificate": tls.ca, "listen_certificate": tls.router_cert,
-            "listen_private_key": tls.router_key, "verify_name_on_connect": True}}
+            "listen_private_key": tls.router_key, "verify_name_on_connect": True}
     return conf
 
 
@@ -377,7 +392,8 @@ def vehicle_router_config(creds: Credentials, dictionary_file: str,
         "listen": {"endpoints": list(listen)},
         "connect": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"auth": {"usrpwd": {"dictionary_file": dictionary_file}}},
+        "transport": {"auth": {"usrpwd": {"dictionary_file": dictionary_file}},
+                      "link": _rx_limit()},
         "access_control": vehicle_access_control(creds),
     }
 

@@ -1,9 +1,11 @@
 """A standalone Zenoh router for the swarm (``swarm router``).
 
-Run ``python -m protocol.router --config router.json5 --listen tcp/127.0.0.1:7447``
-(``router.json5`` from ``swarm credentials``); services then use
-``--mode client --connect tcp/127.0.0.1:7447``. The router has multicast scouting off and
-listens only on the given endpoints. It prints one ready line
+Run ``python -m protocol.router --zenoh-config router.json5 --zenoh-listen
+tcp/127.0.0.1:7447`` (``router.json5`` from ``swarm credentials``); services then use
+``--zenoh-mode client --zenoh-connect tcp/127.0.0.1:7447``. The router has multicast
+scouting off and listens only on the given endpoints. It takes no message over
+:data:`~protocol.auth.ROUTER_MAX_MESSAGE_BYTES` from a link: a larger one is dropped where it
+arrives and goes to no subscriber. It prints one ready line
 ``router listening on <endpoints>`` on stdout once the session is open, and exits with 0
 after SIGINT or SIGTERM.
 
@@ -29,7 +31,7 @@ from typing import Any
 
 import zenoh
 
-from protocol.auth import has_access_control
+from protocol.auth import MESSAGE_LIMIT_KEY, ROUTER_MAX_MESSAGE_BYTES, has_access_control
 from protocol.batch import PlanBatcher
 from protocol.commandline import parser as commandline_parser
 from protocol.commandline import setup_logging
@@ -124,9 +126,10 @@ def run(listen: list[str], config_file: str | None = None,
         ``insecure``, or the session cannot be opened.
     """
     conf, shown = _router_config(listen, config_file, insecure)
+    if isinstance(conf, ZenohConfig):
+        conf = conf.to_zenoh()
+    conf.insert_json5(MESSAGE_LIMIT_KEY, str(ROUTER_MAX_MESSAGE_BYTES))
     if downsample:
-        if isinstance(conf, ZenohConfig):
-            conf = conf.to_zenoh()
         try:
             conf.insert_json5("downsampling", json.dumps(downsampling_config(downsample)))
         except zenoh.ZError as exc:

@@ -13,6 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from agent.neighbour_set import Reach
 from agent.neighbours import MAX_LAYOUTS, NeighbourPlan, NeighbourTable
 from agent.zenoh_transport import ZenohTransport
 from protocol import keys
@@ -240,6 +241,20 @@ def test_layouts_are_capped_and_freed_when_no_sender_uses_them() -> None:
         table.offer(NeighbourPlan(f"b{k}", 1, 0.0, np.zeros((6, 3)), 10.0 + k / 100))
     assert len(table._blocks) == MAX_LAYOUTS and table.dropped_layout == 2 * MAX_LAYOUTS + 1
     assert len(table.prediction_set(0.0, np.linspace(0, 3, 16)).ids) == MAX_LAYOUTS
+
+
+def test_far_plans_of_new_layouts_cost_no_basis_evaluation() -> None:
+    """Made-up senders 5 km away with a new layout each: the reach leaves them out, their
+    count is kept, and none of their splines' bases is ever built; a near one's is."""
+    table = NeighbourTable("me")
+    for k in range(8):
+        table.offer(NeighbourPlan(f"ghost{k}", 1, 0.0, np.full((6, 3), 5000.0), 1.0 + k / 10))
+    table.offer(NeighbourPlan("a1", 1, 0.0, np.ones((6, 3)), 3.0))
+    reach = Reach(np.zeros(3), np.full(3, 2.0), np.ones(3), 1.0, 1.0)
+    got = table.prediction_set(0.5, np.linspace(0, 3, 16), reach)
+    assert got.ids == ["a1"] and got.known == 9
+    built = {blk.senders[0]: "_poly" in blk.basis.__dict__ for blk in table._blocks.values()}
+    assert built == {**{f"ghost{k}": False for k in range(8)}, "a1": True}, built
 
 
 # --------------------------------------------------------------------------- any input

@@ -339,6 +339,35 @@ def test_swarm_router_admits_its_users_and_a_claim_finds_the_id_of_its_credentia
             swarm.client_config("agent-a7")
 
 
+def test_swarm_router_drops_a_message_over_its_limit_and_keeps_the_link(
+        tmp_path: Path) -> None:
+    """An agent's payloads one byte under and one kilobyte over the router's limit on its
+    own plan key: the observer gets the small ones before and after, never the large one;
+    the generated configs carry the same limit for zenohd."""
+    from coordinator.swarm import Swarm
+    from protocol.auth import ROUTER_MAX_MESSAGE_BYTES, router_config
+    from protocol.session import open_session
+
+    conf = router_config(Credentials.generate(SW, IDS), "d.txt", ["tcp/127.0.0.1:1"])
+    assert conf["transport"]["link"]["rx"]["max_message_size"] == ROUTER_MAX_MESSAGE_BYTES
+    got: list[int] = []
+    with Swarm(f"m{time.time_ns() % 10**8}", log_dir=tmp_path / "logs") as swarm:
+        swarm.start_router(agent_ids=IDS)
+        key = keys.plan_key(swarm.swarm_id, "a0")
+        with open_session(swarm.client_config(OBSERVER)) as obs, \
+                open_session(swarm.client_config(agent_user("a0"))) as pub:
+            sub = obs.declare_subscriber(key, lambda s: got.append(len(s.payload.to_bytes())))
+            time.sleep(0.5)
+            sizes = [10, ROUTER_MAX_MESSAGE_BYTES - 1024, ROUTER_MAX_MESSAGE_BYTES + 1024, 20]
+            for size in sizes:
+                pub.put(key, b"x" * size)
+                time.sleep(0.3)
+            assert _wait(lambda: len(got) >= 3, 5.0)
+            sub.undeclare()
+    print(f"sent {sizes}, received {got}")
+    assert got == [sizes[0], sizes[1], sizes[3]]
+
+
 # --------------------------------------------------------------------------- vehicle link
 
 def _wait(pred: Any, timeout: float) -> bool:
