@@ -103,9 +103,11 @@ class _Client:
 class SnapshotHub:
     """Clients and the broadcaster; all methods run on the event loop."""
 
-    def __init__(self, store: SwarmStore, hz: float) -> None:
+    def __init__(self, store: SwarmStore, hz: float,
+                 on_build: Callable[[float], None] | None = None) -> None:
         self.store = store
         self.period_s = 1.0 / hz
+        self.on_build = on_build  # each frame's build time [s] (the metrics' histogram)
         self.clients: set[_Client] = set()
         self.frames = 0
         self._wake = asyncio.Event()
@@ -127,8 +129,13 @@ class SnapshotHub:
 
     def frame(self) -> str:
         """The snapshot as a JSON text frame (runs in a worker thread; orjson: a tenth of
-        the standard library's time with hundreds of agents)."""
-        return orjson.dumps(self.store.snapshot(), option=orjson.OPT_SERIALIZE_NUMPY).decode()
+        the standard library's time with hundreds of agents); its build time goes to
+        :attr:`on_build`."""
+        t0 = time.perf_counter()
+        text = orjson.dumps(self.store.snapshot(), option=orjson.OPT_SERIALIZE_NUMPY).decode()
+        if self.on_build is not None:
+            self.on_build(time.perf_counter() - t0)
+        return text
 
     async def broadcast(self) -> None:
         """Build and offer a snapshot every period while someone listens, on a fixed
@@ -197,7 +204,7 @@ def _lifespan(store: SwarmStore, slot: _BridgeSlot, settings: DashboardSettings)
             own.start()
             slot.bridge = own
             app.state.intake = own.intake
-        hub = SnapshotHub(store, settings.snapshot_hz)
+        hub = SnapshotHub(store, settings.snapshot_hz, app.state.metrics.frame_build.observe)
         app.state.hub = hub
         task = asyncio.create_task(hub.broadcast(), name="snapshot-broadcast")
         try:
@@ -265,7 +272,7 @@ def _add_page_routes(app: FastAPI, store: SwarmStore) -> None:
             out["intake"] = {"taken": intake.taken, "superseded": intake.superseded}
         return out
 
-    metrics = DashboardMetrics(store, lambda: getattr(app.state, "hub", None))
+    metrics = app.state.metrics = DashboardMetrics(store, lambda: getattr(app.state, "hub", None))
 
     @app.get("/metrics")
     def metrics_page() -> Response:

@@ -5,8 +5,9 @@ Gauges: agents alive, known and lost; per agent its plan's age and its last QP t
 (seconds); the closest pair now and so far (the sim's truth), r_min; alerts by kind; the
 Zenoh session; WebSocket clients. Counters (``_total``): messages the dashboard dropped by
 reason, what each agent says it dropped, the sim's violation steps, frames not sent to slow
-clients. Histogram: the QP times the agents' telemetry reported (``swarm_dashboard_qp_
-seconds``, per agent)."""
+clients. Histograms: the QP times the agents' telemetry reported (``swarm_dashboard_qp_
+seconds``, per agent), and the time each WebSocket frame took to build
+(``swarm_dashboard_frame_build_seconds``)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import math
 from collections.abc import Callable, Iterator
 from typing import Any
 
-from prometheus_client import CollectorRegistry, generate_latest
+from prometheus_client import CollectorRegistry, Histogram, generate_latest
 from prometheus_client.core import HistogramMetricFamily
 from prometheus_client.registry import Collector
 
@@ -22,6 +23,8 @@ from dashboard.views import QP_BUCKETS_MS
 from protocol.metrics import Figure, Figures
 
 ALERT_KINDS = ("too_close", "lost", "stale", "stuck")
+#: frame build buckets [s]: 0.1 is the frame period
+FRAME_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.25, 0.5, 1.0)
 
 
 def _figures(snap: dict[str, Any], hub: Any) -> Iterator[Figure]:
@@ -106,6 +109,9 @@ class DashboardMetrics:
         self.registry = CollectorRegistry()
         self.registry.register(Figures(lambda: _figures(store.snapshot(), hub())))
         self.registry.register(_QpHistogram(store.qp_histograms))
+        self.frame_build = Histogram(
+            "swarm_dashboard_frame_build_seconds", "time to build one WebSocket frame (the "
+            "snapshot and its JSON)", buckets=FRAME_BUCKETS, registry=self.registry)
 
     def text(self) -> bytes:
         """The exposition, as ``/metrics`` serves it."""

@@ -43,7 +43,7 @@ from protocol.sequence import seq_origin
 from protocol.session import add_zenoh_arguments, zenoh_config_from_args
 
 __all__ = ["FLOOD_LIARS", "FLOOD_OVERFLOW", "DashboardFlood", "FrameWatch", "dashboard_state",
-           "flood_ids", "flood_round", "main"]
+           "flood_ids", "flood_round", "frame_builds", "main"]
 
 FLOOD_SENDERS = 400  # fake senders by default
 FLOOD_OVERFLOW = 120  # more fake ids: with the senders and the swarm's own (8 or more) they
@@ -154,27 +154,46 @@ def dashboard_state(base: str) -> dict[str, Any]:
     """The dashboard's health and refusals now: ``alive`` (``/healthz`` answered), its
     ``agents``, ``intake`` (samples taken and superseded), ``dropped`` (``/api/snapshot``'s
     counts per reason) and ``ws_skipped`` (frames made but skipped because a WebSocket
-    client had not taken the one before: a slow client, ``/metrics``)."""
+    client had not taken the one before: a slow client, ``/metrics``) and the frames' build
+    times (:func:`frame_builds`)."""
     try:
         health = _get_json(f"{base}/healthz")
         snap = _get_json(f"{base}/api/snapshot")
         with urllib.request.urlopen(f"{base}/metrics", timeout=5) as r:
-            skipped = _sample(r.read().decode(), "swarm_dashboard_ws_frames_skipped_total")
+            samples = _samples(r.read().decode())
     except (OSError, ValueError) as exc:
         return {"alive": False, "error": f"{type(exc).__name__}: {exc}"[:300]}
+    skipped = samples.get(("swarm_dashboard_ws_frames_skipped_total", ""))
     return {"alive": bool(health.get("ok")), "agents": int(health.get("agents", 0)),
             "intake": health.get("intake", {}), "dropped": snap.get("dropped", {}),
-            "ws_skipped": int(skipped) if skipped is not None else None}
+            "ws_skipped": int(skipped) if skipped is not None else None,
+            **frame_builds(samples)}
 
 
-def _sample(text: str, name: str) -> float | None:
-    """The value of the sample ``name`` in a Prometheus exposition, or None.
+def _samples(text: str) -> dict[tuple[str, str], float]:
+    """A Prometheus exposition's samples by (name, ``le`` label or "").
 
     :raises ValueError: the text is not an exposition."""
     from prometheus_client.parser import text_string_to_metric_families
 
-    return next((smp.value for fam in text_string_to_metric_families(text)
-                 for smp in fam.samples if smp.name == name), None)
+    return {(smp.name, smp.labels.get("le", "")): smp.value
+            for fam in text_string_to_metric_families(text) for smp in fam.samples}
+
+
+def frame_builds(samples: dict[tuple[str, str], float]) -> dict[str, Any]:
+    """From the dashboard's ``swarm_dashboard_frame_build_seconds`` histogram: how many
+    frames it built (``builds``), how many took longer than the frame period
+    (``builds_over_period``) and the bucket bound under which 99 % of them were built
+    (``build_p99_le_ms``); empty without that histogram."""
+    name = "swarm_dashboard_frame_build_seconds_bucket"
+    buckets = sorted((float(le), n) for (nm, le), n in samples.items() if nm == name)
+    if not buckets or buckets[-1][1] == 0:
+        return {}
+    total = buckets[-1][1]
+    within = next((n for le, n in buckets if abs(le - FRAME_PERIOD_S) < 1e-9), 0.0)
+    p99 = next(le for le, n in buckets if n >= 0.99 * total)
+    return {"builds": int(total), "builds_over_period": int(total - within),
+            "build_p99_le_ms": round(1e3 * p99, 1) if p99 != float("inf") else None}
 
 
 class DashboardFlood:
@@ -227,10 +246,12 @@ class DashboardFlood:
 
     def result(self) -> dict[str, Any]:
         """The flood's window (frames, intervals), the same of the :data:`BEFORE_S` before it
-        (``before``), the dashboard's state now, and what was sent; ``ok``: it is alive and its frames kept the 10 Hz period: at least 90 % of
-        the frames made, and the 90th percentile of their intervals within
-        :data:`FRAME_PERIOD_S` plus :data:`FRAME_SLACK_S` (an idle dashboard's intervals
-        scatter a few ms either side of the period: a late frame, then one on time)."""
+        (``before``), the dashboard's state now (:func:`dashboard_state`), and what was
+        sent; ``ok``: it is alive, no frame took longer than :data:`FRAME_PERIOD_S` to build
+        and its frames kept the 10 Hz period: at least 90 % of the frames made, and the 90th
+        percentile of their intervals within :data:`FRAME_PERIOD_S` plus
+        :data:`FRAME_SLACK_S` (an idle dashboard's intervals scatter a few ms either side of
+        the period: a late frame, then one on time)."""
         self.join(5.0)
         state = dashboard_state(self.base)  # while the watch is a client (ws_skipped)
         self.watch.stop()
@@ -245,7 +266,8 @@ class DashboardFlood:
         p90, frames = out.get("interval_p90_ms"), out.get("frames", 0)
         want = 0.9 * out.get("window_s", 0.0) / FRAME_PERIOD_S
         out["ok"] = bool(out["alive"] and p90 is not None and frames >= want
-                         and p90 <= 1e3 * (FRAME_PERIOD_S + FRAME_SLACK_S))
+                         and p90 <= 1e3 * (FRAME_PERIOD_S + FRAME_SLACK_S)
+                         and out.get("builds_over_period") == 0)
         return out
 
 

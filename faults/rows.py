@@ -170,7 +170,8 @@ def dashboard_columns(seen: dict[str, Any]) -> dict[str, Any]:
     of :mod:`faults.rogue`, with ``process_alive`` added by the case): alive at the end,
     the flood's fake senders and rate, the frames made in its window and their intervals'
     median, 90th percentile and largest [ms] (and the median and 90th percentile in the
-    2 s before it), the fewest of the swarm's own agents a frame
+    2 s before it), the frames that took longer than the 100 ms period to build and the bucket
+    bound under which 99 % were built, the fewest of the swarm's own agents a frame
     showed, the dashboard's refusals by reason, and ``dashboard_ok`` (alive, frames on their
     10 Hz period: :meth:`faults.flood.DashboardFlood.result`). An empty ``seen``: no result
     came."""
@@ -185,6 +186,8 @@ def dashboard_columns(seen: dict[str, Any]) -> dict[str, Any]:
         "dashboard_frame_max_ms": seen.get("interval_max_ms"),
         "dashboard_before_p50_ms": (seen.get("before") or {}).get("interval_p50_ms"),
         "dashboard_before_p90_ms": (seen.get("before") or {}).get("interval_p90_ms"),
+        "dashboard_builds_over_100ms": seen.get("builds_over_period"),
+        "dashboard_build_p99_le_ms": seen.get("build_p99_le_ms"),
         "dashboard_agents_shown": (f"{seen['ids_shown']}/{seen['ids']}"
                                    if "ids" in seen else None),
         "dashboard_refused": dict(seen.get("dropped") or {}),

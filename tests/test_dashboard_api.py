@@ -370,6 +370,13 @@ def test_websocket_streams_snapshots_at_the_configured_rate(env: dict[str, Any])
     assert first["swarm"] == SWARM and [a["id"] for a in first["agents"]] == ["a0", "a1"]
     assert all(f["has_data"] for f in frames)
     assert 0.3 < dt < 1.5, f"10 frames at 20 Hz took {dt:.2f} s"
+    from prometheus_client.parser import text_string_to_metric_families
+
+    text = env["client"].get("/metrics").text
+    built = {smp.name: smp.value for f in text_string_to_metric_families(text)
+             if f.name == "swarm_dashboard_frame_build_seconds" for smp in f.samples}
+    assert built["swarm_dashboard_frame_build_seconds_count"] >= 11  # every frame timed
+    assert 0.0 < built["swarm_dashboard_frame_build_seconds_sum"] < 11.0
 
 
 def test_a_slow_client_gets_fewer_frames_and_never_queues() -> None:

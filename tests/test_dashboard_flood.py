@@ -4,11 +4,12 @@ A router with the swarm's access control, the dashboard process (logged in as th
 dashboard) and ``python -m faults.flood`` (logged in as the sim, the one user that may
 publish every agent's state): 10 s of states of 540 made-up ids at 20 Hz each (400
 senders, 120 more that overflow the 512-agent table, 20 stamped 2 min ago), while the
-flood's WebSocket client times the frames on ``/ws``. The frames keep their 10 Hz schedule:
-the median interval between the times the dashboard made them at most 101 ms, the 90th
-percentile within 100 ms plus 10 ms of scheduling jitter (an interval longer than the
-period is followed by a shorter one, so even an idle dashboard's p90 is a little over
-100 ms), at least 90 % of the frames. The dashboard lives and answers, shows 512 agents and
+flood's WebSocket client times the frames on ``/ws``. No frame takes longer than 100 ms to
+build (the dashboard's ``swarm_dashboard_frame_build_seconds`` histogram: none above its
+0.1 s bucket), and the frames keep their 10 Hz schedule: the median interval between the
+times the dashboard made them at most 101 ms, the 90th percentile within 100 ms plus 10 ms
+of scheduling jitter (an interval longer than the period is followed by a shorter one, so
+even an idle dashboard's p90 is a little over 100 ms), at least 90 % of the frames. The dashboard lives and answers, shows 512 agents and
 refuses the rest by reason. The flooder is a Python process on the same shared machine: at
 least 60 % of its 10 800 messages a second must go out, and the dashboard takes them all.
 """
@@ -43,7 +44,8 @@ def test_400_fake_senders_over_zenoh_do_not_slow_the_frames_past_100_ms(tmp_path
         res = json.loads(line[len("flood result "):])
         dashboard_alive = swarm.children["dashboard"].alive()
     print({k: res.get(k) for k in ("frames", "window_s", "interval_p50_ms", "interval_p90_ms",
-                                   "interval_max_ms", "agents_max", "intake", "dropped",
+                                   "interval_max_ms", "builds", "builds_over_period",
+                                   "build_p99_le_ms", "agents_max", "intake", "dropped",
                                    "sent")})
     fakes = SENDERS + FLOOD_OVERFLOW + FLOOD_LIARS
     assert res["senders"] == fakes
@@ -52,6 +54,7 @@ def test_400_fake_senders_over_zenoh_do_not_slow_the_frames_past_100_ms(tmp_path
     assert dashboard_alive and res["alive"]
     assert res["ws_error"] == ""
     assert res["frames"] >= 0.9 * res["window_s"] * 10
+    assert res["builds"] >= res["frames"] and res["builds_over_period"] == 0, res  # < 100 ms
     assert res["interval_p50_ms"] <= 101.0, res  # the frames keep their period, ...
     assert res["interval_p90_ms"] <= 110.0, res  # ... within scheduling jitter
     assert res["agents_max"] == 512  # the table full, ...
