@@ -102,14 +102,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plan-copies", type=int, default=2, metavar="N",
                    help="datagrams per plan with --plan-relay (1..8, default 2): with a "
                    "delivery probability p each, a plan arrives with 1-(1-p)^N")
-    p.add_argument("--plan-batches", action="store_true",
-                   help="take the neighbours' plans from the router's batches "
-                   "(swarm router --batch-plans) instead of one message per plan: for large "
-                   "swarms; plans arrive up to one batch interval later")
-    p.add_argument("--near-plans", action="store_true",
-                   help="take only this agent's personal batches (swarm router --batch-plans "
-                   "S --near-plans): the plans that can constrain it, and the ids of the "
-                   "senders far from it, which it sets aside instead of ageing")
+    p.add_argument("--plan-batches", choices=["off", "on", "near"], default="off",
+                   help="on: take the neighbours' plans from the router's batches (swarm "
+                   "router --plan-batches on) instead of one message per plan, for large "
+                   "swarms (plans arrive up to one batch interval later); near: take only "
+                   "this agent's personal batches (swarm router --plan-batches near): the "
+                   "plans that can constrain it, and the ids of the senders far from it, "
+                   "which it sets aside instead of ageing")
     add_metrics_arguments(p)
     p.add_argument("--publish-inputs", action="store_true",
                    help="publish what the planner is given each period (state, target, the "
@@ -156,7 +155,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                           fix_failsafe=args.px4_failsafe == "set",
                           claim_timeout_s=args.claim_timeout, vehicle_zenoh=vz,
                           plan_relay=relay, plan_copies=args.plan_copies,
-                          plan_batches=args.plan_batches, near_plans=args.near_plans,
+                          plan_batches=args.plan_batches != "off",
+                          near_plans=args.plan_batches == "near",
                           publish_inputs=args.publish_inputs,
                           metrics_port=metrics_port, metrics_host=metrics_host)
         return run(cfg)

@@ -40,7 +40,7 @@ usual one) goes to the table in columns (:meth:`~agent.neighbours.NeighbourTable
 any other plan by plan. The ones the router rejected come raw and are checked as if they
 had come on their own key (so they are counted here as they would be without batches).
 
-With ``near_plans`` as well (``--near-plans``) it takes its personal batches only
+With ``near_plans`` as well (``--plan-batches near``) it takes its personal batches only
 (``swarm/<s>/plans/near/<id>``: the plans that can constrain this agent, checked by the
 same rules), and hands each batch's far list to the table
 (:meth:`~agent.neighbours.NeighbourTable.set_far`), which sets those senders aside until

@@ -42,6 +42,7 @@ from typing import Any
 from coordinator.swarm import AGENT_NICE, AGENT_SCHED, Swarm, mavsdk_agent_args
 from coordinator.usage import cpu_s, flight_cpu, rss_mb
 from protocol import keys
+from protocol.batch import DEFAULT_BATCH_S
 from protocol.commandline import parser as commandline_parser
 from protocol.commandline import setup_logging
 from protocol.errors import SwarmError
@@ -75,7 +76,6 @@ def _scenario_spec(scenario: str | None, agents: int | None) -> str:
 
 # the router's plan batch interval when batches are on [s]: 0.1 s costs an agent less CPU a
 # period than 0.05 s, with flights as long (docs/architecture.md, 'Scale')
-BATCH_S = 0.1
 BATCH_FROM_N = 24  # --plan-batches auto (the default): on from this many agents
 AUTO_NEAR = False  # --plan-batches auto: personal batches (near) where batches are on
 
@@ -204,11 +204,11 @@ class _Run:
     def start_router(self, swarm: Swarm, mav_ids: list[str]) -> None:
         downsample = ({keys.state_key(self.args.swarm_id, aid): self.state_hz
                        for aid in self.ids} if self.state_hz is not None else None)
-        swarm.start_router(batch_plans_s=BATCH_S if self.batches else None,
+        swarm.start_router(batch_plans_s=DEFAULT_BATCH_S if self.batches else None,
                            downsample=downsample, agent_ids=self.ids, vehicle_state=mav_ids,
                            near_plans=self.near)
         self.out(f"  router on {swarm.endpoint}"
-                 + (f", plans in batches every {BATCH_S:g} s" if self.batches else "")
+                 + (f", plans in batches every {DEFAULT_BATCH_S:g} s" if self.batches else "")
                  + (" (personal: the plans near each agent)" if self.near else "")
                  + (f", each drone's state to its agent at {self.state_hz:g} Hz"
                     if self.state_hz else ""), flush=True)
@@ -274,7 +274,7 @@ class _Run:
             extra = (mavsdk_agent_args(self.scenario, aid, self.args.mavlink_base_port)
                      if aid in mav_ids else [])
             if self.batches:
-                extra = [*extra, "--plan-batches", *(["--near-plans"] if self.near else [])]
+                extra = [*extra, "--plan-batches", "near" if self.near else "on"]
             extra = [*extra, *self.metrics_args(2 + self.ids.index(aid))]
             if self.recording is not None:
                 extra = [*extra, "--publish-inputs"]
@@ -466,9 +466,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="no flight recording (and the agents do not publish their "
                      "planner's inputs)")
     p.add_argument("--plan-batches", choices=["auto", "on", "near", "off"], default="auto",
-                   help=f"on: the router sends the plans on in one batch every {BATCH_S:g} s "
+                   help=f"on: the router sends the plans on in one batch every {DEFAULT_BATCH_S:g} s "
                    "and the agents read those instead of one message per plan (far fewer "
-                   f"messages, plans up to {BATCH_S:g} s older); near: each agent gets its "
+                   f"messages, plans up to {DEFAULT_BATCH_S:g} s older); near: each agent gets its "
                    "own batch, with only the plans that can constrain it (its cost stays "
                    "flat in the swarm's size); auto (default): on from "
                    f"{BATCH_FROM_N} agents with the router swarm up starts, where one "

@@ -177,15 +177,16 @@ class Swarm:
         the coordinator, the dashboard, the launcher (observer) and ``agent_ids``, each
         agent allowed only its own keys (and its drone's state if in ``vehicle_state``:
         agents that relay a MAVLink vehicle); ``batch_plans_s``: it also publishes plan
-        batches at that interval (agents then need ``--plan-batches``); ``downsample``:
+        batches at that interval (agents then need ``--plan-batches on``); ``downsample``:
         key -> Hz it forwards at most per link (``swarm router --downsample``); ``near_plans``:
-        with batches, each agent's personal batch too (``swarm router --near-plans``)."""
+        with batches, each agent's personal batch too (``swarm router --plan-batches near``)."""
         if self._external_router:
             return
         creds = Credentials.generate(self.swarm_id, agent_ids, vehicle_state)
         self.auth = write_bundle(creds, self.log_dir / "auth", [self.endpoint], [self.endpoint])
-        extra = [] if batch_plans_s is None else ["--batch-plans", str(batch_plans_s)]
-        extra += ["--near-plans"] if near_plans and batch_plans_s is not None else []
+        extra = [] if batch_plans_s is None else [
+            "--plan-batches", "near" if near_plans else "on", "--batch-interval",
+            str(batch_plans_s)]
         for key, hz in (downsample or {}).items():
             extra += ["--downsample", f"{key}={hz:g}"]
         r = self.spawn("router", ["-m", "protocol.router", "--config", str(self.auth.router),

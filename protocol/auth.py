@@ -25,7 +25,7 @@ Every user may subscribe to and query the swarm's keys (``swarm/<s>/**``), but a
 receives no other agent's personal plan batch (``plans/near/<other>``); anything else is
 denied. A client without valid credentials cannot open a session at all. A denied put is
 dropped at the router without an error to its sender. The router's own session (the plan
-batches of ``swarm router --batch-plans``) is not a client and needs no rule.
+batches of ``swarm router --plan-batches on``) is not a client and needs no rule.
 
 The sim's vehicle link (``swarm sim --vehicle-listen``: a drone's onboard link, which the
 agents reach with ``--vehicle-connect``) is a second router, the sim's own session, with its

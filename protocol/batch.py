@@ -6,10 +6,11 @@ message, mostly its own socket read, wake-up of zenoh's receive thread and Pytho
 at 64 agents about 20 000 deliveries a second on two cores,
 which is most of what stops a 64-agent swarm from running in real time
 (docs/architecture.md, "Scale"). With batches the router takes every plan once
-(:class:`PlanBatcher`, ``swarm router --batch-plans S``) and every ``S`` seconds
+(:class:`PlanBatcher`, ``swarm router --plan-batches on --batch-interval S``) and every
+``S`` seconds
 publishes, per swarm, the plans that arrived since on ``swarm/<s>/plans``; agents started
-with ``--plan-batches`` subscribe to that key instead of ``agent/*/plan``. A plan is then
-up to ``S`` (``swarm up``: 0.1 s) later at its neighbours; the neighbour table evaluates plans at
+with ``--plan-batches on`` subscribe to that key instead of ``agent/*/plan``. A plan is then
+up to ``S`` (:data:`DEFAULT_BATCH_S`) later at its neighbours; the neighbour table evaluates plans at
 absolute time, so a later plan is still exact, only older.
 
 The router decodes each plan once, with the codec's checks (sender = the id in its key),
@@ -35,8 +36,8 @@ would; a rejected payload over the codec's 64 KiB limit is passed on cut to its 
 batch too large to take), and at most :data:`MAX_RAW_BYTES` of raw entries go out per
 interval. At most :data:`MAX_BATCH_PLANS` plans and as many raw entries per batch.
 
-**Personal batches** (``swarm router --batch-plans S --near-plans``; agents with
-``--near-plans``): the batcher also keeps every sender's latest plan and, every interval,
+**Personal batches** (``swarm router --plan-batches near``; agents with
+``--plan-batches near``): the batcher also keeps every sender's latest plan and, every interval,
 publishes to each agent on its own key ``swarm/<s>/plans/near/<id>`` only the plans that
 can constrain it (:mod:`protocol.nearby`: the senders whose plan's box, grown by the speed
 bound over the plan's age and the window :attr:`PlanBatcher.window_s`, comes within
@@ -84,11 +85,12 @@ from protocol.messages import (
 from protocol.nearby import box_of, grown_boxes, near_matrix
 from protocol.session import declare_stream_publisher, drain
 
-__all__ = ["BATCH_VERSION", "MAX_BATCH_PLANS", "PlanBatch", "PlanBatcher", "pack_batch",
+__all__ = ["BATCH_VERSION", "DEFAULT_BATCH_S", "MAX_BATCH_PLANS", "PlanBatch", "PlanBatcher", "pack_batch",
            "unpack_batch"]
 
 log = logging.getLogger(__name__)
 
+DEFAULT_BATCH_S = 0.1  # seconds between two batches (swarm router --batch-interval)
 BATCH_VERSION = 4  # 4: the far senders of a personal batch (3: status "escape")
 MAX_BATCH_PLANS = 1024  # plans (and raw entries) per batch at most (more than any swarm here)
 MAX_BATCH_BYTES = 4 * 1024 * 1024

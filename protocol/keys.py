@@ -12,8 +12,8 @@ key                                              payload        published by
 ``swarm/<s>/mission/<id>``                       ``Mission``    coordinator
 ``swarm/<s>/control``                            ``Control``    coordinator
 ``swarm/<s>/truth``                              ``Truth``      simulator (ground truth)
-``swarm/<s>/plans``                              plan batch     router (``--batch-plans``)
-``swarm/<s>/plans/near/<id>``                    plan batch     router (``--near-plans``):
+``swarm/<s>/plans``                              plan batch     router (``--plan-batches on``)
+``swarm/<s>/plans/near/<id>``                    plan batch     router (``--plan-batches near``):
                                                                 the plans that can
                                                                 constrain agent ``<id>``
 ``swarm/<s>/status``                             ``RunStatus``  coordinator

@@ -32,7 +32,7 @@ from typing import Any
 import zenoh
 
 from protocol.auth import MESSAGE_LIMIT_KEY, ROUTER_MAX_MESSAGE_BYTES, has_access_control
-from protocol.batch import PlanBatcher
+from protocol.batch import DEFAULT_BATCH_S, PlanBatcher
 from protocol.commandline import parser as commandline_parser
 from protocol.commandline import setup_logging
 from protocol.datagram import PlanRelay, relay_address
@@ -215,24 +215,24 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     parser.add_argument(
-        "--batch-plans",
-        type=float,
-        default=None,
-        metavar="S",
+        "--plan-batches",
+        choices=["off", "on", "near"],
+        default="off",
         help=(
-            "also publish every swarm's plans as one batch every S seconds on "
-            "swarm/<id>/plans (agents with --plan-batches read those instead of every "
-            "plan: far fewer messages in large swarms; swarm up uses 0.1)"
+            "on: also publish every swarm's plans as one batch every --batch-interval "
+            "seconds on swarm/<id>/plans (agents with --plan-batches on read those instead "
+            "of every plan: far fewer messages in large swarms); near: also each agent's "
+            "personal batch on swarm/<id>/plans/near/<agent>, only the plans that can "
+            "constrain it and the ids of the senders far from it (agents with --plan-batches "
+            "near read that instead)"
         ),
     )
     parser.add_argument(
-        "--near-plans",
-        action="store_true",
-        help=(
-            "with --batch-plans, also send each agent its personal batch on "
-            "swarm/<id>/plans/near/<agent>: only the plans that can constrain it, and the "
-            "ids of the senders far from it (agents with --near-plans read that instead)"
-        ),
+        "--batch-interval",
+        type=float,
+        default=DEFAULT_BATCH_S,
+        metavar="S",
+        help="seconds between two plan batches, 0.005..1 (with --plan-batches on or near)",
     )
     parser.add_argument(
         "--downsample",
@@ -254,14 +254,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     setup_logging(args)
     try:
-        if args.batch_plans is not None and not 0.005 <= args.batch_plans <= 1.0:
-            raise ConfigError(f"--batch-plans: {args.batch_plans} s outside 0.005..1")
-        if args.near_plans and args.batch_plans is None:
-            raise ConfigError("--near-plans needs --batch-plans S")
+        if not 0.005 <= args.batch_interval <= 1.0:
+            raise ConfigError(f"--batch-interval: {args.batch_interval} s outside 0.005..1")
+        batches = None if args.plan_batches == "off" else args.batch_interval
         return run(parse_endpoints(args.listen, "--listen"), args.config,
                    relay_address(args.plan_relay),
-                   args.batch_plans, parse_downsample(args.downsample), args.insecure,
-                   args.near_plans)
+                   batches, parse_downsample(args.downsample), args.insecure,
+                   args.plan_batches == "near")
     except SwarmError as exc:
         print(f"swarm router: error: {exc}", file=sys.stderr, flush=True)
         return 2

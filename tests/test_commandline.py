@@ -98,3 +98,22 @@ def test_swarm_up_paths_are_from_the_caller_s_folder(flag, tmp_path, monkeypatch
     monkeypatch.setattr(launcher, "up", lambda args, stop: seen.update(vars(args)) or 0)
     assert launcher.main(["paper-4", flag, "here/x"]) == 0
     assert seen[flag.lstrip("-")] == str(tmp_path / "here" / "x")
+
+
+def test_plan_batches_is_one_flag_with_one_meaning_in_every_service() -> None:
+    """`--plan-batches` names which plan batches a service uses, with the same values in the
+    agent, the router and `swarm up` (which adds `auto`: on from its size on); the router's
+    interval is a flag of its own."""
+    from agent.__main__ import build_parser as agent_parser
+    from coordinator.launcher import build_parser as up_parser
+    from protocol.router import build_parser as router_parser
+
+    def choices(p: argparse.ArgumentParser) -> list[str]:
+        action = next(a for a in p._actions if "--plan-batches" in a.option_strings)
+        return list(action.choices or [])
+
+    assert sorted(choices(agent_parser())) == sorted(choices(router_parser())) == \
+        ["near", "off", "on"]
+    assert sorted(choices(up_parser())) == ["auto", "near", "off", "on"]
+    assert router_parser().parse_args(["--plan-batches", "near"]).batch_interval == 0.1
+    assert agent_parser().parse_args(["--id", "a0"]).plan_batches == "off"

@@ -211,7 +211,7 @@ def test_a_far_start_obstacle_stays_aside_until_its_plan_comes() -> None:
 
 def test_agents_take_their_own_personal_batch_only_through_the_router() -> None:
     """A real router (its own process, with the run's access control) batching with
-    --near-plans: agent a1 gets a0's plans (near) and names a2 far; a2 cannot read a1's
+    --plan-batches near: agent a1 gets a0's plans (near) and names a2 far; a2 cannot read a1's
     personal batch, and no agent can publish one."""
     from coordinator.swarm import Swarm
 
