@@ -10,7 +10,7 @@ from protocol.commandline import parser as commandline_parser
 from protocol.commandline import setup_logging
 from protocol.datagram import relay_address
 from protocol.errors import SwarmError
-from protocol.geodetic import DEFAULT_SWARM_ORIGIN, geo_point
+from protocol.geodetic import add_swarm_origin_argument
 from protocol.metrics import add_metrics_arguments, metrics_endpoint
 from protocol.session import ZenohConfig, add_zenoh_arguments, zenoh_config_from_args
 
@@ -36,9 +36,7 @@ def _add_mavsdk_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--origin", type=_origin, default=None,
                    help="mavsdk: world ENU position x,y,z [m] of the vehicle's NED origin, "
                    "set by hand (default, or empty: from GPS, relative to --swarm-origin)")
-    p.add_argument("--swarm-origin", type=geo_point, default=DEFAULT_SWARM_ORIGIN,
-                   metavar="LAT,LON,ALT", help="mavsdk: the geodetic point [deg, deg, m AMSL] "
-                   "of the swarm frame's ENU origin (default PX4 SITL's, %(default)s)")
+    add_swarm_origin_argument(p, 'mavsdk: ')
     p.add_argument("--takeoff-alt", type=float, default=1.0, metavar="M",
                    help="mavsdk: climb M metres with PX4's takeoff before offboard "
                    "(0: no takeoff, enter offboard where the vehicle is; default 1.0)")

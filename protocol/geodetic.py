@@ -23,6 +23,7 @@ from protocol.frames import Vec3, as_vec3
 __all__ = [
     "DEFAULT_SWARM_ORIGIN",
     "GeoPoint",
+    "add_swarm_origin_argument",
     "enu_to_geodetic",
     "geo_point",
     "geodetic_to_enu",
@@ -83,3 +84,12 @@ def geo_point(text: str) -> GeoPoint:
         raise argparse.ArgumentTypeError(f"{text!r}: latitude in (-90, 90), longitude in "
                                          "[-180, 180], altitude in (-1000, 20000) m")
     return (lat, lon, alt)
+
+
+def add_swarm_origin_argument(p: argparse.ArgumentParser | argparse._ArgumentGroup,
+                              who: str = "") -> None:
+    """``--swarm-origin LAT,LON,ALT`` (:func:`geo_point`, default
+    :data:`DEFAULT_SWARM_ORIGIN`); ``who`` starts its help (e.g. ``"mavsdk: "``)."""
+    p.add_argument("--swarm-origin", type=geo_point, default=DEFAULT_SWARM_ORIGIN,
+                   metavar="LAT,LON,ALT", help=f"{who}the geodetic point [deg, deg, m AMSL] "
+                   "of the swarm frame's ENU origin (default PX4 SITL's, %(default)s)")

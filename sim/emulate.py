@@ -37,7 +37,12 @@ from typing import IO, Any
 
 import numpy as np
 
-from protocol.geodetic import DEFAULT_SWARM_ORIGIN, GeoPoint, enu_to_geodetic, geo_point
+from protocol.geodetic import (
+    DEFAULT_SWARM_ORIGIN,
+    GeoPoint,
+    add_swarm_origin_argument,
+    enu_to_geodetic,
+)
 from protocol.scenario import Scenario, resolve_scenario
 from protocol.signals import stop_on_signals
 from sim.mavlink_emulator import EmulatedSwarm, EmulatorConfig, ekf_origins
@@ -177,9 +182,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="UDP port of drone 0's onboard link (default 14540)")
     p.add_argument("--gcs-port", type=int, default=14550,
                    help="UDP port a ground station listens on (default 14550; 0: none)")
-    p.add_argument("--swarm-origin", type=geo_point, default=DEFAULT_SWARM_ORIGIN,
-                   metavar="LAT,LON,ALT", help="geodetic point of the swarm frame's origin "
-                   "[deg, deg, m AMSL] (default PX4 SITL's, %(default)s)")
+    add_swarm_origin_argument(p)
     p.add_argument("--ekf-origin-offset", type=float, default=30.0, metavar="M",
                    help="each vehicle's estimator origin lies M metres from where it sits, "
                    "in a direction of its own (default 30; 0: where it sits)")
