@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
         "baseline in the same run, simulator throughput, the safety envelope over wind, "
         "estimate noise and lag, the swarm over Zenoh and the fault scorecard. Runs from a source checkout (`make bench`).",
     )
-    b.add_argument("--instances", type=int, default=300, help="QP instances per row (300)")
+    b.add_argument("--instances", type=int, default=300, help="QP instances per row")
     b.add_argument("--quick", action="store_true", help="fewer instances, for a smoke run")
     b.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
     b.add_argument("--markdown", metavar="FILE.md",
