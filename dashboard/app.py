@@ -108,6 +108,7 @@ class SnapshotHub:
         self.store = store
         self.period_s = 1.0 / hz
         self.on_build = on_build  # each frame's build time [s] (the metrics' histogram)
+        self.latest: tuple[float, dict[str, Any]] | None = None  # (monotonic [s], snapshot)
         self.clients: set[_Client] = set()
         self.frames = 0
         self._wake = asyncio.Event()
@@ -132,10 +133,19 @@ class SnapshotHub:
         the standard library's time with hundreds of agents); its build time goes to
         :attr:`on_build`."""
         t0 = time.perf_counter()
-        text = orjson.dumps(self.store.snapshot(), option=orjson.OPT_SERIALIZE_NUMPY).decode()
+        snap = self.store.snapshot()
+        text = orjson.dumps(snap, option=orjson.OPT_SERIALIZE_NUMPY).decode()
+        self.latest = (time.monotonic(), snap)
         if self.on_build is not None:
             self.on_build(time.perf_counter() - t0)
         return text
+
+    def fresh_snapshot(self) -> dict[str, Any] | None:
+        """The last frame's snapshot if it is at most two periods old, else None."""
+        latest = self.latest
+        if latest is None or time.monotonic() - latest[0] > 2.0 * self.period_s:
+            return None
+        return latest[1]
 
     async def broadcast(self) -> None:
         """Build and offer a snapshot every period while someone listens, on a fixed

@@ -101,13 +101,20 @@ class _QpHistogram(Collector):
         yield fam
 
 
+def _snapshot(store: Any, hub: Any) -> dict[str, Any]:
+    """The WebSocket hub's last snapshot while it is fresh (frames are being built anyway),
+    else the store's own."""
+    snap = hub.fresh_snapshot() if hub is not None else None
+    return snap if snap is not None else store.snapshot()
+
+
 class DashboardMetrics:
     """A registry over ``store`` (a :class:`dashboard.bridge.SwarmStore`) and the WebSocket
     hub ``hub()`` returns (None: none yet)."""
 
     def __init__(self, store: Any, hub: Callable[[], Any]) -> None:
         self.registry = CollectorRegistry()
-        self.registry.register(Figures(lambda: _figures(store.snapshot(), hub())))
+        self.registry.register(Figures(lambda: _figures(_snapshot(store, hub()), hub())))
         self.registry.register(_QpHistogram(store.qp_histograms))
         self.frame_build = Histogram(
             "swarm_dashboard_frame_build_seconds", "time to build one WebSocket frame (the "

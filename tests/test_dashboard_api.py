@@ -379,6 +379,33 @@ def test_websocket_streams_snapshots_at_the_configured_rate(env: dict[str, Any])
     assert 0.0 < built["swarm_dashboard_frame_build_seconds_sum"] < 11.0
 
 
+
+def test_metrics_read_the_frames_snapshot_while_frames_are_built(env: dict[str, Any]) -> None:
+    """A scrape while frames are built reads the last frame's snapshot and builds none; with
+    no fresh frame (nobody watching) it builds its own."""
+    from types import SimpleNamespace
+
+    from dashboard.metrics import DashboardMetrics
+
+    store = env["store"]
+    feed(store, env["clock"], {"a0": (0.0, 0.0, 1.0), "a1": (1.0, 0.0, 1.0)})
+    frame = store.snapshot()
+    calls = {"n": 0}
+    real = store.snapshot
+
+    def counted() -> dict[str, Any]:
+        calls["n"] += 1
+        return real()
+
+    store.snapshot = counted
+    hub = SimpleNamespace(fresh_snapshot=lambda: frame, clients=set(), skipped=0)
+    assert b"swarm_agents_alive 2.0" in DashboardMetrics(store, lambda: hub).text()
+    assert calls["n"] == 0
+    hub.fresh_snapshot = lambda: None
+    assert b"swarm_agents_alive 2.0" in DashboardMetrics(store, lambda: hub).text()
+    assert calls["n"] == 1
+
+
 def test_a_slow_client_gets_fewer_frames_and_never_queues() -> None:
     """Broadcast at 100 Hz to a client whose sends take 100 ms: it receives about 10 frames
     a second, always the newest, and its mailbox never holds more than one frame."""
