@@ -91,6 +91,8 @@ __all__ = ["AgentRuntime", "RuntimeConfig", "StepReport", "runtime_config_for"]
 
 log = logging.getLogger("agent")
 
+HOLD_SETTLE_MPS = 0.05  # below this speed [m/s] a holding drone's hold point stays put
+
 Clock = Callable[[], float]
 Sleep = Callable[[float], Awaitable[None]]
 
@@ -199,6 +201,7 @@ class AgentRuntime:
         )
         self._mission: Mission | None = None
         self._hold: np.ndarray | None = None
+        self._hold_settled = False  # the hold point is where the drone came to rest
         self.plan_seq = self.telemetry_seq = seq_origin(clock())  # protocol.sequence
         self.periods = 0  # periods run
         self.missed_periods = 0  # periods started late by more than h/2, or skipped
@@ -471,7 +474,7 @@ class AgentRuntime:
             self._landed_step(now, pos)
             return None
         flying = self.flying() and rung is not Rung.LAND
-        target = self._land_target(pos) if rung is Rung.LAND else self._target(now, flying, pos)
+        target = self._land_target(pos) if rung is Rung.LAND else self._target(now, flying, pos, vel)
         t_plan = self._plan_time(now, self._state_stamp if measured is not None else now)
         preds = self.table.prediction_set(t_plan, self.planner.sample_times,
                                           self.planner.reach(t_plan, pos))
@@ -532,9 +535,13 @@ class AgentRuntime:
             log.debug("%s: braking after a failed period failed too: %s", self.config.agent_id,
                       again)
 
-    def _target(self, now: float, flying: bool, pos: np.ndarray) -> np.ndarray:
+    def _target(self, now: float, flying: bool, pos: np.ndarray, vel: np.ndarray
+                ) -> np.ndarray:
         """Where to plan to: the goal when flying (the run has started), else the hold
-        point, the position [m] at which the agent began to hold."""
+        point: the position [m] where the hold began, and once the drone has come to rest
+        (slower than :data:`HOLD_SETTLE_MPS`) or turns back towards it, the position where
+        it did, so a stop at speed brakes to rest and does not fly back to where the command
+        found it."""
         if flying:
             self.table.run_started(now)
             self._hold = None
@@ -542,6 +549,11 @@ class AgentRuntime:
             return self.goal
         if self._hold is None:
             self._hold = pos.copy()
+            self._hold_settled = float(np.linalg.norm(vel)) <= HOLD_SETTLE_MPS
+        elif not self._hold_settled and (float(np.linalg.norm(vel)) <= HOLD_SETTLE_MPS
+                                         or float(np.dot(vel, self._hold - pos)) > 0.0):
+            self._hold = pos.copy()  # at rest, or turning back: hold here
+            self._hold_settled = True
         return self._hold
 
     def _plan_time(self, now: float, stamp: float) -> float:

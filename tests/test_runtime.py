@@ -370,3 +370,21 @@ def test_vehicle_factory_imports_mavsdk_only_when_asked() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, check=True).stdout.strip()
     assert out == "MavsdkVehicle udpin://127.0.0.1:14999 [1.0, 2.0, 0.0] True"
+
+
+def test_a_stop_in_flight_holds_where_the_drone_can_stop_without_flying_back() -> None:
+    """Stopped at speed, the drone brakes to rest ahead of where the command found it and
+    stays there: it never turns back to the point of the command."""
+    rt, veh, tr, clock = make(goal=(3.0, 0.0, 1.0), wait=False)
+    run_for(rt, clock, 1.2)
+    x_cmd, vx = float(veh.p[0]), float(veh.v[0])
+    assert vx > 0.5  # in flight
+    tr.command = Command.STOP
+    xs = []
+    for _ in range(20):
+        run_for(rt, clock, 0.2)
+        xs.append(float(veh.p[0]))
+    print(f"stop at x {x_cmd:.3f} m, {vx:.2f} m/s: farthest {max(xs):.3f}, rest {xs[-1]:.3f}")
+    assert xs[-1] > x_cmd + 0.05  # it stopped ahead
+    assert max(xs) - xs[-1] < 0.02  # and did not come back
+    assert abs(float(veh.v[0])) < 0.02 and tr.plans[-1].status == PlanStatus.HOLD
