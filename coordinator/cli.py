@@ -69,6 +69,8 @@ def _add_commands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type
         ("bench", "bench.__main__", "benchmarks, from a source checkout: planner and QP times "
          "against a CasADi baseline, simulator speed, the swarm, the fault scorecard"),
         ("router", "protocol.router", "a Zenoh router (zenoh-python in router mode)"),
+        ("relay", "protocol.relay", "the plan relay alone (the plan datagram path's UDP "
+         "fan-out), beside a router without one"),
         ("credentials", "protocol.auth", "a swarm's Zenoh users, passwords, access control "
          "and plan datagram key, as files (deploy/README.md)"),
         # distributed swarm (agent/, sim/, coordinator/ processes over Zenoh)

@@ -17,11 +17,22 @@
 # multicast scouting off, logged in with its own client file (SWARM_ZENOH_CONFIG, mounted
 # read-only from the secrets folder). The `agent` service is the template of the agents:
 # compose.agents.yml scales it to 0 and runs one agent-<id> service per id, each with only
-# its own credentials. tests/test_deploy.py runs these very commands as local processes and
-# flies paper-4 with them.
+# its own credentials. The plan datagram path runs as the scorecard flies it: `relay`
+# (swarm relay, beside the upstream router, which has none) fans out the agents' signed plan
+# datagrams (agents and coordinator: --plan-relay relay:7449, the key from plan.key), and
+# each agent reaches its drone in the sim over the sim's vehicle link (--vehicle-connect
+# tcp/sim:7450), the stand-in for a drone's onboard link. tests/test_deploy.py runs these
+# very commands as local processes and flies paper-4 with them; the scorecard's
+# compose-loss50 row (swarm faults, docs/faults.md) flies them under 50 % loss.
 
 x-router-healthy: &router-healthy
   router:
+    condition: service_healthy
+
+x-relayed: &relayed
+  router:
+    condition: service_healthy
+  relay:
     condition: service_healthy
 
 x-swarm: &swarm
@@ -35,6 +46,8 @@ x-swarm: &swarm
   environment:
     SWARM_HEALTH_TCP: "router:7447"
     SWARM_ZENOH_CONFIG: "/run/swarm/zenoh.json5"
+    # the swarm's plan datagram key (mounted only where it is used: relay, coordinator, agents)
+    SWARM_PLAN_KEY_FILE: "/run/swarm/plan.key"
     # Prometheus metrics on this port inside the swarm network (never published): set
     # SWARM_METRICS_PORT=9464 with the `metrics` profile; empty: off
     SWARM_METRICS_PORT: "${SWARM_METRICS_PORT:-}"
@@ -72,27 +85,57 @@ services:
     cpus: 0.5
     mem_limit: 128m
 
+  relay:
+    <<: *swarm
+    # the plan relay alone (the upstream router has none): UDP inside the swarm network
+    command: ["relay", "--listen", "0.0.0.0:7449"]
+    environment:
+      SWARM_PLAN_KEY_FILE: "/run/swarm/plan.key"
+    volumes:
+      - ${SWARM_SECRETS:-./secrets}/plan.key:/run/swarm/plan.key:ro
+    healthcheck:
+      # a process holds the relay's UDP port
+      test: ["CMD", "swarm", "relay", "--check", "0.0.0.0:7449"]
+      interval: 5s
+      timeout: 3s
+      retries: 5
+      start_period: 5s
+    mem_limit: 128m
+
   sim:
     <<: *swarm
     depends_on: *router-healthy
+    # --vehicle-listen: the drones' onboard links (each agent commands only its own drone
+    # there: router-vehicle.json5, with the swarm's credentials dictionary)
     command: ["sim", "${SWARM_SCENARIO:-paper-8}", "--swarm-id", "${SWARM_ID:-default}",
-              "--zenoh-mode", "client", "--zenoh-connect", "tcp/router:7447"]
+              "--zenoh-mode", "client", "--zenoh-connect", "tcp/router:7447",
+              "--vehicle-listen", "tcp/0.0.0.0:7450"]
+    environment:
+      SWARM_HEALTH_TCP: "127.0.0.1:7450"  # its vehicle link accepts connections
+      SWARM_ZENOH_CONFIG: "/run/swarm/zenoh.json5"
+      SWARM_VEHICLE_CONFIG: "/run/swarm/router-vehicle.json5"
+      SWARM_METRICS_PORT: "${SWARM_METRICS_PORT:-}"
+      SWARM_METRICS_HOST: "0.0.0.0"
     volumes:
       - ${SWARM_SECRETS:-./secrets}/client-sim.json5:/run/swarm/zenoh.json5:ro
+      - ${SWARM_SECRETS:-./secrets}/router-vehicle.json5:/run/swarm/router-vehicle.json5:ro
+      - ${SWARM_SECRETS:-./secrets}/credentials.txt:/etc/zenoh/swarm/credentials.txt:ro
     cpus: 1.0
     mem_limit: 512m
 
   coordinator:
     <<: *swarm
-    depends_on: *router-healthy
+    depends_on: *relayed
     command: ["coordinator", "${SWARM_SCENARIO:-paper-8}", "--swarm-id", "${SWARM_ID:-default}",
               "--json", "/data/reports/report.json", "--wait-timeout", "600",
-              "--zenoh-mode", "client", "--zenoh-connect", "tcp/router:7447"]
+              "--zenoh-mode", "client", "--zenoh-connect", "tcp/router:7447",
+              "--plan-relay", "relay:7449"]
     # exits 0 after a successful run and stays down; a failed run is retried
     restart: on-failure:3
     volumes:
       - reports:/data/reports
       - ${SWARM_SECRETS:-./secrets}/client-coordinator.json5:/run/swarm/zenoh.json5:ro
+      - ${SWARM_SECRETS:-./secrets}/plan.key:/run/swarm/plan.key:ro
 
   dashboard:
     <<: *swarm
@@ -115,12 +158,14 @@ services:
 
   agent:
     <<: *swarm
-    # the template of compose.agents.yml's agent-<id> services (which add the dependency on
-    # the router: compose cannot extend a service that has one); on its own (--id auto:
-    # claims the lowest free id) it has no credentials, so the router refuses it
+    # the template of compose.agents.yml's agent-<id> services (which add the dependencies
+    # on router, relay and sim: compose cannot extend a service that has one, and mount the
+    # agent's client file and plan.key); on its own (--id auto: claims the lowest free id) it
+    # has no credentials, so the router refuses it
     command: ["agent", "--id", "auto",
               "--scenario", "${SWARM_SCENARIO:-paper-8}", "--swarm-id", "${SWARM_ID:-default}",
-              "--zenoh-mode", "client", "--zenoh-connect", "tcp/router:7447", "--lease", "2"]
+              "--zenoh-mode", "client", "--zenoh-connect", "tcp/router:7447", "--lease", "2",
+              "--vehicle-connect", "tcp/sim:7450", "--plan-relay", "relay:7449"]
     deploy:
       replicas: ${SWARM_AGENTS:-8}
 

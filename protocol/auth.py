@@ -528,8 +528,9 @@ COMPOSE_METRICS_PORT = 9464  # SWARM_METRICS_PORT of the compose `metrics` profi
 
 def write_compose_agents(creds: Credentials, bundle: Bundle, scenario: str) -> Path:
     """``compose.agents.yml`` in the bundle: an override of deploy/docker-compose.yml with
-    one agent service per id (``agent-<id>``, ``--id <id>``), each mounting only its own
-    client file, in place of the id-claiming replicas (scaled to 0), which would all need
+    one agent service per id (``agent-<id>``, ``--id <id>``, the plan relay and the sim's
+    vehicle link as the template has them), each mounting only its own client file and the
+    plan key, in place of the id-claiming replicas (scaled to 0), which would all need
     every agent's credentials. (JSON is YAML.)"""
     services: dict[str, Any] = {"agent": {"deploy": {"replicas": 0}}}
     for aid in creds.agents:
@@ -538,10 +539,13 @@ def write_compose_agents(creds: Credentials, bundle: Bundle, scenario: str) -> P
             "extends": {"service": "agent"},
             "command": ["agent", "--id", aid, "--scenario", scenario, "--swarm-id",
                         creds.swarm, "--zenoh-mode", "client", "--zenoh-connect",
-                        "tcp/router:7447", "--lease", "2"],
+                        "tcp/router:7447", "--lease", "2", "--vehicle-connect",
+                        "tcp/sim:7450", "--plan-relay", "relay:7449"],
             "deploy": {"replicas": 1},
-            "depends_on": {"router": {"condition": "service_healthy"}},
-            "volumes": [f"{bundle.client(user).resolve()}:/run/swarm/zenoh.json5:ro"],
+            "depends_on": {s: {"condition": "service_healthy"}
+                           for s in ("router", "relay", "sim")},
+            "volumes": [f"{bundle.client(user).resolve()}:/run/swarm/zenoh.json5:ro",
+                        f"{bundle.plan_key.resolve()}:/run/swarm/plan.key:ro"],
         }
     # the Prometheus targets of the `metrics` profile (deploy/metrics/prometheus.yml)
     targets = [{"targets": [f"{agent_user(a)}:{COMPOSE_METRICS_PORT}" for a in creds.agents],

@@ -13,6 +13,8 @@ after SIGINT or SIGTERM.
 a UDP fan-out of the agents' plan datagrams (agents: ``--plan-relay`` to the same address),
 which passes on only datagrams tagged with the swarm's plan key (``$SWARM_PLAN_KEY_FILE``,
 :mod:`protocol.auth`). Its ready line ``plan relay on HOST:PORT`` comes before the router's.
+``swarm relay`` (:mod:`protocol.relay`) serves the same relay alone, beside a router
+without one.
 
 With ``--config`` the file is the router's configuration: ``swarm credentials`` (and
 ``swarm up``, per run) write one with user/password authentication and the swarm's access
@@ -35,8 +37,9 @@ from protocol.auth import MESSAGE_LIMIT_KEY, ROUTER_MAX_MESSAGE_BYTES, has_acces
 from protocol.batch import DEFAULT_BATCH_S, PlanBatcher
 from protocol.commandline import parser as commandline_parser
 from protocol.commandline import setup_logging
-from protocol.datagram import PlanRelay, relay_address
+from protocol.datagram import relay_address
 from protocol.errors import ConfigError, SwarmError
+from protocol.relay import close_relay, open_relay
 from protocol.session import ZenohConfig, open_session, parse_endpoints
 from protocol.signals import stop_on_signals
 
@@ -137,10 +140,9 @@ def run(listen: list[str], config_file: str | None = None,
     relay = None
     if plan_relay is not None:
         try:
-            relay = PlanRelay(plan_relay).start()
-        except OSError as exc:
+            relay = open_relay(plan_relay)
+        except ConfigError as exc:
             raise ConfigError(f"--plan-relay: {exc}") from None
-        print(f"plan relay on {plan_relay[0]}:{relay.address[1]}", flush=True)
     try:
         with stop_on_signals() as stop, open_session(conf) as session:
             batcher = (None if batch_plans_s is None
@@ -160,10 +162,7 @@ def run(listen: list[str], config_file: str | None = None,
                     batcher.close()
     finally:
         if relay is not None:
-            relay.close()
-            st = relay.stats
-            print(f"plan relay stopped received={st.received} forwarded={st.forwarded} "
-                  f"dropped={st.dropped} unverified={st.unverified}", flush=True)
+            close_relay(relay)
     return 0
 
 

@@ -16,6 +16,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -28,129 +29,33 @@ import pytest
 import zenoh
 
 from coordinator.swarm import free_port
+from faults import compose as faults_compose
+from faults.compose import COMPOSE, NO_COMPOSE, Localizer, compose_bin, swarm_argv
 from faults.harness import child_env
 from faults.netns import ManagedProcess, Testbed, cleanup_stale, missing_requirements
 from protocol import auth
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
-COMPOSE = DEPLOY / "docker-compose.yml"
 ZENOH_CONFIGS = sorted((DEPLOY / "zenoh").glob("*.json5"))
-COMPOSE_BIN = shutil.which("docker-compose")
-NO_COMPOSE = "docker-compose is not installed (apt-get install docker-compose; .ci/run does)"
+COMPOSE_BIN = compose_bin()
 SWARM_SERVICES = ("sim", "coordinator", "dashboard", "agent")
 R_MIN = 0.3
 IDS = {"a0", "a1", "a2", "a3"}
 SECRETS_IN_CONTAINER = "/etc/zenoh/swarm"  # where the router's container sees the secrets
+RELAY = "relay:7449"  # the plan relay service's address in the swarm network
+VEHICLE_LINK = "tcp/sim:7450"  # the sim's vehicle link in the swarm network
 
 
 # --------------------------------------------------------------------------- compose file
 
 
-def _yaml_to_data(text: str) -> Any:
-    """Parse YAML: PyYAML if this interpreter has it, else the one docker-compose runs on
-    (docker-compose is a Python program that depends on PyYAML)."""
-    try:
-        import yaml  # type: ignore[import-untyped]
-
-        return yaml.safe_load(text)
-    except ImportError:
-        pass
-    assert COMPOSE_BIN is not None
-    first = Path(COMPOSE_BIN).read_text(errors="replace").splitlines()[0]
-    interp = first[2:].strip().split() if first.startswith("#!") else ["python3"]
-    res = subprocess.run(
-        [*interp, "-c", "import json, sys, yaml; json.dump(yaml.safe_load(sys.stdin), sys.stdout)"],
-        input=text, capture_output=True, text=True, timeout=30, check=True)
-    return json.loads(res.stdout)
-
-
 def compose_config(env: dict[str, str] | None = None,
                    overrides: tuple[Path, ...] = ()) -> dict[str, Any]:
-    """``docker-compose config`` of deploy/docker-compose.yml (and ``overrides``, e.g. the
-    generated compose.agents.yml), interpolated with ``env``."""
+    """``docker-compose config`` of deploy/docker-compose.yml (skipped without it)."""
     if COMPOSE_BIN is None:
         pytest.skip(reason=NO_COMPOSE)
-    full = {k: v for k, v in os.environ.items() if not k.startswith(("SWARM_", "COMPOSE_"))}
-    full.update(env or {})
-    files = [a for f in (COMPOSE, *overrides) for a in ("-f", str(f))]
-    res = subprocess.run([COMPOSE_BIN, *files, "config"], capture_output=True,
-                         text=True, timeout=60, env=full, cwd=ROOT)
-    assert res.returncode == 0, res.stderr
-    data = _yaml_to_data(res.stdout)
-    assert isinstance(data, dict)
-    return data
-
-
-def image_entrypoint() -> list[str]:
-    """The ENTRYPOINT of deploy/Dockerfile (exec form)."""
-    m = re.search(r"^ENTRYPOINT\s+(\[.*\])\s*$", (DEPLOY / "Dockerfile").read_text(), re.M)
-    assert m, "deploy/Dockerfile has no exec-form ENTRYPOINT"
-    return list(json.loads(m.group(1)))
-
-
-def _swarm_argv() -> list[str]:
-    exe = Path(sys.executable).with_name("swarm")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "coordinator.cli"]
-
-
-class Localizer:
-    """Maps a compose service onto this machine: container host names and ports to loopback
-    ports (or to testbed addresses), volume targets to folders, ``swarm``/``python`` to this
-    venv."""
-
-    def __init__(self, router_endpoint: str, volumes: dict[str, Path],
-                 published: dict[str, int] | None = None) -> None:
-        self.router_endpoint = router_endpoint  # e.g. tcp/127.0.0.1:40123
-        self.volumes = volumes  # named volume -> host folder
-        self.published = published or {}  # container port -> local port
-
-    def _text(self, s: str, svc: dict[str, Any]) -> str:
-        hostport = self.router_endpoint.split("/", 1)[1]
-        s = s.replace("tcp/router:7447", self.router_endpoint).replace("router:7447", hostport)
-        s = s.replace("0.0.0.0", "127.0.0.1")
-        for cport, lport in self.published.items():
-            if s == cport:
-                s = str(lport)
-            s = s.replace(f"127.0.0.1:{cport}", f"127.0.0.1:{lport}")
-        for target, host in self.mounts(svc).items():
-            s = s.replace(target, str(host))
-        return s
-
-    def mounts(self, svc: dict[str, Any]) -> dict[str, Path]:
-        out: dict[str, Path] = {}
-        for v in svc.get("volumes") or []:
-            if isinstance(v, str):
-                src, target = v.split(":")[:2]
-                kind = "bind" if src.startswith(("/", ".")) else "volume"
-            else:
-                src, target, kind = v.get("source", ""), v["target"], v.get("type", "volume")
-            if kind == "volume":
-                out[target] = self.volumes[src]
-            else:
-                out[target] = (DEPLOY / src).resolve() if not src.startswith("/") else Path(src)
-        return out
-
-    def argv(self, svc: dict[str, Any]) -> list[str]:
-        entry = svc.get("entrypoint") or image_entrypoint()
-        argv = [self._text(a, svc) for a in [*entry, *(svc.get("command") or [])]]
-        if argv[0] == "swarm":
-            return [*_swarm_argv(), *argv[1:]]
-        if argv[0] == "python":
-            return [sys.executable, *argv[1:]]
-        return argv
-
-    def env(self, svc: dict[str, Any]) -> dict[str, str]:
-        environment = svc.get("environment") or {}
-        if isinstance(environment, list):
-            environment = dict(e.split("=", 1) for e in environment)
-        return child_env({k: self._text(str(v or ""), svc) for k, v in environment.items()})
-
-    def healthcheck(self, svc: dict[str, Any]) -> list[str]:
-        test = list(svc["healthcheck"]["test"])
-        assert test[0] in ("CMD", "CMD-SHELL"), test
-        argv = [self._text(a, svc) for a in test[1:]]
-        return [sys.executable, *argv[1:]] if argv[0] == "python" else argv
+    return faults_compose.compose_config(env, overrides)
 
 
 def _router_listen_port(config_file: Path) -> int:
@@ -189,7 +94,7 @@ METRICS_SERVICES = ("prometheus", "grafana")
 def test_compose_services_are_complete() -> None:
     cfg = compose_config()
     services = cfg["services"]
-    assert set(services) == {"router", *SWARM_SERVICES, *METRICS_SERVICES}
+    assert set(services) == {"router", "relay", *SWARM_SERVICES, *METRICS_SERVICES}
     for name in METRICS_SERVICES:  # only with `--profile metrics`
         assert services[name]["profiles"] == ["metrics"], name
     pin = re.search(r"^eclipse-zenoh==(\S+)$", (ROOT / "constraints.txt").read_text(), re.M)
@@ -205,6 +110,25 @@ def test_compose_services_are_complete() -> None:
         assert cmd[cmd.index("--zenoh-connect") + 1] == "tcp/router:7447", name
         if name != "agent":  # the template; compose.agents.yml's services have it
             assert services[name]["depends_on"]["router"]["condition"] == "service_healthy"
+    # the plan datagram path as the scorecard flies it: the relay alone beside the upstream
+    # router, the agents and the coordinator sending to it with the plan key, and each
+    # agent's drone over the sim's vehicle link
+    relay = services["relay"]
+    assert relay["command"] == ["relay", "--listen", "0.0.0.0:7449"]
+    assert relay["healthcheck"]["test"] == ["CMD", "swarm", "relay", "--check", "0.0.0.0:7449"]
+    for name in ("relay", "coordinator", "agent"):
+        assert services[name]["environment"]["SWARM_PLAN_KEY_FILE"] == "/run/swarm/plan.key"
+    for name in ("relay", "coordinator"):
+        assert any(str(v).endswith("/plan.key:/run/swarm/plan.key:ro")
+                   for v in services[name]["volumes"]), name
+        assert "SWARM_PLAN_KEY_FILE" not in services["sim"]["environment"]
+    for name in ("coordinator", "agent"):
+        cmd = services[name]["command"]
+        assert cmd[cmd.index("--plan-relay") + 1] == RELAY, name
+    assert services["coordinator"]["depends_on"]["relay"]["condition"] == "service_healthy"
+    agent_cmd, sim_cmd = services["agent"]["command"], services["sim"]["command"]
+    assert agent_cmd[agent_cmd.index("--vehicle-connect") + 1] == VEHICLE_LINK
+    assert sim_cmd[sim_cmd.index("--vehicle-listen") + 1] == "tcp/0.0.0.0:7450"
     ports = services["dashboard"]["ports"]
     assert ports and all(str(p).startswith("127.0.0.1:") or
                          (isinstance(p, dict) and p.get("host_ip") == "127.0.0.1")
@@ -252,14 +176,21 @@ def test_compose_commands_fly_paper4_locally(tmp_path: Path,
     for a in IDS:
         svc = services[f"agent-{a}"]
         assert svc["command"][svc["command"].index("--id") + 1] == a
-        assert svc["depends_on"]["router"]["condition"] == "service_healthy"
-        assert svc["volumes"] == [f"{secrets / f'client-agent-{a}.json5'}:"
-                                  "/run/swarm/zenoh.json5:ro"]
-    rport, dport = free_port(), free_port()
+        # the template's command but for the id (the plan relay, the vehicle link)
+        template = services["agent"]["command"]
+        assert svc["command"] == [a if x == "auto" else x for x in template]
+        assert {n: d["condition"] for n, d in svc["depends_on"].items()} == {
+            "router": "service_healthy", "relay": "service_healthy", "sim": "service_healthy"}
+        assert sorted(svc["volumes"]) == sorted([
+            f"{secrets / f'client-agent-{a}.json5'}:/run/swarm/zenoh.json5:ro",
+            f"{secrets / 'plan.key'}:/run/swarm/plan.key:ro"])
+    rport, lport, vport, dport = (free_port() for _ in range(4))
     volumes = {name: tmp_path / name for name in cfg.get("volumes") or {}}
     for d in volumes.values():
         d.mkdir()
-    loc = Localizer(f"tcp/127.0.0.1:{rport}", volumes, {"8000": dport})
+    loc = Localizer({"router:7447": f"127.0.0.1:{rport}", RELAY: f"127.0.0.1:{lport}",
+                     "sim:7450": f"127.0.0.1:{vport}", "dashboard:8000": f"127.0.0.1:{dport}"},
+                    volumes, tmp_path)
 
     def start(name: str, argv: list[str], env: dict[str, str]) -> ManagedProcess:
         p = ManagedProcess(argv, name=name, env=env, cwd=tmp_path)
@@ -271,35 +202,36 @@ def test_compose_commands_fly_paper4_locally(tmp_path: Path,
     router = services["router"]
     assert router["command"][:2] == ["-c", f"{SECRETS_IN_CONTAINER}/router.json5"]
     assert loc.mounts(router)[SECRETS_IN_CONTAINER] == secrets
-    conf = tmp_path / "router.json5"
-    conf.write_text((secrets / "router.json5").read_text()
-                    .replace(SECRETS_IN_CONTAINER, str(secrets)))
+    router_argv = loc.router_argv(router)
+    conf = Path(router_argv[router_argv.index("--config") + 1])
+    assert str(secrets / "credentials.txt") in conf.read_text()
     assert _router_listen_port(conf) == 7447  # the port every client's tcp/router:7447 uses
-    start("router", [*_swarm_argv(), "router", "--config", str(conf), "--listen",
-                     f"tcp/127.0.0.1:{rport}"], child_env()).wait_for_line(
-        "router listening", timeout=20)
+    start("router", router_argv, child_env()).wait_for_line("router listening", timeout=20)
+    relay = start("relay", loc.argv("relay", services["relay"]),
+                  loc.env("relay", services["relay"]))
+    relay.wait_for_line(f"plan relay on 127.0.0.1:{lport}", timeout=20)
 
-    sim = start("sim", loc.argv(services["sim"]), loc.env(services["sim"]))
-    dash = start("dashboard", loc.argv(services["dashboard"]), loc.env(services["dashboard"]))
-    coord = start("coordinator", loc.argv(services["coordinator"]),
-                  loc.env(services["coordinator"]))
+    def service(name: str) -> ManagedProcess:
+        return start(name, loc.argv(name, services[name]), loc.env(name, services[name]))
+
+    sim = service("sim")
+    dash = service("dashboard")
+    coord = service("coordinator")
     ids = sorted(IDS)
-    agents = [start(f"agent-{a}", loc.argv(services[f"agent-{a}"]),
-                    loc.env(services[f"agent-{a}"])) for a in ids]
     sim.wait_for_line("sim ready: paper-4", timeout=30)
+    agents = [service(f"agent-{a}") for a in ids]  # after the sim: its vehicle link
     dash.wait_for_line("dashboard listening on http://127.0.0.1:", timeout=30)
     for a, aid in zip(agents, ids, strict=True):
         a.wait_for_line(f"agent {aid} ready", timeout=60)
 
     # every health check passes against the running services
-    for name in ("router", "sim", "coordinator", "dashboard", "agent-a0"):
-        argv = loc.healthcheck(services[name])
+    for name in ("router", "relay", "sim", "coordinator", "dashboard", "agent-a0"):
+        argv = loc.healthcheck(name, services[name])
         if name == "router":
-            assert argv == ["nc", "-z", "127.0.0.1", "7447"], argv
+            assert argv == ["nc", "-z", "127.0.0.1", str(rport)], argv
             if shutil.which("nc") is None:
                 continue
-            argv = ["nc", "-z", "127.0.0.1", str(rport)]
-        res = subprocess.run(argv, env=loc.env(services[name]), capture_output=True,
+        res = subprocess.run(argv, env=loc.env(name, services[name]), capture_output=True,
                              text=True, timeout=15)
         assert res.returncode == 0, (name, argv, res.stderr)
 
@@ -309,6 +241,17 @@ def test_compose_commands_fly_paper4_locally(tmp_path: Path,
     report = json.loads(report_path.read_text())
     _report_ok(report)
     assert rc == 0
+    # the plans went through the relay too, every datagram signed with the swarm's key; a
+    # stopped relay fails its health check
+    relay.send_signal(signal.SIGTERM, group=False)
+    line = relay.wait_for_line(lambda x: x.startswith("plan relay stopped"), timeout=10)
+    stats = dict(kv.split("=") for kv in line.split()[3:])
+    print(line)
+    assert int(stats["forwarded"]) > 100 and int(stats["unverified"]) == 0, line
+    relay.wait(timeout=10)
+    check = loc.healthcheck("relay", services["relay"])
+    assert subprocess.run(check, env=loc.env("relay", services["relay"]),
+                          timeout=15).returncode == 1
 
 
 # --------------------------------------------------------------------------- (3) configs
@@ -402,7 +345,8 @@ def test_multi_host_layout_flies_in_namespaces() -> None:
     """Ground router in one namespace, an edge router linked to it in another (both with
     the configs `swarm credentials --edge` writes: authentication and the ACL), sim +
     coordinator on the ground host, a0/a1's companion computers clients of the ground
-    router, a2/a3's of the edge router, each agent with its own credentials: paper-4
+    router, a2/a3's of the edge router, each agent with its own credentials, the plan relay
+    beside the ground router and every agent's drone over the sim's vehicle link: paper-4
     completes with zero violations."""
     cleanup_stale("swd")
     names = ["groundrt", "edgert", "ground", "c0", "c1", "c2", "c3"]
@@ -422,28 +366,36 @@ def test_multi_host_layout_flies_in_namespaces() -> None:
         ground_conf, edge_conf = secrets / "router.json5", secrets / "router-edge.json5"
         assert _router_listen_port(ground_conf) == 7447
         tb.host("groundrt").popen(
-            [*_swarm_argv(), "router", "--config", str(ground_conf), "--listen",
+            [*swarm_argv(), "router", "--config", str(ground_conf), "--listen",
              f"tcp/{ground_ip}:7447"], env=child_env(), name="ground-router",
         ).wait_for_line("router listening", timeout=20)
         edge = tb.host("edgert").popen([sys.executable, "-c", EDGE_SCRIPT, str(edge_conf)],
                                        env=child_env(), name="edge-router")
         edge.wait_for_line("edge router linked", timeout=30)
 
-        on_ground = Localizer(f"tcp/{ground_ip}:7447", {"reports": reports})
-        on_edge = Localizer(f"tcp/{edge_ip}:7447", {"reports": reports})
+        sim_ip = tb.host("ground").ip
+        near = {RELAY: f"{ground_ip}:7449", "sim:7450": f"{sim_ip}:7450"}
+        on_ground = Localizer({"router:7447": f"{ground_ip}:7447", **near},
+                              {"reports": reports}, work)
+        on_edge = Localizer({"router:7447": f"{edge_ip}:7447", **near}, {"reports": reports},
+                            work)
+        relay_svc = services["relay"]
+        tb.host("groundrt").popen(on_ground.argv("relay", relay_svc),
+                                  env=on_ground.env("relay", relay_svc), name="relay",
+                                  ).wait_for_line(f"plan relay on {ground_ip}:7449", timeout=20)
         g = tb.host("ground")
-        sim = g.popen(on_ground.argv(services["sim"]), env=on_ground.env(services["sim"]),
-                      name="sim", cwd=work)
-        coord = g.popen(on_ground.argv(services["coordinator"]),
-                        env=on_ground.env(services["coordinator"]), name="coordinator",
-                        cwd=work)
+        sim = g.popen(on_ground.argv("sim", services["sim"]),
+                      env=on_ground.env("sim", services["sim"]), name="sim", cwd=work)
+        coord = g.popen(on_ground.argv("coordinator", services["coordinator"]),
+                        env=on_ground.env("coordinator", services["coordinator"]),
+                        name="coordinator", cwd=work)
         sim.wait_for_line("sim ready: paper-4", timeout=30)
         agents = []
         for k in range(4):
             loc = on_ground if k < 2 else on_edge
-            argv = loc.argv(services["agent"])
+            argv = loc.argv("agent", services["agent"])
             argv[argv.index("auto")] = f"a{k}"  # this companion computer's id
-            env = {**loc.env(services["agent"]),
+            env = {**loc.env("agent", services["agent"]),
                    **auth.Bundle(secrets).env(auth.agent_user(f"a{k}"))}
             agents.append(tb.host(f"c{k}").popen(argv, env=env, name=f"agent-c{k}", cwd=work))
         for k, a in enumerate(agents):
