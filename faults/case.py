@@ -42,6 +42,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import shlex
 import shutil
 import signal
 import tempfile
@@ -70,7 +71,7 @@ from faults.harness import (
 from faults.netns import ManagedProcess, Testbed, missing_requirements
 from faults.rogue import GHOST_IDS
 from faults.rows import build_row, dashboard_columns
-from protocol.auth import CREDENTIALS_ENV, OBSERVER, PLAN_KEY_ENV, agent_user
+from protocol.auth import CREDENTIALS_ENV, OBSERVER, PLAN_KEY_ENV, Bundle, agent_user
 from protocol.scenario import resolve_scenario
 
 __all__ = ["FAULT_AT_S", "KERNEL_TCP", "PREFIX", "VEHICLE_LINKS", "CaseResult", "run_case"]
@@ -118,6 +119,8 @@ class _Case:
         self.report_path = report_path
         self.log = log
         self.router: ManagedProcess | None = None
+        self.relay: ManagedProcess | None = None  # a relay process of its own (compose)
+        self.relay_stats: dict[str, int] = {}  # its counters at the end
         self.proxy: ProxyProcess | None = None
         self.agents: dict[str, ManagedProcess] = {}
         self.rogue: ManagedProcess | None = None
@@ -132,8 +135,12 @@ class _Case:
         self._sim_args: list[str] = []
         # the swarm's users and ACL (protocol.auth): each process logs in as its own user;
         # the rogue's made-up senders are users too, so its layout flood gets in as well
-        self.auth = write_credentials(tb, swarm_id, [*ids, *(GHOST_IDS if spec.rogue else ())])
+        self.auth = self._credentials([*ids, *(GHOST_IDS if spec.rogue else ())])
         self.env = child_env({PLAN_KEY_ENV: str(self.auth.plan_key)})  # the plan relay's
+
+    def _credentials(self, ids: list[str]) -> Bundle:
+        """The case's credentials bundle (:func:`faults.harness.write_credentials`)."""
+        return write_credentials(self.tb, self.swarm_id, ids)
 
     def _popen(self, host: str, name: str, *args: str, user: str) -> ManagedProcess:
         """``python *args`` in ``host``, logged in to the routers as ``user``."""
@@ -194,8 +201,7 @@ class _Case:
                           "--state-file", str(self.report_path.parent / "sim-state.json"),
                           *zenoh_client_args(tb, "sim")]
         sim = self.sim = self._popen("sim", "sim", *self._sim_args, user="sim")
-        self.monitor = self._popen("sim", "monitor", "-m", "faults.planmonitor",
-                                   router_endpoint(tb), sid, user=OBSERVER)
+        self.monitor = self._start_monitor()
         sim.wait_for_line("sim ready", timeout=60)
         self.monitor.wait_for_line("monitor ready", timeout=60)
         self.coord = self._popen("sim", "coordinator", "-m", "coordinator", self.scenario,
@@ -217,6 +223,11 @@ class _Case:
         for a in self.ids:
             self.agents[a] = self._start_agent(a)
         self.coord.wait_for_line("run started", timeout=timeout_s)
+
+    def _start_monitor(self) -> ManagedProcess:
+        """The plan monitor on the sim host (wait for its ``monitor ready``)."""
+        return self._popen("sim", "monitor", "-m", "faults.planmonitor",
+                           router_endpoint(self.tb), self.swarm_id, user=OBSERVER)
 
     def _start_dashboard(self) -> str:
         """The dashboard on the sim host, as ``swarm up --dashboard`` starts it (its token
@@ -386,8 +397,12 @@ def run_case(scenario: str, fault: str, *, log: Callable[[str], None] = print,
             if kernel_tcp == "radio":
                 for h in tb.hosts.values():
                     h.tune_tcp_for_radio()
-            case = _Case(tb, scenario, spec, swarm_id, ids, report_path, log, vehicle_link,
-                         plan_datagrams)
+            if spec.compose:  # (a subclass of _Case: imported here, not at the top)
+                from faults.compose_case import ComposeCase
+                case = ComposeCase(tb, scenario, spec, swarm_id, ids, report_path, log)
+            else:
+                case = _Case(tb, scenario, spec, swarm_id, ids, report_path, log,
+                             vehicle_link, plan_datagrams)
             try:
                 arrivals, sent = case.fly(60.0 + 5.0 * len(ids), sc.duration, events)
             except FaultsError as exc:
@@ -403,8 +418,12 @@ def run_case(scenario: str, fault: str, *, log: Callable[[str], None] = print,
     victims = case.victims() if case is not None else []
     row = build_row(scenario, fault, len(ids), sc.r_min, report, arrivals, events, victims,
                     error, time.monotonic() - t0)
+    if case is not None:  # a compose case takes these from the compose file
+        vehicle_link, plan_datagrams = case.vehicle_link, case.plan_datagrams
     row.update(vehicle_link=vehicle_link, kernel_tcp=kernel_tcp, transport=spec.transport,
-               plan_datagrams=plan_datagrams)
+               plan_datagrams=plan_datagrams, layout="compose" if spec.compose else "case")
+    if case is not None and case.relay_stats:
+        row.update({f"relay_{k}": v for k, v in case.relay_stats.items()})
     if case is not None and case.agent_exits is not None:
         row["agent_exits"] = len(case.agent_exits)
     if sent:
@@ -448,7 +467,7 @@ def _keep_logs(case: _Case | None, where: Path, report_path: Path,
     (where / "events.json").write_text(json.dumps(events))  # wall clock [s]
     if report_path.exists():
         shutil.copy(report_path, where / "report.json")
-    procs: list[ManagedProcess | None] = [case.router, case.sim, case.coord, case.monitor, case.rogue,
+    procs: list[ManagedProcess | None] = [case.router, case.relay, case.sim, case.coord, case.monitor, case.rogue,
                                           case.dashboard, *case.agents.values()]
     runs: dict[str, int] = {}
     for old in case.replaced:  # a restarted process's earlier runs: NAME-1.log, NAME-2.log...
@@ -460,4 +479,5 @@ def _keep_logs(case: _Case | None, where: Path, report_path: Path,
 
 
 def _write_log(p: ManagedProcess, path: Path) -> None:
-    path.write_text("\n".join(p.lines()) + "\n--- stderr ---\n" + p.stderr_text())
+    path.write_text(f"$ {shlex.join(p.argv)}\n" + "\n".join(p.lines()) + "\n--- stderr ---\n"
+                    + p.stderr_text())

@@ -47,6 +47,8 @@ class FaultSpec:
         UDP; no delay proxy for it).
     :ivar lease_s: the agents' zenoh lease [s]; ``keep_alive``: keep-alives per lease
         (None: zenoh's 4).
+    :ivar compose: fly the services of deploy/docker-compose.yml with their own commands
+        (:mod:`faults.compose_case`) instead of the case's; only loss applies to them.
     """
 
     name: str
@@ -61,6 +63,7 @@ class FaultSpec:
     transport: str = "tcp"
     lease_s: float = LEASE_S
     keep_alive: int | None = None
+    compose: bool = False
 
 
 FAULTS: dict[str, FaultSpec] = {f.name: f for f in (
@@ -70,6 +73,9 @@ FAULTS: dict[str, FaultSpec] = {f.name: f for f in (
     FaultSpec("delay300", "300 ms +-20 % each way, every agent <-> router", delay_ms=300),
     FaultSpec("loss20", "20 % random loss on every agent's port, both ways", loss_pct=20),
     FaultSpec("loss50", "50 % random loss on every agent's port, both ways", loss_pct=50),
+    FaultSpec("compose-loss50", "the compose services' own commands (router, relay, sim, "
+              "coordinator, agents of deploy/docker-compose.yml), 50 % random loss on every "
+              "agent's port, both ways", loss_pct=50, compose=True),
     FaultSpec("loss50-to", "50 % random loss towards every agent (their sends pass)",
               loss_pct=50, loss_direction="to"),
     FaultSpec("delay200+loss20", "200 ms +-20 % delay and 20 % loss", delay_ms=200,
@@ -106,7 +112,8 @@ ALL_FAULTS: dict[str, FaultSpec] = {**FAULTS, **ENVELOPE_FAULTS}
 #: ``--quick``: still covers delay, loss, partition, kill and the rogue publisher (~10 min).
 QUICK_CASES: tuple[tuple[str, str], ...] = (
     ("paper-8", "none"), ("paper-8", "delay100"), ("paper-8", "delay200"),
-    ("paper-8", "loss20"), ("paper-8", "loss50"), ("paper-8", "partition1"), ("paper-8", "partition-half"),
+    ("paper-8", "loss20"), ("paper-8", "loss50"), ("paper-8", "compose-loss50"),
+    ("paper-8", "partition1"), ("paper-8", "partition-half"),
     ("paper-8", "kill1"), ("paper-8", "stop1"), ("paper-8", "router-restart"),
     ("paper-8", "rogue"),
     ("random:16:1", "none"), ("random:16:1", "delay200"), ("random:16:1", "loss20"),

@@ -6,8 +6,11 @@ from __future__ import annotations
 
 import asyncio
 import secrets
+import signal
 import socket
 import statistics
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 
@@ -17,6 +20,8 @@ import pytest
 from agent.neighbours import NeighbourTable
 from agent.zenoh_transport import ZenohTransport
 from coordinator.process import Coordinator, CoordinatorConfig
+from coordinator.swarm import free_port
+from faults.harness import child_env
 from faults.proxy import DelayProxy
 from protocol import keys
 from protocol.auth import PLAN_KEY_ENV, write_private
@@ -35,6 +40,7 @@ from protocol.datagram import (
 )
 from protocol.errors import ConfigError, ProtocolError
 from protocol.messages import Plan, Telemetry
+from protocol.processes import ManagedProcess
 from protocol.scenario import resolve_scenario
 from protocol.session import ZenohConfig, open_session
 
@@ -338,6 +344,48 @@ def test_datagram_path_needs_the_plan_key(tmp_path, monkeypatch) -> None:
     t_verify = (time.perf_counter() - t0) / reps * 1e6
     print(f"plan datagram of {len(data)} bytes: pack+tag {t_pack:.2f} us, "
           f"verify {t_verify:.2f} us")
+
+
+# --------------------------------------------------------------------------- swarm relay
+
+
+def test_swarm_relay_process_fans_out_alone_and_its_health_check_sees_it(tmp_path) -> None:
+    """``swarm relay`` as a real process: it refuses to start without the plan key (exit 2,
+    naming the variable), serves signed datagrams between two links, drops a forged one,
+    its ``--check`` says 0 while it holds the port and 1 once it stopped (SIGTERM: exit 0
+    and its counters)."""
+    port = free_port()
+    swarm = [sys.executable, "-m", "coordinator.cli", "relay"]
+    env = {k: v for k, v in child_env().items() if k != PLAN_KEY_ENV}
+    res = subprocess.run([*swarm, "--listen", f"127.0.0.1:{port}"], env=env,
+                         capture_output=True, text=True, timeout=30)
+    assert res.returncode == 2 and PLAN_KEY_ENV in res.stderr, res.stderr
+    env[PLAN_KEY_ENV] = str(write_private(tmp_path / "plan.key", KEY.hex()))
+    check = [*swarm, "--check", f"127.0.0.1:{port}"]
+    proc = ManagedProcess([*swarm, "--listen", f"127.0.0.1:{port}"], name="relay", env=env)
+    try:
+        proc.wait_for_line(f"plan relay on 127.0.0.1:{port}", timeout=20)
+        assert subprocess.run(check, env=env, timeout=30).returncode == 0
+        a, b = Link(("127.0.0.1", port)), Link(("127.0.0.1", port))
+        forger = DatagramLink(("127.0.0.1", port), copies=1, secret=secrets.token_bytes(32))
+        try:
+            b.hello()
+            time.sleep(0.2)
+            key = keys.plan_key(SW, "a")
+            forger.send(key, b"forged")
+            a.send(key, b"signed")
+            got = _drain_until(b, 2)
+            assert [unpack(d) for d in got] == [(key, b"signed")] * 2
+        finally:
+            for link in (a, b, forger):
+                link.close()
+        proc.send_signal(signal.SIGTERM, group=False)
+        assert proc.wait(timeout=10) == 0
+        line = proc.wait_for_line(lambda x: x.startswith("plan relay stopped"), timeout=5)
+        assert "forwarded=2 " in line and line.endswith("unverified=1"), line
+        assert subprocess.run(check, env=env, timeout=30).returncode == 1
+    finally:
+        proc.close()
 
 
 # --------------------------------------------------------------------------- the proxy

@@ -14,8 +14,9 @@ verdict comes from the sim's ground truth in the coordinator's report:
 - killed and frozen agents are avoided (no drone comes within r_min of them);
 - the rogue publisher changes nothing but the drop counters (same outcome as a clean run).
 
-Default (``make test``): five representative cases on paper-8 (delay 100 ms, 50 % loss
-both ways, partition of one agent, SIGKILL, rogue publisher against a clean run);
+Default (``make test``): six representative cases on paper-8 (delay 100 ms, 50 % loss
+both ways, the compose services' own commands under the same loss, partition of one agent,
+SIGKILL, rogue publisher against a clean run);
 ``make test-slow``: the whole matrix of docs/faults.md, paper-8 and the 16-agent
 ``random:16:1``. Marked ``net``; skipped with the reason without root or the tools. A
 failing case here is a design finding (docs/faults.md, "Scorecard"), not a flaky test: the
@@ -33,6 +34,7 @@ import pytest
 
 from faults.case import PREFIX, CaseResult, run_case
 from faults.catalogue import FAULTS, matrix
+from faults.compose import NO_COMPOSE, compose_bin
 from faults.netns import cleanup_stale, missing_requirements
 from protocol.scenario import resolve_scenario
 
@@ -45,7 +47,7 @@ pytestmark = [
 
 RESUME_S = 3.0  # plans of a healed agent are seen again within this [s]
 DEFAULT_CASES = {("paper-8", "delay100"), ("paper-8", "partition1"), ("paper-8", "kill1"),
-                 ("paper-8", "rogue"), ("paper-8", "loss50")}
+                 ("paper-8", "rogue"), ("paper-8", "loss50"), ("paper-8", "compose-loss50")}
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -188,6 +190,23 @@ def test_loss_50_percent_both_ways_every_agent_arrives_safely() -> None:
     assert res.row["max_plan_age_s"] >= 0.6, res.row  # the loss was really there
 
 
+@pytest.mark.timeout(300)
+@pytest.mark.skipif(compose_bin() is None, reason=NO_COMPOSE)
+def test_compose_services_under_50_percent_loss_every_agent_arrives() -> None:
+    """deploy/docker-compose.yml's own commands (router, relay, sim, coordinator, one
+    agent service per id) under 50 % loss both ways: the relay service carries the signed
+    plan datagrams, nobody comes within r_min and all 8 arrive."""
+    res = fly("paper-8", "compose-loss50")
+    check_case(res)
+    r = res.row
+    assert (r["layout"], r["plan_datagrams"], r["vehicle_link"]) == (
+        "compose", True, "onboard"), r
+    assert r["arrived"] == 8 and r["violations"] == 0, r
+    assert r["max_plan_age_s"] >= 0.6, r  # the loss was really there
+    # the relay process forwarded the plans and telemetry, every datagram signed
+    assert r["relay_forwarded"] > 1000 and r["relay_unverified"] == 0, r
+
+
 @pytest.mark.timeout(500)
 def test_rogue_publisher_changes_only_the_drop_counters() -> None:
     clean = fly("paper-8", "none")
@@ -235,6 +254,8 @@ SAFETY_FINDINGS: dict[tuple[str, str], str] = {}
 @pytest.mark.parametrize(("scenario", "fault"), SLOW_CASES,
                          ids=[f"{s}-{f}" for s, f in SLOW_CASES])
 def test_fault_matrix(scenario: str, fault: str, tmp_path: Path) -> None:
+    if FAULTS[fault].compose and compose_bin() is None:
+        pytest.skip(reason=NO_COMPOSE)
     action = FAULTS[fault].action
     res = fly(scenario, fault, tmp_path if action in RESTARTED else None)
     if action in RESTARTED:
