@@ -49,6 +49,7 @@ from protocol.errors import ConfigError, ProtocolError
 __all__ = [
     "MAGIC",
     "MAX_DATAGRAM",
+    "RESOLVE_EVERY_S",
     "DatagramLink",
     "PlanRelay",
     "RelayStats",
@@ -64,6 +65,7 @@ log = logging.getLogger(__name__)
 MAGIC = b"SWD2"
 MAX_DATAGRAM = 8192  # a plan is ~0.3 kB; anything larger is not one of ours [bytes]
 TAG_BYTES = hashlib.sha256().digest_size
+RESOLVE_EVERY_S = 5.0  # a DatagramLink looks its relay's host name up again this often [s]
 _HEAD = len(MAGIC) + 1
 
 
@@ -267,7 +269,9 @@ class PlanRelay:
 class DatagramLink:
     """A client of a :class:`PlanRelay`: send datagrams, drain what arrived (non-blocking).
 
-    :param relay: ``(host, port)`` of the relay.
+    :param relay: ``(host, port)`` of the relay; a host name (``relay`` in a compose
+        network) is looked up at start and again every :data:`RESOLVE_EVERY_S` at most, so
+        no datagram waits for a name lookup and a relay that moves is followed.
     :param copies: datagrams sent per message (independent losses: with a delivery
         probability p per datagram, ``1 - (1 - p) ** copies`` per message).
     :param hello_every_s: a hello goes out from :meth:`drain` if nothing was sent this long.
@@ -295,10 +299,28 @@ class DatagramLink:
                                    socket.SOCK_DGRAM)
         self._sock.setblocking(False)
         self._hello = pack("", b"", self._secret)
+        self._target: tuple[str, int] | None = None  # the relay's numeric address
+        self._resolved_at = -1e18
+        self._resolve()
+
+    def _resolve(self) -> None:
+        """Look the relay's host up (its address stays the last one found when it cannot
+        be resolved; before the first one, sends fail and are counted)."""
+        self._resolved_at = self.clock()
+        try:
+            info = socket.getaddrinfo(self.relay[0], self.relay[1], self._sock.family,
+                                      socket.SOCK_DGRAM)
+            self._target = (str(info[0][4][0]), int(info[0][4][1]))
+        except (OSError, IndexError):  # no such name (yet)
+            pass
 
     def _sendto(self, data: bytes) -> None:
+        if self.clock() - self._resolved_at >= RESOLVE_EVERY_S:
+            self._resolve()
         try:
-            self._sock.sendto(data, self.relay)
+            if self._target is None:
+                raise OSError(f"relay host {self.relay[0]!r} not resolved")
+            self._sock.sendto(data, self._target)
             self.sent += 1
         except OSError:  # no route yet, full buffer: lost like on air
             self.send_errors += 1

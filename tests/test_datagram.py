@@ -30,6 +30,7 @@ from protocol.codec import encode
 from protocol.datagram import (
     MAGIC,
     MAX_DATAGRAM,
+    RESOLVE_EVERY_S,
     TAG_BYTES,
     DatagramLink,
     PlanRelay,
@@ -145,6 +146,40 @@ def test_relay_fans_each_datagram_out_to_every_other_client_and_drops_junk() -> 
         finally:
             for link in (a, b, c):
                 link.close()
+
+
+def test_link_looks_a_relay_host_name_up_once_and_counts_an_unknown_one() -> None:
+    """A relay given by host name (``relay:7449`` in a compose network) is reached at the
+    address the name resolves to, looked up again only every RESOLVE_EVERY_S; a name that
+    does not resolve makes sends fail and count, never raise."""
+    now = [0.0]
+    lookups: list[str] = []
+    real = socket.getaddrinfo
+
+    def counting(host: str, *args: object, **kw: object) -> object:
+        lookups.append(host)
+        return real(host, *args, **kw)  # type: ignore[arg-type]
+
+    with Relay() as relay, pytest.MonkeyPatch.context() as mp:
+        mp.setattr(socket, "getaddrinfo", counting)
+        link = DatagramLink(("localhost", relay.address[1]), copies=2, clock=lambda: now[0],
+                            secret=KEY)
+        try:
+            for _ in range(5):
+                link.send(keys.plan_key(SW, "a"), b"p")
+            assert wait_until(lambda: relay.stats.received == 10)
+            assert lookups == ["localhost"] and link.send_errors == 0
+            now[0] = RESOLVE_EVERY_S
+            link.hello()
+            assert lookups == ["localhost"] * 2
+        finally:
+            link.close()
+    unknown = DatagramLink(("no-such-relay.invalid", 7449), copies=2, secret=KEY)
+    try:
+        unknown.send(keys.plan_key(SW, "a"), b"p")
+        assert unknown.sent == 0 and unknown.send_errors == 2
+    finally:
+        unknown.close()
 
 
 def test_relay_forgets_silent_clients_after_the_ttl_and_caps_their_number() -> None:
