@@ -467,8 +467,9 @@ def _keep_logs(case: _Case | None, where: Path, report_path: Path,
     (where / "events.json").write_text(json.dumps(events))  # wall clock [s]
     if report_path.exists():
         shutil.copy(report_path, where / "report.json")
-    procs: list[ManagedProcess | None] = [case.router, case.relay, case.sim, case.coord, case.monitor, case.rogue,
-                                          case.dashboard, *case.agents.values()]
+    procs: list[ManagedProcess | None] = [case.router, case.relay, case.sim, case.coord,
+                                          case.monitor, case.rogue, case.dashboard,
+                                          *case.agents.values()]
     runs: dict[str, int] = {}
     for old in case.replaced:  # a restarted process's earlier runs: NAME-1.log, NAME-2.log...
         runs[old.name] = runs.get(old.name, 0) + 1
