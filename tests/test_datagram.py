@@ -6,8 +6,11 @@ from __future__ import annotations
 
 import asyncio
 import secrets
+import signal
 import socket
 import statistics
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 
@@ -17,6 +20,8 @@ import pytest
 from agent.neighbours import NeighbourTable
 from agent.zenoh_transport import ZenohTransport
 from coordinator.process import Coordinator, CoordinatorConfig
+from coordinator.swarm import free_port
+from faults.harness import child_env
 from faults.proxy import DelayProxy
 from protocol import keys
 from protocol.auth import PLAN_KEY_ENV, write_private
@@ -25,6 +30,7 @@ from protocol.codec import encode
 from protocol.datagram import (
     MAGIC,
     MAX_DATAGRAM,
+    RESOLVE_EVERY_S,
     TAG_BYTES,
     DatagramLink,
     PlanRelay,
@@ -35,6 +41,7 @@ from protocol.datagram import (
 )
 from protocol.errors import ConfigError, ProtocolError
 from protocol.messages import Plan, Telemetry
+from protocol.processes import ManagedProcess
 from protocol.scenario import resolve_scenario
 from protocol.session import ZenohConfig, open_session
 
@@ -139,6 +146,40 @@ def test_relay_fans_each_datagram_out_to_every_other_client_and_drops_junk() -> 
         finally:
             for link in (a, b, c):
                 link.close()
+
+
+def test_link_looks_a_relay_host_name_up_once_and_counts_an_unknown_one() -> None:
+    """A relay given by host name (``relay:7449`` in a compose network) is reached at the
+    address the name resolves to, looked up again only every RESOLVE_EVERY_S; a name that
+    does not resolve makes sends fail and count, never raise."""
+    now = [0.0]
+    lookups: list[str] = []
+    real = socket.getaddrinfo
+
+    def counting(host: str, *args: object, **kw: object) -> object:
+        lookups.append(host)
+        return real(host, *args, **kw)  # type: ignore[arg-type]
+
+    with Relay() as relay, pytest.MonkeyPatch.context() as mp:
+        mp.setattr(socket, "getaddrinfo", counting)
+        link = DatagramLink(("localhost", relay.address[1]), copies=2, clock=lambda: now[0],
+                            secret=KEY)
+        try:
+            for _ in range(5):
+                link.send(keys.plan_key(SW, "a"), b"p")
+            assert wait_until(lambda: relay.stats.received == 10)
+            assert lookups == ["localhost"] and link.send_errors == 0
+            now[0] = RESOLVE_EVERY_S
+            link.hello()
+            assert lookups == ["localhost"] * 2
+        finally:
+            link.close()
+    unknown = DatagramLink(("no-such-relay.invalid", 7449), copies=2, secret=KEY)
+    try:
+        unknown.send(keys.plan_key(SW, "a"), b"p")
+        assert unknown.sent == 0 and unknown.send_errors == 2
+    finally:
+        unknown.close()
 
 
 def test_relay_forgets_silent_clients_after_the_ttl_and_caps_their_number() -> None:
@@ -338,6 +379,48 @@ def test_datagram_path_needs_the_plan_key(tmp_path, monkeypatch) -> None:
     t_verify = (time.perf_counter() - t0) / reps * 1e6
     print(f"plan datagram of {len(data)} bytes: pack+tag {t_pack:.2f} us, "
           f"verify {t_verify:.2f} us")
+
+
+# --------------------------------------------------------------------------- swarm relay
+
+
+def test_swarm_relay_process_fans_out_alone_and_its_health_check_sees_it(tmp_path) -> None:
+    """``swarm relay`` as a real process: it refuses to start without the plan key (exit 2,
+    naming the variable), serves signed datagrams between two links, drops a forged one,
+    its ``--check`` says 0 while it holds the port and 1 once it stopped (SIGTERM: exit 0
+    and its counters)."""
+    port = free_port()
+    swarm = [sys.executable, "-m", "coordinator.cli", "relay"]
+    env = {k: v for k, v in child_env().items() if k != PLAN_KEY_ENV}
+    res = subprocess.run([*swarm, "--listen", f"127.0.0.1:{port}"], env=env,
+                         capture_output=True, text=True, timeout=30)
+    assert res.returncode == 2 and PLAN_KEY_ENV in res.stderr, res.stderr
+    env[PLAN_KEY_ENV] = str(write_private(tmp_path / "plan.key", KEY.hex()))
+    check = [*swarm, "--check", f"127.0.0.1:{port}"]
+    proc = ManagedProcess([*swarm, "--listen", f"127.0.0.1:{port}"], name="relay", env=env)
+    try:
+        proc.wait_for_line(f"plan relay on 127.0.0.1:{port}", timeout=20)
+        assert subprocess.run(check, env=env, timeout=30).returncode == 0
+        a, b = Link(("127.0.0.1", port)), Link(("127.0.0.1", port))
+        forger = DatagramLink(("127.0.0.1", port), copies=1, secret=secrets.token_bytes(32))
+        try:
+            b.hello()
+            time.sleep(0.2)
+            key = keys.plan_key(SW, "a")
+            forger.send(key, b"forged")
+            a.send(key, b"signed")
+            got = _drain_until(b, 2)
+            assert [unpack(d) for d in got] == [(key, b"signed")] * 2
+        finally:
+            for link in (a, b, forger):
+                link.close()
+        proc.send_signal(signal.SIGTERM, group=False)
+        assert proc.wait(timeout=10) == 0
+        line = proc.wait_for_line(lambda x: x.startswith("plan relay stopped"), timeout=5)
+        assert "forwarded=2 " in line and line.endswith("unverified=1"), line
+        assert subprocess.run(check, env=env, timeout=30).returncode == 1
+    finally:
+        proc.close()
 
 
 # --------------------------------------------------------------------------- the proxy
