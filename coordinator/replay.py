@@ -1,7 +1,10 @@
-"""`swarm replay FILE.mcap`: what a flight recording holds, and its planners run again.
+"""`swarm replay FILE.mcap`: a flight recording in the dashboard, what it holds, and its
+planners run again (:mod:`coordinator.recorder` writes the file).
 
-Without options it prints the recording's span, its channels with their message counts and
-the run's events (:mod:`coordinator.recorder` writes the file).
+Without ``--replan`` or ``--list`` it serves the web dashboard playing the recording
+(``swarm dashboard --replay FILE``, :mod:`dashboard.replay`: a timeline, play/pause, the
+speed, the closest approach) until Ctrl-C; ``--list`` prints the recording's span, its
+channels with their message counts and the run's events.
 
 ``--replan`` feeds each agent's recorded planner inputs (``/agent/<id>/inputs``,
 :mod:`protocol.plan_inputs`: its state, target and the neighbours' predictions each
@@ -208,20 +211,42 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = parser(
         "swarm replay",
-        "Read a flight recording (the run.mcap swarm up writes in its log "
-        "folder): print its channels, message counts and events; with --replan, feed each "
-        "agent's recorded planner inputs to a fresh planner and print the largest "
-        "difference from the plans it published (0 m for an unaltered recording). "
-        "Exit 0: replanned within the tolerance (or no --replan); 1: a plan differs or "
-        "nothing could be replanned; 2: the file cannot be read. The file also opens in "
-        "Foxglove (/foxglove/* channels).")
+        "Play a flight recording (the run.mcap swarm up writes in its log folder) in the "
+        "web dashboard, with a timeline, pause, speed and the closest approach, until "
+        "Ctrl-C (the control API's token as for swarm dashboard: $SWARM_DASHBOARD_TOKEN or "
+        "--token-file, else a generated one whose file is named); --list: print its "
+        "channels, message counts and events; --replan: feed each agent's recorded planner "
+        "inputs to a fresh planner and print the largest difference from the plans it "
+        "published (0 m for an unaltered recording). Exit 0: done, replanned within the "
+        "tolerance; 1: a plan differs or nothing could be replanned; 2: the file cannot be "
+        "read or replayed. The file also opens in Foxglove (/foxglove/* channels).")
     p.add_argument("file", metavar="FILE.mcap", help="the recording")
     p.add_argument("--replan", action="store_true",
                    help="replan every agent's flight from its recorded inputs")
+    p.add_argument("--list", action="store_true",
+                   help="print the channels and events, and exit")
+    g = p.add_argument_group("the dashboard (without --replan or --list)")
+    g.add_argument("--speed", type=float, default=1.0, help="times real time")
+    g.add_argument("--host", default="127.0.0.1", help="interface to serve on")
+    g.add_argument("--port", type=int, default=8000, help="HTTP port (0: a free one)")
+    g.add_argument("--token-file", help="file holding the control API's bearer token; if it "
+                   "does not exist, a generated token is written there (mode 0600)")
     p.add_argument("--tolerance", type=float, default=1e-9, metavar="M",
                    help="largest difference [m] from a recorded plan that counts as equal")
     p.add_argument("--quiet", action="store_true", help="no channel and event listing")
     return p
+
+
+def serve(args: argparse.Namespace) -> int:
+    """Serve the dashboard playing ``args.file`` in this process (``swarm dashboard
+    --replay``, its module loaded by name as ``swarm`` loads its commands)."""
+    import importlib
+
+    argv = ["--replay", args.file, "--speed", repr(args.speed), "--host", args.host,
+            "--port", str(args.port)]
+    if args.token_file:
+        argv += ["--token-file", args.token_file]
+    return int(importlib.import_module("dashboard.__main__").main(argv, prog="swarm replay"))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -229,6 +254,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     setup_logging(args)
+    if not (args.replan or args.list):
+        return serve(args)
     path = Path(args.file)
     try:
         rec = read_recording(path, replan=args.replan)

@@ -7,11 +7,12 @@ import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from pydantic import ValidationError
 
+from protocol.commandline import EXIT_REFUSED, setup_logging
 from protocol.commandline import parser as commandline_parser
-from protocol.commandline import setup_logging
 from protocol.errors import SwarmError
 
 __all__ = ["build_parser", "main", "run"]
@@ -43,11 +44,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario-dir", help="folder of *.toml scenarios for /api/scenarios")
     p.add_argument("--report-dir", help="folder of *.json run reports for /api/reports")
     p.add_argument("--snapshot-hz", type=float, help="WebSocket snapshot rate (default 10)")
+    p.add_argument("--replay", metavar="FILE.mcap", help="serve this flight recording "
+                   "instead of a live swarm (no Zenoh; swarm replay FILE does this)")
+    p.add_argument("--speed", type=float, default=None, help="--replay: times real time "
+                   "(default 1)")
     return p
 
 
-def run(settings: object) -> int:
-    """Serve until SIGINT/SIGTERM (uvicorn handles the signals)."""
+def _replay_source(path: str | None, speed: float | None, settings: object) -> Any:
+    """The :class:`~dashboard.replay.ReplaySource` of recording ``path`` (None: none).
+
+    :raises SwarmError: the file cannot be replayed, or the speed is out of range.
+    """
+    if path is None:
+        if speed is not None:
+            raise SwarmError("--speed: only with --replay")
+        return None
+    from dashboard.recording import load
+    from dashboard.replay import ReplayClock, ReplaySource
+
+    data = load(path)
+    try:
+        clock = ReplayClock(data.duration_s, 1.0 if speed is None else speed)
+    except ValueError as exc:
+        raise SwarmError(f"--speed: {exc}") from None
+    return ReplaySource(data, clock, stale_after_s=getattr(settings, "stale_after_s", 0.5),
+                        forget_after_s=getattr(settings, "forget_after_s", 30.0))
+
+
+def run(settings: object, replay: str | None = None, speed: float | None = None) -> int:
+    """Serve until SIGINT/SIGTERM (uvicorn handles the signals); ``replay``: the recording
+    to serve instead of the live swarm, played at ``speed``."""
     import socket
 
     import uvicorn
@@ -56,7 +83,9 @@ def run(settings: object) -> int:
     from dashboard.settings import DashboardSettings, resolve_token
 
     assert isinstance(settings, DashboardSettings)
-    settings.zenoh()  # fail fast on a bad endpoint
+    source = _replay_source(replay, speed, settings)
+    if source is None:
+        settings.zenoh()  # fail fast on a bad endpoint
     if settings.token is None and settings.token_file is None:
         settings.token_file = Path(tempfile.mkdtemp(prefix="swarm-dashboard-")) / "token"
     token, generated = resolve_token(settings)
@@ -69,13 +98,15 @@ def run(settings: object) -> int:
         raise SwarmError(f"--port {settings.port}: cannot listen on {settings.host} "
                          f"({exc})") from None
     port = sock.getsockname()[1]
-    app = create_app(settings, token)
+    app = create_app(settings, token, source)
     where = ("from $SWARM_DASHBOARD_TOKEN" if settings.token is not None
              else f"{'(generated) ' if generated else ''}in {settings.token_file}")
     print(f"dashboard token {where}", flush=True)  # never the token: output may be a log
-    print(f"dashboard listening on http://{settings.host}:{port}/ (swarm "
-          f"{settings.swarm_id!r} via zenoh {settings.zenoh_mode} "
-          f"{settings.zenoh_connect})", flush=True)
+    what = (f"swarm {settings.swarm_id!r} via zenoh {settings.zenoh_mode} "
+            f"{settings.zenoh_connect}") if source is None else (
+        f"replay of {source.data.path}: swarm {source.data.swarm!r}, "
+        f"{source.data.duration_s:.1f} s at {source.clock.speed:g}x")
+    print(f"dashboard listening on http://{settings.host}:{port}/ ({what})", flush=True)
     config = uvicorn.Config(app, log_level="warning", ws="websockets-sansio",
                             lifespan="on", timeout_graceful_shutdown=3)
     server = uvicorn.Server(config)
@@ -83,28 +114,30 @@ def run(settings: object) -> int:
     return 0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None, prog: str = "swarm dashboard") -> int:
+    """Parse ``argv`` and serve; errors are one line starting with ``prog``."""
     args = build_parser().parse_args(argv)
     setup_logging(args)
     from dashboard.settings import DashboardSettings
 
     overrides = {k: v for k, v in vars(args).items() if v is not None}
+    replay, speed = overrides.pop("replay", None), overrides.pop("speed", None)
     if overrides.pop("token", None) is not None:
-        print("swarm dashboard: error: --token: a token on the command line is visible to "
+        print(f"{prog}: error: --token: a token on the command line is visible to "
               "every user of this machine (ps); set SWARM_DASHBOARD_TOKEN or use --token-file",
               file=sys.stderr, flush=True)
-        return 2
+        return EXIT_REFUSED
     try:
         settings = DashboardSettings(**overrides)
-        return run(settings)
+        return run(settings, replay, speed)
     except ValidationError as exc:
         errors = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}"
                            for e in exc.errors())
-        print(f"swarm dashboard: error: {errors}", file=sys.stderr, flush=True)
-        return 2
+        print(f"{prog}: error: {errors}", file=sys.stderr, flush=True)
+        return EXIT_REFUSED
     except SwarmError as exc:
-        print(f"swarm dashboard: error: {exc}", file=sys.stderr, flush=True)
-        return 2
+        print(f"{prog}: error: {exc}", file=sys.stderr, flush=True)
+        return EXIT_REFUSED
 
 
 if __name__ == "__main__":

@@ -46,6 +46,7 @@ from dashboard.bridge import (
 from dashboard.folders import FileRefused, report_files, scenario_request, scenarios, strip_report
 from dashboard.guard import OriginGuard
 from dashboard.metrics import DashboardMetrics
+from dashboard.replay import ReplaySource, add_replay_routes
 from dashboard.settings import DashboardSettings
 from protocol import keys
 from protocol.errors import ConfigError, SwarmError
@@ -214,6 +215,8 @@ def _lifespan(store: SwarmStore, slot: _BridgeSlot, settings: DashboardSettings)
             own.start()
             slot.bridge = own
             app.state.intake = own.intake
+        if isinstance(slot.bridge, ReplaySource):
+            slot.bridge.start()
         hub = SnapshotHub(store, settings.snapshot_hz, app.state.metrics.frame_build.observe)
         app.state.hub = hub
         task = asyncio.create_task(hub.broadcast(), name="snapshot-broadcast")
@@ -226,6 +229,8 @@ def _lifespan(store: SwarmStore, slot: _BridgeSlot, settings: DashboardSettings)
                 await task
             if own is not None:
                 await asyncio.to_thread(own.close)
+            if isinstance(slot.bridge, ReplaySource):
+                await asyncio.to_thread(slot.bridge.close)
 
     return lifespan
 
@@ -247,7 +252,8 @@ def _token_check(token: str) -> Callable[[Request], None]:
 
 
 def create_app(settings: DashboardSettings, token: str, bridge: Bridge | None = None) -> FastAPI:
-    """The FastAPI app. ``bridge=None``: connect to the swarm over Zenoh in the lifespan."""
+    """The FastAPI app. ``bridge=None``: connect to the swarm over Zenoh in the lifespan; a
+    :class:`~dashboard.replay.ReplaySource`: serve its recording (and ``/api/replay``)."""
     store = bridge.store if bridge is not None else SwarmStore(
         settings.swarm_id, stale_after_s=settings.stale_after_s,
         forget_after_s=settings.forget_after_s)
@@ -262,6 +268,8 @@ def create_app(settings: DashboardSettings, token: str, bridge: Bridge | None = 
     _add_page_routes(app, store)
     _add_read_routes(app, store, settings)
     _add_control_routes(app, store, settings, slot, _token_check(token))
+    if isinstance(bridge, ReplaySource):
+        add_replay_routes(app, bridge, _token_check(token))
     _add_websocket(app)
     return app
 
@@ -348,6 +356,8 @@ def _add_control_routes(app: FastAPI, store: SwarmStore, settings: DashboardSett
             spec = scenario_request(body.scenario, settings.scenario_dir)
         except FileRefused as exc:
             raise HTTPException(422, str(exc)) from None
+        if isinstance(slot.bridge, ReplaySource):
+            raise HTTPException(409, "this dashboard replays a recording: it starts no run")
         runner: RunLauncher = app.state.runner
         if runner.running():
             raise HTTPException(409, f"a run started from here is still flying ({runner.spec})")

@@ -245,6 +245,15 @@ class SwarmStore:
         with self._lock:
             self._reports.append({"source": "zenoh", "received_at": now, "report": report})
 
+    def reset(self) -> None:
+        """Forget every message, agent and liveliness token (a replay going back in time);
+        the drops stay counted."""
+        with self._lock:
+            self._agents.clear()
+            self._truth = self._truth_at = self._status = self._status_at = None
+            self._reports.clear()
+            self._alive.clear()
+
     def set_alive(self, role: str, node: str, alive: bool) -> None:
         """A liveliness token of ``role``/``node`` appeared (``alive``) or vanished; roles
         other than :class:`~protocol.keys.Role`'s, and nodes beyond ``max_agents`` per
@@ -466,8 +475,70 @@ class _SeqMixin:
             return n
 
 
+class StoreFeed(_SeqMixin):
+    """Decoded, checked samples into a :class:`SwarmStore`: the one path every message takes
+    into the dashboard, from the live swarm (:class:`ZenohBridge`) or from a recording
+    (:class:`dashboard.replay.ReplaySource`). A sample is anything with ``key_expr`` and
+    ``payload`` (bytes or ``zenoh.ZBytes``)."""
+
+    def __init__(self, store: SwarmStore) -> None:
+        super().__init__()
+        self.store = store
+        self.swarm = store.swarm
+        self._decode = SampleDecoder(self.swarm, store.drops)
+
+    # ------------------------------------------------------------------ callbacks
+    # Each takes one sample (on the intake's or the replay's thread): decoded (protocol.codec), checked by meaning
+    # (protocol.plausible: inside the agent's mission volume with a margin, drone speeds,
+    # stamps near now), then stored; whatever is refused is counted in the store's drops.
+    def _plausible(self, msg: Message, bounds: tuple[Any, Any] | None) -> bool:
+        lo, hi = bounds if bounds is not None else (None, None)
+        why = Plausible(lo, hi, clock=self.store.clock).check(msg)
+        if why is not None:
+            self.store.drops.drop("implausible", f"{type(msg).__name__} from "
+                                  f"{msg.sender!r}: {why}")
+        return why is None
+
+    def _on_agent_msg(self, sample: Any) -> None:
+        msg = self._decode(sample)
+        if not isinstance(msg, Plan | State | Telemetry) or \
+                not self._plausible(msg, self.store.volume([msg.sender])):
+            return
+        if isinstance(msg, Plan):
+            self.store.add_plan(msg)
+        elif isinstance(msg, State):
+            self.store.add_state(msg)
+        else:
+            self.store.add_telemetry(msg)
+
+    def _on_mission(self, sample: Any) -> None:
+        msg = self._decode(sample)
+        if isinstance(msg, Mission) and self._plausible(
+                msg, (msg.bounds_min_m, msg.bounds_max_m)):
+            self.store.add_mission(keys.agent_id_from_key(str(sample.key_expr)), msg)
+
+    def _on_truth(self, sample: Any) -> None:
+        msg = self._decode(sample)
+        if isinstance(msg, Truth) and self._plausible(msg, self.store.volume(msg.ids)):
+            self.store.add_truth(msg)
+
+    def _on_status(self, sample: Any) -> None:
+        msg = self._decode(sample)
+        if isinstance(msg, RunStatus) and self._plausible(msg, None):
+            self.store.add_status(msg)
+
+    def _on_report(self, sample: Any) -> None:
+        try:
+            report = parse_report(payload_bytes(sample.payload), "report",
+                                  MAX_LIVE_REPORT_BYTES)
+        except (FileRefused, ProtocolError) as exc:
+            self.store.drops.drop("invalid", f"live {exc}")
+            return
+        self.store.add_report(report)
+
+
 # --------------------------------------------------------------------------- zenoh shell
-class ZenohBridge(_SeqMixin):
+class ZenohBridge(StoreFeed):
     """Fills a :class:`SwarmStore` from Zenoh and publishes steering messages.
 
     :meth:`start` runs a thread that opens the session, retrying with backoff (0.5 s up to
@@ -480,15 +551,12 @@ class ZenohBridge(_SeqMixin):
 
     def __init__(self, store: SwarmStore, zenoh_config: ZenohConfig,
                  intake_period_s: float = INTAKE_PERIOD_S) -> None:
-        super().__init__()
-        self.store = store
+        super().__init__(store)
         self.cfg = zenoh_config
-        self.swarm = store.swarm
         self.intake_period_s = float(intake_period_s)
         self.intake = Intake(store.drops, INTAKE_BUDGET * self.intake_period_s,
                              MAX_WAITING_PER_AGENT * store.max_agents,
                              lambda: store.alive_ids(keys.Role.AGENT))
-        self._decode = SampleDecoder(self.swarm, store.drops)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._session: Any = None
@@ -588,55 +656,6 @@ class ZenohBridge(_SeqMixin):
         if s is not None:
             s.close()
         self.store.connected = False
-
-    # ------------------------------------------------------------------ callbacks
-    # Each takes one sample from zenoh's threads: decoded (protocol.codec), checked by meaning
-    # (protocol.plausible: inside the agent's mission volume with a margin, drone speeds,
-    # stamps near now), then stored; whatever is refused is counted in the store's drops.
-    def _plausible(self, msg: Message, bounds: tuple[Any, Any] | None) -> bool:
-        lo, hi = bounds if bounds is not None else (None, None)
-        why = Plausible(lo, hi, clock=self.store.clock).check(msg)
-        if why is not None:
-            self.store.drops.drop("implausible", f"{type(msg).__name__} from "
-                                  f"{msg.sender!r}: {why}")
-        return why is None
-
-    def _on_agent_msg(self, sample: Any) -> None:
-        msg = self._decode(sample)
-        if not isinstance(msg, Plan | State | Telemetry) or \
-                not self._plausible(msg, self.store.volume([msg.sender])):
-            return
-        if isinstance(msg, Plan):
-            self.store.add_plan(msg)
-        elif isinstance(msg, State):
-            self.store.add_state(msg)
-        else:
-            self.store.add_telemetry(msg)
-
-    def _on_mission(self, sample: Any) -> None:
-        msg = self._decode(sample)
-        if isinstance(msg, Mission) and self._plausible(
-                msg, (msg.bounds_min_m, msg.bounds_max_m)):
-            self.store.add_mission(keys.agent_id_from_key(str(sample.key_expr)), msg)
-
-    def _on_truth(self, sample: Any) -> None:
-        msg = self._decode(sample)
-        if isinstance(msg, Truth) and self._plausible(msg, self.store.volume(msg.ids)):
-            self.store.add_truth(msg)
-
-    def _on_status(self, sample: Any) -> None:
-        msg = self._decode(sample)
-        if isinstance(msg, RunStatus) and self._plausible(msg, None):
-            self.store.add_status(msg)
-
-    def _on_report(self, sample: Any) -> None:
-        try:
-            report = parse_report(payload_bytes(sample.payload), "report",
-                                  MAX_LIVE_REPORT_BYTES)
-        except (FileRefused, ProtocolError) as exc:
-            self.store.drops.drop("invalid", f"live {exc}")
-            return
-        self.store.add_report(report)
 
     def _on_alive(self, sample: Any) -> None:
         import zenoh

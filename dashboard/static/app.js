@@ -470,6 +470,7 @@
   }
 
   // ------------------------------------------------------------------ start
+  S.post = post; // for replay.js
   tokenInput.value = sessionStorage.getItem(TOKEN_KEY) || "";
   tokenInput.addEventListener("input", () => sessionStorage.setItem(TOKEN_KEY, token()));
   for (const b of document.querySelectorAll("button[data-command]")) {
