@@ -6,7 +6,8 @@ and the closest approach of the drones over time from the recorded ground truth.
 plans, states, telemetry, missions, truth, run status and report, each with its log time
 (when the recorder received it) and its Zenoh key (``swarm/<s>`` and the topic), the bytes
 unchanged, to be decoded and checked on their way into the store as live samples are
-(:class:`dashboard.bridge.StoreFeed`). The swarm id is the one the file's ``scenario``
+(:class:`dashboard.bridge.StoreFeed`); the replay spans them (from the first to the last
+of them, the recorder's own messages aside). The swarm id is the one the file's ``scenario``
 metadata names (else ``default``).
 
 :class:`Approach` holds, per truth sample, the smallest distance over all pairs of drones
@@ -144,7 +145,7 @@ class ReplayData:
 
 
 def _read(path: Path) -> tuple[str, list[Message], tuple[int, int]]:
-    """The swarm id, the replayed messages (log order) and the span of every message."""
+    """The swarm id, the replayed messages (log order) and their span [ns]."""
     from mcap.reader import make_reader
 
     with open(path, "rb") as f:
@@ -158,14 +159,11 @@ def _read(path: Path) -> tuple[str, list[Message], tuple[int, int]]:
                 swarm = meta.metadata["swarm"]
         prefix = keys.swarm_prefix(swarm)
         out: list[Message] = []
-        first = last = None
         for _schema, channel, msg in reader.iter_messages(log_time_order=True):
-            first = msg.log_time if first is None else min(first, msg.log_time)
-            last = msg.log_time if last is None else max(last, msg.log_time)
             if REPLAYED.match(channel.topic):
                 out.append(Message(msg.log_time, prefix + channel.topic, bytes(msg.data),
                                    channel.topic.split("/")[1]))
-    return swarm, out, (first or 0, last or 0)
+    return swarm, out, (out[0].log_ns, out[-1].log_ns) if out else (0, 0)
 
 
 def _approach(messages: list[Message], swarm: str,

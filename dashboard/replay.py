@@ -215,11 +215,21 @@ class ReplayBody(BaseModel):
     """``POST /api/replay``: any of the time, playing and speed (at least one)."""
 
     model_config = ConfigDict(extra="forbid")
-    t: float | None = Field(None, ge=0.0, allow_inf_nan=False,
-                            description="time to show [s from the recording's start]")
+    t: float | None = Field(None, description="time to show [s from the recording's start]")
     playing: bool | None = Field(None, description="play (true) or pause (false)")
-    speed: float | None = Field(None, ge=MIN_SPEED, le=MAX_SPEED, allow_inf_nan=False,
-                                description="times real time")
+    speed: float | None = Field(None, description=f"times real time, {MIN_SPEED:g}.."
+                                f"{MAX_SPEED:g}")
+
+    def refusal(self, duration_s: float) -> str | None:
+        """Why the request cannot be done (its values checked here, not by pydantic,
+        whose error would echo a NaN that JSON cannot carry); None: it can."""
+        if self.t is None and self.playing is None and self.speed is None:
+            return "send at least one of t [s], playing, speed"
+        if self.t is not None and not 0.0 <= self.t <= duration_s:
+            return f"t must be a time of the recording, 0..{duration_s:.3f} s"
+        if self.speed is not None and not MIN_SPEED <= self.speed <= MAX_SPEED:
+            return f"speed must be {MIN_SPEED:g}..{MAX_SPEED:g} (times real time)"
+        return None
 
 
 def add_replay_routes(app: FastAPI, source: ReplaySource,
@@ -233,11 +243,9 @@ def add_replay_routes(app: FastAPI, source: ReplaySource,
 
     @app.post("/api/replay", dependencies=[Depends(require_token)])
     def replay_set(body: ReplayBody) -> dict[str, Any]:
-        if body.t is None and body.playing is None and body.speed is None:
-            raise HTTPException(422, "send at least one of t [s], playing, speed")
-        if body.t is not None and body.t > source.clock.duration_s:
-            raise HTTPException(422, f"t {body.t:g} s is past the recording's end "
-                                     f"({source.clock.duration_s:.3f} s)")
+        why = body.refusal(source.clock.duration_s)
+        if why is not None:
+            raise HTTPException(422, why)
         if body.speed is not None:
             source.clock.set_speed(body.speed)
         if body.t is not None:

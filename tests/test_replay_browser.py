@@ -1,0 +1,142 @@
+"""`swarm replay` in a real browser: `swarm up paper-4` (real processes over Zenoh) records a
+flight; `swarm replay run.mcap` serves it; in Chromium, "jump to closest approach" shows the
+report's minimum distance and pair (to within what the drones move between two truth
+samples), and scrubbing the timeline shows the truth of that time, as computed here from
+the file."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from swarm_helpers import leftover_pids
+
+from coordinator.swarm import ROOT, free_port
+from protocol.codec import decode
+from protocol.commandline import EXIT_INTERRUPTED
+from protocol.messages import Truth
+
+TOKEN = "replay-browser-token"
+
+pytestmark = [
+    pytest.mark.slow, pytest.mark.browser, pytest.mark.timeout(420),
+    pytest.mark.skipif(not Path("/usr/bin/chromium").exists(),
+                       reason="Debian's chromium (/usr/bin/chromium) is not installed")]
+
+
+def _truths(path: Path) -> list[tuple[float, Truth]]:
+    """Each recorded truth with its time [s from the first replayed message]."""
+    with open(path, "rb") as f:
+        msgs = [(m.log_time, ch.topic, m.data) for _s, ch, m
+                in make_reader(f).iter_messages(log_time_order=True)
+                if ch.topic.startswith(("/agent/", "/mission/"))
+                or ch.topic in ("/truth", "/status", "/report")]
+    t0 = msgs[0][0]
+    return [((t - t0) / 1e9, decode(bytes(d), Truth)) for t, topic, d in msgs  # type: ignore[misc]
+            if topic == "/truth"]
+
+
+def _closest(truth: Truth) -> tuple[float, list[str], float]:
+    """The closest pair's distance [m], ids and relative speed [m/s] (every pair tried)."""
+    p, v, ids = truth.positions_m, truth.velocities_m_s, truth.ids
+    d, i, j = min((float(np.linalg.norm(p[i] - p[j])), i, j)
+                  for i in range(len(ids)) for j in range(i + 1, len(ids)))
+    return d, sorted([ids[i], ids[j]]), float(np.linalg.norm(v[i] - v[j]))
+
+
+def _fly(tmp: Path) -> tuple[dict[str, Any], Path]:
+    swarm_id = f"rb{uuid.uuid4().hex[:8]}"
+    done = subprocess.run([sys.executable, "-m", "coordinator.cli", "up", "paper-4",
+                           "--swarm-id", swarm_id, "--logs", str(tmp / "logs")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=200)
+    assert leftover_pids(swarm_id) == []
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    return json.loads((tmp / "logs" / "report.json").read_text()), tmp / "logs" / "run.mcap"
+
+
+def _serve(mcap: Path, port: int) -> tuple[subprocess.Popen[str], str]:
+    env = {**os.environ, "SWARM_DASHBOARD_TOKEN": TOKEN}
+    proc = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "replay", str(mcap),
+                             "--port", str(port), "--speed", "4"], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    assert proc.stdout is not None
+    lines = []
+    for line in proc.stdout:  # bounded by the test's timeout
+        lines.append(line)
+        if line.startswith("dashboard listening on"):
+            return proc, line
+    raise AssertionError("".join(lines))
+
+
+def _figure(page: Any, which: str) -> tuple[float, list[str], str]:
+    el = page.locator(f"#replay-{which}")
+    return (float(el.get_attribute("data-distance")),
+            el.get_attribute("data-pair").split(","), el.inner_text())
+
+
+def test_the_page_jumps_to_the_closest_approach_and_scrubs_the_timeline(
+        tmp_path: Path) -> None:
+    from playwright.sync_api import sync_playwright
+
+    report, mcap = _fly(tmp_path)
+    truths = _truths(mcap)
+    t_2, truth_2 = max((x for x in truths if x[0] <= 2.0 + 1e-9), key=lambda x: x[0])
+    port = free_port()
+    proc, line = _serve(mcap, port)
+    try:
+        base = f"http://127.0.0.1:{port}"
+        assert line.startswith(f"dashboard listening on {base}/ (replay of {mcap}")
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path="/usr/bin/chromium",
+                                         args=["--no-sandbox", "--headless"], headless=True)
+            try:
+                page = browser.new_page()
+                page.goto(base + "/", wait_until="load", timeout=20_000)
+                page.wait_for_function("window.__swarm.replay && window.__swarm.replay.playing",
+                                       timeout=20_000)
+                page.fill("#token", TOKEN)
+                page.click("#replay-jump")
+                page.wait_for_function("(r => !r.playing && r.t_s === "
+                                       "Math.round(r.closest.t_s * 1000) / 1000)"
+                                       "(window.__swarm.replay)", timeout=20_000)
+                closest = _figure(page, "closest")
+                now = _figure(page, "now")
+                t_s = page.evaluate("window.__swarm.replay.t_s")
+                clock = page.inner_text("#replay-clock")
+                page.evaluate("(() => { const r = document.getElementById('replay-time');"
+                              " r.value = '2'; r.dispatchEvent(new Event('change')); })()")
+                page.wait_for_function("window.__swarm.replay.t_s === 2", timeout=20_000)
+                scrubbed = _figure(page, "now")
+                page.wait_for_function(  # the frames show the truth of that time
+                    "document.getElementById('summary').textContent.includes("
+                    f"'sim t={truth_2.sim_time_s:.1f} s')", timeout=20_000)
+            finally:
+                browser.close()
+    finally:
+        os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C
+        rc = proc.wait(timeout=30)
+        rest = proc.stdout.read() if proc.stdout is not None else ""
+    assert rc == EXIT_INTERRUPTED and "Traceback" not in rest, rest
+    # the closest approach on the page: the report's, to within one truth sample's motion
+    sample = min(truths, key=lambda x: abs(x[0] - t_s))[1]
+    d, pair, v_rel = _closest(sample)
+    period_s = (truths[-1][0] - truths[0][0]) / (len(truths) - 1)
+    assert now[:2] == closest[:2] == (round(d, 4), pair)
+    assert pair == sorted(report["min_pair"])
+    assert report["min_distance_m"] - 1e-4 <= now[0] <= report["min_distance_m"] + \
+        v_rel * period_s + 1e-4, (now, report["min_distance_m"], v_rel, period_s)
+    assert f"{now[0]:.3f} m ({pair[0]}–{pair[1]})" in now[2]
+    assert f"t = {t_s:.2f} /" in clock
+    # scrubbed to 2 s: the newest truth of that time
+    d2, pair2, _ = _closest(truth_2)
+    assert scrubbed[:2] == (round(d2, 4), pair2) and 1.9 < t_2 <= 2.0
