@@ -102,7 +102,8 @@ def test_the_page_jumps_to_the_closest_approach_and_scrubs_the_timeline(
             try:
                 page = browser.new_page()
                 page.goto(base + "/", wait_until="load", timeout=20_000)
-                page.wait_for_function("window.__swarm.replay && window.__swarm.replay.playing",
+                page.wait_for_function("window.__swarm.replay && window.__swarm.replay.closest "
+                                       "&& !document.getElementById('replay').hidden",
                                        timeout=20_000)
                 page.fill("#token", TOKEN)
                 page.click("#replay-jump")
