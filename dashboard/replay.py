@@ -23,7 +23,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from fastapi import Depends, FastAPI, Request
+from fastapi import Depends, FastAPI, HTTPException, Request
 from pydantic import BaseModel, ConfigDict, Field
 
 from dashboard.bridge import StoreFeed, SwarmStore
@@ -235,7 +235,6 @@ class ReplayBody(BaseModel):
 def add_replay_routes(app: FastAPI, source: ReplaySource,
                       require_token: Callable[[Request], None]) -> None:
     """``GET /api/replay`` and the guarded ``POST /api/replay``."""
-    from fastapi import HTTPException
 
     @app.get("/api/replay")
     def replay_status() -> dict[str, Any]:

@@ -22,6 +22,7 @@ from fastapi.testclient import TestClient
 from coordinator.recorder import Recorder
 from coordinator.swarm import ROOT
 from dashboard.app import create_app
+from dashboard.bridge import SwarmStore
 from dashboard.recording import RecordingError, load
 from dashboard.replay import ReplayClock, ReplaySource
 from dashboard.settings import DashboardSettings
@@ -262,6 +263,31 @@ def test_the_replay_api_is_guarded_and_steering_is_refused(client: TestClient) -
     for marker in ('id="replay-time"', 'id="replay-jump"', 'id="replay-speed"',
                    "/static/replay.js"):
         assert marker in page
+
+
+class _LiveBridge:
+    """A live dashboard's bridge interface (nothing is published in these tests)."""
+
+    def __init__(self) -> None:
+        self.store = SwarmStore(SWARM)
+
+    def publish(self, key: str, msg: Any) -> None:
+        raise AssertionError("nothing is published here")
+
+    def next_seq(self, topic: str) -> int:
+        return 1
+
+
+def test_a_live_dashboard_has_no_replay_and_speed_needs_a_recording(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    app = create_app(DashboardSettings(swarm_id=SWARM), TOKEN, _LiveBridge())
+    with TestClient(app, base_url=BASE) as c:
+        assert c.get("/api/replay").status_code == 404
+        assert c.post("/api/replay", json={"t": 1}, headers=AUTH).status_code == 404
+    from dashboard.__main__ import main
+
+    assert main(["--speed", "2", "--port", "0"]) == EXIT_REFUSED
+    assert capsys.readouterr().err.strip() == "swarm dashboard: error: --speed: only with --replay"
 
 
 # --------------------------------------------------------------------------- bad files
