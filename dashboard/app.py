@@ -268,8 +268,8 @@ def create_app(settings: DashboardSettings, token: str, bridge: Bridge | None = 
     _add_page_routes(app, store)
     _add_read_routes(app, store, settings)
     _add_control_routes(app, store, settings, slot, _token_check(token))
-    if isinstance(bridge, ReplaySource):
-        add_replay_routes(app, bridge, _token_check(token))
+    add_replay_routes(app, bridge if isinstance(bridge, ReplaySource) else None,
+                      _token_check(token))
     _add_websocket(app)
     return app
 

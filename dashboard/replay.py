@@ -12,7 +12,8 @@
   fed), so plan ages and the plans' evaluation on the page are those of the flight.
   Nothing is published: the steering endpoints answer 503.
 - ``GET /api/replay``: the replay's state and the closest approach from the recorded ground
-  truth (now, so far, and over the whole recording, each with its pair); ``POST
+  truth (now, so far, and over the whole recording, each with its pair; ``null`` on a live
+  dashboard); ``POST
   /api/replay`` (bearer token) sets the time ``t`` [s], ``playing`` and ``speed``.
 """
 
@@ -232,13 +233,17 @@ class ReplayBody(BaseModel):
         return None
 
 
-def add_replay_routes(app: FastAPI, source: ReplaySource,
+def add_replay_routes(app: FastAPI, source: ReplaySource | None,
                       require_token: Callable[[Request], None]) -> None:
-    """``GET /api/replay`` and the guarded ``POST /api/replay``."""
+    """``GET /api/replay`` (``null`` on a live dashboard, ``source`` None) and, in a
+    replay, the guarded ``POST /api/replay``."""
 
     @app.get("/api/replay")
-    def replay_status() -> dict[str, Any]:
-        return source.status()
+    def replay_status() -> dict[str, Any] | None:
+        return None if source is None else source.status()
+
+    if source is None:
+        return
 
     @app.post("/api/replay", dependencies=[Depends(require_token)])
     def replay_set(body: ReplayBody) -> dict[str, Any]:

@@ -282,8 +282,9 @@ def test_a_live_dashboard_has_no_replay_and_speed_needs_a_recording(
         capsys: pytest.CaptureFixture[str]) -> None:
     app = create_app(DashboardSettings(swarm_id=SWARM), TOKEN, _LiveBridge())
     with TestClient(app, base_url=BASE) as c:
-        assert c.get("/api/replay").status_code == 404
-        assert c.post("/api/replay", json={"t": 1}, headers=AUTH).status_code == 404
+        r = c.get("/api/replay")
+        assert r.status_code == 200 and r.json() is None
+        assert c.post("/api/replay", json={"t": 1}, headers=AUTH).status_code == 405
     from dashboard.__main__ import main
 
     assert main(["--speed", "2", "--port", "0"]) == EXIT_REFUSED

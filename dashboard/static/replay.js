@@ -1,7 +1,7 @@
 // Replay controls (a dashboard serving a recording: `swarm replay FILE.mcap`): a timeline,
 // play/pause, the speed and the closest approach from the recorded ground truth, from
 // GET /api/replay (polled); changes go to POST /api/replay with the page's token (app.js's
-// post). On a live dashboard /api/replay answers 404 and this section stays hidden.
+// post). On a live dashboard /api/replay answers null and this section stays hidden.
 // State for tests: window.__swarm.replay (the newest GET /api/replay answer).
 "use strict";
 
@@ -59,11 +59,12 @@
       setTimeout(poll, 1000); // the dashboard is away: app.js says so
       return;
     }
-    if (res.status === 404) return; // a live dashboard
-    if (res.ok) {
+    const r = res.ok ? await res.json().catch(() => undefined) : undefined;
+    if (r === null) return; // a live dashboard
+    if (r) {
       $("replay").hidden = false;
       document.body.classList.add("replay-mode");
-      show(await res.json());
+      show(r);
     }
     setTimeout(poll, POLL_MS);
   }
