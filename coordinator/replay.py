@@ -231,6 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--port", type=int, default=8000, help="HTTP port (0: a free one)")
     g.add_argument("--token-file", help="file holding the control API's bearer token; if it "
                    "does not exist, a generated token is written there (mode 0600)")
+    g.add_argument("--token", help=argparse.SUPPRESS)  # refused, as by swarm dashboard
     p.add_argument("--tolerance", type=float, default=1e-9, metavar="M",
                    help="largest difference [m] from a recorded plan that counts as equal")
     p.add_argument("--quiet", action="store_true", help="no channel and event listing")
@@ -246,6 +247,8 @@ def serve(args: argparse.Namespace) -> int:
             "--port", str(args.port)]
     if args.token_file:
         argv += ["--token-file", args.token_file]
+    if args.token is not None:
+        argv += ["--token", args.token]
     return int(importlib.import_module("dashboard.__main__").main(argv, prog="swarm replay"))
 
 

@@ -56,7 +56,7 @@ class Message:
 
 
 class Approach:
-    """The closest pair of drones at each truth sample.
+    """The closest pair of drones at each truth sample (of two or more drones).
 
     :param t_s: sample times [s from the recording's start], ascending, shape (T,).
     :param d_m: smallest distance over all pairs at each sample [m], shape (T,).
@@ -167,10 +167,10 @@ def _read(path: Path) -> tuple[str, list[Message], tuple[int, int]]:
 
 
 def _approach(messages: list[Message], swarm: str,
-              start_ns: int) -> tuple[Approach, int, str]:
-    """The closest pairs of the truth samples among ``messages``, how many did not decode,
-    and why the first did not."""
-    t, d, pairs, invalid, why = [], [], [], 0, ""
+              start_ns: int) -> tuple[Approach, int, int, str]:
+    """The closest pairs of the truth samples among ``messages`` (those of two or more
+    drones), how many decoded, how many did not, and why the first did not."""
+    t, d, pairs, valid, invalid, why = [], [], [], 0, 0, ""
     for m in messages:
         if m.kind != "truth":
             continue
@@ -181,19 +181,20 @@ def _approach(messages: list[Message], swarm: str,
             invalid += 1
             why = why or str(exc)
             continue
+        valid += 1
         dist, pair = closest_pair(np.asarray(truth.positions_m), truth.ids)
         if np.isfinite(dist):
             t.append((m.log_ns - start_ns) / 1e9)
             d.append(dist)
             pairs.append(pair)
-    return Approach(np.asarray(t), np.asarray(d), pairs), invalid, why
+    return Approach(np.asarray(t), np.asarray(d), pairs), valid, invalid, why
 
 
 def load(path: str | Path) -> ReplayData:
     """Read the recording at ``path``.
 
     :raises RecordingError: the file cannot be read, is not MCAP, is truncated or damaged,
-        or holds no ground truth of two or more drones (its text names the file).
+        or holds no ground truth that decodes (its text names the file).
     """
     p = Path(path)
     try:
@@ -205,10 +206,10 @@ def load(path: str | Path) -> ReplayData:
     except Exception as exc:  # mcap's (and its decompressor's) errors for a damaged file
         raise RecordingError(f"{p}: a truncated or damaged MCAP file "
                              f"({type(exc).__name__}: {exc})") from None
-    approach, invalid, why = _approach(messages, swarm, start)
-    if not len(approach.d_m):
+    approach, valid, invalid, why = _approach(messages, swarm, start)
+    if not valid:
         raise RecordingError(
-            f"{p}: no ground truth of two or more drones on {TRUTH_TOPIC} (a recording of "
-            "swarm up with its sim): nothing to replay"
+            f"{p}: no ground truth on {TRUTH_TOPIC} (a recording of swarm up with its sim): "
+            "nothing to replay"
             + (f"; {invalid} truth samples did not decode: {why}" if invalid else ""))
     return ReplayData(p, swarm, start, end, messages, approach, invalid)

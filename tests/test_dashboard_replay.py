@@ -316,3 +316,13 @@ def test_files_that_cannot_be_replayed_give_one_line_and_exit_2(
         assert len(lines) == 1 and lines[0].startswith(f"swarm replay: error: {path}: "), lines
         assert why in lines[0] and "Traceback" not in done.stderr
         assert "listening" not in done.stdout
+
+
+def test_a_token_on_the_command_line_is_refused(recording: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    from coordinator.replay import main
+
+    assert main([str(recording), "--token", "visible-to-ps", "--port", "0"]) == EXIT_REFUSED
+    err = capsys.readouterr().err
+    assert err.startswith("swarm replay: error: --token: a token on the command line") and \
+        "visible-to-ps" not in err

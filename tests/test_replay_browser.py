@@ -28,7 +28,7 @@ from protocol.messages import Truth
 TOKEN = "replay-browser-token"
 
 pytestmark = [
-    pytest.mark.slow, pytest.mark.browser, pytest.mark.timeout(420),
+    pytest.mark.browser, pytest.mark.timeout(420),
     pytest.mark.skipif(not Path("/usr/bin/chromium").exists(),
                        reason="Debian's chromium (/usr/bin/chromium) is not installed")]
 
@@ -92,6 +92,7 @@ def test_the_page_jumps_to_the_closest_approach_and_scrubs_the_timeline(
     truths = _truths(mcap)
     t_2, truth_2 = max((x for x in truths if x[0] <= 2.0 + 1e-9), key=lambda x: x[0])
     port = free_port()
+    errors: list[str] = []
     proc, line = _serve(mcap, port)
     try:
         base = f"http://127.0.0.1:{port}"
@@ -101,6 +102,9 @@ def test_the_page_jumps_to_the_closest_approach_and_scrubs_the_timeline(
                                          args=["--no-sandbox", "--headless"], headless=True)
             try:
                 page = browser.new_page()
+                page.on("console", lambda m: errors.append(f"console: {m.text}")
+                        if m.type == "error" else None)
+                page.on("pageerror", lambda e: errors.append(f"page error: {e}"))
                 page.goto(base + "/", wait_until="load", timeout=20_000)
                 page.wait_for_function("window.__swarm.replay && window.__swarm.replay.closest "
                                        "&& !document.getElementById('replay').hidden",
@@ -128,6 +132,7 @@ def test_the_page_jumps_to_the_closest_approach_and_scrubs_the_timeline(
         rc = proc.wait(timeout=30)
         rest = proc.stdout.read() if proc.stdout is not None else ""
     assert rc == EXIT_INTERRUPTED and "Traceback" not in rest, rest
+    assert errors == [], errors
     # the closest approach on the page: the report's, to within one truth sample's motion
     sample = min(truths, key=lambda x: abs(x[0] - t_s))[1]
     d, pair, v_rel = _closest(sample)
