@@ -4,6 +4,9 @@ Zenoh shell that fills it and publishes steering messages.
 - :class:`SwarmStore` is pure (no networking, injected clock): ``add_*`` methods take decoded
   messages and keep the newest per agent ("latest value wins") under one lock;
   :meth:`SwarmStore.snapshot` builds the JSON-able picture the page and the API serve.
+- :class:`~dashboard.feed.StoreFeed` is the one way a sample reaches the store: decoded,
+  checked, stored (the live bridge below, and a recording's replay,
+  :mod:`dashboard.replay`).
 - :class:`ZenohBridge` opens the session (retrying with backoff while no router answers, so
   the dashboard can start before the swarm), subscribes to plans, states, telemetry,
   missions, truth, run status, reports and liveliness tokens, and hands the samples to the
@@ -34,12 +37,12 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from dashboard.folders import FileRefused, parse_report
+from dashboard.feed import MAX_LIVE_REPORT_BYTES, StoreFeed
 from dashboard.intake import Intake
 from dashboard.views import QP_BUCKETS_MS, alerts, closest_pair
 from protocol import keys
 from protocol.clock import to_ns
-from protocol.codec import DropCounter, SampleDecoder, encode, payload_bytes
+from protocol.codec import DropCounter, encode
 from protocol.errors import ConfigError, ProtocolError
 from protocol.messages import (
     NO_PAIR_M,
@@ -53,10 +56,10 @@ from protocol.messages import (
     Telemetry,
     Truth,
 )
-from protocol.plausible import Plausible
 from protocol.session import ZenohConfig
 
 __all__ = [
+    "MAX_LIVE_REPORT_BYTES",
     "QP_BUCKETS_MS",
     "Bridge",
     "GoalError",
@@ -71,9 +74,6 @@ SENDER = keys.DASHBOARD_ID
 MAX_REPORTS = 20
 MAX_TABLE_AGENTS = 512
 """Most agents the dashboard's table holds (twice the largest swarm a Truth describes)."""
-MAX_LIVE_REPORT_BYTES = 4 * 1024 * 1024
-"""Largest run report taken from ``swarm/<s>/report`` [bytes] (it comes without its
-trajectory samples)."""
 ROLES = frozenset(r.value for r in keys.Role)
 INTAKE_PERIOD_S = 0.1
 """How often the bridge drains its ring buffers [s] (the default frame period)."""
@@ -458,83 +458,6 @@ class Bridge(Protocol):
     def publish(self, key: str, msg: Message) -> None: ...
 
     def next_seq(self, topic: str) -> int: ...
-
-
-class _SeqMixin:
-    def __init__(self) -> None:
-        self._seq: dict[str, int] = {}
-        self._seq_lock = threading.Lock()
-
-    def next_seq(self, topic: str) -> int:
-        """Next sequence number of the dashboard's messages on ``topic``; starts from the
-        wall clock in ms so a restarted dashboard still counts upwards."""
-        with self._seq_lock:
-            n = self._seq.get(topic)
-            n = int(time.time() * 1000) if n is None else n + 1
-            self._seq[topic] = n
-            return n
-
-
-class StoreFeed(_SeqMixin):
-    """Decoded, checked samples into a :class:`SwarmStore`: the one path every message takes
-    into the dashboard, from the live swarm (:class:`ZenohBridge`) or from a recording
-    (:class:`dashboard.replay.ReplaySource`). A sample is anything with ``key_expr`` and
-    ``payload`` (bytes or ``zenoh.ZBytes``)."""
-
-    def __init__(self, store: SwarmStore) -> None:
-        super().__init__()
-        self.store = store
-        self.swarm = store.swarm
-        self._decode = SampleDecoder(self.swarm, store.drops)
-
-    # ------------------------------------------------------------------ callbacks
-    # Each takes one sample (on the intake's or the replay's thread): decoded (protocol.codec), checked by meaning
-    # (protocol.plausible: inside the agent's mission volume with a margin, drone speeds,
-    # stamps near now), then stored; whatever is refused is counted in the store's drops.
-    def _plausible(self, msg: Message, bounds: tuple[Any, Any] | None) -> bool:
-        lo, hi = bounds if bounds is not None else (None, None)
-        why = Plausible(lo, hi, clock=self.store.clock).check(msg)
-        if why is not None:
-            self.store.drops.drop("implausible", f"{type(msg).__name__} from "
-                                  f"{msg.sender!r}: {why}")
-        return why is None
-
-    def _on_agent_msg(self, sample: Any) -> None:
-        msg = self._decode(sample)
-        if not isinstance(msg, Plan | State | Telemetry) or \
-                not self._plausible(msg, self.store.volume([msg.sender])):
-            return
-        if isinstance(msg, Plan):
-            self.store.add_plan(msg)
-        elif isinstance(msg, State):
-            self.store.add_state(msg)
-        else:
-            self.store.add_telemetry(msg)
-
-    def _on_mission(self, sample: Any) -> None:
-        msg = self._decode(sample)
-        if isinstance(msg, Mission) and self._plausible(
-                msg, (msg.bounds_min_m, msg.bounds_max_m)):
-            self.store.add_mission(keys.agent_id_from_key(str(sample.key_expr)), msg)
-
-    def _on_truth(self, sample: Any) -> None:
-        msg = self._decode(sample)
-        if isinstance(msg, Truth) and self._plausible(msg, self.store.volume(msg.ids)):
-            self.store.add_truth(msg)
-
-    def _on_status(self, sample: Any) -> None:
-        msg = self._decode(sample)
-        if isinstance(msg, RunStatus) and self._plausible(msg, None):
-            self.store.add_status(msg)
-
-    def _on_report(self, sample: Any) -> None:
-        try:
-            report = parse_report(payload_bytes(sample.payload), "report",
-                                  MAX_LIVE_REPORT_BYTES)
-        except (FileRefused, ProtocolError) as exc:
-            self.store.drops.drop("invalid", f"live {exc}")
-            return
-        self.store.add_report(report)
 
 
 # --------------------------------------------------------------------------- zenoh shell

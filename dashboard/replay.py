@@ -148,7 +148,10 @@ class ReplaySource(StoreFeed):
         handler = {"mission": self._on_mission, "truth": self._on_truth,
                    "status": self._on_status, "report": self._on_report}.get(
                        m.kind, self._on_agent_msg)
-        handler(m)
+        try:
+            handler(m)
+        except Exception as exc:  # no recorded message may stop the replay: counted
+            self.store.drops.drop("invalid", f"{m.key_expr}: {type(exc).__name__}: {exc}")
         self.fed += 1
 
     def _jump(self, target_ns: int) -> None:

@@ -288,7 +288,8 @@ def test_a_live_dashboard_has_no_replay_and_speed_needs_a_recording(
     from dashboard.__main__ import main
 
     assert main(["--speed", "2", "--port", "0"]) == EXIT_REFUSED
-    assert capsys.readouterr().err.strip() == "swarm dashboard: error: --speed: only with --replay"
+    errors = [ln for ln in capsys.readouterr().err.splitlines() if "error" in ln]
+    assert errors == ["swarm dashboard: error: --speed: only with --replay"]
 
 
 # --------------------------------------------------------------------------- bad files
@@ -324,5 +325,7 @@ def test_a_token_on_the_command_line_is_refused(recording: Path,
 
     assert main([str(recording), "--token", "visible-to-ps", "--port", "0"]) == EXIT_REFUSED
     err = capsys.readouterr().err
-    assert err.startswith("swarm replay: error: --token: a token on the command line") and \
-        "visible-to-ps" not in err
+    errors = [ln for ln in err.splitlines() if "error" in ln]
+    assert len(errors) == 1 and errors[0].startswith(
+        "swarm replay: error: --token: a token on the command line")
+    assert "visible-to-ps" not in err
