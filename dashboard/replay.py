@@ -255,8 +255,8 @@ def add_replay_routes(app: FastAPI, source: ReplaySource | None,
             raise HTTPException(422, why)
         if body.speed is not None:
             source.clock.set_speed(body.speed)
+        if body.playing is not None:  # first: a pause then holds exactly the time set
+            source.clock.play(body.playing)
         if body.t is not None:
             source.clock.seek(body.t)
-        if body.playing is not None:
-            source.clock.play(body.playing)
         return source.status()

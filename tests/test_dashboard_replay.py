@@ -233,6 +233,10 @@ def test_the_replay_api_seeks_pauses_and_sets_the_speed(client: TestClient) -> N
     assert snap["truth"]["sim_time_s"] == pytest.approx(closest["t_s"], abs=1e-6)
     body = client.post("/api/replay", json={"playing": True}, headers=AUTH).json()
     assert body["playing"] is True
+    t = closest["t_s"] / 2
+    body = client.post("/api/replay", json={"t": t, "playing": False}, headers=AUTH).json()
+    assert body["t_s"] == round(t, 3) and body["now"]["t_s"] <= t  # paused exactly there
+    assert client.get("/api/replay").json()["t_s"] == round(t, 3)
 
 
 @pytest.mark.parametrize("body", [

@@ -78,10 +78,12 @@ def _serve(mcap: Path, port: int) -> tuple[subprocess.Popen[str], str]:
     raise AssertionError("".join(lines))
 
 
-def _figure(page: Any, which: str) -> tuple[float, list[str], str]:
-    el = page.locator(f"#replay-{which}")
-    return (float(el.get_attribute("data-distance")),
-            el.get_attribute("data-pair").split(","), el.inner_text())
+def _figures(page: Any) -> dict[str, tuple[float, list[str], str]]:
+    """The page's closest approach, so far and now (distance, pair, text), read at once."""
+    got = page.evaluate("['closest', 'so-far', 'now'].map(w => { const e = document."
+                        "getElementById('replay-' + w); return [w, e.dataset.distance, "
+                        "e.dataset.pair, e.textContent]; })")
+    return {w: (float(d), p.split(","), text) for w, d, p, text in got}
 
 
 def test_the_page_jumps_to_the_closest_approach_and_scrubs_the_timeline(
@@ -111,17 +113,15 @@ def test_the_page_jumps_to_the_closest_approach_and_scrubs_the_timeline(
                                        timeout=20_000)
                 page.fill("#token", TOKEN)
                 page.click("#replay-jump")
-                page.wait_for_function("(r => !r.playing && r.t_s === "
-                                       "Math.round(r.closest.t_s * 1000) / 1000)"
-                                       "(window.__swarm.replay)", timeout=20_000)
-                closest = _figure(page, "closest")
-                now = _figure(page, "now")
-                t_s = page.evaluate("window.__swarm.replay.t_s")
-                clock = page.inner_text("#replay-clock")
+                page.wait_for_function("(r => !r.playing && Math.abs(r.t_s - r.closest.t_s) "
+                                       "<= 0.0005)(window.__swarm.replay)", timeout=20_000)
+                figures = _figures(page)
+                t_s, clock = page.evaluate("[window.__swarm.replay.t_s, document."
+                                           "getElementById('replay-clock').textContent]")
                 page.evaluate("(() => { const r = document.getElementById('replay-time');"
                               " r.value = '2'; r.dispatchEvent(new Event('change')); })()")
                 page.wait_for_function("window.__swarm.replay.t_s === 2", timeout=20_000)
-                scrubbed = _figure(page, "now")
+                scrubbed = _figures(page)["now"]
                 page.wait_for_function(  # the frames show the truth of that time
                     "document.getElementById('summary').textContent.includes("
                     f"'sim t={truth_2.sim_time_s:.1f} s')", timeout=20_000)
@@ -137,12 +137,13 @@ def test_the_page_jumps_to_the_closest_approach_and_scrubs_the_timeline(
     sample = min(truths, key=lambda x: abs(x[0] - t_s))[1]
     d, pair, v_rel = _closest(sample)
     period_s = (truths[-1][0] - truths[0][0]) / (len(truths) - 1)
-    assert now[:2] == closest[:2] == (round(d, 4), pair)
+    now, closest = figures["now"], figures["closest"]
+    assert now[:2] == closest[:2] == figures["so-far"][:2] == (round(d, 4), pair)
     assert pair == sorted(report["min_pair"])
     assert report["min_distance_m"] - 1e-4 <= now[0] <= report["min_distance_m"] + \
         v_rel * period_s + 1e-4, (now, report["min_distance_m"], v_rel, period_s)
     assert f"{now[0]:.3f} m ({pair[0]}–{pair[1]})" in now[2]
-    assert f"t = {t_s:.2f} /" in clock
+    assert clock.startswith("t = ") and float(clock.split()[2]) == pytest.approx(t_s, abs=0.006)
     # scrubbed to 2 s: the newest truth of that time
     d2, pair2, _ = _closest(truth_2)
     assert scrubbed[:2] == (round(d2, 4), pair2) and 1.9 < t_2 <= 2.0

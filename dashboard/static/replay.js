@@ -45,23 +45,26 @@
     }
   }
 
+  let changes = 0; // POSTs sent: a poll asked before one is stale when it answers
   async function set(body) {
+    changes++;
     const r = await S.post("/api/replay", body);
     if (r) show(r);
     return r;
   }
 
   async function poll() {
-    let res;
+    const asked = changes;
+    let res, r;
     try {
       res = await fetch("/api/replay");
+      r = res.ok ? await res.json() : undefined;
     } catch (e) {
-      setTimeout(poll, 1000); // the dashboard is away: app.js says so
+      setTimeout(poll, 1000); // the dashboard is away (app.js says so), or a bad answer
       return;
     }
-    const r = res.ok ? await res.json().catch(() => undefined) : undefined;
     if (r === null) return; // a live dashboard
-    if (r) {
+    if (r && asked === changes) {
       $("replay").hidden = false;
       document.body.classList.add("replay-mode");
       show(r);
