@@ -1,8 +1,8 @@
-"""`swarm replay` in a real browser: `swarm up paper-4` (real processes over Zenoh) records a
-flight; `swarm replay run.mcap` serves it; in Chromium, "jump to closest approach" shows the
-report's minimum distance and pair (to within what the drones move between two truth
-samples), and scrubbing the timeline shows the truth of that time, as computed here from
-the file."""
+"""`swarm replay` in a real browser: `swarm up` (real processes over Zenoh) records a
+four-drone flight; `swarm replay run.mcap` serves it; in Chromium, "jump to closest
+approach" shows the report's minimum distance and pair (to within what the drones move
+between two truth samples), and scrubbing the timeline shows the truth of that time, as
+computed here from the file."""
 
 from __future__ import annotations
 
@@ -53,10 +53,36 @@ def _closest(truth: Truth) -> tuple[float, list[str], float]:
     return d, sorted([ids[i], ids[j]]), float(np.linalg.norm(v[i] - v[j]))
 
 
+#: two drones pass each other 0.2 m apart sideways, two more fly 1.3 m away: one pair comes
+#: closest by far (paper-4's symmetry can bring two pairs within a millimetre of the
+#: minimum, and the report then names the later one)
+SCENARIO = """version = 1
+name = "pass"
+r_min = 0.3
+[bounds]
+min = [-1.8, -1.8, 0.0]
+max = [1.8, 1.8, 2.0]
+[[agents]]
+start = [-1.2, 0.1, 1.0]
+goal = [1.2, 0.1, 1.0]
+[[agents]]
+start = [1.2, -0.1, 1.0]
+goal = [-1.2, -0.1, 1.0]
+[[agents]]
+start = [-1.2, 1.4, 1.0]
+goal = [1.2, 1.4, 1.0]
+[[agents]]
+start = [1.2, -1.4, 1.0]
+goal = [-1.2, -1.4, 1.0]
+"""
+
+
 def _fly(tmp: Path) -> tuple[dict[str, Any], Path]:
     swarm_id = f"rb{uuid.uuid4().hex[:8]}"
-    done = subprocess.run([sys.executable, "-m", "coordinator.cli", "up", "paper-4",
-                           "--swarm-id", swarm_id, "--logs", str(tmp / "logs")],
+    (tmp / "pass.toml").write_text(SCENARIO)
+    done = subprocess.run([sys.executable, "-m", "coordinator.cli", "up",
+                           str(tmp / "pass.toml"), "--swarm-id", swarm_id, "--logs",
+                           str(tmp / "logs")],
                           cwd=ROOT, capture_output=True, text=True, timeout=200)
     assert leftover_pids(swarm_id) == []
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
@@ -139,10 +165,13 @@ def test_the_page_jumps_to_the_closest_approach_and_scrubs_the_timeline(
     period_s = (truths[-1][0] - truths[0][0]) / (len(truths) - 1)
     now, closest = figures["now"], figures["closest"]
     assert now[:2] == closest[:2] == figures["so-far"][:2] == (round(d, 4), pair)
-    assert pair == sorted(report["min_pair"])
+    assert pair == sorted(report["min_pair"]) == ["a0", "a1"]
     assert report["min_distance_m"] - 1e-4 <= now[0] <= report["min_distance_m"] + \
         v_rel * period_s + 1e-4, (now, report["min_distance_m"], v_rel, period_s)
     assert f"{now[0]:.3f} m ({pair[0]}–{pair[1]})" in now[2]
+    print(f"page: closest approach {now[0]} m {pair} at t={t_s} s; report: "
+          f"{report['min_distance_m']:.4f} m {report['min_pair']}; allowed above it: "
+          f"{v_rel * period_s:.4f} m ({v_rel:.2f} m/s for {period_s * 1e3:.1f} ms)")
     assert clock.startswith("t = ") and float(clock.split()[2]) == pytest.approx(t_s, abs=0.006)
     # scrubbed to 2 s: the newest truth of that time
     d2, pair2, _ = _closest(truth_2)
