@@ -226,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--list", action="store_true",
                    help="print the channels and events, and exit")
     g = p.add_argument_group("the dashboard (without --replan or --list)")
-    g.add_argument("--speed", type=float, default=1.0, help="times real time")
+    g.add_argument("--speed", type=float, default=1.0, help="times real time, 0.05 to 100")
     g.add_argument("--host", default="127.0.0.1", help="interface to serve on")
     g.add_argument("--port", type=int, default=8000, help="HTTP port (0: a free one)")
     g.add_argument("--token-file", help="file holding the control API's bearer token; if it "

@@ -7,13 +7,16 @@ import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
 from protocol.commandline import EXIT_REFUSED, setup_logging
 from protocol.commandline import parser as commandline_parser
 from protocol.errors import SwarmError
+
+if TYPE_CHECKING:
+    from dashboard.settings import DashboardSettings
 
 __all__ = ["build_parser", "main", "run"]
 
@@ -46,12 +49,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--snapshot-hz", type=float, help="WebSocket snapshot rate (default 10)")
     p.add_argument("--replay", metavar="FILE.mcap", help="serve this flight recording "
                    "instead of a live swarm (no Zenoh; swarm replay FILE does this)")
-    p.add_argument("--speed", type=float, default=None, help="--replay: times real time "
-                   "(default 1)")
+    p.add_argument("--speed", type=float, default=None, help="--replay: times real time, "
+                   "0.05 to 100 (default 1)")
     return p
 
 
-def _replay_source(path: str | None, speed: float | None, settings: object) -> Any:
+def _replay_source(path: str | None, speed: float | None,
+                   settings: DashboardSettings) -> Any:
     """The :class:`~dashboard.replay.ReplaySource` of recording ``path`` (None: none).
 
     :raises SwarmError: the file cannot be replayed, or the speed is out of range.
@@ -68,8 +72,8 @@ def _replay_source(path: str | None, speed: float | None, settings: object) -> A
         clock = ReplayClock(data.duration_s, 1.0 if speed is None else speed)
     except ValueError as exc:
         raise SwarmError(f"--speed: {exc}") from None
-    return ReplaySource(data, clock, stale_after_s=getattr(settings, "stale_after_s", 0.5),
-                        forget_after_s=getattr(settings, "forget_after_s", 30.0))
+    return ReplaySource(data, clock, stale_after_s=settings.stale_after_s,
+                        forget_after_s=settings.forget_after_s)
 
 
 def run(settings: object, replay: str | None = None, speed: float | None = None) -> int:
