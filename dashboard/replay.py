@@ -5,7 +5,8 @@
   it stops at the end.
 - :class:`ReplaySource` is the dashboard's bridge in a replay: a thread that, every
   ``period_s``, feeds the store the recorded messages up to the clock's time through the
-  same decoding and checks as live samples (:class:`dashboard.bridge.StoreFeed`), so the
+  same decoding and checks as live samples (:class:`dashboard.feed.StoreFeed`), and as the
+  live intake takes them (of each key the newest since the last period), so the
   page, the snapshot and the API show the recording as they show a live swarm. Going back,
   or more than :data:`JUMP_S` ahead, empties the store and feeds each key's newest message
   at the new time. The store's clock is the recording's (the log time of what it was last
@@ -19,6 +20,7 @@
 
 from __future__ import annotations
 
+import bisect
 import threading
 import time
 from collections.abc import Callable
@@ -173,12 +175,22 @@ class ReplaySource(StoreFeed):
                     target - self._t_ns > to_ns(JUMP_S):
                 self._jump(target)
                 self._seeks = seeks
-            times = self.data.times
-            while self._next < len(times) and times[self._next] <= target:
-                self._feed(self._next)
-                self._next += 1
+            self._advance(bisect.bisect_right(self.data.times, target, lo=self._next))
             self._t_ns = target
             return t_s
+
+    def _advance(self, end: int) -> None:
+        """Feed the messages from the next one up to ``end`` (excluded) as the live intake
+        takes a period's samples: the newest of each key (every telemetry, whose QP times
+        are counted), in log order."""
+        msgs = self.data.messages
+        newest: dict[object, int] = {}
+        for i in range(self._next, end):
+            key = msgs[i].key_expr
+            newest[i if key.endswith("/telemetry") else key] = i
+        for i in sorted(newest.values()):
+            self._feed(i)
+        self._next = max(self._next, end)
 
     def start(self) -> None:
         if self._thread is None:

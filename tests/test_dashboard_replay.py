@@ -200,13 +200,21 @@ def test_the_source_feeds_the_store_at_the_clock_s_time_forward_and_back(
     assert late["mission"] is not None and snap["truth"]["sim_time_s"] == pytest.approx(2.0)
     clock.set_speed(4.0)
     clock.play(True)
-    wall.t += 0.5  # 2 s of the recording, message by message
+    wall.t += 0.5  # 2 s of the recording in one period: the newest of each key
     fed = src.fed
     assert src.sync() == pytest.approx(4.0)
-    assert src.fed - fed == 40 * (1 + 3) + 10 * 3  # truth, 3 states at 20 Hz; 3 plans at 5 Hz
-    assert src.store.snapshot()["truth"]["sim_time_s"] == pytest.approx(4.0)
+    assert src.fed - fed == 1 + 3 + 3  # the truth, 3 agents' states and plans
+    snap = src.store.snapshot()
+    assert snap["truth"]["sim_time_s"] == pytest.approx(4.0)
+    a0 = _agent(snap, "a0")
+    assert a0 is not None and a0["position_m"] == pytest.approx(positions(4.0)[0], abs=1e-4)
+    assert a0["plan"]["age_s"] == 0.0 and _agent(snap, LATE)["plan"] is None  # type: ignore[index]
+    wall.t += 0.05  # one period: 0.2 s of the recording
+    fed = src.fed
+    assert src.sync() == pytest.approx(4.2)
+    assert src.fed - fed == 1 + 3 + 3
     status = src.status()
-    d, pair = direct_closest(4.0)
+    d, pair = direct_closest(4.2)
     assert status["now"]["distance_m"] == pytest.approx(d, abs=5e-5)
     assert status["now"]["pair"] == list(pair) and status["playing"]
 
