@@ -4,6 +4,9 @@ Zenoh shell that fills it and publishes steering messages.
 - :class:`SwarmStore` is pure (no networking, injected clock): ``add_*`` methods take decoded
   messages and keep the newest per agent ("latest value wins") under one lock;
   :meth:`SwarmStore.snapshot` builds the JSON-able picture the page and the API serve.
+- :class:`~dashboard.feed.StoreFeed` is the one way a sample reaches the store: decoded,
+  checked, stored (the live bridge below, and a recording's replay,
+  :mod:`dashboard.replay`).
 - :class:`ZenohBridge` opens the session (retrying with backoff while no router answers, so
   the dashboard can start before the swarm), subscribes to plans, states, telemetry,
   missions, truth, run status, reports and liveliness tokens, and hands the samples to the
@@ -34,12 +37,12 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from dashboard.folders import FileRefused, parse_report
+from dashboard.feed import MAX_LIVE_REPORT_BYTES, StoreFeed
 from dashboard.intake import Intake
 from dashboard.views import QP_BUCKETS_MS, alerts, closest_pair
 from protocol import keys
 from protocol.clock import to_ns
-from protocol.codec import DropCounter, SampleDecoder, encode, payload_bytes
+from protocol.codec import DropCounter, encode
 from protocol.errors import ConfigError, ProtocolError
 from protocol.messages import (
     NO_PAIR_M,
@@ -53,10 +56,10 @@ from protocol.messages import (
     Telemetry,
     Truth,
 )
-from protocol.plausible import Plausible
 from protocol.session import ZenohConfig
 
 __all__ = [
+    "MAX_LIVE_REPORT_BYTES",
     "QP_BUCKETS_MS",
     "Bridge",
     "GoalError",
@@ -71,9 +74,6 @@ SENDER = keys.DASHBOARD_ID
 MAX_REPORTS = 20
 MAX_TABLE_AGENTS = 512
 """Most agents the dashboard's table holds (twice the largest swarm a Truth describes)."""
-MAX_LIVE_REPORT_BYTES = 4 * 1024 * 1024
-"""Largest run report taken from ``swarm/<s>/report`` [bytes] (it comes without its
-trajectory samples)."""
 ROLES = frozenset(r.value for r in keys.Role)
 INTAKE_PERIOD_S = 0.1
 """How often the bridge drains its ring buffers [s] (the default frame period)."""
@@ -244,6 +244,15 @@ class SwarmStore:
         now = self.clock()
         with self._lock:
             self._reports.append({"source": "zenoh", "received_at": now, "report": report})
+
+    def reset(self) -> None:
+        """Forget every message, agent and liveliness token (a replay going back in time);
+        the drops stay counted."""
+        with self._lock:
+            self._agents.clear()
+            self._truth = self._truth_at = self._status = self._status_at = None
+            self._reports.clear()
+            self._alive.clear()
 
     def set_alive(self, role: str, node: str, alive: bool) -> None:
         """A liveliness token of ``role``/``node`` appeared (``alive``) or vanished; roles
@@ -451,23 +460,8 @@ class Bridge(Protocol):
     def next_seq(self, topic: str) -> int: ...
 
 
-class _SeqMixin:
-    def __init__(self) -> None:
-        self._seq: dict[str, int] = {}
-        self._seq_lock = threading.Lock()
-
-    def next_seq(self, topic: str) -> int:
-        """Next sequence number of the dashboard's messages on ``topic``; starts from the
-        wall clock in ms so a restarted dashboard still counts upwards."""
-        with self._seq_lock:
-            n = self._seq.get(topic)
-            n = int(time.time() * 1000) if n is None else n + 1
-            self._seq[topic] = n
-            return n
-
-
 # --------------------------------------------------------------------------- zenoh shell
-class ZenohBridge(_SeqMixin):
+class ZenohBridge(StoreFeed):
     """Fills a :class:`SwarmStore` from Zenoh and publishes steering messages.
 
     :meth:`start` runs a thread that opens the session, retrying with backoff (0.5 s up to
@@ -480,15 +474,12 @@ class ZenohBridge(_SeqMixin):
 
     def __init__(self, store: SwarmStore, zenoh_config: ZenohConfig,
                  intake_period_s: float = INTAKE_PERIOD_S) -> None:
-        super().__init__()
-        self.store = store
+        super().__init__(store)
         self.cfg = zenoh_config
-        self.swarm = store.swarm
         self.intake_period_s = float(intake_period_s)
         self.intake = Intake(store.drops, INTAKE_BUDGET * self.intake_period_s,
                              MAX_WAITING_PER_AGENT * store.max_agents,
                              lambda: store.alive_ids(keys.Role.AGENT))
-        self._decode = SampleDecoder(self.swarm, store.drops)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._session: Any = None
@@ -588,55 +579,6 @@ class ZenohBridge(_SeqMixin):
         if s is not None:
             s.close()
         self.store.connected = False
-
-    # ------------------------------------------------------------------ callbacks
-    # Each takes one sample from zenoh's threads: decoded (protocol.codec), checked by meaning
-    # (protocol.plausible: inside the agent's mission volume with a margin, drone speeds,
-    # stamps near now), then stored; whatever is refused is counted in the store's drops.
-    def _plausible(self, msg: Message, bounds: tuple[Any, Any] | None) -> bool:
-        lo, hi = bounds if bounds is not None else (None, None)
-        why = Plausible(lo, hi, clock=self.store.clock).check(msg)
-        if why is not None:
-            self.store.drops.drop("implausible", f"{type(msg).__name__} from "
-                                  f"{msg.sender!r}: {why}")
-        return why is None
-
-    def _on_agent_msg(self, sample: Any) -> None:
-        msg = self._decode(sample)
-        if not isinstance(msg, Plan | State | Telemetry) or \
-                not self._plausible(msg, self.store.volume([msg.sender])):
-            return
-        if isinstance(msg, Plan):
-            self.store.add_plan(msg)
-        elif isinstance(msg, State):
-            self.store.add_state(msg)
-        else:
-            self.store.add_telemetry(msg)
-
-    def _on_mission(self, sample: Any) -> None:
-        msg = self._decode(sample)
-        if isinstance(msg, Mission) and self._plausible(
-                msg, (msg.bounds_min_m, msg.bounds_max_m)):
-            self.store.add_mission(keys.agent_id_from_key(str(sample.key_expr)), msg)
-
-    def _on_truth(self, sample: Any) -> None:
-        msg = self._decode(sample)
-        if isinstance(msg, Truth) and self._plausible(msg, self.store.volume(msg.ids)):
-            self.store.add_truth(msg)
-
-    def _on_status(self, sample: Any) -> None:
-        msg = self._decode(sample)
-        if isinstance(msg, RunStatus) and self._plausible(msg, None):
-            self.store.add_status(msg)
-
-    def _on_report(self, sample: Any) -> None:
-        try:
-            report = parse_report(payload_bytes(sample.payload), "report",
-                                  MAX_LIVE_REPORT_BYTES)
-        except (FileRefused, ProtocolError) as exc:
-            self.store.drops.drop("invalid", f"live {exc}")
-            return
-        self.store.add_report(report)
 
     def _on_alive(self, sample: Any) -> None:
         import zenoh
