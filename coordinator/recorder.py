@@ -81,6 +81,7 @@ _F8 = {"type": "object", "required": ["shape", "f8"], "description": "float64 LE
 _ENUMS = {"PlanStatus": PlanStatus, "Command": Command, "Phase": Phase}
 _SIMPLE: dict[str, dict[str, Any]] = {
     "str": {"type": "string"}, "int": {"type": "integer"}, "float": {"type": "number"},
+    "float | None": {"type": ["number", "null"]},
     "bool": {"type": "boolean"}, "np.ndarray": _ARRAY,
     "tuple[str, ...]": {"type": "array", "items": {"type": "string"}},
     "tuple[bool, ...]": {"type": "array", "items": {"type": "boolean"}}}

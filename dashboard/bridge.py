@@ -340,6 +340,8 @@ class SwarmStore:
                    "neighbours": t.neighbours, "oldest_plan_age_s": t.oldest_plan_age_s,
                    "missed_periods": t.missed_periods, "invalid_dropped": t.invalid_dropped,
                    "arrived": t.arrived, "goal_m": _vec(t.goal_m), "blocked_by": t.blocked_by,
+                   "battery_remaining": t.battery_remaining,
+                   "battery_voltage_v": t.battery_voltage_v,
                    "age_s": round(now - a.telemetry_at, 3)}
         mission = None if a.mission_view is None else dict(a.mission_view)
         goal = tel["goal_m"] if tel is not None else (mission["goal_m"] if mission else None)

@@ -2,7 +2,7 @@
 the dashboard sees it, read from its store at each scrape.
 
 Gauges: agents alive, known and lost; per agent its plan's age and its last QP time
-(seconds); the closest pair now and so far (the sim's truth), r_min; alerts by kind; the
+(seconds) and its battery's charge left (a fraction, when its vehicle reports one); the closest pair now and so far (the sim's truth), r_min; alerts by kind; the
 Zenoh session; WebSocket clients. Counters (``_total``): messages the dashboard dropped by
 reason, what each agent says it dropped, the sim's violation steps, frames not sent to slow
 clients. Histogram: the QP times the agents' telemetry reported (``swarm_dashboard_qp_
@@ -21,7 +21,7 @@ from prometheus_client.registry import Collector
 from dashboard.views import QP_BUCKETS_MS
 from protocol.metrics import Figure, Figures
 
-ALERT_KINDS = ("too_close", "lost", "stale", "stuck")
+ALERT_KINDS = ("too_close", "lost", "stale", "stuck", "low_battery")
 
 
 def _figures(snap: dict[str, Any], hub: Any) -> Iterator[Figure]:
@@ -44,6 +44,10 @@ def _figures(snap: dict[str, Any], hub: Any) -> Iterator[Figure]:
             yield Figure("swarm_agent_invalid_dropped", "counter",
                          "messages the agent dropped as invalid (its telemetry)",
                          tel["invalid_dropped"], who)
+            if tel["battery_remaining"] is not None:
+                yield Figure("swarm_agent_battery_ratio", "gauge",
+                             "charge left in the drone's battery (its telemetry)",
+                             tel["battery_remaining"], who)
     if snap["min_distance_m"] is not None:
         yield Figure("swarm_min_distance_meters", "gauge",
                      "current smallest distance between two agents", snap["min_distance_m"])

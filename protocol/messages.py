@@ -64,11 +64,12 @@ __all__ = [
     "Truth",
 ]
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 """The only wire schema version this code reads and writes. In version 2 Telemetry has
 ``deadlocks`` and a Plan's status may be ``escape``; in version 3 Truth has
 ``tracking_error_m`` and ``estimate_error_m``; in version 4 Telemetry has
-``plans_received``, ``plans_used`` and ``messages``. An older process would drop these as invalid,
+``plans_received``, ``plans_used`` and ``messages``; in version 5 Telemetry has
+``battery_remaining`` and ``battery_voltage_v``. An older process would drop these as invalid,
 so mixed versions are refused by version, not field by field."""
 
 MIN_CTRL_PTS = 4
@@ -167,6 +168,15 @@ def _float(value: Any, name: str) -> float:
     if not math.isfinite(value):
         raise ProtocolError(f"{name}: non-finite number {value}")
     return value
+
+
+def _optional(coerce: Coercer) -> Coercer:
+    """``coerce``, or None (msgpack nil): a figure the sender does not have."""
+
+    def coerce_or_none(value: Any, name: str) -> Any:
+        return None if value is None else coerce(value, name)
+
+    return coerce_or_none
 
 
 def _bool(value: Any, name: str) -> bool:
@@ -469,6 +479,9 @@ class Telemetry(Message):
         fixed obstacles), summed over periods, ``>= 0``.
     :ivar messages: messages taken from the network so far (plans or plan batches,
         missions, datagrams), ``>= 0``.
+    :ivar battery_remaining: charge left in the vehicle's battery, a fraction (1.0: full),
+        or None: the vehicle reports no battery (the sim's plant) or none yet.
+    :ivar battery_voltage_v: the battery's voltage [V], or None (as above).
     """
 
     qp_ms: float
@@ -487,6 +500,8 @@ class Telemetry(Message):
     plans_received: int = 0
     plans_used: int = 0
     messages: int = 0
+    battery_remaining: float | None = None
+    battery_voltage_v: float | None = None
 
     _FIELDS: ClassVar[dict[str, Coercer]] = {
         "qp_ms": _float,
@@ -505,6 +520,8 @@ class Telemetry(Message):
         "plans_received": _int,
         "plans_used": _int,
         "messages": _int,
+        "battery_remaining": _optional(_float),
+        "battery_voltage_v": _optional(_float),
     }
 
     def _check(self) -> None:

@@ -53,6 +53,9 @@ MAX_AGE_S = 86_400.0
 """Oldest plan age a telemetry may report [s] (a day)."""
 MAX_RUN_S = 1e7
 """Longest simulation or run time a message may report [s] (about four months)."""
+MAX_BATTERY_V = 100.0
+"""Highest battery voltage a vehicle may report [V] (a 24-cell LiPo pack is full at 100.8 V
+under no load; drones carry 1 to 14 cells)."""
 
 
 def _fmt(v: np.ndarray) -> str:
@@ -122,6 +125,17 @@ class Plausible:
                 return f"{name} {v:.6g} over {limit:.6g}"
         return None
 
+    @staticmethod
+    def battery(remaining: float | None, voltage_v: float | None) -> str | None:
+        """Why a battery reading is not believed (the charge left outside [0, 1], the voltage
+        outside [0, :data:`MAX_BATTERY_V`] V, either not finite), or None; None values are
+        figures not reported, and pass."""
+        if remaining is not None and not 0.0 <= remaining <= 1.0:  # NaN fails both
+            return f"battery remaining {remaining:.4g} outside [0, 1]"
+        if voltage_v is not None and not 0.0 <= voltage_v <= MAX_BATTERY_V:
+            return f"battery voltage {voltage_v:.4g} V outside [0, {MAX_BATTERY_V:g}] V"
+        return None
+
     # ------------------------------------------------------------------ messages
     def check(self, msg: Message) -> str | None:
         """Why ``msg`` is implausible (a sentence naming the field), or None."""
@@ -141,7 +155,8 @@ class Plausible:
                     or self.at_most({"missed_periods": msg.missed_periods,
                                      "invalid_dropped": msg.invalid_dropped,
                                      "deadlocks": msg.deadlocks, "conflicts": msg.conflicts,
-                                     "neighbours": msg.neighbours}, MAX_COUNT))
+                                     "neighbours": msg.neighbours}, MAX_COUNT)
+                    or self.battery(msg.battery_remaining, msg.battery_voltage_v))
         if isinstance(msg, Mission):
             return self._mission(msg)
         if isinstance(msg, Truth):

@@ -43,6 +43,7 @@ from protocol.signals import stop_on_signals
 from sim.mavlink_emulator import EmulatedSwarm, EmulatorConfig, ekf_origins
 from sim.plant import Plant, min_pair_distance
 from sim.plant_config import add_plant_arguments, plant_config_for, plant_overrides
+from sim.px4_battery import BatteryConfig
 
 __all__ = ["EmulateConfig", "TruthLog", "main", "run"]
 
@@ -61,6 +62,7 @@ class EmulateConfig:
     step_hz: float = 100.0
     truth_hz: float = 20.0
     truth_log: str | None = None
+    battery_mah: float = BatteryConfig.capacity_mah
     plant_overrides: tuple[tuple[str, Any], ...] = ()
 
 
@@ -124,7 +126,8 @@ def run(cfg: EmulateConfig) -> int:
     ground = _ground(scenario)
     origins = ekf_origins(ground, cfg.ekf_origin_offset_m)
     plant = Plant(ground.copy(), plant_cfg)
-    config = EmulatorConfig(swarm_origin=cfg.swarm_origin)
+    config = EmulatorConfig(swarm_origin=cfg.swarm_origin,
+                            battery=BatteryConfig(capacity_mah=cfg.battery_mah))
     out = open(cfg.truth_log, "w") if cfg.truth_log else None
     truth: TruthLog | None = None
     swarm = EmulatedSwarm(plant, scenario.n, cfg.base_port, origins_enu=list(origins),
@@ -186,18 +189,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--step-hz", type=float, default=100.0, help="plant rate (default 100)")
     p.add_argument("--truth-log", metavar="FILE", help="write the ground truth as JSON lines")
     p.add_argument("--truth-hz", type=float, default=20.0, help="truth log rate (default 20)")
+    p.add_argument("--battery-mah", type=float, default=BatteryConfig.capacity_mah,
+                   metavar="MAH", help="each vehicle's battery capacity (default %(default)g "
+                   "mAh; hovering draws about 14 A)")
     add_plant_arguments(p)
     args = p.parse_args(argv)
     if not args.step_hz >= 50 or not 0 < args.truth_hz <= args.step_hz:
         p.error("--step-hz must be >= 50 and --truth-hz in (0, step-hz]")
     if not 0 <= args.ekf_origin_offset <= 10000:
         p.error("--ekf-origin-offset must be in [0, 10000] m")
+    if not 1 <= args.battery_mah <= 1e6:
+        p.error("--battery-mah must be in [1, 1e6] mAh")
     if args.truth_log:
         Path(args.truth_log).parent.mkdir(parents=True, exist_ok=True)
     cfg = EmulateConfig(scenario=args.scenario, base_port=args.base_port,
                         gcs_port=args.gcs_port or None, swarm_origin=args.swarm_origin,
                         ekf_origin_offset_m=args.ekf_origin_offset, step_hz=args.step_hz,
                         truth_hz=args.truth_hz, truth_log=args.truth_log,
+                        battery_mah=args.battery_mah,
                         plant_overrides=tuple(plant_overrides(args).items()))
     return run(cfg)
 

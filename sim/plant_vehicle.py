@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from agent.bspline import SplineBasis
-from agent.vehicles.base import TrajectoryFn, VehicleState
+from agent.vehicles.base import BatteryReading, TrajectoryFn, VehicleState
 from protocol.clock import from_ns
 from protocol.messages import Plan
 from sim.plant import Plant
@@ -103,6 +103,10 @@ class PlantVehicle:
 
     def land(self) -> None:
         """No land mode: the plant holds the drone where its plans say."""
+
+    def battery(self) -> BatteryReading | None:
+        """The plant models no battery."""
+        return None
 
     async def stop(self) -> None:
         """Nothing to release."""

@@ -176,6 +176,9 @@ class ReplayVehicle:
     def healthy(self) -> bool:
         return True
 
+    def battery(self) -> None:
+        return None
+
     async def stop(self) -> None:
         pass
 

@@ -78,6 +78,12 @@ def sample_messages() -> list[Message]:
             blocked_by="a2",
             deadlocks=3,
         ),
+        Telemetry(
+            **HDR, qp_ms=0.4, step_ms=1.5, status="hold", slack_max=0.0, conflicts=0,
+            neighbours=3, oldest_plan_age_s=0.2, missed_periods=1, invalid_dropped=0,
+            arrived=True, goal_m=[1.0, -1.0, 1.0], blocked_by="", battery_remaining=0.873,
+            battery_voltage_v=15.912,
+        ),
         Mission(
             **{**HDR, "sender": "coordinator"},
             goal_m=[4.0, 4.0, 1.5],
@@ -153,7 +159,7 @@ def test_every_message_type_is_covered_by_samples() -> None:
 @pytest.mark.parametrize("msg", sample_messages(), ids=lambda m: type(m).__name__)
 def test_wire_has_version_type_and_flat_arrays(msg: Message) -> None:
     raw = wire(msg)
-    assert raw["v"] == SCHEMA_VERSION == 4
+    assert raw["v"] == SCHEMA_VERSION == 5
     assert raw["type"] == type(msg).__name__
     assert set(raw) == {"v", "type", *type(msg).FIELD_NAMES}
     for name in type(msg).ARRAY_FIELDS:
@@ -215,11 +221,11 @@ def test_error_hierarchy() -> None:
 def test_rejects_unsupported_version_with_clear_message() -> None:
     raw = wire(make_plan())
     raw["v"] = 7
-    with pytest.raises(ProtocolError, match=r"unsupported schema version 7 \(only 4\)"):
+    with pytest.raises(ProtocolError, match=r"unsupported schema version 7 \(only 5\)"):
         decode(pack(raw))
 
 
-@pytest.mark.parametrize("version", [0, 1, 2, 3, 5, -1, 4.0, True, "4", None, [4]])
+@pytest.mark.parametrize("version", [0, 1, 2, 3, 4, 6, -1, 5.0, True, "5", None, [5]])
 def test_rejects_any_version_but_the_current_int(version: object) -> None:
     raw = wire(make_plan())
     raw["v"] = version
@@ -445,6 +451,9 @@ def _sample(tp: type[Message]) -> Message:
         (Telemetry, "arrived", 1, r"Telemetry.arrived: expected bool, got int"),
         (Telemetry, "blocked_by", "no such/id", r"Telemetry.blocked_by: invalid id"),
         (Telemetry, "status", "x" * 65, r"Telemetry.status: string longer than 64"),
+        (Telemetry, "battery_remaining", float("nan"), r"Telemetry.battery_remaining: non-finite"),
+        (Telemetry, "battery_voltage_v", float("inf"), r"Telemetry.battery_voltage_v: non-finite"),
+        (Telemetry, "battery_remaining", "87 %", r"battery_remaining: expected float, got str"),
         (Mission, "r_min_m", 0, r"Mission.r_min_m: 0(\.0)? outside \(0, 20\]"),
         (Mission, "r_min_m", 1e308, r"Mission.r_min_m: 1e\+308 outside"),
         (Mission, "goal_m", {"shape": [3], "data": [1e308, 0.0, 1.0]}, r"Mission.goal_m: entry of"),

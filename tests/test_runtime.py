@@ -11,7 +11,7 @@ from agent.neighbours import NeighbourPlan
 from agent.planner import Planner, PlannerConfig
 from agent.runtime import AgentRuntime, RuntimeConfig
 from agent.transport import neighbour_plan_from_wire
-from agent.vehicles.base import VehicleState
+from agent.vehicles.base import BatteryReading, VehicleState
 from protocol.messages import Command, Mission, Plan, PlanStatus
 
 
@@ -53,6 +53,9 @@ class FakeVehicle:
 
     def healthy(self) -> bool:
         return True
+
+    def battery(self) -> BatteryReading | None:
+        return getattr(self, "reading", None)
 
     def land(self) -> None:
         self.landed_calls = getattr(self, "landed_calls", 0) + 1

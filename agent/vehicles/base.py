@@ -31,6 +31,18 @@ class VehicleState:
     stamp: float
 
 
+@dataclass(frozen=True)
+class BatteryReading:
+    """One battery report of the vehicle, as read: ``remaining`` the charge left as a
+    fraction (1.0: full), ``voltage_v`` [V], either None where the vehicle gives none (a
+    reading may be absurd or NaN: the agent checks it, :mod:`protocol.plausible`); ``stamp``
+    [s] on the agent's clock."""
+
+    remaining: float | None
+    voltage_v: float | None
+    stamp: float
+
+
 class VehicleError(Exception):
     """The vehicle refused or lost something; the message says what and why."""
 
@@ -53,6 +65,10 @@ class Vehicle(Protocol):
 
     def healthy(self) -> bool:
         """False once the link to the vehicle is lost."""
+
+    def battery(self) -> BatteryReading | None:
+        """Newest battery report, or None: none yet, or a vehicle without a battery (the
+        sim's plant)."""
 
     def land(self) -> None:
         """The drone is down after a planned descent: hand it to the vehicle's own land mode

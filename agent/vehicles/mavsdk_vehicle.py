@@ -41,7 +41,7 @@ from mavsdk.asyncio.plugins.offboard import (
 )
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync, TelemetryError
 
-from agent.vehicles.base import TrajectoryFn, VehicleError, VehicleState
+from agent.vehicles.base import BatteryReading, TrajectoryFn, VehicleError, VehicleState
 from agent.vehicles.frames import (
     Vec3,
     as_vec3,
@@ -150,6 +150,7 @@ class MavsdkVehicle:
         self._last_telemetry = -math.inf
         self._ned: tuple[np.ndarray, np.ndarray] | None = None  # latest local p, v [NED]
         self._global: tuple[float, float, float] | None = None  # latest lat, lon, alt AMSL
+        self._battery: BatteryReading | None = None
         self._trajectory: TrajectoryFn | None = None
         self._hold_setpoint: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._status_texts: deque[tuple[float, str]] = deque(maxlen=20)
@@ -191,6 +192,9 @@ class MavsdkVehicle:
         PX4 takes setpoints, so ``plan`` is not used: the trajectory is sampled here."""
         if not self._landing:
             self._trajectory = trajectory
+
+    def battery(self) -> BatteryReading | None:
+        return self._battery
 
     def healthy(self) -> bool:
         """False once MAVSDK reports the system disconnected or telemetry is older than
@@ -265,6 +269,7 @@ class MavsdkVehicle:
         self._spawn(self._collect_status_texts(self._telemetry), "statustext")
         self._spawn(self._track_telemetry(self._telemetry), "telemetry")
         self._spawn(self._track_global(self._telemetry), "global position")
+        self._spawn(self._track_battery(self._telemetry), "battery")
         self._log.info("%s: autopilot %d connected", self.url, await system.get_system_id())
 
     async def _locate(self) -> None:
@@ -515,6 +520,13 @@ class MavsdkVehicle:
             if all(math.isfinite(x) for x in g):
                 self._global = g
                 await self._notify()
+
+    async def _track_battery(self, telemetry: TelemetryAsync) -> None:
+        """MAVSDK's battery reports (PX4's BATTERY_STATUS and SYS_STATUS), as read: the
+        charge left [%] as a fraction, the voltage [V]; the agent checks them."""
+        async for b in telemetry.subscribe_battery():
+            self._battery = BatteryReading(remaining=b.remaining_percent / 100.0,
+                                           voltage_v=b.voltage_v, stamp=self._clock())
 
     def _sample(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The setpoint for now [world ENU]: the trajectory's, or the hold point before one."""

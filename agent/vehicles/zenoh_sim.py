@@ -35,7 +35,7 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
-from agent.vehicles.base import TrajectoryFn, VehicleError, VehicleState
+from agent.vehicles.base import BatteryReading, TrajectoryFn, VehicleError, VehicleState
 from protocol import keys
 from protocol.clock import from_ns, to_ns
 from protocol.codec import DropCounter, decode_from_key, encode
@@ -149,6 +149,10 @@ class ZenohSimVehicle:
 
     def land(self) -> None:
         """The sim has no land mode: the drone stays where the plans it is sent hold it."""
+
+    def battery(self) -> BatteryReading | None:
+        """The sim's plant models no battery."""
+        return None
 
     def healthy(self) -> bool:
         self._drain()

@@ -295,6 +295,19 @@
     return { text, bad: age > 1 || a.failsafe };
   };
   const fmt = (v, digits) => (v === null || v === undefined ? "–" : Number(v).toFixed(digits));
+  // the drone's battery as its agent's telemetry reports it: charge left and voltage, low
+  // below LOW_BATTERY (dashboard/views.py); "–" where the vehicle reports none (the sim)
+  const LOW_BATTERY = 0.15;
+  const battery = (t) => {
+    const charge = t ? t.battery_remaining : null, volts = t ? t.battery_voltage_v : null;
+    if ((charge === null || charge === undefined) && (volts === null || volts === undefined)) {
+      return { text: "–", title: "no battery reported", bad: false };
+    }
+    const parts = [charge === null || charge === undefined ? null : `${(100 * charge).toFixed(0)} %`,
+                   volts === null || volts === undefined ? null : `${volts.toFixed(2)} V`];
+    return { text: parts.filter((p) => p).join(", "), title: "charge left, voltage",
+             bad: charge !== null && charge !== undefined && charge < LOW_BATTERY };
+  };
 
   function updateDom(snap, force) {
     const now = performance.now();
@@ -332,7 +345,7 @@
         const tr = document.createElement("tr");
         tr.dataset.id = a.id;
         const cells = [];
-        for (let i = 0; i < 9; i++) { const td = document.createElement("td"); tr.appendChild(td); cells.push(td); }
+        for (let i = 0; i < 10; i++) { const td = document.createElement("td"); tr.appendChild(td); cells.push(td); }
         cells[0].className = "sw";
         const sw = document.createElement("span");
         sw.style.background = colour(a.id).solid;
@@ -354,6 +367,10 @@
       const link = linkHealth(a);
       setText(r.cells[8], link.text);
       r.cells[8].className = link.bad ? "bad" : "";
+      const bat = battery(t);
+      setText(r.cells[9], bat.text);
+      r.cells[9].className = "battery" + (bat.bad ? " bad" : "");
+      if (r.cells[9].title !== bat.title) r.cells[9].title = bat.title;
       r.tr.classList.toggle("sel", a.id === S.selected);
       r.tr.classList.toggle("lost", a.status === "lost");
     }
