@@ -200,6 +200,10 @@ def test_dashboard_watches_and_steers_a_live_swarm(tmp_path: Path,
                 # the link column: each agent heard within the last second, no failsafe
                 link = [rows.nth(i).locator("td").nth(8).inner_text() for i in range(4)]
                 assert all(v.startswith("ok ") and float(v.split()[1]) < 1.0 for v in link), link
+                # the battery column: the sim's plant has none, and the page says so
+                bat = [rows.nth(i).locator("td").nth(9) for i in range(4)]
+                assert [c.inner_text() for c in bat] == ["–"] * 4
+                assert {c.get_attribute("title") for c in bat} == {"no battery reported"}
                 plan = page.evaluate("window.__swarm.snap.agents[0].plan")
                 ctrl = np.array(plan["ctrl_pts_m"])
                 basis = SplineBasis(plan["degree"], len(ctrl), plan["horizon_s"])
