@@ -1,7 +1,7 @@
 """A vehicle's battery from the agent to the dashboard, unit by unit: the telemetry's battery
 figures on the wire (round trip, nil for none, non-finite refused, an older schema refused),
-their plausibility bounds, the agent's check of its vehicle's readings, and the dashboard's
-table data and low-battery alert."""
+their plausibility bounds, the MAVSDK adapter's readings and the agent's check of them, and
+the dashboard's table data, low-battery alert and battery gauge."""
 
 from __future__ import annotations
 
@@ -193,3 +193,31 @@ def test_low_battery_alert_threshold_is_strict_and_ignores_unknown() -> None:
     assert [(a["kind"], a["agents"], a["text"]) for a in out] == [
         ("low_battery", ["a1"], "a1: battery low, 0 % left")]
     assert np.isclose(LOW_BATTERY, 0.15)
+
+
+def test_the_mavsdk_adapter_passes_mavsdks_battery_reports_on_as_fractions() -> None:
+    pytest.importorskip("mavsdk")
+    import asyncio
+
+    from agent.vehicles.mavsdk_vehicle import MavsdkVehicle
+
+    class FakeTelemetry:
+        async def subscribe_battery(self) -> Any:
+            for percent, volts in ((87.0, 16.21), (math.nan, 16.2), (86.0, math.nan)):
+                yield SimpleNamespace(remaining_percent=percent, voltage_v=volts)
+                seen.append(veh.battery())
+
+    seen: list[BatteryReading | None] = []
+    veh = MavsdkVehicle("udpin://0.0.0.0:14999", origin_enu=(0.0, 0.0, 0.0), clock=lambda: 7.0)
+    assert veh.battery() is None  # before MAVSDK reported any
+    asyncio.run(veh._track_battery(FakeTelemetry()))  # type: ignore[arg-type]
+    assert all(r is not None for r in seen) and len(seen) == 3
+    first, second = seen[0], seen[1]
+    assert first is not None and (first.remaining, first.voltage_v, first.stamp) == (
+        0.87, 16.21, 7.0)
+    assert second is not None and math.isnan(second.remaining or 0.0)
+    assert second.voltage_v == 16.2
+    drops = DropCounter("a0")
+    check = BatteryCheck(drops)
+    assert [check.figures(r) for r in seen] == [(0.87, 16.21), (0.87, 16.2), (0.86, 16.2)]
+    assert drops.as_dict() == {"battery": 2}  # the NaN charge, the NaN voltage
