@@ -295,18 +295,16 @@
     return { text, bad: age > 1 || a.failsafe };
   };
   const fmt = (v, digits) => (v === null || v === undefined ? "–" : Number(v).toFixed(digits));
-  // the drone's battery as its agent's telemetry reports it: charge left and voltage, low
-  // below LOW_BATTERY (dashboard/views.py); "–" where the vehicle reports none (the sim)
-  const LOW_BATTERY = 0.15;
+  // the drone's battery as its agent's telemetry reports it: charge left and voltage; "–"
+  // where the vehicle reports none (the sim); red while a low_battery alert names the drone
   const battery = (t) => {
     const charge = t ? t.battery_remaining : null, volts = t ? t.battery_voltage_v : null;
     if ((charge === null || charge === undefined) && (volts === null || volts === undefined)) {
-      return { text: "–", title: "no battery reported", bad: false };
+      return { text: "–", title: "no battery reported" };
     }
     const parts = [charge === null || charge === undefined ? null : `${(100 * charge).toFixed(0)} %`,
                    volts === null || volts === undefined ? null : `${volts.toFixed(2)} V`];
-    return { text: parts.filter((p) => p).join(", "), title: "charge left, voltage",
-             bad: charge !== null && charge !== undefined && charge < LOW_BATTERY };
+    return { text: parts.filter((p) => p).join(", "), title: "charge left, voltage" };
   };
 
   function updateDom(snap, force) {
@@ -338,6 +336,7 @@
     // table
     const tbody = $("agents").tBodies[0];
     const seen = new Set();
+    const low = new Set(snap.alerts.filter((al) => al.kind === "low_battery").flatMap((al) => al.agents));
     for (const a of snap.agents) {
       seen.add(a.id);
       let r = rows.get(a.id);
@@ -369,7 +368,7 @@
       r.cells[8].className = link.bad ? "bad" : "";
       const bat = battery(t);
       setText(r.cells[9], bat.text);
-      r.cells[9].className = "battery" + (bat.bad ? " bad" : "");
+      r.cells[9].className = "battery" + (low.has(a.id) ? " bad" : "");
       if (r.cells[9].title !== bat.title) r.cells[9].title = bat.title;
       r.tr.classList.toggle("sel", a.id === S.selected);
       r.tr.classList.toggle("lost", a.status === "lost");
