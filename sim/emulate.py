@@ -18,7 +18,8 @@ Zenoh, no ground truth on the network, as the vehicles of a real swarm would be.
 ``--truth-log FILE``: the plant's ground truth as JSON lines, for tests: a header line
 (``scenario``, ``ids``, ``r_min_m``, ``swarm_origin``, ``ekf_origins_m``), one line per
 ``--truth-hz`` tick (``t_s`` since start, ``positions_m``, ``velocities_m_s``, ``armed``,
-``modes``, ``min_distance_m`` now) and, at exit, a summary (``min_distance_m`` over the run
+``modes``, ``battery_remaining`` (each pack's charge left, a fraction), ``min_distance_m``
+now) and, at exit, a summary (``min_distance_m`` over the run
 and ``violations``: plant steps with some pair closer than r_min).
 
 Prints ``emulate ready`` once every vehicle is served; stops on SIGINT/SIGTERM.
@@ -104,6 +105,7 @@ class TruthLog:
             "positions_m": np.round(plant.positions, 4).tolist(),
             "velocities_m_s": np.round(plant.velocities, 4).tolist(),
             "armed": [em.armed for em in ems], "modes": [em.mode.name for em in ems],
+            "battery_remaining": [round(em.vehicle.battery.remaining, 5) for em in ems],
             "min_distance_m": round(d, 4)})
 
     def close(self) -> None:

@@ -3,8 +3,8 @@ paper-4`` (PX4-like autopilots whose packs drain with the thrust they fly with, 
 SYS_STATUS and BATTERY_STATUS) runs as its own process, and ``swarm up paper-4 --vehicle
 mavsdk --external --dashboard`` flies it with four MAVSDK agents; the dashboard's
 ``/api/snapshot``, polled through the flight, has every drone's charge left falling from
-full, and its page's table (read in Debian's chromium when it is installed) shows the same
-figures. Real processes, loopback UDP and TCP on free ports, every wait bounded, both
+full, each figure the emulator's own charge (its truth log) to the per cent, and its page's
+table (read in Debian's chromium when it is installed) shows the same figures. Real processes, loopback UDP and TCP on free ports, every wait bounded, both
 stopped in finally blocks."""
 
 from __future__ import annotations
@@ -113,7 +113,8 @@ def fly(tmp_path: Path) -> tuple[dict[str, list[tuple[float, float]]], dict[str,
     the snapshot after it, the page's battery cells (None without chromium), the report."""
     base_port, gcs = free_udp_ports(4), free_udp_ports(1)
     port, report_path = free_port(), tmp_path / "report.json"
-    emulate = start_emulate(tmp_path, base_port, gcs, "--battery-mah", str(CAPACITY_MAH))
+    emulate = start_emulate(tmp_path, base_port, gcs, "--battery-mah", str(CAPACITY_MAH),
+                            "--truth-log", str(tmp_path / "truth.jsonl"))
     try:
         up = subprocess.Popen(
             [sys.executable, "-m", "coordinator.cli", "up", "paper-4", "--vehicle", "mavsdk",
@@ -180,6 +181,13 @@ def test_the_dashboard_shows_every_emulated_drones_battery_draining(flight: Flig
     assert "implausible" not in after["dropped"], after["dropped"]
     logs = "".join((tmp_path / "logs" / f"agent-{a}.log").read_text() for a in IDS)
     assert "battery reading refused" not in logs
+    # every figure shown is the emulator's own charge (its truth log, 20 Hz), rounded to the
+    # whole per cent MAVLink carries
+    ticks = [json.loads(line) for line in (tmp_path / "truth.jsonl").read_text().splitlines()]
+    truth = [t["battery_remaining"] for t in ticks if "battery_remaining" in t]
+    for i, aid in enumerate(IDS):
+        for charge, _ in series[aid]:
+            assert min(abs(t[i] - charge) for t in truth) <= 0.0051, (aid, charge)
 
 
 @pytest.mark.browser
