@@ -10,7 +10,7 @@ from protocol.commandline import parser as commandline_parser
 from protocol.commandline import setup_logging
 from protocol.datagram import relay_address
 from protocol.errors import SwarmError
-from protocol.geodetic import DEFAULT_SWARM_ORIGIN, geo_point
+from protocol.geodetic import add_swarm_origin_argument
 from protocol.metrics import add_metrics_arguments, metrics_endpoint
 from protocol.session import ZenohConfig, add_zenoh_arguments, zenoh_config_from_args
 
@@ -36,9 +36,7 @@ def _add_mavsdk_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--origin", type=_origin, default=None,
                    help="mavsdk: world ENU position x,y,z [m] of the vehicle's NED origin, "
                    "set by hand (default, or empty: from GPS, relative to --swarm-origin)")
-    p.add_argument("--swarm-origin", type=geo_point, default=DEFAULT_SWARM_ORIGIN,
-                   metavar="LAT,LON,ALT", help="mavsdk: the geodetic point [deg, deg, m AMSL] "
-                   "of the swarm frame's ENU origin (default PX4 SITL's, %(default)s)")
+    add_swarm_origin_argument(p, 'mavsdk: ')
     p.add_argument("--takeoff-alt", type=float, default=1.0, metavar="M",
                    help="mavsdk: climb M metres with PX4's takeoff before offboard "
                    "(0: no takeoff, enter offboard where the vehicle is; default 1.0)")
@@ -102,14 +100,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plan-copies", type=int, default=2, metavar="N",
                    help="datagrams per plan with --plan-relay (1..8, default 2): with a "
                    "delivery probability p each, a plan arrives with 1-(1-p)^N")
-    p.add_argument("--plan-batches", action="store_true",
-                   help="take the neighbours' plans from the router's batches "
-                   "(swarm router --batch-plans) instead of one message per plan: for large "
-                   "swarms; plans arrive up to one batch interval later")
-    p.add_argument("--near-plans", action="store_true",
-                   help="take only this agent's personal batches (swarm router --batch-plans "
-                   "S --near-plans): the plans that can constrain it, and the ids of the "
-                   "senders far from it, which it sets aside instead of ageing")
+    p.add_argument("--plan-batches", choices=["off", "on", "near"], default="off",
+                   help="on: take the neighbours' plans from the router's batches (swarm "
+                   "router --plan-batches on) instead of one message per plan, for large "
+                   "swarms (plans arrive up to one batch interval later); near: take only "
+                   "this agent's personal batches (swarm router --plan-batches near): the "
+                   "plans that can constrain it, and the ids of the senders far from it, "
+                   "which it sets aside instead of ageing")
     add_metrics_arguments(p)
     p.add_argument("--publish-inputs", action="store_true",
                    help="publish what the planner is given each period (state, target, the "
@@ -156,7 +153,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                           fix_failsafe=args.px4_failsafe == "set",
                           claim_timeout_s=args.claim_timeout, vehicle_zenoh=vz,
                           plan_relay=relay, plan_copies=args.plan_copies,
-                          plan_batches=args.plan_batches, near_plans=args.near_plans,
+                          plan_batches=args.plan_batches != "off",
+                          near_plans=args.plan_batches == "near",
                           publish_inputs=args.publish_inputs,
                           metrics_port=metrics_port, metrics_host=metrics_host)
         return run(cfg)

@@ -2,11 +2,12 @@
 the dashboard sees it, read from its store at each scrape.
 
 Gauges: agents alive, known and lost; per agent its plan's age and its last QP time
-(seconds) and its battery's charge left (a fraction, when its vehicle reports one); the closest pair now and so far (the sim's truth), r_min; alerts by kind; the
-Zenoh session; WebSocket clients. Counters (``_total``): messages the dashboard dropped by
-reason, what each agent says it dropped, the sim's violation steps, frames not sent to slow
-clients. Histogram: the QP times the agents' telemetry reported (``swarm_dashboard_qp_
-seconds``, per agent)."""
+(seconds) and its battery's charge left (a fraction, when its vehicle reports one); the
+closest pair now and so far (the sim's truth), r_min; alerts by kind; the Zenoh session;
+WebSocket clients. Counters (``_total``): messages the dashboard dropped by reason, what each
+agent says it dropped, the sim's violation steps, frames not sent to slow clients. Histograms: the QP times the agents' telemetry reported (``swarm_dashboard_qp_
+seconds``, per agent), and the time each WebSocket frame took to build
+(``swarm_dashboard_frame_build_seconds``)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import math
 from collections.abc import Callable, Iterator
 from typing import Any
 
-from prometheus_client import CollectorRegistry, generate_latest
+from prometheus_client import CollectorRegistry, Histogram, generate_latest
 from prometheus_client.core import HistogramMetricFamily
 from prometheus_client.registry import Collector
 
@@ -22,6 +23,8 @@ from dashboard.views import QP_BUCKETS_MS
 from protocol.metrics import Figure, Figures
 
 ALERT_KINDS = ("too_close", "lost", "stale", "stuck", "low_battery")
+#: frame build buckets [s]: 0.1 is the frame period
+FRAME_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.25, 0.5, 1.0)
 
 
 def _figures(snap: dict[str, Any], hub: Any) -> Iterator[Figure]:
@@ -102,14 +105,24 @@ class _QpHistogram(Collector):
         yield fam
 
 
+def _snapshot(store: Any, hub: Any) -> dict[str, Any]:
+    """The WebSocket hub's last snapshot while it is fresh (frames are being built anyway),
+    else the store's own."""
+    snap = hub.fresh_snapshot() if hub is not None else None
+    return snap if snap is not None else store.snapshot()
+
+
 class DashboardMetrics:
     """A registry over ``store`` (a :class:`dashboard.bridge.SwarmStore`) and the WebSocket
     hub ``hub()`` returns (None: none yet)."""
 
     def __init__(self, store: Any, hub: Callable[[], Any]) -> None:
         self.registry = CollectorRegistry()
-        self.registry.register(Figures(lambda: _figures(store.snapshot(), hub())))
+        self.registry.register(Figures(lambda: _figures(_snapshot(store, hub()), hub())))
         self.registry.register(_QpHistogram(store.qp_histograms))
+        self.frame_build = Histogram(
+            "swarm_dashboard_frame_build_seconds", "time to build one WebSocket frame (the "
+            "snapshot and its JSON)", buckets=FRAME_BUCKETS, registry=self.registry)
 
     def text(self) -> bytes:
         """The exposition, as ``/metrics`` serves it."""

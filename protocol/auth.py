@@ -25,7 +25,7 @@ Every user may subscribe to and query the swarm's keys (``swarm/<s>/**``), but a
 receives no other agent's personal plan batch (``plans/near/<other>``); anything else is
 denied. A client without valid credentials cannot open a session at all. A denied put is
 dropped at the router without an error to its sender. The router's own session (the plan
-batches of ``swarm router --batch-plans``) is not a client and needs no rule.
+batches of ``swarm router --plan-batches on``) is not a client and needs no rule.
 
 The sim's vehicle link (``swarm sim --vehicle-listen``: a drone's onboard link, which the
 agents reach with ``--vehicle-connect``) is a second router, the sim's own session, with its
@@ -60,6 +60,7 @@ from pathlib import Path
 from typing import Any
 
 from protocol import keys
+from protocol.codec import MAX_PAYLOAD_BYTES
 from protocol.commandline import parser as commandline_parser
 from protocol.commandline import setup_logging
 from protocol.errors import ConfigError, ProtocolError, SwarmError
@@ -338,6 +339,19 @@ def credential_agent_id(conf: Any) -> str | None:
     return None
 
 
+ROUTER_MAX_MESSAGE_BYTES = MAX_PAYLOAD_BYTES + 4096
+"""The largest message a router takes from a link [bytes]: the codec's payload limit plus
+room for the key and zenoh's headers. A router drops a larger one where it arrives (the link
+stays up), so an oversize publication never takes a receiver's bandwidth."""
+
+MESSAGE_LIMIT_KEY = "transport/link/rx/max_message_size"
+"""Where a zenoh config holds :data:`ROUTER_MAX_MESSAGE_BYTES`."""
+
+
+def _rx_limit() -> dict[str, Any]:
+    return {"rx": {"max_message_size": ROUTER_MAX_MESSAGE_BYTES}}
+
+
 def router_config(creds: Credentials, dictionary_file: str, listen: Sequence[str],
                   connect: Sequence[str] = (), tls: TlsFiles | None = None,
                   connect_user: str | None = None) -> dict[str, Any]:
@@ -350,7 +364,8 @@ def router_config(creds: Credentials, dictionary_file: str, listen: Sequence[str
         "listen": {"endpoints": list(listen)},
         "connect": {"endpoints": list(connect), "timeout_ms": -1},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
-        "transport": {"auth": {"usrpwd": {"dictionary_file": dictionary_file}}},
+        "transport": {"auth": {"usrpwd": {"dictionary_file": dictionary_file}},
+                      "link": _rx_limit()},
         "access_control": access_control(creds, edge=connect_user is not None),
         "adminspace": {"enabled": True, "permissions": {"read": True, "write": False}},
     }
@@ -360,9 +375,9 @@ def router_config(creds: Credentials, dictionary_file: str, listen: Sequence[str
         conf["transport"]["auth"]["usrpwd"].update(
             user=connect_user, password=creds.passwords[connect_user])
     if tls is not None:
-        conf["transport"]["link"] = {"tls": {
+        conf["transport"]["link"]["tls"] = {
             "root_ca_certificate": tls.ca, "listen_certificate": tls.router_cert,
-            "listen_private_key": tls.router_key, "verify_name_on_connect": True}}
+            "listen_private_key": tls.router_key, "verify_name_on_connect": True}
     return conf
 
 
@@ -377,7 +392,8 @@ def vehicle_router_config(creds: Credentials, dictionary_file: str,
         "listen": {"endpoints": list(listen)},
         "connect": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"auth": {"usrpwd": {"dictionary_file": dictionary_file}}},
+        "transport": {"auth": {"usrpwd": {"dictionary_file": dictionary_file}},
+                      "link": _rx_limit()},
         "access_control": vehicle_access_control(creds),
     }
 
@@ -512,8 +528,9 @@ COMPOSE_METRICS_PORT = 9464  # SWARM_METRICS_PORT of the compose `metrics` profi
 
 def write_compose_agents(creds: Credentials, bundle: Bundle, scenario: str) -> Path:
     """``compose.agents.yml`` in the bundle: an override of deploy/docker-compose.yml with
-    one agent service per id (``agent-<id>``, ``--id <id>``), each mounting only its own
-    client file, in place of the id-claiming replicas (scaled to 0), which would all need
+    one agent service per id (``agent-<id>``, ``--id <id>``, the plan relay and the sim's
+    vehicle link as the template has them), each mounting only its own client file and the
+    plan key, in place of the id-claiming replicas (scaled to 0), which would all need
     every agent's credentials. (JSON is YAML.)"""
     services: dict[str, Any] = {"agent": {"deploy": {"replicas": 0}}}
     for aid in creds.agents:
@@ -522,10 +539,13 @@ def write_compose_agents(creds: Credentials, bundle: Bundle, scenario: str) -> P
             "extends": {"service": "agent"},
             "command": ["agent", "--id", aid, "--scenario", scenario, "--swarm-id",
                         creds.swarm, "--zenoh-mode", "client", "--zenoh-connect",
-                        "tcp/router:7447", "--lease", "2"],
+                        "tcp/router:7447", "--lease", "2", "--vehicle-connect",
+                        "tcp/sim:7450", "--plan-relay", "relay:7449"],
             "deploy": {"replicas": 1},
-            "depends_on": {"router": {"condition": "service_healthy"}},
-            "volumes": [f"{bundle.client(user).resolve()}:/run/swarm/zenoh.json5:ro"],
+            "depends_on": {s: {"condition": "service_healthy"}
+                           for s in ("router", "relay", "sim")},
+            "volumes": [f"{bundle.client(user).resolve()}:/run/swarm/zenoh.json5:ro",
+                        f"{bundle.plan_key.resolve()}:/run/swarm/plan.key:ro"],
         }
     # the Prometheus targets of the `metrics` profile (deploy/metrics/prometheus.yml)
     targets = [{"targets": [f"{agent_user(a)}:{COMPOSE_METRICS_PORT}" for a in creds.agents],

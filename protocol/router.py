@@ -1,9 +1,11 @@
 """A standalone Zenoh router for the swarm (``swarm router``).
 
-Run ``python -m protocol.router --config router.json5 --listen tcp/127.0.0.1:7447``
-(``router.json5`` from ``swarm credentials``); services then use
-``--mode client --connect tcp/127.0.0.1:7447``. The router has multicast scouting off and
-listens only on the given endpoints. It prints one ready line
+Run ``python -m protocol.router --zenoh-config router.json5 --zenoh-listen
+tcp/127.0.0.1:7447`` (``router.json5`` from ``swarm credentials``); services then use
+``--zenoh-mode client --zenoh-connect tcp/127.0.0.1:7447``. The router has multicast
+scouting off and listens only on the given endpoints. It takes no message over
+:data:`~protocol.auth.ROUTER_MAX_MESSAGE_BYTES` from a link: a larger one is dropped where it
+arrives and goes to no subscriber. It prints one ready line
 ``router listening on <endpoints>`` on stdout once the session is open, and exits with 0
 after SIGINT or SIGTERM.
 
@@ -11,6 +13,8 @@ after SIGINT or SIGTERM.
 a UDP fan-out of the agents' plan datagrams (agents: ``--plan-relay`` to the same address),
 which passes on only datagrams tagged with the swarm's plan key (``$SWARM_PLAN_KEY_FILE``,
 :mod:`protocol.auth`). Its ready line ``plan relay on HOST:PORT`` comes before the router's.
+``swarm relay`` (:mod:`protocol.relay`) serves the same relay alone, beside a router
+without one.
 
 With ``--config`` the file is the router's configuration: ``swarm credentials`` (and
 ``swarm up``, per run) write one with user/password authentication and the swarm's access
@@ -29,12 +33,13 @@ from typing import Any
 
 import zenoh
 
-from protocol.auth import has_access_control
-from protocol.batch import PlanBatcher
+from protocol.auth import MESSAGE_LIMIT_KEY, ROUTER_MAX_MESSAGE_BYTES, has_access_control
+from protocol.batch import DEFAULT_BATCH_S, PlanBatcher
 from protocol.commandline import parser as commandline_parser
 from protocol.commandline import setup_logging
-from protocol.datagram import PlanRelay, relay_address
+from protocol.datagram import relay_address
 from protocol.errors import ConfigError, SwarmError
+from protocol.relay import close_relay, open_relay
 from protocol.session import ZenohConfig, open_session, parse_endpoints
 from protocol.signals import stop_on_signals
 
@@ -124,9 +129,10 @@ def run(listen: list[str], config_file: str | None = None,
         ``insecure``, or the session cannot be opened.
     """
     conf, shown = _router_config(listen, config_file, insecure)
+    if isinstance(conf, ZenohConfig):
+        conf = conf.to_zenoh()
+    conf.insert_json5(MESSAGE_LIMIT_KEY, str(ROUTER_MAX_MESSAGE_BYTES))
     if downsample:
-        if isinstance(conf, ZenohConfig):
-            conf = conf.to_zenoh()
         try:
             conf.insert_json5("downsampling", json.dumps(downsampling_config(downsample)))
         except zenoh.ZError as exc:
@@ -134,10 +140,9 @@ def run(listen: list[str], config_file: str | None = None,
     relay = None
     if plan_relay is not None:
         try:
-            relay = PlanRelay(plan_relay).start()
-        except OSError as exc:
+            relay = open_relay(plan_relay)
+        except ConfigError as exc:
             raise ConfigError(f"--plan-relay: {exc}") from None
-        print(f"plan relay on {plan_relay[0]}:{relay.address[1]}", flush=True)
     try:
         with stop_on_signals() as stop, open_session(conf) as session:
             batcher = (None if batch_plans_s is None
@@ -157,10 +162,7 @@ def run(listen: list[str], config_file: str | None = None,
                     batcher.close()
     finally:
         if relay is not None:
-            relay.close()
-            st = relay.stats
-            print(f"plan relay stopped received={st.received} forwarded={st.forwarded} "
-                  f"dropped={st.dropped} unverified={st.unverified}", flush=True)
+            close_relay(relay)
     return 0
 
 
@@ -212,24 +214,24 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     parser.add_argument(
-        "--batch-plans",
-        type=float,
-        default=None,
-        metavar="S",
+        "--plan-batches",
+        choices=["off", "on", "near"],
+        default="off",
         help=(
-            "also publish every swarm's plans as one batch every S seconds on "
-            "swarm/<id>/plans (agents with --plan-batches read those instead of every "
-            "plan: far fewer messages in large swarms; swarm up uses 0.1)"
+            "on: also publish every swarm's plans as one batch every --batch-interval "
+            "seconds on swarm/<id>/plans (agents with --plan-batches on read those instead "
+            "of every plan: far fewer messages in large swarms); near: also each agent's "
+            "personal batch on swarm/<id>/plans/near/<agent>, only the plans that can "
+            "constrain it and the ids of the senders far from it (agents with --plan-batches "
+            "near read that instead)"
         ),
     )
     parser.add_argument(
-        "--near-plans",
-        action="store_true",
-        help=(
-            "with --batch-plans, also send each agent its personal batch on "
-            "swarm/<id>/plans/near/<agent>: only the plans that can constrain it, and the "
-            "ids of the senders far from it (agents with --near-plans read that instead)"
-        ),
+        "--batch-interval",
+        type=float,
+        default=DEFAULT_BATCH_S,
+        metavar="S",
+        help="seconds between two plan batches, 0.005..1 (with --plan-batches on or near)",
     )
     parser.add_argument(
         "--downsample",
@@ -251,14 +253,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     setup_logging(args)
     try:
-        if args.batch_plans is not None and not 0.005 <= args.batch_plans <= 1.0:
-            raise ConfigError(f"--batch-plans: {args.batch_plans} s outside 0.005..1")
-        if args.near_plans and args.batch_plans is None:
-            raise ConfigError("--near-plans needs --batch-plans S")
+        if not 0.005 <= args.batch_interval <= 1.0:
+            raise ConfigError(f"--batch-interval: {args.batch_interval} s outside 0.005..1")
+        batches = None if args.plan_batches == "off" else args.batch_interval
         return run(parse_endpoints(args.listen, "--listen"), args.config,
                    relay_address(args.plan_relay),
-                   args.batch_plans, parse_downsample(args.downsample), args.insecure,
-                   args.near_plans)
+                   batches, parse_downsample(args.downsample), args.insecure,
+                   args.plan_batches == "near")
     except SwarmError as exc:
         print(f"swarm router: error: {exc}", file=sys.stderr, flush=True)
         return 2

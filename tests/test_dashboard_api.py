@@ -370,6 +370,40 @@ def test_websocket_streams_snapshots_at_the_configured_rate(env: dict[str, Any])
     assert first["swarm"] == SWARM and [a["id"] for a in first["agents"]] == ["a0", "a1"]
     assert all(f["has_data"] for f in frames)
     assert 0.3 < dt < 1.5, f"10 frames at 20 Hz took {dt:.2f} s"
+    from prometheus_client.parser import text_string_to_metric_families
+
+    text = env["client"].get("/metrics").text
+    built = {smp.name: smp.value for f in text_string_to_metric_families(text)
+             if f.name == "swarm_dashboard_frame_build_seconds" for smp in f.samples}
+    assert built["swarm_dashboard_frame_build_seconds_count"] >= 11  # every frame timed
+    assert 0.0 < built["swarm_dashboard_frame_build_seconds_sum"] < 11.0
+
+
+
+def test_metrics_read_the_frames_snapshot_while_frames_are_built(env: dict[str, Any]) -> None:
+    """A scrape while frames are built reads the last frame's snapshot and builds none; with
+    no fresh frame (nobody watching) it builds its own."""
+    from types import SimpleNamespace
+
+    from dashboard.metrics import DashboardMetrics
+
+    store = env["store"]
+    feed(store, env["clock"], {"a0": (0.0, 0.0, 1.0), "a1": (1.0, 0.0, 1.0)})
+    frame = store.snapshot()
+    calls = {"n": 0}
+    real = store.snapshot
+
+    def counted() -> dict[str, Any]:
+        calls["n"] += 1
+        return real()
+
+    store.snapshot = counted
+    hub = SimpleNamespace(fresh_snapshot=lambda: frame, clients=set(), skipped=0)
+    assert b"swarm_agents_alive 2.0" in DashboardMetrics(store, lambda: hub).text()
+    assert calls["n"] == 0
+    hub.fresh_snapshot = lambda: None
+    assert b"swarm_agents_alive 2.0" in DashboardMetrics(store, lambda: hub).text()
+    assert calls["n"] == 1
 
 
 def test_a_slow_client_gets_fewer_frames_and_never_queues() -> None:
