@@ -6,12 +6,21 @@ drop counter (reason ``battery``), and the last good one stays."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import TypedDict
 
 from agent.vehicles.base import BatteryReading
 from protocol.codec import DropCounter
 from protocol.plausible import Plausible
 
-__all__ = ["BatteryCheck"]
+__all__ = ["BatteryCheck", "BatteryFields"]
+
+
+class BatteryFields(TypedDict):
+    """:class:`~protocol.messages.Telemetry`'s battery fields (None: none reported)."""
+
+    battery_remaining: float | None
+    battery_voltage_v: float | None
 
 
 def _number(value: object) -> float | None:
@@ -25,10 +34,13 @@ def _number(value: object) -> float | None:
 
 
 class BatteryCheck:
-    """Checks each new reading of one vehicle once; :meth:`figures` every period."""
+    """Checks each new reading ``read()`` gives (the vehicle's
+    :meth:`~agent.vehicles.base.Vehicle.battery`) once; :meth:`fields` every period."""
 
-    def __init__(self, refused: DropCounter) -> None:
+    def __init__(self, refused: DropCounter,
+                 read: Callable[[], BatteryReading | None] = lambda: None) -> None:
         self.refused = refused
+        self.read = read
         self._seen: BatteryReading | None = None
         self.remaining: float | None = None
         self.voltage_v: float | None = None
@@ -51,9 +63,7 @@ class BatteryCheck:
         if voltage is not None and why_voltage is None:
             self.voltage_v = voltage
 
-    def figures(self, reading: BatteryReading | None) -> tuple[float | None, float | None]:
-        """:meth:`take` ``reading``, then the charge left and the voltage [V] to report
-        (:class:`~protocol.messages.Telemetry`'s ``battery_remaining`` and
-        ``battery_voltage_v``; None: none reported)."""
-        self.take(reading)
-        return self.remaining, self.voltage_v
+    def fields(self) -> BatteryFields:
+        """:meth:`take` the newest reading, then the figures to report."""
+        self.take(self.read())
+        return {"battery_remaining": self.remaining, "battery_voltage_v": self.voltage_v}

@@ -228,7 +228,7 @@ class AgentRuntime:
         self._v_max_for: PlannerConfig | None = None  # the config self._v_max is of
         self._v_max = 0.0
         self.refused = DropCounter(config.agent_id, logger=log)  # inputs refused, by reason
-        self.battery = BatteryCheck(self.refused)  # the vehicle's, as telemetry reports it
+        self.battery = BatteryCheck(self.refused, vehicle.battery)  # as telemetry reports it
         self._refused_mission: Mission | None = None
         self._good_state: tuple[np.ndarray, np.ndarray] | None = None  # last plausible one
         self.step_errors = 0  # periods that raised (each answered by a braking plan)
@@ -442,14 +442,13 @@ class AgentRuntime:
             self.vehicle.follow(lambda _t: (p, zero, zero), plan)
         if not self.config.telemetry:
             return
-        charge, volts = self.battery.figures(self.vehicle.battery())
         tel = Telemetry(
             sender=self.config.agent_id, seq=self.telemetry_seq, stamp_ns=to_ns(now), qp_ms=0.0,
             step_ms=0.0, status=str(status), slack_max=0.0, conflicts=0,
             neighbours=0, oldest_plan_age_s=0.0, missed_periods=self.missed_periods,
             invalid_dropped=self.transport.invalid_dropped() + self.refused.total, arrived=False,
             goal_m=goal if goal is not None else point, blocked_by="",
-            deadlocks=self.planner.deadlocks, battery_remaining=charge, battery_voltage_v=volts)
+            deadlocks=self.planner.deadlocks, **self.battery.fields())
         self.telemetry_seq += 1
         self.transport.publish_telemetry(tel)
 
@@ -661,7 +660,6 @@ class AgentRuntime:
                            preds: NeighbourSet, goal: np.ndarray, arrived: bool,
                            blocked_by: str) -> Telemetry:
         """Publish this period's health figures; returns them."""
-        charge, volts = self.battery.figures(self.vehicle.battery())
         tel = Telemetry(
             sender=self.config.agent_id, seq=self.telemetry_seq, stamp_ns=to_ns(now),
             qp_ms=max(0.0, result.qp_ms), step_ms=max(0.0, result.step_ms),
@@ -674,8 +672,7 @@ class AgentRuntime:
             invalid_dropped=self.transport.invalid_dropped() + self.refused.total,
             arrived=bool(arrived), goal_m=goal, blocked_by=blocked_by,
             deadlocks=self.planner.deadlocks, plans_received=self.table.offered,
-            plans_used=self.plans_used, messages=self.messages,
-            battery_remaining=charge, battery_voltage_v=volts,
+            plans_used=self.plans_used, messages=self.messages, **self.battery.fields(),
         )
         self.telemetry_seq += 1
         self.transport.publish_telemetry(tel)

@@ -125,22 +125,29 @@ def test_the_dashboard_counts_an_implausible_battery_and_keeps_the_last_telemetr
 # --------------------------------------------------------------------------- the agent
 
 
+def figures(check: BatteryCheck, reading: BatteryReading | None) -> tuple[Any, Any]:
+    """What ``check`` reports once ``reading`` is the vehicle's newest."""
+    check.read = lambda: reading
+    f = check.fields()
+    return f["battery_remaining"], f["battery_voltage_v"]
+
+
 def test_the_agent_checks_each_new_reading_once_and_keeps_the_last_good_figures() -> None:
     drops = DropCounter("a0")
     check = BatteryCheck(drops)
-    assert check.figures(None) == (None, None)  # a vehicle without a battery
+    assert figures(check, None) == (None, None)  # a vehicle without a battery
     good = BatteryReading(remaining=0.93, voltage_v=16.4, stamp=1.0)
-    assert check.figures(good) == (0.93, 16.4)
+    assert figures(check, good) == (0.93, 16.4)
     nan = BatteryReading(remaining=math.nan, voltage_v=16.3, stamp=2.0)
     for _ in range(5):  # the same reading each period: counted once
-        assert check.figures(nan) == (0.93, 16.3)  # the voltage is still believed
+        assert figures(check, nan) == (0.93, 16.3)  # the voltage is still believed
     assert drops.as_dict() == {"battery": 1}
     absurd = BatteryReading(remaining=93.0, voltage_v=-2.0, stamp=3.0)
-    assert check.figures(absurd) == (0.93, 16.3)
+    assert figures(check, absurd) == (0.93, 16.3)
     junk = BatteryReading(remaining="full", voltage_v=None, stamp=4.0)  # type: ignore[arg-type]
-    assert check.figures(junk) == (0.93, 16.3)
+    assert figures(check, junk) == (0.93, 16.3)
     assert drops.as_dict() == {"battery": 4}
-    assert check.figures(BatteryReading(0.91, 16.2, 5.0)) == (0.91, 16.2)
+    assert figures(check, BatteryReading(0.91, 16.2, 5.0)) == (0.91, 16.2)
 
 
 def test_the_runtime_reports_its_vehicles_battery_in_every_telemetry() -> None:
@@ -148,14 +155,14 @@ def test_the_runtime_reports_its_vehicles_battery_in_every_telemetry() -> None:
     rt.step(clock())
     assert (tr.telemetry[-1].battery_remaining, tr.telemetry[-1].battery_voltage_v) == (
         None, None)  # no battery: none reported, not a number made up
-    figures = []
+    reported = []
     for k, charge in enumerate([0.99, 0.98, 1.5, 0.97]):
         veh.reading = BatteryReading(charge, 16.0 - 0.1 * k, clock())
         clock.t += 0.2
         rt.step(clock())
         t = tr.telemetry[-1]
-        figures.append((t.battery_remaining, t.battery_voltage_v))
-    assert figures == [(0.99, 16.0), (0.98, 15.9), (0.98, 15.8), (0.97, 15.7)]
+        reported.append((t.battery_remaining, t.battery_voltage_v))
+    assert reported == [(0.99, 16.0), (0.98, 15.9), (0.98, 15.8), (0.97, 15.7)]
     assert rt.refused.count("battery") == 1
     assert tr.telemetry[-1].invalid_dropped == 1  # the refusal shows in the telemetry
     assert all(decode(encode(t), Telemetry) == t for t in tr.telemetry)
@@ -219,5 +226,5 @@ def test_the_mavsdk_adapter_passes_mavsdks_battery_reports_on_as_fractions() -> 
     assert second.voltage_v == 16.2
     drops = DropCounter("a0")
     check = BatteryCheck(drops)
-    assert [check.figures(r) for r in seen] == [(0.87, 16.21), (0.87, 16.2), (0.86, 16.2)]
+    assert [figures(check, r) for r in seen] == [(0.87, 16.21), (0.87, 16.2), (0.86, 16.2)]
     assert drops.as_dict() == {"battery": 2}  # the NaN charge, the NaN voltage
