@@ -8,9 +8,11 @@ from a copy of the checkout, so the build leaves nothing in the checkout."""
 
 from __future__ import annotations
 
+import argparse
 import importlib.metadata
 import json
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -24,6 +26,7 @@ from pathlib import Path
 import pytest
 from emulate_helpers import free_udp_ports
 
+from coordinator.cli import build_parser
 from coordinator.swarm import ROOT, free_port
 
 PRODUCT = ("agent", "agent/vehicles", "coordinator", "sim", "dashboard", "protocol", "faults")
@@ -117,6 +120,12 @@ def readme_venv_commands() -> list[tuple[list[str], str]]:
     return out
 
 
+def readme_commands() -> set[str]:
+    """The ``swarm`` subcommands the companion README names."""
+    (sub,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    return set(re.findall(r"\bswarm ([a-z]+)", README.read_text())) & set(sub.choices)
+
+
 def run_installed(words: list[str], cwd: Path, timeout: float) -> subprocess.CompletedProcess[str]:
     """``words`` run outside the checkout, with no path to it: only the venv's install."""
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
@@ -130,8 +139,9 @@ def test_a_fresh_venv_installs_the_wheel_and_flies_as_the_companion_readme_says(
         wheel: tuple[Path, str], tmp_path: Path) -> None:
     """What deploy/companion/README.md's section 1 copies and runs, in a new Python 3.11 venv
     with the wheel from `make dist`'s build: pip installs it with the pins, `swarm --version`
-    names the project's version, the agent's and emulator's commands answer, the dashboard
-    serves its page and static files, and `swarm up paper-4 --vehicle mavsdk` flies."""
+    names the project's version, every `swarm` command the README names answers its --help,
+    the dashboard serves its page and static files, and `swarm up paper-4 --vehicle mavsdk`
+    flies."""
     companion = tmp_path / "companion"  # what the README's scp puts on the companion
     companion.mkdir()
     shutil.copy(wheel[0], companion)
@@ -153,7 +163,9 @@ def test_a_fresh_venv_installs_the_wheel_and_flies_as_the_companion_readme_says(
         if said:
             assert proc.stdout.strip() == said.replace("<version>", version), proc.stdout
     swarm = str(venv / "bin" / "swarm")
-    for sub in ("agent", "emulate", "up", "control", "dashboard"):
+    named = readme_commands()
+    assert {"agent", "control", "coordinator", "credentials", "relay", "router", "up"} <= named
+    for sub in sorted(named):
         proc = run_installed([swarm, sub, "--help"], companion, 60)
         assert proc.returncode == 0 and proc.stdout.startswith(f"usage: swarm {sub}"), proc
     check_installed_dashboard(swarm, companion)
