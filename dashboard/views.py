@@ -89,10 +89,10 @@ def _agent_alerts(a: dict[str, Any], stale_after_s: float) -> list[dict[str, Any
     elif a["alive"] and a["plan_age_s"] is not None and a["plan_age_s"] > stale_after_s:
         out.append({"kind": "stale", "agents": [a["id"]],
                     "text": f"{a['id']}: plan is {a['plan_age_s']:.1f} s old"})
-    tel = a["telemetry"]
-    charge = None if tel is None else tel["battery_remaining"]
+    tel = a.get("telemetry") or {}
+    charge = tel.get("battery_remaining")
     if charge is not None and charge < LOW_BATTERY:
-        volts = tel["battery_voltage_v"]
+        volts = tel.get("battery_voltage_v")
         at = "" if volts is None else f", {volts:.2f} V"
         out.append({"kind": "low_battery", "agents": [a["id"]], "remaining": charge,
                     "text": f"{a['id']}: battery low, {100 * charge:.0f} % left{at}"})
