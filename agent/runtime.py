@@ -58,6 +58,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.battery_check import BatteryCheck
 from agent.bspline import SplineBasis
 from agent.config import planner_config_for
 from agent.ladder import FailsafeLadder, Rung, touched_down
@@ -227,6 +228,7 @@ class AgentRuntime:
         self._v_max_for: PlannerConfig | None = None  # the config self._v_max is of
         self._v_max = 0.0
         self.refused = DropCounter(config.agent_id, logger=log)  # inputs refused, by reason
+        self.battery = BatteryCheck(self.refused, vehicle.battery)  # as telemetry reports it
         self._refused_mission: Mission | None = None
         self._good_state: tuple[np.ndarray, np.ndarray] | None = None  # last plausible one
         self.step_errors = 0  # periods that raised (each answered by a braking plan)
@@ -446,7 +448,7 @@ class AgentRuntime:
             neighbours=0, oldest_plan_age_s=0.0, missed_periods=self.missed_periods,
             invalid_dropped=self.transport.invalid_dropped() + self.refused.total, arrived=False,
             goal_m=goal if goal is not None else point, blocked_by="",
-            deadlocks=self.planner.deadlocks)
+            deadlocks=self.planner.deadlocks, **self.battery.fields())
         self.telemetry_seq += 1
         self.transport.publish_telemetry(tel)
 
@@ -670,7 +672,7 @@ class AgentRuntime:
             invalid_dropped=self.transport.invalid_dropped() + self.refused.total,
             arrived=bool(arrived), goal_m=goal, blocked_by=blocked_by,
             deadlocks=self.planner.deadlocks, plans_received=self.table.offered,
-            plans_used=self.plans_used, messages=self.messages,
+            plans_used=self.plans_used, messages=self.messages, **self.battery.fields(),
         )
         self.telemetry_seq += 1
         self.transport.publish_telemetry(tel)

@@ -18,7 +18,8 @@ Zenoh, no ground truth on the network, as the vehicles of a real swarm would be.
 ``--truth-log FILE``: the plant's ground truth as JSON lines, for tests: a header line
 (``scenario``, ``ids``, ``r_min_m``, ``swarm_origin``, ``ekf_origins_m``), one line per
 ``--truth-hz`` tick (``t_s`` since start, ``positions_m``, ``velocities_m_s``, ``armed``,
-``modes``, ``min_distance_m`` now) and, at exit, a summary (``min_distance_m`` over the run
+``modes``, ``battery_remaining`` (each pack's charge left, a fraction), ``min_distance_m``
+now) and, at exit, a summary (``min_distance_m`` over the run
 and ``violations``: plant steps with some pair closer than r_min).
 
 Prints ``emulate ready`` once every vehicle is served; stops on SIGINT/SIGTERM.
@@ -48,6 +49,7 @@ from protocol.signals import stop_on_signals
 from sim.mavlink_emulator import EmulatedSwarm, EmulatorConfig, ekf_origins
 from sim.plant import Plant, min_pair_distance
 from sim.plant_config import add_plant_arguments, plant_config_for, plant_overrides
+from sim.px4_battery import BatteryConfig
 
 __all__ = ["EmulateConfig", "TruthLog", "main", "run"]
 
@@ -66,6 +68,7 @@ class EmulateConfig:
     step_hz: float = 100.0
     truth_hz: float = 20.0
     truth_log: str | None = None
+    battery_mah: float = BatteryConfig.capacity_mah
     plant_overrides: tuple[tuple[str, Any], ...] = ()
 
 
@@ -107,6 +110,7 @@ class TruthLog:
             "positions_m": np.round(plant.positions, 4).tolist(),
             "velocities_m_s": np.round(plant.velocities, 4).tolist(),
             "armed": [em.armed for em in ems], "modes": [em.mode.name for em in ems],
+            "battery_remaining": [round(em.vehicle.battery.remaining, 5) for em in ems],
             "min_distance_m": round(d, 4)})
 
     def close(self) -> None:
@@ -129,7 +133,8 @@ def run(cfg: EmulateConfig) -> int:
     ground = _ground(scenario)
     origins = ekf_origins(ground, cfg.ekf_origin_offset_m)
     plant = Plant(ground.copy(), plant_cfg)
-    config = EmulatorConfig(swarm_origin=cfg.swarm_origin)
+    config = EmulatorConfig(swarm_origin=cfg.swarm_origin,
+                            battery=BatteryConfig(capacity_mah=cfg.battery_mah))
     out = open(cfg.truth_log, "w") if cfg.truth_log else None
     truth: TruthLog | None = None
     swarm = EmulatedSwarm(plant, scenario.n, cfg.base_port, origins_enu=list(origins),
@@ -189,18 +194,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--step-hz", type=float, default=100.0, help="plant rate (default 100)")
     p.add_argument("--truth-log", metavar="FILE", help="write the ground truth as JSON lines")
     p.add_argument("--truth-hz", type=float, default=20.0, help="truth log rate (default 20)")
+    p.add_argument("--battery-mah", type=float, default=BatteryConfig.capacity_mah,
+                   metavar="MAH", help="each vehicle's battery capacity (default %(default)g "
+                   "mAh; hovering draws about 14 A)")
     add_plant_arguments(p)
     args = p.parse_args(argv)
     if not args.step_hz >= 50 or not 0 < args.truth_hz <= args.step_hz:
         p.error("--step-hz must be >= 50 and --truth-hz in (0, step-hz]")
     if not 0 <= args.ekf_origin_offset <= 10000:
         p.error("--ekf-origin-offset must be in [0, 10000] m")
+    if not 1 <= args.battery_mah <= 1e6:
+        p.error("--battery-mah must be in [1, 1e6] mAh")
     if args.truth_log:
         Path(args.truth_log).parent.mkdir(parents=True, exist_ok=True)
     cfg = EmulateConfig(scenario=args.scenario, base_port=args.base_port,
                         gcs_port=args.gcs_port or None, swarm_origin=args.swarm_origin,
                         ekf_origin_offset_m=args.ekf_origin_offset, step_hz=args.step_hz,
                         truth_hz=args.truth_hz, truth_log=args.truth_log,
+                        battery_mah=args.battery_mah,
                         plant_overrides=tuple(plant_overrides(args).items()))
     return run(cfg)
 
