@@ -9,11 +9,12 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from protocol.commandline import EXIT_INTERRUPTED, EXIT_REFUSED
+from protocol.commandline import EXIT_INTERRUPTED, EXIT_PIPE, EXIT_REFUSED
 from protocol.scenario import ScenarioError
 
 #: in a source checkout, the bench package sits beside the product packages (outside the
@@ -120,6 +121,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("swarm: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:  # the reader went away (`swarm ... | head`): nothing to say
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_PIPE
 
 
 if __name__ == "__main__":

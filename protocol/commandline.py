@@ -7,7 +7,8 @@ Exit codes (:data:`EXIT_CODES`; the README's table is this one):
 - 1: it ran, and the outcome failed (a flight that did not succeed, a failed check);
 - 2: refused before it ran: a bad flag, scenario, file or setting, or a peer it cannot reach;
 - 3: ``agent``: its vehicle refused or failed to start (arming, offboard, health, takeoff);
-- 130: interrupted (Ctrl-C).
+- 130: interrupted (Ctrl-C);
+- 141: the reader of its output went away (a pipe into ``head``): the rest is not printed.
 
 Logging: ``--log-level`` (``debug``, ``info``, ``warning``, ``error``; default ``info``, or
 ``$SWARM_LOG_LEVEL``), ``-v`` (debug), ``--log-format text|json`` (or
@@ -32,6 +33,7 @@ EXIT_FAILED = 1
 EXIT_REFUSED = 2
 EXIT_VEHICLE = 3
 EXIT_INTERRUPTED = 130
+EXIT_PIPE = 141  # 128 + SIGPIPE, as a shell shows a process the signal ended
 EXIT_CODES = {
     EXIT_OK: "done; a flight: every live, unblocked drone arrived with no violation",
     EXIT_FAILED: "it ran and the outcome failed (a flight that did not succeed)",
@@ -40,6 +42,7 @@ EXIT_CODES = {
     EXIT_VEHICLE: "agent: its vehicle refused or failed to start (arming, offboard, health, "
                   "takeoff)",
     EXIT_INTERRUPTED: "interrupted (Ctrl-C)",
+    EXIT_PIPE: "the reader of its output went away (a pipe into head)",
 }
 
 LEVELS = ("debug", "info", "warning", "error")

@@ -117,3 +117,15 @@ def test_plan_batches_is_one_flag_with_one_meaning_in_every_service() -> None:
     assert sorted(choices(up_parser())) == ["auto", "near", "off", "on"]
     assert router_parser().parse_args(["--plan-batches", "near"]).batch_interval == 0.1
     assert agent_parser().parse_args(["--id", "a0"]).plan_batches == "off"
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly() -> None:
+    """`swarm ... | head`: the pipe's reader closed before the first line was written; the
+    command ends with 141 and no traceback."""
+    proc = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "simulate", "paper-4"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # before the child has imported anything, let alone printed
+    err = proc.stderr.read()
+    assert proc.wait(timeout=60) == 141, err
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
