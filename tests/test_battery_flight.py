@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from browser_helpers import CHROMIUM, chromium_page, needs_chromium
 from emulate_helpers import free_udp_ports, start_emulate, stop
 
 from coordinator.swarm import ROOT, free_port
@@ -35,7 +36,6 @@ IDS = ["a0", "a1", "a2", "a3"]
 CAPACITY_MAH = 400.0  # small packs, so that one short flight drains them measurably
 CELLS, CELL_FULL_V, CELL_EMPTY_V = 4, 4.2, 3.5  # sim.px4_battery.BatteryConfig's pack
 HOVER_A = 14.0
-CHROMIUM = Path("/usr/bin/chromium")
 
 
 def get(url: str) -> Any:
@@ -87,24 +87,16 @@ def watch_batteries(base: str, done: threading.Event, deadline: float
 
 def read_table(base: str) -> dict[str, str]:
     """The battery cell of each row of the page's agent table, read in chromium."""
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=str(CHROMIUM),
-                                     args=["--no-sandbox", "--headless"], headless=True)
-        try:
-            page = browser.new_page()
-            page.goto(base + "/", wait_until="load", timeout=20_000)
-            page.wait_for_function("document.querySelectorAll('#agents tbody tr').length === 4 "
-                                   "&& [...document.querySelectorAll('#agents tbody td.battery')]"
-                                   ".every((td) => td.textContent.includes('%'))",
-                                   timeout=20_000)
-            cells: dict[str, str] = page.evaluate(
-                "Object.fromEntries([...document.querySelectorAll('#agents tbody tr')].map("
-                "(tr) => [tr.dataset.id, tr.cells[9].textContent]))")
-            return cells
-        finally:
-            browser.close()
+    with chromium_page() as page:
+        page.goto(base + "/", wait_until="load", timeout=20_000)
+        page.wait_for_function("document.querySelectorAll('#agents tbody tr').length === 4 "
+                               "&& [...document.querySelectorAll('#agents tbody td.battery')]"
+                               ".every((td) => td.textContent.includes('%'))",
+                               timeout=20_000)
+        cells: dict[str, str] = page.evaluate(
+            "Object.fromEntries([...document.querySelectorAll('#agents tbody tr')].map("
+            "(tr) => [tr.dataset.id, tr.cells[9].textContent]))")
+        return cells
 
 
 def fly(tmp_path: Path) -> tuple[dict[str, list[tuple[float, float]]], dict[str, Any],
@@ -191,8 +183,7 @@ def test_the_dashboard_shows_every_emulated_drones_battery_draining(flight: Flig
 
 
 @pytest.mark.browser
-@pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium (/usr/bin/chromium) is "
-                    "not installed: apt-get install chromium")
+@needs_chromium
 def test_the_page_shows_the_same_battery_figures(flight: Flight) -> None:
     series, _, page, _, _ = flight
     assert page is not None

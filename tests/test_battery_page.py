@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from browser_helpers import chromium_page, needs_chromium
 from swarm_helpers import Publishers
 
 from coordinator.swarm import Swarm, free_port
@@ -22,14 +23,12 @@ from protocol import keys
 from protocol.codec import encode
 from protocol.messages import Telemetry
 
-CHROMIUM = Path("/usr/bin/chromium")
 BATTERIES = {"a0": (0.09, 14.2), "a1": (0.62, 15.3), "a2": (None, None), "a3": (1.7, 15.0)}
 
 pytestmark = [
     pytest.mark.browser,
     pytest.mark.timeout(180),
-    pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium (/usr/bin/chromium) is "
-                       "not installed: apt-get install chromium"),
+    needs_chromium,
 ]
 
 
@@ -49,25 +48,17 @@ def publish(pubs: Publishers, swarm: str, stop: threading.Event) -> None:
 
 
 def read_page(url: str) -> dict[str, Any]:
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=str(CHROMIUM),
-                                     args=["--no-sandbox", "--headless"], headless=True)
-        try:
-            page = browser.new_page()
-            page.goto(url, wait_until="load", timeout=20_000)
-            page.wait_for_function("document.querySelectorAll('#agents tbody tr').length === 3 "
-                                   "&& document.querySelector('#alerts li.low_battery')",
-                                   timeout=30_000)
-            return page.evaluate("""() => ({
-                cells: Object.fromEntries([...document.querySelectorAll('#agents tbody tr')]
-                    .map((tr) => [tr.dataset.id, [tr.cells[9].textContent,
-                                                  tr.cells[9].className]])),
-                alerts: [...document.querySelectorAll('#alerts li')]
-                    .map((li) => [li.className, li.textContent])})""")
-        finally:
-            browser.close()
+    with chromium_page() as page:
+        page.goto(url, wait_until="load", timeout=20_000)
+        page.wait_for_function("document.querySelectorAll('#agents tbody tr').length === 3 "
+                               "&& document.querySelector('#alerts li.low_battery')",
+                               timeout=30_000)
+        return page.evaluate("""() => ({
+            cells: Object.fromEntries([...document.querySelectorAll('#agents tbody tr')]
+                .map((tr) => [tr.dataset.id, [tr.cells[9].textContent,
+                                              tr.cells[9].className]])),
+            alerts: [...document.querySelectorAll('#alerts li')]
+                .map((li) => [li.className, li.textContent])})""")
 
 
 def test_the_page_alerts_on_a_low_battery_and_marks_its_cell(tmp_path: Path) -> None:

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from browser_helpers import WIDE, chromium_page, needs_chromium
 
 from coordinator.swarm import ROOT, Swarm, free_port
 from protocol import keys
@@ -32,17 +33,13 @@ from protocol.errors import ProtocolError
 from protocol.messages import State, Truth
 from protocol.session import open_session
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
 SPEC = "paper-4"
 IDS = ["a0", "a1", "a2", "a3"]
 
 pytestmark = [
     pytest.mark.browser,
     pytest.mark.timeout(300),
-    pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium (/usr/bin/chromium) is "
-                       "not installed: apt-get install chromium"),
+    needs_chromium,
 ]
 
 
@@ -115,8 +112,6 @@ def click_world(page: Any, x: float, y: float) -> None:
 def test_dashboard_watches_and_steers_a_live_swarm(tmp_path: Path,
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD", "1")
-    from playwright.sync_api import sync_playwright
-
     from agent.bspline import SplineBasis
 
     swarm_id = f"d{uuid.uuid4().hex[:8]}"
@@ -132,15 +127,9 @@ def test_dashboard_watches_and_steers_a_live_swarm(tmp_path: Path,
             "--port", str(port), "--report-dir", str(tmp_path)], user="dashboard")
         dash.wait_for_line("dashboard listening", 30.0)
         with open_session(swarm.client_config()) as session, \
-                sync_playwright() as pw:
+                chromium_page(WIDE, errors) as page:
             watcher = Watcher(session, swarm_id)
-            browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS,
-                                         headless=True)
             try:
-                page = browser.new_page(viewport={"width": 1500, "height": 1000})
-                page.on("console", lambda m: errors.append(f"console: {m.text}")
-                        if m.type == "error" else None)
-                page.on("pageerror", lambda e: errors.append(f"page error: {e}"))
                 page.goto(url, wait_until="load", timeout=20_000)
 
                 # 1. no swarm yet: the page says so (banner and canvas), but is connected
@@ -261,7 +250,6 @@ def test_dashboard_watches_and_steers_a_live_swarm(tmp_path: Path,
                 print(f"a0 reached the page's goal within {final:.3f} m; "
                       f"frames {page.evaluate('window.__swarm.frames')}")
             finally:
-                browser.close()
                 watcher.close()
     assert errors == [], errors
     # the screenshots stay under tmp_path; the README's picture (a paper-8 run) is refreshed

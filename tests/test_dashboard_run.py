@@ -11,6 +11,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from browser_helpers import chromium_page, needs_chromium
 
 from coordinator.swarm import Swarm, free_port
 
@@ -69,8 +70,7 @@ def test_dashboard_starts_a_scenario_that_flies_to_completion(tmp_path: Path) ->
 @pytest.mark.slow
 @pytest.mark.browser
 @pytest.mark.timeout(420)
-@pytest.mark.skipif(not Path("/usr/bin/chromium").exists(),
-                    reason="Debian's chromium (/usr/bin/chromium) is not installed")
+@needs_chromium
 def test_swarm_up_dashboard_stays_and_flies_the_next_run_from_its_page(tmp_path: Path) -> None:
     """`swarm up paper-4 --dashboard`: after the run the page still answers with the run's
     report; in a real browser the scenario picker lists the presets, and `fly` with the token
@@ -79,8 +79,6 @@ def test_swarm_up_dashboard_stays_and_flies_the_next_run_from_its_page(tmp_path:
     import signal
     import subprocess
     import sys
-
-    from playwright.sync_api import sync_playwright
 
     from coordinator.swarm import ROOT
 
@@ -102,23 +100,17 @@ def test_swarm_up_dashboard_stays_and_flies_the_next_run_from_its_page(tmp_path:
         first = get(base + "/api/reports")
         assert [r["report"]["success"] for r in first["live"]] == [True]
         token = (logs / "dashboard.token").read_text().strip()
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path="/usr/bin/chromium",
-                                         args=["--no-sandbox", "--headless"], headless=True)
-            try:
-                page = browser.new_page()
-                page.goto(base + "/", wait_until="load", timeout=20_000)
-                page.wait_for_function("window.__swarm && window.__swarm.scenarios && "
-                                       "window.__swarm.scenarios.includes('paper-8')",
-                                       timeout=20_000)
-                page.fill("#token", token)
-                page.fill("#scenario", "paper-4")
-                page.click("#btn-fly")
-                page.wait_for_function("window.__swarm.lastPost && "
-                                       "window.__swarm.lastPost.status === 202", timeout=20_000)
-                report_path = Path(page.evaluate("window.__swarm.lastPost.body.report"))
-            finally:
-                browser.close()
+        with chromium_page() as page:
+            page.goto(base + "/", wait_until="load", timeout=20_000)
+            page.wait_for_function("window.__swarm && window.__swarm.scenarios && "
+                                   "window.__swarm.scenarios.includes('paper-8')",
+                                   timeout=20_000)
+            page.fill("#token", token)
+            page.fill("#scenario", "paper-4")
+            page.click("#btn-fly")
+            page.wait_for_function("window.__swarm.lastPost && "
+                                   "window.__swarm.lastPost.status === 202", timeout=20_000)
+            report_path = Path(page.evaluate("window.__swarm.lastPost.body.report"))
         deadline = time.monotonic() + 180
         while time.monotonic() < deadline and not report_path.exists():
             time.sleep(0.5)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from browser_helpers import WIDE, chromium_page, needs_chromium
 from swarm_helpers import Publishers
 
 from coordinator.swarm import Swarm, free_port
@@ -21,16 +22,12 @@ from protocol.codec import encode
 from protocol.messages import Plan, PlanStatus, State
 from protocol.session import declare_stream_publisher
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
 N = 64
 
 pytestmark = [
     pytest.mark.browser,
     pytest.mark.timeout(180),
-    pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium (/usr/bin/chromium) is "
-                       "not installed: apt-get install chromium"),
+    needs_chromium,
 ]
 
 
@@ -65,8 +62,6 @@ def publish_swarm(pubs: Publishers, swarm: str, stop: threading.Event) -> None:
 
 
 def test_dashboard_draws_64_drones_smoothly(tmp_path: Path) -> None:
-    from playwright.sync_api import sync_playwright
-
     stop = threading.Event()
     with Swarm(swarm_id="scale64", log_dir=tmp_path) as swarm:
         swarm.start_router()
@@ -77,11 +72,8 @@ def test_dashboard_draws_64_drones_smoothly(tmp_path: Path) -> None:
                                daemon=True)
         pub.start()
         try:
-            with sync_playwright() as p:
-                browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-                page = browser.new_page(viewport={"width": 1500, "height": 1000})
-                errors: list[str] = []
-                page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+            errors: list[str] = []
+            with chromium_page(WIDE, errors) as page:
                 page.goto(f"http://127.0.0.1:{port}/")
                 deadline = time.monotonic() + 30
                 while time.monotonic() < deadline:
@@ -98,7 +90,6 @@ def test_dashboard_draws_64_drones_smoothly(tmp_path: Path) -> None:
                 f1, r1, raf = page.evaluate(
                     "[window.__swarm.frames, window.__swarm.renders, window.__raf]")
                 page.screenshot(path=str(tmp_path / "dashboard-64.png"))
-                browser.close()
         finally:
             stop.set()
             pub.join(10)

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from browser_helpers import chromium_page, needs_chromium
 from mcap.reader import make_reader
 from swarm_helpers import leftover_pids
 
@@ -29,8 +30,7 @@ TOKEN = "replay-browser-token"
 
 pytestmark = [
     pytest.mark.browser, pytest.mark.timeout(420),
-    pytest.mark.skipif(not Path("/usr/bin/chromium").exists(),
-                       reason="Debian's chromium (/usr/bin/chromium) is not installed")]
+    needs_chromium]
 
 
 def _truths(path: Path) -> list[tuple[float, Truth]]:
@@ -114,8 +114,6 @@ def _figures(page: Any) -> dict[str, tuple[float, list[str], str]]:
 
 def test_the_page_jumps_to_the_closest_approach_and_scrubs_the_timeline(
         tmp_path: Path) -> None:
-    from playwright.sync_api import sync_playwright
-
     report, mcap = _fly(tmp_path)
     truths = _truths(mcap)
     t_2, truth_2 = max((x for x in truths if x[0] <= 2.0 + 1e-9), key=lambda x: x[0])
@@ -125,34 +123,25 @@ def test_the_page_jumps_to_the_closest_approach_and_scrubs_the_timeline(
     try:
         base = f"http://127.0.0.1:{port}"
         assert line.startswith(f"dashboard listening on {base}/ (replay of {mcap}")
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path="/usr/bin/chromium",
-                                         args=["--no-sandbox", "--headless"], headless=True)
-            try:
-                page = browser.new_page()
-                page.on("console", lambda m: errors.append(f"console: {m.text}")
-                        if m.type == "error" else None)
-                page.on("pageerror", lambda e: errors.append(f"page error: {e}"))
-                page.goto(base + "/", wait_until="load", timeout=20_000)
-                page.wait_for_function("window.__swarm.replay && window.__swarm.replay.closest "
-                                       "&& !document.getElementById('replay').hidden",
-                                       timeout=20_000)
-                page.fill("#token", TOKEN)
-                page.click("#replay-jump")
-                page.wait_for_function("(r => !r.playing && Math.abs(r.t_s - r.closest.t_s) "
-                                       "<= 0.0005)(window.__swarm.replay)", timeout=20_000)
-                figures = _figures(page)
-                t_s, clock = page.evaluate("[window.__swarm.replay.t_s, document."
-                                           "getElementById('replay-clock').textContent]")
-                page.evaluate("(() => { const r = document.getElementById('replay-time');"
-                              " r.value = '2'; r.dispatchEvent(new Event('change')); })()")
-                page.wait_for_function("window.__swarm.replay.t_s === 2", timeout=20_000)
-                scrubbed = _figures(page)["now"]
-                page.wait_for_function(  # the frames show the truth of that time
-                    "document.getElementById('summary').textContent.includes("
-                    f"'sim t={truth_2.sim_time_s:.1f} s')", timeout=20_000)
-            finally:
-                browser.close()
+        with chromium_page(errors=errors) as page:
+            page.goto(base + "/", wait_until="load", timeout=20_000)
+            page.wait_for_function("window.__swarm.replay && window.__swarm.replay.closest "
+                                   "&& !document.getElementById('replay').hidden",
+                                   timeout=20_000)
+            page.fill("#token", TOKEN)
+            page.click("#replay-jump")
+            page.wait_for_function("(r => !r.playing && Math.abs(r.t_s - r.closest.t_s) "
+                                   "<= 0.0005)(window.__swarm.replay)", timeout=20_000)
+            figures = _figures(page)
+            t_s, clock = page.evaluate("[window.__swarm.replay.t_s, document."
+                                       "getElementById('replay-clock').textContent]")
+            page.evaluate("(() => { const r = document.getElementById('replay-time');"
+                          " r.value = '2'; r.dispatchEvent(new Event('change')); })()")
+            page.wait_for_function("window.__swarm.replay.t_s === 2", timeout=20_000)
+            scrubbed = _figures(page)["now"]
+            page.wait_for_function(  # the frames show the truth of that time
+                "document.getElementById('summary').textContent.includes("
+                f"'sim t={truth_2.sim_time_s:.1f} s')", timeout=20_000)
     finally:
         os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C
         rc = proc.wait(timeout=30)
