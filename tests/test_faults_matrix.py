@@ -8,7 +8,7 @@ from faults.catalogue import ALL_FAULTS, ENVELOPE_FAULTS, FAULTS, QUICK_CASES, m
 
 def test_default_matrix_is_every_fault_on_both_scenarios_and_leaves_the_sweep_out():
     cases = matrix()
-    assert len(cases) == 2 * len(FAULTS) == 36  # restart1 among them
+    assert len(cases) == 2 * len(FAULTS) == 38  # restart1 and compose-loss50 among them
     assert {s for s, _ in cases} == {"paper-8", "random:16:1"}
     assert not {f for _, f in cases} & set(ENVELOPE_FAULTS)
     assert matrix(quick=True) == list(QUICK_CASES)
