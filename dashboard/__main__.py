@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import tempfile
 from collections.abc import Sequence
@@ -11,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
-from protocol.commandline import EXIT_REFUSED, setup_logging
+from protocol.commandline import EXIT_INTERRUPTED, EXIT_REFUSED, setup_logging
 from protocol.commandline import parser as commandline_parser
 from protocol.errors import SwarmError
 
@@ -113,9 +114,21 @@ def run(settings: object, replay: str | None = None, speed: float | None = None)
     print(f"dashboard listening on http://{settings.host}:{port}/ ({what})", flush=True)
     config = uvicorn.Config(app, log_level="warning", ws="websockets-sansio",
                             lifespan="on", timeout_graceful_shutdown=3)
-    server = uvicorn.Server(config)
-    server.run(sockets=[sock])
-    return 0
+    return _serve(uvicorn.Server(config), sock)
+
+
+def _serve(server: Any, sock: Any) -> int:
+    """Run ``server`` on ``sock`` until SIGINT or SIGTERM: 130 after a SIGINT (Ctrl-C), else
+    0. uvicorn handles the signals while it serves and raises the one that stopped it again
+    once it has shut down; the handler set here takes that SIGINT whatever this process
+    inherited (a shell's background job starts with SIGINT ignored)."""
+    interrupted: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, _frame: interrupted.append(signum))
+    try:
+        server.run(sockets=[sock])
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    return EXIT_INTERRUPTED if interrupted else 0
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "swarm dashboard") -> int:
