@@ -163,9 +163,9 @@ class _Run:
         planner_config_for(self.scenario)  # a bad [planner] table, a margin that cannot fit
         self.ids = [a.id for a in self.scenario.agents]
         base = args.metrics_base_port
-        if base is not None and not 1024 <= base <= 65535 - 2 - self.scenario.n:
+        if base is not None and not 1024 <= base <= 65535 - 3 - self.scenario.n:
             raise SwarmError(f"--metrics-base-port: {base} leaves no room for "
-                             f"{2 + self.scenario.n} ports below 65536 (1024.. only)")
+                             f"{3 + self.scenario.n} ports below 65536 (1024.. only)")
         if not 0 <= args.agent_nice <= 19:
             raise SwarmError(f"--agent-nice: {args.agent_nice} outside 0..19")
         _warn_cpus(self.scenario.n, out)
@@ -190,7 +190,7 @@ class _Run:
 
     def metrics_args(self, offset: int) -> list[str]:
         """``--metrics-port`` for the child at ``offset`` from ``--metrics-base-port``
-        (sim 0, coordinator 1, agent i 2 + i), or nothing without it."""
+        (sim 0, coordinator 1, agent i 2 + i, the router 2 + N), or nothing without it."""
         base = self.args.metrics_base_port
         return [] if base is None else ["--metrics-port", str(base + offset)]
 
@@ -206,7 +206,8 @@ class _Run:
                        for aid in self.ids} if self.state_hz is not None else None)
         swarm.start_router(batch_plans_s=DEFAULT_BATCH_S if self.batches else None,
                            downsample=downsample, agent_ids=self.ids, vehicle_state=mav_ids,
-                           near_plans=self.near)
+                           near_plans=self.near,
+                           extra_args=self.metrics_args(2 + len(self.ids)))
         self.out(f"  router on {swarm.endpoint}"
                  + (f", plans in batches every {DEFAULT_BATCH_S:g} s" if self.batches else "")
                  + (" (personal: the plans near each agent)" if self.near else "")
@@ -492,7 +493,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "less CPU when there are many; normal: like any process")
     p.add_argument("--metrics-base-port", type=int, metavar="BASE",
                    help="serve each process's Prometheus metrics on loopback: the sim on "
-                   "BASE, the coordinator on BASE+1, agent i on BASE+2+i (default: off)")
+                   "BASE, the coordinator on BASE+1, agent i on BASE+2+i, the router after "
+                   "the N agents on BASE+2+N (default: off)")
     add_plant_arguments(p)  # set the scenario's [plant] keys for every process
     return p
 

@@ -172,14 +172,16 @@ class Swarm:
     def start_router(self, timeout: float = 20.0, batch_plans_s: float | None = None,
                      downsample: dict[str, float] | None = None,
                      agent_ids: Sequence[str] = DEFAULT_AGENT_IDS,
-                     vehicle_state: Sequence[str] = (), near_plans: bool = False) -> None:
+                     vehicle_state: Sequence[str] = (), near_plans: bool = False,
+                     extra_args: Sequence[str] = ()) -> None:
         """Start the router (not for an external one) with fresh credentials for the sim,
         the coordinator, the dashboard, the launcher (observer) and ``agent_ids``, each
         agent allowed only its own keys (and its drone's state if in ``vehicle_state``:
         agents that relay a MAVLink vehicle); ``batch_plans_s``: it also publishes plan
         batches at that interval (agents then need ``--plan-batches on``); ``downsample``:
         key -> Hz it forwards at most per link (``swarm router --downsample``); ``near_plans``:
-        with batches, each agent's personal batch too (``swarm router --plan-batches near``)."""
+        with batches, each agent's personal batch too (``swarm router --plan-batches near``);
+        ``extra_args``: more of its flags (``--metrics-port``)."""
         if self._external_router:
             return
         creds = Credentials.generate(self.swarm_id, agent_ids, vehicle_state)
@@ -190,7 +192,7 @@ class Swarm:
         for key, hz in (downsample or {}).items():
             extra += ["--downsample", f"{key}={hz:g}"]
         r = self.spawn("router", ["-m", "protocol.router", "--config", str(self.auth.router),
-                                  "--listen", self.endpoint, *extra])
+                                  "--listen", self.endpoint, *extra, *extra_args])
         r.wait_for_line("router listening", timeout)
 
     def client_config(self, user: str = OBSERVER) -> ZenohConfig:

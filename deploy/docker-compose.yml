@@ -91,6 +91,8 @@ services:
     command: ["relay", "--listen", "0.0.0.0:7449"]
     environment:
       SWARM_PLAN_KEY_FILE: "/run/swarm/plan.key"
+      SWARM_METRICS_PORT: "${SWARM_METRICS_PORT:-}"
+      SWARM_METRICS_HOST: "0.0.0.0"
     volumes:
       - ${SWARM_SECRETS:-./secrets}/plan.key:/run/swarm/plan.key:ro
     healthcheck:

@@ -26,6 +26,8 @@ from protocol.commandline import parser as commandline_parser
 from protocol.commandline import setup_logging
 from protocol.datagram import PlanRelay, relay_address
 from protocol.errors import ConfigError, SwarmError
+from protocol.metrics import MetricsServer, add_metrics_arguments, metrics_endpoint
+from protocol.router_metrics import RouterMetrics
 from protocol.signals import stop_on_signals
 
 __all__ = ["DEFAULT_LISTEN", "close_relay", "main", "open_relay", "port_held", "run"]
@@ -54,14 +56,17 @@ def close_relay(relay: PlanRelay) -> None:
           f"dropped={st.dropped} unverified={st.unverified}", flush=True)
 
 
-def run(address: tuple[str, int]) -> int:
-    """Serve the relay on ``address`` until SIGINT/SIGTERM (main thread only).
+def run(address: tuple[str, int], metrics: tuple[int | None, str] = (None, "127.0.0.1")
+        ) -> int:
+    """Serve the relay on ``address`` until SIGINT/SIGTERM (main thread only), and its
+    counters as Prometheus metrics on ``metrics`` (port, None: off; host).
 
     :returns: 0 after a clean shutdown.
-    :raises ConfigError: as :func:`open_relay`.
+    :raises ConfigError: as :func:`open_relay`, or the metrics port cannot be taken.
     """
-    with stop_on_signals() as stop:
-        relay = open_relay(address)
+    counters = RouterMetrics()
+    with stop_on_signals() as stop, MetricsServer(counters.registry, *metrics):
+        relay = counters.relay = open_relay(address)
         try:
             while not stop.wait(0.2):
                 pass
@@ -97,6 +102,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--check", default=None, metavar="HOST:PORT",
                    help="only check that a process holds this UDP port (exit 0) or not "
                    "(exit 1): a container health check")
+    add_metrics_arguments(p)
     args = p.parse_args(argv)
     setup_logging(args)
     try:
@@ -106,7 +112,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0 if port_held(check) else 1
         listen = relay_address(args.listen, "--listen")
         assert listen is not None
-        return run(listen)
+        return run(listen, metrics_endpoint(args))
     except (SwarmError, OSError) as exc:
         print(f"swarm relay: error: {exc}", file=sys.stderr, flush=True)
         return 2

@@ -39,7 +39,9 @@ from protocol.commandline import parser as commandline_parser
 from protocol.commandline import setup_logging
 from protocol.datagram import relay_address
 from protocol.errors import ConfigError, SwarmError
+from protocol.metrics import MetricsServer, add_metrics_arguments, metrics_endpoint
 from protocol.relay import close_relay, open_relay
+from protocol.router_metrics import RouterMetrics
 from protocol.session import ZenohConfig, open_session, parse_endpoints
 from protocol.signals import stop_on_signals
 
@@ -110,7 +112,8 @@ def _router_config(listen: list[str], config_file: str | None, insecure: bool
 def run(listen: list[str], config_file: str | None = None,
         plan_relay: tuple[str, int] | None = None, batch_plans_s: float | None = None,
         downsample: dict[str, float] | None = None, insecure: bool = False,
-        near_plans: bool = False) -> int:
+        near_plans: bool = False, metrics: tuple[int | None, str] = (None, "127.0.0.1")
+        ) -> int:
     """Run a router until SIGINT/SIGTERM.
 
     Must be called from the main thread (it installs signal handlers).
@@ -124,6 +127,8 @@ def run(listen: list[str], config_file: str | None = None,
         (:class:`~protocol.batch.PlanBatcher` ``near``).
     :param insecure: run without access control (any client may publish anything) when the
         config does not enable it; otherwise that is refused.
+    :param metrics: the port (None: off) and host of its Prometheus metrics
+        (:class:`~protocol.router_metrics.RouterMetrics`).
     :returns: process exit code: 0 after a clean shutdown.
     :raises ConfigError: bad endpoints or config file, no access control without
         ``insecure``, or the session cannot be opened.
@@ -137,16 +142,18 @@ def run(listen: list[str], config_file: str | None = None,
             conf.insert_json5("downsampling", json.dumps(downsampling_config(downsample)))
         except zenoh.ZError as exc:
             raise ConfigError(f"--downsample: zenoh rejected it: {exc}") from None
+    counters = RouterMetrics()
     relay = None
     if plan_relay is not None:
         try:
-            relay = open_relay(plan_relay)
+            relay = counters.relay = open_relay(plan_relay)
         except ConfigError as exc:
             raise ConfigError(f"--plan-relay: {exc}") from None
     try:
-        with stop_on_signals() as stop, open_session(conf) as session:
-            batcher = (None if batch_plans_s is None
-                       else PlanBatcher(session, batch_plans_s, near=near_plans))
+        with stop_on_signals() as stop, open_session(conf) as session, \
+                MetricsServer(counters.registry, *metrics):
+            batcher = counters.batcher = (None if batch_plans_s is None else
+                                          PlanBatcher(session, batch_plans_s, near=near_plans))
             try:
                 if batcher is not None:
                     batcher.start()
@@ -244,6 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
             "uses it for the drones' states to the agents in large swarms on one machine"
         ),
     )
+    add_metrics_arguments(parser)
     return parser
 
 
@@ -259,7 +267,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return run(parse_endpoints(args.listen, "--listen"), args.config,
                    relay_address(args.plan_relay),
                    batches, parse_downsample(args.downsample), args.insecure,
-                   args.plan_batches == "near")
+                   args.plan_batches == "near", metrics_endpoint(args))
     except SwarmError as exc:
         print(f"swarm router: error: {exc}", file=sys.stderr, flush=True)
         return 2

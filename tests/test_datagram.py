@@ -384,10 +384,28 @@ def test_datagram_path_needs_the_plan_key(tmp_path, monkeypatch) -> None:
 # --------------------------------------------------------------------------- swarm relay
 
 
+def _relay_metrics(port: int) -> dict[str, float]:
+    """The relay's counters from its /metrics, parsed with prometheus_client's parser:
+    datagrams by outcome, and its clients."""
+    import urllib.request
+
+    from prometheus_client.parser import text_string_to_metric_families
+
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+    out: dict[str, float] = {}
+    for fam in text_string_to_metric_families(text):
+        for smp in fam.samples:
+            if smp.name == "swarm_relay_datagrams_total":
+                out[smp.labels["outcome"]] = smp.value
+            elif smp.name == "swarm_relay_clients":
+                out["clients"] = smp.value
+    return out
+
+
 def test_swarm_relay_process_fans_out_alone_and_its_health_check_sees_it(tmp_path) -> None:
     """``swarm relay`` as a real process: it refuses to start without the plan key (exit 2,
-    naming the variable), serves signed datagrams between two links, drops a forged one,
-    its ``--check`` says 0 while it holds the port and 1 once it stopped (SIGTERM: exit 0
+    naming the variable), serves signed datagrams between two links, drops a forged one
+    (its /metrics counts both), its ``--check`` says 0 while it holds the port and 1 once it stopped (SIGTERM: exit 0
     and its counters)."""
     port = free_port()
     swarm = [sys.executable, "-m", "coordinator.cli", "relay"]
@@ -397,7 +415,9 @@ def test_swarm_relay_process_fans_out_alone_and_its_health_check_sees_it(tmp_pat
     assert res.returncode == 2 and PLAN_KEY_ENV in res.stderr, res.stderr
     env[PLAN_KEY_ENV] = str(write_private(tmp_path / "plan.key", KEY.hex()))
     check = [*swarm, "--check", f"127.0.0.1:{port}"]
-    proc = ManagedProcess([*swarm, "--listen", f"127.0.0.1:{port}"], name="relay", env=env)
+    metrics_port = free_port()
+    proc = ManagedProcess([*swarm, "--listen", f"127.0.0.1:{port}", "--metrics-port",
+                           str(metrics_port)], name="relay", env=env)
     try:
         proc.wait_for_line(f"plan relay on 127.0.0.1:{port}", timeout=20)
         assert subprocess.run(check, env=env, timeout=30).returncode == 0
@@ -411,6 +431,9 @@ def test_swarm_relay_process_fans_out_alone_and_its_health_check_sees_it(tmp_pat
             a.send(key, b"signed")
             got = _drain_until(b, 2)
             assert [unpack(d) for d in got] == [(key, b"signed")] * 2
+            scraped = _relay_metrics(metrics_port)
+            assert scraped["forwarded"] == 2 and scraped["unverified"] == 1, scraped
+            assert scraped["received"] >= 3 and scraped["clients"] >= 1, scraped
         finally:
             for link in (a, b, forger):
                 link.close()

@@ -447,15 +447,20 @@ def _exported_metric_names() -> set[str]:
 
 def test_metrics_profile_scrapes_every_service_and_its_dashboard_uses_real_metrics(
         tmp_path: Path) -> None:
-    """The `metrics` profile: Prometheus scrapes sim, coordinator, dashboard and each
+    """The `metrics` profile: Prometheus scrapes sim, coordinator, relay, dashboard and each
     agent (the targets `swarm credentials --compose` writes, on the port the profile sets),
     and every metric the provisioned Grafana dashboard queries is one the services export."""
     import yaml
 
     prom = yaml.safe_load((DEPLOY / "metrics" / "prometheus.yml").read_text())
     jobs = {j["job_name"]: j for j in prom["scrape_configs"]}
-    assert set(jobs) == {"sim", "coordinator", "dashboard", "agent"}
-    assert jobs["sim"]["static_configs"][0]["targets"] == [f"sim:{auth.COMPOSE_METRICS_PORT}"]
+    assert set(jobs) == {"sim", "coordinator", "relay", "dashboard", "agent"}
+    for job in ("sim", "coordinator", "relay"):
+        assert jobs[job]["static_configs"][0]["targets"] == [
+            f"{job}:{auth.COMPOSE_METRICS_PORT}"]
+    relay_env = compose_config({"SWARM_METRICS_PORT": str(auth.COMPOSE_METRICS_PORT)})[
+        "services"]["relay"]["environment"]
+    assert relay_env["SWARM_METRICS_PORT"] == str(auth.COMPOSE_METRICS_PORT)
     assert jobs["agent"]["file_sd_configs"][0]["files"] == ["/etc/prometheus/agents.json"]
     assert auth.main(["paper-4", "--out", str(tmp_path), "--compose"]) == 0
     sd = json.loads((tmp_path / "prometheus-agents.json").read_text())

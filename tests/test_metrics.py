@@ -70,7 +70,7 @@ def _scrape_until(proc: subprocess.Popen, ports: dict[str, int]) -> dict[str, st
 
 
 def test_every_service_of_a_flight_serves_its_metrics(tmp_path: Path) -> None:
-    base = free_port_range(6)
+    base = free_port_range(7)
     report = tmp_path / "report.json"
     proc = subprocess.Popen(
         [sys.executable, "-m", "coordinator.cli", "up", "paper-4", "--quiet", "--swarm-id",
@@ -78,7 +78,7 @@ def test_every_service_of_a_flight_serves_its_metrics(tmp_path: Path) -> None:
          "--metrics-base-port", str(base)], cwd=ROOT, stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, text=True)
     ports = {"sim": base, "coordinator": base + 1,
-             **{f"a{i}": base + 2 + i for i in range(4)}}
+             **{f"a{i}": base + 2 + i for i in range(4)}, "router": base + 6}
     got: dict[str, str] = {}
     timer = threading.Timer(240.0, proc.kill)
     timer.start()

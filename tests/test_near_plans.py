@@ -213,11 +213,13 @@ def test_agents_take_their_own_personal_batch_only_through_the_router() -> None:
     """A real router (its own process, with the run's access control) batching with
     --plan-batches near: agent a1 gets a0's plans (near) and names a2 far; a2 cannot read a1's
     personal batch, and no agent can publish one."""
-    from coordinator.swarm import Swarm
+    from coordinator.swarm import Swarm, free_port
 
     sw = "near-acl"
+    metrics_port = free_port()
     with Swarm(sw) as swarm, contextlib.ExitStack() as stack:
-        swarm.start_router(batch_plans_s=0.1, agent_ids=["a0", "a1", "a2"], near_plans=True)
+        swarm.start_router(batch_plans_s=0.1, agent_ids=["a0", "a1", "a2"], near_plans=True,
+                           extra_args=["--metrics-port", str(metrics_port)])
         sessions = {a: stack.enter_context(open_session(swarm.client_config(f"agent-{a}")))
                     for a in ("a0", "a1", "a2")}
         t1 = ZenohTransport(sessions["a1"], sw, "a1", near_plans=True)
@@ -249,6 +251,24 @@ def test_agents_take_their_own_personal_batch_only_through_the_router() -> None:
         assert got_a2, "a2 got no personal batch of its own"
         assert sorted(unpack_batch(got_a2[-1]).far) == ["a0", "a1"]
         assert spy.try_recv() is None  # a1's batches never reached a2
+        scraped = _router_metrics(metrics_port)  # its /metrics counts what it batched
+        assert scraped["swarm_router_plans_received_total"] >= 3 * 5, scraped
+        assert scraped["personal"] >= 5 and scraped["swarm"] >= 5, scraped
+
+
+def _router_metrics(port: int) -> dict[str, float]:
+    """The router's batcher counters from its /metrics (prometheus_client's parser): plans
+    received, and the batches sent by kind."""
+    import urllib.request
+
+    from prometheus_client.parser import text_string_to_metric_families
+
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+    out: dict[str, float] = {}
+    for fam in text_string_to_metric_families(text):
+        for smp in fam.samples:
+            out[smp.labels.get("kind", smp.name)] = smp.value
+    return out
 
 
 def test_launcher_flies_personal_batches_only_with_its_own_router() -> None:

@@ -1,5 +1,5 @@
 # Scrapes the swarm's services inside the compose network (deploy/docker-compose.yml,
-# profile `metrics`): sim and coordinator on SWARM_METRICS_PORT (9464), the dashboard's
+# profile `metrics`): sim, coordinator and the plan relay on SWARM_METRICS_PORT (9464), the dashboard's
 # /metrics on 8000, and each agent-<id> service from agents.json (swarm credentials
 # --compose writes it next to compose.agents.yml).
 global:
@@ -10,6 +10,8 @@ scrape_configs:
     static_configs: [{targets: ["sim:9464"]}]
   - job_name: coordinator
     static_configs: [{targets: ["coordinator:9464"]}]
+  - job_name: relay
+    static_configs: [{targets: ["relay:9464"]}]
   - job_name: dashboard
     static_configs: [{targets: ["dashboard:8000"]}]
   - job_name: agent
