@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import os
 import random
+import signal
 import socket
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -54,3 +57,25 @@ class Publishers(UserSessions):
     def __init__(self, swarm: Any) -> None:
         super().__init__(swarm.client_config)
         self.swarm = swarm
+
+
+def swarm_command(args: list[str]) -> subprocess.Popen[str]:
+    """``swarm ARGS`` from the checkout in a process group of its own, its output (stderr
+    with it) on a pipe."""
+    from coordinator.swarm import ROOT
+
+    return subprocess.Popen([sys.executable, "-m", "coordinator.cli", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=ROOT, start_new_session=True)
+
+
+def finish(proc: subprocess.Popen[str], timeout: float) -> str:
+    """Its output once it ended (at most ``timeout`` [s]); a process group still running
+    then is killed."""
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+    return out

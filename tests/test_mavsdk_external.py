@@ -9,17 +9,13 @@ loopback UDP and TCP on free ports, every wait bounded, both stopped in finally 
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
 import uuid
 from pathlib import Path
 
 import numpy as np
 from emulate_helpers import free_udp_ports, start_emulate, stop
+from swarm_helpers import finish, swarm_command
 
-from coordinator.swarm import ROOT
 from protocol.scenario import resolve_scenario
 
 SCENARIO = resolve_scenario("paper-4")
@@ -32,18 +28,11 @@ def test_external_vehicles_fly_paper4_and_report_from_telemetry(tmp_path: Path) 
     report_path = tmp_path / "report.json"
     emulate = start_emulate(tmp_path, base, gcs, "--truth-log", str(truth_path))
     try:
-        up = subprocess.Popen(
-            [sys.executable, "-m", "coordinator.cli", "up", "paper-4", "--vehicle", "mavsdk",
-             "--external", "--mavlink-base-port", str(base), "--json", str(report_path),
-             "--swarm-id", f"x{uuid.uuid4().hex[:8]}", "--logs", str(tmp_path / "logs")],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
-            start_new_session=True)
-        try:
-            out, _ = up.communicate(timeout=150)
-        finally:
-            if up.poll() is None:
-                os.killpg(up.pid, signal.SIGKILL)
-                up.wait(10)
+        up = swarm_command(["up", "paper-4", "--vehicle", "mavsdk", "--external",
+                            "--mavlink-base-port", str(base), "--json", str(report_path),
+                            "--swarm-id", f"x{uuid.uuid4().hex[:8]}", "--logs",
+                            str(tmp_path / "logs")])
+        out = finish(up, 150)
         assert up.returncode == 0, out[-3000:]
     finally:
         emulate_out = stop(emulate)

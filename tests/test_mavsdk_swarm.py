@@ -17,21 +17,17 @@ each origin set by hand where the vehicle sits (the GPS mapping off) fails.
 from __future__ import annotations
 
 import json
-import os
 import re
-import signal
 import socket
-import subprocess
-import sys
 import uuid
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from swarm_helpers import free_port_range
+from swarm_helpers import finish, free_port_range, swarm_command
 
-from coordinator.swarm import ROOT, Swarm, mavsdk_agent_args
+from coordinator.swarm import Swarm, mavsdk_agent_args
 from protocol.scenario import resolve_scenario
 from sim.mavlink_emulator import ekf_origins
 
@@ -58,18 +54,10 @@ def swarm_up(tmp_path: Path, *extra: str, timeout: float = 120.0) -> tuple[dict[
     report_path = tmp_path / "report.json"
     logs = tmp_path / "logs"
     base = free_udp_base()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "coordinator.cli", "up", SPEC, "--vehicle", "mavsdk",
-         "--mavlink-base-port", str(base), "--json", str(report_path), "--swarm-id", new_id(),
-         "--logs", str(logs), *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
-        start_new_session=True)
-    try:
-        out, _ = proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(10)
+    proc = swarm_command(["up", SPEC, "--vehicle", "mavsdk", "--mavlink-base-port", str(base),
+                          "--json", str(report_path), "--swarm-id", new_id(), "--logs",
+                          str(logs), *extra])
+    out = finish(proc, timeout)
     assert proc.returncode == 0, out[-3000:]
     assert "SUCCESS" in out, out[-3000:]
     return json.loads(report_path.read_text()), (logs / "sim.log").read_text()

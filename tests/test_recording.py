@@ -25,7 +25,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 from mcap.writer import Writer
-from swarm_helpers import leftover_pids
+from swarm_helpers import finish, leftover_pids, swarm_command
 
 from coordinator.run_events import RunEvents
 from coordinator.swarm import ROOT, Swarm
@@ -44,28 +44,12 @@ R_MIN = 0.3
 AGENT_TOPICS = ("plan", "trajectory", "state", "setpoint", "telemetry", "inputs")
 
 
-def _swarm(args: list[str]) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, "-m", "coordinator.cli", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            cwd=ROOT, start_new_session=True)
-
-
-def _finish(proc: subprocess.Popen[str], timeout: float) -> str:
-    try:
-        out, _ = proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(10)
-    return out
-
-
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """One `swarm up paper-4` with its recording read back."""
     tmp = tmp_path_factory.mktemp("rec")
     swarm_id = f"r{uuid.uuid4().hex[:8]}"
-    out = _finish(_swarm(["up", "paper-4", "--swarm-id", swarm_id, "--logs",
+    out = finish(swarm_command(["up", "paper-4", "--swarm-id", swarm_id, "--logs",
                           str(tmp / "logs")]), 150)
     assert leftover_pids(swarm_id) == []
     report = json.loads((tmp / "logs" / "report.json").read_text())
@@ -216,7 +200,7 @@ def test_replay_replans_the_flight_exactly(flight: dict[str, Any]) -> None:
 @pytest.mark.slow
 def test_a_paper8_flight_replans_exactly(tmp_path: Path) -> None:
     swarm_id = f"r{uuid.uuid4().hex[:8]}"
-    out = _finish(_swarm(["up", "paper-8", "--swarm-id", swarm_id, "--logs",
+    out = finish(swarm_command(["up", "paper-8", "--swarm-id", swarm_id, "--logs",
                           str(tmp_path / "logs")]), 180)
     assert leftover_pids(swarm_id) == []
     assert "SUCCESS" in out, out[-2000:]
@@ -302,7 +286,7 @@ def test_replay_sees_one_altered_input(flight: dict[str, Any], tmp_path: Path,
 def test_ctrl_c_leaves_a_complete_recording(tmp_path: Path) -> None:
     swarm_id = f"r{uuid.uuid4().hex[:8]}"
     record = tmp_path / "stopped.mcap"
-    proc = _swarm(["up", "paper-4", "--swarm-id", swarm_id, "--logs", str(tmp_path / "logs"),
+    proc = swarm_command(["up", "paper-4", "--swarm-id", swarm_id, "--logs", str(tmp_path / "logs"),
                    "--record", str(record)])
     assert proc.stdout is not None
     lines = []
@@ -313,7 +297,7 @@ def test_ctrl_c_leaves_a_complete_recording(tmp_path: Path) -> None:
         if line.startswith("  t=  1") or not line:
             break
     os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the launcher's process group
-    out = "".join(lines) + _finish(proc, 60)
+    out = "".join(lines) + finish(proc, 60)
     assert leftover_pids(swarm_id) == []
     assert record.is_file() and not record.with_name("stopped.mcap.part").exists(), out
     summary, messages = _read(record)
