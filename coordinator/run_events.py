@@ -37,6 +37,7 @@ from protocol.messages import (
     Telemetry,
     Truth,
 )
+from protocol.separation import min_pair_distance
 
 __all__ = ["EVENT_KINDS", "EVENT_SCHEMA", "RunEvents"]
 
@@ -59,11 +60,8 @@ EVENT_SCHEMA: dict[str, Any] = {
 
 def _closest_pair(truth: Truth) -> tuple[str, str, float]:
     """The closest pair of ``truth`` and its distance [m]."""
-    p = truth.positions_m
-    d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
-    np.fill_diagonal(d, np.inf)
-    i, j = np.unravel_index(int(np.argmin(d)), d.shape)
-    return truth.ids[int(i)], truth.ids[int(j)], float(d[i, j])
+    dist, i, j = min_pair_distance(np.asarray(truth.positions_m))
+    return truth.ids[i], truth.ids[j], dist
 
 
 class RunEvents:

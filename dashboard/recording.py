@@ -24,12 +24,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.spatial.distance import cdist
 
 from protocol import keys
 from protocol.codec import decode_from_key
 from protocol.errors import ProtocolError, SwarmError
 from protocol.messages import Truth
+from protocol.separation import min_pair_distance
 
 __all__ = ["Approach", "RecordingError", "ReplayData", "load"]
 
@@ -100,13 +100,11 @@ class Approach:
 def closest_pair(positions: np.ndarray, ids: tuple[str, ...]) -> tuple[float, tuple[str, str]]:
     """The smallest distance [m] between two rows of ``positions`` (n, 3), and their ids
     (sorted); ``inf`` and empty ids for fewer than two."""
-    if len(positions) < 2:
-        return float("inf"), ("", "")
-    d = cdist(positions, positions)
-    d[np.diag_indices(len(d))] = np.inf
-    i, j = divmod(int(np.argmin(d)), len(d))
+    dist, i, j = min_pair_distance(positions)
+    if i < 0:
+        return dist, ("", "")
     a, b = sorted((ids[i], ids[j]))
-    return float(d[i, j]), (a, b)
+    return dist, (a, b)
 
 
 @dataclass

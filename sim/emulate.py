@@ -45,9 +45,10 @@ from protocol.geodetic import (
     enu_to_geodetic,
 )
 from protocol.scenario import Scenario, resolve_scenario
+from protocol.separation import min_pair_distance
 from protocol.signals import stop_on_signals
 from sim.mavlink_emulator import EmulatedSwarm, EmulatorConfig, ekf_origins
-from sim.plant import Plant, min_pair_distance
+from sim.plant import Plant
 from sim.plant_config import add_plant_arguments, plant_config_for, plant_overrides
 from sim.px4_battery import BatteryConfig
 

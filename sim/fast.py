@@ -30,8 +30,9 @@ from protocol.error_figures import ErrorStats, margin_warning, per_agent_errors,
 from protocol.messages import PlanStatus
 from protocol.progress import StuckWatch
 from protocol.scenario import Scenario
+from protocol.separation import min_pair_distance
 from sim.network import SimNetwork, SimTransport, mission_for
-from sim.plant import Plant, PlantConfig, min_pair_distance
+from sim.plant import Plant, PlantConfig
 from sim.plant_config import plant_config_for
 from sim.plant_vehicle import PlanTracker, PlantVehicle, VirtualClock
 

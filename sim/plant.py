@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from protocol.separation import min_pair_distance
 from sim.plant_noise import GUST, Estimator, OrnsteinUhlenbeck, VehicleNormals
 
 
@@ -265,14 +266,3 @@ class Plant:
         return min_pair_distance(self.positions)
 
 
-def min_pair_distance(positions: np.ndarray) -> tuple[float, int, int]:
-    """Smallest Euclidean distance over all pairs of rows of ``positions`` (n, 3)."""
-    n = len(positions)
-    if n < 2:
-        return float("inf"), -1, -1
-    d = positions[:, None, :] - positions[None, :, :]
-    dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d))
-    dist[np.diag_indices(n)] = np.inf
-    k = int(np.argmin(dist))
-    i, j = divmod(k, n)
-    return float(dist[i, j]), min(i, j), max(i, j)

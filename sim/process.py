@@ -81,6 +81,7 @@ from protocol.files import write_atomic
 from protocol.messages import NO_PAIR_M, Plan, Setpoint, Truth
 from protocol.metrics import MetricsServer, add_metrics_arguments, metrics_endpoint
 from protocol.scenario import Scenario, resolve_scenario
+from protocol.separation import min_pair_distance
 from protocol.sequence import seq_plausible
 from protocol.session import (
     ZenohConfig,
@@ -92,7 +93,7 @@ from protocol.session import (
     zenoh_config_from_args,
 )
 from protocol.signals import stop_on_signals
-from sim.plant import Plant, PlantConfig, min_pair_distance
+from sim.plant import Plant, PlantConfig
 from sim.plant_config import add_plant_arguments, plant_config_for, plant_overrides
 
 __all__ = ["SimConfig", "SimProcess", "run"]
