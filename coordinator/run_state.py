@@ -189,12 +189,20 @@ class RunMachine:
         self.missions_wanted.set()
         self.out(f"goal of {aid} set to {goal.round(3).tolist()} by {msg.sender}")
 
+    def ended(self) -> bool:
+        """Whether the run ended (done or failed): its roll call of live and lost agents is
+        the one its verdict was made on, and no liveliness change after that alters it."""
+        return self.phase in (Phase.DONE, Phase.FAILED)
+
     def agent_alive(self, aid: str, alive: bool) -> None:
-        """Agent ``aid``'s liveliness token appeared (``alive``) or vanished."""
+        """Agent ``aid``'s liveliness token appeared (``alive``) or vanished (ignored once
+        the run :meth:`ended`)."""
         st = self.rec.agents.get(aid)
         if st is None:
             return
         with self.lock:
+            if self.ended():
+                return
             if not alive:
                 st.alive = False
                 self.lost_wall[aid] = self.clock()
@@ -222,6 +230,8 @@ class RunMachine:
         if st is None or st.alive or lost is None or from_ns(plan.t0_ns) <= lost:
             return
         with self.lock:
+            if self.ended():
+                return
             st.alive = True
             st.lost_at_s = None
             st.revived += 1

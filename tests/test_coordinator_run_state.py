@@ -322,3 +322,22 @@ def test_a_drone_whose_goal_is_a_grounded_drones_start_is_blocked_by_it() -> Non
             assert rep["message"].startswith("duration of 6 s ran out; a0 not arrived "
                                              "(reports blocked by a2: flying, 0.50 m from "
                                              "its goal)")
+
+
+def test_the_roll_call_the_verdict_was_made_on_stays_in_the_report() -> None:
+    """Once the run ended, a liveliness token that vanishes (a lease expiring on a lossy
+    link while the coordinator stops the swarm) changes neither the live agents nor the
+    verdict in the report."""
+    m, clock, _ = machine(ready_timeout_s=0.0, duration_s=8.0)
+    fly(m, clock)
+    goals = SC.goals()
+    for k in range(1, 30):
+        clock.t += 0.1
+        m.take_truth(truth(k, clock(), goals))
+        if m.step(clock()).ended:
+            break
+    assert m.phase == Phase.DONE
+    m.agent_alive("a2", False)
+    report = m.report()
+    assert report["lost"] == [] and report["success"] and m.rec.agents["a2"].alive
+    assert not m.is_lost("a2")
