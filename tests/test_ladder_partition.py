@@ -29,7 +29,8 @@ from emulate_helpers import free_udp_ports, start_emulate, stop
 from coordinator.swarm import ROOT
 
 LAND_AFTER_S = 10.0  # the agents' default --land-after
-DESCENT_MIN_MPS = 0.2  # slowest mean descent accepted from the hover to the floor [m/s]
+DESCENT_MIN_MPS = 0.3  # slowest descent accepted from the hover to the floor [m/s] ...
+DESCENT_SLACK_S = 3.0  # ... plus this long to begin after land-after and to settle [s]
 
 
 def free_tcp_port() -> int:
@@ -105,9 +106,9 @@ def test_cut_off_from_the_ground_hover_then_land(tmp_path: Path) -> None:
     assert z.min() > 0.2  # ... in the air
     after = t > 0.0
     down = [float(t[after][np.argmax(p[after, k, 2] < 0.1)]) for k in range(4)]
-    # the planned descent (3 s horizon, heavy vertical acceleration weight) averages about
-    # 0.35 m/s from a hover at up to 2 m: 0.2 m/s, plus a second to begin, is the floor
-    latest = [LAND_AFTER_S + 1.0 + h / DESCENT_MIN_MPS for h in z[-1]]
+    # the planned descent (3 s horizon, heavy vertical acceleration weight) runs at about
+    # 0.45 m/s and takes about 1.5 s to begin and to settle on the floor
+    latest = [LAND_AFTER_S + DESCENT_SLACK_S + float(h) / DESCENT_MIN_MPS for h in z[-1]]
     print("seconds after the cut each drone was down (below 0.1 m):", down, "latest", latest)
     assert all(LAND_AFTER_S < s < late for s, late in zip(down, latest)), (down, latest)
     end = t > t[-1] - 1.0
