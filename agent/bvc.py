@@ -66,30 +66,33 @@ def conflict_entries(
 def _ranked_neighbours(
     own: np.ndarray, preds: np.ndarray, extra: np.ndarray, *, detect_radius: float,
     guard_radius: float, theta: np.ndarray, max_count: int, guard_at_current: bool,
-) -> tuple[list[tuple[int, int]], np.ndarray]:
+) -> tuple[list[tuple[int, int]], list[float]]:
     """The neighbours :func:`select_constraints` constrains, in its order: (key, index) with
     key = the face's sample for a conflict, n_samples + that sample for a guarded neighbour
     (at most ``max_count``); and the conflict radii (K,) [m, scaled]."""
     n_s = own.shape[0]
-    d = preds - own[None]
+    d = preds - own
     if theta[0] != 1.0 or theta[1] != 1.0 or theta[2] != 1.0:
         d = d / theta
     dist2 = np.einsum("ksd,ksd->ks", d, d)  # (K, S)
     rad = detect_radius + extra
     close = dist2 < (rad * rad)[:, None]
-    first_in = close.argmax(axis=1)
-    kk = np.arange(len(extra))
-    conflict = close[kk, first_in]
-    s_min = dist2.argmin(axis=1)
-    gr = guard_radius + extra
-    guard = ~conflict & (dist2[kk, s_min] < gr * gr)
-    picked = np.nonzero(conflict | guard)[0]
-    if not len(picked):
-        return [], rad
-    first_l = np.where(conflict, first_in, 0 if guard_at_current else s_min).tolist()
-    guard_l = guard.tolist()
-    keys = sorted((first_l[j] + (n_s if guard_l[j] else 0), j) for j in picked.tolist())
-    return keys[:max_count], rad
+    firsts = close.argmax(axis=1).tolist()
+    conflicts = close.any(axis=1).tolist()
+    rad_l = rad.tolist()
+    if all(conflicts):  # the usual case: only neighbours in conflict are at hand
+        keys = sorted(zip(firsts, range(len(firsts)), strict=True))
+        return keys[:max_count], rad_l
+    closest = dist2.min(axis=1).tolist()
+    at = [0] * len(firsts) if guard_at_current else dist2.argmin(axis=1).tolist()
+    keys = []
+    for j, gr in enumerate((guard_radius + extra).tolist()):
+        if conflicts[j]:
+            keys.append((firsts[j], j))
+        elif closest[j] < gr * gr:
+            keys.append((n_s + at[j], j))
+    keys.sort()
+    return keys[:max_count], rad_l
 
 
 def select_constraints(
@@ -113,7 +116,7 @@ def select_constraints(
     The result equals :func:`conflict_entries` followed by :func:`half_planes`.
     """
     n_s = own.shape[0]
-    keys, rad = _ranked_neighbours(own, preds, extra, detect_radius=detect_radius,
+    keys, rad_l = _ranked_neighbours(own, preds, extra, detect_radius=detect_radius,
                                    guard_radius=guard_radius, theta=theta,
                                    max_count=max_count, guard_at_current=guard_at_current)
     if not keys:
@@ -122,7 +125,7 @@ def select_constraints(
     tx, ty, tz = theta.tolist()
     ct, st = math.cos(tilt_rad), math.sin(tilt_rad)
     own_l = own.tolist()
-    rad_l, extra_l, coop_l = rad.tolist(), extra.tolist(), cooperative.tolist()
+    extra_l, coop_l = extra.tolist(), cooperative.tolist()
     half = 0.5 * r_plan
     ws, betas, sel, firsts = [], [], [], []
     for key, j in keys:
