@@ -25,6 +25,7 @@ class PlanLayout:
         self.E = np.eye(nf_full)[:, : nf_full - 1]  # (n_ctrl - n_fixed, n_free)
         self.E[-1, -1] = 1.0
         self.n_free = nf_full - 1
+        self._e_rows = self.E.argmax(axis=1)  # E selects these rows of y: P = y[_e_rows]
         self.sample_times = np.arange(config.n_samples + 1) * config.h  # (Np + 1,) [s]
 
     def split(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -41,4 +42,4 @@ class PlanLayout:
     def ctrl(self, fixed: np.ndarray, y: np.ndarray) -> np.ndarray:
         """All control points (n_ctrl, 3) [m] from the pinned ones (n_fixed, 3) and the
         decision variables (n_free, 3)."""
-        return np.concatenate((fixed, self.E @ y))
+        return np.concatenate((fixed, y[self._e_rows]))

@@ -133,6 +133,10 @@ class Planner:
         self.n_fixed, self.n_free = layout.n_fixed, layout.n_free
         self.sample_times = layout.sample_times  # s h [s], s = 0..Np
         self._theta = np.asarray(cfg.theta, dtype=float)
+        self._select = {  # select_constraints' settings
+            "detect_radius": cfg.detect_factor * cfg.r_plan, "guard_radius": cfg.guard_radius,
+            "r_plan": cfg.r_plan, "theta": self._theta, "tilt_rad": math.radians(cfg.tilt_deg),
+            "max_count": cfg.max_conflicts, "guard_at_current": cfg.guard_face == "current"}
         self.commitment = Commitment(cfg, layout)
         self.braking = BrakingPlan(layout)
         self.qp = QpProblem(cfg, layout, self.commitment.rows_free)
@@ -254,14 +258,10 @@ class Planner:
         approach, so that no new plan can cut in between two replans."""
         if not len(nbs):
             return _NO_CONSTRAINTS
-        cfg = self.config
-        r_plan = cfg.r_plan
-        sel, first, w, beta = select_constraints(
-            own, nbs.positions, nbs.extra, nbs.cooperative,
-            detect_radius=cfg.detect_factor * r_plan, guard_radius=cfg.guard_radius,
-            r_plan=r_plan, theta=self._theta, tilt_rad=math.radians(cfg.tilt_deg),
-            max_count=cfg.max_conflicts, guard_at_current=cfg.guard_face == "current")
-        return _Constraints(sel, first, w, beta, tuple(nbs.ids[j] for j in sel.tolist()))
+        sel, first, w, beta = select_constraints(own, nbs.positions, nbs.extra,
+                                                 nbs.cooperative, **self._select)
+        ids = nbs.ids
+        return _Constraints(sel, first, w, beta, tuple([ids[j] for j in sel.tolist()]))
 
     def _target(self, position: np.ndarray, goal: np.ndarray, nbs: NeighbourSet,
                 deadlock: bool) -> np.ndarray:
@@ -291,7 +291,8 @@ class Planner:
         position = np.asarray(position, dtype=float)
         velocity = np.asarray(velocity, dtype=float)
         goal = np.asarray(goal, dtype=float)
-        if not math.isfinite(float(position.sum() + velocity.sum() + goal.sum())):
+        if not math.isfinite(sum(position.tolist()) + sum(velocity.tolist())
+                             + sum(goal.tolist())):
             raise PlannerError("non-finite state or goal")
         own = self.own_prediction(now, position)
         position, velocity = self.plan_start(position, velocity, now)
@@ -299,8 +300,9 @@ class Planner:
         own[0] = position
         c = self._constraints(own, nbs)
         # a stall is a deadlock only with a neighbour in the way (one constrained)
+        to_goal = goal - position
         deadlock = self.deadlock_resolver.update(
-            now, goal, float(np.linalg.norm(goal - position)), c.k > 0)
+            now, goal, math.sqrt(float(to_goal @ to_goal)), c.k > 0)
         target = self._target(position, goal, nbs, deadlock)
         if c.k and float(nbs.extra[c.sel].max()) > self.config.brake_extra_m:
             # Too uncertain to plan around (a partition, a stalled link): stop, and let the

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING, Any, NamedTuple, TypeVar, cast
 
 import clarabel
@@ -339,7 +340,7 @@ class QpSolution:
     def solved(self) -> bool:
         return self.status in SOLVED
 
-    @property
+    @cached_property
     def slack_m(self) -> float:
         """The largest slack [m]; needs at least one constrained neighbour."""
         return SLACK_UNIT * float(self.x[self.n_y :].max())
