@@ -38,7 +38,7 @@ class Commitment:
         self.rows_free, self.rows_fixed = bf[:n], bx[:n]  # samples s = 1..n
         self.tau = layout.sample_times[1 : n + 1]
         self.delta = config.commit_offset_m + 0.5 * config.commit_accel * self.tau * self.tau
-        self._pm = np.empty((3, n, 2))  # b's commitment rows, per period
+        self._tau_col, self._delta_col = self.tau[:, None], self.delta[:, None]  # (n, 1)
         self.yields = 0
 
     @property
@@ -57,12 +57,11 @@ class Commitment:
         """Write the rows' right-hand side into ``tail`` (n_rows,): ``own`` (Np + 1, 3) [m]
         is the previous plan at now + s h, ``fixed`` (n_fixed, 3) [m] the pinned points."""
         # own[s] is the previous plan at now + s h; the pinned points' share moves
-        rest = own[1 : self.n + 1].T - (self.rows_fixed @ fixed).T
-        dl = self.bound(track_p, track_v)
-        pm = self._pm  # (3, n, 2): dl + rest, dl - rest
+        rest = own[1 : self.n + 1] - self.rows_fixed @ fixed  # (n, 3)
+        dl = self._delta_col + track_p + self._tau_col * track_v  # bound(), transposed
+        pm = tail.reshape(3, self.n, 2).transpose(1, 0, 2)  # (n, 3, 2): dl + rest, dl - rest
         np.add(dl, rest, out=pm[..., 0])
         np.subtract(dl, rest, out=pm[..., 1])
-        tail[:] = pm.ravel()
 
     def release(self, tail: np.ndarray) -> None:
         """Switch the rows in ``tail`` (n_rows,) off: there is no previous plan to keep."""

@@ -193,6 +193,7 @@ class Planner:
         if st is None:
             st = self._structs[k] = make_structure(self.templates, self.qp, k, self.solver,
                                                    self.config.fast_settings)
+            self.qp.fill_slack_cost(st)
         return st
 
     # ------------------------------------------------------------------ planning

@@ -123,35 +123,38 @@ class QpProblem:
             np.repeat(np.asarray(cfg.v_max, dtype=float)[:, None], len(vel_rows), axis=1),
             np.repeat(np.asarray(cfg.a_max, dtype=float)[:, None], len(acc_rows), axis=1)],
             axis=1)  # (3, rows) [m/s, m/s^2]
-        self._dyn_pm = np.empty((*self.dyn_lim.shape, 2))  # b's dynamic rows, per period
 
     @property
     def n_box_rows(self) -> int:
         """Rows of the position box and the dynamic limits; the neighbours' rows follow."""
         return 6 * (self.n_free + self.dyn_f.shape[0])
 
+    def fill_slack_cost(self, st: QpStructure) -> None:
+        """q's slack entries, which no period changes: fill once per structure."""
+        st.q[3 * self.n_free :] = self.config.eta_linear * COST_SCALE * SLACK_UNIT
+
     def fill_cost(self, st: QpStructure, fixed: np.ndarray, target: np.ndarray) -> None:
-        """q for the pinned points ``fixed`` (n_fixed, 3) [m] and ``target`` (3,) [m]."""
-        nf = self.n_free
-        q = st.q
-        q[3 * nf :] = self.config.eta_linear * COST_SCALE * SLACK_UNIT
-        q[: 3 * nf] = (np.einsum("afx,xa->af", self.g_fix, fixed)
-                       + self.g_goal * target[:, None]).ravel()
+        """q's entries on y for the pinned points ``fixed`` (n_fixed, 3) [m] and ``target``
+        (3,) [m] (the slacks' are :meth:`fill_slack_cost`'s)."""
+        q_y = st.q[: 3 * self.n_free].reshape(3, self.n_free)
+        np.einsum("afx,xa->af", self.g_fix, fixed, out=q_y)
+        q_y += self.g_goal * target[:, None]
 
     def fill_limits(self, st: QpStructure, fixed: np.ndarray) -> None:
         """b's dynamic rows: ``+-(M_free y) <= limit -+ M_fix P_fixed``."""
         r = 6 * self.n_free
+        lim = self.dyn_lim
         const = (self.dyn_x @ fixed).T  # (3, rows): pinned points' share of V and A points
-        pm = self._dyn_pm  # (3, rows, 2): limit - const, limit + const
-        np.subtract(self.dyn_lim, const, out=pm[..., 0])
-        np.add(self.dyn_lim, const, out=pm[..., 1])
-        st.b[r : r + pm.size] = pm.ravel()
+        pm = st.b[r : r + 2 * lim.size].reshape(*lim.shape, 2)  # limit -+ const
+        np.subtract(lim, const, out=pm[..., 0])
+        np.add(lim, const, out=pm[..., 1])
 
     def fill_neighbours(self, st: QpStructure, w: np.ndarray, beta: np.ndarray,
                         first: np.ndarray) -> None:
         """The k half-planes ``w`` (k, 3), ``beta`` (k,) [m] on the free points that shape
         the trajectory from each conflict's first sample ``first`` (k,) on (for 6 control
-        points, degree 3 and two pinned points: all free points)."""
+        points, degree 3 and two pinned points: all free points). The slacks' rows
+        ``-eps_j <= 0`` keep the template's b."""
         nf, k, b = self.n_free, len(beta), st.b
         r = self.n_box_rows
         if self.all_points_shape_all:  # the usual layout: every row on every free point
@@ -162,8 +165,6 @@ class QpProblem:
             mask = (np.arange(nf)[None, :] + PlanLayout.n_fixed) >= first_pt[:, None]  # (k, nf)
             st.a_data[st.nb_pos] = w[:, None, :] * mask[:, :, None]
             b[r : r + k * nf] = np.where(mask, beta[:, None], OFF).ravel()
-        r += k * nf
-        b[r : r + k] = 0.0
 
 
 class _Entries:
