@@ -37,6 +37,8 @@ if TYPE_CHECKING:
     from agent.qp_structure import QpSolver
 
 INF = 1e30  # DAQP's infinity: a bound no row reaches
+_SENSE = np.array([0, 1, 3], dtype=np.intc)  # DAQP's sense flag per sign of a multiplier:
+# inactive (0), an upper bound (+1), a lower bound (-1, the last entry)
 ITER_LIMIT = 1000  # active-set iterations before a solve counts as failed (the planner's
 # QPs take 10-60)
 STATUS = {1: "Solved", -1: "PrimalInfeasible", -2: "Cycling",
@@ -159,14 +161,16 @@ class DaqpQp:
         self._start: np.ndarray | None = None  # the next solve's working set, when chosen
         # by start_from (None: not chosen)
         self._lam = np.zeros(n + n_rows)  # the multipliers of that solution
+        self._active: np.ndarray | None = None  # their sense flags, made on first use
         self.iterations = 0  # the last solve's active-set iterations
 
     @property
     def active(self) -> np.ndarray:
         """The active constraints of the last successful :meth:`solve` as DAQP's sense
         flags: an upper bound 1, a lower bound 1 + 2, inactive 0."""
-        lam = self._lam
-        return np.where(lam > 0, 1, np.where(lam < 0, 3, 0)).astype(np.intc)
+        if self._active is None:
+            self._active = _SENSE.take(np.sign(self._lam).astype(np.intp))
+        return self._active
 
     @property
     def warm(self) -> bool:
@@ -198,9 +202,9 @@ class DaqpQp:
 
     def _gather_bounds(self) -> None:
         """The general rows' bounds from ``b``, in place."""
-        f = self.form
-        np.take(self.b, f.upper_rows, out=self._rows_upper)
-        np.take(self.b, f.lower_rows, out=self._pairs)
+        f, b = self.form, self.b
+        b.take(f.upper_rows, out=self._rows_upper)
+        b.take(f.lower_rows, out=self._pairs)
         np.negative(self._pairs, out=self._pairs)
 
     def solve(self) -> QpSolution:
@@ -209,8 +213,8 @@ class DaqpQp:
         start = self._own_start() if self._start is None else self._start
         self._start = None
         self._warm = self._own = self._fresh = False  # until this solve succeeds
-        np.take(self.a_data, self.nb_pos, out=self._nb)
-        np.put(self.a, self.form.nb_flat, self._nb)
+        self.a_data.take(self.nb_pos, out=self._nb)
+        self.a.put(self.form.nb_flat, self._nb)
         self._gather_bounds()
         flag = self.model.update(A=self.a, f=self.q, bupper=self.upper, blower=self.lower,
                                  sense=start)
@@ -218,7 +222,7 @@ class DaqpQp:
         sol, lam = self._solve(flag)
         if sol.solved:
             self._warm = self._own = True
-            self._lam = lam
+            self._lam, self._active = lam, None
         return sol
 
     def solve_again(self) -> QpSolution:
