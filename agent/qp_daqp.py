@@ -19,7 +19,8 @@ solve starts from the working set of the previous period's (a warm start; the co
 re-solve without its rows does not count): the workspace's own when the conflicts are the
 same neighbours in the same order, else carried over row by row and neighbour by neighbour
 (:func:`carried`) from the workspace that made it; after a failed solve the next one starts
-cold.
+cold. The commitment's re-solve starts from its period's first solve's working set less the
+commitment rows it switched off.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from agent.qp import QpProblem, QpSolution, QpTemplate
+from agent.qp import OFF, QpProblem, QpSolution, QpTemplate
 
 if TYPE_CHECKING:
     from agent.qp_structure import QpSolver
@@ -149,6 +150,7 @@ class DaqpQp:
         self._rows_upper = self.upper[n:]
         self._cold = np.zeros(n + n_rows, dtype=np.intc)  # sense: all inactive inequalities
         self._carried = self._cold.copy()  # sense: a working set carried over
+        self._again = self._cold.copy()  # sense: the re-solve's (solve_again)
         self._nb = np.zeros(form.nb_flat.shape)  # the neighbours' entries of A
         self.model: Any = daqp.Model()
         self.model.settings = {"iter_limit": ITER_LIMIT}
@@ -226,14 +228,22 @@ class DaqpQp:
         return sol
 
     def solve_again(self) -> QpSolution:
-        """Solve again after a change of ``b`` only, from the last solve's working set
-        (after a failed solve: all of the data again, from a cold start)."""
+        """Solve again after a change of ``b`` only, from the last solve's working set less
+        the rows that ``b`` switched off (both bounds at :data:`agent.qp.OFF`, as the
+        commitment's re-solve does); after a failed solve, all of the data again from a
+        cold start."""
         if not (self._fresh and self._warm):
             self._start = self._cold
             return self.solve()
         self._gather_bounds()
         self._own = False  # the workspace's working set becomes this solve's
-        return self._solve(self.model.update(bupper=self.upper, blower=self.lower))[0]
+        n = self.q.size
+        start = self._again
+        start[:] = self.active
+        rows = start[n:]
+        rows[(self._rows_upper >= OFF) & (self.lower[n:] <= -OFF)] = 0
+        return self._solve(self.model.update(bupper=self.upper, blower=self.lower,
+                                             sense=start))[0]
 
     def _solve(self, update_flag: int) -> tuple[QpSolution, np.ndarray]:
         """The workspace's solve after an update that returned ``update_flag``; with the
