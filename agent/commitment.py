@@ -38,8 +38,22 @@ class Commitment:
         self.rows_free, self.rows_fixed = bf[:n], bx[:n]  # samples s = 1..n
         self.tau = layout.sample_times[1 : n + 1]
         self.delta = config.commit_offset_m + 0.5 * config.commit_accel * self.tau * self.tau
-        self._tau_col, self._delta_col = self.tau[:, None], self.delta[:, None]  # (n, 1)
+        self._map, self._const = self._affine()
         self.yields = 0
+
+    def _affine(self) -> tuple[np.ndarray, np.ndarray]:
+        """The rows' right-hand side (:meth:`fill`) as a map of (the previous plan at the
+        samples, the pinned points, track_p, track_v; each row by row) and a constant."""
+        n, n_fixed = self.rows_fixed.shape
+        m = np.zeros((3, n, 2, n + n_fixed + 2, 3))  # rows (axis, sample, sign); inputs
+        for a in range(3):
+            for sign, k in ((1.0, 0), (-1.0, 1)):  # dl + rest, dl - rest
+                m[a, :, k, :n, a] = sign * np.eye(n)  # rest: the previous plan ...
+                m[a, :, k, n : n + n_fixed, a] = -sign * self.rows_fixed  # ... less the pins'
+                m[a, :, k, n + n_fixed, a] = 1.0  # track_p
+                m[a, :, k, n + n_fixed + 1, a] = self.tau  # track_v tau
+        const = np.repeat(np.tile(self.delta, 3), 2)
+        return m.reshape(6 * n, 3 * (n + n_fixed + 2)), const
 
     @property
     def n_rows(self) -> int:
@@ -56,12 +70,11 @@ class Commitment:
              track_p: np.ndarray, track_v: np.ndarray) -> None:
         """Write the rows' right-hand side into ``tail`` (n_rows,): ``own`` (Np + 1, 3) [m]
         is the previous plan at now + s h, ``fixed`` (n_fixed, 3) [m] the pinned points."""
-        # own[s] is the previous plan at now + s h; the pinned points' share moves
-        rest = own[1 : self.n + 1] - self.rows_fixed @ fixed  # (n, 3)
-        dl = self._delta_col + track_p + self._tau_col * track_v  # bound(), transposed
-        pm = tail.reshape(3, self.n, 2).transpose(1, 0, 2)  # (n, 3, 2): dl + rest, dl - rest
-        np.add(dl, rest, out=pm[..., 0])
-        np.subtract(dl, rest, out=pm[..., 1])
+        # own[s] is the previous plan at now + s h; the pinned points' share moves:
+        # + rows dl + rest, - rows dl - rest, dl = bound(), rest = own - rows_fixed @ fixed
+        z = np.concatenate((own[1 : self.n + 1].ravel(), fixed.ravel(), track_p, track_v))
+        np.matmul(self._map, z, out=tail)
+        tail += self._const
 
     def release(self, tail: np.ndarray) -> None:
         """Switch the rows in ``tail`` (n_rows,) off: there is no previous plan to keep."""

@@ -108,6 +108,13 @@ class QpProblem:
             g_goal.append(-2.0 * qa * bf.T @ weights)
         self.g_fix = COST_SCALE * np.stack(g_fix)  # (3, n_free, n_fixed)
         self.g_goal = COST_SCALE * np.stack(g_goal)  # (3, n_free)
+        # q's entries on y as one map of (pinned points, row by row; target): q_y = cost_map z
+        n_fixed = self.g_fix.shape[2]
+        self.cost_map = np.zeros((3, self.n_free, n_fixed + 1, 3))
+        for a in range(3):
+            self.cost_map[a, :, :n_fixed, a] = self.g_fix[a]
+            self.cost_map[a, :, n_fixed, a] = self.g_goal[a]
+        self.cost_map = self.cost_map.reshape(3 * self.n_free, 3 * (n_fixed + 1))
 
     def _limits(self, layout: PlanLayout) -> None:
         """Dynamic limits on the control points (convex hull): the rows of the velocity and
@@ -123,6 +130,15 @@ class QpProblem:
             np.repeat(np.asarray(cfg.v_max, dtype=float)[:, None], len(vel_rows), axis=1),
             np.repeat(np.asarray(cfg.a_max, dtype=float)[:, None], len(acc_rows), axis=1)],
             axis=1)  # (3, rows) [m/s, m/s^2]
+        # b's dynamic rows as a map of the pinned points (row by row) and the limits:
+        # rows (axis, row, sign), the '+' row's bound lim - M_fix P, the '-' row's lim + M_fix P
+        rows, n_fixed = self.dyn_x.shape
+        limits_map = np.zeros((3, rows, 2, n_fixed, 3))
+        for a in range(3):
+            limits_map[a, :, 0, :, a] = -self.dyn_x
+            limits_map[a, :, 1, :, a] = self.dyn_x
+        self.limits_map = limits_map.reshape(6 * rows, 3 * n_fixed)
+        self.limits_const = np.repeat(self.dyn_lim.ravel(), 2)
 
     @property
     def n_box_rows(self) -> int:
@@ -136,18 +152,15 @@ class QpProblem:
     def fill_cost(self, st: QpStructure, fixed: np.ndarray, target: np.ndarray) -> None:
         """q's entries on y for the pinned points ``fixed`` (n_fixed, 3) [m] and ``target``
         (3,) [m] (the slacks' are :meth:`fill_slack_cost`'s)."""
-        q_y = st.q[: 3 * self.n_free].reshape(3, self.n_free)
-        np.einsum("afx,xa->af", self.g_fix, fixed, out=q_y)
-        q_y += self.g_goal * target[:, None]
+        np.matmul(self.cost_map, np.concatenate((fixed.ravel(), target)),
+                  out=st.q[: 3 * self.n_free])
 
     def fill_limits(self, st: QpStructure, fixed: np.ndarray) -> None:
         """b's dynamic rows: ``+-(M_free y) <= limit -+ M_fix P_fixed``."""
         r = 6 * self.n_free
-        lim = self.dyn_lim
-        const = (self.dyn_x @ fixed).T  # (3, rows): pinned points' share of V and A points
-        pm = st.b[r : r + 2 * lim.size].reshape(*lim.shape, 2)  # limit -+ const
-        np.subtract(lim, const, out=pm[..., 0])
-        np.add(lim, const, out=pm[..., 1])
+        rows = st.b[r : r + self.limits_const.size]
+        np.matmul(self.limits_map, fixed.ravel(), out=rows)
+        rows += self.limits_const
 
     def fill_neighbours(self, st: QpStructure, w: np.ndarray, beta: np.ndarray,
                         first: np.ndarray) -> None:
