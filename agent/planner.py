@@ -133,7 +133,7 @@ class Planner:
         self.n_fixed, self.n_free = layout.n_fixed, layout.n_free
         self.sample_times = layout.sample_times  # s h [s], s = 0..Np
         self._theta = np.asarray(cfg.theta, dtype=float)
-        self._select = {  # select_constraints' settings
+        self._select: dict[str, Any] = {  # select_constraints' settings
             "detect_radius": cfg.detect_factor * cfg.r_plan, "guard_radius": cfg.guard_radius,
             "r_plan": cfg.r_plan, "theta": self._theta, "tilt_rad": math.radians(cfg.tilt_deg),
             "max_count": cfg.max_conflicts, "guard_at_current": cfg.guard_face == "current"}
