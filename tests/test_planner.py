@@ -6,7 +6,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from agent.bvc import buffered_half_plane, first_conflict
+from agent.bvc import buffered_half_plane, first_conflict, select_constraints
 from agent.planner import NeighbourPrediction, Planner, PlannerConfig, PlannerError, PlanStatus
 from agent.qp import QpTemplates, build_template
 
@@ -77,6 +77,39 @@ def test_first_conflict_entry_keeps_approach_side():
     assert np.linalg.norm(xi - xj) == pytest.approx(0.4)
     assert xi[0] > xj[0]  # i still on its own side at the entry
     assert first_conflict(pi + [0, 5, 0], pj, 0.4, np.ones(3)) is None
+
+
+def _passing(y: float, at: int) -> np.ndarray:
+    """A prediction (16, 3) along -x at 0.1 m a sample, y [m] beside the origin at ``at``."""
+    s = np.arange(16)
+    return np.stack([0.1 * (at - s), np.full(16, y), np.zeros(16)], axis=1)
+
+
+@pytest.mark.parametrize("guard_at_current", [False, True])
+def test_conflicts_come_first_earliest_first_then_the_guarded_neighbours(
+        guard_at_current: bool) -> None:
+    """Around a hovering agent: conflicts (inside 0.3 m) first by their first sample inside,
+    index order on a tie; then the neighbours passing within 1.0 m by the sample of their
+    face (the closest approach, or the current positions: sample 0); one 2 m away is left
+    out; at most max_count. Each face is the one-pair functions' at the same points."""
+    own = np.zeros((16, 3))
+    preds = np.stack([_passing(0.0, 9), _passing(0.1, 6), _passing(-0.1, 6),
+                      _passing(0.6, 11), _passing(0.6, 4), _passing(2.0, 8)])
+    kw = {"detect_radius": 0.3, "guard_radius": 1.0, "r_plan": 0.3, "theta": np.ones(3),
+          "tilt_rad": math.radians(20), "guard_at_current": guard_at_current}
+    sel, first, w, beta = select_constraints(own, preds, np.zeros(6), np.ones(6, bool),
+                                             max_count=64, **kw)
+    if guard_at_current:
+        assert sel.tolist() == [1, 2, 0, 3, 4] and first.tolist() == [4, 4, 7, 0, 0]
+    else:
+        assert sel.tolist() == [1, 2, 0, 4, 3] and first.tolist() == [4, 4, 7, 4, 11]
+    for j, s, wj, bj in zip(sel.tolist(), first.tolist(), w, beta, strict=True):
+        hit = first_conflict(own, preds[j], 0.3, np.ones(3))
+        x_i, x_j = (hit[1], hit[2]) if hit is not None else (own[s], preds[j, s])
+        hp = buffered_half_plane(x_i, x_j, 0.3, np.ones(3), tilt_rad=kw["tilt_rad"])
+        assert np.array_equal(wj, hp.w) and bj == hp.beta
+    fewer = select_constraints(own, preds, np.zeros(6), np.ones(6, bool), max_count=4, **kw)
+    assert np.array_equal(fewer[0], sel[:4]) and np.array_equal(fewer[2], w[:4])
 
 
 def _head_on(pl, cfg, now=0.0):

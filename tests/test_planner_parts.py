@@ -78,6 +78,25 @@ def test_the_commitment_rows_hold_the_previous_plan_within_the_bound() -> None:
     assert np.all(tail == OFF)
 
 
+def test_the_commitment_rows_add_the_tracking_error_to_the_bound() -> None:
+    """Any previous plan and tracking error: + rows bound + rest, - rows bound - rest, with
+    bound = delta + track_p + track_v tau and rest = the previous plan less the pinned
+    points' share, per axis and sample."""
+    layout = PlanLayout(CFG)
+    c = Commitment(CFG, layout)
+    rng = np.random.default_rng(8)
+    tail = np.zeros(c.n_rows)
+    for _ in range(20):
+        own, fixed = rng.normal(size=(16, 3)), rng.normal(size=(2, 3))
+        track_p, track_v = rng.uniform(0, 0.1, 3), rng.uniform(0, 0.3, 3)
+        c.fill(tail, own, fixed, track_p, track_v)
+        rows = tail.reshape(3, c.n, 2)
+        rest = own[1 : c.n + 1].T - (c.rows_fixed @ fixed).T  # (3, n)
+        bound = c.bound(track_p, track_v)
+        assert np.allclose(rows[..., 0], bound + rest, rtol=1e-13, atol=1e-13)
+        assert np.allclose(rows[..., 1], bound - rest, rtol=1e-13, atol=1e-13)
+
+
 class _FakeQp:
     """A QP with a b whose tail is the commitment rows, solved again on demand."""
 
@@ -122,6 +141,27 @@ def test_the_separation_wins_over_the_commitment_only_when_it_needs_less_slack(
 def _problem(cfg: PlannerConfig = CFG) -> QpProblem:
     layout = PlanLayout(cfg)
     return QpProblem(cfg, layout, Commitment(cfg, layout).rows_free)
+
+
+def test_the_refills_of_q_and_the_dynamic_rows_are_their_formulas() -> None:
+    """q on y is G_fix P_fixed + g_goal target per axis, and each dynamic row pair's bounds
+    are limit -+ M_fix P_fixed (the affine maps made once agree with the formulas)."""
+    problem = _problem()
+    st = QpStructure(QpTemplates().get(problem, 2), 2, problem.n_free)
+    problem.fill_slack_cost(st)
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        fixed, target = rng.normal(size=(2, 3)), rng.normal(size=3)
+        problem.fill_cost(st, fixed, target)
+        problem.fill_limits(st, fixed)
+        q_y = np.einsum("afx,xa->af", problem.g_fix, fixed) + problem.g_goal * target[:, None]
+        assert np.allclose(st.q[: 3 * problem.n_free], q_y.ravel(), rtol=1e-13, atol=1e-15)
+        assert np.all(st.q[3 * problem.n_free :] > 0)  # the slacks' linear weight
+        r = 6 * problem.n_free
+        rows = st.b[r : r + 2 * problem.dyn_lim.size].reshape(*problem.dyn_lim.shape, 2)
+        share = (problem.dyn_x @ fixed).T
+        assert np.allclose(rows[..., 0], problem.dyn_lim - share, rtol=1e-13, atol=1e-13)
+        assert np.allclose(rows[..., 1], problem.dyn_lim + share, rtol=1e-13, atol=1e-13)
 
 
 def test_the_templates_cache_gives_the_same_structure_for_the_same_config_and_k() -> None:

@@ -178,6 +178,40 @@ def test_the_next_solve_starts_from_the_first_solve_not_the_re_solve_without_com
     assert daqp.iterations == 1 and np.allclose(again.x, first.x, atol=1e-9)
 
 
+def test_the_re_solve_without_commitment_starts_without_its_rows_and_finds_clarabels_optimum():
+    """60 planner QPs with 7 conflicts, each solved, then solved again with the commitment
+    rows off (its re-solve): from the first solve's working set less those rows, the same
+    optimum as Clarabel's (objective within 1e-6 relative) and as a re-solve from the whole
+    working set (within 1e-9 m), in fewer active-set iterations in all."""
+    rng = np.random.default_rng(21)
+    planner = Planner(CFG)
+    iters_less = iters_whole = 0
+    for _ in range(60):
+        p0, v0, goal, nbs = _crossing(rng, 7, planner.sample_times)
+        planner.prev_plan = _straight(planner, p0, v0)
+        planner.plan(p0, v0, goal, nbs, 0.0)
+        st, _ = planner._last  # type: ignore[misc]
+        daqp: Any = st.first
+        tail = st.b[-planner.commitment.n_rows :]
+        kept = tail.copy()
+        assert daqp.solve().solved
+        tail[:] = 1e6  # off, as the commitment's re-solve
+        free = daqp.solve_again()
+        iters_less += daqp.iterations
+        tail[:] = kept
+        assert daqp.solve().solved
+        tail[:] = 1e6
+        daqp._gather_bounds()  # the whole working set: the workspace as it is
+        whole = daqp._solve(daqp.model.update(bupper=daqp.upper, blower=daqp.lower))[0]
+        iters_whole += daqp.iterations
+        clar = st.clarabel().solve()
+        tail[:] = kept
+        assert free.solved and whole.solved and clar.solved
+        assert free.obj == pytest.approx(clar.obj, rel=1e-6, abs=1e-9)
+        assert np.allclose(free.x[: st.n_y], whole.x[: st.n_y], atol=1e-9, rtol=0)
+    assert iters_less < iters_whole
+
+
 def test_a_working_set_is_carried_over_row_by_row_and_neighbour_by_neighbour() -> None:
     """From neighbours (a, b, c) to (c, d, a), 9 decision variables (3 free points) and 2
     two-sided rows: y's bounds and the pairs as they were, c's and a's slack bound and rows
