@@ -110,11 +110,11 @@ class QpProblem:
         self.g_goal = COST_SCALE * np.stack(g_goal)  # (3, n_free)
         # q's entries on y as one map of (pinned points, row by row; target): q_y = cost_map z
         n_fixed = self.g_fix.shape[2]
-        self.cost_map = np.zeros((3, self.n_free, n_fixed + 1, 3))
+        cost_map = np.zeros((3, self.n_free, n_fixed + 1, 3))
         for a in range(3):
-            self.cost_map[a, :, :n_fixed, a] = self.g_fix[a]
-            self.cost_map[a, :, n_fixed, a] = self.g_goal[a]
-        self.cost_map = self.cost_map.reshape(3 * self.n_free, 3 * (n_fixed + 1))
+            cost_map[a, :, :n_fixed, a] = self.g_fix[a]
+            cost_map[a, :, n_fixed, a] = self.g_goal[a]
+        self.cost_map = cost_map.reshape(3 * self.n_free, 3 * (n_fixed + 1))
 
     def _limits(self, layout: PlanLayout) -> None:
         """Dynamic limits on the control points (convex hull): the rows of the velocity and

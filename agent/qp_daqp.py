@@ -169,7 +169,8 @@ class DaqpQp:
     @property
     def active(self) -> np.ndarray:
         """The active constraints of the last successful :meth:`solve` as DAQP's sense
-        flags: an upper bound 1, a lower bound 1 + 2, inactive 0."""
+        flags: an upper bound 1, a lower bound 1 + 2, inactive 0 (made once per solve and
+        shared: read it, do not change it)."""
         if self._active is None:
             self._active = _SENSE.take(np.sign(self._lam).astype(np.intp))
         return self._active
