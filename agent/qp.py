@@ -357,7 +357,7 @@ class QpSolution:
     @cached_property
     def slack_m(self) -> float:
         """The largest slack [m]; needs at least one constrained neighbour."""
-        return SLACK_UNIT * float(self.x[self.n_y :].max())
+        return SLACK_UNIT * float(np.maximum.reduce(self.x[self.n_y :]))
 
     def y(self) -> np.ndarray:
         """The decision variables, shape (n_free, 3) [m]."""
