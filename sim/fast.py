@@ -151,7 +151,7 @@ def simulate(
     plant = Plant(scenario.starts(), plant_config or plant_config_for(scenario))
     if plant_config is not None:  # the agents derive their margin from the plant flown
         scenario = scenario.with_plant(**asdict(plant_config))
-    net: SimNetwork[NeighbourPlan] = SimNetwork(scenario.network)
+    net: SimNetwork[NeighbourPlan] = SimNetwork(scenario.network, scenario.n)
     fleet = _Fleet(scenario, plant, net, clock, plant_dt,
                    planner_overrides=planner_overrides or {}, stale_after_s=stale_after_s)
     schedule = _Schedule(scenario.n, fleet.sub, stagger, stalled)

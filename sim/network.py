@@ -3,7 +3,11 @@ agent's in-memory :class:`agent.transport.Transport` on it.
 
 Every agent's plans go through :class:`SimNetwork` (delay, uniform jitter, independent loss,
 hence reordering; seeded) to every other agent's :class:`SimTransport`, which hands them to
-its agent's neighbour table when the agent polls, as the Zenoh transport does. The
+its agent's neighbour table when the agent polls, as the Zenoh transport does. On a network
+without loss or jitter every agent hears a plan at the same instant: it is then kept once,
+in columns, on the network's :class:`PlanBoard`, and each transport hands its agent the
+rows that arrived since it last polled as one batch (what a router's plan batch gives the
+Zenoh transport), so a swarm's N plans a period cost N rows, not N (N - 1) messages. The
 coordinator's side is reliable: every agent has its mission and the ``start`` command from
 the beginning, and hears the coordinator's control once a second (its rate while flying).
 """
@@ -23,24 +27,110 @@ from agent.transport import NeighbourSink, neighbour_plan_from_wire
 from protocol.messages import Command, Mission, Plan, Telemetry
 from protocol.scenario import AgentSpec, NetworkSpec
 
-__all__ = ["CONTROL_PERIOD_S", "SimNetwork", "SimTransport", "mission_for"]
+__all__ = ["CONTROL_PERIOD_S", "PlanBoard", "SimNetwork", "SimTransport", "mission_for"]
 
 CONTROL_PERIOD_S = 1.0  # the coordinator's control is heard this often [s]
 
 M = TypeVar("M")
 
 
+class PlanBoard:
+    """The plans every agent hears at the same instant, each kept once, in columns, in
+    delivery order: agent ``r`` reads the rows delivered since it last read, without its own
+    (:meth:`offer`); rows every agent has read are dropped."""
+
+    def __init__(self, n: int) -> None:
+        self.plans: list[NeighbourPlan] = []
+        self.senders: list[str] = []
+        self.status: list[str] = []
+        self._cursor = [0] * n  # per agent: the first row it has not read
+        self._from = np.zeros(64, dtype=np.intp)  # the sender's agent index per row
+        self._seq = np.zeros(64, dtype=np.int64)
+        self._t0 = np.zeros(64)
+        self._v_max = np.zeros(64)
+        self._ctrl = np.zeros((64, 0, 3))
+        self._changes: list[int] = []  # rows whose spline layout is not the row before's
+
+    def __len__(self) -> int:
+        return len(self.plans)
+
+    def post(self, sender: int, plan: NeighbourPlan) -> None:
+        """Agent ``sender``'s ``plan`` was delivered to every other agent."""
+        k = len(self.plans)
+        if k and _layout(plan) != _layout(self.plans[-1]):
+            self._changes.append(k)
+        if plan.ctrl.shape != self._ctrl.shape[1:]:  # the rows before go plan by plan
+            self._ctrl = np.zeros((len(self._seq), *plan.ctrl.shape))
+        if k == len(self._seq):
+            self._from, self._seq, self._t0, self._v_max, self._ctrl = (
+                _doubled(c) for c in (self._from, self._seq, self._t0, self._v_max, self._ctrl))
+        self.plans.append(plan)
+        self.senders.append(plan.sender)
+        self.status.append(plan.status)
+        self._from[k], self._seq[k], self._t0[k] = sender, plan.seq, plan.t0
+        self._v_max[k] = plan.v_max_mps
+        self._ctrl[k] = plan.ctrl
+
+    def offer(self, sink: NeighbourSink, receiver: int) -> int:
+        """Hand agent ``receiver``'s ``sink`` the rows it has not read that are not its own,
+        as one batch (:meth:`agent.neighbours.NeighbourTable.offer_columns`), or plan by
+        plan, in order, when their layouts differ. Returns how many."""
+        since, end = self._cursor[receiver], len(self.plans)
+        self._cursor[receiver] = end
+        idx = (since + np.flatnonzero(self._from[since:end] != receiver)).tolist()
+        if not idx:
+            pass
+        elif any(since < k < end for k in self._changes):
+            sink.offer_many([self.plans[k] for k in idx])
+        else:
+            first = self.plans[idx[0]]
+            sink.offer_columns([self.senders[k] for k in idx], self._seq[idx], self._t0[idx],
+                               self._ctrl[idx], self._v_max[idx],
+                               [self.status[k] for k in idx], first.degree, first.horizon_s)
+        self._drop_read()
+        return len(idx)
+
+    def _drop_read(self) -> None:
+        """Drop the rows every agent has read, once they are many (the cursors and the
+        rows after move back by as many)."""
+        k = min(self._cursor)
+        if k < 1024 or 2 * k < len(self.plans):
+            return
+        del self.plans[:k], self.senders[:k], self.status[:k]
+        left = len(self.plans)
+        for c in (self._from, self._seq, self._t0, self._v_max, self._ctrl):
+            c[:left] = c[k:k + left]
+        self._cursor = [c - k for c in self._cursor]
+        self._changes = [c - k for c in self._changes if c > k]
+
+
+def _doubled(column: np.ndarray) -> np.ndarray:
+    out = np.zeros((2 * len(column), *column.shape[1:]), dtype=column.dtype)
+    out[: len(column)] = column
+    return out
+
+
+def _layout(plan: NeighbourPlan) -> tuple[int, int, float]:
+    return plan.degree, len(plan.ctrl), plan.horizon_s
+
+
 class SimNetwork(Generic[M]):
     """Per-link message delivery with delay, uniform jitter and independent loss. Times [s]
-    on the simulator's virtual clock; receivers are agent indices."""
+    on the simulator's virtual clock; receivers are agent indices. Without loss or jitter a
+    message to every agent but its sender (:meth:`broadcast`) is one entry, delivered onto
+    :attr:`board`."""
 
-    def __init__(self, spec: NetworkSpec) -> None:
+    def __init__(self, spec: NetworkSpec, n: int = 0) -> None:
         self.spec = spec
         self._rng = np.random.default_rng(spec.seed)
         self._queue: list[tuple[float, int, int, M]] = []
         self._n = 0
         self.sent = 0
         self.lost = 0
+        self.n = n  # agents (indices 0 .. n - 1)
+        self.board = PlanBoard(n)
+        # every receiver gets a message at the same instant (and the RNG draws nothing)
+        self.simultaneous = spec.loss <= 0 and spec.jitter_s <= 0
 
     def send(self, now: float, receivers: list[int], msg: M) -> None:
         """Send ``msg`` at ``now`` to each of ``receivers`` (one loss and delay draw each)."""
@@ -54,16 +144,31 @@ class SimNetwork(Generic[M]):
             self._n += 1
             heapq.heappush(self._queue, (now + delay, self._n, r, msg))
 
+    def broadcast(self, now: float, sender: int, msg: M) -> None:
+        """Send ``msg`` at ``now`` to every agent but ``sender``: as :meth:`send` to each,
+        or, on a :attr:`simultaneous` network, as one entry that goes onto :attr:`board`
+        when it is due."""
+        if not self.simultaneous:
+            self.send(now, [r for r in range(self.n) if r != sender], msg)
+            return
+        self.sent += self.n - 1
+        self._n += 1
+        heapq.heappush(self._queue, (now + self.spec.delay_s, self._n, -1 - sender, msg))
+
     def due(self, now: float) -> bool:
         """True if a message is due by ``now``."""
         return bool(self._queue) and self._queue[0][0] <= now + 1e-12
 
     def deliver(self, now: float) -> list[tuple[int, M]]:
-        """Messages due by ``now`` (receiver index, message), in delivery order."""
+        """Messages due by ``now`` (receiver index, message), in delivery order; those
+        broadcast go onto :attr:`board` instead."""
         out = []
         while self._queue and self._queue[0][0] <= now + 1e-12:
             _, _, r, msg = heapq.heappop(self._queue)
-            out.append((r, msg))
+            if r < 0:
+                self.board.post(-1 - r, msg)  # type: ignore[arg-type]
+            else:
+                out.append((r, msg))
         return out
 
 
@@ -114,16 +219,20 @@ class SimTransport:
         self._inbox.append(plan)
 
     def poll(self) -> int:
-        inbox = self._inbox
-        if not inbox or self._sink is None:
+        if self._sink is None:
             return 0
-        self._inbox = []
-        self._sink.offer_many(inbox)
-        self._plan_heard = self.clock()
-        return len(inbox)
+        got = self.network.board.offer(self._sink, self.index)
+        inbox = self._inbox
+        if inbox:
+            self._inbox = []
+            self._sink.offer_many(inbox)
+            got += len(inbox)
+        if got:
+            self._plan_heard = self.clock()
+        return got
 
     def publish_plan(self, plan: Plan) -> None:
-        self.network.send(self.clock(), self._others, neighbour_plan_from_wire(plan))
+        self.network.broadcast(self.clock(), self.index, neighbour_plan_from_wire(plan))
 
     def publish_telemetry(self, telemetry: Telemetry) -> None:
         self.telemetry = telemetry
