@@ -11,7 +11,7 @@ a basis matrix ``B`` of shape (k, n) evaluates it at k times as ``B @ P`` (k, 3)
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -110,27 +110,14 @@ class SplineBasis:
     def _poly(self) -> np.ndarray:
         """Per-segment polynomial coefficients of every basis function and its first two
         derivatives: shape (3, n_seg, degree + 1, n_ctrl); row k multiplies u**k, u the time
-        since the segment's start. Fitted once from Cox-de Boor at interior points."""
-        p, n_seg, dt = self.degree, self.n_ctrl - self.degree, self.segment_s
-        u = (np.arange(p + 1) + 0.5) / (p + 1) * dt
-        vander = np.vander(u, p + 1, increasing=True)  # (p+1, p+1)
-        out = np.zeros((3, n_seg, p + 1, self.n_ctrl))
-        for s in range(n_seg):
-            vals = basis_matrix(self.knots, p, s * dt + u)  # (p+1, n_ctrl)
-            c = np.linalg.solve(vander, vals)
-            out[0, s] = c
-            for d in (1, 2):
-                prev = out[d - 1, s]
-                der = np.zeros_like(prev)
-                der[:-1] = prev[1:] * np.arange(1, p + 1)[:, None]
-                out[d, s] = der
-        return out
+        since the segment's start. Fitted once per layout from Cox-de Boor at interior
+        points (shared, read-only)."""
+        return _layout_poly(self.degree, self.n_ctrl, self.horizon_s)[0]
 
     @cached_property
     def _poly_flat(self) -> np.ndarray:
         """:attr:`_poly` as (3, degree + 1, n_seg * n_ctrl): one matrix per derivative."""
-        d, n_seg, p1, n = self._poly.shape
-        return np.ascontiguousarray(self._poly.transpose(0, 2, 1, 3).reshape(d, p1, n_seg * n))
+        return _layout_poly(self.degree, self.n_ctrl, self.horizon_s)[1]
 
     def basis(self, ts: np.ndarray, deriv: int = 0) -> np.ndarray:
         """Basis of the ``deriv``-th derivative (0, 1 or 2) at times ``ts`` [s], shape
@@ -185,3 +172,29 @@ class SplineBasis:
         """Index of the polynomial piece that contains time ``t`` [s]."""
         n_seg = self.n_ctrl - self.degree
         return min(max(int(t / self.segment_s), 0), n_seg - 1)
+
+
+@lru_cache(maxsize=64)
+def _layout_poly(degree: int, n_ctrl: int, horizon_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """:attr:`SplineBasis._poly` and :attr:`SplineBasis._poly_flat` of a layout, both
+    read-only: every spline of that layout (each planner, each neighbour table's block)
+    shares them."""
+    knots = clamped_uniform_knots(degree, n_ctrl, horizon_s)
+    p, n_seg = degree, n_ctrl - degree
+    dt = horizon_s / n_seg
+    u = (np.arange(p + 1) + 0.5) / (p + 1) * dt
+    vander = np.vander(u, p + 1, increasing=True)  # (p+1, p+1)
+    out = np.zeros((3, n_seg, p + 1, n_ctrl))
+    for s in range(n_seg):
+        vals = basis_matrix(knots, p, s * dt + u)  # (p+1, n_ctrl)
+        c = np.linalg.solve(vander, vals)
+        out[0, s] = c
+        for d in (1, 2):
+            prev = out[d - 1, s]
+            der = np.zeros_like(prev)
+            der[:-1] = prev[1:] * np.arange(1, p + 1)[:, None]
+            out[d, s] = der
+    flat = np.ascontiguousarray(out.transpose(0, 2, 1, 3).reshape(3, p + 1, n_seg * n_ctrl))
+    out.flags.writeable = False
+    flat.flags.writeable = False
+    return out, flat

@@ -130,14 +130,17 @@ class RuntimeConfig:
 def runtime_config_for(scenario: Scenario, agent_id: str, *,
                        goal: tuple[float, float, float] | None = None,
                        planner_overrides: dict[str, Any] | None = None,
+                       planner: PlannerConfig | None = None,
                        **loop: Any) -> RuntimeConfig:
     """Agent ``agent_id``'s settings for flying ``scenario``: the scenario's planner settings
-    (:func:`agent.config.planner_config_for`, with ``planner_overrides``), its goal [m] unless
+    (:func:`agent.config.planner_config_for`, with ``planner_overrides``; or ``planner``, what
+    that gave for another agent of the same scenario and overrides), its goal [m] unless
     ``goal`` is given, its goal tolerance; ``loop``: any other :class:`RuntimeConfig` field.
     The one way both the agent process and the fast simulator configure an agent."""
     spec = scenario.agent(agent_id)
-    return RuntimeConfig(agent_id=agent_id,
-                         planner=planner_config_for(scenario, **(planner_overrides or {})),
+    if planner is None:
+        planner = planner_config_for(scenario, **(planner_overrides or {}))
+    return RuntimeConfig(agent_id=agent_id, planner=planner,
                          goal=goal if goal is not None else spec.goal,
                          goal_tolerance=scenario.goal_tolerance,
                          volume=(scenario.bounds_min, scenario.bounds_max), **loop)

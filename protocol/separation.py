@@ -1,11 +1,24 @@
 """The closest pair of a set of positions: what the sim, the coordinator's run events and the
-dashboard's replay judge separation by (one computation for all of them)."""
+dashboard's replay judge separation by (one computation for all of them), and
+:class:`CloseApproaches`, the same judgement at every step of points that move a little at
+a time, without measuring every pair at every step."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-__all__ = ["min_pair_distance"]
+__all__ = ["CloseApproaches", "min_pair_distance"]
+
+
+def _distances(positions: np.ndarray) -> np.ndarray:
+    """(n, n) Euclidean distances [m] between the rows of ``positions`` (n, 3); the diagonal
+    inf."""
+    d = positions[:, None, :] - positions[None, :, :]
+    dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d))
+    dist[np.diag_indices(len(positions))] = np.inf
+    return dist
 
 
 def min_pair_distance(positions: np.ndarray) -> tuple[float, int, int]:
@@ -14,9 +27,51 @@ def min_pair_distance(positions: np.ndarray) -> tuple[float, int, int]:
     n = len(positions)
     if n < 2:
         return float("inf"), -1, -1
-    d = positions[:, None, :] - positions[None, :, :]
-    dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d))
-    dist[np.diag_indices(n)] = np.inf
+    dist = _distances(positions)
     k = int(np.argmin(dist))
     i, j = divmod(k, n)
     return float(dist[i, j]), min(i, j), max(i, j)
+
+
+class CloseApproaches:
+    """At every step of points that move (rows of positions (n, 3) [m]), the closest pair
+    if it is closer than a bound (:meth:`below`), exactly what :func:`min_pair_distance`
+    would say then, for a fraction of its cost: every pair is measured once, the pairs
+    within the bound plus ``skin_m`` are kept, and only those are measured until some point
+    has moved ``skin_m / 2`` from where it was then (no other pair can have come within the
+    bound before that), when every pair is measured again."""
+
+    def __init__(self, skin_m: float = 0.5) -> None:
+        self.skin_m = skin_m
+        self.rebuilds = 0  # times every pair was measured
+        self._bound = -math.inf  # the bound the kept pairs were chosen for [m]
+        self._at = np.zeros((0, 3))  # the positions they were chosen at
+        self._i = self._j = np.zeros(0, dtype=np.intp)  # the kept pairs (i < j), in order
+
+    def below(self, positions: np.ndarray, bound: float) -> tuple[float, int, int] | None:
+        """The closest pair of ``positions`` (distance [m], i < j) if it is closer than
+        ``bound`` [m], else None."""
+        if len(positions) < 2:
+            return None
+        if bound > self._bound or len(positions) != len(self._at) or self._moved(positions):
+            self._choose(positions, bound)
+        if not len(self._i):
+            return None
+        d = positions[self._i] - positions[self._j]
+        d2 = np.einsum("ij,ij->i", d, d)
+        k = int(np.argmin(d2))
+        dist = math.sqrt(float(d2[k]))
+        if dist >= bound:
+            return None
+        return dist, int(self._i[k]), int(self._j[k])
+
+    def _moved(self, positions: np.ndarray) -> bool:
+        """Whether some point moved half the skin (or more) since the pairs were chosen."""
+        off = positions - self._at
+        return float(np.max(np.einsum("ij,ij->i", off, off))) * 4.0 >= self.skin_m ** 2
+
+    def _choose(self, positions: np.ndarray, bound: float) -> None:
+        self.rebuilds += 1
+        self._bound, self._at = bound, np.array(positions, dtype=float)
+        near = _distances(self._at) < bound + self.skin_m
+        self._i, self._j = np.nonzero(np.triu(near, 1))

@@ -23,6 +23,7 @@ import numpy as np
 from agent.bspline import SplineBasis
 from agent.config import margin_choice_for
 from agent.neighbours import NeighbourPlan
+from agent.planner_config import PlannerConfig
 from agent.qp import QpTemplates
 from agent.runtime import AgentRuntime, StepReport, runtime_config_for
 from protocol.efficiency import efficiency, per_agent_efficiency, swarm_efficiency
@@ -30,7 +31,7 @@ from protocol.error_figures import ErrorStats, margin_warning, per_agent_errors,
 from protocol.messages import PlanStatus
 from protocol.progress import StuckWatch
 from protocol.scenario import Scenario
-from protocol.separation import min_pair_distance
+from protocol.separation import CloseApproaches
 from sim.network import SimNetwork, SimTransport, mission_for
 from sim.plant import Plant, PlantConfig
 from sim.plant_config import plant_config_for
@@ -205,9 +206,11 @@ class _Fleet:
         self.runtimes: list[AgentRuntime] = []
         tracker: PlanTracker | None = None
         templates = QpTemplates()  # one QP-structure cache for every agent of the run
+        cfg: PlannerConfig | None = None  # every agent's planner settings (made once)
         for i, spec in enumerate(scenario.agents):
             config = runtime_config_for(scenario, spec.id, planner_overrides=planner_overrides,
-                                        stale_after_s=stale_after_s, telemetry=False)
+                                        planner=cfg, stale_after_s=stale_after_s,
+                                        telemetry=False)
             cfg = config.planner
             transport = SimTransport(i, self.ids, starts, net, clock, mission_for(spec, cfg), cfg)
             if tracker is None:
@@ -305,6 +308,7 @@ class _GroundTruth:
         self.r_min, self.tolerance = scenario.r_min, scenario.goal_tolerance
         self.plant_dt, self.settle_s = plant_dt, settle_s
         self.min_d, self.min_pair = float("inf"), (-1, -1)
+        self.close = CloseApproaches()
         self.violations = 0
         self.arrived_at: list[float | None] = [None] * n
         self.termination: float | None = None
@@ -321,11 +325,14 @@ class _GroundTruth:
         self._was_braking = plant.braking
         self.tracking.add(plant.tracking_errors())
         self.estimate.add(plant.estimate_errors())
-        d, a, b = min_pair_distance(plant.positions)
-        if d < self.min_d:
-            self.min_d, self.min_pair = d, (a, b)
-        if d < self.r_min:
-            self.violations += 1
+        # the closest pair, wherever it can be closer than the closest so far or than r_min
+        close = self.close.below(plant.positions, max(self.min_d, self.r_min))
+        if close is not None:
+            d, a, b = close
+            if d < self.min_d:
+                self.min_d, self.min_pair = d, (a, b)
+            if d < self.r_min:
+                self.violations += 1
         off = plant.positions - self.goals
         inside = np.sqrt(np.add.reduce(off * off, axis=1)) <= self.tolerance  # the norm
         if inside.any():
