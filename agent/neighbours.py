@@ -49,6 +49,7 @@ from agent.neighbour_set import NeighbourPrediction, NeighbourSet, Reach
 from agent.planner_config import PlannerConfig
 
 _LIVE = frozenset(("ok", "escape", "fallback", "brake"))  # statuses of a planning agent
+_GONE = frozenset(("lost", "landed"))  # statuses of a drone out of the way: a fixed obstacle
 MAX_LAYOUTS = 16
 """Spline layouts (degree, n_ctrl, horizon) the table holds at once: every period walks
 each, so a plan of yet another layout is refused (counted in ``dropped_layout``); a layout no
@@ -93,9 +94,10 @@ def start_obstacle(sender: str, start: np.ndarray, t0: float, alive: bool,
 
 class _Block:
     """The neighbours of one spline layout, in columns: slot ``i`` is one sender's newest
-    plan (seq, t0, v_max, status, ctrl) and what is known of its loss (lost_at, NaN while
-    alive; hold; silent). Slots of senders that moved to another layout or were forgotten
-    are unused and reused."""
+    plan (seq, t0, v_max, status, ctrl; whether that status says ``gone``, lost or landed,
+    or ``escape``) and what is known of its loss (lost_at, NaN while alive; hold; silent).
+    Slots of senders that moved to another layout or were forgotten are unused and
+    reused."""
 
     def __init__(self, basis: SplineBasis, cap: int = 16) -> None:
         self.basis = basis
@@ -107,6 +109,8 @@ class _Block:
         self.t0 = np.zeros(cap)
         self.v_max = np.zeros(cap)
         self.status = np.full(cap, "", dtype=object)
+        self.gone = np.zeros(cap, dtype=bool)  # status lost or landed
+        self.escape = np.zeros(cap, dtype=bool)  # status escape
         self.ctrl = np.zeros((cap, basis.n_ctrl, 3))
         self.lost_at = np.full(cap, np.nan)
         self.hold = np.zeros((cap, 3))
@@ -114,8 +118,8 @@ class _Block:
         self.silent = np.zeros(cap, dtype=bool)
         self.far = np.zeros(cap, dtype=bool)  # set aside: named far by the router
 
-    _COLUMNS = ("used", "seq", "t0", "v_max", "status", "ctrl", "lost_at", "hold", "has_hold",
-                "silent", "far")
+    _COLUMNS = ("used", "seq", "t0", "v_max", "status", "gone", "escape", "ctrl", "lost_at",
+                "hold", "has_hold", "silent", "far")
 
     def add(self, sender: str) -> int:
         """A new slot for ``sender`` (not lost, nothing held)."""
@@ -145,8 +149,16 @@ class _Block:
 
     def write(self, i: int, plan: NeighbourPlan) -> None:
         self.seq[i], self.t0[i], self.v_max[i] = plan.seq, plan.t0, plan.v_max_mps
-        self.status[i] = plan.status
+        status = plan.status
+        self.status[i] = status
+        self.gone[i], self.escape[i] = status in _GONE, status == "escape"
         self.ctrl[i] = plan.ctrl
+
+    def write_status(self, i: np.ndarray, status: list[str]) -> None:
+        """The statuses of slots ``i`` (k,)."""
+        self.status[i] = status
+        self.gone[i] = [s in _GONE for s in status]
+        self.escape[i] = [s == "escape" for s in status]
 
     def plan(self, i: int) -> NeighbourPlan:
         b = self.basis
@@ -288,7 +300,7 @@ class NeighbourTable:
                         status = [status[r] for r in keep.tolist()]
                     if n_fast:
                         blk.seq[i_arr], blk.t0[i_arr], blk.v_max[i_arr] = seq, t0, v_max
-                        blk.status[i_arr] = status
+                        blk.write_status(i_arr, status)
                         blk.ctrl[i_arr] = ctrl
                         blk.far[i_arr] = False
                         if self._far:
@@ -457,8 +469,8 @@ class NeighbourTable:
 
     def _block_predictions(self, blk: _Block, n: int, now: float, times: np.ndarray,
                            reach: Reach | None) -> list[NeighbourSet]:
-        used, status, t0_all = blk.used[:n], blk.status[:n], blk.t0[:n]
-        held = used & (~np.isnan(blk.lost_at[:n]) | (status == "lost") | (status == "landed"))
+        used, t0_all = blk.used[:n], blk.t0[:n]
+        held = used & (~np.isnan(blk.lost_at[:n]) | blk.gone[:n])
         n_aside = 0
         if now < self._far_until:  # the router's notice is fresh: its far senders set aside
             aside = used & blk.far[:n]
@@ -486,7 +498,8 @@ class NeighbourTable:
             known, oldest = len(live) + n_aside, float(t0.min())
             ctrl = blk.ctrl[live]
             if reach is not None:
-                near = np.flatnonzero(reach.keep(ctrl.min(axis=1), ctrl.max(axis=1), extra))
+                near = np.flatnonzero(reach.keep(np.minimum.reduce(ctrl, axis=1),
+                                                 np.maximum.reduce(ctrl, axis=1), extra))
                 if len(near) < len(live):
                     live, t0, extra, ctrl = live[near], t0[near], extra[near], ctrl[near]
             out.append(self._live_set(blk, live, times, t0, extra, ctrl, known, oldest))
@@ -521,4 +534,4 @@ class NeighbourTable:
             k, n_s, blk.basis.n_ctrl)
         ids = [blk.senders[i] for i in live.tolist()]
         return NeighbourSet(ids, np.matmul(b, ctrl), extra, np.ones(k, dtype=bool),
-                            blk.status[live] == "escape", t0, known, oldest)
+                            blk.escape[live], t0, known, oldest)

@@ -39,10 +39,11 @@ class CloseApproaches:
     would say then, for a fraction of its cost: every pair is measured once, the pairs
     within the bound plus ``skin_m`` are kept, and only those are measured until some point
     has moved ``skin_m / 2`` from where it was then (no other pair can have come within the
-    bound before that), when every pair is measured again."""
+    bound before that), when every pair is measured again. Up to ``all_pairs`` pairs, all
+    are kept (measuring them costs no more than finding which moved)."""
 
-    def __init__(self, skin_m: float = 0.5) -> None:
-        self.skin_m = skin_m
+    def __init__(self, skin_m: float = 0.5, all_pairs: int = 256) -> None:
+        self.skin_m, self.all_pairs = skin_m, all_pairs
         self.rebuilds = 0  # times every pair was measured
         self._bound = -math.inf  # the bound the kept pairs were chosen for [m]
         self._at = np.zeros((0, 3))  # the positions they were chosen at
@@ -53,12 +54,13 @@ class CloseApproaches:
         ``bound`` [m], else None."""
         if len(positions) < 2:
             return None
-        if bound > self._bound or len(positions) != len(self._at) or self._moved(positions):
+        if len(positions) != len(self._at) or (
+                self._bound < math.inf and (bound > self._bound or self._moved(positions))):
             self._choose(positions, bound)
         if not len(self._i):
             return None
         d = positions[self._i] - positions[self._j]
-        d2 = np.einsum("ij,ij->i", d, d)
+        d2 = np.einsum("ij,ij->i", d, d)  # as min_pair_distance sums, to the last bit
         k = int(np.argmin(d2))
         dist = math.sqrt(float(d2[k]))
         if dist >= bound:
@@ -68,10 +70,16 @@ class CloseApproaches:
     def _moved(self, positions: np.ndarray) -> bool:
         """Whether some point moved half the skin (or more) since the pairs were chosen."""
         off = positions - self._at
-        return float(np.max(np.einsum("ij,ij->i", off, off))) * 4.0 >= self.skin_m ** 2
+        return float(np.maximum.reduce(np.add.reduce(off * off, axis=1))) * 4.0 >= self.skin_m ** 2
 
     def _choose(self, positions: np.ndarray, bound: float) -> None:
         self.rebuilds += 1
-        self._bound, self._at = bound, np.array(positions, dtype=float)
+        n = len(positions)
+        self._at = np.array(positions, dtype=float)
+        if n * (n - 1) // 2 <= self.all_pairs:
+            self._bound = math.inf
+            self._i, self._j = np.triu_indices(n, 1)
+            return
+        self._bound = bound
         near = _distances(self._at) < bound + self.skin_m
         self._i, self._j = np.nonzero(np.triu(near, 1))

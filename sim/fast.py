@@ -321,8 +321,9 @@ class _GroundTruth:
 
     def measure(self, m: int, ts: float, plant: Plant) -> None:
         """After the plant step ``m`` from ``ts`` [s]."""
-        self.failsafe += plant.braking & ~self._was_braking
-        self._was_braking = plant.braking
+        braking = plant.braking
+        self.failsafe += braking > self._was_braking  # the brakes that began at this step
+        self._was_braking = braking
         self.tracking.add(plant.tracking_errors())
         self.estimate.add(plant.estimate_errors())
         # the closest pair, wherever it can be closer than the closest so far or than r_min

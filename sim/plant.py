@@ -192,7 +192,7 @@ class Plant:
         if c.ki > 0:  # the cascade's velocity error: setpoint v_ref + kp/kd (p_ref - p)
             a = a + self._integral(v_ref - v_hat + (c.kp / max(c.kd, 1e-9)) * (p_ref - p_hat),
                                    dt)
-        a = np.clip(a, -c.accel_max_mps2, c.accel_max_mps2)
+        np.minimum(np.maximum(a, -c.accel_max_mps2, out=a), c.accel_max_mps2, out=a)  # clip
         if c.lag_s > 0:
             a = self._lagged(a, dt)
         if c.accel_noise_mps2 > 0:
@@ -252,7 +252,7 @@ class Plant:
         """Per drone (n,), how far [m] its true position was from the position it tracked
         (its setpoint, or its failsafe hold point) at the start of the last step."""
         d = self._tracked_from - self._reference
-        return np.sqrt(np.einsum("ij,ij->i", d, d))
+        return np.sqrt(np.add.reduce(d * d, axis=1))
 
     def estimate_errors(self) -> np.ndarray:
         """Per drone (n,), how far [m] the reported position estimate is from the truth."""
