@@ -30,6 +30,7 @@ from protocol.scenario import AgentSpec, NetworkSpec
 __all__ = ["CONTROL_PERIOD_S", "PlanBoard", "SimNetwork", "SimTransport", "mission_for"]
 
 CONTROL_PERIOD_S = 1.0  # the coordinator's control is heard this often [s]
+COLUMNS_FROM = 16  # plans handed over at once from which one batch in columns costs less
 
 M = TypeVar("M")
 
@@ -74,13 +75,14 @@ class PlanBoard:
     def offer(self, sink: NeighbourSink, receiver: int) -> int:
         """Hand agent ``receiver``'s ``sink`` the rows it has not read that are not its own,
         as one batch (:meth:`agent.neighbours.NeighbourTable.offer_columns`), or plan by
-        plan, in order, when their layouts differ. Returns how many."""
+        plan, in order, when they are fewer than :data:`COLUMNS_FROM` or their layouts
+        differ. Returns how many."""
         since, end = self._cursor[receiver], len(self.plans)
         self._cursor[receiver] = end
         idx = (since + np.flatnonzero(self._from[since:end] != receiver)).tolist()
         if not idx:
             pass
-        elif any(since < k < end for k in self._changes):
+        elif len(idx) < COLUMNS_FROM or any(since < k < end for k in self._changes):
             sink.offer_many([self.plans[k] for k in idx])
         else:
             first = self.plans[idx[0]]
