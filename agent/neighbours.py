@@ -59,6 +59,17 @@ MAX_NEIGHBOURS = 256  # senders held at most (the largest swarm a Truth describe
 _DEFAULT_LAYOUT = PlannerConfig()  # the planner defaults: the layout of start obstacles
 
 
+def _box(ctrl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The boxes (k, 3) [m] of ``k`` splines' control points ``ctrl`` (k, n_ctrl, 3), low and
+    high corners: the splines stay inside them (one elementwise min and max per control
+    point, far cheaper than a reduction over the middle axis)."""
+    lo, hi = np.minimum(ctrl[:, 0], ctrl[:, 1]), np.maximum(ctrl[:, 0], ctrl[:, 1])
+    for m in range(2, ctrl.shape[1]):
+        np.minimum(lo, ctrl[:, m], out=lo)
+        np.maximum(hi, ctrl[:, m], out=hi)
+    return lo, hi
+
+
 class NeighbourPlan(NamedTuple):
     """A neighbour's plan as received. ctrl [m] (n_ctrl, 3); t0 [s] plan start on the
     receiver's clock; horizon_s, degree: its spline layout; v_max_mps: its speed bound.
@@ -157,8 +168,8 @@ class _Block:
     def write_status(self, i: np.ndarray, status: list[str]) -> None:
         """The statuses of slots ``i`` (k,)."""
         self.status[i] = status
-        self.gone[i] = [s in _GONE for s in status]
-        self.escape[i] = [s == "escape" for s in status]
+        self.gone[i] = False if _GONE.isdisjoint(status) else [s in _GONE for s in status]
+        self.escape[i] = [s == "escape" for s in status] if "escape" in status else False
 
     def plan(self, i: int) -> NeighbourPlan:
         b = self.basis
@@ -498,8 +509,7 @@ class NeighbourTable:
             known, oldest = len(live) + n_aside, float(t0.min())
             ctrl = blk.ctrl[live]
             if reach is not None:
-                near = np.flatnonzero(reach.keep(np.minimum.reduce(ctrl, axis=1),
-                                                 np.maximum.reduce(ctrl, axis=1), extra))
+                near = np.flatnonzero(reach.keep(*_box(ctrl), extra))
                 if len(near) < len(live):
                     live, t0, extra, ctrl = live[near], t0[near], extra[near], ctrl[near]
             out.append(self._live_set(blk, live, times, t0, extra, ctrl, known, oldest))

@@ -39,7 +39,8 @@ class CloseApproaches:
     would say then, for a fraction of its cost: every pair is measured once, the pairs
     within the bound plus ``skin_m`` are kept, and only those are measured until some point
     has moved ``skin_m / 2`` from where it was then (no other pair can have come within the
-    bound before that), when every pair is measured again. Up to ``all_pairs`` pairs, all
+    bound before that), or the bound changed by more than the skin, when every pair is
+    measured again. Up to ``all_pairs`` pairs, all
     are kept (measuring them costs no more than finding which moved)."""
 
     def __init__(self, skin_m: float = 0.5, all_pairs: int = 256) -> None:
@@ -48,14 +49,16 @@ class CloseApproaches:
         self._bound = -math.inf  # the bound the kept pairs were chosen for [m]
         self._at = np.zeros((0, 3))  # the positions they were chosen at
         self._i = self._j = np.zeros(0, dtype=np.intp)  # the kept pairs (i < j), in order
+        self._every = False  # all pairs kept
 
     def below(self, positions: np.ndarray, bound: float) -> tuple[float, int, int] | None:
         """The closest pair of ``positions`` (distance [m], i < j) if it is closer than
         ``bound`` [m], else None."""
         if len(positions) < 2:
             return None
-        if len(positions) != len(self._at) or (
-                self._bound < math.inf and (bound > self._bound or self._moved(positions))):
+        if len(positions) != len(self._at) or (self._every is False and (
+                bound > self._bound or bound < self._bound - self.skin_m
+                or self._moved(positions))):
             self._choose(positions, bound)
         if not len(self._i):
             return None
@@ -76,8 +79,8 @@ class CloseApproaches:
         self.rebuilds += 1
         n = len(positions)
         self._at = np.array(positions, dtype=float)
-        if n * (n - 1) // 2 <= self.all_pairs:
-            self._bound = math.inf
+        self._every = n * (n - 1) // 2 <= self.all_pairs
+        if self._every:
             self._i, self._j = np.triu_indices(n, 1)
             return
         self._bound = bound
