@@ -38,9 +38,11 @@ M = TypeVar("M")
 class PlanBoard:
     """The plans every agent hears at the same instant, each kept once, in columns, in
     delivery order: agent ``r`` reads the rows delivered since it last read, without its own
-    (:meth:`offer`); rows every agent has read are dropped."""
+    (:meth:`offer`); rows every agent has read are dropped once there are ``drop_from`` of
+    them and they are most."""
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, drop_from: int = 1024) -> None:
+        self.drop_from = drop_from
         self.plans: list[NeighbourPlan] = []
         self.senders: list[str] = []
         self.status: list[str] = []
@@ -73,30 +75,33 @@ class PlanBoard:
         self._ctrl[k] = plan.ctrl
 
     def offer(self, sink: NeighbourSink, receiver: int) -> int:
-        """Hand agent ``receiver``'s ``sink`` the rows it has not read that are not its own,
-        as one batch (:meth:`agent.neighbours.NeighbourTable.offer_columns`), or plan by
-        plan, in order, when they are fewer than :data:`COLUMNS_FROM` or their layouts
-        differ. Returns how many."""
+        """Hand agent ``receiver``'s ``sink`` the rows it has not read that are not its own:
+        each run of rows between its own as one batch
+        (:meth:`agent.neighbours.NeighbourTable.offer_columns`, on views of the columns), or
+        plan by plan, in order, when they are fewer than :data:`COLUMNS_FROM` or their
+        layouts differ. Returns how many."""
         since, end = self._cursor[receiver], len(self.plans)
         self._cursor[receiver] = end
-        idx = (since + np.flatnonzero(self._from[since:end] != receiver)).tolist()
-        if not idx:
-            pass
-        elif len(idx) < COLUMNS_FROM or any(since < k < end for k in self._changes):
-            sink.offer_many([self.plans[k] for k in idx])
-        else:
-            first = self.plans[idx[0]]
-            sink.offer_columns([self.senders[k] for k in idx], self._seq[idx], self._t0[idx],
-                               self._ctrl[idx], self._v_max[idx],
-                               [self.status[k] for k in idx], first.degree, first.horizon_s)
+        own = (since + np.flatnonzero(self._from[since:end] == receiver)).tolist()
+        runs = [(a, b) for a, b in zip([since] + [k + 1 for k in own], own + [end],
+                                       strict=True) if b > a]
+        got = sum(b - a for a, b in runs)
+        if got and (got < COLUMNS_FROM or any(since < k < end for k in self._changes)):
+            sink.offer_many([p for a, b in runs for p in self.plans[a:b]])
+        elif got:
+            first = self.plans[runs[0][0]]
+            for a, b in runs:
+                sink.offer_columns(self.senders[a:b], self._seq[a:b], self._t0[a:b],
+                                   self._ctrl[a:b], self._v_max[a:b], self.status[a:b],
+                                   first.degree, first.horizon_s)
         self._drop_read()
-        return len(idx)
+        return got
 
     def _drop_read(self) -> None:
         """Drop the rows every agent has read, once they are many (the cursors and the
         rows after move back by as many)."""
         k = min(self._cursor)
-        if k < 1024 or 2 * k < len(self.plans):
+        if k < self.drop_from or 2 * k < len(self.plans):
             return
         del self.plans[:k], self.senders[:k], self.status[:k]
         left = len(self.plans)
