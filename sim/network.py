@@ -136,6 +136,7 @@ class SimNetwork(Generic[M]):
         self.lost = 0
         self.n = n  # agents (indices 0 .. n - 1)
         self.board = PlanBoard(n)
+        self._starts: tuple[float, list[NeighbourPlan]] | None = None
         # every receiver gets a message at the same instant (and the RNG draws nothing)
         self.simultaneous = spec.loss <= 0 and spec.jitter_s <= 0
 
@@ -150,6 +151,16 @@ class SimNetwork(Generic[M]):
             delay = s.delay_s + (self._rng.uniform(0.0, s.jitter_s) if s.jitter_s > 0 else 0.0)
             self._n += 1
             heapq.heappush(self._queue, (now + delay, self._n, r, msg))
+
+    def start_obstacles(self, ids: list[str], starts: np.ndarray, now: float,
+                        layout: PlannerConfig) -> list[NeighbourPlan]:
+        """Every agent's live start obstacle at ``now`` [s]
+        (:func:`agent.neighbours.start_obstacle`, at ``starts`` (n, 3) [m]), made once per
+        instant for all the transports."""
+        if self._starts is None or self._starts[0] != now:
+            self._starts = (now, [start_obstacle(aid, start, now, alive=True, layout=layout)
+                                  for aid, start in zip(ids, starts, strict=True)])
+        return self._starts[1]
 
     def broadcast(self, now: float, sender: int, msg: M) -> None:
         """Send ``msg`` at ``now`` to every agent but ``sender``: as :meth:`send` to each,
@@ -216,10 +227,9 @@ class SimTransport:
         if self._sink is not None:
             return
         self._sink = sink
-        now = self.clock()
-        for j in self._others:
-            sink.offer(start_obstacle(self._ids[j], self._starts[j], now, alive=True,
-                                      layout=self._layout))
+        obstacles = self.network.start_obstacles(self._ids, self._starts, self.clock(),
+                                                 self._layout)
+        sink.offer_many([obstacles[j] for j in self._others])
 
     def receive(self, plan: NeighbourPlan) -> None:
         """A neighbour's plan arrived (taken at the next :meth:`poll`)."""
