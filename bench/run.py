@@ -74,13 +74,16 @@ def _planner(args: argparse.Namespace) -> Outcome:
 
 
 def _sim(args: argparse.Namespace) -> Outcome:
-    from bench.simulator import REALTIME_FACTOR_TARGET, SCENARIO, bench_sim, sim_table
+    from bench.simulator import (LARGE, LARGE_TARGET, REALTIME_FACTOR_TARGET, SCENARIO,
+                                 bench_sim, sim_table)
 
     repeats = 1 if args.quick else 3
+    large = 0 if args.quick else 1
     intro = (f"fast simulator real-time factor on {SCENARIO} (median of {repeats}; target >= "
-             f"{REALTIME_FACTOR_TARGET:g}x real time)")
+             f"{REALTIME_FACTOR_TARGET:g}x real time)"
+             + (f" and on {LARGE} (one run; target >= {LARGE_TARGET:g}x)" if large else ""))
     print(intro, flush=True)
-    s = bench_sim(repeats)
+    s = bench_sim(repeats, large)
     table = _show(sim_table(s))
     print()
     return {"sim": s}, Part("Fast simulator", intro, [table])

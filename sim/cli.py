@@ -97,7 +97,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     if warning:
         print(warning)
     print(f"(simulated {result.sim_time_s:.1f} s in {result.wall_time_s:.2f} s wall, "
-          f"{result.sim_time_s / max(result.wall_time_s, 1e-9):.0f}x real time)")
+          f"{_factor(result.sim_time_s / max(result.wall_time_s, 1e-9))} real time)")
     if args.json:
         report["trajectory_10hz"] = result.trajectories.round(4).tolist()
         write_json_atomic(args.json, report)
@@ -114,3 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args)
     return run_simulate(args)
+
+
+def _factor(x: float) -> str:
+    """A real-time factor: whole times from 10x, else to a tenth (0.8x is not 1x)."""
+    return f"{x:.0f}x" if x >= 10 else f"{x:.1f}x"

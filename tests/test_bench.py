@@ -100,16 +100,20 @@ def test_a_table_is_the_same_cells_as_text_and_as_markdown() -> None:
         "", "- note one"]
 
 
-def test_the_sim_row_is_the_real_time_factor_on_paper_8_against_its_target() -> None:
-    from bench.simulator import REALTIME_FACTOR_TARGET, sim_table
+def test_the_sim_rows_are_the_real_time_factors_on_paper_8_and_256_drones() -> None:
+    from bench.simulator import LARGE_TARGET, REALTIME_FACTOR_TARGET, sim_table
 
-    assert REALTIME_FACTOR_TARGET == 20.0
-    s = {"scenario": "paper-8", "sim_time_s": 10.5, "realtime_factor_median": 31.0,
-         "realtime_factor_min": 28.0, "success": True}
-    text = sim_table(s).markdown()
-    assert "| paper-8 | 10.5 | 31.0x | 28.0x | met |" in text
-    assert "real-time factor (median)" in text and "target >= 20x" in text
-    assert "| missed |" in sim_table({**s, "realtime_factor_median": 12.0}).markdown()
+    assert REALTIME_FACTOR_TARGET == 40.0 and LARGE_TARGET == 1.0
+    p8 = {"scenario": "paper-8", "agents": 8, "sim_time_s": 10.5, "realtime_factor_median": 41.0,
+          "realtime_factor_min": 38.0, "target": 40.0, "success": True}
+    big = {"scenario": "random:256:1", "agents": 256, "sim_time_s": 30.2,
+           "realtime_factor_median": 0.8, "realtime_factor_min": 0.8, "target": 1.0,
+           "success": True}
+    text = sim_table({**p8, "rows": [p8, big]}).markdown()
+    assert "| paper-8 | 8 | 10.5 | 41.0x | 38.0x | >= 40x | met |" in text
+    assert "| random:256:1 | 256 | 30.2 | 0.8x | 0.8x | >= 1x | missed |" in text
+    assert "real-time factor (median)" in text
+    assert "| missed |" in sim_table({**p8, "realtime_factor_median": 12.0}).markdown()
 
 
 def test_the_cpu_model_is_the_first_model_name_of_cpuinfo(tmp_path: Path) -> None:
