@@ -74,17 +74,17 @@ def _planner(args: argparse.Namespace) -> Outcome:
 
 
 def _sim(args: argparse.Namespace) -> Outcome:
-    from bench.simulator import (LARGE, LARGE_TARGET, REALTIME_FACTOR_TARGET, SCENARIO,
-                                 bench_sim, sim_table)
+    from bench import simulator
 
     repeats = 1 if args.quick else 3
     large = 0 if args.quick else 1
-    intro = (f"fast simulator real-time factor on {SCENARIO} (median of {repeats}; target >= "
-             f"{REALTIME_FACTOR_TARGET:g}x real time)"
-             + (f" and on {LARGE} (one run; target >= {LARGE_TARGET:g}x)" if large else ""))
+    intro = (f"fast simulator real-time factor on {simulator.SCENARIO} (median of {repeats}; "
+             f"target >= {simulator.REALTIME_FACTOR_TARGET:g}x real time)"
+             + (f" and on {simulator.LARGE} (one run; target >= {simulator.LARGE_TARGET:g}x)"
+                if large else ""))
     print(intro, flush=True)
-    s = bench_sim(repeats, large)
-    table = _show(sim_table(s))
+    s = simulator.bench_sim(repeats, large)
+    table = _show(simulator.sim_table(s))
     print()
     return {"sim": s}, Part("Fast simulator", intro, [table])
 
