@@ -253,7 +253,7 @@ def test_far_plans_of_new_layouts_cost_no_basis_evaluation() -> None:
     reach = Reach(np.zeros(3), np.full(3, 2.0), np.ones(3), 1.0, 1.0)
     got = table.prediction_set(0.5, np.linspace(0, 3, 16), reach)
     assert got.ids == ["a1"] and got.known == 9
-    built = {blk.senders[0]: "_poly" in blk.basis.__dict__ for blk in table._blocks.values()}
+    built = {blk.senders[0]: "_poly_flat" in blk.basis.__dict__ for blk in table._blocks.values()}
     assert built == {**{f"ghost{k}": False for k in range(8)}, "a1": True}, built
 
 
