@@ -127,17 +127,21 @@ class SplineBasis:
             raise ValueError(f"deriv must be 0, 1 or 2, got {deriv}")
         ts = np.asarray(ts, dtype=float).reshape(-1)
         ts = np.minimum(np.maximum(ts, 0.0), self.horizon_s)  # np.clip, without its overhead
-        n_seg, n = self.n_ctrl - self.degree, self.n_ctrl
-        seg = (ts * (1.0 / self.segment_s)).astype(np.intp)
+        k, p = len(ts), self.degree
+        n_seg, n = self.n_ctrl - p, self.n_ctrl
+        segment_s = self.horizon_s / n_seg
+        seg = (ts * (1.0 / segment_s)).astype(np.intp)
         np.minimum(seg, n_seg - 1, out=seg)
-        u = ts - seg * self.segment_s
-        powers = np.empty((len(ts), self.degree + 1))
-        powers[:, 0] = 1.0
-        for k in range(1, self.degree + 1):
-            np.multiply(powers[:, k - 1], u, out=powers[:, k])
+        u = ts - seg * segment_s
+        powers = np.empty((p + 1, k))  # u**0 .. u**p by rows (contiguous writes)
+        powers[0] = 1.0
+        powers[1] = u
+        for j in range(2, p + 1):
+            np.multiply(powers[j - 1], u, out=powers[j])
         # every segment's polynomials at once (a few flops more), then each time's segment
-        every = powers @ self._poly_flat[deriv]  # (len(ts), n_seg * n)
-        return every.reshape(len(ts), n_seg, n)[np.arange(len(ts)), seg]
+        every = powers.T @ self._poly_flat[deriv]  # (k, n_seg * n)
+        seg += np.arange(0, k * n_seg, n_seg)  # its row of every's (k * n_seg, n) view
+        return every.reshape(k * n_seg, n)[seg]
 
     def evaluate(self, ctrl: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position [m], velocity [m/s], acceleration [m/s^2] at time ``t`` [s] from the

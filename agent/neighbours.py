@@ -128,12 +128,14 @@ class _Block:
         self.has_hold = np.zeros(cap, dtype=bool)
         self.silent = np.zeros(cap, dtype=bool)
         self.far = np.zeros(cap, dtype=bool)  # set aside: named far by the router
+        self.version = 0  # counts the changes of which sender has which slot
 
     _COLUMNS = ("used", "seq", "t0", "v_max", "status", "gone", "escape", "ctrl", "lost_at",
                 "hold", "has_hold", "silent", "far")
 
     def add(self, sender: str) -> int:
         """A new slot for ``sender`` (not lost, nothing held)."""
+        self.version += 1
         if self.free:
             i = self.free.pop()
             self.senders[i] = sender
@@ -154,6 +156,7 @@ class _Block:
         return i
 
     def remove(self, i: int) -> None:
+        self.version += 1
         self.used[i] = False
         self.index.pop(self.senders[i], None)
         self.free.append(i)
@@ -212,6 +215,9 @@ class NeighbourTable:
         self._far: frozenset[str] = frozenset()  # set aside (set_far) until _far_until [s]
         self._far_until = -math.inf
         self.offered = 0  # plans offered (every path), kept or not
+        # the slots of the last batches' senders (a batch's senders come in the same order
+        # period after period): (first sender, count) -> (block, its version, senders, slots)
+        self._batch_slots: dict[tuple[str, int], tuple[_Block, int, list[str], np.ndarray]] = {}
 
     def _block(self, degree: int, n_ctrl: int, horizon_s: float) -> _Block | None:
         """The block of this layout; a new one if fewer than MAX_LAYOUTS exist, else None."""
@@ -284,45 +290,64 @@ class NeighbourTable:
             self.offered += n
             before = self.accepted
             blk = self._blocks.get((degree, ctrl.shape[1], horizon_s))
-            if blk is None or len(set(senders)) != n:
+            known = None if blk is None or not n else self._known_slots(blk, senders)
+            rows: np.ndarray | None = None
+            i_arr = known
+            if known is not None:  # the usual batch: every sender known, each once
+                slow = []
+            elif blk is None or len(set(senders)) != n:
                 slow = list(range(n))
             else:
                 idx = list(map(blk.index.get, senders))  # slots (None: not in this block)
-                if None in idx:
-                    slow = [r for r in range(n) if idx[r] is None]
-                    rows = np.array([r for r in range(n) if idx[r] is not None], dtype=np.intp)
-                    seq, t0, ctrl, v_max = seq[rows], t0[rows], ctrl[rows], v_max[rows]
-                    status = [status[r] for r in rows.tolist()]
-                    idx = [i for i in idx if i is not None]
-                else:
-                    slow, rows = [], None
-                if idx:
-                    i_arr = np.array(idx, dtype=np.intp)
-                    newer = seq > blk.seq[i_arr]
-                    fast = newer & (seq >= 0) & np.isnan(blk.lost_at[i_arr])
-                    n_fast = int(np.count_nonzero(fast))
-                    self.dropped_old += len(idx) - int(np.count_nonzero(newer))
-                    if n_fast < len(idx):  # older ones dropped; lost ones plan by plan
-                        back = np.flatnonzero(newer & ~fast)
-                        slow.extend((back if rows is None else rows[back]).tolist())
-                        keep = np.flatnonzero(fast)
-                        i_arr, seq, t0, ctrl, v_max = (i_arr[keep], seq[keep], t0[keep],
-                                                       ctrl[keep], v_max[keep])
-                        status = [status[r] for r in keep.tolist()]
-                    if n_fast:
-                        blk.seq[i_arr], blk.t0[i_arr], blk.v_max[i_arr] = seq, t0, v_max
-                        blk.write_status(i_arr, status)
-                        blk.ctrl[i_arr] = ctrl
-                        blk.far[i_arr] = False
-                        if self._far:
-                            self._far = self._far.difference(senders)
-                        self.accepted += n_fast
+                slow = [r for r in range(n) if idx[r] is None]
+                rows = np.array([r for r in range(n) if idx[r] is not None], dtype=np.intp)
+                seq, t0, ctrl, v_max = seq[rows], t0[rows], ctrl[rows], v_max[rows]
+                status = [status[r] for r in rows.tolist()]
+                i_arr = np.array([i for i in idx if i is not None], dtype=np.intp)
+            if blk is not None and i_arr is not None and len(i_arr):
+                newer = seq > blk.seq[i_arr]
+                fast = newer & (seq >= 0) & np.isnan(blk.lost_at[i_arr])
+                n_fast = int(np.count_nonzero(fast))
+                self.dropped_old += len(i_arr) - int(np.count_nonzero(newer))
+                if n_fast < len(i_arr):  # older ones dropped; lost ones plan by plan
+                    back = np.flatnonzero(newer & ~fast)
+                    slow.extend((back if rows is None else rows[back]).tolist())
+                    keep = np.flatnonzero(fast)
+                    i_arr, seq, t0, ctrl, v_max = (i_arr[keep], seq[keep], t0[keep],
+                                                   ctrl[keep], v_max[keep])
+                    status = [status[r] for r in keep.tolist()]
+                if n_fast:
+                    blk.seq[i_arr], blk.t0[i_arr], blk.v_max[i_arr] = seq, t0, v_max
+                    blk.write_status(i_arr, status)
+                    blk.ctrl[i_arr] = ctrl
+                    blk.far[i_arr] = False
+                    if self._far:
+                        self._far = self._far.difference(senders)
+                    self.accepted += n_fast
             if slow:
                 for r in sorted(slow):
                     self._offer(NeighbourPlan(senders[r], int(seq_in[r]), float(t0_in[r]),
                                               ctrl_in[r], horizon_s, degree, float(v_max_in[r]),
                                               status_in[r]))
             return self.accepted - before
+
+    def _known_slots(self, blk: _Block, senders: list[str]) -> np.ndarray | None:
+        """The slots (k,) in ``blk`` of ``senders`` if every one has one there and none is
+        named twice, else None (with the lock held)."""
+        key = (senders[0], len(senders))
+        hit = self._batch_slots.get(key)
+        if hit is not None and hit[0] is blk and hit[1] == blk.version and hit[2] == senders:
+            return hit[3]
+        if len(set(senders)) != len(senders):
+            return None
+        idx = list(map(blk.index.get, senders))
+        if None in idx:
+            return None
+        slots = np.array(idx, dtype=np.intp)
+        if len(self._batch_slots) >= 8:
+            self._batch_slots.clear()
+        self._batch_slots[key] = (blk, blk.version, list(senders), slots)
+        return slots
 
     def _offer(self, plan: NeighbourPlan) -> bool:  # with the lock held
         if plan.sender == self.own_id:

@@ -51,38 +51,42 @@ def _state(table: NeighbourTable) -> tuple:
 
 
 def test_the_board_gives_each_table_what_one_message_per_receiver_gives():
-    """Five agents broadcast (some twice between two polls of a receiver, one in another
-    spline layout for a while, stale repeats too); one set of tables reads the board, the
-    other gets every message through the per-link queue: the tables end up the same, and
-    the board drops the rows every agent has read."""
-    n, rng = 5, np.random.default_rng(3)
+    """24 agents broadcast, mostly in turn as the simulator's periods go (so a receiver's
+    batches repeat their senders' order), now and then out of turn, a stale repeat, a
+    receiver that skips its poll, a while in another spline layout; one set of tables reads
+    the board, the other gets every message through the per-link queue: the tables end up
+    the same, and the board drops the rows every agent has read."""
+    n, rng = 24, np.random.default_rng(3)
     ids = [f"a{i}" for i in range(n)]
-    board = PlanBoard(n, drop_from=8)
+    board = PlanBoard(n, drop_from=64)
     queue: SimNetwork[NeighbourPlan] = SimNetwork(NetworkSpec(), n)
     by_board = [NeighbourTable(a) for a in ids]
     by_message = [NeighbourTable(a) for a in ids]
     inbox: list[list[NeighbourPlan]] = [[] for _ in ids]
     seq = [0] * n
-    for step in range(300):
-        sender = int(rng.integers(n))
+    batches = 0
+    for step in range(40 * n):
+        sender = step % n if rng.random() < 0.9 else int(rng.integers(n))
         seq[sender] += 1
-        plan = _plan(ids[sender], seq[sender] - (rng.random() < 0.1), rng,
-                     horizon=4.0 if 100 <= step < 120 else 3.0)
+        plan = _plan(ids[sender], seq[sender] - (rng.random() < 0.05), rng,
+                     horizon=4.0 if 10 * n <= step < 12 * n else 3.0)
         board.post(sender, plan)
         queue.send(0.0, [r for r in range(n) if r != sender], plan)
         for r, msg in queue.deliver(0.0):
             inbox[r].append(msg)
-        for r in range(n):
-            if rng.random() < 0.4:  # this receiver polls now
-                got = board.offer(by_board[r], r)
-                assert got == len(inbox[r])
-                by_message[r].offer_many(inbox[r])
-                inbox[r] = []
+        r = step % n  # this receiver's period (it skips one now and then)
+        if rng.random() < 0.9:
+            got = board.offer(by_board[r], r)
+            assert got == len(inbox[r])
+            batches += got >= 16
+            by_message[r].offer_many(inbox[r])
+            inbox[r] = []
     for r in range(n):
         board.offer(by_board[r], r)
         by_message[r].offer_many(inbox[r])
         assert _state(by_board[r]) == _state(by_message[r])
-    assert len(board) < 100  # the rows every agent read were dropped
+    assert batches > 20 * n  # most went as batches in columns
+    assert len(board) < 4 * n  # the rows every agent read were dropped
 
 
 def test_a_simultaneous_network_broadcasts_one_entry_onto_the_board():
