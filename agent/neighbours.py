@@ -61,13 +61,10 @@ _DEFAULT_LAYOUT = PlannerConfig()  # the planner defaults: the layout of start o
 
 def _box(ctrl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The boxes (k, 3) [m] of ``k`` splines' control points ``ctrl`` (k, n_ctrl, 3), low and
-    high corners: the splines stay inside them (one elementwise min and max per control
-    point, far cheaper than a reduction over the middle axis)."""
-    lo, hi = np.minimum(ctrl[:, 0], ctrl[:, 1]), np.maximum(ctrl[:, 0], ctrl[:, 1])
-    for m in range(2, ctrl.shape[1]):
-        np.minimum(lo, ctrl[:, m], out=lo)
-        np.maximum(hi, ctrl[:, m], out=hi)
-    return lo, hi
+    high corners: the splines stay inside them (reduced over the first axis of a contiguous
+    (n_ctrl, k, 3) copy: numpy reduces a middle axis of length 3 rows many times slower)."""
+    by_point = np.ascontiguousarray(ctrl.transpose(1, 0, 2))
+    return np.minimum.reduce(by_point, axis=0), np.maximum.reduce(by_point, axis=0)
 
 
 class NeighbourPlan(NamedTuple):

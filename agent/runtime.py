@@ -229,6 +229,8 @@ class AgentRuntime:
         self._fallback_logged = -math.inf
         self._solver_logged = -math.inf  # when a fallback to Clarabel was last logged
         self._v_max_for: PlannerConfig | None = None  # the config self._v_max is of
+        self._volume_of: object = None  # what self._volume_m was made from
+        self._volume_m: tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.zeros(3))
         self._v_max = 0.0
         self.refused = DropCounter(config.agent_id, logger=log)  # inputs refused, by reason
         self.battery = BatteryCheck(self.refused, vehicle.battery)  # as telemetry reports it
@@ -311,10 +313,14 @@ class AgentRuntime:
     def _volume(self) -> tuple[np.ndarray, np.ndarray]:
         """The flight volume inputs are checked against, grown by ``volume_margin_m``: the
         scenario's (a mission cannot widen it), else the planner's current bounds."""
-        lo, hi = (self.config.volume if self.config.volume is not None
-                  else (self.planner.config.bounds_min, self.planner.config.bounds_max))
-        m = self.config.volume_margin_m
-        return np.asarray(lo, float) - m, np.asarray(hi, float) + m
+        source = self.config.volume if self.config.volume is not None else self.planner.config
+        if self._volume_of is not source:
+            lo, hi = (self.config.volume if self.config.volume is not None
+                      else (self.planner.config.bounds_min, self.planner.config.bounds_max))
+            m = self.config.volume_margin_m
+            self._volume_of = source
+            self._volume_m = np.asarray(lo, float) - m, np.asarray(hi, float) + m
+        return self._volume_m
 
     def _mission_planner(self, mission: Mission) -> Planner | None:
         """The planner for ``mission`` (None: the current one flies it).

@@ -325,7 +325,8 @@ class _GroundTruth:
         self.failsafe += braking > self._was_braking  # the brakes that began at this step
         self._was_braking = braking
         self.tracking.add(plant.tracking_errors())
-        self.estimate.add(plant.estimate_errors())
+        if not plant.config.ideal_estimate:  # else every error is 0, the figures too
+            self.estimate.add(plant.estimate_errors())
         # the closest pair, wherever it can be closer than the closest so far or than r_min
         close = self.close.below(plant.positions, max(self.min_d, self.r_min))
         if close is not None:
