@@ -17,7 +17,7 @@ def _distances(positions: np.ndarray) -> np.ndarray:
     inf."""
     d = positions[:, None, :] - positions[None, :, :]
     dist = np.sqrt(np.einsum("ijk,ijk->ij", d, d))
-    dist[np.diag_indices(len(positions))] = np.inf
+    dist.reshape(-1)[:: len(positions) + 1] = np.inf  # the diagonal
     return dist
 
 
@@ -40,8 +40,8 @@ class CloseApproaches:
     within the bound plus ``skin_m`` are kept, and only those are measured until some point
     has moved ``skin_m / 2`` from where it was then (no other pair can have come within the
     bound before that), or the bound changed by more than the skin, when every pair is
-    measured again. Up to ``all_pairs`` pairs, all
-    are kept (measuring them costs no more than finding which moved)."""
+    measured again. Up to ``all_pairs`` pairs, every pair is measured at every step
+    (:func:`min_pair_distance`: that costs no more than finding which points moved)."""
 
     def __init__(self, skin_m: float = 0.5, all_pairs: int = 256) -> None:
         self.skin_m, self.all_pairs = skin_m, all_pairs
@@ -49,20 +49,23 @@ class CloseApproaches:
         self._bound = -math.inf  # the bound the kept pairs were chosen for [m]
         self._at = np.zeros((0, 3))  # the positions they were chosen at
         self._i = self._j = np.zeros(0, dtype=np.intp)  # the kept pairs (i < j), in order
-        self._every = False  # all pairs kept
+        self._every = False  # every pair measured at every step (few points)
 
     def below(self, positions: np.ndarray, bound: float) -> tuple[float, int, int] | None:
         """The closest pair of ``positions`` (distance [m], i < j) if it is closer than
         ``bound`` [m], else None."""
         if len(positions) < 2:
             return None
-        if len(positions) != len(self._at) or (self._every is False and (
+        if len(positions) != len(self._at) or (not self._every and (
                 bound > self._bound or bound < self._bound - self.skin_m
                 or self._moved(positions))):
             self._choose(positions, bound)
+        if self._every:
+            dist, i, j = min_pair_distance(positions)
+            return (dist, i, j) if dist < bound else None
         if not len(self._i):
             return None
-        d = positions[self._i] - positions[self._j]
+        d = positions.take(self._i, axis=0) - positions.take(self._j, axis=0)
         d2 = np.einsum("ij,ij->i", d, d)  # as min_pair_distance sums, to the last bit
         k = int(np.argmin(d2))
         dist = math.sqrt(float(d2[k]))
@@ -81,7 +84,6 @@ class CloseApproaches:
         self._at = np.array(positions, dtype=float)
         self._every = n * (n - 1) // 2 <= self.all_pairs
         if self._every:
-            self._i, self._j = np.triu_indices(n, 1)
             return
         self._bound = bound
         near = _distances(self._at) < bound + self.skin_m
