@@ -49,6 +49,7 @@ from agent.neighbour_set import NeighbourPrediction, NeighbourSet, Reach
 from agent.planner_config import PlannerConfig
 
 _LIVE = frozenset(("ok", "escape", "fallback", "brake"))  # statuses of a planning agent
+_GONE = frozenset(("lost", "landed"))  # statuses of a drone out of the way: a fixed obstacle
 MAX_LAYOUTS = 16
 """Spline layouts (degree, n_ctrl, horizon) the table holds at once: every period walks
 each, so a plan of yet another layout is refused (counted in ``dropped_layout``); a layout no
@@ -56,6 +57,14 @@ sender uses any more is freed."""
 MAX_NEIGHBOURS = 256  # senders held at most (the largest swarm a Truth describes): a plan
 # of yet another sender is refused (counted in ``dropped_full``)
 _DEFAULT_LAYOUT = PlannerConfig()  # the planner defaults: the layout of start obstacles
+
+
+def _box(ctrl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The boxes (k, 3) [m] of ``k`` splines' control points ``ctrl`` (k, n_ctrl, 3), low and
+    high corners: the splines stay inside them (reduced over the first axis of a contiguous
+    (n_ctrl, k, 3) copy: numpy reduces a middle axis of length 3 rows many times slower)."""
+    by_point = np.ascontiguousarray(ctrl.transpose(1, 0, 2))
+    return np.minimum.reduce(by_point, axis=0), np.maximum.reduce(by_point, axis=0)
 
 
 class NeighbourPlan(NamedTuple):
@@ -93,9 +102,10 @@ def start_obstacle(sender: str, start: np.ndarray, t0: float, alive: bool,
 
 class _Block:
     """The neighbours of one spline layout, in columns: slot ``i`` is one sender's newest
-    plan (seq, t0, v_max, status, ctrl) and what is known of its loss (lost_at, NaN while
-    alive; hold; silent). Slots of senders that moved to another layout or were forgotten
-    are unused and reused."""
+    plan (seq, t0, v_max, status, ctrl; whether that status says ``gone``, lost or landed,
+    or ``escape``) and what is known of its loss (lost_at, NaN while alive; hold; silent).
+    Slots of senders that moved to another layout or were forgotten are unused and
+    reused."""
 
     def __init__(self, basis: SplineBasis, cap: int = 16) -> None:
         self.basis = basis
@@ -107,18 +117,22 @@ class _Block:
         self.t0 = np.zeros(cap)
         self.v_max = np.zeros(cap)
         self.status = np.full(cap, "", dtype=object)
+        self.gone = np.zeros(cap, dtype=bool)  # status lost or landed
+        self.escape = np.zeros(cap, dtype=bool)  # status escape
         self.ctrl = np.zeros((cap, basis.n_ctrl, 3))
         self.lost_at = np.full(cap, np.nan)
         self.hold = np.zeros((cap, 3))
         self.has_hold = np.zeros(cap, dtype=bool)
         self.silent = np.zeros(cap, dtype=bool)
         self.far = np.zeros(cap, dtype=bool)  # set aside: named far by the router
+        self.version = 0  # counts the changes of which sender has which slot
 
-    _COLUMNS = ("used", "seq", "t0", "v_max", "status", "ctrl", "lost_at", "hold", "has_hold",
-                "silent", "far")
+    _COLUMNS = ("used", "seq", "t0", "v_max", "status", "gone", "escape", "ctrl", "lost_at",
+                "hold", "has_hold", "silent", "far")
 
     def add(self, sender: str) -> int:
         """A new slot for ``sender`` (not lost, nothing held)."""
+        self.version += 1
         if self.free:
             i = self.free.pop()
             self.senders[i] = sender
@@ -139,14 +153,23 @@ class _Block:
         return i
 
     def remove(self, i: int) -> None:
+        self.version += 1
         self.used[i] = False
         self.index.pop(self.senders[i], None)
         self.free.append(i)
 
     def write(self, i: int, plan: NeighbourPlan) -> None:
         self.seq[i], self.t0[i], self.v_max[i] = plan.seq, plan.t0, plan.v_max_mps
-        self.status[i] = plan.status
+        status = plan.status
+        self.status[i] = status
+        self.gone[i], self.escape[i] = status in _GONE, status == "escape"
         self.ctrl[i] = plan.ctrl
+
+    def write_status(self, i: np.ndarray, status: list[str]) -> None:
+        """The statuses of slots ``i`` (k,)."""
+        self.status[i] = status
+        self.gone[i] = False if _GONE.isdisjoint(status) else [s in _GONE for s in status]
+        self.escape[i] = [s == "escape" for s in status] if "escape" in status else False
 
     def plan(self, i: int) -> NeighbourPlan:
         b = self.basis
@@ -189,6 +212,9 @@ class NeighbourTable:
         self._far: frozenset[str] = frozenset()  # set aside (set_far) until _far_until [s]
         self._far_until = -math.inf
         self.offered = 0  # plans offered (every path), kept or not
+        # the slots of the last batches' senders (a batch's senders come in the same order
+        # period after period): (first sender, count) -> (block, its version, senders, slots)
+        self._batch_slots: dict[tuple[str, int], tuple[_Block, int, list[str], np.ndarray]] = {}
 
     def _block(self, degree: int, n_ctrl: int, horizon_s: float) -> _Block | None:
         """The block of this layout; a new one if fewer than MAX_LAYOUTS exist, else None."""
@@ -261,45 +287,64 @@ class NeighbourTable:
             self.offered += n
             before = self.accepted
             blk = self._blocks.get((degree, ctrl.shape[1], horizon_s))
-            if blk is None or len(set(senders)) != n:
+            known = None if blk is None or not n else self._known_slots(blk, senders)
+            rows: np.ndarray | None = None
+            i_arr = known
+            if known is not None:  # the usual batch: every sender known, each once
+                slow = []
+            elif blk is None or len(set(senders)) != n:
                 slow = list(range(n))
             else:
                 idx = list(map(blk.index.get, senders))  # slots (None: not in this block)
-                if None in idx:
-                    slow = [r for r in range(n) if idx[r] is None]
-                    rows = np.array([r for r in range(n) if idx[r] is not None], dtype=np.intp)
-                    seq, t0, ctrl, v_max = seq[rows], t0[rows], ctrl[rows], v_max[rows]
-                    status = [status[r] for r in rows.tolist()]
-                    idx = [i for i in idx if i is not None]
-                else:
-                    slow, rows = [], None
-                if idx:
-                    i_arr = np.array(idx, dtype=np.intp)
-                    newer = seq > blk.seq[i_arr]
-                    fast = newer & (seq >= 0) & np.isnan(blk.lost_at[i_arr])
-                    n_fast = int(np.count_nonzero(fast))
-                    self.dropped_old += len(idx) - int(np.count_nonzero(newer))
-                    if n_fast < len(idx):  # older ones dropped; lost ones plan by plan
-                        back = np.flatnonzero(newer & ~fast)
-                        slow.extend((back if rows is None else rows[back]).tolist())
-                        keep = np.flatnonzero(fast)
-                        i_arr, seq, t0, ctrl, v_max = (i_arr[keep], seq[keep], t0[keep],
-                                                       ctrl[keep], v_max[keep])
-                        status = [status[r] for r in keep.tolist()]
-                    if n_fast:
-                        blk.seq[i_arr], blk.t0[i_arr], blk.v_max[i_arr] = seq, t0, v_max
-                        blk.status[i_arr] = status
-                        blk.ctrl[i_arr] = ctrl
-                        blk.far[i_arr] = False
-                        if self._far:
-                            self._far = self._far.difference(senders)
-                        self.accepted += n_fast
+                slow = [r for r in range(n) if idx[r] is None]
+                rows = np.array([r for r in range(n) if idx[r] is not None], dtype=np.intp)
+                seq, t0, ctrl, v_max = seq[rows], t0[rows], ctrl[rows], v_max[rows]
+                status = [status[r] for r in rows.tolist()]
+                i_arr = np.array([i for i in idx if i is not None], dtype=np.intp)
+            if blk is not None and i_arr is not None and len(i_arr):
+                newer = seq > blk.seq[i_arr]
+                fast = newer & (seq >= 0) & np.isnan(blk.lost_at[i_arr])
+                n_fast = int(np.count_nonzero(fast))
+                self.dropped_old += len(i_arr) - int(np.count_nonzero(newer))
+                if n_fast < len(i_arr):  # older ones dropped; lost ones plan by plan
+                    back = np.flatnonzero(newer & ~fast)
+                    slow.extend((back if rows is None else rows[back]).tolist())
+                    keep = np.flatnonzero(fast)
+                    i_arr, seq, t0, ctrl, v_max = (i_arr[keep], seq[keep], t0[keep],
+                                                   ctrl[keep], v_max[keep])
+                    status = [status[r] for r in keep.tolist()]
+                if n_fast:
+                    blk.seq[i_arr], blk.t0[i_arr], blk.v_max[i_arr] = seq, t0, v_max
+                    blk.write_status(i_arr, status)
+                    blk.ctrl[i_arr] = ctrl
+                    blk.far[i_arr] = False
+                    if self._far:
+                        self._far = self._far.difference(senders)
+                    self.accepted += n_fast
             if slow:
                 for r in sorted(slow):
                     self._offer(NeighbourPlan(senders[r], int(seq_in[r]), float(t0_in[r]),
                                               ctrl_in[r], horizon_s, degree, float(v_max_in[r]),
                                               status_in[r]))
             return self.accepted - before
+
+    def _known_slots(self, blk: _Block, senders: list[str]) -> np.ndarray | None:
+        """The slots (k,) in ``blk`` of ``senders`` if every one has one there and none is
+        named twice, else None (with the lock held)."""
+        key = (senders[0], len(senders))
+        hit = self._batch_slots.get(key)
+        if hit is not None and hit[0] is blk and hit[1] == blk.version and hit[2] == senders:
+            return hit[3]
+        if len(set(senders)) != len(senders):
+            return None
+        idx = list(map(blk.index.get, senders))
+        if None in idx:
+            return None
+        slots = np.array(idx, dtype=np.intp)
+        if len(self._batch_slots) >= 8:
+            self._batch_slots.clear()
+        self._batch_slots[key] = (blk, blk.version, list(senders), slots)
+        return slots
 
     def _offer(self, plan: NeighbourPlan) -> bool:  # with the lock held
         if plan.sender == self.own_id:
@@ -457,8 +502,8 @@ class NeighbourTable:
 
     def _block_predictions(self, blk: _Block, n: int, now: float, times: np.ndarray,
                            reach: Reach | None) -> list[NeighbourSet]:
-        used, status, t0_all = blk.used[:n], blk.status[:n], blk.t0[:n]
-        held = used & (~np.isnan(blk.lost_at[:n]) | (status == "lost") | (status == "landed"))
+        used, t0_all = blk.used[:n], blk.t0[:n]
+        held = used & (~np.isnan(blk.lost_at[:n]) | blk.gone[:n])
         n_aside = 0
         if now < self._far_until:  # the router's notice is fresh: its far senders set aside
             aside = used & blk.far[:n]
@@ -486,7 +531,7 @@ class NeighbourTable:
             known, oldest = len(live) + n_aside, float(t0.min())
             ctrl = blk.ctrl[live]
             if reach is not None:
-                near = np.flatnonzero(reach.keep(ctrl.min(axis=1), ctrl.max(axis=1), extra))
+                near = np.flatnonzero(reach.keep(*_box(ctrl), extra))
                 if len(near) < len(live):
                     live, t0, extra, ctrl = live[near], t0[near], extra[near], ctrl[near]
             out.append(self._live_set(blk, live, times, t0, extra, ctrl, known, oldest))
@@ -521,4 +566,4 @@ class NeighbourTable:
             k, n_s, blk.basis.n_ctrl)
         ids = [blk.senders[i] for i in live.tolist()]
         return NeighbourSet(ids, np.matmul(b, ctrl), extra, np.ones(k, dtype=bool),
-                            blk.status[live] == "escape", t0, known, oldest)
+                            blk.escape[live], t0, known, oldest)
