@@ -28,7 +28,13 @@ class PlannerConfig:
     n_samples: int = 15  # Np: samples over the horizon, horizon T = n_samples * h
     q: tuple[float, float, float] = (100.0, 100.0, 100.0)  # tracking weight Q [1/m^2]
     terminal_weight: float = 5.0  # extra weight on the last sample, as a multiple of Q
-    r: tuple[float, float, float] = (50.0, 50.0, 200.0)  # acceleration weight R [s^4/m^2]
+    r: tuple[float, float, float] = (50.0, 50.0, 50.0)  # acceleration weight R [s^4/m^2]
+    cruise_weight: float = 500.0  # weight on |v - v_cruise|^2 at the samples [s^2/m^2]:
+    # v_cruise runs along the straight line to the target and brakes to rest there; it keeps
+    # detours and overshoots short (0: off, the paper's cost)
+    cruise_fraction: float = 0.7  # v_cruise's speed: this fraction of the fastest speed the
+    # per-axis v_max allows along the line ...
+    cruise_decel: float = 1.0  # ... braking at this [m/s^2] to rest at the target
     eta: float = 100.0  # quadratic slack weight (paper eq. 19) [1/m^2]
     brake_extra_m: float = 0.35  # a constrained neighbour with more prediction uncertainty
     # than this [m] makes the agent brake to a stop instead of planning around it (with the
@@ -48,7 +54,7 @@ class PlannerConfig:
     guard_face: str = "closest"  # guarded neighbours' face: at the "closest" predicted
     # approach (fast), or between the "current" positions (slower, never infeasible at rest,
     # which dense swarms need)
-    tilt_deg: float = 20.0  # right-hand rule: every agent rotates every Voronoi normal by
+    tilt_deg: float = 10.0  # right-hand rule: every agent rotates every Voronoi normal by
     # this [deg] about +z; the same angle everywhere keeps each pair's half-planes parallel
     deadlock_window_s: float = 2.0  # no progress over this long [s] (planning all along),
     # with a neighbour constrained: a deadlock
@@ -121,6 +127,9 @@ class PlannerConfig:
             "bounds": all(lo < hi for lo, hi in zip(self.bounds_min, self.bounds_max, strict=True)),
             "max_conflicts": self.max_conflicts >= 0,
             "guard_face": self.guard_face in ("closest", "current"),
+            "cruise_weight": self.cruise_weight >= 0,
+            "cruise_fraction": 0 < self.cruise_fraction <= 1,
+            "cruise_decel": self.cruise_decel > 0,
             "commit_accel": self.commit_accel >= 0,
             "commit_offset_m": self.commit_offset_m >= 0,
             "commit_samples": 1 <= self.commit_samples <= self.n_samples,

@@ -13,7 +13,9 @@ slack per constrained neighbour, in units of :data:`SLACK_UNIT` m. Constraints
 - the commitment (:mod:`agent.commitment`): its rows are b's tail.
 
 Objective ``0.5 x'P x + q'x``, all scaled by :data:`COST_SCALE`: tracking of the target at the
-samples and acceleration per axis, ``eta eps^2 + eta_linear eps`` on the slacks [eps in m].
+samples, acceleration, and the velocity's distance from a cruise along the straight line to
+the target (:meth:`QpProblem.cruise_velocity`) per axis, ``eta eps^2 + eta_linear eps`` on the
+slacks [eps in m].
 
 The sparsity structure for k conflicts (a :class:`QpTemplate`) is built once per
 configuration and k and kept by a :class:`QpTemplates`, with each solver's own form of it
@@ -82,6 +84,7 @@ class QpProblem:
         self.n_free = layout.n_free
         self.lb = np.asarray(cfg.bounds_min, dtype=float)
         self.ub = np.asarray(cfg.bounds_max, dtype=float)
+        self.v_max = np.asarray(cfg.v_max, dtype=float)
         self.commit_rows = commit_rows
         self._cost(layout)
         self._limits(layout)
@@ -97,16 +100,39 @@ class QpProblem:
         weights = np.ones(cfg.n_samples)
         weights[-1] += cfg.terminal_weight
         bf, bx = layout.split(layout.basis.basis(ts[1:]))  # positions at s = 1..Np
+        vf, vx = layout.split(layout.basis.basis(ts[1:], 1))  # velocities at s = 1..Np
         af, ax = layout.split(layout.basis.basis(ts, 2))  # accelerations at s = 0..Np
+        cw = cfg.cruise_weight
         self.hess: list[np.ndarray] = []  # (n_free, n_free) per axis, unscaled
         g_fix, g_goal = [], []
         for a in range(3):
             qa, ra = cfg.q[a], cfg.r[a]
-            self.hess.append(2.0 * (qa * bf.T @ (weights[:, None] * bf) + ra * af.T @ af))
-            g_fix.append(2.0 * (qa * bf.T @ (weights[:, None] * bx) + ra * af.T @ ax))
+            self.hess.append(2.0 * (qa * bf.T @ (weights[:, None] * bf) + ra * af.T @ af
+                                    + cw * vf.T @ vf))
+            g_fix.append(2.0 * (qa * bf.T @ (weights[:, None] * bx) + ra * af.T @ ax
+                                + cw * vf.T @ vx))
             g_goal.append(-2.0 * qa * bf.T @ weights)
         self.g_fix = COST_SCALE * np.stack(g_fix)  # (3, n_free, n_fixed)
         self.g_goal = COST_SCALE * np.stack(g_goal)  # (3, n_free)
+        self.g_cruise = -2.0 * COST_SCALE * cw * vf.T  # (n_free, Np): times v_cruise (Np, 3)
+        self.cruise_t = np.asarray(ts[1:], dtype=float)  # the samples' times [s]
+
+    def cruise_velocity(self, start: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """The velocity the cruise term pulls each sample towards (Np, 3) [m/s]: along the
+        straight line from ``start`` to ``target`` [m] at ``cruise_fraction`` of the fastest
+        speed the per-axis v_max allows along it, braking at ``cruise_decel`` to rest at the
+        target (the distance left taken as covered at that speed from the plan's start)."""
+        cfg = self.config
+        d = np.asarray(target, dtype=float) - start
+        dist = float(np.sqrt(d @ d))
+        if dist < 1e-9:
+            return np.zeros((len(self.cruise_t), 3))
+        u = d / dist
+        along = np.abs(u) > 1e-9
+        cruise = cfg.cruise_fraction * float(np.min(self.v_max[along] / np.abs(u[along])))
+        left = np.maximum(dist - cruise * self.cruise_t, 0.0)
+        speed = np.minimum(cruise, np.sqrt(2.0 * cfg.cruise_decel * left))
+        return speed[:, None] * u[None, :]
 
     def _limits(self, layout: PlanLayout) -> None:
         """Dynamic limits on the control points (convex hull): the rows of the velocity and
@@ -134,8 +160,10 @@ class QpProblem:
         nf = self.n_free
         q = st.q
         q[3 * nf :] = self.config.eta_linear * COST_SCALE * SLACK_UNIT
-        q[: 3 * nf] = (np.einsum("afx,xa->af", self.g_fix, fixed)
-                       + self.g_goal * target[:, None]).ravel()
+        g = np.einsum("afx,xa->af", self.g_fix, fixed) + self.g_goal * target[:, None]
+        if self.config.cruise_weight:
+            g += (self.g_cruise @ self.cruise_velocity(fixed[0], target)).T
+        q[: 3 * nf] = g.ravel()
 
     def fill_limits(self, st: QpStructure, fixed: np.ndarray) -> None:
         """b's dynamic rows: ``+-(M_free y) <= limit -+ M_fix P_fixed``."""
