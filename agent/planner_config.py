@@ -32,9 +32,9 @@ class PlannerConfig:
     cruise_weight: float = 500.0  # weight on |v - v_cruise|^2 at the samples [s^2/m^2]:
     # v_cruise runs along the straight line to the target and brakes to rest there; it keeps
     # detours and overshoots short (0: off, the paper's cost)
-    cruise_fraction: float = 0.7  # v_cruise's speed: this fraction of the fastest speed the
+    cruise_fraction: float = 0.6  # v_cruise's speed: this fraction of the fastest speed the
     # per-axis v_max allows along the line ...
-    cruise_decel: float = 1.0  # ... braking at this [m/s^2] to rest at the target
+    cruise_decel: float = 0.8  # ... braking at this [m/s^2] to rest at the target
     eta: float = 100.0  # quadratic slack weight (paper eq. 19) [1/m^2]
     brake_extra_m: float = 0.35  # a constrained neighbour with more prediction uncertainty
     # than this [m] makes the agent brake to a stop instead of planning around it (with the

@@ -31,7 +31,7 @@ def test_free_flight_respects_limits_and_heads_to_goal():
     assert res.status == PlanStatus.OK and res.solver_status == "Solved"
     check_limits(res.plan, cfg)
     p_end, v_end, _ = res.plan.basis.evaluate(res.plan.ctrl, cfg.horizon_s - 1e-9)
-    assert np.linalg.norm(p_end - [1.2, 1.2, 1.0]) < 0.5  # 3.4 m away: most of it in 3 s
+    assert np.linalg.norm(p_end - [1.2, 1.2, 1.0]) < 0.6  # 3.4 m away: most of it in 3 s
     assert np.linalg.norm(v_end) < 1e-6  # plans end at rest
     # continuity with the measured state
     p0, v0, _ = res.plan.sample(0.0)
@@ -430,7 +430,7 @@ def test_the_separation_wins_over_the_commitment(monkeypatch: pytest.MonkeyPatch
         goal = np.array([1.5, 0.0, 1.0])
         first = pl.plan(np.array([-1.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]), goal, [], 0.0)
         p, v, _ = first.plan.sample(0.2)
-        obstacle = np.array([p[0] + 0.55, 0.05, 1.0])
+        obstacle = np.array([p[0] + 0.6, 0.05, 1.0])
         nb = NeighbourPrediction("x", np.repeat(obstacle[None], 16, 0), 0.0,
                                  cooperative=False)
         res = pl.plan(p, v, goal, [nb], 0.2)

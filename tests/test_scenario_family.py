@@ -67,7 +67,7 @@ def goal_stack(gap: float, n: int) -> Scenario:
 
 
 ACCEPTED = [corridor(8, 1.0, 1.0, 0.5), corridor(12, 1.5, 1.0, 0.5), *on_the_faces(),
-            goal_row(0.48, 8), goal_row(0.5, 6), goal_stack(0.45, 4)]
+            goal_row(0.46, 6), goal_row(0.48, 8), goal_row(0.5, 6), goal_stack(0.45, 4)]
 
 
 @pytest.mark.parametrize("scenario", ACCEPTED, ids=[s.name for s in ACCEPTED])
@@ -84,19 +84,20 @@ def test_every_accepted_scenario_of_the_family_finishes(scenario: Scenario) -> N
 
 
 def test_goals_the_planner_cannot_hold_at_once_are_refused_with_the_figures() -> None:
-    """Two drones at rest 0.46 m apart side by side are 0.46 cos(20 deg) = 0.432 m apart
+    """Two drones at rest 0.456 m apart side by side are 0.456 cos(10 deg) = 0.449 m apart
     along the planner's tilted faces, less than its planning radius 0.45 m: it could hold
     one of them at its goal only, and the other would hover short of its goal for good.
-    The scenario is refused, naming the closest pair, its goals and both distances. Stacked in z (the tilt turns about z) 0.45 m is enough, and 0.48 m in a
-    row (0.451 m along the faces)."""
+    The scenario is refused, naming the closest pair, its goals and both distances. Stacked
+    in z (the tilt turns about z) 0.45 m is enough, and 0.46 m in a row (0.453 m along the
+    faces)."""
     with pytest.raises(ScenarioError) as refused:
-        planner_config_for(goal_row(0.46, 6))
+        planner_config_for(goal_row(0.456, 6))
     assert str(refused.value) == (
-        "row-0.46-6: the goals of a2 (-0.23, 0, 1) and a3 (0.23, 0, 1) are 0.460 m apart, "
-        "0.432 m along the planner's faces (tilted 20 deg about z): closer than the planning "
+        "row-0.456-6: the goals of a2 (-0.228, 0, 1) and a3 (0.228, 0, 1) are 0.456 m apart, "
+        "0.449 m along the planner's faces (tilted 10 deg about z): closer than the planning "
         "radius r_min + margin = 0.3 + 0.150 = 0.450 m, so the two cannot both hover at "
         "their goals (no tracking or estimate error configured: the margin 0.150 m as set)")
-    for gap in (0.45, 0.47):
+    for gap in (0.45, 0.455):
         with pytest.raises(ScenarioError, match=r"along the planner's faces"):
             planner_config_for(goal_row(gap, 4))
     pts = np.array(goal_row(0.48, 2).goals())
