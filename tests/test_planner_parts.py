@@ -144,8 +144,9 @@ def _problem(cfg: PlannerConfig = CFG) -> QpProblem:
 
 
 def test_the_refills_of_q_and_the_dynamic_rows_are_their_formulas() -> None:
-    """q on y is G_fix P_fixed + g_goal target per axis, and each dynamic row pair's bounds
-    are limit -+ M_fix P_fixed (the affine maps made once agree with the formulas)."""
+    """q on y is G_fix P_fixed + g_goal target per axis plus the cruise term's
+    G_cruise v_cruise, and each dynamic row pair's bounds are limit -+ M_fix P_fixed (the
+    affine maps made once agree with the formulas)."""
     problem = _problem()
     st = QpStructure(QpTemplates().get(problem, 2), 2, problem.n_free)
     problem.fill_slack_cost(st)
@@ -155,6 +156,7 @@ def test_the_refills_of_q_and_the_dynamic_rows_are_their_formulas() -> None:
         problem.fill_cost(st, fixed, target)
         problem.fill_limits(st, fixed)
         q_y = np.einsum("afx,xa->af", problem.g_fix, fixed) + problem.g_goal * target[:, None]
+        q_y += (problem.g_cruise @ problem.cruise_velocity(fixed[0], target)).T
         assert np.allclose(st.q[: 3 * problem.n_free], q_y.ravel(), rtol=1e-13, atol=1e-15)
         assert np.all(st.q[3 * problem.n_free :] > 0)  # the slacks' linear weight
         r = 6 * problem.n_free
