@@ -106,11 +106,11 @@ def test_cut_off_from_the_ground_hover_then_land(tmp_path: Path) -> None:
     assert z.min() > 0.2  # ... in the air
     after = t > 0.0
     down = [float(t[after][np.argmax(p[after, k, 2] < 0.1)]) for k in range(4)]
-    # the planned descent (3 s horizon, heavy vertical acceleration weight) runs at about
-    # 0.45 m/s and takes about 1.5 s to begin and to settle on the floor
+    # the planned descent: DESCENT_MIN_MPS at the least, after DESCENT_SLACK_S to begin and
+    # to settle on the floor
     latest = [LAND_AFTER_S + DESCENT_SLACK_S + float(h) / DESCENT_MIN_MPS for h in z[-1]]
     print("seconds after the cut each drone was down (below 0.1 m):", down, "latest", latest)
-    assert all(LAND_AFTER_S < s < late for s, late in zip(down, latest)), (down, latest)
+    assert all(LAND_AFTER_S < s < late for s, late in zip(down, latest, strict=True)), (down, latest)
     end = t > t[-1] - 1.0
     print("at the end: heights", p[-1, :, 2], "armed", armed[-1])
     assert np.abs(p[end, :, 2]).max() < 0.1 and not armed[end].any()  # down and disarmed
