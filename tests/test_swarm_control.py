@@ -71,6 +71,7 @@ def test_control_land_lands_a_flying_swarm(tmp_path: Path) -> None:
         flying = control("start", *where, "--wait", "10", env=env)
         t_start = time.monotonic()  # the agents reported flying again by now
         assert flying.returncode == 0 and "not taken" not in flying.stdout, flying.stdout
+        time.sleep(1.5)  # on the way to the goals again (about 0.5 m at cruise)
         done = control("land", *where, "--wait", "20", env=env)
         assert done.returncode == 0, done.stdout + done.stderr
         assert f"land sent to swarm {swarm} as dashboard" in done.stdout
