@@ -105,13 +105,16 @@ def read_recording(path: str | Path, replan: bool = True) -> Recording:
 @dataclass
 class AgentReplan:
     """One agent's replay: planner calls replanned and compared, the largest difference
-    [m] (and the seq of its plan), and why the replay stopped early (``""``: it did not)."""
+    [m] (and the seq of its plan), the seq of the first plan that differs at all (a changed
+    input shows there; the planner's state carries it into the plans after), and why the
+    replay stopped early (``""``: it did not)."""
 
     agent: str
     calls: int = 0  # planner calls replanned
     compared: int = 0  # of them, with the recorded plan found
     max_diff_m: float = 0.0
     worst_seq: int | None = None
+    first_seq: int | None = None  # the first plan with any difference
     t0_mismatches: int = 0  # plans whose start time differs
     recorded: int = 0  # planner calls in the file
     stopped: str = ""
@@ -171,6 +174,8 @@ def replan_agent(agent: str, inputs: Sequence[PlanInputs],
                 else float("inf"))
         if to_ns(rec.t_plan) != plan.t0_ns:
             out.t0_mismatches += 1
+        if diff > 0 and out.first_seq is None:
+            out.first_seq = rec.seq
         if diff > out.max_diff_m or out.worst_seq is None:
             out.max_diff_m, out.worst_seq = max(diff, out.max_diff_m), rec.seq
     return out
@@ -194,7 +199,8 @@ def replan(rec: Recording, tolerance: float) -> int:
     for r in results:
         print(f"  {r.agent}: {r.calls}/{r.recorded} planner calls replanned, {r.compared} "
               f"compared with the recorded plan, largest difference {r.max_diff_m:.3e} m"
-              + (f" (plan seq {r.worst_seq})" if r.max_diff_m > 0 else "")
+              + (f" (plan seq {r.worst_seq}; the first at plan seq {r.first_seq})"
+                 if r.max_diff_m > 0 else "")
               + (f", {r.t0_mismatches} start times differ" if r.t0_mismatches else "")
               + (f"; stopped: {r.stopped}" if r.stopped else ""))
     compared = sum(r.compared for r in results)

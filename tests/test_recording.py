@@ -278,7 +278,7 @@ def test_replay_sees_one_altered_input(flight: dict[str, Any], tmp_path: Path,
     assert "DIFFERENT" in done.stdout
     lines = {ln.split(":")[0].strip(): ln for ln in done.stdout.splitlines()
              if re.match(r"^  a\d:", ln)}
-    assert f"plan seq {seq}" in lines[agent]  # the difference begins where the input changed
+    assert f"the first at plan seq {seq})" in lines[agent]  # where the input changed
     for a in set(IDS) - {agent}:  # the others' replays are untouched
         assert "largest difference 0.000e+00 m" in lines[a], lines[a]
 
