@@ -26,6 +26,7 @@ in place (:class:`QpProblem`).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
@@ -121,26 +122,64 @@ class QpProblem:
         for a in range(3):
             cost_map[a, :, :n_fixed, a] = self.g_fix[a]
             cost_map[a, :, n_fixed, a] = self.g_goal[a]
-        self.cost_map = cost_map.reshape(3 * self.n_free, 3 * (n_fixed + 1))
+        # ... and the cruise term's share (:meth:`cruise_share`), added entry by entry
+        self.cost_map = np.hstack([cost_map.reshape(3 * self.n_free, 3 * (n_fixed + 1)),
+                                   np.eye(3 * self.n_free)])
         self.g_cruise = -2.0 * COST_SCALE * cw * vf.T  # (n_free, Np): times v_cruise (Np, 3)
         self.cruise_t = np.asarray(ts[1:], dtype=float)  # the samples' times [s]
+        self._g_cruise_rows = self.g_cruise.tolist()  # the cruise term on Python floats
+        self._g_cruise_sums = self.g_cruise.sum(axis=1).tolist()
+        self._cruise_ts = self.cruise_t.tolist()
+        self._no_cruise = [0.0] * (3 * self.n_free)
+
+    def _cruise(self, start: np.ndarray, target: np.ndarray
+                ) -> tuple[tuple[float, float, float], float, list[float] | None] | None:
+        """The cruise of :meth:`cruise_velocity`: the unit direction from ``start`` to
+        ``target`` [m], the cruise speed [m/s] and the speed at each sample (None when it
+        is the cruise speed at every sample); None at the target."""
+        cfg = self.config
+        dx, dy, dz = (target - start).tolist()
+        dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if dist < 1e-9:
+            return None
+        u = (dx / dist, dy / dist, dz / dist)
+        cruise = cfg.cruise_fraction * min(vm / abs(ua) for vm, ua in zip(cfg.v_max, u,
+                                                                          strict=True)
+                                           if abs(ua) > 1e-9)
+        decel2 = 2.0 * cfg.cruise_decel
+        ts = self._cruise_ts
+        # the speed falls with the distance left, which falls with time: the last sample's
+        # says whether any sample brakes
+        if math.sqrt(decel2 * max(dist - cruise * ts[-1], 0.0)) >= cruise:
+            return u, cruise, None
+        return u, cruise, [min(cruise, math.sqrt(decel2 * max(dist - cruise * t, 0.0)))
+                           for t in ts]
 
     def cruise_velocity(self, start: np.ndarray, target: np.ndarray) -> np.ndarray:
         """The velocity the cruise term pulls each sample towards (Np, 3) [m/s]: along the
         straight line from ``start`` to ``target`` [m] at ``cruise_fraction`` of the fastest
         speed the per-axis v_max allows along it, braking at ``cruise_decel`` to rest at the
         target (the distance left taken as covered at that speed from the plan's start)."""
-        cfg = self.config
-        d = np.asarray(target, dtype=float) - start
-        dist = float(np.sqrt(d @ d))
-        if dist < 1e-9:
+        cruise = self._cruise(np.asarray(start, dtype=float), np.asarray(target, dtype=float))
+        if cruise is None:
             return np.zeros((len(self.cruise_t), 3))
-        u = d / dist
-        along = np.abs(u) > 1e-9
-        cruise = cfg.cruise_fraction * float(np.min(self.v_max[along] / np.abs(u[along])))
-        left = np.maximum(dist - cruise * self.cruise_t, 0.0)
-        speed = np.minimum(cruise, np.sqrt(2.0 * cfg.cruise_decel * left))
-        return speed[:, None] * u[None, :]
+        u, speed, speeds = cruise
+        along = np.full(len(self.cruise_t), speed) if speeds is None else np.array(speeds)
+        return along[:, None] * np.array(u)[None, :]
+
+    def cruise_share(self, start: np.ndarray, target: np.ndarray) -> list[float]:
+        """The cruise term's entries of q on y (3 n_free,), axis by axis: G_cruise times
+        :meth:`cruise_velocity`, on Python floats (faster at this size than numpy)."""
+        cruise = self._cruise(start, target)
+        if cruise is None:
+            return self._no_cruise
+        u, speed, speeds = cruise
+        if speeds is None:
+            gs = [speed * g for g in self._g_cruise_sums]
+        else:
+            gs = [sum([g * v for g, v in zip(row, speeds, strict=True)])
+                  for row in self._g_cruise_rows]
+        return [ua * g for ua in u for g in gs]
 
     def _limits(self, layout: PlanLayout) -> None:
         """Dynamic limits on the control points (convex hull): the rows of the velocity and
@@ -178,10 +217,10 @@ class QpProblem:
     def fill_cost(self, st: QpStructure, fixed: np.ndarray, target: np.ndarray) -> None:
         """q's entries on y for the pinned points ``fixed`` (n_fixed, 3) [m] and ``target``
         (3,) [m] (the slacks' are :meth:`fill_slack_cost`'s)."""
-        q_y = st.q[: 3 * self.n_free]
-        np.matmul(self.cost_map, np.concatenate((fixed.ravel(), target)), out=q_y)
-        if self.config.cruise_weight:
-            q_y += (self.g_cruise @ self.cruise_velocity(fixed[0], target)).T.ravel()
+        share = (self.cruise_share(fixed[0], target) if self.config.cruise_weight
+                 else self._no_cruise)
+        np.matmul(self.cost_map, np.concatenate((fixed.ravel(), target, share)),
+                  out=st.q[: 3 * self.n_free])
 
     def fill_limits(self, st: QpStructure, fixed: np.ndarray) -> None:
         """b's dynamic rows: ``+-(M_free y) <= limit -+ M_fix P_fixed``."""

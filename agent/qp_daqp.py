@@ -12,15 +12,16 @@ objective (the slacks stay variables of their own, so the optimum is the same):
 - the neighbours' half-planes are one-sided rows.
 
 The dense form of a template (:class:`DaqpForm`) is made once per configuration and k and
-shared; each :class:`DaqpQp` owns a DAQP workspace (``daqp.Model``) set up once, whose H is
-factorized once. Each period only the neighbours' entries of A and the bounds that the
-planner refilled are gathered into the workspace's own arrays, in place. Each period's
-solve starts from the working set of the previous period's (a warm start; the commitment's
-re-solve without its rows does not count): the workspace's own when the conflicts are the
-same neighbours in the same order, else carried over row by row and neighbour by neighbour
-(:func:`carried`) from the workspace that made it; after a failed solve the next one starts
-cold. The commitment's re-solve starts from its period's first solve's working set less the
-commitment rows it switched off.
+shared; each :class:`DaqpQp` owns two DAQP workspaces (``daqp.Model``), each set up once,
+whose H is factorized once: one for each period's first solve and one for the commitment's
+re-solve without its rows. Each period only the neighbours' entries of A and the bounds that
+the planner refilled are gathered into the workspaces' own arrays, in place. Each period's
+first solve starts from the working set of the previous period's (a warm start): the
+workspace's own when the conflicts are the same neighbours in the same order, else carried
+over row by row and neighbour by neighbour (:func:`carried`) from the workspace that made it;
+after a failed solve the next one starts cold. The re-solve starts from the last re-solve's
+working set when that was for the same neighbours (the commitment yields in runs of
+periods), else from its period's first solve's less the commitment rows it switched off.
 """
 
 from __future__ import annotations
@@ -129,135 +130,169 @@ def carried(active: np.ndarray, old_ids: Sequence[str], ids: Sequence[str], n_y:
     return out
 
 
+class _Workspace:
+    """One DAQP workspace (``daqp.Model``) set up once on a form's H and the dense A ``a``
+    (shared, refilled in place by its owner), with general rows' bounds of its own, which
+    :meth:`gather_bounds` refills from the template's b; and the multipliers of its last
+    successful solve."""
+
+    def __init__(self, form: DaqpForm, q: np.ndarray, a: np.ndarray, b: np.ndarray) -> None:
+        import daqp
+
+        self.form = form
+        self.n = n = form.h.shape[0]
+        n_rows = form.a.shape[0]
+        self.upper = np.concatenate([form.x_upper, np.full(n_rows, INF)])
+        self.lower = np.concatenate([form.x_lower, np.full(n_rows, -INF)])
+        self._pairs = self.lower[n : n + form.lower_rows.size]  # views into the bounds
+        self.rows_upper = self.upper[n:]
+        self.gather_bounds(b)
+        self.cold = np.zeros(n + n_rows, dtype=np.intc)  # sense: all inactive inequalities
+        self.model: Any = daqp.Model()
+        self.model.settings = {"iter_limit": ITER_LIMIT}
+        flag, _ = self.model.setup(form.h, q, a, self.upper, self.lower, self.cold)
+        if flag < 0:
+            raise ValueError(f"DAQP could not set the QP up (exit flag {flag})")
+        self.warm = False  # the last solve succeeded: its working set is the workspace's
+        self.lam = np.zeros(n + n_rows)  # the multipliers of that solution
+        self._active: np.ndarray | None = None  # their sense flags, made on first use
+        self.iterations = 0  # the last solve's active-set iterations
+
+    @property
+    def active(self) -> np.ndarray:
+        """The active constraints of the last successful solve as DAQP's sense flags (see
+        :attr:`DaqpQp.active`)."""
+        if self._active is None:
+            self._active = _SENSE.take(np.sign(self.lam).astype(np.intp))
+        return self._active
+
+    def gather_bounds(self, b: np.ndarray) -> None:
+        """The general rows' bounds from the template's ``b``, in place."""
+        f = self.form
+        b.take(f.upper_rows, out=self.rows_upper)
+        b.take(f.lower_rows, out=self._pairs)
+        np.negative(self._pairs, out=self._pairs)
+
+    def solve(self, update_flag: int, n_y: int) -> QpSolution:
+        """The solve after an update of the model that returned ``update_flag``."""
+        t0 = time.perf_counter()
+        self.warm = False  # until this solve succeeds
+        if update_flag < 0:
+            x, fval, flag = np.full(self.n, np.nan), np.nan, update_flag
+            self.iterations = 0
+        else:
+            x, fval, flag, info = self.model.solve()
+            self.iterations = int(info["iterations"])
+            if flag > 0:
+                self.warm = True
+                self.lam, self._active = info["lam"], None
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        status = STATUS.get(int(flag), f"ExitFlag{int(flag)}")
+        return QpSolution(status, x, float(fval), solve_ms, n_y, DaqpQp.name)
+
+
 class DaqpQp:
-    """One DAQP workspace for the QP whose buffers ``q`` (n,), ``a_data`` (A's nonzeros in
-    the template's CSC order, of which the neighbours' entries ``nb_pos`` are read) and
-    ``b`` (m,) the planner refills each period (:class:`agent.qp_structure.QpStructure`)."""
+    """DAQP on the QP whose buffers ``q`` (n,), ``a_data`` (A's nonzeros in the template's
+    CSC order, of which the neighbours' entries ``nb_pos`` are read) and ``b`` (m,) the
+    planner refills each period (:class:`agent.qp_structure.QpStructure`): one workspace
+    for each period's first solve, and one for the commitment's re-solve without its rows
+    (:meth:`solve_again`, made on first use), so that each keeps its own working set from
+    one period to the next."""
 
     name = "daqp"
 
     def __init__(self, form: DaqpForm, q: np.ndarray, a_data: np.ndarray, b: np.ndarray,
                  nb_pos: np.ndarray, n_y: int) -> None:
-        import daqp
-
         self.form = form
         self.q, self.a_data, self.b, self.nb_pos, self.n_y = q, a_data, b, nb_pos, n_y
-        n, n_rows = form.h.shape[0], form.a.shape[0]
-        self.a = form.a.copy()  # the workspace reads these arrays; they are refilled here
-        self.upper = np.concatenate([form.x_upper, np.full(n_rows, INF)])
-        self.lower = np.concatenate([form.x_lower, np.full(n_rows, -INF)])
-        self._pairs = self.lower[n : n + form.lower_rows.size]  # views into the bounds
-        self._rows_upper = self.upper[n:]
-        self._cold = np.zeros(n + n_rows, dtype=np.intc)  # sense: all inactive inequalities
-        self._carried = self._cold.copy()  # sense: a working set carried over
-        self._again = self._cold.copy()  # sense: the re-solve's (solve_again)
+        self.a = form.a.copy()  # both workspaces read it; it is refilled here
         self._nb = np.zeros(form.nb_flat.shape)  # the neighbours' entries of A
-        self.model: Any = daqp.Model()
-        self.model.settings = {"iter_limit": ITER_LIMIT}
-        flag, _ = self.model.setup(form.h, q, self.a, self.upper, self.lower, self._cold)
-        if flag < 0:
-            raise ValueError(f"DAQP could not set the QP up (exit flag {flag})")
-        self._warm = False  # _lam holds the duals of a successful solve() (a period's first)
-        self._own = False  # the workspace's working set is that solve's (no re-solve since)
-        self._fresh = False  # the workspace holds the data of the last solve()
+        self._gather_a()
+        self._main = _Workspace(form, q, self.a, b)
+        self._free: _Workspace | None = None
+        self._carried = self._main.cold.copy()  # sense: a working set carried over
+        self._again = self._main.cold.copy()  # sense: a re-solve's from the first solve's
         self._start: np.ndarray | None = None  # the next solve's working set, when chosen
-        # by start_from (None: not chosen)
-        self._lam = np.zeros(n + n_rows)  # the multipliers of that solution
-        self._active: np.ndarray | None = None  # their sense flags, made on first use
+        # by start_from (None: the workspace's own)
+        self._ids: tuple[str, ...] = ()  # the neighbours of the next or last first solve
+        self._free_ids: tuple[str, ...] = ()  # ... and of the last re-solve
         self.iterations = 0  # the last solve's active-set iterations
+
+    @property
+    def model(self) -> Any:
+        """The first solves' DAQP workspace (``daqp.Model``)."""
+        return self._main.model
 
     @property
     def active(self) -> np.ndarray:
         """The active constraints of the last successful :meth:`solve` as DAQP's sense
         flags: an upper bound 1, a lower bound 1 + 2, inactive 0 (made once per solve and
         shared: read it, do not change it)."""
-        if self._active is None:
-            self._active = _SENSE.take(np.sign(self._lam).astype(np.intp))
-        return self._active
+        return self._main.active
 
     @property
     def warm(self) -> bool:
         """Whether the last :meth:`solve` succeeded (its working set can start the next)."""
-        return self._warm
+        return self._main.warm
 
     def start_from(self, other: QpSolver | None, other_ids: Sequence[str],
                    ids: Sequence[str]) -> None:
         """Start the next solve, with the neighbours ``ids``, from the working set of
-        ``other``'s last :meth:`solve` (neighbours ``other_ids``; a re-solve of the same
-        period without the commitment does not count): the same rows of the box, dynamic
-        limits and commitment, and each neighbour's rows where it is in both. A cold start
-        when ``other`` is None or no warm DAQP workspace."""
-        if other is self and tuple(other_ids) == tuple(ids):
-            self._start = self._own_start()
+        ``other``'s last :meth:`solve` (neighbours ``other_ids``): the workspace's own when
+        ``other`` is this one with the same neighbours, else the same rows of the box,
+        dynamic limits and commitment, and each neighbour's rows where it is in both. A
+        cold start when ``other`` is None or no warm DAQP workspace."""
+        self._ids = tuple(ids)
+        if other is self and tuple(other_ids) == self._ids:
+            self._start = None
         elif isinstance(other, DaqpQp) and other.warm:
             self._start = carried(other.active, other_ids, ids, self.n_y,
                                   self.form.lower_rows.size, self._carried)
         else:
-            self._start = self._cold
+            self._start = self._main.cold
 
-    def _own_start(self) -> np.ndarray | None:
-        """The sense that starts the next solve from this workspace's last :meth:`solve`:
-        None (the workspace's own working set, when no re-solve came since), its active set,
-        or cold."""
-        if not self._warm:
-            return self._cold
-        return None if self._own else self.active
-
-    def _gather_bounds(self) -> None:
-        """The general rows' bounds from ``b``, in place."""
-        f, b = self.form, self.b
-        b.take(f.upper_rows, out=self._rows_upper)
-        b.take(f.lower_rows, out=self._pairs)
-        np.negative(self._pairs, out=self._pairs)
+    def _gather_a(self) -> None:
+        """The neighbours' entries of A from ``a_data`` into the dense A, in place."""
+        self.a_data.take(self.nb_pos, out=self._nb)
+        self.a.put(self.form.nb_flat, self._nb)
 
     def solve(self) -> QpSolution:
         """Solve with ``q``, the neighbours' entries of ``a_data`` and ``b`` as filled, from
-        the working set :meth:`start_from` chose (else from this workspace's last solve)."""
-        start = self._own_start() if self._start is None else self._start
+        the working set :meth:`start_from` chose (else from this workspace's last solve;
+        cold after a failed one)."""
+        ws = self._main
+        start = self._start
         self._start = None
-        self._warm = self._own = self._fresh = False  # until this solve succeeds
-        self.a_data.take(self.nb_pos, out=self._nb)
-        self.a.put(self.form.nb_flat, self._nb)
-        self._gather_bounds()
-        flag = self.model.update(A=self.a, f=self.q, bupper=self.upper, blower=self.lower,
-                                 sense=start)
-        self._fresh = flag >= 0
-        sol, lam = self._solve(flag)
-        if sol.solved:
-            self._warm = self._own = True
-            self._lam, self._active = lam, None
+        if start is None and not ws.warm:
+            start = ws.cold
+        self._gather_a()
+        ws.gather_bounds(self.b)
+        flag = ws.model.update(A=self.a, f=self.q, bupper=ws.upper, blower=ws.lower,
+                               sense=start)
+        sol = ws.solve(flag, self.n_y)
+        self.iterations = ws.iterations
         return sol
 
     def solve_again(self) -> QpSolution:
-        """Solve again after a change of ``b`` only, from the last solve's working set less
-        the rows that ``b`` switched off (both bounds at :data:`agent.qp.OFF`, as the
-        commitment's re-solve does); after a failed solve, all of the data again from a
-        cold start."""
-        if not (self._fresh and self._warm):
-            self._start = self._cold
-            return self.solve()
-        self._gather_bounds()
-        self._own = False  # the workspace's working set becomes this solve's
-        n = self.q.size
-        start = self._again
-        start[:] = self.active
-        rows = start[n:]
-        rows[(self._rows_upper >= OFF) & (self.lower[n:] <= -OFF)] = 0
-        return self._solve(self.model.update(bupper=self.upper, blower=self.lower,
-                                             sense=start))[0]
-
-    def _solve(self, update_flag: int) -> tuple[QpSolution, np.ndarray]:
-        """The workspace's solve after an update that returned ``update_flag``; with the
-        multipliers of its solution."""
-        t0 = time.perf_counter()
-        lam = self._lam
-        if update_flag < 0:
-            x, fval, flag = np.full(self.q.size, np.nan), np.nan, update_flag
-            self.iterations = 0
+        """Solve again after a change of ``b`` only (the commitment's rows switched off:
+        both bounds at :data:`agent.qp.OFF`), in the re-solves' own workspace: from its
+        last solve's working set when that was for the same neighbours, else from the
+        last :meth:`solve`'s less the rows that ``b`` switched off, else cold."""
+        ws = self._free
+        if ws is None:
+            ws = self._free = _Workspace(self.form, self.q, self.a, self.b)
+            start: np.ndarray | None = ws.cold
         else:
-            x, fval, flag, info = self.model.solve()
-            self.iterations = int(info["iterations"])
-            lam = info["lam"]
-        solve_ms = (time.perf_counter() - t0) * 1e3
-        status = STATUS.get(int(flag), f"ExitFlag{int(flag)}")
-        return QpSolution(status, x, float(fval), solve_ms, self.n_y, self.name), lam
+            ws.gather_bounds(self.b)
+            start = None if ws.warm and self._free_ids == self._ids else ws.cold
+        if start is not None and self._main.warm:
+            start = self._again
+            start[:] = self._main.active
+            n = self.q.size
+            start[n:][(ws.rows_upper >= OFF) & (ws.lower[n:] <= -OFF)] = 0
+        self._free_ids = self._ids
+        flag = ws.model.update(A=self.a, f=self.q, bupper=ws.upper, blower=ws.lower,
+                               sense=start)
+        sol = ws.solve(flag, self.n_y)
+        self.iterations = ws.iterations
+        return sol

@@ -178,38 +178,87 @@ def test_the_next_solve_starts_from_the_first_solve_not_the_re_solve_without_com
     assert daqp.iterations == 1 and np.allclose(again.x, first.x, atol=1e-9)
 
 
-def test_the_re_solve_without_commitment_starts_without_its_rows_and_finds_clarabels_optimum():
+def _cold(st: QpStructure) -> tuple[QpSolution, int]:
+    """The QP of ``st``'s buffers as they are, solved cold by a new DAQP workspace: its
+    solution and active-set iterations."""
+    daqp: Any = st.first
+    cold = DaqpQp(daqp.form, st.q.copy(), st.a_data.copy(), st.b.copy(), st.nb_pos, st.n_y)
+    return cold.solve(), cold.iterations
+
+
+def test_the_re_solve_without_commitment_starts_without_its_rows_and_finds_clarabels_optimum(
+        monkeypatch: pytest.MonkeyPatch) -> None:
     """60 planner QPs with 7 conflicts, each solved, then solved again with the commitment
-    rows off (its re-solve): from the first solve's working set less those rows, the same
-    optimum as Clarabel's (objective within 1e-6 relative) and as a re-solve from the whole
-    working set (within 1e-9 m), in fewer active-set iterations in all."""
+    rows off (its re-solve) in a new workspace: from the first solve's working set less
+    those rows, the same optimum as Clarabel's (objective within 1e-6 relative) and as a
+    cold start's (within 1e-9 m), in fewer active-set iterations in all."""
     rng = np.random.default_rng(21)
-    planner = Planner(CFG)
-    iters_less = iters_whole = 0
+    iters_less = iters_cold = 0
+    monkeypatch.setattr(Commitment, "yield_to_separation", lambda self, st, sol: sol)
     for _ in range(60):
+        planner = Planner(CFG)  # the re-solve's workspace made anew
         p0, v0, goal, nbs = _crossing(rng, 7, planner.sample_times)
         planner.prev_plan = _straight(planner, p0, v0)
         planner.plan(p0, v0, goal, nbs, 0.0)
-        st, _ = planner._last  # type: ignore[misc]
+        st, first = planner._last  # type: ignore[misc]
         daqp: Any = st.first
         tail = st.b[-planner.commitment.n_rows :]
-        kept = tail.copy()
-        assert daqp.solve().solved
+        assert first.solved and not np.all(tail >= 1e6)
         tail[:] = 1e6  # off, as the commitment's re-solve
         free = daqp.solve_again()
         iters_less += daqp.iterations
-        tail[:] = kept
-        assert daqp.solve().solved
-        tail[:] = 1e6
-        daqp._gather_bounds()  # the whole working set: the workspace as it is
-        whole = daqp._solve(daqp.model.update(bupper=daqp.upper, blower=daqp.lower))[0]
-        iters_whole += daqp.iterations
+        cold, iters = _cold(st)
+        iters_cold += iters
         clar = st.clarabel().solve()
-        tail[:] = kept
-        assert free.solved and whole.solved and clar.solved
+        assert free.solved and cold.solved and clar.solved
         assert free.obj == pytest.approx(clar.obj, rel=1e-6, abs=1e-9)
-        assert np.allclose(free.x[: st.n_y], whole.x[: st.n_y], atol=1e-9, rtol=0)
-    assert iters_less < iters_whole
+        assert np.allclose(free.x[: st.n_y], cold.x[: st.n_y], atol=1e-9, rtol=0)
+    assert iters_less < iters_cold
+
+
+def test_the_re_solves_keep_their_own_working_set_from_period_to_period(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """40 scenes with 7 crossing neighbours, each planned one period earlier first, as in
+    flight: the commitment's re-solves, each from the previous re-solve's working set (its
+    own workspace), find a cold start's solution (within 1e-9 m) in at most 75 % of its
+    active-set iterations in all (63 % here; from the first solve's working set less the
+    commitment rows, 102 %), and the first solves keep theirs (the first solve of the same
+    QP again takes one iteration)."""
+    rng = np.random.default_rng(5)
+    planner = Planner(CFG)
+    h = planner.config.h
+    resolved = iters_warm = iters_cold = 0
+    solve_again = DaqpQp.solve_again
+
+    def checked(daqp: DaqpQp) -> QpSolution:
+        nonlocal resolved, iters_warm, iters_cold
+        sol = solve_again(daqp)
+        iters_warm += daqp.iterations
+        cold, iters = _cold(planner._structs[daqp.q.size - daqp.n_y])
+        iters_cold += iters
+        assert sol.solved and cold.solved
+        assert np.allclose(sol.x, cold.x, atol=1e-9, rtol=0)
+        resolved += 1
+        return sol
+
+    monkeypatch.setattr(DaqpQp, "solve_again", checked)
+    for _ in range(40):
+        p0, v0, goal, nbs = _crossing(rng, 7, planner.sample_times)
+        before = [NeighbourPrediction(nb.id, nb.positions - (nb.positions[1] - nb.positions[0]))
+                  for nb in nbs]  # one period earlier: h back along its straight line
+        for p, t, scene in ((p0 - h * v0, -h, before), (p0, 0.0, nbs)):
+            planner.prev_plan = _straight(planner, p, v0)
+            planner.prev_plan = Trajectory(planner.prev_plan.ctrl, t, planner.basis)
+            planner.plan(p, v0, goal, scene, t)
+        st, sol = planner._last  # type: ignore[misc]
+        daqp: Any = st.first
+        tail = st.b[-planner.commitment.n_rows :]
+        if sol.solved and not np.all(tail >= 1e6):  # the plan is the first solve's
+            daqp.start_from(daqp, st.ids, st.ids)
+            again = daqp.solve()
+            assert daqp.iterations == 1 and np.allclose(again.x, sol.x, atol=1e-9)
+    assert resolved >= 20
+    assert iters_warm <= 0.75 * iters_cold
 
 
 def test_a_working_set_is_carried_over_row_by_row_and_neighbour_by_neighbour() -> None:
