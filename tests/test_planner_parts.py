@@ -151,8 +151,8 @@ def test_the_refills_of_q_and_the_dynamic_rows_are_their_formulas() -> None:
     st = QpStructure(QpTemplates().get(problem, 2), 2, problem.n_free)
     problem.fill_slack_cost(st)
     rng = np.random.default_rng(4)
-    for _ in range(20):
-        fixed, target = rng.normal(size=(2, 3)), rng.normal(size=3)
+    for i in range(40):  # targets near (braking at some samples) and far (cruising at all)
+        fixed, target = rng.normal(size=(2, 3)), rng.normal(size=3) * (1.0 if i % 2 else 10.0)
         problem.fill_cost(st, fixed, target)
         problem.fill_limits(st, fixed)
         q_y = np.einsum("afx,xa->af", problem.g_fix, fixed) + problem.g_goal * target[:, None]
