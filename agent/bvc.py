@@ -5,8 +5,8 @@ scaling Theta (diagonal, shape (3,)), distances are measured as ||(x_i - x_j) / 
 
 The planner's hot path is :func:`select_constraints`: the distances to every neighbour in one
 numpy expression, then for each constrained neighbour the entry into its conflict
-(:func:`_entry`) and the face there (:func:`_face`, with the right-hand rule's tilt in
-:func:`_normal`) on Python floats, which at a handful of 3-vectors is faster than numpy.
+(:func:`_entry`) and the face there (:func:`_face`, with the right-hand rule's tilt) on
+Python floats, which at a handful of 3-vectors is faster than numpy.
 :func:`first_conflict` and :func:`buffered_half_plane` are the same computations for one
 pair.
 """
@@ -89,32 +89,32 @@ def _entry(a: Vec, b: Vec, c: Vec, e: Vec, theta: Vec, radius: float) -> float:
     return 1.0
 
 
-def _normal(dx: float, dy: float, dz: float, cos_tilt: float, sin_tilt: float) -> Vec:
-    """The unit normal along (dx, dy, dz) [scaled] turned about world +z by the tilt
-    (counter-clockwise seen from above: the right-hand rule, which makes every pair pass on
-    the right); +x for coincident points (a deterministic choice)."""
+def _face(a: Vec, b: Vec, c: Vec, e: Vec, f: float, theta: Vec, cos_tilt: float,
+          sin_tilt: float, radius: float, cooperative: bool, extra: float) -> tuple[Vec, float]:
+    """Agent i's side ``w @ x <= beta`` of the buffered Voronoi face between x_i = a + f (b -
+    a) and x_j = c + f (e - c) [m] (:func:`_between`; a = b, c = e for two points):
+    cooperative, j also keeps clear, so each keeps ``radius / 2`` from the bisector; else j
+    is a fixed obstacle (lost, landed) and i keeps the whole ``radius``; ``extra``: the
+    uncertainty [m] about j (a stale plan), taken wholly by i. Both agents turning their
+    normals by the same tilt keeps the pair's half-planes parallel and ``radius`` apart, so
+    the separation holds along the tilted normal."""
+    tx, ty, tz = theta
+    ax, ay, az = a
+    cx, cy, cz = c
+    xix, xiy, xiz = ax + f * (b[0] - ax), ay + f * (b[1] - ay), az + f * (b[2] - az)
+    xjx, xjy, xjz = cx + f * (e[0] - cx), cy + f * (e[1] - cy), cz + f * (e[2] - cz)
+    dx, dy, dz = (xjx - xix) / tx, (xjy - xiy) / ty, (xjz - xiz) / tz
+    # the unit normal along d, turned about world +z by the tilt (counter-clockwise seen
+    # from above: the right-hand rule, which makes every pair pass on the right); +x for
+    # coincident points (a deterministic choice)
     norm = math.sqrt(dx * dx + dy * dy + dz * dz)
     if norm < 1e-9:
         nx, ny, nz = 1.0, 0.0, 0.0
     else:
         nx, ny, nz = dx / norm, dy / norm, dz / norm
-    return cos_tilt * nx - sin_tilt * ny, sin_tilt * nx + cos_tilt * ny, nz
-
-
-def _face(x_i: Vec, x_j: Vec, theta: Vec, cos_tilt: float, sin_tilt: float, radius: float,
-          cooperative: bool, extra: float) -> tuple[Vec, float]:
-    """Agent i's side ``w @ x <= beta`` of the buffered Voronoi face between x_i and x_j
-    [m]: cooperative, j also keeps clear, so each keeps ``radius / 2`` from the bisector;
-    else j is a fixed obstacle (lost, landed) and i keeps the whole ``radius``; ``extra``:
-    the uncertainty [m] about j (a stale plan), taken wholly by i. Both agents turning
-    their normals by the same tilt keeps the pair's half-planes parallel and ``radius``
-    apart, so the separation holds along the tilted normal."""
-    tx, ty, tz = theta
-    xix, xiy, xiz = x_i
-    xjx, xjy, xjz = x_j
-    nx, ny, nz = _normal((xjx - xix) / tx, (xjy - xiy) / ty, (xjz - xiz) / tz,
-                         cos_tilt, sin_tilt)
-    wx, wy, wz = nx / tx, ny / ty, nz / tz
+    wx = (cos_tilt * nx - sin_tilt * ny) / tx
+    wy = (sin_tilt * nx + cos_tilt * ny) / ty
+    wz = nz / tz
     if cooperative:
         beta = 0.5 * (wx * (xix + xjx) + wy * (xiy + xjy) + wz * (xiz + xjz)) - 0.5 * radius
     else:
@@ -161,8 +161,7 @@ def select_constraints(
         a, b = own_l[s0], own_l[s1]
         c, e = preds[j, s0].tolist(), preds[j, s1].tolist()
         f = _entry(a, b, c, e, th, rad_l[j]) if key < n_s and s1 > 0 else 1.0
-        w, beta = _face(_between(a, b, f), _between(c, e, f), th, ct, st, r_plan,
-                        coop_l[j], extra_l[j])
+        w, beta = _face(a, b, c, e, f, th, ct, st, r_plan, coop_l[j], extra_l[j])
         ws.append(w)
         betas.append(beta)
         sel.append(j)
@@ -194,8 +193,8 @@ def buffered_half_plane(
 ) -> HalfPlane:
     """Agent i's side of the buffered Voronoi face with one neighbour (see :func:`_face`):
     x_i, x_j (3,) [m]; ``tilt_rad`` turns the normal about world +z."""
-    w, beta = _face(tuple(np.asarray(x_i, float).tolist()),
-                    tuple(np.asarray(x_j, float).tolist()),
-                    tuple(np.asarray(theta, float).tolist()), math.cos(tilt_rad),
-                    math.sin(tilt_rad), radius, cooperative, extra)
+    xi = tuple(np.asarray(x_i, float).tolist())
+    xj = tuple(np.asarray(x_j, float).tolist())
+    w, beta = _face(xi, xi, xj, xj, 1.0, tuple(np.asarray(theta, float).tolist()),
+                    math.cos(tilt_rad), math.sin(tilt_rad), radius, cooperative, extra)
     return HalfPlane(w=np.array(w), beta=beta, sample=sample)

@@ -270,7 +270,7 @@ class Planner:
         an escaping neighbour, else the goal."""
         if deadlock:
             return self.deadlock_resolver.target(position, goal)
-        if self.config.yield_m > 0 and len(nbs):
+        if self.config.yield_m > 0 and nbs.escaping.any():  # only escaping ones are yielded to
             return self.yielding.target(position, goal, nbs)
         return goal
 

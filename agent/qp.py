@@ -29,7 +29,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import cached_property
 from typing import TYPE_CHECKING, Any, NamedTuple, TypeVar, cast
 
 import clarabel
@@ -421,10 +420,15 @@ class QpSolution:
     def solved(self) -> bool:
         return self.status in SOLVED
 
-    @cached_property
+    @property
     def slack_m(self) -> float:
-        """The largest slack [m]; needs at least one constrained neighbour."""
-        return SLACK_UNIT * float(np.maximum.reduce(self.x[self.n_y :]))
+        """The largest slack [m]; needs at least one constrained neighbour. Computed once
+        (kept in the instance's dict: functools.cached_property takes a lock per read)."""
+        memo = self.__dict__
+        slack = memo.get("_slack_m")
+        if slack is None:
+            slack = memo["_slack_m"] = SLACK_UNIT * max(self.x[self.n_y :].tolist())
+        return slack
 
     def y(self) -> np.ndarray:
         """The decision variables, shape (n_free, 3) [m]."""
