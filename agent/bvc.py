@@ -46,23 +46,27 @@ def _ranked_neighbours(
     d = preds - own
     if theta[0] != 1.0 or theta[1] != 1.0 or theta[2] != 1.0:
         d = d / theta
-    dist2 = np.einsum("ksd,ksd->ks", d, d)  # (K, S)
-    rad = detect_radius + extra
-    close = dist2 < (rad * rad)[:, None]
-    firsts = close.argmax(axis=1).tolist()
-    conflicts = close.any(axis=1).tolist()
-    rad_l = rad.tolist()
-    if all(conflicts):  # the usual case: only neighbours in conflict are at hand
-        keys = sorted(zip(firsts, range(len(firsts)), strict=True))
-        return keys[:max_count], rad_l
-    closest = dist2.min(axis=1).tolist()
-    at = [0] * len(firsts) if guard_at_current else dist2.argmin(axis=1).tolist()
-    keys = []
-    for j, gr in enumerate((guard_radius + extra).tolist()):
-        if conflicts[j]:
-            keys.append((firsts[j], j))
-        elif closest[j] < gr * gr:
-            keys.append((n_s + at[j], j))
+    rows = np.einsum("ksd,ksd->ks", d, d).tolist()  # (K, S) squared distances
+    # on Python floats from here: at a handful of neighbours and a first conflict within
+    # the first samples, a scan of each row is faster than numpy's reductions
+    rad_l = (detect_radius + extra).tolist()
+    keys: list[tuple[int, int]] = []
+    guarded: list[int] = []  # the neighbours not in conflict
+    for j, (row, r) in enumerate(zip(rows, rad_l, strict=True)):
+        r2 = r * r
+        for s, v in enumerate(row):
+            if v < r2:
+                keys.append((s, j))
+                break
+        else:
+            guarded.append(j)
+    if guarded:
+        guard_l = (guard_radius + extra).tolist()
+        for j in guarded:
+            row, gr = rows[j], guard_l[j]
+            closest = min(row)
+            if closest < gr * gr:
+                keys.append((n_s + (0 if guard_at_current else row.index(closest)), j))
     keys.sort()
     return keys[:max_count], rad_l
 
