@@ -102,14 +102,16 @@ class PlanResult:
 
 class _Constraints:
     """The half-planes of one period: neighbour indices ``sel`` (k,), their first samples
-    in conflict ``first`` (k,), ``w`` (k, 3) and ``beta`` (k,) [m], and their ids."""
+    in conflict ``first`` (k,), ``w`` (k, 3) and ``beta`` (k,) [m], their ids, and the
+    largest extra radius [m] among them (0 when none)."""
 
-    __slots__ = ("beta", "first", "ids", "k", "sel", "w")
+    __slots__ = ("beta", "extra_max", "first", "ids", "k", "sel", "w")
 
     def __init__(self, sel: np.ndarray, first: np.ndarray, w: np.ndarray, beta: np.ndarray,
-                 ids: tuple[str, ...]) -> None:
+                 ids: tuple[str, ...], extra_max: float = 0.0) -> None:
         self.sel, self.first, self.w, self.beta, self.ids = sel, first, w, beta, ids
         self.k = len(ids)
+        self.extra_max = extra_max
 
 
 _NO_CONSTRAINTS = _Constraints(np.zeros(0, dtype=int), np.zeros(0, dtype=int),
@@ -261,8 +263,12 @@ class Planner:
             return _NO_CONSTRAINTS
         sel, first, w, beta = select_constraints(own, nbs.positions, nbs.extra,
                                                  nbs.cooperative, **self._select)
-        ids = nbs.ids
-        return _Constraints(sel, first, w, beta, tuple([ids[j] for j in sel.tolist()]))
+        if not len(sel):
+            return _NO_CONSTRAINTS
+        ids, extra = nbs.ids, nbs.extra.tolist()
+        sel_l = sel.tolist()
+        return _Constraints(sel, first, w, beta, tuple([ids[j] for j in sel_l]),
+                            max([extra[j] for j in sel_l]))
 
     def _target(self, position: np.ndarray, goal: np.ndarray, nbs: NeighbourSet,
                 deadlock: bool) -> np.ndarray:
@@ -305,7 +311,7 @@ class Planner:
         deadlock = self.deadlock_resolver.update(
             now, goal, math.sqrt(float(to_goal @ to_goal)), c.k > 0)
         target = self._target(position, goal, nbs, deadlock)
-        if c.k and float(nbs.extra[c.sel].max()) > self.config.brake_extra_m:
+        if c.k and c.extra_max > self.config.brake_extra_m:
             # Too uncertain to plan around (a partition, a stalled link): stop, and let the
             # neighbours, who see this braking plan, keep clear. Both sides of a partition
             # stop; a one-sided stall leaves the other side flying around us.

@@ -105,8 +105,8 @@ class QpStructure:
             return solve()
         try:
             sol = solve()
-            # a sum is finite only when every entry is (or when it overflows: no plan does)
-            finite = math.isfinite(sol.obj) and math.isfinite(np.add.reduce(sol.x))
+            # a sum is finite only when every term is (or when it overflows: no plan does)
+            finite = math.isfinite(sol.obj + sum(sol.x.tolist()))
             if sol.solved and finite:
                 return sol
             self.failure = f"{self.first.name}: " + (sol.status if not sol.solved
