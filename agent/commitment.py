@@ -38,12 +38,14 @@ class Commitment:
         self.rows_free, self.rows_fixed = bf[:n], bx[:n]  # samples s = 1..n
         self.tau = layout.sample_times[1 : n + 1]
         self.delta = config.commit_offset_m + 0.5 * config.commit_accel * self.tau * self.tau
-        self._map, self._const = self._affine()
+        self._map = self._affine()
+        self._one = np.ones(1)  # the constant's input
         self.yields = 0
 
-    def _affine(self) -> tuple[np.ndarray, np.ndarray]:
+    def _affine(self) -> np.ndarray:
         """The rows' right-hand side (:meth:`fill`) as a map of (the previous plan at the
-        samples, the pinned points, track_p, track_v; each row by row) and a constant."""
+        samples, the pinned points, track_p, track_v; each row by row; 1, for the
+        constant)."""
         n, n_fixed = self.rows_fixed.shape
         m = np.zeros((3, n, 2, n + n_fixed + 2, 3))  # rows (axis, sample, sign); inputs
         for a in range(3):
@@ -53,7 +55,7 @@ class Commitment:
                 m[a, :, k, n + n_fixed, a] = 1.0  # track_p
                 m[a, :, k, n + n_fixed + 1, a] = self.tau  # track_v tau
         const = np.repeat(np.tile(self.delta, 3), 2)
-        return m.reshape(6 * n, 3 * (n + n_fixed + 2)), const
+        return np.hstack([m.reshape(6 * n, 3 * (n + n_fixed + 2)), const[:, None]])
 
     @property
     def n_rows(self) -> int:
@@ -72,9 +74,9 @@ class Commitment:
         is the previous plan at now + s h, ``fixed`` (n_fixed, 3) [m] the pinned points."""
         # own[s] is the previous plan at now + s h; the pinned points' share moves:
         # + rows dl + rest, - rows dl - rest, dl = bound(), rest = own - rows_fixed @ fixed
-        z = np.concatenate((own[1 : self.n + 1].ravel(), fixed.ravel(), track_p, track_v))
+        z = np.concatenate((own[1 : self.n + 1].ravel(), fixed.ravel(), track_p, track_v,
+                            self._one))
         np.matmul(self._map, z, out=tail)
-        tail += self._const
 
     def release(self, tail: np.ndarray) -> None:
         """Switch the rows in ``tail`` (n_rows,) off: there is no previous plan to keep."""

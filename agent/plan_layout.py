@@ -25,7 +25,9 @@ class PlanLayout:
         self.E = np.eye(nf_full)[:, : nf_full - 1]  # (n_ctrl - n_fixed, n_free)
         self.E[-1, -1] = 1.0
         self.n_free = nf_full - 1
-        self._e_rows = self.E.argmax(axis=1)  # E selects these rows of y: P = y[_e_rows]
+        e_rows = self.E.argmax(axis=1)  # E selects these rows of y: P = y[e_rows]
+        # ... which are these entries of y axis by axis (agent.qp's x): P = x[_x_entries]
+        self._x_entries = e_rows[:, None] + self.n_free * np.arange(3)[None, :]
         self.sample_times = np.arange(config.n_samples + 1) * config.h  # (Np + 1,) [s]
 
     def split(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -42,4 +44,9 @@ class PlanLayout:
     def ctrl(self, fixed: np.ndarray, y: np.ndarray) -> np.ndarray:
         """All control points (n_ctrl, 3) [m] from the pinned ones (n_fixed, 3) and the
         decision variables (n_free, 3)."""
-        return np.concatenate((fixed, y[self._e_rows]))
+        return self.ctrl_of(fixed, y.T.ravel())
+
+    def ctrl_of(self, fixed: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """All control points (n_ctrl, 3) [m] from the pinned ones (n_fixed, 3) and the
+        decision variables axis by axis, x's first 3 n_free entries (as in agent.qp)."""
+        return np.concatenate((fixed, x.take(self._x_entries)))

@@ -355,7 +355,7 @@ class Planner:
         """The plan from the QP's solution, or the braking fallback if it was not solved."""
         if sol.solved:
             slack_max = max(sol.slack_m, 0.0) if c.k else 0.0
-            ctrl = self.layout.ctrl(fixed, sol.y())
+            ctrl = self.layout.ctrl_of(fixed, sol.x)
             status = PlanStatus.OK
         else:
             ctrl = self.braking_ctrl(fixed)

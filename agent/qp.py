@@ -131,20 +131,22 @@ class QpProblem:
         self._cruise_ts = self.cruise_t.tolist()
         self._no_cruise = [0.0] * (3 * self.n_free)
 
-    def _cruise(self, start: np.ndarray, target: np.ndarray
+    def _cruise(self, start: list[float], target: list[float]
                 ) -> tuple[tuple[float, float, float], float, list[float] | None] | None:
         """The cruise of :meth:`cruise_velocity`: the unit direction from ``start`` to
-        ``target`` [m], the cruise speed [m/s] and the speed at each sample (None when it
-        is the cruise speed at every sample); None at the target."""
+        ``target`` [m] (3 floats each), the cruise speed [m/s] and the speed at each sample
+        (None when it is the cruise speed at every sample); None at the target."""
         cfg = self.config
-        dx, dy, dz = (target - start).tolist()
+        dx, dy, dz = target[0] - start[0], target[1] - start[1], target[2] - start[2]
         dist = math.sqrt(dx * dx + dy * dy + dz * dz)
         if dist < 1e-9:
             return None
         u = (dx / dist, dy / dist, dz / dist)
-        cruise = cfg.cruise_fraction * min(vm / abs(ua) for vm, ua in zip(cfg.v_max, u,
-                                                                          strict=True)
-                                           if abs(ua) > 1e-9)
+        cruise = math.inf  # the fastest speed along u within the per-axis v_max
+        for vm, ua in zip(cfg.v_max, u, strict=True):
+            if abs(ua) > 1e-9:
+                cruise = min(cruise, vm / abs(ua))
+        cruise *= cfg.cruise_fraction
         decel2 = 2.0 * cfg.cruise_decel
         ts = self._cruise_ts
         # the speed falls with the distance left, which falls with time: the last sample's
@@ -159,16 +161,18 @@ class QpProblem:
         straight line from ``start`` to ``target`` [m] at ``cruise_fraction`` of the fastest
         speed the per-axis v_max allows along it, braking at ``cruise_decel`` to rest at the
         target (the distance left taken as covered at that speed from the plan's start)."""
-        cruise = self._cruise(np.asarray(start, dtype=float), np.asarray(target, dtype=float))
+        cruise = self._cruise(np.asarray(start, dtype=float).tolist(),
+                              np.asarray(target, dtype=float).tolist())
         if cruise is None:
             return np.zeros((len(self.cruise_t), 3))
         u, speed, speeds = cruise
         along = np.full(len(self.cruise_t), speed) if speeds is None else np.array(speeds)
         return along[:, None] * np.array(u)[None, :]
 
-    def cruise_share(self, start: np.ndarray, target: np.ndarray) -> list[float]:
-        """The cruise term's entries of q on y (3 n_free,), axis by axis: G_cruise times
-        :meth:`cruise_velocity`, on Python floats (faster at this size than numpy)."""
+    def cruise_share(self, start: list[float], target: list[float]) -> list[float]:
+        """The cruise term's entries of q on y (3 n_free,), axis by axis, for ``start`` and
+        ``target`` [m] (3 floats each): G_cruise times :meth:`cruise_velocity`, on Python
+        floats (faster at this size than numpy)."""
         cruise = self._cruise(start, target)
         if cruise is None:
             return self._no_cruise
@@ -216,10 +220,10 @@ class QpProblem:
     def fill_cost(self, st: QpStructure, fixed: np.ndarray, target: np.ndarray) -> None:
         """q's entries on y for the pinned points ``fixed`` (n_fixed, 3) [m] and ``target``
         (3,) [m] (the slacks' are :meth:`fill_slack_cost`'s)."""
-        share = (self.cruise_share(fixed[0], target) if self.config.cruise_weight
+        pins, goal = fixed.ravel().tolist(), target.tolist()
+        share = (self.cruise_share(pins[:3], goal) if self.config.cruise_weight
                  else self._no_cruise)
-        np.matmul(self.cost_map, np.concatenate((fixed.ravel(), target, share)),
-                  out=st.q[: 3 * self.n_free])
+        np.matmul(self.cost_map, np.array(pins + goal + share), out=st.q[: 3 * self.n_free])
 
     def fill_limits(self, st: QpStructure, fixed: np.ndarray) -> None:
         """b's dynamic rows: ``+-(M_free y) <= limit -+ M_fix P_fixed``."""
@@ -238,7 +242,7 @@ class QpProblem:
         r = self.n_box_rows
         if self.all_points_shape_all:  # the usual layout: every row on every free point
             st.a_data[st.nb_pos] = w[:, None, :]
-            b[r : r + k * nf] = np.repeat(beta, nf)
+            b[r : r + k * nf].reshape(k, nf)[...] = beta[:, None]
         else:
             first_pt = self.segment_first_point[first]
             mask = (np.arange(nf)[None, :] + PlanLayout.n_fixed) >= first_pt[:, None]  # (k, nf)
