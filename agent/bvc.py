@@ -163,7 +163,8 @@ def select_constraints(
         s1 = key % n_s
         s0 = s1 - 1 if s1 > 0 else 0
         a, b = own_l[s0], own_l[s1]
-        c, e = preds[j, s0].tolist(), preds[j, s1].tolist()
+        pair = preds[j, s0 : s1 + 1].tolist()  # the neighbour at the two samples
+        c, e = pair[0], pair[-1]
         f = _entry(a, b, c, e, th, rad_l[j]) if key < n_s and s1 > 0 else 1.0
         w, beta = _face(a, b, c, e, f, th, ct, st, r_plan, coop_l[j], extra_l[j])
         ws.append(w)

@@ -187,7 +187,7 @@ class _Workspace:
                 self.warm = True
                 self.lam, self._active = info["lam"], None
         solve_ms = (time.perf_counter() - t0) * 1e3
-        status = STATUS.get(int(flag), f"ExitFlag{int(flag)}")
+        status = STATUS.get(flag) or f"ExitFlag{int(flag)}"
         return QpSolution(status, x, float(fval), solve_ms, n_y, DaqpQp.name)
 
 
