@@ -20,8 +20,8 @@ first solve starts from the working set of the previous period's (a warm start):
 workspace's own when the conflicts are the same neighbours in the same order, else carried
 over row by row and neighbour by neighbour (:func:`carried`) from the workspace that made it;
 after a failed solve the next one starts cold. The re-solve starts from the last re-solve's
-working set when that was for the same neighbours (the commitment yields in runs of
-periods), else from its period's first solve's less the commitment rows it switched off.
+working set (the commitment yields in runs of periods), carried over in the same way, else
+from its period's first solve's less the commitment rows it switched off.
 """
 
 from __future__ import annotations
@@ -276,20 +276,26 @@ class DaqpQp:
     def solve_again(self) -> QpSolution:
         """Solve again after a change of ``b`` only (the commitment's rows switched off:
         both bounds at :data:`agent.qp.OFF`), in the re-solves' own workspace: from its
-        last solve's working set when that was for the same neighbours, else from the
-        last :meth:`solve`'s less the rows that ``b`` switched off, else cold."""
+        last solve's working set (carried over to this period's neighbours, as
+        :meth:`start_from` does, when they differ), else from the last :meth:`solve`'s less
+        the rows that ``b`` switched off, else cold."""
         ws = self._free
+        start: np.ndarray | None = None  # the workspace's own working set
         if ws is None:
             ws = self._free = _Workspace(self.form, self.q, self.a, self.b)
-            start: np.ndarray | None = ws.cold
         else:
             ws.gather_bounds(self.b)
-            start = None if ws.warm and self._free_ids == self._ids else ws.cold
-        if start is not None and self._main.warm:
+        if ws.warm:
+            if self._free_ids != self._ids:
+                start = carried(ws.active, self._free_ids, self._ids, self.n_y,
+                                self.form.lower_rows.size, self._again)
+        elif self._main.warm:
             start = self._again
             start[:] = self._main.active
             n = self.q.size
             start[n:][(ws.rows_upper >= OFF) & (ws.lower[n:] <= -OFF)] = 0
+        else:
+            start = ws.cold
         self._free_ids = self._ids
         flag = ws.model.update(A=self.a, f=self.q, bupper=ws.upper, blower=ws.lower,
                                sense=start)

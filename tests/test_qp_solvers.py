@@ -220,10 +220,10 @@ def test_the_re_solves_keep_their_own_working_set_from_period_to_period(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """40 scenes with 7 crossing neighbours, each planned one period earlier first, as in
     flight: the commitment's re-solves, each from the previous re-solve's working set (its
-    own workspace), find a cold start's solution (within 1e-9 m) in at most 75 % of its
-    active-set iterations in all (63 % here; from the first solve's working set less the
-    commitment rows, 102 %), and the first solves keep theirs (the first solve of the same
-    QP again takes one iteration)."""
+    own workspace, carried over to the period's neighbours), find a cold start's solution
+    (within 1e-9 m) in at most 60 % of its active-set iterations in all (53 % here; from
+    the first solve's working set less the commitment rows, 102 %), and the first solves
+    keep theirs (the first solve of the same QP again takes one iteration)."""
     rng = np.random.default_rng(5)
     planner = Planner(CFG)
     h = planner.config.h
@@ -258,7 +258,7 @@ def test_the_re_solves_keep_their_own_working_set_from_period_to_period(
             again = daqp.solve()
             assert daqp.iterations == 1 and np.allclose(again.x, sol.x, atol=1e-9)
     assert resolved >= 20
-    assert iters_warm <= 0.75 * iters_cold
+    assert iters_warm <= 0.6 * iters_cold
 
 
 def test_a_working_set_is_carried_over_row_by_row_and_neighbour_by_neighbour() -> None:
