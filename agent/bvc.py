@@ -158,7 +158,8 @@ def select_constraints(
     ct, st = math.cos(tilt_rad), math.sin(tilt_rad)
     own_l = own.tolist()
     extra_l, coop_l = extra.tolist(), cooperative.tolist()
-    ws, betas, sel, firsts = [], [], [], []
+    ws: list[float] = []  # the normals' entries, neighbour by neighbour
+    betas, sel, firsts = [], [], []
     for key, j in keys:
         s1 = key % n_s
         s0 = s1 - 1 if s1 > 0 else 0
@@ -167,12 +168,12 @@ def select_constraints(
         c, e = pair[0], pair[-1]
         f = _entry(a, b, c, e, th, rad_l[j]) if key < n_s and s1 > 0 else 1.0
         w, beta = _face(a, b, c, e, f, th, ct, st, r_plan, coop_l[j], extra_l[j])
-        ws.append(w)
+        ws += w
         betas.append(beta)
         sel.append(j)
         firsts.append(s1)
-    return (np.array(sel, dtype=int), np.array(firsts, dtype=int), np.array(ws),
-            np.array(betas))
+    return (np.array(sel, dtype=int), np.array(firsts, dtype=int),
+            np.array(ws).reshape(len(sel), 3), np.array(betas))
 
 
 def first_conflict(

@@ -307,9 +307,10 @@ class Planner:
         own[0] = position
         c = self._constraints(own, nbs)
         # a stall is a deadlock only with a neighbour in the way (one constrained)
-        to_goal = goal - position
+        px, py, pz = position.tolist()
+        gx, gy, gz = goal.tolist()
         deadlock = self.deadlock_resolver.update(
-            now, goal, math.sqrt(float(to_goal @ to_goal)), c.k > 0)
+            now, goal, math.sqrt((gx - px) ** 2 + (gy - py) ** 2 + (gz - pz) ** 2), c.k > 0)
         target = self._target(position, goal, nbs, deadlock)
         if c.k and c.extra_max > self.config.brake_extra_m:
             # Too uncertain to plan around (a partition, a stalled link): stop, and let the
