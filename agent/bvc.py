@@ -5,8 +5,8 @@ scaling Theta (diagonal, shape (3,)), distances are measured as ||(x_i - x_j) / 
 
 The planner's hot path is :func:`select_constraints`: the distances to every neighbour in one
 numpy expression, then for each constrained neighbour the entry into its conflict
-(:func:`_entry`) and the face there (:func:`_face`, with the right-hand rule's tilt in
-:func:`_normal`) on Python floats, which at a handful of 3-vectors is faster than numpy.
+(:func:`_entry`) and the face there (:func:`_face`, with the right-hand rule's tilt) on
+Python floats, which at a handful of 3-vectors is faster than numpy.
 :func:`first_conflict` and :func:`buffered_half_plane` are the same computations for one
 pair.
 """
@@ -46,23 +46,27 @@ def _ranked_neighbours(
     d = preds - own
     if theta[0] != 1.0 or theta[1] != 1.0 or theta[2] != 1.0:
         d = d / theta
-    dist2 = np.einsum("ksd,ksd->ks", d, d)  # (K, S)
-    rad = detect_radius + extra
-    close = dist2 < (rad * rad)[:, None]
-    firsts = close.argmax(axis=1).tolist()
-    conflicts = close.any(axis=1).tolist()
-    rad_l = rad.tolist()
-    if all(conflicts):  # the usual case: only neighbours in conflict are at hand
-        keys = sorted(zip(firsts, range(len(firsts)), strict=True))
-        return keys[:max_count], rad_l
-    closest = dist2.min(axis=1).tolist()
-    at = [0] * len(firsts) if guard_at_current else dist2.argmin(axis=1).tolist()
-    keys = []
-    for j, gr in enumerate((guard_radius + extra).tolist()):
-        if conflicts[j]:
-            keys.append((firsts[j], j))
-        elif closest[j] < gr * gr:
-            keys.append((n_s + at[j], j))
+    rows = np.einsum("ksd,ksd->ks", d, d).tolist()  # (K, S) squared distances
+    # on Python floats from here: at a handful of neighbours and a first conflict within
+    # the first samples, a scan of each row is faster than numpy's reductions
+    rad_l = (detect_radius + extra).tolist()
+    keys: list[tuple[int, int]] = []
+    guarded: list[int] = []  # the neighbours not in conflict
+    for j, (row, r) in enumerate(zip(rows, rad_l, strict=True)):
+        r2 = r * r
+        for s, v in enumerate(row):
+            if v < r2:
+                keys.append((s, j))
+                break
+        else:
+            guarded.append(j)
+    if guarded:
+        guard_l = (guard_radius + extra).tolist()
+        for j in guarded:
+            row, gr = rows[j], guard_l[j]
+            closest = min(row)
+            if closest < gr * gr:
+                keys.append((n_s + (0 if guard_at_current else row.index(closest)), j))
     keys.sort()
     return keys[:max_count], rad_l
 
@@ -89,32 +93,32 @@ def _entry(a: Vec, b: Vec, c: Vec, e: Vec, theta: Vec, radius: float) -> float:
     return 1.0
 
 
-def _normal(dx: float, dy: float, dz: float, cos_tilt: float, sin_tilt: float) -> Vec:
-    """The unit normal along (dx, dy, dz) [scaled] turned about world +z by the tilt
-    (counter-clockwise seen from above: the right-hand rule, which makes every pair pass on
-    the right); +x for coincident points (a deterministic choice)."""
+def _face(a: Vec, b: Vec, c: Vec, e: Vec, f: float, theta: Vec, cos_tilt: float,
+          sin_tilt: float, radius: float, cooperative: bool, extra: float) -> tuple[Vec, float]:
+    """Agent i's side ``w @ x <= beta`` of the buffered Voronoi face between x_i = a + f (b -
+    a) and x_j = c + f (e - c) [m] (:func:`_between`; a = b, c = e for two points):
+    cooperative, j also keeps clear, so each keeps ``radius / 2`` from the bisector; else j
+    is a fixed obstacle (lost, landed) and i keeps the whole ``radius``; ``extra``: the
+    uncertainty [m] about j (a stale plan), taken wholly by i. Both agents turning their
+    normals by the same tilt keeps the pair's half-planes parallel and ``radius`` apart, so
+    the separation holds along the tilted normal."""
+    tx, ty, tz = theta
+    ax, ay, az = a
+    cx, cy, cz = c
+    xix, xiy, xiz = ax + f * (b[0] - ax), ay + f * (b[1] - ay), az + f * (b[2] - az)
+    xjx, xjy, xjz = cx + f * (e[0] - cx), cy + f * (e[1] - cy), cz + f * (e[2] - cz)
+    dx, dy, dz = (xjx - xix) / tx, (xjy - xiy) / ty, (xjz - xiz) / tz
+    # the unit normal along d, turned about world +z by the tilt (counter-clockwise seen
+    # from above: the right-hand rule, which makes every pair pass on the right); +x for
+    # coincident points (a deterministic choice)
     norm = math.sqrt(dx * dx + dy * dy + dz * dz)
     if norm < 1e-9:
         nx, ny, nz = 1.0, 0.0, 0.0
     else:
         nx, ny, nz = dx / norm, dy / norm, dz / norm
-    return cos_tilt * nx - sin_tilt * ny, sin_tilt * nx + cos_tilt * ny, nz
-
-
-def _face(x_i: Vec, x_j: Vec, theta: Vec, cos_tilt: float, sin_tilt: float, radius: float,
-          cooperative: bool, extra: float) -> tuple[Vec, float]:
-    """Agent i's side ``w @ x <= beta`` of the buffered Voronoi face between x_i and x_j
-    [m]: cooperative, j also keeps clear, so each keeps ``radius / 2`` from the bisector;
-    else j is a fixed obstacle (lost, landed) and i keeps the whole ``radius``; ``extra``:
-    the uncertainty [m] about j (a stale plan), taken wholly by i. Both agents turning
-    their normals by the same tilt keeps the pair's half-planes parallel and ``radius``
-    apart, so the separation holds along the tilted normal."""
-    tx, ty, tz = theta
-    xix, xiy, xiz = x_i
-    xjx, xjy, xjz = x_j
-    nx, ny, nz = _normal((xjx - xix) / tx, (xjy - xiy) / ty, (xjz - xiz) / tz,
-                         cos_tilt, sin_tilt)
-    wx, wy, wz = nx / tx, ny / ty, nz / tz
+    wx = (cos_tilt * nx - sin_tilt * ny) / tx
+    wy = (sin_tilt * nx + cos_tilt * ny) / ty
+    wz = nz / tz
     if cooperative:
         beta = 0.5 * (wx * (xix + xjx) + wy * (xiy + xjy) + wz * (xiz + xjz)) - 0.5 * radius
     else:
@@ -154,21 +158,22 @@ def select_constraints(
     ct, st = math.cos(tilt_rad), math.sin(tilt_rad)
     own_l = own.tolist()
     extra_l, coop_l = extra.tolist(), cooperative.tolist()
-    ws, betas, sel, firsts = [], [], [], []
+    ws: list[float] = []  # the normals' entries, neighbour by neighbour
+    betas, sel, firsts = [], [], []
     for key, j in keys:
         s1 = key % n_s
         s0 = s1 - 1 if s1 > 0 else 0
         a, b = own_l[s0], own_l[s1]
-        c, e = preds[j, s0].tolist(), preds[j, s1].tolist()
+        pair = preds[j, s0 : s1 + 1].tolist()  # the neighbour at the two samples
+        c, e = pair[0], pair[-1]
         f = _entry(a, b, c, e, th, rad_l[j]) if key < n_s and s1 > 0 else 1.0
-        w, beta = _face(_between(a, b, f), _between(c, e, f), th, ct, st, r_plan,
-                        coop_l[j], extra_l[j])
-        ws.append(w)
+        w, beta = _face(a, b, c, e, f, th, ct, st, r_plan, coop_l[j], extra_l[j])
+        ws += w
         betas.append(beta)
         sel.append(j)
         firsts.append(s1)
-    return (np.array(sel, dtype=int), np.array(firsts, dtype=int), np.array(ws),
-            np.array(betas))
+    return (np.array(sel, dtype=int), np.array(firsts, dtype=int),
+            np.array(ws).reshape(len(sel), 3), np.array(betas))
 
 
 def first_conflict(
@@ -194,8 +199,8 @@ def buffered_half_plane(
 ) -> HalfPlane:
     """Agent i's side of the buffered Voronoi face with one neighbour (see :func:`_face`):
     x_i, x_j (3,) [m]; ``tilt_rad`` turns the normal about world +z."""
-    w, beta = _face(tuple(np.asarray(x_i, float).tolist()),
-                    tuple(np.asarray(x_j, float).tolist()),
-                    tuple(np.asarray(theta, float).tolist()), math.cos(tilt_rad),
-                    math.sin(tilt_rad), radius, cooperative, extra)
+    xi = tuple(np.asarray(x_i, float).tolist())
+    xj = tuple(np.asarray(x_j, float).tolist())
+    w, beta = _face(xi, xi, xj, xj, 1.0, tuple(np.asarray(theta, float).tolist()),
+                    math.cos(tilt_rad), math.sin(tilt_rad), radius, cooperative, extra)
     return HalfPlane(w=np.array(w), beta=beta, sample=sample)

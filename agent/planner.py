@@ -102,14 +102,16 @@ class PlanResult:
 
 class _Constraints:
     """The half-planes of one period: neighbour indices ``sel`` (k,), their first samples
-    in conflict ``first`` (k,), ``w`` (k, 3) and ``beta`` (k,) [m], and their ids."""
+    in conflict ``first`` (k,), ``w`` (k, 3) and ``beta`` (k,) [m], their ids, and the
+    largest extra radius [m] among them (0 when none)."""
 
-    __slots__ = ("beta", "first", "ids", "k", "sel", "w")
+    __slots__ = ("beta", "extra_max", "first", "ids", "k", "sel", "w")
 
     def __init__(self, sel: np.ndarray, first: np.ndarray, w: np.ndarray, beta: np.ndarray,
-                 ids: tuple[str, ...]) -> None:
+                 ids: tuple[str, ...], extra_max: float = 0.0) -> None:
         self.sel, self.first, self.w, self.beta, self.ids = sel, first, w, beta, ids
         self.k = len(ids)
+        self.extra_max = extra_max
 
 
 _NO_CONSTRAINTS = _Constraints(np.zeros(0, dtype=int), np.zeros(0, dtype=int),
@@ -261,8 +263,12 @@ class Planner:
             return _NO_CONSTRAINTS
         sel, first, w, beta = select_constraints(own, nbs.positions, nbs.extra,
                                                  nbs.cooperative, **self._select)
-        ids = nbs.ids
-        return _Constraints(sel, first, w, beta, tuple([ids[j] for j in sel.tolist()]))
+        if not len(sel):
+            return _NO_CONSTRAINTS
+        ids, extra = nbs.ids, nbs.extra.tolist()
+        sel_l = sel.tolist()
+        return _Constraints(sel, first, w, beta, tuple([ids[j] for j in sel_l]),
+                            max([extra[j] for j in sel_l]))
 
     def _target(self, position: np.ndarray, goal: np.ndarray, nbs: NeighbourSet,
                 deadlock: bool) -> np.ndarray:
@@ -270,7 +276,7 @@ class Planner:
         an escaping neighbour, else the goal."""
         if deadlock:
             return self.deadlock_resolver.target(position, goal)
-        if self.config.yield_m > 0 and len(nbs):
+        if self.config.yield_m > 0 and nbs.escaping.any():  # only escaping ones are yielded to
             return self.yielding.target(position, goal, nbs)
         return goal
 
@@ -301,11 +307,12 @@ class Planner:
         own[0] = position
         c = self._constraints(own, nbs)
         # a stall is a deadlock only with a neighbour in the way (one constrained)
-        to_goal = goal - position
+        px, py, pz = position.tolist()
+        gx, gy, gz = goal.tolist()
         deadlock = self.deadlock_resolver.update(
-            now, goal, math.sqrt(float(to_goal @ to_goal)), c.k > 0)
+            now, goal, math.sqrt((gx - px) ** 2 + (gy - py) ** 2 + (gz - pz) ** 2), c.k > 0)
         target = self._target(position, goal, nbs, deadlock)
-        if c.k and float(nbs.extra[c.sel].max()) > self.config.brake_extra_m:
+        if c.k and c.extra_max > self.config.brake_extra_m:
             # Too uncertain to plan around (a partition, a stalled link): stop, and let the
             # neighbours, who see this braking plan, keep clear. Both sides of a partition
             # stop; a one-sided stall leaves the other side flying around us.
@@ -349,7 +356,7 @@ class Planner:
         """The plan from the QP's solution, or the braking fallback if it was not solved."""
         if sol.solved:
             slack_max = max(sol.slack_m, 0.0) if c.k else 0.0
-            ctrl = self.layout.ctrl(fixed, sol.y())
+            ctrl = self.layout.ctrl_of(fixed, sol.x)
             status = PlanStatus.OK
         else:
             ctrl = self.braking_ctrl(fixed)
