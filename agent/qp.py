@@ -26,6 +26,7 @@ in place (:class:`QpProblem`).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
@@ -129,7 +130,9 @@ class QpProblem:
         """The velocity the cruise term pulls each sample towards (Np, 3) [m/s]: along the
         straight line from ``start`` to ``target`` [m] at ``cruise_fraction`` of the fastest
         speed the per-axis v_max allows along it, braking at ``cruise_decel`` to rest at the
-        target (the distance left taken as covered at that speed from the plan's start)."""
+        target: the speed of a run over the distance from the plan's start, at the cruise (or,
+        for a distance too short to reach it, the braking speed there) until braking at
+        ``cruise_decel`` brings it to rest at the target."""
         cfg = self.config
         d = np.asarray(target, dtype=float) - start
         dist = float(np.sqrt(d @ d))
@@ -138,8 +141,10 @@ class QpProblem:
         u = d / dist
         along = np.abs(u) > 1e-9
         cruise = cfg.cruise_fraction * float(np.min(self.v_max[along] / np.abs(u[along])))
-        left = np.maximum(dist - cruise * self.cruise_t, 0.0)
-        speed = np.minimum(cruise, np.sqrt(2.0 * cfg.cruise_decel * left))
+        decel = cfg.cruise_decel
+        v0 = min(cruise, math.sqrt(2.0 * decel * dist))
+        t_brake = (dist - v0 * v0 / (2.0 * decel)) / v0  # when the braking begins [s]
+        speed = np.clip(v0 - decel * (self.cruise_t - t_brake), 0.0, v0)
         return speed[:, None] * u[None, :]
 
     def _limits(self, layout: PlanLayout) -> None:

@@ -51,19 +51,19 @@ def test_squared_jerk_of_a_cubic_and_a_climb_on_a_sloped_line() -> None:
 
 def test_paper_4_in_the_fast_simulator_reports_its_ways_round() -> None:
     """The fast simulator's report and its summary carry the figures of paper-4 as it flies
-    (termination 5.60 s): 1.054 times the straight-line distance in total, a3 worst at
-    1.112, 0.515 m the largest altitude excursion of a planar swap; every drone's own."""
+    (termination 5.47 s): 1.061 times the straight-line distance in total, a3 worst at
+    1.104, 0.518 m the largest altitude excursion of a planar swap; every drone's own."""
     from coordinator.summary import summary_table
     from protocol.scenario import resolve_scenario
     from sim.fast import simulate
 
     rep = simulate(resolve_scenario("paper-4")).report()
-    assert rep["termination_time_s"] == pytest.approx(5.60, abs=1e-9)
+    assert rep["termination_time_s"] == pytest.approx(5.47, abs=1e-9)
     assert (rep["path_ratio"], rep["path_ratio_worst"], rep["path_ratio_max"]) == (
-        pytest.approx(1.054, abs=5e-4), "a3", pytest.approx(1.112, abs=5e-4))
-    assert rep["altitude_excursion_m"] == pytest.approx(0.515, abs=5e-4)
-    assert rep["jerk_sq_integral"] == pytest.approx(129.2, abs=0.1)
+        pytest.approx(1.061, abs=5e-4), "a3", pytest.approx(1.104, abs=5e-4))
+    assert rep["altitude_excursion_m"] == pytest.approx(0.518, abs=5e-4)
+    assert rep["jerk_sq_integral"] == pytest.approx(127.0, abs=0.1)
     per = rep["per_agent"]
     assert [a["straight_line_m"] for a in per] == [pytest.approx(3.3941, abs=1e-4)] * 4
-    assert sum(a["path_length_m"] for a in per) == pytest.approx(1.054 * 4 * 3.3941, abs=0.01)
-    assert "1.054 (a3 1.112)" in summary_table(rep)
+    assert sum(a["path_length_m"] for a in per) == pytest.approx(1.061 * 4 * 3.3941, abs=0.01)
+    assert "1.061 (a3 1.104)" in summary_table(rep)

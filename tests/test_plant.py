@@ -207,13 +207,13 @@ def test_default_plant_is_the_ideal_double_integrator_bit_for_bit() -> None:
 
 def test_the_default_plant_flies_paper_8_without_errors() -> None:
     """paper-8 in the fast simulator with the default plant (no wind, lag or estimate
-    errors): termination 8.67 s, closest pair 0.44107 m; zero errors of
+    errors): termination 8.21 s, closest pair 0.44085 m; zero errors of
     the estimate, tracking error p99 under 1 cm."""
     from sim.fast import simulate
 
     r = simulate(resolve_scenario("paper-8"))
-    assert r.termination_time_s == pytest.approx(8.67, abs=1e-9)
-    assert round(r.min_distance_m, 5) == 0.44107
+    assert r.termination_time_s == pytest.approx(8.21, abs=1e-9)
+    assert round(r.min_distance_m, 5) == 0.44085
     rep = r.report()
     assert rep["estimate_error_m"] == {"p50": 0.0, "p99": 0.0, "max": 0.0}
     assert 0.0 < rep["tracking_error_m"]["p99"] < 0.01

@@ -80,7 +80,7 @@ def test_the_status_message_names_the_stuck_drones_and_the_dashboard_alerts() ->
 def test_the_fast_simulator_reports_the_drones_a_frozen_agent_holds_up() -> None:
     """paper-4 flies without a stuck drone. With a0 frozen from 1 s to 6 s (its drone
     brakes to a hover on the plant's failsafe), a0 makes no progress from 1.7 s, the three
-    others, planning around its stale plan, from 3.2-3.4 s; each is reported 3 s later and
+    others, planning around its stale plan, from 3.3-3.5 s; each is reported 3 s later and
     moves again once a0 plans again; the run still ends, every drone arrived."""
     from protocol.scenario import resolve_scenario
     from sim.fast import simulate
@@ -90,8 +90,8 @@ def test_the_fast_simulator_reports_the_drones_a_frozen_agent_holds_up() -> None
     assert rep["success"] and rep["arrived"] == 4
     got = [(e["id"], e["since_s"], e["detected_s"], e["until_s"], e["status"])
            for e in rep["stuck"]]
-    assert got == [("a0", 1.7, 4.7, 6.3, "ok"), ("a1", 3.2, 6.2, 6.5, "ok"),
-                   ("a2", 3.3, 6.3, 6.5, "ok"), ("a3", 3.4, 6.4, 6.6, "ok")]
+    assert got == [("a0", 1.7, 4.7, 6.3, "ok"), ("a2", 3.3, 6.3, 6.5, "ok"),
+                   ("a3", 3.4, 6.4, 6.6, "ok"), ("a1", 3.5, 6.5, 6.6, "ok")]
     a0 = rep["stuck"][0]
     assert a0["goal_distance_m"] == 2.27 and [n["id"] for n in a0["near"]] == ["a3"]
 
@@ -103,7 +103,7 @@ def test_swarm_simulate_prints_each_stuck_drone(capsys: pytest.CaptureFixture[st
     assert main(["paper-4", "--quiet", "--stall", "a0:1:6"]) == 0
     out = capsys.readouterr().out
     lines = [s for s in out.splitlines() if " stuck since " in s]
-    assert [s.split()[0] for s in lines] == ["a0", "a1", "a2", "a3"]
+    assert [s.split()[0] for s in lines] == ["a0", "a2", "a3", "a1"]
     assert lines[0].startswith("a0 stuck since 1.7 s at [-0.305, -0.499, 0.964], 2.27 m from "
                                "its goal; near a3 0.68 m; status ok, 3 conflicts; moving again "
                                "at 6.3 s")
