@@ -83,6 +83,28 @@ def test_every_accepted_scenario_of_the_family_finishes(scenario: Scenario) -> N
     assert [e for e in rep["stuck"] if e["until_s"] is None] == []
 
 
+SETTINGS = [{"tilt_deg": 20.0}, {"cruise_fraction": 0.7}]
+
+
+@pytest.mark.parametrize("overrides", SETTINGS, ids=["tilt20", "cruise0.7"])
+@pytest.mark.parametrize("scenario", ACCEPTED, ids=[s.name for s in ACCEPTED])
+def test_the_family_finishes_with_other_planner_settings(scenario: Scenario,
+                                                         overrides: dict[str, float]) -> None:
+    """The same with the right-hand tilt at 20 deg, or the cruise at 0.7 of v_max: each
+    scenario is refused for those settings (goals too close along the faces tilted 20 deg),
+    or every drone arrives within 20 s, r_min kept, no drone stuck when the run ended."""
+    try:
+        planner_config_for(scenario, **overrides)
+    except ScenarioError as refused:
+        assert "along the planner's faces (tilted 20 deg" in str(refused)
+        return
+    rep = simulate(scenario, planner_overrides=overrides).report()
+    assert rep["success"] and rep["arrived"] == scenario.n, rep["stuck"]
+    assert rep["violations"] == 0 and rep["min_distance_m"] >= scenario.r_min
+    assert rep["termination_time_s"] < 20.0
+    assert [e for e in rep["stuck"] if e["until_s"] is None] == []
+
+
 def test_goals_the_planner_cannot_hold_at_once_are_refused_with_the_figures() -> None:
     """Two drones at rest 0.456 m apart side by side are 0.456 cos(10 deg) = 0.449 m apart
     along the planner's tilted faces, less than its planning radius 0.45 m: it could hold
