@@ -147,20 +147,21 @@ class QpProblem:
             if abs(ua) > 1e-9:
                 cruise = min(cruise, vm / abs(ua))
         cruise *= cfg.cruise_fraction
-        decel2 = 2.0 * cfg.cruise_decel
+        decel = cfg.cruise_decel
+        v0 = min(cruise, math.sqrt(2.0 * decel * dist))  # the run's speed until it brakes
+        t_brake = (dist - v0 * v0 / (2.0 * decel)) / v0  # when the braking begins [s]
         ts = self._cruise_ts
-        # the speed falls with the distance left, which falls with time: the last sample's
-        # says whether any sample brakes
-        if math.sqrt(decel2 * max(dist - cruise * ts[-1], 0.0)) >= cruise:
+        if v0 == cruise and ts[-1] <= t_brake:
             return u, cruise, None
-        return u, cruise, [min(cruise, math.sqrt(decel2 * max(dist - cruise * t, 0.0)))
-                           for t in ts]
+        return u, cruise, [min(max(v0 - decel * (t - t_brake), 0.0), v0) for t in ts]
 
     def cruise_velocity(self, start: np.ndarray, target: np.ndarray) -> np.ndarray:
         """The velocity the cruise term pulls each sample towards (Np, 3) [m/s]: along the
         straight line from ``start`` to ``target`` [m] at ``cruise_fraction`` of the fastest
         speed the per-axis v_max allows along it, braking at ``cruise_decel`` to rest at the
-        target (the distance left taken as covered at that speed from the plan's start)."""
+        target: the speed of a run over the distance from the plan's start, at the cruise (or,
+        for a distance too short to reach it, the braking speed there) until braking at
+        ``cruise_decel`` brings it to rest at the target."""
         cruise = self._cruise(np.asarray(start, dtype=float).tolist(),
                               np.asarray(target, dtype=float).tolist())
         if cruise is None:
