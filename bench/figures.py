@@ -51,8 +51,10 @@ def sim_figure(name: str, out_dir: Path, version: str) -> bool:
     result = simulate(resolve_scenario(name))
     path = plot_result(result, name, out_dir / f"{name.replace(':', '-')}.png",
                        note=f"fast simulator, {version}")
-    print(f"{path}: {result.arrived}/{result.agents} arrived, T = {result.termination_time_s} s, "
-          f"min distance {result.min_distance_m:.3f} m", flush=True)
+    t = result.termination_time_s
+    print(f"{path}: {result.arrived}/{result.agents} arrived, "
+          f"T = {'-' if t is None else f'{t:.2f}'} s, min distance {result.min_distance_m:.3f} m",
+          flush=True)
     return result.success
 
 
