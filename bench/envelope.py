@@ -149,6 +149,24 @@ def cell_text(runs: Sequence[dict[str, Any]]) -> str:
             f" m{mark}")
 
 
+def _densest_goals(spec: str) -> str:
+    """How close the closest goals of scenario ``spec`` are, apart and along the planner's
+    tilted faces (:func:`agent.config.held_separation`), and how far that is over r_min."""
+    import numpy as np
+
+    from agent.config import held_separation
+    from agent.planner_config import PlannerConfig
+    from protocol.scenario import resolve_scenario
+
+    sc, cfg = resolve_scenario(spec), PlannerConfig()
+    goals = np.asarray(sc.goals(), dtype=float)
+    apart = np.linalg.norm(goals[:, None] - goals[None], axis=2)
+    np.fill_diagonal(apart, np.inf)
+    held = float(held_separation(goals, cfg.theta, cfg.tilt_deg).min())
+    return (f"its goals are {float(apart.min()):.3f} m apart, {held:.3f} m along the "
+            f"planner's tilted faces, {held - sc.r_min:.2f} m over r_min")
+
+
 def intro(seeds: int) -> str:
     """What the envelope's tables show."""
     frame = ", ".join(f"{k} = {v:g}" for k, v in AIRFRAME.items())
@@ -160,8 +178,8 @@ def intro(seeds: int) -> str:
             "gust column (agent.error_budget). Target: 0 violations and everyone arriving "
             f"up to {TARGET[0]:g} m/s gusts, {TARGET[1] * 100:g} cm noise and {TARGET[2]:g} "
             "s lag on paper-8, random:16:1 and the dense antipodal:10. antipodal:16 is a "
-            "denser crowd, shown for where density ends: its goals are 0.585 m apart, 0.550 m "
-            "along the planner's tilted faces, 0.25 m over r_min. Wherever the derived "
+            f"denser crowd, shown for where density ends: {_densest_goals('antipodal:16')}. "
+            "Wherever the derived "
             "margin passes that (the margin column: from 5 cm of noise, 4 m/s of gusts, or "
             "2 m/s with lag), two drones holding those goals would come within r_min at the "
             "margin's 3-sigma confidence, so it is refused there. `refused`: the stack does "
