@@ -85,7 +85,6 @@ class QpProblem:
         self.n_free = layout.n_free
         self.lb = np.asarray(cfg.bounds_min, dtype=float)
         self.ub = np.asarray(cfg.bounds_max, dtype=float)
-        self.v_max = np.asarray(cfg.v_max, dtype=float)
         self.commit_rows = commit_rows
         self._cost(layout)
         self._limits(layout)
@@ -157,11 +156,11 @@ class QpProblem:
 
     def cruise_velocity(self, start: np.ndarray, target: np.ndarray) -> np.ndarray:
         """The velocity the cruise term pulls each sample towards (Np, 3) [m/s]: along the
-        straight line from ``start`` to ``target`` [m] at ``cruise_fraction`` of the fastest
-        speed the per-axis v_max allows along it, braking at ``cruise_decel`` to rest at the
-        target: the speed of a run over the distance from the plan's start, at the cruise (or,
-        for a distance too short to reach it, the braking speed there) until braking at
-        ``cruise_decel`` brings it to rest at the target."""
+        straight line from ``start`` to ``target`` [m], the speed of one run over that
+        distance from the plan's start: at ``cruise_fraction`` of the fastest speed the
+        per-axis v_max allows along the line (or, for a distance too short to reach it, the
+        braking speed there) until braking at ``cruise_decel`` brings it to rest at the
+        target."""
         cruise = self._cruise(np.asarray(start, dtype=float).tolist(),
                               np.asarray(target, dtype=float).tolist())
         if cruise is None:
