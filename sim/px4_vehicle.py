@@ -368,6 +368,7 @@ class Px4Vehicle:
         self._track_z(z, 0.0 if z <= self._ground_z_enu else -sink, now)
         on_ground = self.plant.positions[i][2] <= self._ground_z_enu + c.arrive_tol_m
         if on_ground and abs(self.plant.velocities[i][2]) < 0.1:
+            self._track_z(self._ground_z_enu, 0.0, now)  # at rest on the ground, not sinking
             self.landed_state = mav.MAV_LANDED_STATE_ON_GROUND
             self.armed = False
             self._say(mav.MAV_SEVERITY_INFO, "Landing detected, disarmed")
