@@ -25,7 +25,19 @@ from protocol.messages import Command
 from protocol.scenario import resolve_scenario
 from protocol.session import CONFIG_ENV, ZenohConfig
 
-SCENARIO = resolve_scenario("paper-4")
+HALF = 2.4  # m: the corners of a square four drones swap across (6.8 m, about 10 s at
+# cruise), so that the run is still on when ``land`` comes, however slowly a client starts
+CORNERS = [(-HALF, -HALF, 1.0), (HALF, -HALF, 1.0), (HALF, HALF, 1.0), (-HALF, HALF, 1.0)]
+
+
+def write_scenario(path: Path) -> Path:
+    """The square swap as a scenario file (each drone to the opposite corner)."""
+    agents = "".join(f'\n[[agents]]\nid = "a{i}"\nstart = {list(c)}\n'
+                     f"goal = {list(CORNERS[(i + 2) % 4])}\n" for i, c in enumerate(CORNERS))
+    path.write_text(f'version = 1\nname = "square-4"\nr_min = 0.3\nduration = 40.0\n'
+                    f"goal_tolerance = 0.1\n\n[bounds]\nmin = [-3.0, -3.0, 0.0]\n"
+                    f"max = [3.0, 3.0, 2.0]\n{agents}")
+    return path
 
 
 def free_tcp_port() -> int:
@@ -43,9 +55,10 @@ def control(*args: str, env: dict[str, str], timeout: float = 60.0
 
 def test_control_land_lands_a_flying_swarm(tmp_path: Path) -> None:
     port, logs, report = free_tcp_port(), tmp_path / "logs", tmp_path / "report.json"
+    scenario = resolve_scenario(str(write_scenario(tmp_path / "square-4.toml")))
     swarm = f"c{uuid.uuid4().hex[:8]}"
     up = subprocess.Popen(
-        [sys.executable, "-m", "coordinator.cli", "up", "paper-4", "--port", str(port),
+        [sys.executable, "-m", "coordinator.cli", "up", scenario.source, "--port", str(port),
          "--swarm-id", swarm, "--logs", str(logs), "--json", str(report), "--duration", "25"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
         start_new_session=True)
@@ -85,9 +98,9 @@ def test_control_land_lands_a_flying_swarm(tmp_path: Path) -> None:
     rep = json.loads(report.read_text())
     traj = np.asarray(rep["trajectory_10hz"])  # (t, agent, xyz), the sim's ground truth
     assert traj[:, :, 2].max() > 0.9  # it flew at 1 m before
-    # held: 6 s after the stop no drone had gone on to its goal (paper-4 takes about 8 s
-    # all told); after the start each got closer to it than it ever was while held
-    goals = np.array([a.goal for a in SCENARIO.agents])
+    # held: 6 s after the stop no drone had gone on to its goal; after the start each got
+    # closer to it than it ever was while held
+    goals = np.array([a.goal for a in scenario.agents])
     to_goal = np.linalg.norm(traj - goals, axis=2)  # (t, agent)
     k_start = round((t_start - t_run) * 10)
     print("to goal when started again [m]:", np.round(to_goal[k_start], 2))
