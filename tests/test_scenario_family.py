@@ -77,7 +77,7 @@ def test_every_accepted_scenario_of_the_family_finishes(scenario: Scenario) -> N
     when the run ended."""
     planner_config_for(scenario)
     rep = simulate(scenario).report()
-    assert rep["success"] and rep["arrived"] == scenario.n, (rep["message"], rep["stuck"])
+    assert rep["success"] and rep["arrived"] == scenario.n, (rep["arrived"], rep["stuck"])
     assert rep["violations"] == 0 and rep["min_distance_m"] >= scenario.r_min
     assert rep["termination_time_s"] < 20.0
     assert [e for e in rep["stuck"] if e["until_s"] is None] == []
