@@ -11,6 +11,9 @@ library (zstd chunks, with a summary and message index):
   the planner's inputs replan exactly, :mod:`coordinator.replay`): plans, trajectories,
   states, setpoints, telemetry, the planner's inputs (``/agent/<id>/inputs``), missions,
   control, truth, status, plan batches; the report in JSON;
+- each liveliness token's appearing and vanishing (``/alive/<role>/<id>``, JSON
+  ``{"alive": true|false}``; the tokens present when the recorder joins come first), so a
+  replay shows who was alive;
 - the run's events (:mod:`coordinator.run_events`) on ``/events`` (JSON);
 - the scenario flown, on ``/scenario`` (JSON with its TOML), as an attachment
   ``scenario.toml`` and in the metadata ``scenario``;
@@ -71,6 +74,8 @@ MAX_CHANNELS = 4096  # keys beyond this many share the topic /other (bounded, wh
 _TOPIC_TYPES = {"plan": "Plan", "trajectory": "Plan", "state": "State",
                 "setpoint": "Setpoint", "telemetry": "Telemetry", "mission": "Mission",
                 "control": "Control", "truth": "Truth", "status": "RunStatus"}
+ALIVE_SCHEMA = {"title": "bvc_swarm.Liveliness", "type": "object", "required": ["alive"],
+                "properties": {"alive": {"type": "boolean"}}}
 _DECODED = frozenset(("plan", "telemetry", "truth", "control", "status", "mission"))
 _ARRAY = {"type": "object", "required": ["shape", "data"], "properties": {
     "shape": {"type": "array", "items": {"type": "integer"}},
@@ -190,6 +195,8 @@ class Recorder:
         if kind == "plans":
             return self._channel(topic, MSGPACK, self._json_schema(
                 {**_OBJECT, "title": "bvc_swarm.PlanBatch"}))
+        if kind == "alive":
+            return self._channel(topic, "json", self._json_schema(ALIVE_SCHEMA))
         return self._channel(topic, "application/octet-stream", 0)
 
     def _begin(self, scenario_toml: str, agent_ids: Sequence[str]) -> None:
@@ -253,6 +260,15 @@ class Recorder:
                 log.warning("recorder: nothing derived from %s: %s: %s", key,
                             type(exc).__name__, exc)
 
+    def record_alive(self, key: str, alive: bool, t_ns: int) -> None:
+        """Write that the liveliness token ``key`` appeared (``alive``) or vanished at
+        ``t_ns`` [ns, wall clock]."""
+        if self.done:
+            return
+        self._add(self._raw_channel(key, "alive"), t_ns, t_ns,
+                  json.dumps({"alive": bool(alive)}).encode())
+        self.counts["alive"] += 1
+
     def _derived(self, msg: Message, kind: str, t_ns: int, agent: str) -> None:
         """The events, and the Foxglove channels, ``msg`` makes."""
         for event in self.events.feed(msg, t_ns, agent):
@@ -282,23 +298,39 @@ class Recorder:
 
 
 def _record_until(rec: Recorder, session: Any, stop: threading.Event) -> None:
-    """Subscribe to the swarm's keys and write what arrives until ``stop`` is set. The
-    callback, on zenoh's threads, only queues; this thread writes every 50 ms."""
-    queue: collections.deque[tuple[str, bytes, int]] = collections.deque()
+    """Subscribe to the swarm's keys and liveliness tokens and write what arrives until
+    ``stop`` is set. The callbacks, on zenoh's threads, only queue; this thread writes
+    every 50 ms."""
+    import zenoh
+
+    queue: collections.deque[tuple[Any, ...]] = collections.deque()
 
     def on_sample(sample: Any) -> None:
-        queue.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        queue.append((rec.record, str(sample.key_expr), sample.payload.to_bytes(),
+                      time.time_ns()))
 
-    sub = session.declare_subscriber(f"{keys.swarm_prefix(rec.swarm)}/**", on_sample)
+    def on_alive(sample: Any) -> None:
+        queue.append((rec.record_alive, str(sample.key_expr),
+                      sample.kind == zenoh.SampleKind.PUT, time.time_ns()))
+
+    decl = [session.declare_subscriber(f"{keys.swarm_prefix(rec.swarm)}/**", on_sample),
+            session.liveliness().declare_subscriber(keys.all_alive_key(rec.swarm), on_alive,
+                                                    history=True)]
     print(f"recorder ready: swarm {rec.swarm} into {rec.out}", flush=True)
     try:
         while not stop.wait(0.05):
-            while queue:
-                rec.record(*queue.popleft())
+            _drain(queue)
     finally:
-        sub.undeclare()
-        while queue:
-            rec.record(*queue.popleft())
+        for d in reversed(decl):
+            d.undeclare()
+        _drain(queue)
+
+
+def _drain(queue: collections.deque[tuple[Any, ...]]) -> None:
+    """Write every queued sample (each item: the recorder's method, then its arguments)."""
+    while queue:
+        write, *args = queue.popleft()
+        write(*args)
 
 
 def build_parser() -> argparse.ArgumentParser:

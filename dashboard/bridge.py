@@ -43,7 +43,7 @@ from dashboard.views import QP_BUCKETS_MS, alerts, closest_pair
 from protocol import keys
 from protocol.clock import to_ns
 from protocol.codec import DropCounter, encode
-from protocol.errors import ConfigError, ProtocolError
+from protocol.errors import ConfigError
 from protocol.messages import (
     NO_PAIR_M,
     Command,
@@ -585,15 +585,7 @@ class ZenohBridge(StoreFeed):
     def _on_alive(self, sample: Any) -> None:
         import zenoh
 
-        try:
-            parsed = keys.parse_key(str(sample.key_expr))
-        except ProtocolError as exc:
-            self.store.drops.drop("invalid", str(exc))
-            return
-        if parsed.kind != "alive" or parsed.topic is None or parsed.agent_id is None:
-            return
-        self.store.set_alive(parsed.topic, parsed.agent_id,
-                             sample.kind == zenoh.SampleKind.PUT)
+        self._set_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
     # ------------------------------------------------------------------ publishing
     def publish(self, key: str, msg: Message) -> None:

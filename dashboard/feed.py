@@ -83,6 +83,16 @@ class StoreFeed(_SeqMixin):
         else:
             self.store.add_telemetry(msg)
 
+    def _set_alive(self, key: str, alive: bool) -> None:
+        """The liveliness token ``key`` appeared (``alive``) or vanished."""
+        try:
+            parsed = keys.parse_key(key)
+        except ProtocolError as exc:
+            self.store.drops.drop("invalid", str(exc))
+            return
+        if parsed.kind == "alive" and parsed.topic is not None and parsed.agent_id is not None:
+            self.store.set_alive(parsed.topic, parsed.agent_id, alive)
+
     def _on_mission(self, sample: Any) -> None:
         msg = self._decode(sample)
         if isinstance(msg, Mission) and self._plausible(

@@ -36,7 +36,8 @@ __all__ = ["Approach", "RecordingError", "ReplayData", "load"]
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: the recorded topics the dashboard replays (the live bridge's subscriptions)
 REPLAYED = re.compile(r"^/(agent/[A-Za-z0-9_-]{1,32}/(plan|state|telemetry)|"
-                      r"mission/[A-Za-z0-9_-]{1,32}|truth|status|report)$")
+                      r"mission/[A-Za-z0-9_-]{1,32}|alive/[A-Za-z0-9_-]{1,32}/[A-Za-z0-9_-]{1,32}|"
+                      r"truth|status|report)$")
 TRUTH_TOPIC = "/truth"
 
 
@@ -52,7 +53,7 @@ class Message:
     log_ns: int
     key_expr: str
     payload: bytes
-    kind: str  # the topic's first part: agent, mission, truth, status or report
+    kind: str  # the topic's first part: agent, mission, alive, truth, status or report
 
 
 class Approach:

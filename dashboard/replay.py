@@ -21,6 +21,7 @@
 from __future__ import annotations
 
 import bisect
+import json
 import threading
 import time
 from collections.abc import Callable
@@ -30,6 +31,7 @@ from fastapi import Depends, FastAPI, HTTPException, Request
 from pydantic import BaseModel, ConfigDict, Field
 
 from dashboard.bridge import StoreFeed, SwarmStore
+from dashboard.recording import Message as Recorded
 from dashboard.recording import ReplayData
 from protocol.clock import to_ns
 from protocol.errors import ConfigError
@@ -148,13 +150,21 @@ class ReplaySource(StoreFeed):
         m = self.data.messages[i]
         self._t_ns = m.log_ns
         handler = {"mission": self._on_mission, "truth": self._on_truth,
-                   "status": self._on_status, "report": self._on_report}.get(
+                   "status": self._on_status, "report": self._on_report,
+                   "alive": self._on_alive}.get(
                        m.kind, self._on_agent_msg)
         try:
             handler(m)
         except Exception as exc:  # no recorded message may stop the replay: counted
             self.store.drops.drop("invalid", f"{m.key_expr}: {type(exc).__name__}: {exc}")
         self.fed += 1
+
+    def _on_alive(self, m: Recorded) -> None:
+        """A recorded liveliness change (JSON ``{"alive": bool}``)."""
+        alive = json.loads(m.payload)["alive"]
+        if not isinstance(alive, bool):
+            raise ValueError(f"alive is {alive!r}, not true or false")
+        self._set_alive(m.key_expr, alive)
 
     def _jump(self, target_ns: int) -> None:
         """An empty store, then each key's newest message at ``target_ns`` (missions

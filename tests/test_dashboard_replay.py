@@ -40,6 +40,8 @@ T0_NS = 1_800_000_000_000_000_000  # the recording's first message [ns]
 IDS = ("a0", "a1", "a2", "a3")
 LATE = "a3"  # its states start at LATE_S only
 LATE_S = 5.0
+GONE = "a1"  # its liveliness token vanishes at GONE_S
+GONE_S = 8.5
 DURATION_S = 10.0
 TRUTH_HZ = 20.0
 
@@ -70,9 +72,15 @@ def _truth(k: int, t: float) -> Truth:
 
 def write_recording(path: Path, truth: bool = True) -> Path:
     """A recording of paper-4's agents over DURATION_S: a mission each at the start, truth
-    at TRUTH_HZ, each agent's state (from LATE_S for LATE) and a plan every 0.2 s."""
+    at TRUTH_HZ, each agent's state (from LATE_S for LATE) and a plan every 0.2 s; each
+    agent's liveliness token from its first state on, GONE's vanishing at GONE_S."""
     scenario = resolve_scenario("paper-4")
     rec = Recorder(path, SWARM, scenario, scenario.to_toml())
+    for aid in IDS:
+        t_ns = T0_NS + round((LATE_S if aid == LATE else 0.0) * 1e9)
+        rec.record_alive(keys.alive_key(SWARM, keys.Role.AGENT, aid), True, t_ns)
+    rec.record_alive(keys.alive_key(SWARM, keys.Role.AGENT, GONE), False,
+                     T0_NS + round(GONE_S * 1e9))
     for a in scenario.agents:
         rec.record(keys.mission_key(SWARM, a.id), encode(Mission(
             sender="coordinator", seq=1, stamp_ns=T0_NS, goal_m=a.goal, start_m=a.start,
@@ -192,11 +200,13 @@ def test_the_source_feeds_the_store_at_the_clock_s_time_forward_and_back(
     late = _agent(snap, LATE)
     assert late is not None and late["plan"] is not None and late["position_source"] == "state"
     assert src.store.drops.as_dict() == {}  # every message passed the live checks
-    clock.seek(2.0)  # back: the late agent has its mission, and no state or plan yet
+    assert [_agent(snap, a)["alive"] for a in IDS] == [True] * 4  # type: ignore[index]
+    clock.seek(2.0)  # back: the late agent has its mission, and no state, plan or token yet
     src.sync()
     snap = src.store.snapshot()
     late = _agent(snap, LATE)
     assert late is not None and late["plan"] is None and late["position_source"] == "truth"
+    assert not late["alive"] and _agent(snap, GONE)["alive"]  # type: ignore[index]
     assert late["mission"] is not None and snap["truth"]["sim_time_s"] == pytest.approx(2.0)
     clock.set_speed(4.0)
     clock.play(True)
@@ -217,6 +227,10 @@ def test_the_source_feeds_the_store_at_the_clock_s_time_forward_and_back(
     d, pair = direct_closest(4.2)
     assert status["now"]["distance_m"] == pytest.approx(d, abs=5e-5)
     assert status["now"]["pair"] == list(pair) and status["playing"]
+    clock.seek(GONE_S + 0.5)  # past the vanishing of GONE's token
+    src.sync()
+    snap = src.store.snapshot()
+    assert [_agent(snap, a)["alive"] for a in IDS] == [a != GONE for a in IDS]  # type: ignore[index]
 
 
 # --------------------------------------------------------------------------- API

@@ -117,6 +117,12 @@ def test_swarm_up_records_every_channel_with_plausible_counts(flight: dict[str, 
     assert [p.seq for p in plans] == sorted(p.seq for p in plans)
     scen = next(m for _s, ch, m in messages if ch.topic == "/scenario")
     assert 'name = "paper-4"' in json.loads(scen.data)["toml"]
+    for a in IDS:  # each agent's token was recorded appearing, before its first plan
+        alive = [(m.log_time, json.loads(m.data)["alive"]) for _s, ch, m in messages
+                 if ch.topic == f"/alive/agent/{a}"]
+        assert alive and alive[0][1] is True, (a, alive)
+        assert alive[0][0] <= times[f"/agent/{a}/plan"][0], a
+    assert schemas["/alive/agent/a0"] == "bvc_swarm.Liveliness"
 
 
 def test_foxglove_channels_decode_with_the_protobuf_schemas(flight: dict[str, Any]) -> None:

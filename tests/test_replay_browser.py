@@ -38,7 +38,7 @@ def _truths(path: Path) -> list[tuple[float, Truth]]:
     with open(path, "rb") as f:
         msgs = [(m.log_time, ch.topic, m.data) for _s, ch, m
                 in make_reader(f).iter_messages(log_time_order=True)
-                if ch.topic.startswith(("/agent/", "/mission/"))
+                if ch.topic.startswith(("/agent/", "/mission/", "/alive/"))
                 or ch.topic in ("/truth", "/status", "/report")]
     t0 = msgs[0][0]
     return [((t - t0) / 1e9, decode(bytes(d), Truth)) for t, topic, d in msgs  # type: ignore[misc]
