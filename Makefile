@@ -36,7 +36,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 
-# the full bench (about 15 min); writes its report to docs/benchmarks.md
+# the full bench (about 30 min on 2 cores); writes its report to docs/benchmarks.md
 bench: $(STAMP)
 	$(PYC)
 	$(BIN)/swarm bench --markdown docs/benchmarks.md
