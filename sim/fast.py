@@ -345,6 +345,9 @@ class _GroundTruth:
             if self.termination is None and inside.all():
                 self.termination = t
                 self.end_step = m + int(np.ceil(self.settle_s / self.plant_dt))
+                # every drone at its goal: every stuck episode ends now, also between two
+                # trajectory samples
+                self.stuck.update(t, plant.positions, self.goals, context=self.said)
         if m % self._traj_every == self._traj_every - 1:
             self.traj.append(plant.positions.copy())
             self.stuck.update(ts + self.plant_dt, self.traj[-1], self.goals, context=self.said)

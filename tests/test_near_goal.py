@@ -1,11 +1,13 @@
 """Drones near their goals get there: the cruise term pulls a drone a short way from its
 target towards it from the plan's start (it does not hold it at rest), so a drone that made
 room for a neighbour, or one held a little short of its goal, is back at its goal soon after
-the way is clear, in the fast simulator, with no stuck episode left."""
+the way is clear, in the fast simulator, with no stuck episode left; one that waits near its
+goal while its neighbours pass is reported until it is home."""
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,7 +16,7 @@ from agent.commitment import Commitment
 from agent.plan_layout import PlanLayout
 from agent.planner_config import PlannerConfig
 from agent.qp import QpProblem
-from protocol.scenario import Scenario
+from protocol.scenario import Scenario, resolve_scenario
 from sim.fast import simulate
 from tests.test_scenario_family import goal_row, on_the_faces
 
@@ -61,3 +63,23 @@ def test_a_drone_near_its_goal_gets_there(scenario: Scenario, overrides: dict[st
     assert rep["termination_time_s"] < finish_s
     near = [e for e in rep["stuck"] if e["goal_distance_m"] <= 0.45]
     assert near == []
+
+
+CLUSTER = Path(__file__).parent / "data" / "cluster-12.toml"
+
+
+def test_a_drone_waiting_near_its_goal_is_reported_until_it_is_home() -> None:
+    """tests/data/cluster-12.toml: a4 waits 0.19 m from its goal by the box's top while its
+    neighbours pass (from 8.0 s); the report names it there, with the drones near it and the
+    face, and its episode ends when it is home, as the last drone (the run's termination),
+    also between two trajectory samples. Every drone arrives, none closer than r_min."""
+    scenario = resolve_scenario(str(CLUSTER))
+    rep = simulate(scenario).report()
+    assert rep["success"] and rep["arrived"] == scenario.n and rep["violations"] == 0
+    near = [e for e in rep["stuck"] if e["goal_distance_m"] <= 0.45]
+    assert [e["id"] for e in near] == ["a4"], rep["stuck"]
+    ep = near[0]
+    assert ep["goal_distance_m"] == pytest.approx(0.19, abs=0.02) and ep["box"] == ["z max"]
+    assert ep["near"] and ep["near"][0]["distance_m"] < 0.6
+    assert ep["until_s"] == pytest.approx(rep["termination_time_s"])
+    assert [e for e in rep["stuck"] if e["until_s"] is None] == []
