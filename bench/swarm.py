@@ -343,7 +343,7 @@ def scale_table(scale: list[dict[str, Any]]) -> Table:
     scale = [r for r in scale if not r.get("density")]
     head = ("N", "plans", "sched", "taken", "rec", "scenario", "success", "arrived", "missed %",
             "failsafe", "real time", "RSS MB/agent", "CPU ms/period", "cores", "min dist m",
-            "T s")
+            "violations", "T s")
     rows = [(str(r["agents"]), "batched" if r.get("plan_batches") else "direct",
              r.get("agent_sched", "batch"), _fmt(_taken(r), ".2f"),
              "yes" if r.get("recorded", True) else "no", r.get("scenario", "-"),
@@ -351,7 +351,8 @@ def scale_table(scale: list[dict[str, Any]]) -> Table:
              _fmt(r.get("missed_periods_pct"), ".2f"), _fmt(r.get("failsafe_brakes"), "d"),
              _fmt(r.get("real_time_ok"), ""), _fmt(r.get("agent_rss_mb"), ".1f"),
              _fmt(r.get("agent_ms_per_period"), ".2f"), _fmt(r.get("cpu_cores"), ".2f"),
-             _fmt(r.get("min_distance_m"), ".3f"), _fmt(r.get("termination_time_s"), ".2f"))
+             _fmt(r.get("min_distance_m"), ".3f"), _fmt(r.get("violations"), "d"),
+             _fmt(r.get("termination_time_s"), ".2f"))
             for r in scale]
     return Table(head, rows, align="rllrll",
                  title="swarm up: one process per agent, real time (< 1 % missed periods and "
