@@ -1,5 +1,6 @@
 """Scenarios nobody here flew before, in the fast simulator: corridors, goals on the box's
-faces and in its corners, and goals close to other goals. Every scenario the validation
+faces and in its corners, goals close to other goals, and dense clusters of goals. Every
+scenario the validation
 accepts finishes (every drone arrived, r_min kept); the ones it refuses are refused before
 anything flies, with the agents, their goals and the figures named."""
 
@@ -103,6 +104,40 @@ def test_the_family_finishes_with_other_planner_settings(scenario: Scenario,
     assert rep["violations"] == 0 and rep["min_distance_m"] >= scenario.r_min
     assert rep["termination_time_s"] < 20.0
     assert [e for e in rep["stuck"] if e["until_s"] is None] == []
+
+
+def goal_cluster(seed: int, n: int = 12) -> Scenario:
+    """n drones from a circle of radius 1.6 m to random goals at least 0.5 m apart inside a
+    1.6 m x 1.6 m x 0.96 m block (placed at random in the box, clipped to it)."""
+    rng = np.random.default_rng(seed)
+    centre = rng.uniform([-1.2, -1.2, 0.4], [1.2, 1.2, 1.6])
+    goals: list[np.ndarray] = []
+    while len(goals) < n:
+        g = np.clip(centre + rng.uniform(-0.8, 0.8, 3) * np.array([1.0, 1.0, 0.6]),
+                    BOX[0], BOX[1])
+        if all(np.linalg.norm(g - h) >= 0.5 for h in goals):
+            goals.append(g)
+    ang = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False) + rng.uniform(0.0, 1.0)
+    return _scenario(f"cluster-{seed}", [(1.6 * np.cos(a), 1.6 * np.sin(a), 1.0) for a in ang],
+                     goals)
+
+
+CLUSTERS = [goal_cluster(seed) for seed in (105, 114, 209, 214)]
+
+
+@pytest.mark.parametrize("scenario", CLUSTERS, ids=[s.name for s in CLUSTERS])
+def test_dense_goal_clusters_finish_and_every_wait_near_a_goal_ends(scenario: Scenario) -> None:
+    """Twelve goals packed 0.5 m apart: accepted and flown to the end (every drone arrived,
+    r_min kept, within 25 s). Drones wait near their goals while neighbours pass (1-5
+    episodes, each reported); every wait ends, within 10 s."""
+    planner_config_for(scenario)
+    rep = simulate(scenario).report()
+    assert rep["success"] and rep["arrived"] == scenario.n, (rep["arrived"], rep["stuck"])
+    assert rep["violations"] == 0 and rep["min_distance_m"] >= scenario.r_min
+    assert rep["termination_time_s"] < 25.0
+    near = [e for e in rep["stuck"] if e["goal_distance_m"] <= 0.45]
+    assert near and all(e["until_s"] is not None and e["until_s"] - e["since_s"] < 10.0
+                        for e in near), near
 
 
 def test_goals_the_planner_cannot_hold_at_once_are_refused_with_the_figures() -> None:
