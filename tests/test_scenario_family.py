@@ -1,8 +1,8 @@
 """Scenarios nobody here flew before, in the fast simulator: corridors, goals on the box's
 faces and in its corners, goals close to other goals, and dense clusters of goals. Every
-scenario the validation
-accepts finishes (every drone arrived, r_min kept); the ones it refuses are refused before
-anything flies, with the agents, their goals and the figures named."""
+scenario the validation accepts finishes (every drone arrived, r_min kept); the ones it
+refuses are refused before anything flies, with the agents, their goals and the figures
+named."""
 
 from __future__ import annotations
 
