@@ -11,7 +11,8 @@ from bench.tables import Table
 from protocol.files import write_atomic
 
 REGENERATE = ("Regenerate it from a source checkout with `make bench` (the full bench, about "
-              "30 minutes on 2 cores), or `swarm bench --markdown docs/benchmarks.md` with other options.")
+              "30 minutes on 2 cores), or `swarm bench --markdown docs/benchmarks.md` with "
+              "other options.")
 
 
 @dataclass

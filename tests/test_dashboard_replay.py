@@ -230,7 +230,8 @@ def test_the_source_feeds_the_store_at_the_clock_s_time_forward_and_back(
     clock.seek(GONE_S + 0.5)  # past the vanishing of GONE's token
     src.sync()
     snap = src.store.snapshot()
-    assert [_agent(snap, a)["alive"] for a in IDS] == [a != GONE for a in IDS]  # type: ignore[index]
+    alive = [_agent(snap, a)["alive"] for a in IDS]  # type: ignore[index]
+    assert alive == [a != GONE for a in IDS]
 
 
 # --------------------------------------------------------------------------- API
