@@ -23,6 +23,11 @@ library (zstd chunks, with a summary and message index):
   ``/foxglove/plans`` (``foxglove.SceneUpdate``: each plan as a line strip).
 
 A message's log time is when the recorder received it, its publish time the sender's stamp.
+A recorder that falls behind (it runs at the lowest CPU priority) keeps at most
+:data:`BACKLOG_MAX` samples waiting and drops the newer ones; once stopped, it writes its
+backlog for at most :data:`DRAIN_S` and drops the rest, so that the file is complete within
+the time ``swarm up`` gives it. What it dropped is counted, printed and in the file's
+metadata ``recorder``.
 The channels of the scenario's agents exist from the start (a setpoint channel stays empty
 while the drones follow trajectories). The file is written as ``<out>.part`` and renamed to
 ``<out>`` once complete (footer and summary written), on SIGINT/SIGTERM as at any other
@@ -64,11 +69,13 @@ from protocol.messages import (
 from protocol.plan_inputs import INPUTS_VERSION
 from protocol.scenario import Scenario
 
-__all__ = ["Recorder", "main", "message_schema", "topic_of"]
+__all__ = ["Backlog", "Recorder", "main", "message_schema", "topic_of"]
 
 log = logging.getLogger(__name__)
 
 MSGPACK = "msgpack"
+BACKLOG_MAX = 100_000  # samples waiting to be written at most; newer ones are dropped
+DRAIN_S = 4.0  # once stopped, the backlog is written for at most this long [s]
 MAX_CHANNELS = 4096  # keys beyond this many share the topic /other (bounded, whatever arrives)
 #: the message type each key carries (keys of :mod:`protocol.keys`)
 _TOPIC_TYPES = {"plan": "Plan", "trajectory": "Plan", "state": "State",
@@ -148,6 +155,7 @@ class Recorder:
         self.counts: collections.Counter[str] = collections.Counter()
         self.invalid = 0  # samples that did not decode (recorded all the same)
         self.failed = 0  # derived messages that could not be made from a sample
+        self.dropped = 0  # samples dropped unwritten: the recorder fell behind
         self.events = RunEvents(
             {a.id: np.asarray(a.goal, dtype=float) for a in scenario.agents}
             if scenario is not None else None,
@@ -288,6 +296,7 @@ class Recorder:
         if not self.done:
             self.done = True
             try:
+                self.writer.add_metadata("recorder", {"dropped": str(self.dropped)})
                 self.writer.finish()
                 self._file.flush()
                 os.fsync(self._file.fileno())
@@ -297,21 +306,49 @@ class Recorder:
         return self.out
 
 
+class Backlog:
+    """Samples waiting for the writer thread, each the recorder's method and its arguments:
+    at most ``limit``, newer ones dropped and counted in ``dropped``. :meth:`put` is called on
+    zenoh's threads, :meth:`drain` on the writer's."""
+
+    def __init__(self, limit: int = BACKLOG_MAX) -> None:
+        self.items: collections.deque[tuple[Any, ...]] = collections.deque()
+        self.limit = limit
+        self.dropped = 0
+
+    def put(self, item: tuple[Any, ...]) -> None:
+        if len(self.items) < self.limit:
+            self.items.append(item)
+        else:
+            self.dropped += 1
+
+    def drain(self, until: float) -> None:
+        """Write the waiting samples until none is left or ``until`` [s, monotonic clock]."""
+        items = self.items
+        while items and time.monotonic() < until:
+            write, *args = items.popleft()
+            write(*args)
+
+    def drop_rest(self) -> None:
+        self.dropped += len(self.items)
+        self.items.clear()
+
+
 def _record_until(rec: Recorder, session: Any, stop: threading.Event) -> None:
     """Subscribe to the swarm's keys and liveliness tokens and write what arrives until
-    ``stop`` is set. The callbacks, on zenoh's threads, only queue; this thread writes
-    every 50 ms."""
+    ``stop`` is set. The callbacks, on zenoh's threads, only queue (:class:`Backlog`); this
+    thread writes every 50 ms, and once stopped for at most :data:`DRAIN_S`."""
     import zenoh
 
-    queue: collections.deque[tuple[Any, ...]] = collections.deque()
+    backlog = Backlog()
 
     def on_sample(sample: Any) -> None:
-        queue.append((rec.record, str(sample.key_expr), sample.payload.to_bytes(),
-                      time.time_ns()))
+        backlog.put((rec.record, str(sample.key_expr), sample.payload.to_bytes(),
+                     time.time_ns()))
 
     def on_alive(sample: Any) -> None:
-        queue.append((rec.record_alive, str(sample.key_expr),
-                      sample.kind == zenoh.SampleKind.PUT, time.time_ns()))
+        backlog.put((rec.record_alive, str(sample.key_expr),
+                     sample.kind == zenoh.SampleKind.PUT, time.time_ns()))
 
     decl = [session.declare_subscriber(f"{keys.swarm_prefix(rec.swarm)}/**", on_sample),
             session.liveliness().declare_subscriber(keys.all_alive_key(rec.swarm), on_alive,
@@ -319,18 +356,13 @@ def _record_until(rec: Recorder, session: Any, stop: threading.Event) -> None:
     print(f"recorder ready: swarm {rec.swarm} into {rec.out}", flush=True)
     try:
         while not stop.wait(0.05):
-            _drain(queue)
+            backlog.drain(time.monotonic() + 0.5)  # then look at stop again
     finally:
         for d in reversed(decl):
             d.undeclare()
-        _drain(queue)
-
-
-def _drain(queue: collections.deque[tuple[Any, ...]]) -> None:
-    """Write every queued sample (each item: the recorder's method, then its arguments)."""
-    while queue:
-        write, *args = queue.popleft()
-        write(*args)
+        backlog.drain(time.monotonic() + DRAIN_S)
+        backlog.drop_rest()
+        rec.dropped += backlog.dropped
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -370,7 +402,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_REFUSED
     print(f"recording written to {rec.out}: {sum(rec.counts.values())} messages "
           f"({', '.join(f'{k} {v}' for k, v in sorted(rec.counts.items()))}), "
-          f"{rec.invalid} invalid, {rec.failed} without derived messages", flush=True)
+          f"{rec.invalid} invalid, {rec.failed} without derived messages, {rec.dropped} "
+          "dropped (fallen behind)", flush=True)
     return 0
 
 

@@ -484,3 +484,31 @@ def test_the_recorder_keeps_junk_and_names_the_file_only_when_complete(tmp_path:
            if not ch.topic.startswith(("/foxglove", "/events", "/scenario"))]
     assert got == [("/" + k.split("/", 2)[2], d) for k, d in samples]  # bytes as received
     assert sum(ch.topic == "/foxglove/drones" for _s, ch, _m in messages) == 1
+
+
+def test_a_recorder_fallen_behind_drops_samples_and_finishes_in_time(tmp_path: Path) -> None:
+    """The backlog holds at most its limit (newer samples dropped, counted); once stopped it
+    is written only until its deadline, the rest dropped; the count goes into the file's
+    metadata ``recorder``."""
+    from coordinator.recorder import Backlog, Recorder
+    from protocol.scenario import resolve_scenario
+
+    written: list[int] = []
+
+    def slow_write(i: int) -> None:
+        time.sleep(0.05)
+        written.append(i)
+
+    backlog = Backlog(limit=3)
+    for i in range(5):
+        backlog.put((slow_write, i))
+    assert backlog.dropped == 2 and len(backlog.items) == 3
+    backlog.drain(time.monotonic() + 0.08)  # each write takes 0.05 s: one or two of three
+    assert 1 <= len(written) <= 2 and written == [0, 1][: len(written)]
+    backlog.drop_rest()
+    assert backlog.dropped == 5 - len(written) and not backlog.items
+    rec = Recorder(tmp_path / "run.mcap", "s1", resolve_scenario("paper-4"))
+    rec.dropped = backlog.dropped
+    with open(rec.finish(), "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    assert meta["recorder"] == {"dropped": str(5 - len(written))}
