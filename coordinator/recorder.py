@@ -75,7 +75,7 @@ log = logging.getLogger(__name__)
 
 MSGPACK = "msgpack"
 BACKLOG_MAX = 100_000  # samples waiting to be written at most; newer ones are dropped
-DRAIN_S = 4.0  # once stopped, the backlog is written for at most this long [s]
+DRAIN_S = 7.0  # once stopped, the backlog is written for at most this long [s]
 MAX_CHANNELS = 4096  # keys beyond this many share the topic /other (bounded, whatever arrives)
 #: the message type each key carries (keys of :mod:`protocol.keys`)
 _TOPIC_TYPES = {"plan": "Plan", "trajectory": "Plan", "state": "State",
