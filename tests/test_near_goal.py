@@ -7,7 +7,6 @@ goal while its neighbours pass is reported until it is home."""
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,9 +15,9 @@ from agent.commitment import Commitment
 from agent.plan_layout import PlanLayout
 from agent.planner_config import PlannerConfig
 from agent.qp import QpProblem
-from protocol.scenario import Scenario, resolve_scenario
+from protocol.scenario import Scenario
 from sim.fast import simulate
-from tests.test_scenario_family import goal_row, on_the_faces
+from tests.test_scenario_family import goal_cluster, goal_row, on_the_faces
 
 
 def _cruise(start: tuple[float, float, float], target: tuple[float, float, float]) -> np.ndarray:
@@ -65,15 +64,12 @@ def test_a_drone_near_its_goal_gets_there(scenario: Scenario, overrides: dict[st
     assert near == []
 
 
-CLUSTER = Path(__file__).parent / "data" / "cluster-12.toml"
-
-
 def test_a_drone_waiting_near_its_goal_is_reported_until_it_is_home() -> None:
-    """tests/data/cluster-12.toml: a4 waits 0.19 m from its goal by the box's top while its
+    """Twelve goals packed 0.5 m apart (the family's cluster 102): a4 waits 0.19 m from its goal by the box's top while its
     neighbours pass (from 8.0 s); the report names it there, with the drones near it and the
     face, and its episode ends when it is home, as the last drone (the run's termination),
     also between two trajectory samples. Every drone arrives, none closer than r_min."""
-    scenario = resolve_scenario(str(CLUSTER))
+    scenario = goal_cluster(102)
     rep = simulate(scenario).report()
     assert rep["success"] and rep["arrived"] == scenario.n and rep["violations"] == 0
     near = [e for e in rep["stuck"] if e["goal_distance_m"] <= 0.45]

@@ -22,7 +22,7 @@ import pytest
 from coordinator.control import reached, sender_for
 from coordinator.swarm import ROOT
 from protocol.messages import Command
-from protocol.scenario import resolve_scenario
+from protocol.scenario import parse_scenario, resolve_scenario
 from protocol.session import CONFIG_ENV, ZenohConfig
 
 HALF = 2.4  # m: the corners of a square four drones swap across (6.8 m, about 10 s at
@@ -32,11 +32,12 @@ CORNERS = [(-HALF, -HALF, 1.0), (HALF, -HALF, 1.0), (HALF, HALF, 1.0), (-HALF, H
 
 def write_scenario(path: Path) -> Path:
     """The square swap as a scenario file (each drone to the opposite corner)."""
-    agents = "".join(f'\n[[agents]]\nid = "a{i}"\nstart = {list(c)}\n'
-                     f"goal = {list(CORNERS[(i + 2) % 4])}\n" for i, c in enumerate(CORNERS))
-    path.write_text(f'version = 1\nname = "square-4"\nr_min = 0.3\nduration = 40.0\n'
-                    f"goal_tolerance = 0.1\n\n[bounds]\nmin = [-3.0, -3.0, 0.0]\n"
-                    f"max = [3.0, 3.0, 2.0]\n{agents}")
+    square = parse_scenario({
+        "version": 1, "name": "square-4", "r_min": 0.3, "duration": 40.0,
+        "goal_tolerance": 0.1, "bounds": {"min": [-3.0, -3.0, 0.0], "max": [3.0, 3.0, 2.0]},
+        "agents": [{"id": f"a{i}", "start": list(c), "goal": list(CORNERS[(i + 2) % 4])}
+                   for i, c in enumerate(CORNERS)]}, "square-4")
+    path.write_text(square.to_toml())
     return path
 
 
