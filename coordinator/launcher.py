@@ -52,10 +52,10 @@ from sim.plant_config import add_plant_arguments, plant_config_for, plant_overri
 
 __all__ = ["cpu_s", "flight_cpu", "main", "rss_mb"]
 
-#: agents per CPU that ``swarm up`` expects to keep real time (no failsafe brake), with plan
-#: batches and the coordinator's ready wait; ``swarm up`` warns above it (docs/architecture.md,
-#: 'Scale': a slower machine of the same kind keeps real time only up to about half of it)
-AGENTS_PER_CPU = 32
+#: agents per CPU that ``swarm up`` expects to keep real time (no failsafe brake) in a dense
+#: scenario (antipodal:N, all meeting in the middle): the largest real-time swarm of the
+#: bench's scale rows on 2 cores was 32 (docs/benchmarks.md); ``swarm up`` warns above it
+AGENTS_PER_CPU = 16
 
 #: the recorder's CPU priority (nice): the lowest, so that on a loaded machine it gives way to
 #: the agents, the sim and the router; a recorder that falls behind only loses samples (the
@@ -122,9 +122,10 @@ def _warn_cpus(n_agents: int, out: Callable[..., None]) -> None:
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     if cpus and n_agents > AGENTS_PER_CPU * cpus:
         out(f"warning: {n_agents} agents on {cpus} CPUs: more than the {AGENTS_PER_CPU} "
-            "per CPU that kept real time where this was measured; an agent that falls behind "
-            "lets its drone's failsafe brake it where its plan says it flies on "
-            "(docs/architecture.md, 'Scale')", flush=True)
+            "per CPU that kept real time in a dense swarm where this was measured; an agent "
+            "that falls behind lets its drone's failsafe brake it where its plan says it "
+            "flies on, and separation is no longer assured (docs/architecture.md, 'Scale')",
+            flush=True)
 
 
 def _mavsdk_ids(args: argparse.Namespace, ids: list[str], scenario_name: str) -> list[str]:
@@ -397,21 +398,31 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
                 first_cpu[1], last_cpu[1], last_cpu[0] - first_cpu[0],
                 planner_config_for(scenario).h)
         write_json_atomic(json_path, report)
-        if run.recording is not None:  # the run is over: the recorder writes its footer
-            swarm.stop("recorder", 10.0)
-            out(f"recording {'written to' if run.recording.is_file() else 'missing:'} "
-                f"{run.recording}", flush=True)
+        # the run is over: the agents and the sim go first, so that the recorder, the
+        # nicest process, has the CPU for its backlog and its footer
+        swarm.stop_group(swarm.flight_names(), 10.0)
+        if run.recording is not None:
+            out(_stop_recorder(swarm, run.recording), flush=True)
         code = _print_outcome(report, json_path, out)
         if args.dashboard and "dashboard" in swarm.children:
-            _keep_dashboard(run, swarm)
+            _keep_dashboard(run)
     return code
 
 
-def _keep_dashboard(run: _Run, swarm: Swarm) -> None:
-    """After the run: stop the sim and the agents, keep the router and the dashboard (the
-    finished run, its report; the next run started from its page) until Ctrl-C."""
-    for name in [n for n in swarm.children if n == "sim" or n.startswith("agent-")]:
-        swarm.stop(name)
+def _stop_recorder(swarm: Swarm, recording: Path) -> str:
+    """Stop the recorder; what its file holds (:func:`coordinator.recorder.file_summary`),
+    or that it is missing."""
+    from coordinator.recorder import file_summary
+
+    swarm.stop("recorder", 10.0)
+    if not recording.is_file():
+        return f"recording missing: {recording}"
+    return f"recording written to {recording}: {file_summary(recording)}"
+
+
+def _keep_dashboard(run: _Run) -> None:
+    """After the run (the sim and the agents stopped): keep the router and the dashboard
+    (the finished run, its report; the next run started from its page) until Ctrl-C."""
     run.out(f"the dashboard stays up on http://127.0.0.1:{run.args.dashboard_port}/ with "
             "this run and its report; fly the next one from its page; Ctrl-C ends it",
             flush=True)
@@ -473,8 +484,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "own batch, with only the plans that can constrain it (its cost stays "
                    "flat in the swarm's size); auto (default): on from "
                    f"{BATCH_FROM_N} agents with the router swarm up starts, where one "
-                   "machine's CPU is the limit (docs/architecture.md, 'Scale': 64 batched "
-                   "agents kept real time here, 64 direct missed 4-8 %% of their periods)")
+                   "machine's CPU is the limit (docs/benchmarks.md: the largest swarm "
+                   "that kept real time, with and without batches)")
     p.add_argument("--agent-state-hz", default="auto", metavar="HZ",
                    help="rate at which the router forwards each drone's state to its agent "
                    "(the sim publishes it at 50 Hz; an agent reads one per 0.2 s period): "

@@ -27,7 +27,9 @@ A recorder that falls behind (it runs at the lowest CPU priority) keeps at most
 :data:`BACKLOG_MAX` samples waiting and drops the newer ones; once stopped, it writes its
 backlog for at most :data:`DRAIN_S` and drops the rest, so that the file is complete within
 the time ``swarm up`` gives it. What it dropped is counted, printed and in the file's
-metadata ``recorder``.
+metadata ``recorder`` (``dropped``), and so is what never reached it (``lost``: the gaps in
+the sequence numbers of each agent's plans and telemetry; the router drops what a
+recorder's link cannot take).
 The channels of the scenario's agents exist from the start (a setpoint channel stays empty
 while the drones follow trajectories). The file is written as ``<out>.part`` and renamed to
 ``<out>`` once complete (footer and summary written), on SIGINT/SIGTERM as at any other
@@ -68,14 +70,17 @@ from protocol.messages import (
 )
 from protocol.plan_inputs import INPUTS_VERSION
 from protocol.scenario import Scenario
+from protocol.sequence import new_epoch
 
-__all__ = ["Backlog", "Recorder", "main", "message_schema", "topic_of"]
+__all__ = ["Backlog", "Recorder", "file_summary", "main", "message_schema", "topic_of"]
 
 log = logging.getLogger(__name__)
 
 MSGPACK = "msgpack"
 BACKLOG_MAX = 100_000  # samples waiting to be written at most; newer ones are dropped
 DRAIN_S = 7.0  # once stopped, the backlog is written for at most this long [s]
+# the decoded kinds whose senders number each message one more than the last
+_SEQUENCED = frozenset(("plan", "telemetry"))
 MAX_CHANNELS = 4096  # keys beyond this many share the topic /other (bounded, whatever arrives)
 #: the message type each key carries (keys of :mod:`protocol.keys`)
 _TOPIC_TYPES = {"plan": "Plan", "trajectory": "Plan", "state": "State",
@@ -156,6 +161,8 @@ class Recorder:
         self.invalid = 0  # samples that did not decode (recorded all the same)
         self.failed = 0  # derived messages that could not be made from a sample
         self.dropped = 0  # samples dropped unwritten: the recorder fell behind
+        self.lost = 0  # plans and telemetry that never arrived: gaps in their seqs
+        self._last_seq: dict[str, int] = {}  # key -> the newest sequence number seen
         self.events = RunEvents(
             {a.id: np.asarray(a.goal, dtype=float) for a in scenario.agents}
             if scenario is not None else None,
@@ -260,6 +267,7 @@ class Recorder:
         self.counts[kind or "other"] += 1
         if msg is None:
             return
+        self._count_gap(key, kind, msg.seq)
         try:
             self._derived(msg, kind, t_ns, agent)
         except Exception as exc:  # no input may end the recorder: the raw sample is kept
@@ -267,6 +275,21 @@ class Recorder:
             if self.failed == 1:
                 log.warning("recorder: nothing derived from %s: %s: %s", key,
                             type(exc).__name__, exc)
+
+    def _count_gap(self, key: str, kind: str, seq: int) -> None:
+        """Count the messages of ``key`` missing before ``seq``, for the kinds whose senders
+        number each message one more (:data:`_SEQUENCED`; a new epoch, a restarted sender,
+        is no gap: :func:`protocol.sequence.new_epoch`; keys beyond :data:`MAX_CHANNELS`
+        are not followed)."""
+        if kind not in _SEQUENCED:
+            return
+        last = self._last_seq.get(key)
+        if last is None and len(self._last_seq) >= MAX_CHANNELS:
+            return
+        if last is not None and last < seq and not new_epoch(last, seq):
+            self.lost += seq - last - 1
+        if last is None or last < seq:
+            self._last_seq[key] = seq
 
     def record_alive(self, key: str, alive: bool, t_ns: int) -> None:
         """Write that the liveliness token ``key`` appeared (``alive``) or vanished at
@@ -296,7 +319,8 @@ class Recorder:
         if not self.done:
             self.done = True
             try:
-                self.writer.add_metadata("recorder", {"dropped": str(self.dropped)})
+                self.writer.add_metadata("recorder", {"dropped": str(self.dropped),
+                                                      "lost": str(self.lost)})
                 self.writer.finish()
                 self._file.flush()
                 os.fsync(self._file.fileno())
@@ -304,6 +328,23 @@ class Recorder:
                 self._file.close()
             os.replace(self.part, self.out)
         return self.out
+
+
+def file_summary(path: str | Path) -> str:
+    """What a finished recording holds: its message count, and what its metadata
+    ``recorder`` says was dropped and lost (an unreadable file says so)."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            meta = {m.name: m.metadata for m in reader.iter_metadata()}.get("recorder", {})
+    except Exception as exc:  # OSError, or mcap's errors: any file is only described
+        return f"unreadable ({type(exc).__name__}: {exc})"
+    count = summary.statistics.message_count if summary and summary.statistics else "?"
+    return (f"{count} messages, {meta.get('dropped', '?')} dropped (the recorder fell "
+            f"behind), {meta.get('lost', '?')} plans and telemetry lost on the way")
 
 
 class Backlog:
@@ -403,7 +444,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"recording written to {rec.out}: {sum(rec.counts.values())} messages "
           f"({', '.join(f'{k} {v}' for k, v in sorted(rec.counts.items()))}), "
           f"{rec.invalid} invalid, {rec.failed} without derived messages, {rec.dropped} "
-          "dropped (fallen behind)", flush=True)
+          f"dropped (fallen behind), {rec.lost} lost on the way (gaps in the senders' "
+          "sequence numbers)", flush=True)
     return 0
 
 

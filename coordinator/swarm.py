@@ -314,6 +314,26 @@ class Swarm:
         c = self.children.get(name)
         return None if c is None else c.stop(timeout)
 
+    def stop_group(self, names: Sequence[str], timeout: float = 5.0) -> None:
+        """SIGTERM children ``names`` all at once (in that order), SIGKILL those still
+        running ``timeout`` s later; unknown names are ignored."""
+        group = [self.children[n] for n in names if n in self.children]
+        for c in group:
+            if c.alive():
+                c.send_signal(signal.SIGCONT)  # a stopped process cannot handle the signal
+                c.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout
+        for c in group:
+            try:
+                c.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                c.kill()
+
+    def flight_names(self) -> list[str]:
+        """The children that fly: the agents, then the sim."""
+        return sorted(n for n in self.children if n.startswith("agent-")) + \
+            (["sim"] if "sim" in self.children else [])
+
     def close(self, timeout: float = 5.0) -> None:
         """SIGTERM every child (agents first, router last), bounded waits, SIGKILL."""
         for d in self._decl:
@@ -325,17 +345,8 @@ class Swarm:
         if self._session is not None:
             self._session.close()
             self._session = None
-        order = [n for n in sorted(self.children, key=lambda n: (n == "sim", n))
-                 if n != "router"]
-        for n in order:
-            self.children[n].send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + timeout
-        for n in order:
-            c = self.children[n]
-            try:
-                c.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                c.kill()
+        self.stop_group([n for n in sorted(self.children, key=lambda n: (n == "sim", n))
+                         if n != "router"], timeout)
         if "router" in self.children:
             self.stop("router", timeout)
         for c in self.children.values():

@@ -134,6 +134,33 @@ def test_agents_run_nicer_than_the_world_and_every_thread_has_it(tmp_path: Path)
             f"nice {base} {base} policy {normal} {normal} {same}"
 
 
+_SLOW_EXIT = ("import signal, sys, time\n"
+              "signal.signal(signal.SIGTERM, lambda *_: (time.sleep(1.0), sys.exit(3)))\n"
+              "print('up', flush=True)\n"
+              "while True: time.sleep(0.1)\n")
+_DEAF = ("import signal, time\nsignal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+         "print('up', flush=True)\nwhile True: time.sleep(0.1)\n")
+
+
+def test_a_group_stops_at_once_and_the_deaf_are_killed(tmp_path: Path) -> None:
+    """Swarm.stop_group signals every child before waiting for any (four that each take 1 s
+    to exit take about 1 s, not 4), and kills one that ignores SIGTERM at the timeout."""
+    with Swarm(f"g{uuid.uuid4().hex[:8]}", log_dir=tmp_path / "logs") as swarm:
+        slow = [swarm.spawn(f"agent-s{i}", ["-c", _SLOW_EXIT]) for i in range(4)]
+        deaf = swarm.spawn("sim", ["-c", _DEAF])
+        for c in [*slow, deaf]:
+            c.wait_for_line("up", 30.0)
+        assert swarm.flight_names() == ["agent-s0", "agent-s1", "agent-s2", "agent-s3", "sim"]
+        t0 = time.monotonic()
+        swarm.stop_group(["agent-s0", "agent-s1", "agent-s2", "agent-s3", "nobody"], 5.0)
+        took = time.monotonic() - t0
+        assert [c.wait(1.0) for c in slow] == [3, 3, 3, 3]
+        assert took < 3.0, took
+        t0 = time.monotonic()
+        swarm.stop_group(["sim"], 1.0)
+        assert deaf.wait(1.0) == -9 and 0.9 < time.monotonic() - t0 < 5.0
+
+
 def test_agents_run_normal_with_a_warning_where_sched_batch_is_refused(
         monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     import coordinator.swarm as swarm_mod

@@ -79,6 +79,11 @@ def test_swarm_up_records_every_channel_with_plausible_counts(flight: dict[str, 
     assert flight["report"]["launcher"]["recording"] == str(path)
     summary, messages = _read(path)
     assert summary.statistics.message_count == len(messages)  # footer and summary written
+    said = re.search(rf"recording written to {re.escape(str(path))}: (\d+) messages, "
+                     r"0 dropped \(the recorder fell behind\), (\d+) plans and telemetry lost",
+                     flight["out"])
+    assert said and int(said[1]) == len(messages), flight["out"][-3000:]
+    assert int(said[2]) <= 5  # a paper-4 swarm on one machine: its link keeps up
     topics = {ch.topic: ch for ch in summary.channels.values()}
     expected = {f"/agent/{a}/{t}" for a in IDS for t in AGENT_TOPICS} | {
         f"/mission/{a}" for a in IDS} | {"/control", "/truth", "/status", "/report",
@@ -122,6 +127,8 @@ def test_swarm_up_records_every_channel_with_plausible_counts(flight: dict[str, 
                  if ch.topic == f"/alive/agent/{a}"]
         assert alive and alive[0][1] is True, (a, alive)
         assert alive[0][0] <= times[f"/agent/{a}/plan"][0], a
+        # the agents stop before the recorder, which records them going
+        assert alive[-1][1] is False and alive[-1][0] > times[f"/agent/{a}/plan"][-1], a
     assert schemas["/alive/agent/a0"] == "bvc_swarm.Liveliness"
 
 
@@ -419,6 +426,13 @@ def _truth(t: float, pos: list[list[float]], violations: int = 0,
                  min_distance_m=0.5, violations=violations, failsafe=failsafe, sim_time_s=t)
 
 
+def _plan(sender: str, seq: int) -> Plan:
+    ctrl = np.linspace([0.0, 0.0, 1.0], [1.0, 0.0, 1.0], 6)
+    return Plan(sender=sender, seq=seq, stamp_ns=time.time_ns(), ctrl_pts_m=ctrl,
+                t0_ns=time.time_ns(), horizon_s=3.0, degree=3, r_safe_m=0.45,
+                v_max_mps=1.0, status="ok")
+
+
 def test_run_events_are_edges_of_the_messages() -> None:
     ev = RunEvents({"a0": np.array([1.0, 0, 1]), "a1": np.array([-1.0, 0, 1])}, 0.1)
     start = Control(sender="coordinator", seq=1, stamp_ns=1, command=Command.START)
@@ -511,4 +525,28 @@ def test_a_recorder_fallen_behind_drops_samples_and_finishes_in_time(tmp_path: P
     rec.dropped = backlog.dropped
     with open(rec.finish(), "rb") as f:
         meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
-    assert meta["recorder"] == {"dropped": str(5 - len(written))}
+    assert meta["recorder"] == {"dropped": str(5 - len(written)), "lost": "0"}
+
+
+def test_the_recorder_counts_the_plans_that_never_reached_it(tmp_path: Path) -> None:
+    """Gaps in an agent's plan and telemetry seqs are counted as lost; a repeated or older
+    seq, or a new epoch (a restarted agent), is no gap; truth (numbered by plant steps) is
+    not counted."""
+    from coordinator.recorder import Recorder
+    from protocol.codec import encode
+    from protocol.scenario import resolve_scenario
+    from protocol.sequence import EPOCH_JUMP
+
+    rec = Recorder(tmp_path / "run.mcap", "s1", resolve_scenario("paper-4"))
+    base = 10**12
+    for seq in (base, base + 1, base + 4, base + 4, base + 2, base + 5,  # 2 lost
+                base + 5 + 2 * EPOCH_JUMP, base + 5 + 2 * EPOCH_JUMP + 2):  # 1 lost
+        rec.record("swarm/s1/agent/a0/plan", encode(_plan("a0", seq)), seq)
+    rec.record("swarm/s1/agent/a1/plan", encode(_plan("a1", 7)), 1)
+    rec.record("swarm/s1/agent/a1/plan", encode(_plan("a1", 10)), 2)  # 2 lost, other key
+    rec.record("swarm/s1/truth", encode(_truth(0.1, [[0.0, 0, 1], [1.0, 0, 1]])), 3)
+    rec.record("swarm/s1/truth", encode(_truth(0.3, [[0.0, 0, 1], [1.0, 0, 1]])), 4)
+    assert rec.lost == 5
+    with open(rec.finish(), "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    assert meta["recorder"] == {"dropped": "0", "lost": "5"}
