@@ -233,14 +233,12 @@ def spot_table(spots: Sequence[dict[str, Any]]) -> str:
 def plot(results: Sequence[dict[str, Any]], path: Path) -> None:
     """Per scenario a grid (rows lag x noise, columns gusts) of the closest pair over
     r_min, cells with violations or missing arrivals marked; written atomically."""
-    import io
-
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from protocol.files import write_atomic
+    from bench.plots import save_png
 
     specs = list(dict.fromkeys(r["spec"] for r in results))
     fig, axes = plt.subplots(1, len(specs), figsize=(3.0 * len(specs) + 2.4, 6.5),
@@ -269,7 +267,4 @@ def plot(results: Sequence[dict[str, Any]], path: Path) -> None:
     fig.suptitle("closest pair / r_min over the seeds (x: violations or not all arrived; "
                  "refused: not started, and why)")
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.6)
-    buf = io.BytesIO()
-    fig.savefig(buf, dpi=110, format="png", bbox_inches="tight")
-    plt.close(fig)
-    write_atomic(path, buf.getvalue())
+    save_png(fig, path)

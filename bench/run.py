@@ -12,7 +12,8 @@
 - faults: the fault scorecard (when its package is present).
 
 Each table is printed as it is done; ``--json`` writes the figures, ``--markdown`` the
-report (:mod:`bench.markdown`).
+report (:mod:`bench.markdown`) and its plots in ``img/`` beside it: the solver comparison,
+the envelope and the scale curve (:mod:`bench.plots`).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import argparse
 import importlib.util
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from bench.envelope import SPOTS
@@ -43,6 +45,11 @@ def _show(block: Table | str) -> Table | str:
     return block
 
 
+def _img(args: argparse.Namespace, name: str) -> Path:
+    """Where a plot of the Markdown report goes: ``img/NAME`` beside it."""
+    return Path(args.markdown).parent / "img" / name
+
+
 def _planner(args: argparse.Namespace) -> Outcome:
     from bench.planner import (
         bench_codec,
@@ -51,6 +58,7 @@ def _planner(args: argparse.Namespace) -> Outcome:
         planner_table,
         ratio_table,
     )
+    from bench.plots import solver_plot
 
     n = QUICK_INSTANCES if args.quick else args.instances
     rounds = 1 if args.quick else 3
@@ -68,9 +76,12 @@ def _planner(args: argparse.Namespace) -> Outcome:
     ratios = _show(ratio_table(rows))
     c = bench_codec(500 if args.quick else 2000)
     codec = _show(codec_table(c))
+    blocks: list[Table | str] = [planner, ratios, codec]
+    if args.markdown:
+        solver_plot(rows, _img(args, "solvers.png"))
+        blocks.insert(2, "![median times per conflict count by solver](img/solvers.png)")
     print()
-    return ({"planner": rows, "codec": c},
-            Part("Planner and QP", intro, [planner, ratios, codec]))
+    return {"planner": rows, "codec": c}, Part("Planner and QP", intro, blocks)
 
 
 def _sim(args: argparse.Namespace) -> Outcome:
@@ -91,7 +102,6 @@ def _sim(args: argparse.Namespace) -> Outcome:
 
 def _envelope(args: argparse.Namespace) -> Outcome:
     import tempfile
-    from pathlib import Path
 
     from bench.envelope import FULL, QUICK, intro, plot, spot_checks, spot_table, sweep
     from bench.envelope import tables as envelope_tables
@@ -108,7 +118,7 @@ def _envelope(args: argparse.Namespace) -> Outcome:
                 line, file=sys.stderr, flush=True))
         blocks.append(_show(spot_table(spots)))
     if args.markdown:
-        plot(results, Path(args.markdown).parent / "img" / "envelope.png")
+        plot(results, _img(args, "envelope.png"))
         blocks.append("![the envelope: closest pair over r_min per cell](img/envelope.png)")
     print()
     return ({"envelope": {"cells": results, "spots": spots}},
@@ -116,6 +126,7 @@ def _envelope(args: argparse.Namespace) -> Outcome:
 
 
 def _swarm(args: argparse.Namespace) -> Outcome:
+    from bench.plots import scale_plot
     from bench.swarm import bench_latency, bench_scale, density_table, latency_table, scale_table
 
     intro = ("swarm over Zenoh: plan latency (router vs peer to peer), then `swarm up "
@@ -135,9 +146,13 @@ def _swarm(args: argparse.Namespace) -> Outcome:
     sc = _show(scale_table(scale))
     print()
     dens = _show(density_table(scale))
+    blocks: list[Table | str] = [lat, sc, dens]
+    if args.markdown:
+        scale_plot(scale, _img(args, "scale.png"))
+        blocks.append("![swarm up against N: what an agent receives, its CPU, missed "
+                      "periods](img/scale.png)")
     print()
-    return ({"swarm": {"latency": latency, "scale": scale}},
-            Part("Swarm over Zenoh", intro, [lat, sc, dens]))
+    return {"swarm": {"latency": latency, "scale": scale}}, Part("Swarm over Zenoh", intro, blocks)
 
 
 def _faults(args: argparse.Namespace) -> Outcome:

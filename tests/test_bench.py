@@ -216,6 +216,28 @@ def test_the_dashboard_caption_goes_on_a_strip_below_the_screenshot() -> None:
     assert out.getpixel((200, 150)) == (128, 128, 128)  # the screenshot is untouched
 
 
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_solver_and_scale_plots_draw_the_rows_they_are_given(tmp_path: Path) -> None:
+    """Both plots are PNG files written atomically; a row without a figure is left out."""
+    from bench.plots import scale_plot, solver_plot
+
+    rows = [{"neighbours_in_conflict": k, "step_ms_median": 0.1 * k, "daqp_ms_median": 0.02 * k,
+             "daqp_warm_ms_median": None, "clarabel_ms_median": 0.2 * k,
+             "casadi_qpoases_ms_median": 0.25 * k} for k in (1, 3, 7, 15)]
+    assert solver_plot(rows, tmp_path / "img" / "solvers.png").read_bytes()[:8] == PNG
+    scale = [{"agents": n, "density": True, "plan_mode": m, "messages_per_s": 10.0 + n / 8,
+              "plans_received_per_s": 5.0 * n, "agent_ms_per_period": 3.5}
+             for n in (8, 16, 32, 64) for m in ("on", "near")]
+    scale += [{"agents": n, "plan_batches": n > 32, "missed_periods_pct": n / 10}
+              for n in (8, 16, 32, 48, 64)]
+    scale.append({"agents": 64, "plan_batches": True, "cpu_taken_asked": 0.5,
+                  "missed_periods_pct": 50.0})  # a headroom row: not on the curve
+    assert scale_plot(scale, tmp_path / "scale.png").read_bytes()[:8] == PNG
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["img", "scale.png", "solvers.png"]
+
+
 def test_the_swarm_and_faults_parts_print_and_report_their_tables(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         capsys: pytest.CaptureFixture[str]) -> None:
@@ -244,6 +266,8 @@ def test_the_swarm_and_faults_parts_print_and_report_their_tables(
     text = out.read_text()
     assert "| client -> router -> client | 300/300 | 0.400 | 1.200 | 2.000 |" in text
     assert "- largest real-time swarm that succeeded, plans direct: 8 (of 8)" in text
+    assert "](img/scale.png)" in text  # the scale curve, drawn beside the report
+    assert (tmp_path / "img" / "scale.png").read_bytes()[:8] == PNG
     # the scorecard could not run here: no section, and the header says so
     assert "## Fault scorecard" not in text
     assert "- parts run: swarm" in text and "- parts not run: planner, sim, envelope, faults" in text
