@@ -27,9 +27,9 @@ A recorder that falls behind (it runs at the lowest CPU priority) keeps at most
 :data:`BACKLOG_MAX` samples waiting and drops the newer ones; once stopped, it writes its
 backlog for at most :data:`DRAIN_S` and drops the rest, so that the file is complete within
 the time ``swarm up`` gives it. What it dropped is counted, printed and in the file's
-metadata ``recorder`` (``dropped``), and so is what never reached it (``lost``: the gaps in
-the sequence numbers of each agent's plans and telemetry; the router drops what a
-recorder's link cannot take).
+metadata ``recorder`` (``dropped``), and so are the plans and telemetry missing from the
+file (``missing``: the gaps in each agent's sequence numbers, whether the router dropped
+them on a link that could not take them or the recorder did).
 The channels of the scenario's agents exist from the start (a setpoint channel stays empty
 while the drones follow trajectories). The file is written as ``<out>.part`` and renamed to
 ``<out>`` once complete (footer and summary written), on SIGINT/SIGTERM as at any other
@@ -161,7 +161,7 @@ class Recorder:
         self.invalid = 0  # samples that did not decode (recorded all the same)
         self.failed = 0  # derived messages that could not be made from a sample
         self.dropped = 0  # samples dropped unwritten: the recorder fell behind
-        self.lost = 0  # plans and telemetry that never arrived: gaps in their seqs
+        self.missing = 0  # plans and telemetry not in the file: gaps in their seqs
         self._last_seq: dict[str, int] = {}  # key -> the newest sequence number seen
         self.events = RunEvents(
             {a.id: np.asarray(a.goal, dtype=float) for a in scenario.agents}
@@ -277,7 +277,8 @@ class Recorder:
                             type(exc).__name__, exc)
 
     def _count_gap(self, key: str, kind: str, seq: int) -> None:
-        """Count the messages of ``key`` missing before ``seq``, for the kinds whose senders
+        """Count the messages of ``key`` missing before ``seq`` (lost on the way, or dropped
+        here), for the kinds whose senders
         number each message one more (:data:`_SEQUENCED`; a new epoch, a restarted sender,
         is no gap: :func:`protocol.sequence.new_epoch`; keys beyond :data:`MAX_CHANNELS`
         are not followed)."""
@@ -287,7 +288,7 @@ class Recorder:
         if last is None and len(self._last_seq) >= MAX_CHANNELS:
             return
         if last is not None and last < seq and not new_epoch(last, seq):
-            self.lost += seq - last - 1
+            self.missing += seq - last - 1
         if last is None or last < seq:
             self._last_seq[key] = seq
 
@@ -320,7 +321,7 @@ class Recorder:
             self.done = True
             try:
                 self.writer.add_metadata("recorder", {"dropped": str(self.dropped),
-                                                      "lost": str(self.lost)})
+                                                      "missing": str(self.missing)})
                 self.writer.finish()
                 self._file.flush()
                 os.fsync(self._file.fileno())
@@ -332,7 +333,7 @@ class Recorder:
 
 def file_summary(path: str | Path) -> str:
     """What a finished recording holds: its message count, and what its metadata
-    ``recorder`` says was dropped and lost (an unreadable file says so)."""
+    ``recorder`` says was dropped and is missing (an unreadable file says so)."""
     from mcap.reader import make_reader
 
     try:
@@ -344,7 +345,8 @@ def file_summary(path: str | Path) -> str:
         return f"unreadable ({type(exc).__name__}: {exc})"
     count = summary.statistics.message_count if summary and summary.statistics else "?"
     return (f"{count} messages, {meta.get('dropped', '?')} dropped (the recorder fell "
-            f"behind), {meta.get('lost', '?')} plans and telemetry lost on the way")
+            f"behind), {meta.get('missing', '?')} plans and telemetry missing (gaps in "
+            "their sequence numbers)")
 
 
 class Backlog:
@@ -444,8 +446,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"recording written to {rec.out}: {sum(rec.counts.values())} messages "
           f"({', '.join(f'{k} {v}' for k, v in sorted(rec.counts.items()))}), "
           f"{rec.invalid} invalid, {rec.failed} without derived messages, {rec.dropped} "
-          f"dropped (fallen behind), {rec.lost} lost on the way (gaps in the senders' "
-          "sequence numbers)", flush=True)
+          f"dropped (fallen behind), {rec.missing} plans and telemetry missing (gaps in "
+          "their sequence numbers)", flush=True)
     return 0
 
 

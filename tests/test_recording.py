@@ -80,7 +80,7 @@ def test_swarm_up_records_every_channel_with_plausible_counts(flight: dict[str, 
     summary, messages = _read(path)
     assert summary.statistics.message_count == len(messages)  # footer and summary written
     said = re.search(rf"recording written to {re.escape(str(path))}: (\d+) messages, "
-                     r"0 dropped \(the recorder fell behind\), (\d+) plans and telemetry lost",
+                     r"0 dropped \(the recorder fell behind\), (\d+) plans and telemetry missing",
                      flight["out"])
     assert said and int(said[1]) == len(messages), flight["out"][-3000:]
     assert int(said[2]) <= 5  # a paper-4 swarm on one machine: its link keeps up
@@ -525,11 +525,11 @@ def test_a_recorder_fallen_behind_drops_samples_and_finishes_in_time(tmp_path: P
     rec.dropped = backlog.dropped
     with open(rec.finish(), "rb") as f:
         meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
-    assert meta["recorder"] == {"dropped": str(5 - len(written)), "lost": "0"}
+    assert meta["recorder"] == {"dropped": str(5 - len(written)), "missing": "0"}
 
 
-def test_the_recorder_counts_the_plans_that_never_reached_it(tmp_path: Path) -> None:
-    """Gaps in an agent's plan and telemetry seqs are counted as lost; a repeated or older
+def test_the_recorder_counts_the_plans_missing_from_its_file(tmp_path: Path) -> None:
+    """Gaps in an agent's plan and telemetry seqs are counted as missing; a repeated or older
     seq, or a new epoch (a restarted agent), is no gap; truth (numbered by plant steps) is
     not counted."""
     from coordinator.recorder import Recorder
@@ -539,14 +539,14 @@ def test_the_recorder_counts_the_plans_that_never_reached_it(tmp_path: Path) -> 
 
     rec = Recorder(tmp_path / "run.mcap", "s1", resolve_scenario("paper-4"))
     base = 10**12
-    for seq in (base, base + 1, base + 4, base + 4, base + 2, base + 5,  # 2 lost
-                base + 5 + 2 * EPOCH_JUMP, base + 5 + 2 * EPOCH_JUMP + 2):  # 1 lost
+    for seq in (base, base + 1, base + 4, base + 4, base + 2, base + 5,  # 2 missing
+                base + 5 + 2 * EPOCH_JUMP, base + 5 + 2 * EPOCH_JUMP + 2):  # 1 missing
         rec.record("swarm/s1/agent/a0/plan", encode(_plan("a0", seq)), seq)
     rec.record("swarm/s1/agent/a1/plan", encode(_plan("a1", 7)), 1)
-    rec.record("swarm/s1/agent/a1/plan", encode(_plan("a1", 10)), 2)  # 2 lost, other key
+    rec.record("swarm/s1/agent/a1/plan", encode(_plan("a1", 10)), 2)  # 2 missing, other key
     rec.record("swarm/s1/truth", encode(_truth(0.1, [[0.0, 0, 1], [1.0, 0, 1]])), 3)
     rec.record("swarm/s1/truth", encode(_truth(0.3, [[0.0, 0, 1], [1.0, 0, 1]])), 4)
-    assert rec.lost == 5
+    assert rec.missing == 5
     with open(rec.finish(), "rb") as f:
         meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
-    assert meta["recorder"] == {"dropped": "0", "lost": "5"}
+    assert meta["recorder"] == {"dropped": "0", "missing": "5"}
