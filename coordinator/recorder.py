@@ -24,7 +24,7 @@ library (zstd chunks, with a summary and message index):
 
 A message's log time is when the recorder received it, its publish time the sender's stamp.
 A recorder that falls behind (it runs at the lowest CPU priority) keeps at most
-:data:`BACKLOG_MAX` samples waiting and drops the newer ones; once stopped, it writes its
+:data:`BACKLOG_MAX` samples and :data:`BACKLOG_MAX_BYTES` waiting and drops the newer ones; once stopped, it writes its
 backlog for at most :data:`DRAIN_S` and drops the rest, so that the file is complete within
 the time ``swarm up`` gives it. What it dropped is counted, printed and in the file's
 metadata ``recorder`` (``dropped``), and so are the plans and telemetry missing from the
@@ -78,6 +78,7 @@ log = logging.getLogger(__name__)
 
 MSGPACK = "msgpack"
 BACKLOG_MAX = 100_000  # samples waiting to be written at most; newer ones are dropped
+BACKLOG_MAX_BYTES = 256 * 1024 * 1024  # ... and their payloads' bytes at most
 DRAIN_S = 7.0  # once stopped, the backlog is written for at most this long [s]
 # the decoded kinds whose senders number each message one more than the last
 _SEQUENCED = frozenset(("plan", "telemetry"))
@@ -350,31 +351,40 @@ def file_summary(path: str | Path) -> str:
 
 
 class Backlog:
-    """Samples waiting for the writer thread, each the recorder's method and its arguments:
-    at most ``limit``, newer ones dropped and counted in ``dropped``. :meth:`put` is called on
-    zenoh's threads, :meth:`drain` on the writer's."""
+    """Samples waiting for the writer thread, each the recorder's method, its arguments and
+    its payload's size: at most ``limit`` of them and ``max_bytes`` of payload, newer ones
+    dropped and counted in ``dropped``. :meth:`put` is called on zenoh's threads,
+    :meth:`drain` on the writer's."""
 
-    def __init__(self, limit: int = BACKLOG_MAX) -> None:
+    def __init__(self, limit: int = BACKLOG_MAX, max_bytes: int = BACKLOG_MAX_BYTES) -> None:
         self.items: collections.deque[tuple[Any, ...]] = collections.deque()
-        self.limit = limit
+        self.limit, self.max_bytes = limit, max_bytes
+        self.bytes = 0  # the waiting payloads' size
         self.dropped = 0
+        self._lock = threading.Lock()
 
-    def put(self, item: tuple[Any, ...]) -> None:
-        if len(self.items) < self.limit:
-            self.items.append(item)
-        else:
-            self.dropped += 1
+    def put(self, item: tuple[Any, ...], size: int = 0) -> None:
+        with self._lock:
+            if len(self.items) < self.limit and self.bytes + size <= self.max_bytes:
+                self.items.append((size, item))
+                self.bytes += size
+            else:
+                self.dropped += 1
 
     def drain(self, until: float) -> None:
         """Write the waiting samples until none is left or ``until`` [s, monotonic clock]."""
         items = self.items
         while items and time.monotonic() < until:
-            write, *args = items.popleft()
+            size, (write, *args) = items.popleft()
+            with self._lock:
+                self.bytes -= size
             write(*args)
 
     def drop_rest(self) -> None:
-        self.dropped += len(self.items)
-        self.items.clear()
+        with self._lock:
+            self.dropped += len(self.items)
+            self.items.clear()
+            self.bytes = 0
 
 
 def _record_until(rec: Recorder, session: Any, stop: threading.Event) -> None:
@@ -386,8 +396,8 @@ def _record_until(rec: Recorder, session: Any, stop: threading.Event) -> None:
     backlog = Backlog()
 
     def on_sample(sample: Any) -> None:
-        backlog.put((rec.record, str(sample.key_expr), sample.payload.to_bytes(),
-                     time.time_ns()))
+        payload = sample.payload.to_bytes()
+        backlog.put((rec.record, str(sample.key_expr), payload, time.time_ns()), len(payload))
 
     def on_alive(sample: Any) -> None:
         backlog.put((rec.record_alive, str(sample.key_expr),

@@ -528,6 +528,22 @@ def test_a_recorder_fallen_behind_drops_samples_and_finishes_in_time(tmp_path: P
     assert meta["recorder"] == {"dropped": str(5 - len(written)), "missing": "0"}
 
 
+def test_the_backlog_holds_at_most_its_bytes_whatever_the_samples_size() -> None:
+    """Large samples (junk plans, batches with raw entries) fill the byte bound, not memory:
+    beyond it newer samples are dropped and counted; written ones free their bytes."""
+    from coordinator.recorder import Backlog
+
+    written: list[int] = []
+    backlog = Backlog(limit=1000, max_bytes=3 * 1024 * 1024)
+    for i in range(10):
+        backlog.put((written.append, i), 1024 * 1024)  # ten samples of 1 MiB each
+    assert len(backlog.items) == 3 and backlog.dropped == 7 and backlog.bytes == 3 * 1024**2
+    backlog.drain(time.monotonic() + 5.0)
+    assert written == [0, 1, 2] and backlog.bytes == 0
+    backlog.put((written.append, 10), 1024 * 1024)  # room again
+    assert len(backlog.items) == 1 and backlog.dropped == 7
+
+
 def test_the_recorder_counts_the_plans_missing_from_its_file(tmp_path: Path) -> None:
     """Gaps in an agent's plan and telemetry seqs are counted as missing; a repeated or older
     seq, or a new epoch (a restarted agent), is no gap; truth (numbered by plant steps) is
