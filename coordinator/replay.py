@@ -54,7 +54,7 @@ class Recording:
     plans: dict[str, dict[int, Plan]] = field(default_factory=dict)
     events: list[dict[str, Any]] = field(default_factory=list)
     counts: Counter[str] = field(default_factory=Counter)
-    invalid: int = 0  # inputs or plans that did not decode
+    invalid: int = 0  # events, inputs or plans that did not decode
     span_ns: tuple[int, int] = (0, 0)
 
 
@@ -64,6 +64,20 @@ def _messages(path: Path, topics: list[str] | None = None) -> Iterator[tuple[str
     with open(path, "rb") as f:
         for _schema, channel, message in make_reader(f).iter_messages(topics=topics):
             yield channel.topic, message
+
+
+def _event(data: bytes) -> dict[str, Any] | None:
+    """The run event in ``data`` (``coordinator.run_events.EVENT_SCHEMA``'s fields and types),
+    or None for anything else."""
+    try:
+        ev = json.loads(data)
+    except ValueError:
+        return None
+    if not isinstance(ev, dict):
+        return None
+    ok = (isinstance(ev.get("t_ns"), int) and not isinstance(ev["t_ns"], bool)
+          and all(isinstance(ev.get(k), str) for k in ("kind", "agent", "detail")))
+    return ev if ok else None
 
 
 def read_recording(path: str | Path, replan: bool = True) -> Recording:
@@ -79,7 +93,11 @@ def read_recording(path: str | Path, replan: bool = True) -> Recording:
         first = message.log_time if first is None else min(first, message.log_time)
         last = message.log_time if last is None else max(last, message.log_time)
         if topic == "/events":
-            rec.events.append(json.loads(message.data))
+            event = _event(message.data)
+            if event is None:
+                rec.invalid += 1
+            else:
+                rec.events.append(event)
             continue
         m = _AGENT_TOPIC.match(topic) if replan else None
         if m is None:
@@ -164,7 +182,11 @@ def replan_agent(agent: str, inputs: Sequence[PlanInputs],
         assert planner is not None
         if rec.restart:
             planner.restart_progress()
-        ctrl = _call(planner, rec)
+        try:
+            ctrl = _call(planner, rec)
+        except Exception as exc:  # a recorded input the planner cannot take: the replay ends
+            out.stopped = f"call {rec.index}: the planner refused it: {type(exc).__name__}: {exc}"
+            break
         out.calls += 1
         plan = plans.get(rec.seq)
         if plan is None:

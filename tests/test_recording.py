@@ -566,3 +566,44 @@ def test_the_recorder_counts_the_plans_missing_from_its_file(tmp_path: Path) -> 
     with open(rec.finish(), "rb") as f:
         meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
     assert meta["recorder"] == {"dropped": "0", "missing": "5"}
+
+
+def _one_message_file(path: Path, topic: str, data: bytes, encoding: str = "json") -> Path:
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        cid = w.register_channel(topic, encoding, w.register_schema("s", "jsonschema", b"{}"))
+        w.add_message(cid, log_time=1, publish_time=1, data=data)
+        w.finish()
+    return path
+
+
+@pytest.mark.parametrize("data", [b"{}", b"[1, 2]", b"not json", b'{"kind": "start", '
+                                  b'"t_ns": "soon", "agent": "", "detail": ""}'])
+def test_a_recording_with_a_malformed_event_is_read_and_the_event_counted(
+        tmp_path: Path, data: bytes) -> None:
+    from coordinator.replay import main as replay_main
+    from coordinator.replay import read_recording
+
+    path = _one_message_file(tmp_path / "ev.mcap", "/events", data)
+    rec = read_recording(path)
+    assert rec.events == [] and rec.invalid == 1 and rec.counts["/events"] == 1
+    assert replay_main(["--list", str(path)]) == 0
+
+
+def test_replanning_an_input_the_planner_cannot_take_stops_that_agent_and_says_why(
+        tmp_path: Path) -> None:
+    """A recorded call whose predictions have 2 samples, not the planner's 16: the replay of
+    that agent stops there with the reason, instead of the planner's exception ending it."""
+    from agent.planner import PlannerConfig
+    from coordinator.replay import replan_agent
+    from protocol import plan_inputs
+
+    bad = PlanInputs(sender="a0", seq=1, stamp_ns=1, index=0, planner=0, call="plan",
+                     restart=False, t_plan=1000.0, position=np.array([0.0, 0.0, 1.0]),
+                     velocity=np.zeros(3), target=np.array([1.0, 0.0, 1.0]), ids=("a1",),
+                     positions=np.zeros((1, 2, 3)) + [0.5, 0.0, 1.0], extra=np.zeros(1),
+                     cooperative=np.ones(1, bool), escaping=np.zeros(1, bool),
+                     config=plan_inputs.config_fields(PlannerConfig()))
+    out = replan_agent("a0", [bad], {})
+    assert out.calls == 0 and out.stopped.startswith("call 0: the planner refused it: ")
