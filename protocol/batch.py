@@ -402,6 +402,7 @@ class PlanBatcher:
         self.batches = 0
         self.personal = 0  # personal batches sent
         self.raw_dropped = 0  # rejected plans beyond MAX_BATCH_PLANS in one interval
+        self.flush_failures = 0  # intervals whose flush raised (logged, the next one runs)
         # A channel, not a callback: zenoh's receive threads route every message of every
         # link; a Python callback on them waits for the GIL (held by this process's batcher
         # thread, or by a thread the OS has not scheduled) and so stalls routing for all.
@@ -497,6 +498,10 @@ class PlanBatcher:
             except zenoh.ZError as exc:  # the session is closing
                 log.debug("plan batcher: %s", exc)
                 return
+            except Exception:  # whatever went wrong, the next interval's batches go out
+                self.flush_failures += 1
+                if self.flush_failures in (1, 10) or self.flush_failures % 1000 == 0:
+                    log.exception("plan batcher: flush %d failed", self.flush_failures)
 
     def start(self) -> PlanBatcher:
         self._thread.start()

@@ -305,3 +305,28 @@ def test_agents_get_batches_from_a_router_with_access_control() -> None:
             tr.poll()
         assert tr.received_plans >= 5, f"{tr.received_plans} of {sent} plans reached a1"
         assert table.plan("a0") is not None and tr.drops.as_dict() == {}
+
+
+def test_a_flush_that_raises_does_not_stop_the_batcher() -> None:
+    """An unexpected error in one interval's flush is counted and logged; the next intervals
+    run (a dead batcher thread would leave every batch-reading agent without plans)."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with open_session(ZenohConfig(mode="router", listen=[ep])) as rs:
+        batcher = PlanBatcher(rs, 0.02)
+        real, calls = batcher.flush, []
+
+        def flaky() -> None:
+            calls.append(1)
+            if len(calls) <= 2:
+                raise RuntimeError("boom")
+            real()
+        batcher.flush = flaky  # type: ignore[method-assign]
+        batcher.start()
+        try:
+            deadline = time.monotonic() + 10.0
+            while len(calls) < 6 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert batcher.flush_failures == 2 and len(calls) >= 6
+            assert batcher._thread.is_alive()
+        finally:
+            batcher.close()
