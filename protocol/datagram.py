@@ -27,8 +27,10 @@ either) and by every :class:`DatagramLink` (:attr:`DatagramLink.unverified`), so
 holders of the plan key (:mod:`protocol.auth`: ``SWARM_PLAN_KEY_FILE``) can send on this
 path or be sent to. The key is one per swarm: it proves a datagram comes from the swarm,
 and the receivers' codec checks that its sender is the id in its key; which member may
-publish which id is enforced on the zenoh side (its ACL). A replayed datagram is a copy of
-an old plan, which the neighbour table's sequence order drops.
+publish which id is enforced on the zenoh side (its ACL), not here: a member holding the key
+can send in another's name, and a higher seq outranks that member's own plans until it
+restarts (:mod:`protocol.sequence`). A replayed datagram is a copy of an old plan, which the
+neighbour table's sequence order drops.
 """
 
 from __future__ import annotations

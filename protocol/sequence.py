@@ -8,8 +8,11 @@ seq take its messages at once, without a second ordering field on the wire. An h
 sender's seq never runs ahead of its clock: it sends far fewer than a million messages a
 second. A receiver therefore refuses a seq above its own clock in microseconds plus
 :data:`MAX_SEQ_LEAD_S` (:func:`seq_plausible`) as implausible: a forged seq of ``2**63 - 1``
-is dropped (counted) instead of silencing its id for good, and one just under the bound
-holds the id's messages back for at most that long.
+is dropped (counted) instead of silencing its id for good. One under the bound still
+outranks the id's own messages until its process starts again (its epoch is its start), so
+a seq is only as good as the check of who may send for that id: on zenoh the router's ACL
+lets only that agent publish its keys; the plan datagram path checks only the swarm's key
+(:mod:`protocol.datagram`).
 
 Seqs of one epoch step by one; a step of more than :data:`EPOCH_JUMP` is a new epoch (a
 restarted sender): :func:`new_epoch` tells counters to start again from there.
