@@ -162,6 +162,31 @@ def test_start_follow_and_arrive() -> None:
     run(body)
 
 
+def test_the_setpoint_stream_outlives_a_failing_send() -> None:
+    """A send that raises something other than OffboardError (MAVSDK's gRPC link to its
+    server, say) ends no stream: the next setpoints go out and PX4 stays in offboard."""
+    async def body() -> None:
+        async with flying() as (vehicle, swarm, plant):
+            await vehicle.start()
+            offboard = vehicle._offboard
+            real, calls = offboard.set_position_velocity_acceleration_ned, []
+
+            async def flaky(*args: object) -> None:
+                calls.append(1)
+                if len(calls) <= 5:
+                    raise RuntimeError("link hiccup")
+                await real(*args)
+            offboard.set_position_velocity_acceleration_ned = flaky
+            sent0 = vehicle.setpoints_sent
+            assert await wait_until(lambda: vehicle.setpoints_sent - sent0 >= 20, 5.0), \
+                (len(calls), vehicle.setpoints_sent - sent0)
+            assert len(calls) >= 25 and swarm.emulators[0].mode is Px4Mode.OFFBOARD
+            await vehicle.stop()
+        assert child_pids() == []
+
+    run(body)
+
+
 def test_arming_refusal_names_the_reason() -> None:
     async def body() -> None:
         async with flying(refuse_arming=True) as (vehicle, swarm, plant):

@@ -565,13 +565,13 @@ class MavsdkVehicle:
                 try:
                     await self._send_setpoint(*sp)
                     failures = 0
-                except OffboardError as e:
+                except Exception as e:  # OffboardError, or MAVSDK's link: the stream goes on
                     failures += 1
                     if failures in (1, 30) or failures % 300 == 0:
                         self._log.warning(
                             "%s: setpoint not sent (%s), %d in a row",
                             self.url,
-                            e.result.name,
+                            e.result.name if isinstance(e, OffboardError) else repr(e),
                             failures,
                         )
             delay = next_t - loop.time()
