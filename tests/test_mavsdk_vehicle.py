@@ -166,7 +166,7 @@ def test_the_setpoint_stream_outlives_a_failing_send() -> None:
     """A send that raises something other than OffboardError (MAVSDK's gRPC link to its
     server, say) ends no stream: the next setpoints go out and PX4 stays in offboard."""
     async def body() -> None:
-        async with flying() as (vehicle, swarm, plant):
+        async with flying() as (vehicle, swarm, _plant):
             await vehicle.start()
             offboard = vehicle._offboard
             real, calls = offboard.set_position_velocity_acceleration_ned, []
