@@ -156,11 +156,12 @@ def run(cfg: EmulateConfig) -> int:
             truth.close()
         if out is not None:
             out.close()
+    dropped = sum(em.drops.total for em in swarm.emulators)
     if truth is not None:
         print(f"emulate stopped: min distance {truth.min_distance:.3f} m, "
-              f"{truth.violations} violations", flush=True)
+              f"{truth.violations} violations, {dropped} MAVLink messages dropped", flush=True)
     else:
-        print("emulate stopped", flush=True)
+        print(f"emulate stopped: {dropped} MAVLink messages dropped", flush=True)
     return 0
 
 

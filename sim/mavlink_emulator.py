@@ -33,6 +33,12 @@ ENU frame; ``origin_enu`` [m] is the world ENU position of the local NED origin.
 and velocity it reports are the plant's estimate (:attr:`sim.plant.Plant.est_positions`:
 noise, bias and dropouts as its :class:`~sim.plant.PlantConfig` says), not its truth.
 
+Input: every datagram to a vehicle's socket is taken, from any sender. Invalid input is
+refused as PX4 refuses it (:mod:`sim.mavlink_handlers`, :mod:`sim.mavlink_mission`), and a
+message whose handling fails all the same is dropped; both are counted in
+:attr:`MavlinkEmulator.drops` (reasons ``invalid`` and ``error``, logged rate-limited), and
+no message stops the loop.
+
 Threading: the owner either calls :meth:`MavlinkEmulator.poll` from the loop that steps the
 plant (see :func:`run_emulated_swarm`, one thread for the plant and every emulator), or
 calls :meth:`MavlinkEmulator.start` for a thread of its own and passes the ``lock`` it holds
@@ -41,13 +47,16 @@ while stepping the plant.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
 from types import TracebackType
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mav
 
+from protocol.codec import DropCounter
 from protocol.frames import Vec3
 from sim.mavlink_handlers import MessageHandler
 from sim.mavlink_link import MavlinkLink, Radio
@@ -66,6 +75,8 @@ __all__ = [
     "ekf_origins",
     "run_emulated_swarm",
 ]
+
+_log = logging.getLogger(__name__)
 
 Clock = Callable[[], float]
 
@@ -86,7 +97,8 @@ class MavlinkEmulator:
     ``clock`` [s] must be the clock the plant is stepped with. The plant is stepped by the
     owner, never by the emulator. The flight state (:attr:`mode`, :attr:`armed`, ...) is
     :attr:`vehicle`'s. ``gcs_port``: also stream to a ground station there, over ``radio``
-    (a socket of its own when None).
+    (a socket of its own when None). ``drops`` counts the messages refused or dropped (one
+    of its own, named after the system id, when None).
     """
 
     def __init__(
@@ -104,6 +116,7 @@ class MavlinkEmulator:
         host: str = "127.0.0.1",
         gcs_port: int | None = None,
         radio: Radio | None = None,
+        drops: DropCounter | None = None,
     ) -> None:
         self.plant = plant
         self.index = index
@@ -113,6 +126,8 @@ class MavlinkEmulator:
         self.origin_enu = np.array(origin_enu, dtype=float).reshape(3)
         self.config = config or EmulatorConfig()
         self._lock = lock or threading.RLock()
+        self.drops = drops if drops is not None else DropCounter(f"MAVLink system {sysid}",
+                                                                 logger=_log)
 
         self._link = MavlinkLink(sysid, port, host)
         self._links = [self._link]
@@ -135,7 +150,7 @@ class MavlinkEmulator:
         ]
         self.missions = MissionStore(on_fence=self.vehicle.load_fence)
         self._handlers = [
-            MessageHandler(link, self.vehicle, tel, self.missions)
+            MessageHandler(link, self.vehicle, tel, self.missions, self.drops)
             for link, tel in zip(self._links, self._telemetries, strict=True)
         ]
         self._thread: threading.Thread | None = None
@@ -246,11 +261,18 @@ class MavlinkEmulator:
         """Handle everything received, run the flight mode, send what is due. ``now`` [s]."""
         for link, handler in zip(self._links, self._handlers, strict=True):
             for msg in link.receive():
-                handler.handle(msg, now)
+                self._handle(handler, msg, now)
         self.vehicle.fly(now)
         for handler, tel in zip(self._handlers, self._telemetries, strict=True):
             handler.missions.poll(now)
             tel.send_due(now)
+
+    def _handle(self, handler: MessageHandler, msg: mav.MAVLink_message, now: float) -> None:
+        """Act on one message; one whose handling fails is dropped and counted."""
+        try:
+            handler.handle(msg, now)
+        except Exception as exc:  # a datagram from anyone must not end the loop
+            self.drops.drop("error", f"{msg.get_type()}: {type(exc).__name__}: {exc}")
 
 
 class EmulatedSwarm:

@@ -9,6 +9,11 @@ Parameters: REAL32 values as floats, INT32 ones encoded bytewise in the float fi
 sends them (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE).
 
 Messages addressed to another system are ignored; so is every message type not named here.
+Input that is no number the vehicle can use is refused as PX4 refuses invalid input, and
+counted in the emulator's :class:`~protocol.codec.DropCounter` (reason ``invalid``): a
+command whose parameters are not finite is answered MAV_RESULT_DENIED, a setpoint with a
+non-finite value in a part its type_mask uses is ignored (it neither moves the drone nor
+keeps OFFBOARD alive).
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from collections.abc import Callable
 
 from pymavlink.dialects.v20 import common as mav
 
+from protocol.codec import DropCounter
 from sim.mavlink_link import MavlinkLink
 from sim.mavlink_mission import MissionServer, MissionStore
 from sim.mavlink_telemetry import Telemetry
@@ -48,17 +54,19 @@ Params = tuple[float, ...]
 class MessageHandler:
     """Handles the messages ``link`` receives for ``vehicle``; answers go out over ``link``.
 
-    ``commands_received`` lists every command id addressed to us, in arrival order.
+    ``commands_received`` lists every command id addressed to us, in arrival order. Refused
+    input is counted in ``drops``.
     """
 
     def __init__(self, link: MavlinkLink, vehicle: Px4Vehicle, telemetry: Telemetry,
-                 missions: MissionStore) -> None:
+                 missions: MissionStore, drops: DropCounter) -> None:
         self._link = link
+        self._drops = drops
         self._mav = link.mav
         self._vehicle = vehicle
         self._telemetry = telemetry
         self._params = ParamServer(link, vehicle.params)
-        self.missions = MissionServer(link, missions)
+        self.missions = MissionServer(link, missions, drops)
         self.commands_received: list[int] = []
         self._by_type: dict[str, Callable[[mav.MAVLink_message, float], None]] = {
             "HEARTBEAT": self._heartbeat,
@@ -113,12 +121,14 @@ class MessageHandler:
             )
             return
         mask = msg.type_mask
-        self._vehicle.offboard_setpoint(
-            None if mask & _IGNORE_POS else (msg.x, msg.y, msg.z),
-            None if mask & _IGNORE_VEL else (msg.vx, msg.vy, msg.vz),
-            None if mask & _IGNORE_ACC else (msg.afx, msg.afy, msg.afz),
-            now,
-        )
+        p = None if mask & _IGNORE_POS else (msg.x, msg.y, msg.z)
+        v = None if mask & _IGNORE_VEL else (msg.vx, msg.vy, msg.vz)
+        a = None if mask & _IGNORE_ACC else (msg.afx, msg.afy, msg.afz)
+        used = [x for part in (p, v, a) if part is not None for x in part]
+        if not _finite(*used):
+            self._drops.drop("invalid", f"setpoint ignored: {used} not finite")
+            return
+        self._vehicle.offboard_setpoint(p, v, a, now)
 
     # ----------------------------------------------------------------- commands
 
@@ -146,6 +156,12 @@ class MessageHandler:
         else:
             run(msg, params, now)
 
+    def _deny(self, msg: mav.MAVLink_message, why: str) -> None:
+        """Refuse a command whose parameters it cannot use: MAV_RESULT_DENIED, PX4's answer
+        to invalid parameters."""
+        self._drops.drop("invalid", f"command {msg.command} denied: {why}")
+        self._ack(msg, mav.MAV_RESULT_DENIED)
+
     def _ack(self, msg: mav.MAVLink_message, result: int) -> None:
         self._link.send(
             self._mav.command_ack_encode(
@@ -160,6 +176,9 @@ class MessageHandler:
             self._ack(msg, self._vehicle.disarm(forced=abs(params[1] - _FORCE_DISARM) < 0.5))
 
     def _do_set_mode(self, msg: mav.MAVLink_message, params: Params, now: float) -> None:
+        if not _finite(*params[:3]):
+            self._deny(msg, f"mode {params[:3]} not finite")
+            return
         self._ack(msg, self._vehicle.request_mode(int(params[1]), int(params[2]), now))
 
     def _takeoff(self, msg: mav.MAVLink_message, params: Params, now: float) -> None:
@@ -180,10 +199,16 @@ class MessageHandler:
         self._vehicle.set_mode(Px4Mode.LAND, now)
 
     def _set_message_interval(self, msg: mav.MAVLink_message, params: Params, now: float) -> None:
+        if not _finite(*params[:2]):
+            self._deny(msg, f"message {params[0]} interval {params[1]} us not finite")
+            return
         self._telemetry.set_interval(int(params[0]), params[1])
         self._ack(msg, mav.MAV_RESULT_ACCEPTED)
 
     def _request_message(self, msg: mav.MAVLink_message, params: Params, now: float) -> None:
+        if not _finite(params[0]):
+            self._deny(msg, f"message id {params[0]} not finite")
+            return
         # Ack first, then the message, as PX4 does.
         msg_id = int(params[0])
         known = self._telemetry.knows(msg_id)
@@ -238,6 +263,10 @@ class ParamServer:
                       else (value, mav.MAV_PARAM_TYPE_REAL32))
         self._link.send(self._link.mav.param_value_encode(
             name.encode(), wire, kind, len(self._params), index))
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(x) for x in values)
 
 
 def _encode(value: int) -> float:

@@ -7,18 +7,24 @@ The items are kept per type in a :class:`MissionStore` the vehicle's links share
 runs its own :class:`MissionServer`. A fence upload is handed to the store's ``on_fence``,
 which may refuse it (then MISSION_ACK says MAV_MISSION_INVALID and the old fence stays).
 An upload whose next item does not come is asked for again every ``retry_s``, and abandoned
-(MAV_MISSION_OPERATION_CANCELLED) after ``retries`` such requests.
+(MAV_MISSION_OPERATION_CANCELLED) after ``retries`` such requests. A MISSION_ITEM whose
+latitude or longitude is not finite or does not fit MISSION_ITEM_INT's int32 degrees E7 ends
+the upload it belongs to with MAV_MISSION_INVALID_PARAM5_X / _PARAM6_Y, as PX4 ends one on an
+invalid item; outside an upload it is ignored. Either way it is counted in the emulator's
+:class:`~protocol.codec.DropCounter` (reason ``invalid``).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TypeAlias
 
 from pymavlink.dialects.v20 import common as mav
 
+from protocol.codec import DropCounter
 from sim.mavlink_link import MavlinkLink
 
 __all__ = ["MissionServer", "MissionStore"]
@@ -30,6 +36,7 @@ FenceLoader = Callable[[list[Item]], str | None]
 """Install these fence items; None, or why they make no fence."""
 
 _MAX_ITEMS = 500
+_INT32 = 2**31
 
 
 @dataclass
@@ -63,11 +70,13 @@ class _Upload:
 
 
 class MissionServer:
-    """The mission protocol over ``link`` for ``store``."""
+    """The mission protocol over ``link`` for ``store``; refused items are counted in
+    ``drops``."""
 
-    def __init__(self, link: MavlinkLink, store: MissionStore, retry_s: float = 0.5,
-                 retries: int = 5) -> None:
+    def __init__(self, link: MavlinkLink, store: MissionStore, drops: DropCounter,
+                 retry_s: float = 0.5, retries: int = 5) -> None:
         self._link = link
+        self._drops = drops
         self._mav = link.mav
         self._store = store
         self._retry_s = retry_s
@@ -102,10 +111,24 @@ class MissionServer:
 
     def _item_float(self, msg: mav.MAVLink_message, now: float) -> None:
         """MISSION_ITEM (degrees as floats) taken as the MISSION_ITEM_INT it stands for."""
+        x, y = _degrees_e7(msg.x), _degrees_e7(msg.y)
+        if x is None or y is None:
+            result = (mav.MAV_MISSION_INVALID_PARAM5_X if x is None
+                      else mav.MAV_MISSION_INVALID_PARAM6_Y)
+            self._refuse_item(msg, result, f"x {msg.x}, y {msg.y} are no degrees")
+            return
         self._item_int(self._mav.mission_item_int_encode(
             msg.target_system, msg.target_component, msg.seq, msg.frame, msg.command,
             msg.current, msg.autocontinue, msg.param1, msg.param2, msg.param3, msg.param4,
-            round(msg.x * 1e7), round(msg.y * 1e7), msg.z, msg.mission_type), now)
+            x, y, msg.z, msg.mission_type), now)
+
+    def _refuse_item(self, msg: mav.MAVLink_message, result: int, why: str) -> None:
+        """Drop an invalid item; the upload waiting for it ends with ``result``."""
+        self._drops.drop("invalid", f"mission item {msg.seq}: {why}")
+        up = self._upload
+        if up is not None and msg.mission_type == up.mission_type and msg.seq == len(up.items):
+            self._upload = None
+            self._ack(up.partner, up.mission_type, result)
 
     def _item_int(self, msg: mav.MAVLink_message, now: float) -> None:
         up = self._upload
@@ -182,3 +205,11 @@ class MissionServer:
 
     def _ack(self, to: tuple[int, int], mission_type: int, result: int) -> None:
         self._link.send(self._mav.mission_ack_encode(*to, result, mission_type))
+
+
+def _degrees_e7(degrees: float) -> int | None:
+    """``degrees`` as MISSION_ITEM_INT's int32 degrees E7, or None when it is none."""
+    if not math.isfinite(degrees):
+        return None
+    e7 = round(degrees * 1e7)
+    return e7 if -_INT32 <= e7 < _INT32 else None

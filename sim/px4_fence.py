@@ -14,6 +14,7 @@ converted once, at upload.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,10 +82,10 @@ class Fence:
                 areas.append(_Area(item.command == _CIRCLE_IN, None, xy, float(item.param1)))
                 k += 1
             elif item.command in (_POLY_IN, _POLY_OUT):
-                n = int(item.param1)
+                n = int(item.param1) if math.isfinite(item.param1) else 0
                 group = items[k:k + n]
                 if n < 3 or len(group) < n or any(g.command != item.command for g in group):
-                    raise FenceError(f"item {k}: polygon of {n} vertices is incomplete")
+                    raise FenceError(f"item {k}: polygon of {item.param1:g} vertices is incomplete")
                 poly = np.array([_xy(g, swarm_origin) for g in group])
                 areas.append(_Area(item.command == _POLY_IN, poly, None))
                 k += n
