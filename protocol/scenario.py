@@ -11,9 +11,11 @@ made (:func:`typed_settings`, called by ``agent.config.planner_config_for``).
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 import tomllib
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -22,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from protocol.errors import ConfigError
+from protocol.messages import MAX_AGENTS, MAX_COORD_M
 
 ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 
@@ -146,6 +149,16 @@ def _vec3(src: str, key: str, v: Any) -> tuple[float, float, float]:
     return (x, y, z)
 
 
+def _position(src: str, key: str, v: Any) -> tuple[float, float, float]:
+    """A world position [m], every coordinate within ±MAX_COORD_M (what a message carries)."""
+    p = _vec3(src, key, v)
+    for i, c in enumerate(p):
+        if abs(c) > MAX_COORD_M:
+            raise _err(src, f"{key}[{i}]", c, f"must be within ±{MAX_COORD_M:g} m (MAX_COORD_M: "
+                       "the largest coordinate a message carries)")
+    return p
+
+
 def _freeze(v: Any) -> Any:
     """TOML arrays (lists) as tuples, nested too."""
     return tuple(_freeze(e) for e in v) if isinstance(v, list) else v
@@ -203,12 +216,13 @@ def typed_settings(src: str, section: str, raw: dict[str, Any], defaults: dict[s
 
 def _bounds(src: str, data: dict[str, Any]) -> tuple[tuple[float, float, float],
                                                      tuple[float, float, float]]:
-    """The [bounds] table: min and max corners [m], min < max on every axis."""
+    """The [bounds] table: min and max corners [m], min < max on every axis, within
+    ±MAX_COORD_M."""
     bounds = data.get("bounds", {"min": [-1.8, -1.8, 0.0], "max": [1.8, 1.8, 2.0]})
     if not isinstance(bounds, dict) or set(bounds) != {"min", "max"}:
         raise _err(src, "bounds", bounds, "expected a table with keys min and max")
-    bmin = _vec3(src, "bounds.min", bounds["min"])
-    bmax = _vec3(src, "bounds.max", bounds["max"])
+    bmin = _position(src, "bounds.min", bounds["min"])
+    bmax = _position(src, "bounds.max", bounds["max"])
     for i in range(3):
         if not bmin[i] < bmax[i]:
             raise _err(src, f"bounds.max[{i}]", bmax[i], f"must be > bounds.min[{i}] = {bmin[i]}")
@@ -230,7 +244,8 @@ def _agent(src: str, i: int, a: Any, bmin: tuple[float, ...], bmax: tuple[float,
     aid = a.get("id", f"a{i}")
     if not isinstance(aid, str) or not ID_RE.match(aid):
         raise _err(src, f"{key}.id", aid, "expected 1-32 characters of A-Z a-z 0-9 _ -")
-    start, goal = _vec3(src, f"{key}.start", a["start"]), _vec3(src, f"{key}.goal", a["goal"])
+    start = _position(src, f"{key}.start", a["start"])
+    goal = _position(src, f"{key}.goal", a["goal"])
     for k, p in (("start", start), ("goal", goal)):
         for d in range(3):
             if not bmin[d] <= p[d] <= bmax[d]:
@@ -241,25 +256,55 @@ def _agent(src: str, i: int, a: Any, bmin: tuple[float, ...], bmax: tuple[float,
 
 def _agents(src: str, raw_agents: Any, bmin: tuple[float, ...], bmax: tuple[float, ...],
             r_min: float) -> list[AgentSpec]:
-    """The [[agents]] tables: unique ids; all starts, and all goals, at least r_min apart."""
+    """The [[agents]] tables: at most MAX_AGENTS, unique ids; all starts, and all goals, at
+    least r_min apart."""
     if not isinstance(raw_agents, list) or not raw_agents:
         raise _err(src, "agents", raw_agents, "expected at least one [[agents]] table")
+    if len(raw_agents) > MAX_AGENTS:  # before any per-agent work: the checks below grow with n
+        raise _err(src, "agents", len(raw_agents), f"a swarm has at most {MAX_AGENTS} agents "
+                   "(MAX_AGENTS: the most one Truth message carries)")
     agents = [_agent(src, i, a, bmin, bmax) for i, a in enumerate(raw_agents)]
-    ids = [a.id for a in agents]
-    dup = {x for x in ids if ids.count(x) > 1}
+    dup = sorted(x for x, count in Counter(a.id for a in agents).items() if count > 1)
     if dup:
-        raise _err(src, "agents.id", sorted(dup)[0], "ids must be unique")
+        raise _err(src, "agents.id", dup[0], "ids must be unique")
     for k in ("start", "goal"):
         pts = np.array([getattr(a, k) for a in agents])
-        # every pair at once, vectorized (every process of a swarm loads the scenario); the
-        # first pair too close in (i, then j > i) order
-        gaps = np.sqrt(((pts[:, None, :] - pts[None, :, :]) ** 2).sum(axis=-1))
-        close = np.argwhere(np.triu(gaps < r_min, 1))
-        if len(close):
-            i, j = (int(x) for x in close[0])
+        close = _first_close_pair(pts, r_min)
+        if close is not None:
+            i, j, gap = close
             raise _err(src, f"agents[{j}].{k}", pts[j].tolist(),
-                       f"only {gaps[i, j]:.3f} m from agents[{i}].{k}; must be >= r_min = {r_min}")
+                       f"only {gap:.3f} m from agents[{i}].{k}; must be >= r_min = {r_min}")
     return agents
+
+
+_NEIGHBOUR_CELLS = tuple(itertools.product((-1, 0, 1), repeat=3))
+
+
+def _first_close_pair(pts: np.ndarray, r: float) -> tuple[int, int, float] | None:
+    """The first pair (i, then j > i, order) of the points ``pts`` [m; shape (n, 3), every
+    coordinate within ±MAX_COORD_M] less than ``r`` [m] apart, with its gap [m]; None if
+    there is none.
+
+    Only the pairs in neighbouring cells of a grid are measured: cells at least 2 r wide, so a
+    pair closer than r is never split over cells further apart, rounding included (the
+    cell index is below 1e7). The gap of a pair is computed as ``sqrt(sum((p_i - p_j)**2))``
+    in float64, so the verdict is that of measuring every pair."""
+    cell = max(2.0 * r, 1e-3)
+    keys = [tuple(c) for c in np.floor(pts / cell).astype(np.int64).tolist()]
+    members: dict[tuple[int, ...], list[int]] = {}
+    for i, key in enumerate(keys):
+        members.setdefault(key, []).append(i)
+    pairs = sorted((i, j) for i, (x, y, z) in enumerate(keys) for dx, dy, dz in _NEIGHBOUR_CELLS
+                   for j in members.get((x + dx, y + dy, z + dz), ()) if j > i)
+    if not pairs:
+        return None
+    ij = np.array(pairs)
+    gaps = np.sqrt(((pts[ij[:, 0]] - pts[ij[:, 1]]) ** 2).sum(axis=-1))
+    close = np.flatnonzero(gaps < r)
+    if not len(close):
+        return None
+    k = int(close[0])
+    return int(ij[k, 0]), int(ij[k, 1]), float(gaps[k])
 
 
 def _network(src: str, net_raw: Any) -> NetworkSpec:
