@@ -43,7 +43,14 @@ from dashboard.bridge import (
     control_message,
     goal_mission,
 )
-from dashboard.folders import FileRefused, report_files, scenario_request, scenarios, strip_report
+from dashboard.folders import (
+    FileRefused,
+    ScenarioListing,
+    report_files,
+    scenario_request,
+    scenarios,
+    strip_report,
+)
 from dashboard.guard import OriginGuard
 from dashboard.metrics import DashboardMetrics
 from dashboard.replay import ReplaySource, add_replay_routes
@@ -321,9 +328,11 @@ def _add_read_routes(app: FastAPI, store: SwarmStore, settings: DashboardSetting
                  "report": strip_report(r["report"])} for r in store.reports()]
         return {"live": live, "files": report_files(settings.report_dir)}
 
+    listing = ScenarioListing()  # each file parsed again only once it changed
+
     @app.get("/api/scenarios")
     def list_scenarios() -> dict[str, Any]:
-        return scenarios(settings.scenario_dir)
+        return scenarios(settings.scenario_dir, listing)
 
 
 def _add_control_routes(app: FastAPI, store: SwarmStore, settings: DashboardSettings,

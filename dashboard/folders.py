@@ -3,16 +3,20 @@ and scenarios (``*.toml`` in ``scenario_dir``), and what ``POST /api/scenario`` 
 
 Every file is read through :func:`read_bounded` (regular files only, at most a stated size)
 and parsed with its nesting depth limited; a file that fails is listed with a reason that
-names the file and the rule it broke, never what it holds. A scenario request is a preset,
+names the file and the rule it broke, never what it holds. A :class:`ScenarioListing` keeps
+each listed scenario file's entry until the file changes, so listing the folder again reads
+and parses only the files that changed. A scenario request is a preset,
 a generator with at most :data:`MAX_GENERATED_AGENTS` agents, or the *name* of a file in
 the scenario folder: no path is ever read on a request's say-so.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 import stat
+import threading
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -20,8 +24,8 @@ from typing import Any
 from protocol.scenario import PRESETS, Scenario, ScenarioError, parse_scenario, resolve_scenario
 
 __all__ = ["MAX_GENERATED_AGENTS", "MAX_REPORT_BYTES", "MAX_SCENARIO_BYTES", "FileRefused",
-           "load_named_scenario", "nesting_depth", "parse_report", "read_bounded",
-           "report_files", "scenario_request", "scenarios", "strip_report"]
+           "ScenarioListing", "load_named_scenario", "nesting_depth", "parse_report",
+           "read_bounded", "report_files", "scenario_request", "scenarios", "strip_report"]
 
 MAX_REPORT_BYTES = 16 * 1024 * 1024
 """Largest report file `/api/reports` reads [bytes] (a 256-agent, 10-minute run's report
@@ -175,14 +179,71 @@ def load_named_scenario(folder: Path, name: str) -> Scenario:
     return sc
 
 
-def scenarios(folder: Path | None) -> dict[str, Any]:
-    """What `/api/scenarios` lists: presets, generators and the scenario folder's files
-    (each valid one summarised, each other one with its reason)."""
-    presets = []
+@functools.cache
+def _preset_rows() -> tuple[dict[str, Any], ...]:
+    """The presets as `/api/scenarios` lists them (made once: they are code, not files)."""
+    rows = []
     for name, make in PRESETS.items():
         sc = make()
-        presets.append({"name": name, "agents": sc.n, "r_min": sc.r_min,
-                        "duration": sc.duration})
+        rows.append({"name": name, "agents": sc.n, "r_min": sc.r_min, "duration": sc.duration})
+    return tuple(rows)
+
+
+def _file_entry(folder: Path, name: str) -> dict[str, Any]:
+    """Scenario file ``name`` of ``folder`` as `/api/scenarios` lists it: summarised, or its
+    reason."""
+    try:
+        sc = load_named_scenario(folder, name)
+    except FileRefused as exc:
+        return {"name": name, "error": str(exc)}
+    return {"name": name, "scenario": sc.name, "agents": sc.n, "r_min": sc.r_min,
+            "duration": sc.duration}
+
+
+_Stamp = tuple[int, int, int, int]  # a file's inode, size, mtime and ctime [ns]
+
+
+class ScenarioListing:
+    """The scenario folder's entries for `/api/scenarios`, each kept until its file changes.
+
+    An entry is reused while the file's inode, size, modification and change times
+    (``lstat``, so a symlink's own) are what they were when it was read; the entries of files
+    no longer listed are dropped, so at most :data:`MAX_SCENARIOS_LISTED` are kept. One
+    listing runs at a time: requests that arrive together read a changed file once.
+    """
+
+    def __init__(self) -> None:
+        self._entries: dict[str, tuple[_Stamp, dict[str, Any]]] = {}
+        self._lock = threading.Lock()
+
+    @property
+    def kept(self) -> int:
+        """How many files' entries are kept."""
+        return len(self._entries)
+
+    def files(self, folder: Path) -> list[dict[str, Any]]:
+        """The first :data:`MAX_SCENARIOS_LISTED` ``*.toml`` files of ``folder`` by name."""
+        paths = sorted(folder.glob("*.toml"))[:MAX_SCENARIOS_LISTED]
+        with self._lock:
+            kept: dict[str, tuple[_Stamp, dict[str, Any]]] = {}
+            for p in paths:
+                try:
+                    st = p.lstat()
+                except OSError:
+                    continue  # gone since the glob: listed below with the reason reading gives
+                stamp = (st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+                old = self._entries.get(str(p))
+                kept[str(p)] = old if old is not None and old[0] == stamp else (
+                    stamp, _file_entry(folder, p.name))
+            self._entries = kept
+        return [dict(kept[str(p)][1]) if str(p) in kept else _file_entry(folder, p.name)
+                for p in paths]
+
+
+def scenarios(folder: Path | None, listing: ScenarioListing | None = None) -> dict[str, Any]:
+    """What `/api/scenarios` lists: presets, generators and the scenario folder's files
+    (each valid one summarised, each other one with its reason); ``listing`` keeps the
+    files' entries between calls (None: every file is read)."""
     generators = [
         {"pattern": "antipodal:N", "text": "N agents on a circle fly to the antipodal point",
          "max_n": MAX_GENERATED_AGENTS},
@@ -191,16 +252,9 @@ def scenarios(folder: Path | None) -> dict[str, Any]:
     ]
     out: list[dict[str, Any]] = []
     if folder is not None and folder.is_dir():
-        for p in sorted(folder.glob("*.toml"))[:MAX_SCENARIOS_LISTED]:
-            try:
-                sc = load_named_scenario(folder, p.name)
-            except FileRefused as exc:
-                out.append({"name": p.name, "error": str(exc)})
-                continue
-            out.append({"name": p.name, "scenario": sc.name, "agents": sc.n,
-                        "r_min": sc.r_min, "duration": sc.duration})
-    return {"presets": presets, "generators": generators, "files": out,
-            "dir": str(folder) if folder is not None else None}
+        out = (listing if listing is not None else ScenarioListing()).files(folder)
+    return {"presets": [dict(r) for r in _preset_rows()], "generators": generators,
+            "files": out, "dir": str(folder) if folder is not None else None}
 
 
 def scenario_request(text: str, folder: Path | None) -> str:

@@ -18,9 +18,11 @@ import pytest
 from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
+import dashboard.folders
+import protocol.scenario
 from dashboard.app import create_app
 from dashboard.bridge import SwarmStore
-from dashboard.folders import MAX_REPORT_BYTES, MAX_SCENARIO_BYTES
+from dashboard.folders import MAX_REPORT_BYTES, MAX_SCENARIO_BYTES, ScenarioListing
 from dashboard.guard import WS_POLICY_CLOSE
 from dashboard.settings import DashboardSettings, resolve_token
 from protocol.errors import ConfigError
@@ -149,6 +151,75 @@ def test_odd_scenario_files_are_listed_with_a_reason(env: Any) -> None:
     assert files["secret.toml"]["error"].startswith("secret.toml: unknown key (known: ")
     assert files["value.toml"]["error"] == "value.toml: r_min: expected a finite number"
     assert [g["max_n"] for g in r.json()["generators"]] == [256, 256]
+
+
+def _count_calls(monkeypatch: pytest.MonkeyPatch, calls: dict[str, int]) -> None:
+    """Count the scenario folder's file reads and scenario parses (presets included)."""
+    def counted(name: str, fn: Any) -> Any:
+        def wrapper(*a: Any, **kw: Any) -> Any:
+            calls[name] += 1
+            return fn(*a, **kw)
+        return wrapper
+    monkeypatch.setattr(dashboard.folders, "read_bounded",
+                        counted("read", dashboard.folders.read_bounded))
+    parse = counted("parse", protocol.scenario.parse_scenario)
+    monkeypatch.setattr(dashboard.folders, "parse_scenario", parse)
+    monkeypatch.setattr(protocol.scenario, "parse_scenario", parse)
+
+
+def test_the_scenario_listing_reads_a_file_again_only_once_it_changed(
+        env: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    client, _, tmp_path = env
+    calls = {"read": 0, "parse": 0}
+    _count_calls(monkeypatch, calls)
+    first = client.get("/api/scenarios").json()
+    assert len(first["files"]) == 7
+    assert calls == {"read": 7, "parse": 3}  # swap, secret and value are TOML tables
+    calls.update(read=0, parse=0)
+    assert client.get("/api/scenarios").json() == first
+    assert calls == {"read": 0, "parse": 0}
+    swap = tmp_path / "scen" / "swap.toml"
+    swap.write_text("r_min = 0.4\n" + swap.read_text())
+    (tmp_path / "scen" / "value.toml").unlink()
+    third = client.get("/api/scenarios").json()
+    assert calls == {"read": 1, "parse": 1}
+    files = {f["name"]: f for f in third["files"]}
+    assert files["swap.toml"]["r_min"] == 0.4 and "value.toml" not in files
+    assert [f for f in third["files"] if f["name"] != "swap.toml"] == [
+        f for f in first["files"] if f["name"] not in ("swap.toml", "value.toml")]
+
+
+def test_the_scenario_listing_keeps_only_the_files_it_lists(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(dashboard.folders, "MAX_SCENARIOS_LISTED", 3)
+    for i in range(5):
+        (tmp_path / f"s{i}.toml").write_text(
+            f'version = 1\nr_min = 0.{i + 1}\n[[agents]]\nstart = [0, 0, 1]\ngoal = [1, 0, 1]\n')
+    listing = ScenarioListing()
+    files = listing.files(tmp_path)
+    assert [(f["name"], f["r_min"]) for f in files] == [
+        ("s0.toml", 0.1), ("s1.toml", 0.2), ("s2.toml", 0.3)]
+    assert listing.kept == 3
+    (tmp_path / "s0.toml").unlink()
+    assert [f["name"] for f in listing.files(tmp_path)] == ["s1.toml", "s2.toml", "s3.toml"]
+    assert listing.kept == 3
+
+
+def test_a_scenario_file_of_more_agents_than_a_swarm_has_is_refused(env: Any) -> None:
+    client, _, tmp_path = env
+    body = 'version = 1\nr_min = 0.01\n[bounds]\nmin = [-1, -1, -1]\nmax = [100, 100, 100]\n'
+    n = 0
+    while len(body) < MAX_SCENARIO_BYTES - 64:  # ~6400 agents within the size limit
+        i, j, k = n % 20, n // 20 % 20, n // 400
+        body += f"[[agents]]\nstart=[{i},{j},{k}]\ngoal=[{i},{j},{k}]\n"
+        n += 1
+    (tmp_path / "scen" / "big.toml").write_text(body)
+    assert n > 6000
+    files = {f["name"]: f for f in client.get("/api/scenarios").json()["files"]}
+    assert files["big.toml"]["error"] == ("big.toml: agents: a swarm has at most 256 agents "
+                                          "(MAX_AGENTS: the most one Truth message carries)")
+    r = _post(client, "big.toml")
+    assert r.status_code == 422 and "at most 256 agents" in r.text
 
 
 def test_odd_report_files_are_listed_with_a_reason(env: Any) -> None:
