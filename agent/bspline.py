@@ -10,6 +10,7 @@ a basis matrix ``B`` of shape (k, n) evaluates it at k times as ``B @ P`` (k, 3)
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
@@ -171,6 +172,21 @@ class SplineBasis:
         out[1][past] = 0.0
         out[2][past] = 0.0
         return out[0], out[1], out[2]
+
+    def check(self) -> None:
+        """Raise ValueError unless this layout's basis can be built: a valid degree, n_ctrl
+        and horizon, and pieces whose fit stays inside the floats. A piece of ``dt`` seconds
+        is fitted on the powers u**k (k <= degree) of times u < dt, with coefficients of
+        about dt**-k: both are kept within 2**±900, inside the float range with a margin,
+        so a horizon so short that they underflow, or divide by zero, fails here and not at
+        the first evaluation. Cheap: the basis itself is still fitted on first use."""
+        if not 0.0 < self.horizon_s < math.inf:
+            raise ValueError(f"horizon_s must be finite and > 0, got {self.horizon_s}")
+        self.knots  # noqa: B018 - validates degree and n_ctrl
+        dt = self.segment_s
+        if not (dt > 0.0 and abs(self.degree * math.log2(dt)) <= 900):
+            raise ValueError(f"no spline basis for degree {self.degree} over pieces of "
+                             f"{dt:g} s: their powers leave the float range")
 
     def segment_of(self, t: float) -> int:
         """Index of the polynomial piece that contains time ``t`` [s]."""

@@ -204,7 +204,8 @@ class NeighbourTable:
         self._slots: dict[str, tuple[_Block, int]] = {}  # sender -> its block and slot
         self.accepted = 0
         self.dropped_old = 0
-        self.dropped_layout = 0  # plans refused: a new layout beyond MAX_LAYOUTS
+        self.dropped_layout = 0  # plans refused: a new layout beyond MAX_LAYOUTS, or one
+        # whose spline basis cannot be built
         self.dropped_full = 0  # plans refused: a new sender beyond MAX_NEIGHBOURS
         self._run_start: float | None = None
         # liveliness vanished before anything of it arrived: when [s]
@@ -217,13 +218,19 @@ class NeighbourTable:
         self._batch_slots: dict[tuple[str, int], tuple[_Block, int, list[str], np.ndarray]] = {}
 
     def _block(self, degree: int, n_ctrl: int, horizon_s: float) -> _Block | None:
-        """The block of this layout; a new one if fewer than MAX_LAYOUTS exist, else None."""
+        """The block of this layout; a new one if fewer than MAX_LAYOUTS exist and the
+        layout's basis can be built (:meth:`SplineBasis.check`), else None."""
         key = (degree, n_ctrl, horizon_s)
         blk = self._blocks.get(key)
         if blk is None:
             if len(self._blocks) >= MAX_LAYOUTS:
                 return None
-            blk = self._blocks[key] = _Block(SplineBasis(degree, n_ctrl, horizon_s))
+            basis = SplineBasis(degree, n_ctrl, horizon_s)
+            try:
+                basis.check()
+            except ValueError:
+                return None  # every period evaluates every block: it would stop the planning
+            blk = self._blocks[key] = _Block(basis)
         return blk
 
     def _release(self, blk: _Block, i: int) -> None:

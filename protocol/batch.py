@@ -79,6 +79,7 @@ from protocol.messages import (
     MAX_RADIUS_M,
     MAX_SPEED_MPS,
     MIN_CTRL_PTS,
+    MIN_HORIZON_S,
     Plan,
     PlanStatus,
 )
@@ -279,9 +280,11 @@ def unpack_batch(payload: Any) -> PlanBatch:
         raise _bad("status", status, lambda x: type(x) is str and x in _STATUSES,
                    f"not one of {', '.join(sorted(_STATUSES))}")
     horizon, r_safe, v_max = (_floats(obj, name, n) for name in _FLOATS)
-    if not _within(horizon.tolist(), 0.0, MAX_HORIZON_S):
-        raise _bad("horizon_s", horizon.tolist(), lambda x: 0.0 < x <= MAX_HORIZON_S,
-                   f"outside (0, {MAX_HORIZON_S:g}]")
+    horizons = horizon.tolist()
+    if not (_within(horizons, 0.0, MAX_HORIZON_S)
+            and (not horizons or min(horizons) >= MIN_HORIZON_S)):  # finite: min is sound
+        raise _bad("horizon_s", horizons, lambda x: MIN_HORIZON_S <= x <= MAX_HORIZON_S,
+                   f"outside [{MIN_HORIZON_S:g}, {MAX_HORIZON_S:g}]")
     for name, arr, hi in (("r_safe_m", r_safe, MAX_RADIUS_M), ("v_max_mps", v_max,
                                                                 MAX_SPEED_MPS)):
         if not _within(arr.tolist(), 0.0, hi):

@@ -41,6 +41,7 @@ from protocol.messages import (
     MAX_SPEED_MPS,
     MESSAGE_TYPES,
     MIN_CTRL_PTS,
+    MIN_HORIZON_S,
     SCHEMA_VERSION,
     Message,
     Plan,
@@ -354,7 +355,7 @@ def _fast_plan(key: object, payload: Any, swarm: str | None) -> Plan | None:
                                                and 0 <= t0 < _MAX_U63 and 1 <= degree <= MAX_DEGREE)
             or type(horizon) is not float or type(r_safe) is not float
             or type(v_max) is not float
-            or not (0.0 < horizon <= MAX_HORIZON_S and 0.0 < r_safe <= MAX_RADIUS_M
+            or not (MIN_HORIZON_S <= horizon <= MAX_HORIZON_S and 0.0 < r_safe <= MAX_RADIUS_M
                     and 0.0 < v_max <= MAX_SPEED_MPS)):
         return None
     if type(ctrl) is not dict or len(ctrl) != 2:

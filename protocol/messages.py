@@ -48,6 +48,7 @@ __all__ = [
     "MAX_SPEED_MPS",
     "MESSAGE_TYPES",
     "MIN_CTRL_PTS",
+    "MIN_HORIZON_S",
     "NO_PAIR_M",
     "SCHEMA_VERSION",
     "Command",
@@ -76,6 +77,10 @@ MIN_CTRL_PTS = 4
 MAX_CTRL_PTS = 32
 MAX_DEGREE = 5
 MAX_HORIZON_S = 60.0
+MIN_HORIZON_S = 0.05
+"""Shortest horizon [s] a plan may carry: split into at most MAX_CTRL_PTS - 1 pieces, each
+piece lasts at least 1.6 ms, so its polynomial basis (powers of the time within the piece,
+fitted by one linear solve) neither underflows nor divides by zero."""
 MAX_AGENTS = 256
 """Largest swarm a :class:`Truth` message may describe (keeps it under 64 KiB)."""
 
@@ -362,7 +367,8 @@ class Plan(Message):
     :ivar ctrl_pts_m: control points [m; world frame], shape ``(n_ctrl, 3)``,
         ``4 <= n_ctrl <= 32``, ``n_ctrl > degree``, every entry within ``±MAX_COORD_M``.
     :ivar t0_ns: plan start time on the sender's clock [ns].
-    :ivar horizon_s: duration T covered by the spline [s], ``0 < T <= 60``.
+    :ivar horizon_s: duration T covered by the spline [s], ``0.05 <= T <= 60``
+        (``MIN_HORIZON_S``, ``MAX_HORIZON_S``).
     :ivar degree: spline degree, ``1..5``.
     :ivar r_safe_m: safety radius the agent plans with [m], in ``(0, 20]``.
     :ivar v_max_mps: speed limit [m/s], in ``(0, 50]``; neighbours grow the uncertainty
@@ -389,8 +395,9 @@ class Plan(Message):
     }
 
     def _check(self) -> None:
-        if not 0.0 < self.horizon_s <= MAX_HORIZON_S:
-            raise ProtocolError(f"Plan.horizon_s: {self.horizon_s} outside (0, {MAX_HORIZON_S:g}]")
+        if not MIN_HORIZON_S <= self.horizon_s <= MAX_HORIZON_S:
+            raise ProtocolError(f"Plan.horizon_s: {self.horizon_s} outside "
+                                f"[{MIN_HORIZON_S:g}, {MAX_HORIZON_S:g}]")
         if not 1 <= self.degree <= MAX_DEGREE:
             raise ProtocolError(f"Plan.degree: {self.degree} outside 1..{MAX_DEGREE}")
         if self.ctrl_pts_m.shape[0] <= self.degree:

@@ -317,54 +317,65 @@ class SimProcess:
 
     def _drain_trajectories(self) -> None:
         """Adopt every trajectory that arrived since the last plant step (newest seq per
-        drone wins); the arrival time restarts the drone's failsafe timer."""
+        drone wins); the arrival time restarts the drone's failsafe timer. A sample that
+        cannot be adopted is dropped and counted (``invalid``): none ends the plant loop."""
         for sample in drain(self._traj_sub):
-            got = self._commanded(sample, Plan)
-            if got is None:
-                continue
-            msg, i = got
-            if self._traj_layout[i] >= 0 and msg.seq <= self._traj_seq[i]:
-                continue  # older or repeated
-            now = self.clock()
-            if not seq_plausible(msg.seq, now):
-                self.drops.drop("seq", f"{msg.sender}: implausible trajectory seq {msg.seq}")
-                continue
-            if from_ns(msg.t0_ns) > now + MAX_TRAJ_LEAD_S:
-                self.drops.drop("future", f"{msg.sender}: trajectory starts "
-                                f"{from_ns(msg.t0_ns) - now:.1f} s ahead")
-                continue
-            layout = SplineBasis(msg.degree, len(msg.ctrl_pts_m), msg.horizon_s)
             try:
-                k = self._layouts.index(layout)
-            except ValueError:
-                if len(self._layouts) >= MAX_LAYOUTS:
-                    self.drops.drop("layout", f"{msg.sender}: more than {MAX_LAYOUTS} layouts")
-                    continue
-                try:
-                    layout.knots  # noqa: B018 - validates degree / n_ctrl / horizon
-                except ValueError as exc:
-                    self.drops.drop("invalid", f"{msg.sender}: trajectory layout: {exc}")
-                    continue
-                self._layouts.append(layout)
-                self._traj_ctrl.append(np.zeros((self.plant.n, layout.n_ctrl, 3)))
-                k = len(self._layouts) - 1
-            basis = self._layouts[k]
-            t0 = from_ns(msg.t0_ns)
-            now = self.clock()
-            if self.flown[i]:
-                self.traj_gaps.append(now - self._traj_arrival[i])
-            self.traj_ages.append(now - t0)
-            self._traj_arrival[i] = now
-            ctrl = np.array(msg.ctrl_pts_m, dtype=float)
-            p, v, a = basis.evaluate(ctrl, now - t0)
-            with self.lock:
-                self._traj_layout[i] = k
-                self._traj_ctrl[k][i] = ctrl
-                self._traj_t0[i] = t0
-                self._traj_seq[i] = msg.seq
-                self.plant.set_setpoint(i, p, v, a, now)
-                self.flown[i] = True
-                self.trajectories += 1
+                self._adopt_trajectory(sample)
+            except Exception as exc:  # no input may end the sim
+                self.drops.drop("invalid", f"{sample.key_expr}: trajectory refused "
+                                f"({type(exc).__name__}: {exc})")
+
+    def _adopt_trajectory(self, sample: zenoh.Sample) -> None:
+        """Take one trajectory sample if it is valid and newer (else drop and count it)."""
+        if (got := self._commanded(sample, Plan)) is None:
+            return
+        msg, i = got
+        if self._traj_layout[i] >= 0 and msg.seq <= self._traj_seq[i]:
+            return  # older or repeated
+        now = self.clock()
+        if not seq_plausible(msg.seq, now):
+            self.drops.drop("seq", f"{msg.sender}: implausible trajectory seq {msg.seq}")
+            return
+        if from_ns(msg.t0_ns) > now + MAX_TRAJ_LEAD_S:
+            self.drops.drop("future", f"{msg.sender}: trajectory starts "
+                            f"{from_ns(msg.t0_ns) - now:.1f} s ahead")
+            return
+        if (k := self._layout_index(msg)) is None:
+            return
+        t0, now = from_ns(msg.t0_ns), self.clock()
+        ctrl = np.array(msg.ctrl_pts_m, dtype=float)
+        p, v, a = self._layouts[k].evaluate(ctrl, now - t0)
+        if self.flown[i]:
+            self.traj_gaps.append(now - self._traj_arrival[i])
+        self.traj_ages.append(now - t0)
+        self._traj_arrival[i] = now
+        with self.lock:
+            self._traj_layout[i] = k
+            self._traj_ctrl[k][i] = ctrl
+            self._traj_t0[i] = t0
+            self._traj_seq[i] = msg.seq
+            self.plant.set_setpoint(i, p, v, a, now)
+            self.flown[i] = True
+            self.trajectories += 1
+
+    def _layout_index(self, msg: Plan) -> int | None:
+        """The index in :attr:`_layouts` of ``msg``'s spline layout, added if new; None
+        (counted) beyond MAX_LAYOUTS or for a layout whose basis cannot be built."""
+        layout = SplineBasis(msg.degree, len(msg.ctrl_pts_m), msg.horizon_s)
+        if layout in self._layouts:
+            return self._layouts.index(layout)
+        if len(self._layouts) >= MAX_LAYOUTS:
+            self.drops.drop("layout", f"{msg.sender}: more than {MAX_LAYOUTS} layouts")
+            return None
+        try:
+            layout.check()
+        except ValueError as exc:
+            self.drops.drop("invalid", f"{msg.sender}: trajectory layout: {exc}")
+            return None
+        self._layouts.append(layout)
+        self._traj_ctrl.append(np.zeros((self.plant.n, layout.n_ctrl, 3)))
+        return len(self._layouts) - 1
 
     def _sample_trajectories(self, t: float) -> None:
         """Set every trajectory-following drone's reference to its spline at ``t`` [s]

@@ -8,6 +8,7 @@ from __future__ import annotations
 import time
 from types import SimpleNamespace
 
+import msgpack
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -18,7 +19,7 @@ from agent.neighbours import MAX_LAYOUTS, NeighbourPlan, NeighbourTable
 from agent.zenoh_transport import ZenohTransport
 from protocol import keys
 from protocol.codec import encode
-from protocol.messages import Command, Control, Mission, Plan, PlanStatus
+from protocol.messages import MIN_HORIZON_S, Command, Control, Mission, Plan, PlanStatus
 from protocol.sequence import EPOCH_JUMP, new_epoch, seq_origin, seq_plausible
 from tests.test_runtime import make, run_for
 
@@ -243,6 +244,50 @@ def test_layouts_are_capped_and_freed_when_no_sender_uses_them() -> None:
     assert len(table.prediction_set(0.0, np.linspace(0, 3, 16)).ids) == MAX_LAYOUTS
 
 
+def tiny_horizon_payload(now: float, horizon: float) -> bytes:
+    """a1's plan near the origin with ``horizon`` [s] written into its wire map."""
+    obj = msgpack.unpackb(encode(plan("a1", seq_origin(now), now)))
+    return msgpack.packb({**obj, "horizon_s": horizon})
+
+
+@pytest.mark.parametrize("horizon", [1e-300, 5e-324])
+def test_a_plan_whose_spline_basis_cannot_be_built_is_refused_and_planning_goes_on(
+        horizon: float) -> None:
+    """On main such a plan passed the codec, and every later prediction_set and mark_lost
+    raised (LinAlgError, ZeroDivisionError): the agent braked in every period, silent."""
+    now = time.time()
+    tr, table = transport(now)
+    tr._on_plan(sample(keys.plan_key(SW, "a1"), tiny_horizon_payload(now, horizon)))
+    assert tr.drops.count("invalid") == 1 and table.offered == 0  # the wire refuses it
+    # the table refuses the layout itself, whatever path a plan took to it
+    assert not table.offer(NeighbourPlan("a1", 1, now, np.ones((6, 3)), horizon))
+    assert table.dropped_layout == 1 and table.accepted == 0 and not table._blocks
+    assert table.offer(NeighbourPlan("a2", 1, now, np.ones((6, 3)), 3.0))
+    got = table.prediction_set(now, np.linspace(0, 3, 16))
+    assert got.ids == ["a2"] and got.positions.shape == (1, 16, 3)
+    assert np.allclose(got.positions, 1.0)
+    table.mark_lost("a1", now + 0.1)
+    table.mark_lost("a2", now + 0.1)
+    assert table.prediction_set(now + 0.2, np.linspace(0, 3, 16)).ids == ["a2"]
+
+
+def test_an_agent_offered_a_plan_of_an_unbuildable_layout_keeps_planning() -> None:
+    """The audit's input (a1 near the agent, horizon 1e-300) fed straight into the running
+    agent's table: 5 s later every period still published an ok plan and telemetry."""
+    rt, _veh, tr, clock = make(goal=(3.0, 0.0, 1.0), wait=False)
+    run_for(rt, clock, 1.0)
+    n_plans, n_telemetry = len(tr.plans), len(tr.telemetry)
+    rt._sink.offer(NeighbourPlan("a1", 10**12, clock(), np.full((6, 3), [2.0, 2.0, 1.0]),
+                                 horizon_s=1e-300))
+    run_for(rt, clock, 2.0)
+    rt._sink.mark_lost("a1", clock())  # on main this raised too
+    run_for(rt, clock, 3.0)
+    statuses = [str(p.status) for p in tr.plans[n_plans:]]
+    assert statuses == ["ok"] * 25, statuses  # on main: 8 ok, then brake in every period
+    assert len(tr.telemetry) - n_telemetry == 25 and rt.step_errors == 0
+    assert rt.table.dropped_layout == 1
+
+
 def test_far_plans_of_new_layouts_cost_no_basis_evaluation() -> None:
     """Made-up senders 5 km away with a new layout each: the reach leaves them out, their
     count is kept, and none of their splines' bases is ever built; a near one's is."""
@@ -440,7 +485,7 @@ def any_message(draw: st.DrawFn) -> tuple[str, bytes]:
     t0 = max(0, stamp + int(draw(st.floats(-60.0, 5.0)) * 1e9))
     return keys.plan_key(SW, sender), encode(Plan(
         sender=sender, seq=seq, stamp_ns=stamp, ctrl_pts_m=ctrl, t0_ns=t0,
-        horizon_s=draw(st.floats(1e-3, 60.0)), degree=degree,
+        horizon_s=draw(st.floats(MIN_HORIZON_S, 60.0)), degree=degree,
         r_safe_m=draw(st.floats(1e-3, 20.0)), v_max_mps=draw(st.floats(1e-3, 50.0)),
         status=draw(st.sampled_from(PlanStatus))))
 

@@ -79,3 +79,53 @@ def test_convex_hull_containment_per_segment():
         vel = b.basis(np.linspace(0, 3, 200), 1) @ ctrl
         vc = b.vel_map @ ctrl
         assert np.all(np.abs(vel) <= np.abs(vc).max(axis=0) + 1e-12)
+
+
+def _fitted(b: SplineBasis) -> bool:
+    """Whether ``b``'s basis evaluates: finite values, derivatives, and a partition of 1."""
+    try:
+        with np.errstate(all="ignore"):
+            ts = np.linspace(0.0, b.horizon_s, 2 * (b.n_ctrl - b.degree) + 1)
+            rows = [b.basis(ts, d) for d in (0, 1, 2)]
+    except Exception:  # LinAlgError, ZeroDivisionError, IndexError (no knot span)
+        return False
+    return bool(all(np.isfinite(r).all() for r in rows)
+                and np.allclose(rows[0].sum(axis=1), 1.0))
+
+
+def test_check_accepts_every_wire_layout_and_refuses_the_ones_that_cannot_be_fitted():
+    """Every layout a Plan may carry passes check() and evaluates to rounding; horizons whose
+    powers leave the floats (1e-300: a singular fit, 5e-324: a division by zero) are refused
+    by check() without fitting, and each such horizon does fail to fit."""
+    from protocol.messages import MAX_CTRL_PTS, MAX_DEGREE, MAX_HORIZON_S, MIN_HORIZON_S
+
+    for p in range(1, MAX_DEGREE + 1):
+        for n in range(max(4, p + 1), MAX_CTRL_PTS + 1):
+            for T in (MIN_HORIZON_S, MAX_HORIZON_S):
+                b = SplineBasis(p, n, T)
+                b.check()
+                assert np.allclose(b.basis(np.linspace(0, T, 37)),
+                                   basis_matrix(b.knots, p, np.linspace(0, T, 37)), atol=1e-12)
+    for T in (1e-300, 1e-120, 5e-324, 0.0, float("inf"), float("nan")):
+        b = SplineBasis(3, 6, T)
+        with pytest.raises(ValueError):
+            b.check()
+        assert "_poly_flat" not in b.__dict__  # refused before any fit
+        assert not _fitted(b)
+
+
+@pytest.mark.parametrize("p", [1, 2, 3, 4, 5])
+def test_every_piece_length_check_accepts_fits(p):
+    """check()'s float-range rule is sound: over piece lengths from 2**-1100 to 2**1000 s,
+    each layout it accepts fits, and it accepts every length of 2**(±900 / p) or closer to 1."""
+    accepted = []
+    for e in range(-1100, 1000, 7):
+        b = SplineBasis(p, p + 1, 2.0 ** e)
+        try:
+            b.check()
+        except ValueError:
+            continue
+        accepted.append(e)
+        assert _fitted(b), (p, e)
+    assert min(accepted) <= -900 / p + 7 and max(accepted) >= 900 / p - 7  # |e| <= 900 / p
+    assert not _fitted(SplineBasis(p, p + 1, 2.0 ** (-1030 / p)))  # where the fit fails

@@ -21,6 +21,7 @@ from protocol import keys
 from protocol.codec import encode
 from protocol.messages import (
     MAX_COORD_M,
+    MIN_HORIZON_S,
     Message,
     Mission,
     Phase,
@@ -184,7 +185,7 @@ def messages(draw: Any) -> tuple[str, Message]:
         n = draw(st.integers(max(deg + 1, 4), 8))
         ctrl = np.array(draw(st.lists(VEC, min_size=n, max_size=n)))
         return aid, Plan(**head, ctrl_pts_m=ctrl, t0_ns=draw(STAMP),
-                         horizon_s=draw(st.floats(0.01, 60.0)), degree=deg,
+                         horizon_s=draw(st.floats(MIN_HORIZON_S, 60.0)), degree=deg,
                          r_safe_m=draw(RADIUS), v_max_mps=draw(SPEED.filter(bool)),
                          status=draw(st.sampled_from(list(PlanStatus))))
     if kind == "state":

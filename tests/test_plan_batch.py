@@ -23,7 +23,7 @@ from protocol import keys
 from protocol.batch import BATCH_VERSION, MAX_BATCH_PLANS, PlanBatcher, pack_batch, unpack_batch
 from protocol.codec import encode
 from protocol.errors import ProtocolError, SwarmError
-from protocol.messages import MAX_COORD_M, MAX_RADIUS_M, Plan
+from protocol.messages import MAX_COORD_M, MAX_RADIUS_M, MIN_HORIZON_S, Plan
 from protocol.session import ZenohConfig, declare_stream_publisher, open_session
 from tests.test_protocol_fuzz import EDGES, FUZZ, cut_and_flipped
 
@@ -45,7 +45,7 @@ def _plans() -> list[Plan]:
         ctrl = np.linspace([0.0, -MAX_COORD_M, 1.0], [1e-300, MAX_COORD_M, -0.0], n)
         out.append(Plan(sender=f"a-{i}_X", seq=[0, 2**63 - 1, 7, 1, 3][i],
                         stamp_ns=time.time_ns(), ctrl_pts_m=ctrl, t0_ns=[0, 1, 2**63 - 1, 5, 9][i],
-                        horizon_s=[3.0, 60.0, 1e-3, 0.2, 5.0][i], degree=degree,
+                        horizon_s=[3.0, 60.0, MIN_HORIZON_S, 0.2, 5.0][i], degree=degree,
                         r_safe_m=[0.3, 1e-9, MAX_RADIUS_M, 0.15, 1.0][i], v_max_mps=1.0 + i,
                         status=status))
     return out
@@ -106,7 +106,8 @@ BROKEN = [
     ("n_ctrl", 3, 33, "n_ctrl[3]"), ("n_ctrl", 1, 3, "n_ctrl[1]"), ("n_ctrl", 0, 5, "ctrl_pts_m"),
     ("status", 0, "OK", "status[0]"), ("status", 4, None, "status[4]"),
     ("horizon_s", 0, 0.0, "horizon_s[0]"), ("horizon_s", 1, 60.0000001, "horizon_s[1]"),
-    ("horizon_s", 2, math.nan, "horizon_s[2]"), ("r_safe_m", 3, -0.0, "r_safe_m[3]"),
+    ("horizon_s", 2, math.nan, "horizon_s[2]"), ("horizon_s", 3, 1e-300, "horizon_s[3]"),
+    ("horizon_s", 4, 0.0499, "horizon_s[4]"), ("r_safe_m", 3, -0.0, "r_safe_m[3]"),
     ("r_safe_m", 0, math.inf, "r_safe_m[0]"), ("v_max_mps", 4, math.nan, "v_max_mps[4]"),
     ("ctrl_pts_m", 7, math.nan, "ctrl_pts_m"), ("ctrl_pts_m", 0, -math.inf, "ctrl_pts_m"),
 ]

@@ -22,6 +22,7 @@ from protocol.codec import (
 from protocol.errors import ConfigError, ProtocolError, SwarmError
 from protocol.messages import (
     MESSAGE_TYPES,
+    MIN_HORIZON_S,
     SCHEMA_VERSION,
     Command,
     Control,
@@ -334,7 +335,8 @@ def test_rejects_swapped_field_with_both_names() -> None:
         ("horizon_s", "2.0", r"Plan.horizon_s: expected float, got str"),
         ("horizon_s", float("nan"), r"Plan.horizon_s: non-finite"),
         ("horizon_s", float("inf"), r"Plan.horizon_s: non-finite"),
-        ("horizon_s", 0.0, r"Plan.horizon_s: 0.0 outside \(0, 60\]"),
+        ("horizon_s", 0.0, r"Plan.horizon_s: 0.0 outside \[0.05, 60\]"),
+        ("horizon_s", 1e-300, r"Plan.horizon_s: 1e-300 outside \[0.05, 60\]"),
         ("horizon_s", 60.5, r"Plan.horizon_s: 60.5 outside"),
         ("degree", 0, r"Plan.degree: 0 outside 1..5"),
         ("degree", 6, r"Plan.degree: 6 outside 1..5"),
@@ -375,6 +377,21 @@ def test_plan_control_points_beyond_the_world_are_refused_on_both_paths(value: f
 def test_horizon_accepts_int_and_upper_bound() -> None:
     assert make_plan(horizon_s=60).horizon_s == 60.0
     assert type(make_plan(horizon_s=2).horizon_s) is float
+
+
+@pytest.mark.parametrize("value", [1e-300, 5e-324, 1e-120, 0.0499999])
+def test_a_horizon_below_the_minimum_is_refused_on_both_paths(value: float) -> None:
+    """A horizon so short that its spline's basis cannot be built (1e-300 made every
+    neighbour table that held it raise in every period) is refused by the fast path too."""
+    raw = wire(make_plan())
+    raw["horizon_s"] = value
+    key = keys.plan_key("s", raw["sender"])
+    with pytest.raises(ProtocolError, match=r"Plan.horizon_s: .* outside \[0.05, 60\]"):
+        decode(pack(raw))
+    with pytest.raises(ProtocolError, match=r"Plan.horizon_s"):
+        decode_from_key(key, pack(raw), Plan)
+    raw["horizon_s"] = MIN_HORIZON_S  # the bound itself is a horizon
+    assert decode_from_key(key, pack(raw), Plan).horizon_s == MIN_HORIZON_S == 0.05
 
 
 @pytest.mark.parametrize(

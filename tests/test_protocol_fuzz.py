@@ -16,6 +16,7 @@ from protocol.errors import ProtocolError
 from protocol.messages import (
     MAX_COORD_M,
     MESSAGE_TYPES,
+    MIN_HORIZON_S,
     SCHEMA_VERSION,
     Message,
     Mission,
@@ -225,7 +226,7 @@ def test_truncated_or_flipped_valid_payloads(msg: Message, data: st.DataObject) 
         max_size=32,
     ),
     st.integers(1, 5),
-    st.floats(min_value=1e-3, max_value=60.0),
+    st.floats(min_value=MIN_HORIZON_S, max_value=60.0),
 )
 def test_valid_plans_round_trip(pts: list[list[float]], degree: int, horizon_s: float) -> None:
     try:
@@ -326,7 +327,7 @@ def test_plan_fast_path_agrees_on_truncated_flipped_and_foreign_payloads(
     st.lists(st.lists(st.floats(min_value=-MAX_COORD_M, max_value=MAX_COORD_M, width=64),
                       min_size=3, max_size=3), min_size=4, max_size=32),
     st.integers(1, 5),
-    st.floats(min_value=1e-3, max_value=60.0),
+    st.floats(min_value=MIN_HORIZON_S, max_value=60.0),
     st.sampled_from(["ok", "fallback", "brake", "hold", "lost", "landed"]),
     st.integers(0, 2**63 - 1),
 )

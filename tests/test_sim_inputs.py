@@ -4,18 +4,22 @@ and refused with a counted reason. A fake zenoh session (no network)."""
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import deque
 from types import SimpleNamespace
 from typing import Any
 
+import msgpack
 import numpy as np
+import pytest
+import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from protocol import keys
 from protocol.codec import encode
-from protocol.messages import Mission, Plan, Setpoint
+from protocol.messages import MIN_HORIZON_S, Mission, Plan, Setpoint
 from protocol.scenario import resolve_scenario
 from protocol.sequence import seq_origin
 from sim.process import MAX_LAYOUTS, SimConfig, SimProcess
@@ -99,12 +103,83 @@ def test_commands_outside_the_volume_or_with_implausible_seqs_or_starts_are_refu
     assert sim.trajectories == MAX_LAYOUTS + 1  # a restarted agent's (higher) seq is taken
 
 
+def _local_session() -> zenoh.Session:
+    """A zenoh peer with no endpoints and no scouting: only this process hears it."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)
+
+
+def _until(cond: Any, timeout_s: float = 10.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while not cond() and time.monotonic() < end:
+        time.sleep(0.01)
+    return bool(cond())
+
+
+def test_no_trajectory_ends_the_plant_loop(monkeypatch: pytest.MonkeyPatch) -> None:
+    """SimProcess.run (the loop of `swarm sim`) keeps stepping whatever trajectory a0 may
+    publish: a horizon of 1e-300 s is refused by the wire; with the wire's minimum lifted,
+    by the layout check; with that lifted too, its basis raises in the drain, which drops
+    it. Each is counted ``invalid``, and a good trajectory is taken afterwards. On main the
+    first of them ended the loop (LinAlgError), and every drone lost its plant."""
+    import protocol.codec
+    import protocol.messages
+    from agent.bspline import SplineBasis
+
+    def tiny(seq: int) -> bytes:
+        obj = msgpack.unpackb(encode(traj(seq=seq)))
+        return msgpack.packb({**obj, "horizon_s": 1e-300})
+
+    seq, stop, errors = seq_origin(time.time()), threading.Event(), []
+    with _local_session() as session:
+        sim = SimProcess(SimConfig(scenario="paper-4", swarm=SW), resolve_scenario("paper-4"),
+                         session)
+        ready = threading.Event()
+
+        def run() -> None:
+            try:
+                sim.run(stop, ready.set)
+            except BaseException as exc:  # what the test reports
+                errors.append(exc)
+
+        loop = threading.Thread(target=run, daemon=True)
+        loop.start()
+        try:
+            assert ready.wait(10.0)
+            key = keys.trajectory_key(SW, "a0")
+            for k, lift in enumerate(["nothing", "wire", "layout check"]):
+                if lift == "wire":
+                    monkeypatch.setattr(protocol.messages, "MIN_HORIZON_S", 0.0)
+                    monkeypatch.setattr(protocol.codec, "MIN_HORIZON_S", 0.0)
+                if lift == "layout check":
+                    monkeypatch.setattr(SplineBasis, "check", lambda self: None)
+                steps = sim.steps
+                session.put(key, tiny(seq + k))
+                assert _until(lambda k=k: sim.drops.count("invalid") == k + 1), lift
+                assert _until(lambda s=steps: sim.steps >= s + 20), lift  # 0.2 s at 100 Hz
+                assert loop.is_alive() and not errors, errors
+                # refused by the codec, then by the layout check, then (a layout taken)
+                # by the drain when its basis raised
+                assert (len(sim._layouts), sim.trajectories) == ([0, 0, 1][k], 0), lift
+            session.put(key, encode(traj(seq=seq + 3)))
+            assert _until(lambda: sim.trajectories == 1)
+            assert sim.drops.as_dict() == {"invalid": 3} and sim.flown[0]
+        finally:
+            stop.set()
+            loop.join(10.0)
+            sim.close()
+    assert not loop.is_alive() and not errors
+
+
 finite = st.floats(-1e4, 1e4, allow_nan=False)
 
 
 @settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(ctrl=st.lists(st.tuples(finite, finite, finite), min_size=4, max_size=12),
-       degree=st.integers(1, 5), horizon=st.floats(1e-3, 60.0),
+       degree=st.integers(1, 5), horizon=st.floats(MIN_HORIZON_S, 60.0),
        seq=st.integers(0, 2**63 - 1), lead=st.floats(-100.0, 5.0),
        sp=st.tuples(finite, finite, finite), vel=st.tuples(*[st.floats(-50, 50)] * 3))
 def test_any_valid_looking_command_leaves_the_sim_stepping(ctrl, degree, horizon, seq, lead,
