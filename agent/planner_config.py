@@ -9,7 +9,13 @@ from __future__ import annotations
 import importlib.util
 from dataclasses import dataclass
 
-from protocol.messages import MAX_RADIUS_M
+from protocol.messages import (
+    MAX_CTRL_PTS,
+    MAX_DEGREE,
+    MAX_HORIZON_S,
+    MAX_RADIUS_M,
+    MIN_HORIZON_S,
+)
 
 SOLVERS = ("auto", "daqp", "clarabel")  # PlannerConfig.solver
 
@@ -115,6 +121,10 @@ class PlannerConfig:
         checks = {
             "h": self.h > 0,
             "n_samples": self.n_samples >= 2,
+            # the layout its plans carry must be one the wire takes (protocol.messages)
+            "n_ctrl": self.n_ctrl <= MAX_CTRL_PTS,
+            "degree": self.degree <= MAX_DEGREE,
+            "n_samples * h": MIN_HORIZON_S <= self.horizon_s <= MAX_HORIZON_S,
             "eta": self.eta > 0,
             "r_min": self.r_min > 0,
             "margin": self.margin >= 0,

@@ -1,6 +1,7 @@
 """The planner: constraint satisfaction, half-plane geometry, fallback, deadlock."""
 
 import math
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -449,6 +450,22 @@ def test_commitment_settings_are_validated() -> None:
                 {"commit_samples": 99}):
         with pytest.raises(PlannerError, match=next(iter(bad))):
             Planner(replace(PlannerConfig(), **bad))
+
+
+@pytest.mark.parametrize(("bad", "named"), [
+    ({"n_ctrl": 40}, "n_ctrl"), ({"degree": 7, "n_ctrl": 8}, "degree"),
+    ({"n_samples": 400}, "n_samples * h"), ({"h": 1e-300}, "n_samples * h"),
+    ({"h": 0.01, "n_samples": 4, "commit_samples": 4}, "n_samples * h"),
+])
+def test_settings_whose_plans_the_wire_refuses_are_refused(bad: dict, named: str) -> None:
+    """n_ctrl 40, degree 7, an 80 s or a 0.04 s horizon: every Plan the agent made would be
+    refused by the codec (on main: 0 plans, 0 telemetry, an exception in every period)."""
+    with pytest.raises(PlannerError, match=rf"invalid planner settings: {re.escape(named)}$"):
+        PlannerConfig(**bad).validate()
+    PlannerConfig(n_ctrl=32).validate()  # the wire's own limits are settings
+    PlannerConfig(degree=5, n_ctrl=6).validate()
+    PlannerConfig(h=0.2, n_samples=250).validate()  # 50 s
+    PlannerConfig(h=0.01, n_samples=6, commit_samples=6).validate()  # 0.06 s
 
 
 def test_the_separation_wins_over_the_commitment(monkeypatch: pytest.MonkeyPatch) -> None:

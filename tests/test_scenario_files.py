@@ -102,6 +102,8 @@ def test_errors_name_file_key_and_value(tmp_path, edit, key, value):
         ("h = true", "planner.h", "True"),
         ('guard_face = "nearest"', "planner", "guard_face"),  # PlannerConfig.validate
         ("h = -0.2", "planner", "-0.2"),
+        ("n_ctrl = 40", "planner", "settings: n_ctrl"),  # plans the wire refuses
+        ("n_samples = 400", "planner", "settings: n_samples * h"),
     ],
 )
 def test_an_ill_typed_or_invalid_planner_setting_is_refused(tmp_path, line, key, value):
