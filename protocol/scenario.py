@@ -318,6 +318,8 @@ def _network(src: str, net_raw: Any) -> NetworkSpec:
     seed = net_raw.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise _err(src, "network.seed", seed, "expected an integer")
+    if not 0 <= seed < 2**63:  # numpy refuses a negative seed; a signed 64-bit int
+        raise _err(src, "network.seed", seed, "must be in [0, 2**63)")
     return NetworkSpec(
         delay_s=_number(src, "network.delay_s", net_raw.get("delay_s", 0.0), lo=0.0, hi=10.0),
         jitter_s=_number(src, "network.jitter_s", net_raw.get("jitter_s", 0.0), lo=0.0, hi=10.0),

@@ -74,6 +74,8 @@ def test_good_file_loads(tmp_path):
         (("tilt_deg = 15.0", "tilt = 15.0"), "planner.tilt", "15.0"),
         (("loss = 0.1", "loss = 1.5"), "network.loss", "1.5"),
         (("seed = 3", "sed = 3"), "network.sed", "3"),
+        (("seed = 3", "seed = -1"), "network.seed", "-1"),  # on main: a numpy traceback
+        (("seed = 3", "seed = 9223372036854775808"), "network.seed", "9223372036854775808"),
         (('name = "two"', 'name = "two"\ncolour = "red"'), "colour", "'red'"),
         (('id = "left"', 'id = "has space"'), "agents[0].id", "'has space'"),
         (("max = [1.8, 1.8, 2.0]", "max = [1.8, 1.8, -1.0]"), "bounds.max[2]", "-1.0"),
@@ -113,6 +115,13 @@ def test_an_ill_typed_or_invalid_planner_setting_is_refused(tmp_path, line, key,
         planner_config_for(sc)
     msg = str(info.value)
     assert str(p) in msg and key in msg and value in msg, msg
+
+
+def test_network_seeds_at_the_bounds_load_and_seed_a_generator(tmp_path):
+    for seed in (0, 2**63 - 1):
+        sc = load_scenario_file(write(tmp_path, GOOD.replace("seed = 3", f"seed = {seed}")))
+        assert sc.network.seed == seed
+        assert np.random.default_rng(sc.network.seed).integers(0, 10) in range(10)
 
 
 def test_the_planner_table_overrides_the_planner_settings(tmp_path):
