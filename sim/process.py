@@ -401,7 +401,7 @@ class SimProcess:
             port = self.cfg.mavlink_base_port + i
             self._emulators[i] = MavlinkEmulator(
                 self.plant, i, port, 1 + i, self.clock, origins[i],
-                aid in self.cfg.refuse_arming, lock=self.lock)
+                aid in self.cfg.refuse_arming, lock=self.lock, drops=self.drops)
             log.info("%s: MAVLink system %d -> udp 127.0.0.1:%d", aid, 1 + i, port)
 
     def _poll_emulators(self, now: float) -> None:
