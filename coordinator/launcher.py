@@ -53,8 +53,9 @@ from sim.plant_config import add_plant_arguments, plant_config_for, plant_overri
 __all__ = ["cpu_s", "flight_cpu", "main", "rss_mb"]
 
 #: agents per CPU that ``swarm up`` expects to keep real time (no failsafe brake) in a dense
-#: scenario (antipodal:N, all meeting in the middle): the largest real-time swarm of the
-#: bench's scale rows on 2 cores was 32 (docs/benchmarks.md); ``swarm up`` warns above it
+#: scenario (antipodal:N, all meeting in the middle): on 2 cores the bench's scale rows kept
+#: 32 in real time in every run, 48 and 64 with plan batches only in some
+#: (docs/benchmarks.md); ``swarm up`` warns above it
 AGENTS_PER_CPU = 16
 
 #: the recorder's CPU priority (nice): the lowest, so that on a loaded machine it gives way to
