@@ -238,7 +238,7 @@ def plot(results: Sequence[dict[str, Any]], path: Path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from bench.plots import save_png
+    from sim.plot import save_png
 
     specs = list(dict.fromkeys(r["spec"] for r in results))
     fig, axes = plt.subplots(1, len(specs), figsize=(3.0 * len(specs) + 2.4, 6.5),

@@ -7,18 +7,18 @@ from the figures the parts measured:
   one agent receives and its CPU a period, per plan mode; and the missed periods of the
   scale rows, plans direct and batched.
 
-Each is written atomically (:func:`save_png`).
+Each is written atomically (:func:`sim.plot.save_png`).
 """
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 from typing import Any
 
-from protocol.files import write_atomic
+from bench.swarm import ordinary_rows
+from sim.plot import save_png
 
-__all__ = ["save_png", "scale_plot", "solver_plot"]
+__all__ = ["scale_plot", "solver_plot"]
 
 # (key of a planner row, legend): the solvers the targets compare, the step first
 SOLVER_SERIES = (("step_ms_median", "planner step (assembly, solve, unpacking)"),
@@ -49,14 +49,6 @@ def _plain(minor: bool = False) -> Any:
         lead = round(v / 10 ** math.floor(math.log10(v)), 6) if v > 0 else 0
         return f"{v:g}" if not minor or lead in (2, 5) else ""
     return FuncFormatter(label)
-
-
-def save_png(fig: Any, path: Path) -> Path:
-    """Write the matplotlib figure ``fig`` to ``path`` as PNG (atomically) and close it."""
-    buf = io.BytesIO()
-    fig.savefig(buf, dpi=110, format="png", bbox_inches="tight")
-    _pyplot().close(fig)
-    return write_atomic(path, buf.getvalue())
 
 
 def solver_plot(rows: list[dict[str, Any]], path: Path) -> Path:
@@ -98,11 +90,8 @@ def scale_plot(scale: list[dict[str, Any]], path: Path) -> Path:
         ax.set_title("constant density (random:N:1)", fontsize=9)
         ax.set_ylim(bottom=0)
     ax = axes[-1]
-    rows = [r for r in scale if not r.get("density") and "cpu_taken_asked" not in r
-            and r.get("agent_sched", "batch") == "batch" and r.get("recorded", True)]
     for batched, label in ((False, "plans direct"), (True, "plans batched")):
-        _line(ax, [r for r in rows if bool(r.get("plan_batches")) == batched],
-              "missed_periods_pct", label)
+        _line(ax, ordinary_rows(scale, batched), "missed_periods_pct", label)
     ax.axhline(1.0, color="grey", linestyle="--", linewidth=1, label="1 % (real time)")
     ax.set_ylabel("missed periods [%]")
     ax.set_title("dense swarms (paper-8, antipodal:N)", fontsize=9)

@@ -294,15 +294,21 @@ def latency_table(latency: dict[str, Any]) -> Table:
         title="plan latency, publish -> decoded at a neighbour (loopback)", align="l")
 
 
+def ordinary_rows(scale: list[dict[str, Any]], batched: bool) -> list[dict[str, Any]]:
+    """The scale rows of one plan mode (direct or ``batched``) under the batch policy, with
+    nothing taken by CPU thieves and recorded: the swarm's size is all that varies."""
+    return [r for r in scale if bool(r.get("plan_batches")) == batched and not r.get("density")
+            and r.get("agent_sched", "batch") == "batch" and not _is_headroom(r)
+            and r.get("recorded", True)]
+
+
 def _largest(scale: list[dict[str, Any]]) -> list[str]:
     """The largest swarm of the ordinary rows, plans direct and batched: by the < 1 % missed
     criterion alone, and real time (that and no failsafe brake: no drone's commands stalled
     for 0.5 s)."""
     out = []
     for batch in (False, True):
-        rows = [r for r in scale if bool(r.get("plan_batches")) == batch
-                and r.get("agent_sched", "batch") == "batch" and not _is_headroom(r)
-                and r.get("recorded", True)]
+        rows = ordinary_rows(scale, batch)
         if not rows:
             continue
         mode = "batched" if batch else "direct"

@@ -4,7 +4,7 @@ closest approach, goals as diamonds, one colour per agent."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -78,8 +78,18 @@ def plot_run(trajectories: np.ndarray, goals: np.ndarray, r_min: float, path: st
                ncol=1 if n <= 16 else 2, title="o start, \u25c7 goal", title_fontsize=7)
     fig.suptitle(title + f"  (dashed: r_min/2 = {r_min / 2:.2f} m around the closest pair)")
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    return save_png(fig, path)
+
+
+def save_png(fig: Any, path: Path) -> Path:
+    """Write the matplotlib figure ``fig`` to ``path`` as PNG (atomically) and close it."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    from protocol.files import write_atomic
+
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=110, format="png", bbox_inches="tight")
     plt.close(fig)
-    tmp.replace(path)
-    return path
+    return write_atomic(path, buf.getvalue())
