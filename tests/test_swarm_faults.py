@@ -197,7 +197,7 @@ def test_hostile_publisher_changes_nothing_but_drop_counters(tmp_path: Path) -> 
         finally:
             stop.set()
             sprayer.join(10.0)
-        swarm.stop("sim")
+        sim_rc = swarm.stop("sim", timeout=20.0)
         sim_log = (swarm.log_dir / "sim.log").read_text()
     report = json.loads(report_path.read_text())
     assert rc == 0 and report["success"], report["message"]
@@ -209,8 +209,9 @@ def test_hostile_publisher_changes_nothing_but_drop_counters(tmp_path: Path) -> 
         # every agent subscribes to agent/*/plan: it saw and dropped the sprayed plans
         assert a["invalid_dropped"] >= 0.3 * sent["plan"], (a, sent)
     assert sum(report["coordinator_dropped"].values()) > 0  # truth + telemetry garbage
-    m = re.search(r"(\d+) dropped", sim_log)
-    assert m and int(m.group(1)) > 0.3 * sent["other"] / 11 * 2  # the setpoints (no missions)
+    m = re.search(r"sim stopped: .*?(\d+) dropped", sim_log)
+    assert sim_rc == 0 and m, f"sim exit code {sim_rc}; its log ends: {sim_log[-1500:]}"
+    assert int(m.group(1)) > 0.3 * sent["other"] / 11 * 2  # the setpoints (no missions)
 
 
 

@@ -14,7 +14,6 @@ import sys
 import uuid
 from pathlib import Path
 
-import pytest
 from swarm_helpers import leftover_pids
 
 from coordinator.swarm import ROOT, Swarm
@@ -100,4 +99,7 @@ def test_swarm_up_paper8_matches_the_fast_simulator(tmp_path: Path) -> None:
     assert "agent CPU per period [ms]" in out
     fast = simulate(resolve_scenario("paper-8"))
     assert fast.success and report["success"]
-    assert report["termination_time_s"] == pytest.approx(fast.termination_time_s, abs=2.5)
+    # real processes add plan latency and, on a loaded machine, late periods: slower by up
+    # to about 3 s on 2 cores, never faster by more than the fast sim's own noise
+    t_up, t_fast = report["termination_time_s"], fast.termination_time_s
+    assert t_fast - 1.5 < t_up < t_fast + 3.5, (t_up, t_fast)
