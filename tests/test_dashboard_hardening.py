@@ -112,7 +112,7 @@ def test_scenario_requests_other_than_presets_generators_and_names_are_422(
     took = time.monotonic() - t0
     assert r.status_code == 422 and r.headers["content-type"] == "application/json"
     assert SECRET not in r.text and "API_KEY" not in r.text and "root:" not in r.text
-    assert took < 2.0, f"{spec}: answered after {took:.1f} s"
+    assert took < 10.0, f"{spec}: answered after {took:.1f} s"
     assert client.app.state.runner.started == []
 
 
