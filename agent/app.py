@@ -36,12 +36,14 @@ import numpy as np
 from agent.planner import PlannerConfig
 from agent.runtime import AgentRuntime, RuntimeConfig, runtime_config_for
 from agent.vehicles.base import Vehicle, VehicleError
+from protocol.auth import agent_user
 from protocol.clock import to_ns
 from protocol.commandline import EXIT_VEHICLE
 from protocol.datagram import DatagramLink
 from protocol.errors import ConfigError, ProtocolError, SwarmError
 from protocol.geodetic import DEFAULT_SWARM_ORIGIN
 from protocol.metrics import MetricsServer
+from protocol.plan_keys import load_member_key
 from protocol.scenario import resolve_scenario
 from protocol.sequence import seq_origin
 from protocol.session import ZenohConfig, open_session
@@ -199,7 +201,8 @@ async def _main(cfg: AgentConfig, session: Any, vehicle_session: Any = None) -> 
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     datagrams = (None if cfg.plan_relay is None
-                 else DatagramLink(cfg.plan_relay, copies=cfg.plan_copies))
+                 else DatagramLink(cfg.plan_relay, copies=cfg.plan_copies,
+                                   member=load_member_key(expect=agent_user(cfg.agent_id))))
     config = runtime_config(cfg)
     transport = ZenohTransport(session, cfg.swarm, cfg.agent_id, clock, datagrams,
                                plan_batches=cfg.plan_batches, layout=config.planner,

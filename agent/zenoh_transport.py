@@ -311,10 +311,11 @@ class ZenohTransport:
 
     def _on_datagram(self, data: bytes) -> None:
         try:
-            key, payload = unpack(data)
+            frame = unpack(data)
         except ProtocolError as exc:
             self.drops.drop(drop_reason(exc), f"datagram: {exc}")
             return
+        key, payload = frame.key, frame.payload
         if not key.endswith("/plan") or self._last_datagram.get(key) == payload:
             return  # a hello, telemetry (the coordinator's), or a copy of the last one
         if len(self._last_datagram) >= 4096:  # bounded, whatever a rogue sends

@@ -64,6 +64,7 @@ from protocol.messages import (
     Truth,
 )
 from protocol.metrics import MetricsServer, add_metrics_arguments, metrics_endpoint
+from protocol.plan_keys import load_member_key
 from protocol.plausible import Plausible
 from protocol.scenario import Scenario, resolve_scenario
 from protocol.sequence import seq_plausible
@@ -267,13 +268,14 @@ class Coordinator:
             return
         for data in self.datagrams.drain():
             try:
-                key, payload = unpack(data)
+                frame = unpack(data)
+                key = frame.key
                 if key.endswith("/plan"):
                     if not self.machine.is_lost(keys.agent_id_from_key(key, self.cfg.swarm)):
                         continue  # only a lost agent's plans matter here: skip decoding
                 elif not key.endswith("/telemetry"):
                     continue
-                msg = decode_from_key(key, payload, None, self.cfg.swarm)
+                msg = decode_from_key(key, frame.payload, None, self.cfg.swarm)
             except ProtocolError as exc:
                 self.drops.drop(drop_reason(exc), f"datagram: {exc}")
                 continue
@@ -373,7 +375,8 @@ def run(cfg: CoordinatorConfig) -> int:
             scenario.agent(a)
     with stop_on_signals() as stop, open_session(cfg.zenoh) as session:
         datagrams = (None if cfg.plan_relay is None
-                     else DatagramLink(cfg.plan_relay, copies=1))
+                     else DatagramLink(cfg.plan_relay, copies=1,
+                                       member=load_member_key(expect=keys.COORDINATOR_ID)))
         coord = Coordinator(cfg, scenario, session, out=lambda s: print(s, flush=True),
                             datagrams=datagrams)
         try:

@@ -18,8 +18,9 @@
 # read-only from the secrets folder). The `agent` service is the template of the agents:
 # compose.agents.yml scales it to 0 and runs one agent-<id> service per id, each with only
 # its own credentials. The plan datagram path runs as the scorecard flies it: `relay`
-# (swarm relay, beside the upstream router, which has none) fans out the agents' signed plan
-# datagrams (agents and coordinator: --plan-relay relay:7449, the key from plan.key), and
+# (swarm relay, beside the upstream router, which has none; the relay key plan.key) fans out
+# the agents' signed plan datagrams (agents and coordinator: --plan-relay relay:7449, each
+# with its own key plan-<user>.key, so none can sign in another's name), and
 # each agent reaches its drone in the sim over the sim's vehicle link (--vehicle-connect
 # tcp/sim:7450), the stand-in for a drone's onboard link. tests/test_deploy.py runs these
 # very commands as local processes and flies paper-4 with them; the scorecard's
@@ -46,7 +47,8 @@ x-swarm: &swarm
   environment:
     SWARM_HEALTH_TCP: "router:7447"
     SWARM_ZENOH_CONFIG: "/run/swarm/zenoh.json5"
-    # the swarm's plan datagram key (mounted only where it is used: relay, coordinator, agents)
+    # the process's plan datagram key (mounted only where it is used: the relay's plan.key,
+    # the coordinator's and each agent's own plan-<user>.key)
     SWARM_PLAN_KEY_FILE: "/run/swarm/plan.key"
     # Prometheus metrics on this port inside the swarm network (never published): set
     # SWARM_METRICS_PORT=9464 with the `metrics` profile; empty: off
@@ -137,7 +139,7 @@ services:
     volumes:
       - reports:/data/reports
       - ${SWARM_SECRETS:-./secrets}/client-coordinator.json5:/run/swarm/zenoh.json5:ro
-      - ${SWARM_SECRETS:-./secrets}/plan.key:/run/swarm/plan.key:ro
+      - ${SWARM_SECRETS:-./secrets}/plan-coordinator.key:/run/swarm/plan.key:ro
 
   dashboard:
     <<: *swarm
@@ -162,7 +164,7 @@ services:
     <<: *swarm
     # the template of compose.agents.yml's agent-<id> services (which add the dependencies
     # on router, relay and sim: compose cannot extend a service that has one, and mount the
-    # agent's client file and plan.key); on its own (--id auto: claims the lowest free id) it
+    # agent's client file and plan-agent-<id>.key); on its own (--id auto: claims the lowest free id) it
     # has no credentials, so the router refuses it
     command: ["agent", "--id", "auto",
               "--scenario", "${SWARM_SCENARIO:-paper-8}", "--swarm-id", "${SWARM_ID:-default}",

@@ -36,16 +36,18 @@ publishes the states from the router's own session). The sim finds its config fi
 client file, as on the swarm's router.
 
 The plan datagram path (:mod:`protocol.datagram`) has no router session; its datagrams carry
-an HMAC-SHA256 tag made with the swarm's plan key (:attr:`Credentials.plan_key`), which the
-relay and every receiver check. A process finds its files through the environment, never its
-command line: ``SWARM_ZENOH_CONFIG`` (:data:`protocol.session.CONFIG_ENV`) names its client
-config file (with its user and password) and :data:`PLAN_KEY_ENV` the plan key file.
+an HMAC-SHA256 tag made with the sender's own member key, derived from the swarm's relay key
+(:attr:`Credentials.plan_key`, which only the relay holds; :mod:`protocol.plan_keys`): the
+relay checks that a datagram comes from the member it names and is on that member's own key,
+and tags it for each receiver with that receiver's key. A process finds its files through
+the environment, never its command line: ``SWARM_ZENOH_CONFIG``
+(:data:`protocol.session.CONFIG_ENV`) names its client config file (with its user and
+password) and :data:`PLAN_KEY_ENV` its plan key file.
 
 :func:`write_bundle` writes what a swarm needs (``swarm credentials SCENARIO --out DIR``;
 ``swarm up`` makes one per run in its log folder): the router's config with the ACL, the
-vehicle link's router config, the credentials dictionary, one client config per user and
-the plan key, each readable by its
-owner only (0600).
+vehicle link's router config, the credentials dictionary, one client config and one plan
+member key per user, and the relay key, each readable by its owner only (0600).
 """
 
 from __future__ import annotations
@@ -64,6 +66,7 @@ from protocol.codec import MAX_PAYLOAD_BYTES
 from protocol.commandline import parser as commandline_parser
 from protocol.commandline import setup_logging
 from protocol.errors import ConfigError, ProtocolError, SwarmError
+from protocol.plan_keys import PLAN_KEY_BYTES, PLAN_KEY_ENV, member_key_text
 from protocol.session import CONFIG_ENV, ZenohConfig
 
 __all__ = [
@@ -83,7 +86,6 @@ __all__ = [
     "credential_agent_id",
     "credential_user",
     "has_access_control",
-    "load_plan_key",
     "main",
     "publisher",
     "router_config",
@@ -95,7 +97,6 @@ __all__ = [
     "write_private",
 ]
 
-PLAN_KEY_ENV = "SWARM_PLAN_KEY_FILE"  # the plan datagram key file (hex) of this process
 #: the config file of the sim's vehicle link router (``swarm sim --vehicle-listen``)
 VEHICLE_CONFIG_ENV = "SWARM_VEHICLE_CONFIG"
 #: a bundle folder for the processes this one starts (the dashboard's runs: ``swarm up
@@ -105,7 +106,6 @@ OBSERVER = "observer"
 RECORDER = "recorder"  # coordinator.recorder: reads everything, publishes nothing
 EDGE = "edge"  # a second router linked to the first (router-edge.json5)
 SERVICE_USERS = ("sim", "coordinator", "dashboard", OBSERVER, RECORDER)
-PLAN_KEY_BYTES = 32
 _READ = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query"]
 _DELIVER = ["put", "delete", "reply", "liveliness_token", "declare_subscriber",
             "declare_liveliness_subscriber", "liveliness_query", "query"]
@@ -137,7 +137,8 @@ class Credentials:
     :ivar swarm: the swarm id the ACL is written for.
     :ivar agents: the agent ids, each its own user (:func:`agent_user`).
     :ivar passwords: user -> password (random, 32 url-safe characters).
-    :ivar plan_key: the HMAC key of the plan datagram path.
+    :ivar plan_key: the relay key of the plan datagram path, from which each user's member
+        key is derived (:mod:`protocol.plan_keys`).
     :ivar vehicle_state: agents that publish their own drone's state (a real vehicle
         relayed by the agent instead of the sim's).
     """
@@ -465,7 +466,12 @@ class Bundle:
 
     @property
     def plan_key(self) -> Path:
+        """The relay key file: the plan relay's alone."""
         return self.folder / "plan.key"
+
+    def member_plan_key(self, user: str) -> Path:
+        """``user``'s own plan key file (``plan-<user>.key``)."""
+        return self.folder / f"plan-{keys.validate_id(user, 'user')}.key"
 
     @property
     def vehicle_router(self) -> Path:
@@ -483,9 +489,10 @@ class Bundle:
         return path
 
     def env(self, user: str) -> dict[str, str]:
-        """The environment that makes a service log in as ``user`` and sign its datagrams;
-        the sim's also names its vehicle link router config."""
-        env = {CONFIG_ENV: str(self.client(user)), PLAN_KEY_ENV: str(self.plan_key)}
+        """The environment that makes a service log in as ``user`` and tag its datagrams
+        with its own key; the sim's also names its vehicle link router config."""
+        env = {CONFIG_ENV: str(self.client(user)),
+               PLAN_KEY_ENV: str(self.member_plan_key(user))}
         if user == "sim" and self.vehicle_router.is_file():
             env[VEHICLE_CONFIG_ENV] = str(self.vehicle_router)
         return env
@@ -496,8 +503,8 @@ def write_bundle(creds: Credentials, folder: str | Path, listen: Sequence[str],
                  tls: TlsFiles | None = None, edge_listen: Sequence[str] = ()) -> Bundle:
     """Write ``creds`` as files into ``folder`` (made 0700): ``router.json5`` (listening on
     ``listen``), ``router-vehicle.json5`` (the sim's vehicle link), ``credentials.txt``,
-    ``plan.key`` and ``client-<user>.json5`` for every user (connecting to ``connect``),
-    all 0600; with an :data:`EDGE` user also
+    ``plan.key`` (the relay key), and ``client-<user>.json5`` (connecting to ``connect``)
+    and ``plan-<user>.key`` for every user, all 0600; with an :data:`EDGE` user also
     ``router-edge.json5``, a second router listening on ``edge_listen`` that links to the
     first one at ``connect`` and enforces the same ACL. ``install_dir``: where the files
     will be on the machines that use them (the routers' configs name their dictionary
@@ -520,6 +527,7 @@ def write_bundle(creds: Credentials, folder: str | Path, listen: Sequence[str],
     for user in creds.users:
         conf = client_config(creds, user, connect, tls)
         write_private(out / f"client-{user}.json5", json.dumps(conf, indent=2) + "\n")
+        write_private(bundle.member_plan_key(user), member_key_text(user, creds.plan_key))
     return bundle
 
 
@@ -529,8 +537,8 @@ COMPOSE_METRICS_PORT = 9464  # SWARM_METRICS_PORT of the compose `metrics` profi
 def write_compose_agents(creds: Credentials, bundle: Bundle, scenario: str) -> Path:
     """``compose.agents.yml`` in the bundle: an override of deploy/docker-compose.yml with
     one agent service per id (``agent-<id>``, ``--id <id>``, the plan relay and the sim's
-    vehicle link as the template has them), each mounting only its own client file and the
-    plan key, in place of the id-claiming replicas (scaled to 0), which would all need
+    vehicle link as the template has them), each mounting only its own client file and plan
+    key, in place of the id-claiming replicas (scaled to 0), which would all need
     every agent's credentials. (JSON is YAML.)"""
     services: dict[str, Any] = {"agent": {"deploy": {"replicas": 0}}}
     for aid in creds.agents:
@@ -545,7 +553,7 @@ def write_compose_agents(creds: Credentials, bundle: Bundle, scenario: str) -> P
             "depends_on": {s: {"condition": "service_healthy"}
                            for s in ("router", "relay", "sim")},
             "volumes": [f"{bundle.client(user).resolve()}:/run/swarm/zenoh.json5:ro",
-                        f"{bundle.plan_key.resolve()}:/run/swarm/plan.key:ro"],
+                        f"{bundle.member_plan_key(user).resolve()}:/run/swarm/plan.key:ro"],
         }
     # the Prometheus targets of the `metrics` profile (deploy/metrics/prometheus.yml)
     targets = [{"targets": [f"{agent_user(a)}:{COMPOSE_METRICS_PORT}" for a in creds.agents],
@@ -557,25 +565,6 @@ def write_compose_agents(creds: Credentials, bundle: Bundle, scenario: str) -> P
     return write_private(path, json.dumps({"services": services}, indent=2) + "\n")
 
 
-def load_plan_key(path: str | None = None) -> bytes:
-    """The plan datagram key from ``path``, else from the file ``$SWARM_PLAN_KEY_FILE``
-    names (hex, as :func:`write_bundle` writes it).
-
-    :raises ConfigError: no file given, unreadable, or not a key of at least 16 bytes.
-    """
-    path = path or os.environ.get(PLAN_KEY_ENV) or None
-    if path is None:
-        raise ConfigError(f"the plan datagram path needs the swarm's plan key: set {PLAN_KEY_ENV} "
-                          "to its file (swarm credentials writes plan.key)")
-    try:
-        key = bytes.fromhex(Path(path).read_text().strip())
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"plan key file {path}: {exc}") from None
-    if len(key) < 16:
-        raise ConfigError(f"plan key file {path}: {len(key)} bytes, expected at least 16")
-    return key
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """``swarm credentials SCENARIO --out DIR``: write a swarm's credentials bundle."""
     p = commandline_parser(
@@ -585,8 +574,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--vehicle-listen, through SWARM_VEHICLE_CONFIG), credentials.txt (its user:password "
         "dictionary), one "
         "client-<user>.json5 per process (agent-<id> per agent, sim, coordinator, dashboard, "
-        "observer) and plan.key (the plan datagram key), each 0600. Give a process its file "
-        "through SWARM_ZENOH_CONFIG and the plan key through SWARM_PLAN_KEY_FILE "
+        "observer), plan.key (the plan relay's key) and one plan-<user>.key per process (its "
+        "own plan datagram key), each 0600. Give a process its files through "
+        "SWARM_ZENOH_CONFIG and SWARM_PLAN_KEY_FILE "
         "(deploy/README.md).")
     p.add_argument("scenario", help="preset, antipodal:N, random:N:SEED or .toml: its agent ids")
     p.add_argument("--out", required=True, metavar="DIR", help="folder to write (made 0700)")

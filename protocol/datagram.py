@@ -12,25 +12,27 @@ plan that comes both ways counts once.
 
 Wire format of a datagram (at most :data:`MAX_DATAGRAM` bytes)::
 
-    b"SWD2" | key length (1 byte, 0..255) | key (UTF-8) | payload (the codec's bytes)
-            | tag (32 bytes: HMAC-SHA256 of everything before it, with the swarm's plan key)
+    b"SWD3" | member length (1 byte) | member (UTF-8: the sender's user name)
+            | key length (1 byte, 0..255) | key (UTF-8) | payload (the codec's bytes)
+            | tag (32 bytes: HMAC-SHA256 of a direction byte and everything before it)
 
 A datagram with an empty key is a *hello*: it only registers its sender with the relay
 (clients that have published nothing yet still receive).
 
-The relay (:class:`PlanRelay`, run by ``swarm router --plan-relay HOST:PORT``) keeps the
-address of every client heard within ``ttl_s`` and forwards each valid non-hello datagram
-to all of them but its sender. It checks the frame (magic, lengths, a ``swarm/`` key) and
-the tag, never decodes: receivers validate. A datagram whose tag does not verify is dropped
-and counted, by the relay (:attr:`RelayStats.unverified`; its sender is not registered
-either) and by every :class:`DatagramLink` (:attr:`DatagramLink.unverified`), so only
-holders of the plan key (:mod:`protocol.auth`: ``SWARM_PLAN_KEY_FILE``) can send on this
-path or be sent to. The key is one per swarm: it proves a datagram comes from the swarm,
-and the receivers' codec checks that its sender is the id in its key; which member may
-publish which id is enforced on the zenoh side (its ACL), not here: a member holding the key
-can send in another's name, and a higher seq outranks that member's own plans until it
-restarts (:mod:`protocol.sequence`). A replayed datagram is a copy of an old plan, which the
-neighbour table's sequence order drops.
+Every member has a key of its own (:mod:`protocol.plan_keys`), derived from the relay's. A
+member tags what it sends with its key (direction :data:`UP`). The relay
+(:class:`PlanRelay`, run by ``swarm router --plan-relay HOST:PORT`` or ``swarm relay``)
+derives the sender's key from the member name and checks the tag, and it passes a datagram
+on only when its key is the sender's own: ``agent-<id>`` may send on
+``agent/<id>/{plan,telemetry}``, any other member hellos only. It keeps the address and the
+member name of every client heard within ``ttl_s`` and sends each datagram on to every
+other client, tagged for that receiver with the receiver's key (direction :data:`DOWN`).
+A :class:`DatagramLink` passes on only datagrams tagged for it so, which no other member
+can make. What fails is dropped and counted: by the relay (:attr:`RelayStats.unverified`,
+:attr:`RelayStats.foreign`; the sender is not registered either) and by every link
+(:attr:`DatagramLink.unverified`). The receivers decode and check the payload as a zenoh
+sample (its sender must be the id in its key). A replayed datagram is a copy of an old
+plan, which the neighbour table's sequence order drops.
 """
 
 from __future__ import annotations
@@ -45,26 +47,36 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from protocol.auth import load_plan_key
+from protocol import keys
+from protocol.auth import agent_user
 from protocol.errors import ConfigError, ProtocolError
+from protocol.plan_keys import load_member_key, load_relay_key, member_key
 
 __all__ = [
+    "DOWN",
     "MAGIC",
     "MAX_DATAGRAM",
     "RESOLVE_EVERY_S",
+    "UP",
     "DatagramLink",
+    "Frame",
     "PlanRelay",
     "RelayStats",
+    "may_send",
     "pack",
     "parse_hostport",
     "relay_address",
+    "retag",
     "unpack",
     "verify",
 ]
 
 log = logging.getLogger(__name__)
 
-MAGIC = b"SWD2"
+MAGIC = b"SWD3"
+UP = b"\x01"  # the direction of a member's datagram to the relay, in its tag
+DOWN = b"\x02"  # the direction of the relay's datagram to a member
+_RELAYED = frozenset(("plan", "telemetry"))  # the agent topics the path carries
 MAX_DATAGRAM = 8192  # a plan is ~0.3 kB; anything larger is not one of ours [bytes]
 TAG_BYTES = hashlib.sha256().digest_size
 RESOLVE_EVERY_S = 5.0  # a DatagramLink looks its relay's host name up again this often [s]
@@ -95,52 +107,98 @@ def relay_address(text: str | None, flag: str = "--plan-relay") -> tuple[str, in
         raise ConfigError(f"{flag}: {exc}") from None
 
 
-def pack(key: str, payload: bytes, secret: bytes) -> bytes:
-    """One datagram for ``payload`` on ``key`` (``key=""``, no payload: a hello), tagged
-    with ``secret`` (the swarm's plan key).
+def pack(member: str, key: str, payload: bytes, secret: bytes) -> bytes:
+    """One datagram from ``member`` for ``payload`` on ``key`` (``key=""``, no payload: a
+    hello), tagged with ``secret`` (the member's key) for the relay (:data:`UP`).
 
-    :raises ValueError: key longer than 255 bytes or datagram over :data:`MAX_DATAGRAM`.
+    :raises ValueError: member or key longer than 255 bytes, or a datagram over
+        :data:`MAX_DATAGRAM`.
     """
-    k = key.encode()
-    if len(k) > 255:
-        raise ValueError(f"datagram key {key[:40]!r}... is {len(k)} bytes (max 255)")
-    body = MAGIC + bytes((len(k),)) + k + payload
+    m, k = member.encode(), key.encode()
+    if len(m) > 255 or len(k) > 255:
+        raise ValueError(f"datagram member {member[:40]!r} or key {key[:40]!r} over 255 bytes")
+    body = MAGIC + bytes((len(m),)) + m + bytes((len(k),)) + k + payload
     if len(body) + TAG_BYTES > MAX_DATAGRAM:
         raise ValueError(f"datagram of {len(body) + TAG_BYTES} bytes for {key!r} "
                          f"(max {MAX_DATAGRAM})")
-    return body + hmac.digest(secret, body, "sha256")
+    return body + _tag(secret, UP, body)
 
 
-def verify(data: bytes, secret: bytes) -> bool:
-    """True if ``data`` ends in the tag ``secret`` makes of the rest (constant time)."""
+def _tag(secret: bytes, direction: bytes, body: bytes | memoryview) -> bytes:
+    return hmac.new(secret, direction + body, hashlib.sha256).digest()
+
+
+def retag(data: bytes, secret: bytes) -> bytes:
+    """``data`` (a verified datagram) tagged for its receiver with ``secret`` (the
+    receiver's key, :data:`DOWN`): what the relay sends on."""
+    body = memoryview(data)[:-TAG_BYTES]
+    return bytes(body) + _tag(secret, DOWN, body)
+
+
+def verify(data: bytes, secret: bytes, direction: bytes) -> bool:
+    """True if ``data`` ends in the tag ``secret`` makes of the rest in ``direction``
+    (:data:`UP` or :data:`DOWN`; constant time)."""
     if not _HEAD + TAG_BYTES <= len(data) <= MAX_DATAGRAM:
         return False
-    body = memoryview(data)[:-TAG_BYTES]
-    return hmac.compare_digest(hmac.digest(secret, body, "sha256"), data[-TAG_BYTES:])
+    return hmac.compare_digest(_tag(secret, direction, memoryview(data)[:-TAG_BYTES]),
+                               data[-TAG_BYTES:])
 
 
-def unpack(data: bytes) -> tuple[str, bytes]:
-    """``(key, payload)`` of a datagram; ``("", b"")`` for a hello. Reads the frame only:
-    the tag is checked by :func:`verify` (:class:`DatagramLink` and :class:`PlanRelay`
-    pass on nothing else).
+@dataclass(frozen=True)
+class Frame:
+    """What a datagram says: its sender's user name, its key ("" for a hello), its payload."""
 
-    :raises ProtocolError: not one of ours (magic, lengths, key encoding).
+    member: str
+    key: str
+    payload: bytes
+
+
+def _text(data: bytes, at: int, what: str) -> tuple[str, int]:
+    """The length-prefixed UTF-8 field at ``at`` and the offset after it."""
+    n = data[at]
+    end = at + 1 + n
+    if len(data) < end + TAG_BYTES:
+        raise ProtocolError(f"datagram cut short: {what} of {n} bytes, "
+                            f"{len(data) - at - 1 - TAG_BYTES} left")
+    try:
+        return data[at + 1:end].decode(), end
+    except UnicodeDecodeError:
+        raise ProtocolError(f"datagram {what} is not UTF-8") from None
+
+
+def unpack(data: bytes) -> Frame:
+    """The :class:`Frame` of a datagram. Reads the frame only: the tag is checked by
+    :func:`verify` (:class:`DatagramLink` and :class:`PlanRelay` pass on nothing else).
+
+    :raises ProtocolError: not one of ours (magic, lengths, encodings, a member name that
+        is not an id, a key outside the swarm's).
     """
     if len(data) > MAX_DATAGRAM:
         raise ProtocolError(f"datagram of {len(data)} bytes (max {MAX_DATAGRAM})")
-    if len(data) < _HEAD + TAG_BYTES or data[:len(MAGIC)] != MAGIC:
+    if len(data) < _HEAD + 1 + TAG_BYTES or data[:len(MAGIC)] != MAGIC:
         raise ProtocolError(f"datagram of {len(data)} bytes without the {MAGIC!r} header")
-    n = data[len(MAGIC)]
-    if len(data) < _HEAD + n + TAG_BYTES:
-        raise ProtocolError(f"datagram cut short: key of {n} bytes, "
-                            f"{len(data) - _HEAD - TAG_BYTES} left")
-    try:
-        key = data[_HEAD:_HEAD + n].decode()
-    except UnicodeDecodeError:
-        raise ProtocolError("datagram key is not UTF-8") from None
+    member, at = _text(data, len(MAGIC), "member")
+    if not keys.is_valid_id(member):
+        raise ProtocolError(f"datagram member {member[:60]!r} is not a user name")
+    if len(data) < at + 1 + TAG_BYTES:
+        raise ProtocolError("datagram cut short before its key")
+    key, at = _text(data, at, "key")
     if key and not key.startswith("swarm/"):
         raise ProtocolError(f"datagram key {key[:60]!r} is not a swarm key")
-    return key, data[_HEAD + n:-TAG_BYTES]
+    return Frame(member, key, data[at:-TAG_BYTES])
+
+
+def may_send(member: str, key: str) -> bool:
+    """Whether ``member`` may send on ``key`` over the relay: a hello always; otherwise
+    only an agent, on its own plan and telemetry keys."""
+    if not key:
+        return True
+    try:
+        parsed = keys.parse_key(key)
+    except ProtocolError:
+        return False
+    return (parsed.kind == "agent" and parsed.topic in _RELAYED
+            and parsed.agent_id is not None and member == agent_user(parsed.agent_id))
 
 
 @dataclass
@@ -150,8 +208,9 @@ class RelayStats:
     received: int = 0
     forwarded: int = 0  # datagrams sent on (one per receiving client)
     hellos: int = 0
-    dropped: int = 0  # not a datagram of ours (unverified ones included)
-    unverified: int = 0  # tag missing or wrong: not from a holder of the plan key
+    dropped: int = 0  # not passed on (the unverified and foreign ones included)
+    unverified: int = 0  # tag missing or wrong: not from the member it names
+    foreign: int = 0  # tagged by its member, but on a key not that member's own
     send_errors: int = 0
     clients: int = 0  # clients heard within the ttl, at the last datagram
 
@@ -163,9 +222,9 @@ class PlanRelay:
     :param ttl_s: a client silent this long gets nothing more until it sends again.
     :param max_clients: clients remembered at most (the least recently heard are forgotten).
     :param clock: monotonic clock [s], injectable for tests.
-    :param secret: the swarm's plan key; ``None``: :func:`protocol.auth.load_plan_key`
-        (``$SWARM_PLAN_KEY_FILE``).
-    :raises ConfigError: no plan key.
+    :param secret: the swarm's relay key; ``None``:
+        :func:`protocol.plan_keys.load_relay_key` (``$SWARM_PLAN_KEY_FILE``).
+    :raises ConfigError: no relay key.
     """
 
     def __init__(self, listen: tuple[str, int], ttl_s: float = 5.0, max_clients: int = 1024,
@@ -173,12 +232,14 @@ class PlanRelay:
                  secret: bytes | None = None) -> None:
         if not ttl_s > 0 or max_clients < 1:
             raise ValueError(f"ttl_s {ttl_s!r} must be > 0 and max_clients {max_clients!r} >= 1")
-        self._secret = load_plan_key() if secret is None else secret
+        self._secret = load_relay_key() if secret is None else secret
+        self._keys: dict[str, bytes] = {}  # member -> its key (derived once)
         self.ttl_s = float(ttl_s)
         self.max_clients = int(max_clients)
         self.clock = clock
         self.stats = RelayStats()
-        self._clients: dict[tuple[str, int], float] = {}
+        # address -> (when heard [s], its member's key)
+        self._clients: dict[tuple[str, int], tuple[float, bytes]] = {}
         self._sock = socket.socket(socket.AF_INET6 if ":" in listen[0] else socket.AF_INET,
                                    socket.SOCK_DGRAM)
         try:
@@ -195,37 +256,59 @@ class PlanRelay:
         host, port = self._sock.getsockname()[:2]
         return str(host), int(port)
 
+    def _member_key(self, member: str) -> bytes:
+        key = self._keys.get(member)
+        if key is None:
+            if len(self._keys) >= 4 * self.max_clients:  # bounded, whatever names arrive
+                self._keys.clear()
+            key = self._keys[member] = member_key(self._secret, member)
+        return key
+
+    def _admit(self, data: bytes) -> tuple[str, bytes] | None:
+        """``(key, sender's member key)`` of a datagram to pass on or register, else None
+        (counted)."""
+        try:
+            frame = unpack(data)
+        except ProtocolError:
+            self.stats.dropped += 1
+            return None
+        secret = self._member_key(frame.member)
+        if not verify(data, secret, UP):
+            self.stats.dropped += 1
+            self.stats.unverified += 1
+            return None
+        if not may_send(frame.member, frame.key):
+            self.stats.dropped += 1
+            self.stats.foreign += 1
+            return None
+        return frame.key, secret
+
     def handle(self, data: bytes, addr: tuple[str, int]) -> None:
         """One received datagram from ``addr``: register it, forward it (exposed for tests)."""
         self.stats.received += 1
-        try:
-            key, _ = unpack(data)
-        except ProtocolError:
-            self.stats.dropped += 1
+        admitted = self._admit(data)
+        if admitted is None:
             return
-        if not verify(data, self._secret):
-            self.stats.dropped += 1
-            self.stats.unverified += 1
-            return
+        key, secret = admitted
         now = self.clock()
         clients = self._clients
         clients.pop(addr, None)
-        clients[addr] = now  # dict order: least recently heard first
+        clients[addr] = (now, secret)  # dict order: least recently heard first
         while len(clients) > self.max_clients:
             del clients[next(iter(clients))]
         if not key:
             self.stats.hellos += 1
             return
         horizon = now - self.ttl_s
-        stale = [a for a, t in clients.items() if t < horizon]
+        stale = [a for a, (t, _) in clients.items() if t < horizon]
         for a in stale:
             del clients[a]
         self.stats.clients = len(clients)
-        for a in clients:
+        for a, (_, receiver) in clients.items():
             if a == addr:
                 continue
             try:
-                self._sock.sendto(data, a)
+                self._sock.sendto(retag(data, receiver), a)
                 self.stats.forwarded += 1
             except OSError:  # unreachable client, full buffer: a datagram is lost, as on air
                 self.stats.send_errors += 1
@@ -277,17 +360,18 @@ class DatagramLink:
     :param copies: datagrams sent per message (independent losses: with a delivery
         probability p per datagram, ``1 - (1 - p) ** copies`` per message).
     :param hello_every_s: a hello goes out from :meth:`drain` if nothing was sent this long.
-    :param secret: the swarm's plan key, which tags what it sends and must have tagged what
-        it passes on; ``None``: :func:`protocol.auth.load_plan_key` (``$SWARM_PLAN_KEY_FILE``).
-    :raises ConfigError: no plan key.
+    :param member: ``(user name, its key)``: what tags what it sends, and must have tagged
+        (through the relay) what it passes on; ``None``:
+        :func:`protocol.plan_keys.load_member_key` (``$SWARM_PLAN_KEY_FILE``).
+    :raises ConfigError: no member key.
     """
 
     def __init__(self, relay: tuple[str, int], copies: int = 2, hello_every_s: float = 1.0,
                  clock: Callable[[], float] = time.monotonic,
-                 secret: bytes | None = None) -> None:
+                 member: tuple[str, bytes] | None = None) -> None:
         if not 1 <= copies <= 8:
             raise ValueError(f"copies {copies!r} must be in 1..8")
-        self._secret = load_plan_key() if secret is None else secret
+        self.member, self._secret = load_member_key() if member is None else member
         self.relay = relay
         self.copies = int(copies)
         self.hello_every_s = float(hello_every_s)
@@ -295,12 +379,12 @@ class DatagramLink:
         self.sent = 0
         self.received = 0
         self.send_errors = 0
-        self.unverified = 0  # datagrams dropped because their tag did not verify
+        self.unverified = 0  # datagrams dropped: not tagged for this member by the relay
         self._last_send = -1e18
         self._sock = socket.socket(socket.AF_INET6 if ":" in relay[0] else socket.AF_INET,
                                    socket.SOCK_DGRAM)
         self._sock.setblocking(False)
-        self._hello = pack("", b"", self._secret)
+        self._hello = pack(self.member, "", b"", self._secret)
         self._target: tuple[str, int] | None = None  # the relay's numeric address
         self._resolved_at = -1e18
         self._resolve()
@@ -330,7 +414,7 @@ class DatagramLink:
 
     def send(self, key: str, payload: bytes) -> None:
         """``copies`` datagrams of ``payload`` on ``key`` (never raises for the network)."""
-        data = pack(key, payload, self._secret)
+        data = pack(self.member, key, payload, self._secret)
         for _ in range(self.copies):
             self._sendto(data)
 
@@ -338,8 +422,9 @@ class DatagramLink:
         self._sendto(self._hello)
 
     def drain(self, limit: int = 4096) -> list[bytes]:
-        """Every datagram waiting (at most ``limit``) whose tag verifies, raw; the others
-        are dropped and counted (:attr:`unverified`). Sends a hello when due."""
+        """Every datagram waiting (at most ``limit``) that the relay tagged for this member,
+        raw; the others are dropped and counted (:attr:`unverified`). Sends a hello when
+        due."""
         if self.clock() - self._last_send >= self.hello_every_s:
             self.hello()
         out: list[bytes] = []
@@ -350,7 +435,7 @@ class DatagramLink:
                 break
             except OSError:  # an ICMP error of an earlier send: nothing to read there
                 continue
-            if verify(data, self._secret):
+            if verify(data, self._secret, DOWN):
                 out.append(data)
             else:
                 self.unverified += 1

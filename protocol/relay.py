@@ -5,11 +5,11 @@ per swarm. ``swarm router --plan-relay HOST:PORT`` serves it from the router's p
 ``swarm relay`` serves the same relay alone, beside a router that has none (the upstream
 zenohd of deploy/docker-compose.yml, a ``zenohd`` on a ground station):
 
-``swarm relay --listen HOST:PORT`` (default ``0.0.0.0:7449``) reads the swarm's plan key
-from ``$SWARM_PLAN_KEY_FILE`` (:mod:`protocol.auth`), prints ``plan relay on HOST:PORT``
-once it serves, and after SIGINT or SIGTERM its counters (``plan relay stopped
-received=... forwarded=... dropped=... unverified=...``) and exits 0. No key, or an address
-it cannot take: one line naming it, exit 2.
+``swarm relay --listen HOST:PORT`` (default ``0.0.0.0:7449``) reads the swarm's relay key
+from ``$SWARM_PLAN_KEY_FILE`` (``plan.key``; :mod:`protocol.plan_keys`), prints ``plan relay
+on HOST:PORT`` once it serves, and after SIGINT or SIGTERM its counters (``plan relay
+stopped received=... forwarded=... dropped=... unverified=... foreign=...``) and exits 0.
+No key, a member's key, or an address it cannot take: one line naming it, exit 2.
 
 ``swarm relay --check HOST:PORT`` is a container health check: exit 0 when some process
 holds that UDP port (the relay does), 1 when it is free.
@@ -53,7 +53,7 @@ def close_relay(relay: PlanRelay) -> None:
     relay.close()
     st = relay.stats
     print(f"plan relay stopped received={st.received} forwarded={st.forwarded} "
-          f"dropped={st.dropped} unverified={st.unverified}", flush=True)
+          f"dropped={st.dropped} unverified={st.unverified} foreign={st.foreign}", flush=True)
 
 
 def run(address: tuple[str, int], metrics: tuple[int | None, str] = (None, "127.0.0.1")
@@ -95,7 +95,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="swarm relay",
         description="Serve the plan relay alone: the UDP fan-out of the agents' signed plan "
         "datagrams (agents and coordinator: --plan-relay to this address), beside a zenoh "
-        "router without one. Needs SWARM_PLAN_KEY_FILE (plan.key of swarm credentials). "
+        "router without one. Needs SWARM_PLAN_KEY_FILE (the relay key plan.key of swarm "
+        "credentials). "
         "Prints 'plan relay on HOST:PORT' when ready; exit 0 on Ctrl-C or SIGTERM.")
     p.add_argument("--listen", default=DEFAULT_LISTEN, metavar="HOST:PORT",
                    help=f"UDP address to serve (default {DEFAULT_LISTEN})")

@@ -3,9 +3,10 @@
 each scrape (:class:`protocol.metrics.Figures`).
 
 - ``swarm_relay_datagrams_total{outcome}``: plan datagrams the relay ``received``,
-  ``forwarded`` (one per receiving client), ``dropped`` (not a datagram of the swarm's,
-  the ``unverified`` ones among them) and ``send_errors``; ``swarm_relay_clients``: the
-  clients heard within its ttl.
+  ``forwarded`` (one per receiving client), ``dropped`` (not passed on: among them the
+  ``unverified``, whose tag is not their member's, and the ``foreign``, a member's on a key
+  not its own) and ``send_errors``; ``swarm_relay_clients``: the clients heard within its
+  ttl.
 - ``swarm_router_plans_received_total``: plans the batcher took;
   ``swarm_router_batches_total{kind}``: batches sent (``swarm``, ``personal``);
   ``swarm_router_raw_dropped_total``: rejected plans left out of a full batch.
@@ -37,7 +38,8 @@ class RouterMetrics:
         """What a scrape reads now."""
         if self.relay is not None:
             st = self.relay.stats
-            for outcome in ("received", "forwarded", "dropped", "unverified", "send_errors"):
+            for outcome in ("received", "forwarded", "dropped", "unverified", "foreign",
+                            "send_errors"):
                 yield Figure("swarm_relay_datagrams", "counter", "plan datagrams of the relay, "
                              "by outcome", getattr(st, outcome), (("outcome", outcome),))
             yield Figure("swarm_relay_clients", "gauge", "relay clients heard within its ttl",

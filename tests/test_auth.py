@@ -42,8 +42,16 @@ def test_bundle_files_are_private_and_parse_as_zenoh_configs(tmp_path: Path) -> 
     bundle = write_bundle(creds, tmp_path / "b", ["tcp/0.0.0.0:7447"], ["tcp/router:7447"])
     assert stat.S_IMODE(bundle.folder.stat().st_mode) == 0o700
     files = sorted(bundle.folder.iterdir())
-    assert len(files) == 4 + len(creds.users) == 4 + 5 + 3  # services, agents
+    # a client file and a plan key per user (services, agents)
+    assert len(files) == 4 + 2 * len(creds.users) == 4 + 2 * (5 + 3)
     assert all(stat.S_IMODE(f.stat().st_mode) == 0o600 for f in files)
+    from protocol.plan_keys import load_member_key, load_relay_key, member_key
+
+    relay_key = load_relay_key(str(bundle.plan_key))
+    for user in creds.users:  # each its own key, derived from the relay's
+        assert load_member_key(str(bundle.member_plan_key(user)), expect=user) == (
+            user, member_key(relay_key, user))
+    assert len({member_key(relay_key, u) for u in creds.users}) == len(creds.users)
     lines = bundle.dictionary.read_text().splitlines()
     assert sorted(line.split(":")[0] for line in lines) == sorted(creds.users)
     assert len({p for p in creds.passwords.values()}) == len(creds.users)  # all distinct
@@ -172,30 +180,34 @@ _net_why = missing_requirements()
 #: as the config file says (exit 3 if it cannot), then publish N puts on KEY ("pub") or
 #: count what arrives on KEY for S seconds ("sub"). Plan datagrams: "dgrecv" drains a link
 #: for S seconds and counts the payloads by their prefix; "dgsend" sends N signed, N forged
-#: (another key) and N unsigned datagrams on KEY.
+#: (another key), N unsigned datagrams on KEY, and N signed by the member whose key file is
+#: argv[5] (not KEY's agent). Each logs in to the relay with its own plan key file.
 PROBE = """
 import collections, json, secrets, sys, time, zenoh
 mode, arg, key, n = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
 if mode.startswith("dg"):
-    from protocol.auth import load_plan_key
     from protocol.datagram import TAG_BYTES, DatagramLink, pack, parse_hostport, unpack
-    relay, secret = parse_hostport(arg), load_plan_key()
+    from protocol.plan_keys import load_member_key
+    relay, (member, secret) = parse_hostport(arg), load_member_key()
     if mode == "dgrecv":
-        link = DatagramLink(relay, copies=1, secret=secret)
+        link = DatagramLink(relay, copies=1)
         link.hello()
         print("hello sent", flush=True)
         got, end = collections.Counter(), time.monotonic() + float(sys.argv[5])
         while time.monotonic() < end:
             for d in link.drain():
-                got[unpack(d)[1].split(b"-")[0].decode()] += 1
+                got[unpack(d).payload.split(b"-")[0].decode()] += 1
             time.sleep(0.01)
         print("datagrams", json.dumps(got), "unverified", link.unverified, flush=True)
     else:
-        good = DatagramLink(relay, copies=1, secret=secret)
-        forger = DatagramLink(relay, copies=1, secret=secrets.token_bytes(32))
+        good = DatagramLink(relay, copies=1)
+        forger = DatagramLink(relay, copies=1, member=(member, secrets.token_bytes(32)))
+        other = DatagramLink(relay, copies=1, member=load_member_key(sys.argv[5]))
         for i in range(n):
             forger.send(key, f"forged-{i}".encode())
-            forger._sock.sendto(pack(key, f"unsigned-{i}".encode(), secret)[:-TAG_BYTES], relay)
+            unsigned = pack(member, key, f"unsigned-{i}".encode(), secret)[:-TAG_BYTES]
+            forger._sock.sendto(unsigned, relay)
+            other.send(key, f"foreign-{i}".encode())
             good.send(key, f"signed-{i}".encode())
             time.sleep(0.005)
         print("sent", n, flush=True)
@@ -247,7 +259,8 @@ def test_router_acl_in_namespaces_shuts_out_strangers_and_spoofers() -> None:
     (a) no credentials, a wrong password, an unknown user: no session, so none of their N
     puts reach a valid subscriber, and they receive none of a valid publisher's N puts;
     (b) agent a0 on a1's plan key: 0 of N arrive, on its own key N of N; (c) the relay
-    forwards the N signed datagrams and drops the 2 N forged and unsigned ones."""
+    forwards a0's N signed datagrams and drops the 2 N forged and unsigned ones and the N
+    that a1 signed with its own key on a0's."""
     from faults.harness import child_env
     from protocol.auth import PLAN_KEY_ENV
 
@@ -259,9 +272,10 @@ def test_router_acl_in_namespaces_shuts_out_strangers_and_spoofers() -> None:
                               [endpoint])
         env = child_env({PLAN_KEY_ENV: str(bundle.plan_key)})
 
-        def probe(host: str, *args: object) -> Any:
+        def probe(host: str, *args: object, user: str = OBSERVER) -> Any:
+            own = {PLAN_KEY_ENV: str(bundle.member_plan_key(user))}
             return tb.host(host).popen([sys.executable, "-c", PROBE, *map(str, args)],
-                                       name=f"{host}-{args[0]}", env=env)
+                                       name=f"{host}-{args[0]}", env={**env, **own})
 
         router = tb.host("router").popen(
             [sys.executable, "-m", "protocol.router", "--config", str(bundle.router),
@@ -295,16 +309,18 @@ def test_router_acl_in_namespaces_shuts_out_strangers_and_spoofers() -> None:
         recv = probe("watch", "dgrecv", f"{rip}:7449", plan_a0, N, 5)
         recv.wait_for_line("hello sent", timeout=30)
         time.sleep(0.5)
-        send = probe("agent", "dgsend", f"{rip}:7449", plan_a0, N)
+        send = probe("agent", "dgsend", f"{rip}:7449", plan_a0, N,
+                     bundle.member_plan_key(agent_user("a1")), user=agent_user("a0"))
         assert send.wait(timeout=60) == 0 and recv.wait(timeout=60) == 0
         got_dg = _last_json(recv, "datagrams ")
         print(f"plan relay delivered: signed {got_dg.get('signed', 0)} of {N}, forged "
-              f"{got_dg.get('forged', 0)} of {N}, unsigned {got_dg.get('unsigned', 0)} of {N}")
+              f"{got_dg.get('forged', 0)} of {N}, unsigned {got_dg.get('unsigned', 0)} of {N}, "
+              f"a1's on a0's key {got_dg.get('foreign', 0)} of {N}")
         assert got_dg == {"signed": N}
         assert router.stop() == 0
         stats = next(ln for ln in router.lines() if ln.startswith("plan relay stopped"))
         # the unsigned ones are too short to be frames; the forged ones fail their tag
-        assert f"forwarded={N} dropped={2 * N} unverified={N}" in stats, stats
+        assert f"forwarded={N} dropped={3 * N} unverified={N} foreign={N}" in stats, stats
 
 
 def test_swarm_router_admits_its_users_and_a_claim_finds_the_id_of_its_credentials(

@@ -100,8 +100,9 @@ def coordinator(clock: Any = time.time) -> tuple[Coordinator, Session]:
 def deliver(c: Coordinator, s: Session, aid: str, msg: Message, datagram: bool = False) -> None:
     if isinstance(msg, Plan | Telemetry) and datagram:
         key = (keys.plan_key if isinstance(msg, Plan) else keys.telemetry_key)(SW, aid)
-        # tagged with a plan key, as the link passes them on after checking the tag
-        c.datagrams.queue.append(pack(key, encode(msg), b"k" * 32))  # type: ignore[union-attr]
+        # a frame from the agent, as the link passes them on after checking the tag
+        frame = pack(f"agent-{aid}", key, encode(msg), b"k" * 32)
+        c.datagrams.queue.append(frame)  # type: ignore[union-attr]
     elif isinstance(msg, Telemetry):
         s.subs[keys.all_telemetry_key(SW)].queue.append(
             sample(keys.telemetry_key(SW, aid), encode(msg)))

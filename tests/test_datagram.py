@@ -28,29 +28,44 @@ from protocol.auth import PLAN_KEY_ENV, write_private
 from protocol.clock import to_ns
 from protocol.codec import encode
 from protocol.datagram import (
+    DOWN,
     MAGIC,
     MAX_DATAGRAM,
     RESOLVE_EVERY_S,
     TAG_BYTES,
+    UP,
     DatagramLink,
+    Frame,
     PlanRelay,
+    may_send,
     pack,
     parse_hostport,
+    retag,
     unpack,
     verify,
 )
 from protocol.errors import ConfigError, ProtocolError
 from protocol.messages import Plan, Telemetry
+from protocol.plan_keys import member_key, member_key_text
 from protocol.processes import ManagedProcess
 from protocol.scenario import resolve_scenario
 from protocol.session import ZenohConfig, open_session
 
 SW = "dg"
-KEY = secrets.token_bytes(32)  # the swarm's plan key in these tests
+KEY = secrets.token_bytes(32)  # the swarm's relay key in these tests
 
 
-def Link(relay: tuple[str, int], copies: int = 2) -> DatagramLink:
-    return DatagramLink(relay, copies=copies, secret=KEY)
+def member(user: str) -> tuple[str, bytes]:
+    return user, member_key(KEY, user)
+
+
+def Link(relay: tuple[str, int], copies: int = 2, user: str = "agent-a") -> DatagramLink:
+    return DatagramLink(relay, copies=copies, member=member(user))
+
+
+def packed(user: str, key: str, payload: bytes) -> bytes:
+    """A datagram as ``user`` sends it to the relay."""
+    return pack(user, key, payload, member_key(KEY, user))
 
 
 def Relay(listen: tuple[str, int] = ("127.0.0.1", 0), **kw: object) -> PlanRelay:
@@ -80,31 +95,61 @@ def wait_until(pred: Callable[[], bool], timeout_s: float = 5.0) -> bool:
 def test_frame_round_trip_hello_and_every_malformed_kind_is_rejected() -> None:
     key = keys.plan_key(SW, "a1")
     payload = encode(plan("a1", 1))
-    assert unpack(pack(key, payload, KEY)) == (key, payload)
-    assert unpack(pack("", b"", KEY)) == ("", b"")
+    assert unpack(packed("agent-a1", key, payload)) == Frame("agent-a1", key, payload)
+    assert unpack(packed("coordinator", "", b"")) == Frame("coordinator", "", b"")
     tag = b"t" * TAG_BYTES
     bad = {
         "random bytes": b"\x00\x01garbage",
         "empty": b"",
-        "wrong magic": b"XXXX\x03abc" + tag,
-        "cut short": pack(key, b"", KEY)[:10],
-        "not utf-8": MAGIC + b"\x02\xff\xfe" + tag,
-        "not a swarm key": pack("other/a1/plan", payload, KEY),
-        "oversized": MAGIC + b"\x00" + b"x" * MAX_DATAGRAM,
+        "wrong magic": b"XXXX\x01a\x03abc" + tag,
+        "cut short": packed("agent-a1", key, b"")[:12],
+        "member not utf-8": MAGIC + b"\x02\xff\xfe\x00" + tag,
+        "member not an id": MAGIC + b"\x03a/b\x00" + tag,
+        "key not utf-8": MAGIC + b"\x01a\x02\xff\xfe" + tag,
+        "no key length": MAGIC + b"\x01a" + tag,
+        "not a swarm key": packed("agent-a1", "other/a1/plan", payload),
+        "oversized": MAGIC + b"\x01a\x00" + b"x" * MAX_DATAGRAM,
     }
     for what, data in bad.items():
         with pytest.raises(ProtocolError):
             unpack(data)
             pytest.fail(what)
-    with pytest.raises(ValueError, match="max 255"):
-        pack("swarm/" + "k" * 300, b"", KEY)
+    with pytest.raises(ValueError, match="over 255"):
+        packed("agent-a1", "swarm/" + "k" * 300, b"")
     with pytest.raises(ValueError, match="max"):
-        pack(key, b"x" * MAX_DATAGRAM, KEY)
+        packed("agent-a1", key, b"x" * MAX_DATAGRAM)
+    head = len(MAGIC) + 2 + len("agent-a1") + len(key)
     with pytest.raises(ValueError, match="max"):  # the tag counts in the size limit
-        pack(key, b"x" * (MAX_DATAGRAM - len(MAGIC) - 1 - len(key) - TAG_BYTES + 1), KEY)
+        packed("agent-a1", key, b"x" * (MAX_DATAGRAM - head - TAG_BYTES + 1))
     assert parse_hostport("10.0.0.1:7449") == ("10.0.0.1", 7449)
     with pytest.raises(ValueError, match="HOST:PORT"):
         parse_hostport("10.0.0.1")
+
+
+def test_tags_are_per_member_and_per_direction() -> None:
+    """A member's tag verifies under its own key only, and only towards the relay; the
+    relay's retag verifies under the receiver's key only, and only towards the receiver."""
+    key, payload = keys.plan_key(SW, "a"), b"p"
+    up = packed("agent-a", key, payload)
+    ka, kb = member_key(KEY, "agent-a"), member_key(KEY, "agent-b")
+    assert ka != kb and len(ka) == 32
+    assert verify(up, ka, UP) and not verify(up, kb, UP) and not verify(up, ka, DOWN)
+    down = retag(up, kb)
+    assert unpack(down) == unpack(up)
+    assert verify(down, kb, DOWN) and not verify(down, kb, UP) and not verify(down, ka, DOWN)
+    assert member_key_text("agent-a", KEY) == f"agent-a {ka.hex()}\n"
+
+
+def test_a_member_may_send_only_on_its_own_plan_and_telemetry_keys() -> None:
+    assert may_send("agent-a", keys.plan_key(SW, "a"))
+    assert may_send("agent-a", keys.telemetry_key(SW, "a"))
+    assert may_send("coordinator", "") and may_send("agent-a", "")  # hellos
+    assert not may_send("agent-a", keys.plan_key(SW, "b"))
+    assert not may_send("agent-b", keys.plan_key(SW, "a"))
+    assert not may_send("agent-a", keys.setpoint_key(SW, "a"))
+    assert not may_send("coordinator", keys.plan_key(SW, "a"))
+    assert not may_send("agent-a", keys.control_key(SW))
+    assert not may_send("agent-a", "swarm/dg/agent/a/plan/x")
 
 
 # --------------------------------------------------------------------------- the relay
@@ -122,7 +167,7 @@ def _drain_until(link: DatagramLink, n: int, timeout_s: float = 5.0) -> list[byt
 def test_relay_fans_each_datagram_out_to_every_other_client_and_drops_junk() -> None:
     with Relay() as relay:
         addr = relay.address
-        a, b, c = (Link(addr, copies=2) for _ in range(3))
+        a, b, c = (Link(addr, copies=2, user=f"agent-{x}") for x in "abc")
         try:
             for link in (a, b, c):
                 link.hello()
@@ -130,10 +175,10 @@ def test_relay_fans_each_datagram_out_to_every_other_client_and_drops_junk() -> 
             key = keys.plan_key(SW, "a")
             a.send(key, b"payload-1")
             got_b, got_c = _drain_until(b, 2), _drain_until(c, 2)
-            assert [unpack(d) for d in got_b] == [(key, b"payload-1")] * 2
-            assert [unpack(d) for d in got_c] == [(key, b"payload-1")] * 2
+            sent = Frame("agent-a", key, b"payload-1")
+            assert [unpack(d) for d in got_b] == [unpack(d) for d in got_c] == [sent] * 2
             time.sleep(0.1)
-            assert [d for d in a.drain() if unpack(d)[0]] == []  # never back to its sender
+            assert [d for d in a.drain() if unpack(d).key] == []  # never back to its sender
             assert relay.stats.forwarded == 4
             # junk is counted and never forwarded
             raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -163,7 +208,7 @@ def test_link_looks_a_relay_host_name_up_once_and_counts_an_unknown_one() -> Non
     with Relay() as relay, pytest.MonkeyPatch.context() as mp:
         mp.setattr(socket, "getaddrinfo", counting)
         link = DatagramLink(("localhost", relay.address[1]), copies=2, clock=lambda: now[0],
-                            secret=KEY)
+                            member=member("agent-a"))
         try:
             for _ in range(5):
                 link.send(keys.plan_key(SW, "a"), b"p")
@@ -174,7 +219,7 @@ def test_link_looks_a_relay_host_name_up_once_and_counts_an_unknown_one() -> Non
             assert lookups == ["localhost"] * 2
         finally:
             link.close()
-    unknown = DatagramLink(("no-such-relay.invalid", 7449), copies=2, secret=KEY)
+    unknown = DatagramLink(("no-such-relay.invalid", 7449), copies=2, member=member("agent-a"))
     try:
         unknown.send(keys.plan_key(SW, "a"), b"p")
         assert unknown.sent == 0 and unknown.send_errors == 2
@@ -190,7 +235,8 @@ def test_relay_forgets_silent_clients_after_the_ttl_and_caps_their_number() -> N
         for s in sinks:
             s.bind(("127.0.0.1", 0))
         addrs = [s.getsockname() for s in sinks]
-        hello, data = pack("", b"", KEY), pack(keys.plan_key(SW, "x"), b"p", KEY)
+        hello = packed("agent-x", "", b"")
+        data = packed("agent-x", keys.plan_key(SW, "x"), b"p")
         relay.handle(hello, addrs[0])
         now[0] = 4.0
         relay.handle(hello, addrs[1])
@@ -214,8 +260,8 @@ def test_agent_transport_takes_plans_from_datagrams_once_and_counts_garbage() ->
     reach b only through the relay; two copies count as one plan; garbage is dropped."""
     iso = ZenohConfig(mode="peer", multicast_scouting=False)
     with Relay() as relay, open_session(iso) as sa, open_session(iso) as sb:
-        la = Link(relay.address, copies=2)
-        lb = Link(relay.address, copies=2)
+        la = Link(relay.address, copies=2, user="agent-a")
+        lb = Link(relay.address, copies=2, user="agent-b")
         ta = ZenohTransport(sa, SW, "a", datagrams=la)
         tb = ZenohTransport(sb, SW, "b", datagrams=lb)
         table_a, table_b = NeighbourTable("a"), NeighbourTable("b")
@@ -238,8 +284,8 @@ def test_agent_transport_takes_plans_from_datagrams_once_and_counts_garbage() ->
             la.send(keys.plan_key(SW, "a"), spoof)
             raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             raw.bind(("127.0.0.1", 0))
-            raw.sendto(pack("", b"", KEY), relay.address)
-            raw.sendto(pack(keys.plan_key(SW, "a"), b"\x93garbage", KEY), relay.address)
+            raw.sendto(packed("agent-a", "", b""), relay.address)
+            raw.sendto(packed("agent-a", keys.plan_key(SW, "a"), b"\x93garbage"), relay.address)
             raw.close()
             assert wait_until(lambda: (tb.poll(), tb.drops.total)[1] >= 2)
             assert tb.drops.count("spoofed") == 1 and tb.drops.count("invalid") == 1
@@ -271,15 +317,15 @@ def test_coordinator_counts_telemetry_from_datagrams() -> None:
     sc = resolve_scenario("paper-4")
     with Relay() as relay, \
             open_session(ZenohConfig(mode="peer", multicast_scouting=False)) as s:
-        link = Link(relay.address, copies=1)
+        link = Link(relay.address, copies=1, user="coordinator")
         coord = Coordinator(CoordinatorConfig(scenario="paper-4", swarm=SW), sc, s,
                             out=lambda _: None, datagrams=link)
-        sender = Link(relay.address, copies=2)
+        aid = coord.machine.ids[1]
+        sender = Link(relay.address, copies=2, user=f"agent-{aid}")
         try:
             from protocol.messages import Phase
 
             coord.machine.phase = Phase.FLYING
-            aid = coord.machine.ids[1]
             coord._poll_datagrams()  # its hello
             assert wait_until(lambda: relay.stats.hellos >= 1)
             for seq in (1, 2):
@@ -305,25 +351,28 @@ def test_coordinator_counts_telemetry_from_datagrams() -> None:
 # --------------------------------------------------------------------------- authentication
 
 
-def test_relay_and_links_drop_what_the_plan_key_did_not_tag() -> None:
+def test_relay_and_links_drop_what_their_members_did_not_tag() -> None:
     """Unsigned, forged (another key) and tampered datagrams: the relay drops and counts
     every one and forwards none; sent straight to a link (bypassing the relay), the link
-    drops and counts them; the swarm's signed datagrams still go through."""
+    drops and counts them, and a member's own datagram too: a link takes only what the
+    relay tagged for it. The members' signed datagrams still go through."""
     key = keys.plan_key(SW, "a")
     payload = encode(plan("a", 1))
-    good = pack(key, payload, KEY)
-    forged = pack(key, payload, secrets.token_bytes(32))
+    good = packed("agent-a", key, payload)
+    forged = pack("agent-a", key, payload, secrets.token_bytes(32))
     tampered = good[:-TAG_BYTES - 1] + bytes([good[-TAG_BYTES - 1] ^ 1]) + good[-TAG_BYTES:]
     unsigned = good[:-TAG_BYTES]
-    assert verify(good, KEY) and not any(verify(d, KEY) for d in (forged, tampered, unsigned))
+    ka = member_key(KEY, "agent-a")
+    assert verify(good, ka, UP) and not any(verify(d, ka, UP)
+                                            for d in (forged, tampered, unsigned))
     n = 20
     with Relay() as relay:
-        a, b = Link(relay.address), Link(relay.address)
+        a, b = Link(relay.address, user="agent-a"), Link(relay.address, user="agent-b")
         raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             b.hello()
             assert wait_until(lambda: relay.stats.hellos == 1)
-            raw.sendto(pack("", b"", secrets.token_bytes(32)), relay.address)  # forged hello
+            raw.sendto(pack("agent-z", "", b"", secrets.token_bytes(32)), relay.address)
             for _ in range(n):
                 for bad in (forged, tampered, unsigned):
                     raw.sendto(bad, relay.address)
@@ -332,34 +381,81 @@ def test_relay_and_links_drop_what_the_plan_key_did_not_tag() -> None:
             for _ in range(n):
                 a.send(key, payload)  # two copies each
             got = _drain_until(b, 2 * n)
-            assert len(got) == 2 * n and all(unpack(d) == (key, payload) for d in got)
+            assert len(got) == 2 * n and all(unpack(d) == unpack(good) for d in got)
             assert relay.stats.forwarded == 2 * n and b.unverified == 0
-            # straight to b's socket, past the relay: b drops the forged ones itself
+            # straight to b's socket, past the relay: b drops them itself
             here = b._sock.getsockname()
             for _ in range(n):
-                for bad in (forged, tampered, unsigned):
+                for bad in (forged, tampered, unsigned, good):
                     raw.sendto(bad, here)
-            raw.sendto(good, here)
+            for_b = retag(good, member_key(KEY, "agent-b"))
+            raw.sendto(for_b, here)
             got = _drain_until(b, 1)
             time.sleep(0.1)
             got += b.drain()
-            assert got == [good] and b.unverified == 3 * n
+            assert got == [for_b] and b.unverified == 4 * n
         finally:
             raw.close()
             a.close()
             b.close()
 
 
-def test_datagram_path_needs_the_plan_key(tmp_path, monkeypatch) -> None:
+def test_a_member_cannot_send_in_another_members_name() -> None:
+    """Member m holds its own key only. Its datagrams on a's plan key (m's tag: foreign)
+    and in a's name (m's key under a's name: unverified) are dropped by the relay and never
+    reach b, with a plan whose seq would outrank every plan a sends; a's own plans do."""
+    key = keys.plan_key(SW, "a")
+    forged_plan = encode(plan("a", 2**40))
+    with Relay() as relay:
+        a, b = Link(relay.address, user="agent-a"), Link(relay.address, user="agent-b")
+        m = Link(relay.address, copies=1, user="agent-m")
+        in_a_name = DatagramLink(relay.address, copies=1,
+                                 member=("agent-a", member_key(KEY, "agent-m")))
+        try:
+            b.hello()
+            assert wait_until(lambda: relay.stats.hellos == 1)
+            n = 25
+            for i in range(n):
+                m.send(key, forged_plan)
+                in_a_name.send(key, forged_plan)
+                a.send(key, encode(plan("a", i + 1)))
+            got = _drain_until(b, 2 * n)
+            time.sleep(0.1)
+            got += b.drain()
+            assert len(got) == 2 * n
+            assert all(unpack(d).member == "agent-a" and unpack(d).payload != forged_plan
+                       for d in got)
+            assert relay.stats.foreign == n and relay.stats.unverified == n
+            assert relay.stats.forwarded == 2 * n
+        finally:
+            for link in (a, b, m, in_a_name):
+                link.close()
+
+
+def test_datagram_path_needs_the_right_key_file(tmp_path, monkeypatch) -> None:
     """No key: neither a link nor a relay starts; the key file of $SWARM_PLAN_KEY_FILE is
-    the default. Prints the cost of signing and verifying one plan datagram."""
+    the default; a link refuses the relay key and another member's key, the relay a
+    member's. Prints the cost of signing and verifying one plan datagram."""
     monkeypatch.delenv(PLAN_KEY_ENV, raising=False)
     with pytest.raises(ConfigError, match=PLAN_KEY_ENV):
         DatagramLink(("127.0.0.1", 9), copies=1)
     with pytest.raises(ConfigError, match=PLAN_KEY_ENV):
         PlanRelay(("127.0.0.1", 0))
-    monkeypatch.setenv(PLAN_KEY_ENV, str(write_private(tmp_path / "plan.key", KEY.hex())))
+    from protocol.plan_keys import load_member_key
+
+    relay_file = str(write_private(tmp_path / "plan.key", KEY.hex()))
+    own = str(write_private(tmp_path / "plan-agent-a.key", member_key_text("agent-a", KEY)))
+    with pytest.raises(ConfigError, match="relay key"):
+        load_member_key(relay_file)
+    with pytest.raises(ConfigError, match="not of 'agent-b'"):
+        load_member_key(own, expect="agent-b")
+    monkeypatch.setenv(PLAN_KEY_ENV, own)
+    with pytest.raises(ConfigError, match="member key of 'agent-a'"):
+        PlanRelay(("127.0.0.1", 0))
+    assert load_member_key(expect="agent-a") == member("agent-a")
+    monkeypatch.setenv(PLAN_KEY_ENV, relay_file)
     with PlanRelay(("127.0.0.1", 0)) as relay:
+        monkeypatch.setenv(PLAN_KEY_ENV, own)
         link = DatagramLink(relay.address, copies=1)
         try:
             link.hello()
@@ -367,18 +463,19 @@ def test_datagram_path_needs_the_plan_key(tmp_path, monkeypatch) -> None:
         finally:
             link.close()
     key, payload = keys.plan_key(SW, "a"), encode(plan("a", 1))
+    ka = member_key(KEY, "agent-a")
     reps = 20000
     t0 = time.perf_counter()
     for _ in range(reps):
-        pack(key, payload, KEY)
+        pack("agent-a", key, payload, ka)
     t_pack = (time.perf_counter() - t0) / reps * 1e6
-    data = pack(key, payload, KEY)
+    data = pack("agent-a", key, payload, ka)
     t0 = time.perf_counter()
     for _ in range(reps):
-        verify(data, KEY)
+        verify(data, ka, UP)
     t_verify = (time.perf_counter() - t0) / reps * 1e6
     print(f"plan datagram of {len(data)} bytes: pack+tag {t_pack:.2f} us, "
-          f"verify {t_verify:.2f} us")
+          f"verify {t_verify:.2f} us (the relay: one verify and one tag per receiver)")
 
 
 # --------------------------------------------------------------------------- swarm relay
@@ -403,17 +500,17 @@ def _relay_metrics(port: int) -> dict[str, float]:
 
 
 def test_swarm_relay_process_fans_out_alone_and_its_health_check_sees_it(tmp_path) -> None:
-    """``swarm relay`` as a real process: it refuses to start without the plan key (exit 2,
-    naming the variable), serves signed datagrams between two links, drops a forged one
-    (its /metrics counts both), its ``--check`` says 0 while it holds the port and 1 once it stopped (SIGTERM: exit 0
-    and its counters)."""
+    """``swarm relay`` as a real process: it refuses to start without the relay key (exit
+    2, naming the variable), serves signed datagrams between two links, drops a forged one
+    and one a member sent on another's key (its /metrics counts them), its ``--check`` says
+    0 while it holds the port and 1 once it stopped (SIGTERM: exit 0 and its counters)."""
     port = free_port()
     swarm = [sys.executable, "-m", "coordinator.cli", "relay"]
     env = {k: v for k, v in child_env().items() if k != PLAN_KEY_ENV}
     res = subprocess.run([*swarm, "--listen", f"127.0.0.1:{port}"], env=env,
                          capture_output=True, text=True, timeout=30)
     assert res.returncode == 2 and PLAN_KEY_ENV in res.stderr, res.stderr
-    env[PLAN_KEY_ENV] = str(write_private(tmp_path / "plan.key", KEY.hex()))
+    env[PLAN_KEY_ENV] = str(write_private(tmp_path / "plan.key", KEY.hex()))  # the relay's
     check = [*swarm, "--check", f"127.0.0.1:{port}"]
     metrics_port = free_port()
     proc = ManagedProcess([*swarm, "--listen", f"127.0.0.1:{port}", "--metrics-port",
@@ -421,26 +518,31 @@ def test_swarm_relay_process_fans_out_alone_and_its_health_check_sees_it(tmp_pat
     try:
         proc.wait_for_line(f"plan relay on 127.0.0.1:{port}", timeout=20)
         assert subprocess.run(check, env=env, timeout=30).returncode == 0
-        a, b = Link(("127.0.0.1", port)), Link(("127.0.0.1", port))
-        forger = DatagramLink(("127.0.0.1", port), copies=1, secret=secrets.token_bytes(32))
+        a = Link(("127.0.0.1", port), user="agent-a")
+        b = Link(("127.0.0.1", port), user="agent-b")
+        forger = DatagramLink(("127.0.0.1", port), copies=1,
+                              member=("agent-a", secrets.token_bytes(32)))
+        other = Link(("127.0.0.1", port), copies=1, user="agent-m")
         try:
             b.hello()
             time.sleep(0.2)
             key = keys.plan_key(SW, "a")
             forger.send(key, b"forged")
+            other.send(key, b"foreign")
             a.send(key, b"signed")
             got = _drain_until(b, 2)
-            assert [unpack(d) for d in got] == [(key, b"signed")] * 2
+            assert [unpack(d) for d in got] == [Frame("agent-a", key, b"signed")] * 2
             scraped = _relay_metrics(metrics_port)
             assert scraped["forwarded"] == 2 and scraped["unverified"] == 1, scraped
-            assert scraped["received"] >= 3 and scraped["clients"] >= 1, scraped
+            assert scraped["foreign"] == 1 and scraped["dropped"] == 2, scraped
+            assert scraped["received"] >= 4 and scraped["clients"] >= 1, scraped
         finally:
-            for link in (a, b, forger):
+            for link in (a, b, forger, other):
                 link.close()
         proc.send_signal(signal.SIGTERM, group=False)
         assert proc.wait(timeout=10) == 0
         line = proc.wait_for_line(lambda x: x.startswith("plan relay stopped"), timeout=5)
-        assert "forwarded=2 " in line and line.endswith("unverified=1"), line
+        assert "forwarded=2 " in line and line.endswith("unverified=1 foreign=1"), line
         assert subprocess.run(check, env=env, timeout=30).returncode == 1
     finally:
         proc.close()

@@ -111,15 +111,15 @@ def test_compose_services_are_complete() -> None:
         if name != "agent":  # the template; compose.agents.yml's services have it
             assert services[name]["depends_on"]["router"]["condition"] == "service_healthy"
     # the plan datagram path as the scorecard flies it: the relay alone beside the upstream
-    # router, the agents and the coordinator sending to it with the plan key, and each
-    # agent's drone over the sim's vehicle link
+    # router with the relay key, the agents and the coordinator sending to it each with its
+    # own key, and each agent's drone over the sim's vehicle link
     relay = services["relay"]
     assert relay["command"] == ["relay", "--listen", "0.0.0.0:7449"]
     assert relay["healthcheck"]["test"] == ["CMD", "swarm", "relay", "--check", "0.0.0.0:7449"]
     for name in ("relay", "coordinator", "agent"):
         assert services[name]["environment"]["SWARM_PLAN_KEY_FILE"] == "/run/swarm/plan.key"
-    for name in ("relay", "coordinator"):
-        assert any(str(v).endswith("/plan.key:/run/swarm/plan.key:ro")
+    for name, file in (("relay", "plan.key"), ("coordinator", "plan-coordinator.key")):
+        assert any(str(v).endswith(f"/{file}:/run/swarm/plan.key:ro")
                    for v in services[name]["volumes"]), name
         assert "SWARM_PLAN_KEY_FILE" not in services["sim"]["environment"]
     for name in ("coordinator", "agent"):
@@ -183,7 +183,7 @@ def test_compose_commands_fly_paper4_locally(tmp_path: Path,
             "router": "service_healthy", "relay": "service_healthy", "sim": "service_healthy"}
         assert sorted(svc["volumes"]) == sorted([
             f"{secrets / f'client-agent-{a}.json5'}:/run/swarm/zenoh.json5:ro",
-            f"{secrets / 'plan.key'}:/run/swarm/plan.key:ro"])
+            f"{secrets / f'plan-agent-{a}.key'}:/run/swarm/plan.key:ro"])
     rport, lport, vport, dport = (free_port() for _ in range(4))
     volumes = {name: tmp_path / name for name in cfg.get("volumes") or {}}
     for d in volumes.values():
