@@ -11,8 +11,8 @@ second. A receiver therefore refuses a seq above its own clock in microseconds p
 is dropped (counted) instead of silencing its id for good. One under the bound still
 outranks the id's own messages until its process starts again (its epoch is its start), so
 a seq is only as good as the check of who may send for that id: on zenoh the router's ACL
-lets only that agent publish its keys; the plan datagram path checks only the swarm's key
-(:mod:`protocol.datagram`).
+lets only that agent publish its keys; on the plan datagram path the relay passes on only
+what that agent signed with its own key (:mod:`protocol.datagram`).
 
 Seqs of one epoch step by one; a step of more than :data:`EPOCH_JUMP` is a new epoch (a
 restarted sender): :func:`new_epoch` tells counters to start again from there.

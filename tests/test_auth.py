@@ -1,7 +1,7 @@
 """Authentication and access control (protocol.auth): the generated files, and a router
 with the generated ACL in network namespaces, where a client without credentials can
 neither publish nor subscribe, an agent cannot publish under another agent's id, and the
-plan relay passes on only datagrams tagged with the swarm's plan key."""
+plan relay passes on only datagrams their members signed on their own keys."""
 
 from __future__ import annotations
 

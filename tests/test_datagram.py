@@ -478,6 +478,21 @@ def test_datagram_path_needs_the_right_key_file(tmp_path, monkeypatch) -> None:
           f"verify {t_verify:.2f} us (the relay: one verify and one tag per receiver)")
 
 
+def test_an_agent_with_another_members_key_or_the_relay_key_refuses_to_start(tmp_path) -> None:
+    """``swarm agent --plan-relay`` given the relay's key or another agent's: exit 2 before
+    it flies, one line naming the file and whose key it holds."""
+    relay_file = write_private(tmp_path / "plan.key", KEY.hex())
+    other = write_private(tmp_path / "plan-agent-a2.key", member_key_text("agent-a2", KEY))
+    argv = [sys.executable, "-m", "coordinator.cli", "agent", "--id", "a1", "--scenario",
+            "paper-4", "--plan-relay", "127.0.0.1:9", "--zenoh-mode", "peer",
+            "--swarm-id", f"k{time.time_ns() % 10**8}"]
+    for file, says in ((relay_file, "relay key"), (other, "key of 'agent-a2', not of 'agent-a1'")):
+        res = subprocess.run(argv, env={**child_env(), PLAN_KEY_ENV: str(file)},
+                             capture_output=True, text=True, timeout=60)
+        assert res.returncode == 2 and str(file) in res.stderr and says in res.stderr, (
+            res.returncode, res.stderr[-500:])
+
+
 # --------------------------------------------------------------------------- swarm relay
 
 
