@@ -256,13 +256,13 @@ class PlanRelay:
         host, port = self._sock.getsockname()[:2]
         return str(host), int(port)
 
-    def _member_key(self, member: str) -> bytes:
-        key = self._keys.get(member)
-        if key is None:
-            if len(self._keys) >= 4 * self.max_clients:  # bounded, whatever names arrive
+    def _remember(self, member: str, key: bytes) -> None:
+        """Keep a verified member's key (bounded: a swarm has far fewer members than that;
+        unverified names are never kept, so they cannot push the members' keys out)."""
+        if member not in self._keys:
+            if len(self._keys) >= 4 * self.max_clients:
                 self._keys.clear()
-            key = self._keys[member] = member_key(self._secret, member)
-        return key
+            self._keys[member] = key
 
     def _admit(self, data: bytes) -> tuple[str, bytes] | None:
         """``(key, sender's member key)`` of a datagram to pass on or register, else None
@@ -272,11 +272,12 @@ class PlanRelay:
         except ProtocolError:
             self.stats.dropped += 1
             return None
-        secret = self._member_key(frame.member)
+        secret = self._keys.get(frame.member) or member_key(self._secret, frame.member)
         if not verify(data, secret, UP):
             self.stats.dropped += 1
             self.stats.unverified += 1
             return None
+        self._remember(frame.member, secret)
         if not may_send(frame.member, frame.key):
             self.stats.dropped += 1
             self.stats.foreign += 1
