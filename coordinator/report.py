@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -15,12 +15,113 @@ from protocol.progress import StuckWatch
 from protocol.sequence import new_epoch
 
 MAX_FAILSAFE_TIMES = 100  # failsafe brake times kept per agent (the count goes on)
+MAX_EVENTS = 100  # goal changes kept per run (the count goes on)
 GROUND_M = 0.1  # a drone at most this high [m] above the box's floor ...
 GROUND_SPEED_MPS = 0.1  # ... and slower than this is on the ground (ground truth)
 FLOWN_M = 0.1  # a drone this far [m] from where the flight found it has flown
 
-__all__ = ["AgentStats", "RunRecord", "blocker_of", "blocking_radius", "build_report", "done",
-           "fixed_near"]
+__all__ = ["AgentStats", "RunRecord", "Samples", "blocker_of", "blocking_radius", "build_report",
+           "done", "fixed_near", "keep"]
+
+T = TypeVar("T")
+
+
+def keep(items: list[T], item: T, most: int) -> bool:
+    """Append ``item`` to ``items`` unless ``items`` holds ``most`` already: a list of events
+    one per message stays bounded (the caller's count goes on). True if it was kept."""
+    if len(items) >= most:
+        return False
+    items.append(item)
+    return True
+
+
+class Samples:
+    """The mean and a percentile of a stream of non-negative samples (a solve time [ms] per
+    telemetry message) in bounded memory, however many samples come.
+
+    The mean is exact: the sum of every sample is kept as non-overlapping partial sums
+    (Shewchuk's algorithm, what :func:`math.fsum` does), at most a few dozen floats. The
+    percentile comes from a histogram of log-spaced bins (:data:`RATIO` apart from
+    :data:`LOW` up, one bin below it; a sparse dict, at most ``BINS + 1`` entries) and the
+    exact minimum and maximum: it is the linear interpolation of the order statistics
+    ``numpy.percentile`` uses, each taken as the geometric middle of its bin, clamped to
+    the extremes. Its error against ``numpy.percentile`` of all the samples is at most
+    ``sqrt(RATIO) - 1`` (0.5 %) relative for samples from :data:`LOW` to
+    ``LOW * RATIO**BINS`` (about 2e7 ms), and at most :data:`LOW` absolute below it; the
+    percentile of samples that are all equal is exact.
+    """
+
+    LOW = 1e-3  # lower edge of the first log bin [ms]
+    RATIO = 1.01  # ratio of a bin's upper edge to its lower edge
+    BINS = 2400  # log bins above LOW (a larger sample counts in the last one)
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.min = math.inf
+        self.max = -math.inf
+        self._partials: list[float] = []
+        self._bins: dict[int, int] = {}
+
+    def add(self, x: float) -> None:
+        """Account one sample (a NaN or an infinity is not one: ignored)."""
+        if not math.isfinite(x):
+            return
+        self.count += 1
+        self.min, self.max = min(self.min, x), max(self.max, x)
+        _add_exact(self._partials, x)
+        k = self._bin(x)
+        self._bins[k] = self._bins.get(k, 0) + 1
+
+    def merge(self, other: Samples) -> None:
+        """Account every sample ``other`` accounted."""
+        self.count += other.count
+        self.min, self.max = min(self.min, other.min), max(self.max, other.max)
+        for y in other._partials:
+            _add_exact(self._partials, y)
+        for k, n in other._bins.items():
+            self._bins[k] = self._bins.get(k, 0) + n
+
+    def mean(self) -> float | None:
+        """The mean of every sample (None: none yet)."""
+        return math.fsum(self._partials) / self.count if self.count else None
+
+    def percentile(self, q: float) -> float | None:
+        """The ``q``-th percentile (0..100) of the samples, to the error bound above."""
+        if not self.count:
+            return None
+        h = q / 100.0 * (self.count - 1)
+        lo = math.floor(h)
+        a, b = self._order_stat(lo), self._order_stat(min(lo + 1, self.count - 1))
+        return min(self.max, max(self.min, a + (h - lo) * (b - a)))
+
+    def _bin(self, x: float) -> int:
+        if x < self.LOW:
+            return 0
+        return min(self.BINS, 1 + int(math.log(x / self.LOW) / math.log(self.RATIO)))
+
+    def _order_stat(self, i: int) -> float:
+        """The ``i``-th smallest sample (0-based), as the middle of its bin."""
+        seen = 0
+        for k in sorted(self._bins):
+            seen += self._bins[k]
+            if seen > i:
+                return self.LOW / 2 if k == 0 else self.LOW * self.RATIO ** (k - 0.5)
+        return self.max
+
+
+def _add_exact(partials: list[float], x: float) -> None:
+    """Add ``x`` to the exact sum held as non-overlapping ``partials`` (Shewchuk)."""
+    i = 0
+    for y in partials:
+        if abs(x) < abs(y):
+            x, y = y, x
+        hi = x + y
+        lo = y - (hi - x)
+        if lo:
+            partials[i] = lo
+            i += 1
+        x = hi
+    partials[i:] = [x]
 
 
 @dataclass
@@ -28,7 +129,7 @@ class AgentStats:
     """What the coordinator learned of one agent from its telemetry and liveliness."""
 
     id: str
-    qp_ms: list[float] = field(default_factory=list)
+    qp_ms: Samples = field(default_factory=Samples)  # QP solve times [ms] of the flight
     slack_max: float = 0.0
     missed_periods: int = 0  # periods missed during the flight (from the agent's own count)
     periods: int = 0  # periods planned during the flight (from telemetry sequence numbers)
@@ -90,7 +191,7 @@ class AgentStats:
         self.telemetry_seen += 1
         self.periods = periods + int(tel.seq) - self.first_seq + 1  # one telemetry a period
         self.last_seq = tel.seq
-        self.qp_ms.append(float(tel.qp_ms))
+        self.qp_ms.add(float(tel.qp_ms))
         self.slack_max = max(self.slack_max, float(tel.slack_max))
         self.missed_periods = missed + int(tel.missed_periods) - self.first_missed
         self.deadlocks = deadlocks + int(tel.deadlocks) - self.first_deadlocks
@@ -122,8 +223,7 @@ class AgentStats:
         shows it braking)."""
         if failsafe and self.in_failsafe is False and self.alive and not self.lost:
             self.failsafe_brakes += 1
-            if len(self.failsafe_at_s) < MAX_FAILSAFE_TIMES:
-                self.failsafe_at_s.append(round(max(0.0, t), 2))
+            keep(self.failsafe_at_s, round(max(0.0, t), 2), MAX_FAILSAFE_TIMES)
         self.in_failsafe = failsafe
 
     def note_truth(self, position: np.ndarray, speed: float, floor_z: float,
@@ -303,11 +403,9 @@ def blocked_note(rec: RunRecord) -> str:
     return "".join(f"; {p}" for p in parts)
 
 
-def _stats(xs: list[float]) -> tuple[float | None, float | None]:
-    if not xs:
-        return None, None
-    a = np.asarray(xs)
-    return float(a.mean()), float(np.percentile(a, 99))
+def _stats(xs: Samples) -> tuple[float | None, float | None]:
+    """The mean and the 99th percentile (None, None: no sample)."""
+    return xs.mean(), xs.percentile(99)
 
 
 def flight_efficiency(rec: RunRecord) -> dict[str, Any]:
@@ -367,7 +465,9 @@ def build_report(rec: RunRecord) -> dict[str, Any]:
     by the coordinator's view (:func:`blocker_of`), and zero violations of r_min."""
     eff = flight_efficiency(rec)
     per_agent = [_agent_row(rec, i, aid, eff) for i, aid in enumerate(rec.ids)]
-    all_qp = [q for aid in rec.ids for q in rec.agents[aid].qp_ms]
+    all_qp = Samples()
+    for aid in rec.ids:
+        all_qp.merge(rec.agents[aid].qp_ms)
     arrived = sum(p["arrived"] for p in per_agent)
     lost = [p["id"] for p in per_agent if p["lost"]]
     blocked = [p["id"] for p in per_agent if p["blocked"]]

@@ -20,6 +20,7 @@ import numpy as np
 
 from agent.config import margin_choice_for, planner_config_for
 from coordinator.report import (
+    MAX_EVENTS,
     AgentStats,
     RunRecord,
     blocked_note,
@@ -27,6 +28,7 @@ from coordinator.report import (
     build_report,
     done,
     fixed_near,
+    keep,
 )
 from protocol.clock import from_ns
 from protocol.codec import DropCounter
@@ -88,7 +90,9 @@ class RunMachine:
         self.drops = drops
         self.ids = [a.id for a in scenario.agents]
         self.goals = np.array(scenario.goals(), dtype=float)
+        # the first MAX_EVENTS goal changes (agent, goal, sender), and how many there were
         self.goal_changes: list[tuple[str, list[float], str]] = []
+        self.goal_change_count = 0
         self.lock = threading.Lock()
         self.missions_wanted = threading.Event()  # publish the missions now (goal, join)
         planner = planner_config_for(scenario)
@@ -185,9 +189,16 @@ class RunMachine:
             self.goals[n] = goal
             self.rec.goals[n] = goal
             self.rec.agents[aid].arrival_time_s = None
-            self.goal_changes.append((aid, goal.round(3).tolist(), msg.sender))
+            self.goal_change_count += 1
+            count = self.goal_change_count
+            listed = keep(self.goal_changes, (aid, goal.round(3).tolist(), msg.sender),
+                          MAX_EVENTS)
         self.missions_wanted.set()
-        self.out(f"goal of {aid} set to {goal.round(3).tolist()} by {msg.sender}")
+        if listed:
+            self.out(f"goal of {aid} set to {goal.round(3).tolist()} by {msg.sender}")
+        elif count == MAX_EVENTS + 1:
+            self.out(f"more than {MAX_EVENTS} goal changes: the next ones are counted, "
+                     "not listed")
 
     def ended(self) -> bool:
         """Whether the run ended (done or failed): its roll call of live and lost agents is
@@ -459,6 +470,7 @@ class RunMachine:
         report["sim_restarts"] = self.sim_restarts
         report["goal_changes"] = [{"id": a, "goal_m": g, "sender": s}
                                   for a, g, s in self.goal_changes]
+        report["goal_changes_total"] = self.goal_change_count
         if not report["success"] and self.phase == Phase.DONE:
             self.phase = Phase.FAILED
         return report
