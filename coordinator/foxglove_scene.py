@@ -14,6 +14,7 @@ for the recording's Foxglove channels (:mod:`coordinator.recorder`); frame ``wor
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from typing import Any
 
 import numpy as np
@@ -39,6 +40,7 @@ __all__ = ["FRAME", "PosesInFrame", "SceneUpdate", "drone_poses", "drones_scene"
 
 FRAME = "world"
 PLAN_SAMPLES = 31  # points of a plan's line strip over its horizon
+MAX_LAYOUTS = 16  # plan layouts whose sampling matrix is kept (the least recently used goes)
 _STATUS_RGBA = {"ok": (0.1, 0.7, 0.2, 1.0), "escape": (1.0, 0.6, 0.0, 1.0),
                 "hold": (0.5, 0.5, 0.5, 1.0), "brake": (0.9, 0.1, 0.1, 1.0),
                 "fallback": (0.9, 0.1, 0.1, 1.0), "lost": (0.6, 0.1, 0.7, 1.0),
@@ -100,21 +102,44 @@ def drone_poses(truth: Truth, t_ns: int) -> PosesInFrame:
 
 
 class PlanSampler:
-    """Samples plans at :data:`PLAN_SAMPLES` times over their horizon, one basis per layout."""
+    """Samples plans at :data:`PLAN_SAMPLES` times over their horizon, one basis per layout
+    (degree, control points, horizon), the :data:`MAX_LAYOUTS` used last kept.
+
+    A plan whose layout has no basis (:meth:`agent.bspline.SplineBasis.check`: a decoded
+    plan always has one, a crafted object may not) is skipped and counted
+    (:attr:`skipped`)."""
 
     def __init__(self) -> None:
-        self._bases: dict[tuple[int, int, float], np.ndarray] = {}
+        self._bases: OrderedDict[tuple[int, int, float], np.ndarray] = OrderedDict()
+        self.skipped = 0
 
-    def points(self, plan: Plan) -> np.ndarray:
-        """Positions [m] (PLAN_SAMPLES, 3) along ``plan`` from its start to its end."""
+    def points(self, plan: Plan) -> np.ndarray | None:
+        """Positions [m] (PLAN_SAMPLES, 3) along ``plan`` from its start to its end; None
+        (counted) for a plan whose layout has no basis."""
         key = (plan.degree, plan.n_ctrl, plan.horizon_s)
         m = self._bases.get(key)
         if m is None:
-            if len(self._bases) >= 16:  # bounded, whatever layouts arrive
-                self._bases.clear()
-            basis = SplineBasis(*key)
-            m = self._bases[key] = basis.basis(np.linspace(0.0, plan.horizon_s, PLAN_SAMPLES))
+            m = self._basis(key)
+            if m is None:
+                self.skipped += 1
+                return None
+            if len(self._bases) >= MAX_LAYOUTS:  # bounded, whatever layouts arrive
+                self._bases.popitem(last=False)
+            self._bases[key] = m
+        else:
+            self._bases.move_to_end(key)
         return np.asarray(m @ plan.ctrl_pts_m)
+
+    @staticmethod
+    def _basis(key: tuple[int, int, float]) -> np.ndarray | None:
+        """The sampling matrix (PLAN_SAMPLES, n_ctrl) of a layout, None if it has none."""
+        basis = SplineBasis(*key)
+        try:
+            basis.check()
+            m = basis.basis(np.linspace(0.0, basis.horizon_s, PLAN_SAMPLES))
+        except (ValueError, np.linalg.LinAlgError):
+            return None
+        return m if np.isfinite(m).all() else None
 
 
 def plan_scene(plan: Plan, points: np.ndarray) -> SceneUpdate:

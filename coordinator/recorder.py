@@ -312,9 +312,12 @@ class Recorder:
             self._add(self._channels["/foxglove/poses"], t_ns, msg.stamp_ns,
                       fox.drone_poses(msg, msg.stamp_ns).SerializeToString())
         elif isinstance(msg, Plan) and kind == "plan":
-            scene = fox.plan_scene(msg, self.plans.points(msg))
+            points = self.plans.points(msg)
+            if points is None:  # a layout without a basis: no line strip (counted)
+                self.failed += 1
+                return
             self._add(self._channels["/foxglove/plans"], t_ns, msg.stamp_ns,
-                      scene.SerializeToString())
+                      fox.plan_scene(msg, points).SerializeToString())
 
     def finish(self) -> Path:
         """Write the footer and summary, close the file and give it its name."""
