@@ -35,9 +35,12 @@ noise, bias and dropouts as its :class:`~sim.plant.PlantConfig` says), not its t
 
 Input: every datagram to a vehicle's socket is taken, from any sender. Invalid input is
 refused as PX4 refuses it (:mod:`sim.mavlink_handlers`, :mod:`sim.mavlink_mission`), and a
-message whose handling fails all the same is dropped; both are counted in
-:attr:`MavlinkEmulator.drops` (reasons ``invalid`` and ``error``, logged rate-limited), and
-no message stops the loop.
+message whose handling fails all the same is dropped; each is counted in
+:attr:`MavlinkEmulator.drops` (reasons ``invalid``: not finite or out of order; ``refused``:
+well formed, not taken: a read-only parameter, a setpoint frame it does not fly, a fence it
+cannot hold; ``error``), logged at most once per reason every 5 s with the count since, so
+a ground station that sends thousands a second writes a line every 5 s; no message stops
+the loop.
 
 Threading: the owner either calls :meth:`MavlinkEmulator.poll` from the loop that steps the
 plant (see :func:`run_emulated_swarm`, one thread for the plant and every emulator), or

@@ -13,12 +13,13 @@ Input that is no number the vehicle can use is refused as PX4 refuses invalid in
 counted in the emulator's :class:`~protocol.codec.DropCounter` (reason ``invalid``): a
 command whose parameters are not finite is answered MAV_RESULT_DENIED, a setpoint with a
 non-finite value in a part its type_mask uses is ignored (it neither moves the drone nor
-keeps OFFBOARD alive).
+keeps OFFBOARD alive). A well-formed message it does not take (a PARAM_SET of a read-only
+parameter or of a value it does not fly, a setpoint in a frame other than LOCAL_NED) counts
+as ``refused``. The counter logs rate-limited: no message writes a log line of its own.
 """
 
 from __future__ import annotations
 
-import logging
 import math
 import struct
 from collections.abc import Callable
@@ -34,7 +35,6 @@ from sim.px4_vehicle import Px4Mode, Px4Vehicle
 
 __all__ = ["MessageHandler"]
 
-_log = logging.getLogger(__name__)
 
 # Setpoint type_mask bits of SET_POSITION_TARGET_LOCAL_NED.
 _IGNORE_POS = 0b111
@@ -65,7 +65,7 @@ class MessageHandler:
         self._mav = link.mav
         self._vehicle = vehicle
         self._telemetry = telemetry
-        self._params = ParamServer(link, vehicle.params)
+        self._params = ParamServer(link, vehicle.params, drops)
         self.missions = MissionServer(link, missions, drops)
         self.commands_received: list[int] = []
         self._by_type: dict[str, Callable[[mav.MAVLink_message, float], None]] = {
@@ -116,9 +116,7 @@ class MessageHandler:
 
     def _setpoint(self, msg: mav.MAVLink_message, now: float) -> None:
         if msg.coordinate_frame != mav.MAV_FRAME_LOCAL_NED:
-            _log.warning(
-                "sysid %d: setpoint frame %d ignored", self._vehicle.sysid, msg.coordinate_frame
-            )
+            self._drops.drop("refused", f"setpoint frame {msg.coordinate_frame} ignored")
             return
         mask = msg.type_mask
         p = None if mask & _IGNORE_POS else (msg.x, msg.y, msg.z)
@@ -222,11 +220,13 @@ class MessageHandler:
 
 
 class ParamServer:
-    """The parameter protocol over ``link`` for ``params``, in their listing order."""
+    """The parameter protocol over ``link`` for ``params``, in their listing order; a
+    refused PARAM_SET is counted in ``drops`` (reason ``refused``, logged rate-limited)."""
 
-    def __init__(self, link: MavlinkLink, params: ParamTable) -> None:
+    def __init__(self, link: MavlinkLink, params: ParamTable, drops: DropCounter) -> None:
         self._link = link
         self._params = params
+        self._drops = drops
 
     def read(self, msg: mav.MAVLink_message) -> None:
         """PARAM_REQUEST_READ: by index if it is valid, else by name."""
@@ -252,7 +252,7 @@ class ParamServer:
         spec = self._params.specs[name]
         value = _decode(msg.param_value) if spec.integer else float(msg.param_value)
         if not self._params.set(name, value):
-            _log.warning("PARAM_SET %s = %g refused", name, value)
+            self._drops.drop("refused", f"PARAM_SET {name} = {value:g} refused")
         self._send_value(self._params.names.index(name))
 
     def _send_value(self, index: int) -> None:

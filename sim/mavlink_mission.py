@@ -11,12 +11,12 @@ An upload whose next item does not come is asked for again every ``retry_s``, an
 latitude or longitude is not finite or does not fit MISSION_ITEM_INT's int32 degrees E7 ends
 the upload it belongs to with MAV_MISSION_INVALID_PARAM5_X / _PARAM6_Y, as PX4 ends one on an
 invalid item; outside an upload it is ignored. Either way it is counted in the emulator's
-:class:`~protocol.codec.DropCounter` (reason ``invalid``).
+:class:`~protocol.codec.DropCounter` (reason ``invalid``); a fence upload the store refuses
+counts as ``refused``.
 """
 
 from __future__ import annotations
 
-import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -29,7 +29,6 @@ from sim.mavlink_link import MavlinkLink
 
 __all__ = ["MissionServer", "MissionStore"]
 
-_log = logging.getLogger(__name__)
 
 Item: TypeAlias = mav.MAVLink_mission_item_int_message
 FenceLoader = Callable[[list[Item]], str | None]
@@ -147,7 +146,7 @@ class MissionServer:
         self._upload = None
         reason = self._store.put(up.mission_type, up.items)
         if reason is not None:
-            _log.warning("fence upload refused: %s", reason)
+            self._drops.drop("refused", f"fence upload refused: {reason}")
         self._ack(up.partner, up.mission_type,
                   mav.MAV_MISSION_ACCEPTED if reason is None else mav.MAV_MISSION_INVALID)
 

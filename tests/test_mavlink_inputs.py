@@ -10,6 +10,7 @@ plant stays finite.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -223,3 +224,37 @@ def test_offboard_setpoint_with_nan_position_is_ignored_and_the_plant_stays_fini
     assert swarm._thread.is_alive()
     command(gcs, mav.MAV_CMD_REQUEST_MESSAGE, float(mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
     assert ack(gcs, mav.MAV_CMD_REQUEST_MESSAGE) == mav.MAV_RESULT_ACCEPTED
+
+
+# --------------------------------------------------------------------------- the log
+
+def test_a_flood_of_refused_messages_writes_a_log_line_per_reason_and_interval(
+        vehicle: Vehicle, caplog: pytest.LogCaptureFixture) -> None:
+    """2,000 PARAM_SETs of a read-only parameter and 2,000 setpoints in a frame it does not
+    fly, as fast as loopback takes them: each is answered or ignored as PX4 does and
+    counted (reason ``refused``), and the emulator writes one log line for them all (the
+    counter's 5 s interval; one line per message would be 4,000)."""
+    swarm, em, gcs = vehicle
+    caplog.set_level(logging.INFO)
+    n = 2000
+    for k in range(n):
+        send(gcs, gcs.mav.param_set_encode(1, 1, b"MPC_XY_P", 3.0 + k,
+                                           mav.MAV_PARAM_TYPE_REAL32))
+        send(gcs, gcs.mav.set_position_target_local_ned_encode(
+            0, 1, 1, mav.MAV_FRAME_BODY_NED, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            0.0, 0.0))
+        if k % 100 == 99:
+            time.sleep(0.02)  # what one socket buffer holds between two loop passes
+    deadline = time.monotonic() + 5.0
+    while em.drops.count("refused") < n and time.monotonic() < deadline:
+        time.sleep(0.02)
+    value = answer(gcs, "PARAM_VALUE", lambda m: m.param_id == "MPC_XY_P")
+    assert value is not None and value.param_value < 3.0  # refused: the plant's gain stays
+    lines = [r for r in caplog.records
+             if r.name.startswith("sim.") and r.levelno >= logging.WARNING]
+    print(f"{em.drops.count('refused')} refused messages, {len(lines)} log lines")
+    assert em.drops.count("refused") >= n  # most of the 4,000 (loopback UDP may drop some)
+    assert len(lines) == 1, [r.getMessage() for r in lines[:3]]
+    assert "refused" in lines[0].getMessage()
+    assert em.drops.count("invalid") == 0 and em.drops.count("error") == 0
+    assert_serving(swarm, em, gcs)
