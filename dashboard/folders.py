@@ -13,7 +13,9 @@ the scenario folder: no path is ever read on a request's say-so.
 from __future__ import annotations
 
 import functools
+import heapq
 import json
+import os
 import re
 import stat
 import threading
@@ -23,7 +25,8 @@ from typing import Any
 
 from protocol.scenario import PRESETS, Scenario, ScenarioError, parse_scenario, resolve_scenario
 
-__all__ = ["MAX_GENERATED_AGENTS", "MAX_REPORT_BYTES", "MAX_SCENARIO_BYTES", "FileRefused",
+__all__ = ["MAX_ENTRIES_SCANNED", "MAX_GENERATED_AGENTS", "MAX_REPORT_BYTES", "MAX_SCENARIO_BYTES",
+           "FileRefused",
            "ScenarioListing", "load_named_scenario", "nesting_depth", "parse_report",
            "read_bounded", "report_files", "scenario_request", "scenarios", "strip_report"]
 
@@ -33,6 +36,11 @@ with its 10 Hz trajectory is about a third of it)."""
 MAX_REPORT_DEPTH = 32
 """Deepest nesting of lists and objects a report may have (the coordinator's own: 4)."""
 MAX_REPORTS_LISTED = 50
+MAX_ENTRIES_SCANNED = 10_000
+"""Most entries of a folder one listing looks at, in the order the directory gives them
+(the file system's own, the same while the folder is unchanged): a folder of a million
+files costs a request what one of this many costs. Of these, the newest reports and the
+first scenarios by name are listed."""
 MAX_SCENARIO_BYTES = 256 * 1024
 MAX_SCENARIO_DEPTH = 16
 MAX_SCENARIOS_LISTED = 200
@@ -76,8 +84,10 @@ def read_bounded(path: Path, limit: int) -> bytes:
         st = path.stat()
         if not stat.S_ISREG(st.st_mode):
             raise FileRefused(f"{path.name}: not a regular file")
-        with path.open("rb") as f:
-            data = f.read(limit + 1)
+        with path.open("rb") as f:  # a buffer of the file's size, not of the limit
+            data = f.read(min(st.st_size, limit) + 1)
+            if st.st_size < len(data) <= limit:  # it grew since the stat
+                data += f.read(limit + 1 - len(data))
     except OSError as exc:
         raise FileRefused(f"{path.name}: cannot read ({exc.strerror or type(exc).__name__})"
                           ) from None
@@ -122,19 +132,38 @@ def strip_report(report: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in report.items() if k != "trajectory_10hz"}
 
 
+def scan(folder: Path, suffix: str) -> tuple[list[str], bool]:
+    """The names ``*<suffix>`` (not hidden ones, as a glob's ``*``) among the first
+    :data:`MAX_ENTRIES_SCANNED` entries of ``folder``, and whether it holds more entries
+    than that (a folder that cannot be read: none)."""
+    found: list[str] = []
+    try:
+        with os.scandir(folder) as entries:
+            for n, entry in enumerate(entries):
+                if n == MAX_ENTRIES_SCANNED:
+                    return found, True
+                if entry.name.endswith(suffix) and not entry.name.startswith("."):
+                    found.append(entry.name)
+    except OSError:
+        pass
+    return found, False
+
+
 def report_files(folder: Path | None) -> list[dict[str, Any]]:
-    """The newest :data:`MAX_REPORTS_LISTED` ``*.json`` reports of ``folder``, each as
+    """The newest :data:`MAX_REPORTS_LISTED` ``*.json`` reports of ``folder`` (of the entries
+    :func:`scan` looks at; by modification time, then name), each as
     ``{"name", "modified", "report"}`` or ``{"name", "error"}``."""
     if folder is None or not folder.is_dir():
         return []
-    found: list[tuple[float, Path]] = []
-    for p in folder.glob("*.json"):
+    found: list[tuple[float, str]] = []
+    for name in scan(folder, ".json")[0]:
         try:
-            found.append((p.stat().st_mtime, p))
+            found.append(((folder / name).stat().st_mtime, name))
         except OSError:
             continue  # gone since the listing
     out: list[dict[str, Any]] = []
-    for mtime, p in sorted(found, key=lambda f: f[0], reverse=True)[:MAX_REPORTS_LISTED]:
+    for mtime, name in heapq.nsmallest(MAX_REPORTS_LISTED, found, key=lambda f: (-f[0], f[1])):
+        p = folder / name
         try:
             data = parse_report(read_bounded(p, MAX_REPORT_BYTES), p.name)
         except FileRefused as exc:
@@ -223,7 +252,14 @@ class ScenarioListing:
 
     def files(self, folder: Path) -> list[dict[str, Any]]:
         """The first :data:`MAX_SCENARIOS_LISTED` ``*.toml`` files of ``folder`` by name."""
-        paths = sorted(folder.glob("*.toml"))[:MAX_SCENARIOS_LISTED]
+        return self.listed(folder)[0]
+
+    def listed(self, folder: Path) -> tuple[list[dict[str, Any]], bool]:
+        """:meth:`files`, of the entries :func:`scan` looks at, and whether the folder held
+        more entries than it looks at."""
+        entries, more = scan(folder, ".toml")
+        names = heapq.nsmallest(MAX_SCENARIOS_LISTED, entries)
+        paths = [folder / name for name in names]
         with self._lock:
             kept: dict[str, tuple[_Stamp, dict[str, Any]]] = {}
             for p in paths:
@@ -237,13 +273,15 @@ class ScenarioListing:
                     stamp, _file_entry(folder, p.name))
             self._entries = kept
         return [dict(kept[str(p)][1]) if str(p) in kept else _file_entry(folder, p.name)
-                for p in paths]
+                for p in paths], more
 
 
 def scenarios(folder: Path | None, listing: ScenarioListing | None = None) -> dict[str, Any]:
     """What `/api/scenarios` lists: presets, generators and the scenario folder's files
-    (each valid one summarised, each other one with its reason); ``listing`` keeps the
-    files' entries between calls (None: every file is read)."""
+    (each valid one summarised, each other one with its reason; ``files_truncated``: the
+    folder holds more than :data:`MAX_ENTRIES_SCANNED` entries, the files are those of the
+    entries looked at); ``listing`` keeps the files' entries between calls (None: every
+    file is read)."""
     generators = [
         {"pattern": "antipodal:N", "text": "N agents on a circle fly to the antipodal point",
          "max_n": MAX_GENERATED_AGENTS},
@@ -251,10 +289,12 @@ def scenarios(folder: Path | None, listing: ScenarioListing | None = None) -> di
          "max_n": MAX_GENERATED_AGENTS},
     ]
     out: list[dict[str, Any]] = []
+    more = False
     if folder is not None and folder.is_dir():
-        out = (listing if listing is not None else ScenarioListing()).files(folder)
+        out, more = (listing if listing is not None else ScenarioListing()).listed(folder)
     return {"presets": [dict(r) for r in _preset_rows()], "generators": generators,
-            "files": out, "dir": str(folder) if folder is not None else None}
+            "files": out, "files_truncated": more,
+            "dir": str(folder) if folder is not None else None}
 
 
 def scenario_request(text: str, folder: Path | None) -> str:
