@@ -191,14 +191,19 @@ class RunMachine:
             self.rec.agents[aid].arrival_time_s = None
             self.goal_change_count += 1
             count = self.goal_change_count
-            listed = keep(self.goal_changes, (aid, goal.round(3).tolist(), msg.sender),
-                          MAX_EVENTS)
+            keep(self.goal_changes, (aid, goal.round(3).tolist(), msg.sender), MAX_EVENTS)
         self.missions_wanted.set()
-        if listed:
-            self.out(f"goal of {aid} set to {goal.round(3).tolist()} by {msg.sender}")
+        self._say(count, f"goal of {aid} set to {goal.round(3).tolist()} by {msg.sender}",
+                  "goal changes")
+
+    def _say(self, count: int, line: str, what: str) -> None:
+        """Print ``line``, the ``count``-th of its kind, if it is one of the first
+        :data:`MAX_EVENTS`; after those, one line says the next ones are only counted (a
+        sender repeating an input writes a bounded log)."""
+        if count <= MAX_EVENTS:
+            self.out(line)
         elif count == MAX_EVENTS + 1:
-            self.out(f"more than {MAX_EVENTS} goal changes: the next ones are counted, "
-                     "not listed")
+            self.out(f"more than {MAX_EVENTS} {what}: the next ones are counted, not listed")
 
     def ended(self) -> bool:
         """Whether the run ended (done or failed): its roll call of live and lost agents is
@@ -246,9 +251,10 @@ class RunMachine:
             st.alive = True
             st.lost_at_s = None
             st.revived += 1
+            count = st.revived
         self.lost_wall.pop(plan.sender, None)
-        self.out(f"{plan.sender}: liveliness lost but its plans still come on the datagram "
-                 "path: alive")
+        self._say(count, f"{plan.sender}: liveliness lost but its plans still come on the "
+                  "datagram path: alive", f"revivals of {plan.sender}")
 
     def take_truth(self, msg: Truth | None) -> None:
         """The newest ground truth (a repeat of the last one is ignored): minimum distance,
@@ -262,8 +268,8 @@ class RunMachine:
             for name in ("tracking_error_m", "estimate_error_m"):
                 if getattr(self.rec, name) is not None:
                     self._errors_before[name] = getattr(self.rec, name)
-            self.out(f"sim restarted (truth seq {self._truth_n} -> {msg.seq}): min distance "
-                     "and violations carry over")
+            self._say(self.sim_restarts, f"sim restarted (truth seq {self._truth_n} -> "
+                      f"{msg.seq}): min distance and violations carry over", "sim restarts")
         self._truth_n = msg.seq
         rec = self.rec
         rec.truth_count += 1

@@ -178,3 +178,21 @@ def test_goal_after_goal_is_listed_up_to_a_bound_and_counted() -> None:
     report = m.report()
     assert len(report["goal_changes"]) == MAX_EVENTS and report["goal_changes_total"] == 1000
     assert report["goals"][0] == [0.0, round(-1.0 + 999e-3, 6), 1.5]  # the last one holds
+
+
+def test_a_sim_whose_truth_seq_goes_back_again_and_again_writes_a_bounded_log() -> None:
+    """Truth seqs 2, 1, 2, 1, ... (a sim restart each time it goes back): every restart is
+    counted, the first MAX_EVENTS are logged, then one line for the rest."""
+    from protocol.messages import Truth
+
+    lines: list[str] = []
+    m = RunMachine(CoordinatorConfig(scenario="paper-4", swarm="rs"), SC, time.time,
+                   lines.append, DropCounter("test"))
+    p = np.asarray(SC.starts(), dtype=float)
+    for k in range(1000):
+        m.take_truth(Truth(sender="sim", seq=2 - k % 2, stamp_ns=time.time_ns(),
+                           positions_m=p, velocities_m_s=np.zeros_like(p), ids=tuple(m.ids),
+                           min_distance_m=0.8, violations=0, failsafe=(False,) * len(p),
+                           sim_time_s=1.0))
+    assert m.sim_restarts == 500 and m.report()["sim_restarts"] == 500
+    assert len(lines) == MAX_EVENTS + 1 and "counted, not listed" in lines[-1]
