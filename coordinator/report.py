@@ -39,9 +39,7 @@ class Samples:
     """The mean and a percentile of a stream of non-negative samples (a solve time [ms] per
     telemetry message) in bounded memory, however many samples come.
 
-    The mean is exact: the sum of every sample is kept as non-overlapping partial sums
-    (Shewchuk's algorithm, what :func:`math.fsum` does), at most a few dozen floats. The
-    percentile comes from a histogram of log-spaced bins (:data:`RATIO` apart from
+    The mean is that of a running sum. The percentile comes from a histogram of log-spaced bins (:data:`RATIO` apart from
     :data:`LOW` up, one bin below it; a sparse dict, at most ``BINS + 1`` entries) and the
     exact minimum and maximum: it is the linear interpolation of the order statistics
     ``numpy.percentile`` uses, each taken as the geometric middle of its bin, clamped to
@@ -59,7 +57,7 @@ class Samples:
         self.count = 0
         self.min = math.inf
         self.max = -math.inf
-        self._partials: list[float] = []
+        self._sum = 0.0
         self._bins: dict[int, int] = {}
 
     def add(self, x: float) -> None:
@@ -68,7 +66,7 @@ class Samples:
             return
         self.count += 1
         self.min, self.max = min(self.min, x), max(self.max, x)
-        _add_exact(self._partials, x)
+        self._sum += x
         k = self._bin(x)
         self._bins[k] = self._bins.get(k, 0) + 1
 
@@ -76,14 +74,13 @@ class Samples:
         """Account every sample ``other`` accounted."""
         self.count += other.count
         self.min, self.max = min(self.min, other.min), max(self.max, other.max)
-        for y in other._partials:
-            _add_exact(self._partials, y)
+        self._sum += other._sum
         for k, n in other._bins.items():
             self._bins[k] = self._bins.get(k, 0) + n
 
     def mean(self) -> float | None:
         """The mean of every sample (None: none yet)."""
-        return math.fsum(self._partials) / self.count if self.count else None
+        return self._sum / self.count if self.count else None
 
     def percentile(self, q: float) -> float | None:
         """The ``q``-th percentile (0..100) of the samples, to the error bound above."""
@@ -107,21 +104,6 @@ class Samples:
             if seen > i:
                 return self.LOW / 2 if k == 0 else self.LOW * self.RATIO ** (k - 0.5)
         return self.max
-
-
-def _add_exact(partials: list[float], x: float) -> None:
-    """Add ``x`` to the exact sum held as non-overlapping ``partials`` (Shewchuk)."""
-    i = 0
-    for y in partials:
-        if abs(x) < abs(y):
-            x, y = y, x
-        hi = x + y
-        lo = y - (hi - x)
-        if lo:
-            partials[i] = lo
-            i += 1
-        x = hi
-    partials[i:] = [x]
 
 
 @dataclass
