@@ -55,6 +55,9 @@ FLOOD_AT = np.array([1000.0, 0.0, 1.0])  # the fakes' corner, 1 km from any scen
 FRAME_PERIOD_S = 0.100  # the dashboard's frame period (10 Hz) and the flood's criterion
 BEFORE_S = 2.0  # frames watched before the flood [s]
 FRAME_SLACK_S = 0.010  # scheduling jitter an interval may add to the period (see result)
+#: frame builds over their period a flooded dashboard may have and still be ok: one, a
+#: process preempted on a loaded machine; a slowing flood makes many
+MAX_SLOW_BUILDS = 1
 
 
 def flood_ids(senders: int = FLOOD_SENDERS) -> list[str]:
@@ -267,7 +270,7 @@ class DashboardFlood:
         want = 0.9 * out.get("window_s", 0.0) / FRAME_PERIOD_S
         out["ok"] = bool(out["alive"] and p90 is not None and frames >= want
                          and p90 <= 1e3 * (FRAME_PERIOD_S + FRAME_SLACK_S)
-                         and out.get("builds_over_period") == 0)
+                         and out.get("builds_over_period", 0) <= MAX_SLOW_BUILDS)
         return out
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from coordinator.swarm import Swarm, free_port
-from faults.flood import FLOOD_LIARS, FLOOD_OVERFLOW
+from faults.flood import FLOOD_LIARS, FLOOD_OVERFLOW, MAX_SLOW_BUILDS
 
 pytestmark = [pytest.mark.timeout(120)]
 
@@ -55,7 +55,8 @@ def test_400_fake_senders_over_zenoh_do_not_slow_the_frames_past_100_ms(tmp_path
     assert res["ws_error"] == ""
     assert res["frames"] >= 0.9 * res["window_s"] * 10
     # every frame built within its 100 ms period, but for one a loaded machine preempts
-    assert res["builds"] >= res["frames"] and res["builds_over_period"] <= 1, res
+    assert res["builds"] >= res["frames"], res
+    assert res["builds_over_period"] <= MAX_SLOW_BUILDS and res["ok"], res
     assert res["interval_p50_ms"] <= 101.0, res  # the frames keep their period, ...
     assert res["interval_p90_ms"] <= 110.0, res  # ... within scheduling jitter
     assert res["agents_max"] == 512  # the table full, ...
