@@ -11,8 +11,8 @@ after SIGINT or SIGTERM.
 
 ``--plan-relay HOST:PORT`` also serves the plan datagram path (:mod:`protocol.datagram`):
 a UDP fan-out of the agents' plan datagrams (agents: ``--plan-relay`` to the same address),
-which passes on only datagrams tagged with the swarm's plan key (``$SWARM_PLAN_KEY_FILE``,
-:mod:`protocol.auth`). Its ready line ``plan relay on HOST:PORT`` comes before the router's.
+which passes on only datagrams their members signed on their own keys; it needs the relay
+key (``$SWARM_PLAN_KEY_FILE`` naming ``plan.key``, :mod:`protocol.plan_keys`). Its ready line ``plan relay on HOST:PORT`` comes before the router's.
 ``swarm relay`` (:mod:`protocol.relay`) serves the same relay alone, beside a router
 without one.
 
