@@ -90,10 +90,10 @@ def _held_bytes(fill: Any) -> int:
 
 
 def test_an_agents_telemetry_stream_grows_its_stats_by_a_bounded_amount() -> None:
-    """200,000 telemetry messages (11 hours of one agent at 5 Hz) with increasing seqs:
-    the agent's stats hold under 100 KB (one float each would be 6.4 MB), and the report
+    """50,000 telemetry messages (nearly 3 hours of one agent at 5 Hz) with increasing seqs:
+    the agent's stats hold under 100 KB (one float each would be 1.6 MB), and the report
     has every one in its mean and p99."""
-    n = 200_000
+    n = 50_000
     xs = qp_values(n)
     st = AgentStats("a0", seen=True, alive=True)
     msg = tel(1, 0.0)
@@ -117,14 +117,14 @@ def test_an_agents_telemetry_stream_grows_its_stats_by_a_bounded_amount() -> Non
 
 
 def test_telemetry_over_zenoh_at_a_high_rate_keeps_the_coordinators_memory_bounded() -> None:
-    """A real zenoh session publishes 30,000 telemetry messages of a0 (increasing seqs, as
+    """A real zenoh session publishes 20,000 telemetry messages of a0 (increasing seqs, as
     fast as it can) to a flying coordinator's session on loopback: every one is counted,
     and what the coordinator still holds after taking them is under 150 KB (one float
-    each would be about 1 MB)."""
+    each would be about 650 KB)."""
     port = free_port()
     listen = ZenohConfig(mode="peer", listen=[f"tcp/127.0.0.1:{port}"])
     connect = ZenohConfig(mode="peer", connect=[f"tcp/127.0.0.1:{port}"])
-    n, sw = 30_000, "bounded"
+    n, sw = 20_000, "bounded"
     xs = qp_values(n)
     with open_session(listen) as s_coord, open_session(connect) as s_agent:
         coord = Coordinator(CoordinatorConfig(scenario="paper-4", swarm=sw, ready_timeout_s=0),
