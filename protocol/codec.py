@@ -47,6 +47,7 @@ from protocol.messages import (
     Plan,
     PlanStatus,
 )
+from protocol.ratelimit import RateLimit
 
 __all__ = [
     "MAX_PAYLOAD_BYTES",
@@ -437,13 +438,10 @@ class DropCounter:
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self._name = name
-        self._interval_s = float(log_interval_s)
         self._log = logger if logger is not None else log
-        self._clock = clock
+        self._lines = RateLimit(log_interval_s, 1, clock)
         self._lock = threading.Lock()
         self._counts: dict[str, int] = {}
-        self._unlogged: dict[str, int] = {}
-        self._last_log_s: dict[str, float] = {}
 
     def drop(self, reason: str, detail: str = "") -> None:
         """Count one dropped message; maybe log it.
@@ -451,16 +449,12 @@ class DropCounter:
         :param reason: short, stable category (``"invalid"``, ``"spoofed"``, ``"stale"``).
         :param detail: free text for the log line, e.g. ``str(exc)``.
         """
-        now = self._clock()
         with self._lock:
             self._counts[reason] = self._counts.get(reason, 0) + 1
-            self._unlogged[reason] = self._unlogged.get(reason, 0) + 1
-            last = self._last_log_s.get(reason)
-            if last is not None and now - last < self._interval_s:
-                return
-            self._last_log_s[reason] = now
-            n = self._unlogged.pop(reason)
             total = self._counts[reason]
+        n = self._lines.allow(reason)
+        if n is None:
+            return
         prefix = f"{self._name}: " if self._name else ""
         self._log.warning(
             "%sdropped %d message(s) (%s, %d total): %s", prefix, n, reason, total, detail

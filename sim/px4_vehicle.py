@@ -34,6 +34,7 @@ from protocol.frames import (
     vector_ned_to_enu,
 )
 from protocol.geodetic import DEFAULT_SWARM_ORIGIN, GeoPoint, enu_to_geodetic
+from protocol.ratelimit import RateLimit
 from sim.plant import Plant
 from sim.px4_battery import Battery, BatteryConfig
 from sim.px4_fence import Fence, FenceError
@@ -145,6 +146,9 @@ class Px4Vehicle:
         self.home_enu = np.array(plant.positions[index], dtype=float)
         self.gcs_heard_at = -math.inf  # last ground station heartbeat [s]
         self._dll_acted = False
+        # mode changes and fence uploads come at a ground station's say-so: a line each, up
+        # to 10 in any 5 s, so that one repeating them writes a bounded log
+        self._lines = RateLimit(5.0, 10)
 
         self._ground_z_enu = float(plant.positions[index][2])
         self._task_start = np.zeros(3)
@@ -188,7 +192,7 @@ class Px4Vehicle:
             self.fence.load(items, self.config.swarm_origin)
         except FenceError as e:
             return str(e)
-        _log.info("sysid %d: fence of %d areas", self.sysid, len(self.fence.areas))
+        self._note("fence", f"fence of {len(self.fence.areas)} areas")
         return None
 
     def fence_enabled(self) -> bool:
@@ -212,8 +216,15 @@ class Px4Vehicle:
         self._task_t0 = now
         if mode is Px4Mode.LAND:
             self.landed_state = mav.MAV_LANDED_STATE_LANDING
-        _log.info("sysid %d: mode %s", self.sysid, mode.name)
+        self._note("mode", f"mode {mode.name}")
         self._announce()  # PX4 publishes mode changes at once, not at the next tick
+
+    def _note(self, kind: str, text: str) -> None:
+        """An info line about this vehicle, rate-limited by ``kind`` (:class:`RateLimit`)."""
+        n = self._lines.allow(kind)
+        if n is not None:
+            more = f" ({n - 1} more {kind} lines left out before it)" if n > 1 else ""
+            _log.info("sysid %d: %s%s", self.sysid, text, more)
 
     def request_mode(self, main: int, sub: int, now: float) -> int:
         """MAV_CMD_DO_SET_MODE to PX4 custom (``main``, ``sub``) mode."""

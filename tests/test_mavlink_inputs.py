@@ -258,3 +258,42 @@ def test_a_flood_of_refused_messages_writes_a_log_line_per_reason_and_interval(
     assert "refused" in lines[0].getMessage()
     assert em.drops.count("invalid") == 0 and em.drops.count("error") == 0
     assert_serving(swarm, em, gcs)
+
+
+def test_a_ground_station_toggling_the_mode_writes_a_bounded_log(
+        vehicle: Vehicle, caplog: pytest.LogCaptureFixture) -> None:
+    """1,000 DO_SET_MODEs alternating POSCTL and AUTO.LOITER, as fast as loopback takes
+    them: each is accepted and switches the mode (as PX4 does), and the emulator writes at
+    most 10 mode lines in any 5 s, the next one saying how many it left out (a line each
+    would be 1,000)."""
+    swarm, em, gcs = vehicle
+    caplog.set_level(logging.INFO)
+    n = 1000
+    t0 = time.monotonic()
+    for k in range(n):
+        main, sub = (3.0, 0.0) if k % 2 else (4.0, 3.0)  # POSCTL, AUTO.LOITER
+        command(gcs, mav.MAV_CMD_DO_SET_MODE, 1.0, main, sub)
+        if k % 100 == 99:
+            time.sleep(0.02)
+    time.sleep(0.5)
+    windows = 1 + int((time.monotonic() - t0) // 5.0)  # a loaded machine: more than one
+    mode_lines = [r.getMessage() for r in caplog.records
+                  if r.name.startswith("sim.") and ": mode " in r.getMessage()]
+    print(f"{n} mode commands, {len(mode_lines)} mode log lines")
+    assert 2 <= len(mode_lines) <= 10 * windows, mode_lines[:12]
+    assert em.mode in (Px4Mode.POSCTL, Px4Mode.LOITER)
+    time.sleep(5.0)  # the window passes: the next line counts what it left out
+    was = em.mode
+    command(gcs, mav.MAV_CMD_DO_SET_MODE, 1.0, *((4.0, 3.0) if was is Px4Mode.POSCTL
+                                                 else (3.0, 0.0)))
+    deadline = time.monotonic() + 5.0
+    while em.mode is was and time.monotonic() < deadline:
+        time.sleep(0.02)
+    every = [r.getMessage() for r in caplog.records if ": mode " in r.getMessage()]
+    assert len(every) == len(mode_lines) + 1, every[-3:]
+    # each mode change has its line or is counted in a later one: the flood's (the first
+    # one may have been the mode it was in already), and the last
+    accounted = sum(1 + (int(m.split("(")[1].split()[0]) if "left out" in m else 0)
+                    for m in every)
+    assert n <= accounted <= n + 1, (accounted, every[-3:])
+    assert_serving(swarm, em, gcs)
