@@ -326,7 +326,8 @@ def _add_read_routes(app: FastAPI, store: SwarmStore, settings: DashboardSetting
     def reports() -> dict[str, Any]:
         live = [{"source": r["source"], "received_at": r["received_at"],
                  "report": strip_report(r["report"])} for r in store.reports()]
-        return {"live": live, "files": report_files(settings.report_dir)}
+        files, more = report_files(settings.report_dir)
+        return {"live": live, "files": files, "files_truncated": more}
 
     listing = ScenarioListing()  # each file parsed again only once it changed
 

@@ -149,14 +149,16 @@ def scan(folder: Path, suffix: str) -> tuple[list[str], bool]:
     return found, False
 
 
-def report_files(folder: Path | None) -> list[dict[str, Any]]:
+def report_files(folder: Path | None) -> tuple[list[dict[str, Any]], bool]:
     """The newest :data:`MAX_REPORTS_LISTED` ``*.json`` reports of ``folder`` (of the entries
     :func:`scan` looks at; by modification time, then name), each as
-    ``{"name", "modified", "report"}`` or ``{"name", "error"}``."""
+    ``{"name", "modified", "report"}`` or ``{"name", "error"}``, and whether the folder held
+    more entries than :func:`scan` looks at."""
     if folder is None or not folder.is_dir():
-        return []
+        return [], False
     found: list[tuple[float, str]] = []
-    for name in scan(folder, ".json")[0]:
+    names, more = scan(folder, ".json")
+    for name in names:
         try:
             found.append(((folder / name).stat().st_mtime, name))
         except OSError:
@@ -170,7 +172,7 @@ def report_files(folder: Path | None) -> list[dict[str, Any]]:
             out.append({"name": p.name, "error": str(exc)})
             continue
         out.append({"name": p.name, "modified": mtime, "report": strip_report(data)})
-    return out
+    return out, more
 
 
 def _scenario_reason(name: str, exc: ScenarioError) -> str:

@@ -98,6 +98,7 @@ def test_a_crowded_report_folder_lists_the_newest_of_a_bounded_scan(
     r, peak_mb, took = _traced(lambda: client.get("/api/reports"))
     print(f"/api/reports over {N_FILES} files: peak {peak_mb:.1f} MB, {took:.2f} s")
     files = r.json()["files"]
+    assert r.json()["files_truncated"] is True
     newest = sorted(names, key=lambda n: -(root / "rep" / n).stat().st_mtime)
     assert [f["name"] for f in files] == newest[:MAX_REPORTS_LISTED]
     assert [f["report"]["k"] for f in files] == sorted(
