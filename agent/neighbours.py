@@ -482,7 +482,10 @@ class NeighbourTable:
         assert self.commitment is not None
         h, offset, accel = self.commitment
         m = np.floor(np.maximum(0.0, ages) / h + 1e-9)
-        squares = m * ages * ages - ages * h * m * (m + 1) + h * h * m * (m + 1) * (2 * m + 1) / 6
+        if not m.any():  # every plan newer than one replan: no error (the usual period)
+            return np.zeros(len(ages))
+        m1 = m + 1
+        squares = m * ages * ages - ages * h * m * m1 + h * h * m * m1 * (2 * m + 1) / 6
         return m * offset + 0.5 * accel * squares
 
     def predictions(self, now: float, sample_offsets: np.ndarray) -> list[NeighbourPrediction]:
@@ -509,54 +512,69 @@ class NeighbourTable:
 
     def _block_predictions(self, blk: _Block, n: int, now: float, times: np.ndarray,
                            reach: Reach | None) -> list[NeighbourSet]:
-        used, t0_all = blk.used[:n], blk.t0[:n]
+        """The live neighbours of ``blk`` (its first ``n`` slots) near ``reach``, then its
+        fixed obstacles. The figures every live one needs (extra radius, box) are found
+        over all ``n`` slots at once, without a copy of any column."""
+        used = blk.used[:n]
         held = used & (~np.isnan(blk.lost_at[:n]) | blk.gone[:n])
         n_aside = 0
         if now < self._far_until:  # the router's notice is fresh: its far senders set aside
             aside = used & blk.far[:n]
             n_aside = int(np.count_nonzero(aside & ~held))
             used, held = used & ~aside, held & ~aside
-        live = np.flatnonzero(used & ~held)
+        live_mask = used & ~held
+        live = live_mask.nonzero()[0]
         out = []
         n_s = len(times)
         if not len(live) and n_aside:  # only far ones: known, none predicted
             out.append(NeighbourSet([], np.zeros((0, n_s, 3)), np.zeros(0), np.zeros(0, bool),
                                     np.zeros(0, bool), np.zeros(0), n_aside, math.inf))
         if len(live):
-            t0 = t0_all[live]
-            v_max = blk.v_max[live]
-            age = now - t0
-            over = age - self.stale_after_s  # beyond the staleness bound [s]
-            if self.commitment is not None:
-                extra = self._committed_errors(age)
-            else:
-                extra = np.maximum(0.0, over) * v_max
-            start = blk.seq[live] < 0  # start obstacles of live agents whose plans never came
-            if start.any():
-                capped = np.maximum(0.0, np.minimum(over, self.lost_growth_cap_s)) * v_max
-                extra = np.where(start, capped, extra)
-            known, oldest = len(live) + n_aside, float(t0.min())
-            ctrl = blk.ctrl[live]
+            t0_all = blk.t0[:n]
+            extra = self._extra(blk, n, now - t0_all, live_mask)
+            known, oldest = len(live) + n_aside, float(t0_all[live].min())
             if reach is not None:
-                near = np.flatnonzero(reach.keep(*_box(ctrl), extra))
-                if len(near) < len(live):
-                    live, t0, extra, ctrl = live[near], t0[near], extra[near], ctrl[near]
-            out.append(self._live_set(blk, live, times, t0, extra, ctrl, known, oldest))
-        fixed = np.flatnonzero(held).tolist()
+                live = (live_mask & reach.keep(*_box(blk.ctrl[:n]), extra)).nonzero()[0]
+            out.append(self._live_set(blk, live, times, t0_all[live], extra[live],
+                                      blk.ctrl[live], known, oldest))
+        fixed = held.nonzero()[0].tolist()
         if fixed:
-            pos = np.empty((len(fixed), n_s, 3))
-            grow = np.zeros(len(fixed))
-            for m, i in enumerate(fixed):
-                pos[m] = blk.hold[i] if blk.has_hold[i] else blk.position(i, now)
-                lost_at = blk.lost_at[i]
-                if blk.silent[i] and not math.isnan(lost_at):
-                    excess = min(now - float(blk.t0[i]) - self.stale_after_s,
-                                 self.lost_growth_cap_s)
-                    grow[m] = max(0.0, excess) * float(blk.v_max[i])
-            out.append(NeighbourSet([blk.senders[i] for i in fixed], pos, grow,
-                                    np.zeros(len(fixed), dtype=bool),
-                                    np.zeros(len(fixed), dtype=bool), np.full(len(fixed), np.nan)))
+            out.append(self._fixed_set(blk, fixed, now, n_s))
         return out
+
+    def _extra(self, blk: _Block, n: int, age: np.ndarray, live: np.ndarray) -> np.ndarray:
+        """The extra radii [m] (n,) of the first ``n`` slots of ``blk`` as live plans
+        ``age`` (n,) [s] old (``live``: the slots that are, (n,) bool): the committed error,
+        or the speed bound times the age beyond ``stale_after_s``; a start obstacle grows
+        like a stale plan, up to ``lost_growth_cap_s``."""
+        v_max = blk.v_max[:n]
+        over = age - self.stale_after_s  # beyond the staleness bound [s]
+        if self.commitment is not None:
+            extra = self._committed_errors(age)
+        else:
+            extra = np.maximum(0.0, over) * v_max
+        start = live & (blk.seq[:n] < 0)  # start obstacles of live agents whose plans never came
+        if start.any():
+            capped = np.maximum(0.0, np.minimum(over, self.lost_growth_cap_s)) * v_max
+            extra = np.where(start, capped, extra)
+        return extra
+
+    def _fixed_set(self, blk: _Block, fixed: list[int], now: float, n_s: int) -> NeighbourSet:
+        """The fixed obstacles of ``blk``'s slots ``fixed`` (lost or landed) at ``now`` [s],
+        held at ``n_s`` samples; a silent one grows like a stale plan, up to
+        ``lost_growth_cap_s``."""
+        pos = np.empty((len(fixed), n_s, 3))
+        grow = np.zeros(len(fixed))
+        for m, i in enumerate(fixed):
+            pos[m] = blk.hold[i] if blk.has_hold[i] else blk.position(i, now)
+            lost_at = blk.lost_at[i]
+            if blk.silent[i] and not math.isnan(lost_at):
+                excess = min(now - float(blk.t0[i]) - self.stale_after_s,
+                             self.lost_growth_cap_s)
+                grow[m] = max(0.0, excess) * float(blk.v_max[i])
+        return NeighbourSet([blk.senders[i] for i in fixed], pos, grow,
+                            np.zeros(len(fixed), dtype=bool), np.zeros(len(fixed), dtype=bool),
+                            np.full(len(fixed), np.nan))
 
     @staticmethod
     def _live_set(blk: _Block, live: np.ndarray, times: np.ndarray, t0: np.ndarray,

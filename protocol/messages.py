@@ -219,6 +219,8 @@ def _enum(enum: type[StrEnum]) -> Coercer:
     allowed = ", ".join(repr(m.value) for m in enum)
 
     def coerce(value: Any, name: str) -> StrEnum:
+        if type(value) is enum:  # a member already (a message built locally)
+            return value
         if not isinstance(value, str):
             raise ProtocolError(f"{name}: expected str, got {type(value).__name__}")
         try:
@@ -266,9 +268,13 @@ class _ArraySpec:
             ok = len(shape) == 2 and shape[1] == 3 and self.rows[0] <= shape[0] <= self.rows[1]
         if not ok:
             raise ProtocolError(f"{name}: expected shape {self.text}, got {shape}")
-        if not np.isfinite(arr).all():
-            raise ProtocolError(f"{name}: non-finite entries")
-        if self.limit is not None and arr.size and float(np.abs(arr).max()) > self.limit:
+        # one reduction for both checks where there is a limit: NaN and inf fail it too
+        if self.limit is None or not arr.size:
+            if not np.isfinite(arr).all():
+                raise ProtocolError(f"{name}: non-finite entries")
+        elif not float(np.abs(arr).max()) <= self.limit:
+            if not np.isfinite(arr).all():
+                raise ProtocolError(f"{name}: non-finite entries")
             raise ProtocolError(f"{name}: entry of magnitude {float(np.abs(arr).max()):.3g} "
                                 f"over {self.limit:g}")
         arr.flags.writeable = False

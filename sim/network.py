@@ -76,13 +76,13 @@ class PlanBoard:
 
     def offer(self, sink: NeighbourSink, receiver: int) -> int:
         """Hand agent ``receiver``'s ``sink`` the rows it has not read that are not its own:
-        each run of rows between its own as one batch
-        (:meth:`agent.neighbours.NeighbourTable.offer_columns`, on views of the columns), or
-        plan by plan, in order, when they are fewer than :data:`COLUMNS_FROM` or their
-        layouts differ. Returns how many."""
+        as one batch (:meth:`agent.neighbours.NeighbourTable.offer_columns`, on views of the
+        columns, or on copies of the rows between its own), or plan by plan, in order, when
+        they are fewer than :data:`COLUMNS_FROM` or their layouts differ. Returns how
+        many."""
         since, end = self._cursor[receiver], len(self.plans)
         self._cursor[receiver] = end
-        own = (since + np.flatnonzero(self._from[since:end] == receiver)).tolist()
+        own = (since + (self._from[since:end] == receiver).nonzero()[0]).tolist()
         runs = [(a, b) for a, b in zip([since] + [k + 1 for k in own], own + [end],
                                        strict=True) if b > a]
         got = sum(b - a for a, b in runs)
@@ -90,12 +90,22 @@ class PlanBoard:
             sink.offer_many([p for a, b in runs for p in self.plans[a:b]])
         elif got:
             first = self.plans[runs[0][0]]
-            for a, b in runs:
-                sink.offer_columns(self.senders[a:b], self._seq[a:b], self._t0[a:b],
-                                   self._ctrl[a:b], self._v_max[a:b], self.status[a:b],
-                                   first.degree, first.horizon_s)
+            sink.offer_columns(*self._rows(runs), first.degree, first.horizon_s)
         self._drop_read()
         return got
+
+    def _rows(self, runs: list[tuple[int, int]]) -> tuple[
+            list[str], np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str]]:
+        """The rows of ``runs`` ([a, b) ranges) as columns: senders, seq, t0, ctrl, v_max,
+        status (views for one run)."""
+        if len(runs) == 1:
+            a, b = runs[0]
+            return (self.senders[a:b], self._seq[a:b], self._t0[a:b], self._ctrl[a:b],
+                    self._v_max[a:b], self.status[a:b])
+        rows = np.concatenate([np.arange(a, b) for a, b in runs])
+        return ([s for a, b in runs for s in self.senders[a:b]], self._seq[rows],
+                self._t0[rows], self._ctrl[rows], self._v_max[rows],
+                [s for a, b in runs for s in self.status[a:b]])
 
     def _drop_read(self) -> None:
         """Drop the rows every agent has read, once they are many (the cursors and the
