@@ -127,12 +127,14 @@ class SplineBasis:
         if deriv not in (0, 1, 2):
             raise ValueError(f"deriv must be 0, 1 or 2, got {deriv}")
         ts = np.asarray(ts, dtype=float).reshape(-1)
+        k, p, n = len(ts), self.degree, self.n_ctrl
+        if k == 1:  # one time: its piece and powers on Python floats, the same product
+            return self._basis_at(float(ts[0]), deriv)
+        n_seg, segment_s = n - p, self.segment_s
         ts = np.minimum(np.maximum(ts, 0.0), self.horizon_s)  # np.clip, without its overhead
-        k, p = len(ts), self.degree
-        n_seg, n = self.n_ctrl - p, self.n_ctrl
-        segment_s = self.horizon_s / n_seg
-        seg = (ts * (1.0 / segment_s)).astype(np.intp)
-        np.minimum(seg, n_seg - 1, out=seg)
+        at = ts * (1.0 / segment_s)
+        np.minimum(at, n_seg - 1.0, out=at)  # the last piece also holds its end
+        seg = at.astype(np.intp)
         u = ts - seg * segment_s
         powers = np.empty((p + 1, k))  # u**0 .. u**p by rows (contiguous writes)
         powers[0] = 1.0
@@ -141,8 +143,43 @@ class SplineBasis:
             np.multiply(powers[j - 1], u, out=powers[j])
         # every segment's polynomials at once (a few flops more), then each time's segment
         every = powers.T @ self._poly_flat[deriv]  # (k, n_seg * n)
-        seg += np.arange(0, k * n_seg, n_seg)  # its row of every's (k * n_seg, n) view
+        seg += self._row_starts(k)  # its row of every's (k * n_seg, n) view
         return every.reshape(k * n_seg, n)[seg]
+
+    def _basis_at(self, t: float, deriv: int) -> np.ndarray:
+        """:meth:`basis` at the one time ``t`` [s], shape (1, n_ctrl)."""
+        p, n_seg = self.degree, self.n_ctrl - self.degree
+        t = min(max(t, 0.0), self.horizon_s)
+        seg = int(min(t * (1.0 / self.segment_s), n_seg - 1.0))
+        u = t - seg * self.segment_s
+        powers = [1.0, u]
+        for _ in range(2, p + 1):
+            powers.append(powers[-1] * u)
+        # (1, p + 1) with the strides of :meth:`basis`'s powers.T: the same product
+        every = np.array(powers)[:, None].T @ self._poly_flat[deriv]
+        return every[:, seg * self.n_ctrl:(seg + 1) * self.n_ctrl]
+
+    def _row_starts(self, k: int) -> np.ndarray:
+        """0, n_seg, 2 n_seg, ... (k,): the first row of each of ``k`` times in
+        :meth:`basis`'s (k * n_seg, n_ctrl) view (kept per k, read-only)."""
+        starts = self._starts.get(k)
+        if starts is None:
+            starts = np.arange(0, k * (self.n_ctrl - self.degree), self.n_ctrl - self.degree)
+            starts.flags.writeable = False
+            if len(self._starts) < 64:
+                self._starts[k] = starts
+        return starts
+
+    @cached_property
+    def _starts(self) -> dict[int, np.ndarray]:
+        return {}
+
+    @cached_property
+    def _exponents(self) -> np.ndarray:
+        """0., 1., ..., degree (read-only)."""
+        out = np.arange(self.degree + 1, dtype=float)
+        out.flags.writeable = False
+        return out
 
     def evaluate(self, ctrl: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position [m], velocity [m/s], acceleration [m/s^2] at time ``t`` [s] from the
@@ -151,7 +188,7 @@ class SplineBasis:
         tt = min(max(float(t), 0.0), self.horizon_s)
         seg = min(int(tt * (1.0 / self.segment_s)), self.n_ctrl - self.degree - 1)
         u = tt - seg * self.segment_s
-        powers = u ** np.arange(self.degree + 1, dtype=float)
+        powers = u ** self._exponents
         rows = powers @ self._poly[:, seg]  # (3, n_ctrl): position, velocity, acceleration
         p, v, a = (row.copy() for row in rows @ np.asarray(ctrl, dtype=float))
         if t > self.horizon_s:

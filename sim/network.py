@@ -103,13 +103,19 @@ class PlanBoard:
             return (self.senders[a:b], self._seq[a:b], self._t0[a:b], self._ctrl[a:b],
                     self._v_max[a:b], self.status[a:b])
         rows = np.concatenate([np.arange(a, b) for a, b in runs])
-        return ([s for a, b in runs for s in self.senders[a:b]], self._seq[rows],
-                self._t0[rows], self._ctrl[rows], self._v_max[rows],
-                [s for a, b in runs for s in self.status[a:b]])
+        senders: list[str] = []
+        status: list[str] = []
+        for a, b in runs:
+            senders += self.senders[a:b]
+            status += self.status[a:b]
+        return (senders, self._seq[rows], self._t0[rows], self._ctrl[rows], self._v_max[rows],
+                status)
 
     def _drop_read(self) -> None:
         """Drop the rows every agent has read, once they are many (the cursors and the
         rows after move back by as many)."""
+        if len(self.plans) < self.drop_from:  # too few rows for any reader to be past them
+            return
         k = min(self._cursor)
         if k < self.drop_from or 2 * k < len(self.plans):
             return
