@@ -40,8 +40,8 @@ class CloseApproaches:
     within the bound plus ``skin_m`` are kept, and only those are measured until some point
     has moved ``skin_m / 2`` from where it was then (no other pair can have come within the
     bound before that), or the bound changed by more than the skin, when every pair is
-    measured again. Up to ``all_pairs`` pairs, every pair is measured at every step
-    (:func:`min_pair_distance`: that costs no more than finding which points moved)."""
+    measured again. Up to ``all_pairs`` pairs, every pair is kept for good and measured at
+    every step (that costs no more than finding which points moved)."""
 
     def __init__(self, skin_m: float = 0.5, all_pairs: int = 256) -> None:
         self.skin_m, self.all_pairs = skin_m, all_pairs
@@ -49,7 +49,7 @@ class CloseApproaches:
         self._bound = -math.inf  # the bound the kept pairs were chosen for [m]
         self._at = np.zeros((0, 3))  # the positions they were chosen at
         self._i = self._j = np.zeros(0, dtype=np.intp)  # the kept pairs (i < j), in order
-        self._every = False  # every pair measured at every step (few points)
+        self._every = False  # every pair kept and measured at every step (few points)
 
     def below(self, positions: np.ndarray, bound: float) -> tuple[float, int, int] | None:
         """The closest pair of ``positions`` (distance [m], i < j) if it is closer than
@@ -60,9 +60,6 @@ class CloseApproaches:
                 bound > self._bound or bound < self._bound - self.skin_m
                 or self._moved(positions))):
             self._choose(positions, bound)
-        if self._every:
-            dist, i, j = min_pair_distance(positions)
-            return (dist, i, j) if dist < bound else None
         if not len(self._i):
             return None
         d = positions.take(self._i, axis=0) - positions.take(self._j, axis=0)
@@ -83,7 +80,8 @@ class CloseApproaches:
         n = len(positions)
         self._at = np.array(positions, dtype=float)
         self._every = n * (n - 1) // 2 <= self.all_pairs
-        if self._every:
+        if self._every:  # every pair, kept for good
+            self._i, self._j = np.triu_indices(n, 1)
             return
         self._bound = bound
         near = _distances(self._at) < bound + self.skin_m

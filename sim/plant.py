@@ -216,7 +216,8 @@ class Plant:
         still moving, then it holds where it stopped."""
         if not lost.any():  # the usual step: every drone on its setpoint
             self._hold[:] = p_hat
-            return self._sp_p.copy(), self._sp_v.copy(), self._sp_a.copy()
+            # the position kept as the step's reference (a copy); the others only read
+            return self._sp_p.copy(), self._sp_v, self._sp_a
         moving = np.linalg.norm(v_hat, axis=1) > 0.1
         track = ~lost | moving
         self._hold[track] = p_hat[track]

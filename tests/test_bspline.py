@@ -129,3 +129,24 @@ def test_every_piece_length_check_accepts_fits(p):
         assert _fitted(b), (p, e)
     assert min(accepted) <= -900 / p + 7 and max(accepted) >= 900 / p - 7  # |e| <= 900 / p
     assert not _fitted(SplineBasis(p, p + 1, 2.0 ** (-1030 / p)))  # where the fit fails
+
+
+@pytest.mark.parametrize("layout", [(3, 6, 3.0), (2, 5, 1.7), (5, 12, 6.0), (1, 4, 0.05)])
+def test_the_basis_at_one_time_is_the_row_of_many(layout) -> None:
+    """One time goes through Python floats, many through arrays: the same row (to the
+    rounding of the product), at every derivative, inside, at the knots, at both ends and
+    beyond them; the position rows sum to 1."""
+    basis = SplineBasis(*layout)
+    seg = basis.segment_s
+    ts = np.concatenate([[0.0, -0.0, -1.0, seg, 2 * seg, basis.horizon_s,
+                          np.nextafter(basis.horizon_s, 0.0), 1.5 * basis.horizon_s],
+                         np.random.default_rng(4).uniform(-0.2, 1.2, 200) * basis.horizon_s])
+    for d in (0, 1, 2):
+        many = basis.basis(ts, d)
+        scale = max(1.0, float(np.abs(many).max()))
+        for k, t in enumerate(ts):
+            one = basis.basis(np.array([t]), d)
+            assert one.shape == (1, basis.n_ctrl)
+            assert np.abs(one[0] - many[k]).max() <= 1e-12 * scale, (t, d)
+            if d == 0:
+                assert one.sum() == pytest.approx(1.0, abs=1e-12)

@@ -366,3 +366,18 @@ def test_the_columns_grow_without_losing_what_they_hold() -> None:
         assert np.array_equal(q.positions, p.positions)
     assert not after["n3"].cooperative and np.allclose(after["n3"].positions, [3.0, 0.5, 1.0])
     assert after["n69"].cooperative and np.allclose(after["n69"].positions[0], [69.0, 6.5, 1.0])
+
+
+def test_the_committed_error_of_plans_newer_than_one_replan_is_zero_as_computed() -> None:
+    """Ages short of one period (also negative: a plan from a clock slightly ahead) give
+    exactly +0.0; a mixed set gives each age what it gives alone, to the bit."""
+    h = 0.2
+    table = NeighbourTable("me", commitment=(h, 0.03, 2.0))
+    fresh = np.array([-0.3, -0.0, 0.0, 0.05, 0.19, h * (1 - 2e-9)])
+    got = table._committed_errors(fresh)
+    assert got.tolist() == [0.0] * len(fresh) and not np.signbit(got).any()
+    mixed = np.concatenate([fresh, [h, 0.25, 0.6, 1.37]])
+    whole = table._committed_errors(mixed)
+    alone = np.concatenate([table._committed_errors(mixed[k:k + 1]) for k in range(len(mixed))])
+    assert whole.tobytes() == alone.tobytes()
+    assert (whole[len(fresh):] > 0.0).all()
