@@ -90,7 +90,10 @@ class NeighbourSet:
     @classmethod
     def concat(cls, parts: Sequence[NeighbourSet]) -> NeighbourSet:
         """The neighbours of every part in order (a lone non-empty part that counts all the
-        known neighbours is returned as is); ``known`` and ``oldest_t0`` cover every part."""
+        known neighbours is returned as is, as is a lone part); ``known`` and ``oldest_t0``
+        cover every part."""
+        if len(parts) == 1:
+            return parts[0]
         known = sum(p.known for p in parts)
         oldest = min((p.oldest_t0 for p in parts), default=math.inf)
         full = [p for p in parts if len(p)] or list(parts[:1])

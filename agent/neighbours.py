@@ -167,6 +167,11 @@ class _Block:
 
     def write_status(self, i: np.ndarray, status: list[str]) -> None:
         """The statuses of slots ``i`` (k,)."""
+        first = status[0]
+        if status.count(first) == len(status):  # one for all (the usual batch: all "ok")
+            self.status[i] = first
+            self.gone[i], self.escape[i] = first in _GONE, first == "escape"
+            return
         self.status[i] = status
         self.gone[i] = False if _GONE.isdisjoint(status) else [s in _GONE for s in status]
         self.escape[i] = [s == "escape" for s in status] if "escape" in status else False

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import heapq
 import math
+import sys
 from collections.abc import Callable
 from typing import Generic, TypeVar
 
@@ -47,7 +48,8 @@ class PlanBoard:
         self.senders: list[str] = []
         self.status: list[str] = []
         self._cursor = [0] * n  # per agent: the first row it has not read
-        self._from = np.zeros(64, dtype=np.intp)  # the sender's agent index per row
+        self._own: list[list[int]] = [[] for _ in range(n)]  # per agent: the rows it posted
+        # since it last read (its own plans, left out of what it reads)
         self._seq = np.zeros(64, dtype=np.int64)
         self._t0 = np.zeros(64)
         self._v_max = np.zeros(64)
@@ -65,12 +67,13 @@ class PlanBoard:
         if plan.ctrl.shape != self._ctrl.shape[1:]:  # the rows before go plan by plan
             self._ctrl = np.zeros((len(self._seq), *plan.ctrl.shape))
         if k == len(self._seq):
-            self._from, self._seq, self._t0, self._v_max, self._ctrl = (
-                _doubled(c) for c in (self._from, self._seq, self._t0, self._v_max, self._ctrl))
+            self._seq, self._t0, self._v_max, self._ctrl = (
+                _doubled(c) for c in (self._seq, self._t0, self._v_max, self._ctrl))
         self.plans.append(plan)
         self.senders.append(plan.sender)
-        self.status.append(plan.status)
-        self._from[k], self._seq[k], self._t0[k] = sender, plan.seq, plan.t0
+        self.status.append(sys.intern(plan.status))  # compared by identity when read
+        self._own[sender].append(k)  # after its cursor: it has not read past its own yet
+        self._seq[k], self._t0[k] = plan.seq, plan.t0
         self._v_max[k] = plan.v_max_mps
         self._ctrl[k] = plan.ctrl
 
@@ -82,7 +85,7 @@ class PlanBoard:
         many."""
         since, end = self._cursor[receiver], len(self.plans)
         self._cursor[receiver] = end
-        own = (since + (self._from[since:end] == receiver).nonzero()[0]).tolist()
+        own, self._own[receiver] = self._own[receiver], []  # every row of it since: < end
         runs = [(a, b) for a, b in zip([since] + [k + 1 for k in own], own + [end],
                                        strict=True) if b > a]
         got = sum(b - a for a, b in runs)
@@ -102,14 +105,14 @@ class PlanBoard:
             a, b = runs[0]
             return (self.senders[a:b], self._seq[a:b], self._t0[a:b], self._ctrl[a:b],
                     self._v_max[a:b], self.status[a:b])
-        rows = np.concatenate([np.arange(a, b) for a, b in runs])
         senders: list[str] = []
         status: list[str] = []
         for a, b in runs:
             senders += self.senders[a:b]
             status += self.status[a:b]
-        return (senders, self._seq[rows], self._t0[rows], self._ctrl[rows], self._v_max[rows],
-                status)
+        seq, t0, ctrl, v_max = (np.concatenate([c[a:b] for a, b in runs])
+                                for c in (self._seq, self._t0, self._ctrl, self._v_max))
+        return senders, seq, t0, ctrl, v_max, status
 
     def _drop_read(self) -> None:
         """Drop the rows every agent has read, once they are many (the cursors and the
@@ -121,9 +124,10 @@ class PlanBoard:
             return
         del self.plans[:k], self.senders[:k], self.status[:k]
         left = len(self.plans)
-        for c in (self._from, self._seq, self._t0, self._v_max, self._ctrl):
+        for c in (self._seq, self._t0, self._v_max, self._ctrl):
             c[:left] = c[k:k + left]
         self._cursor = [c - k for c in self._cursor]
+        self._own = [[r - k for r in rows] for rows in self._own]
         self._changes = [c - k for c in self._changes if c > k]
 
 
