@@ -317,8 +317,8 @@ class NeighbourTable:
                 newer = seq > blk.seq[i_arr]
                 fast = newer & (seq >= 0) & np.isnan(blk.lost_at[i_arr])
                 n_fast = int(np.count_nonzero(fast))
-                self.dropped_old += len(i_arr) - int(np.count_nonzero(newer))
                 if n_fast < len(i_arr):  # older ones dropped; lost ones plan by plan
+                    self.dropped_old += len(i_arr) - int(np.count_nonzero(newer))
                     back = np.flatnonzero(newer & ~fast)
                     slow.extend((back if rows is None else rows[back]).tolist())
                     keep = np.flatnonzero(fast)
@@ -329,8 +329,8 @@ class NeighbourTable:
                     blk.seq[i_arr], blk.t0[i_arr], blk.v_max[i_arr] = seq, t0, v_max
                     blk.write_status(i_arr, status)
                     blk.ctrl[i_arr] = ctrl
-                    blk.far[i_arr] = False
-                    if self._far:
+                    if self._far:  # only senders in it are set aside
+                        blk.far[i_arr] = False
                         self._far = self._far.difference(senders)
                     self.accepted += n_fast
             if slow:
