@@ -552,15 +552,14 @@ class NeighbourTable:
         ``age`` (n,) [s] old (``live``: the slots that are, (n,) bool): the committed error,
         or the speed bound times the age beyond ``stale_after_s``; a start obstacle grows
         like a stale plan, up to ``lost_growth_cap_s``."""
-        v_max = blk.v_max[:n]
-        over = age - self.stale_after_s  # beyond the staleness bound [s]
         if self.commitment is not None:
             extra = self._committed_errors(age)
         else:
-            extra = np.maximum(0.0, over) * v_max
+            extra = np.maximum(0.0, age - self.stale_after_s) * blk.v_max[:n]
         start = live & (blk.seq[:n] < 0)  # start obstacles of live agents whose plans never came
         if start.any():
-            capped = np.maximum(0.0, np.minimum(over, self.lost_growth_cap_s)) * v_max
+            over = age - self.stale_after_s  # beyond the staleness bound [s]
+            capped = np.maximum(0.0, np.minimum(over, self.lost_growth_cap_s)) * blk.v_max[:n]
             extra = np.where(start, capped, extra)
         return extra
 
