@@ -487,7 +487,7 @@ class NeighbourTable:
         assert self.commitment is not None
         h, offset, accel = self.commitment
         m = np.floor(np.maximum(0.0, ages) / h + 1e-9)
-        if not m.any():  # every plan newer than one replan: no error (the usual period)
+        if not np.count_nonzero(m):  # every plan newer than one replan: no error (the usual period)
             return np.zeros(len(ages))
         m1 = m + 1
         squares = m * ages * ages - ages * h * m * m1 + h * h * m * m1 * (2 * m + 1) / 6
@@ -557,7 +557,7 @@ class NeighbourTable:
         else:
             extra = np.maximum(0.0, age - self.stale_after_s) * blk.v_max[:n]
         start = live & (blk.seq[:n] < 0)  # start obstacles of live agents whose plans never came
-        if start.any():
+        if np.count_nonzero(start):
             over = age - self.stale_after_s  # beyond the staleness bound [s]
             capped = np.maximum(0.0, np.minimum(over, self.lost_growth_cap_s)) * blk.v_max[:n]
             extra = np.where(start, capped, extra)

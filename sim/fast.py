@@ -337,7 +337,7 @@ class _GroundTruth:
                 self.violations += 1
         off = plant.positions - self.goals
         inside = np.sqrt(np.add.reduce(off * off, axis=1)) <= self.tolerance  # the norm
-        if inside.any():
+        if np.count_nonzero(inside):  # any(), without its Python-level wrapper
             t = ts + self.plant_dt
             for i in np.nonzero(inside)[0].tolist():
                 if self.arrived_at[i] is None:

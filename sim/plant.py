@@ -214,7 +214,7 @@ class Plant:
         feed-forward [m/s^2], each (n, 3). A drone that lost its setpoints (``lost``) brakes
         to a hover where it is (PX4's offboard loss): pure velocity damping while it is
         still moving, then it holds where it stopped."""
-        if not lost.any():  # the usual step: every drone on its setpoint
+        if not np.count_nonzero(lost):  # the usual step: every drone on its setpoint
             self._hold[:] = p_hat
             # the position kept as the step's reference (a copy); the others only read
             return self._sp_p.copy(), self._sp_v, self._sp_a
