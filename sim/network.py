@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import heapq
 import math
+import sys
 from collections.abc import Callable
 from typing import Generic, TypeVar
 
@@ -47,7 +48,8 @@ class PlanBoard:
         self.senders: list[str] = []
         self.status: list[str] = []
         self._cursor = [0] * n  # per agent: the first row it has not read
-        self._from = np.zeros(64, dtype=np.intp)  # the sender's agent index per row
+        self._own: list[list[int]] = [[] for _ in range(n)]  # per agent: the rows it posted
+        # since it last read (its own plans, left out of what it reads)
         self._seq = np.zeros(64, dtype=np.int64)
         self._t0 = np.zeros(64)
         self._v_max = np.zeros(64)
@@ -65,24 +67,25 @@ class PlanBoard:
         if plan.ctrl.shape != self._ctrl.shape[1:]:  # the rows before go plan by plan
             self._ctrl = np.zeros((len(self._seq), *plan.ctrl.shape))
         if k == len(self._seq):
-            self._from, self._seq, self._t0, self._v_max, self._ctrl = (
-                _doubled(c) for c in (self._from, self._seq, self._t0, self._v_max, self._ctrl))
+            self._seq, self._t0, self._v_max, self._ctrl = (
+                _doubled(c) for c in (self._seq, self._t0, self._v_max, self._ctrl))
         self.plans.append(plan)
         self.senders.append(plan.sender)
-        self.status.append(plan.status)
-        self._from[k], self._seq[k], self._t0[k] = sender, plan.seq, plan.t0
+        self.status.append(sys.intern(plan.status))  # compared by identity when read
+        self._own[sender].append(k)  # after its cursor: it has not read past its own yet
+        self._seq[k], self._t0[k] = plan.seq, plan.t0
         self._v_max[k] = plan.v_max_mps
         self._ctrl[k] = plan.ctrl
 
     def offer(self, sink: NeighbourSink, receiver: int) -> int:
         """Hand agent ``receiver``'s ``sink`` the rows it has not read that are not its own:
-        each run of rows between its own as one batch
-        (:meth:`agent.neighbours.NeighbourTable.offer_columns`, on views of the columns), or
-        plan by plan, in order, when they are fewer than :data:`COLUMNS_FROM` or their
-        layouts differ. Returns how many."""
+        as one batch (:meth:`agent.neighbours.NeighbourTable.offer_columns`, on views of the
+        columns, or on copies of the rows between its own), or plan by plan, in order, when
+        they are fewer than :data:`COLUMNS_FROM` or their layouts differ. Returns how
+        many."""
         since, end = self._cursor[receiver], len(self.plans)
         self._cursor[receiver] = end
-        own = (since + np.flatnonzero(self._from[since:end] == receiver)).tolist()
+        own, self._own[receiver] = self._own[receiver], []  # every row of it since: < end
         runs = [(a, b) for a, b in zip([since] + [k + 1 for k in own], own + [end],
                                        strict=True) if b > a]
         got = sum(b - a for a, b in runs)
@@ -90,24 +93,41 @@ class PlanBoard:
             sink.offer_many([p for a, b in runs for p in self.plans[a:b]])
         elif got:
             first = self.plans[runs[0][0]]
-            for a, b in runs:
-                sink.offer_columns(self.senders[a:b], self._seq[a:b], self._t0[a:b],
-                                   self._ctrl[a:b], self._v_max[a:b], self.status[a:b],
-                                   first.degree, first.horizon_s)
+            sink.offer_columns(*self._rows(runs), first.degree, first.horizon_s)
         self._drop_read()
         return got
+
+    def _rows(self, runs: list[tuple[int, int]]) -> tuple[
+            list[str], np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str]]:
+        """The rows of ``runs`` ([a, b) ranges) as columns: senders, seq, t0, ctrl, v_max,
+        status (views for one run)."""
+        if len(runs) == 1:
+            a, b = runs[0]
+            return (self.senders[a:b], self._seq[a:b], self._t0[a:b], self._ctrl[a:b],
+                    self._v_max[a:b], self.status[a:b])
+        senders: list[str] = []
+        status: list[str] = []
+        for a, b in runs:
+            senders += self.senders[a:b]
+            status += self.status[a:b]
+        seq, t0, ctrl, v_max = (np.concatenate([c[a:b] for a, b in runs])
+                                for c in (self._seq, self._t0, self._ctrl, self._v_max))
+        return senders, seq, t0, ctrl, v_max, status
 
     def _drop_read(self) -> None:
         """Drop the rows every agent has read, once they are many (the cursors and the
         rows after move back by as many)."""
+        if len(self.plans) < self.drop_from:  # too few rows for any reader to be past them
+            return
         k = min(self._cursor)
         if k < self.drop_from or 2 * k < len(self.plans):
             return
         del self.plans[:k], self.senders[:k], self.status[:k]
         left = len(self.plans)
-        for c in (self._from, self._seq, self._t0, self._v_max, self._ctrl):
+        for c in (self._seq, self._t0, self._v_max, self._ctrl):
             c[:left] = c[k:k + left]
         self._cursor = [c - k for c in self._cursor]
+        self._own = [[r - k for r in rows] for rows in self._own]
         self._changes = [c - k for c in self._changes if c > k]
 
 
