@@ -74,13 +74,21 @@ def _traced(call: Any) -> tuple[Any, float, float]:
         tracemalloc.stop()
 
 
+def _crowded_listing(client: TestClient, folder: Path, suffix: str, path: str
+                     ) -> tuple[list[str], Any, float]:
+    """The names a bounded scan of ``folder`` finds (it stops at the bound), and ``path``'s
+    answer with its peak memory [MB]."""
+    names, more = scan(folder, suffix)
+    assert more and len(names) == MAX_ENTRIES_SCANNED
+    r, peak_mb, took = _traced(lambda: client.get(path))
+    print(f"{path} over {N_FILES} files: peak {peak_mb:.1f} MB, {took:.2f} s")
+    return names, r, peak_mb
+
+
 def test_a_crowded_scenario_folder_lists_the_first_names_of_a_bounded_scan(
         crowded: tuple[TestClient, Path]) -> None:
     client, root = crowded
-    names, more = scan(root / "scen", ".toml")
-    assert more and len(names) == MAX_ENTRIES_SCANNED
-    r, peak_mb, took = _traced(lambda: client.get("/api/scenarios"))
-    print(f"/api/scenarios over {N_FILES} files: peak {peak_mb:.1f} MB, {took:.2f} s")
+    names, r, peak_mb = _crowded_listing(client, root / "scen", ".toml", "/api/scenarios")
     body = r.json()
     assert r.status_code == 200 and body["files_truncated"] is True
     listed = [f["name"] for f in body["files"]]
@@ -93,10 +101,7 @@ def test_a_crowded_scenario_folder_lists_the_first_names_of_a_bounded_scan(
 def test_a_crowded_report_folder_lists_the_newest_of_a_bounded_scan(
         crowded: tuple[TestClient, Path]) -> None:
     client, root = crowded
-    names, more = scan(root / "rep", ".json")
-    assert more and len(names) == MAX_ENTRIES_SCANNED
-    r, peak_mb, took = _traced(lambda: client.get("/api/reports"))
-    print(f"/api/reports over {N_FILES} files: peak {peak_mb:.1f} MB, {took:.2f} s")
+    names, r, peak_mb = _crowded_listing(client, root / "rep", ".json", "/api/reports")
     files = r.json()["files"]
     assert r.json()["files_truncated"] is True
     newest = sorted(names, key=lambda n: -(root / "rep" / n).stat().st_mtime)
