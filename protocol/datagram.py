@@ -125,14 +125,16 @@ def pack(member: str, key: str, payload: bytes, secret: bytes) -> bytes:
 
 
 def _tag(secret: bytes, direction: bytes, body: bytes | memoryview) -> bytes:
-    return hmac.new(secret, direction + body, hashlib.sha256).digest()
+    mac = hmac.new(secret, direction, hashlib.sha256)
+    mac.update(body)  # the frame as it is, not a copy behind the direction byte
+    return mac.digest()
 
 
 def retag(data: bytes, secret: bytes) -> bytes:
     """``data`` (a verified datagram) tagged for its receiver with ``secret`` (the
     receiver's key, :data:`DOWN`): what the relay sends on."""
-    body = memoryview(data)[:-TAG_BYTES]
-    return bytes(body) + _tag(secret, DOWN, body)
+    body = data[:-TAG_BYTES]
+    return body + _tag(secret, DOWN, body)
 
 
 def verify(data: bytes, secret: bytes, direction: bytes) -> bool:
