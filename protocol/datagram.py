@@ -12,9 +12,13 @@ plan that comes both ways counts once.
 
 Wire format of a datagram (at most :data:`MAX_DATAGRAM` bytes)::
 
-    b"SWD3" | member length (1 byte) | member (UTF-8: the sender's user name)
+    b"SWD4" | counter (8 bytes, big-endian) | member length (1 byte)
+            | member (UTF-8: the sender's user name)
             | key length (1 byte, 0..255) | key (UTF-8) | payload (the codec's bytes)
             | tag (32 bytes: HMAC-SHA256 of a direction byte and everything before it)
+
+The counter is the sender's wall clock in microseconds at the send, and more than the
+previous one of that sender (:class:`DatagramLink`): it rises across restarts too.
 
 A datagram with an empty key is a *hello*: it only registers its sender with the relay
 (clients that have published nothing yet still receive).
@@ -31,8 +35,15 @@ A :class:`DatagramLink` passes on only datagrams tagged for it so, which no othe
 can make. What fails is dropped and counted: by the relay (:attr:`RelayStats.unverified`,
 :attr:`RelayStats.foreign`; the sender is not registered either) and by every link
 (:attr:`DatagramLink.unverified`). The receivers decode and check the payload as a zenoh
-sample (its sender must be the id in its key). A replayed datagram is a copy of an old
-plan, which the neighbour table's sequence order drops.
+sample (its sender must be the id in its key).
+
+A datagram is registered and passed on only while it is *fresh*: its counter above every
+counter the relay has seen from that member, or equal to the latest one and from the
+address that sent it (the sender's copies). Anything else is a replay, counted as
+:attr:`RelayStats.replayed`: a datagram captured on the air and sent again, from any
+source address, registers no address and reaches nobody, so the relay cannot be made to
+stream a swarm's plans to a victim's address. A replayed datagram sent straight to a link
+is a copy of an old plan, which the neighbour table's sequence order drops.
 """
 
 from __future__ import annotations
@@ -73,14 +84,16 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-MAGIC = b"SWD3"
+MAGIC = b"SWD4"
 UP = b"\x01"  # the direction of a member's datagram to the relay, in its tag
 DOWN = b"\x02"  # the direction of the relay's datagram to a member
 _RELAYED = frozenset(("plan", "telemetry"))  # the agent topics the path carries
 MAX_DATAGRAM = 8192  # a plan is ~0.3 kB; anything larger is not one of ours [bytes]
 TAG_BYTES = hashlib.sha256().digest_size
 RESOLVE_EVERY_S = 5.0  # a DatagramLink looks its relay's host name up again this often [s]
-_HEAD = len(MAGIC) + 1
+_COUNTER = 8  # bytes of the counter after the magic
+_HEAD = len(MAGIC) + _COUNTER + 1
+_MAX_COUNTER = 2**63 - 1
 
 
 def parse_hostport(text: str) -> tuple[str, int]:
@@ -107,17 +120,21 @@ def relay_address(text: str | None, flag: str = "--plan-relay") -> tuple[str, in
         raise ConfigError(f"{flag}: {exc}") from None
 
 
-def pack(member: str, key: str, payload: bytes, secret: bytes) -> bytes:
+def pack(member: str, key: str, payload: bytes, secret: bytes, counter: int) -> bytes:
     """One datagram from ``member`` for ``payload`` on ``key`` (``key=""``, no payload: a
-    hello), tagged with ``secret`` (the member's key) for the relay (:data:`UP`).
+    hello) numbered ``counter``, tagged with ``secret`` (the member's key) for the relay
+    (:data:`UP`).
 
-    :raises ValueError: member or key longer than 255 bytes, or a datagram over
-        :data:`MAX_DATAGRAM`.
+    :raises ValueError: member or key longer than 255 bytes, a counter outside
+        0..2**63-1, or a datagram over :data:`MAX_DATAGRAM`.
     """
     m, k = member.encode(), key.encode()
     if len(m) > 255 or len(k) > 255:
         raise ValueError(f"datagram member {member[:40]!r} or key {key[:40]!r} over 255 bytes")
-    body = MAGIC + bytes((len(m),)) + m + bytes((len(k),)) + k + payload
+    if not 0 <= counter <= _MAX_COUNTER:
+        raise ValueError(f"datagram counter {counter!r} outside 0..2**63-1")
+    body = (MAGIC + counter.to_bytes(_COUNTER, "big") + bytes((len(m),)) + m
+            + bytes((len(k),)) + k + payload)
     if len(body) + TAG_BYTES > MAX_DATAGRAM:
         raise ValueError(f"datagram of {len(body) + TAG_BYTES} bytes for {key!r} "
                          f"(max {MAX_DATAGRAM})")
@@ -148,11 +165,13 @@ def verify(data: bytes, secret: bytes, direction: bytes) -> bool:
 
 @dataclass(frozen=True)
 class Frame:
-    """What a datagram says: its sender's user name, its key ("" for a hello), its payload."""
+    """What a datagram says: its sender's user name, its key ("" for a hello), its payload,
+    and its counter (the sender's clock in microseconds, rising)."""
 
     member: str
     key: str
     payload: bytes
+    counter: int
 
 
 def _text(data: bytes, at: int, what: str) -> tuple[str, int]:
@@ -179,7 +198,10 @@ def unpack(data: bytes) -> Frame:
         raise ProtocolError(f"datagram of {len(data)} bytes (max {MAX_DATAGRAM})")
     if len(data) < _HEAD + 1 + TAG_BYTES or data[:len(MAGIC)] != MAGIC:
         raise ProtocolError(f"datagram of {len(data)} bytes without the {MAGIC!r} header")
-    member, at = _text(data, len(MAGIC), "member")
+    counter = int.from_bytes(data[len(MAGIC):len(MAGIC) + _COUNTER], "big")
+    if counter > _MAX_COUNTER:
+        raise ProtocolError(f"datagram counter {counter} over 2**63-1")
+    member, at = _text(data, len(MAGIC) + _COUNTER, "member")
     if not keys.is_valid_id(member):
         raise ProtocolError(f"datagram member {member[:60]!r} is not a user name")
     if len(data) < at + 1 + TAG_BYTES:
@@ -187,7 +209,7 @@ def unpack(data: bytes) -> Frame:
     key, at = _text(data, at, "key")
     if key and not key.startswith("swarm/"):
         raise ProtocolError(f"datagram key {key[:60]!r} is not a swarm key")
-    return Frame(member, key, data[at:-TAG_BYTES])
+    return Frame(member, key, data[at:-TAG_BYTES], counter)
 
 
 def may_send(member: str, key: str) -> bool:
@@ -212,9 +234,28 @@ class RelayStats:
     hellos: int = 0
     dropped: int = 0  # not passed on (the unverified and foreign ones included)
     unverified: int = 0  # tag missing or wrong: not from the member it names
+    replayed: int = 0  # tagged by its member, but not fresh (module docstring)
     foreign: int = 0  # tagged by its member, but on a key not that member's own
     send_errors: int = 0
     clients: int = 0  # clients heard within the ttl, at the last datagram
+
+
+@dataclass
+class _Member:
+    """What the relay knows of a member: its key, and its latest counter and the address
+    that sent it."""
+
+    key: bytes
+    counter: int = -1
+    addr: tuple[str, int] | None = None
+
+    def fresh(self, counter: int, addr: tuple[str, int]) -> bool:
+        """Whether a datagram numbered ``counter`` from ``addr`` is fresh: above the latest
+        (which it becomes), or the latest again from its own address (a copy)."""
+        if counter > self.counter:
+            self.counter, self.addr = counter, addr
+            return True
+        return counter == self.counter and addr == self.addr
 
 
 class PlanRelay:
@@ -235,7 +276,7 @@ class PlanRelay:
         if not ttl_s > 0 or max_clients < 1:
             raise ValueError(f"ttl_s {ttl_s!r} must be > 0 and max_clients {max_clients!r} >= 1")
         self._secret = load_relay_key() if secret is None else secret
-        self._keys: dict[str, bytes] = {}  # member -> its key (derived once)
+        self._members: dict[str, _Member] = {}  # by member name (verified ones only)
         self.ttl_s = float(ttl_s)
         self.max_clients = int(max_clients)
         self.clock = clock
@@ -258,15 +299,17 @@ class PlanRelay:
         host, port = self._sock.getsockname()[:2]
         return str(host), int(port)
 
-    def _remember(self, member: str, key: bytes) -> None:
-        """Keep a verified member's key (bounded: a swarm has far fewer members than that;
-        unverified names are never kept, so they cannot push the members' keys out)."""
-        if member not in self._keys:
-            if len(self._keys) >= 4 * self.max_clients:
-                self._keys.clear()
-            self._keys[member] = key
+    def _member(self, member: str, key: bytes) -> _Member:
+        """A verified member's state (bounded: a swarm has far fewer members than that;
+        unverified names are never kept, so they cannot push the members' state out)."""
+        known = self._members.get(member)
+        if known is None:
+            if len(self._members) >= 4 * self.max_clients:
+                self._members.clear()
+            known = self._members[member] = _Member(key)
+        return known
 
-    def _admit(self, data: bytes) -> tuple[str, bytes] | None:
+    def _admit(self, data: bytes, addr: tuple[str, int]) -> tuple[str, bytes] | None:
         """``(key, sender's member key)`` of a datagram to pass on or register, else None
         (counted)."""
         try:
@@ -274,12 +317,16 @@ class PlanRelay:
         except ProtocolError:
             self.stats.dropped += 1
             return None
-        secret = self._keys.get(frame.member) or member_key(self._secret, frame.member)
+        known = self._members.get(frame.member)
+        secret = known.key if known is not None else member_key(self._secret, frame.member)
         if not verify(data, secret, UP):
             self.stats.dropped += 1
             self.stats.unverified += 1
             return None
-        self._remember(frame.member, secret)
+        if not self._member(frame.member, secret).fresh(frame.counter, addr):
+            self.stats.dropped += 1
+            self.stats.replayed += 1
+            return None
         if not may_send(frame.member, frame.key):
             self.stats.dropped += 1
             self.stats.foreign += 1
@@ -289,7 +336,7 @@ class PlanRelay:
     def handle(self, data: bytes, addr: tuple[str, int]) -> None:
         """One received datagram from ``addr``: register it, forward it (exposed for tests)."""
         self.stats.received += 1
-        admitted = self._admit(data)
+        admitted = self._admit(data, addr)
         if admitted is None:
             return
         key, secret = admitted
@@ -387,7 +434,7 @@ class DatagramLink:
         self._sock = socket.socket(socket.AF_INET6 if ":" in relay[0] else socket.AF_INET,
                                    socket.SOCK_DGRAM)
         self._sock.setblocking(False)
-        self._hello = pack(self.member, "", b"", self._secret)
+        self._counter = -1  # the last datagram's counter
         self._target: tuple[str, int] | None = None  # the relay's numeric address
         self._resolved_at = -1e18
         self._resolve()
@@ -415,14 +462,19 @@ class DatagramLink:
             self.send_errors += 1
         self._last_send = self.clock()
 
+    def _pack(self, key: str, payload: bytes) -> bytes:
+        """A datagram numbered by the wall clock [us], above the previous one."""
+        self._counter = max(self._counter + 1, time.time_ns() // 1000)
+        return pack(self.member, key, payload, self._secret, self._counter)
+
     def send(self, key: str, payload: bytes) -> None:
         """``copies`` datagrams of ``payload`` on ``key`` (never raises for the network)."""
-        data = pack(self.member, key, payload, self._secret)
+        data = self._pack(key, payload)
         for _ in range(self.copies):
             self._sendto(data)
 
     def hello(self) -> None:
-        self._sendto(self._hello)
+        self._sendto(self._pack("", b""))
 
     def drain(self, limit: int = 4096) -> list[bytes]:
         """Every datagram waiting (at most ``limit``) that the relay tagged for this member,

@@ -8,7 +8,8 @@ zenohd of deploy/docker-compose.yml, a ``zenohd`` on a ground station):
 ``swarm relay --listen HOST:PORT`` (default ``0.0.0.0:7449``) reads the swarm's relay key
 from ``$SWARM_PLAN_KEY_FILE`` (``plan.key``; :mod:`protocol.plan_keys`), prints ``plan relay
 on HOST:PORT`` once it serves, and after SIGINT or SIGTERM its counters (``plan relay
-stopped received=... forwarded=... dropped=... unverified=... foreign=...``) and exits 0.
+stopped received=... forwarded=... dropped=... unverified=... foreign=...
+replayed=...``) and exits 0.
 No key, a member's key, or an address it cannot take: one line naming it, exit 2.
 
 ``swarm relay --check HOST:PORT`` is a container health check: exit 0 when some process
@@ -53,7 +54,8 @@ def close_relay(relay: PlanRelay) -> None:
     relay.close()
     st = relay.stats
     print(f"plan relay stopped received={st.received} forwarded={st.forwarded} "
-          f"dropped={st.dropped} unverified={st.unverified} foreign={st.foreign}", flush=True)
+          f"dropped={st.dropped} unverified={st.unverified} foreign={st.foreign} "
+          f"replayed={st.replayed}", flush=True)
 
 
 def run(address: tuple[str, int], metrics: tuple[int | None, str] = (None, "127.0.0.1")

@@ -4,8 +4,8 @@ each scrape (:class:`protocol.metrics.Figures`).
 
 - ``swarm_relay_datagrams_total{outcome}``: plan datagrams the relay ``received``,
   ``forwarded`` (one per receiving client), ``dropped`` (not passed on: among them the
-  ``unverified``, whose tag is not their member's, and the ``foreign``, a member's on a key
-  not its own) and ``send_errors``; ``swarm_relay_clients``: the clients heard within its
+  ``unverified``, whose tag is not their member's, the ``foreign``, a member's on a key
+  not its own, and the ``replayed``, a member's sent again) and ``send_errors``; ``swarm_relay_clients``: the clients heard within its
   ttl.
 - ``swarm_router_plans_received_total``: plans the batcher took;
   ``swarm_router_batches_total{kind}``: batches sent (``swarm``, ``personal``);
@@ -39,7 +39,7 @@ class RouterMetrics:
         if self.relay is not None:
             st = self.relay.stats
             for outcome in ("received", "forwarded", "dropped", "unverified", "foreign",
-                            "send_errors"):
+                            "replayed", "send_errors"):
                 yield Figure("swarm_relay_datagrams", "counter", "plan datagrams of the relay, "
                              "by outcome", getattr(st, outcome), (("outcome", outcome),))
             yield Figure("swarm_relay_clients", "gauge", "relay clients heard within its ttl",

@@ -205,11 +205,15 @@ if mode.startswith("dg"):
         other = DatagramLink(relay, copies=1, member=load_member_key(sys.argv[5]))
         for i in range(n):
             forger.send(key, f"forged-{i}".encode())
-            unsigned = pack(member, key, f"unsigned-{i}".encode(), secret)[:-TAG_BYTES]
+            unsigned = pack(member, key, f"unsigned-{i}".encode(), secret, i)[:-TAG_BYTES]
             forger._sock.sendto(unsigned, relay)
             other.send(key, f"foreign-{i}".encode())
             good.send(key, f"signed-{i}".encode())
             time.sleep(0.005)
+        captured = good._pack(key, b"replay-0")  # sent by a0, then again from elsewhere
+        good._sendto(captured)
+        time.sleep(0.05)
+        forger._sock.sendto(captured, relay)
         print("sent", n, flush=True)
     sys.exit(0)
 try:
@@ -315,12 +319,14 @@ def test_router_acl_in_namespaces_shuts_out_strangers_and_spoofers() -> None:
         got_dg = _last_json(recv, "datagrams ")
         print(f"plan relay delivered: signed {got_dg.get('signed', 0)} of {N}, forged "
               f"{got_dg.get('forged', 0)} of {N}, unsigned {got_dg.get('unsigned', 0)} of {N}, "
-              f"a1's on a0's key {got_dg.get('foreign', 0)} of {N}")
-        assert got_dg == {"signed": N}
+              f"a1's on a0's key {got_dg.get('foreign', 0)} of {N}, a0's datagram sent again "
+              f"from another address {got_dg.get('replay', 0) - 1} of 1")
+        assert got_dg == {"signed": N, "replay": 1}
         assert router.stop() == 0
         stats = next(ln for ln in router.lines() if ln.startswith("plan relay stopped"))
         # the unsigned ones are too short to be frames; the forged ones fail their tag
-        assert f"forwarded={N} dropped={3 * N} unverified={N} foreign={N}" in stats, stats
+        assert (f"forwarded={N + 1} dropped={3 * N + 1} unverified={N} foreign={N} replayed=1"
+                in stats), stats
 
 
 def test_swarm_router_admits_its_users_and_a_claim_finds_the_id_of_its_credentials(

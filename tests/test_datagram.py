@@ -63,9 +63,25 @@ def Link(relay: tuple[str, int], copies: int = 2, user: str = "agent-a") -> Data
     return DatagramLink(relay, copies=copies, member=member(user))
 
 
-def packed(user: str, key: str, payload: bytes) -> bytes:
-    """A datagram as ``user`` sends it to the relay."""
-    return pack(user, key, payload, member_key(KEY, user))
+_LAST = [0]  # the last counter packed() gave
+
+
+def _counter() -> int:
+    """The next counter as a link numbers its datagrams: its clock [us], rising."""
+    _LAST[0] = max(_LAST[0] + 1, time.time_ns() // 1000)
+    return _LAST[0]
+
+
+def packed(user: str, key: str, payload: bytes, counter: int | None = None) -> bytes:
+    """A datagram as ``user`` sends it to the relay (numbered after the previous one)."""
+    return pack(user, key, payload, member_key(KEY, user),
+                _counter() if counter is None else counter)
+
+
+def said(data: bytes) -> tuple[str, str, bytes]:
+    """What a datagram says, whatever its counter: member, key, payload."""
+    frame = unpack(data)
+    return frame.member, frame.key, frame.payload
 
 
 def Relay(listen: tuple[str, int] = ("127.0.0.1", 0), **kw: object) -> PlanRelay:
@@ -95,20 +111,23 @@ def wait_until(pred: Callable[[], bool], timeout_s: float = 5.0) -> bool:
 def test_frame_round_trip_hello_and_every_malformed_kind_is_rejected() -> None:
     key = keys.plan_key(SW, "a1")
     payload = encode(plan("a1", 1))
-    assert unpack(packed("agent-a1", key, payload)) == Frame("agent-a1", key, payload)
-    assert unpack(packed("coordinator", "", b"")) == Frame("coordinator", "", b"")
+    assert unpack(packed("agent-a1", key, payload, 7)) == Frame("agent-a1", key, payload, 7)
+    assert unpack(packed("coordinator", "", b"", 2**63 - 1)) == Frame("coordinator", "", b"",
+                                                                        2**63 - 1)
     tag = b"t" * TAG_BYTES
+    c8 = bytes(8)  # a counter
     bad = {
         "random bytes": b"\x00\x01garbage",
         "empty": b"",
         "wrong magic": b"XXXX\x01a\x03abc" + tag,
         "cut short": packed("agent-a1", key, b"")[:12],
-        "member not utf-8": MAGIC + b"\x02\xff\xfe\x00" + tag,
-        "member not an id": MAGIC + b"\x03a/b\x00" + tag,
-        "key not utf-8": MAGIC + b"\x01a\x02\xff\xfe" + tag,
-        "no key length": MAGIC + b"\x01a" + tag,
+        "member not utf-8": MAGIC + c8 + b"\x02\xff\xfe\x00" + tag,
+        "member not an id": MAGIC + c8 + b"\x03a/b\x00" + tag,
+        "key not utf-8": MAGIC + c8 + b"\x01a\x02\xff\xfe" + tag,
+        "no key length": MAGIC + c8 + b"\x01a" + tag,
         "not a swarm key": packed("agent-a1", "other/a1/plan", payload),
-        "oversized": MAGIC + b"\x01a\x00" + b"x" * MAX_DATAGRAM,
+        "oversized": MAGIC + c8 + b"\x01a\x00" + b"x" * MAX_DATAGRAM,
+        "counter over 2**63-1": MAGIC + b"\xff" * 8 + b"\x01a\x00" + tag,
     }
     for what, data in bad.items():
         with pytest.raises(ProtocolError):
@@ -116,9 +135,11 @@ def test_frame_round_trip_hello_and_every_malformed_kind_is_rejected() -> None:
             pytest.fail(what)
     with pytest.raises(ValueError, match="over 255"):
         packed("agent-a1", "swarm/" + "k" * 300, b"")
+    with pytest.raises(ValueError, match="counter"):
+        packed("agent-a1", key, b"", -1)
     with pytest.raises(ValueError, match="max"):
         packed("agent-a1", key, b"x" * MAX_DATAGRAM)
-    head = len(MAGIC) + 2 + len("agent-a1") + len(key)
+    head = len(MAGIC) + 8 + 2 + len("agent-a1") + len(key)
     with pytest.raises(ValueError, match="max"):  # the tag counts in the size limit
         packed("agent-a1", key, b"x" * (MAX_DATAGRAM - head - TAG_BYTES + 1))
     assert parse_hostport("10.0.0.1:7449") == ("10.0.0.1", 7449)
@@ -175,8 +196,8 @@ def test_relay_fans_each_datagram_out_to_every_other_client_and_drops_junk() -> 
             key = keys.plan_key(SW, "a")
             a.send(key, b"payload-1")
             got_b, got_c = _drain_until(b, 2), _drain_until(c, 2)
-            sent = Frame("agent-a", key, b"payload-1")
-            assert [unpack(d) for d in got_b] == [unpack(d) for d in got_c] == [sent] * 2
+            sent = ("agent-a", key, b"payload-1")
+            assert [said(d) for d in got_b] == [said(d) for d in got_c] == [sent] * 2
             time.sleep(0.1)
             assert [d for d in a.drain() if unpack(d).key] == []  # never back to its sender
             assert relay.stats.forwarded == 4
@@ -235,16 +256,17 @@ def test_relay_forgets_silent_clients_after_the_ttl_and_caps_their_number() -> N
         for s in sinks:
             s.bind(("127.0.0.1", 0))
         addrs = [s.getsockname() for s in sinks]
-        hello = packed("agent-x", "", b"")
-        data = packed("agent-x", keys.plan_key(SW, "x"), b"p")
-        relay.handle(hello, addrs[0])
+        def hello() -> bytes:
+            return packed("agent-x", "", b"")
+
+        relay.handle(hello(), addrs[0])
         now[0] = 4.0
-        relay.handle(hello, addrs[1])
+        relay.handle(hello(), addrs[1])
         now[0] = 6.0  # addrs[0] silent for 6 s > ttl
-        relay.handle(data, addrs[2])
+        relay.handle(packed("agent-x", keys.plan_key(SW, "x"), b"p"), addrs[2])
         assert relay.stats.forwarded == 1 and relay.stats.clients == 2
-        relay.handle(hello, addrs[0])
-        relay.handle(hello, addrs[3])  # 4 clients > max 3: the least recently heard goes
+        relay.handle(hello(), addrs[0])
+        relay.handle(hello(), addrs[3])  # 4 clients > max 3: the least recently heard goes
         assert len(relay._clients) == 3 and addrs[1] not in relay._clients
         for s in sinks:
             s.close()
@@ -359,7 +381,7 @@ def test_relay_and_links_drop_what_their_members_did_not_tag() -> None:
     key = keys.plan_key(SW, "a")
     payload = encode(plan("a", 1))
     good = packed("agent-a", key, payload)
-    forged = pack("agent-a", key, payload, secrets.token_bytes(32))
+    forged = pack("agent-a", key, payload, secrets.token_bytes(32), _counter())
     tampered = good[:-TAG_BYTES - 1] + bytes([good[-TAG_BYTES - 1] ^ 1]) + good[-TAG_BYTES:]
     unsigned = good[:-TAG_BYTES]
     ka = member_key(KEY, "agent-a")
@@ -372,7 +394,7 @@ def test_relay_and_links_drop_what_their_members_did_not_tag() -> None:
         try:
             b.hello()
             assert wait_until(lambda: relay.stats.hellos == 1)
-            raw.sendto(pack("agent-z", "", b"", secrets.token_bytes(32)), relay.address)
+            raw.sendto(pack("agent-z", "", b"", secrets.token_bytes(32), 1), relay.address)
             for _ in range(n):
                 for bad in (forged, tampered, unsigned):
                     raw.sendto(bad, relay.address)
@@ -381,7 +403,7 @@ def test_relay_and_links_drop_what_their_members_did_not_tag() -> None:
             for _ in range(n):
                 a.send(key, payload)  # two copies each
             got = _drain_until(b, 2 * n)
-            assert len(got) == 2 * n and all(unpack(d) == unpack(good) for d in got)
+            assert len(got) == 2 * n and all(said(d) == said(good) for d in got)
             assert relay.stats.forwarded == 2 * n and b.unverified == 0
             # straight to b's socket, past the relay: b drops them itself
             here = b._sock.getsockname()
@@ -398,6 +420,54 @@ def test_relay_and_links_drop_what_their_members_did_not_tag() -> None:
             raw.close()
             a.close()
             b.close()
+
+
+def test_a_replayed_datagram_registers_no_address_and_reaches_nobody() -> None:
+    """The reflection attack: a captured hello (or plan) sent again from another address
+    (a victim's, spoofed) would make the relay stream the swarm's plans there. The relay
+    counts it as replayed and the victim gets nothing; the member's own copies, a restarted
+    member's newer counter and the members' plans still go through."""
+    now = [0.0]
+    relay = Relay(clock=lambda: now[0])
+    sinks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(3)]
+    try:
+        for s in sinks:
+            s.bind(("127.0.0.1", 0))
+            s.setblocking(False)
+        member_at, victim, b = (s.getsockname() for s in sinks)
+        hello, older = packed("agent-m", "", b""), packed("agent-m", "", b"")
+        hello, older = older, hello  # "older" has the lower counter
+        relay.handle(hello, member_at)
+        relay.handle(hello, member_at)  # the member's second copy
+        relay.handle(packed("agent-b", "", b""), b)
+        for replay in (hello, older, packed("agent-m", "", b"", 0)):
+            relay.handle(replay, victim)
+        relay.handle(older, member_at)  # an older counter from the member's own address
+        assert relay.stats.hellos == 3 and relay.stats.replayed == 4
+        assert set(relay._clients) == {member_at, b}
+        n = 30
+        for i in range(n):
+            relay.handle(packed("agent-b", keys.plan_key(SW, "b"), f"plan-{i}".encode()), b)
+        assert relay.stats.forwarded == n  # to the member only
+
+        def received(sock: socket.socket) -> int:
+            count = 0
+            while True:
+                try:
+                    sock.recv(MAX_DATAGRAM + 1)
+                except BlockingIOError:
+                    return count
+                count += 1
+
+        time.sleep(0.1)
+        assert received(sinks[1]) == 0 and received(sinks[0]) == n
+        now[0] = 1.0  # the member restarts on another port: its newer counter registers it
+        relay.handle(packed("agent-m", "", b""), victim)
+        assert relay.stats.hellos == 4 and victim in relay._clients
+    finally:
+        for s in sinks:
+            s.close()
+        relay.close()
 
 
 def test_a_member_cannot_send_in_another_members_name() -> None:
@@ -467,9 +537,9 @@ def test_datagram_path_needs_the_right_key_file(tmp_path, monkeypatch) -> None:
     reps = 20000
     t0 = time.perf_counter()
     for _ in range(reps):
-        pack("agent-a", key, payload, ka)
+        pack("agent-a", key, payload, ka, 1)
     t_pack = (time.perf_counter() - t0) / reps * 1e6
-    data = pack("agent-a", key, payload, ka)
+    data = pack("agent-a", key, payload, ka, 1)
     t0 = time.perf_counter()
     for _ in range(reps):
         verify(data, ka, UP)
@@ -546,7 +616,7 @@ def test_swarm_relay_process_fans_out_alone_and_its_health_check_sees_it(tmp_pat
             other.send(key, b"foreign")
             a.send(key, b"signed")
             got = _drain_until(b, 2)
-            assert [unpack(d) for d in got] == [Frame("agent-a", key, b"signed")] * 2
+            assert [said(d) for d in got] == [("agent-a", key, b"signed")] * 2
             scraped = _relay_metrics(metrics_port)
             assert scraped["forwarded"] == 2 and scraped["unverified"] == 1, scraped
             assert scraped["foreign"] == 1 and scraped["dropped"] == 2, scraped
@@ -557,7 +627,7 @@ def test_swarm_relay_process_fans_out_alone_and_its_health_check_sees_it(tmp_pat
         proc.send_signal(signal.SIGTERM, group=False)
         assert proc.wait(timeout=10) == 0
         line = proc.wait_for_line(lambda x: x.startswith("plan relay stopped"), timeout=5)
-        assert "forwarded=2 " in line and line.endswith("unverified=1 foreign=1"), line
+        assert "forwarded=2 " in line and line.endswith("unverified=1 foreign=1 replayed=0"), line
         assert subprocess.run(check, env=env, timeout=30).returncode == 1
     finally:
         proc.close()
