@@ -13,6 +13,7 @@ arrival) from the plant at every plant step.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -38,6 +39,8 @@ from sim.plant_config import plant_config_for
 from sim.plant_vehicle import PlanTracker, PlantVehicle, VirtualClock
 
 __all__ = ["SimNetwork", "SimResult", "simulate"]
+
+SMALL_SWARM = 22  # up to this many drones (231 pairs) every pair is measured at every step
 
 
 @dataclass
@@ -170,9 +173,11 @@ def simulate(
         fleet.plant_step(ts)
         truth.measure(m, ts, plant)
         if progress is not None and m % (25 * fleet.sub) == 0:
+            truth.flush()
             progress(ts, truth.n_arrived(), truth.min_d)
         if truth.end_step is not None and m >= truth.end_step:
             break
+    truth.flush()
     return _result(scenario, fleet, truth, stats, stalled, sim_time=ts + plant_dt,
                    wall_time=time.perf_counter() - wall0)
 
@@ -298,7 +303,13 @@ class _GroundTruth:
     """The outcome measured on the plant at every plant step of ``plant_dt`` [s]: the
     closest pair, steps closer than ``r_min``, arrivals, termination, the failsafe's brakes
     and the positions at 10 Hz (fed to ``stuck``, with the agents' own words from
-    ``said``); the run ends ``settle_s`` [s] after termination."""
+    ``said``); the run ends ``settle_s`` [s] after termination.
+
+    Arrivals, termination and the 10 Hz samples are taken at every step (the run's end and
+    the stuck episodes depend on them); the closest pair, the failsafe's brakes and the
+    tracking errors only feed the outcome, so each step keeps the plant's arrays (which a
+    plant step replaces, never changes) and :meth:`flush` measures the steps since the last
+    flush at once, with the same sums as one step at a time."""
 
     def __init__(self, scenario: Scenario, plant_dt: float, settle_s: float,
                  stuck: StuckWatch, said: Callable[[int], dict[str, Any]]) -> None:
@@ -318,23 +329,20 @@ class _GroundTruth:
         self.traj: list[np.ndarray] = []
         self._traj_every = max(1, round(0.1 / plant_dt))  # trajectory samples at 10 Hz
         self.tracking, self.estimate = ErrorStats(n), ErrorStats(n)
+        # the steps not yet flushed: true positions, failsafe masks, tracked pairs
+        self._positions: list[np.ndarray] = []
+        self._braking: list[np.ndarray] = []
+        self._tracked: list[tuple[np.ndarray, np.ndarray]] = []
+        # few drones: every pair at every step, vectorised over the steps of a flush
+        self._pairs = np.triu_indices(n, 1) if 2 <= n <= SMALL_SWARM else None
 
     def measure(self, m: int, ts: float, plant: Plant) -> None:
         """After the plant step ``m`` from ``ts`` [s]."""
-        braking = plant.braking
-        self.failsafe += braking > self._was_braking  # the brakes that began at this step
-        self._was_braking = braking
-        self.tracking.add(plant.tracking_errors())
+        self._positions.append(plant.positions)
+        self._braking.append(plant.braking)
+        self._tracked.append(plant.tracked())
         if not plant.config.ideal_estimate:  # else every error is 0, the figures too
             self.estimate.add(plant.estimate_errors())
-        # the closest pair, wherever it can be closer than the closest so far or than r_min
-        close = self.close.below(plant.positions, max(self.min_d, self.r_min))
-        if close is not None:
-            d, a, b = close
-            if d < self.min_d:
-                self.min_d, self.min_pair = d, (a, b)
-            if d < self.r_min:
-                self.violations += 1
         off = plant.positions - self.goals
         inside = np.sqrt(np.add.reduce(off * off, axis=1)) <= self.tolerance  # the norm
         if np.count_nonzero(inside):  # any(), without its Python-level wrapper
@@ -354,6 +362,49 @@ class _GroundTruth:
 
     def n_arrived(self) -> int:
         return sum(a is not None for a in self.arrived_at)
+
+    def flush(self) -> None:
+        """Measure the steps kept since the last flush: the failsafe's brakes that began,
+        the tracking errors, the closest pair (steps closer than ``r_min``)."""
+        if not self._positions:
+            return
+        braking = np.stack(self._braking)  # (steps, n)
+        self.failsafe += np.count_nonzero(
+            braking > np.concatenate((self._was_braking[None], braking[:-1])), axis=0)
+        self._was_braking = braking[-1]
+        tracked = np.stack([t for t, _ in self._tracked])
+        off = tracked - np.stack([r for _, r in self._tracked])
+        for err in np.sqrt(np.add.reduce(off * off, axis=2)):  # as Plant.tracking_errors
+            self.tracking.add(err)
+        self._closest(self._positions)
+        self._positions, self._braking, self._tracked = [], [], []
+
+    def _closest(self, steps: list[np.ndarray]) -> None:
+        """The closest pair at each of ``steps`` (positions (n, 3) [m]), wherever it can be
+        closer than the closest so far or than r_min (as CloseApproaches.below says)."""
+        if self._pairs is None:
+            for positions in steps:
+                self._take_pair(self.close.below(positions, max(self.min_d, self.r_min)))
+            return
+        pi, pj = self._pairs
+        at = np.stack(steps)
+        d = at[:, pi] - at[:, pj]
+        d2 = np.einsum("kpd,kpd->kp", d, d)  # each row as CloseApproaches.below sums it
+        best = np.argmin(d2, axis=1)
+        for k, d2k in zip(best.tolist(), d2[np.arange(len(best)), best].tolist(),
+                          strict=True):
+            dist = math.sqrt(d2k)
+            if dist < max(self.min_d, self.r_min):
+                self._take_pair((dist, int(pi[k]), int(pj[k])))
+
+    def _take_pair(self, close: tuple[float, int, int] | None) -> None:
+        """A step's closest pair (distance [m], i < j), if it was below the bound."""
+        if close is not None:
+            d, a, b = close
+            if d < self.min_d:
+                self.min_d, self.min_pair = d, (a, b)
+            if d < self.r_min:
+                self.violations += 1
 
 
 def _result(scenario: Scenario, fleet: _Fleet, truth: _GroundTruth, stats: _AgentStats,

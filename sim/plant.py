@@ -39,6 +39,8 @@ import numpy as np
 from protocol.separation import min_pair_distance
 from sim.plant_noise import GUST, Estimator, OrnsteinUhlenbeck, VehicleNormals
 
+NOISE_BLOCK = 256  # plant steps of acceleration noise drawn at once
+
 
 @dataclass(frozen=True)
 class PlantConfig:
@@ -106,6 +108,10 @@ class Plant:
         self._hold = self.positions.copy()
         self._rng = np.random.default_rng(c.seed)
         self.braking = np.zeros(n, dtype=bool)
+        self._tmp = np.zeros((n, 3))  # scratch of step()
+        self._since = np.zeros(n)  # scratch of in_failsafe(): setpoint ages [s]
+        self._noise_buf = np.zeros((0, n, 3))  # acceleration noise drawn ahead (_noise)
+        self._noise_k = 0
         self._accel = np.zeros((n, 3))  # achieved acceleration (the lag's state) [m/s^2]
         self._i_term = np.zeros((n, 3))  # the controller's integral term [m/s^2]
         self._lag_dt, self._lag_alpha = math.nan, 1.0
@@ -180,7 +186,20 @@ class Plant:
 
     def in_failsafe(self, now: float) -> np.ndarray:
         """Boolean mask (n,) of drones whose setpoints are older than the failsafe time."""
-        return (now - self._sp_time) > self.config.failsafe_s
+        return np.greater(np.subtract(now, self._sp_time, out=self._since),
+                          self.config.failsafe_s)
+
+    def _noise(self) -> np.ndarray:
+        """This step's white acceleration noise (n, 3) [m/s^2]: the next of the generator's
+        draws, made :data:`NOISE_BLOCK` steps at a time (the same numbers, in the same
+        order, as one draw per step)."""
+        k = self._noise_k
+        if k == len(self._noise_buf):
+            self._noise_buf = self._rng.normal(0.0, self.config.accel_noise_mps2,
+                                               (NOISE_BLOCK, *self.positions.shape))
+            k = 0
+        self._noise_k = k + 1
+        return self._noise_buf[k]
 
     def step(self, dt: float, now: float) -> None:
         """Advance every drone by ``dt`` [s]; ``now`` [s] is the time at the step's start."""
@@ -188,22 +207,27 @@ class Plant:
         p_hat, v_hat = self.est_positions, self.est_velocities  # what the controller knows
         lost = self.braking = self.in_failsafe(now)
         p_ref, v_ref, a_ff = self._references(lost, p_hat, v_hat)
-        a = a_ff + c.kp * (p_ref - p_hat) + c.kd * (v_ref - v_hat)
+        # a = a_ff + kp (p_ref - p_hat) + kd (v_ref - v_hat), in place (the same floats)
+        a = np.subtract(p_ref, p_hat)
+        a *= c.kp
+        a += a_ff
+        a += np.multiply(np.subtract(v_ref, v_hat, out=self._tmp), c.kd, out=self._tmp)
         if c.ki > 0:  # the cascade's velocity error: setpoint v_ref + kp/kd (p_ref - p)
             a = a + self._integral(v_ref - v_hat + (c.kp / max(c.kd, 1e-9)) * (p_ref - p_hat),
                                    dt)
         np.minimum(np.maximum(a, -c.accel_max_mps2, out=a), c.accel_max_mps2, out=a)  # clip
         if c.lag_s > 0:
-            a = self._lagged(a, dt)
+            a = self._lagged(a, dt).copy()  # the lag's state itself stays as it is
         if c.accel_noise_mps2 > 0:
-            a = a + self._rng.normal(0.0, c.accel_noise_mps2, a.shape)
+            a += self._noise()
         if self._windy:
-            a = a + c.drag_per_s * self.wind()
+            a += c.drag_per_s * self.wind()
             if self._gust is not None:
                 self._gust.advance(dt)
         self._reference, self._tracked_from = p_ref, self.positions
-        self.velocities = self.velocities + dt * a
-        self.positions = self.positions + dt * self.velocities
+        a *= dt
+        self.velocities = self.velocities + a  # new arrays: states handed out stay as read
+        self.positions = self.positions + np.multiply(self.velocities, dt, out=self._tmp)
         if self._estimator is not None:
             self._estimator.update(self.positions, self.velocities, dt)
         self._measure()
@@ -248,6 +272,12 @@ class Plant:
         else:
             self.est_positions, self.est_velocities = est.positions, est.velocities
             self.est_age_s = est.age_s
+
+    def tracked(self) -> tuple[np.ndarray, np.ndarray]:
+        """The true positions [m] (n, 3) at the start of the last step and the positions
+        they tracked then (setpoints, or failsafe hold points): :meth:`tracking_errors`'
+        operands, arrays that no later step changes."""
+        return self._tracked_from, self._reference
 
     def tracking_errors(self) -> np.ndarray:
         """Per drone (n,), how far [m] its true position was from the position it tracked
