@@ -142,7 +142,7 @@ class SplineBasis:
         # every segment's polynomials at once (a few flops more), then each time's segment
         every = powers.T @ self._poly_flat[deriv]  # (k, n_seg * n)
         seg += self._row_starts(k)  # its row of every's (k * n_seg, n) view
-        return every.reshape(k * n_seg, n)[seg]
+        return every.reshape(k * n_seg, n).take(seg, axis=0)
 
     def _basis_at(self, t: float, deriv: int) -> np.ndarray:
         """:meth:`basis` at the one time ``t`` [s], shape (1, n_ctrl)."""

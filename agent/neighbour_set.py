@@ -136,7 +136,15 @@ class Reach(NamedTuple):
         """For neighbours whose predictions lie in the boxes ``lo``..``hi`` (k, 3) [m],
         with extra radii ``extra`` (k,): which may shape the plan (k,) bool."""
         gap = np.maximum(0.0, np.maximum(lo - self.hi, self.lo - hi))  # (k, 3) [m]
-        scaled = gap / self.theta
+        gap2 = np.einsum("kd,kd->k", gap, gap)
+        theta = self.theta
+        if theta[0] == 1.0 and theta[1] == 1.0 and theta[2] == 1.0:
+            scaled2 = gap2  # gap / theta is gap itself (the default)
+        else:
+            scaled = gap / theta
+            scaled2 = np.einsum("kd,kd->k", scaled, scaled)
         r = self.radius + extra + 1e-9
-        return ((np.einsum("kd,kd->k", scaled, scaled) < r * r)
-                | (np.einsum("kd,kd->k", gap, gap) < self.yield_radius ** 2))
+        near = scaled2 < r * r
+        if self.yield_radius > 0:  # else no squared gap is below it
+            near |= gap2 < self.yield_radius ** 2
+        return near

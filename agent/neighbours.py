@@ -486,8 +486,13 @@ class NeighbourTable:
         since (closed form, vectorised)."""
         assert self.commitment is not None
         h, offset, accel = self.commitment
+        oldest = float(ages.max()) if len(ages) else math.nan
+        if math.isfinite(oldest) and math.floor(max(0.0, oldest) / h + 1e-9) == 0:
+            # every plan newer than one replan: no error (the usual period; m below is
+            # monotone in the age, so the oldest plan's, on the same floats, decides)
+            return np.zeros(len(ages))
         m = np.floor(np.maximum(0.0, ages) / h + 1e-9)
-        if not np.count_nonzero(m):  # every plan newer than one replan: no error (the usual period)
+        if not np.count_nonzero(m):
             return np.zeros(len(ages))
         m1 = m + 1
         squares = m * ages * ages - ages * h * m * m1 + h * h * m * m1 * (2 * m + 1) / 6
@@ -537,11 +542,11 @@ class NeighbourTable:
         if len(live):
             t0_all = blk.t0[:n]
             extra = self._extra(blk, n, now - t0_all, live_mask)
-            known, oldest = len(live) + n_aside, float(t0_all[live].min())
+            known, oldest = len(live) + n_aside, float(t0_all.take(live).min())
             if reach is not None:
                 live = (live_mask & reach.keep(*_box(blk.ctrl[:n]), extra)).nonzero()[0]
-            out.append(self._live_set(blk, live, times, t0_all[live], extra[live],
-                                      blk.ctrl[live], known, oldest))
+            out.append(self._live_set(blk, live, times, t0_all.take(live), extra.take(live),
+                                      blk.ctrl.take(live, axis=0), known, oldest))
         fixed = held.nonzero()[0].tolist()
         if fixed:
             out.append(self._fixed_set(blk, fixed, now, n_s))
@@ -595,4 +600,4 @@ class NeighbourTable:
             k, n_s, blk.basis.n_ctrl)
         ids = [blk.senders[i] for i in live.tolist()]
         return NeighbourSet(ids, np.matmul(b, ctrl), extra, np.ones(k, dtype=bool),
-                            blk.escape[live], t0, known, oldest)
+                            blk.escape.take(live), t0, known, oldest)

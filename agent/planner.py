@@ -276,7 +276,8 @@ class Planner:
         an escaping neighbour, else the goal."""
         if deadlock:
             return self.deadlock_resolver.target(position, goal)
-        if self.config.yield_m > 0 and nbs.escaping.any():  # only escaping ones are yielded to
+        # only escaping neighbours are yielded to
+        if self.config.yield_m > 0 and np.count_nonzero(nbs.escaping):
             return self.yielding.target(position, goal, nbs)
         return goal
 

@@ -27,6 +27,7 @@ in place (:class:`QpProblem`).
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, NamedTuple, TypeVar, cast
@@ -180,8 +181,7 @@ class QpProblem:
         if speeds is None:
             gs = [speed * g for g in self._g_cruise_sums]
         else:
-            gs = [sum([g * v for g, v in zip(row, speeds, strict=True)])
-                  for row in self._g_cruise_rows]
+            gs = [sum(map(operator.mul, row, speeds)) for row in self._g_cruise_rows]
         return [ua * g for ua in u for g in gs]
 
     def _limits(self, layout: PlanLayout) -> None:

@@ -584,7 +584,7 @@ class AgentRuntime:
     def _with_lost(self, preds: NeighbourSet, t_plan: float) -> NeighbourSet:
         """The obstacles to plan around: ``preds`` (the fixed ones of lost neighbours with
         ``lost_extra_m`` more radius, in place) and the segments lost neighbours may coast."""
-        if not preds.cooperative.all():
+        if np.count_nonzero(preds.cooperative) < len(preds.cooperative):
             fixed = np.flatnonzero(~preds.cooperative).tolist()
             lost_ids = set(self._sink.lost_at) | self.table.lost_plan_ids()
             for j in fixed:

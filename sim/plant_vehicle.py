@@ -57,7 +57,8 @@ class PlanTracker:
     def setpoints(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every drone's setpoint at this plant step: position [m], velocity [m/s],
         acceleration [m/s^2], each (n, 3)."""
-        pva = np.matmul(self._b[np.minimum(self.since, len(self._b) - 1)], self.ctrl)
+        pva = np.matmul(self._b.take(np.minimum(self.since, len(self._b) - 1), axis=0),
+                        self.ctrl)
         return pva[:, 0], pva[:, 1], pva[:, 2]
 
     def advance(self) -> None:
