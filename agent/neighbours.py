@@ -359,11 +359,23 @@ class NeighbourTable:
         return slots
 
     def _offer(self, plan: NeighbourPlan) -> bool:  # with the lock held
+        where = self._slots.get(plan.sender)
+        if where is not None and plan.seq >= 0:
+            # the usual plan: a newer one of a known, live neighbour, same layout, not set
+            # aside (what the rules below do with it, without their other cases)
+            cur, i = where
+            b = cur.basis
+            if (plan.seq > cur.seq[i] and plan.sender not in self._far
+                    and math.isnan(cur.lost_at[i]) and plan.degree == b.degree
+                    and len(plan.ctrl) == b.n_ctrl and plan.horizon_s == b.horizon_s):
+                cur.write(i, plan)
+                cur.far[i] = False
+                self.accepted += 1
+                return True
         if plan.sender == self.own_id:
             return False
         if plan.seq < 0 and self._run_start is not None and plan.t0 < self._run_start:
             plan = plan._replace(t0=self._run_start)
-        where = self._slots.get(plan.sender)
         if where is not None and plan.seq <= where[0].seq[where[1]]:
             self.dropped_old += 1  # before any block is made for it: an old plan adds nothing
             return False

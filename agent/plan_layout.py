@@ -29,6 +29,7 @@ class PlanLayout:
         # ... which are these entries of y axis by axis (agent.qp's x): P = x[_x_entries]
         self._x_entries = e_rows[:, None] + self.n_free * np.arange(3)[None, :]
         self.sample_times = np.arange(config.n_samples + 1) * config.h  # (Np + 1,) [s]
+        self._c = float(self.basis.vel_map[0, 1])  # start velocity = c * (P1 - P0)
 
     def split(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A linear map of the control points, ``rows`` (k, n_ctrl), as its parts on the
@@ -38,8 +39,11 @@ class PlanLayout:
     def fixed_points(self, position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
         """Control points pinned by the measured state, shape (n_fixed, 3) [m]: the plan
         starts at ``position`` [m] with ``velocity`` [m/s]."""
-        c = self.basis.vel_map[0, 1]  # start velocity = c * (P1 - P0)
-        return np.array([position, position + velocity / c])
+        fixed = np.empty((2, 3))
+        fixed[0] = position
+        np.divide(velocity, self._c, out=fixed[1])  # start velocity = c * (P1 - P0)
+        fixed[1] += position
+        return fixed
 
     def ctrl(self, fixed: np.ndarray, y: np.ndarray) -> np.ndarray:
         """All control points (n_ctrl, 3) [m] from the pinned ones (n_fixed, 3) and the
