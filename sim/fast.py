@@ -163,7 +163,8 @@ def simulate(
     truth = _GroundTruth(scenario, plant_dt, settle_s,
                          StuckWatch(fleet.ids, scenario.goal_tolerance,
                                     2.0 * fleet.runtimes[0].config.planner.r_plan,
-                                    (scenario.bounds_min, scenario.bounds_max)), stats.said)
+                                    (scenario.bounds_min, scenario.bounds_max)), stats.said,
+                         ideal_estimate=plant.config.ideal_estimate)
     ts = 0.0
     for m in range(int(np.ceil(scenario.duration / plant_dt))):
         ts = clock.now = m * plant_dt
@@ -243,7 +244,7 @@ class _Fleet:
     def plant_step(self, now: float) -> None:
         """The drones track their plans over one plant step from ``now`` [s]."""
         tracker = self.tracker
-        self.plant.set_setpoints(*tracker.setpoints(), tracker.commanded)
+        self.plant.take_setpoints(tracker.pva(), tracker.commanded)
         tracker.advance()
         self.plant.step(self.plant_dt, now)
 
@@ -312,7 +313,8 @@ class _GroundTruth:
     flush at once, with the same sums as one step at a time."""
 
     def __init__(self, scenario: Scenario, plant_dt: float, settle_s: float,
-                 stuck: StuckWatch, said: Callable[[int], dict[str, Any]]) -> None:
+                 stuck: StuckWatch, said: Callable[[int], dict[str, Any]], *,
+                 ideal_estimate: bool = True) -> None:
         self.stuck, self.said = stuck, said
         n = scenario.n
         self.goals = scenario.goals()
@@ -329,6 +331,7 @@ class _GroundTruth:
         self.traj: list[np.ndarray] = []
         self._traj_every = max(1, round(0.1 / plant_dt))  # trajectory samples at 10 Hz
         self.tracking, self.estimate = ErrorStats(n), ErrorStats(n)
+        self._ideal = ideal_estimate  # the plant's estimate is the truth: no estimate errors
         # the steps not yet flushed: true positions, failsafe masks, tracked pairs
         self._positions: list[np.ndarray] = []
         self._braking: list[np.ndarray] = []
@@ -341,7 +344,7 @@ class _GroundTruth:
         self._positions.append(plant.positions)
         self._braking.append(plant.braking)
         self._tracked.append(plant.tracked())
-        if not plant.config.ideal_estimate:  # else every error is 0, the figures too
+        if not self._ideal:  # else every error is 0, the figures too
             self.estimate.add(plant.estimate_errors())
         off = plant.positions - self.goals
         inside = np.sqrt(np.add.reduce(off * off, axis=1)) <= self.tolerance  # the norm

@@ -92,6 +92,7 @@ class Plant:
     _sp_v: np.ndarray = field(init=False)
     _sp_a: np.ndarray = field(init=False)
     _sp_time: np.ndarray = field(init=False)
+    _sp_taken: bool = field(init=False)
     _hold: np.ndarray = field(init=False)
     _rng: np.random.Generator = field(init=False)
     braking: np.ndarray = field(init=False)  # (n,) bool: in the failsafe at the last step
@@ -105,6 +106,7 @@ class Plant:
         self._sp_v = np.zeros((n, 3))
         self._sp_a = np.zeros((n, 3))
         self._sp_time = np.full(n, -np.inf)
+        self._sp_taken = False  # the setpoints are a caller's array (take_setpoints)
         self._hold = self.positions.copy()
         self._rng = np.random.default_rng(c.seed)
         self.braking = np.zeros(n, dtype=bool)
@@ -146,6 +148,7 @@ class Plant:
     ) -> None:
         """Drone ``i`` should track position ``p`` [m], velocity ``v`` [m/s] and feed-forward
         acceleration ``a`` [m/s^2], each shape (3,), from time ``now`` [s] on."""
+        self._own_setpoints()
         self._sp_p[i] = p
         self._sp_v[i] = v
         self._sp_a[i] = a
@@ -155,16 +158,33 @@ class Plant:
                       now: float | np.ndarray) -> None:
         """Every drone's setpoint at once; arrays shape (n, 3); ``now`` [s]: when they were
         commanded (the failsafe timer), one time or one per drone (n,)."""
+        self._own_setpoints()
         self._sp_p[:] = p
         self._sp_v[:] = v
         self._sp_a[:] = a
         self._sp_time[:] = now
+
+    def take_setpoints(self, pva: np.ndarray, now: float | np.ndarray) -> None:
+        """:meth:`set_setpoints` from one array ``pva`` (n, 3, 3): each drone's position,
+        velocity and acceleration rows. The plant keeps ``pva`` itself (no copy): the
+        caller hands over a new array each time and never changes it."""
+        self._sp_p, self._sp_v, self._sp_a = pva[:, 0], pva[:, 1], pva[:, 2]
+        self._sp_taken = True
+        self._sp_time[:] = now
+
+    def _own_setpoints(self) -> None:
+        """Setpoints of the plant's own to change in place (copies of taken ones)."""
+        if self._sp_taken:
+            self._sp_p, self._sp_v, self._sp_a = (self._sp_p.copy(), self._sp_v.copy(),
+                                                  self._sp_a.copy())
+            self._sp_taken = False
 
     def set_reference(self, idx: np.ndarray, p: np.ndarray, v: np.ndarray,
                       a: np.ndarray) -> None:
         """Move the references of drones ``idx`` (k,) along what they were told to track
         (arrays (k, 3)), without touching when their last command arrived (the failsafe
         timer)."""
+        self._own_setpoints()
         self._sp_p[idx] = p
         self._sp_v[idx] = v
         self._sp_a[idx] = a
@@ -177,6 +197,7 @@ class Plant:
         self._accel[i] = 0.0
         self._i_term[i] = 0.0
         self._hold[i] = p
+        self._own_setpoints()
         self._sp_p[i] = p
         self._sp_v[i] = 0.0
         self._sp_a[i] = 0.0
@@ -240,8 +261,9 @@ class Plant:
         still moving, then it holds where it stopped."""
         if not np.count_nonzero(lost):  # the usual step: every drone on its setpoint
             self._hold[:] = p_hat
-            # the position kept as the step's reference (a copy); the others only read
-            return self._sp_p.copy(), self._sp_v, self._sp_a
+            # the position kept as the step's reference (a copy, unless taken: never
+            # changed); the others only read
+            return (self._sp_p if self._sp_taken else self._sp_p.copy()), self._sp_v, self._sp_a
         moving = np.linalg.norm(v_hat, axis=1) > 0.1
         track = ~lost | moving
         self._hold[track] = p_hat[track]

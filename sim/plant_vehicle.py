@@ -57,9 +57,14 @@ class PlanTracker:
     def setpoints(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every drone's setpoint at this plant step: position [m], velocity [m/s],
         acceleration [m/s^2], each (n, 3)."""
-        pva = np.matmul(self._b.take(np.minimum(self.since, len(self._b) - 1), axis=0),
-                        self.ctrl)
+        pva = self.pva()
         return pva[:, 0], pva[:, 1], pva[:, 2]
+
+    def pva(self) -> np.ndarray:
+        """:meth:`setpoints` as one new array (n, 3, 3): position, velocity, acceleration
+        rows per drone."""
+        return np.matmul(self._b.take(np.minimum(self.since, len(self._b) - 1), axis=0),
+                         self.ctrl)
 
     def advance(self) -> None:
         """One plant step went by."""
