@@ -538,30 +538,33 @@ class NeighbourTable:
         fixed obstacles. The figures every live one needs (extra radius, box) are found
         over all ``n`` slots at once, without a copy of any column."""
         used = blk.used[:n]
-        held = used & (~np.isnan(blk.lost_at[:n]) | blk.gone[:n])
+        alive = np.isnan(blk.lost_at[:n])  # not lost ...
+        alive &= ~blk.gone[:n]  # ... nor lost or landed by its own word
+        held = used & ~alive
         n_aside = 0
         if now < self._far_until:  # the router's notice is fresh: its far senders set aside
             aside = used & blk.far[:n]
             n_aside = int(np.count_nonzero(aside & ~held))
             used, held = used & ~aside, held & ~aside
-        live_mask = used & ~held
-        live = live_mask.nonzero()[0]
+        live_mask = used & alive
+        n_live = int(np.count_nonzero(live_mask))
         out = []
         n_s = len(times)
-        if not len(live) and n_aside:  # only far ones: known, none predicted
+        if not n_live and n_aside:  # only far ones: known, none predicted
             out.append(NeighbourSet([], np.zeros((0, n_s, 3)), np.zeros(0), np.zeros(0, bool),
                                     np.zeros(0, bool), np.zeros(0), n_aside, math.inf))
-        if len(live):
+        if n_live:
             t0_all = blk.t0[:n]
             extra = self._extra(blk, n, now - t0_all, live_mask)
-            known, oldest = len(live) + n_aside, float(t0_all.take(live).min())
+            known = n_live + n_aside
+            oldest = float(t0_all.min(where=live_mask, initial=math.inf))
             if reach is not None:
-                live = (live_mask & reach.keep(*_box(blk.ctrl[:n]), extra)).nonzero()[0]
+                live_mask = live_mask & reach.keep(*_box(blk.ctrl[:n]), extra)
+            live = live_mask.nonzero()[0]
             out.append(self._live_set(blk, live, times, t0_all.take(live), extra.take(live),
                                       blk.ctrl.take(live, axis=0), known, oldest))
-        fixed = held.nonzero()[0].tolist()
-        if fixed:
-            out.append(self._fixed_set(blk, fixed, now, n_s))
+        if np.count_nonzero(held):
+            out.append(self._fixed_set(blk, held.nonzero()[0].tolist(), now, n_s))
         return out
 
     def _extra(self, blk: _Block, n: int, age: np.ndarray, live: np.ndarray) -> np.ndarray:

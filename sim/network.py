@@ -86,14 +86,21 @@ class PlanBoard:
         since, end = self._cursor[receiver], len(self.plans)
         self._cursor[receiver] = end
         own, self._own[receiver] = self._own[receiver], []  # every row of it since: < end
-        runs = [(a, b) for a, b in zip([since] + [k + 1 for k in own], own + [end],
-                                       strict=True) if b > a]
-        got = sum(b - a for a, b in runs)
-        if got and (got < COLUMNS_FROM or any(since < k < end for k in self._changes)):
-            sink.offer_many([p for a, b in runs for p in self.plans[a:b]])
+        got = end - since - len(own)
+        if 0 < got < COLUMNS_FROM:
+            rows = self.plans[since:end]
+            if own:
+                mine = set(own)
+                rows = [p for k, p in enumerate(rows, since) if k not in mine]
+            sink.offer_many(rows)
         elif got:
-            first = self.plans[runs[0][0]]
-            sink.offer_columns(*self._rows(runs), first.degree, first.horizon_s)
+            runs = [(a, b) for a, b in zip([since] + [k + 1 for k in own], own + [end],
+                                           strict=True) if b > a]
+            if any(since < k < end for k in self._changes):
+                sink.offer_many([p for a, b in runs for p in self.plans[a:b]])
+            else:
+                first = self.plans[runs[0][0]]
+                sink.offer_columns(*self._rows(runs), first.degree, first.horizon_s)
         self._drop_read()
         return got
 
