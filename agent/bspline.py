@@ -135,7 +135,8 @@ class SplineBasis:
         at = ts * (1.0 / segment_s)
         np.minimum(at, n_seg - 1.0, out=at)  # the last piece also holds its end
         seg = at.astype(np.intp)
-        powers = np.ones((p + 1, k))  # u**0 .. u**p by rows (contiguous writes)
+        powers = np.empty((p + 1, k))  # u**0 .. u**p by rows (contiguous writes)
+        powers[0] = 1.0
         u = np.subtract(ts, seg * segment_s, out=powers[1])
         for j in range(2, p + 1):
             np.multiply(powers[j - 1], u, out=powers[j])

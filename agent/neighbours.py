@@ -614,5 +614,5 @@ class NeighbourTable:
         b = blk.basis.basis((times[None, :] - t0[:, None]).ravel()).reshape(
             k, n_s, blk.basis.n_ctrl)
         ids = [blk.senders[i] for i in live.tolist()]
-        return NeighbourSet(ids, np.matmul(b, ctrl), extra, np.ones(k, dtype=bool),
+        return NeighbourSet(ids, np.matmul(b, ctrl), extra, np.full(k, True),
                             blk.escape.take(live), t0, known, oldest)
