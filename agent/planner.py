@@ -140,9 +140,11 @@ class Planner:
             "r_plan": cfg.r_plan, "theta": self._theta, "tilt_rad": math.radians(cfg.tilt_deg),
             "max_count": cfg.max_conflicts, "guard_at_current": cfg.guard_face == "current"}
         self.commitment = Commitment(cfg, layout)
-        self.braking = BrakingPlan(layout)
-        self.qp = QpProblem(cfg, layout, self.commitment.rows_free)
         self.templates = templates if templates is not None else QpTemplates()
+        # the parts without a planner's state: one per configuration in the templates
+        self.braking = self.templates.part(cfg, "braking", lambda: BrakingPlan(layout))
+        self.qp = self.templates.part(cfg, "problem", lambda: QpProblem(
+            cfg, layout, self.commitment.rows_free))
         self._structs: dict[int, QpStructure] = {}
         self.solver = solver_name(cfg)  # the solver tried first
         self.deadlock_resolver = DeadlockResolver(cfg)

@@ -371,7 +371,9 @@ class QpTemplates:
     :data:`TEMPLATE_MIN_K`), which is built row by row once per configuration. A drone in a
     dense swarm meets a new number of conflicts every few periods, and cutting a template
     costs about a tenth of building one. Planners of the same process may share one
-    instance (templates are never modified); each planner still owns its solvers."""
+    instance (templates are never modified); each planner still owns its solvers. The
+    planner parts that hold no planner's state are kept here too, one per configuration
+    (:meth:`part`)."""
 
     def __init__(self) -> None:
         self._cache: dict[tuple[PlannerConfig, int], QpTemplate] = {}
@@ -399,6 +401,16 @@ class QpTemplates:
         if form is None:
             form = self._derived[key] = make(problem, self.get(problem, k), k)
         return cast(T, form)
+
+    def part(self, config: PlannerConfig, name: str, make: Callable[[], T]) -> T:
+        """A planner's part ``name`` for ``config`` that holds no planner's state (its
+        :class:`QpProblem`, its braking plan): ``make()`` on first use and kept, so the
+        planners of one configuration share it."""
+        key = (config, -1, name)
+        part = self._derived.get(key)
+        if part is None:
+            part = self._derived[key] = make()
+        return cast(T, part)
 
     def __contains__(self, key: object) -> bool:
         """Whether the template for ``key`` = (configuration, k) was made."""

@@ -26,6 +26,7 @@ from its period's first solve's less the commitment rows it switched off.
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import time
 from collections.abc import Sequence
@@ -49,8 +50,9 @@ STATUS = {1: "Solved", -1: "PrimalInfeasible", -2: "Cycling",
 # DAQP's exit flags under the status names of Clarabel (agent.qp.SOLVED) that mean the same
 
 
+@functools.cache
 def available() -> bool:
-    """Whether the ``daqp`` package is installed."""
+    """Whether the ``daqp`` package is installed (looked up once per process)."""
     return importlib.util.find_spec("daqp") is not None
 
 

@@ -43,6 +43,14 @@ class ErrorStats:
         if len(self._pending) >= FOLD:
             self._fold()
 
+    def add_rows(self, errs: np.ndarray) -> None:
+        """One sample per row of ``errs`` (steps, n) [m], every drone (kept, not copied:
+        the caller does not change it), as :meth:`add` of each row in turn."""
+        self._pending.extend(errs)
+        self._masks.extend([self._all] * len(errs))
+        if len(self._pending) >= FOLD:
+            self._fold()
+
     def _fold(self) -> None:
         if not self._pending:
             return

@@ -377,8 +377,8 @@ class _GroundTruth:
         self._was_braking = braking[-1]
         tracked = np.stack([t for t, _ in self._tracked])
         off = tracked - np.stack([r for _, r in self._tracked])
-        for err in np.sqrt(np.add.reduce(off * off, axis=2)):  # as Plant.tracking_errors
-            self.tracking.add(err)
+        self.tracking.add_rows(np.sqrt(np.add.reduce(off * off, axis=2)))  # as
+        # Plant.tracking_errors, step by step
         self._closest(self._positions)
         self._positions, self._braking, self._tracked = [], [], []
 
