@@ -41,6 +41,7 @@ from sim.plant_vehicle import PlanTracker, PlantVehicle, VirtualClock
 __all__ = ["SimNetwork", "SimResult", "simulate"]
 
 SMALL_SWARM = 22  # up to this many drones (231 pairs) every pair is measured at every step
+FLUSH_STEPS = 100  # plant steps the ground truth keeps at most before it measures them
 
 
 @dataclass
@@ -310,7 +311,8 @@ class _GroundTruth:
     the stuck episodes depend on them); the closest pair, the failsafe's brakes and the
     tracking errors only feed the outcome, so each step keeps the plant's arrays (which a
     plant step replaces, never changes) and :meth:`flush` measures the steps since the last
-    flush at once, with the same sums as one step at a time."""
+    flush at once (every :data:`FLUSH_STEPS` steps, and before a progress report), with the
+    same sums as one step at a time."""
 
     def __init__(self, scenario: Scenario, plant_dt: float, settle_s: float,
                  stuck: StuckWatch, said: Callable[[int], dict[str, Any]], *,
@@ -344,6 +346,8 @@ class _GroundTruth:
         self._positions.append(plant.positions)
         self._braking.append(plant.braking)
         self._tracked.append(plant.tracked())
+        if len(self._positions) >= FLUSH_STEPS:
+            self.flush()
         if not self._ideal:  # else every error is 0, the figures too
             self.estimate.add(plant.estimate_errors())
         off = plant.positions - self.goals

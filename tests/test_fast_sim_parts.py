@@ -100,3 +100,49 @@ def test_a_simultaneous_network_broadcasts_one_entry_onto_the_board():
     jittery: SimNetwork[NeighbourPlan] = SimNetwork(NetworkSpec(jitter_s=0.05), 4)
     jittery.broadcast(0.0, 2, _plan("a2", 1, rng))
     assert sorted(r for r, _ in jittery.deliver(1.0)) == [0, 1, 3] and len(jittery.board) == 0
+
+
+@pytest.mark.parametrize("n", [8, 30])  # every pair vectorised, and CloseApproaches per step
+def test_the_ground_truth_in_batches_says_what_each_step_says(n):
+    """A plant of ``n`` drones crossing through the middle, with a failsafe now and then
+    (setpoints withheld), measured by the fast simulator's ground truth (batches, flushed
+    every FLUSH_STEPS and at arbitrary points) and step by step with the plain computations:
+    the same closest distance and pair, violations, failsafe brakes and tracking-error
+    figures, to the bit."""
+    from protocol.error_figures import ErrorStats
+    from protocol.progress import StuckWatch
+    from protocol.scenario import resolve_scenario
+    from sim.fast import FLUSH_STEPS, _GroundTruth
+    from sim.plant import Plant, PlantConfig
+
+    sc = resolve_scenario(f"antipodal:{n}")
+    rng = np.random.default_rng(n)
+    plant = Plant(sc.starts(), PlantConfig(failsafe_s=0.3, seed=n))
+    goals = sc.goals()
+    truth = _GroundTruth(sc, 0.01, 0.0, StuckWatch([a.id for a in sc.agents], 0.1, 0.9),
+                         lambda i: {})
+    closest, pair, violations = np.inf, (-1, -1), 0
+    brakes, was = np.zeros(n, dtype=int), np.zeros(n, dtype=bool)
+    tracking = ErrorStats(n)
+    steps = 3 * FLUSH_STEPS + 17
+    for m in range(steps):
+        now = m * 0.01
+        if m % 80 < 40:  # then 40 steps without setpoints: the failsafe brakes
+            p = plant.positions + np.clip(0.3 * (goals - plant.positions), -0.05, 0.05)
+            plant.set_setpoints(p, rng.normal(0, 0.2, (n, 3)), np.zeros((n, 3)), now)
+        plant.step(0.01, now)
+        truth.measure(m, now, plant)
+        if m % 37 == 0:
+            truth.flush()
+        d, a, b = min_pair_distance(plant.positions)
+        if d < closest:
+            closest, pair = d, (a, b)
+        violations += d < sc.r_min
+        brakes += plant.braking > was
+        was = plant.braking
+        tracking.add(plant.tracking_errors())
+    truth.flush()
+    assert (truth.min_d, truth.min_pair, truth.violations) == (closest, pair, violations)
+    assert brakes.sum() > 0 and np.array_equal(truth.failsafe, brakes)
+    assert np.array_equal(truth.tracking.figures(), tracking.figures())
+    assert tracking.count().tolist() == [steps] * n

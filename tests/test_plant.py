@@ -354,3 +354,34 @@ def test_swarm_up_plant_flags_reach_every_process_through_its_scenario_file(tmp_
         run_for(["paper-8", "--gust", "4"])  # 2 + 0.5 x 3 x 4 = 8 m/s^2 needed
     with pytest.raises(ScenarioError, match="planning radius r_min"):
         run_for(["paper-8", "--est-noise", "0.2"])
+
+
+def test_taken_setpoints_fly_as_copied_ones_bit_for_bit() -> None:
+    """One plant takes each step's (n, 3, 3) setpoint array (Plant.take_setpoints), the
+    other copies the same setpoints (set_setpoints); setpoints withheld for a while (the
+    failsafe) and a single drone's setpoint changed in place in between: the very same
+    floats, tracking errors included, and the taken arrays are never written to."""
+    rng = np.random.default_rng(5)
+    cfg = PlantConfig(seed=3, failsafe_s=0.2, lag_s=0.05, ki=0.5)
+    taken, copied = Plant(HOVER, cfg), Plant(HOVER, cfg)
+    braked = 0
+    for k in range(300):
+        now = k * 0.01
+        if k % 60 < 30:
+            pva = rng.normal(0, 0.5, (4, 3, 3))
+            pva[:, 0] += HOVER
+            kept = pva.copy()
+            taken.take_setpoints(pva, now)
+            copied.set_setpoints(kept[:, 0], kept[:, 1], kept[:, 2], now)
+        if k == 100:
+            for plant in (taken, copied):
+                plant.set_setpoint(1, HOVER[1], np.zeros(3), np.zeros(3), now)
+        taken.step(0.01, now)
+        copied.step(0.01, now)
+        assert np.array_equal(taken.positions, copied.positions)
+        assert np.array_equal(taken.tracking_errors(), copied.tracking_errors())
+        assert np.array_equal(taken.braking, copied.braking)
+        braked += int(taken.braking.any())
+        if k % 60 < 30 and k != 100:
+            assert np.array_equal(pva, kept)
+    assert braked > 0  # the failsafe flew too
