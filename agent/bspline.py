@@ -135,14 +135,15 @@ class SplineBasis:
         at = ts * (1.0 / segment_s)
         np.minimum(at, n_seg - 1.0, out=at)  # the last piece also holds its end
         seg = at.astype(np.intp)
-        powers = np.ones((p + 1, k))  # u**0 .. u**p by rows (contiguous writes)
+        powers = np.empty((p + 1, k))  # u**0 .. u**p by rows (contiguous writes)
+        powers[0] = 1.0
         u = np.subtract(ts, seg * segment_s, out=powers[1])
         for j in range(2, p + 1):
             np.multiply(powers[j - 1], u, out=powers[j])
         # every segment's polynomials at once (a few flops more), then each time's segment
         every = powers.T @ self._poly_flat[deriv]  # (k, n_seg * n)
         seg += self._row_starts(k)  # its row of every's (k * n_seg, n) view
-        return every.reshape(k * n_seg, n)[seg]
+        return every.reshape(k * n_seg, n).take(seg, axis=0)
 
     def _basis_at(self, t: float, deriv: int) -> np.ndarray:
         """:meth:`basis` at the one time ``t`` [s], shape (1, n_ctrl)."""

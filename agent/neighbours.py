@@ -359,11 +359,23 @@ class NeighbourTable:
         return slots
 
     def _offer(self, plan: NeighbourPlan) -> bool:  # with the lock held
+        where = self._slots.get(plan.sender)
+        if where is not None and plan.seq >= 0:
+            # the usual plan: a newer one of a known, live neighbour, same layout, not set
+            # aside (what the rules below do with it, without their other cases)
+            cur, i = where
+            b = cur.basis
+            if (plan.seq > cur.seq[i] and plan.sender not in self._far
+                    and math.isnan(cur.lost_at[i]) and plan.degree == b.degree
+                    and len(plan.ctrl) == b.n_ctrl and plan.horizon_s == b.horizon_s):
+                cur.write(i, plan)
+                cur.far[i] = False
+                self.accepted += 1
+                return True
         if plan.sender == self.own_id:
             return False
         if plan.seq < 0 and self._run_start is not None and plan.t0 < self._run_start:
             plan = plan._replace(t0=self._run_start)
-        where = self._slots.get(plan.sender)
         if where is not None and plan.seq <= where[0].seq[where[1]]:
             self.dropped_old += 1  # before any block is made for it: an old plan adds nothing
             return False
@@ -486,8 +498,13 @@ class NeighbourTable:
         since (closed form, vectorised)."""
         assert self.commitment is not None
         h, offset, accel = self.commitment
+        oldest = float(ages.max()) if len(ages) else math.nan
+        if math.isfinite(oldest) and math.floor(max(0.0, oldest) / h + 1e-9) == 0:
+            # every plan newer than one replan: no error (the usual period; m below is
+            # monotone in the age, so the oldest plan's, on the same floats, decides)
+            return np.zeros(len(ages))
         m = np.floor(np.maximum(0.0, ages) / h + 1e-9)
-        if not np.count_nonzero(m):  # every plan newer than one replan: no error (the usual period)
+        if not np.count_nonzero(m):
             return np.zeros(len(ages))
         m1 = m + 1
         squares = m * ages * ages - ages * h * m * m1 + h * h * m * m1 * (2 * m + 1) / 6
@@ -521,30 +538,33 @@ class NeighbourTable:
         fixed obstacles. The figures every live one needs (extra radius, box) are found
         over all ``n`` slots at once, without a copy of any column."""
         used = blk.used[:n]
-        held = used & (~np.isnan(blk.lost_at[:n]) | blk.gone[:n])
+        alive = np.isnan(blk.lost_at[:n])  # not lost ...
+        alive &= ~blk.gone[:n]  # ... nor lost or landed by its own word
+        held = used & ~alive
         n_aside = 0
         if now < self._far_until:  # the router's notice is fresh: its far senders set aside
             aside = used & blk.far[:n]
             n_aside = int(np.count_nonzero(aside & ~held))
             used, held = used & ~aside, held & ~aside
-        live_mask = used & ~held
-        live = live_mask.nonzero()[0]
+        live_mask = used & alive
+        n_live = int(np.count_nonzero(live_mask))
         out = []
         n_s = len(times)
-        if not len(live) and n_aside:  # only far ones: known, none predicted
+        if not n_live and n_aside:  # only far ones: known, none predicted
             out.append(NeighbourSet([], np.zeros((0, n_s, 3)), np.zeros(0), np.zeros(0, bool),
                                     np.zeros(0, bool), np.zeros(0), n_aside, math.inf))
-        if len(live):
+        if n_live:
             t0_all = blk.t0[:n]
             extra = self._extra(blk, n, now - t0_all, live_mask)
-            known, oldest = len(live) + n_aside, float(t0_all[live].min())
+            known = n_live + n_aside
+            oldest = float(t0_all.min(where=live_mask, initial=math.inf))
             if reach is not None:
-                live = (live_mask & reach.keep(*_box(blk.ctrl[:n]), extra)).nonzero()[0]
-            out.append(self._live_set(blk, live, times, t0_all[live], extra[live],
-                                      blk.ctrl[live], known, oldest))
-        fixed = held.nonzero()[0].tolist()
-        if fixed:
-            out.append(self._fixed_set(blk, fixed, now, n_s))
+                live_mask = live_mask & reach.keep(*_box(blk.ctrl[:n]), extra)
+            live = live_mask.nonzero()[0]
+            out.append(self._live_set(blk, live, times, t0_all.take(live), extra.take(live),
+                                      blk.ctrl.take(live, axis=0), known, oldest))
+        if np.count_nonzero(held):
+            out.append(self._fixed_set(blk, held.nonzero()[0].tolist(), now, n_s))
         return out
 
     def _extra(self, blk: _Block, n: int, age: np.ndarray, live: np.ndarray) -> np.ndarray:
@@ -594,5 +614,5 @@ class NeighbourTable:
         b = blk.basis.basis((times[None, :] - t0[:, None]).ravel()).reshape(
             k, n_s, blk.basis.n_ctrl)
         ids = [blk.senders[i] for i in live.tolist()]
-        return NeighbourSet(ids, np.matmul(b, ctrl), extra, np.ones(k, dtype=bool),
-                            blk.escape[live], t0, known, oldest)
+        return NeighbourSet(ids, np.matmul(b, ctrl), extra, np.full(k, True),
+                            blk.escape.take(live), t0, known, oldest)

@@ -39,6 +39,8 @@ import numpy as np
 from protocol.separation import min_pair_distance
 from sim.plant_noise import GUST, Estimator, OrnsteinUhlenbeck, VehicleNormals
 
+NOISE_BLOCK = 256  # plant steps of acceleration noise drawn at once
+
 
 @dataclass(frozen=True)
 class PlantConfig:
@@ -90,6 +92,7 @@ class Plant:
     _sp_v: np.ndarray = field(init=False)
     _sp_a: np.ndarray = field(init=False)
     _sp_time: np.ndarray = field(init=False)
+    _sp_taken: bool = field(init=False)
     _hold: np.ndarray = field(init=False)
     _rng: np.random.Generator = field(init=False)
     braking: np.ndarray = field(init=False)  # (n,) bool: in the failsafe at the last step
@@ -103,9 +106,14 @@ class Plant:
         self._sp_v = np.zeros((n, 3))
         self._sp_a = np.zeros((n, 3))
         self._sp_time = np.full(n, -np.inf)
+        self._sp_taken = False  # the setpoints are a caller's array (take_setpoints)
         self._hold = self.positions.copy()
         self._rng = np.random.default_rng(c.seed)
         self.braking = np.zeros(n, dtype=bool)
+        self._tmp = np.zeros((n, 3))  # scratch of step()
+        self._since = np.zeros(n)  # scratch of in_failsafe(): setpoint ages [s]
+        self._noise_buf = np.zeros((0, n, 3))  # acceleration noise drawn ahead (_noise)
+        self._noise_k = 0
         self._accel = np.zeros((n, 3))  # achieved acceleration (the lag's state) [m/s^2]
         self._i_term = np.zeros((n, 3))  # the controller's integral term [m/s^2]
         self._lag_dt, self._lag_alpha = math.nan, 1.0
@@ -140,6 +148,7 @@ class Plant:
     ) -> None:
         """Drone ``i`` should track position ``p`` [m], velocity ``v`` [m/s] and feed-forward
         acceleration ``a`` [m/s^2], each shape (3,), from time ``now`` [s] on."""
+        self._own_setpoints()
         self._sp_p[i] = p
         self._sp_v[i] = v
         self._sp_a[i] = a
@@ -149,16 +158,33 @@ class Plant:
                       now: float | np.ndarray) -> None:
         """Every drone's setpoint at once; arrays shape (n, 3); ``now`` [s]: when they were
         commanded (the failsafe timer), one time or one per drone (n,)."""
+        self._own_setpoints()
         self._sp_p[:] = p
         self._sp_v[:] = v
         self._sp_a[:] = a
         self._sp_time[:] = now
+
+    def take_setpoints(self, pva: np.ndarray, now: float | np.ndarray) -> None:
+        """:meth:`set_setpoints` from one array ``pva`` (n, 3, 3): each drone's position,
+        velocity and acceleration rows. The plant keeps ``pva`` itself (no copy): the
+        caller hands over a new array each time and never changes it."""
+        self._sp_p, self._sp_v, self._sp_a = pva[:, 0], pva[:, 1], pva[:, 2]
+        self._sp_taken = True
+        self._sp_time[:] = now
+
+    def _own_setpoints(self) -> None:
+        """Setpoints of the plant's own to change in place (copies of taken ones)."""
+        if self._sp_taken:
+            self._sp_p, self._sp_v, self._sp_a = (self._sp_p.copy(), self._sp_v.copy(),
+                                                  self._sp_a.copy())
+            self._sp_taken = False
 
     def set_reference(self, idx: np.ndarray, p: np.ndarray, v: np.ndarray,
                       a: np.ndarray) -> None:
         """Move the references of drones ``idx`` (k,) along what they were told to track
         (arrays (k, 3)), without touching when their last command arrived (the failsafe
         timer)."""
+        self._own_setpoints()
         self._sp_p[idx] = p
         self._sp_v[idx] = v
         self._sp_a[idx] = a
@@ -171,6 +197,7 @@ class Plant:
         self._accel[i] = 0.0
         self._i_term[i] = 0.0
         self._hold[i] = p
+        self._own_setpoints()
         self._sp_p[i] = p
         self._sp_v[i] = 0.0
         self._sp_a[i] = 0.0
@@ -180,7 +207,20 @@ class Plant:
 
     def in_failsafe(self, now: float) -> np.ndarray:
         """Boolean mask (n,) of drones whose setpoints are older than the failsafe time."""
-        return (now - self._sp_time) > self.config.failsafe_s
+        return np.greater(np.subtract(now, self._sp_time, out=self._since),
+                          self.config.failsafe_s)
+
+    def _noise(self) -> np.ndarray:
+        """This step's white acceleration noise (n, 3) [m/s^2]: the next of the generator's
+        draws, made :data:`NOISE_BLOCK` steps at a time (the same numbers, in the same
+        order, as one draw per step)."""
+        k = self._noise_k
+        if k == len(self._noise_buf):
+            self._noise_buf = self._rng.normal(0.0, self.config.accel_noise_mps2,
+                                               (NOISE_BLOCK, *self.positions.shape))
+            k = 0
+        self._noise_k = k + 1
+        return self._noise_buf[k]
 
     def step(self, dt: float, now: float) -> None:
         """Advance every drone by ``dt`` [s]; ``now`` [s] is the time at the step's start."""
@@ -188,22 +228,27 @@ class Plant:
         p_hat, v_hat = self.est_positions, self.est_velocities  # what the controller knows
         lost = self.braking = self.in_failsafe(now)
         p_ref, v_ref, a_ff = self._references(lost, p_hat, v_hat)
-        a = a_ff + c.kp * (p_ref - p_hat) + c.kd * (v_ref - v_hat)
+        # a = a_ff + kp (p_ref - p_hat) + kd (v_ref - v_hat), in place (the same floats)
+        a = np.subtract(p_ref, p_hat)
+        a *= c.kp
+        a += a_ff
+        a += np.multiply(np.subtract(v_ref, v_hat, out=self._tmp), c.kd, out=self._tmp)
         if c.ki > 0:  # the cascade's velocity error: setpoint v_ref + kp/kd (p_ref - p)
             a = a + self._integral(v_ref - v_hat + (c.kp / max(c.kd, 1e-9)) * (p_ref - p_hat),
                                    dt)
         np.minimum(np.maximum(a, -c.accel_max_mps2, out=a), c.accel_max_mps2, out=a)  # clip
         if c.lag_s > 0:
-            a = self._lagged(a, dt)
+            a = self._lagged(a, dt).copy()  # the lag's state itself stays as it is
         if c.accel_noise_mps2 > 0:
-            a = a + self._rng.normal(0.0, c.accel_noise_mps2, a.shape)
+            a += self._noise()
         if self._windy:
-            a = a + c.drag_per_s * self.wind()
+            a += c.drag_per_s * self.wind()
             if self._gust is not None:
                 self._gust.advance(dt)
         self._reference, self._tracked_from = p_ref, self.positions
-        self.velocities = self.velocities + dt * a
-        self.positions = self.positions + dt * self.velocities
+        a *= dt
+        self.velocities = self.velocities + a  # new arrays: states handed out stay as read
+        self.positions = self.positions + np.multiply(self.velocities, dt, out=self._tmp)
         if self._estimator is not None:
             self._estimator.update(self.positions, self.velocities, dt)
         self._measure()
@@ -216,8 +261,9 @@ class Plant:
         still moving, then it holds where it stopped."""
         if not np.count_nonzero(lost):  # the usual step: every drone on its setpoint
             self._hold[:] = p_hat
-            # the position kept as the step's reference (a copy); the others only read
-            return self._sp_p.copy(), self._sp_v, self._sp_a
+            # the position kept as the step's reference (a copy, unless taken: never
+            # changed); the others only read
+            return (self._sp_p if self._sp_taken else self._sp_p.copy()), self._sp_v, self._sp_a
         moving = np.linalg.norm(v_hat, axis=1) > 0.1
         track = ~lost | moving
         self._hold[track] = p_hat[track]
@@ -248,6 +294,12 @@ class Plant:
         else:
             self.est_positions, self.est_velocities = est.positions, est.velocities
             self.est_age_s = est.age_s
+
+    def tracked(self) -> tuple[np.ndarray, np.ndarray]:
+        """The true positions [m] (n, 3) at the start of the last step and the positions
+        they tracked then (setpoints, or failsafe hold points): :meth:`tracking_errors`'
+        operands, arrays that no later step changes."""
+        return self._tracked_from, self._reference
 
     def tracking_errors(self) -> np.ndarray:
         """Per drone (n,), how far [m] its true position was from the position it tracked
