@@ -101,7 +101,7 @@ def deliver(c: Coordinator, s: Session, aid: str, msg: Message, datagram: bool =
     if isinstance(msg, Plan | Telemetry) and datagram:
         key = (keys.plan_key if isinstance(msg, Plan) else keys.telemetry_key)(SW, aid)
         # a frame from the agent, as the link passes them on after checking the tag
-        frame = pack(f"agent-{aid}", key, encode(msg), b"k" * 32)
+        frame = pack(f"agent-{aid}", key, encode(msg), b"k" * 32, time.time_ns() // 1000)
         c.datagrams.queue.append(frame)  # type: ignore[union-attr]
     elif isinstance(msg, Telemetry):
         s.subs[keys.all_telemetry_key(SW)].queue.append(
