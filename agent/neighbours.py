@@ -368,10 +368,7 @@ class NeighbourTable:
             if (plan.seq > cur.seq[i] and plan.sender not in self._far
                     and math.isnan(cur.lost_at[i]) and plan.degree == b.degree
                     and len(plan.ctrl) == b.n_ctrl and plan.horizon_s == b.horizon_s):
-                cur.write(i, plan)
-                cur.far[i] = False
-                self.accepted += 1
-                return True
+                return self._rewrite(cur, i, plan)
         if plan.sender == self.own_id:
             return False
         if plan.seq < 0 and self._run_start is not None and plan.t0 < self._run_start:
@@ -398,11 +395,8 @@ class NeighbourTable:
                 lost_at = float(cur.lost_at[i])
                 hold = cur.hold[i].copy() if cur.has_hold[i] else None
                 silent = bool(cur.silent[i])
-            elif cur is blk:  # the usual case: nothing to revive or hold
-                blk.write(i, plan)
-                blk.far[i] = plan.sender in self._far
-                self.accepted += 1
-                return True
+            elif cur is blk:  # nothing to revive or hold
+                return self._rewrite(blk, i, plan)
         else:
             # its liveliness vanished before anything of it arrived
             gone_at = self._gone.pop(plan.sender, None)
@@ -427,6 +421,13 @@ class NeighbourTable:
         blk.far[i] = plan.sender in self._far
         if gone_at is not None:  # held where this plan put it when it was lost
             self._lose(blk, i, gone_at)
+        self.accepted += 1
+        return True
+
+    def _rewrite(self, blk: _Block, i: int, plan: NeighbourPlan) -> bool:
+        """Put ``plan`` in its sender's slot ``i`` of ``blk`` (nothing to revive or hold)."""
+        blk.write(i, plan)
+        blk.far[i] = plan.sender in self._far
         self.accepted += 1
         return True
 

@@ -50,6 +50,7 @@ class CloseApproaches:
         self._at = np.zeros((0, 3))  # the positions they were chosen at
         self._i = self._j = np.zeros(0, dtype=np.intp)  # the kept pairs (i < j), in order
         self._every = False  # every pair kept and measured at every step (few points)
+        self._every_pairs = (self._i, self._j)  # closest_each's pairs (i < j)
 
     def below(self, positions: np.ndarray, bound: float) -> tuple[float, int, int] | None:
         """The closest pair of ``positions`` (distance [m], i < j) if it is closer than
@@ -69,6 +70,23 @@ class CloseApproaches:
         if dist >= bound:
             return None
         return dist, int(self._i[k]), int(self._j[k])
+
+    def closest_each(self, steps: np.ndarray) -> tuple[list[float], list[int], list[int]] | None:
+        """For few points (every pair within ``all_pairs``): the closest pair at each of
+        ``steps`` (k, n, 3) [m] at once, as distances [m] and the pairs' rows (i < j), each
+        a list of k, the same numbers :meth:`below` finds step by step; None for more
+        points (then :meth:`below` step by step)."""
+        n = steps.shape[1]
+        if n < 2 or n * (n - 1) // 2 > self.all_pairs:
+            return None
+        if len(self._every_pairs[0]) != n * (n - 1) // 2:
+            self._every_pairs = np.triu_indices(n, 1)
+        pi, pj = self._every_pairs
+        d = steps[:, pi] - steps[:, pj]
+        d2 = np.einsum("kpd,kpd->kp", d, d)  # each row as below() sums it, to the last bit
+        best = np.argmin(d2, axis=1)
+        dist = np.sqrt(d2[np.arange(len(best)), best])
+        return dist.tolist(), pi.take(best).tolist(), pj.take(best).tolist()
 
     def _moved(self, positions: np.ndarray) -> bool:
         """Whether some point moved half the skin (or more) since the pairs were chosen."""

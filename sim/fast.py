@@ -13,7 +13,6 @@ arrival) from the plant at every plant step.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -40,7 +39,6 @@ from sim.plant_vehicle import PlanTracker, PlantVehicle, VirtualClock
 
 __all__ = ["SimNetwork", "SimResult", "simulate"]
 
-SMALL_SWARM = 22  # up to this many drones (231 pairs) every pair is measured at every step
 FLUSH_STEPS = 100  # plant steps the ground truth keeps at most before it measures them
 
 
@@ -338,8 +336,6 @@ class _GroundTruth:
         self._positions: list[np.ndarray] = []
         self._braking: list[np.ndarray] = []
         self._tracked: list[tuple[np.ndarray, np.ndarray]] = []
-        # few drones: every pair at every step, vectorised over the steps of a flush
-        self._pairs = np.triu_indices(n, 1) if 2 <= n <= SMALL_SWARM else None
 
     def measure(self, m: int, ts: float, plant: Plant) -> None:
         """After the plant step ``m`` from ``ts`` [s]."""
@@ -389,20 +385,14 @@ class _GroundTruth:
     def _closest(self, steps: list[np.ndarray]) -> None:
         """The closest pair at each of ``steps`` (positions (n, 3) [m]), wherever it can be
         closer than the closest so far or than r_min (as CloseApproaches.below says)."""
-        if self._pairs is None:
+        each = self.close.closest_each(np.stack(steps))
+        if each is None:
             for positions in steps:
                 self._take_pair(self.close.below(positions, max(self.min_d, self.r_min)))
             return
-        pi, pj = self._pairs
-        at = np.stack(steps)
-        d = at[:, pi] - at[:, pj]
-        d2 = np.einsum("kpd,kpd->kp", d, d)  # each row as CloseApproaches.below sums it
-        best = np.argmin(d2, axis=1)
-        for k, d2k in zip(best.tolist(), d2[np.arange(len(best)), best].tolist(),
-                          strict=True):
-            dist = math.sqrt(d2k)
+        for dist, a, b in zip(*each, strict=True):
             if dist < max(self.min_d, self.r_min):
-                self._take_pair((dist, int(pi[k]), int(pj[k])))
+                self._take_pair((dist, a, b))
 
     def _take_pair(self, close: tuple[float, int, int] | None) -> None:
         """A step's closest pair (distance [m], i < j), if it was below the bound."""

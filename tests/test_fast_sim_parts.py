@@ -21,8 +21,10 @@ def test_close_approaches_find_every_violation_and_the_closest_pair(n):
     goal = -pos  # every point heads through the middle: they cross
     watch = CloseApproaches(skin_m=0.3)
     r_min, closest, violations, steps = 0.3, np.inf, 0, 400
+    walk = []
     for _ in range(steps):
         pos = pos + np.clip(0.01 * (goal - pos), -0.02, 0.02) + rng.normal(0, 0.003, pos.shape)
+        walk.append(pos)
         want = min_pair_distance(pos)
         bound = max(closest, r_min)
         got = watch.below(pos, bound)
@@ -35,6 +37,13 @@ def test_close_approaches_find_every_violation_and_the_closest_pair(n):
     assert violations > 0  # the walk really came closer than r_min
     if n == 60:  # the kept pairs were re-chosen now and then, not at every step
         assert 1 < watch.rebuilds < steps / 4
+    # every step at once: the same closest pairs, for few points; none for many
+    each = CloseApproaches(skin_m=0.3).closest_each(np.stack(walk))
+    if n == 60:
+        assert each is None
+    else:
+        assert each is not None
+        assert list(zip(*each, strict=True)) == [min_pair_distance(p) for p in walk]
 
 
 def _plan(sender: str, seq: int, rng: np.random.Generator, horizon: float = 3.0) -> NeighbourPlan:
