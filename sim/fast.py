@@ -33,7 +33,7 @@ from protocol.progress import StuckWatch
 from protocol.scenario import Scenario
 from protocol.separation import CloseApproaches
 from sim.network import SimNetwork, SimTransport, mission_for
-from sim.plant import Plant, PlantConfig
+from sim.plant import Plant, PlantConfig, tracking_errors
 from sim.plant_config import plant_config_for
 from sim.plant_vehicle import PlanTracker, PlantVehicle, VirtualClock
 
@@ -375,10 +375,8 @@ class _GroundTruth:
         self.failsafe += np.count_nonzero(
             braking > np.concatenate((self._was_braking[None], braking[:-1])), axis=0)
         self._was_braking = braking[-1]
-        tracked = np.stack([t for t, _ in self._tracked])
-        off = tracked - np.stack([r for _, r in self._tracked])
-        self.tracking.add_rows(np.sqrt(np.add.reduce(off * off, axis=2)))  # as
-        # Plant.tracking_errors, step by step
+        self.tracking.add_rows(tracking_errors(np.stack([t for t, _ in self._tracked]),
+                                               np.stack([r for _, r in self._tracked])))
         self._closest(self._positions)
         self._positions, self._braking, self._tracked = [], [], []
 

@@ -42,6 +42,14 @@ from sim.plant_noise import GUST, Estimator, OrnsteinUhlenbeck, VehicleNormals
 NOISE_BLOCK = 256  # plant steps of acceleration noise drawn at once
 
 
+def tracking_errors(tracked_from: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """How far [m] true positions ``tracked_from`` were from the positions they tracked,
+    ``reference`` (both (..., 3)): :meth:`Plant.tracking_errors` for one step (n, 3) or
+    for many stacked (k, n, 3)."""
+    d = tracked_from - reference
+    return np.sqrt(np.add.reduce(d * d, axis=-1))
+
+
 @dataclass(frozen=True)
 class PlantConfig:
     """The simulated vehicles: controller gains and limits, wind, tracking lag, state
@@ -304,8 +312,7 @@ class Plant:
     def tracking_errors(self) -> np.ndarray:
         """Per drone (n,), how far [m] its true position was from the position it tracked
         (its setpoint, or its failsafe hold point) at the start of the last step."""
-        d = self._tracked_from - self._reference
-        return np.sqrt(np.add.reduce(d * d, axis=1))
+        return tracking_errors(self._tracked_from, self._reference)
 
     def estimate_errors(self) -> np.ndarray:
         """Per drone (n,), how far [m] the reported position estimate is from the truth."""
